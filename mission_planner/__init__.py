@@ -1,0 +1,1 @@
+"""Mission planning, MAVLink mission service and APF follower for fixed-wing formations."""

@@ -1,0 +1,112 @@
+"""Figures (PNG): a top view and a 3-D view of the threats, with optional paths and tracks.
+
+One drawing function serves the scenario view, the plan view and the demo's flown tracks:
+callers pass named polylines (ENU metres) and get both views side by side.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")  # no display: files only
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .atomic import atomic_path  # noqa: E402
+from .world import AAA, Radar, World  # noqa: E402
+
+__all__ = ["Line", "draw_world", "save_figure"]
+
+_RADAR = "#d62728"
+_AAA = "#9467bd"
+
+
+@dataclass
+class Line:
+    """A polyline to draw: ``points`` (N, 3) ENU metres."""
+
+    points: np.ndarray
+    label: str
+    color: str | None = None
+    width: float = 1.5
+    style: str = "-"
+    alpha: float = 1.0
+
+
+def _draw_top(ax, world: World) -> None:
+    for t in world.threats:
+        color = _RADAR if isinstance(t, Radar) else _AAA
+        cx, cy, _ = t.center
+        ax.add_patch(plt.Circle((cx, cy), t.radius, color=color, alpha=0.25, lw=0))
+        if world.buffer > 0:
+            ax.add_patch(plt.Circle((cx, cy), t.radius + world.buffer, fill=False, ls="--",
+                                    color=color, lw=0.8, alpha=0.7))
+        ax.annotate(t.name, (cx, cy), ha="center", va="center", fontsize=8)
+    ax.set_xlim(0, world.size[0])
+    ax.set_ylim(0, world.size[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("east x (m)")
+    ax.set_ylabel("north y (m)")
+    ax.grid(alpha=0.3)
+
+
+def _draw_3d(ax, world: World) -> None:
+    u = np.linspace(0, 2 * np.pi, 36)
+    for t in world.threats:
+        cx, cy, cz = t.center
+        if isinstance(t, Radar):
+            v = np.linspace(0, np.pi / 2, 12)
+            x = cx + t.radius * np.outer(np.cos(u), np.cos(v))
+            y = cy + t.radius * np.outer(np.sin(u), np.cos(v))
+            z = cz + t.radius * np.outer(np.ones_like(u), np.sin(v))
+            ax.plot_surface(x, y, z, color=_RADAR, alpha=0.18, linewidth=0)
+        elif isinstance(t, AAA):
+            zz = np.array([cz, cz + t.height])
+            x = cx + t.radius * np.outer(np.cos(u), np.ones(2))
+            y = cy + t.radius * np.outer(np.sin(u), np.ones(2))
+            z = np.outer(np.ones_like(u), zz)
+            ax.plot_surface(x, y, z, color=_AAA, alpha=0.18, linewidth=0)
+    ax.set_xlim(0, world.size[0])
+    ax.set_ylim(0, world.size[1])
+    ax.set_zlim(0, world.size[2])
+    ax.set_box_aspect((world.size[0], world.size[1], world.size[2] * 2))
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+
+
+def draw_world(world: World, lines: Sequence[Line] = (), points: dict[str, np.ndarray] | None = None,
+               title: str = "") -> plt.Figure:
+    """Top view and 3-D view of ``world`` with ``lines`` and labelled ``points`` (e.g. start, goal)."""
+    fig = plt.figure(figsize=(15, 8))
+    top = fig.add_subplot(1, 2, 1)
+    ax3 = fig.add_subplot(1, 2, 2, projection="3d")
+    _draw_top(top, world)
+    _draw_3d(ax3, world)
+    for ln in lines:
+        p = np.asarray(ln.points, dtype=float).reshape(-1, 3)
+        kw = dict(color=ln.color, lw=ln.width, ls=ln.style, alpha=ln.alpha, label=ln.label)
+        top.plot(p[:, 0], p[:, 1], **kw)
+        ax3.plot(p[:, 0], p[:, 1], p[:, 2], **kw)
+    for name, p in (points or {}).items():
+        p = np.asarray(p, dtype=float)
+        top.plot(p[0], p[1], "o", ms=7, label=name)
+        ax3.scatter([p[0]], [p[1]], [p[2]], s=30)
+    if lines or points:
+        top.legend(loc="upper left", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def save_figure(fig: plt.Figure, path: str | Path) -> None:
+    """Write a PNG atomically (temp file + rename), so a failed draw leaves nothing half written."""
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
+    finally:
+        plt.close(fig)

@@ -1,0 +1,253 @@
+"""Scenario files: TOML in ``missions/``, loaded and validated into a ``Scenario``.
+
+The schema (names are a contract, see README "Scenario format")::
+
+    name, description
+    [world]      size_m = [x, y, z], home = {lat, lon, alt_amsl_m}
+    [mission]    start_m, goal_m, planning_buffer_m
+    [aircraft]   cruise_mps, min_speed_mps, max_speed_mps, max_bank_deg, max_climb_mps, max_sink_mps
+    [formation]  offsets_m = [[x_right, y_forward, z_up], ...]   (leader body frame)
+    [[threats]]  kind = "radar" | "aaa", name, center_m, radius_m, (aaa) height_m
+
+Every error is an ``InputError`` naming the file and the field.
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import InputError
+from .frames import GeoPoint
+from .world import AAA, Radar, Threat, World
+
+__all__ = ["AircraftLimits", "Scenario", "load_scenario", "scenario_from_dict"]
+
+G = 9.80665
+
+
+@dataclass(frozen=True)
+class AircraftLimits:
+    """Limits that the planner, the SITL and the follower all respect (the ``[aircraft]`` table)."""
+
+    cruise_mps: float = 60.0
+    min_speed_mps: float = 45.0
+    max_speed_mps: float = 80.0
+    max_bank_deg: float = 45.0
+    max_climb_mps: float = 10.0
+    max_sink_mps: float = 10.0
+
+    @property
+    def climb_gradient(self) -> float:
+        """Max |dz| per metre flown horizontally when climbing at cruise speed."""
+        return self.max_climb_mps / self.cruise_mps
+
+    @property
+    def sink_gradient(self) -> float:
+        """Max |dz| per metre flown horizontally when descending at cruise speed."""
+        return self.max_sink_mps / self.cruise_mps
+
+    @property
+    def kappa_max(self) -> float:
+        """Max path curvature at cruise: g*tan(bank)/V^2 (1/m)."""
+        return G * math.tan(math.radians(self.max_bank_deg)) / self.cruise_mps ** 2
+
+    def as_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario: the world, the mission, the aircraft and the formation."""
+
+    name: str
+    description: str
+    world: World
+    start: np.ndarray
+    goal: np.ndarray
+    aircraft: AircraftLimits
+    offsets: np.ndarray          # (F, 3) leader body frame: x right, y forward, z up
+    source: str = "<memory>"
+
+    @property
+    def home(self) -> GeoPoint:
+        return self.world.home
+
+    @property
+    def planning_buffer(self) -> float:
+        return self.world.buffer
+
+    @property
+    def formation_extent(self) -> float:
+        """Largest follower offset norm (m); 0 with no followers."""
+        return float(np.linalg.norm(self.offsets, axis=1).max()) if len(self.offsets) else 0.0
+
+    def straight_line_length(self) -> float:
+        return float(np.linalg.norm(self.goal - self.start))
+
+
+class _Reader:
+    """Typed field access that names the file and the dotted field on every error."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def fail(self, field: str, message: str) -> InputError:
+        return InputError(message, file=self.source, field=field)
+
+    def table(self, data: dict, key: str, where: str = "") -> dict:
+        field = f"{where}{key}"
+        if key not in data:
+            raise self.fail(field, "missing table")
+        value = data[key]
+        if not isinstance(value, dict):
+            raise self.fail(field, "must be a table")
+        return value
+
+    def number(self, data: dict, key: str, where: str, *, required: bool = True,
+               default: float | None = None, positive: bool = False,
+               nonneg: bool = False) -> float:
+        field = f"{where}{key}"
+        if key not in data:
+            if required:
+                raise self.fail(field, "missing field")
+            return float(default)  # type: ignore[arg-type]
+        v = data[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise self.fail(field, f"must be a finite number, got {v!r}")
+        if positive and v <= 0:
+            raise self.fail(field, f"must be > 0, got {v!r}")
+        if nonneg and v < 0:
+            raise self.fail(field, f"must be >= 0, got {v!r}")
+        return float(v)
+
+    def vector(self, data: dict, key: str, where: str, n: int = 3) -> np.ndarray:
+        field = f"{where}{key}"
+        if key not in data:
+            raise self.fail(field, "missing field")
+        v = data[key]
+        if (not isinstance(v, list) or len(v) != n
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                           and math.isfinite(x) for x in v)):
+            raise self.fail(field, f"must be a list of {n} finite numbers, got {v!r}")
+        return np.asarray(v, dtype=float)
+
+    def string(self, data: dict, key: str, where: str, default: str | None = None) -> str:
+        field = f"{where}{key}"
+        if key not in data:
+            if default is None:
+                raise self.fail(field, "missing field")
+            return default
+        if not isinstance(data[key], str):
+            raise self.fail(field, f"must be a string, got {data[key]!r}")
+        return data[key]
+
+
+_AIRCRAFT_FIELDS = tuple(AircraftLimits.__dataclass_fields__)
+
+
+def _threat(r: _Reader, t: Any, i: int) -> Threat:
+    where = f"threats[{i}]."
+    if not isinstance(t, dict):
+        raise r.fail(f"threats[{i}]", "must be a table")
+    kind = r.string(t, "kind", where)
+    name = r.string(t, "name", where, default=f"T{i + 1}")
+    center = r.vector(t, "center_m", where)
+    radius = r.number(t, "radius_m", where, positive=True)
+    if kind == "radar":
+        return Radar(name, tuple(float(c) for c in center), radius)
+    if kind == "aaa":
+        height = r.number(t, "height_m", where, positive=True)
+        return AAA(name, tuple(float(c) for c in center), radius, height)
+    raise r.fail(f"{where}kind", f"unknown threat kind {kind!r} (expected 'radar' or 'aaa')")
+
+
+def scenario_from_dict(data: dict, source: str = "<memory>") -> Scenario:
+    """Validate a parsed scenario mapping; raises ``InputError`` naming ``source`` and the field."""
+    r = _Reader(source)
+    name = r.string(data, "name", "", default=Path(source).stem)
+    description = r.string(data, "description", "", default="")
+    w = r.table(data, "world")
+    size = r.vector(w, "size_m", "world.")
+    if np.any(size <= 0):
+        raise r.fail("world.size_m", f"every size must be > 0, got {size.tolist()}")
+    home_t = r.table(w, "home", "world.")
+    lat = r.number(home_t, "lat", "world.home.")
+    lon = r.number(home_t, "lon", "world.home.")
+    alt = r.number(home_t, "alt_amsl_m", "world.home.")
+    if not -90.0 <= lat <= 90.0:
+        raise r.fail("world.home.lat", f"must be within [-90, 90], got {lat}")
+    if not -180.0 <= lon <= 180.0:
+        raise r.fail("world.home.lon", f"must be within [-180, 180], got {lon}")
+    m = r.table(data, "mission")
+    start = r.vector(m, "start_m", "mission.")
+    goal = r.vector(m, "goal_m", "mission.")
+    buffer = r.number(m, "planning_buffer_m", "mission.", required=False, default=0.0, nonneg=True)
+
+    a = data.get("aircraft", {})
+    if not isinstance(a, dict):
+        raise r.fail("aircraft", "must be a table")
+    for key in a:
+        if key not in _AIRCRAFT_FIELDS:
+            raise r.fail(f"aircraft.{key}", f"unknown field (known: {', '.join(_AIRCRAFT_FIELDS)})")
+    defaults = AircraftLimits()
+    aircraft = AircraftLimits(**{
+        k: r.number(a, k, "aircraft.", required=False, default=getattr(defaults, k), positive=True)
+        for k in _AIRCRAFT_FIELDS})
+    if not aircraft.min_speed_mps <= aircraft.cruise_mps <= aircraft.max_speed_mps:
+        raise r.fail("aircraft.cruise_mps", "must lie within [min_speed_mps, max_speed_mps]")
+    if aircraft.max_bank_deg >= 90.0:
+        raise r.fail("aircraft.max_bank_deg", f"must be < 90, got {aircraft.max_bank_deg}")
+
+    f = data.get("formation", {})
+    if not isinstance(f, dict):
+        raise r.fail("formation", "must be a table")
+    raw_offsets = f.get("offsets_m", [])
+    if not isinstance(raw_offsets, list):
+        raise r.fail("formation.offsets_m", "must be a list of [x, y, z] offsets")
+    offsets = np.array([r.vector({f"offsets_m[{i}]": o}, f"offsets_m[{i}]", "formation.")
+                        for i, o in enumerate(raw_offsets)], dtype=float).reshape(-1, 3)
+
+    raw_threats = data.get("threats", [])
+    if not isinstance(raw_threats, list):
+        raise r.fail("threats", "must be an array of tables ([[threats]])")
+    threats = tuple(_threat(r, t, i) for i, t in enumerate(raw_threats))
+    names = [t.name for t in threats]
+    for i, n in enumerate(names):
+        if n in names[:i]:
+            raise r.fail(f"threats[{i}].name", f"duplicate threat name {n!r}")
+
+    world = World(tuple(size.tolist()), threats, GeoPoint(lat, lon, alt), buffer)
+    for label, p in (("start_m", start), ("goal_m", goal)):
+        field = f"mission.{label}"
+        if not world.in_box(p)[0]:
+            raise r.fail(field, f"{p.tolist()} lies outside the world box {size.tolist()}")
+        idx, d, _ = world.nearest_threat(p)
+        if len(threats) and d[0] <= 0.0:
+            raise r.fail(field, f"{p.tolist()} lies inside threat {threats[idx[0]].name!r} "
+                                f"inflated by the planning buffer {buffer:g} m "
+                                f"(signed distance {d[0]:.1f} m)")
+    return Scenario(name, description, world, start, goal, aircraft, offsets, source)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file; ``InputError`` (exit 2) on any problem."""
+    path = Path(path)
+    src = str(path)
+    try:
+        text = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError("no such file", file=src) from None
+    except OSError as e:
+        raise InputError(f"cannot read: {e.strerror}", file=src) from None
+    try:
+        data = tomllib.loads(text.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise InputError("not a text (UTF-8) file", file=src) from None
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(f"not valid TOML: {e}", file=src) from None
+    return scenario_from_dict(data, source=src)
