@@ -26,6 +26,18 @@ SEGMENT_TOL_M = 1e-3
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
 
+def _numeric_gradient(sd, p: np.ndarray, h: float = 0.5) -> np.ndarray:
+    """Unit gradient of a signed distance by central differences (h metres).
+
+    One code path for both solids: the gradient is the outward normal of the nearest surface
+    point, including the base disk and the cylinder's rims where closed forms branch.
+    """
+    p = np.asarray(p, dtype=float)
+    g = np.stack([sd(p + h * e) - sd(p - h * e) for e in np.eye(3)], axis=-1)
+    n = np.linalg.norm(g, axis=-1, keepdims=True)
+    return np.where(n > 1e-12, g / np.maximum(n, 1e-12), np.array([0.0, 0.0, 1.0]))
+
+
 @dataclass(frozen=True)
 class Radar:
     """Radar detection zone: the half-ball of radius ``radius`` above the ground point ``center``."""
@@ -51,10 +63,8 @@ class Radar:
         return np.where(inside < 0.0, inside, np.maximum(outside, 0.0))
 
     def gradient(self, p: np.ndarray) -> np.ndarray:
-        """Outward unit direction of steepest signed-distance increase (radial from the centre)."""
-        d = np.asarray(p, dtype=float) - np.asarray(self.center)
-        n = np.linalg.norm(d, axis=-1, keepdims=True)
-        return np.where(n > 1e-9, d / np.maximum(n, 1e-9), np.array([0.0, 0.0, 1.0]))
+        """Outward unit normal of the nearest surface point (radial from the centre above the base)."""
+        return _numeric_gradient(self.signed_distance, p)
 
     def top(self) -> float:
         return self.center[2] + self.radius
@@ -81,15 +91,8 @@ class AAA:
         return np.where(inside < 0.0, inside, outside)
 
     def gradient(self, p: np.ndarray) -> np.ndarray:
-        """Outward unit normal of the nearest surface point (numerical, 0.5 m central differences)."""
-        p = np.asarray(p, dtype=float)
-        h = 0.5
-        g = np.stack([
-            self.signed_distance(p + h * e) - self.signed_distance(p - h * e)
-            for e in np.eye(3)
-        ], axis=-1)
-        n = np.linalg.norm(g, axis=-1, keepdims=True)
-        return np.where(n > 1e-12, g / np.maximum(n, 1e-12), np.array([0.0, 0.0, 1.0]))
+        """Outward unit normal of the nearest surface point."""
+        return _numeric_gradient(self.signed_distance, p)
 
     def top(self) -> float:
         return self.center[2] + self.height

@@ -1,0 +1,95 @@
+"""Scenario files: the bundled ones load; every kind of bad input is one clear line, exit 2."""
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mission_planner.cli import main
+from mission_planner.errors import InputError
+from mission_planner.scenario import load_scenario
+from mission_planner.world import World
+
+MISSIONS = Path(__file__).resolve().parent.parent / "missions"
+SCENARIOS = sorted(MISSIONS.glob("scenario*.toml"))
+GOOD = (MISSIONS / "scenario1.toml").read_text()
+
+
+def test_three_bundled_scenarios_block_the_straight_line():
+    assert len(SCENARIOS) == 3
+    for path in SCENARIOS:
+        sc = load_scenario(path)
+        assert sc.straight_line_length() == pytest.approx(16173, abs=5)
+        assert not sc.world.segment_clear(sc.start, sc.goal)[0]
+        assert sc.world.clearance(np.vstack([sc.start, sc.goal])).min() > 0
+        assert sc.aircraft.kappa_max == pytest.approx(1 / 367, rel=0.01)
+        assert sc.offsets.shape == (1, 3)
+
+
+def test_scenario3_is_the_densest():
+    counts = []
+    for path in SCENARIOS:
+        sc = load_scenario(path)
+        w = sc.world
+        counts.append(sum(not World(w.size, (t,), w.home, w.buffer).segment_clear(sc.start, sc.goal)[0]
+                          for t in w.threats))
+    assert counts[2] == max(counts) and counts[2] >= 3
+
+
+def _edit(old: str, new: str) -> str:
+    assert old in GOOD, old
+    return GOOD.replace(old, new, 1)
+
+
+BAD = {
+    "unknown kind": (_edit('kind = "aaa"', 'kind = "laser"'), "threats[1].kind"),
+    "negative radius": (_edit("radius_m = 1900", "radius_m = -5"), "threats[0].radius_m"),
+    "zero height": (_edit("height_m = 4200", "height_m = 0"), "threats[1].height_m"),
+    "missing start": (_edit("start_m = [1500, 2000, 800]\n", ""), "mission.start_m"),
+    "missing world": (_edit("[world]", "[wrld]"), "world"),
+    "start outside box": (_edit("start_m = [1500, 2000, 800]", "start_m = [-10, 2000, 800]"), "mission.start_m"),
+    "goal above box": (_edit("goal_m = [9210, 16200, 1500]", "goal_m = [9210, 16200, 6000]"), "mission.goal_m"),
+    "start inside threat": (_edit("start_m = [1500, 2000, 800]", "start_m = [3592, 4909, 800]"), "mission.start_m"),
+    "goal inside buffer only": (_edit("goal_m = [9210, 16200, 1500]", "goal_m = [9953, 13919, 100]"), "mission.goal_m"),
+    "vector of 2": (_edit("start_m = [1500, 2000, 800]", "start_m = [1500, 2000]"), "mission.start_m"),
+    "string radius": (_edit("radius_m = 1900", 'radius_m = "big"'), "threats[0].radius_m"),
+    "unknown aircraft field": (_edit("cruise_mps = 60", "cruise_mps = 60\nwingspan_m = 3"), "aircraft.wingspan_m"),
+    "cruise above max": (_edit("cruise_mps = 60", "cruise_mps = 90"), "aircraft.cruise_mps"),
+    "bad latitude": (_edit("lat = -35.363261", "lat = -135.0"), "world.home.lat"),
+    "bad offset": (_edit("offsets_m = [[150, -150, -150]]", "offsets_m = [[150, -150]]"), "formation.offsets_m[0]"),
+    "negative buffer": (_edit("planning_buffer_m = 200", "planning_buffer_m = -1"), "mission.planning_buffer_m"),
+    "not toml": ("this is [not toml", "not valid TOML"),
+    "duplicate name": (_edit('name = "A1"', 'name = "R1"'), "threats[1].name"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_scenarios_name_file_and_field(case, tmp_path):
+    text, field = BAD[case]
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(InputError) as err:
+        load_scenario(path)
+    assert str(path) in str(err.value) and field in str(err.value)
+
+
+def test_cli_bad_input_is_one_line_exit_2_no_traceback(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_bytes(b"\xff\xfe garbage")
+    out = tmp_path / "view.png"
+    r = subprocess.run([sys.executable, "-m", "mission_planner.cli", "scenario", "show", str(path), "-o", str(out)],
+                       capture_output=True, text=True)
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr and str(path) in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not out.exists()
+    assert main(["scenario", "check", str(tmp_path / "missing.toml")]) == 2
+
+
+def test_check_and_show(tmp_path, capsys):
+    assert main(["scenario", "check", str(SCENARIOS[0])]) == 0
+    assert "blocked by 2 threat(s): R1, A1" in capsys.readouterr().out
+    out = tmp_path / "view.png"
+    assert main(["scenario", "show", str(SCENARIOS[2]), "-o", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 20_000
+    assert [p.name for p in tmp_path.iterdir()] == ["view.png"]   # no temp file left behind
