@@ -1,0 +1,116 @@
+"""Child processes that never outlive their parent: the demo's SITL and follower processes.
+
+Every child is started in its own session with ``PR_SET_PDEATHSIG`` (Linux), so it gets SIGTERM
+if the parent dies by any means, including SIGKILL; ``Children`` also terminates them on exit,
+then kills whatever did not stop within a grace period. No orphans, ever.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from typing import IO, Sequence
+
+__all__ = ["Children", "Child"]
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+class Child:
+    """A child process whose stdout lines are read by a thread into a queue."""
+
+    def __init__(self, name: str, argv: Sequence[str], log: IO[str] | None = None,
+                 env: dict[str, str] | None = None) -> None:
+        self.name = name
+        self.argv = list(argv)
+        self.proc = subprocess.Popen(
+            self.argv, stdout=subprocess.PIPE, stderr=log if log is not None else subprocess.DEVNULL,
+            stdin=subprocess.DEVNULL, text=True, bufsize=1, start_new_session=True,
+            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+            env={**os.environ, **(env or {})})
+        self.lines: "queue.Queue[str | None]" = queue.Queue()
+        self.output: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True, name=f"{name}-stdout")
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            line = line.rstrip("\n")
+            self.output.append(line)
+            self.lines.put(line)
+        self.lines.put(None)
+
+    def wait_for_line(self, prefix: str, timeout_s: float) -> str:
+        """Block until a stdout line starts with ``prefix``; RuntimeError on exit or timeout."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise RuntimeError(f"{self.name}: no '{prefix}' line within {timeout_s:g} s")
+            try:
+                line = self.lines.get(timeout=left)
+            except queue.Empty:
+                continue
+            if line is None:
+                raise RuntimeError(f"{self.name} exited with code {self.proc.wait()} before '{prefix}'")
+            if line.startswith(prefix):
+                return line
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def terminate(self) -> None:
+        if self.alive():
+            try:
+                os.killpg(self.proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+
+
+class Children:
+    """A set of ``Child`` processes, all stopped when the ``with`` block ends (however it ends)."""
+
+    def __init__(self, grace_s: float = 5.0) -> None:
+        self.grace_s = grace_s
+        self.children: list[Child] = []
+
+    def start(self, name: str, argv: Sequence[str], log: IO[str] | None = None,
+              env: dict[str, str] | None = None) -> Child:
+        child = Child(name, argv, log, env)
+        self.children.append(child)
+        return child
+
+    def stop(self, child: Child, timeout_s: float | None = None) -> int | None:
+        """SIGTERM one child (and its group), wait, SIGKILL if it lingers; returns its code."""
+        child.terminate()
+        try:
+            return child.proc.wait(timeout=self.grace_s if timeout_s is None else timeout_s)
+        except subprocess.TimeoutExpired:
+            try:
+                os.killpg(child.proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            return child.proc.wait()
+
+    def stop_all(self) -> None:
+        """Stop children newest first: followers leave their aircraft loitering, then the SITL."""
+        for child in reversed(self.children):
+            self.stop(child)
+
+    def __enter__(self) -> "Children":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop_all()
