@@ -1,0 +1,420 @@
+"""The follower's artificial potential field (paper section 2), pure and vectorised.
+
+Everything here takes and returns numpy arrays in local ENU metres (x east, y north, z up) and
+knows nothing of MAVLink: the ``follow`` process converts telemetry (``frames``) and calls
+:func:`follower_command` once per tick; the offline study (``formation``) calls the same
+function for all followers at once.
+
+Readings of the paper (SPEC "APF follower"):
+
+* **Ideal position** ``P_ideal = P_lead + R . Delta`` with ``Delta`` in the leader's body frame
+  (x right, y forward, z up). The leader's heading is its ENU *azimuth* psi (counter-clockwise
+  from east; MAVLink ``ATTITUDE.yaw`` goes through ``frames.ned_yaw_to_enu_azimuth``). The
+  paper's ``R_Yaw`` maps body y to north at theta_yaw = 0, so theta_yaw = psi - pi/2: forward is
+  (cos psi, sin psi, 0) and right is (sin psi, -cos psi, 0). We use the geometric
+  ``R_Yaw . R_Pitch`` (pitch about the body's lateral axis); the paper's printed
+  ``R_Pitch . R_Yaw`` (pitch about the *world* x axis) is ``rotation="paper"``.
+* **F_formation** ``= k0 (P_ideal - P) / d0``, a constant-magnitude pull, zero within
+  ``formation_threshold_m``.
+* **F_leader** with the dead band ``d_des +- lambda``: the paper labels the close branch
+  "repulsion" and the far one "attraction" but prints ``+c (P_lead - P)/d`` for the close branch,
+  which points *at* the leader. We follow the labels (too close: pushed away; too far: pulled
+  in); ``leader_as_printed=True`` gives the printed signs. The same law acts between followers
+  (desired distance: the distance between their slots).
+* **F_threat** ``= m (P - P_threat) / d`` within ``d <= r + Delta R``. "d" is the signed
+  distance to the threat *surface* (``World.threat_distances``, negative inside) and the
+  direction is the surface's outward normal (``Threat.gradient``): for a radar that is exactly
+  the paper's radial ``(P - centre)/|P - centre|``; for a cylinder the surface normal is the
+  geometric reading of "away from the threat". Unlike the paper (zero inside) we keep repelling
+  inside (SPEC). ``threat_law="smooth"`` replaces the on/off switch by a smoothstep weight that
+  rises from 0 at the shell's edge to 1 at the surface.
+
+Force to motion (the paper is silent) -- :func:`command_velocity`, the ONE mapping::
+
+    w      = threat weight in [0, 1]   (paper law: 1 while any shell is active, else 0)
+    e      = |P_ideal - P|             (slot error)
+    v_base = v_lead + (1 - w) * u(F_total - F_threat) * min(k_p * e, v_corr_max)
+    n      = u(F_total)                (with m = 1e10: the threat direction inside a shell)
+    v_des  = v_base + w * max(0, v_threat - n . v_base) * n
+
+i.e. leader velocity as feed-forward, plus a capped correction along the (attractive) force
+proportional to the slot error, plus -- while a shell is active -- a large correction along
+the force, sized so that the aircraft moves away from the threat at ``v_threat``: a fixed
+``+ v_threat n`` would, head-on, only slow a fixed wing that cannot fly below stall, where
+this one turns it away.
+
+then ``v_des`` is clamped to the aircraft's limits (climb/sink, speed range, heading change
+within ``g tan(phi_max) / V * turn_horizon_s`` of the current course) and the inter-aircraft
+separation is enforced as a hard constraint: every neighbour k must satisfy the barrier
+condition ``n_k . (v - v_k) >= -gamma (d_k - d_safe)`` (n_k the unit vector from k to us,
+neighbour assumed to keep its velocity). If the clamped ``v_des`` violates one, the command
+becomes the velocity closest to ``v_des`` among a grid of reachable velocities (speed, climb,
+heading within the limits) that satisfies all of them -- or, if none does, the one with the
+smallest violation. Separation has priority over formation and threat terms: with
+``m = 1e10`` the threat term would otherwise swamp any force-based spacing (measured: the
+paper's weak ``c = 0.1`` term let followers come within 2-50 m of each other).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from .frames import wrap_pi
+from .world import World
+
+__all__ = [
+    "ApfParams", "Limits", "ApfForces", "ApfCommand", "rotation_matrices", "ideal_positions",
+    "formation_force", "leader_force", "threat_force", "threat_weight", "compute_forces",
+    "command_velocity", "follower_command", "heading_and_pitch", "G",
+]
+
+G = 9.80665
+
+
+class Limits(Protocol):
+    """What the mapping needs of an aircraft (``scenario.AircraftLimits`` satisfies it)."""
+
+    min_speed_mps: float
+    max_speed_mps: float
+    max_bank_deg: float
+    max_climb_mps: float
+    max_sink_mps: float
+
+
+@dataclass(frozen=True)
+class ApfParams:
+    """Every coefficient of the APF and of the force-to-velocity mapping.
+
+    The first block holds the paper's Table 2 values; the rest is ours (the paper is silent)
+    and was chosen by the offline formation study over many leader paths (see ``formation``).
+    """
+
+    # --- paper, Table 2 / section 2
+    k0: float = 5.0                      # formation attraction gain
+    formation_threshold_m: float = 1.0   # F_formation active past this slot error
+    c: float = 0.1                       # leader attraction/repulsion gain
+    d_des_m: float | None = None         # desired leader distance; None: |Delta| per follower
+    lambda_m: float = 30.0               # dead band half width around d_des (paper: unstated)
+    m: float = 1e10                      # threat repulsion gain
+    delta_r_m: float = 500.0             # threat influence range beyond the surface
+    threat_law: str = "paper"            # "paper" (on/off) or "smooth" (smoothstep weight)
+    rotation: str = "geometric"          # "geometric" R_Yaw.R_Pitch or "paper" R_Pitch.R_Yaw
+    leader_as_printed: bool = False      # the paper's printed F_leader signs (see module doc)
+    # --- force -> velocity mapping
+    k_p: float = 0.08                    # correction speed per metre of slot error (1/s)
+    v_corr_max_mps: float = 15.0         # cap of that correction
+    v_threat_mps: float = 20.0           # fixed correction while a threat shell is active
+    turn_horizon_s: float = 2.0          # heading change allowed = max turn rate x this
+    # --- separation (hard constraint)
+    min_separation_m: float = 50.0       # the requirement
+    separation_margin_m: float = 40.0    # barrier keeps d >= min + margin (aircraft lag)
+    separation_gamma: float = 0.25       # barrier rate (1/s): allowed closing speed per metre
+    grid_headings: int = 17              # reachable-velocity grid used by the priority rule
+    grid_speeds: int = 5
+    grid_climbs: int = 5
+
+    def __post_init__(self) -> None:
+        if self.threat_law not in ("paper", "smooth"):
+            raise ValueError(f"threat_law must be 'paper' or 'smooth', got {self.threat_law!r}")
+        if self.rotation not in ("geometric", "paper"):
+            raise ValueError(f"rotation must be 'geometric' or 'paper', got {self.rotation!r}")
+        for name in ("k0", "c", "m", "delta_r_m", "k_p", "v_corr_max_mps", "v_threat_mps",
+                     "turn_horizon_s", "separation_gamma"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ApfParams.{name} must be > 0, got {getattr(self, name)!r}")
+
+    @property
+    def separation_target_m(self) -> float:
+        """Distance the barrier holds every pair of aircraft at (or beyond)."""
+        return self.min_separation_m + self.separation_margin_m
+
+
+@dataclass
+class ApfForces:
+    """Force components per follower, ``(F, 3)`` each, plus the threat bookkeeping."""
+
+    ideal: np.ndarray            # P_ideal (F, 3)
+    slot_error: np.ndarray       # |P_ideal - P| (F,)
+    formation: np.ndarray
+    leader: np.ndarray
+    neighbours: np.ndarray       # follower-follower (and extra aircraft) leader-style term
+    threat: np.ndarray
+    threat_weight: np.ndarray    # (F,) in [0, 1]; paper law: 1 inside any shell, else 0
+    shell_active: np.ndarray     # (F,) bool: some threat within delta_r
+    nearest_threat_m: np.ndarray  # (F,) signed distance to the nearest threat surface
+
+    @property
+    def total(self) -> np.ndarray:
+        return self.formation + self.leader + self.neighbours + self.threat
+
+
+@dataclass
+class ApfCommand:
+    """What one tick produces: the commanded velocity and everything that went into it."""
+
+    velocity: np.ndarray         # (F, 3) ENU m/s, within the limits
+    desired: np.ndarray          # (F, 3) v_lead + correction, before limits/separation
+    forces: ApfForces
+    separation_override: np.ndarray  # (F,) bool: the priority rule replaced the command
+    min_barrier_slack: np.ndarray    # (F,) worst n.(v - v_k) + gamma (d - d_safe), >= 0 is safe
+
+
+# ---------------------------------------------------------------------------- geometry
+def rotation_matrices(azimuth: np.ndarray | float, pitch: np.ndarray | float = 0.0,
+                      rotation: str = "geometric") -> np.ndarray:
+    """Body (x right, y forward, z up) -> ENU rotations ``(N, 3, 3)`` for ENU azimuths (rad).
+
+    ``geometric``: R_Yaw(psi - pi/2) . R_Pitch(theta), pitch about the body's lateral axis;
+    ``paper``: R_Pitch(theta) . R_Yaw(psi - pi/2), pitch about the world x (east) axis.
+    """
+    az = np.atleast_1d(np.asarray(azimuth, dtype=float))
+    th = np.broadcast_to(np.asarray(pitch, dtype=float), az.shape)
+    t = az - np.pi / 2.0               # the paper's theta_yaw: body y points north at 0
+    cy, sy, cp, sp = np.cos(t), np.sin(t), np.cos(th), np.sin(th)
+    o, z = np.ones_like(t), np.zeros_like(t)
+    r_yaw = np.stack([np.stack([cy, -sy, z], -1), np.stack([sy, cy, z], -1),
+                      np.stack([z, z, o], -1)], -2)
+    r_pitch = np.stack([np.stack([o, z, z], -1), np.stack([z, cp, -sp], -1),
+                        np.stack([z, sp, cp], -1)], -2)
+    if rotation == "geometric":
+        return r_yaw @ r_pitch
+    if rotation == "paper":
+        return r_pitch @ r_yaw
+    raise ValueError(f"rotation must be 'geometric' or 'paper', got {rotation!r}")
+
+
+def ideal_positions(lead_pos: np.ndarray, lead_azimuth: float, lead_pitch: float,
+                    offsets: np.ndarray, rotation: str = "geometric") -> np.ndarray:
+    """Ideal follower positions ``(F, 3)`` for body-frame offsets ``(F, 3)`` of one leader."""
+    r = rotation_matrices(lead_azimuth, lead_pitch, rotation)[0]
+    return np.asarray(lead_pos, dtype=float)[None, :] + np.asarray(offsets, dtype=float).reshape(-1, 3) @ r.T
+
+
+def heading_and_pitch(velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """ENU azimuth (rad, CCW from east) and flight-path angle (rad) of ENU velocities ``(N, 3)``."""
+    v = np.atleast_2d(np.asarray(velocity, dtype=float))
+    return np.arctan2(v[:, 1], v[:, 0]), np.arctan2(v[:, 2], np.hypot(v[:, 0], v[:, 1]))
+
+
+# ---------------------------------------------------------------------------- force laws
+def _unit(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return np.where(n > 1e-12, v / np.maximum(n, 1e-12), 0.0), n[..., 0]
+
+
+def formation_force(p: np.ndarray, p_ideal: np.ndarray, params: ApfParams = ApfParams()) -> np.ndarray:
+    """F_formation = k0 (P_ideal - P) / d0, zero within the activation threshold. ``(F, 3)``."""
+    u, d0 = _unit(np.asarray(p_ideal, float) - np.asarray(p, float))
+    return np.where((d0 > params.formation_threshold_m)[:, None], params.k0 * u, 0.0)
+
+
+def leader_force(p: np.ndarray, p_other: np.ndarray, d_des: np.ndarray | float,
+                 params: ApfParams = ApfParams()) -> np.ndarray:
+    """The paper's piecewise leader term with the dead band ``d_des +- lambda``, per row.
+
+    ``p`` and ``p_other`` broadcast to ``(..., 3)``; ``d_des`` to ``(...)``. Too close: pushed
+    away from ``p_other``; too far: pulled toward it; zero inside the band.
+    """
+    diff = np.asarray(p_other, float) - np.asarray(p, float)       # follower -> other
+    u, d = _unit(diff)
+    d_des = np.broadcast_to(np.asarray(d_des, float), d.shape)
+    sign = np.where(d < d_des - params.lambda_m, -1.0, np.where(d > d_des + params.lambda_m, 1.0, 0.0))
+    if params.leader_as_printed:
+        sign = -sign
+    return params.c * sign[..., None] * u
+
+
+def threat_weight(d: np.ndarray, params: ApfParams = ApfParams()) -> np.ndarray:
+    """Per-threat weight in [0, 1] from signed surface distances ``d`` (any shape).
+
+    ``paper``: 1 for d <= delta_r (inside too), else 0. ``smooth``: smoothstep from 0 at
+    d = delta_r to 1 at the surface, 1 inside.
+    """
+    d = np.asarray(d, float)
+    if params.threat_law == "paper":
+        return (d <= params.delta_r_m).astype(float)
+    x = np.clip((params.delta_r_m - d) / params.delta_r_m, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def threat_force(p: np.ndarray, world: World, params: ApfParams = ApfParams()
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sum over threats of m * w(d_i) * n_i. Returns (force (F, 3), weight (F,), nearest (F,)).
+
+    ``world``'s own buffer is honoured (pass ``world.inflated(0)`` for the bare surfaces, as
+    the study and the follower do: the influence range delta_r is the APF's margin).
+    """
+    p = np.atleast_2d(np.asarray(p, float))
+    d = world.threat_distances(p)                       # (F, T)
+    force = np.zeros_like(p)
+    if d.shape[1] == 0:
+        return force, np.zeros(len(p)), np.full(len(p), np.inf)
+    w = threat_weight(d, params)                        # (F, T)
+    for k, t in enumerate(world.threats):
+        on = w[:, k] > 0.0
+        if np.any(on):
+            force[on] += params.m * w[on, k][:, None] * t.gradient(p[on])
+    return force, w.max(axis=1), d.min(axis=1)
+
+
+def compute_forces(p: np.ndarray, p_lead: np.ndarray, lead_azimuth: float, lead_pitch: float,
+                   offsets: np.ndarray, world: World, params: ApfParams = ApfParams(),
+                   others_p: np.ndarray | None = None,
+                   others_d_des: np.ndarray | None = None) -> ApfForces:
+    """All force components for followers at ``p`` ``(F, 3)`` with slots ``offsets`` ``(F, 3)``.
+
+    Followers in one call see each other (leader-style term, desired distance = distance
+    between their slots). ``others_p`` ``(M, 3)`` are further aircraft (e.g. followers run by
+    other processes) with desired distances ``others_d_des`` ``(F, M)`` (default: the target
+    separation, so the term only ever repels).
+    """
+    p = np.atleast_2d(np.asarray(p, float))
+    offsets = np.asarray(offsets, float).reshape(-1, 3)
+    p_ideal = ideal_positions(p_lead, lead_azimuth, lead_pitch, offsets, params.rotation)
+    f_form = formation_force(p, p_ideal, params)
+    d_des = np.linalg.norm(offsets, axis=1) if params.d_des_m is None else params.d_des_m
+    f_lead = leader_force(p, np.asarray(p_lead, float)[None, :], d_des, params)
+    n = len(p)
+    f_nb = np.zeros_like(p)
+    if n > 1:
+        slot_d = np.linalg.norm(offsets[:, None, :] - offsets[None, :, :], axis=-1)
+        pair = leader_force(p[:, None, :], p[None, :, :], slot_d, params)   # (F, F, 3)
+        pair[np.arange(n), np.arange(n)] = 0.0
+        f_nb += pair.sum(axis=1)
+    if others_p is not None and len(others_p):
+        op = np.asarray(others_p, float).reshape(-1, 3)
+        dd = (np.full((n, len(op)), params.separation_target_m) if others_d_des is None
+              else np.asarray(others_d_des, float))
+        f_nb += leader_force(p[:, None, :], op[None, :, :], dd, params).sum(axis=1)
+    f_thr, w, nearest = threat_force(p, world, params)
+    return ApfForces(p_ideal, np.linalg.norm(p_ideal - p, axis=1), f_form, f_lead, f_nb, f_thr,
+                     w, w > 0.0, nearest)
+
+
+# ---------------------------------------------------------------------------- force -> velocity
+def _clamp_to_limits(v_des: np.ndarray, v_now: np.ndarray, limits: Limits,
+                     params: ApfParams) -> np.ndarray:
+    """Climb/sink, speed range and heading change (max turn rate x horizon) of ``v_des``."""
+    vz = np.clip(v_des[:, 2], -limits.max_sink_mps, limits.max_climb_mps)
+    speed = np.clip(np.linalg.norm(np.column_stack([v_des[:, :2], vz]), axis=1),
+                    limits.min_speed_mps, limits.max_speed_mps)
+    vh = np.sqrt(np.maximum(speed ** 2 - vz ** 2, 0.0))
+    course = np.arctan2(v_now[:, 1], v_now[:, 0])
+    v_cur = np.maximum(np.linalg.norm(v_now, axis=1), limits.min_speed_mps)
+    dpsi_max = G * np.tan(np.radians(limits.max_bank_deg)) / v_cur * params.turn_horizon_s
+    want = np.arctan2(v_des[:, 1], v_des[:, 0])
+    psi = course + np.clip(wrap_pi(want - course), -dpsi_max, dpsi_max)
+    return np.column_stack([vh * np.cos(psi), vh * np.sin(psi), vz])
+
+
+def _barrier_slack(v: np.ndarray, p: np.ndarray, nb_p: np.ndarray, nb_v: np.ndarray,
+                   nb_mask: np.ndarray, params: ApfParams) -> np.ndarray:
+    """min over neighbours of n.(v - v_k) + gamma (d - d_safe); v ``(F, K, 3)`` -> ``(F, K)``."""
+    diff = p[:, None, :] - nb_p                                    # (F, M, 3)
+    n, d = _unit(diff)
+    rhs = -params.separation_gamma * (d - params.separation_target_m)     # (F, M)
+    closing = np.einsum("fmc,fkc->fkm", n, v) - np.einsum("fmc,fmc->fm", n, nb_v)[:, None, :]
+    slack = closing - rhs[:, None, :]
+    slack = np.where(nb_mask[:, None, :], slack, np.inf)
+    return slack.min(axis=2)
+
+
+def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead: np.ndarray,
+                     limits: Limits, params: ApfParams = ApfParams(),
+                     neighbours_p: np.ndarray | None = None,
+                     neighbours_v: np.ndarray | None = None,
+                     neighbour_mask: np.ndarray | None = None) -> ApfCommand:
+    """The ONE force -> commanded-velocity mapping (see the module docstring).
+
+    ``p``, ``v_now``: followers' positions and ground velocities ``(F, 3)``; ``v_lead`` ``(3,)``;
+    ``neighbours_p``/``_v`` ``(M, 3)``: every aircraft to keep separation from;
+    ``neighbour_mask`` ``(F, M)``: which of them apply to which follower (default all; pass
+    False where a neighbour row is the follower itself). Returns velocities within the limits.
+    """
+    p = np.atleast_2d(np.asarray(p, float))
+    v_now = np.atleast_2d(np.asarray(v_now, float))
+    n = len(p)
+    w = forces.threat_weight[:, None]
+    u_att, _ = _unit(forces.total - forces.threat)
+    u_tot, _ = _unit(forces.total)
+    base = (np.asarray(v_lead, float)[None, :]
+            + (1.0 - w) * u_att * np.minimum(params.k_p * forces.slot_error, params.v_corr_max_mps)[:, None])
+    # Escape: enough speed along the force to leave the shell at v_threat. Adding a fixed
+    # vector instead fails head-on (v_lead - 20 n is just a slower approach for a fixed
+    # wing that cannot fly below stall); this turns the aircraft away.
+    escape = np.maximum(params.v_threat_mps - np.einsum("ij,ij->i", u_tot, base), 0.0)[:, None]
+    v_des = base + w * escape * u_tot
+    v_cmd = _clamp_to_limits(v_des, v_now, limits, params)
+
+    override = np.zeros(n, bool)
+    slack_out = np.full(n, np.inf)
+    if neighbours_p is not None and len(neighbours_p):
+        nb_p = np.broadcast_to(np.asarray(neighbours_p, float).reshape(-1, 3), (n, len(neighbours_p), 3))
+        nb_v = np.broadcast_to(np.asarray(neighbours_v, float).reshape(-1, 3), nb_p.shape)
+        nb_mask = (np.ones(nb_p.shape[:2], bool) if neighbour_mask is None
+                   else np.asarray(neighbour_mask, bool))
+        slack = _barrier_slack(v_cmd[:, None, :], p, nb_p, nb_v, nb_mask, params)[:, 0]
+        bad = slack < 0.0
+        slack_out = slack
+        if np.any(bad):
+            idx = np.flatnonzero(bad)
+            cand = _reachable_grid(v_now[idx], limits, params)           # (B, K, 3)
+            cand = np.concatenate([v_cmd[idx][:, None, :], cand], axis=1)
+            s = _barrier_slack(cand, p[idx], nb_p[idx], nb_v[idx], nb_mask[idx], params)
+            cost = np.linalg.norm(cand - v_des[idx][:, None, :], axis=-1)
+            feasible = s >= 0.0
+            # Feasible: closest to the APF's wish. None feasible: least violation.
+            score = np.where(feasible, cost, 1e9 - s)
+            best = score.argmin(axis=1)
+            v_cmd[idx] = cand[np.arange(len(idx)), best]
+            slack_out[idx] = s[np.arange(len(idx)), best]
+            override[idx] = True
+    return ApfCommand(v_cmd, v_des, forces, override, slack_out)
+
+
+def _reachable_grid(v_now: np.ndarray, limits: Limits, params: ApfParams) -> np.ndarray:
+    """Velocities ``(B, K, 3)`` reachable within the turn horizon: heading x speed x climb grid."""
+    course = np.arctan2(v_now[:, 1], v_now[:, 0])
+    v_cur = np.maximum(np.linalg.norm(v_now, axis=1), limits.min_speed_mps)
+    dpsi_max = G * np.tan(np.radians(limits.max_bank_deg)) / v_cur * params.turn_horizon_s
+    h = np.linspace(-1.0, 1.0, params.grid_headings)
+    psi = course[:, None] + dpsi_max[:, None] * h[None, :]                     # (B, H)
+    speeds = np.linspace(limits.min_speed_mps, limits.max_speed_mps, params.grid_speeds)
+    climbs = np.linspace(-limits.max_sink_mps, limits.max_climb_mps, params.grid_climbs)
+    P, S, C = np.meshgrid(np.arange(params.grid_headings), speeds, climbs, indexing="ij")
+    P, S, C = P.ravel(), S.ravel(), C.ravel()
+    vh = np.sqrt(np.maximum(S ** 2 - C ** 2, 0.0))
+    ang = psi[:, P]                                                            # (B, K)
+    return np.stack([vh * np.cos(ang), vh * np.sin(ang), np.broadcast_to(C, ang.shape)], axis=-1)
+
+
+def follower_command(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: np.ndarray,
+                     lead_azimuth: float, lead_pitch: float, offsets: np.ndarray, world: World,
+                     limits: Limits, params: ApfParams = ApfParams(),
+                     others_p: np.ndarray | None = None,
+                     others_v: np.ndarray | None = None) -> ApfCommand:
+    """One APF tick for followers ``(F, 3)``: forces, then the velocity mapping.
+
+    This is what the ``follow`` process calls each tick (F = 1) and what the offline study
+    calls for all its followers. ``world`` should hold the bare threats (``inflated(0)``).
+    ``lead_azimuth`` is ENU (``frames.ned_yaw_to_enu_azimuth(ATTITUDE.yaw)``); ``lead_pitch``
+    nose-up positive (rad). The leader, the other followers of this call and ``others_*``
+    ``(M, 3)`` are all kept at the separation target.
+    """
+    p = np.atleast_2d(np.asarray(p, float))
+    v = np.atleast_2d(np.asarray(v, float))
+    lead_p = np.asarray(lead_p, float)
+    lead_v = np.asarray(lead_v, float)
+    forces = compute_forces(p, lead_p, lead_azimuth, lead_pitch, offsets, world, params, others_p)
+    nb_p = [lead_p[None, :], p]
+    nb_v = [lead_v[None, :], v]
+    if others_p is not None and len(others_p):
+        nb_p.append(np.asarray(others_p, float).reshape(-1, 3))
+        nb_v.append(np.asarray(others_v, float).reshape(-1, 3))
+    nb_p, nb_v = np.concatenate(nb_p), np.concatenate(nb_v)
+    mask = np.ones((len(p), len(nb_p)), bool)
+    mask[np.arange(len(p)), 1 + np.arange(len(p))] = False        # a follower is not its own neighbour
+    return command_velocity(forces, p, v, lead_v, limits, params, nb_p, nb_v, mask)
+

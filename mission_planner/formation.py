@@ -1,0 +1,469 @@
+"""The offline formation study (paper section 3.2, Tables 3 and 4).
+
+For each scenario and leader path (one planner run per seed) the leader flies its planned curve
+at the scenario's cruise speed, and every follower flies it twice:
+
+* **APF off** -- the paper's baseline: a rigid copy of the leader's path at the body-frame
+  offset, i.e. the follower sits exactly on ``P_ideal`` at every instant;
+* **APF on** -- the follower runs ``apf.follower_command`` at ``control_hz`` and flies the
+  commanded velocity through sitl_sim's point-mass model and its ``velocity_command`` guidance,
+  i.e. with the same speed, bank, roll-rate, climb and acceleration limits as in the SITL.
+
+The leader is kinematic: it moves along the planned curve at cruise speed with its attitude
+taken from the curve's tangent (heading = ENU azimuth, pitch = flight-path angle); the planner
+guarantees the curve's curvature and climb gradient are flyable.
+
+Metrics (per run, then per scenario; distances are to the *bare* threat surfaces, as the
+paper's tables, not to the planning buffer):
+
+* ``min_threat_distance_m``: minimum over runs, followers and time of the signed distance to
+  the nearest threat surface;
+* ``std_nearest_threat_m``: standard deviation over runs of each run's minimum distance to the
+  nearest threat (our reading of the paper's "std dev of the distance to the nearest threat":
+  a spread of tens of metres, so it cannot be the spread along one flight, which is kilometres);
+* ``formation_rms_m``: RMS of |P - P_ideal| over time, followers and runs;
+* ``min_separation_m``: minimum distance between any two aircraft (leader included);
+* ``shell_toggles_per_min``: entries into or exits from "some threat within delta_r", per
+  follower per minute of flight; ``turn_reversals_per_min``: switches between a left and a
+  right turn both above half the maximum turn rate, per follower per minute (chattering).
+"""
+from __future__ import annotations
+
+import math
+import os
+import sys
+from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field, replace
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .apf import ApfParams, follower_command, heading_and_pitch
+from .frames import enu_to_ned, ned_to_enu
+from .scenario import Scenario, load_scenario
+from .world import AAA, Radar, World
+
+__all__ = ["LeaderPath", "LeaderTrajectory", "RunResult", "StudyConfig", "formation_slots",
+           "leader_trajectory", "fly_formation", "run_one", "run_study", "summarise",
+           "random_layout", "table3", "table4", "METRIC_KEYS"]
+
+#: The JSON contract's per-mode metrics.
+METRIC_KEYS = ("min_threat_distance_m", "std_nearest_threat_m", "formation_rms_m",
+               "min_separation_m", "shell_toggles_per_min")
+
+
+@dataclass
+class LeaderPath:
+    """A leader path to fly and what the planner said about it."""
+
+    points: np.ndarray                   # (K, 3) ENU, the curve to fly
+    length_m: float
+    first_iterations: float | None = None
+    planner: str = "given"
+    seed: int | None = None
+
+
+@dataclass
+class LeaderTrajectory:
+    """The leader sampled at the control rate: time, position, velocity, heading, pitch."""
+
+    t: np.ndarray          # (T,)
+    p: np.ndarray          # (T, 3)
+    v: np.ndarray          # (T, 3)
+    azimuth: np.ndarray    # (T,) ENU rad
+    pitch: np.ndarray      # (T,) rad
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """Knobs of one study (the APF's own live in ``apf``)."""
+
+    followers: int = 0                   # 0: the scenario's offsets
+    control_hz: float = 10.0             # the follow process's default tick
+    model_dt_s: float = 0.05             # aircraft model step
+    min_slot_spacing_m: float = 120.0    # extra slots keep this from every slot and the leader
+    reversal_frac: float = 0.5           # turn reversal: |rate| above this x max turn rate
+
+
+@dataclass
+class RunResult:
+    """Metrics of one leader path (and, if asked, its time series for figures)."""
+
+    scenario: str
+    planner: str
+    seed: int | None
+    path_length_m: float
+    first_iterations: float | None
+    duration_s: float
+    off: dict
+    on: dict
+    series: dict | None = None
+
+
+# ---------------------------------------------------------------------------- slots
+def formation_slots(offsets: np.ndarray, n: int, min_spacing_m: float = 120.0) -> np.ndarray:
+    """``n`` body-frame slots: the given offsets first, then mirrored and echeloned extras.
+
+    Extras are tried in order -- the mirror image (x -> -x) of each slot, then echelons that
+    repeat the first slot's step further back on both sides -- and kept when at least
+    ``min_spacing_m`` from every slot so far and from the leader (the origin).
+    """
+    offsets = np.asarray(offsets, float).reshape(-1, 3)
+    if len(offsets) == 0:
+        offsets = np.array([[150.0, -150.0, -150.0]])   # the paper's slot
+    slots = [o for o in offsets[:n]]
+    base = offsets[0]
+    step = np.array([abs(base[0]) or 150.0, min(base[1], -50.0), base[2]])
+    cands = [o * np.array([-1.0, 1.0, 1.0]) for o in offsets]
+    for k in range(2, 64):
+        for side in (1.0, -1.0):
+            cands.append(np.array([side * k * step[0], k * step[1], step[2]]))
+    for c in cands:
+        if len(slots) >= n:
+            break
+        pts = np.vstack(slots + [np.zeros(3)])
+        if np.linalg.norm(pts - c, axis=1).min() >= min_spacing_m:
+            slots.append(c)
+    if len(slots) < n:
+        raise ValueError(f"cannot place {n} slots {min_spacing_m} m apart")
+    return np.array(slots[:n])
+
+
+# ---------------------------------------------------------------------------- leader
+def leader_trajectory(points: np.ndarray, speed_mps: float, dt_s: float) -> LeaderTrajectory:
+    """Sample a polyline at constant speed every ``dt_s``; attitude from the local tangent."""
+    pts = np.asarray(points, float).reshape(-1, 3)
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9])
+    pts = pts[keep]
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    length = s[-1]
+    n = int(math.floor(length / (speed_mps * dt_s))) + 1
+    t = np.arange(n) * dt_s
+    st = np.minimum(t * speed_mps, length)
+
+    def at(q: np.ndarray) -> np.ndarray:
+        return np.column_stack([np.interp(q, s, pts[:, i]) for i in range(3)])
+
+    p = at(st)
+    # Central differences over one tick: the tangent of the curve, at the leader's speed.
+    h = 0.5 * speed_mps * dt_s
+    v = (at(np.clip(st + h, 0, length)) - at(np.clip(st - h, 0, length)))
+    nv = np.linalg.norm(v, axis=1, keepdims=True)
+    v = np.where(nv > 1e-9, v / np.maximum(nv, 1e-9), 0.0) * speed_mps
+    az, pitch = heading_and_pitch(v)
+    return LeaderTrajectory(t, p, v, az, pitch)
+
+
+# ---------------------------------------------------------------------------- flight
+def _aircraft(sc: Scenario):
+    from sitl_sim.model import AircraftParams
+    return AircraftParams.from_mapping(sc.aircraft.as_dict())
+
+
+def _reversals(rate: np.ndarray, thresh: float) -> int:
+    """Switches between turns above ``thresh`` in opposite directions (samples between ignored)."""
+    s = np.sign(rate) * (np.abs(rate) >= thresh)
+    s = s[s != 0]
+    return int(np.count_nonzero(s[1:] != s[:-1])) if len(s) > 1 else 0
+
+
+def fly_formation(sc: Scenario, leader: LeaderTrajectory, offsets: np.ndarray,
+                  params: ApfParams = ApfParams(), config: StudyConfig = StudyConfig(),
+                  record: bool = False) -> tuple[dict, dict, dict | None]:
+    """Fly the followers with the APF on and as rigid copies; return (off, on, series) metrics."""
+    from sitl_sim.guidance import velocity_command
+    from sitl_sim.model import AircraftState, step
+
+    ap = _aircraft(sc)
+    world0 = sc.world.inflated(0.0)
+    limits = sc.aircraft
+    offsets = np.asarray(offsets, float).reshape(-1, 3)
+    nf = len(offsets)
+    dt = 1.0 / config.control_hz
+    n_sub = max(1, int(round(dt / config.model_dt_s)))
+    h = dt / n_sub
+
+    from .apf import ideal_positions
+    p0 = ideal_positions(leader.p[0], leader.azimuth[0], leader.pitch[0], offsets, params.rotation)
+    states = []
+    for i in range(nf):
+        n, e, d = enu_to_ned(p0[i])
+        vn, ve, vd = enu_to_ned(leader.v[0])
+        states.append(AircraftState(n=n, e=e, d=d, airspeed=float(np.linalg.norm(leader.v[0])),
+                                    heading=math.atan2(ve, vn), climb=-vd))
+    T = len(leader.t)
+    pos = np.zeros((T, nf, 3))
+    ideal = np.zeros((T, nf, 3))
+    near_on = np.zeros((T, nf))
+    shell_on = np.zeros((T, nf), bool)
+    rate = np.zeros((T, nf))
+    override = np.zeros((T, nf), bool)
+    comps = np.zeros((T, nf, 4)) if record else None
+    vcmd = np.zeros((T, nf, 3)) if record else None
+    for k in range(T):
+        p = ned_to_enu(np.array([s.position_ned for s in states]))
+        v = ned_to_enu(np.array([s.velocity_ned for s in states]))
+        cmd = follower_command(p, v, leader.p[k], leader.v[k], leader.azimuth[k], leader.pitch[k],
+                               offsets, world0, limits, params)
+        f = cmd.forces
+        pos[k], ideal[k] = p, f.ideal
+        near_on[k], shell_on[k] = f.nearest_threat_m, f.shell_active
+        rate[k] = [s.turn_rate for s in states]
+        override[k] = cmd.separation_override
+        if record:
+            comps[k] = np.stack([np.linalg.norm(x, axis=1) for x in
+                                 (f.formation, f.leader, f.neighbours, f.threat)], axis=1)
+            vcmd[k] = cmd.velocity
+        v_ned = enu_to_ned(cmd.velocity)
+        for i in range(nf):
+            s = states[i]
+            for _ in range(n_sub):
+                s = step(s, ap, velocity_command(s, ap, v_ned[i]), h)
+            states[i] = s
+
+    minutes = max(leader.t[-1], dt) / 60.0
+    omega_max = 9.80665 * math.tan(math.radians(limits.max_bank_deg)) / limits.cruise_mps
+    d_off = world0.threat_distances(ideal.reshape(-1, 3)).reshape(T, nf, -1)
+    near_off = d_off.min(axis=2) if d_off.shape[2] else np.full((T, nf), np.inf)
+    shell_off = near_off <= params.delta_r_m
+    rate_off = np.gradient(np.unwrap(np.stack(
+        [np.arctan2(np.gradient(ideal[:, i, 1]), np.gradient(ideal[:, i, 0])) for i in range(nf)],
+        axis=1), axis=0), dt, axis=0) if T > 2 else np.zeros((T, nf))
+
+    def metrics(track: np.ndarray, near: np.ndarray, shell: np.ndarray, rates: np.ndarray) -> dict:
+        allp = np.concatenate([leader.p[:, None, :], track], axis=1)           # (T, 1+F, 3)
+        dd = np.linalg.norm(allp[:, :, None, :] - allp[:, None, :, :], axis=-1)
+        iu = np.triu_indices(1 + nf, 1)
+        err = np.linalg.norm(track - ideal, axis=2)
+        return {
+            "min_threat_distance_m": float(near.min()),
+            "formation_rms_m": float(np.sqrt(np.mean(err ** 2))),
+            "max_formation_error_m": float(err.max()),
+            "min_separation_m": float(dd[:, iu[0], iu[1]].min()),
+            "shell_toggles_per_min": float(np.count_nonzero(shell[1:] != shell[:-1]) / nf / minutes),
+            "turn_reversals_per_min": float(sum(_reversals(rates[:, i], config.reversal_frac * omega_max)
+                                                for i in range(nf)) / nf / minutes),
+            "threat_entries": int(np.count_nonzero((near[1:] < 0) & (near[:-1] >= 0))
+                                  + np.count_nonzero(near[0] < 0)),
+            "time_in_shell_frac": float(shell.mean()),
+        }
+
+    on = metrics(pos, near_on, shell_on, rate)
+    on["separation_override_frac"] = float(override.mean())
+    off = metrics(ideal, near_off, shell_off, rate_off)
+    series = None
+    if record:
+        series = {"t": leader.t, "leader": leader.p, "on": pos, "off": ideal, "near_on": near_on,
+                  "near_off": near_off, "shell_on": shell_on, "forces": comps, "v_cmd": vcmd,
+                  "slot_error": np.linalg.norm(pos - ideal, axis=2)}
+    return off, on, series
+
+
+# ---------------------------------------------------------------------------- leader paths
+def plan_leader(sc: Scenario, planner: str, seed: int) -> LeaderPath:
+    """One planner run (default options: climb-limited, not formation-aware) as a LeaderPath."""
+    from .planning import plan_path
+
+    plan = plan_path(sc, planner, seed=seed)
+    pts = np.asarray(plan.smooth, float)
+    m = getattr(plan, "metrics", None)
+
+    def metric(*names: str) -> float | None:
+        for src in (m, plan):
+            for nm in names:
+                val = (src.get(nm) if isinstance(src, dict) else getattr(src, nm, None)) if src is not None else None
+                if val is not None:
+                    return float(val)
+        return None
+
+    length = metric("smooth_length_m", "length_m", "final_length_m")
+    if length is None:
+        length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+    return LeaderPath(pts, length, metric("first_iterations", "iterations_to_first"), planner, seed)
+
+
+def run_one(scenario: Scenario | str, planner: str, seed: int, params: ApfParams = ApfParams(),
+            config: StudyConfig = StudyConfig(), record: bool = False,
+            leader_source: Callable[[Scenario, str, int], LeaderPath] | None = None) -> RunResult:
+    """Plan one leader path and fly the formation along it (the unit of work of the pool)."""
+    sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
+    lp = (leader_source or plan_leader)(sc, planner, seed)
+    n = config.followers or max(len(sc.offsets), 1)
+    offsets = formation_slots(sc.offsets, n, config.min_slot_spacing_m)
+    traj = leader_trajectory(lp.points, sc.aircraft.cruise_mps, 1.0 / config.control_hz)
+    off, on, series = fly_formation(sc, traj, offsets, params, config, record)
+    if series is not None:
+        series["offsets"] = offsets
+    return RunResult(sc.name, planner, seed, lp.length_m, lp.first_iterations, float(traj.t[-1]),
+                     off, on, series)
+
+
+# ---------------------------------------------------------------------------- study
+def summarise(runs: Sequence[RunResult]) -> dict:
+    """Aggregate runs of one (scenario, planner): the JSON record (contract keys first)."""
+    def agg(mode: str) -> dict:
+        rs = [getattr(r, mode) for r in runs]
+        mins = np.array([r["min_threat_distance_m"] for r in rs])
+        return {
+            "min_threat_distance_m": float(mins.min()),
+            "std_nearest_threat_m": float(mins.std()),
+            "formation_rms_m": float(np.sqrt(np.mean([r["formation_rms_m"] ** 2 for r in rs]))),
+            "min_separation_m": float(min(r["min_separation_m"] for r in rs)),
+            "shell_toggles_per_min": float(np.mean([r["shell_toggles_per_min"] for r in rs])),
+            "mean_min_threat_distance_m": float(mins.mean()),
+            "max_shell_toggles_per_min": float(max(r["shell_toggles_per_min"] for r in rs)),
+            "turn_reversals_per_min": float(np.mean([r["turn_reversals_per_min"] for r in rs])),
+            "max_formation_error_m": float(max(r["max_formation_error_m"] for r in rs)),
+            "threat_entries": int(sum(r["threat_entries"] for r in rs)),
+            "runs_below_200m": int(np.count_nonzero(mins < 200.0)),
+        }
+    first = [r.first_iterations for r in runs if r.first_iterations is not None]
+    return {
+        "scenario": runs[0].scenario, "planner": runs[0].planner,
+        "followers": None, "runs": len(runs),
+        "apf_off": agg("off"), "apf_on": agg("on"),
+        "mean_path_length_m": float(np.mean([r.path_length_m for r in runs])),
+        "mean_first_iterations": float(np.mean(first)) if first else None,
+        "seeds": [r.seed for r in runs],
+    }
+
+
+def _job(args: tuple) -> RunResult:
+    return run_one(*args)
+
+
+def run_study(scenarios: Sequence[str | Scenario], planners: Sequence[str] = ("improved",),
+              runs: int = 20, params: ApfParams = ApfParams(), config: StudyConfig = StudyConfig(),
+              seed0: int = 0, executor: Executor | None = None, record_first: bool = True,
+              progress: Callable[[str], None] | None = None,
+              leader_source: Callable[[Scenario, str, int], LeaderPath] | None = None,
+              ) -> tuple[list[dict], dict[tuple[str, str], RunResult]]:
+    """Run every (scenario, planner, seed) in ``executor`` (default: a process pool over the cores).
+
+    Returns the per-(scenario, planner) records and, per (scenario, planner), the first seed's
+    run with its time series (for the figures).
+    """
+    scs = [load_scenario(s) if isinstance(s, str) else s for s in scenarios]
+    jobs = [(sc, pl, seed0 + i, params, config, record_first and i == 0, leader_source)
+            for sc in scs for pl in planners for i in range(runs)]
+    own = executor is None
+    ex = executor or ProcessPoolExecutor(max_workers=max(1, min(len(jobs), os.cpu_count() or 1)))
+    results: dict[tuple[str, str], list[RunResult]] = {}
+    try:
+        futs = {ex.submit(_job, j): j for j in jobs}
+        for done, fut in enumerate(as_completed(futs), 1):
+            r = fut.result()
+            results.setdefault((r.scenario, r.planner), []).append(r)
+            if progress:
+                progress(f"formation: {done}/{len(jobs)} runs  ({r.scenario} {r.planner} seed {r.seed}: "
+                         f"APF on min {r.on['min_threat_distance_m']:.0f} m, off "
+                         f"{r.off['min_threat_distance_m']:.0f} m)")
+    finally:
+        if own:
+            ex.shutdown(cancel_futures=True)
+    records, firsts = [], {}
+    for sc in scs:
+        for pl in planners:
+            rs = sorted(results[(sc.name, pl)], key=lambda r: r.seed)
+            rec = summarise(rs)
+            rec["followers"] = config.followers or max(len(sc.offsets), 1)
+            records.append(rec)
+            firsts[(sc.name, pl)] = next((r for r in rs if r.series is not None), rs[0])
+    return records, firsts
+
+
+# ---------------------------------------------------------------------------- tables
+def table3(records: Sequence[dict]) -> str:
+    """The paper's Table 3 shape, one row per record."""
+    head = (f"{'Scenario':<14}{'Planner':<10}{'Min dist APF off':>17}{'Min dist APF on':>16}"
+            f"{'Improvement':>13}{'Std off':>9}{'Std on':>8}{'Toggles/min on':>16}{'RMS on':>8}"
+            f"{'Min sep on':>11}")
+    lines = [head, "-" * len(head)]
+    for r in records:
+        off, on = r["apf_off"], r["apf_on"]
+        a, b = off["min_threat_distance_m"], on["min_threat_distance_m"]
+        imp = f"{(b - a) / abs(a) * 100:.1f} %" if abs(a) > 1e-9 else "n/a"
+        lines.append(f"{r['scenario']:<14}{r['planner']:<10}{a:>15.0f} m{b:>14.0f} m{imp:>13}"
+                     f"{off['std_nearest_threat_m']:>7.1f} m{on['std_nearest_threat_m']:>6.1f} m"
+                     f"{on['shell_toggles_per_min']:>16.1f}{on['formation_rms_m']:>6.0f} m"
+                     f"{on['min_separation_m']:>9.0f} m")
+    return "\n".join(lines)
+
+
+def table4(records: Sequence[dict], planners: Sequence[str]) -> str:
+    """The paper's Table 4 shape: per planner, over the scenarios given."""
+    cols = [p for p in planners if any(r["planner"] == p for r in records)]
+    rows = {p: [r for r in records if r["planner"] == p] for p in cols}
+
+    def fmt(vals: list[float | None], spec: str) -> list[str]:
+        return [format(v, spec) if v is not None else "n/a" for v in vals]
+
+    def mean_of(key: str, sub: str | None = None) -> list[float | None]:
+        out = []
+        for p in cols:
+            vs = [(r[sub][key] if sub else r[key]) for r in rows[p]]
+            vs = [v for v in vs if v is not None]
+            out.append(float(np.mean(vs)) if vs else None)
+        return out
+
+    def min_of(key: str) -> list[float]:
+        return [min(r["apf_on"][key] for r in rows[p]) for p in cols]
+
+    # std over every run of the planner, pooled across scenarios
+    stds = []
+    for p in cols:
+        stds.append(float(np.sqrt(np.mean([r["apf_on"]["std_nearest_threat_m"] ** 2 for r in rows[p]]))))
+    body = [
+        ("Avg. Path Length (m)", fmt(mean_of("mean_path_length_m"), ".0f")),
+        ("Avg. Iterations to Goal", fmt(mean_of("mean_first_iterations"), ".0f")),
+        ("Min. Threat Distance (m)", fmt(min_of("min_threat_distance_m"), ".0f")),
+        ("Threat Distance Std. Dev. (m)", fmt(stds, ".2f")),
+    ]
+    w = 32
+    lines = [f"{'Performance Metric':<{w}}" + "".join(f"{p + ' + APF':>18}" for p in cols)]
+    lines.append("-" * len(lines[0]))
+    lines += [f"{name:<{w}}" + "".join(f"{v:>18}" for v in vals) for name, vals in body]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------- random layouts
+def random_layout(base: Scenario, seed: int, n_threats: int | None = None) -> Scenario:
+    """A random threat layout in ``base``'s box, mission and aircraft (for judging settings).
+
+    Threats (radars and AAA, radii 800-2000 m) are dropped uniformly, rejecting any that come
+    within 1.5 km of the start or goal surface-to-point, so the mission stays valid; about
+    half of them are pulled onto the straight start-goal line so that the line is blocked.
+    """
+    rng = np.random.default_rng(seed)
+    w = base.world
+    n = n_threats or int(rng.integers(4, 9))
+    threats: list = []
+    tries = 0
+    while len(threats) < n and tries < 10000:
+        tries += 1
+        r = float(rng.uniform(800, 2000))
+        if rng.uniform() < 0.5:
+            c = base.start + rng.uniform(0.15, 0.85) * (base.goal - base.start)
+            c = c[:2] + rng.normal(0, 1200, 2)
+        else:
+            c = rng.uniform([0, 0], w.size[:2])
+        kind = "radar" if rng.uniform() < 0.55 else "aaa"
+        t = (Radar(f"R{len(threats) + 1}", (float(c[0]), float(c[1]), 0.0), r) if kind == "radar"
+             else AAA(f"A{len(threats) + 1}", (float(c[0]), float(c[1]), 0.0), r,
+                      float(rng.uniform(3000, 4500))))
+        tw = World(w.size, (t,), w.home, 0.0)
+        if tw.clearance(np.vstack([base.start, base.goal])).min() < w.buffer + 1500.0:
+            continue
+        if threats:
+            others = World(w.size, tuple(threats), w.home, 0.0)
+            # keep gaps either closed or passable: no overlaps deeper than a quarter radius
+            if others.clearance(np.array([[c[0], c[1], 0.0]]))[0] < 0.75 * r - r:
+                continue
+        threats.append(t)
+    world = replace(w, threats=tuple(threats))
+    return replace(base, name=f"{base.name}-random{seed}", world=world,
+                   description=f"random layout {seed} ({len(threats)} threats)")
+
+
+_ = (field, asdict, sys)
