@@ -1,0 +1,324 @@
+"""The one mission model: MAVLink mission items, flavour-independent, and the one conversion
+from a planned ENU path to items.
+
+Every writer (``.waypoints``, ``.plan``) and both uploaders (pymavlink, mavsdk) start from a
+``Mission`` and call ``Mission.for_flavour``, which is the only place that knows where home goes:
+
+* ``ardupilot``: item 0 is home (``MAV_CMD_NAV_WAYPOINT`` in ``MAV_FRAME_GLOBAL``, AMSL altitude),
+  the mission proper follows from seq 1 -- what ArduPilot stores and returns on download.
+* ``px4``: no home item; the mission starts at seq 0.
+
+Items hold exactly what goes on the wire (``MISSION_ITEM_INT``): lat/lon as 1e-7 degree integers
+and params/altitude as float32 values, so a file round trip, an upload/download round trip and a
+comparison are all exact.
+
+Plan -> mission (``mission_from_waypoints``)::
+
+    NAV_TAKEOFF        at the first waypoint, its altitude; param1 = climb pitch, param4 = the
+                       first leg's heading, so the climb-out points along the first leg
+    DO_CHANGE_SPEED    airspeed = cruise (optional)
+    NAV_WAYPOINT ...   every planned waypoint, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                       relative alt = geodetic alt - home alt
+    end                NAV_LOITER_UNLIM at the goal | NAV_RETURN_TO_LAUNCH | NAV_LAND at the goal
+
+The first waypoint is kept as a NAV_WAYPOINT after the takeoff because ArduPlane ends a takeoff
+on reaching the altitude wherever it is; flying to the planned start first keeps the aircraft on
+the planned (threat-free) path.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Iterable, Literal, Sequence
+
+import numpy as np
+
+from .frames import GeoPoint, LocalFrame, enu_azimuth_to_ned_yaw
+
+if TYPE_CHECKING:  # only for annotations: the model does not need the threat world
+    from .scenario import Scenario
+    from .world import World
+
+__all__ = [
+    "MissionItem", "Mission", "FenceCircle", "Flavour", "FLAVOURS", "mission_from_waypoints",
+    "mission_for_scenario", "command_name", "frame_name", "is_known_command", "is_known_frame",
+    "has_position",
+    "MAV_CMD_NAV_WAYPOINT", "MAV_CMD_NAV_LOITER_UNLIM", "MAV_CMD_NAV_RETURN_TO_LAUNCH",
+    "MAV_CMD_NAV_LAND", "MAV_CMD_NAV_TAKEOFF", "MAV_CMD_DO_CHANGE_SPEED",
+    "MAV_FRAME_GLOBAL", "MAV_FRAME_MISSION", "MAV_FRAME_GLOBAL_RELATIVE_ALT",
+    "MAV_FRAME_GLOBAL_INT", "MAV_FRAME_GLOBAL_RELATIVE_ALT_INT",
+]
+
+# MAVLink common-dialect numbers used by the model (values fixed by the MAVLink standard).
+MAV_CMD_NAV_WAYPOINT = 16
+MAV_CMD_NAV_LOITER_UNLIM = 17
+MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
+MAV_CMD_NAV_LAND = 21
+MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_DO_CHANGE_SPEED = 178
+MAV_FRAME_GLOBAL = 0
+MAV_FRAME_MISSION = 2
+MAV_FRAME_GLOBAL_RELATIVE_ALT = 3
+MAV_FRAME_GLOBAL_INT = 5
+MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
+
+#: Frames whose x/y are a latitude/longitude (float frames carry them as 1e-7 ints on the INT wire).
+_GLOBAL_FRAMES = frozenset({0, 3, 5, 6, 10, 11})
+
+Flavour = Literal["ardupilot", "px4"]
+FLAVOURS: tuple[str, ...] = ("ardupilot", "px4")
+
+
+def _mav_enums() -> dict:
+    # ardupilotmega includes common and adds ArduPilot's own commands: a file written by
+    # Mission Planner may use either.
+    from pymavlink.dialects.v20 import ardupilotmega
+    return ardupilotmega.enums
+
+
+def is_known_command(command: int) -> bool:
+    """True for a MAV_CMD number of the common or ardupilotmega dialect."""
+    entries = _mav_enums()["MAV_CMD"]
+    return command in entries and not entries[command].name.endswith("ENUM_END")
+
+
+def is_known_frame(frame: int) -> bool:
+    """True for a MAV_FRAME number that is not reserved."""
+    entries = _mav_enums()["MAV_FRAME"]
+    return frame in entries and "RESERVED" not in entries[frame].name and \
+        not entries[frame].name.endswith("ENUM_END")
+
+
+def command_name(command: int) -> str:
+    """``MAV_CMD_NAV_WAYPOINT`` for 16, ``MAV_CMD_<n>`` for an unknown number."""
+    e = _mav_enums()["MAV_CMD"].get(command)
+    return e.name if e is not None else f"MAV_CMD_{command}"
+
+
+def frame_name(frame: int) -> str:
+    e = _mav_enums()["MAV_FRAME"].get(frame)
+    return e.name if e is not None else f"MAV_FRAME_{frame}"
+
+
+def _f32(v: float) -> float:
+    """The float32 value MAVLink carries (NaN stays NaN)."""
+    return float(np.float32(v))
+
+
+def has_position(frame: int) -> bool:
+    """True when x/y of an item in this frame are latitude/longitude."""
+    return frame in _GLOBAL_FRAMES
+
+
+@dataclass(frozen=True)
+class MissionItem:
+    """One ``MISSION_ITEM_INT``: x/y are lat/lon in 1e-7 degrees, z the altitude (m) in ``frame``.
+
+    Params and z are stored as the float32 values the wire carries, so comparisons are exact.
+    """
+
+    seq: int
+    frame: int
+    command: int
+    current: int = 0
+    autocontinue: int = 1
+    param1: float = 0.0
+    param2: float = 0.0
+    param3: float = 0.0
+    param4: float = 0.0
+    x: int = 0
+    y: int = 0
+    z: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("seq", "frame", "command", "current", "autocontinue", "x", "y"):
+            object.__setattr__(self, name, int(getattr(self, name)))
+        for name in ("param1", "param2", "param3", "param4", "z"):
+            object.__setattr__(self, name, _f32(getattr(self, name)))
+
+    @property
+    def lat(self) -> float:
+        return self.x * 1e-7
+
+    @property
+    def lon(self) -> float:
+        return self.y * 1e-7
+
+    @property
+    def params(self) -> tuple[float, float, float, float]:
+        return (self.param1, self.param2, self.param3, self.param4)
+
+    def describe(self) -> str:
+        """One line for logs and error messages."""
+        where = f" at {self.lat:.7f}, {self.lon:.7f}, {self.z:g} m" if has_position(self.frame) else ""
+        return f"#{self.seq} {command_name(self.command)}{where}"
+
+
+@dataclass(frozen=True)
+class FenceCircle:
+    """A geofence circle (for ground-station display): centre lat/lon (deg), radius (m)."""
+
+    lat: float
+    lon: float
+    radius: float
+    inclusion: bool = False
+    name: str = field(default="", compare=False)   # not stored by the .plan format
+
+
+def _deg_to_e7(deg: float) -> int:
+    return int(round(deg * 1e7))
+
+
+@dataclass(frozen=True)
+class Mission:
+    """A flavour-independent mission: items numbered from 0 with no home item, plus home.
+
+    ``home`` is the geodetic point relative altitudes refer to (None when unknown, e.g. a PX4
+    download). ``fence`` and ``cruise_mps`` are carried for the ``.plan`` file only.
+    """
+
+    items: tuple[MissionItem, ...]
+    home: GeoPoint | None = None
+    cruise_mps: float | None = None
+    fence: tuple[FenceCircle, ...] = field(default_factory=tuple)
+
+    def __post_init__(self) -> None:
+        # Renumber so seq always equals the index; "current" is a per-flavour upload detail.
+        object.__setattr__(self, "items", tuple(
+            replace(it, seq=i, current=0) for i, it in enumerate(self.items)))
+        object.__setattr__(self, "fence", tuple(self.fence))
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def home_item(self) -> MissionItem:
+        """ArduPilot's seq-0 home: NAV_WAYPOINT, MAV_FRAME_GLOBAL, AMSL altitude (zeros if unknown)."""
+        h = self.home or GeoPoint(0.0, 0.0, 0.0)
+        return MissionItem(seq=0, frame=MAV_FRAME_GLOBAL, command=MAV_CMD_NAV_WAYPOINT, current=0,
+                           autocontinue=1, x=_deg_to_e7(h.lat), y=_deg_to_e7(h.lon), z=h.alt)
+
+    def for_flavour(self, flavour: str) -> list[MissionItem]:
+        """The items to upload or write for ``flavour``: seq 0..n-1 and exactly one current=1.
+
+        ``ardupilot``: home at seq 0 (current=1, as Mission Planner and MAVProxy write it);
+        ``px4``: no home item, the first item is current.
+        """
+        if flavour == "ardupilot":
+            items = [self.home_item()] + [replace(it, seq=i + 1) for i, it in enumerate(self.items)]
+        elif flavour == "px4":
+            items = list(self.items)
+        else:
+            raise ValueError(f"unknown flavour {flavour!r} (expected one of {', '.join(FLAVOURS)})")
+        return [replace(it, current=1 if i == 0 else 0) for i, it in enumerate(items)]
+
+    @classmethod
+    def from_flavour(cls, items: Sequence[MissionItem], flavour: str, *,
+                     cruise_mps: float | None = None,
+                     fence: Iterable[FenceCircle] = (), home: GeoPoint | None = None) -> "Mission":
+        """Inverse of ``for_flavour``: for ``ardupilot`` item 0 becomes ``home`` (all-zero = unknown)."""
+        items = list(items)
+        if flavour == "ardupilot":
+            if items:
+                h = items[0]
+                if (h.x, h.y, h.z) != (0, 0, 0.0):
+                    home = GeoPoint(h.lat, h.lon, h.z)
+                items = items[1:]
+        elif flavour != "px4":
+            raise ValueError(f"unknown flavour {flavour!r} (expected one of {', '.join(FLAVOURS)})")
+        return cls(tuple(items), home=home, cruise_mps=cruise_mps, fence=tuple(fence))
+
+    def positions(self) -> list[tuple[int, float, float, float]]:
+        """(seq, lat, lon, z) of every item that has a position (for drawing and checks)."""
+        return [(it.seq, it.lat, it.lon, it.z) for it in self.items if has_position(it.frame)]
+
+
+def _fence_from_world(world: "World") -> tuple[FenceCircle, ...]:
+    """Each threat's ground footprint as an exclusion circle (the planning buffer is not added:
+    the fence shows the threats themselves)."""
+    frame = world.frame
+    out = []
+    for t in world.threats:
+        lat, lon, _ = frame.to_geodetic(np.array([t.center[0], t.center[1], t.center[2]]))
+        out.append(FenceCircle(float(lat), float(lon), float(t.radius), inclusion=False,
+                               name=f"{t.kind} {t.name}"))
+    return tuple(out)
+
+
+def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World", *,
+                           cruise_mps: float | None, takeoff: bool = True,
+                           end: Literal["loiter", "rtl", "land"] = "loiter",
+                           change_speed: bool = True, home: GeoPoint | None = None,
+                           takeoff_pitch_deg: float = 10.0,
+                           loiter_radius_m: float = 0.0,
+                           acceptance_radius_m: float = 0.0) -> Mission:
+    """Turn a planned path (``(W, 3)`` ENU metres) into a ``Mission``.
+
+    ``frame`` is the ``LocalFrame`` of the ENU coordinates, or a ``World`` (its frame, and its
+    threats become the ``.plan`` fence). ``home`` defaults to the frame's origin (the scenario's
+    home): the reference of every relative altitude, and where the SITL vehicles keep home.
+    ``loiter_radius_m``/``acceptance_radius_m`` of 0 leave the vehicle's defaults.
+    """
+    wp = np.asarray(waypoints_enu, dtype=float)
+    if wp.ndim != 2 or wp.shape[1] != 3 or len(wp) < 1:
+        raise ValueError(f"waypoints must be a non-empty (W, 3) array, got shape {wp.shape}")
+    if not np.all(np.isfinite(wp)):
+        raise ValueError("waypoints contain non-finite values")
+    if end not in ("loiter", "rtl", "land"):
+        raise ValueError(f"end must be 'loiter', 'rtl' or 'land', got {end!r}")
+    if change_speed and (cruise_mps is None or not cruise_mps > 0):
+        raise ValueError("change_speed needs a positive cruise_mps")
+
+    fence: tuple[FenceCircle, ...] = ()
+    if isinstance(frame, LocalFrame):
+        local = frame
+    else:
+        local = frame.frame
+        fence = _fence_from_world(frame)
+    if home is None:
+        home = local.origin
+    lla = np.atleast_2d(local.to_geodetic(wp))
+
+    def pos(i: int) -> dict:
+        return dict(x=_deg_to_e7(lla[i, 0]), y=_deg_to_e7(lla[i, 1]), z=lla[i, 2] - home.alt)
+
+    rel = MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    items: list[MissionItem] = []
+    if takeoff:
+        yaw_deg = 0.0
+        if len(wp) > 1:
+            d = wp[1] - wp[0]
+            if math.hypot(d[0], d[1]) > 0:
+                azimuth = math.atan2(d[1], d[0])
+                yaw_deg = math.degrees(float(enu_azimuth_to_ned_yaw(azimuth))) % 360.0
+        items.append(MissionItem(0, rel, MAV_CMD_NAV_TAKEOFF, param1=takeoff_pitch_deg,
+                                 param4=yaw_deg, **pos(0)))
+    if change_speed:
+        # param1 0 = airspeed (a fixed wing flies airspeed), param3 -1 = throttle unchanged.
+        items.append(MissionItem(0, MAV_FRAME_MISSION, MAV_CMD_DO_CHANGE_SPEED, param1=0.0,
+                                 param2=float(cruise_mps), param3=-1.0))
+    for i in range(len(wp)):
+        items.append(MissionItem(0, rel, MAV_CMD_NAV_WAYPOINT, param2=acceptance_radius_m, **pos(i)))
+    last = len(wp) - 1
+    if end == "loiter":
+        items.append(MissionItem(0, rel, MAV_CMD_NAV_LOITER_UNLIM, param3=loiter_radius_m,
+                                 **pos(last)))
+    elif end == "rtl":
+        items.append(MissionItem(0, MAV_FRAME_MISSION, MAV_CMD_NAV_RETURN_TO_LAUNCH))
+    else:
+        goal = pos(last)
+        goal["z"] = 0.0  # land at the goal's ground point (relative alt 0 = home ground level)
+        items.append(MissionItem(0, rel, MAV_CMD_NAV_LAND, **goal))
+    return Mission(tuple(items), home=home, cruise_mps=cruise_mps, fence=fence)
+
+
+def mission_for_scenario(waypoints_enu: np.ndarray, scenario: "Scenario", *,
+                         end: Literal["loiter", "rtl", "land"] = "loiter",
+                         change_speed: bool = True, takeoff: bool = True) -> Mission:
+    """``mission_from_waypoints`` with the scenario's world, cruise speed, climb angle and a loiter
+    radius the aircraft can fly (1.2 x its minimum turn radius at cruise)."""
+    a = scenario.aircraft
+    return mission_from_waypoints(
+        waypoints_enu, scenario.world, cruise_mps=a.cruise_mps, takeoff=takeoff, end=end,
+        change_speed=change_speed,
+        takeoff_pitch_deg=round(math.degrees(math.atan(a.climb_gradient)), 1),
+        loiter_radius_m=float(math.ceil(1.2 / a.kappa_max)))
