@@ -1,0 +1,537 @@
+"""The autopilot on the point-mass model: arming, modes, mission executor, guided targets, failsafe.
+
+No sockets here: the MAVLink layer calls these methods and drains ``events``. Positions are in
+the vehicle's home NED frame; altitudes are heights above home. All times are sim time.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from . import guidance
+from .flavours import Flavour
+from .geo import LocalFrame
+from .mission import AMSL_FRAMES, DO_COMMANDS, MissionItem
+from .model import AircraftParams, AircraftState, Command, clamp, step
+
+C = mavlink
+ACCEPTED, DENIED, FAILED = C.MAV_RESULT_ACCEPTED, C.MAV_RESULT_DENIED, C.MAV_RESULT_FAILED
+
+TAKEOFF_ACCEL_MPS2 = 4.0      # ground roll
+FLARE_ALT_M = 8.0
+FLARE_SINK_MPS = 1.2
+LAND_SLOPE = math.tan(math.radians(4.0))
+# Navigation (guidance) runs at 10 Hz like ArduPlane's navigate(); the model integrates every step
+# with the last command held in between.
+NAV_PERIOD_S = 0.1
+
+
+@dataclass
+class Setpoint:
+    """A guided target in home NED. Any part may be None (not commanded)."""
+
+    pos_ne: tuple[float, float] | None = None
+    down: float | None = None
+    vel_ne: tuple[float, float] | None = None
+    vel_d: float | None = None
+    t_rx: float = 0.0
+    stream: bool = True            # from SET_POSITION_TARGET_* (keep-alive), not a one-shot reposition
+    radius: float | None = None
+    clockwise: bool = True
+
+
+@dataclass
+class _Loiter:
+    n: float
+    e: float
+    alt: float
+    radius: float | None = None
+    clockwise: bool = True
+
+
+class Autopilot:
+    """Fixed-wing autopilot for one vehicle."""
+
+    def __init__(self, flavour: Flavour, params: AircraftParams, frame: LocalFrame, state: AircraftState,
+                 on_ground: bool) -> None:
+        self.flavour = flavour
+        self.params = params
+        self.frame = frame
+        self.state = state
+        self.on_ground = on_ground
+        self.armed = not on_ground
+        self.mode = flavour.initial_ground_mode if on_ground else "LOITER"
+        self.t = 0.0
+        self.events: list[tuple] = []
+        self.fs_timeout = 3.0
+        self.target_airspeed = params.cruise_mps
+        self.mission: list[MissionItem] = []
+        self._nav: list[tuple[float, float, float] | None] = []
+        self.current = self.first_seq
+        self.mission_done = False
+        self._jumps: dict[int, int] = {}
+        self._item: dict = {}
+        self.setpoint: Setpoint | None = None
+        self._loiter = _Loiter(state.n, state.e, state.alt)
+        self._hold_heading = state.heading
+        self._hold_alt = state.alt
+        self._takeoff_alt = params.takeoff_alt_m
+        self._takeoff_heading = state.heading
+        self.landed_state = C.MAV_LANDED_STATE_ON_GROUND if on_ground else C.MAV_LANDED_STATE_IN_AIR
+        self._cmd: Command | None = None
+        self._next_nav = 0.0
+
+    # -- small helpers ---------------------------------------------------------------------------
+    @property
+    def first_seq(self) -> int:
+        return 1 if self.flavour.mission_home_at_seq0 else 0
+
+    def _say(self, text: str, severity: int = C.MAV_SEVERITY_INFO) -> None:
+        self.events.append(("statustext", severity, text))
+
+    def set_params(self, params: AircraftParams) -> None:
+        """Replace the aircraft parameters (wind included) in flight."""
+        self.params = params
+        self.state = replace(self.state, wind=params.wind_ned_mps)
+        self.target_airspeed = clamp(self.target_airspeed, params.min_speed_mps, params.max_speed_mps)
+
+    def velocity_ned(self) -> tuple[float, float, float]:
+        """Ground velocity for telemetry (zero wind drift while on the ground)."""
+        if self.on_ground:
+            v = self.state.airspeed
+            return (v * math.cos(self.state.heading), v * math.sin(self.state.heading), 0.0)
+        return self.state.velocity_ned
+
+    @property
+    def has_mission(self) -> bool:
+        return any(self._nav[i] is not None or self.mission[i].command not in DO_COMMANDS
+                   for i in range(self.first_seq, len(self.mission)))
+
+    # -- arming, modes ---------------------------------------------------------------------------
+    def arm(self, arm: bool, force: bool = False) -> int:
+        """COMPONENT_ARM_DISARM. Disarming in the air needs ``force``."""
+        if arm:
+            if not self.armed:
+                self.armed = True
+                self._say("Armed")
+            return ACCEPTED
+        if not self.on_ground and not force:
+            self._say("Disarm denied: airborne", C.MAV_SEVERITY_WARNING)
+            return DENIED
+        if self.armed:
+            self.armed = False
+            self._say("Disarmed")
+        return ACCEPTED
+
+    def set_mode(self, mode: str, announce: bool = True) -> int:
+        """Switch to an internal mode; DENIED when its preconditions are not met."""
+        if mode == "GUIDED" and self.flavour.guided_needs_setpoint and not self._fresh_setpoint():
+            self._say("Offboard denied: no setpoint stream", C.MAV_SEVERITY_WARNING)
+            return DENIED
+        if mode == "AUTO" and not self.has_mission:
+            self._say("Auto denied: no mission", C.MAV_SEVERITY_WARNING)
+            return DENIED
+        s = self.state
+        prev = self.mode
+        self.mode = mode
+        self._cmd = None
+        if mode == "LOITER" and (prev != "LOITER"):
+            self._loiter = _Loiter(s.n, s.e, s.alt)
+        elif mode in ("MANUAL", "CRUISE"):
+            self._hold_heading, self._hold_alt = s.course, s.alt
+        elif mode == "TAKEOFF":
+            self._begin_takeoff(self.params.takeoff_alt_m if self._takeoff_alt is None else self._takeoff_alt)
+        elif mode == "GUIDED" and prev != "GUIDED":
+            self._loiter = _Loiter(s.n, s.e, s.alt)
+        elif mode == "AUTO" and prev != "AUTO":
+            if self.mission_done or not self.first_seq <= self.current < len(self.mission):
+                self.current = self.first_seq
+                self.mission_done = False
+                self._jumps.clear()
+            self._start_item(self.current)
+        if announce and prev != mode:
+            self.events.append(("mode", mode))
+        return ACCEPTED
+
+    def _fresh_setpoint(self) -> bool:
+        sp = self.setpoint
+        return sp is not None and (not sp.stream or self.t - sp.t_rx <= self.fs_timeout)
+
+    # -- commands --------------------------------------------------------------------------------
+    def command_takeoff(self, alt_rel: float | None) -> int:
+        """MAV_CMD_NAV_TAKEOFF: climb out to ``alt_rel`` (None: the default) then loiter."""
+        if not self.armed:
+            self._say("Takeoff denied: disarmed", C.MAV_SEVERITY_WARNING)
+            return DENIED
+        alt = self.params.takeoff_alt_m if alt_rel is None else alt_rel
+        if not 0 < alt < 10000:
+            return DENIED
+        self._takeoff_alt = alt
+        self.mode = "TAKEOFF"
+        self._begin_takeoff(alt)
+        self.events.append(("mode", "TAKEOFF"))
+        return ACCEPTED
+
+    def _begin_takeoff(self, alt: float) -> None:
+        self._takeoff_alt = alt
+        self._takeoff_heading = self.state.heading
+        if self.on_ground:
+            self.landed_state = C.MAV_LANDED_STATE_TAKEOFF
+
+    def reposition(self, n: float | None, e: float | None, alt: float | None, speed: float | None,
+                   radius: float | None, change_mode: bool) -> int:
+        """MAV_CMD_DO_REPOSITION: fly to the point and circle it."""
+        s = self.state
+        if self.flavour.reposition_needs_flag_or_guided and not change_mode and self.mode != "GUIDED":
+            return FAILED
+        if self.on_ground:
+            return DENIED
+        tn = s.n if n is None else n
+        te = s.e if e is None else e
+        ta = s.alt if alt is None else alt
+        if speed is not None:
+            self.change_speed(speed)
+        cw = radius is None or radius >= 0
+        rad = abs(radius) if radius else None
+        if self.flavour.reposition_mode == "LOITER":
+            self.set_mode("LOITER")
+            self._loiter = _Loiter(tn, te, ta, rad, cw)
+        else:
+            self.setpoint = Setpoint(pos_ne=(tn, te), down=-ta, t_rx=self.t, stream=False, radius=rad, clockwise=cw)
+            self.set_mode("GUIDED")
+        return ACCEPTED
+
+    def change_speed(self, speed: float) -> int:
+        """DO_CHANGE_SPEED / GUIDED_CHANGE_SPEED: new target airspeed (clamped to the limits)."""
+        if not math.isfinite(speed) or speed <= 0:
+            return DENIED
+        p = self.params
+        self.target_airspeed = clamp(speed, p.min_speed_mps, p.max_speed_mps)
+        return ACCEPTED
+
+    def change_altitude(self, alt: float) -> int:
+        """GUIDED_CHANGE_ALTITUDE: new altitude for the guided/loiter target."""
+        if not math.isfinite(alt):
+            return DENIED
+        if self.mode == "GUIDED" and self.setpoint is not None:
+            self.setpoint.down = -alt
+        self._loiter.alt = alt
+        return ACCEPTED
+
+    def set_setpoint(self, sp: Setpoint) -> None:
+        """A streamed SET_POSITION_TARGET_*: kept as the guided target and as keep-alive."""
+        sp.t_rx = self.t
+        self.setpoint = sp
+        if self.mode == "GUIDED":
+            self._cmd = None
+
+    def return_to_launch(self) -> int:
+        return self.set_mode("RTL")
+
+    # -- mission ---------------------------------------------------------------------------------
+    def set_mission(self, items: list[MissionItem]) -> None:
+        """Commit a new mission (the MISSION-type list as uploaded)."""
+        self.mission = list(items)
+        home_alt = self.frame.alt0
+        nav: list[tuple[float, float, float] | None] = []
+        for i, it in enumerate(self.mission):
+            if (self.flavour.mission_home_at_seq0 and i == 0) or it.command in DO_COMMANDS \
+                    or it.command == C.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+                nav.append(None)
+                continue
+            alt = it.z - home_alt if it.frame in AMSL_FRAMES else it.z
+            if it.x == 0 and it.y == 0:
+                nav.append((math.nan, math.nan, alt))       # "here" when the item starts
+            else:
+                n, e, _ = self.frame.geodetic_to_ned(it.lat, it.lon, home_alt)
+                nav.append((n, e, alt))
+        self._nav = nav
+        self._jumps.clear()
+        self.mission_done = False
+        self.current = self.first_seq
+        self.events.append(("current", self.current))
+        if self.mode == "AUTO":
+            if self.has_mission:
+                self._start_item(self.current)
+            else:
+                self._finish_mission()
+
+    def set_current(self, seq: int) -> bool:
+        """MISSION_SET_CURRENT / DO_SET_MISSION_CURRENT."""
+        if self.flavour.mission_home_at_seq0 and seq == 0 and len(self.mission) > 1:
+            seq = 1
+        if not self.first_seq <= seq < len(self.mission):
+            return False
+        self.current = seq
+        self.mission_done = False
+        self._jumps.clear()
+        if self.mode == "AUTO":
+            self._start_item(seq)
+        else:
+            self.events.append(("current", seq))
+        return True
+
+    def mission_start(self, first: int | None) -> int:
+        """MAV_CMD_MISSION_START."""
+        if not self.has_mission:
+            return DENIED
+        if first is not None:
+            if not self.set_current(first):
+                return DENIED
+        elif self.mission_done:
+            self.current = self.first_seq
+        self.mission_done = False
+        if self.mode == "AUTO":
+            self._start_item(self.current)
+            return ACCEPTED
+        return self.set_mode("AUTO")
+
+    def _start_item(self, seq: int) -> None:
+        for _ in range(2 * len(self.mission) + 2):
+            if seq >= len(self.mission):
+                self._finish_mission()
+                return
+            it = self.mission[seq]
+            self.current = seq
+            if it.command == C.MAV_CMD_DO_CHANGE_SPEED:
+                if it.param2 > 0:
+                    self.change_speed(it.param2)
+                elif it.param2 == -2:
+                    self.target_airspeed = self.params.cruise_mps
+                seq += 1
+                continue
+            if it.command == C.MAV_CMD_DO_JUMP:
+                target, repeat = int(it.param1), int(it.param2) if math.isfinite(it.param2) else 0
+                done = self._jumps.get(seq, 0)
+                if (repeat < 0 or done < repeat) and self.first_seq <= target < len(self.mission):
+                    self._jumps[seq] = done + 1
+                    seq = target
+                else:
+                    seq += 1
+                continue
+            if it.command == C.MAV_CMD_DO_LAND_START or self.flavour.mission_home_at_seq0 and seq == 0:
+                seq += 1
+                continue
+            break
+        else:
+            self._finish_mission()
+            return
+        s = self.state
+        target = self._nav[seq]
+        if target is not None and math.isnan(target[0]):
+            target = (s.n, s.e, target[2])
+        prev = self._item.get("target") if self._item.get("kind") == C.MAV_CMD_NAV_WAYPOINT else None
+        self._item = {"kind": it.command, "item": it, "target": target, "start": (s.n, s.e) if prev is None
+                      else (prev[0], prev[1]), "arrived": None, "reached": False}
+        if it.command == C.MAV_CMD_NAV_TAKEOFF:
+            self._begin_takeoff(max(it.z - self.frame.alt0 if it.frame in AMSL_FRAMES else it.z, 1.0))
+        self.events.append(("current", seq))
+
+    def _finish_mission(self) -> None:
+        if not self.mission_done:
+            self.mission_done = True
+            self._say("Mission complete")
+        s = self.state
+        last = self._item.get("target")
+        if last is not None and self._item.get("kind") == C.MAV_CMD_NAV_WAYPOINT:
+            self._loiter = _Loiter(last[0], last[1], last[2])
+        elif self._item.get("kind") != C.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            self._loiter = _Loiter(s.n, s.e, s.alt)
+        self._item = {"kind": None}
+        if self.flavour.mission_end_mode and self.mode == "AUTO" and not self.on_ground:
+            self.set_mode(self.flavour.mission_end_mode)
+
+    def _reached(self, seq: int) -> None:
+        self.events.append(("reached", seq))
+
+    def _next_item(self) -> None:
+        self._reached(self.current)
+        self._start_item(self.current + 1)
+
+    # -- the control loop ------------------------------------------------------------------------
+    def tick(self, t: float, dt: float) -> None:
+        """Advance the vehicle by ``dt`` (sim time ``t`` at the start of the step)."""
+        self.t = t
+        if self.on_ground:
+            if self.armed and self._wants_takeoff():
+                self._ground_roll(dt)
+            return
+        if not self.armed:
+            p = self.params
+            cmd = Command(p.min_speed_mps, -p.max_sink_mps, bank_rad=0.0)   # unpowered glide
+        elif self._cmd is None or t >= self._next_nav - 1e-9:
+            cmd = self._cmd = self._command()
+            self._next_nav = t + NAV_PERIOD_S
+        else:
+            cmd = self._cmd
+        if self.on_ground:
+            return
+        self.state = step(self.state, self.params, cmd, dt)
+        if self.state.d > 0.0:
+            if self._landing() or not self.armed:
+                self._touchdown()
+            else:
+                self.state.d = 0.0
+                self.state.climb = max(self.state.climb, 0.0)
+        if self.setpoint is not None and self.mode == "GUIDED" and self.setpoint.stream \
+                and t - self.setpoint.t_rx > self.fs_timeout:
+            self.setpoint = None
+            self.set_mode("LOITER")
+            self._say(f"Failsafe: no setpoint for {self.fs_timeout:g} s, loitering", C.MAV_SEVERITY_WARNING)
+
+    def _wants_takeoff(self) -> bool:
+        return self.mode == "TAKEOFF" or (self.mode == "AUTO" and self._item.get("kind") == C.MAV_CMD_NAV_TAKEOFF)
+
+    def _landing(self) -> bool:
+        return self.mode == "AUTO" and self._item.get("kind") == C.MAV_CMD_NAV_LAND
+
+    def _ground_roll(self, dt: float) -> None:
+        s = self.state
+        v = s.airspeed + TAKEOFF_ACCEL_MPS2 * dt
+        s.n += v * dt * math.cos(s.heading)
+        s.e += v * dt * math.sin(s.heading)
+        s.airspeed = v
+        self.landed_state = C.MAV_LANDED_STATE_TAKEOFF
+        if v >= self.params.min_speed_mps:
+            self.on_ground = False
+            s.wind = self.params.wind_ned_mps
+            self._takeoff_heading = s.heading
+            self._say("Airborne")
+
+    def _touchdown(self) -> None:
+        s = self.state
+        self.state = replace(s, d=0.0, airspeed=0.0, climb=0.0, bank=0.0, turn_rate=0.0)
+        self.on_ground = True
+        self.landed_state = C.MAV_LANDED_STATE_ON_GROUND
+        if self._landing():
+            self._reached(self.current)
+            self.mission_done = True
+            self._item = {"kind": None}
+        self.armed = False
+        self._say("Landed, disarmed")
+
+    def _takeoff_command(self) -> tuple[Command, bool]:
+        s, p = self.state, self.params
+        alt = self._takeoff_alt
+        climb = p.max_climb_mps if s.alt < alt - 10.0 else guidance.climb_for_altitude(s, p, alt)
+        cmd = guidance.course_command(s, p, self._takeoff_heading, max(self.target_airspeed, p.cruise_mps), climb)
+        done = s.alt >= alt - 1.0
+        self.landed_state = C.MAV_LANDED_STATE_TAKEOFF if not done else C.MAV_LANDED_STATE_IN_AIR
+        return cmd, done
+
+    def _loiter_cmd(self, lo: _Loiter) -> Command:
+        return guidance.loiter_command(self.state, self.params, (lo.n, lo.e), lo.radius, self.target_airspeed,
+                                       lo.alt, lo.clockwise)
+
+    def _command(self) -> Command:
+        mode, s, p = self.mode, self.state, self.params
+        if mode == "AUTO":
+            return self._auto_command()
+        if mode == "TAKEOFF":
+            cmd, done = self._takeoff_command()
+            if done:
+                self._say("Takeoff complete")
+                self.set_mode("LOITER")
+            return cmd
+        if mode == "GUIDED":
+            return self._guided_command()
+        if mode == "RTL":
+            return guidance.loiter_command(s, p, (0.0, 0.0), None, self.target_airspeed, p.rtl_alt_m)
+        if mode in ("MANUAL", "CRUISE"):
+            return guidance.course_command(s, p, self._hold_heading, self.target_airspeed,
+                                           guidance.climb_for_altitude(s, p, self._hold_alt))
+        return self._loiter_cmd(self._loiter)
+
+    def _guided_command(self) -> Command:
+        s, p, sp = self.state, self.params, self.setpoint
+        if sp is None:
+            return self._loiter_cmd(self._loiter)
+        alt = -sp.down if sp.down is not None else self._loiter.alt
+        if sp.pos_ne is not None and sp.vel_ne is not None:
+            age = self.t - sp.t_rx
+            vd = sp.vel_d or 0.0
+            tgt = (sp.pos_ne[0] + sp.vel_ne[0] * age, sp.pos_ne[1] + sp.vel_ne[1] * age, -alt + vd * age)
+            return guidance.track_command(s, p, tgt, (sp.vel_ne[0], sp.vel_ne[1], vd))
+        if sp.pos_ne is not None:
+            return guidance.loiter_command(s, p, sp.pos_ne, sp.radius, self.target_airspeed, alt, sp.clockwise)
+        if sp.vel_ne is not None:
+            vd = sp.vel_d if sp.vel_d is not None else -guidance.climb_for_altitude(s, p, alt)
+            return guidance.velocity_command(s, p, (sp.vel_ne[0], sp.vel_ne[1], vd))
+        lo = self._loiter
+        return guidance.loiter_command(s, p, (lo.n, lo.e), lo.radius, self.target_airspeed, alt, lo.clockwise)
+
+    def _auto_command(self) -> Command:
+        s, p, ctx = self.state, self.params, self._item
+        kind = ctx.get("kind")
+        if kind is None:
+            return self._loiter_cmd(self._loiter)
+        it: MissionItem = ctx["item"]
+        tgt = ctx["target"]
+        if kind == C.MAV_CMD_NAV_TAKEOFF:
+            cmd, done = self._takeoff_command()
+            if done:
+                self._next_item()
+            return cmd
+        if kind == C.MAV_CMD_NAV_WAYPOINT:
+            a = ctx["start"]
+            cmd = guidance.l1_leg_command(s, p, a, (tgt[0], tgt[1]), self.target_airspeed, tgt[2])
+            acc = it.param2 if it.param2 > 0 and math.isfinite(it.param2) else p.acceptance_radius_m
+            dn, de = tgt[0] - s.n, tgt[1] - s.e
+            ab_n, ab_e = tgt[0] - a[0], tgt[1] - a[1]
+            passed = (ab_n * ab_n + ab_e * ab_e) > 1.0 and (-dn * ab_n - de * ab_e) > 0.0
+            if dn * dn + de * de <= acc * acc or passed:
+                self._next_item()
+            return cmd
+        if kind == C.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            cmd = guidance.loiter_command(s, p, (0.0, 0.0), None, self.target_airspeed, p.rtl_alt_m)
+            if not ctx["reached"] and math.hypot(s.n, s.e) <= 1.25 * p.loiter_radius:
+                ctx["reached"] = True
+                self._reached(self.current)
+                self.mission_done = True
+                self._say("Mission complete: loitering at home")
+            return cmd
+        if kind == C.MAV_CMD_NAV_LAND:
+            return self._land_command(ctx, tgt)
+        # loiter family
+        radius = abs(it.param3) if math.isfinite(it.param3) and it.param3 != 0 else p.loiter_radius
+        cw = not (math.isfinite(it.param3) and it.param3 < 0)
+        cmd = guidance.loiter_command(s, p, (tgt[0], tgt[1]), radius, self.target_airspeed, tgt[2], cw)
+        r = math.hypot(s.n - tgt[0], s.e - tgt[1])
+        if ctx["arrived"] is None and r <= 1.25 * radius:
+            ctx["arrived"] = self.t
+            if kind == C.MAV_CMD_NAV_LOITER_UNLIM:
+                self._reached(self.current)
+        if ctx["arrived"] is not None:
+            if kind == C.MAV_CMD_NAV_LOITER_TIME:
+                if self.t - ctx["arrived"] >= max(it.param1, 0.0):
+                    self._next_item()
+            elif kind == C.MAV_CMD_NAV_LOITER_TURNS:
+                if self.t - ctx["arrived"] >= max(it.param1, 0.0) * 2 * math.pi * radius / max(s.groundspeed, 1.0):
+                    self._next_item()
+            elif kind == C.MAV_CMD_NAV_LOITER_TO_ALT:
+                if abs(s.alt - tgt[2]) < 5.0:
+                    self._next_item()
+        return cmd
+
+    def _land_command(self, ctx: dict, tgt: tuple[float, float, float]) -> Command:
+        s, p = self.state, self.params
+        a = ctx["start"]
+        ab_n, ab_e = tgt[0] - a[0], tgt[1] - a[1]
+        ab = math.hypot(ab_n, ab_e)
+        if ab < 1.0:
+            ab_n, ab_e, ab = math.cos(s.heading), math.sin(s.heading), 1.0
+            a = (tgt[0] - ab_n, tgt[1] - ab_e)
+        far = (tgt[0] + ab_n / ab * 1e5, tgt[1] + ab_e / ab * 1e5)   # keep the runway heading past the point
+        to_go = (tgt[0] - s.n) * ab_n / ab + (tgt[1] - s.e) * ab_e / ab
+        alt_t = max(to_go, 0.0) * LAND_SLOPE
+        speed = self.target_airspeed
+        cmd = guidance.l1_leg_command(s, p, a, far, speed, alt_t)
+        if s.alt < FLARE_ALT_M:
+            cmd.climb_mps = -FLARE_SINK_MPS
+            cmd.airspeed_mps = p.min_speed_mps
+        else:
+            cmd.climb_mps = min(cmd.climb_mps, 0.0)
+        self.landed_state = C.MAV_LANDED_STATE_LANDING
+        return cmd

@@ -1,0 +1,164 @@
+"""``sitl-sim``: run simulated vehicles, or ``sitl-sim bench`` to measure the real-time factor."""
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import threading
+import time
+import tomllib
+from pathlib import Path
+
+from .flavours import FLAVOURS
+from .model import AircraftParams
+from .simulator import DEFAULT_BASE_PORT, PORT_STRIDE, Simulator
+from .vehicle import DEFAULT_HOME, VehicleConfig, spaced_home
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:   # one line, exit 2
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+
+def parse_home(text: str) -> tuple[float, ...]:
+    """'lat,lon,alt[,heading]' -> tuple."""
+    try:
+        vals = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--home {text!r}: expected lat,lon,alt[,heading] numbers") from None
+    if len(vals) not in (3, 4) or not all(math.isfinite(v) for v in vals):
+        raise argparse.ArgumentTypeError(f"--home {text!r}: expected lat,lon,alt[,heading]")
+    if not (-90 <= vals[0] <= 90 and -180 <= vals[1] <= 180):
+        raise argparse.ArgumentTypeError(f"--home {text!r}: lat/lon out of range")
+    return vals
+
+
+def load_aircraft(path: str) -> AircraftParams:
+    """AircraftParams from a TOML file with an [aircraft] table or the keys at top level."""
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except OSError as e:
+        raise ValueError(f"--aircraft {path}: {e.strerror}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"--aircraft {path}: invalid TOML: {e}") from None
+    table = data.get("aircraft", data)
+    if not isinstance(table, dict):
+        raise ValueError(f"--aircraft {path}: [aircraft] must be a table")
+    try:
+        return AircraftParams.from_mapping(table)
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"--aircraft {path}: {e}") from None
+
+
+def _positive(kind):
+    def conv(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not v > 0 or (isinstance(v, float) and not math.isfinite(v)):
+            raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
+        return v
+    return conv
+
+
+def _nonneg(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (v >= 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return v
+
+
+def _read_key(path: str) -> bytes:
+    raw = Path(path).read_bytes()
+    if len(raw) == 32:
+        return raw
+    text = raw.decode("ascii", "replace").strip()
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        key = b""
+    if len(key) != 32:
+        raise ValueError(f"--signing-key {path}: expected 32 raw bytes or 64 hex digits")
+    return key
+
+
+def build_run_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="sitl-sim", description="Lightweight fixed-wing SITL speaking MAVLink 2 over UDP. "
+                "Vehicle i (0-based) has system id i+1 and listens on 127.0.0.1:BASE_PORT+10*i. "
+                "Run 'sitl-sim bench' for the benchmark.")
+    p.add_argument("--vehicles", type=_positive(int), default=1, help="number of vehicles (default 1)")
+    p.add_argument("--speedup", type=_positive(float), default=1.0, help="sim seconds per wall second (default 1)")
+    p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT, help=f"UDP port of vehicle 1 (default {DEFAULT_BASE_PORT})")
+    p.add_argument("--flavour", choices=sorted(FLAVOURS), default="px4", help="autopilot flavour (default px4)")
+    p.add_argument("--home", type=parse_home, default=DEFAULT_HOME, help="lat,lon,alt_amsl[,heading_deg] of vehicle 1")
+    p.add_argument("--aircraft", metavar="FILE", help="TOML with an [aircraft] table (cruise_mps, ...)")
+    p.add_argument("--out", action="append", default=[], metavar="udp:HOST:PORT", help="extra push endpoint (repeatable)")
+    p.add_argument("--spacing-m", type=_nonneg, default=100.0, help="extra vehicles' homes this far to the right (default 100)")
+    p.add_argument("--airborne", type=_nonneg, metavar="ALT_M", help="start airborne at this height above home, loitering")
+    p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key (32 bytes raw or 64 hex digits)")
+    p.add_argument("--fs-timeout", type=_positive(float), default=3.0, help="setpoint-loss failsafe, sim s (default 3)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console entry point."""
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "bench":
+        from .bench import main as bench_main
+        return bench_main(argv[1:])
+    parser = build_run_parser()
+    a = parser.parse_args(argv)
+    last = a.base_port + PORT_STRIDE * (a.vehicles - 1)
+    if not 1024 <= a.base_port or last > 65535:
+        parser.error(f"--base-port {a.base_port}: ports {a.base_port}..{last} must lie in 1024..65535")
+    try:
+        aircraft = load_aircraft(a.aircraft) if a.aircraft else AircraftParams()
+        key = _read_key(a.signing_key) if a.signing_key else None
+        from .endpoint import parse_udp_url
+        for u in a.out:
+            parse_udp_url(u)
+    except (ValueError, OSError) as e:
+        parser.error(str(e))
+    configs = []
+    for i in range(a.vehicles):
+        home = spaced_home(a.home, i, a.spacing_m)
+        hdg = home[3] if len(home) > 3 else 0.0
+        configs.append(VehicleConfig(flavour=a.flavour, home=home, aircraft=aircraft, outs=tuple(a.out),
+                                     airborne=None if a.airborne is None else (a.airborne, hdg),
+                                     signing_key=key, fs_timeout_s=a.fs_timeout))
+    try:
+        sim = Simulator(configs, speedup=a.speedup, base_port=a.base_port)
+    except OSError as e:
+        sys.stderr.write(f"sitl-sim: error: {e}\n")
+        return 1
+    for v in sim.vehicles:
+        print(f"vehicle {v.sysid} sysid {v.sysid} udp 127.0.0.1:{v.port} flavour {v.flavour.name}", flush=True)
+    done = threading.Event()
+
+    def on_signal(signum, frame):
+        done.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    sim.start()
+    print("ready", flush=True)
+    w0, s0 = time.monotonic(), sim.sim_time
+    while not done.wait(2.0):
+        w1, s1 = time.monotonic(), sim.sim_time
+        sys.stderr.write(f"sim t={s1:9.1f} s  speed-up {(s1 - s0) / max(w1 - w0, 1e-9):7.1f}x "
+                         f"(target {a.speedup:g}x)\n")
+        sys.stderr.flush()
+        w0, s0 = w1, s1
+    sim.close()
+    sys.stderr.write(f"sitl-sim: stopped at sim t={sim.sim_time:.1f} s\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

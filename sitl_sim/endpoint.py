@@ -1,0 +1,215 @@
+"""One vehicle's MAVLink 2 UDP endpoint: socket, peers, framing (pymavlink) and the accept filter.
+
+Every byte in and out goes through this class, so MAVLink 2 signing lives here too: with a key,
+outgoing frames are signed and incoming frames must carry a valid, fresh signature (pymavlink's
+checks: signature, per-stream timestamp, replay).
+"""
+from __future__ import annotations
+
+import errno
+import socket
+import time
+from collections import OrderedDict
+
+from pymavlink.dialects.v20 import common as mavlink
+
+MAX_PEERS = 16
+# MAVLink signing timestamps count 10 us units since 2015-01-01.
+_SIGNING_EPOCH = 1420070400
+
+
+def parse_udp_url(url: str) -> tuple[str, int]:
+    """'udp:HOST:PORT' (also 'udpout:'/'udp://') -> (host, port); ValueError with the reason."""
+    u = url.strip()
+    for prefix in ("udp://", "udpout://", "udpout:", "udp:"):
+        if u.startswith(prefix):
+            u = u[len(prefix):]
+            break
+    else:
+        raise ValueError(f"bad --out {url!r}: expected udp:HOST:PORT")
+    host, sep, port = u.rpartition(":")
+    if not sep or not host:
+        raise ValueError(f"bad --out {url!r}: expected udp:HOST:PORT")
+    try:
+        p = int(port)
+    except ValueError:
+        raise ValueError(f"bad --out {url!r}: port {port!r} is not a number") from None
+    if not 0 < p < 65536:
+        raise ValueError(f"bad --out {url!r}: port {p} out of range")
+    return host, p
+
+
+class _Peer:
+    __slots__ = ("parser", "sysid", "compid")
+
+    def __init__(self, parser: mavlink.MAVLink) -> None:
+        self.parser = parser
+        self.sysid = 255
+        self.compid = 190
+
+
+class Endpoint:
+    """UDP endpoint of one vehicle; answers every peer that sends to it and pushes to ``outs``."""
+
+    def __init__(self, sysid: int, compid: int, host: str, port: int, outs: list[tuple[str, int]] = (),
+                 signing_key: bytes | None = None) -> None:
+        self.sysid, self.compid = sysid, compid
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind((host, port))
+        except OSError as e:
+            self.sock.close()
+            raise OSError(e.errno, f"cannot bind UDP {host}:{port}: {e.strerror}") from None
+        self.sock.setblocking(False)
+        for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
+            try:
+                self.sock.setsockopt(socket.SOL_SOCKET, opt, 1 << 20)
+            except OSError:
+                pass
+        self.address = self.sock.getsockname()
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.signing_key = signing_key
+        if signing_key is not None:
+            self.mav.signing.secret_key = signing_key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.link_id = 0
+            self.mav.signing.timestamp = int((time.time() - _SIGNING_EPOCH) * 1e5)
+        self.outs = [(socket.gethostbyname(h), p) for h, p in outs]
+        self.peers: OrderedDict[tuple, _Peer] = OrderedDict()
+        self._targets: list[tuple] = list(self.outs)
+        self._batch: list[bytes] | None = None
+        self.rx_msgs = self.rx_bad = self.rx_foreign = self.tx_msgs = 0
+        self.rejected_unsigned = 0
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def close(self) -> None:
+        self.sock.close()
+
+    # -- output ----------------------------------------------------------------------------------
+    def encode(self, msg) -> bytes:
+        """Frame one message (next sequence number; signed when a key is set)."""
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) & 0xFF
+        return buf
+
+    def broadcast(self, msg) -> None:
+        """Send to every peer and every --out endpoint (queued while a batch is open)."""
+        buf = self.encode(msg)
+        self.tx_msgs += 1
+        if self._batch is not None:
+            self._batch.append(buf)
+            return
+        self._send_all(buf)
+
+    def _send_all(self, buf: bytes) -> None:
+        send = self.sock.sendto
+        for addr in self._targets:
+            try:
+                send(buf, addr)
+            except OSError:
+                pass   # a vanished peer (ICMP refused) or a full buffer: telemetry is best effort
+
+    def begin_batch(self) -> None:
+        """Queue broadcasts until flush(): several frames per datagram, as ArduPilot's UDP link does.
+
+        The syscall per datagram dominates the telemetry cost; every MAVLink client parses all
+        frames of a datagram.
+        """
+        self._batch = []
+
+    def flush(self) -> None:
+        """Send the queued frames, packed into datagrams of at most ~1400 bytes."""
+        frames, self._batch = self._batch, None
+        if not frames or not self._targets:
+            return
+        chunk: list[bytes] = []
+        size = 0
+        for f in frames:
+            if size + len(f) > 1400 and chunk:
+                self._send_all(b"".join(chunk))
+                chunk, size = [], 0
+            chunk.append(f)
+            size += len(f)
+        self._send_all(b"".join(chunk))
+
+    def send_to(self, msg, addr) -> None:
+        """Send to one address (None: broadcast)."""
+        if addr is None:
+            self.broadcast(msg)
+            return
+        try:
+            self.sock.sendto(self.encode(msg), addr)
+        except OSError:
+            pass
+        self.tx_msgs += 1
+
+    # -- input -----------------------------------------------------------------------------------
+    def _new_parser(self) -> mavlink.MAVLink:
+        p = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
+        p.robust_parsing = True
+        if self.signing_key is not None:
+            p.signing.secret_key = self.signing_key
+            p.signing.timestamp = self.mav.signing.timestamp
+            p.signing.allow_unsigned_callback = lambda _mav, _msgid: False
+        return p
+
+    def receive(self) -> list[tuple[tuple, list, bool]]:
+        """Drain the socket: [(peer address, accepted messages, is_new_peer)]."""
+        out = []
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as e:
+                if e.errno in (errno.ECONNREFUSED, errno.ECONNRESET):
+                    continue
+                break
+            peer = self.peers.get(addr)
+            new = peer is None
+            if new:
+                peer = _Peer(self._new_parser())
+                self.peers[addr] = peer
+                if len(self.peers) > MAX_PEERS:
+                    self.peers.popitem(last=False)
+                self._targets = list(self.outs) + [a for a in self.peers if a not in self.outs]
+            else:
+                self.peers.move_to_end(addr)
+            out.append((addr, self._parse(peer, data), new))
+        return out
+
+    def _parse(self, peer: _Peer, data: bytes) -> list:
+        p = peer.parser
+        before = p.signing.reject_count + p.signing.badsig_count
+        try:
+            msgs = p.parse_buffer(data) or []
+        except Exception:   # pymavlink raises on some malformed headers even when robust
+            msgs = []
+            self.rx_bad += 1
+        # A datagram carries whole frames: a truncated tail must not poison the next datagram.
+        p.buf = bytearray()
+        p.buf_index = 0
+        p.expected_length = mavlink.HEADER_LEN_V1 + 2
+        self.rejected_unsigned += p.signing.reject_count + p.signing.badsig_count - before
+        good = []
+        for m in msgs:
+            if m.get_type() in ("BAD_DATA", "UNKNOWN"):
+                self.rx_bad += 1
+                continue
+            if not self.accept(m):
+                self.rx_foreign += 1
+                continue
+            peer.sysid, peer.compid = m.get_srcSystem(), m.get_srcComponent()
+            good.append(m)
+        self.rx_msgs += len(good)
+        return good
+
+    def accept(self, m) -> bool:
+        """The single accept filter: addressed to us (system 0 or ours, component 0 or ours)."""
+        ts = getattr(m, "target_system", 0)
+        if ts not in (0, self.sysid):
+            return False
+        tc = getattr(m, "target_component", 0)
+        return tc in (0, self.compid)

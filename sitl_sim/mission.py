@@ -1,0 +1,283 @@
+"""Mission storage, validation and the MAVLink mission-protocol server (upload/download/clear).
+
+Uploads are staged and committed only when the last item arrived valid, so an error ACK leaves
+the old mission intact. Timeouts are in sim time.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from .flavours import Flavour
+
+MAX_ITEMS = 1000
+REREQUEST_S = 0.5        # sim-time silence before an item is requested again
+MAX_RETRIES = 5
+
+GLOBAL_FRAMES = frozenset({mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                           mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                           mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT})
+AMSL_FRAMES = frozenset({mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT})
+LOCAL_FRAMES = frozenset({mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_ENU,
+                          mavlink.MAV_FRAME_LOCAL_OFFSET_NED, mavlink.MAV_FRAME_BODY_NED,
+                          mavlink.MAV_FRAME_BODY_OFFSET_NED, mavlink.MAV_FRAME_BODY_FRD})
+
+NAV_COMMANDS = frozenset({mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_LOITER_UNLIM,
+                          mavlink.MAV_CMD_NAV_LOITER_TURNS, mavlink.MAV_CMD_NAV_LOITER_TIME,
+                          mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, mavlink.MAV_CMD_NAV_LAND,
+                          mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_NAV_LOITER_TO_ALT})
+DO_COMMANDS = frozenset({mavlink.MAV_CMD_DO_CHANGE_SPEED, mavlink.MAV_CMD_DO_JUMP,
+                         mavlink.MAV_CMD_DO_LAND_START})
+# Commands that carry no position: any frame is fine for them.
+POSITIONLESS = DO_COMMANDS | {mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH}
+
+MISSION = mavlink.MAV_MISSION_TYPE_MISSION
+FENCE = mavlink.MAV_MISSION_TYPE_FENCE
+RALLY = mavlink.MAV_MISSION_TYPE_RALLY
+ALL = mavlink.MAV_MISSION_TYPE_ALL
+
+
+@dataclass(frozen=True, slots=True)
+class MissionItem:
+    """One stored item, exactly as MISSION_ITEM_INT carries it (x, y are 1e7 deg for global frames)."""
+
+    seq: int
+    frame: int
+    command: int
+    current: int
+    autocontinue: int
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    x: int
+    y: int
+    z: float
+    mission_type: int = MISSION
+
+    @classmethod
+    def from_msg(cls, m) -> "MissionItem":
+        """From a MISSION_ITEM_INT or a legacy float MISSION_ITEM."""
+        if m.get_type() == "MISSION_ITEM":
+            scale = 1e7 if m.frame in GLOBAL_FRAMES else 1e4 if m.frame in LOCAL_FRAMES else 1.0
+            x, y = _to_int(m.x * scale), _to_int(m.y * scale)
+        else:
+            x, y = m.x, m.y
+        return cls(m.seq, m.frame, m.command, m.current, m.autocontinue, m.param1, m.param2, m.param3,
+                   m.param4, x, y, m.z, getattr(m, "mission_type", MISSION))
+
+    @property
+    def lat(self) -> float:
+        return self.x * 1e-7
+
+    @property
+    def lon(self) -> float:
+        return self.y * 1e-7
+
+    def to_int_msg(self, target_system: int, target_component: int, current: int):
+        """MISSION_ITEM_INT for download."""
+        return mavlink.MAVLink_mission_item_int_message(
+            target_system, target_component, self.seq, self.frame, self.command, current, self.autocontinue,
+            self.param1, self.param2, self.param3, self.param4, self.x, self.y, self.z, self.mission_type)
+
+    def to_float_msg(self, target_system: int, target_component: int, current: int):
+        """Legacy float MISSION_ITEM for download."""
+        scale = 1e-7 if self.frame in GLOBAL_FRAMES else 1e-4 if self.frame in LOCAL_FRAMES else 1.0
+        return mavlink.MAVLink_mission_item_message(
+            target_system, target_component, self.seq, self.frame, self.command, current, self.autocontinue,
+            self.param1, self.param2, self.param3, self.param4, self.x * scale, self.y * scale, self.z,
+            self.mission_type)
+
+
+def _to_int(v: float) -> int:
+    if not math.isfinite(v):
+        return 0x7FFFFFFF
+    return max(-0x80000000, min(0x7FFFFFFF, int(round(v))))
+
+
+def validate_item(item: MissionItem, flavour: Flavour) -> int:
+    """MAV_MISSION_RESULT for one item of a MISSION-type upload (ACCEPTED if it can be flown)."""
+    if item.mission_type != MISSION:
+        return mavlink.MAV_MISSION_ACCEPTED
+    if flavour.mission_home_at_seq0 and item.seq == 0:
+        return mavlink.MAV_MISSION_ACCEPTED   # ArduPilot: the home slot, replaced by the real home
+    if item.command not in NAV_COMMANDS and item.command not in DO_COMMANDS:
+        return mavlink.MAV_MISSION_UNSUPPORTED
+    if item.command not in POSITIONLESS:
+        if item.frame not in GLOBAL_FRAMES:
+            return mavlink.MAV_MISSION_UNSUPPORTED_FRAME
+        if not -900_000_000 <= item.x <= 900_000_000:
+            return mavlink.MAV_MISSION_INVALID_PARAM5_X
+        if not -1_800_000_000 <= item.y <= 1_800_000_000:
+            return mavlink.MAV_MISSION_INVALID_PARAM6_Y
+        if not math.isfinite(item.z):
+            return mavlink.MAV_MISSION_INVALID_PARAM7
+    elif item.frame not in GLOBAL_FRAMES and item.frame != mavlink.MAV_FRAME_MISSION:
+        return mavlink.MAV_MISSION_UNSUPPORTED_FRAME
+    if item.command == mavlink.MAV_CMD_DO_JUMP and not (math.isfinite(item.param1) and item.param1 >= 0):
+        return mavlink.MAV_MISSION_INVALID_PARAM1
+    return mavlink.MAV_MISSION_ACCEPTED
+
+
+@dataclass
+class _Upload:
+    peer: object
+    sysid: int
+    compid: int
+    mission_type: int
+    count: int
+    items: list
+    last_rx: float
+    retries: int = 0
+
+
+Send = Callable[[object, object], None]   # (message, peer address)
+
+
+class MissionServer:
+    """Mission protocol for one vehicle. ``send(msg, peer)`` replies; ``on_commit(type, items)`` applies."""
+
+    def __init__(self, flavour: Flavour, send: Send, on_commit: Callable[[int, list[MissionItem]], None],
+                 home_item: Callable[[], MissionItem], current_seq: Callable[[], int]) -> None:
+        self.flavour = flavour
+        self._send = send
+        self._on_commit = on_commit
+        self._home_item = home_item
+        self._current_seq = current_seq
+        self.stored: dict[int, list[MissionItem]] = {MISSION: [], FENCE: [], RALLY: []}
+        self._upload: _Upload | None = None
+        self.last_result: int | None = None
+
+    # -- helpers -------------------------------------------------------------------------------
+    def _ack(self, peer, sysid: int, compid: int, result: int, mission_type: int) -> None:
+        self.last_result = result
+        self._send(mavlink.MAVLink_mission_ack_message(sysid, compid, result, mission_type), peer)
+
+    def _request(self, up: _Upload) -> None:
+        self._send(mavlink.MAVLink_mission_request_int_message(up.sysid, up.compid, len(up.items),
+                                                               up.mission_type), up.peer)
+
+    def download_items(self, mission_type: int) -> list[MissionItem]:
+        """Items as a download reports them (ArduPilot: seq 0 is the current home)."""
+        items = list(self.stored.get(mission_type, []))
+        if mission_type == MISSION and self.flavour.mission_home_at_seq0:
+            home = self._home_item()
+            items = [home] + items[1:] if items else [home]
+        return items
+
+    @property
+    def uploading(self) -> bool:
+        return self._upload is not None
+
+    # -- message handlers ----------------------------------------------------------------------
+    def handle(self, m, peer, now: float) -> None:
+        """Handle one mission-protocol message from ``peer``."""
+        t = m.get_type()
+        src_sys, src_comp = m.get_srcSystem(), m.get_srcComponent()
+        mtype = getattr(m, "mission_type", MISSION)
+        if t == "MISSION_COUNT":
+            self._on_count(m, peer, src_sys, src_comp, mtype, now)
+        elif t in ("MISSION_ITEM_INT", "MISSION_ITEM"):
+            self._on_item(m, peer, now)
+        elif t == "MISSION_REQUEST_LIST":
+            if mtype not in self.stored:
+                self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_UNSUPPORTED, mtype)
+                return
+            n = len(self.download_items(mtype))
+            self._send(mavlink.MAVLink_mission_count_message(src_sys, src_comp, n, mtype), peer)
+        elif t in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
+            items = self.download_items(mtype) if mtype in self.stored else []
+            if not 0 <= m.seq < len(items):
+                self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_INVALID_SEQUENCE, mtype)
+                return
+            item = items[m.seq]
+            cur = 1 if (mtype == MISSION and m.seq == self._current_seq()) else 0
+            if t == "MISSION_REQUEST_INT":
+                self._send(item.to_int_msg(src_sys, src_comp, cur), peer)
+            else:
+                self._send(item.to_float_msg(src_sys, src_comp, cur), peer)
+        elif t == "MISSION_CLEAR_ALL":
+            types = list(self.stored) if mtype == ALL else [mtype]
+            if any(x not in self.stored for x in types):
+                self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_UNSUPPORTED, mtype)
+                return
+            if self._upload is not None and self._upload.mission_type in types:
+                self._upload = None
+            for x in types:
+                self.stored[x] = []
+                self._on_commit(x, [])
+            self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_ACCEPTED, mtype)
+        elif t == "MISSION_ACK":
+            pass   # end of a download: nothing is held per download
+
+    def _on_count(self, m, peer, src_sys, src_comp, mtype, now) -> None:
+        up = self._upload
+        if up is not None and up.peer != peer:
+            self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_DENIED, mtype)   # busy with another peer
+            return
+        if mtype not in self.stored:
+            self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_UNSUPPORTED, mtype)
+            return
+        if m.count > MAX_ITEMS:
+            self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_NO_SPACE, mtype)
+            return
+        if m.count == 0:
+            self._upload = None
+            self.stored[mtype] = []
+            self._on_commit(mtype, [])
+            self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_ACCEPTED, mtype)
+            return
+        self._upload = _Upload(peer, src_sys, src_comp, mtype, m.count, [], now)
+        self._request(self._upload)
+
+    def _on_item(self, m, peer, now) -> None:
+        up = self._upload
+        if up is None or up.peer != peer or getattr(m, "mission_type", MISSION) != up.mission_type:
+            return
+        expected = len(up.items)
+        if m.seq < expected:
+            return                   # a duplicate of an item we already hold
+        up.last_rx = now
+        if m.seq > expected:
+            self._request(up)        # out of order: ask again for the one we need
+            return
+        item = MissionItem.from_msg(m)
+        result = validate_item(item, self.flavour)
+        if result != mavlink.MAV_MISSION_ACCEPTED:
+            self._upload = None      # staged items dropped, old mission kept
+            self._ack(peer, up.sysid, up.compid, result, up.mission_type)
+            return
+        up.items.append(item)
+        up.retries = 0
+        if len(up.items) < up.count:
+            self._request(up)
+            return
+        self._upload = None
+        self.stored[up.mission_type] = up.items
+        self._on_commit(up.mission_type, up.items)
+        self._ack(peer, up.sysid, up.compid, mavlink.MAV_MISSION_ACCEPTED, up.mission_type)
+
+    def tick(self, now: float) -> None:
+        """Re-request a missing item after REREQUEST_S of sim-time silence; give up after MAX_RETRIES."""
+        up = self._upload
+        if up is None or now - up.last_rx < REREQUEST_S:
+            return
+        if up.retries >= MAX_RETRIES:
+            self._upload = None
+            self._ack(up.peer, up.sysid, up.compid, mavlink.MAV_MISSION_OPERATION_CANCELLED, up.mission_type)
+            return
+        up.retries += 1
+        up.last_rx = now
+        self._request(up)
+
+
+def home_mission_item(lat: float, lon: float, alt_amsl: float) -> MissionItem:
+    """The ArduPilot-style home item reported at seq 0."""
+    return MissionItem(0, mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_CMD_NAV_WAYPOINT, 0, 1, 0.0, 0.0, 0.0, 0.0,
+                       _to_int(lat * 1e7), _to_int(lon * 1e7), float(alt_amsl), MISSION)
+
+
+__all__ = ["MissionItem", "MissionServer", "validate_item", "home_mission_item", "NAV_COMMANDS", "DO_COMMANDS"]
