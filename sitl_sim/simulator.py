@@ -98,6 +98,12 @@ class Simulator:
                 for key, _ in ready:
                     key.data.on_readable(now)
 
+    def poll(self) -> None:
+        """Lock-step: handle datagrams already waiting, without advancing sim time."""
+        if self._thread is not None:
+            raise RuntimeError("poll() while the real-time loop runs")
+        self._service(0)
+
     def step(self, duration: float | None = None) -> None:
         """Lock-step: advance by ``duration`` sim seconds (default one physics step), serving sockets."""
         if self._thread is not None:
