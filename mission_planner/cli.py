@@ -14,6 +14,8 @@ from .errors import MissionPlannerError
 
 COMMANDS = [
     "mission_planner.commands.scenario_cmd",
+    "mission_planner.commands.plan_cmd",
+    "mission_planner.commands.bench_cmd",
 ]
 
 

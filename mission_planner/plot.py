@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 from .atomic import atomic_path  # noqa: E402
 from .world import AAA, Radar, World  # noqa: E402
 
-__all__ = ["Line", "draw_world", "save_figure"]
+__all__ = ["Line", "draw_world", "save_figure", "add_tree"]
 
 _RADAR = "#d62728"
 _AAA = "#9467bd"
@@ -110,3 +110,20 @@ def save_figure(fig: plt.Figure, path: str | Path) -> None:
             fig.savefig(tmp, dpi=110, format="png")
     finally:
         plt.close(fig)
+
+
+def add_tree(fig: plt.Figure, points: np.ndarray, parent: np.ndarray, color: str = "0.6",
+             alpha: float = 0.35, max_edges: int = 20000) -> None:
+    """Draw a planner's tree (edges parent -> child) on both views of a ``draw_world`` figure."""
+    from matplotlib.collections import LineCollection
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection
+
+    pts = np.asarray(points, dtype=float)
+    par = np.asarray(parent)
+    child = np.nonzero(par >= 0)[0][:max_edges]
+    seg = np.stack([pts[par[child]], pts[child]], axis=1)
+    top, ax3 = fig.axes[0], fig.axes[1]
+    top.add_collection(LineCollection(seg[:, :, :2], colors=color, linewidths=0.4, alpha=alpha,
+                                      label=f"tree ({len(pts)} nodes)"))
+    ax3.add_collection3d(Line3DCollection(seg, colors=color, linewidths=0.3, alpha=alpha * 0.6))
+    top.legend(loc="upper left", fontsize=8)

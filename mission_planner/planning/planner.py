@@ -1,0 +1,239 @@
+"""``plan_path``: scenario in, ``Plan`` out, for the three planners of the RRT family.
+
+* ``rrt``      basic RRT: one step per iteration, 5 % goal bias, goal tried within a step,
+               returns its first path (raw, as the paper's baseline).
+* ``rrtstar``  the same plus choose-parent and rewiring in the RRT* radius (capped); runs the whole
+               budget and returns its best raw path.
+* ``improved`` RRT* + goal-bias policy + connect-style steps + a goal-visibility test from every
+               new node, then greedy pruning, the finishing step that slides waypoints along the
+               threat surfaces, and Bezier smoothing under the curvature limit.
+
+Planning world: the scenario's buffer (plus the formation's extent when ``formation_aware``) plus
+``PLAN_MARGIN_M``; the curve is then checked against buffer + ``CURVE_EPS_M`` so the chord-vs-curve
+gap of its sampling is covered (see ``smooth``). The tree, the pruning and the finishing step use
+``GRADIENT_SLACK`` times the climb/sink gradient, leaving room for the smoothing, which is checked
+against the full limit: a Bezier's tangent at W_i points along W_{i+1} - W_{i-1}, which climbs
+steeper than either edge when the path turns while climbing at the limit.
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable
+
+import numpy as np
+
+from ..errors import PlanningError
+from ..scenario import Scenario
+from .plan import Plan
+from .prune import densify, greedy_prune, path_length, slide_along_threats
+from .sampling import make_goal_bias
+from .smooth import sample_waypoints, smooth_with_relief
+from .tree import TreeConfig, TreeResult, grow_tree, make_edge_check
+
+__all__ = ["PLANNERS", "DEFAULT_GOAL_BIAS", "DEFAULT_BUDGET_S", "plan_path", "tree_config",
+           "PLAN_MARGIN_M", "CURVE_EPS_M", "GRADIENT_SLACK"]
+
+PLANNERS = ("improved", "rrtstar", "rrt")
+#: Chosen by measurement (``mission-planner bench --goal-bias ...``, see the planning README).
+DEFAULT_GOAL_BIAS = "adaptive"
+DEFAULT_BUDGET_S = 1.0
+PLAN_MARGIN_M = 3.0
+CURVE_EPS_M = 1.0
+GRADIENT_SLACK = 0.9
+#: Longest segment handed to the Bezier smoothing (longer ones are split evenly).
+SMOOTH_SPACING_M = 300.0
+#: Share of a wall-time budget the improved planner gives the tree (the rest: finishing).
+TREE_SHARE = 0.6
+#: Baselines' fixed goal bias (the common textbook / OMPL default).
+BASELINE_GOAL_BIAS = 0.05
+
+
+def tree_config(planner: str, scenario: Scenario) -> TreeConfig:
+    """The engine configuration of a named planner; steps scale with the world, not a scenario."""
+    diag = float(np.linalg.norm(scenario.world.size))
+    step = diag / 25.0
+    common = dict(step_m=step, radius_cap_m=2.5 * step)
+    if planner == "rrt":
+        return TreeConfig(stop_at_first=True, **common)
+    if planner == "rrtstar":
+        return TreeConfig(rewire=True, **common)
+    if planner == "improved":
+        return TreeConfig(rewire=True, connect=True, goal_visibility=True, **common)
+    raise ValueError(f"unknown planner {planner!r} (known: {', '.join(PLANNERS)})")
+
+
+def _tree_path(res: TreeResult, node: int, goal: np.ndarray) -> np.ndarray:
+    chain = []
+    k = node
+    while k >= 0:
+        chain.append(res.points[k])
+        k = int(res.parent[k])
+    return np.vstack(chain[::-1] + [goal])
+
+
+def _route_signature(path: np.ndarray, scenario: Scenario, reach: float) -> tuple:
+    """Which side (left/right, or over) the path passes each nearby threat: a cheap route label."""
+    sig = []
+    dense = path
+    for t in scenario.world.threats:
+        c = np.asarray(t.center[:2])
+        d = np.linalg.norm(dense[:, :2] - c, axis=1)
+        j = int(d.argmin())
+        if d[j] > t.radius + reach:
+            sig.append(0)
+            continue
+        a = dense[max(j - 1, 0)]
+        b = dense[min(j + 1, len(dense) - 1)]
+        v = b[:2] - a[:2]
+        w = c - dense[j, :2]
+        sig.append(1 if v[0] * w[1] - v[1] * w[0] > 0 else -1)
+    return tuple(sig)
+
+
+def _candidates(res: TreeResult, scenario: Scenario, goal: np.ndarray, k: int, reach: float) -> list[np.ndarray]:
+    """Up to ``k`` tree paths to the goal along different routes, cheapest first."""
+    costs = res.cost[res.goal_nodes] + np.linalg.norm(res.points[res.goal_nodes] - goal, axis=1)
+    out, seen = [], set()
+    for idx in np.argsort(costs, kind="stable")[:200]:
+        p = _tree_path(res, res.goal_nodes[int(idx)], goal)
+        sig = _route_signature(p, scenario, reach)
+        if sig in seen:
+            continue
+        seen.add(sig)
+        out.append(p)
+        if len(out) == k:
+            break
+    return out
+
+
+def _trivial(scenario: Scenario, planner: str, seed: int, buffer: float, goal_bias: str,
+             formation_aware: bool, budget_s: float | None, iterations: int | None, t0: float,
+             clearance_world) -> Plan:
+    line = np.vstack([scenario.start, scenario.goal])
+    n = max(2, int(math.ceil(path_length(line) / 100.0)) + 1)
+    smooth = scenario.start + (scenario.goal - scenario.start) * np.linspace(0, 1, n)[:, None]
+    clr = float(clearance_world.segment_clearance(line[:1], line[1:]).min())
+    m = dict(first_iterations=0, first_time_s=time.perf_counter() - t0, iterations=0,
+             length_raw_m=path_length(line), length_pruned_m=path_length(line),
+             length_smooth_m=path_length(line), length_m=path_length(line), min_clearance_m=clr,
+             max_curvature=0.0, n_waypoints=2, straight_line=True, smoothing_failed_segments=0,
+             curve_eps_m=CURVE_EPS_M)
+    m["time_s"] = time.perf_counter() - t0
+    return Plan(planner, scenario.name, seed, line, line.copy(), smooth, line.copy(), m, buffer,
+                goal_bias, formation_aware, budget_s, iterations)
+
+
+def plan_path(scenario: Scenario, planner: str = "improved", *, seed: int = 0,
+              budget_s: float | None = None, iterations: int | None = None,
+              formation_aware: bool = False, goal_bias: str = DEFAULT_GOAL_BIAS,
+              progress: Callable[[float], None] | None = None) -> Plan:
+    """Plan the leader's path through ``scenario``'s threats.
+
+    Bounded by ``iterations`` (deterministic for a seed) and/or ``budget_s`` wall-clock seconds
+    (default ``DEFAULT_BUDGET_S`` when neither is given). ``progress(fraction)`` is called now and
+    then. A clear, climbable straight line is returned at once. Raises ``PlanningError`` (exit 3)
+    naming the scenario and the budget when no feasible path is found.
+    """
+    t0 = time.perf_counter()
+    if planner not in PLANNERS:
+        raise ValueError(f"unknown planner {planner!r} (known: {', '.join(PLANNERS)})")
+    if budget_s is None and iterations is None:
+        budget_s = DEFAULT_BUDGET_S
+    ac = scenario.aircraft
+    buffer = scenario.planning_buffer + (scenario.formation_extent if formation_aware else 0.0)
+    w_buf = scenario.world.inflated(buffer)                  # the "buffered threats" of the metrics
+    w_plan = scenario.world.inflated(buffer + PLAN_MARGIN_M)
+    w_eps = scenario.world.inflated(buffer + CURVE_EPS_M)
+    climb, sink = ac.climb_gradient * GRADIENT_SLACK, ac.sink_gradient * GRADIENT_SLACK
+    edge_plan = make_edge_check(w_plan, climb, sink)
+    edge_eps = make_edge_check(w_eps, ac.climb_gradient, ac.sink_gradient)
+    edge_buf = make_edge_check(w_buf, ac.climb_gradient, ac.sink_gradient)
+    start, goal = np.asarray(scenario.start, float), np.asarray(scenario.goal, float)
+    budget_text = (f"{budget_s:g} s" if budget_s is not None else "") + \
+        (" / " if budget_s is not None and iterations is not None else "") + \
+        (f"{iterations} iterations" if iterations is not None else "")
+
+    for label, p in (("start", start), ("goal", goal)):
+        if not w_plan.point_clear_one(*map(float, p)):
+            raise PlanningError(f"scenario {scenario.name}: {label} {p.tolist()} lies within the "
+                                f"planning buffer {buffer:g} m of a threat (formation-aware="
+                                f"{formation_aware}); no path within {budget_text}")
+    if edge_plan(*start, *goal):
+        return _trivial(scenario, planner, seed, buffer, goal_bias, formation_aware, budget_s,
+                        iterations, t0, w_buf)
+
+    rng = np.random.default_rng(seed)
+    cfg = tree_config(planner, scenario)
+    bias = make_goal_bias(goal_bias if planner == "improved" else "fixed", rng, BASELINE_GOAL_BIAS)
+    share = TREE_SHARE if planner == "improved" else 1.0
+    deadline = t0 + budget_s * share if budget_s is not None else None
+    tick = None
+    if progress is not None:
+        def tick(it: int) -> None:
+            f = [] if budget_s is None else [(time.perf_counter() - t0) / budget_s]
+            if iterations is not None:
+                f.append(it / iterations)
+            progress(min(1.0, max(f)))
+    res = grow_tree(w_plan, start, goal, climb, sink, cfg, bias, rng, max_iterations=iterations,
+                    deadline=deadline, t0=t0, progress=tick)
+    if res.path is None:
+        raise PlanningError(f"scenario {scenario.name}: no feasible path found by {planner} within "
+                            f"{budget_text} (buffer {buffer:g} m, climb gradient "
+                            f"{ac.climb_gradient:.3f})")
+
+    raw = res.path
+    if planner == "improved":
+        finish_deadline = t0 + budget_s * 0.92 if budget_s is not None else None
+        cands = _candidates(res, scenario, goal, 4, reach=buffer + cfg.step_m)
+        coarse = []
+        # Coarse finish of each route; then, shortest first, the fine levels and the smoothing,
+        # until one route smooths within the curvature limit everywhere.
+        for i, cand in enumerate(cands):
+            dl = None
+            if finish_deadline is not None:
+                now = time.perf_counter()
+                dl = now + (finish_deadline - now) * 0.4 / (len(cands) - i)
+            pr = slide_along_threats(greedy_prune(cand, edge_plan), edge_plan, w_plan,
+                                     spacings=(1000.0,), deadline=dl)
+            coarse.append((path_length(pr), i, pr, cand))
+        coarse.sort(key=lambda c: (c[0], c[1]))
+        chosen = None
+        for j, (_, _, pr, cand) in enumerate(coarse):
+            if chosen is not None and finish_deadline is not None and time.perf_counter() > finish_deadline:
+                break
+            fine = slide_along_threats(pr, edge_plan, w_plan, spacings=(500.0, 250.0),
+                                       deadline=finish_deadline)
+            # Relief may cut a corner within the curve's own tolerance (full gradient, buffer +
+            # eps): the gradient slack of the planning stages is what makes such corners cuttable.
+            sm, _ = smooth_with_relief(densify(fine, SMOOTH_SPACING_M), edge_eps, edge_eps,
+                                       ac.kappa_max, eps=CURVE_EPS_M)
+            if chosen is None or (chosen[2].failed and not sm.failed):
+                chosen = (cand, fine, sm)
+            if not sm.failed:
+                break
+        raw, pruned, sm = chosen
+        smooth, kap = sm.points, sm.point_kappa
+        waypoints = sample_waypoints(smooth, kap, edge_buf)
+        max_k, failed = sm.max_curvature, len(sm.failed)
+    else:
+        pruned = raw
+        smooth, waypoints = raw, raw
+        max_k, failed = math.inf, len(raw) - 2
+    clr = float(w_buf.segment_clearance(smooth[:-1], smooth[1:]).min())
+    metrics = dict(
+        first_iterations=res.first_iterations, first_time_s=res.first_time_s,
+        iterations=res.iterations, tree_time_s=res.time_s, tree_nodes=len(res.points),
+        length_raw_m=path_length(raw), length_pruned_m=path_length(pruned),
+        length_smooth_m=path_length(smooth),
+        length_m=path_length(smooth) if planner == "improved" else path_length(raw),
+        min_clearance_m=clr, max_curvature=max_k, kappa_max=ac.kappa_max,
+        n_waypoints=len(waypoints), smoothing_failed_segments=failed, straight_line=False,
+        curve_eps_m=CURVE_EPS_M,
+    )
+    metrics["time_s"] = time.perf_counter() - t0
+    if progress is not None:
+        progress(1.0)
+    return Plan(planner, scenario.name, seed, raw, pruned, smooth, waypoints, metrics, buffer,
+                goal_bias if planner == "improved" else f"fixed:{BASELINE_GOAL_BIAS:g}",
+                formation_aware, budget_s, iterations, res.points, res.parent)
