@@ -44,15 +44,24 @@ the force, sized so that the aircraft moves away from the threat at ``v_threat``
 this one turns it away.
 
 then ``v_des`` is clamped to the aircraft's limits (climb/sink, speed range, heading change
-within ``g tan(phi_max) / V * turn_horizon_s`` of the current course) and the inter-aircraft
-separation is enforced as a hard constraint: every neighbour k must satisfy the barrier
-condition ``n_k . (v - v_k) >= -gamma (d_k - d_safe)`` (n_k the unit vector from k to us,
-neighbour assumed to keep its velocity). If the clamped ``v_des`` violates one, the command
-becomes the velocity closest to ``v_des`` among a grid of reachable velocities (speed, climb,
-heading within the limits) that satisfies all of them -- or, if none does, the one with the
-smallest violation. Separation has priority over formation and threat terms: with
-``m = 1e10`` the threat term would otherwise swamp any force-based spacing (measured: the
-paper's weak ``c = 0.1`` term let followers come within 2-50 m of each other).
+within ``g tan(phi_max) / V * turn_horizon_s`` of the current course). Two things have
+priority over that clamped wish, in this order:
+
+1. inter-aircraft separation, a hard constraint: every neighbour k must satisfy the barrier
+   condition ``n_k . (v - v_k) >= -gamma (d_k - d_safe)`` (n_k the unit vector from k to us,
+   d_safe = min_separation + margin, the neighbour assumed to keep its velocity); the
+   paper's weak ``c = 0.1`` term alone let followers come within 2-50 m of each other;
+2. a threat barrier, the same condition against every threat surface within its shell:
+   ``n_i . v >= -gamma_t (d_i - threat_keep)``, so that no sum of equal-magnitude paper forces
+   (in a gap the normals of two threats partly cancel) can drive a follower into one of them;
+3. the threat escape: inside a shell the command must keep ``n . v >= min(n . v_des, v_threat)``
+   -- the clamp can lose it, e.g. over a radar dome, whose outward normal is nearly vertical
+   while the climb is already at its limit: then the aircraft has to turn away instead.
+
+When the clamped wish violates either, the command becomes the velocity that minimises
+``1e6 * separation violation + 1e4 * threat-barrier violation + 1e3 * escape deficit
++ |v - v_des|`` over the clamped wish and a
+grid of reachable velocities (speed x climb x heading within the limits).
 """
 from __future__ import annotations
 
@@ -107,6 +116,10 @@ class ApfParams:
     v_corr_max_mps: float = 15.0         # cap of that correction
     v_threat_mps: float = 20.0           # fixed correction while a threat shell is active
     turn_horizon_s: float = 2.0          # heading change allowed = max turn rate x this
+    escape_tolerance_mps: float = 0.5    # escape speed the clamp may lose before the grid search
+    # --- threat barrier (hard constraint, below separation in priority)
+    threat_keep_m: float = 250.0         # barrier holds every threat surface at least this far
+    threat_gamma: float = 0.2            # allowed approach speed per metre above threat_keep_m (1/s)
     # --- separation (hard constraint)
     min_separation_m: float = 50.0       # the requirement
     separation_margin_m: float = 40.0    # barrier keeps d >= min + margin (aircraft lag)
@@ -121,7 +134,7 @@ class ApfParams:
         if self.rotation not in ("geometric", "paper"):
             raise ValueError(f"rotation must be 'geometric' or 'paper', got {self.rotation!r}")
         for name in ("k0", "c", "m", "delta_r_m", "k_p", "v_corr_max_mps", "v_threat_mps",
-                     "turn_horizon_s", "separation_gamma"):
+                     "turn_horizon_s", "separation_gamma", "threat_gamma"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ApfParams.{name} must be > 0, got {getattr(self, name)!r}")
 
@@ -144,6 +157,8 @@ class ApfForces:
     threat_weight: np.ndarray    # (F,) in [0, 1]; paper law: 1 inside any shell, else 0
     shell_active: np.ndarray     # (F,) bool: some threat within delta_r
     nearest_threat_m: np.ndarray  # (F,) signed distance to the nearest threat surface
+    threat_distances: np.ndarray  # (F, T) signed distance to each threat surface
+    threat_normals: np.ndarray    # (F, T, 3) outward normals (zero beyond the shell)
 
     @property
     def total(self) -> np.ndarray:
@@ -157,7 +172,8 @@ class ApfCommand:
     velocity: np.ndarray         # (F, 3) ENU m/s, within the limits
     desired: np.ndarray          # (F, 3) v_lead + correction, before limits/separation
     forces: ApfForces
-    separation_override: np.ndarray  # (F,) bool: the priority rule replaced the command
+    separation_override: np.ndarray  # (F,) bool: the priority rule replaced it (separation)
+    escape_override: np.ndarray      # (F,) bool: ... for the threat barrier or escape
     min_barrier_slack: np.ndarray    # (F,) worst n.(v - v_k) + gamma (d - d_safe), >= 0 is safe
 
 
@@ -240,23 +256,27 @@ def threat_weight(d: np.ndarray, params: ApfParams = ApfParams()) -> np.ndarray:
 
 
 def threat_force(p: np.ndarray, world: World, params: ApfParams = ApfParams()
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Sum over threats of m * w(d_i) * n_i. Returns (force (F, 3), weight (F,), nearest (F,)).
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Sum over threats of m * w(d_i) * n_i.
 
-    ``world``'s own buffer is honoured (pass ``world.inflated(0)`` for the bare surfaces, as
-    the study and the follower do: the influence range delta_r is the APF's margin).
+    Returns (force (F, 3), weight (F,) = max_i w_i, distances d (F, T), outward normals
+    (F, T, 3), zero for threats beyond the shell). ``world``'s own buffer is honoured (pass
+    ``world.inflated(0)`` for the bare surfaces, as the study and the follower do: the
+    influence range delta_r is the APF's margin, separate from the planning buffer).
     """
     p = np.atleast_2d(np.asarray(p, float))
     d = world.threat_distances(p)                       # (F, T)
+    normals = np.zeros(d.shape + (3,))
     force = np.zeros_like(p)
     if d.shape[1] == 0:
-        return force, np.zeros(len(p)), np.full(len(p), np.inf)
+        return force, np.zeros(len(p)), d, normals
     w = threat_weight(d, params)                        # (F, T)
     for k, t in enumerate(world.threats):
-        on = w[:, k] > 0.0
-        if np.any(on):
-            force[on] += params.m * w[on, k][:, None] * t.gradient(p[on])
-    return force, w.max(axis=1), d.min(axis=1)
+        near = d[:, k] <= params.delta_r_m
+        if np.any(near):
+            normals[near, k] = t.gradient(p[near])
+    force = params.m * np.einsum("ft,ftc->fc", w, normals)
+    return force, w.max(axis=1), d, normals
 
 
 def compute_forces(p: np.ndarray, p_lead: np.ndarray, lead_azimuth: float, lead_pitch: float,
@@ -288,9 +308,10 @@ def compute_forces(p: np.ndarray, p_lead: np.ndarray, lead_azimuth: float, lead_
         dd = (np.full((n, len(op)), params.separation_target_m) if others_d_des is None
               else np.asarray(others_d_des, float))
         f_nb += leader_force(p[:, None, :], op[None, :, :], dd, params).sum(axis=1)
-    f_thr, w, nearest = threat_force(p, world, params)
+    f_thr, w, d, normals = threat_force(p, world, params)
+    nearest = d.min(axis=1) if d.shape[1] else np.full(n, np.inf)
     return ApfForces(p_ideal, np.linalg.norm(p_ideal - p, axis=1), f_form, f_lead, f_nb, f_thr,
-                     w, w > 0.0, nearest)
+                     w, nearest <= params.delta_r_m, nearest, d, normals)
 
 
 # ---------------------------------------------------------------------------- force -> velocity
@@ -348,30 +369,57 @@ def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead
     v_des = base + w * escape * u_tot
     v_cmd = _clamp_to_limits(v_des, v_now, limits, params)
 
-    override = np.zeros(n, bool)
-    slack_out = np.full(n, np.inf)
-    if neighbours_p is not None and len(neighbours_p):
+    # Priority rule. The clamp can lose the escape (over a radar dome the outward normal is
+    # nearly vertical and the climb is already at its limit) or break separation; then the
+    # command becomes the reachable velocity that best satisfies, in this order, the
+    # separation barrier, the escape speed, and the APF's wish.
+    esc_need = np.where(w[:, 0] > 0.0, np.minimum(np.einsum("ij,ij->i", u_tot, v_des),
+                                                  params.v_threat_mps), -np.inf)
+
+    def esc_deficit(v: np.ndarray, rows: np.ndarray) -> np.ndarray:      # v (B, K, 3)
+        got = np.einsum("bkc,bc->bk", v, u_tot[rows])
+        return np.maximum(esc_need[rows][:, None] - got, 0.0)
+
+    # Threat barrier: n_i . v >= -gamma_t (d_i - keep) for every threat within its shell.
+    thr_d = forces.threat_distances
+    thr_n = forces.threat_normals
+    thr_on = (thr_d <= params.delta_r_m) & (np.linalg.norm(thr_n, axis=-1) > 0.0)
+
+    def thr_violation(v: np.ndarray, rows: np.ndarray) -> np.ndarray:    # v (B, K, 3)
+        if thr_d.shape[1] == 0:
+            return np.zeros(v.shape[:2])
+        rate = np.einsum("bkc,btc->bkt", v, thr_n[rows])
+        need = -params.threat_gamma * (thr_d[rows] - params.threat_keep_m)
+        viol = np.where(thr_on[rows][:, None, :], np.maximum(need[:, None, :] - rate, 0.0), 0.0)
+        return viol.max(axis=2)
+
+    all_rows = np.arange(n)
+    have_nb = neighbours_p is not None and len(neighbours_p) > 0
+    if have_nb:
         nb_p = np.broadcast_to(np.asarray(neighbours_p, float).reshape(-1, 3), (n, len(neighbours_p), 3))
         nb_v = np.broadcast_to(np.asarray(neighbours_v, float).reshape(-1, 3), nb_p.shape)
         nb_mask = (np.ones(nb_p.shape[:2], bool) if neighbour_mask is None
                    else np.asarray(neighbour_mask, bool))
         slack = _barrier_slack(v_cmd[:, None, :], p, nb_p, nb_v, nb_mask, params)[:, 0]
-        bad = slack < 0.0
-        slack_out = slack
-        if np.any(bad):
-            idx = np.flatnonzero(bad)
-            cand = _reachable_grid(v_now[idx], limits, params)           # (B, K, 3)
-            cand = np.concatenate([v_cmd[idx][:, None, :], cand], axis=1)
-            s = _barrier_slack(cand, p[idx], nb_p[idx], nb_v[idx], nb_mask[idx], params)
-            cost = np.linalg.norm(cand - v_des[idx][:, None, :], axis=-1)
-            feasible = s >= 0.0
-            # Feasible: closest to the APF's wish. None feasible: least violation.
-            score = np.where(feasible, cost, 1e9 - s)
-            best = score.argmin(axis=1)
-            v_cmd[idx] = cand[np.arange(len(idx)), best]
-            slack_out[idx] = s[np.arange(len(idx)), best]
-            override[idx] = True
-    return ApfCommand(v_cmd, v_des, forces, override, slack_out)
+    else:
+        slack = np.full(n, np.inf)
+    one = v_cmd[:, None, :]
+    sep_override = slack < 0.0
+    thr_override = ((thr_violation(one, all_rows)[:, 0] > 0.0)
+                    | (esc_deficit(one, all_rows)[:, 0] > params.escape_tolerance_mps))
+    idx = np.flatnonzero(sep_override | thr_override)
+    if len(idx):
+        cand = np.concatenate([v_cmd[idx][:, None, :], _reachable_grid(v_now[idx], limits, params)], axis=1)
+        s = (_barrier_slack(cand, p[idx], nb_p[idx], nb_v[idx], nb_mask[idx], params) if have_nb
+             else np.full(cand.shape[:2], np.inf))
+        cost = np.linalg.norm(cand - v_des[idx][:, None, :], axis=-1)
+        score = (1e6 * np.maximum(-s, 0.0) + 1e4 * thr_violation(cand, idx)
+                 + 1e3 * esc_deficit(cand, idx) + cost)
+        best = score.argmin(axis=1)
+        rows = np.arange(len(idx))
+        v_cmd[idx] = cand[rows, best]
+        slack[idx] = s[rows, best]
+    return ApfCommand(v_cmd, v_des, forces, sep_override, thr_override, slack)
 
 
 def _reachable_grid(v_now: np.ndarray, limits: Limits, params: ApfParams) -> np.ndarray:

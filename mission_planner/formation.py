@@ -31,9 +31,8 @@ from __future__ import annotations
 
 import math
 import os
-import sys
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Callable, Sequence
 
 import numpy as np
@@ -262,25 +261,17 @@ def fly_formation(sc: Scenario, leader: LeaderTrajectory, offsets: np.ndarray,
 
 # ---------------------------------------------------------------------------- leader paths
 def plan_leader(sc: Scenario, planner: str, seed: int) -> LeaderPath:
-    """One planner run (default options: climb-limited, not formation-aware) as a LeaderPath."""
+    """One planner run with its default options (climb-limited, not formation-aware)."""
     from .planning import plan_path
 
     plan = plan_path(sc, planner, seed=seed)
     pts = np.asarray(plan.smooth, float)
-    m = getattr(plan, "metrics", None)
-
-    def metric(*names: str) -> float | None:
-        for src in (m, plan):
-            for nm in names:
-                val = (src.get(nm) if isinstance(src, dict) else getattr(src, nm, None)) if src is not None else None
-                if val is not None:
-                    return float(val)
-        return None
-
-    length = metric("smooth_length_m", "length_m", "final_length_m")
+    m = plan.metrics
+    length = m.get("length_m")
     if length is None:
         length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
-    return LeaderPath(pts, length, metric("first_iterations", "iterations_to_first"), planner, seed)
+    first = m.get("first_iterations")
+    return LeaderPath(pts, float(length), None if first is None else float(first), planner, seed)
 
 
 def run_one(scenario: Scenario | str, planner: str, seed: int, params: ApfParams = ApfParams(),
@@ -465,5 +456,3 @@ def random_layout(base: Scenario, seed: int, n_threats: int | None = None) -> Sc
     return replace(base, name=f"{base.name}-random{seed}", world=world,
                    description=f"random layout {seed} ({len(threats)} threats)")
 
-
-_ = (field, asdict, sys)
