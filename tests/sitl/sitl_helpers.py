@@ -206,3 +206,54 @@ def same_item(a, b) -> bool:
                 for f in ("param1", "param2", "param3", "param4", "z"))
 
 
+
+
+def write_waypoints(path, items) -> None:
+    """QGC WPL 110 file from MISSION_ITEM_INT-like items."""
+    lines = ["QGC WPL 110"]
+    for it in items:
+        lines.append("\t".join([str(it.seq), str(it.current), str(it.frame), str(it.command),
+                                *(f"{p:.8f}" for p in (it.param1, it.param2, it.param3, it.param4)),
+                                f"{it.x * 1e-7:.8f}", f"{it.y * 1e-7:.8f}", f"{it.z:.6f}", str(it.autocontinue)]))
+    path.write_text("\n".join(lines) + "\n")
+
+
+def read_waypoints(path) -> list[list[float]]:
+    rows = path.read_text().split("\n")
+    assert rows[0].startswith("QGC WPL 110"), rows[0]
+    return [[float(x) for x in r.split("\t")] for r in rows[1:] if r.strip()]
+
+
+def run_mavproxy(port: int, cmd: str, until: str, cwd, timeout_s: float = 40.0) -> str:
+    """Run MAVProxy non-interactively against a vehicle until a line containing ``until``; returns output."""
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+    exe = Path(sys.executable).with_name("mavproxy.py")
+    args = [sys.executable, str(exe), f"--master=udpout:127.0.0.1:{port}", "--target-system=1",
+            "--target-component=1", "--non-interactive", "--cmd", cmd]
+    proc = subprocess.Popen(args, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                            text=True, bufsize=1)
+    out: list[str] = []
+    import threading
+    found = threading.Event()
+
+    def reader():
+        for line in proc.stdout:
+            out.append(line)
+            if re.search(until, line):
+                found.set()
+        found.set()
+    th = threading.Thread(target=reader, daemon=True)
+    th.start()
+    ok = found.wait(timeout_s)
+    proc.terminate()
+    try:
+        proc.wait(5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    text = "".join(out)
+    assert ok and re.search(until, text), f"MAVProxy never printed {until!r}:\n{text[-3000:]}"
+    return text

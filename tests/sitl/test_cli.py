@@ -1,0 +1,95 @@
+"""The sitl-sim command line: port scheme, output lines, clean exit on SIGTERM/SIGINT, bad arguments."""
+from __future__ import annotations
+
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+from pymavlink import mavutil
+
+pytestmark = [pytest.mark.sitl, pytest.mark.timeout(60)]
+CLI = [sys.executable, "-m", "sitl_sim.cli"]
+
+
+def _free_base(n: int) -> int:
+    rng = random.Random()
+    for _ in range(200):
+        base = rng.randrange(20000, 60000)
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + 10 * i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free port range")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_cli_two_vehicles_ports_and_clean_exit(tmp_path, sig):
+    base = _free_base(2)
+    aircraft = tmp_path / "ac.toml"
+    aircraft.write_text("[aircraft]\ncruise_mps = 55\nmin_speed_mps = 40\nmax_speed_mps = 75\n")
+    proc = subprocess.Popen(CLI + ["--vehicles", "2", "--speedup", "20", "--base-port", str(base), "--flavour",
+                                   "ardupilot", "--spacing-m", "150", "--aircraft", str(aircraft),
+                                   "--airborne", "120"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        lines = [proc.stdout.readline().strip() for _ in range(3)]
+        assert lines == [f"vehicle 1 sysid 1 udp 127.0.0.1:{base} flavour ardupilot",
+                         f"vehicle 2 sysid 2 udp 127.0.0.1:{base + 10} flavour ardupilot", "ready"]
+        positions = []
+        for i in range(2):
+            c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{base + 10 * i}", source_system=255)
+            c.mav.heartbeat_send(6, 8, 0, 0, 0)
+            hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
+            assert hb is not None and hb.get_srcSystem() == i + 1 and hb.custom_mode == 12   # LOITER
+            vfr = c.recv_match(type="VFR_HUD", blocking=True, timeout=5)
+            assert abs(vfr.airspeed - 55) < 1
+            home = c.recv_match(type="HOME_POSITION", blocking=True, timeout=10)
+            positions.append((home.latitude, home.longitude))
+            c.close()
+        assert positions[0] != positions[1]          # laid out beside each other, not co-located
+        time.sleep(2.5)
+        proc.send_signal(sig)
+        assert proc.wait(10) == 0
+        err = proc.stderr.read()
+        assert "speed-up" in err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--vehicles", "0"], "--vehicles"),
+    (["--speedup", "-3"], "--speedup"),
+    (["--flavour", "inav"], "--flavour"),
+    (["--home", "91,8,400"], "--home"),
+    (["--home", "47,8"], "--home"),
+    (["--out", "tcp:1.2.3.4:5"], "--out"),
+    (["--base-port", "65530", "--vehicles", "3"], "--base-port"),
+    (["--aircraft", "/nonexistent.toml"], "--aircraft"),
+])
+def test_cli_bad_arguments_exit_2_one_line(args, needle):
+    r = subprocess.run(CLI + args, capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], r.stderr
+    assert r.stdout == ""
+
+
+def test_cli_aircraft_unknown_key(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text("cruise_mps = 60\nwing_colour = 3\n")
+    r = subprocess.run(CLI + ["--aircraft", str(f)], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "wing_colour" in r.stderr and str(f) in r.stderr
