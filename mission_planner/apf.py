@@ -61,7 +61,10 @@ priority over that clamped wish, in this order:
 When the clamped wish violates either, the command becomes the velocity that minimises
 ``1e6 * separation violation + 1e4 * threat-barrier violation + 1e3 * escape deficit
 + |v - v_des|`` over the clamped wish and a
-grid of reachable velocities (speed x climb x heading within the limits).
+grid of reachable velocities (speed x climb x heading within the limits); while the
+separation barrier binds, ``v_des`` gets a push of ``separation_pass_mps`` to the right of the
+line of sight (a right-hand passing rule that breaks the nose-to-nose deadlock of two
+aircraft that must swap sides).
 """
 from __future__ import annotations
 
@@ -124,6 +127,7 @@ class ApfParams:
     min_separation_m: float = 50.0       # the requirement
     separation_margin_m: float = 40.0    # barrier keeps d >= min + margin (aircraft lag)
     separation_gamma: float = 0.25       # barrier rate (1/s): allowed closing speed per metre
+    separation_pass_mps: float = 10.0    # right-hand passing rule while the barrier binds
     grid_headings: int = 17              # reachable-velocity grid used by the priority rule
     grid_speeds: int = 5
     grid_climbs: int = 5
@@ -330,16 +334,32 @@ def _clamp_to_limits(v_des: np.ndarray, v_now: np.ndarray, limits: Limits,
     return np.column_stack([vh * np.cos(psi), vh * np.sin(psi), vz])
 
 
+def _barrier_slack_each(v: np.ndarray, p: np.ndarray, nb_p: np.ndarray, nb_v: np.ndarray,
+                        params: ApfParams) -> np.ndarray:
+    """n.(v - v_k) + gamma (d - d_safe) per neighbour; v ``(F, K, 3)`` -> ``(F, K, M)``."""
+    n, d = _unit(p[:, None, :] - nb_p)                             # (F, M, 3), neighbour -> us
+    rhs = -params.separation_gamma * (d - params.separation_target_m)     # (F, M)
+    opening = np.einsum("fmc,fkc->fkm", n, v) - np.einsum("fmc,fmc->fm", n, nb_v)[:, None, :]
+    return opening - rhs[:, None, :]
+
+
 def _barrier_slack(v: np.ndarray, p: np.ndarray, nb_p: np.ndarray, nb_v: np.ndarray,
                    nb_mask: np.ndarray, params: ApfParams) -> np.ndarray:
     """min over neighbours of n.(v - v_k) + gamma (d - d_safe); v ``(F, K, 3)`` -> ``(F, K)``."""
-    diff = p[:, None, :] - nb_p                                    # (F, M, 3)
-    n, d = _unit(diff)
-    rhs = -params.separation_gamma * (d - params.separation_target_m)     # (F, M)
-    closing = np.einsum("fmc,fkc->fkm", n, v) - np.einsum("fmc,fmc->fm", n, nb_v)[:, None, :]
-    slack = closing - rhs[:, None, :]
-    slack = np.where(nb_mask[:, None, :], slack, np.inf)
+    slack = np.where(nb_mask[:, None, :], _barrier_slack_each(v, p, nb_p, nb_v, params), np.inf)
     return slack.min(axis=2)
+
+
+def _passing_bias(v: np.ndarray, p: np.ndarray, nb_p: np.ndarray, nb_v: np.ndarray,
+                  nb_mask: np.ndarray, params: ApfParams) -> np.ndarray:
+    """Right-hand passing rule ``(B, 3)``: a push to the right of the line of sight to every
+    neighbour whose barrier binds. Two aircraft that must swap sides are symmetric, and the
+    barrier alone would hold them nose to nose; with this one drops back, the other moves up."""
+    los, _ = _unit(nb_p - p[:, None, :])                                   # us -> neighbour
+    right = np.cross(los, np.array([0.0, 0.0, 1.0]))
+    binding = (_barrier_slack_each(v[:, None, :], p, nb_p, nb_v, params)[:, 0, :] < 0.0) & nb_mask
+    u, _ = _unit((right * binding[..., None]).sum(axis=1))
+    return params.separation_pass_mps * u
 
 
 def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead: np.ndarray,
@@ -412,7 +432,10 @@ def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead
         cand = np.concatenate([v_cmd[idx][:, None, :], _reachable_grid(v_now[idx], limits, params)], axis=1)
         s = (_barrier_slack(cand, p[idx], nb_p[idx], nb_v[idx], nb_mask[idx], params) if have_nb
              else np.full(cand.shape[:2], np.inf))
-        cost = np.linalg.norm(cand - v_des[idx][:, None, :], axis=-1)
+        target = v_des[idx]
+        if have_nb and params.separation_pass_mps > 0:
+            target = target + _passing_bias(v_cmd[idx], p[idx], nb_p[idx], nb_v[idx], nb_mask[idx], params)
+        cost = np.linalg.norm(cand - target[:, None, :], axis=-1)
         score = (1e6 * np.maximum(-s, 0.0) + 1e4 * thr_violation(cand, idx)
                  + 1e3 * esc_deficit(cand, idx) + cost)
         best = score.argmin(axis=1)

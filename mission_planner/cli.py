@@ -16,6 +16,7 @@ COMMANDS = [
     "mission_planner.commands.scenario_cmd",
     "mission_planner.commands.plan_cmd",
     "mission_planner.commands.bench_cmd",
+    "mission_planner.commands.formation_cmd",
 ]
 
 

@@ -37,7 +37,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .apf import ApfParams, follower_command, heading_and_pitch
+from .apf import ApfParams, follower_command, heading_and_pitch, ideal_positions
+from .errors import PlanningError
 from .frames import enu_to_ned, ned_to_enu
 from .scenario import Scenario, load_scenario
 from .world import AAA, Radar, World
@@ -169,8 +170,12 @@ def _reversals(rate: np.ndarray, thresh: float) -> int:
 
 def fly_formation(sc: Scenario, leader: LeaderTrajectory, offsets: np.ndarray,
                   params: ApfParams = ApfParams(), config: StudyConfig = StudyConfig(),
-                  record: bool = False) -> tuple[dict, dict, dict | None]:
-    """Fly the followers with the APF on and as rigid copies; return (off, on, series) metrics."""
+                  record: bool = False, start_p: np.ndarray | None = None
+                  ) -> tuple[dict, dict, dict | None]:
+    """Fly the followers with the APF on and as rigid copies; return (off, on, series) metrics.
+
+    The APF followers start in their slots (or at ``start_p`` (F, 3)) at the leader's velocity.
+    """
     from sitl_sim.guidance import velocity_command
     from sitl_sim.model import AircraftState, step
 
@@ -183,8 +188,8 @@ def fly_formation(sc: Scenario, leader: LeaderTrajectory, offsets: np.ndarray,
     n_sub = max(1, int(round(dt / config.model_dt_s)))
     h = dt / n_sub
 
-    from .apf import ideal_positions
-    p0 = ideal_positions(leader.p[0], leader.azimuth[0], leader.pitch[0], offsets, params.rotation)
+    p0 = (ideal_positions(leader.p[0], leader.azimuth[0], leader.pitch[0], offsets, params.rotation)
+          if start_p is None else np.asarray(start_p, float).reshape(nf, 3))
     states = []
     for i in range(nf):
         n, e, d = enu_to_ned(p0[i])
@@ -320,8 +325,13 @@ def summarise(runs: Sequence[RunResult]) -> dict:
     }
 
 
-def _job(args: tuple) -> RunResult:
-    return run_one(*args)
+def _job(args: tuple) -> RunResult | tuple[str, str, int, str]:
+    """One pool task; a leader path that cannot be planned is reported, not raised."""
+    try:
+        return run_one(*args)
+    except PlanningError as e:
+        sc = args[0]
+        return (sc.name if isinstance(sc, Scenario) else str(sc), args[1], args[2], str(e))
 
 
 def run_study(scenarios: Sequence[str | Scenario], planners: Sequence[str] = ("improved",),
@@ -341,24 +351,33 @@ def run_study(scenarios: Sequence[str | Scenario], planners: Sequence[str] = ("i
     own = executor is None
     ex = executor or ProcessPoolExecutor(max_workers=max(1, min(len(jobs), os.cpu_count() or 1)))
     results: dict[tuple[str, str], list[RunResult]] = {}
+    failed: dict[tuple[str, str], int] = {}
     try:
         futs = {ex.submit(_job, j): j for j in jobs}
         for done, fut in enumerate(as_completed(futs), 1):
             r = fut.result()
-            results.setdefault((r.scenario, r.planner), []).append(r)
+            if isinstance(r, tuple):
+                failed[(r[0], r[1])] = failed.get((r[0], r[1]), 0) + 1
+                msg = f"formation: {done}/{len(jobs)} runs  ({r[0]} {r[1]} seed {r[2]}: no path: {r[3]})"
+            else:
+                results.setdefault((r.scenario, r.planner), []).append(r)
+                msg = (f"formation: {done}/{len(jobs)} runs  ({r.scenario} {r.planner} seed {r.seed}: "
+                       f"APF on min {r.on['min_threat_distance_m']:.0f} m, off "
+                       f"{r.off['min_threat_distance_m']:.0f} m)")
             if progress:
-                progress(f"formation: {done}/{len(jobs)} runs  ({r.scenario} {r.planner} seed {r.seed}: "
-                         f"APF on min {r.on['min_threat_distance_m']:.0f} m, off "
-                         f"{r.off['min_threat_distance_m']:.0f} m)")
+                progress(msg)
     finally:
         if own:
             ex.shutdown(cancel_futures=True)
     records, firsts = [], {}
     for sc in scs:
         for pl in planners:
-            rs = sorted(results[(sc.name, pl)], key=lambda r: r.seed)
+            rs = sorted(results.get((sc.name, pl), []), key=lambda r: r.seed)
+            if not rs:
+                raise PlanningError(f"{sc.name}: no leader path planned by {pl} in {runs} run(s)")
             rec = summarise(rs)
             rec["followers"] = config.followers or max(len(sc.offsets), 1)
+            rec["failed_runs"] = failed.get((sc.name, pl), 0)
             records.append(rec)
             firsts[(sc.name, pl)] = next((r for r in rs if r.series is not None), rs[0])
     return records, firsts

@@ -127,3 +127,56 @@ def add_tree(fig: plt.Figure, points: np.ndarray, parent: np.ndarray, color: str
                                       label=f"tree ({len(pts)} nodes)"))
     ax3.add_collection3d(Line3DCollection(seg, colors=color, linewidths=0.3, alpha=alpha * 0.6))
     top.legend(loc="upper left", fontsize=8)
+
+
+# ---------------------------------------------------------------------------- forces over time
+@dataclass
+class ForceSeries:
+    """One follower's APF record: force components, nearest-threat distance, slot error over time."""
+
+    label: str
+    t: np.ndarray                               # (T,) seconds
+    components: dict[str, np.ndarray]           # name -> (T,) magnitudes or (T, 3) vectors
+    nearest_threat_m: np.ndarray                # (T,) signed distance to the nearest threat surface
+    slot_error_m: np.ndarray | None = None      # (T,) |P - P_ideal|
+
+
+def draw_forces(series: Sequence[ForceSeries], shell_m: float | None = 500.0,
+                floor_m: float | None = 200.0, title: str = "") -> plt.Figure:
+    """Per follower (one column each): force magnitudes (log scale, the threat term is ~1e10
+    against ~5) above, distance to the nearest threat (and slot error) below, over time."""
+    n = max(len(series), 1)
+    fig, axes = plt.subplots(2, n, figsize=(6.5 * n, 7), sharex="col", squeeze=False)
+    for j, s in enumerate(series):
+        top, bot = axes[0, j], axes[1, j]
+        t = np.asarray(s.t, dtype=float)
+        for name, val in s.components.items():
+            v = np.asarray(val, dtype=float)
+            mag = np.linalg.norm(v, axis=1) if v.ndim == 2 else v
+            top.plot(t, np.where(mag > 0, mag, np.nan), lw=1.0, label=name)
+        top.set_yscale("log")
+        top.set_ylabel("|F| (force units)")
+        top.set_title(s.label)
+        top.grid(alpha=0.3, which="both")
+        top.legend(loc="upper right", fontsize=8)
+        bot.plot(t, s.nearest_threat_m, color="k", lw=1.2, label="nearest threat surface")
+        if s.slot_error_m is not None:
+            bot.plot(t, s.slot_error_m, color="tab:blue", lw=1.0, alpha=0.8, label="slot error")
+        if shell_m is not None:
+            bot.axhline(shell_m, color=_RADAR, ls="--", lw=0.8, label=f"influence shell {shell_m:g} m")
+        if floor_m is not None:
+            bot.axhline(floor_m, color=_RADAR, ls=":", lw=1.0, label=f"{floor_m:g} m")
+        bot.axhline(0.0, color=_RADAR, lw=0.8)
+        # far from every threat the distance runs to kilometres: keep the shell region readable
+        bot.set_ylim(min(-50.0, float(np.nanmin(s.nearest_threat_m)) - 50.0), 2.5 * (shell_m or 500.0))
+        bot.set_xlabel("time (s)")
+        bot.set_ylabel("distance (m)")
+        bot.grid(alpha=0.3)
+        bot.legend(loc="upper right", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+__all__ += ["ForceSeries", "draw_forces"]

@@ -1,0 +1,130 @@
+"""`mission-planner formation SCENARIO ...`: the offline formation study (paper Tables 3 and 4).
+
+The leader flies planned paths (one per seed); the followers fly them as rigid offset copies
+("APF off") and with the APF through sitl_sim's point-mass model ("APF on"). Prints Table 3
+(and Table 4 with several planners), writes the records as JSON and draws the first seed's
+tracks and forces.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, fields
+from pathlib import Path
+
+import numpy as np
+
+from ..atomic import write_text_atomic
+from ..errors import InputError
+from ..scenario import load_scenario
+
+__all__ = ["register"]
+
+
+def _figure_paths(out: str, name: str, several: bool) -> tuple[Path, Path]:
+    p = Path(out)
+    stem = f"{p.stem}-{name}" if several else p.stem
+    return p.with_name(f"{stem}{p.suffix or '.png'}"), p.with_name(f"{stem}-forces{p.suffix or '.png'}")
+
+
+def _draw(run, sc, tracks_png: Path, forces_png: Path, params) -> None:
+    from ..plot import ForceSeries, Line, draw_forces, draw_world, save_figure
+
+    s = run.series
+    lines = [Line(s["leader"], "leader", color="k", width=2.0)]
+    colors = ["tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink"]
+    for i in range(s["on"].shape[1]):
+        c = colors[i % len(colors)]
+        lines.append(Line(s["off"][:, i], f"follower {i + 1} APF off (rigid copy)", color=c,
+                          width=1.0, style="--", alpha=0.8))
+        lines.append(Line(s["on"][:, i], f"follower {i + 1} APF on", color=c, width=1.5))
+    title = (f"{sc.name}: {run.planner} seed {run.seed} | min threat distance APF on "
+             f"{run.on['min_threat_distance_m']:.0f} m, off {run.off['min_threat_distance_m']:.0f} m")
+    save_figure(draw_world(sc.world, lines, points={"start": sc.start, "goal": sc.goal}, title=title),
+                tracks_png)
+    names = ("formation", "leader", "neighbours", "threat")
+    series = [ForceSeries(f"follower {i + 1} (slot {np.round(s['offsets'][i]).astype(int).tolist()})",
+                          s["t"], {f"F_{nm}": s["forces"][:, i, k] for k, nm in enumerate(names)},
+                          s["near_on"][:, i], s["slot_error"][:, i])
+              for i in range(s["on"].shape[1])]
+    save_figure(draw_forces(series, shell_m=params.delta_r_m, floor_m=200.0,
+                            title=f"{sc.name}: APF forces, {run.planner} seed {run.seed}"), forces_png)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from ..apf import ApfParams
+    from ..formation import StudyConfig, random_layout, run_study, table3, table4
+    from ..planning import PLANNERS
+    from ..planning.bench import ProgressBar
+
+    scs = [load_scenario(s) for s in args.scenarios]          # bad input fails before any run
+    planners = [p.strip() for p in args.planners.split(",") if p.strip()]
+    for p in planners:
+        if p not in PLANNERS:
+            raise InputError(f"unknown planner {p!r} (known: {', '.join(PLANNERS)})", field="--planners")
+    if not planners:
+        raise InputError("needs at least one planner", field="--planners")
+    if args.runs < 1:
+        raise InputError(f"must be >= 1, got {args.runs}", field="--runs")
+    if args.followers is not None and args.followers < 1:
+        raise InputError(f"must be >= 1, got {args.followers}", field="--followers")
+    if args.random_layouts < 0:
+        raise InputError(f"must be >= 0, got {args.random_layouts}", field="--random-layouts")
+    scs += [random_layout(scs[0], 1000 + k) for k in range(args.random_layouts)]
+    params = ApfParams(threat_law=args.threat_law)
+    config = StudyConfig(followers=args.followers or 0)
+    total = len(scs) * len(planners) * args.runs
+    bar = ProgressBar(total, label="formation", stream=sys.stderr)
+    workers = args.workers or os.cpu_count() or 1
+    with ProcessPoolExecutor(max_workers=workers) as ex:
+        records, firsts = run_study(scs, planners, args.runs, params, config, seed0=args.seed,
+                                    executor=ex, record_first=bool(args.output),
+                                    progress=lambda _msg: bar.update())
+    print(f"formation study | runs {args.runs} per scenario and planner | threat law {params.threat_law}"
+          f" | workers {workers}")
+    print(table3(records))
+    if len(planners) > 1:
+        print()
+        print(table4(records, planners))
+    failed = sum(r.get("failed_runs", 0) for r in records)
+    if failed:
+        print(f"{failed} run(s) had no leader path (planning failed) and are not counted")
+    if args.json:
+        doc = {"records": records, "params": asdict(params),
+               "config": {f.name: getattr(config, f.name) for f in fields(config)}}
+        write_text_atomic(args.json, json.dumps(doc, indent=1))
+        print(f"wrote {args.json}")
+    if args.output:
+        several = len(scs) > 1
+        for sc in scs:
+            run = firsts.get((sc.name, planners[0]))
+            if run is None or run.series is None:
+                continue
+            tracks, forces = _figure_paths(args.output, sc.name, several)
+            _draw(run, sc, tracks, forces, params)
+            print(f"wrote {tracks} and {forces}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("formation", help="offline formation study: APF off vs on (paper Tables 3 and 4)")
+    p.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario TOML file(s)")
+    p.add_argument("--followers", type=int, default=None,
+                   help="followers per formation (default: the scenario's offsets; extra slots are "
+                        "mirrored/echeloned)")
+    p.add_argument("--runs", type=int, default=20, help="leader paths (planner seeds) per scenario")
+    p.add_argument("--planners", default="improved",
+                   help="comma list of planners (several: also print Table 4)")
+    p.add_argument("--threat-law", choices=("paper", "smooth"), default="paper",
+                   help="the paper's on/off threat term or the smooth one")
+    p.add_argument("--seed", type=int, default=0, help="first planner seed")
+    p.add_argument("--random-layouts", type=int, default=0,
+                   help="also fly K random threat layouts in the first scenario's box")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument("--json", default=None, help="write the records to this JSON file")
+    p.add_argument("-o", "--output", default=None,
+                   help="PNG of the first seed's tracks (and NAME-forces.png beside it)")
+    p.set_defaults(func=_run)

@@ -1,0 +1,145 @@
+"""The offline formation study: slots, leader sampling, APF on vs off through sitl_sim's model, CLI."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from mission_planner import cli
+from mission_planner.apf import ApfParams
+from mission_planner.formation import (METRIC_KEYS, LeaderPath, StudyConfig, fly_formation,
+                                       formation_slots, leader_trajectory, random_layout, run_one,
+                                       run_study, summarise, table3)
+from mission_planner.frames import GeoPoint
+from mission_planner.scenario import AircraftLimits, Scenario, load_scenario
+from mission_planner.world import AAA, Radar, World
+
+
+def _scenario(threats, offsets=((150.0, -150.0, -150.0),)) -> Scenario:
+    w = World((15000.0, 20000.0, 5000.0), tuple(threats), GeoPoint(-35.0, 149.0, 500.0), 200.0)
+    return Scenario("synthetic", "", w, np.array([2000.0, 1000.0, 1000.0]),
+                    np.array([2000.0, 12000.0, 1000.0]), AircraftLimits(), np.array(offsets, float))
+
+
+def _straight(sc: Scenario, _planner: str, seed: int) -> LeaderPath:
+    pts = np.linspace(sc.start, sc.goal, 50)
+    return LeaderPath(pts, float(np.linalg.norm(sc.goal - sc.start)), 1.0, "straight", seed)
+
+
+def test_slots_start_with_the_scenarios_and_keep_their_spacing():
+    base = np.array([[150.0, -150.0, -150.0]])
+    s = formation_slots(base, 5, 120.0)
+    np.testing.assert_allclose(s[0], base[0])
+    np.testing.assert_allclose(s[1], [-150.0, -150.0, -150.0])       # the mirror image first
+    pts = np.vstack([s, np.zeros(3)])
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    assert d[np.triu_indices(len(pts), 1)].min() >= 120.0
+
+
+def test_leader_trajectory_runs_at_constant_speed_with_the_tangent_heading():
+    pts = np.array([[0.0, 0.0, 1000.0], [6000.0, 0.0, 1000.0], [6000.0, 6000.0, 1600.0]])
+    tr = leader_trajectory(pts, 60.0, 0.1)
+    step = np.linalg.norm(np.diff(tr.p, axis=0), axis=1)
+    assert np.all(step <= 6.0 + 1e-9) and np.median(step) == pytest.approx(6.0)
+    np.testing.assert_allclose(np.linalg.norm(tr.v, axis=1), 60.0)
+    assert tr.azimuth[10] == pytest.approx(0.0) and tr.pitch[10] == pytest.approx(0.0)
+    assert tr.azimuth[-10] == pytest.approx(math.pi / 2)
+    assert tr.pitch[-10] == pytest.approx(math.atan2(600.0, 6000.0))
+
+
+def test_apf_keeps_the_follower_off_a_threat_that_the_rigid_copy_grazes():
+    # The leader passes 230 m west of a cylinder; its slot (150 m right) is 80 m from the wall.
+    a = AAA("A", (2000.0 + 230.0 + 800.0, 6000.0, 0.0), 800.0, 4000.0)
+    sc = _scenario([a])
+    r = run_one(sc, "straight", 0, leader_source=_straight)
+    assert r.off["min_threat_distance_m"] == pytest.approx(80.0, abs=2.0)
+    assert r.on["min_threat_distance_m"] >= 200.0
+    assert r.on["min_separation_m"] >= 50.0
+    assert r.on["formation_rms_m"] > 0.0 and r.off["formation_rms_m"] == 0.0
+    assert r.on["threat_entries"] == 0
+    # Away from the threat the follower is back in its slot.
+    assert r.on["shell_toggles_per_min"] > 0.0
+
+
+def test_separation_holds_when_followers_must_cross():
+    # Slots chosen so that followers start on each other's side: they must cross to rejoin.
+    sc = _scenario([], offsets=((-120.0, -150.0, 0.0), (120.0, -150.0, 0.0), (0.0, -300.0, 0.0)))
+    tr = leader_trajectory(np.linspace(sc.start, sc.goal, 50), 60.0, 0.1)
+    tr_short = type(tr)(tr.t[:900], tr.p[:900], tr.v[:900], tr.azimuth[:900], tr.pitch[:900])
+    swapped = sc.offsets[[1, 0, 2]]
+    params = ApfParams()
+    from mission_planner.apf import ideal_positions
+    start = ideal_positions(tr_short.p[0], tr_short.azimuth[0], 0.0, sc.offsets)
+    _, on, series = fly_formation(sc, tr_short, swapped, params, StudyConfig(), record=True,
+                                  start_p=start)
+    assert series["slot_error"][0][:2].min() > 200.0                 # they did start crossed
+    assert on["min_separation_m"] >= params.min_separation_m
+    assert series["slot_error"][-1].max() < 60.0                 # and got to their slots
+
+
+def test_summary_has_the_json_contract_and_table3_prints_it():
+    sc = _scenario([Radar("R", (2000.0 + 1700.0 + 250.0, 6000.0, 0.0), 1700.0)])
+    recs, firsts = run_study([sc], ["straight"], runs=2, leader_source=_straight,
+                             executor=_Inline(), record_first=True)
+    rec = recs[0]
+    for key in ("scenario", "followers", "runs", "apf_off", "apf_on"):
+        assert key in rec
+    for mode in ("apf_off", "apf_on"):
+        for k in METRIC_KEYS:
+            assert isinstance(rec[mode][k], float)
+    assert rec["runs"] == 2 and rec["followers"] == 1
+    text = table3(recs)
+    assert "synthetic" in text and "Min dist APF off" in text
+    assert firsts[("synthetic", "straight")].series is not None
+    assert summarise(list(firsts.values()))["runs"] == 1
+
+
+def test_random_layouts_are_valid_scenarios():
+    base = load_scenario("missions/scenario1.toml")
+    for seed in range(5):
+        sc = random_layout(base, seed)
+        assert len(sc.world.threats) >= 1
+        assert sc.world.clearance(np.vstack([sc.start, sc.goal])).min() > 0.0
+
+
+class _Inline:
+    """A serial stand-in for the process pool (the executor is an argument)."""
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+
+        f = Future()
+        f.set_result(fn(*args))
+        return f
+
+    def shutdown(self, **_):
+        pass
+
+
+def test_cli_formation_bad_input(tmp_path, capsys):
+    assert cli.main(["formation", "missions/scenario1.toml", "--planners", "bogus"]) == 2
+    assert "--planners" in capsys.readouterr().err
+    assert cli.main(["formation", "missions/scenario1.toml", "--runs", "0"]) == 2
+    assert cli.main(["formation", str(tmp_path / "missing.toml")]) == 2
+    out = tmp_path / "f.json"
+    assert cli.main(["formation", "missions/scenario1.toml", "--followers", "0", "--json", str(out)]) == 2
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_cli_formation_end_to_end(tmp_path, capsys):
+    out = tmp_path / "f.json"
+    png = tmp_path / "view.png"
+    rc = cli.main(["formation", "missions/scenario1.toml", "--runs", "2", "--followers", "2",
+                   "--json", str(out), "-o", str(png)])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "scenario1" in text and "Min dist APF on" in text
+    doc = json.loads(out.read_text())
+    rec = doc["records"][0]
+    assert rec["scenario"] == "scenario1" and rec["followers"] == 2 and rec["runs"] == 2
+    assert rec["apf_on"]["min_threat_distance_m"] >= 200.0
+    assert rec["apf_on"]["min_separation_m"] >= 50.0
+    assert png.stat().st_size > 10000 and (tmp_path / "view-forces.png").stat().st_size > 10000
