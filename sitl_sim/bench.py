@@ -47,6 +47,17 @@ def _client(ports: list[int]) -> None:
                 counts[i] += 1
 
 
+def _pin(client_pid: int) -> None:
+    """Sim on the first CPU, the client on the last: the client is another program, not sim load."""
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+        if len(cpus) >= 2:
+            os.sched_setaffinity(0, {cpus[0]})
+            os.sched_setaffinity(client_pid, {cpus[-1]})
+    except (AttributeError, OSError):
+        pass
+
+
 def bench_one(n: int, sim_seconds: float, client: bool, dt: float) -> dict:
     """Run ``n`` airborne loitering vehicles for ``sim_seconds`` as fast as possible."""
     configs = [VehicleConfig(home=spaced_home(DEFAULT_HOME, i, 200.0), airborne=(150.0, 0.0)) for i in range(n)]
@@ -57,6 +68,7 @@ def bench_one(n: int, sim_seconds: float, client: bool, dt: float) -> dict:
             proc = subprocess.Popen([sys.executable, "-c", "import sys; from sitl_sim.bench import _client; "
                                      "_client([int(p) for p in sys.argv[1:]])", *map(str, sim.ports)],
                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+            _pin(proc.pid)
             deadline = time.monotonic() + 20
             while not all(v.endpoint.peers for v in sim.vehicles):
                 sim.step(dt)
@@ -100,8 +112,8 @@ def main(argv: list[str]) -> int:
     rates = ", ".join(f"{k} {v:g}" for k, v in DEFAULT_RATES_HZ.items())
     print(f"sitl-sim bench: {a.sim_seconds:g} sim s per run, physics dt {a.dt:g} s, airborne loitering vehicles,")
     print(f"  default telemetry rates (Hz, sim time): {rates}")
-    print("  client: " + ("none" if a.no_client else "one pymavlink process, one udpout connection per vehicle"),
-          flush=True)
+    print("  client: " + ("none" if a.no_client else "one pymavlink process (pinned to another CPU), one udpout "
+                          "connection per vehicle, parsing everything"), flush=True)
     print(f"{'vehicles':>8} {'sim s':>8} {'wall s':>8} {'RTF (sim s/wall s)':>19} {'msgs sent/wall s':>17} "
           f"{'client parsed':>14}")
     for n in counts:

@@ -8,10 +8,16 @@ from __future__ import annotations
 
 import errno
 import socket
+import struct
 import time
 from collections import OrderedDict
 
 from pymavlink.dialects.v20 import common as mavlink
+
+try:   # pymavlink itself uses fastcrc when present; the fast path below needs it
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
+except ImportError:   # pragma: no cover
+    _mcrf4xx = None
 
 MAX_PEERS = 16
 # MAVLink signing timestamps count 10 us units since 2015-01-01.
@@ -37,6 +43,23 @@ def parse_udp_url(url: str) -> tuple[str, int]:
     if not 0 < p < 65536:
         raise ValueError(f"bad --out {url!r}: port {p} out of range")
     return host, p
+
+
+_HDR = struct.Struct("<BBBBBBBHB")
+_FAST_SPECS: dict[type, tuple] = {}
+
+
+def _fast_spec(cls) -> tuple | None:
+    """(struct, wire-order permutation, crc_extra, msgid) for array-free messages, else None."""
+    spec = _FAST_SPECS.get(cls)
+    if spec is None:
+        if any(cls.array_lengths) or _mcrf4xx is None:
+            spec = ()
+        else:
+            perm = tuple(cls.fieldnames.index(n) for n in cls.ordered_fieldnames)
+            spec = (cls.unpacker, perm, bytes((cls.crc_extra,)), cls.id & 0xFFFF, cls.id >> 16)
+        _FAST_SPECS[cls] = spec
+    return spec or None
 
 
 class _Peer:
@@ -89,7 +112,27 @@ class Endpoint:
 
     # -- output ----------------------------------------------------------------------------------
     def encode(self, msg) -> bytes:
-        """Frame one message (next sequence number; signed when a key is set)."""
+        """Frame one message (next sequence number; signed when a key is set).
+
+        ``msg`` is a pymavlink message, or ``(cls, fields...)`` in the class's constructor order:
+        the telemetry hot path, framed here with pymavlink's own layout, CRC extra and
+        zero-truncation (byte-identical to ``cls(*fields).pack()``, tested) without building
+        the message object.
+        """
+        if type(msg) is tuple:
+            cls = msg[0]
+            spec = _fast_spec(cls) if self.signing_key is None else None
+            if spec is None:
+                msg = cls(*msg[1:])
+            else:
+                st, perm, extra, id_lo, id_hi = spec
+                fields = msg[1:]
+                payload = st.pack(*[fields[i] for i in perm]).rstrip(b"\0") or b"\0"
+                seq = self.mav.seq
+                self.mav.seq = (seq + 1) & 0xFF
+                hdr = _HDR.pack(0xFD, len(payload), 0, 0, seq, self.sysid, self.compid, id_lo, id_hi)
+                body = hdr + payload
+                return body + _mcrf4xx(body[1:] + extra, 0xFFFF).to_bytes(2, "little")
         buf = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) & 0xFF
         return buf

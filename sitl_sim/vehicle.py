@@ -121,6 +121,8 @@ class Vehicle:
         self._next_due: dict[int, float] = {mid: 0.0 for mid in self._interval}
         self._next_any = 0.0
         self._last_sp_warn = -1e9
+        self._reported_rejects = 0
+        self._last_reject_report = -1e9
         self._handlers: dict[str, Callable] = {
             "COMMAND_LONG": self._on_command_long, "COMMAND_INT": self._on_command_int,
             "SET_MODE": self._on_set_mode,
@@ -288,6 +290,10 @@ class Vehicle:
                     self.statustext(f"error handling {m.get_type()}: {type(exc).__name__}", C.MAV_SEVERITY_ERROR)
             if self.ap.events:
                 self._drain_events()
+        rej = self.endpoint.rejected_unsigned
+        if rej > self._reported_rejects and now - self._last_reject_report >= 10.0:
+            self._reported_rejects, self._last_reject_report = rej, now
+            self.statustext(f"Signing: rejected {rej} unsigned/bad frames", C.MAV_SEVERITY_WARNING)
 
     # -- message handlers --------------------------------------------------------------------------------
     def _on_mission(self, m, addr) -> None:
@@ -519,14 +525,15 @@ class Vehicle:
         elif mode == "GUIDED":
             base |= C.MAV_MODE_FLAG_GUIDED_ENABLED | C.MAV_MODE_FLAG_STABILIZE_ENABLED
         status = C.MAV_STATE_ACTIVE if ap.armed else C.MAV_STATE_STANDBY
-        return C.MAVLink_heartbeat_message(C.MAV_TYPE_FIXED_WING, self.flavour.autopilot, base,
-                                           self.flavour.custom_modes[mode], status, 3)
+        return (C.MAVLink_heartbeat_message, C.MAV_TYPE_FIXED_WING, self.flavour.autopilot, base,
+                self.flavour.custom_modes[mode], status, 3)
 
     def _sys_status(self):
-        return C.MAVLink_sys_status_message(_SENSORS, _SENSORS, _SENSORS, 250, 12600, 1500, 95, 0, 0, 0, 0, 0, 0)
+        return (C.MAVLink_sys_status_message, _SENSORS, _SENSORS, _SENSORS, 250, 12600, 1500, 95, 0, 0, 0, 0, 0, 0,
+                0, 0, 0)
 
     def _system_time(self):
-        return C.MAVLink_system_time_message(int((self._unix0 + self.t) * 1e6), int(self.t * 1000) & 0xFFFFFFFF)
+        return (C.MAVLink_system_time_message, int((self._unix0 + self.t) * 1e6), int(self.t * 1000) & 0xFFFFFFFF)
 
     def _geo(self):
         s = self.ap.state
@@ -536,7 +543,7 @@ class Vehicle:
         s = self.ap.state
         lat, lon, alt = self.frame.ned_to_geodetic_fast(s.n, s.e, s.d)
         vn, ve, vd = self.ap.velocity_ned()
-        return C.MAVLink_global_position_int_message(
+        return (C.MAVLink_global_position_int_message,
             int(self.t * 1000) & 0xFFFFFFFF, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
             int(round(-s.d * 1000)), _i16(vn * 100), _i16(ve * 100), _i16(vd * 100),
             int(round(math.degrees(s.heading) * 100)) % 36000)
@@ -549,8 +556,8 @@ class Vehicle:
     def _attitude(self):
         s = self.ap.state
         roll_rate = 0.0
-        return C.MAVLink_attitude_message(int(self.t * 1000) & 0xFFFFFFFF, s.bank, s.pitch, s.heading,
-                                          roll_rate, 0.0, s.turn_rate)
+        return (C.MAVLink_attitude_message, int(self.t * 1000) & 0xFFFFFFFF, s.bank, s.pitch, s.heading,
+                roll_rate, 0.0, s.turn_rate)
 
     def _attitude_q(self):
         s = self.ap.state
@@ -568,7 +575,7 @@ class Vehicle:
         alt = self.frame.alt0 - s.d
         hdg = int(round(math.degrees(s.heading))) % 360
         thr = 0 if self.ap.on_ground and not self.ap.armed else int(clamp(50 + 5 * s.climb, 0, 100))
-        return C.MAVLink_vfr_hud_message(s.airspeed, math.hypot(vn, ve), hdg, thr, alt, s.climb)
+        return (C.MAVLink_vfr_hud_message, s.airspeed, math.hypot(vn, ve), hdg, thr, alt, s.climb)
 
     def _gps_raw(self):
         s = self.ap.state
@@ -576,10 +583,9 @@ class Vehicle:
         vn, ve, _ = self.ap.velocity_ned()
         gs = math.hypot(vn, ve)
         cog = int(round(math.degrees(math.atan2(ve, vn)) * 100)) % 36000 if gs > 0.5 else 0
-        return C.MAVLink_gps_raw_int_message(int(self.t * 1e6), C.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)),
-                                             int(round(lon * 1e7)), int(round(alt * 1000)), 80, 120,
-                                             int(round(gs * 100)) & 0xFFFF, cog, 14, int(round(alt * 1000)),
-                                             500, 800, 100, 1000, 0)
+        return (C.MAVLink_gps_raw_int_message, int(self.t * 1e6), C.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)),
+                int(round(lon * 1e7)), int(round(alt * 1000)), 80, 120, int(round(gs * 100)) & 0xFFFF, cog, 14,
+                int(round(alt * 1000)), 500, 800, 100, 1000, 0)
 
     def _home_position(self):
         lat, lon, alt = self.home
@@ -597,10 +603,10 @@ class Vehicle:
             state = C.MISSION_STATE_ACTIVE
         else:
             state = C.MISSION_STATE_NOT_STARTED if ap.current == ap.first_seq else C.MISSION_STATE_PAUSED
-        return C.MAVLink_mission_current_message(ap.current, total, state, 1 if ap.mode == "AUTO" else 2)
+        return (C.MAVLink_mission_current_message, ap.current, total, state, 1 if ap.mode == "AUTO" else 2)
 
     def _ext_sys_state(self):
-        return C.MAVLink_extended_sys_state_message(C.MAV_VTOL_STATE_UNDEFINED, self.ap.landed_state)
+        return (C.MAVLink_extended_sys_state_message, C.MAV_VTOL_STATE_UNDEFINED, self.ap.landed_state)
 
     def _battery_status(self):
         return C.MAVLink_battery_status_message(0, C.MAV_BATTERY_FUNCTION_ALL, C.MAV_BATTERY_TYPE_LIPO, 2500,
