@@ -159,7 +159,7 @@ def format_tables(recs: list[dict]) -> str:
         return float(np.mean(v)) if v and all(x is not None for x in v) else None
 
     lines = ["Table 1 - mean path length (m) per scenario; reduction of the all-scenario mean (%)"]
-    head = f"{'planner':24s}" + "".join(f"{s:>12s}" for s in scens) + f"{'mean':>10s}{'vs RRT*':>9s}{'vs RRT':>9s}"
+    head = f"{'planner':32s}" + "".join(f"{s:>12s}" for s in scens) + f"{'mean':>10s}{'vs RRT*':>9s}{'vs RRT':>9s}"
     lines += [head, "-" * len(head)]
     ref_star, ref_rrt = avg_len("rrtstar"), avg_len("rrt")
     for pl in pls:
@@ -167,9 +167,9 @@ def format_tables(recs: list[dict]) -> str:
         cells = "".join(f"{_f(by.get((s, pl), {}).get('mean_length_m'), '12.0f')}" for s in scens)
         red_s = 100 * (ref_star - m) / ref_star if m and ref_star else None
         red_r = 100 * (ref_rrt - m) / ref_rrt if m and ref_rrt else None
-        lines.append(f"{pl:24s}{cells}{_f(m, '10.0f')}{_f(red_s, '9.2f')}{_f(red_r, '9.2f')}")
+        lines.append(f"{pl:32s}{cells}{_f(m, '10.0f')}{_f(red_s, '9.2f')}{_f(red_r, '9.2f')}")
     lines += ["", "Table 4 - per scenario and planner (successful runs)"]
-    head = (f"{'scenario':10s} {'planner':24s}{'runs':>5s}{'ok %':>6s}{'length':>8s}{'std':>6s}{'best':>7s}"
+    head = (f"{'scenario':10s} {'planner':32s}{'runs':>5s}{'ok %':>6s}{'length':>8s}{'std':>6s}{'best':>7s}"
             f"{'1st it':>8s}{'1st ms med':>11s}{'1st ms':>8s}{'time s':>7s}{'iters':>7s}{'min clr':>8s}")
     lines += [head, "-" * len(head)]
     for s in scens:
@@ -179,7 +179,7 @@ def format_tables(recs: list[dict]) -> str:
                 continue
             ms = lambda v: None if v is None else 1e3 * v  # noqa: E731
             lines.append(
-                f"{s:10s} {pl:24s}{r['runs']:5d}{100 * r['success_rate']:6.0f}{_f(r['mean_length_m'], '8.0f')}"
+                f"{s:10s} {pl:32s}{r['runs']:5d}{100 * r['success_rate']:6.0f}{_f(r['mean_length_m'], '8.0f')}"
                 f"{_f(r['std_length_m'], '6.0f')}{_f(r['min_length_m'], '7.0f')}{_f(r['mean_first_iterations'], '8.0f')}"
                 f"{_f(ms(r['median_first_time_s']), '11.2f')}{_f(ms(r['mean_first_time_s']), '8.2f')}"
                 f"{_f(r['mean_time_s'], '7.2f')}{_f(r['mean_iterations'], '7.0f')}{_f(r['min_clearance_m'], '8.1f')}")

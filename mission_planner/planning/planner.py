@@ -200,7 +200,10 @@ def plan_path(scenario: Scenario, planner: str = "improved", *, seed: int = 0,
         coarse.sort(key=lambda c: (c[0], c[1]))
         chosen = None
         for j, (_, _, pr, cand) in enumerate(coarse):
-            if chosen is not None and finish_deadline is not None and time.perf_counter() > finish_deadline:
+            # Past the finishing deadline only a route that still has an unsmoothable corner
+            # may try the next one, and only until the budget's end.
+            if chosen is not None and budget_s is not None and time.perf_counter() > (
+                    t0 + budget_s if chosen[2].failed else finish_deadline):
                 break
             fine = slide_along_threats(pr, edge_plan, w_plan, spacings=(500.0, 250.0),
                                        deadline=finish_deadline)
