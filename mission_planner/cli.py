@@ -16,7 +16,9 @@ COMMANDS = [
     "mission_planner.commands.scenario_cmd",
     "mission_planner.commands.plan_cmd",
     "mission_planner.commands.bench_cmd",
+    "mission_planner.commands.mission_cmd",
     "mission_planner.commands.formation_cmd",
+    "mission_planner.commands.follow_cmd",
 ]
 
 

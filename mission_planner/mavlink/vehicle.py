@@ -240,6 +240,15 @@ class Vehicle:
         self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1,))
         self.wait(lambda: self.tm.armed, timeout_sim_s, "armed in HEARTBEAT", error=VehicleError)
 
+    def home_alt(self) -> float:
+        """Home altitude AMSL (m), from GLOBAL_POSITION_INT's alt - relative_alt."""
+        return float(self.tm.lla[2] - self.tm.relative_alt) if self.tm.lla is not None else 0.0
+
+    def takeoff(self, alt_rel_m: float) -> None:
+        """MAV_CMD_NAV_TAKEOFF to ``alt_rel_m`` above home (PX4 reads param7 as AMSL, ArduPilot as relative)."""
+        alt = self.home_alt() + alt_rel_m if self.flavour == "px4" else alt_rel_m
+        self.command(mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, math.nan, math.nan, math.nan, alt))
+
     def start_mission(self) -> None:
         """AUTO / MISSION mode, then MISSION_START (ArduPilot needs it; PX4 accepts it)."""
         self.set_mode("mission")
@@ -249,7 +258,7 @@ class Vehicle:
         """SET_POSITION_TARGET_GLOBAL_INT, relative-alt frame; velocity feed-forward if given."""
         mask = TYPE_MASK_POS if vel_ned is None else TYPE_MASK_POS_VEL
         v = np.zeros(3) if vel_ned is None else vel_ned
-        home_alt = float(self.tm.lla[2] - self.tm.relative_alt) if self.tm.lla is not None else 0.0
+        home_alt = self.home_alt()
         self.conn.mav.set_position_target_global_int_send(
             self.tm.time_boot_ms, self.sysid, self.compid,
             mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mask,
@@ -258,7 +267,7 @@ class Vehicle:
 
     def reposition(self, lla: np.ndarray, *, ack: bool = False) -> None:
         """COMMAND_INT DO_REPOSITION to a point (ArduPlane's GUIDED target; PX4's goto)."""
-        home_alt = float(self.tm.lla[2] - self.tm.relative_alt) if self.tm.lla is not None else 0.0
+        home_alt = self.home_alt()
         x, y = int(round(lla[0] * 1e7)), int(round(lla[1] * 1e7))
         params = (-1.0, mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0.0, math.nan)
         if ack:

@@ -1,0 +1,87 @@
+"""`mission-planner follow`: the follower's companion process (APF loop over MAVLink)."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+__all__ = ["register", "parse_vector", "parse_peer"]
+
+
+def parse_vector(text: str, field: str, n: int = 3) -> np.ndarray:
+    """'150,-150,-150' -> array; InputError naming the option otherwise."""
+    try:
+        v = np.array([float(x) for x in text.split(",")])
+    except ValueError:
+        raise InputError(f"expected {n} comma-separated numbers, got {text!r}", field=field) from None
+    if len(v) != n or not np.all(np.isfinite(v)):
+        raise InputError(f"expected {n} comma-separated finite numbers, got {text!r}", field=field)
+    return v
+
+
+def parse_peer(text: str) -> tuple[str, int | None]:
+    """'udpout://127.0.0.1:14580' or 'udpout://127.0.0.1:14580#3' (#sysid)."""
+    url, _, sysid = text.partition("#")
+    if sysid and not sysid.isdigit():
+        raise InputError(f"expected URL[#SYSID], got {text!r}", field="--peer")
+    return url, int(sysid) if sysid else None
+
+
+def _run(args: argparse.Namespace) -> int:
+    from ..follower import FollowerConfig, run_follower
+    from ..scenario import AircraftLimits, load_scenario
+
+    world, limits, offset = None, AircraftLimits(), None
+    if args.scenario:
+        sc = load_scenario(args.scenario)
+        world, limits = sc.world, sc.aircraft
+        if len(sc.offsets):
+            if not 0 <= args.index < len(sc.offsets):
+                raise InputError(f"scenario has {len(sc.offsets)} offset(s), got index {args.index}",
+                                 file=args.scenario, field="--index")
+            offset = sc.offsets[args.index]
+    if args.offset is not None:
+        offset = parse_vector(args.offset, "--offset")
+    if offset is None:
+        offset = np.array([150.0, -150.0, -150.0])    # the paper's slot
+    if args.speedup <= 0:
+        raise InputError(f"must be > 0, got {args.speedup}", field="--speedup")
+    cfg = FollowerConfig(
+        leader_url=args.leader, follower_url=args.follower, offset=offset,
+        leader_sysid=args.leader_sysid, follower_sysid=args.follower_sysid,
+        peers=[parse_peer(p) for p in args.peer], rate_hz=args.rate, profile=args.profile,
+        leader_timeout_s=args.leader_timeout, speedup=args.speedup, world=world, limits=limits,
+        launch=args.launch, takeoff_alt_m=args.takeoff_alt,
+        log_path=Path(args.log) if args.log else None, duration_s=args.duration,
+        connect_timeout_s=args.connect_timeout)
+    return run_follower(cfg)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("follow", help="run one follower's APF loop against its autopilot",
+                       description="Companion process: reads the leader's and the follower's "
+                       "telemetry, computes the APF each tick and streams setpoints.")
+    p.add_argument("--leader", required=True, metavar="URL", help="leader's MAVLink URL")
+    p.add_argument("--follower", required=True, metavar="URL", help="follower's MAVLink URL")
+    p.add_argument("--leader-sysid", type=int, default=None)
+    p.add_argument("--follower-sysid", type=int, default=None)
+    p.add_argument("--offset", metavar="X,Y,Z", help="slot in the leader's body frame: right, forward, up (m)")
+    p.add_argument("--index", type=int, default=0, help="which of the scenario's offsets (default 0)")
+    p.add_argument("--scenario", metavar="FILE", help="threats, aircraft limits and offsets")
+    p.add_argument("--rate", type=float, default=10.0, metavar="HZ", help="ticks per sim second (10)")
+    p.add_argument("--profile", choices=("px4", "ardupilot"), default="px4")
+    p.add_argument("--peer", action="append", default=[], metavar="URL[#SYSID]",
+                   help="another aircraft to keep separation from (repeatable)")
+    p.add_argument("--leader-timeout", type=float, default=3.0, metavar="S",
+                   help="sim seconds without leader telemetry before loitering (3)")
+    p.add_argument("--speedup", type=float, default=1.0, help="sim speed-up, scales wall-clock guards (1)")
+    p.add_argument("--launch", action="store_true", help="arm and take off first")
+    p.add_argument("--takeoff-alt", type=float, default=300.0, metavar="M")
+    p.add_argument("--log", metavar="CSV", help="log every tick (forces, velocity, distances)")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S sim seconds")
+    p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
+                   help="wall seconds to wait for each vehicle's heartbeat (30)")
+    p.set_defaults(func=_run)

@@ -1,0 +1,322 @@
+"""The follower loop: a companion-computer process beside one follower's autopilot.
+
+Each tick (``rate_hz`` in the follower vehicle's *sim* time, default 10 Hz) it reads the leader's
+and its own telemetry (GLOBAL_POSITION_INT, ATTITUDE), runs the APF (``apf.follower_command``)
+and sends the commanded motion in the vehicle's profile:
+
+* ``px4``: ``SET_POSITION_TARGET_GLOBAL_INT`` with position and velocity (type_mask 3520): the
+  position is where the commanded velocity takes the aircraft one tick ahead, the velocity the
+  feed-forward, so PX4's fixed-wing path mode (and our SITL) flies the APF's velocity. The
+  vehicle is put in OFFBOARD after setpoints have streamed for ``PRESTREAM_S``.
+* ``ardupilot``: ArduPlane takes only the altitude of that message, so COMMAND_INT
+  ``MAV_CMD_DO_REPOSITION`` to a lead point ``LEAD_S`` ahead along the commanded velocity plus
+  ``MAV_CMD_GUIDED_CHANGE_SPEED`` when the commanded speed changes; the vehicle in GUIDED.
+
+Leader-telemetry loss: no leader position for ``leader_timeout_s`` of the *follower's* clock
+(the leader's messages are stamped on arrival with it) -> the follower commands LOITER, says
+so, and rejoins (back to OFFBOARD/GUIDED) when telemetry returns. If the follower's own
+telemetry stops, nothing can be ticked: the autopilot's own setpoint-loss failsafe takes over;
+the loop reports it after ``leader_timeout_s / speedup`` wall seconds.
+
+Every tick can be logged to CSV (forces, commanded velocity, distances) for ``forces.png``.
+"""
+from __future__ import annotations
+
+import asyncio
+import csv
+import math
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Callable
+
+import numpy as np
+
+from .apf import ApfParams, follower_command
+from .errors import InputError
+from .frames import GeoPoint, LocalFrame, enu_to_ned
+from .mavlink.link import connect_pymavlink, wait_heartbeat
+from .mavlink.vehicle import Vehicle, mavlink
+from .scenario import AircraftLimits
+from .world import World
+
+__all__ = ["FollowerConfig", "Follower", "LOG_COLUMNS"]
+
+PRESTREAM_S = 1.0       # stream setpoints this long (sim s) before switching to OFFBOARD
+LEAD_S = 10.0           # ardupilot profile: reposition target this far ahead (sim s)
+SPEED_DEADBAND_MPS = 0.5
+
+LOG_COLUMNS = [
+    "t_s", "state", "x", "y", "z", "lead_x", "lead_y", "lead_z", "ideal_x", "ideal_y", "ideal_z",
+    "slot_error_m", "f_form_x", "f_form_y", "f_form_z", "f_lead_x", "f_lead_y", "f_lead_z",
+    "f_nb_x", "f_nb_y", "f_nb_z", "f_threat_x", "f_threat_y", "f_threat_z", "threat_weight",
+    "nearest_threat_m", "lead_dist_m", "min_peer_dist_m", "v_x", "v_y", "v_z", "speed_mps",
+]
+
+
+@dataclass
+class FollowerConfig:
+    """Everything one follower process needs; times in sim seconds."""
+
+    leader_url: str
+    follower_url: str
+    offset: np.ndarray                                  # leader body frame: x right, y forward, z up
+    leader_sysid: int | None = None                     # None: the first autopilot heard
+    follower_sysid: int | None = None
+    peers: list[tuple[str, int | None]] = field(default_factory=list)   # other aircraft to keep clear of
+    rate_hz: float = 10.0
+    profile: str = "px4"
+    leader_timeout_s: float = 3.0
+    speedup: float = 1.0                                # scales the few wall-clock guards
+    world: World | None = None                          # threats (bare) and the ENU origin
+    limits: AircraftLimits = field(default_factory=AircraftLimits)
+    apf: ApfParams = field(default_factory=ApfParams)
+    launch: bool = False
+    takeoff_alt_m: float = 300.0
+    log_path: Path | None = None
+    connect_timeout_s: float = 30.0                     # wall seconds to find the vehicles
+    duration_s: float | None = None                     # stop after this much sim time (tests)
+
+    def __post_init__(self) -> None:
+        if self.profile not in ("px4", "ardupilot"):
+            raise InputError(f"unknown profile {self.profile!r} (px4 or ardupilot)", field="--profile")
+        if not self.rate_hz > 0:
+            raise InputError(f"must be > 0, got {self.rate_hz}", field="--rate")
+        if not self.leader_timeout_s > 0:
+            raise InputError(f"must be > 0, got {self.leader_timeout_s}", field="--leader-timeout")
+
+
+class Follower:
+    """One follower's APF loop over MAVLink (asyncio; sockets read as they become readable)."""
+
+    def __init__(self, cfg: FollowerConfig, out: IO[str] = sys.stdout,
+                 progress: IO[str] | None = sys.stderr) -> None:
+        self.cfg = cfg
+        self.out, self.progress = out, progress
+        self.state = "starting"        # starting -> launching -> joining -> following <-> holding
+        self.ticks = 0
+        self.events: list[tuple[float, str]] = []
+        self._stop = False
+        self._log: csv.writer | None = None
+        self._log_file: IO[str] | None = None
+        self._last_speed = -1.0
+        self._offboard_at: float | None = None
+        self.frame: LocalFrame | None = None
+        self.world: World | None = cfg.world.inflated(0.0) if cfg.world is not None else None
+
+    # ------------------------------------------------------------------ reporting
+    def say(self, text: str) -> None:
+        """An event line on stdout (the demo and tests read these)."""
+        t = self.own.clock() if hasattr(self, "own") else 0.0
+        self.events.append((t, text))
+        print(f"event t={t:.1f} {text}", file=self.out, flush=True)
+
+    def stop(self) -> None:
+        self._stop = True
+
+    # ------------------------------------------------------------------ set-up
+    def _connect(self, url: str, sysid: int | None) -> Vehicle:
+        conn = connect_pymavlink(url)
+        hb = wait_heartbeat(conn, sysid, timeout=self.cfg.connect_timeout_s)
+        v = Vehicle(conn, hb.get_srcSystem(), hb.get_srcComponent(), speedup=self.cfg.speedup)
+        v.handle(hb)
+        return v
+
+    def _request_streams(self, v: Vehicle) -> None:
+        hz = max(self.cfg.rate_hz, 10.0)
+        for msg_id in (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_ATTITUDE):
+            v.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / hz), check=False,
+                      timeout_sim_s=1.0, retries=2)
+
+    def setup(self) -> None:
+        cfg = self.cfg
+        self.own = self._connect(cfg.follower_url, cfg.follower_sysid)
+        self.leader = self._connect(cfg.leader_url, cfg.leader_sysid)
+        self.peers = [self._connect(u, s) for u, s in cfg.peers]
+        for v in [self.leader, *self.peers]:
+            v.clock = self.own.clock       # stamp arrivals with the follower's sim clock
+        for v in [self.own, self.leader, *self.peers]:
+            self._request_streams(v)
+        self.own.wait_position()
+        self.leader.wait_position()
+        for p in self.peers:
+            p.wait_position()
+        if self.world is not None:
+            self.frame = self.world.frame
+        else:
+            lat, lon, alt = self.leader.tm.lla
+            self.frame = LocalFrame(GeoPoint(float(lat), float(lon), float(alt - self.leader.tm.relative_alt)))
+        if cfg.log_path is not None:
+            self._log_file = open(cfg.log_path, "w", newline="")
+            self._log = csv.writer(self._log_file)
+            self._log.writerow(LOG_COLUMNS)
+        self.say(f"connected follower sysid {self.own.sysid} ({self.own.flavour}) leader sysid "
+                 f"{self.leader.sysid} profile {cfg.profile}")
+
+    def launch(self) -> None:
+        """Arm and take off to ``takeoff_alt_m`` above home, then hand over to the APF."""
+        self.state = "launching"
+        self.own.arm()
+        self.own.takeoff(self.cfg.takeoff_alt_m)
+        self.say(f"launched, climbing to {self.cfg.takeoff_alt_m:g} m")
+
+    # ------------------------------------------------------------------ one tick
+    def _leader_fresh(self, now: float) -> bool:
+        return now - self.leader.tm.last_position_clock_s <= self.cfg.leader_timeout_s
+
+    def tick(self, now: float) -> None:
+        """Compute the APF from the latest telemetry and send one setpoint (or hold)."""
+        cfg, own, lead = self.cfg, self.own, self.leader
+        if self.state == "launching":
+            if own.tm.relative_alt < 0.8 * cfg.takeoff_alt_m:
+                return
+            self.state = "joining"
+        if not self._leader_fresh(now):
+            if self.state != "holding":
+                self.state = "holding"
+                own.set_mode("loiter")
+                self.say(f"leader telemetry lost for {cfg.leader_timeout_s:g} s: loitering")
+            return
+        if self.state == "holding":
+            self.state = "joining"
+            self._offboard_at = None
+            self.say("leader telemetry back: rejoining")
+        frame = self.frame
+        p = own.position_enu(frame)
+        v = own.velocity_enu()
+        lp = lead.position_enu(frame)
+        lv = lead.velocity_enu()
+        # the leader's pitch from its flight path (ATTITUDE.pitch includes angle of attack)
+        lead_pitch = math.atan2(lv[2], max(math.hypot(lv[0], lv[1]), 1.0))
+        fresh_peers = [q for q in self.peers if now - q.tm.last_position_clock_s <= cfg.leader_timeout_s]
+        others_p = np.array([q.position_enu(frame) for q in fresh_peers]).reshape(-1, 3)
+        others_v = np.array([q.velocity_enu() for q in fresh_peers]).reshape(-1, 3)
+        world = self.world if self.world is not None else _EMPTY_WORLD
+        cmd = follower_command(p, v, lp, lv, lead.azimuth_enu(), lead_pitch, cfg.offset[None, :],
+                               world, cfg.limits, cfg.apf, others_p, others_v)
+        vel = cmd.velocity[0]
+        self._send(now, p, vel)
+        self.ticks += 1
+        if self.state == "joining" and cmd.forces.slot_error[0] < 100.0 and self._in_control():
+            self.state = "following"
+            self.say(f"joined: slot error {cmd.forces.slot_error[0]:.0f} m")
+        if self._log is not None:
+            self._write_log(now, p, lp, cmd, others_p)
+
+    def _in_control(self) -> bool:
+        return self.own.in_mode("offboard")
+
+    def _send(self, now: float, p: np.ndarray, vel: np.ndarray) -> None:
+        own, frame = self.own, self.frame
+        if self.cfg.profile == "px4":
+            target = frame.to_geodetic(p + vel / self.cfg.rate_hz)
+            own.send_position_target(target, enu_to_ned(vel))
+            if not own.in_mode("offboard"):
+                if self._offboard_at is None:
+                    self._offboard_at = now + PRESTREAM_S
+                elif now >= self._offboard_at:
+                    own.set_mode("offboard")
+                    self._offboard_at = None
+        else:
+            if not own.in_mode("offboard"):
+                own.set_mode("offboard")          # GUIDED
+            own.reposition(frame.to_geodetic(p + vel * LEAD_S))
+            speed = float(np.linalg.norm(vel))
+            if abs(speed - self._last_speed) > SPEED_DEADBAND_MPS:
+                own.change_speed(speed)
+                self._last_speed = speed
+
+    def _write_log(self, now: float, p, lp, cmd, others_p) -> None:
+        f = cmd.forces
+        peer_d = float(np.min(np.linalg.norm(others_p - p, axis=1))) if len(others_p) else math.nan
+        row = [f"{now:.2f}", self.state, *np.round(p, 2), *np.round(lp, 2), *np.round(f.ideal[0], 2),
+               round(float(f.slot_error[0]), 2), *f.formation[0], *f.leader[0], *f.neighbours[0],
+               *f.threat[0], round(float(f.threat_weight[0]), 3), round(float(f.nearest_threat_m[0]), 2),
+               round(float(np.linalg.norm(lp - p)), 2), peer_d, *np.round(cmd.velocity[0], 3),
+               round(float(np.linalg.norm(cmd.velocity[0])), 3)]
+        self._log.writerow(row)
+
+    # ------------------------------------------------------------------ the loop
+    async def run(self) -> int:
+        """Connect, optionally launch, then tick until stopped; leaves the aircraft loitering."""
+        loop = asyncio.get_running_loop()
+        await loop.run_in_executor(None, self.setup)
+        readable = asyncio.Event()
+        vehicles = [self.own, self.leader, *self.peers]
+        fds = {v.conn.fd for v in vehicles if v.conn.fd is not None}
+        for fd in fds:
+            loop.add_reader(fd, readable.set)
+        try:
+            if self.cfg.launch:
+                self.launch()
+            else:
+                self.state = "joining"
+            period = 1.0 / self.cfg.rate_hz
+            next_tick = self.own.clock()
+            t0 = self.own.clock()
+            last_own_wall = time.monotonic()
+            lost_reported = False
+            last_progress = time.monotonic()
+            while not self._stop:
+                try:
+                    await asyncio.wait_for(readable.wait(), timeout=0.2)
+                except asyncio.TimeoutError:
+                    pass
+                readable.clear()
+                for v in vehicles:
+                    v.pump()
+                now = self.own.clock()
+                if self.own.tm.last_position_wall > last_own_wall:
+                    last_own_wall = self.own.tm.last_position_wall
+                    if lost_reported:
+                        lost_reported = False
+                        self.say("follower vehicle telemetry back")
+                elif (time.monotonic() - last_own_wall) * self.cfg.speedup > self.cfg.leader_timeout_s and not lost_reported:
+                    lost_reported = True
+                    print("event follower vehicle telemetry lost: its own failsafe takes over",
+                          file=self.out, flush=True)
+                if now >= next_tick:
+                    self.tick(now)
+                    next_tick = max(next_tick + period, now - period)
+                if self.cfg.duration_s is not None and now - t0 >= self.cfg.duration_s:
+                    break
+                if self.progress is not None and time.monotonic() - last_progress > 2.0:
+                    last_progress = time.monotonic()
+                    print(f"follower {self.own.sysid}: t={now:.0f} s state {self.state} ticks {self.ticks}",
+                          file=self.progress, flush=True)
+        finally:
+            for fd in fds:
+                loop.remove_reader(fd)
+            self.shutdown()
+        return 0
+
+    def shutdown(self) -> None:
+        """Leave the follower loitering (best effort) and close the log."""
+        try:
+            if hasattr(self, "own") and self.own.tm.armed and self.state != "holding":
+                self.own.set_mode("loiter", timeout_sim_s=5.0)
+                self.say("stopped: loitering")
+        except Exception as err:  # the link may be gone; stopping must still succeed
+            print(f"event stop: could not command loiter ({err})", file=self.out, flush=True)
+        if self._log_file is not None:
+            self._log_file.close()
+            self._log_file = None
+
+
+_EMPTY_WORLD = World((1e9, 1e9, 1e9), (), GeoPoint(0.0, 0.0, 0.0))
+
+
+def run_follower(cfg: FollowerConfig, install_signals: bool = True) -> int:
+    """Run one follower until SIGINT/SIGTERM (or ``duration_s``); returns the exit code."""
+    follower = Follower(cfg)
+
+    async def main() -> int:
+        if install_signals:
+            loop = asyncio.get_running_loop()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.add_signal_handler(sig, follower.stop)
+        return await follower.run()
+
+    return asyncio.run(main())
