@@ -106,6 +106,21 @@ def build_run_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _attach_negative_values(argv: list[str], options: tuple[str, ...]) -> list[str]:
+    """``--home -35.3,149.1,584`` -> ``--home=-35.3,...``: argparse would take a southern
+    latitude for an option, and most of the world's users would trip on it."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        if argv[i] in options and i + 1 < len(argv) and argv[i + 1][:1] == "-" and argv[i + 1][1:2].isdigit():
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Console entry point."""
     argv = sys.argv[1:] if argv is None else argv
@@ -113,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
         from .bench import main as bench_main
         return bench_main(argv[1:])
     parser = build_run_parser()
-    a = parser.parse_args(argv)
+    a = parser.parse_args(_attach_negative_values(argv, ("--home",)))
     last = a.base_port + PORT_STRIDE * (a.vehicles - 1)
     if not 1024 <= a.base_port or last > 65535:
         parser.error(f"--base-port {a.base_port}: ports {a.base_port}..{last} must lie in 1024..65535")

@@ -93,3 +93,10 @@ def test_cli_aircraft_unknown_key(tmp_path):
     f.write_text("cruise_mps = 60\nwing_colour = 3\n")
     r = subprocess.run(CLI + ["--aircraft", str(f)], capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and "wing_colour" in r.stderr and str(f) in r.stderr
+
+
+def test_southern_home_needs_no_equals_sign():
+    from sitl_sim.cli import _attach_negative_values, build_run_parser
+    argv = _attach_negative_values(["--home", "-35.363261,149.165230,584", "--speedup", "5"], ("--home",))
+    a = build_run_parser().parse_args(argv)
+    assert a.home[:3] == (-35.363261, 149.16523, 584.0) and a.speedup == 5.0
