@@ -78,6 +78,7 @@ class FollowerConfig:
     log_path: Path | None = None
     connect_timeout_s: float = 30.0                     # wall seconds to find the vehicles
     duration_s: float | None = None                     # stop after this much sim time (tests)
+    signing_key: bytes | None = None                    # MAVLink 2 signing on every link
 
     def __post_init__(self) -> None:
         if self.profile not in ("px4", "ardupilot"):
@@ -118,7 +119,7 @@ class Follower:
 
     # ------------------------------------------------------------------ set-up
     def _connect(self, url: str, sysid: int | None) -> Vehicle:
-        conn = connect_pymavlink(url)
+        conn = connect_pymavlink(url, signing_key=self.cfg.signing_key)
         hb = wait_heartbeat(conn, sysid, timeout=self.cfg.connect_timeout_s)
         v = Vehicle(conn, hb.get_srcSystem(), hb.get_srcComponent(), speedup=self.cfg.speedup)
         v.handle(hb)

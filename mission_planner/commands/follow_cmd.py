@@ -32,6 +32,7 @@ def parse_peer(text: str) -> tuple[str, int | None]:
 
 def _run(args: argparse.Namespace) -> int:
     from ..follower import FollowerConfig, run_follower
+    from ..mavlink.signing import read_signing_key
     from ..scenario import AircraftLimits, load_scenario
 
     world, limits, offset = None, AircraftLimits(), None
@@ -49,6 +50,7 @@ def _run(args: argparse.Namespace) -> int:
         offset = np.array([150.0, -150.0, -150.0])    # the paper's slot
     if args.speedup <= 0:
         raise InputError(f"must be > 0, got {args.speedup}", field="--speedup")
+    key = read_signing_key(args.signing_key) if args.signing_key else None
     cfg = FollowerConfig(
         leader_url=args.leader, follower_url=args.follower, offset=offset,
         leader_sysid=args.leader_sysid, follower_sysid=args.follower_sysid,
@@ -56,7 +58,7 @@ def _run(args: argparse.Namespace) -> int:
         leader_timeout_s=args.leader_timeout, speedup=args.speedup, world=world, limits=limits,
         launch=args.launch, takeoff_alt_m=args.takeoff_alt,
         log_path=Path(args.log) if args.log else None, duration_s=args.duration,
-        connect_timeout_s=args.connect_timeout)
+        connect_timeout_s=args.connect_timeout, signing_key=key)
     return run_follower(cfg)
 
 
@@ -84,4 +86,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S sim seconds")
     p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
                    help="wall seconds to wait for each vehicle's heartbeat (30)")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing key for every link (32 raw bytes or 64 hex digits, "
+                        "the file sitl-sim --signing-key reads)")
     p.set_defaults(func=_run)

@@ -136,8 +136,14 @@ def to_mavsdk(url: str) -> str:
 
 
 def connect_pymavlink(url: str, source_system: int = GCS_SYSTEM_ID,
-                      source_component: int = GCS_COMPONENT_ID, **kwargs: Any):
-    """Open a pymavlink connection (MAVLink 2, ardupilotmega dialect which includes common)."""
+                      source_component: int = GCS_COMPONENT_ID, *, signing_key: bytes | None = None,
+                      **kwargs: Any):
+    """Open a pymavlink connection (MAVLink 2, ardupilotmega dialect which includes common).
+
+    With ``signing_key`` (32 bytes, see ``signing.read_signing_key``) every frame sent is signed
+    and every frame received must carry a valid, fresh signature: unsigned or forged frames from
+    the network come out as BAD_DATA, which every reader here skips.
+    """
     import os
     os.environ.setdefault("MAVLINK20", "1")     # read by pymavlink when it loads the dialect
     from pymavlink import mavutil
@@ -156,6 +162,13 @@ def connect_pymavlink(url: str, source_system: int = GCS_SYSTEM_ID,
     except OSError as e:
         raise LinkError(f"cannot open {ep}: {e.strerror or e}") from None
     conn.endpoint = ep            # for error messages further up
+    if signing_key is not None:
+        from .signing import enable_signing
+        try:
+            enable_signing(conn, signing_key)
+        except ValueError:
+            conn.close()
+            raise
     return conn
 
 
