@@ -19,6 +19,7 @@ COMMANDS = [
     "mission_planner.commands.mission_cmd",
     "mission_planner.commands.formation_cmd",
     "mission_planner.commands.follow_cmd",
+    "mission_planner.commands.demo_cmd",
 ]
 
 

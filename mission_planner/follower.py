@@ -75,6 +75,7 @@ class FollowerConfig:
     apf: ApfParams = field(default_factory=ApfParams)
     launch: bool = False
     takeoff_alt_m: float = 300.0
+    join_min_leader_alt_m: float = 300.0                # join only once the leader is this high
     log_path: Path | None = None
     connect_timeout_s: float = 30.0                     # wall seconds to find the vehicles
     duration_s: float | None = None                     # stop after this much sim time (tests)
@@ -96,7 +97,8 @@ class Follower:
                  progress: IO[str] | None = sys.stderr) -> None:
         self.cfg = cfg
         self.out, self.progress = out, progress
-        self.state = "starting"        # starting -> launching -> joining -> following <-> holding
+        # starting -> [launching -> waiting ->] joining -> following <-> holding
+        self.state = "starting"
         self.ticks = 0
         self.events: list[tuple[float, str]] = []
         self._stop = False
@@ -173,7 +175,13 @@ class Follower:
         if self.state == "launching":
             if own.tm.relative_alt < 0.8 * cfg.takeoff_alt_m:
                 return
+            self.state = "waiting"
+        if self.state == "waiting":
+            # a slot below a leader still on the runway is underground: join once it is up
+            if lead.tm.relative_alt < cfg.join_min_leader_alt_m:
+                return
             self.state = "joining"
+            self.say(f"leader at {lead.tm.relative_alt:.0f} m: joining")
         if not self._leader_fresh(now):
             if self.state != "holding":
                 self.state = "holding"
@@ -253,7 +261,7 @@ class Follower:
             if self.cfg.launch:
                 self.launch()
             else:
-                self.state = "joining"
+                self.state = "waiting"
             period = 1.0 / self.cfg.rate_hz
             next_tick = self.own.clock()
             t0 = self.own.clock()

@@ -44,7 +44,7 @@ __all__ = [
     "mission_for_scenario", "command_name", "frame_name", "is_known_command", "is_known_frame",
     "has_position",
     "MAV_CMD_NAV_WAYPOINT", "MAV_CMD_NAV_LOITER_UNLIM", "MAV_CMD_NAV_RETURN_TO_LAUNCH",
-    "MAV_CMD_NAV_LAND", "MAV_CMD_NAV_TAKEOFF", "MAV_CMD_DO_CHANGE_SPEED",
+    "MAV_CMD_NAV_LAND", "MAV_CMD_NAV_TAKEOFF", "MAV_CMD_DO_CHANGE_SPEED", "MAV_CMD_NAV_LOITER_TO_ALT",
     "MAV_FRAME_GLOBAL", "MAV_FRAME_MISSION", "MAV_FRAME_GLOBAL_RELATIVE_ALT",
     "MAV_FRAME_GLOBAL_INT", "MAV_FRAME_GLOBAL_RELATIVE_ALT_INT",
 ]
@@ -56,6 +56,7 @@ MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
 MAV_CMD_NAV_LAND = 21
 MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_DO_CHANGE_SPEED = 178
+MAV_CMD_NAV_LOITER_TO_ALT = 31
 MAV_FRAME_GLOBAL = 0
 MAV_FRAME_MISSION = 2
 MAV_FRAME_GLOBAL_RELATIVE_ALT = 3
@@ -250,19 +251,29 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
                            change_speed: bool = True, home: GeoPoint | None = None,
                            takeoff_pitch_deg: float = 10.0,
                            loiter_radius_m: float = 0.0,
-                           acceptance_radius_m: float = 0.0) -> Mission:
+                           acceptance_radius_m: float = 0.0,
+                           climb_out: Literal["direct", "loiter"] = "direct",
+                           takeoff_alt_m: float = 100.0) -> Mission:
     """Turn a planned path (``(W, 3)`` ENU metres) into a ``Mission``.
 
     ``frame`` is the ``LocalFrame`` of the ENU coordinates, or a ``World`` (its frame, and its
     threats become the ``.plan`` fence). ``home`` defaults to the frame's origin (the scenario's
     home): the reference of every relative altitude, and where the SITL vehicles keep home.
     ``loiter_radius_m``/``acceptance_radius_m`` of 0 leave the vehicle's defaults.
+
+    ``climb_out="direct"``: NAV_TAKEOFF straight to the first waypoint's altitude. ``"loiter"``
+    (for a launch from the ground below the first waypoint): NAV_TAKEOFF to ``takeoff_alt_m``,
+    then NAV_LOITER_TO_ALT circling the first waypoint up to its altitude, then the rest of the
+    path -- a fixed wing cannot climb hundreds of metres on the spot, and a straight climb-out
+    would overfly the start and have to turn back through whatever lies beyond it.
     """
     wp = np.asarray(waypoints_enu, dtype=float)
     if wp.ndim != 2 or wp.shape[1] != 3 or len(wp) < 1:
         raise ValueError(f"waypoints must be a non-empty (W, 3) array, got shape {wp.shape}")
     if not np.all(np.isfinite(wp)):
         raise ValueError("waypoints contain non-finite values")
+    if climb_out not in ("direct", "loiter"):
+        raise ValueError(f"climb_out must be 'direct' or 'loiter', got {climb_out!r}")
     if end not in ("loiter", "rtl", "land"):
         raise ValueError(f"end must be 'loiter', 'rtl' or 'land', got {end!r}")
     if change_speed and (cruise_mps is None or not cruise_mps > 0):
@@ -290,13 +301,22 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
             if math.hypot(d[0], d[1]) > 0:
                 azimuth = math.atan2(d[1], d[0])
                 yaw_deg = math.degrees(float(enu_azimuth_to_ned_yaw(azimuth))) % 360.0
+        first = pos(0)
+        if climb_out == "loiter":
+            first["z"] = min(float(takeoff_alt_m), first["z"])
         items.append(MissionItem(0, rel, MAV_CMD_NAV_TAKEOFF, param1=takeoff_pitch_deg,
-                                 param4=yaw_deg, **pos(0)))
+                                 param4=yaw_deg, **first))
     if change_speed:
         # param1 0 = airspeed (a fixed wing flies airspeed), param3 -1 = throttle unchanged.
         items.append(MissionItem(0, MAV_FRAME_MISSION, MAV_CMD_DO_CHANGE_SPEED, param1=0.0,
                                  param2=float(cruise_mps), param3=-1.0))
-    for i in range(len(wp)):
+    start = 0
+    if climb_out == "loiter" and takeoff:
+        # param1 1: leave only when heading toward the next waypoint; param2 radius (0 = default)
+        items.append(MissionItem(0, rel, MAV_CMD_NAV_LOITER_TO_ALT, param1=1.0,
+                                 param2=loiter_radius_m, **pos(0)))
+        start = 1 if len(wp) > 1 else 0
+    for i in range(start, len(wp)):
         items.append(MissionItem(0, rel, MAV_CMD_NAV_WAYPOINT, param2=acceptance_radius_m, **pos(i)))
     last = len(wp) - 1
     if end == "loiter":
@@ -313,12 +333,23 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
 
 def mission_for_scenario(waypoints_enu: np.ndarray, scenario: "Scenario", *,
                          end: Literal["loiter", "rtl", "land"] = "loiter",
-                         change_speed: bool = True, takeoff: bool = True) -> Mission:
+                         change_speed: bool = True, takeoff: bool = True,
+                         launch_below_start: bool = False) -> Mission:
     """``mission_from_waypoints`` with the scenario's world, cruise speed, climb angle and a loiter
-    radius the aircraft can fly (1.2 x its minimum turn radius at cruise)."""
+    radius the aircraft can fly (1.2 x its minimum turn radius at cruise).
+
+    ``launch_below_start``: the aircraft takes off from the ground point below the first
+    waypoint (which becomes the mission's home) and circles up to it (``climb_out="loiter"``).
+    """
     a = scenario.aircraft
+    home = None
+    if launch_below_start:
+        wp0 = np.asarray(waypoints_enu, dtype=float)[0]
+        lat, lon, alt = scenario.world.frame.to_geodetic(np.array([wp0[0], wp0[1], 0.0]))
+        home = GeoPoint(float(lat), float(lon), float(alt))
     return mission_from_waypoints(
         waypoints_enu, scenario.world, cruise_mps=a.cruise_mps, takeoff=takeoff, end=end,
-        change_speed=change_speed,
+        change_speed=change_speed, home=home,
         takeoff_pitch_deg=round(math.degrees(math.atan(a.climb_gradient)), 1),
-        loiter_radius_m=float(math.ceil(1.2 / a.kappa_max)))
+        loiter_radius_m=float(math.ceil(1.2 / a.kappa_max)),
+        climb_out="loiter" if launch_below_start else "direct")

@@ -1,0 +1,47 @@
+"""`mission-planner demo`: SITL + planner + upload + leader + followers + report, in one command."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+__all__ = ["register"]
+
+
+def _run(args: argparse.Namespace) -> int:
+    from ..demo import DemoConfig, run_demo, summary_table
+
+    cfg = DemoConfig(scenario=Path(args.scenario), followers=args.followers, speedup=args.speedup,
+                     planner=args.planner, seed=args.seed, budget_s=args.budget_s, out=Path(args.out),
+                     flavour=args.flavour, base_port=args.base_port,
+                     formation_aware=not args.no_formation_aware, rate_hz=args.rate,
+                     signing_key=Path(args.signing_key) if args.signing_key else None,
+                     draw=not args.no_plots)
+    report = run_demo(cfg)
+    print(summary_table(report))
+    print(f"wrote {cfg.out}/report.json, tracks.png, forces.png, tracks.kml, mission.plan")
+    ok = report["mission_completed"] and report["threat_entries"] == 0
+    return 0 if ok else 1
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="run the whole loop on the bundled SITL and write a report",
+                       description="Starts sitl-sim with 1 + N aircraft, plans the leader's path, "
+                       "uploads and verifies the mission, flies the leader in AUTO with one "
+                       "`follow` process per follower, and writes report.json, tracks.png, "
+                       "forces.png, tracks.kml and mission.plan to --out.")
+    p.add_argument("scenario", nargs="?", default="missions/scenario1.toml")
+    p.add_argument("--followers", type=int, default=1)
+    p.add_argument("--speedup", type=float, default=40.0, help="sim seconds per wall second (40)")
+    p.add_argument("--planner", choices=("improved", "rrtstar", "rrt"), default="improved")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--budget-s", type=float, default=1.0, help="planning budget, wall seconds (1)")
+    p.add_argument("--out", default="demo-out", metavar="DIR")
+    p.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4",
+                   help="autopilot flavour of the SITL aircraft and the followers' output profile")
+    p.add_argument("--base-port", type=int, default=14660, help="UDP port of the leader (14660)")
+    p.add_argument("--rate", type=float, default=10.0, help="follower ticks per sim second (10)")
+    p.add_argument("--no-formation-aware", action="store_true",
+                   help="plan with the bare buffer (the paper's setting)")
+    p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key for every link")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.set_defaults(func=_run)
