@@ -68,6 +68,7 @@ aircraft that must swap sides).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -205,10 +206,21 @@ def rotation_matrices(azimuth: np.ndarray | float, pitch: np.ndarray | float = 0
     raise ValueError(f"rotation must be 'geometric' or 'paper', got {rotation!r}")
 
 
+def _rotation(azimuth: float, pitch: float, rotation: str) -> np.ndarray:
+    """One rotation of ``rotation_matrices``, in scalar code (the per-tick path)."""
+    t = float(azimuth) - math.pi / 2.0
+    cy, sy, cp, sp = math.cos(t), math.sin(t), math.cos(float(pitch)), math.sin(float(pitch))
+    if rotation == "geometric":                     # R_Yaw . R_Pitch
+        return np.array([[cy, -sy * cp, sy * sp], [sy, cy * cp, -cy * sp], [0.0, sp, cp]])
+    if rotation == "paper":                         # R_Pitch . R_Yaw
+        return np.array([[cy, -sy, 0.0], [cp * sy, cp * cy, -sp], [sp * sy, sp * cy, cp]])
+    raise ValueError(f"rotation must be 'geometric' or 'paper', got {rotation!r}")
+
+
 def ideal_positions(lead_pos: np.ndarray, lead_azimuth: float, lead_pitch: float,
                     offsets: np.ndarray, rotation: str = "geometric") -> np.ndarray:
     """Ideal follower positions ``(F, 3)`` for body-frame offsets ``(F, 3)`` of one leader."""
-    r = rotation_matrices(lead_azimuth, lead_pitch, rotation)[0]
+    r = _rotation(lead_azimuth, lead_pitch, rotation)
     return np.asarray(lead_pos, dtype=float)[None, :] + np.asarray(offsets, dtype=float).reshape(-1, 3) @ r.T
 
 

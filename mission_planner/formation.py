@@ -231,11 +231,7 @@ def fly_formation(sc: Scenario, leader: LeaderTrajectory, offsets: np.ndarray,
     d_off = world0.threat_distances(ideal.reshape(-1, 3)).reshape(T, nf, -1)
     near_off = d_off.min(axis=2) if d_off.shape[2] else np.full((T, nf), np.inf)
     shell_off = near_off <= params.delta_r_m
-    rate_off = np.gradient(np.unwrap(np.stack(
-        [np.arctan2(np.gradient(ideal[:, i, 1]), np.gradient(ideal[:, i, 0])) for i in range(nf)],
-        axis=1), axis=0), dt, axis=0) if T > 2 else np.zeros((T, nf))
-
-    def metrics(track: np.ndarray, near: np.ndarray, shell: np.ndarray, rates: np.ndarray) -> dict:
+    def metrics(track: np.ndarray, near: np.ndarray, shell: np.ndarray, rates: np.ndarray | None) -> dict:
         allp = np.concatenate([leader.p[:, None, :], track], axis=1)           # (T, 1+F, 3)
         dd = np.linalg.norm(allp[:, :, None, :] - allp[:, None, :, :], axis=-1)
         iu = np.triu_indices(1 + nf, 1)
@@ -246,8 +242,9 @@ def fly_formation(sc: Scenario, leader: LeaderTrajectory, offsets: np.ndarray,
             "max_formation_error_m": float(err.max()),
             "min_separation_m": float(dd[:, iu[0], iu[1]].min()),
             "shell_toggles_per_min": float(np.count_nonzero(shell[1:] != shell[:-1]) / nf / minutes),
-            "turn_reversals_per_min": float(sum(_reversals(rates[:, i], config.reversal_frac * omega_max)
-                                                for i in range(nf)) / nf / minutes),
+            # a rigid copy is not flown: it has no turn rate of its own
+            "turn_reversals_per_min": None if rates is None else float(sum(
+                _reversals(rates[:, i], config.reversal_frac * omega_max) for i in range(nf)) / nf / minutes),
             "threat_entries": int(np.count_nonzero((near[1:] < 0) & (near[:-1] >= 0))
                                   + np.count_nonzero(near[0] < 0)),
             "time_in_shell_frac": float(shell.mean()),
@@ -255,7 +252,7 @@ def fly_formation(sc: Scenario, leader: LeaderTrajectory, offsets: np.ndarray,
 
     on = metrics(pos, near_on, shell_on, rate)
     on["separation_override_frac"] = float(override.mean())
-    off = metrics(ideal, near_off, shell_off, rate_off)
+    off = metrics(ideal, near_off, shell_off, None)
     series = None
     if record:
         series = {"t": leader.t, "leader": leader.p, "on": pos, "off": ideal, "near_on": near_on,
@@ -309,7 +306,8 @@ def summarise(runs: Sequence[RunResult]) -> dict:
             "shell_toggles_per_min": float(np.mean([r["shell_toggles_per_min"] for r in rs])),
             "mean_min_threat_distance_m": float(mins.mean()),
             "max_shell_toggles_per_min": float(max(r["shell_toggles_per_min"] for r in rs)),
-            "turn_reversals_per_min": float(np.mean([r["turn_reversals_per_min"] for r in rs])),
+            "turn_reversals_per_min": (None if rs[0]["turn_reversals_per_min"] is None else
+                                       float(np.mean([r["turn_reversals_per_min"] for r in rs]))),
             "max_formation_error_m": float(max(r["max_formation_error_m"] for r in rs)),
             "threat_entries": int(sum(r["threat_entries"] for r in rs)),
             "runs_below_200m": int(np.count_nonzero(mins < 200.0)),
@@ -385,18 +383,22 @@ def run_study(scenarios: Sequence[str | Scenario], planners: Sequence[str] = ("i
 
 # ---------------------------------------------------------------------------- tables
 def table3(records: Sequence[dict]) -> str:
-    """The paper's Table 3 shape, one row per record."""
+    """The paper's Table 3 shape, one row per record, plus the APF-on chattering (shell toggles
+    and turn reversals per minute), formation RMS and minimum separation. Improvement is the
+    paper's (on - off) / off, or the difference in metres when the copy reaches a threat."""
     head = (f"{'Scenario':<14}{'Planner':<10}{'Min dist APF off':>17}{'Min dist APF on':>16}"
-            f"{'Improvement':>13}{'Std off':>9}{'Std on':>8}{'Toggles/min on':>16}{'RMS on':>8}"
-            f"{'Min sep on':>11}")
+            f"{'Improvement':>13}{'Std off':>9}{'Std on':>8}{'Toggles/min':>12}{'Rev/min':>8}"
+            f"{'RMS on':>8}{'Min sep on':>11}")
     lines = [head, "-" * len(head)]
     for r in records:
         off, on = r["apf_off"], r["apf_on"]
         a, b = off["min_threat_distance_m"], on["min_threat_distance_m"]
-        imp = f"{(b - a) / abs(a) * 100:.1f} %" if abs(a) > 1e-9 else "n/a"
+        # the paper's (on - off) / off; meaningless once the copy touches or enters a threat
+        imp = f"{(b - a) / a * 100:.1f} %" if a > 1.0 else f"{b - a:+.0f} m"
         lines.append(f"{r['scenario']:<14}{r['planner']:<10}{a:>15.0f} m{b:>14.0f} m{imp:>13}"
                      f"{off['std_nearest_threat_m']:>7.1f} m{on['std_nearest_threat_m']:>6.1f} m"
-                     f"{on['shell_toggles_per_min']:>16.1f}{on['formation_rms_m']:>6.0f} m"
+                     f"{on['shell_toggles_per_min']:>12.1f}{on['turn_reversals_per_min']:>8.1f}"
+                     f"{on['formation_rms_m']:>6.0f} m"
                      f"{on['min_separation_m']:>9.0f} m")
     return "\n".join(lines)
 

@@ -246,3 +246,11 @@ def test_params_validate():
         ApfParams(rotation="xyz")
     with pytest.raises(ValueError):
         ApfParams(k_p=0.0)
+
+
+def test_scalar_rotation_matches_the_matrix_products():
+    rng = np.random.default_rng(3)
+    for az, th in rng.uniform(-3, 3, (20, 2)):
+        for order in ("geometric", "paper"):
+            np.testing.assert_allclose(apf._rotation(az, th, order),
+                                       apf.rotation_matrices(az, th, order)[0], atol=1e-12)
