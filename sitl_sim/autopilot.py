@@ -322,9 +322,13 @@ class Autopilot:
         target = self._nav[seq]
         if target is not None and math.isnan(target[0]):
             target = (s.n, s.e, target[2])
-        prev = self._item.get("target") if self._item.get("kind") == C.MAV_CMD_NAV_WAYPOINT else None
-        self._item = {"kind": it.command, "item": it, "target": target, "start": (s.n, s.e) if prev is None
-                      else (prev[0], prev[1]), "arrived": None, "reached": False}
+        # the leg starts at the previous waypoint; re-entering the same item (MISSION_START after
+        # SET_CURRENT, a mode change) must not make it a zero-length leg that can never be passed
+        prev = (self._item.get("target") if self._item.get("kind") == C.MAV_CMD_NAV_WAYPOINT
+                and self._item.get("seq") != seq else None)
+        self._item = {"kind": it.command, "item": it, "seq": seq, "target": target,
+                      "start": (s.n, s.e) if prev is None else (prev[0], prev[1]),
+                      "arrived": None, "reached": False}
         if it.command == C.MAV_CMD_NAV_TAKEOFF:
             self._begin_takeoff(max(it.z - self.frame.alt0 if it.frame in AMSL_FRAMES else it.z, 1.0))
         self.events.append(("current", seq))
