@@ -36,8 +36,8 @@ class FakeVehicle:
 
     def __init__(self, sysid: int = 1, *, reject: tuple[int, int] | None = None,
                  legacy: bool = False, mangle=None, silent: bool = False,
-                 rerequest_s: float = 0.5) -> None:
-        self.sysid, self.reject, self.legacy = sysid, reject, legacy
+                 rerequest_s: float = 0.5, repeat_ack: bool = True) -> None:
+        self.sysid, self.reject, self.legacy, self.repeat_ack = sysid, reject, legacy, repeat_ack
         self.mangle, self.silent, self.rerequest_s = mangle, silent, rerequest_s
         self.mav = mavlink.MAVLink(_Sink(), srcSystem=sysid, srcComponent=1)
         self.stored: list[MissionItem] = []
@@ -66,7 +66,7 @@ class FakeVehicle:
         if t in ("MISSION_ITEM_INT", "MISSION_ITEM"):
             if self.receiving is None:
                 # A duplicate of the last item after completion: the ACK was lost, repeat it.
-                if self.stored and m.seq == len(self.stored) - 1:
+                if self.repeat_ack and self.stored and m.seq == len(self.stored) - 1:
                     return [self.mav.mission_ack_encode(255, 190, 0)]
                 return []
             self.last_rx, self.rerequests = now, 0
@@ -258,6 +258,41 @@ def test_stale_accepted_ack_is_not_success():
     v.handle = handle
     with pytest.raises(LinkError, match="incomplete"):
         _client(conn).upload(items)
+
+
+class _DropFinalAck(FakeConn):
+    """Loses every ACCEPTED MISSION_ACK on the way back (the vehicle never repeats it)."""
+
+    def _deliver(self, replies):
+        super()._deliver([r for r in replies if not (r.get_type() == "MISSION_ACK" and r.type == 0)])
+
+
+def test_lost_final_ack_is_settled_by_the_download():
+    items = _mission(10).for_flavour("px4")
+    conn = _DropFinalAck(FakeVehicle(repeat_ack=False))
+    c = _client(conn)
+    with pytest.raises(LinkError, match="no MISSION_ACK"):
+        c.upload(items)                            # alone, an upload without its ACK is not success
+    conn2 = _DropFinalAck(FakeVehicle(repeat_ack=False))
+    got = upload_and_verify(_client(conn2), items)
+    assert got == items and conn2.vehicle.stored == items
+
+
+def test_lost_final_ack_and_no_commit_is_not_success():
+    """All items sent, no ACK, and the vehicle did not keep them: the download shows it."""
+    items = _mission(10).for_flavour("px4")
+    v = FakeVehicle(repeat_ack=False)
+    conn = _DropFinalAck(v)
+    orig = v.handle
+
+    def handle(m, now):
+        out = orig(m, now)
+        if m.get_type() == "MISSION_ITEM_INT" and m.seq == len(items) - 1:
+            v.stored = []                          # the vehicle "forgot" the mission
+        return out
+    v.handle = handle
+    with pytest.raises(MissionMismatch, match=f"vehicle holds 0 items, {len(items)} were sent"):
+        upload_and_verify(_client(conn), items, attempts=2)
 
 
 def test_mismatch_is_reported_never_success():

@@ -10,11 +10,15 @@ Upload (https://mavlink.io/en/services/mission.html)::
 * Every request is answered with the item it names, whether new, repeated (the vehicle lost our
   item) or out of sequence: the vehicle drives the transfer.
 * After an item, when neither the next request nor the ACK comes within ``item_timeout_s``, the
-  item is resent (it or the vehicle's next request was lost; a vehicle answers a duplicate by
-  re-requesting). At most ``max_retries`` resends in a row and at most ``overall_timeout_s``
-  without progress, else ``LinkError``.
+  item is resent (it, or the vehicle's next request, was lost). The vehicle drives the item
+  retries (it re-requests on its own timeout, and cancels after its own bound), so any message
+  request from it resets our clock: we give up after ``max_retries`` resends in a row or
+  ``overall_timeout_s`` without a word from the vehicle (``LinkError``), and after
+  ``MAX_REREQUESTS`` requests for one item.
 * Only an ACCEPTED ACK after the last item has been requested ends an upload successfully; an
-  earlier ACCEPTED (a stale ACK from an older transfer) is ignored. An error ACK is a
+  earlier ACCEPTED (a stale ACK from an older transfer) is ignored. A lost final ACK (vehicles
+  do not repeat it) is ``UploadUnconfirmed``: ``upload_and_verify`` then lets the download
+  decide, never the upload alone. An error ACK is a
   ``VehicleError`` naming the item; ``MAV_MISSION_INVALID_SEQUENCE`` only says an item crossed a
   request and the transfer goes on; ``MAV_MISSION_OPERATION_CANCELLED`` (the vehicle gave up) is
   a ``LinkError``, retried like a timeout.
@@ -41,7 +45,7 @@ from ..mission import (MAV_CMD_NAV_WAYPOINT, MissionItem, command_name, frame_na
                        has_position)
 
 __all__ = [
-    "TransferConfig", "PymavlinkMissionClient", "MissionClient", "MissionMismatch",
+    "TransferConfig", "PymavlinkMissionClient", "MissionClient", "MissionMismatch", "UploadUnconfirmed",
     "upload", "download", "differences", "verify", "upload_and_verify", "mission_result_name",
 ]
 
@@ -51,6 +55,8 @@ MAV_MISSION_ACCEPTED = 0
 MAV_MISSION_INVALID_SEQUENCE = 13
 MAV_MISSION_OPERATION_CANCELLED = 15
 MAV_MISSION_TYPE_MISSION = 0
+#: Bound on repeated requests for one item (a vehicle that never moves on).
+MAX_REREQUESTS = 20
 
 
 @dataclass(frozen=True)
@@ -68,6 +74,10 @@ def mission_result_name(code: int) -> str:
     from pymavlink.dialects.v20 import ardupilotmega
     e = ardupilotmega.enums["MAV_MISSION_RESULT"].get(code)
     return e.name if e is not None else f"MAV_MISSION_RESULT {code}"
+
+
+class UploadUnconfirmed(LinkError):
+    """Every item was sent but the final MISSION_ACK never came: only a download can tell."""
 
 
 class MissionMismatch(VehicleError):
@@ -212,22 +222,26 @@ class PymavlinkMissionClient:
         self.progress(f"upload: MISSION_COUNT {n} to {self._where()}")
         last_sent: int | None = None          # seq of the last item sent; None: only COUNT so far
         highest = -1                          # highest seq requested so far
-        retries = 0
+        retries = 0                           # our resends since the vehicle last spoke
+        asked = 0                             # requests for the current highest seq
         now = self.clock()
-        last_progress, deadline = now, now + cfg.item_timeout_s
+        last_heard, deadline = now, now + cfg.item_timeout_s
         types = ["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"]
         while True:
-            m = self._recv(types, min(deadline, last_progress + cfg.overall_timeout_s))
+            m = self._recv(types, min(deadline, last_heard + cfg.overall_timeout_s))
             now = self.clock()
             if m is None:
-                stalled = now - last_progress >= cfg.overall_timeout_s
-                if stalled or retries >= cfg.max_retries:
+                if now - last_heard >= cfg.overall_timeout_s or retries >= cfg.max_retries:
+                    where = (f"({retries} resends, {now - last_heard:.1f} s without a word from "
+                             f"the vehicle)")
+                    if last_sent is not None and highest == n - 1:
+                        raise UploadUnconfirmed(
+                            f"upload to {self._where()}: all {n} items sent but no MISSION_ACK "
+                            f"came {where}")
                     waiting = ("the first MISSION_REQUEST" if last_sent is None else
-                               "MISSION_ACK" if highest == n - 1 else
                                f"the request for item {highest + 1}")
                     raise LinkError(
-                        f"upload to {self._where()} timed out waiting for {waiting} "
-                        f"({retries} resends, {now - last_progress:.1f} s without progress); "
+                        f"upload to {self._where()} timed out waiting for {waiting} {where}; "
                         f"incomplete: the vehicle requested {highest + 1} of {n} items")
                 retries += 1
                 if last_sent is None:
@@ -258,12 +272,20 @@ class PymavlinkMissionClient:
             if not 0 <= seq < n:
                 self.progress(f"upload: ignoring a request for item {seq} (mission has {n})")
                 continue
-            self._send_item(items[seq])
-            last_sent = seq
+            # A request, new or repeated, shows the vehicle is still driving the transfer (it
+            # re-requests on its own timeout, within its own retry bound, then cancels).
+            last_heard, retries = now, 0
             if seq > highest:
-                highest, retries, last_progress = seq, 0, now
+                highest, asked = seq, 0
                 if seq % 25 == 0 or seq == n - 1:
                     self.progress(f"upload: item {seq + 1}/{n}")
+            elif seq == highest:
+                asked += 1
+                if asked > MAX_REREQUESTS:
+                    raise LinkError(f"upload to {self._where()}: the vehicle requested item {seq} "
+                                    f"{asked} times; giving up")
+            self._send_item(items[seq])
+            last_sent = seq
             deadline = now + cfg.item_timeout_s
 
     # -- download
@@ -345,9 +367,9 @@ def upload_and_verify(client: MissionClient, items: Sequence[MissionItem], *,
                       progress: Progress | None = None) -> list[MissionItem]:
     """Upload, download, verify; return the downloaded items only when they match exactly.
 
-    A step that times out (``LinkError``) is tried again, up to ``attempts`` times each; a
-    mismatch re-runs the upload once per remaining attempt; a rejection (``VehicleError``) is
-    final. The last error is raised when attempts run out.
+    A step that times out (``LinkError``) is tried again, up to ``attempts`` times each; an
+    upload whose final ACK was lost is judged by the download; a mismatch re-runs the upload
+    (within the same ``attempts``); a rejection (``VehicleError``) is final. The last error is raised when attempts run out.
     """
     say = progress or (lambda s: None)
     items = list(items)
@@ -357,7 +379,10 @@ def upload_and_verify(client: MissionClient, items: Sequence[MissionItem], *,
         try:
             if not uploaded:
                 uploads += 1
-                client.upload(items)
+                try:
+                    client.upload(items)
+                except UploadUnconfirmed as e:
+                    say(f"{e}; checking by download")
                 uploaded = True
             downloads += 1
             got = client.download()
