@@ -33,9 +33,29 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 
+#: options whose value is a comma-separated vector that may start with a minus sign
+VECTOR_OPTIONS = ("--offset",)
+
+
+def attach_negative_values(argv: list[str], options: tuple[str, ...] = VECTOR_OPTIONS) -> list[str]:
+    """``--offset -150,-150,-150`` -> ``--offset=-150,...``: argparse would read the value as an
+    option (it only accepts a single negative number as a value)."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        a = argv[i]
+        if a in options and i + 1 < len(argv) and argv[i + 1][:1] == "-" and argv[i + 1][1:2].isdigit():
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(a)
+            i += 1
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(attach_negative_values(sys.argv[1:] if argv is None else list(argv)))
     try:
         return int(args.func(args) or 0)
     except MissionPlannerError as err:

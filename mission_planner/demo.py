@@ -28,7 +28,7 @@ import numpy as np
 
 from .apf import heading_and_pitch, ideal_positions
 from .atomic import write_text_atomic
-from .errors import InputError, LinkError, MissionPlannerError
+from .errors import InputError, MissionPlannerError
 from .formation import formation_slots
 from .frames import enu_azimuth_to_ned_yaw
 from .mavlink.link import connect_pymavlink, wait_heartbeat
@@ -256,7 +256,7 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
             peers = [u for j, u in enumerate(urls[1:]) if j != i]
             argv = [sys.executable, "-m", "mission_planner.cli", "follow", "--leader", urls[0],
                     "--follower", urls[i + 1], "--leader-sysid", "1", "--follower-sysid", str(i + 2),
-                    "--scenario", str(cfg.scenario), "--offset", ",".join(f"{x:g}" for x in offsets[i]),
+                    "--scenario", str(cfg.scenario), "--offset=" + ",".join(f"{x:g}" for x in offsets[i]),
                     "--profile", cfg.flavour, "--rate", f"{cfg.rate_hz:g}", "--speedup", f"{cfg.speedup:g}",
                     "--launch", "--takeoff-alt", f"{FOLLOWER_TAKEOFF_M:g}", "--log", str(logs[i])]
             for j, u in enumerate(urls[1:]):
@@ -286,8 +286,10 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
             if now - t_start > max_sim_s:
                 _say(f"demo: leader did not finish within {max_sim_s:.0f} sim-s", stream)
                 break
-            if not sim.alive():
-                raise LinkError("sitl-sim exited unexpectedly (see processes.log)")
+            for child in kids.children:
+                if not child.alive():
+                    raise MissionPlannerError(f"{child.name} exited with code {child.proc.returncode} "
+                                              f"(see {out / 'processes.log'})")
             if time.monotonic() - last_print > 1.0:
                 last_print = time.monotonic()
                 p = leader_track.p[-1] if leader_track.p else np.zeros(3)

@@ -35,7 +35,7 @@ from typing import IO, Callable
 import numpy as np
 
 from .apf import ApfParams, follower_command
-from .errors import InputError
+from .errors import InputError, LinkError, VehicleError
 from .frames import GeoPoint, LocalFrame, enu_to_ned
 from .mavlink.link import connect_pymavlink, wait_heartbeat
 from .mavlink.vehicle import Vehicle, mavlink
@@ -106,6 +106,7 @@ class Follower:
         self._log_file: IO[str] | None = None
         self._last_speed = -1.0
         self._offboard_at: float | None = None
+        self._next_mode_try = 0.0
         self.frame: LocalFrame | None = None
         self.world: World | None = cfg.world.inflated(0.0) if cfg.world is not None else None
 
@@ -185,8 +186,11 @@ class Follower:
         if not self._leader_fresh(now):
             if self.state != "holding":
                 self.state = "holding"
-                own.set_mode("loiter")
                 self.say(f"leader telemetry lost for {cfg.leader_timeout_s:g} s: loitering")
+                self._next_mode_try = now
+            if not own.in_mode("loiter") and now >= self._next_mode_try:
+                self._next_mode_try = now + 1.0
+                self._try_mode("loiter")
             return
         if self.state == "holding":
             self.state = "joining"
@@ -214,6 +218,16 @@ class Follower:
         if self._log is not None:
             self._write_log(now, p, lp, cmd, others_p)
 
+    def _try_mode(self, name: str) -> bool:
+        """Ask for a mode; a refusal or a lost confirmation is reported and retried by the caller
+        on a later tick, never fatal (the loop must keep streaming)."""
+        try:
+            self.own.set_mode(name, timeout_sim_s=5.0)
+            return True
+        except (VehicleError, LinkError) as err:
+            self.say(f"mode {name} not confirmed ({err}); retrying")
+            return False
+
     def _in_control(self) -> bool:
         return self.own.in_mode("offboard")
 
@@ -226,11 +240,12 @@ class Follower:
                 if self._offboard_at is None:
                     self._offboard_at = now + PRESTREAM_S
                 elif now >= self._offboard_at:
-                    own.set_mode("offboard")
+                    self._try_mode("offboard")
                     self._offboard_at = None
         else:
-            if not own.in_mode("offboard"):
-                own.set_mode("offboard")          # GUIDED
+            if not own.in_mode("offboard") and now >= self._next_mode_try:
+                self._next_mode_try = now + 1.0
+                self._try_mode("offboard")        # GUIDED
             own.reposition(frame.to_geodetic(p + vel * LEAD_S))
             speed = float(np.linalg.norm(vel))
             if abs(speed - self._last_speed) > SPEED_DEADBAND_MPS:

@@ -93,3 +93,10 @@ def test_check_and_show(tmp_path, capsys):
     assert main(["scenario", "show", str(SCENARIOS[2]), "-o", str(out)]) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 20_000
     assert [p.name for p in tmp_path.iterdir()] == ["view.png"]   # no temp file left behind
+
+
+def test_vector_options_may_start_with_a_minus_sign():
+    from mission_planner.cli import attach_negative_values
+    assert attach_negative_values(["follow", "--offset", "-150,-150,-150", "--rate", "5"]) == \
+        ["follow", "--offset=-150,-150,-150", "--rate", "5"]
+    assert attach_negative_values(["--offset", "--rate"]) == ["--offset", "--rate"]
