@@ -28,7 +28,8 @@ from ..scenario import Scenario
 from .plan import Plan
 from .prune import densify, greedy_prune, path_length, slide_along_threats
 from .sampling import make_goal_bias
-from .smooth import sample_waypoints, smooth_with_relief
+from .smooth import SmoothResult, _chords_ok, sample_waypoints, smooth_with_relief
+from .track import smooth_decoupled
 from .tree import TreeConfig, TreeResult, grow_tree, make_edge_check
 
 __all__ = ["PLANNERS", "DEFAULT_GOAL_BIAS", "DEFAULT_BUDGET_S", "plan_path", "tree_config",
@@ -41,6 +42,11 @@ DEFAULT_BUDGET_S = 1.0
 PLAN_MARGIN_M = 3.0
 CURVE_EPS_M = 1.0
 GRADIENT_SLACK = 0.9
+#: Share of the climb/sink gradient the decoupled altitude profile may use (chords of the curve
+#: are a little shorter than its arcs).
+PROFILE_SLACK = 0.97
+#: Extra clearance (beyond CURVE_EPS_M) the decoupled curve is built with, covered by its samples.
+PROFILE_MARGIN_M = 0.5
 #: Longest segment handed to the Bezier smoothing (longer ones are split evenly).
 SMOOTH_SPACING_M = 300.0
 #: Share of a wall-time budget the improved planner gives the tree (the rest: finishing).
@@ -107,6 +113,29 @@ def _candidates(res: TreeResult, scenario: Scenario, goal: np.ndarray, k: int, r
     return out
 
 
+def _smooth(fine: np.ndarray, w_margin, edge_eps, ac) -> SmoothResult:
+    """The flyable curve along a finished route; ``failed`` is non-empty when there is none.
+
+    First the decoupled smoothing (filleted ground track + LP altitude profile, ``track``), checked
+    exactly: every chord of its dense samples clear of buffer + eps with the full gradient, and
+    its curvature bound within kappa_max. Where that fails, the per-corner Bezier with relief
+    (``smooth``) gets its turn; a result is accepted only with no failed segment.
+    """
+    sm = smooth_decoupled(fine, w_margin, ac.kappa_max, ac.climb_gradient * PROFILE_SLACK,
+                          ac.sink_gradient * PROFILE_SLACK)
+    if sm is not None and sm.max_curvature <= ac.kappa_max and _chords_ok(
+            [tuple(p) for p in sm.points.tolist()], edge_eps):
+        return sm
+    # Relief may cut a corner within the curve's own tolerance (full gradient, buffer + eps):
+    # the gradient slack of the planning stages is what makes such corners cuttable.
+    bz, _ = smooth_with_relief(densify(fine, SMOOTH_SPACING_M), edge_eps, edge_eps, ac.kappa_max,
+                               eps=CURVE_EPS_M)
+    if not bz.failed and bz.max_curvature <= ac.kappa_max:
+        return bz
+    return bz if sm is None else SmoothResult(sm.points, sm.point_kappa, sm.kappa, sm.alphas, [0],
+                                              sm.controls)
+
+
 def _trivial(scenario: Scenario, planner: str, seed: int, buffer: float, goal_bias: str,
              formation_aware: bool, budget_s: float | None, iterations: int | None, t0: float,
              clearance_world) -> Plan:
@@ -145,6 +174,7 @@ def plan_path(scenario: Scenario, planner: str = "improved", *, seed: int = 0,
     w_buf = scenario.world.inflated(buffer)                  # the "buffered threats" of the metrics
     w_plan = scenario.world.inflated(buffer + PLAN_MARGIN_M)
     w_eps = scenario.world.inflated(buffer + CURVE_EPS_M)
+    w_margin = scenario.world.inflated(buffer + CURVE_EPS_M + PROFILE_MARGIN_M)
     climb, sink = ac.climb_gradient * GRADIENT_SLACK, ac.sink_gradient * GRADIENT_SLACK
     edge_plan = make_edge_check(w_plan, climb, sink)
     edge_eps = make_edge_check(w_eps, ac.climb_gradient, ac.sink_gradient)
@@ -207,15 +237,17 @@ def plan_path(scenario: Scenario, planner: str = "improved", *, seed: int = 0,
                 break
             fine = slide_along_threats(pr, edge_plan, w_plan, spacings=(500.0, 250.0),
                                        deadline=finish_deadline)
-            # Relief may cut a corner within the curve's own tolerance (full gradient, buffer +
-            # eps): the gradient slack of the planning stages is what makes such corners cuttable.
-            sm, _ = smooth_with_relief(densify(fine, SMOOTH_SPACING_M), edge_eps, edge_eps,
-                                       ac.kappa_max, eps=CURVE_EPS_M)
+            sm = _smooth(fine, w_margin, edge_eps, ac)
             if chosen is None or (chosen[2].failed and not sm.failed):
                 chosen = (cand, fine, sm)
             if not sm.failed:
                 break
         raw, pruned, sm = chosen
+        if sm.failed:
+            raise PlanningError(f"scenario {scenario.name}: {planner} found {len(coarse)} route(s) "
+                                f"within {budget_text} but none could be smoothed into a flyable "
+                                f"curve (curvature <= {ac.kappa_max:.5f} 1/m, climb gradient "
+                                f"{ac.climb_gradient:.3f}, clear of the {buffer:g} m buffer)")
         smooth, kap = sm.points, sm.point_kappa
         waypoints = sample_waypoints(smooth, kap, edge_buf)
         max_k, failed = sm.max_curvature, len(sm.failed)
