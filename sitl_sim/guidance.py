@@ -14,6 +14,8 @@ from .model import G, AircraftParams, AircraftState, Command, clamp, heading_hol
 L1_PERIOD_S = 15.0       # ArduPlane NAVL1_PERIOD-like tuning
 L1_DAMPING = 0.75
 LOITER_CONVERGENCE = 2.0  # vector-field gain of the loiter circle (dimensionless)
+GOTO_BLEND_START = 1.5    # goto: loiter field within this many loiter radii of the target ...
+GOTO_BLEND_END = 3.0      # ... straight at it beyond this many, blended between
 TRACK_GAIN = 0.08         # 1/s, position error -> velocity correction when tracking a moving point
 TRACK_MAX_CORRECTION_MPS = 25.0
 
@@ -112,9 +114,25 @@ def loiter_command(state: AircraftState, params: AircraftParams, center_ne: Sequ
 
 def goto_command(state: AircraftState, params: AircraftParams, target_ned: Sequence[float], airspeed_mps: float,
                  radius_m: float | None = None, clockwise: bool = True) -> Command:
-    """Fly to a fixed point (NED) and circle it once there."""
-    return loiter_command(state, params, (target_ned[0], target_ned[1]), radius_m, airspeed_mps,
-                          -float(target_ned[2]), clockwise)
+    """Fly to a fixed point (NED) and circle it once there.
+
+    Like ArduPlane's GUIDED, the aircraft heads straight for the point until it is within a few
+    loiter radii, and only then blends into the circle's vector field: a target that keeps moving
+    ahead (a companion computer's lead point) is flown to, not spiralled around.
+    """
+    r_ref = params.loiter_radius if not radius_m or radius_m <= 0 else radius_m
+    r = math.hypot(target_ned[0] - state.n, target_ned[1] - state.e)
+    if r <= GOTO_BLEND_START * r_ref:
+        return loiter_command(state, params, (target_ned[0], target_ned[1]), radius_m, airspeed_mps,
+                              -float(target_ned[2]), clockwise)
+    direct = math.atan2(target_ned[1] - state.e, target_ned[0] - state.n)
+    lam = 1.0 if clockwise else -1.0
+    field = math.atan2(state.e - target_ned[1], state.n - target_ned[0]) + lam * (
+        0.5 * math.pi + math.atan(LOITER_CONVERGENCE * (r - r_ref) / r_ref))
+    w = min(1.0, (r - GOTO_BLEND_START * r_ref) / ((GOTO_BLEND_END - GOTO_BLEND_START) * r_ref))
+    course = field + w * wrap_pi(direct - field)
+    return course_command(state, params, course, airspeed_mps,
+                          climb_for_altitude(state, params, -float(target_ned[2])))
 
 
 def track_command(state: AircraftState, params: AircraftParams, target_ned: Sequence[float],

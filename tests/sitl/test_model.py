@@ -83,6 +83,20 @@ def test_goto_becomes_a_loiter_circle():
     assert abs(s.alt - 200.0) < 1.0
 
 
+def test_goto_flies_straight_at_a_far_target():
+    """A lead point kept 10 s ahead (a companion computer's DO_REPOSITION) is flown straight
+    toward, not spiralled around: the loiter field only takes over near the target."""
+    p = AircraftParams()
+    s = AircraftState(n=0.0, e=0.0, d=-500.0, airspeed=60.0, heading=0.0)
+    cross = []
+    for _ in range(300):                      # 300 s, target re-sent every second
+        tgt = (s.n + 1800.0, 0.0, -500.0)
+        for _ in range(50):
+            s = step(s, p, goto_command(s, p, tgt, 60.0), 0.02)
+        cross.append(abs(s.e))
+    assert s.n > 0.9 * 60.0 * 300 and max(cross) < 20.0
+
+
 def test_track_moving_point():
     p = AircraftParams()
     s = AircraftState(n=-300.0, e=200.0, d=-100.0, airspeed=60.0, heading=0.3)
