@@ -13,6 +13,10 @@ and sends what comes back to the last client address it saw. It works the other 
 (a vehicle pushing to a listening client): bind ``listen_port`` where the vehicle sends and point
 ``target`` at the client. "up" is client -> target, "down" is target -> client.
 
+Lock-step use (no thread, deterministic): give ``clock`` (e.g. a lock-stepped simulator's sim
+time, so delays are sim seconds) and call ``pump()`` whenever datagrams may be waiting; loopback
+``sendto`` is synchronous, so ``pump(); sim.poll(); pump()`` carries a request and its answer.
+
 Each direction has its own ``random.Random`` seeded from ``seed``, so the n-th datagram of a
 direction always meets the same fate. Reorder holds a datagram back by ``reorder_delay_s`` so
 the ones after it overtake it; ``delay_s`` + uniform ``jitter_s`` delays every datagram.
@@ -26,6 +30,7 @@ import socket
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 __all__ = ["LinkProfile", "DirectionStats", "UdpRelay"]
 
@@ -73,8 +78,9 @@ class UdpRelay:
 
     def __init__(self, target: tuple[str, int], *, up: LinkProfile = LinkProfile(),
                  down: LinkProfile = LinkProfile(), seed: int = 0, host: str = "127.0.0.1",
-                 listen_port: int = 0) -> None:
+                 listen_port: int = 0, clock: Callable[[], float] = time.monotonic) -> None:
         self.target = (target[0], int(target[1]))
+        self._clock = clock
         self._lock = threading.Lock()
         self._dirs = {"up": _Direction(up, random.Random(f"{seed}/up")),
                       "down": _Direction(down, random.Random(f"{seed}/down"))}
@@ -116,7 +122,7 @@ class UdpRelay:
     def cut(self, seconds: float | None = None) -> None:
         """Drop everything both ways for ``seconds`` (None: until ``restore``)."""
         with self._lock:
-            self._cut_until = float("inf") if seconds is None else time.monotonic() + seconds
+            self._cut_until = float("inf") if seconds is None else self._clock() + seconds
 
     def restore(self) -> None:
         """End a cut now."""
@@ -125,7 +131,33 @@ class UdpRelay:
 
     @property
     def is_cut(self) -> bool:
-        return time.monotonic() < self._cut_until
+        return self._clock() < self._cut_until
+
+    def pump(self) -> int:
+        """Lock-step: forward what is waiting on both sockets and what is due; no thread.
+        Returns the number of datagrams read."""
+        if self._thread is not None:
+            raise RuntimeError("pump() while the relay thread runs")
+        n = 0
+        for sock, direction in ((self._client_sock, "up"), (self._target_sock, "down")):
+            n += self._read(sock, direction)
+        self._flush(self._clock())
+        return n
+
+    def _read(self, sock: socket.socket, direction: str) -> int:
+        n = 0
+        for _ in range(256):
+            try:
+                data, addr = sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:      # ICMP port unreachable surfaced on recv
+                break
+            if direction == "up":
+                self._client_addr = addr
+            self._admit(direction, data, self._clock())
+            n += 1
+        return n
 
     def start(self) -> "UdpRelay":
         if self._thread is None:
@@ -210,21 +242,10 @@ class UdpRelay:
             while not self._stop.is_set():
                 with self._lock:
                     due = self._queue[0][0] if self._queue else None
-                timeout = 0.05 if due is None else max(0.0, min(0.05, due - time.monotonic()))
+                timeout = 0.05 if due is None else max(0.0, min(0.05, due - self._clock()))
                 for key, _ in sel.select(timeout):
-                    if key.data is None:
-                        continue
-                    sock = key.fileobj
-                    for _ in range(256):
-                        try:
-                            data, addr = sock.recvfrom(65535)
-                        except (BlockingIOError, InterruptedError):
-                            break
-                        except OSError:      # ICMP port unreachable surfaced on recv
-                            break
-                        if key.data == "up":
-                            self._client_addr = addr
-                        self._admit(key.data, data, time.monotonic())
-                self._flush(time.monotonic())
+                    if key.data is not None:
+                        self._read(key.fileobj, key.data)
+                self._flush(self._clock())
         finally:
             sel.close()
