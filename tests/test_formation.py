@@ -126,6 +126,10 @@ def test_cli_formation_bad_input(tmp_path, capsys):
     out = tmp_path / "f.json"
     assert cli.main(["formation", "missions/scenario1.toml", "--followers", "0", "--json", str(out)]) == 2
     assert not out.exists()
+    assert cli.main(["formation", "missions/scenario1.toml", "--set", "nope=1"]) == 2
+    assert cli.main(["formation", "missions/scenario1.toml", "--set", "k_p=abc"]) == 2
+    assert cli.main(["formation", "missions/scenario1.toml", "--set", "k_p=-1"]) == 2
+    assert "--set" in capsys.readouterr().err
 
 
 @pytest.mark.slow
@@ -133,11 +137,12 @@ def test_cli_formation_end_to_end(tmp_path, capsys):
     out = tmp_path / "f.json"
     png = tmp_path / "view.png"
     rc = cli.main(["formation", "missions/scenario1.toml", "--runs", "2", "--followers", "2",
-                   "--json", str(out), "-o", str(png)])
+                   "--set", "v_threat_mps=25", "--json", str(out), "-o", str(png)])
     assert rc == 0
     text = capsys.readouterr().out
     assert "scenario1" in text and "Min dist APF on" in text
     doc = json.loads(out.read_text())
+    assert doc["params"]["v_threat_mps"] == 25.0
     rec = doc["records"][0]
     assert rec["scenario"] == "scenario1" and rec["followers"] == 2 and rec["runs"] == 2
     assert rec["apf_on"]["min_threat_distance_m"] >= 200.0

@@ -54,8 +54,39 @@ def _draw(run, sc, tracks_png: Path, forces_png: Path, params) -> None:
                             title=f"{sc.name}: APF forces, {run.planner} seed {run.seed}"), forces_png)
 
 
-def _run(args: argparse.Namespace) -> int:
+def _apf_params(law: str, settings: list[str]):
+    """ApfParams from ``--threat-law`` and ``--set name=value`` overrides (InputError on bad ones)."""
     from ..apf import ApfParams
+
+    known = {f.name: f for f in fields(ApfParams)}
+    values: dict = {"threat_law": law}
+    for item in settings:
+        name, sep, raw = item.partition("=")
+        name = name.strip()
+        if not sep or name not in known:
+            raise InputError(f"expected NAME=VALUE with NAME one of {', '.join(known)}, got {item!r}",
+                             field="--set")
+        default = getattr(ApfParams(), name)
+        try:
+            if isinstance(default, bool):
+                if raw.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(raw)
+                values[name] = raw.lower() in ("true", "1")
+            elif isinstance(default, str):
+                values[name] = raw
+            elif isinstance(default, int):
+                values[name] = int(raw)
+            else:
+                values[name] = None if raw.lower() == "none" else float(raw)
+        except ValueError:
+            raise InputError(f"{name}: not a valid value {raw!r}", field="--set") from None
+    try:
+        return ApfParams(**values)
+    except ValueError as e:
+        raise InputError(str(e), field="--set") from None
+
+
+def _run(args: argparse.Namespace) -> int:
     from ..formation import StudyConfig, random_layout, run_study, table3, table4
     from ..planning import PLANNERS
     from ..planning.bench import ProgressBar
@@ -74,7 +105,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.random_layouts < 0:
         raise InputError(f"must be >= 0, got {args.random_layouts}", field="--random-layouts")
     scs += [random_layout(scs[0], 1000 + k) for k in range(args.random_layouts)]
-    params = ApfParams(threat_law=args.threat_law)
+    params = _apf_params(args.threat_law, args.set)
     config = StudyConfig(followers=args.followers or 0)
     total = len(scs) * len(planners) * args.runs
     bar = ProgressBar(total, label="formation", stream=sys.stderr)
@@ -83,8 +114,9 @@ def _run(args: argparse.Namespace) -> int:
         records, firsts = run_study(scs, planners, args.runs, params, config, seed0=args.seed,
                                     executor=ex, record_first=bool(args.output),
                                     progress=lambda _msg: bar.update())
+    changed = ", ".join(args.set)
     print(f"formation study | runs {args.runs} per scenario and planner | threat law {params.threat_law}"
-          f" | workers {workers}")
+          f"{' | ' + changed if changed else ''} | workers {workers}")
     print(table3(records))
     if len(planners) > 1:
         print()
@@ -120,6 +152,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="comma list of planners (several: also print Table 4)")
     p.add_argument("--threat-law", choices=("paper", "smooth"), default="paper",
                    help="the paper's on/off threat term or the smooth one")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="override an ApfParams field (repeatable), e.g. --set v_threat_mps=10")
     p.add_argument("--seed", type=int, default=0, help="first planner seed")
     p.add_argument("--random-layouts", type=int, default=0,
                    help="also fly K random threat layouts in the first scenario's box")
