@@ -416,9 +416,10 @@ def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead
     thr_d = forces.threat_distances
     thr_n = forces.threat_normals
     thr_on = (thr_d <= params.delta_r_m) & (np.linalg.norm(thr_n, axis=-1) > 0.0)
+    any_thr = bool(thr_on.any())
 
     def thr_violation(v: np.ndarray, rows: np.ndarray) -> np.ndarray:    # v (B, K, 3)
-        if thr_d.shape[1] == 0:
+        if not any_thr:                                  # the common case: no shell nearby
             return np.zeros(v.shape[:2])
         rate = np.einsum("bkc,btc->bkt", v, thr_n[rows])
         need = -params.threat_gamma * (thr_d[rows] - params.threat_keep_m)
@@ -437,8 +438,9 @@ def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead
         slack = np.full(n, np.inf)
     one = v_cmd[:, None, :]
     sep_override = slack < 0.0
-    thr_override = ((thr_violation(one, all_rows)[:, 0] > 0.0)
-                    | (esc_deficit(one, all_rows)[:, 0] > params.escape_tolerance_mps))
+    thr_override = (((thr_violation(one, all_rows)[:, 0] > 0.0)
+                     | (esc_deficit(one, all_rows)[:, 0] > params.escape_tolerance_mps))
+                    if any_thr else np.zeros(n, bool))
     idx = np.flatnonzero(sep_override | thr_override)
     if len(idx):
         cand = np.concatenate([v_cmd[idx][:, None, :], _reachable_grid(v_now[idx], limits, params)], axis=1)
