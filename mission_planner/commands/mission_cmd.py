@@ -55,9 +55,13 @@ class _Session:
     """An open client of either stack with the vehicle's flavour and system id resolved."""
 
     def __init__(self, url: str, via: str, sysid: int | None, flavour: str, timeout: float,
-                 progress: Callable[[str], None]) -> None:
+                 progress: Callable[[str], None], signing_key: bytes | None = None) -> None:
         self.url, self.via, self.sysid, self.flavour = url, via, sysid, flavour
         self.timeout, self.progress = timeout, progress
+        self.signing_key = signing_key
+        if signing_key is not None and via != "pymavlink":
+            raise InputError("MAVLink 2 signing is done by the pymavlink client: use --via pymavlink",
+                             field="--signing-key")
         self._conn = None
         self._sdk = None
         self.client = None
@@ -80,7 +84,7 @@ class _Session:
         else:
             from ..mavlink.link import connect_pymavlink, wait_heartbeat
             from ..mavlink.mission_transfer import PymavlinkMissionClient
-            self._conn = connect_pymavlink(self.url)
+            self._conn = connect_pymavlink(self.url, signing_key=self.signing_key)
             hb = wait_heartbeat(self._conn, self.sysid, self.timeout)
             self.sysid = hb.get_srcSystem()
             detected = flavour_of_autopilot(hb.autopilot)
@@ -104,7 +108,8 @@ class _Session:
 
 def upload_file(path: str | Path, url: str, *, via: str = "pymavlink", sysid: int | None = None,
                 flavour: str = "auto", timeout: float = 10.0, attempts: int = 3,
-                progress: Callable[[str], None] | None = None) -> tuple[Mission, list[MissionItem], str]:
+                progress: Callable[[str], None] | None = None,
+                signing_key: bytes | None = None) -> tuple[Mission, list[MissionItem], str]:
     """Read ``path``, upload it, verify it. Returns (mission, downloaded items, flavour used).
 
     Raises InputError (bad file, before any connection), LinkError (no vehicle / timeouts),
@@ -113,7 +118,7 @@ def upload_file(path: str | Path, url: str, *, via: str = "pymavlink", sysid: in
     from ..mavlink.mission_transfer import upload_and_verify
     mission = read_mission(path)
     say = progress or (lambda s: None)
-    with _Session(url, via, sysid, flavour, timeout, say) as s:
+    with _Session(url, via, sysid, flavour, timeout, say, signing_key) as s:
         items = mission.for_flavour(s.flavour)
         got = upload_and_verify(s.client, items, home_at_seq0=s.flavour == "ardupilot",
                                 attempts=attempts, progress=say)
@@ -122,10 +127,11 @@ def upload_file(path: str | Path, url: str, *, via: str = "pymavlink", sysid: in
 
 def download_mission(url: str, *, via: str = "pymavlink", sysid: int | None = None,
                      flavour: str = "auto", timeout: float = 10.0,
-                     progress: Callable[[str], None] | None = None) -> Mission:
+                     progress: Callable[[str], None] | None = None,
+                     signing_key: bytes | None = None) -> Mission:
     """The vehicle's mission as a flavour-independent ``Mission``."""
     say = progress or (lambda s: None)
-    with _Session(url, via, sysid, flavour, timeout, say) as s:
+    with _Session(url, via, sysid, flavour, timeout, say, signing_key) as s:
         return Mission.from_flavour(s.client.download(), s.flavour)
 
 
@@ -190,13 +196,22 @@ def _add_link_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--flavour", choices=FLAVOUR_CHOICES, default="auto",
                    help="mission layout: ardupilot = home at seq 0, px4 = none (default: from HEARTBEAT)")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the vehicle (default 10)")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing key (32 raw bytes or 64 hex digits, the file sitl-sim "
+                        "--signing-key reads): sign everything, accept only signed frames")
+
+
+def _key(args: argparse.Namespace) -> bytes | None:
+    from ..mavlink.signing import read_signing_key
+    return read_signing_key(args.signing_key) if args.signing_key else None
 
 
 def _upload(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     mission, got, flavour = upload_file(args.file, args.connect, via=args.via, sysid=args.sysid,
                                         flavour=args.flavour, timeout=args.timeout,
-                                        attempts=args.attempts, progress=_stderr)
+                                        attempts=args.attempts, progress=_stderr,
+                                        signing_key=_key(args))
     print(f"uploaded and verified {len(got)} items ({len(mission)} mission items, {flavour} layout) "
           f"via {args.via} to {args.connect} in {time.perf_counter() - t0:.2f} s")
     return 0
@@ -207,7 +222,7 @@ def _download(args: argparse.Namespace) -> int:
         raise InputError(f"unknown mission file type (use {' or '.join(MISSION_SUFFIXES)})",
                          file=args.output, field="-o")
     mission = download_mission(args.connect, via=args.via, sysid=args.sysid, flavour=args.flavour,
-                               timeout=args.timeout, progress=_stderr)
+                               timeout=args.timeout, progress=_stderr, signing_key=_key(args))
     write_mission(mission, args.output)
     print(f"wrote {len(mission)} items to {args.output}")
     return 0
