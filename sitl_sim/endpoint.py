@@ -225,7 +225,8 @@ class Endpoint:
 
     def _parse(self, peer: _Peer, data: bytes) -> list:
         p = peer.parser
-        before = p.signing.reject_count + p.signing.badsig_count
+        # every refused frame counts once in reject_count (a bad signature also in badsig_count)
+        before = p.signing.reject_count
         try:
             msgs = p.parse_buffer(data) or []
         except Exception:   # pymavlink raises on some malformed headers even when robust
@@ -235,7 +236,7 @@ class Endpoint:
         p.buf = bytearray()
         p.buf_index = 0
         p.expected_length = mavlink.HEADER_LEN_V1 + 2
-        self.rejected_unsigned += p.signing.reject_count + p.signing.badsig_count - before
+        self.rejected_unsigned += p.signing.reject_count - before
         good = []
         for m in msgs:
             if m.get_type() in ("BAD_DATA", "UNKNOWN"):
