@@ -117,3 +117,206 @@ def test_signed_connection_signs_refuses_unsigned_forged_replayed():
         assert parse(hb.pack(_signer(KEY, t + 200, sysid=7))) == "HEARTBEAT"
     finally:
         conn.close()
+
+
+# ------------------------------------------------------------------ end to end against the SITL
+import socket  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from pymavlink.dialects.v20 import common as C  # noqa: E402
+
+from mission_planner.frames import GeoPoint, LocalFrame  # noqa: E402
+from mission_planner.mavlink.mission_transfer import PymavlinkMissionClient, differences  # noqa: E402
+from mission_planner.mission import mission_from_waypoints  # noqa: E402
+from mission_planner.mission_files import read_mission, write_mission  # noqa: E402
+from sitl_sim import Simulator, VehicleConfig  # noqa: E402
+
+HOME = (47.397742, 8.545594, 488.0, 0.0)
+MP = [sys.executable, "-m", "mission_planner.cli"]
+
+
+def _mission(n_wp: int = 6, alt: float = 150.0):
+    frame = LocalFrame(GeoPoint(*HOME[:3]))
+    wp = [(300.0 * k, 1500.0 + 800.0 * k, alt) for k in range(n_wp)]
+    return mission_from_waypoints(np.array(wp), frame, cruise_mps=60.0)
+
+
+import numpy as np  # noqa: E402
+
+
+class _Raw:
+    """A raw MAVLink 2 sender: unsigned, or signed with ``key`` from ``ts`` on."""
+
+    def __init__(self, port: int, sysid: int, key: bytes | None = None, ts: int | None = None,
+                 sock: socket.socket | None = None) -> None:
+        self.sock = sock or socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setblocking(False)
+        self.addr = ("127.0.0.1", port)
+        self.mav = _signer(key, ts if ts is not None else _now_ts(), sysid)
+        self.sent = 0
+
+    def send(self, msg) -> bytes:
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) & 0xFF
+        self.sock.sendto(buf, self.addr)
+        self.sent += 1
+        return buf
+
+    def replies(self) -> list:
+        p = C.MAVLink(None)
+        p.robust_parsing = True
+        out = []
+        while True:
+            try:
+                data, _ = self.sock.recvfrom(65535)
+            except BlockingIOError:
+                return out
+            out += [m for m in p.parse_buffer(data) or [] if m.get_type() != "BAD_DATA"]
+
+
+def _now_ts() -> int:
+    import time
+    return int((time.time() - 1420070400) * 1e5)
+
+
+def _attacks(sysid: int, lat: int, lon: int) -> list:
+    """Commands, mission items and setpoints an intruder would send (N = len)."""
+    out = [C.MAVLink_command_long_message(sysid, 1, C.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0),
+           C.MAVLink_command_long_message(sysid, 1, C.MAV_CMD_DO_SET_MODE, 0, 1, 4, 5, 0, 0, 0, 0),
+           C.MAVLink_command_long_message(sysid, 1, C.MAV_CMD_NAV_RETURN_TO_LAUNCH, 0, 0, 0, 0, 0, 0, 0, 0),
+           C.MAVLink_command_int_message(sysid, 1, C.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, C.MAV_CMD_DO_REPOSITION,
+                                         0, 0, -1, 1, 0, 0, lat + 100000, lon, 50.0),
+           C.MAVLink_param_set_message(sysid, 1, b"SIM_SPEEDUP", 1000.0, C.MAV_PARAM_TYPE_REAL32),
+           C.MAVLink_mission_clear_all_message(sysid, 1, 0),
+           C.MAVLink_mission_count_message(sysid, 1, 1, 0),
+           C.MAVLink_mission_item_int_message(sysid, 1, 0, C.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                                              C.MAV_CMD_NAV_WAYPOINT, 1, 1, 0, 0, 0, 0, lat, lon, 10.0, 0),
+           C.MAVLink_mission_set_current_message(sysid, 1, 3)]
+    for k in range(5):
+        out.append(C.MAVLink_set_position_target_global_int_message(
+            0, sysid, 1, C.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111000000, lat - 200000 * (k + 1), lon,
+            30.0, 0, 0, 5, 0, 0, 0, 0, 0))
+    return out
+
+
+@pytest.mark.sitl
+def test_signed_vehicles_obey_no_unsigned_forged_or_replayed_frame():
+    """Two vehicles, each with its own key. A genuine client (ours) flies vehicle 1 in GUIDED;
+    unsigned, wrongly signed, other-vehicle-key, replayed and stale frames -- commands, mission
+    items, params and setpoints -- change nothing and are all counted as rejected."""
+    from mission_planner.mavlink.link import connect_pymavlink, wait_heartbeat
+    from mission_planner.mavlink.vehicle import Vehicle
+    k1, k2 = os.urandom(32), os.urandom(32)
+    sim = Simulator([VehicleConfig(home=HOME, signing_key=k1, airborne=(200.0, 0.0), fs_timeout_s=1e6),
+                     VehicleConfig(home=HOME, signing_key=k2, airborne=(200.0, 0.0))],
+                    speedup=20.0, base_port=0)
+    sim.start()
+    try:
+        v1 = sim.vehicles[0]
+        conn = connect_pymavlink(f"udpout://127.0.0.1:{v1.port}", signing_key=k1)
+        own = Vehicle(conn, 1, speedup=20.0)
+        own.handle(wait_heartbeat(conn, 1, timeout=5.0))
+        own.wait_position()
+        mission = _mission()
+        PymavlinkMissionClient(conn, 1).upload(mission.for_flavour("px4"))
+        lat, lon = int(own.tm.lla[0] * 1e7), int(own.tm.lla[1] * 1e7)
+        for k in range(20):   # a genuine setpoint stream, then GUIDED
+            own.send_position_target(np.array([own.tm.lla[0] + 0.01, own.tm.lla[1], own.tm.lla[2]]), None)
+            own.pump(0.01)
+        own.set_mode("offboard")
+        genuine = v1.ap.setpoint
+        assert v1.mode == "GUIDED" and genuine is not None
+        # frames of the genuine client, recorded for replay
+        rec = _Raw(v1.port, 255, k1)
+        recorded = [rec.send(C.MAVLink_command_long_message(1, 1, C.MAV_CMD_DO_SET_MODE, 0, 1, 4, 3, 0, 0, 0, 0))]
+        own.wait(lambda: v1.mode == "LOITER", 10.0, "LOITER")
+        assert "COMMAND_ACK" in {m.get_type() for m in rec.replies()}      # it was obeyed once
+        own.set_mode("offboard")
+        before = (v1.endpoint.rejected_unsigned, len(v1.ap.mission), v1.ap.setpoint.pos_ne, v1.mode,
+                  v1.armed, sim.speedup, v1.mission_current)
+        attackers = [_Raw(v1.port, 255), _Raw(v1.port, 255, os.urandom(32)), _Raw(v1.port, 255, k2),
+                     _Raw(v1.port, 255, k1, ts=_now_ts() - 120 * 100_000)]       # stale stream
+        sent = 0
+        for a in attackers:
+            for m in _attacks(1, lat, lon):
+                a.send(m)
+                sent += 1
+        for buf in recorded * 3:                                               # replays
+            rec.sock.sendto(buf, rec.addr)
+            sent += 1
+        for _ in range(30):                                                    # keep it flying GUIDED
+            own.send_position_target(np.array([own.tm.lla[0] + 0.01, own.tm.lla[1], own.tm.lla[2]]),
+                                     None)
+            own.pump(0.01)
+        own.pump(0.5)
+        after = (v1.endpoint.rejected_unsigned, len(v1.ap.mission), v1.ap.setpoint.pos_ne, v1.mode,
+                 v1.armed, sim.speedup, v1.mission_current)
+        assert after[0] - before[0] == sent, (sent, after[0] - before[0])
+        assert after[1] == before[1] and after[3:] == before[3:], (before, after)
+        # setpoints of the attackers went south; the vehicle's target is still the genuine one
+        assert after[2][0] >= before[2][0] - 1.0
+        for a in attackers + [rec]:
+            got = {m.get_type() for m in a.replies()}
+            assert not got & {"COMMAND_ACK", "MISSION_REQUEST_INT", "MISSION_ACK", "PARAM_VALUE"}, got
+        held = PymavlinkMissionClient(conn, 1).download()
+        assert differences(mission.for_flavour("px4"), held) == []
+        own.wait(lambda: any("Signing: rejected" in t for t in own.tm.statustext), 30.0, "STATUSTEXT")
+        n = max(int(t.split()[2]) for t in own.tm.statustext if t.startswith("Signing: rejected"))
+        assert n >= 1
+        # and vehicle 2 refuses vehicle 1's key
+        c2 = _Raw(sim.vehicles[1].port, 255, k1)
+        c2.send(C.MAVLink_command_long_message(2, 1, 31999, 0, 0, 0, 0, 0, 0, 0, 0))
+        own.pump(0.3)
+        assert not [m for m in c2.replies() if m.get_type() == "COMMAND_ACK"]
+        print(f"\nsigning: {sent} unsigned/forged/wrong-key/stale/replayed frames sent, "
+              f"{after[0] - before[0]} rejected, 0 obeyed")
+        conn.close()
+    finally:
+        sim.close()
+
+
+def _sitl(tmp_path: Path, key_file: Path, speedup: float = 10.0, extra=()) -> tuple[subprocess.Popen, int]:
+    port = 20000 + (os.getpid() * 7) % 20000
+    proc = subprocess.Popen(["sitl-sim", "--speedup", str(speedup), "--base-port", str(port),
+                             "--signing-key", str(key_file), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            executable=str(Path(sys.executable).with_name("sitl-sim")))
+    for line in proc.stdout:
+        if line.strip() == "ready":
+            return proc, port
+    raise AssertionError("sitl-sim did not start")
+
+
+@pytest.mark.sitl
+def test_upload_and_download_commands_work_signed_and_nothing_else_does(tmp_path):
+    key = tmp_path / "key.hex"
+    key.write_text(os.urandom(32).hex() + "\n")
+    wrong = tmp_path / "wrong.bin"
+    wrong.write_bytes(os.urandom(32))
+    plan = tmp_path / "m.plan"
+    write_mission(_mission(), plan)
+    other = tmp_path / "other.waypoints"
+    write_mission(_mission(9, 180.0), other)
+    proc, port = _sitl(tmp_path, key)
+    url = f"udpout://127.0.0.1:{port}"
+    try:
+        def mp(*args, timeout=60):
+            return subprocess.run(MP + list(args), capture_output=True, text=True, timeout=timeout)
+        r = mp("upload", str(plan), "--connect", url, "--signing-key", str(key))
+        assert r.returncode == 0 and "uploaded and verified" in r.stdout, r.stderr
+        for bad in ([], ["--signing-key", str(wrong)]):
+            r = mp("upload", str(other), "--connect", url, "--timeout", "3", *bad)
+            assert r.returncode == 4, (bad, r.returncode, r.stderr)
+            last = r.stderr.strip().splitlines()[-1]
+            assert last.startswith("mission-planner upload: error: ") and "Traceback" not in r.stderr, r.stderr
+        out = tmp_path / "back.plan"
+        r = mp("download", "--connect", url, "--signing-key", str(key), "-o", str(out))
+        assert r.returncode == 0, r.stderr
+        assert differences(_mission().for_flavour("px4"), read_mission(out).for_flavour("px4")) == []
+        r = mp("download", "--connect", url, "--timeout", "3", "-o", str(tmp_path / "x.plan"))
+        assert r.returncode == 4 and not (tmp_path / "x.plan").exists()
+    finally:
+        proc.terminate()
+        proc.wait(10)
