@@ -18,7 +18,8 @@ _DEFAULT_SCENARIOS = ["missions/scenario1.toml", "missions/scenario2.toml", "mis
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..planning.bench import ProgressBar, Task, format_tables, records_json, run_bench, summarise
+    from ..planning.bench import (ProgressBar, Task, format_failures, format_tables, records_json, run_bench,
+                                  summarise)
     from ..planning.planner import PLANNERS
     from ..planning.sampling import GOAL_BIAS_POLICIES
 
@@ -62,6 +63,9 @@ def _run(args: argparse.Namespace) -> int:
     recs = summarise(results)
     print(f"budget {budget} s" if budget else f"{args.iterations} iterations", f"| runs {args.runs} | workers {workers}")
     print(format_tables(recs))
+    fails = format_failures(results)
+    if fails:
+        print(fails)
     if args.json:
         write_text_atomic(args.json, json.dumps(records_json(recs, results), indent=1))
         print(f"wrote {args.json}")

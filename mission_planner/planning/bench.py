@@ -17,7 +17,8 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-__all__ = ["Task", "RunResult", "run_task", "run_bench", "summarise", "format_tables", "ProgressBar"]
+__all__ = ["Task", "RunResult", "run_task", "run_bench", "summarise", "format_tables", "format_failures",
+           "ProgressBar"]
 
 
 @dataclass(frozen=True)
@@ -67,7 +68,8 @@ def run_task(task: Task) -> RunResult:
         r = run_ompl(sc, task.planner[5:], seed=task.seed, budget_s=task.budget_s or 1.0,
                      formation_aware=task.formation_aware)
         return RunResult(sc.name, task.planner, task.seed, r["ok"], r["length_m"], None,
-                         r["first_time_s"], r["time_s"], None, r["min_clearance_m"], None)
+                         r["first_time_s"], r["time_s"], None, r["min_clearance_m"], None,
+                         r.get("error", ""))
     from . import plan_path
 
     name, pol = _split(task.planner)
@@ -79,10 +81,16 @@ def run_task(task: Task) -> RunResult:
         return RunResult(sc.name, task.planner, task.seed, False, math.nan, None, None,
                          task.budget_s or math.nan, None, math.nan, None, str(e))
     m = p.metrics
-    ok = m["min_clearance_m"] > 0 and (name != "improved" or m["smoothing_failed_segments"] == 0)
-    return RunResult(sc.name, task.planner, task.seed, bool(ok), m["length_m"], m["first_iterations"],
+    error = ""
+    if not m["min_clearance_m"] > 0:
+        error = f"returned path not clear (min clearance {m['min_clearance_m']:.3f} m)"
+    elif name == "improved" and m["smoothing_failed_segments"]:
+        error = f"{m['smoothing_failed_segments']} unsmoothable segment(s)"
+    elif name == "improved" and m["max_curvature"] > sc.aircraft.kappa_max:
+        error = f"curvature {m['max_curvature']:.5f} above kappa_max"
+    return RunResult(sc.name, task.planner, task.seed, not error, m["length_m"], m["first_iterations"],
                      m["first_time_s"], m["time_s"], m["iterations"], m["min_clearance_m"],
-                     m["max_curvature"] if math.isfinite(m["max_curvature"]) else None)
+                     m["max_curvature"] if math.isfinite(m["max_curvature"]) else None, error)
 
 
 class ProgressBar:
@@ -183,6 +191,28 @@ def format_tables(recs: list[dict]) -> str:
                 f"{_f(r['std_length_m'], '6.0f')}{_f(r['min_length_m'], '7.0f')}{_f(r['mean_first_iterations'], '8.0f')}"
                 f"{_f(ms(r['median_first_time_s']), '11.2f')}{_f(ms(r['mean_first_time_s']), '8.2f')}"
                 f"{_f(r['mean_time_s'], '7.2f')}{_f(r['mean_iterations'], '7.0f')}{_f(r['min_clearance_m'], '8.1f')}")
+    return "\n".join(lines)
+
+
+def _reason(error: str) -> str:
+    """A failure message without its run-specific numbers and names, for counting."""
+    import re
+
+    e = re.sub(r"^scenario [^:]+: ", "", error or "failed without a message")
+    return re.sub(r"-?\d+(\.\d+)?", "#", e)
+
+
+def format_failures(results: list[RunResult]) -> str:
+    """Every failed run, counted by reason per (scenario, planner); '' when none failed."""
+    groups: dict[tuple[str, str, str], list[int]] = {}
+    for r in results:
+        if not r.ok:
+            groups.setdefault((r.scenario, r.planner, _reason(r.error)), []).append(r.seed)
+    if not groups:
+        return ""
+    lines = ["Failures (scenario, planner: count x reason [seeds])"]
+    for (s, pl, why), seeds in groups.items():
+        lines.append(f"  {s} {pl}: {len(seeds)} x {why} {seeds}")
     return "\n".join(lines)
 
 

@@ -83,12 +83,19 @@ def run_ompl(scenario: Scenario, planner: str, *, seed: int, budget_s: float,
     pl = getattr(og, planner)(si)
     pl.setProblemDefinition(pdef)
     pl.setup()
-    t0 = time.perf_counter()
-    # First solution: solve until exact; then continue to the budget (a fresh condition each).
+    # First-solution time: RRTstar-style planners hand their solution to the problem definition
+    # only when solve() returns, so an exact-solution termination condition never fires mid-run
+    # (the old bench's ~1 s "first path"), and ompl 2.x's Python binding takes no intermediate-
+    # solution callback. A termination condition that polls the planner's own best cost stops the
+    # first solve() at the first path; the second one keeps the same tree for the rest.
+    def found() -> bool:
+        return math.isfinite(pl.bestCost().value())
+
     first = None
+    t0 = time.perf_counter()
     pl.solve(ob.plannerOrTerminationCondition(ob.timedPlannerTerminationCondition(budget_s),
-                                              ob.exactSolnPlannerTerminationCondition(pdef)))
-    if pdef.hasExactSolution():
+                                              ob.PlannerTerminationCondition(found)))
+    if found():
         first = time.perf_counter() - t0
         left = budget_s - first
         if left > 0:
@@ -96,14 +103,31 @@ def run_ompl(scenario: Scenario, planner: str, *, seed: int, budget_s: float,
     t_solve = time.perf_counter() - t0
     if not pdef.hasExactSolution():
         return dict(ok=False, length_m=math.nan, length_raw_m=math.nan, first_time_s=None,
-                    time_s=t_solve, iterations=None, min_clearance_m=math.nan, path=None)
+                    time_s=t_solve, iterations=None, min_clearance_m=math.nan, path=None,
+                    error=f"no exact solution within {budget_s:g} s")
     path = pdef.getSolutionPath()
     raw = np.array([[path.getState(i)[k] for k in range(3)] for i in range(path.getStateCount())])
     ps = og.PathSimplifier(si)
     ps.simplify(path, max(budget_s - t_solve, 0.1))
     simp = np.array([[path.getState(i)[k] for k in range(3)] for i in range(path.getStateCount())])
     t_all = time.perf_counter() - t0
-    ok = all(edge_ok(*simp[i], *simp[i + 1]) for i in range(len(simp) - 1))
     clr = float(w.segment_clearance(simp[:-1], simp[1:]).min())
-    return dict(ok=bool(ok), length_m=path_length(simp), length_raw_m=path_length(raw),
-                first_time_s=first, time_s=t_all, iterations=None, min_clearance_m=clr, path=simp)
+    error = _first_bad_edge(simp, edge_ok, w, ac)
+    return dict(ok=not error, length_m=path_length(simp), length_raw_m=path_length(raw),
+                first_time_s=first, time_s=t_all, iterations=None, min_clearance_m=clr, path=simp,
+                error=error)
+
+
+def _first_bad_edge(path: np.ndarray, edge_ok, w, ac) -> str:
+    """'' when every edge passes our exact directed test, else what the first bad edge breaks."""
+    for i in range(len(path) - 1):
+        a, b = path[i], path[i + 1]
+        if edge_ok(*a, *b):
+            continue
+        d = b - a
+        h = float(np.hypot(d[0], d[1]))
+        c = float(w.segment_clearance(a[None], b[None])[0])
+        grad = float(d[2]) / h if h > 0 else math.inf
+        return (f"edge {i}: clearance {c:.3f} m, gradient {grad:+.4f} (limits +{ac.climb_gradient:.4f}"
+                f" / -{ac.sink_gradient:.4f})")
+    return ""

@@ -168,6 +168,7 @@ def grow_tree(world: World, start: np.ndarray, goal: np.ndarray, climb: float, s
     frame = _ellipsoid_frame(start, goal)
 
     first_iter = first_time = first_cost = None
+    goal_reach = [step]
     it = 0
     limit = max_iterations if max_iterations is not None else 1 << 62
     block = rng.random((512, 4))
@@ -177,7 +178,9 @@ def grow_tree(world: World, start: np.ndarray, goal: np.ndarray, climb: float, s
         nonlocal best_goal, first_iter, first_time, first_cost
         x, y, z = P[k]
         d = sqrt((gx - x) ** 2 + (gy - y) ** 2 + (gz - z) ** 2)
-        if not config.goal_visibility and d > step:
+        # The goal region: within a step (RRT); within the current rewiring radius (RRT*, whose
+        # near-neighbour set is that ball); everywhere with the visibility test.
+        if not config.goal_visibility and d > goal_reach[0]:
             return
         if edge_ok(x, y, z, gx, gy, gz):
             goal_nodes.append(k)
@@ -195,6 +198,7 @@ def grow_tree(world: World, start: np.ndarray, goal: np.ndarray, climb: float, s
         if config.rewire:
             n = len(P)
             r = min(gamma * (math.log(n + 1) / (n + 1)) ** (1.0 / 3.0), config.radius_cap_m)
+            goal_reach[0] = max(step, r)
             near_ids = index.within(p, r)
             if len(near_ids) > 1:
                 diff = index.arr[near_ids] - p
