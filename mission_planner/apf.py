@@ -100,8 +100,17 @@ class Limits(Protocol):
 class ApfParams:
     """Every coefficient of the APF and of the force-to-velocity mapping.
 
-    The first block holds the paper's Table 2 values; the rest is ours (the paper is silent)
-    and was chosen by the offline formation study over many leader paths (see ``formation``).
+    The first block holds the paper's Table 2 values; the rest is ours (the paper is silent),
+    judged with the offline formation study over many leader paths -- the three bundled
+    scenarios plus random layouts, e.g.
+    ``mission-planner formation missions/scenario{1,2,3}.toml --random-layouts 3 --runs 12
+    --set v_threat_mps=10`` -- never over one path: ``k_p`` gives a 12.5 s slot-capture time
+    constant (the SITL's own tracking gain); ``v_corr_max`` < ``v_threat`` so that the threat
+    term wins on the shell; ``v_threat = 20`` sits between 10 (more shell toggles) and 30
+    (larger formation error, lower minimum distance), which measured alike otherwise.
+    ``threat_keep_m`` is a backstop below the 500 m shell, not the working distance: with the
+    paper's law followers ride the shell; ``threat_law="smooth"`` settles nearer (~260-330 m),
+    with a third of the formation error and no full-rate turn reversals.
     """
 
     # --- paper, Table 2 / section 2

@@ -443,9 +443,10 @@ def table4(records: Sequence[dict], planners: Sequence[str]) -> str:
 def random_layout(base: Scenario, seed: int, n_threats: int | None = None) -> Scenario:
     """A random threat layout in ``base``'s box, mission and aircraft (for judging settings).
 
-    Threats (radars and AAA, radii 800-2000 m) are dropped uniformly, rejecting any that come
-    within 1.5 km of the start or goal surface-to-point, so the mission stays valid; about
-    half of them are pulled onto the straight start-goal line so that the line is blocked.
+    4-8 threats (radars and AAA, radii 800-2000 m; they may overlap into clusters), about half
+    of them near the straight start-goal line so that it is blocked, the rest anywhere in the
+    box; any threat within 1.5 km (plus the planning buffer) of the start or the goal is
+    rejected, so the mission stays valid.
     """
     rng = np.random.default_rng(seed)
     w = base.world
@@ -469,8 +470,8 @@ def random_layout(base: Scenario, seed: int, n_threats: int | None = None) -> Sc
             continue
         if threats:
             others = World(w.size, tuple(threats), w.home, 0.0)
-            # keep gaps either closed or passable: no overlaps deeper than a quarter radius
-            if others.clearance(np.array([[c[0], c[1], 0.0]]))[0] < 0.75 * r - r:
+            # clusters yes, but no threat centred deep (> r/4) inside another
+            if others.clearance(np.array([[c[0], c[1], 0.0]]))[0] < -0.25 * r:
                 continue
         threats.append(t)
     world = replace(w, threats=tuple(threats))
