@@ -9,7 +9,8 @@ and sends the commanded motion in the vehicle's profile:
   feed-forward, so PX4's fixed-wing path mode (and our SITL) flies the APF's velocity. The
   vehicle is put in OFFBOARD after setpoints have streamed for ``PRESTREAM_S``.
 * ``ardupilot``: ArduPlane takes only the altitude of that message, so COMMAND_INT
-  ``MAV_CMD_DO_REPOSITION`` to a lead point ``LEAD_S`` ahead along the commanded velocity plus
+  ``MAV_CMD_DO_REPOSITION`` to a lead point ahead along the commanded velocity (``LEAD_S``, at
+  least ``LEAD_MIN_M`` so that the plane does not start circling it) plus
   ``MAV_CMD_GUIDED_CHANGE_SPEED`` when the commanded speed changes; the vehicle in GUIDED.
 
 Leader-telemetry loss: no leader position for ``leader_timeout_s`` of the *follower's* clock
@@ -45,7 +46,9 @@ from .world import World
 __all__ = ["FollowerConfig", "Follower", "LOG_COLUMNS"]
 
 PRESTREAM_S = 1.0       # stream setpoints this long (sim s) before switching to OFFBOARD
-LEAD_S = 10.0           # ardupilot profile: reposition target this far ahead (sim s)
+LEAD_S = 10.0           # ardupilot profile: reposition target this far ahead (sim s) ...
+LEAD_MIN_M = 1500.0     # ... but at least this far: ArduPlane circles a GUIDED target it is near
+ALT_LEAD_S = 5.0        # ... with the altitude the commanded climb reaches in this time
 SPEED_DEADBAND_MPS = 0.5
 
 LOG_COLUMNS = [
@@ -53,6 +56,7 @@ LOG_COLUMNS = [
     "slot_error_m", "f_form_x", "f_form_y", "f_form_z", "f_lead_x", "f_lead_y", "f_lead_z",
     "f_nb_x", "f_nb_y", "f_nb_z", "f_threat_x", "f_threat_y", "f_threat_z", "threat_weight",
     "nearest_threat_m", "lead_dist_m", "min_peer_dist_m", "v_x", "v_y", "v_z", "speed_mps",
+    "own_vx", "own_vy", "own_vz", "lead_vx", "lead_vy", "lead_vz", "lead_azimuth_deg",
 ]
 
 
@@ -216,7 +220,7 @@ class Follower:
             self.state = "following"
             self.say(f"joined: slot error {cmd.forces.slot_error[0]:.0f} m")
         if self._log is not None:
-            self._write_log(now, p, lp, cmd, others_p)
+            self._write_log(now, p, lp, cmd, others_p, v, lv, lead.azimuth_enu())
 
     def _try_mode(self, name: str) -> bool:
         """Ask for a mode; a refusal or a lost confirmation is reported and retried by the caller
@@ -246,20 +250,24 @@ class Follower:
             if not own.in_mode("offboard") and now >= self._next_mode_try:
                 self._next_mode_try = now + 1.0
                 self._try_mode("offboard")        # GUIDED
-            own.reposition(frame.to_geodetic(p + vel * LEAD_S))
+            vh = float(np.hypot(vel[0], vel[1]))
+            ahead = max(vh * LEAD_S, LEAD_MIN_M) / max(vh, 1e-6)
+            target = np.array([p[0] + vel[0] * ahead, p[1] + vel[1] * ahead, p[2] + vel[2] * ALT_LEAD_S])
+            own.reposition(frame.to_geodetic(target))
             speed = float(np.linalg.norm(vel))
             if abs(speed - self._last_speed) > SPEED_DEADBAND_MPS:
                 own.change_speed(speed)
                 self._last_speed = speed
 
-    def _write_log(self, now: float, p, lp, cmd, others_p) -> None:
+    def _write_log(self, now: float, p, lp, cmd, others_p, v, lv, lead_az) -> None:
         f = cmd.forces
         peer_d = float(np.min(np.linalg.norm(others_p - p, axis=1))) if len(others_p) else math.nan
         row = [f"{now:.2f}", self.state, *np.round(p, 2), *np.round(lp, 2), *np.round(f.ideal[0], 2),
                round(float(f.slot_error[0]), 2), *f.formation[0], *f.leader[0], *f.neighbours[0],
                *f.threat[0], round(float(f.threat_weight[0]), 3), round(float(f.nearest_threat_m[0]), 2),
                round(float(np.linalg.norm(lp - p)), 2), peer_d, *np.round(cmd.velocity[0], 3),
-               round(float(np.linalg.norm(cmd.velocity[0])), 3)]
+               round(float(np.linalg.norm(cmd.velocity[0])), 3), *np.round(v, 3), *np.round(lv, 3),
+               round(math.degrees(lead_az), 2)]
         self._log.writerow(row)
 
     # ------------------------------------------------------------------ the loop

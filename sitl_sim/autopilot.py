@@ -459,7 +459,8 @@ class Autopilot:
             tgt = (sp.pos_ne[0] + sp.vel_ne[0] * age, sp.pos_ne[1] + sp.vel_ne[1] * age, -alt + vd * age)
             return guidance.track_command(s, p, tgt, (sp.vel_ne[0], sp.vel_ne[1], vd))
         if sp.pos_ne is not None:
-            return guidance.loiter_command(s, p, sp.pos_ne, sp.radius, self.target_airspeed, alt, sp.clockwise)
+            return guidance.goto_command(s, p, (sp.pos_ne[0], sp.pos_ne[1], -alt), self.target_airspeed,
+                                         sp.radius, sp.clockwise)
         if sp.vel_ne is not None:
             vd = sp.vel_d if sp.vel_d is not None else -guidance.climb_for_altitude(s, p, alt)
             return guidance.velocity_command(s, p, (sp.vel_ne[0], sp.vel_ne[1], vd))
