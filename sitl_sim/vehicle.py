@@ -440,6 +440,8 @@ class Vehicle:
         mid = int(msgid)
         if mid not in self._builders or mid == C.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return UNSUPPORTED
+        if mid == C.MAVLINK_MSG_ID_HEARTBEAT and (interval_us == -1 or interval_us > 1e6):
+            return DENIED    # the link's liveness signal for every peer: never below 1 Hz
         if interval_us == -1:
             self._interval.pop(mid, None)
             self._next_due.pop(mid, None)
