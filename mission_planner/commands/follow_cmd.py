@@ -32,6 +32,7 @@ def parse_peer(text: str) -> tuple[str, int | None]:
 
 def _run(args: argparse.Namespace) -> int:
     from ..follower import FollowerConfig, run_follower
+    from ..mavlink.link import parse_url
     from ..mavlink.signing import read_signing_key
     from ..scenario import AircraftLimits, load_scenario
 
@@ -51,6 +52,12 @@ def _run(args: argparse.Namespace) -> int:
     if args.speedup <= 0:
         raise InputError(f"must be > 0, got {args.speedup}", field="--speedup")
     key = read_signing_key(args.signing_key) if args.signing_key else None
+    for what, url in [("--leader", args.leader), ("--follower", args.follower),
+                      *[("--peer", p) for p in args.peer]]:
+        try:
+            parse_url(parse_peer(url)[0] if what == "--peer" else url)
+        except InputError as e:      # before any connection: a typo is not a 30 s link timeout
+            raise InputError(e.message, field=what) from None
     cfg = FollowerConfig(
         leader_url=args.leader, follower_url=args.follower, offset=offset,
         leader_sysid=args.leader_sysid, follower_sysid=args.follower_sysid,
