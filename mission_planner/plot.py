@@ -16,6 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .atomic import atomic_path  # noqa: E402
+from .errors import InputError  # noqa: E402
 from .world import AAA, Radar, World  # noqa: E402
 
 __all__ = ["Line", "draw_world", "save_figure", "add_tree"]
@@ -108,6 +109,9 @@ def save_figure(fig: plt.Figure, path: str | Path) -> None:
     try:
         with atomic_path(path) as tmp:
             fig.savefig(tmp, dpi=110, format="png")
+    except OSError as e:      # a missing directory or a read-only place: the -o argument is at fault
+        raise InputError(f"cannot write the figure: {e.strerror or e}", file=str(path),
+                         field="-o") from None
     finally:
         plt.close(fig)
 
