@@ -30,6 +30,7 @@ from .prune import densify, greedy_prune, path_length, slide_along_threats
 from .sampling import make_goal_bias
 from .smooth import SmoothResult, _chords_ok, sample_waypoints, smooth_with_relief
 from .track import smooth_decoupled
+from .visgraph import best_track
 from .tree import TreeConfig, TreeResult, grow_tree, make_edge_check
 
 __all__ = ["PLANNERS", "DEFAULT_GOAL_BIAS", "DEFAULT_BUDGET_S", "plan_path", "tree_config",
@@ -49,8 +50,17 @@ PROFILE_SLACK = 0.97
 PROFILE_MARGIN_M = 0.5
 #: Longest segment handed to the Bezier smoothing (longer ones are split evenly).
 SMOOTH_SPACING_M = 300.0
-#: Share of a wall-time budget the improved planner gives the tree (the rest: finishing).
-TREE_SHARE = 0.6
+#: Shares of a wall-time budget (cumulative, from the start) for the improved planner's stages:
+#: the tree, the visibility-graph route, the coarse slide of the tree's routes, the fine slide.
+#: The tree's first path comes in milliseconds; the route choice decides the length (issue 3).
+TREE_SHARE = 0.2
+VG_SHARE = 0.4
+COARSE_SHARE = 0.5
+FINISH_SHARE = 0.92
+#: Tree routes (different sides of the threats) finished next to the visibility-graph route.
+TREE_ROUTES = 3
+#: The visibility graph's disks are this much wider than the profile's margin (edges touch them).
+VG_EXTRA_M = 1.5
 #: Baselines' fixed goal bias (the common textbook / OMPL default).
 BASELINE_GOAL_BIAS = 0.05
 
@@ -136,6 +146,74 @@ def _smooth(fine: np.ndarray, w_margin, edge_eps, ac) -> SmoothResult:
                                               sm.controls)
 
 
+def _finish(scenario: Scenario, res: TreeResult, cfg: TreeConfig, start: np.ndarray, goal: np.ndarray,
+            buffer: float, t0: float, budget_s: float | None, w_plan, w_margin, edge_plan, edge_eps
+            ) -> tuple[np.ndarray, np.ndarray, SmoothResult, int]:
+    """The improved planner's finishing stage: routes, sliding, smoothing (see the module doc).
+
+    Route candidates: up to ``TREE_ROUTES`` tree paths along different routes (greedy pruning +
+    a coarse slide) and the visibility-graph route (``visgraph.best_track``, flown with the
+    planning stages' gradient and margin so that it is a feasible start for the slide). Shortest
+    first, a route is slid at the fine levels until ``FINISH_SHARE`` of the budget and smoothed;
+    the first one that smooths into a flyable curve wins, and is compared with the visibility-graph
+    curve flown directly at the full limits. Returns raw (the tree path), pruned (the finished
+    polyline), the curve, and how many routes were tried.
+    """
+    ac = scenario.aircraft
+    climb, sink = ac.climb_gradient * GRADIENT_SLACK, ac.sink_gradient * GRADIENT_SLACK
+    finish_deadline = t0 + budget_s * FINISH_SHARE if budget_s is not None else None
+
+    def share(f: float) -> float | None:
+        return t0 + budget_s * f if budget_s is not None else None
+
+    coarse = []
+    vg = best_track(scenario.world.inflated(buffer + PLAN_MARGIN_M + VG_EXTRA_M),
+                    scenario.world.inflated(buffer + PLAN_MARGIN_M + PROFILE_MARGIN_M),
+                    start, goal, ac.kappa_max, climb * PROFILE_SLACK, sink * PROFILE_SLACK,
+                    deadline=share(VG_SHARE))
+    vg_direct = None
+    if vg is not None:
+        pts = [tuple(p) for p in vg.points.tolist()]
+        if _chords_ok(pts, edge_plan):
+            pr = greedy_prune(vg.points, edge_plan)
+            coarse.append((path_length(pr), -1, pr, res.path))
+        vg_direct = smooth_decoupled(vg.points, w_margin, ac.kappa_max, ac.climb_gradient * PROFILE_SLACK,
+                                     ac.sink_gradient * PROFILE_SLACK)
+        if vg_direct is not None and not (vg_direct.max_curvature <= ac.kappa_max and _chords_ok(
+                [tuple(p) for p in vg_direct.points.tolist()], edge_eps)):
+            vg_direct = None
+    cands = _candidates(res, scenario, goal, TREE_ROUTES, reach=buffer + cfg.step_m)
+    for i, cand in enumerate(cands):
+        dl = None
+        if budget_s is not None:
+            now = time.perf_counter()
+            dl = now + max(share(COARSE_SHARE) - now, 0.0) / (len(cands) - i)
+        pr = slide_along_threats(greedy_prune(cand, edge_plan), edge_plan, w_plan,
+                                 spacings=(1000.0,), deadline=dl)
+        coarse.append((path_length(pr), i, pr, cand))
+    coarse.sort(key=lambda c: (c[0], c[1]))
+    chosen = None
+    for _, _, pr, cand in coarse:
+        # Past the finishing deadline only a route that still has an unsmoothable corner
+        # may try the next one, and only until the budget's end.
+        if chosen is not None and budget_s is not None and time.perf_counter() > (
+                t0 + budget_s if chosen[2].failed else finish_deadline):
+            break
+        fine = slide_along_threats(pr, edge_plan, w_plan, spacings=(500.0, 250.0),
+                                   deadline=finish_deadline)
+        sm = _smooth(fine, w_margin, edge_eps, ac)
+        if chosen is None or (chosen[2].failed and not sm.failed):
+            chosen = (cand, fine, sm)
+        if not sm.failed:
+            break
+    if vg_direct is not None and (chosen is None or chosen[2].failed or vg_direct.length < chosen[2].length):
+        chosen = (res.path, vg.points if chosen is None or chosen[2].failed else chosen[1], vg_direct)
+    if chosen is None:           # no route at all (cannot happen with a tree path): report it
+        chosen = (res.path, res.path, SmoothResult(res.path, np.zeros(len(res.path)), np.zeros(0),
+                                                   np.zeros(0), [0], np.zeros((0, 4, 3))))
+    return chosen[0], chosen[1], chosen[2], len(coarse)
+
+
 def _trivial(scenario: Scenario, planner: str, seed: int, buffer: float, goal_bias: str,
              formation_aware: bool, budget_s: float | None, iterations: int | None, t0: float,
              clearance_world) -> Plan:
@@ -214,37 +292,10 @@ def plan_path(scenario: Scenario, planner: str = "improved", *, seed: int = 0,
 
     raw = res.path
     if planner == "improved":
-        finish_deadline = t0 + budget_s * 0.92 if budget_s is not None else None
-        cands = _candidates(res, scenario, goal, 4, reach=buffer + cfg.step_m)
-        coarse = []
-        # Coarse finish of each route; then, shortest first, the fine levels and the smoothing,
-        # until one route smooths within the curvature limit everywhere.
-        for i, cand in enumerate(cands):
-            dl = None
-            if finish_deadline is not None:
-                now = time.perf_counter()
-                dl = now + (finish_deadline - now) * 0.4 / (len(cands) - i)
-            pr = slide_along_threats(greedy_prune(cand, edge_plan), edge_plan, w_plan,
-                                     spacings=(1000.0,), deadline=dl)
-            coarse.append((path_length(pr), i, pr, cand))
-        coarse.sort(key=lambda c: (c[0], c[1]))
-        chosen = None
-        for j, (_, _, pr, cand) in enumerate(coarse):
-            # Past the finishing deadline only a route that still has an unsmoothable corner
-            # may try the next one, and only until the budget's end.
-            if chosen is not None and budget_s is not None and time.perf_counter() > (
-                    t0 + budget_s if chosen[2].failed else finish_deadline):
-                break
-            fine = slide_along_threats(pr, edge_plan, w_plan, spacings=(500.0, 250.0),
-                                       deadline=finish_deadline)
-            sm = _smooth(fine, w_margin, edge_eps, ac)
-            if chosen is None or (chosen[2].failed and not sm.failed):
-                chosen = (cand, fine, sm)
-            if not sm.failed:
-                break
-        raw, pruned, sm = chosen
+        raw, pruned, sm, n_routes = _finish(scenario, res, cfg, start, goal, buffer, t0, budget_s,
+                                            w_plan, w_margin, edge_plan, edge_eps)
         if sm.failed:
-            raise PlanningError(f"scenario {scenario.name}: {planner} found {len(coarse)} route(s) "
+            raise PlanningError(f"scenario {scenario.name}: {planner} found {n_routes} route(s) "
                                 f"within {budget_text} but none could be smoothed into a flyable "
                                 f"curve (curvature <= {ac.kappa_max:.5f} 1/m, climb gradient "
                                 f"{ac.climb_gradient:.3f}, clear of the {buffer:g} m buffer)")

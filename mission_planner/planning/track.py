@@ -310,8 +310,8 @@ def _spline_samples(zc: np.ndarray, ds: float, sub: int) -> tuple[np.ndarray, np
 
 
 def smooth_decoupled(path: np.ndarray, world_margin: World, kappa_max: float, climb: float, sink: float,
-                     *, ds_m: float = 100.0, sub: int = 4, max_points: int = 600,
-                     max_push: int = 4) -> SmoothResult | None:
+                     *, ds_m: float = 150.0, sub: int = 6, max_points: int = 600,
+                     max_push: int = 4, n_tangents: int = 3) -> SmoothResult | None:
     """Fillet the ground track of ``path``, fit the altitude profile; None when infeasible.
 
     ``world_margin`` is the threat world inflated by buffer + the margin the curve must keep (the
@@ -325,7 +325,8 @@ def smooth_decoupled(path: np.ndarray, world_margin: World, kappa_max: float, cl
     pushed = 0
     while True:
         track = fillet_track(np.array(xy), radius)
-        out = _profile_along(track, path, world_margin, kappa_max, climb, sink, ds_m, sub, max_points)
+        out = _profile_along(track, path, world_margin, kappa_max, climb, sink, ds_m, sub, max_points,
+                             n_tangents)
         if out is not None or pushed >= max_push:
             return out
         # Infeasible: give the corner that loses the most ground distance its full length back.
@@ -344,7 +345,8 @@ def smooth_decoupled(path: np.ndarray, world_margin: World, kappa_max: float, cl
 
 
 def _profile_along(track: FilletTrack, path: np.ndarray, world_margin: World, kappa_max: float,
-                   climb: float, sink: float, ds_m: float, sub: int, max_points: int) -> SmoothResult | None:
+                   climb: float, sink: float, ds_m: float, sub: int, max_points: int,
+                   n_tangents: int) -> SmoothResult | None:
     """The altitude profile along one ground track, as the dense curve (None when infeasible)."""
     S = track.length
     if S <= 1e-6:
@@ -367,7 +369,7 @@ def _profile_along(track: FilletTrack, path: np.ndarray, world_margin: World, ka
     fl[:-1] = segf
     fl[1:] = np.maximum(fl[1:], segf)
     zc = altitude_profile(fl, ds, float(path[0, 2]), float(path[-1, 2]), climb, sink,
-                          V_SHARE * kappa_max, float(world_margin.size[2]))
+                          V_SHARE * kappa_max, float(world_margin.size[2]), n_tangents)
     if zc is None:
         return None
     s, z, d2 = _spline_samples(zc, ds, sub)

@@ -1,0 +1,173 @@
+"""Route candidates from visibility graphs of the threats' horizontal sections at a few altitudes.
+
+The tree finds *a* route quickly; which side of each threat it passes is what decides the length
+(issue 3: the best routes turned up in only some seeds). The threats are height fields (see
+``track``), so at altitude z each one blocks a disk: a radar of buffered radius R at height h
+above its base blocks sqrt(R^2 - h^2), an AAA its buffered radius between its buffered bottom and
+top. The shortest ground track around disks is made of tangents and arcs; circumscribed polygons
+(edges tangent to the disk, so clear of it) make that a visibility graph over their vertices, and
+Dijkstra gives the shortest track at that altitude. A track found at a high slice may cross low
+parts of a dome; the altitude profile along it (``track.smooth_decoupled``) says whether it can
+be flown and how long it is. The lowest slice treats every dome at its full footprint.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from ..world import AAA, Radar, World
+from .smooth import SmoothResult
+from .track import smooth_decoupled
+
+__all__ = ["section_disks", "disks_along", "shortest_track", "slice_tracks", "best_track"]
+
+
+def section_disks(world: World, z: float) -> np.ndarray:
+    """Disks ``(K, 3)`` [cx, cy, radius] that ``world``'s buffered threats block at altitude z."""
+    out = []
+    B = world.buffer
+    for t in world.threats:
+        cx, cy, z0 = t.center
+        if isinstance(t, Radar):
+            R, h = t.radius + B, max(z - z0, 0.0)
+            if h < R:
+                out.append((cx, cy, math.sqrt(R * R - h * h)))
+        elif isinstance(t, AAA):
+            if z0 - B <= z <= z0 + t.height + B:
+                out.append((cx, cy, t.radius + B))
+    return np.array(out, dtype=float).reshape(-1, 3)
+
+
+def disks_along(world: World, curve: np.ndarray) -> np.ndarray:
+    """Each threat's disk at the altitude ``curve`` flies at its closest ground approach to it."""
+    out = []
+    B = world.buffer
+    for t in world.threats:
+        cx, cy, z0 = t.center
+        k = int(np.hypot(curve[:, 0] - cx, curve[:, 1] - cy).argmin())
+        z = float(curve[k, 2])
+        if isinstance(t, Radar):
+            R, h = t.radius + B, max(z - z0, 0.0)
+            if h < R:
+                out.append((cx, cy, math.sqrt(R * R - h * h)))
+        elif isinstance(t, AAA):
+            if z0 - B <= z <= z0 + t.height + B:
+                out.append((cx, cy, t.radius + B))
+    return np.array(out, dtype=float).reshape(-1, 3)
+
+
+def _segments_clear(a: np.ndarray, b: np.ndarray, disks: np.ndarray) -> np.ndarray:
+    """Which 2-D segments a->b ``(N, 2)`` miss every disk (a segment touching one is clear)."""
+    ok = np.ones(len(a), dtype=bool)
+    ab = b - a
+    L2 = np.einsum("ij,ij->i", ab, ab)
+    for cx, cy, r in disks:
+        c = np.array([cx, cy])
+        s = np.clip(np.einsum("ij,ij->i", c - a, ab) / np.where(L2 > 0, L2, 1.0), 0.0, 1.0)
+        d2 = np.sum((a + s[:, None] * ab - c) ** 2, axis=1)
+        ok &= d2 >= (r * (1.0 - 1e-9)) ** 2
+    return ok
+
+
+def shortest_track(start: np.ndarray, goal: np.ndarray, disks: np.ndarray, box: tuple[float, float],
+                   sides: int = 40) -> np.ndarray | None:
+    """Shortest ground polyline start->goal around ``disks`` (circumscribed ``sides``-gons), or None."""
+    start, goal = np.asarray(start, float)[:2], np.asarray(goal, float)[:2]
+    verts = [start, goal]
+    ang = (np.arange(sides) + 0.5) * (2.0 * math.pi / sides)
+    ring = np.stack([np.cos(ang), np.sin(ang)], axis=1) / math.cos(math.pi / sides)
+    for cx, cy, r in disks:
+        verts.extend(np.array([cx, cy]) + r * ring)
+    V = np.array(verts)
+    inside = np.zeros(len(V), dtype=bool)
+    for cx, cy, r in disks:
+        inside |= np.hypot(V[:, 0] - cx, V[:, 1] - cy) < r * (1.0 - 1e-9)
+    inside |= (V[:, 0] < 0) | (V[:, 1] < 0) | (V[:, 0] > box[0]) | (V[:, 1] > box[1])
+    inside[:2] = False
+    keep = np.nonzero(~inside)[0]
+    V = V[keep]
+    n = len(V)
+    i, j = np.triu_indices(n, 1)
+    ok = _segments_clear(V[i], V[j], disks)
+    i, j = i[ok], j[ok]
+    w = np.hypot(*(V[j] - V[i]).T)
+    g = coo_matrix((np.concatenate([w, w]), (np.concatenate([i, j]), np.concatenate([j, i]))), shape=(n, n)).tocsr()
+    dist, pred = dijkstra(g, indices=0, return_predecessors=True)
+    if not np.isfinite(dist[1]):
+        return None
+    chain = [1]
+    while chain[-1] != 0:
+        chain.append(int(pred[chain[-1]]))
+    return V[chain[::-1]]
+
+
+def slice_tracks(world: World, start: np.ndarray, goal: np.ndarray, altitudes: list[float],
+                 sides: int = 40) -> list[np.ndarray]:
+    """The shortest track at each altitude, as 3-D polylines (z interpolated start->goal), unique."""
+    out: list[np.ndarray] = []
+    for z in altitudes:
+        tr = shortest_track(start, goal, section_disks(world, z), (world.size[0], world.size[1]), sides)
+        if tr is None:
+            continue
+        if any(len(o) == len(tr) and np.allclose(o[:, :2], tr) for o in out):
+            continue
+        f = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(tr, axis=0).T))])
+        f = f / f[-1] if f[-1] > 0 else f
+        zz = start[2] + f * (goal[2] - start[2])
+        out.append(np.column_stack([tr, zz]))
+    return out
+
+
+def _lift(track: np.ndarray, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    f = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(track, axis=0).T))])
+    f = f / f[-1] if f[-1] > 0 else f
+    return np.column_stack([track, start[2] + f * (goal[2] - start[2])])
+
+
+def best_track(world_vg: World, world_profile: World, start: np.ndarray, goal: np.ndarray,
+               kappa_max: float, climb: float, sink: float, *, n_slices: int = 5, rounds: int = 3,
+               sides: int = 24, deadline: float | None = None) -> SmoothResult | None:
+    """The shortest flyable curve over visibility-graph tracks (None when none can be flown).
+
+    Slices: the shortest track at ``n_slices`` altitudes from the ground to the highest the
+    aircraft could reach half-way; each is flown with the altitude profile (``smooth_decoupled``
+    against ``world_profile``, gradients ``climb``/``sink``). Then, from the best, ``rounds`` of
+    altitude consistency: every threat's disk is taken at the altitude the current curve passes
+    it at, the track recomputed and kept while it gets shorter. ``world_vg`` must be inflated a
+    little more than ``world_profile`` (the polygons' edges touch their disks).
+    """
+    start, goal = np.asarray(start, float), np.asarray(goal, float)
+    box = (world_vg.size[0], world_vg.size[1])
+    reach = 0.5 * float(np.hypot(*(goal - start)[:2])) * climb
+    top = min(float(world_vg.size[2]), max(start[2], goal[2]) + reach)
+    best: SmoothResult | None = None
+    seen: list[np.ndarray] = []
+
+    def fly(track: np.ndarray) -> SmoothResult | None:
+        if any(len(o) == len(track) and np.allclose(o, track) for o in seen):
+            return None
+        seen.append(track)
+        return smooth_decoupled(_lift(track, start, goal), world_profile, kappa_max, climb, sink)
+
+    for z in np.linspace(0.0, top, n_slices):
+        if deadline is not None and best is not None and time.perf_counter() > deadline:
+            break
+        tr = shortest_track(start, goal, section_disks(world_vg, float(z)), box, sides)
+        if tr is None:
+            continue
+        sm = fly(tr)
+        if sm is not None and (best is None or sm.length < best.length):
+            best = sm
+    for _ in range(rounds if best is not None else 0):
+        if deadline is not None and time.perf_counter() > deadline:
+            break
+        tr = shortest_track(start, goal, disks_along(world_vg, best.points), box, sides)
+        sm = fly(tr) if tr is not None else None
+        if sm is None or sm.length >= best.length - 0.5:
+            break
+        best = sm
+    return best
