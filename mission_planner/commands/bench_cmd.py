@@ -56,6 +56,14 @@ def _run(args: argparse.Namespace) -> int:
         tasks += [Task(str(s), f"ompl:{p}", seed, budget or 1.0, None, args.formation_aware)
                   for s in scen for p in OMPL_PLANNERS for seed in range(args.runs)]
         mtpc = 1     # OMPL's RNG can only be seeded before its first planner in a process
+    if args.reference_s:
+        from ..planning.bench import reference_tasks
+        from ..planning.ompl_ref import ompl_available
+
+        use_ompl = ompl_available()
+        tasks += reference_tasks([str(s) for s in scen], args.reference_s, args.reference_runs,
+                                 args.formation_aware, ompl=use_ompl)
+        mtpc = 1 if use_ompl else mtpc
     bar = ProgressBar(len(tasks))
     workers = args.workers or os.cpu_count() or 1
     with ProcessPoolExecutor(max_workers=workers, max_tasks_per_child=mtpc) as ex:
@@ -83,6 +91,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="comma list of goal-bias policies to compare for the improved planner")
     p.add_argument("--formation-aware", action="store_true")
     p.add_argument("--vs-ompl", action="store_true", help="also run OMPL RRTstar, InformedRRTstar, BITstar")
+    p.add_argument("--reference-s", type=float, default=None,
+                   help="also run long reference runs (OMPL with this budget, the improved planner "
+                        "without deadlines) that set the 'best known' length per scenario")
+    p.add_argument("--reference-runs", type=int, default=2, help="seeds per reference planner")
     p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     p.add_argument("--json", default=None, help="write the records to this JSON file")
     p.set_defaults(func=_run)

@@ -49,6 +49,31 @@ class RunResult:
     error: str = ""
 
 
+#: Label prefix of the reference runs (long budgets) that only feed the "best known" lengths.
+REF_PREFIX = "ref:"
+
+
+def reference_tasks(scenarios: list[str], budget_s: float, runs: int, formation_aware: bool = False,
+                    ompl: bool = True) -> list[Task]:
+    """Long runs that set the best known length per scenario (same buffer, climb limit, check).
+
+    ``ref:improved``: the improved planner bounded by iterations only, so its finishing stage
+    (visibility-graph route, slides to convergence) has no deadline; ``ref:ompl:InformedRRTstar``
+    and ``ref:ompl:BITstar`` with ``budget_s`` each (simplified polylines: no curvature limit, so
+    they bound a flyable curve's length from below more than they compete with it).
+    """
+    out = [Task(s, f"{REF_PREFIX}improved", seed, None, REF_ITERATIONS, formation_aware)
+           for s in scenarios for seed in range(runs)]
+    if ompl:
+        out += [Task(s, f"{REF_PREFIX}ompl:{p}", seed, budget_s, None, formation_aware)
+                for s in scenarios for p in ("InformedRRTstar", "BITstar") for seed in range(runs)]
+    return out
+
+
+#: Tree iterations of the ``ref:improved`` runs.
+REF_ITERATIONS = 5000
+
+
 def _split(label: str) -> tuple[str, str | None]:
     if "[" in label and label.endswith("]"):
         name, pol = label[:-1].split("[", 1)
@@ -62,17 +87,18 @@ def run_task(task: Task) -> RunResult:
     from ..scenario import load_scenario
 
     sc = load_scenario(task.scenario_path)
-    if task.planner.startswith("ompl:"):
+    label = task.planner[len(REF_PREFIX):] if task.planner.startswith(REF_PREFIX) else task.planner
+    if label.startswith("ompl:"):
         from .ompl_ref import run_ompl
 
-        r = run_ompl(sc, task.planner[5:], seed=task.seed, budget_s=task.budget_s or 1.0,
+        r = run_ompl(sc, label[5:], seed=task.seed, budget_s=task.budget_s or 1.0,
                      formation_aware=task.formation_aware)
         return RunResult(sc.name, task.planner, task.seed, r["ok"], r["length_m"], None,
                          r["first_time_s"], r["time_s"], None, r["min_clearance_m"], None,
                          r.get("error", ""))
     from . import plan_path
 
-    name, pol = _split(task.planner)
+    name, pol = _split(label)
     kw = {"goal_bias": pol} if pol else {}
     try:
         p = plan_path(sc, name, seed=task.seed, budget_s=task.budget_s, iterations=task.iterations,
@@ -153,14 +179,30 @@ def summarise(results: list[RunResult]) -> list[dict]:
 
 
 def _f(v, fmt: str) -> str:
-    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        width = fmt.split(".")[0]
+        return "-".rjust(int(width) if width.isdigit() else 1)
+    return format(v, fmt)
+
+
+def best_known(recs: list[dict]) -> dict[str, float]:
+    """Per scenario, the shortest successful run of any planner (reference runs included)."""
+    out: dict[str, float] = {}
+    for r in recs:
+        if r["min_length_m"] is not None:
+            out[r["scenario"]] = min(out.get(r["scenario"], math.inf), r["min_length_m"])
+    return out
 
 
 def format_tables(recs: list[dict]) -> str:
     """Table 1 (length per scenario, reductions) and Table 4 (per-run metrics) as text."""
     scens = list(dict.fromkeys(r["scenario"] for r in recs))
+    best = best_known(recs)
+    recs_all = recs
+    recs = [r for r in recs if not r["planner"].startswith(REF_PREFIX)]
     pls = list(dict.fromkeys(r["planner"] for r in recs))
-    by = {(r["scenario"], r["planner"]): r for r in recs}
+    pls_all = list(dict.fromkeys(r["planner"] for r in recs_all))
+    by = {(r["scenario"], r["planner"]): r for r in recs_all}
 
     def avg_len(pl: str) -> float | None:
         v = [by[(s, pl)]["mean_length_m"] for s in scens if (s, pl) in by]
@@ -178,19 +220,31 @@ def format_tables(recs: list[dict]) -> str:
         lines.append(f"{pl:32s}{cells}{_f(m, '10.0f')}{_f(red_s, '9.2f')}{_f(red_r, '9.2f')}")
     lines += ["", "Table 4 - per scenario and planner (successful runs)"]
     head = (f"{'scenario':10s} {'planner':32s}{'runs':>5s}{'ok %':>6s}{'length':>8s}{'std':>6s}{'best':>7s}"
-            f"{'1st it':>8s}{'1st ms med':>11s}{'1st ms':>8s}{'time s':>7s}{'iters':>7s}{'min clr':>8s}")
+            f"{'vs best':>8s}{'1st it':>8s}{'1st ms med':>11s}{'1st ms':>8s}{'time s':>7s}{'iters':>7s}"
+            f"{'min clr':>8s}")
     lines += [head, "-" * len(head)]
     for s in scens:
-        for pl in pls:
+        for pl in pls_all:
             r = by.get((s, pl))
             if r is None:
                 continue
             ms = lambda v: None if v is None else 1e3 * v  # noqa: E731
+            pct = lambda v, b: None if v is None or not b else 100.0 * (v - b) / b  # noqa: E731
             lines.append(
                 f"{s:10s} {pl:32s}{r['runs']:5d}{100 * r['success_rate']:6.0f}{_f(r['mean_length_m'], '8.0f')}"
-                f"{_f(r['std_length_m'], '6.0f')}{_f(r['min_length_m'], '7.0f')}{_f(r['mean_first_iterations'], '8.0f')}"
+                f"{_f(r['std_length_m'], '6.0f')}{_f(r['min_length_m'], '7.0f')}"
+                f"{_f(pct(r['mean_length_m'], best.get(s)), '7.2f')}%{_f(r['mean_first_iterations'], '8.0f')}"
                 f"{_f(ms(r['median_first_time_s']), '11.2f')}{_f(ms(r['mean_first_time_s']), '8.2f')}"
                 f"{_f(r['mean_time_s'], '7.2f')}{_f(r['mean_iterations'], '7.0f')}{_f(r['min_clearance_m'], '8.1f')}")
+    refs = sorted({r["planner"] for r in recs_all if r["planner"].startswith(REF_PREFIX)})
+    lines += ["", "best known (m): " + ", ".join(f"{sc} {_f(best.get(sc), '.0f')}" for sc in scens)
+              + " - shortest successful run of any planner in this bench"
+              + (f", reference runs included ({', '.join(refs)})" if refs else ""),
+              "vs best: mean length above it (%). Lengths: improved = its smoothed curve (curvature "
+              "<= kappa_max); rrt, rrtstar = raw tree paths; ompl:* = OMPL's simplified polyline (no "
+              "curvature limit). Every planner: same buffered threats, same climb/sink gradient, same "
+              "exact directed edge test (OMPL's motion validator is that test). OMPL 1st ms: first "
+              "solution, stopped by a best-cost termination condition."]
     return "\n".join(lines)
 
 
