@@ -32,6 +32,7 @@ from .errors import InputError, MissionPlannerError
 from .formation import formation_slots
 from .frames import enu_azimuth_to_ned_yaw
 from .mavlink.link import connect_pymavlink, wait_heartbeat
+from .mavlink.signing import read_signing_key
 from .mavlink.vehicle import Vehicle, mavlink
 from .procs import Children
 from .scenario import Scenario, load_scenario
@@ -229,12 +230,13 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     leader_track, follower_tracks = Track(), [Track() for _ in range(cfg.followers)]
     logs = [out / f"follower{i + 1}.csv" for i in range(cfg.followers)]
     observers: list[Vehicle] = []
+    key = read_signing_key(cfg.signing_key) if cfg.signing_key else None
     with Children() as kids, open(out / "processes.log", "w") as plog:
         sim = kids.start("sitl-sim", sim_argv, log=plog)
         sim.wait_for_line("ready", timeout_s=30.0)
         _say(f"sitl-sim: {n} aircraft on UDP {cfg.base_port}..{cfg.base_port + 10 * (n - 1)}", stream)
         for i, url in enumerate(urls):
-            conn = connect_pymavlink(url)
+            conn = connect_pymavlink(url, signing_key=key)
             hb = wait_heartbeat(conn, i + 1, timeout=10.0)
             v = Vehicle(conn, i + 1, speedup=cfg.speedup)
             v.handle(hb)
@@ -246,7 +248,7 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
             v.clock = lead.clock
 
         _, items, flavour = upload_file(out / "mission.plan", urls[0], sysid=1, flavour=cfg.flavour,
-                                        progress=lambda s: None)
+                                        progress=lambda s: None, signing_key=key)
         last_seq = _last_waypoint_seq(items)
         _say(f"mission: {len(items)} items uploaded and verified ({flavour} layout)", stream)
         lead.arm()
