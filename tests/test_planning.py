@@ -40,7 +40,16 @@ def _check_flyable(plan: Plan, sc) -> None:
         assert np.all(d[:, 2] <= h * ac.climb_gradient + 1e-6), f"{name} climbs too steeply"
         assert np.all(-d[:, 2] <= h * ac.sink_gradient + 1e-6), f"{name} sinks too steeply"
     assert plan.metrics["min_clearance_m"] > 0
-    if plan.planner == "improved" and plan.metrics["smoothing_failed_segments"] == 0:
+    if plan.planner == "improved" and len(plan.smooth) > 2:
+        # Independent of the reported metric: the circle through three consecutive samples.
+        a, b, c = plan.smooth[:-2], plan.smooth[1:-1], plan.smooth[2:]
+        ab, bc, ca = (np.linalg.norm(v, axis=1) for v in (b - a, c - b, a - c))
+        area2 = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+        k3 = 2.0 * area2 / np.maximum(ab * bc * ca, 1e-9)
+        assert k3.max() <= ac.kappa_max * 1.02, "sampled curve turns tighter than kappa_max"
+    if plan.planner == "improved":
+        # A returned plan is flyable: no corner left unsmoothed, curvature within the bank limit.
+        assert plan.metrics["smoothing_failed_segments"] == 0
         assert plan.metrics["max_curvature"] <= ac.kappa_max
 
 
@@ -73,6 +82,27 @@ def test_property_every_returned_path_is_clear(threats, seed):
         plan = plan_path(sc, "improved", seed=seed, iterations=800)
     except PlanningError:
         return
+    _check_flyable(plan, sc)
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.integers(0, 10_000), st.booleans())
+def test_property_random_layouts_give_flyable_plans(layout_seed, formation_aware):
+    """The general case: every plan on a random layout is flyable, whatever the seed."""
+    from mission_planner.formation import random_layout
+
+    sc = random_layout(load_scenario(MISSIONS / "scenario1.toml"), layout_seed)
+    plan = plan_path(sc, "improved", seed=layout_seed, iterations=400, formation_aware=formation_aware)
+    _check_flyable(plan, sc)
+
+
+@pytest.mark.parametrize("layout_seed", [0, 1])
+def test_random_layouts_within_a_wall_time_budget(layout_seed):
+    """What the demo does: a 1 s budget, formation-aware, must give a flyable plan."""
+    from mission_planner.formation import random_layout
+
+    sc = random_layout(load_scenario(MISSIONS / "scenario2.toml"), 100 + layout_seed)
+    plan = plan_path(sc, "improved", seed=layout_seed, budget_s=1.0, formation_aware=True)
     _check_flyable(plan, sc)
 
 
@@ -185,4 +215,6 @@ def test_ompl_reference_runs():
 
     sc = load_scenario(MISSIONS / "scenario1.toml")
     r = run_ompl(sc, "RRTstar", seed=0, budget_s=0.3)
-    assert r["ok"] and r["min_clearance_m"] > 0
+    assert r["ok"] and r["min_clearance_m"] > 0 and r["error"] == ""
+    # The first-path time is when the first solution appeared, not the end of the budget.
+    assert r["first_time_s"] is not None and r["first_time_s"] < 0.5 * 0.3 <= r["time_s"]
