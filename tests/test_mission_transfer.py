@@ -36,7 +36,9 @@ class FakeVehicle:
 
     def __init__(self, sysid: int = 1, *, reject: tuple[int, int] | None = None,
                  legacy: bool = False, mangle=None, silent: bool = False,
-                 rerequest_s: float = 0.5, repeat_ack: bool = True) -> None:
+                 rerequest_s: float = 0.5, repeat_ack: bool = True,
+                 ignore_duplicates: bool = False) -> None:
+        self.ignore_duplicates = ignore_duplicates
         self.sysid, self.reject, self.legacy, self.repeat_ack = sysid, reject, legacy, repeat_ack
         self.mangle, self.silent, self.rerequest_s = mangle, silent, rerequest_s
         self.mav = mavlink.MAVLink(_Sink(), srcSystem=sysid, srcComponent=1)
@@ -69,8 +71,10 @@ class FakeVehicle:
                 if self.repeat_ack and self.stored and m.seq == len(self.stored) - 1:
                     return [self.mav.mission_ack_encode(255, 190, 0)]
                 return []
-            self.last_rx, self.rerequests = now, 0
             expected = len(self.receiving)
+            if m.seq < expected and self.ignore_duplicates:
+                return []                      # like sitl_sim: only its own timer re-requests
+            self.last_rx, self.rerequests = now, 0
             if m.seq != expected:
                 return [self._request(expected)]
             if self.reject is not None and m.seq == self.reject[0]:
@@ -293,6 +297,53 @@ def test_lost_final_ack_and_no_commit_is_not_success():
     v.handle = handle
     with pytest.raises(MissionMismatch, match=f"vehicle holds 0 items, {len(items)} were sent"):
         upload_and_verify(_client(conn), items, attempts=2)
+
+
+def test_upload_waits_out_the_vehicles_retry_window():
+    """The vehicle's next request is lost three times (1.5 s of silence at its 0.5 s re-request):
+    the client keeps waiting because the vehicle is still driving, and the upload completes."""
+    items = _mission(8).for_flavour("px4")
+
+    class LoseRequests(FakeConn):
+        lost = 0
+
+        def _deliver(self, replies):
+            keep = []
+            for r in replies:
+                if r.get_type() == "MISSION_REQUEST_INT" and r.seq == 5 and self.lost < 3:
+                    self.lost += 1
+                    continue
+                keep.append(r)
+            super()._deliver(keep)
+    conn = LoseRequests(FakeVehicle(rerequest_s=0.5, ignore_duplicates=True))
+    _client(conn).upload(items)
+    assert conn.lost == 3 and conn.vehicle.stored == items
+    assert conn.t > 1.5
+    # but not beyond the patience: a vehicle that falls silent for good is given up on
+    conn = LoseRequests(FakeVehicle(rerequest_s=0.5, ignore_duplicates=True))
+    conn.lost = -100
+    with pytest.raises(LinkError, match="timed out waiting for the request for item 5"):
+        _client(conn).upload(items)
+
+
+def test_upload_patience_matters_on_a_lossy_link():
+    """Against a vehicle that re-requests only on its own 0.5 s timer (as sitl_sim does), at
+    20 % loss each way: waiting out its retry window (3 s) completes nearly every single 100-item
+    upload attempt; giving up after the guide's 1.5 s of silence loses a large share."""
+    items = _mission(97).for_flavour("px4")
+
+    def share(patience: float, n: int = 100) -> float:
+        ok = 0
+        for seed in range(n):
+            conn = FakeConn(FakeVehicle(ignore_duplicates=True), drop=0.2, dup=0.05, seed=seed)
+            try:
+                _client(conn, upload_patience_s=patience).upload(items)
+                ok += 1
+            except LinkError:
+                pass
+        return ok / n
+    assert share(TransferConfig().upload_patience_s) >= 0.95
+    assert share(1.5) <= 0.7
 
 
 def test_mismatch_is_reported_never_success():

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from ..errors import InputError, LinkError
+from ..errors import InputError
 from ..mission import Mission, MissionItem, mission_for_scenario
 from ..mission_files import MISSION_SUFFIXES, plan_text, read_mission, waypoints_text, write_mission
 

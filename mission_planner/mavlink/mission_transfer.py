@@ -11,17 +11,19 @@ Upload (https://mavlink.io/en/services/mission.html)::
   item) or out of sequence: the vehicle drives the transfer.
 * After an item, when neither the next request nor the ACK comes within ``item_timeout_s``, the
   item is resent (it, or the vehicle's next request, was lost). The vehicle drives the item
-  retries (it re-requests on its own timeout, and cancels after its own bound), so any message
-  request from it resets our clock: we give up after ``max_retries`` resends in a row or
-  ``overall_timeout_s`` without a word from the vehicle (``LinkError``), and after
-  ``MAX_REREQUESTS`` requests for one item.
+  retries (it re-requests on its own timeout, and cancels after its own bound), so every
+  request from it resets our clock, our resends stop after ``max_retries``, and we give up after
+  ``upload_patience_s`` without a word from the vehicle -- longer than its own retry window, so
+  that the vehicle, not we, ends a transfer it is still trying to complete (``LinkError``) --
+  or after ``MAX_REREQUESTS`` requests for one item. Before the first request (COUNT) and in
+  downloads, where we drive: ``max_retries`` resends, ``overall_timeout_s`` in all.
 * Only an ACCEPTED ACK after the last item has been requested ends an upload successfully; an
   earlier ACCEPTED (a stale ACK from an older transfer) is ignored. A lost final ACK (vehicles
   do not repeat it) is ``UploadUnconfirmed``: ``upload_and_verify`` then lets the download
-  decide, never the upload alone. An error ACK is a
-  ``VehicleError`` naming the item; ``MAV_MISSION_INVALID_SEQUENCE`` only says an item crossed a
-  request and the transfer goes on; ``MAV_MISSION_OPERATION_CANCELLED`` (the vehicle gave up) is
-  a ``LinkError``, retried like a timeout.
+  decide, never the upload alone.
+* An error ACK is a ``VehicleError`` naming the item; ``MAV_MISSION_INVALID_SEQUENCE`` only says
+  an item crossed a request and the transfer goes on; ``MAV_MISSION_OPERATION_CANCELLED`` (the
+  vehicle gave up) is a ``LinkError``, retried like a timeout.
 * Requests are answered with MISSION_ITEM_INT even when the vehicle uses the legacy
   MISSION_REQUEST: the float item would round lat/lon to float32 (~1 m).
 
@@ -64,8 +66,13 @@ class TransferConfig:
     """Protocol timing (defaults from the MAVLink mission protocol guide) and whole-step attempts."""
 
     item_timeout_s: float = 0.25      # resend after this long without a reply
-    overall_timeout_s: float = 1.5    # give up after this long without progress
-    max_retries: int = 5              # resends of one message without progress
+    overall_timeout_s: float = 1.5    # give up after this long without an answer (we drive)
+    max_retries: int = 5              # resends of one message without an answer
+    # Upload items: the vehicle drives the retries (re-request every ~0.5 s, cancel after ~5:
+    # 2.5 s), so we wait longer than its window; with 1.5 s, at 20 % loss each way, a large
+    # share of 100-item uploads gave up while the vehicle was still trying (see
+    # tests/test_mission_transfer.py::test_upload_patience_matters_on_a_lossy_link).
+    upload_patience_s: float = 3.0
     attempts: int = 3                 # upload_and_verify: tries of a step that timed out
 
 
@@ -228,12 +235,16 @@ class PymavlinkMissionClient:
         last_heard, deadline = now, now + cfg.item_timeout_s
         types = ["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"]
         while True:
-            m = self._recv(types, min(deadline, last_heard + cfg.overall_timeout_s))
+            # Before the first request we drive (COUNT resends, guide bounds); after it the
+            # vehicle drives, and we wait out its own retry window.
+            patience = cfg.overall_timeout_s if last_sent is None else cfg.upload_patience_s
+            give_up_at = last_heard + patience      # compared as times: no float drift
+            m = self._recv(types, min(deadline, give_up_at))
             now = self.clock()
             if m is None:
-                if now - last_heard >= cfg.overall_timeout_s or retries >= cfg.max_retries:
-                    where = (f"({retries} resends, {now - last_heard:.1f} s without a word from "
-                             f"the vehicle)")
+                silent = now - last_heard
+                if now >= give_up_at or (last_sent is None and retries >= cfg.max_retries):
+                    where = f"({retries} resends, {silent:.1f} s without a word from the vehicle)"
                     if last_sent is not None and highest == n - 1:
                         raise UploadUnconfirmed(
                             f"upload to {self._where()}: all {n} items sent but no MISSION_ACK "
@@ -243,11 +254,12 @@ class PymavlinkMissionClient:
                     raise LinkError(
                         f"upload to {self._where()} timed out waiting for {waiting} {where}; "
                         f"incomplete: the vehicle requested {highest + 1} of {n} items")
-                retries += 1
-                if last_sent is None:
-                    send_count()
-                else:
-                    self._send_item(items[last_sent])
+                if retries < cfg.max_retries:
+                    retries += 1
+                    if last_sent is None:
+                        send_count()
+                    else:
+                        self._send_item(items[last_sent])
                 deadline = now + cfg.item_timeout_s
                 continue
             if m.get_type() == "MISSION_ACK":
@@ -295,12 +307,12 @@ class PymavlinkMissionClient:
         send()
         start = self.clock()
         retries = 0
-        deadline = start + cfg.item_timeout_s
+        deadline, give_up_at = start + cfg.item_timeout_s, start + cfg.overall_timeout_s
         while True:
-            m = self._recv(types, min(deadline, start + cfg.overall_timeout_s))
+            m = self._recv(types, min(deadline, give_up_at))
             now = self.clock()
             if m is None:
-                if now - start >= cfg.overall_timeout_s or retries >= cfg.max_retries:
+                if now >= give_up_at or retries >= cfg.max_retries:
                     raise LinkError(f"download from {self._where()} timed out waiting for {what} "
                                     f"({retries} resends, {now - start:.1f} s)")
                 retries += 1
