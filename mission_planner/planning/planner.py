@@ -2,18 +2,30 @@
 
 * ``rrt``      basic RRT: one step per iteration, 5 % goal bias, goal tried within a step,
                returns its first path (raw, as the paper's baseline).
-* ``rrtstar``  the same plus choose-parent and rewiring in the RRT* radius (capped); runs the whole
-               budget and returns its best raw path.
+* ``rrtstar``  the same plus choose-parent and rewiring in the RRT* radius (capped), the goal tried
+               from every new node within that radius; runs the whole budget and returns its best
+               raw path.
 * ``improved`` RRT* + goal-bias policy + connect-style steps + a goal-visibility test from every
-               new node, then greedy pruning, the finishing step that slides waypoints along the
-               threat surfaces, and Bezier smoothing under the curvature limit.
+               new node, then the finishing stage (``_finish``): route candidates from the tree
+               (greedy pruning + a coarse slide) and from a visibility graph of the threats'
+               sections (``visgraph``), the finishing step that slides waypoints along the threat
+               surfaces, and the smoothing: a filleted ground track with the altitude profile
+               fitted by an LP above the threats' floor (``track``), the per-corner Bezier of the
+               paper only where that fails. A curve that is not flyable is never returned: no
+               flyable route within the budget is a ``PlanningError``.
+
+Why a visibility graph: the tree's first paths go the wrong way round the threats (1.5-2x the
+best length) and which side of each threat the path takes decides the length; the tree found the
+best route in only some seeds at 1 s. The shortest ground track round the threats' sections is a
+cheap, seed-independent candidate, and the slide then does the 3-D work.
 
 Planning world: the scenario's buffer (plus the formation's extent when ``formation_aware``) plus
 ``PLAN_MARGIN_M``; the curve is then checked against buffer + ``CURVE_EPS_M`` so the chord-vs-curve
 gap of its sampling is covered (see ``smooth``). The tree, the pruning and the finishing step use
 ``GRADIENT_SLACK`` times the climb/sink gradient, leaving room for the smoothing, which is checked
 against the full limit: a Bezier's tangent at W_i points along W_{i+1} - W_{i-1}, which climbs
-steeper than either edge when the path turns while climbing at the limit.
+steeper than either edge when the path turns while climbing at the limit, and a fillet's ground
+track is a little shorter than the corner it cuts.
 """
 from __future__ import annotations
 
@@ -171,12 +183,12 @@ def _finish(scenario: Scenario, res: TreeResult, cfg: TreeConfig, start: np.ndar
                     scenario.world.inflated(buffer + PLAN_MARGIN_M + PROFILE_MARGIN_M),
                     start, goal, ac.kappa_max, climb * PROFILE_SLACK, sink * PROFILE_SLACK,
                     deadline=share(VG_SHARE))
-    vg_direct = None
+    vg_direct = vg_poly = None
     if vg is not None:
-        pts = [tuple(p) for p in vg.points.tolist()]
-        if _chords_ok(pts, edge_plan):
-            pr = greedy_prune(vg.points, edge_plan)
-            coarse.append((path_length(pr), -1, pr, res.path))
+        vg_poly = vg.points
+        if _chords_ok([tuple(p) for p in vg.points.tolist()], edge_plan):
+            vg_poly = greedy_prune(vg.points, edge_plan)
+            coarse.append((path_length(vg_poly), -1, vg_poly, res.path))
         vg_direct = smooth_decoupled(vg.points, w_margin, ac.kappa_max, ac.climb_gradient * PROFILE_SLACK,
                                      ac.sink_gradient * PROFILE_SLACK)
         if vg_direct is not None and not (vg_direct.max_curvature <= ac.kappa_max and _chords_ok(
@@ -207,7 +219,7 @@ def _finish(scenario: Scenario, res: TreeResult, cfg: TreeConfig, start: np.ndar
         if not sm.failed:
             break
     if vg_direct is not None and (chosen is None or chosen[2].failed or vg_direct.length < chosen[2].length):
-        chosen = (res.path, vg.points if chosen is None or chosen[2].failed else chosen[1], vg_direct)
+        chosen = (res.path, vg_poly, vg_direct)
     if chosen is None:           # no route at all (cannot happen with a tree path): report it
         chosen = (res.path, res.path, SmoothResult(res.path, np.zeros(len(res.path)), np.zeros(0),
                                                    np.zeros(0), [0], np.zeros((0, 4, 3))))
