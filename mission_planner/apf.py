@@ -51,7 +51,8 @@ priority over that clamped wish, in this order:
    condition ``n_k . (v - v_k) >= -gamma (d_k - d_safe)`` (n_k the unit vector from k to us,
    d_safe = min_separation + margin, the neighbour assumed to keep its velocity); the
    paper's weak ``c = 0.1`` term alone let followers come within 2-50 m of each other;
-2. a threat barrier, the same condition against every threat surface within its shell:
+2. a threat barrier, the same condition against every threat surface within
+   ``threat_barrier_range_m`` (700 m: from there a follower at full speed can still turn away):
    ``n_i . v >= -gamma_t (d_i - threat_keep)``, so that no sum of equal-magnitude paper forces
    (in a gap the normals of two threats partly cancel) can drive a follower into one of them;
 3. the threat escape: inside a shell the command must keep ``n . v >= min(n . v_des, v_threat)``
@@ -133,6 +134,7 @@ class ApfParams:
     # --- threat barrier (hard constraint, below separation in priority)
     threat_keep_m: float = 250.0         # barrier holds every threat surface at least this far
     threat_gamma: float = 0.2            # allowed approach speed per metre above threat_keep_m (1/s)
+    threat_barrier_range_m: float = 700.0  # barrier watches threats this close (>= keep + v_max/gamma)
     # --- separation (hard constraint)
     min_separation_m: float = 50.0       # the requirement
     separation_margin_m: float = 40.0    # barrier keeps d >= min + margin (aircraft lag)
@@ -172,7 +174,7 @@ class ApfForces:
     shell_active: np.ndarray     # (F,) bool: some threat within delta_r
     nearest_threat_m: np.ndarray  # (F,) signed distance to the nearest threat surface
     threat_distances: np.ndarray  # (F, T) signed distance to each threat surface
-    threat_normals: np.ndarray    # (F, T, 3) outward normals (zero beyond the shell)
+    threat_normals: np.ndarray    # (F, T, 3) outward normals (zero beyond shell / barrier range)
 
     @property
     def total(self) -> np.ndarray:
@@ -285,7 +287,7 @@ def threat_force(p: np.ndarray, world: World, params: ApfParams = ApfParams()
     """Sum over threats of m * w(d_i) * n_i.
 
     Returns (force (F, 3), weight (F,) = max_i w_i, distances d (F, T), outward normals
-    (F, T, 3), zero for threats beyond the shell). ``world``'s own buffer is honoured (pass
+    (F, T, 3), zero beyond the shell or the barrier's range, whichever is larger). ``world``'s own buffer is honoured (pass
     ``world.inflated(0)`` for the bare surfaces, as the study and the follower do: the
     influence range delta_r is the APF's margin, separate from the planning buffer).
     """
@@ -296,8 +298,11 @@ def threat_force(p: np.ndarray, world: World, params: ApfParams = ApfParams()
     if d.shape[1] == 0:
         return force, np.zeros(len(p)), d, normals
     w = threat_weight(d, params)                        # (F, T)
+    # Normals out to the barrier's range too: a follower arriving head-on at the shell at
+    # 70 m/s is already past what a linear barrier started at 500 m can turn away from.
+    reach = max(params.delta_r_m, params.threat_barrier_range_m)
     for k, t in enumerate(world.threats):
-        near = d[:, k] <= params.delta_r_m
+        near = d[:, k] <= reach
         if np.any(near):
             normals[near, k] = t.gradient(p[near])
     force = params.m * np.einsum("ft,ftc->fc", w, normals)
@@ -421,10 +426,10 @@ def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead
         got = np.einsum("bkc,bc->bk", v, u_tot[rows])
         return np.maximum(esc_need[rows][:, None] - got, 0.0)
 
-    # Threat barrier: n_i . v >= -gamma_t (d_i - keep) for every threat within its shell.
+    # Threat barrier: n_i . v >= -gamma_t (d_i - keep) for every threat within the barrier range.
     thr_d = forces.threat_distances
     thr_n = forces.threat_normals
-    thr_on = (thr_d <= params.delta_r_m) & (np.linalg.norm(thr_n, axis=-1) > 0.0)
+    thr_on = (thr_d <= params.threat_barrier_range_m) & (np.linalg.norm(thr_n, axis=-1) > 0.0)
     any_thr = bool(thr_on.any())
 
     def thr_violation(v: np.ndarray, rows: np.ndarray) -> np.ndarray:    # v (B, K, 3)
