@@ -50,6 +50,8 @@ LEAD_S = 10.0           # ardupilot profile: reposition target this far ahead (s
 LEAD_MIN_M = 1500.0     # ... but at least this far: ArduPlane circles a GUIDED target it is near
 ALT_LEAD_S = 5.0        # ... with the altitude the commanded climb reaches in this time
 SPEED_DEADBAND_MPS = 0.5
+LOITER_RADIUS_FACTOR = 1.3  # autopilot loiter radius ~ this x the minimum turn radius (SITL default)
+HOLD_MARGIN_M = 200.0       # a hold circle keeps this much clear of every threat surface
 
 LOG_COLUMNS = [
     "t_s", "state", "x", "y", "z", "lead_x", "lead_y", "lead_z", "ideal_x", "ideal_y", "ideal_z",
@@ -111,6 +113,7 @@ class Follower:
         self._last_speed = -1.0
         self._offboard_at: float | None = None
         self._next_mode_try = 0.0
+        self._hold_at: np.ndarray | None = None
         self.frame: LocalFrame | None = None
         self.world: World | None = cfg.world.inflated(0.0) if cfg.world is not None else None
 
@@ -172,7 +175,35 @@ class Follower:
 
     # ------------------------------------------------------------------ one tick
     def _leader_fresh(self, now: float) -> bool:
-        return now - self.leader.tm.last_position_clock_s <= self.cfg.leader_timeout_s
+        """Leader position newer than the timeout, on the follower's clock -- or, when that
+        clock has just jumped (the follower's own telemetry was lost and is back), by wall time
+        scaled by the speed-up, so that a gap in our own link is not taken for the leader's."""
+        tm = self.leader.tm
+        if now - tm.last_position_clock_s <= self.cfg.leader_timeout_s:
+            return True
+        return (time.monotonic() - tm.last_position_wall) * self.cfg.speedup <= self.cfg.leader_timeout_s
+
+    def safe_loiter_center(self, p: np.ndarray) -> np.ndarray | None:
+        """Where to circle while the leader is lost: here, unless a loiter circle here would come
+        within ``HOLD_MARGIN_M`` of a threat; then the nearest point outward that keeps it clear.
+        None means "here" (plain LOITER)."""
+        if self.world is None or not self.world.threats:
+            return None
+        radius = LOITER_RADIUS_FACTOR / self.cfg.limits.kappa_max
+        need = radius + HOLD_MARGIN_M
+        c = np.array(p, dtype=float)
+        best, best_d = c, float(self.world.clearance(c)[0])
+        if best_d >= need - 1.0:
+            return None
+        for _ in range(20):
+            _, d, n = self.world.nearest_threat(c)
+            if d[0] > best_d:
+                best, best_d = c, float(d[0])
+            if d[0] >= need - 1.0:
+                break
+            c = c + n[0] * (need - d[0]) * 1.05
+        # in a gap narrower than the circle there is no clear centre: the clearest one found
+        return best
 
     def tick(self, now: float) -> None:
         """Compute the APF from the latest telemetry and send one setpoint (or hold)."""
@@ -192,13 +223,23 @@ class Follower:
                 self.state = "holding"
                 self.say(f"leader telemetry lost for {cfg.leader_timeout_s:g} s: loitering")
                 self._next_mode_try = now
-            if not own.in_mode("loiter") and now >= self._next_mode_try:
+            if now >= self._next_mode_try and not (own.in_mode("loiter") or self._hold_at is not None):
                 self._next_mode_try = now + 1.0
-                self._try_mode("loiter")
+                self._hold_at = self.safe_loiter_center(own.position_enu(self.frame))
+                if self._hold_at is None:
+                    self._try_mode("loiter")
+                else:
+                    try:
+                        own.reposition(self.frame.to_geodetic(self._hold_at), ack=True)
+                        self.say("loiter moved clear of the nearest threat")
+                    except (VehicleError, LinkError) as err:
+                        self._hold_at = None
+                        self.say(f"reposition to a safe loiter refused ({err}); retrying")
             return
         if self.state == "holding":
             self.state = "joining"
             self._offboard_at = None
+            self._hold_at = None
             self.say("leader telemetry back: rejoining")
         frame = self.frame
         p = own.position_enu(frame)
