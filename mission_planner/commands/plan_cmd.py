@@ -107,5 +107,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--formation-aware", action="store_true",
                    help="widen the buffer by the formation's extent (largest follower offset)")
     p.add_argument("-o", "--output", action="append", required=True,
-                   help="output file; extension picks the format (.json, .png); repeatable")
+                   help="output file; extension picks the format (.json, .png, .waypoints, .plan); repeatable")
     p.set_defaults(func=_run)
