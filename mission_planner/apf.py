@@ -130,6 +130,7 @@ class ApfParams:
     v_corr_max_mps: float = 15.0         # cap of that correction
     v_threat_mps: float = 20.0           # fixed correction while a threat shell is active
     turn_horizon_s: float = 2.0          # heading change allowed = max turn rate x this
+    shell_keeps_tangential: bool = False  # in a shell, keep the correction's part along the surface
     escape_tolerance_mps: float = 0.5    # escape speed the clamp may lose before the grid search
     # --- threat barrier (hard constraint, below separation in priority)
     threat_keep_m: float = 250.0         # barrier holds every threat surface at least this far
@@ -406,8 +407,14 @@ def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead
     w = forces.threat_weight[:, None]
     u_att, _ = _unit(forces.total - forces.threat)
     u_tot, _ = _unit(forces.total)
-    base = (np.asarray(v_lead, float)[None, :]
-            + (1.0 - w) * u_att * np.minimum(params.k_p * forces.slot_error, params.v_corr_max_mps)[:, None])
+    corr = u_att * np.minimum(params.k_p * forces.slot_error, params.v_corr_max_mps)[:, None]
+    if params.shell_keeps_tangential:
+        # Inside a shell the threat owns the normal direction; the formation correction keeps
+        # its part along the surface, so a follower riding the shell still catches up.
+        tang = corr - np.einsum("ij,ij->i", corr, u_tot)[:, None] * u_tot
+        base = np.asarray(v_lead, float)[None, :] + (1.0 - w) * corr + w * tang
+    else:
+        base = np.asarray(v_lead, float)[None, :] + (1.0 - w) * corr
     # Escape: enough speed along the force to leave the shell at v_threat. Adding a fixed
     # vector instead fails head-on (v_lead - 20 n is just a slower approach for a fixed
     # wing that cannot fly below stall); this turns the aircraft away.
