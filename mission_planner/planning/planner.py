@@ -40,7 +40,7 @@ from ..scenario import Scenario
 from .plan import Plan
 from .prune import densify, greedy_prune, path_length, slide_along_threats
 from .sampling import make_goal_bias
-from .smooth import SmoothResult, _chords_ok, sample_waypoints, smooth_with_relief
+from .smooth import SmoothResult, chords_ok, sample_waypoints, smooth_with_relief
 from .track import smooth_decoupled
 from .visgraph import best_track
 from .tree import TreeConfig, TreeResult, grow_tree, make_edge_check
@@ -65,10 +65,11 @@ SMOOTH_SPACING_M = 300.0
 #: Shares of a wall-time budget (cumulative, from the start) for the improved planner's stages:
 #: the tree, the visibility-graph route, the coarse slide of the tree's routes, the fine slide.
 #: The tree's first path comes in milliseconds; the route choice decides the length (issue 3).
-TREE_SHARE = 0.2
-VG_SHARE = 0.4
+TREE_SHARE = 0.1
+VG_SHARE = 0.35
 COARSE_SHARE = 0.5
 FINISH_SHARE = 0.92
+HARD_TREE_SHARE = 0.8
 #: Tree routes (different sides of the threats) finished next to the visibility-graph route.
 TREE_ROUTES = 3
 #: The visibility graph's disks are this much wider than the profile's margin (edges touch them).
@@ -145,7 +146,7 @@ def _smooth(fine: np.ndarray, w_margin, edge_eps, ac) -> SmoothResult:
     """
     sm = smooth_decoupled(fine, w_margin, ac.kappa_max, ac.climb_gradient * PROFILE_SLACK,
                           ac.sink_gradient * PROFILE_SLACK)
-    if sm is not None and sm.max_curvature <= ac.kappa_max and _chords_ok(
+    if sm is not None and sm.max_curvature <= ac.kappa_max and chords_ok(
             [tuple(p) for p in sm.points.tolist()], edge_eps):
         return sm
     # Relief may cut a corner within the curve's own tolerance (full gradient, buffer + eps):
@@ -182,16 +183,16 @@ def _finish(scenario: Scenario, res: TreeResult, cfg: TreeConfig, start: np.ndar
     vg = best_track(scenario.world.inflated(buffer + PLAN_MARGIN_M + VG_EXTRA_M),
                     scenario.world.inflated(buffer + PLAN_MARGIN_M + PROFILE_MARGIN_M),
                     start, goal, ac.kappa_max, climb * PROFILE_SLACK, sink * PROFILE_SLACK,
-                    deadline=share(VG_SHARE))
+                    deadline=share(VG_SHARE), hard_deadline=share(COARSE_SHARE))
     vg_direct = vg_poly = None
     if vg is not None:
         vg_poly = vg.points
-        if _chords_ok([tuple(p) for p in vg.points.tolist()], edge_plan):
+        if chords_ok([tuple(p) for p in vg.points.tolist()], edge_plan):
             vg_poly = greedy_prune(vg.points, edge_plan)
             coarse.append((path_length(vg_poly), -1, vg_poly, res.path))
         vg_direct = smooth_decoupled(vg.points, w_margin, ac.kappa_max, ac.climb_gradient * PROFILE_SLACK,
                                      ac.sink_gradient * PROFILE_SLACK)
-        if vg_direct is not None and not (vg_direct.max_curvature <= ac.kappa_max and _chords_ok(
+        if vg_direct is not None and not (vg_direct.max_curvature <= ac.kappa_max and chords_ok(
                 [tuple(p) for p in vg_direct.points.tolist()], edge_eps)):
             vg_direct = None
     cands = _candidates(res, scenario, goal, TREE_ROUTES, reach=buffer + cfg.step_m)
@@ -295,8 +296,11 @@ def plan_path(scenario: Scenario, planner: str = "improved", *, seed: int = 0,
             if iterations is not None:
                 f.append(it / iterations)
             progress(min(1.0, max(f)))
+    # The improved planner's tree stops early to leave time for the finishing stage, but not
+    # before its first path (up to HARD_TREE_SHARE of the budget).
+    hard = t0 + budget_s * HARD_TREE_SHARE if budget_s is not None and planner == "improved" else None
     res = grow_tree(w_plan, start, goal, climb, sink, cfg, bias, rng, max_iterations=iterations,
-                    deadline=deadline, t0=t0, progress=tick)
+                    deadline=deadline, t0=t0, progress=tick, hard_deadline=hard)
     if res.path is None:
         raise PlanningError(f"scenario {scenario.name}: no feasible path found by {planner} within "
                             f"{budget_text} (buffer {buffer:g} m, climb gradient "

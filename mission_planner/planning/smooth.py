@@ -25,7 +25,7 @@ from .prune import path_length
 from .tree import EdgeCheck
 
 __all__ = ["bezier_controls", "bezier_points", "curvature", "smooth_path", "smooth_with_relief",
-           "sample_waypoints", "SmoothResult"]
+           "sample_waypoints", "SmoothResult", "chords_ok"]
 
 
 def bezier_controls(w: np.ndarray, alphas: np.ndarray) -> np.ndarray:
@@ -80,7 +80,8 @@ class SmoothResult:
         return path_length(self.points)
 
 
-def _chords_ok(pts: list[tuple[float, float, float]], edge_ok: EdgeCheck) -> bool:
+def chords_ok(pts: list[tuple[float, float, float]], edge_ok: EdgeCheck) -> bool:
+    """Every chord between consecutive points passes the directed edge test (exact)."""
     return all(edge_ok(*pts[j], *pts[j + 1]) for j in range(len(pts) - 1))
 
 
@@ -117,7 +118,7 @@ def smooth_path(w: np.ndarray, edge_ok_eps: EdgeCheck, kappa_max: float, *, alph
                 continue
             td = np.linspace(0.0, 1.0, _n_chords(c, eps) + 1)
             pts = bezier_points(c, td)
-            if not _chords_ok([tuple(p) for p in pts.tolist()], edge_ok_eps):
+            if not chords_ok([tuple(p) for p in pts.tolist()], edge_ok_eps):
                 continue
             chosen = (a, pts, k, curvature(c, td))
             break

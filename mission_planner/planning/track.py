@@ -33,7 +33,6 @@ from scipy.optimize import linprog
 from scipy.sparse import coo_matrix
 
 from ..world import AAA, Radar, World
-from .prune import path_length
 from .smooth import SmoothResult
 
 __all__ = ["fillet_track", "FilletTrack", "segment_floor", "altitude_profile", "smooth_decoupled",

@@ -135,8 +135,12 @@ def _ellipsoid_frame(start: np.ndarray, goal: np.ndarray) -> np.ndarray:
 def grow_tree(world: World, start: np.ndarray, goal: np.ndarray, climb: float, sink: float,
               config: TreeConfig, bias: GoalBias, rng: np.random.Generator, *,
               max_iterations: int | None = None, deadline: float | None = None,
-              t0: float | None = None, progress: Callable[[float], None] | None = None) -> TreeResult:
+              t0: float | None = None, progress: Callable[[float], None] | None = None,
+              hard_deadline: float | None = None) -> TreeResult:
     """Grow one tree from ``start`` until ``max_iterations`` or the ``deadline`` (perf_counter).
+
+    With a ``hard_deadline``, a tree that holds no path yet at ``deadline`` keeps growing until
+    it finds one or that later deadline passes.
 
     ``world`` is the planning world (buffer already included). Returns the best start->goal path.
     """
@@ -248,7 +252,8 @@ def grow_tree(world: World, start: np.ndarray, goal: np.ndarray, climb: float, s
 
     while it < limit:
         it += 1
-        if deadline is not None and (it & 15) == 0 and time.perf_counter() > deadline:
+        if deadline is not None and (it & 15) == 0 and time.perf_counter() > deadline and (
+                first_iter is not None or hard_deadline is None or time.perf_counter() > hard_deadline):
             it -= 1
             break
         if progress is not None and (it & 255) == 0:

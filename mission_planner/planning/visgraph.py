@@ -23,7 +23,7 @@ from ..world import AAA, Radar, World
 from .smooth import SmoothResult
 from .track import smooth_decoupled
 
-__all__ = ["section_disks", "disks_along", "shortest_track", "slice_tracks", "best_track"]
+__all__ = ["section_disks", "disks_along", "shortest_track", "best_track"]
 
 
 def section_disks(world: World, z: float) -> np.ndarray:
@@ -105,23 +105,6 @@ def shortest_track(start: np.ndarray, goal: np.ndarray, disks: np.ndarray, box: 
     return V[chain[::-1]]
 
 
-def slice_tracks(world: World, start: np.ndarray, goal: np.ndarray, altitudes: list[float],
-                 sides: int = 40) -> list[np.ndarray]:
-    """The shortest track at each altitude, as 3-D polylines (z interpolated start->goal), unique."""
-    out: list[np.ndarray] = []
-    for z in altitudes:
-        tr = shortest_track(start, goal, section_disks(world, z), (world.size[0], world.size[1]), sides)
-        if tr is None:
-            continue
-        if any(len(o) == len(tr) and np.allclose(o[:, :2], tr) for o in out):
-            continue
-        f = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(tr, axis=0).T))])
-        f = f / f[-1] if f[-1] > 0 else f
-        zz = start[2] + f * (goal[2] - start[2])
-        out.append(np.column_stack([tr, zz]))
-    return out
-
-
 def _lift(track: np.ndarray, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
     f = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(track, axis=0).T))])
     f = f / f[-1] if f[-1] > 0 else f
@@ -130,7 +113,8 @@ def _lift(track: np.ndarray, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
 
 def best_track(world_vg: World, world_profile: World, start: np.ndarray, goal: np.ndarray,
                kappa_max: float, climb: float, sink: float, *, n_slices: int = 5, rounds: int = 3,
-               sides: int = 24, deadline: float | None = None) -> SmoothResult | None:
+               sides: int = 24, deadline: float | None = None,
+               hard_deadline: float | None = None) -> SmoothResult | None:
     """The shortest flyable curve over visibility-graph tracks (None when none can be flown).
 
     Slices: the shortest track at ``n_slices`` altitudes from the ground to the highest the
@@ -138,7 +122,8 @@ def best_track(world_vg: World, world_profile: World, start: np.ndarray, goal: n
     against ``world_profile``, gradients ``climb``/``sink``). Then, from the best, ``rounds`` of
     altitude consistency: every threat's disk is taken at the altitude the current curve passes
     it at, the track recomputed and kept while it gets shorter. ``world_vg`` must be inflated a
-    little more than ``world_profile`` (the polygons' edges touch their disks).
+    little more than ``world_profile`` (the polygons' edges touch their disks). ``deadline``
+    stops the slices (after the first flyable one), ``hard_deadline`` the rounds too.
     """
     start, goal = np.asarray(start, float), np.asarray(goal, float)
     box = (world_vg.size[0], world_vg.size[1])
@@ -163,7 +148,9 @@ def best_track(world_vg: World, world_profile: World, start: np.ndarray, goal: n
         if sm is not None and (best is None or sm.length < best.length):
             best = sm
     for _ in range(rounds if best is not None else 0):
-        if deadline is not None and time.perf_counter() > deadline:
+        # The rounds decide the route (a route that ignores the altitude it flies at ends in
+        # another local optimum of the slide), so only the hard deadline stops them.
+        if hard_deadline is not None and time.perf_counter() > hard_deadline:
             break
         tr = shortest_track(start, goal, disks_along(world_vg, best.points), box, sides)
         sm = fly(tr) if tr is not None else None
