@@ -260,7 +260,10 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
                     "--follower", urls[i + 1], "--leader-sysid", "1", "--follower-sysid", str(i + 2),
                     "--scenario", str(cfg.scenario), "--offset=" + ",".join(f"{x:g}" for x in offsets[i]),
                     "--profile", cfg.flavour, "--rate", f"{cfg.rate_hz:g}", "--speedup", f"{cfg.speedup:g}",
-                    "--launch", "--takeoff-alt", f"{FOLLOWER_TAKEOFF_M:g}", "--log", str(logs[i])]
+                    "--launch", "--takeoff-alt", f"{FOLLOWER_TAKEOFF_M:g}", "--log", str(logs[i]),
+                    # join once the leader has climbed out of its start circle: no slot can be
+                    # held beside a fixed wing circling at its loiter radius
+                    "--join-alt", f"{max(FOLLOWER_TAKEOFF_M, sc.start[2] - 50.0):g}"]
             for j, u in enumerate(urls[1:]):
                 if j != i:
                     argv += ["--peer", f"{u}#{j + 2}"]

@@ -14,7 +14,7 @@ from . import guidance
 from .flavours import Flavour
 from .geo import LocalFrame
 from .mission import AMSL_FRAMES, DO_COMMANDS, MissionItem
-from .model import AircraftParams, AircraftState, Command, clamp, step
+from .model import AircraftParams, AircraftState, Command, clamp, step, wrap_pi
 
 C = mavlink
 ACCEPTED, DENIED, FAILED = C.MAV_RESULT_ACCEPTED, C.MAV_RESULT_DENIED, C.MAV_RESULT_FAILED
@@ -350,6 +350,20 @@ class Autopilot:
     def _reached(self, seq: int) -> None:
         self.events.append(("reached", seq))
 
+    def _heading_to_next_ok(self, center: tuple[float, float, float], radius: float,
+                            tolerance_rad: float = math.radians(10.0)) -> bool:
+        """True when the ground course points at the next positioned mission item (or there is
+        none, or it lies inside the circle, where no tangent points at it)."""
+        s = self.state
+        for seq in range(self.current + 1, len(self.mission)):
+            nxt = self._nav[seq]
+            if nxt is not None and not math.isnan(nxt[0]):
+                if math.hypot(nxt[0] - center[0], nxt[1] - center[1]) <= 1.2 * radius:
+                    return True
+                bearing = math.atan2(nxt[1] - s.e, nxt[0] - s.n)
+                return abs(wrap_pi(bearing - s.course)) <= tolerance_rad
+        return True
+
     def _next_item(self) -> None:
         self._reached(self.current)
         self._start_item(self.current + 1)
@@ -500,8 +514,10 @@ class Autopilot:
         if kind == C.MAV_CMD_NAV_LAND:
             return self._land_command(ctx, tgt)
         # loiter family
-        radius = abs(it.param3) if math.isfinite(it.param3) and it.param3 != 0 else p.loiter_radius
-        cw = not (math.isfinite(it.param3) and it.param3 < 0)
+        # LOITER_TO_ALT carries its signed radius in param2, the other loiters in param3
+        rp = it.param2 if kind == C.MAV_CMD_NAV_LOITER_TO_ALT else it.param3
+        radius = abs(rp) if math.isfinite(rp) and rp != 0 else p.loiter_radius
+        cw = not (math.isfinite(rp) and rp < 0)
         cmd = guidance.loiter_command(s, p, (tgt[0], tgt[1]), radius, self.target_airspeed, tgt[2], cw)
         r = math.hypot(s.n - tgt[0], s.e - tgt[1])
         if ctx["arrived"] is None and r <= 1.25 * radius:
@@ -516,7 +532,9 @@ class Autopilot:
                 if self.t - ctx["arrived"] >= max(it.param1, 0.0) * 2 * math.pi * radius / max(s.groundspeed, 1.0):
                     self._next_item()
             elif kind == C.MAV_CMD_NAV_LOITER_TO_ALT:
-                if abs(s.alt - tgt[2]) < 5.0:
+                # param1 = 1 (heading required): leave on the tangent toward the next waypoint,
+                # as ArduPlane and PX4 do, instead of wherever the altitude is reached
+                if abs(s.alt - tgt[2]) < 5.0 and (it.param1 != 1.0 or self._heading_to_next_ok(tgt, radius)):
                     self._next_item()
         return cmd
 

@@ -63,7 +63,7 @@ def _run(args: argparse.Namespace) -> int:
         leader_sysid=args.leader_sysid, follower_sysid=args.follower_sysid,
         peers=[parse_peer(p) for p in args.peer], rate_hz=args.rate, profile=args.profile,
         leader_timeout_s=args.leader_timeout, speedup=args.speedup, world=world, limits=limits,
-        launch=args.launch, takeoff_alt_m=args.takeoff_alt,
+        launch=args.launch, takeoff_alt_m=args.takeoff_alt, join_min_leader_alt_m=args.join_alt,
         log_path=Path(args.log) if args.log else None, duration_s=args.duration,
         connect_timeout_s=args.connect_timeout, signing_key=key)
     return run_follower(cfg)
@@ -89,6 +89,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speedup", type=float, default=1.0, help="sim speed-up, scales wall-clock guards (1)")
     p.add_argument("--launch", action="store_true", help="arm and take off first")
     p.add_argument("--takeoff-alt", type=float, default=300.0, metavar="M")
+    p.add_argument("--join-alt", type=float, default=300.0, metavar="M",
+                   help="join only once the leader is this high above its home (300)")
     p.add_argument("--log", metavar="CSV", help="log every tick (forces, velocity, distances)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S sim seconds")
     p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",

@@ -28,3 +28,35 @@ def test_airborne_vehicle_reaches_first_waypoint_after_mission_start():
         first_wp = next(i.seq for i in items if i.command == 16)
         v.wait(lambda: first_wp in v.tm.reached, 120.0, "MISSION_ITEM_REACHED of the first waypoint")
         conn.close()
+
+
+@pytest.mark.sitl
+def test_loiter_to_alt_honours_signed_radius_and_leaves_toward_the_next_waypoint():
+    """MAV_CMD_NAV_LOITER_TO_ALT: radius and direction from param2 (negative = counter-clockwise),
+    and with param1 = 1 the vehicle leaves only when its course points at the next waypoint."""
+    import math
+    frame = LocalFrame(GeoPoint(*HOME[:3]))
+    with Simulator([VehicleConfig(home=HOME, airborne=(300.0, 0.0))], speedup=50, base_port=0) as sim:
+        conn = connect_pymavlink(f"udpout://127.0.0.1:{sim.ports[0]}")
+        v = Vehicle(conn, 1, speedup=50)
+        v.handle(wait_heartbeat(conn, 1, timeout=5))
+        v.wait_position()
+        m = mission_from_waypoints(np.array([[0.0, 0.0, 500.0], [3000.0, 0.0, 500.0]]), frame,
+                                   cruise_mps=60.0, takeoff=False)
+        items = list(m.for_flavour("px4"))
+        wp = next(i for i in items if i.command == 16)
+        loiter = type(wp)(wp.seq, wp.frame, 31, param1=1.0, param2=-600.0, x=wp.x, y=wp.y, z=wp.z)
+        items = [it for it in items if it is not wp]
+        items.insert(items.index(next(i for i in items if i.command == 16)), loiter)
+        items = [type(it)(k, it.frame, it.command, current=int(k == 0), autocontinue=it.autocontinue,
+                          param1=it.param1, param2=it.param2, param3=it.param3, param4=it.param4,
+                          x=it.x, y=it.y, z=it.z) for k, it in enumerate(items)]
+        upload(conn, items, 1)
+        v.start_mission()
+        loiter_seq = next(i.seq for i in items if i.command == 31)
+        v.wait(lambda: loiter_seq in v.tm.reached, 200.0, "LOITER_TO_ALT done")
+        st = sim.snapshot(0)["state"]
+        bearing_east = math.atan2(3000.0 - st.e, 0.0 - st.n)      # next waypoint is 3 km east
+        assert abs((st.course - bearing_east + math.pi) % (2 * math.pi) - math.pi) < math.radians(20)
+        assert abs(math.hypot(st.n, st.e) - 600.0) < 60.0           # circled at |param2|, not the default
+        conn.close()
