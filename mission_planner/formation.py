@@ -385,7 +385,8 @@ def run_study(scenarios: Sequence[str | Scenario], planners: Sequence[str] = ("i
 def table3(records: Sequence[dict]) -> str:
     """The paper's Table 3 shape, one row per record, plus the APF-on chattering (shell toggles
     and turn reversals per minute), formation RMS and minimum separation. Improvement is the
-    paper's (on - off) / off, or the difference in metres when the copy reaches a threat."""
+    paper's (on - off) / off, or the difference in metres when the copy comes within 10 m of a
+    threat (a ratio to a near-zero distance says nothing)."""
     head = (f"{'Scenario':<14}{'Planner':<10}{'Min dist APF off':>17}{'Min dist APF on':>16}"
             f"{'Improvement':>13}{'Std off':>9}{'Std on':>8}{'Toggles/min':>12}{'Rev/min':>8}"
             f"{'RMS on':>8}{'Min sep on':>11}")
@@ -394,7 +395,7 @@ def table3(records: Sequence[dict]) -> str:
         off, on = r["apf_off"], r["apf_on"]
         a, b = off["min_threat_distance_m"], on["min_threat_distance_m"]
         # the paper's (on - off) / off; meaningless once the copy touches or enters a threat
-        imp = f"{(b - a) / a * 100:.1f} %" if a > 1.0 else f"{b - a:+.0f} m"
+        imp = f"{(b - a) / a * 100:.1f} %" if a >= 10.0 else f"{b - a:+.0f} m"
         lines.append(f"{r['scenario']:<14}{r['planner']:<10}{a:>15.0f} m{b:>14.0f} m{imp:>13}"
                      f"{off['std_nearest_threat_m']:>7.1f} m{on['std_nearest_threat_m']:>6.1f} m"
                      f"{on['shell_toggles_per_min']:>12.1f}{on['turn_reversals_per_min']:>8.1f}"
