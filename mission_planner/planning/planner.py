@@ -1,6 +1,6 @@
 """``plan_path``: scenario in, ``Plan`` out, for the three planners of the RRT family.
 
-* ``rrt``      basic RRT: one step per iteration, 5 % goal bias, goal tried within a step,
+* ``rrt``      basic RRT: one step per iteration, 10 % goal bias, goal tried within a step,
                returns its first path (raw, as the paper's baseline).
 * ``rrtstar``  the same plus choose-parent and rewiring in the RRT* radius (capped), the goal tried
                from every new node within that radius; runs the whole budget and returns its best
@@ -74,8 +74,10 @@ HARD_TREE_SHARE = 0.8
 TREE_ROUTES = 3
 #: The visibility graph's disks are this much wider than the profile's margin (edges touch them).
 VG_EXTRA_M = 1.5
-#: Baselines' fixed goal bias (the common textbook / OMPL default).
-BASELINE_GOAL_BIAS = 0.05
+#: Baselines' fixed goal bias. OMPL's default 5 % left basic RRT a heavy tail on our layouts
+#: (first path after up to 23-30k iterations over 40 seeds, > 1 s; 10 % in 1 s runs of the
+#: bench); at 10 % the worst of 40 seeds took 2.8-8k.
+BASELINE_GOAL_BIAS = 0.1
 
 
 def tree_config(planner: str, scenario: Scenario) -> TreeConfig:
