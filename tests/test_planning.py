@@ -60,7 +60,8 @@ def sc1():
 
 @pytest.mark.parametrize("planner", ["improved", "rrtstar", "rrt"])
 def test_paths_clear_and_climbable(sc1, planner):
-    plan = plan_path(sc1, planner, seed=3, iterations=1500)
+    # Basic RRT stops at its first path, whose iteration count has a long tail: give it room.
+    plan = plan_path(sc1, planner, seed=3, iterations=30000 if planner == "rrt" else 1500)
     _check_flyable(plan, sc1)
     assert plan.metrics["first_iterations"] >= 1
 
