@@ -39,7 +39,10 @@ from .scenario import Scenario, load_scenario
 
 __all__ = ["DemoConfig", "run_demo", "summarise_tracks"]
 
-FOLLOWER_TAKEOFF_M = 300.0
+FOLLOWER_TAKEOFF_M = 100.0
+DELTA_R_M = 500.0          # the APF's threat influence range (paper, Table 2)
+JOIN_HOLD_S = 10.0
+SETTLE_S = 45.0            # after a shell pass, 3.6 time constants of the APF's slot correction
 SPAWN_SPACING_M = 150.0
 
 
@@ -49,7 +52,7 @@ class DemoConfig:
 
     scenario: Path = Path("missions/scenario1.toml")
     followers: int = 1
-    speedup: float = 40.0
+    speedup: float = 20.0
     planner: str = "improved"
     seed: int = 1
     budget_s: float = 1.0
@@ -149,13 +152,29 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
         ideal = np.array([ideal_positions(lpos[k], float(az[k]), float(pitch[k]), offsets[i:i + 1])[0]
                           for k in range(len(grid))])
         err = np.linalg.norm(fp - ideal, axis=1)
-        join = np.nonzero((err < 100.0) & (lpos[:, 2] > FOLLOWER_TAKEOFF_M))[0]
+        # joined: within 100 m of the slot for JOIN_HOLD_S in a row (a crossing is not a join)
+        near = (err < 100.0) & (lpos[:, 2] > FOLLOWER_TAKEOFF_M)
+        k = int(round(JOIN_HOLD_S / dt))
+        run = np.convolve(near.astype(int), np.ones(k, int), "valid") == k if len(near) >= k else np.zeros(0, bool)
+        join = np.nonzero(run)[0]
         others = [lpos] + [q for j, q in enumerate(fpos) if j != i]
         sep = np.min([np.linalg.norm(fp - q, axis=1) for q in others], axis=0)
         _, p_obs, _ = tr.arrays()
         air = p_obs[:, 2] > 50.0
+        # settled: not within the APF's influence shell (Delta R) in the last SETTLE_S seconds,
+        # the same definition as the follower's end-to-end test
+        shell = bare.clearance(fp) <= DELTA_R_M
+        last_shell = np.maximum.accumulate(np.where(shell, grid, -np.inf))
+        settled = (grid - last_shell) > SETTLE_S
+        after = np.zeros(len(grid), bool)
+        if len(join):
+            after[join[0]:] = True
         rec = {
             "sysid": i + 2,
+            "formation_rms_settled_m": (float(np.sqrt(np.mean(err[after & settled] ** 2)))
+                                        if np.any(after & settled) else None),
+            "formation_max_settled_m": float(err[after & settled].max()) if np.any(after & settled) else None,
+            "settled_fraction": float(np.mean(settled[after])) if np.any(after) else None,
             "offset_m": offsets[i].tolist(),
             "min_threat_distance_m": float(bare.clearance(p_obs[air]).min()) if air.any() else None,
             "joined": bool(len(join)),
@@ -185,6 +204,7 @@ def _read_log(path: Path) -> dict[str, np.ndarray] | None:
 def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     """Run the whole loop; returns the report (also written to ``cfg.out/report.json``)."""
     from .mission import mission_for_scenario
+    from .world import nearest_threat_is_left
     from .mission_files import write_plan
     from .commands.mission_cmd import upload_file
     from .planning import plan_path
@@ -218,7 +238,9 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     sim_argv = [sys.executable, "-m", "sitl_sim.cli", "--vehicles", str(n), "--speedup", f"{cfg.speedup:g}",
                 "--base-port", str(cfg.base_port), "--flavour", cfg.flavour,
                 f"--home={home.lat:.9f},{home.lon:.9f},{home.alt:.3f},{runway_deg:.1f}",
-                "--aircraft", str(aircraft_file), "--spacing-m", f"{SPAWN_SPACING_M:g}"]
+                "--aircraft", str(aircraft_file),
+                # followers line up beside the leader on the side away from the nearest threat
+                f"--spacing-m={SPAWN_SPACING_M if nearest_threat_is_left(sc.world, plan.waypoints[0], plan.waypoints[min(1, len(plan.waypoints) - 1)]) else -SPAWN_SPACING_M:g}"]
     if cfg.signing_key:
         sim_argv += ["--signing-key", str(cfg.signing_key)]
     report: dict = {"scenario": sc.name, "planner": cfg.planner, "seed": cfg.seed,
@@ -367,10 +389,12 @@ def summary_table(report: dict) -> str:
             f"({report['sim_per_wall']:.0f}x)  leader flew {report['leader']['path_length_m']:.0f} m, "
             f"min threat distance {report['leader']['min_threat_distance_m']:.0f} m"]
     if report["followers"]:
-        rows.append(f"{'follower':>8} {'min threat m':>13} {'rms m':>8} {'max m':>8} {'min sep m':>10} {'joined s':>9}")
+        rows.append(f"{'follower':>8} {'min threat m':>13} {'rms m':>8} {'max m':>8} {'settled rms':>12} "
+                    f"{'min sep m':>10} {'joined s':>9}")
         for i, f in enumerate(report["followers"]):
             def fmt(x, w):
                 return f"{x:{w}.0f}" if isinstance(x, (int, float)) and x is not None else f"{'-':>{w}}"
             rows.append(f"{i + 1:>8} {fmt(f['min_threat_distance_m'], 13)} {fmt(f['formation_rms_m'], 8)} "
-                        f"{fmt(f['formation_max_m'], 8)} {fmt(f['min_separation_m'], 10)} {fmt(f['join_time_s'], 9)}")
+                        f"{fmt(f['formation_max_m'], 8)} {fmt(f['formation_rms_settled_m'], 12)} "
+                        f"{fmt(f['min_separation_m'], 10)} {fmt(f['join_time_s'], 9)}")
     return "\n".join(rows)

@@ -41,7 +41,7 @@ from .frames import GeoPoint, LocalFrame, enu_to_ned
 from .mavlink.link import connect_pymavlink, wait_heartbeat
 from .mavlink.vehicle import Vehicle, mavlink
 from .scenario import AircraftLimits
-from .world import World
+from .world import World, nearest_threat_is_left
 
 __all__ = ["FollowerConfig", "Follower", "LOG_COLUMNS"]
 
@@ -205,6 +205,29 @@ class Follower:
         # in a gap narrower than the circle there is no clear centre: the clearest one found
         return best
 
+    def _hold(self) -> None:
+        """Circle clear of threats: at a centre that keeps the circle HOLD_MARGIN_M off every
+        threat surface, turning away from the nearest threat; plain LOITER with no threats.
+        Sets ``_hold_at`` when commanded (None: retry on a later tick)."""
+        own = self.own
+        p = own.position_enu(self.frame)
+        if self.world is None or not self.world.threats:
+            self._hold_at = p if self._try_mode("loiter") else None
+            return
+        center = self.safe_loiter_center(p)
+        center = p if center is None else center
+        v = own.velocity_enu()
+        clockwise = nearest_threat_is_left(self.world, p, p + v)
+        try:
+            own.reposition(self.frame.to_geodetic(center), ack=True,
+                           radius_m=LOITER_RADIUS_FACTOR / self.cfg.limits.kappa_max, clockwise=clockwise)
+            self._hold_at = center
+            self.say(f"holding {'clockwise' if clockwise else 'counter-clockwise'}, "
+                     f"{float(np.linalg.norm(center - p)):.0f} m from here, clear of threats")
+        except (VehicleError, LinkError) as err:
+            self._hold_at = None
+            self.say(f"hold refused ({err}); retrying")
+
     def tick(self, now: float) -> None:
         """Compute the APF from the latest telemetry and send one setpoint (or hold)."""
         cfg, own, lead = self.cfg, self.own, self.leader
@@ -212,29 +235,23 @@ class Follower:
             if own.tm.relative_alt < 0.8 * cfg.takeoff_alt_m:
                 return
             self.state = "waiting"
+            # the climb-out ends wherever the runway heading took it: circle clear of threats
+            self._hold()
         if self.state == "waiting":
             # a slot below a leader still on the runway is underground: join once it is up
             if lead.tm.relative_alt < cfg.join_min_leader_alt_m:
                 return
             self.state = "joining"
+            self._hold_at = None
             self.say(f"leader at {lead.tm.relative_alt:.0f} m: joining")
         if not self._leader_fresh(now):
             if self.state != "holding":
                 self.state = "holding"
                 self.say(f"leader telemetry lost for {cfg.leader_timeout_s:g} s: loitering")
                 self._next_mode_try = now
-            if now >= self._next_mode_try and not (own.in_mode("loiter") or self._hold_at is not None):
+            if now >= self._next_mode_try and self._hold_at is None:
                 self._next_mode_try = now + 1.0
-                self._hold_at = self.safe_loiter_center(own.position_enu(self.frame))
-                if self._hold_at is None:
-                    self._try_mode("loiter")
-                else:
-                    try:
-                        own.reposition(self.frame.to_geodetic(self._hold_at), ack=True)
-                        self.say("loiter moved clear of the nearest threat")
-                    except (VehicleError, LinkError) as err:
-                        self._hold_at = None
-                        self.say(f"reposition to a safe loiter refused ({err}); retrying")
+                self._hold()
             return
         if self.state == "holding":
             self.state = "joining"

@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING, Iterable, Literal, Sequence
 import numpy as np
 
 from .frames import GeoPoint, LocalFrame, enu_azimuth_to_ned_yaw
+from .world import nearest_threat_is_left
 
 if TYPE_CHECKING:  # only for annotations: the model does not need the threat world
     from .scenario import Scenario
@@ -245,17 +246,6 @@ def _fence_from_world(world: "World") -> tuple[FenceCircle, ...]:
     return tuple(out)
 
 
-def _clockwise_is_away(world: "World", start: np.ndarray, toward: np.ndarray) -> bool:
-    """Whether a clockwise climb circle after a take-off along start->toward turns away from the
-    nearest threat (a right turn from that heading), so the climb-out never sweeps toward it."""
-    idx, _, _ = world.nearest_threat(np.asarray(start, dtype=float))
-    c = np.asarray(world.threats[int(idx[0])].center, dtype=float)
-    h = np.asarray(toward, dtype=float)[:2] - np.asarray(start, dtype=float)[:2]
-    to_threat = c[:2] - np.asarray(start, dtype=float)[:2]
-    # ENU: cross > 0 means the threat lies to the left of the heading
-    return float(h[0] * to_threat[1] - h[1] * to_threat[0]) > 0.0
-
-
 def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World", *,
                            cruise_mps: float | None, takeoff: bool = True,
                            end: Literal["loiter", "rtl", "land"] = "loiter",
@@ -325,7 +315,7 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
     if climb_out == "loiter" and takeoff:
         # param1 1: leave only when heading toward the next waypoint; param2 radius (0 = default)
         radius = loiter_radius_m if loiter_radius_m > 0 else 0.0
-        if fence and len(wp) > 1 and radius > 0 and not _clockwise_is_away(frame, wp[0], wp[1]):
+        if fence and len(wp) > 1 and radius > 0 and not nearest_threat_is_left(frame, wp[0], wp[1]):
             radius = -radius          # negative: counter-clockwise
         items.append(MissionItem(0, rel, MAV_CMD_NAV_LOITER_TO_ALT, param1=1.0,
                                  param2=radius, **pos(0)))

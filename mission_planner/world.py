@@ -19,7 +19,7 @@ import numpy as np
 
 from .frames import GeoPoint, LocalFrame
 
-__all__ = ["Radar", "AAA", "Threat", "World", "SEGMENT_TOL_M"]
+__all__ = ["Radar", "AAA", "Threat", "World", "SEGMENT_TOL_M", "nearest_threat_is_left"]
 
 #: Absolute error bound (metres) of segment clearance minima found by golden-section search.
 SEGMENT_TOL_M = 1e-3
@@ -332,3 +332,14 @@ class World:
     def point_clear_one(self, x: float, y: float, z: float) -> bool:
         """Scalar: True if the point is outside every buffered threat."""
         return self.segment_clear_one(x, y, z, x, y, z)
+
+
+def nearest_threat_is_left(world: "World", start: np.ndarray, toward: np.ndarray) -> bool:
+    """Whether the threat nearest ``start`` lies left of the heading start->toward: then a
+    clockwise climb circle (right turns) and aircraft lined up to the right stay away from it."""
+    idx, _, _ = world.nearest_threat(np.asarray(start, dtype=float))
+    c = np.asarray(world.threats[int(idx[0])].center, dtype=float)
+    h = np.asarray(toward, dtype=float)[:2] - np.asarray(start, dtype=float)[:2]
+    to_threat = c[:2] - np.asarray(start, dtype=float)[:2]
+    # ENU: cross > 0 means the threat lies to the left of the heading
+    return float(h[0] * to_threat[1] - h[1] * to_threat[0]) > 0.0

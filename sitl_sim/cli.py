@@ -99,7 +99,9 @@ def build_run_parser() -> argparse.ArgumentParser:
     p.add_argument("--home", type=parse_home, default=DEFAULT_HOME, help="lat,lon,alt_amsl[,heading_deg] of vehicle 1")
     p.add_argument("--aircraft", metavar="FILE", help="TOML with an [aircraft] table (cruise_mps, ...)")
     p.add_argument("--out", action="append", default=[], metavar="udp:HOST:PORT", help="extra push endpoint (repeatable)")
-    p.add_argument("--spacing-m", type=_nonneg, default=100.0, help="extra vehicles' homes this far to the right (default 100)")
+    p.add_argument("--spacing-m", type=_finite, default=100.0,
+                   help="extra vehicles' homes this far apart to the right of the home heading, "
+                        "negative: to the left (default 100)")
     p.add_argument("--airborne", type=_nonneg, metavar="ALT_M", help="start airborne at this height above home, loitering")
     p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key (32 bytes raw or 64 hex digits)")
     p.add_argument("--fs-timeout", type=_positive(float), default=3.0, help="setpoint-loss failsafe, sim s (default 3)")
@@ -121,6 +123,16 @@ def _attach_negative_values(argv: list[str], options: tuple[str, ...]) -> list[s
     return out
 
 
+def _finite(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return v
+
+
 def main(argv: list[str] | None = None) -> int:
     """Console entry point."""
     argv = sys.argv[1:] if argv is None else argv
@@ -128,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         from .bench import main as bench_main
         return bench_main(argv[1:])
     parser = build_run_parser()
-    a = parser.parse_args(_attach_negative_values(argv, ("--home",)))
+    a = parser.parse_args(_attach_negative_values(argv, ("--home", "--spacing-m")))
     last = a.base_port + PORT_STRIDE * (a.vehicles - 1)
     if not 1024 <= a.base_port or last > 65535:
         parser.error(f"--base-port {a.base_port}: ports {a.base_port}..{last} must lie in 1024..65535")

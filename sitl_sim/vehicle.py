@@ -385,7 +385,9 @@ class Vehicle:
                 n, e = self._latlon_from(ps, frame)
                 alt = None if not math.isfinite(ps[6]) else self._alt_from(ps[6], frame, True)
                 speed = None if f.unused(ps[0]) or ps[0] <= 0 else ps[0]
-                radius = None if f.unused(ps[2]) else ps[2]
+                radius = None if f.unused(ps[2]) or ps[2] == 0 else ps[2]
+                if math.isfinite(ps[3]) and ps[3] == 1.0:   # planes: yaw 1 = counter-clockwise
+                    radius = -abs(radius if radius is not None else ap.params.loiter_radius)
                 flags = int(ps[1]) if math.isfinite(ps[1]) else 0
                 result = ap.reposition(n, e, alt, speed, radius, bool(flags & C.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE))
             elif cmd in (C.MAV_CMD_DO_CHANGE_SPEED, C.MAV_CMD_GUIDED_CHANGE_SPEED):

@@ -265,11 +265,18 @@ class Vehicle:
             int(round(lla[0] * 1e7)), int(round(lla[1] * 1e7)), float(lla[2] - home_alt),
             float(v[0]), float(v[1]), float(v[2]), 0, 0, 0, 0, 0)
 
-    def reposition(self, lla: np.ndarray, *, ack: bool = False) -> None:
-        """COMMAND_INT DO_REPOSITION to a point (ArduPlane's GUIDED target; PX4's goto)."""
+    def reposition(self, lla: np.ndarray, *, ack: bool = False, radius_m: float = 0.0,
+                   clockwise: bool | None = None) -> None:
+        """COMMAND_INT DO_REPOSITION to a point (ArduPlane's GUIDED target; PX4's goto/hold).
+
+        ``radius_m`` (0: the vehicle's default) and ``clockwise`` (None: the vehicle's default)
+        set the loiter circle as the MAVLink spec has it for planes: param3 radius, param4
+        (yaw) 0 = clockwise, 1 = counter-clockwise.
+        """
         home_alt = self.home_alt()
         x, y = int(round(lla[0] * 1e7)), int(round(lla[1] * 1e7))
-        params = (-1.0, mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0.0, math.nan)
+        direction = math.nan if clockwise is None else (0.0 if clockwise else 1.0)
+        params = (-1.0, mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, float(radius_m), direction)
         if ack:
             self.command(mavlink.MAV_CMD_DO_REPOSITION, params, as_int=True,
                          frame=mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, x=x, y=y, z=float(lla[2] - home_alt))

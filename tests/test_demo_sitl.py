@@ -1,0 +1,77 @@
+"""End to end: `mission-planner demo` as a user runs it -- real processes (sitl-sim, one
+`follow` per follower), real UDP, real mission protocol -- and its report.
+
+Bounds (see tests/test_follow_sitl.py for the follower's own): zero threat entries; every
+follower >= 200 m from every threat surface (the paper's Table 3 figure); >= 50 m between any
+two aircraft after the join; settled formation RMS (not in a threat's 500 m influence shell in
+the last 45 s) <= 100 m (the follower test has 60 m over three turns; the scenarios turn far more,
+with transients up to ~130 m at each turn); and the RMS over the whole flight after the
+join <= 400 m: it includes every shell pass, where the paper's on/off APF deliberately takes
+the follower out of its slot (by up to the shell depth) and the 12.5 s correction brings it back.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+FORMATION_RMS_BOUND_M = 400.0     # every shell pass included: bounded by the shell depth
+SETTLED_RMS_BOUND_M = 100.0       # settled, over a flight of many turns (the follower test: 60 m over 3)
+
+CASES = [(f"scenario{i}", n, "px4") for i in (1, 2, 3) for n in (1, 3)] + [("scenario1", 1, "ardupilot")]
+
+
+def _free_base_port(n: int) -> int:
+    """A base port whose 10-apart ports are free now (the demo binds them through sitl-sim)."""
+    import socket
+    for base in range(20000 + (os.getpid() % 200) * 100, 60000, 100):
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + 10 * i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free ports")
+
+
+@pytest.mark.sitl
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario, followers, flavour", CASES)
+def test_demo_report(tmp_path, scenario, followers, flavour):
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "mission_planner.cli", "demo", str(ROOT / "missions" / f"{scenario}.toml"),
+           "--followers", str(followers), "--flavour", flavour, "--out", str(out),
+           "--base-port", str(_free_base_port(followers + 1))]
+    if followers > 1:
+        cmd.append("--no-plots")      # drawing is covered by the 1-follower runs
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    report = json.loads((out / "report.json").read_text())
+    print(r.stdout)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert report["mission_completed"] is True
+    assert report["threat_entries"] == 0
+    assert report["scenario"] == scenario and report["planner"] == "improved"
+    assert report["leader"]["min_threat_distance_m"] > 0
+    assert len(report["followers"]) == followers
+    for f in report["followers"]:
+        assert f["joined"], f
+        assert f["min_threat_distance_m"] >= 200.0, f
+        assert f["min_separation_m"] >= 50.0, f
+        assert f["formation_rms_m"] <= FORMATION_RMS_BOUND_M, f
+        assert f["formation_rms_settled_m"] is not None and f["formation_rms_settled_m"] <= SETTLED_RMS_BOUND_M, f
+    for name in ("tracks.kml", "mission.plan", "report.json") + (("tracks.png", "forces.png") if followers == 1 else ()):
+        assert (out / name).stat().st_size > 500, name
+    # no child outlived the demo
+    ps = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True)
+    assert ps.stdout.strip() == "", ps.stdout
