@@ -109,7 +109,8 @@ class ApfParams:
     constant (the SITL's own tracking gain); ``v_corr_max`` < ``v_threat`` so that the threat
     term wins on the shell; ``v_threat = 20`` sits between 10 (more shell toggles) and 30
     (larger formation error, lower minimum distance), which measured alike otherwise.
-    ``threat_keep_m`` is a backstop below the 500 m shell, not the working distance: with the
+    ``threat_keep_m`` is a backstop below the 500 m shell, not the working distance (300 m:
+    with 250, three followers on scenario 3 came to 187 m, with 300 to 261 m): with the
     paper's law followers ride the shell; ``threat_law="smooth"`` settles nearer (~260-330 m),
     with a third of the formation error and no full-rate turn reversals.
     """
@@ -133,7 +134,7 @@ class ApfParams:
     shell_keeps_tangential: bool = False  # in a shell, keep the correction's part along the surface
     escape_tolerance_mps: float = 0.5    # escape speed the clamp may lose before the grid search
     # --- threat barrier (hard constraint, below separation in priority)
-    threat_keep_m: float = 250.0         # barrier holds every threat surface at least this far
+    threat_keep_m: float = 300.0         # barrier holds every threat surface at least this far
     threat_gamma: float = 0.2            # allowed approach speed per metre above threat_keep_m (1/s)
     threat_barrier_range_m: float = 700.0  # barrier watches threats this close (>= keep + v_max/gamma)
     # --- separation (hard constraint)
