@@ -68,7 +68,7 @@ SMOOTH_SPACING_M = 300.0
 TREE_SHARE = 0.1
 VG_SHARE = 0.35
 COARSE_SHARE = 0.5
-FINISH_SHARE = 0.92
+FINISH_SHARE = 0.85
 HARD_TREE_SHARE = 0.8
 #: Tree routes (different sides of the threats) finished next to the visibility-graph route.
 TREE_ROUTES = 3
