@@ -387,7 +387,8 @@ def table3(records: Sequence[dict]) -> str:
     and turn reversals per minute), formation RMS and minimum separation. Improvement is the
     paper's (on - off) / off, or the difference in metres when the copy comes within 10 m of a
     threat (a ratio to a near-zero distance says nothing)."""
-    head = (f"{'Scenario':<14}{'Planner':<10}{'Min dist APF off':>17}{'Min dist APF on':>16}"
+    ws = max([14] + [len(r["scenario"]) + 2 for r in records])
+    head = (f"{'Scenario':<{ws}}{'Planner':<10}{'Min dist APF off':>17}{'Min dist APF on':>16}"
             f"{'Improvement':>13}{'Std off':>9}{'Std on':>8}{'Toggles/min':>12}{'Rev/min':>8}"
             f"{'RMS on':>8}{'Min sep on':>11}")
     lines = [head, "-" * len(head)]
@@ -396,7 +397,7 @@ def table3(records: Sequence[dict]) -> str:
         a, b = off["min_threat_distance_m"], on["min_threat_distance_m"]
         # the paper's (on - off) / off; meaningless once the copy touches or enters a threat
         imp = f"{(b - a) / a * 100:.1f} %" if a >= 10.0 else f"{b - a:+.0f} m"
-        lines.append(f"{r['scenario']:<14}{r['planner']:<10}{a:>15.0f} m{b:>14.0f} m{imp:>13}"
+        lines.append(f"{r['scenario']:<{ws}}{r['planner']:<10}{a:>15.0f} m{b:>14.0f} m{imp:>13}"
                      f"{off['std_nearest_threat_m']:>7.1f} m{on['std_nearest_threat_m']:>6.1f} m"
                      f"{on['shell_toggles_per_min']:>12.1f}{on['turn_reversals_per_min']:>8.1f}"
                      f"{on['formation_rms_m']:>6.0f} m"
