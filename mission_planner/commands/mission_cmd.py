@@ -32,7 +32,6 @@ __all__ = ["register", "upload_file", "download_mission", "regen_missions", "bun
 
 VIAS = ("pymavlink", "mavsdk")
 FLAVOUR_CHOICES = ("auto", "px4", "ardupilot")
-_MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 
 # The bundled missions: improved RRT*, a fixed seed and an iteration budget (deterministic;
 # a wall-clock budget would not be).
@@ -48,7 +47,8 @@ def _stderr(msg: str) -> None:
 
 def flavour_of_autopilot(autopilot: int) -> str:
     """HEARTBEAT.autopilot -> mission layout: ArduPilot keeps home at seq 0, others do not."""
-    return "ardupilot" if autopilot == _MAV_AUTOPILOT_ARDUPILOTMEGA else "px4"
+    from ..mavlink.vehicle import flavour_of_autopilot as of_autopilot
+    return of_autopilot(autopilot)
 
 
 class _Session:

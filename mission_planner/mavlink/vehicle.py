@@ -24,7 +24,7 @@ from pymavlink import mavutil
 from ..errors import LinkError, VehicleError
 from ..frames import LocalFrame, ned_to_enu, ned_yaw_to_enu_azimuth
 
-__all__ = ["MODES", "Telemetry", "Vehicle", "flavour_of", "TYPE_MASK_POS_VEL", "TYPE_MASK_POS"]
+__all__ = ["MODES", "Telemetry", "Vehicle", "flavour_of", "flavour_of_autopilot", "TYPE_MASK_POS_VEL", "TYPE_MASK_POS"]
 
 mavlink = mavutil.mavlink
 
@@ -40,9 +40,15 @@ TYPE_MASK_POS_VEL = 0b0000_1101_1100_0000
 TYPE_MASK_POS = TYPE_MASK_POS_VEL | 0b0000_0000_0011_1000
 
 
+def flavour_of_autopilot(autopilot: int) -> str:
+    """HEARTBEAT.autopilot -> 'ardupilot' for MAV_AUTOPILOT_ARDUPILOTMEGA, else 'px4' (PX4 and
+    generic autopilots): the one place that decides mode numbers and mission layout."""
+    return "ardupilot" if autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA else "px4"
+
+
 def flavour_of(heartbeat) -> str:
-    """'ardupilot' for MAV_AUTOPILOT_ARDUPILOTMEGA, else 'px4' (PX4 and generic autopilots)."""
-    return "ardupilot" if heartbeat.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA else "px4"
+    """The flavour of the autopilot that sent ``heartbeat``."""
+    return flavour_of_autopilot(heartbeat.autopilot)
 
 
 def _mode_matches(flavour: str, custom_mode: int, target: tuple[int, int] | int) -> bool:
