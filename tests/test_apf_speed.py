@@ -1,0 +1,241 @@
+"""The per-tick APF (``follower_command`` at F = 1) is a speed refactor, not a retune.
+
+(a) ``test_follower_command_reproduces_the_reference``: 500 seeded random ticks over scenarios
+    1-3 (near and far from threats, inside shells, close neighbours, both threat laws) against
+    ``tests/data/apf_reference.npz``, written by the code as it was before the speed work
+    (``python -m tests.test_apf_speed --regenerate`` rewrites it: only do that on purpose).
+(b) ``python -m tests.test_apf_speed`` prints microseconds per tick for the current code and,
+    side by side in the same run, for ``mission_planner/apf.py`` as of ``BEFORE_COMMIT`` (read
+    from git; skipped outside a checkout). No timing assertion: machines vary.
+"""
+from __future__ import annotations
+
+import importlib.util
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mission_planner import apf
+from mission_planner.apf import ApfParams
+from mission_planner.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+REFERENCE = ROOT / "tests" / "data" / "apf_reference.npz"
+SCENARIOS = [ROOT / "missions" / f"scenario{i}.toml" for i in (1, 2, 3)]
+BEFORE_COMMIT = "eadafb4"          # apf.py before the speed work
+N_TICKS = 500
+MAX_PEERS = 2
+MAX_THREATS = 16
+LAWS = ("paper", "smooth")
+RTOL = 1e-9
+
+
+def _random_direction(rng: np.random.Generator) -> np.ndarray:
+    u = rng.normal(size=3)
+    return u / np.linalg.norm(u)
+
+
+def _random_inputs(rng: np.random.Generator, worlds: list, limits: list) -> dict:
+    """One tick's inputs: a follower near a threat surface (inside, on the shell, in barrier
+    range or far), a leader near or far from its slot, 0-2 peers, sometimes very close."""
+    s = int(rng.integers(len(worlds)))
+    world = worlds[s]
+    size = np.asarray(world.size, float)
+    kind = rng.uniform()
+    if kind < 0.7 and world.threats:
+        t = world.threats[int(rng.integers(len(world.threats)))]
+        c = np.asarray(t.center, float)
+        reach = t.radius + rng.uniform(-300.0, 1000.0)
+        u = _random_direction(rng)
+        u[2] = abs(u[2])
+        p = c + reach * u
+        if t.kind == "aaa":
+            p[2] = rng.uniform(50.0, t.top() + 600.0)
+        p[2] = max(p[2], 30.0)
+    else:
+        p = rng.uniform([0.0, 0.0, 100.0], [size[0], size[1], 3000.0])
+    lim = limits[s]
+
+    def velocity() -> np.ndarray:
+        psi = rng.uniform(-math.pi, math.pi)
+        sp = rng.uniform(lim.min_speed_mps, lim.max_speed_mps)
+        return np.array([sp * math.cos(psi), sp * math.sin(psi), rng.uniform(-6.0, 6.0)])
+
+    offset = np.array([rng.uniform(-250, 250), rng.uniform(-250, 50), rng.uniform(-150, 150)])
+    lead_az = rng.uniform(-math.pi, math.pi)
+    lead_pitch = rng.uniform(-0.15, 0.15)
+    slot = apf.ideal_positions(np.zeros(3), lead_az, lead_pitch, offset[None, :])[0]
+    if rng.uniform() < 0.25:                     # leader right next to us: separation override
+        lead_p = p + _random_direction(rng) * rng.uniform(20.0, 120.0)
+    else:
+        lead_p = p - slot + rng.normal(scale=rng.choice([5.0, 80.0, 600.0]), size=3)
+    n_peers = int(rng.integers(MAX_PEERS + 1))
+    others_p = np.zeros((MAX_PEERS, 3))
+    others_v = np.zeros((MAX_PEERS, 3))
+    for k in range(n_peers):
+        scale = rng.choice([40.0, 120.0, 400.0])
+        others_p[k] = p + _random_direction(rng) * rng.uniform(0.3, 1.0) * scale
+        others_v[k] = velocity()
+    return dict(scenario=s, law=int(rng.integers(len(LAWS))), p=p, v=velocity(), lead_p=lead_p,
+                lead_v=velocity(), lead_az=lead_az, lead_pitch=lead_pitch, offset=offset,
+                n_peers=n_peers, others_p=others_p, others_v=others_v)
+
+
+def _load() -> tuple[list, list]:
+    scen = [load_scenario(p) for p in SCENARIOS]
+    return [sc.world.inflated(0.0) for sc in scen], [sc.aircraft for sc in scen]
+
+
+def _run(mod, x: dict, worlds: list, limits: list, i: int | None = None):
+    g = (lambda k: x[k][i]) if i is not None else (lambda k: x[k])
+    s, n = int(g("scenario")), int(g("n_peers"))
+    params = ApfParams(threat_law=LAWS[int(g("law"))])
+    return mod.follower_command(g("p")[None, :], g("v")[None, :], g("lead_p"), g("lead_v"),
+                                float(g("lead_az")), float(g("lead_pitch")), g("offset")[None, :],
+                                worlds[s], limits[s], params, g("others_p")[:n], g("others_v")[:n])
+
+
+def _outputs(cmd, n_threats: int) -> dict:
+    f = cmd.forces
+    d = np.full(MAX_THREATS, np.nan)
+    d[:n_threats] = f.threat_distances[0]
+    nrm = np.full((MAX_THREATS, 3), np.nan)
+    nrm[:n_threats] = f.threat_normals[0]
+    return dict(velocity=cmd.velocity[0], desired=cmd.desired[0], ideal=f.ideal[0],
+                slot_error=f.slot_error[0], formation=f.formation[0], leader=f.leader[0],
+                neighbours=f.neighbours[0], threat=f.threat[0], threat_weight=f.threat_weight[0],
+                shell_active=f.shell_active[0], nearest_threat_m=f.nearest_threat_m[0],
+                threat_distances=d, threat_normals=nrm,
+                separation_override=cmd.separation_override[0],
+                escape_override=cmd.escape_override[0], min_barrier_slack=cmd.min_barrier_slack[0])
+
+
+def regenerate(seed: int = 20261214) -> None:
+    """Write the reference from the code as it is now (run it only on the pre-refactor code)."""
+    worlds, limits = _load()
+    rng = np.random.default_rng(seed)
+    rows_in, rows_out = [], []
+    for _ in range(N_TICKS):
+        x = _random_inputs(rng, worlds, limits)
+        rows_in.append(x)
+        rows_out.append(_outputs(_run(apf, x, worlds, limits), len(worlds[x["scenario"]].threats)))
+    data = {f"in_{k}": np.array([r[k] for r in rows_in]) for k in rows_in[0]}
+    data.update({f"out_{k}": np.array([r[k] for r in rows_out]) for k in rows_out[0]})
+    REFERENCE.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(REFERENCE, **data)
+
+
+def _reference() -> tuple[dict, dict]:
+    z = np.load(REFERENCE)
+    return ({k[3:]: z[k] for k in z.files if k.startswith("in_")},
+            {k[4:]: z[k] for k in z.files if k.startswith("out_")})
+
+
+def test_reference_covers_the_interesting_cases():
+    _, out = _reference()
+    assert out["separation_override"].sum() >= 25
+    assert out["escape_override"].sum() >= 10
+    assert out["shell_active"].sum() >= 100 and (~out["shell_active"]).sum() >= 100
+    assert ((out["threat_weight"] > 0) & (out["threat_weight"] < 1)).sum() >= 10   # smooth law
+    assert (out["nearest_threat_m"] < 0).sum() >= 10                               # inside
+
+
+def test_follower_command_reproduces_the_reference():
+    worlds, limits = _load()
+    inp, out = _reference()
+    bad = []
+    for i in range(len(inp["p"])):
+        got = _outputs(_run(apf, inp, worlds, limits, i), len(worlds[int(inp["scenario"][i])].threats))
+        for k, ref in out.items():
+            r = ref[i]
+            if r.dtype == bool:
+                ok = bool(np.array_equal(got[k], r))
+            else:
+                ok = bool(np.allclose(got[k], r, rtol=RTOL, atol=RTOL * max(1.0, float(np.nanmax(np.abs(np.where(np.isfinite(r), r, 0.0))))),
+                                      equal_nan=True))
+                ok = ok and bool(np.array_equal(np.isfinite(got[k]), np.isfinite(r)))
+            if not ok:
+                bad.append((i, k, got[k], r))
+    assert not bad, f"{len(bad)} mismatches, first: {bad[:3]}"
+
+
+# ---------------------------------------------------------------------------- timing
+def _before_module():
+    """``apf.py`` as of BEFORE_COMMIT, loaded as ``mission_planner._apf_before`` (or None)."""
+    try:
+        src = subprocess.run(["git", "show", f"{BEFORE_COMMIT}:mission_planner/apf.py"], cwd=ROOT,
+                             capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    name = "mission_planner._apf_before"
+    spec = importlib.util.spec_from_loader(name, loader=None)
+    mod = importlib.util.module_from_spec(spec)
+    mod.__package__ = "mission_planner"
+    sys.modules[name] = mod
+    exec(compile(src, f"{BEFORE_COMMIT}:mission_planner/apf.py", "exec"), mod.__dict__)
+    return mod
+
+
+def _timing_cases(worlds: list, limits: list) -> list[tuple[str, dict]]:
+    """Named single ticks on scenario 3 (index 2): free flight, in a shell, separation override."""
+    w = worlds[2]
+    r1 = w.threats[0]
+    base = dict(scenario=2, law=0, v=np.array([60.0, 0.0, 0.0]), lead_v=np.array([60.0, 0.0, 0.0]),
+                lead_az=0.0, lead_pitch=0.0, offset=np.array([150.0, -150.0, -150.0]), n_peers=2)
+    free_p = np.array([9000.0, 2500.0, 900.0])
+    assert w.clearance(free_p)[0] > 700.0
+    shell_p = np.asarray(r1.center) + np.array([r1.radius + 200.0, 0.0, 400.0])
+    cases = []
+    for name, p, lead_off, peer_off in (
+            ("scen3 free, 2 peers", free_p, np.array([-150.0, 150.0, 150.0]), 300.0),
+            ("scen3 in shell, 2 peers", shell_p, np.array([-150.0, 150.0, 150.0]), 300.0),
+            ("scen3 free, peer at 60 m", free_p, np.array([-150.0, 150.0, 150.0]), 60.0)):
+        x = dict(base, p=p, lead_p=p + lead_off,
+                 others_p=np.array([p + [0.0, peer_off, 0.0], p + [0.0, -2 * peer_off, 0.0]]),
+                 others_v=np.array([[60.0, 0.0, 0.0], [-60.0, 0.0, 0.0]]))
+        for law in range(len(LAWS)):
+            cases.append((f"{name}, {LAWS[law]}", dict(x, law=law)))
+    return cases
+
+
+def _time(mod, x: dict, worlds: list, limits: list, seconds: float = 0.5) -> float:
+    _run(mod, x, worlds, limits)
+    best = math.inf
+    for _ in range(5):
+        n, t0 = 0, time.perf_counter()
+        while True:
+            _run(mod, x, worlds, limits)
+            n += 1
+            dt = time.perf_counter() - t0
+            if dt > seconds / 5:
+                break
+        best = min(best, dt / n)
+    return best * 1e6
+
+
+def main(argv: list[str]) -> None:
+    if "--regenerate" in argv:
+        regenerate()
+        print(f"wrote {REFERENCE}", file=sys.stderr)
+        return
+    worlds, limits = _load()
+    before = _before_module()
+    print(f"{'case':44s} {'before us':>10s} {'after us':>10s} {'speed-up':>9s}  flags(sep, esc)")
+    for name, x in _timing_cases(worlds, limits):
+        after_us = _time(apf, x, worlds, limits)
+        cmd = _run(apf, x, worlds, limits)
+        flags = f"{bool(cmd.separation_override[0])}, {bool(cmd.escape_override[0])}"
+        if before is not None:
+            before_us = _time(before, x, worlds, limits)
+            print(f"{name:44s} {before_us:10.1f} {after_us:10.1f} {before_us / after_us:8.1f}x  {flags}")
+        else:
+            print(f"{name:44s} {'-':>10s} {after_us:10.1f} {'-':>9s}  {flags}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
