@@ -294,19 +294,13 @@ def threat_force(p: np.ndarray, world: World, params: ApfParams = ApfParams()
     influence range delta_r is the APF's margin, separate from the planning buffer).
     """
     p = np.atleast_2d(np.asarray(p, float))
-    d = world.threat_distances(p)                       # (F, T)
-    normals = np.zeros(d.shape + (3,))
-    force = np.zeros_like(p)
-    if d.shape[1] == 0:
-        return force, np.zeros(len(p)), d, normals
-    w = threat_weight(d, params)                        # (F, T)
     # Normals out to the barrier's range too: a follower arriving head-on at the shell at
     # 70 m/s is already past what a linear barrier started at 500 m can turn away from.
     reach = max(params.delta_r_m, params.threat_barrier_range_m)
-    for k, t in enumerate(world.threats):
-        near = d[:, k] <= reach
-        if np.any(near):
-            normals[near, k] = t.gradient(p[near])
+    d, normals = world.threat_distances_and_normals(p, reach)    # (F, T), (F, T, 3)
+    if d.shape[1] == 0:
+        return np.zeros_like(p), np.zeros(len(p)), d, normals
+    w = threat_weight(d, params)                        # (F, T)
     force = params.m * np.einsum("ft,ftc->fc", w, normals)
     return force, w.max(axis=1), d, normals
 

@@ -26,7 +26,10 @@ SEGMENT_TOL_M = 1e-3
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
 
-def _numeric_gradient(sd, p: np.ndarray, h: float = 0.5) -> np.ndarray:
+_GRADIENT_H = 0.5
+
+
+def _numeric_gradient(sd, p: np.ndarray, h: float = _GRADIENT_H) -> np.ndarray:
     """Unit gradient of a signed distance by central differences (h metres).
 
     One code path for both solids: the gradient is the outward normal of the nearest surface
@@ -34,8 +37,37 @@ def _numeric_gradient(sd, p: np.ndarray, h: float = 0.5) -> np.ndarray:
     """
     p = np.asarray(p, dtype=float)
     g = np.stack([sd(p + h * e) - sd(p - h * e) for e in np.eye(3)], axis=-1)
+    return _unit_or_up(g)
+
+
+def _unit_or_up(g: np.ndarray) -> np.ndarray:
+    """Rows of ``g`` ``(..., 3)`` normalised; straight up where a gradient vanishes."""
     n = np.linalg.norm(g, axis=-1, keepdims=True)
     return np.where(n > 1e-12, g / np.maximum(n, 1e-12), np.array([0.0, 0.0, 1.0]))
+
+
+def _radar_sd(p: np.ndarray, c: np.ndarray, radius) -> np.ndarray:
+    """The half-ball signed distance; ``c`` ``(..., 3)`` and ``radius`` broadcast against the
+    points ``p`` ``(..., 3)``, so that ``World`` evaluates all its radars in one call."""
+    d = p - c
+    r = np.sqrt(np.add.reduce(d * d, axis=-1))    # == np.linalg.norm(d, axis=-1), bit for bit
+    below = c[..., 2] - p[..., 2]                 # > 0 below the base plane
+    rho = np.hypot(d[..., 0], d[..., 1])
+    # Outside: above the base plane the nearest point is on the dome; below it, on the disk.
+    out_above = r - radius
+    out_below = np.hypot(np.maximum(rho - radius, 0.0), below)
+    outside = np.where(below > 0.0, out_below, out_above)
+    inside = np.maximum(r - radius, below)
+    return np.where(inside < 0.0, inside, np.maximum(outside, 0.0))
+
+
+def _aaa_sd(p: np.ndarray, cx, cy, z0, z1, radius) -> np.ndarray:
+    """The finite vertical cylinder's signed distance; the parameters broadcast like ``_radar_sd``."""
+    dr = np.hypot(p[..., 0] - cx, p[..., 1] - cy) - radius
+    dz = np.maximum(z0 - p[..., 2], p[..., 2] - z1)
+    outside = np.hypot(np.maximum(dr, 0.0), np.maximum(dz, 0.0))
+    inside = np.maximum(dr, dz)
+    return np.where(inside < 0.0, inside, outside)
 
 
 @dataclass(frozen=True)
@@ -49,18 +81,7 @@ class Radar:
 
     def signed_distance(self, p: np.ndarray) -> np.ndarray:
         """Exact signed distance of points ``(..., 3)`` to the half-ball's surface."""
-        p = np.asarray(p, dtype=float)
-        c = np.asarray(self.center)
-        d = p - c
-        r = np.linalg.norm(d, axis=-1)
-        below = c[2] - p[..., 2]                      # > 0 below the base plane
-        rho = np.hypot(d[..., 0], d[..., 1])
-        # Outside: above the base plane the nearest point is on the dome; below it, on the disk.
-        out_above = r - self.radius
-        out_below = np.hypot(np.maximum(rho - self.radius, 0.0), below)
-        outside = np.where(below > 0.0, out_below, out_above)
-        inside = np.maximum(r - self.radius, below)
-        return np.where(inside < 0.0, inside, np.maximum(outside, 0.0))
+        return _radar_sd(np.asarray(p, dtype=float), np.asarray(self.center), self.radius)
 
     def gradient(self, p: np.ndarray) -> np.ndarray:
         """Outward unit normal of the nearest surface point (radial from the centre above the base)."""
@@ -82,13 +103,8 @@ class AAA:
 
     def signed_distance(self, p: np.ndarray) -> np.ndarray:
         """Exact signed distance of points ``(..., 3)`` to the finite cylinder's surface."""
-        p = np.asarray(p, dtype=float)
         cx, cy, z0 = self.center
-        dr = np.hypot(p[..., 0] - cx, p[..., 1] - cy) - self.radius
-        dz = np.maximum(z0 - p[..., 2], p[..., 2] - (z0 + self.height))
-        outside = np.hypot(np.maximum(dr, 0.0), np.maximum(dz, 0.0))
-        inside = np.maximum(dr, dz)
-        return np.where(inside < 0.0, inside, outside)
+        return _aaa_sd(np.asarray(p, dtype=float), cx, cy, z0, z0 + self.height, self.radius)
 
     def gradient(self, p: np.ndarray) -> np.ndarray:
         """Outward unit normal of the nearest surface point."""
@@ -245,6 +261,13 @@ class World:
         object.__setattr__(self, "_aaa_rows", tuple(
             (t.center[0], t.center[1], t.center[2], t.center[2] + t.height, t.radius)
             for t in self._aaas))
+        # The same parameters as arrays, for point queries over every threat in one call.
+        kinds = [isinstance(t, Radar) for t in self.threats]
+        object.__setattr__(self, "_radar_idx", np.flatnonzero(kinds))
+        object.__setattr__(self, "_aaa_idx", np.flatnonzero(np.logical_not(kinds)))
+        object.__setattr__(self, "_radar_c", np.array([t.center for t in self._radars], float).reshape(-1, 3))
+        object.__setattr__(self, "_radar_r", np.array([t.radius for t in self._radars], float))
+        object.__setattr__(self, "_aaa_p", np.array([row for row in self._aaa_rows], float).reshape(-1, 5).T.copy())
 
     # ----------------------------------------------------------------- construction helpers
     def inflated(self, buffer: float) -> "World":
@@ -257,12 +280,41 @@ class World:
         return LocalFrame(self.home)
 
     # ----------------------------------------------------------------- point queries
+    def _surface_distances(self, p: np.ndarray) -> np.ndarray:
+        """Unbuffered signed distances of points ``(..., 3)`` to every threat: ``(..., T)``,
+        each kind in one broadcast call of the threats' own formula."""
+        q = p[..., None, :]
+        out = np.empty(p.shape[:-1] + (len(self.threats),))
+        if len(self._radar_idx):
+            out[..., self._radar_idx] = _radar_sd(q, self._radar_c, self._radar_r)
+        if len(self._aaa_idx):
+            cx, cy, z0, z1, r = self._aaa_p
+            out[..., self._aaa_idx] = _aaa_sd(q, cx, cy, z0, z1, r)
+        return out
+
     def threat_distances(self, points: np.ndarray) -> np.ndarray:
         """Signed distance of each point to each (buffered) threat surface: ``(N, T)``."""
         p = np.atleast_2d(np.asarray(points, dtype=float))
         if not self.threats:
             return np.full((len(p), 0), np.inf)
-        return np.stack([t.signed_distance(p) for t in self.threats], axis=-1) - self.buffer
+        return self._surface_distances(p) - self.buffer
+
+    def threat_distances_and_normals(self, points: np.ndarray, reach: float = math.inf
+                                     ) -> tuple[np.ndarray, np.ndarray]:
+        """``threat_distances`` ``(N, T)`` and each threat's ``gradient`` ``(N, T, 3)`` where the
+        (buffered) distance is within ``reach``, zero beyond; every threat in one batched call."""
+        p = np.atleast_2d(np.asarray(points, dtype=float))
+        if not self.threats:
+            return np.full((len(p), 0), np.inf), np.zeros((len(p), 0, 3))
+        step = _GRADIENT_H * np.eye(3)
+        # (N, 7, 3): the point, then the central-difference probes of _numeric_gradient
+        probes = np.concatenate([p[:, None, :], p[:, None, :] + step, p[:, None, :] - step], axis=1)
+        sd = self._surface_distances(probes)                            # (N, 7, T)
+        d = sd[:, 0] - self.buffer
+        g = np.ascontiguousarray((sd[:, 1:4] - sd[:, 4:7]).transpose(0, 2, 1))   # (N, T, 3)
+        normals = _unit_or_up(g)
+        normals[d > reach] = 0.0
+        return d, normals
 
     def clearance(self, points: np.ndarray) -> np.ndarray:
         """Signed distance to the nearest (buffered) threat surface, ``(N,)``; +inf with no threats."""
