@@ -69,6 +69,7 @@ aircraft that must swap sides).
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Protocol
@@ -244,8 +245,25 @@ def heading_and_pitch(velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ---------------------------------------------------------------------------- force laws
+# The per-tick path runs at F = 1, where numpy's per-call overhead is the whole cost: these
+# helpers spell out the ufuncs that np.linalg.norm / np.clip wrap (bit for bit the same).
+def _norm(v: np.ndarray, keepdims: bool = False) -> np.ndarray:
+    """``np.linalg.norm(v, axis=-1)`` without its dispatch."""
+    return np.sqrt(np.add.reduce(v * v, axis=-1, keepdims=keepdims))
+
+
+def _clip(x: np.ndarray, lo, hi) -> np.ndarray:
+    """``np.clip`` (no NaNs here) without its dispatch."""
+    return np.minimum(np.maximum(x, lo), hi)
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot product over the last axis."""
+    return np.add.reduce(a * b, axis=-1)
+
+
 def _unit(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    n = _norm(v, keepdims=True)
     return np.where(n > 1e-12, v / np.maximum(n, 1e-12), 0.0), n[..., 0]
 
 
@@ -264,7 +282,7 @@ def leader_force(p: np.ndarray, p_other: np.ndarray, d_des: np.ndarray | float,
     """
     diff = np.asarray(p_other, float) - np.asarray(p, float)       # follower -> other
     u, d = _unit(diff)
-    d_des = np.broadcast_to(np.asarray(d_des, float), d.shape)
+    d_des = np.asarray(d_des, float)             # broadcasts against d
     sign = np.where(d < d_des - params.lambda_m, -1.0, np.where(d > d_des + params.lambda_m, 1.0, 0.0))
     if params.leader_as_printed:
         sign = -sign
@@ -320,12 +338,12 @@ def compute_forces(p: np.ndarray, p_lead: np.ndarray, lead_azimuth: float, lead_
     offsets = np.asarray(offsets, float).reshape(-1, 3)
     p_ideal = ideal_positions(p_lead, lead_azimuth, lead_pitch, offsets, params.rotation)
     f_form = formation_force(p, p_ideal, params)
-    d_des = np.linalg.norm(offsets, axis=1) if params.d_des_m is None else params.d_des_m
+    d_des = _norm(offsets) if params.d_des_m is None else params.d_des_m
     f_lead = leader_force(p, np.asarray(p_lead, float)[None, :], d_des, params)
     n = len(p)
     f_nb = np.zeros_like(p)
     if n > 1:
-        slot_d = np.linalg.norm(offsets[:, None, :] - offsets[None, :, :], axis=-1)
+        slot_d = _norm(offsets[:, None, :] - offsets[None, :, :])
         pair = leader_force(p[:, None, :], p[None, :, :], slot_d, params)   # (F, F, 3)
         pair[np.arange(n), np.arange(n)] = 0.0
         f_nb += pair.sum(axis=1)
@@ -336,7 +354,7 @@ def compute_forces(p: np.ndarray, p_lead: np.ndarray, lead_azimuth: float, lead_
         f_nb += leader_force(p[:, None, :], op[None, :, :], dd, params).sum(axis=1)
     f_thr, w, d, normals = threat_force(p, world, params)
     nearest = d.min(axis=1) if d.shape[1] else np.full(n, np.inf)
-    return ApfForces(p_ideal, np.linalg.norm(p_ideal - p, axis=1), f_form, f_lead, f_nb, f_thr,
+    return ApfForces(p_ideal, _norm(p_ideal - p), f_form, f_lead, f_nb, f_thr,
                      w, nearest <= params.delta_r_m, nearest, d, normals)
 
 
@@ -344,16 +362,25 @@ def compute_forces(p: np.ndarray, p_lead: np.ndarray, lead_azimuth: float, lead_
 def _clamp_to_limits(v_des: np.ndarray, v_now: np.ndarray, limits: Limits,
                      params: ApfParams) -> np.ndarray:
     """Climb/sink, speed range and heading change (max turn rate x horizon) of ``v_des``."""
-    vz = np.clip(v_des[:, 2], -limits.max_sink_mps, limits.max_climb_mps)
-    speed = np.clip(np.linalg.norm(np.column_stack([v_des[:, :2], vz]), axis=1),
-                    limits.min_speed_mps, limits.max_speed_mps)
+    vz = _clip(v_des[:, 2], -limits.max_sink_mps, limits.max_climb_mps)
+    vx, vy = v_des[:, 0], v_des[:, 1]
+    speed = _clip(np.sqrt(vx * vx + vy * vy + vz * vz), limits.min_speed_mps, limits.max_speed_mps)
     vh = np.sqrt(np.maximum(speed ** 2 - vz ** 2, 0.0))
     course = np.arctan2(v_now[:, 1], v_now[:, 0])
-    v_cur = np.maximum(np.linalg.norm(v_now, axis=1), limits.min_speed_mps)
-    dpsi_max = G * np.tan(np.radians(limits.max_bank_deg)) / v_cur * params.turn_horizon_s
-    want = np.arctan2(v_des[:, 1], v_des[:, 0])
-    psi = course + np.clip(wrap_pi(want - course), -dpsi_max, dpsi_max)
-    return np.column_stack([vh * np.cos(psi), vh * np.sin(psi), vz])
+    dpsi_max = _max_heading_change(v_now, limits, params)
+    want = np.arctan2(vy, vx)
+    psi = course + _clip(wrap_pi(want - course), -dpsi_max, dpsi_max)
+    out = np.empty_like(v_des)
+    out[:, 0] = vh * np.cos(psi)
+    out[:, 1] = vh * np.sin(psi)
+    out[:, 2] = vz
+    return out
+
+
+def _max_heading_change(v_now: np.ndarray, limits: Limits, params: ApfParams) -> np.ndarray:
+    """Heading change (rad) reachable within the turn horizon at the current speed, ``(F,)``."""
+    v_cur = np.maximum(_norm(v_now), limits.min_speed_mps)
+    return G * np.tan(np.radians(limits.max_bank_deg)) / v_cur * params.turn_horizon_s
 
 
 def _barrier_slack_each(v: np.ndarray, p: np.ndarray, nb_p: np.ndarray, nb_v: np.ndarray,
@@ -431,7 +458,7 @@ def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead
     # Threat barrier: n_i . v >= -gamma_t (d_i - keep) for every threat within the barrier range.
     thr_d = forces.threat_distances
     thr_n = forces.threat_normals
-    thr_on = (thr_d <= params.threat_barrier_range_m) & (np.linalg.norm(thr_n, axis=-1) > 0.0)
+    thr_on = (thr_d <= params.threat_barrier_range_m) & (_norm(thr_n) > 0.0)
     any_thr = bool(thr_on.any())
 
     def thr_violation(v: np.ndarray, rows: np.ndarray) -> np.ndarray:    # v (B, K, 3)
@@ -445,8 +472,11 @@ def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead
     all_rows = np.arange(n)
     have_nb = neighbours_p is not None and len(neighbours_p) > 0
     if have_nb:
-        nb_p = np.broadcast_to(np.asarray(neighbours_p, float).reshape(-1, 3), (n, len(neighbours_p), 3))
-        nb_v = np.broadcast_to(np.asarray(neighbours_v, float).reshape(-1, 3), nb_p.shape)
+        nb_p = np.asarray(neighbours_p, float).reshape(1, -1, 3)
+        nb_v = np.asarray(neighbours_v, float).reshape(1, -1, 3)
+        if n > 1:
+            nb_p = np.broadcast_to(nb_p, (n,) + nb_p.shape[1:])
+            nb_v = np.broadcast_to(nb_v, nb_p.shape)
         nb_mask = (np.ones(nb_p.shape[:2], bool) if neighbour_mask is None
                    else np.asarray(neighbour_mask, bool))
         slack = _barrier_slack(v_cmd[:, None, :], p, nb_p, nb_v, nb_mask, params)[:, 0]
@@ -465,7 +495,7 @@ def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead
         target = v_des[idx]
         if have_nb and params.separation_pass_mps > 0:
             target = target + _passing_bias(v_cmd[idx], p[idx], nb_p[idx], nb_v[idx], nb_mask[idx], params)
-        cost = np.linalg.norm(cand - target[:, None, :], axis=-1)
+        cost = _norm(cand - target[:, None, :])
         score = (1e6 * np.maximum(-s, 0.0) + 1e4 * thr_violation(cand, idx)
                  + 1e3 * esc_deficit(cand, idx) + cost)
         best = score.argmin(axis=1)
@@ -478,17 +508,33 @@ def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead
 def _reachable_grid(v_now: np.ndarray, limits: Limits, params: ApfParams) -> np.ndarray:
     """Velocities ``(B, K, 3)`` reachable within the turn horizon: heading x speed x climb grid."""
     course = np.arctan2(v_now[:, 1], v_now[:, 0])
-    v_cur = np.maximum(np.linalg.norm(v_now, axis=1), limits.min_speed_mps)
-    dpsi_max = G * np.tan(np.radians(limits.max_bank_deg)) / v_cur * params.turn_horizon_s
-    h = np.linspace(-1.0, 1.0, params.grid_headings)
+    dpsi_max = _max_heading_change(v_now, limits, params)
+    h, P, C, vh = _grid_constants(limits.min_speed_mps, limits.max_speed_mps, limits.max_sink_mps,
+                                  limits.max_climb_mps, params.grid_headings, params.grid_speeds,
+                                  params.grid_climbs)
     psi = course[:, None] + dpsi_max[:, None] * h[None, :]                     # (B, H)
-    speeds = np.linspace(limits.min_speed_mps, limits.max_speed_mps, params.grid_speeds)
-    climbs = np.linspace(-limits.max_sink_mps, limits.max_climb_mps, params.grid_climbs)
-    P, S, C = np.meshgrid(np.arange(params.grid_headings), speeds, climbs, indexing="ij")
+    ang = psi[:, P]                                                            # (B, K)
+    out = np.empty(ang.shape + (3,))
+    out[..., 0] = vh * np.cos(ang)
+    out[..., 1] = vh * np.sin(ang)
+    out[..., 2] = C
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _grid_constants(v_min: float, v_max: float, sink: float, climb: float, n_h: int, n_s: int,
+                    n_c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The grid's fixed part (per aircraft and parameters, not per tick): heading fractions
+    ``(H,)``, heading index, climb and horizontal speed per candidate ``(K,)``."""
+    h = np.linspace(-1.0, 1.0, n_h)
+    speeds = np.linspace(v_min, v_max, n_s)
+    climbs = np.linspace(-sink, climb, n_c)
+    P, S, C = np.meshgrid(np.arange(n_h), speeds, climbs, indexing="ij")
     P, S, C = P.ravel(), S.ravel(), C.ravel()
     vh = np.sqrt(np.maximum(S ** 2 - C ** 2, 0.0))
-    ang = psi[:, P]                                                            # (B, K)
-    return np.stack([vh * np.cos(ang), vh * np.sin(ang), np.broadcast_to(C, ang.shape)], axis=-1)
+    for arr in (h, P, C, vh):
+        arr.setflags(write=False)
+    return h, P, C, vh
 
 
 def follower_command(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: np.ndarray,

@@ -306,14 +306,18 @@ class World:
         p = np.atleast_2d(np.asarray(points, dtype=float))
         if not self.threats:
             return np.full((len(p), 0), np.inf), np.zeros((len(p), 0, 3))
+        d = self._surface_distances(p) - self.buffer
+        near = d <= reach
+        normals = np.zeros(d.shape + (3,))
+        if not near.any():                  # the common case, far from every threat
+            return d, normals
+        rows = np.flatnonzero(near.any(axis=1))
+        q = p[rows, None, :]
         step = _GRADIENT_H * np.eye(3)
-        # (N, 7, 3): the point, then the central-difference probes of _numeric_gradient
-        probes = np.concatenate([p[:, None, :], p[:, None, :] + step, p[:, None, :] - step], axis=1)
-        sd = self._surface_distances(probes)                            # (N, 7, T)
-        d = sd[:, 0] - self.buffer
-        g = np.ascontiguousarray((sd[:, 1:4] - sd[:, 4:7]).transpose(0, 2, 1))   # (N, T, 3)
-        normals = _unit_or_up(g)
-        normals[d > reach] = 0.0
+        # (B, 2, 3, T): the central-difference probes of _numeric_gradient, every threat at once
+        sd = self._surface_distances(np.stack([q + step, q - step], axis=1))
+        g = np.ascontiguousarray((sd[:, 0] - sd[:, 1]).transpose(0, 2, 1))       # (B, T, 3)
+        normals[rows] = np.where(near[rows][..., None], _unit_or_up(g), 0.0)
         return d, normals
 
     def clearance(self, points: np.ndarray) -> np.ndarray:

@@ -165,20 +165,38 @@ def test_follower_command_reproduces_the_reference():
 
 
 # ---------------------------------------------------------------------------- timing
-def _before_module():
-    """``apf.py`` as of BEFORE_COMMIT, loaded as ``mission_planner._apf_before`` (or None)."""
+def _git_show(path: str) -> str:
+    return subprocess.run(["git", "show", f"{BEFORE_COMMIT}:{path}"], cwd=ROOT, capture_output=True,
+                          text=True, check=True).stdout
+
+
+def _before_modules():
+    """``apf.py`` and ``world.py`` as of BEFORE_COMMIT, as the package ``_apf_before`` (its
+    ``frames`` is today's), and today's worlds rebuilt with that ``World``; None outside git."""
     try:
-        src = subprocess.run(["git", "show", f"{BEFORE_COMMIT}:mission_planner/apf.py"], cwd=ROOT,
-                             capture_output=True, text=True, check=True).stdout
+        srcs = {m: _git_show(f"mission_planner/{m}.py") for m in ("world", "apf")}
     except (OSError, subprocess.CalledProcessError):
         return None
-    name = "mission_planner._apf_before"
-    spec = importlib.util.spec_from_loader(name, loader=None)
-    mod = importlib.util.module_from_spec(spec)
-    mod.__package__ = "mission_planner"
-    sys.modules[name] = mod
-    exec(compile(src, f"{BEFORE_COMMIT}:mission_planner/apf.py", "exec"), mod.__dict__)
-    return mod
+    import types
+    from mission_planner import frames
+    pkg = types.ModuleType("_apf_before")
+    pkg.__path__ = []
+    sys.modules["_apf_before"] = pkg
+    sys.modules["_apf_before.frames"] = frames
+    mods = {}
+    for m, src in srcs.items():
+        mod = types.ModuleType(f"_apf_before.{m}")
+        mod.__package__ = "_apf_before"
+        sys.modules[mod.__name__] = mod
+        exec(compile(src, f"{BEFORE_COMMIT}:mission_planner/{m}.py", "exec"), mod.__dict__)
+        mods[m] = mod
+    ow = mods["world"]
+
+    def convert(w):
+        threats = tuple(ow.Radar(t.name, t.center, t.radius) if t.kind == "radar"
+                        else ow.AAA(t.name, t.center, t.radius, t.height) for t in w.threats)
+        return ow.World(w.size, threats, w.home, w.buffer)
+    return mods["apf"], convert
 
 
 def _timing_cases(worlds: list, limits: list) -> list[tuple[str, dict]]:
@@ -203,18 +221,16 @@ def _timing_cases(worlds: list, limits: list) -> list[tuple[str, dict]]:
     return cases
 
 
-def _time(mod, x: dict, worlds: list, limits: list, seconds: float = 0.5) -> float:
+def _time(mod, x: dict, worlds: list, limits: list, repeats: int = 7, n: int = 200) -> float:
+    """Best of ``repeats`` mean CPU times (process time: the other engineers' load on the
+    shared cores inflates wall time, not this) of ``n`` ticks, in microseconds."""
     _run(mod, x, worlds, limits)
     best = math.inf
-    for _ in range(5):
-        n, t0 = 0, time.perf_counter()
-        while True:
+    for _ in range(repeats):
+        t0 = time.process_time()
+        for _ in range(n):
             _run(mod, x, worlds, limits)
-            n += 1
-            dt = time.perf_counter() - t0
-            if dt > seconds / 5:
-                break
-        best = min(best, dt / n)
+        best = min(best, (time.process_time() - t0) / n)
     return best * 1e6
 
 
@@ -224,18 +240,21 @@ def main(argv: list[str]) -> None:
         print(f"wrote {REFERENCE}", file=sys.stderr)
         return
     worlds, limits = _load()
-    before = _before_module()
-    print(f"{'case':44s} {'before us':>10s} {'after us':>10s} {'speed-up':>9s}  flags(sep, esc)")
+    before = _before_modules()
+    if before is not None:
+        before_apf, convert = before
+        before_worlds = [convert(w) for w in worlds]
+    print(f"{'case (one follower_command tick, F = 1)':44s} {'before us':>10s} {'after us':>10s} "
+          f"{'speed-up':>9s}  override(sep, esc)")
     for name, x in _timing_cases(worlds, limits):
         after_us = _time(apf, x, worlds, limits)
         cmd = _run(apf, x, worlds, limits)
         flags = f"{bool(cmd.separation_override[0])}, {bool(cmd.escape_override[0])}"
         if before is not None:
-            before_us = _time(before, x, worlds, limits)
+            before_us = _time(before_apf, x, before_worlds, limits)
             print(f"{name:44s} {before_us:10.1f} {after_us:10.1f} {before_us / after_us:8.1f}x  {flags}")
         else:
             print(f"{name:44s} {'-':>10s} {after_us:10.1f} {'-':>9s}  {flags}")
-
 
 if __name__ == "__main__":
     main(sys.argv[1:])
