@@ -298,7 +298,7 @@ def threat_weight(d: np.ndarray, params: ApfParams = ApfParams()) -> np.ndarray:
     d = np.asarray(d, float)
     if params.threat_law == "paper":
         return (d <= params.delta_r_m).astype(float)
-    x = np.clip((params.delta_r_m - d) / params.delta_r_m, 0.0, 1.0)
+    x = _clip((params.delta_r_m - d) / params.delta_r_m, 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
 
 
@@ -427,39 +427,52 @@ def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead
     v_now = np.atleast_2d(np.asarray(v_now, float))
     n = len(p)
     w = forces.threat_weight[:, None]
-    u_att, _ = _unit(forces.total - forces.threat)
-    u_tot, _ = _unit(forces.total)
+    total = forces.total
+    u_att, _ = _unit(total - forces.threat)
     corr = u_att * np.minimum(params.k_p * forces.slot_error, params.v_corr_max_mps)[:, None]
-    if params.shell_keeps_tangential:
+    # With no threat weight anywhere (the common case) every w-term below adds exactly zero:
+    # skip them (and u_tot, which only they use).
+    shell = bool(w.any())
+    u_tot = _unit(total)[0] if shell else None
+    if shell and params.shell_keeps_tangential:
         # Inside a shell the threat owns the normal direction; the formation correction keeps
         # its part along the surface, so a follower riding the shell still catches up.
         tang = corr - np.einsum("ij,ij->i", corr, u_tot)[:, None] * u_tot
         base = np.asarray(v_lead, float)[None, :] + (1.0 - w) * corr + w * tang
     else:
         base = np.asarray(v_lead, float)[None, :] + (1.0 - w) * corr
-    # Escape: enough speed along the force to leave the shell at v_threat. Adding a fixed
-    # vector instead fails head-on (v_lead - 20 n is just a slower approach for a fixed
-    # wing that cannot fly below stall); this turns the aircraft away.
-    escape = np.maximum(params.v_threat_mps - np.einsum("ij,ij->i", u_tot, base), 0.0)[:, None]
-    v_des = base + w * escape * u_tot
+    if shell:
+        # Escape: enough speed along the force to leave the shell at v_threat. Adding a fixed
+        # vector instead fails head-on (v_lead - 20 n is just a slower approach for a fixed
+        # wing that cannot fly below stall); this turns the aircraft away.
+        escape = np.maximum(params.v_threat_mps - np.einsum("ij,ij->i", u_tot, base), 0.0)[:, None]
+        v_des = base + w * escape * u_tot
+    else:
+        v_des = base
     v_cmd = _clamp_to_limits(v_des, v_now, limits, params)
 
     # Priority rule. The clamp can lose the escape (over a radar dome the outward normal is
     # nearly vertical and the climb is already at its limit) or break separation; then the
     # command becomes the reachable velocity that best satisfies, in this order, the
     # separation barrier, the escape speed, and the APF's wish.
-    esc_need = np.where(w[:, 0] > 0.0, np.minimum(np.einsum("ij,ij->i", u_tot, v_des),
-                                                  params.v_threat_mps), -np.inf)
+    if shell:
+        esc_need = np.where(w[:, 0] > 0.0, np.minimum(np.einsum("ij,ij->i", u_tot, v_des),
+                                                      params.v_threat_mps), -np.inf)
 
     def esc_deficit(v: np.ndarray, rows: np.ndarray) -> np.ndarray:      # v (B, K, 3)
+        if not shell:                                    # esc_need would be -inf everywhere
+            return np.zeros(v.shape[:2])
         got = np.einsum("bkc,bc->bk", v, u_tot[rows])
         return np.maximum(esc_need[rows][:, None] - got, 0.0)
 
     # Threat barrier: n_i . v >= -gamma_t (d_i - keep) for every threat within the barrier range.
     thr_d = forces.threat_distances
     thr_n = forces.threat_normals
-    thr_on = (thr_d <= params.threat_barrier_range_m) & (_norm(thr_n) > 0.0)
+    thr_on = thr_d <= params.threat_barrier_range_m
     any_thr = bool(thr_on.any())
+    if any_thr:
+        thr_on &= _norm(thr_n) > 0.0
+        any_thr = bool(thr_on.any())
 
     def thr_violation(v: np.ndarray, rows: np.ndarray) -> np.ndarray:    # v (B, K, 3)
         if not any_thr:                                  # the common case: no shell nearby
