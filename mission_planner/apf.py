@@ -383,30 +383,40 @@ def _max_heading_change(v_now: np.ndarray, limits: Limits, params: ApfParams) ->
     return G * np.tan(np.radians(limits.max_bank_deg)) / v_cur * params.turn_horizon_s
 
 
-def _barrier_slack_each(v: np.ndarray, p: np.ndarray, nb_p: np.ndarray, nb_v: np.ndarray,
-                        params: ApfParams) -> np.ndarray:
+def _barrier_geometry(p: np.ndarray, nb_p: np.ndarray, nb_v: np.ndarray, params: ApfParams
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The separation barrier's parts that do not depend on our velocity (once per tick):
+    unit vectors neighbour -> us ``(F, M, 3)``, ``n . v_k`` ``(F, M)`` and the allowed rate
+    ``-gamma (d - d_safe)`` ``(F, M)``."""
+    n, d = _unit(p[:, None, :] - nb_p)
+    rhs = -params.separation_gamma * (d - params.separation_target_m)
+    return n, np.einsum("fmc,fmc->fm", n, nb_v), rhs
+
+
+def _barrier_slack_each(v: np.ndarray, geom: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
     """n.(v - v_k) + gamma (d - d_safe) per neighbour; v ``(F, K, 3)`` -> ``(F, K, M)``."""
-    n, d = _unit(p[:, None, :] - nb_p)                             # (F, M, 3), neighbour -> us
-    rhs = -params.separation_gamma * (d - params.separation_target_m)     # (F, M)
-    opening = np.einsum("fmc,fkc->fkm", n, v) - np.einsum("fmc,fmc->fm", n, nb_v)[:, None, :]
+    n, n_vk, rhs = geom
+    opening = np.einsum("fmc,fkc->fkm", n, v) - n_vk[:, None, :]
     return opening - rhs[:, None, :]
 
 
-def _barrier_slack(v: np.ndarray, p: np.ndarray, nb_p: np.ndarray, nb_v: np.ndarray,
-                   nb_mask: np.ndarray, params: ApfParams) -> np.ndarray:
-    """min over neighbours of n.(v - v_k) + gamma (d - d_safe); v ``(F, K, 3)`` -> ``(F, K)``."""
-    slack = np.where(nb_mask[:, None, :], _barrier_slack_each(v, p, nb_p, nb_v, params), np.inf)
-    return slack.min(axis=2)
+def _barrier_slack(each: np.ndarray, nb_mask: np.ndarray) -> np.ndarray:
+    """min over the masked neighbours of ``_barrier_slack_each`` ``(F, K, M)`` -> ``(F, K)``."""
+    return np.where(nb_mask[:, None, :], each, np.inf).min(axis=2)
 
 
-def _passing_bias(v: np.ndarray, p: np.ndarray, nb_p: np.ndarray, nb_v: np.ndarray,
+def _passing_bias(each_now: np.ndarray, geom: tuple[np.ndarray, np.ndarray, np.ndarray],
                   nb_mask: np.ndarray, params: ApfParams) -> np.ndarray:
     """Right-hand passing rule ``(B, 3)``: a push to the right of the line of sight to every
-    neighbour whose barrier binds. Two aircraft that must swap sides are symmetric, and the
-    barrier alone would hold them nose to nose; with this one drops back, the other moves up."""
-    los, _ = _unit(nb_p - p[:, None, :])                                   # us -> neighbour
-    right = np.cross(los, np.array([0.0, 0.0, 1.0]))
-    binding = (_barrier_slack_each(v[:, None, :], p, nb_p, nb_v, params)[:, 0, :] < 0.0) & nb_mask
+    neighbour whose barrier binds (``each_now`` ``(B, M)``: the command's slack per neighbour).
+    Two aircraft that must swap sides are symmetric, and the barrier alone would hold them
+    nose to nose; with this one drops back, the other moves up."""
+    n = geom[0]                                 # neighbour -> us, i.e. minus the line of sight
+    right = np.empty_like(n)                    # line of sight x up
+    right[..., 0] = -n[..., 1]
+    right[..., 1] = n[..., 0]
+    right[..., 2] = 0.0
+    binding = (each_now < 0.0) & nb_mask
     u, _ = _unit((right * binding[..., None]).sum(axis=1))
     return params.separation_pass_mps * u
 
@@ -492,7 +502,9 @@ def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead
             nb_v = np.broadcast_to(nb_v, nb_p.shape)
         nb_mask = (np.ones(nb_p.shape[:2], bool) if neighbour_mask is None
                    else np.asarray(neighbour_mask, bool))
-        slack = _barrier_slack(v_cmd[:, None, :], p, nb_p, nb_v, nb_mask, params)[:, 0]
+        geom = _barrier_geometry(p, nb_p, nb_v, params)
+        each_now = _barrier_slack_each(v_cmd[:, None, :], geom)          # (F, 1, M)
+        slack = _barrier_slack(each_now, nb_mask)[:, 0]
     else:
         slack = np.full(n, np.inf)
     one = v_cmd[:, None, :]
@@ -503,11 +515,14 @@ def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead
     idx = np.flatnonzero(sep_override | thr_override)
     if len(idx):
         cand = np.concatenate([v_cmd[idx][:, None, :], _reachable_grid(v_now[idx], limits, params)], axis=1)
-        s = (_barrier_slack(cand, p[idx], nb_p[idx], nb_v[idx], nb_mask[idx], params) if have_nb
-             else np.full(cand.shape[:2], np.inf))
+        if have_nb:
+            g_idx = tuple(g[idx] for g in geom)
+            s = _barrier_slack(_barrier_slack_each(cand, g_idx), nb_mask[idx])
+        else:
+            s = np.full(cand.shape[:2], np.inf)
         target = v_des[idx]
         if have_nb and params.separation_pass_mps > 0:
-            target = target + _passing_bias(v_cmd[idx], p[idx], nb_p[idx], nb_v[idx], nb_mask[idx], params)
+            target = target + _passing_bias(each_now[idx, 0], g_idx, nb_mask[idx], params)
         cost = _norm(cand - target[:, None, :])
         score = (1e6 * np.maximum(-s, 0.0) + 1e4 * thr_violation(cand, idx)
                  + 1e3 * esc_deficit(cand, idx) + cost)
