@@ -380,7 +380,7 @@ def _clamp_to_limits(v_des: np.ndarray, v_now: np.ndarray, limits: Limits,
 def _max_heading_change(v_now: np.ndarray, limits: Limits, params: ApfParams) -> np.ndarray:
     """Heading change (rad) reachable within the turn horizon at the current speed, ``(F,)``."""
     v_cur = np.maximum(_norm(v_now), limits.min_speed_mps)
-    return G * np.tan(np.radians(limits.max_bank_deg)) / v_cur * params.turn_horizon_s
+    return G * math.tan(math.radians(limits.max_bank_deg)) / v_cur * params.turn_horizon_s
 
 
 def _barrier_geometry(p: np.ndarray, nb_p: np.ndarray, nb_v: np.ndarray, params: ApfParams

@@ -33,6 +33,7 @@ MAX_PEERS = 2
 MAX_THREATS = 16
 LAWS = ("paper", "smooth")
 RTOL = 1e-9
+_PARAMS = [ApfParams(threat_law=law) for law in LAWS]   # built once: the follower does too
 
 
 def _random_direction(rng: np.random.Generator) -> np.ndarray:
@@ -94,7 +95,7 @@ def _load() -> tuple[list, list]:
 def _run(mod, x: dict, worlds: list, limits: list, i: int | None = None):
     g = (lambda k: x[k][i]) if i is not None else (lambda k: x[k])
     s, n = int(g("scenario")), int(g("n_peers"))
-    params = ApfParams(threat_law=LAWS[int(g("law"))])
+    params = _PARAMS[int(g("law"))]
     return mod.follower_command(g("p")[None, :], g("v")[None, :], g("lead_p"), g("lead_v"),
                                 float(g("lead_az")), float(g("lead_pitch")), g("offset")[None, :],
                                 worlds[s], limits[s], params, g("others_p")[:n], g("others_v")[:n])
