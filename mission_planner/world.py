@@ -27,6 +27,8 @@ _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
 
 _GRADIENT_H = 0.5
+# p + h e_i and p - h e_i (the same bits: x - y is x + (-y)), as one (2, 3, 3) offset table
+_PROBES = np.stack([_GRADIENT_H * np.eye(3), -(_GRADIENT_H * np.eye(3))])
 
 
 def _numeric_gradient(sd, p: np.ndarray, h: float = _GRADIENT_H) -> np.ndarray:
@@ -265,6 +267,7 @@ class World:
         kinds = [isinstance(t, Radar) for t in self.threats]
         object.__setattr__(self, "_radar_idx", np.flatnonzero(kinds))
         object.__setattr__(self, "_aaa_idx", np.flatnonzero(np.logical_not(kinds)))
+        object.__setattr__(self, "_kind_order", np.argsort(np.concatenate([self._radar_idx, self._aaa_idx])))
         object.__setattr__(self, "_radar_c", np.array([t.center for t in self._radars], float).reshape(-1, 3))
         object.__setattr__(self, "_radar_r", np.array([t.radius for t in self._radars], float))
         object.__setattr__(self, "_aaa_p", np.array([row for row in self._aaa_rows], float).reshape(-1, 5).T.copy())
@@ -284,13 +287,14 @@ class World:
         """Unbuffered signed distances of points ``(..., 3)`` to every threat: ``(..., T)``,
         each kind in one broadcast call of the threats' own formula."""
         q = p[..., None, :]
-        out = np.empty(p.shape[:-1] + (len(self.threats),))
-        if len(self._radar_idx):
-            out[..., self._radar_idx] = _radar_sd(q, self._radar_c, self._radar_r)
-        if len(self._aaa_idx):
-            cx, cy, z0, z1, r = self._aaa_p
-            out[..., self._aaa_idx] = _aaa_sd(q, cx, cy, z0, z1, r)
-        return out
+        if not len(self._aaa_idx):
+            return _radar_sd(q, self._radar_c, self._radar_r)
+        cx, cy, z0, z1, r = self._aaa_p
+        if not len(self._radar_idx):
+            return _aaa_sd(q, cx, cy, z0, z1, r)
+        both = np.concatenate([_radar_sd(q, self._radar_c, self._radar_r),
+                               _aaa_sd(q, cx, cy, z0, z1, r)], axis=-1)
+        return both[..., self._kind_order]          # back to the order of self.threats
 
     def threat_distances(self, points: np.ndarray) -> np.ndarray:
         """Signed distance of each point to each (buffered) threat surface: ``(N, T)``."""
@@ -312,10 +316,8 @@ class World:
         if not near.any():                  # the common case, far from every threat
             return d, normals
         rows = np.flatnonzero(near.any(axis=1))
-        q = p[rows, None, :]
-        step = _GRADIENT_H * np.eye(3)
         # (B, 2, 3, T): the central-difference probes of _numeric_gradient, every threat at once
-        sd = self._surface_distances(np.stack([q + step, q - step], axis=1))
+        sd = self._surface_distances(p[rows, None, None, :] + _PROBES)
         g = np.ascontiguousarray((sd[:, 0] - sd[:, 1]).transpose(0, 2, 1))       # (B, T, 3)
         normals[rows] = np.where(near[rows][..., None], _unit_or_up(g), 0.0)
         return d, normals
