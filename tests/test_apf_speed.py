@@ -259,3 +259,25 @@ def main(argv: list[str]) -> None:
 
 if __name__ == "__main__":
     main(sys.argv[1:])
+
+
+def test_batched_world_query_is_the_per_threat_one():
+    """``World.threat_distances_and_normals`` (every threat in one call) gives the bits of
+    ``Threat.signed_distance`` / ``Threat.gradient`` threat by threat, buffer and reach included."""
+    from mission_planner.world import AAA, Radar, World
+    from mission_planner.frames import GeoPoint
+    rng = np.random.default_rng(7)
+    threats = (Radar("r", (1000.0, 1000.0, 0.0), 600.0), AAA("a", (2500.0, 1200.0, 100.0), 400.0, 900.0),
+               Radar("raised", (1800.0, 2600.0, 300.0), 500.0), AAA("b", (400.0, 2500.0, 0.0), 300.0, 2000.0))
+    for buffer in (0.0, 150.0):
+        w = World((4000.0, 4000.0, 3000.0), threats, GeoPoint(0.0, 0.0, 0.0), buffer)
+        p = rng.uniform([-500.0, -500.0, -200.0], [4500.0, 4500.0, 3000.0], size=(400, 3))
+        p[:50] = np.asarray(threats[0].center) + rng.normal(scale=1.0, size=(50, 3))   # at a centre
+        d, nrm = w.threat_distances_and_normals(p, reach=700.0)
+        for k, t in enumerate(threats):
+            np.testing.assert_array_equal(d[:, k], t.signed_distance(p) - buffer)
+            near = d[:, k] <= 700.0
+            assert near.any() and (~near).any()
+            np.testing.assert_array_equal(nrm[near, k], t.gradient(p[near]))
+            assert not nrm[~near, k].any()
+        np.testing.assert_array_equal(w.threat_distances(p), d)
