@@ -283,7 +283,8 @@ def leader_force(p: np.ndarray, p_other: np.ndarray, d_des: np.ndarray | float,
     diff = np.asarray(p_other, float) - np.asarray(p, float)       # follower -> other
     u, d = _unit(diff)
     d_des = np.asarray(d_des, float)             # broadcasts against d
-    sign = np.where(d < d_des - params.lambda_m, -1.0, np.where(d > d_des + params.lambda_m, 1.0, 0.0))
+    sign = (d > d_des + params.lambda_m).astype(float)
+    sign[d < d_des - params.lambda_m] = -1.0     # the close branch wins, as in the paper's order
     if params.leader_as_printed:
         sign = -sign
     return params.c * sign[..., None] * u
@@ -339,19 +340,27 @@ def compute_forces(p: np.ndarray, p_lead: np.ndarray, lead_azimuth: float, lead_
     p_ideal = ideal_positions(p_lead, lead_azimuth, lead_pitch, offsets, params.rotation)
     f_form = formation_force(p, p_ideal, params)
     d_des = _norm(offsets) if params.d_des_m is None else params.d_des_m
-    f_lead = leader_force(p, np.asarray(p_lead, float)[None, :], d_des, params)
     n = len(p)
+    lead = np.asarray(p_lead, float).reshape(1, 3)
+    have_others = others_p is not None and len(others_p) > 0
+    if have_others:
+        # The leader and the other aircraft in one call of the same law: (F, 1 + M)
+        op = np.asarray(others_p, float).reshape(-1, 3)
+        dd = (np.full((n, len(op)), params.separation_target_m) if others_d_des is None
+              else np.asarray(others_d_des, float))
+        des = np.concatenate([np.broadcast_to(np.asarray(d_des, float).reshape(-1, 1), (n, 1)), dd], axis=1)
+        f_all = leader_force(p[:, None, :], np.concatenate([lead, op])[None, :, :], des, params)
+        f_lead = f_all[:, 0]
+    else:
+        f_lead = leader_force(p, lead, d_des, params)
     f_nb = np.zeros_like(p)
     if n > 1:
         slot_d = _norm(offsets[:, None, :] - offsets[None, :, :])
         pair = leader_force(p[:, None, :], p[None, :, :], slot_d, params)   # (F, F, 3)
         pair[np.arange(n), np.arange(n)] = 0.0
         f_nb += pair.sum(axis=1)
-    if others_p is not None and len(others_p):
-        op = np.asarray(others_p, float).reshape(-1, 3)
-        dd = (np.full((n, len(op)), params.separation_target_m) if others_d_des is None
-              else np.asarray(others_d_des, float))
-        f_nb += leader_force(p[:, None, :], op[None, :, :], dd, params).sum(axis=1)
+    if have_others:
+        f_nb += f_all[:, 1:].sum(axis=1)
     f_thr, w, d, normals = threat_force(p, world, params)
     nearest = d.min(axis=1) if d.shape[1] else np.full(n, np.inf)
     return ApfForces(p_ideal, _norm(p_ideal - p), f_form, f_lead, f_nb, f_thr,
