@@ -262,6 +262,14 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.add.reduce(a * b, axis=-1)
 
 
+def _rows(x) -> np.ndarray:
+    """``np.atleast_2d(np.asarray(x, float))``, free when ``x`` already is such an array (each
+    tick passes its arrays down through several public functions)."""
+    if type(x) is np.ndarray and x.ndim == 2 and x.dtype == np.float64:
+        return x
+    return np.atleast_2d(np.asarray(x, float))
+
+
 def _unit(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     n = _norm(v, keepdims=True)
     return np.where(n > 1e-12, v / np.maximum(n, 1e-12), 0.0), n[..., 0]
@@ -312,7 +320,7 @@ def threat_force(p: np.ndarray, world: World, params: ApfParams = ApfParams()
     ``world.inflated(0)`` for the bare surfaces, as the study and the follower do: the
     influence range delta_r is the APF's margin, separate from the planning buffer).
     """
-    p = np.atleast_2d(np.asarray(p, float))
+    p = _rows(p)
     # Normals out to the barrier's range too: a follower arriving head-on at the shell at
     # 70 m/s is already past what a linear barrier started at 500 m can turn away from.
     reach = max(params.delta_r_m, params.threat_barrier_range_m)
@@ -335,7 +343,7 @@ def compute_forces(p: np.ndarray, p_lead: np.ndarray, lead_azimuth: float, lead_
     other processes) with desired distances ``others_d_des`` ``(F, M)`` (default: the target
     separation, so the term only ever repels).
     """
-    p = np.atleast_2d(np.asarray(p, float))
+    p = _rows(p)
     offsets = np.asarray(offsets, float).reshape(-1, 3)
     p_ideal = ideal_positions(p_lead, lead_azimuth, lead_pitch, offsets, params.rotation)
     f_form = formation_force(p, p_ideal, params)
@@ -442,8 +450,8 @@ def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead
     ``neighbour_mask`` ``(F, M)``: which of them apply to which follower (default all; pass
     False where a neighbour row is the follower itself). Returns velocities within the limits.
     """
-    p = np.atleast_2d(np.asarray(p, float))
-    v_now = np.atleast_2d(np.asarray(v_now, float))
+    p = _rows(p)
+    v_now = _rows(v_now)
     n = len(p)
     w = forces.threat_weight[:, None]
     total = forces.total
@@ -587,8 +595,8 @@ def follower_command(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: n
     nose-up positive (rad). The leader, the other followers of this call and ``others_*``
     ``(M, 3)`` are all kept at the separation target.
     """
-    p = np.atleast_2d(np.asarray(p, float))
-    v = np.atleast_2d(np.asarray(v, float))
+    p = _rows(p)
+    v = _rows(v)
     lead_p = np.asarray(lead_p, float)
     lead_v = np.asarray(lead_v, float)
     forces = compute_forces(p, lead_p, lead_azimuth, lead_pitch, offsets, world, params, others_p)
