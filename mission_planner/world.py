@@ -27,6 +27,7 @@ _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
 
 _GRADIENT_H = 0.5
+_UP = np.array([0.0, 0.0, 1.0])
 # p + h e_i and p - h e_i (the same bits: x - y is x + (-y)), as one (2, 3, 3) offset table
 _PROBES = np.stack([_GRADIENT_H * np.eye(3), -(_GRADIENT_H * np.eye(3))])
 
@@ -44,8 +45,8 @@ def _numeric_gradient(sd, p: np.ndarray, h: float = _GRADIENT_H) -> np.ndarray:
 
 def _unit_or_up(g: np.ndarray) -> np.ndarray:
     """Rows of ``g`` ``(..., 3)`` normalised; straight up where a gradient vanishes."""
-    n = np.linalg.norm(g, axis=-1, keepdims=True)
-    return np.where(n > 1e-12, g / np.maximum(n, 1e-12), np.array([0.0, 0.0, 1.0]))
+    n = np.sqrt(np.add.reduce(g * g, axis=-1, keepdims=True))   # np.linalg.norm, bit for bit
+    return np.where(n > 1e-12, g / np.maximum(n, 1e-12), _UP)
 
 
 def _radar_sd(p: np.ndarray, c: np.ndarray, radius) -> np.ndarray:
@@ -319,7 +320,7 @@ class World:
         # (B, 2, 3, T): the central-difference probes of _numeric_gradient, every threat at once
         sd = self._surface_distances(p[rows, None, None, :] + _PROBES)
         g = np.ascontiguousarray((sd[:, 0] - sd[:, 1]).transpose(0, 2, 1))       # (B, T, 3)
-        normals[rows] = np.where(near[rows][..., None], _unit_or_up(g), 0.0)
+        normals[rows] = _unit_or_up(g) * near[rows][..., None]      # zero beyond reach
         return d, normals
 
     def clearance(self, points: np.ndarray) -> np.ndarray:
