@@ -356,7 +356,9 @@ def compute_forces(p: np.ndarray, p_lead: np.ndarray, lead_azimuth: float, lead_
         op = np.asarray(others_p, float).reshape(-1, 3)
         dd = (np.full((n, len(op)), params.separation_target_m) if others_d_des is None
               else np.asarray(others_d_des, float))
-        des = np.concatenate([np.broadcast_to(np.asarray(d_des, float).reshape(-1, 1), (n, 1)), dd], axis=1)
+        lead_des = (np.full((n, 1), d_des) if np.ndim(d_des) == 0
+                    else np.asarray(d_des, float).reshape(n, 1))
+        des = np.concatenate([lead_des, dd], axis=1)
         f_all = leader_force(p[:, None, :], np.concatenate([lead, op])[None, :, :], des, params)
         f_lead = f_all[:, 0]
     else:

@@ -60,7 +60,7 @@ def _radar_sd(p: np.ndarray, c: np.ndarray, radius) -> np.ndarray:
     out_above = r - radius
     out_below = np.hypot(np.maximum(rho - radius, 0.0), below)
     outside = np.where(below > 0.0, out_below, out_above)
-    inside = np.maximum(r - radius, below)
+    inside = np.maximum(out_above, below)
     return np.where(inside < 0.0, inside, np.maximum(outside, 0.0))
 
 
