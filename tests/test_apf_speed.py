@@ -219,6 +219,13 @@ def _timing_cases(worlds: list, limits: list) -> list[tuple[str, dict]]:
                  others_v=np.array([[60.0, 0.0, 0.0], [-60.0, 0.0, 0.0]]))
         for law in range(len(LAWS)):
             cases.append((f"{name}, {LAWS[law]}", dict(x, law=law)))
+    # the threat side of the priority rule: the first scenario-3 reference tick that needs it
+    inp, out = _reference()
+    hits = np.flatnonzero(out["escape_override"] & ~out["separation_override"] & (inp["scenario"] == 2))
+    if len(hits):
+        i = int(hits[0])
+        x = {k: v[i] for k, v in inp.items()}
+        cases.append((f"scen3 reference tick {i} (escape), {LAWS[int(x['law'])]}", x))
     return cases
 
 
