@@ -508,7 +508,7 @@ def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead
             return np.zeros(v.shape[:2])
         rate = np.einsum("bkc,btc->bkt", v, thr_n[rows])
         need = -params.threat_gamma * (thr_d[rows] - params.threat_keep_m)
-        viol = np.where(thr_on[rows][:, None, :], np.maximum(need[:, None, :] - rate, 0.0), 0.0)
+        viol = np.maximum(need[:, None, :] - rate, 0.0) * thr_on[rows][:, None, :]   # >= 0: off -> 0
         return viol.max(axis=2)
 
     all_rows = np.arange(n)
