@@ -16,7 +16,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
 import sys
 import tempfile
 import time
@@ -277,7 +276,6 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
         lead.start_mission()
         _say("leader: armed, AUTO", stream)
         for i in range(cfg.followers):
-            peers = [u for j, u in enumerate(urls[1:]) if j != i]
             argv = [sys.executable, "-m", "mission_planner.cli", "follow", "--leader", urls[0],
                     "--follower", urls[i + 1], "--leader-sysid", "1", "--follower-sysid", str(i + 2),
                     "--scenario", str(cfg.scenario), "--offset=" + ",".join(f"{x:g}" for x in offsets[i]),

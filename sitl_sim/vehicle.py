@@ -582,7 +582,6 @@ class Vehicle:
         return (C.MAVLink_vfr_hud_message, s.airspeed, math.hypot(vn, ve), hdg, thr, alt, s.climb)
 
     def _gps_raw(self):
-        s = self.ap.state
         lat, lon, alt = self._geo()
         vn, ve, _ = self.ap.velocity_ned()
         gs = math.hypot(vn, ve)

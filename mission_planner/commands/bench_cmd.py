@@ -6,7 +6,6 @@ import argparse
 import json
 import os
 from concurrent.futures import ProcessPoolExecutor
-from pathlib import Path
 
 from ..atomic import write_text_atomic
 from ..errors import InputError

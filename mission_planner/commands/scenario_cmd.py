@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
 
 from ..scenario import Scenario, load_scenario
 from ..world import AAA, World
