@@ -51,7 +51,7 @@ class DemoConfig:
 
     scenario: Path = Path("missions/scenario1.toml")
     followers: int = 1
-    speedup: float = 30.0
+    speedup: float = 20.0
     planner: str = "improved"
     seed: int = 1
     budget_s: float = 1.0

@@ -31,9 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "forces.png, tracks.kml and mission.plan to --out.")
     p.add_argument("scenario", nargs="?", default="missions/scenario1.toml")
     p.add_argument("--followers", type=int, default=1)
-    p.add_argument("--speedup", type=float, default=30.0,
-                   help="sim seconds per wall second (30: what 2 cores sustain with 3 followers "
-                        "ticking at 10 Hz sim time)")
+    p.add_argument("--speedup", type=float, default=20.0,
+                   help="sim seconds per wall second (20: 2 cores keep 3 followers at 10 Hz sim-time "
+                        "ticks with margin; 30 also holds 10 Hz on an idle machine)")
     p.add_argument("--planner", choices=("improved", "rrtstar", "rrt"), default="improved")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--budget-s", type=float, default=1.0, help="planning budget, wall seconds (1)")
