@@ -292,6 +292,7 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
             kids.start(f"follower{i + 1}", argv, log=plog)
 
         t_start = lead.clock()
+        frame = sc.world.frame          # built once: the observer loop runs at every datagram
         last_print = 0.0
         goal = sc.goal
         while True:
@@ -299,7 +300,6 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
                 v.pump()
             lead.pump(0.01)
             now = lead.clock()
-            frame = sc.world.frame
             if lead.tm.lla is not None:
                 leader_track.add(now, lead.position_enu(frame), lead.velocity_enu())
             for v, tr in zip(observers[1:], follower_tracks):
