@@ -34,7 +34,7 @@ from .mavlink.link import connect_pymavlink, wait_heartbeat
 from .mavlink.signing import read_signing_key
 from .mavlink.vehicle import Vehicle, mavlink
 from .procs import Children
-from .scenario import Scenario, load_scenario
+from .scenario import DEFAULT_SCENARIO, Scenario, load_scenario
 
 __all__ = ["DemoConfig", "run_demo", "summarise_tracks"]
 
@@ -49,7 +49,7 @@ SPAWN_SPACING_M = 150.0
 class DemoConfig:
     """Options of ``mission-planner demo`` (times in sim seconds unless named wall)."""
 
-    scenario: Path = Path("missions/scenario1.toml")
+    scenario: str | Path = DEFAULT_SCENARIO   # bundled name or TOML file (scenario.resolve_scenario)
     followers: int = 1
     speedup: float = 20.0
     planner: str = "improved"

@@ -1,4 +1,8 @@
-"""Scenario files: TOML in ``missions/``, loaded and validated into a ``Scenario``.
+"""Scenario files: TOML, loaded and validated into a ``Scenario``; the bundled ones by name.
+
+The bundled scenarios live in ``missions/`` and ship as the package ``mission_planner.missions``;
+``resolve_scenario`` is the one place that turns a command's scenario argument (a bundled name
+such as ``scenario1``, or a path) into a file, never relative to a guessed folder.
 
 The schema (names are a contract, see README "Scenario format")::
 
@@ -9,10 +13,12 @@ The schema (names are a contract, see README "Scenario format")::
     [formation]  offsets_m = [[x_right, y_forward, z_up], ...]   (leader body frame)
     [[threats]]  kind = "radar" | "aaa", name, center_m, radius_m, (aaa) height_m
 
-Every error is an ``InputError`` naming the file and the field.
+Every table rejects keys it does not know (a misspelt or newer key would silently mean
+something else). Every error is an ``InputError`` naming the file and the field.
 """
 from __future__ import annotations
 
+import importlib.resources
 import math
 import tomllib
 from dataclasses import asdict, dataclass
@@ -25,9 +31,15 @@ from .errors import InputError
 from .frames import GeoPoint
 from .world import AAA, Radar, Threat, World
 
-__all__ = ["AircraftLimits", "Scenario", "load_scenario", "scenario_from_dict"]
+__all__ = ["AircraftLimits", "Scenario", "load_scenario", "scenario_from_dict", "resolve_scenario",
+           "bundled_scenarios", "bundled_dir", "DEFAULT_SCENARIO"]
 
 G = 9.80665
+
+#: the package that holds the bundled scenarios (the repository's ``missions/`` folder)
+BUNDLED_PACKAGE = "mission_planner.missions"
+#: what a command uses when no scenario is given
+DEFAULT_SCENARIO = "scenario1"
 
 
 @dataclass(frozen=True)
@@ -146,6 +158,21 @@ class _Reader:
             raise self.fail(field, f"must be a string, got {data[key]!r}")
         return data[key]
 
+    def only(self, data: dict, known: tuple[str, ...], where: str) -> None:
+        """Reject any key of ``data`` outside ``known`` (``where`` is the table's dotted prefix)."""
+        for key in data:
+            if key not in known:
+                raise self.fail(f"{where}{key}", f"unknown field (known: {', '.join(known)})")
+
+
+_TOP_FIELDS = ("name", "description", "world", "mission", "aircraft", "formation", "threats")
+_WORLD_FIELDS = ("size_m", "home")
+_HOME_FIELDS = ("lat", "lon", "alt_amsl_m")
+_MISSION_FIELDS = ("start_m", "goal_m", "planning_buffer_m")
+_FORMATION_FIELDS = ("offsets_m",)
+_THREAT_FIELDS = {"radar": ("kind", "name", "center_m", "radius_m"),
+                  "aaa": ("kind", "name", "center_m", "radius_m", "height_m")}
+
 
 _AIRCRAFT_FIELDS = tuple(AircraftLimits.__dataclass_fields__)
 
@@ -155,6 +182,9 @@ def _threat(r: _Reader, t: Any, i: int) -> Threat:
     if not isinstance(t, dict):
         raise r.fail(f"threats[{i}]", "must be a table")
     kind = r.string(t, "kind", where)
+    if kind not in _THREAT_FIELDS:
+        raise r.fail(f"{where}kind", f"unknown threat kind {kind!r} (expected 'radar' or 'aaa')")
+    r.only(t, _THREAT_FIELDS[kind], where)
     name = r.string(t, "name", where, default=f"T{i + 1}")
     center = r.vector(t, "center_m", where)
     radius = r.number(t, "radius_m", where, positive=True)
@@ -163,19 +193,22 @@ def _threat(r: _Reader, t: Any, i: int) -> Threat:
     if kind == "aaa":
         height = r.number(t, "height_m", where, positive=True)
         return AAA(name, tuple(float(c) for c in center), radius, height)
-    raise r.fail(f"{where}kind", f"unknown threat kind {kind!r} (expected 'radar' or 'aaa')")
+    raise AssertionError(kind)            # unreachable: kinds checked above
 
 
 def scenario_from_dict(data: dict, source: str = "<memory>") -> Scenario:
     """Validate a parsed scenario mapping; raises ``InputError`` naming ``source`` and the field."""
     r = _Reader(source)
+    r.only(data, _TOP_FIELDS, "")
     name = r.string(data, "name", "", default=Path(source).stem)
     description = r.string(data, "description", "", default="")
     w = r.table(data, "world")
+    r.only(w, _WORLD_FIELDS, "world.")
     size = r.vector(w, "size_m", "world.")
     if np.any(size <= 0):
         raise r.fail("world.size_m", f"every size must be > 0, got {size.tolist()}")
     home_t = r.table(w, "home", "world.")
+    r.only(home_t, _HOME_FIELDS, "world.home.")
     lat = r.number(home_t, "lat", "world.home.")
     lon = r.number(home_t, "lon", "world.home.")
     alt = r.number(home_t, "alt_amsl_m", "world.home.")
@@ -184,6 +217,7 @@ def scenario_from_dict(data: dict, source: str = "<memory>") -> Scenario:
     if not -180.0 <= lon <= 180.0:
         raise r.fail("world.home.lon", f"must be within [-180, 180], got {lon}")
     m = r.table(data, "mission")
+    r.only(m, _MISSION_FIELDS, "mission.")
     start = r.vector(m, "start_m", "mission.")
     goal = r.vector(m, "goal_m", "mission.")
     buffer = r.number(m, "planning_buffer_m", "mission.", required=False, default=0.0, nonneg=True)
@@ -191,9 +225,7 @@ def scenario_from_dict(data: dict, source: str = "<memory>") -> Scenario:
     a = data.get("aircraft", {})
     if not isinstance(a, dict):
         raise r.fail("aircraft", "must be a table")
-    for key in a:
-        if key not in _AIRCRAFT_FIELDS:
-            raise r.fail(f"aircraft.{key}", f"unknown field (known: {', '.join(_AIRCRAFT_FIELDS)})")
+    r.only(a, _AIRCRAFT_FIELDS, "aircraft.")
     defaults = AircraftLimits()
     aircraft = AircraftLimits(**{
         k: r.number(a, k, "aircraft.", required=False, default=getattr(defaults, k), positive=True)
@@ -206,6 +238,7 @@ def scenario_from_dict(data: dict, source: str = "<memory>") -> Scenario:
     f = data.get("formation", {})
     if not isinstance(f, dict):
         raise r.fail("formation", "must be a table")
+    r.only(f, _FORMATION_FIELDS, "formation.")
     raw_offsets = f.get("offsets_m", [])
     if not isinstance(raw_offsets, list):
         raise r.fail("formation.offsets_m", "must be a list of [x, y, z] offsets")
@@ -234,9 +267,51 @@ def scenario_from_dict(data: dict, source: str = "<memory>") -> Scenario:
     return Scenario(name, description, world, start, goal, aircraft, offsets, source)
 
 
+def bundled_dir() -> Path:
+    """The folder of the bundled scenarios, wherever the package is installed."""
+    try:
+        return Path(str(importlib.resources.files(BUNDLED_PACKAGE)))
+    except ModuleNotFoundError:
+        # an editable install made before missions/ became a package (reinstall to fix):
+        # the source tree's folder, found from this file, never from the current folder
+        return Path(__file__).resolve().parent.parent / "missions"
+
+
+def bundled_scenarios() -> dict[str, Path]:
+    """Name -> file of every bundled scenario (``scenario1``, ...), sorted by name."""
+    return {p.stem: p for p in sorted(bundled_dir().glob("*.toml"))}
+
+
+def resolve_scenario(name_or_path: str | Path) -> Path:
+    """The scenario file a command's argument names: an existing file, else a bundled name.
+
+    ``scenario1`` (or ``scenario1.toml``, when no such file is in the current folder) is the
+    bundled one; anything else is a path. A name that is neither gives an ``InputError``
+    (exit 2) listing the bundled scenarios.
+    """
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    text = str(name_or_path)
+    bare = path.parent == Path(".") and not text.startswith(".")     # no folder in it
+    bundled = bundled_scenarios()
+    if bare:
+        name = path.stem if path.suffix == ".toml" else text
+        if name in bundled:
+            return bundled[name]
+    if path.exists():
+        return path                       # a folder or a device: load_scenario says what is wrong
+    known = ", ".join(bundled) or "none found"
+    if bare and not path.suffix:
+        raise InputError(f"unknown scenario {text!r} (bundled: {known}; or give the path of a "
+                         ".toml file)", field="scenario")
+    raise InputError(f"no such file (bundled scenarios: {known})", file=text)
+
+
 def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario TOML file; ``InputError`` (exit 2) on any problem."""
-    path = Path(path)
+    """Read and validate a scenario (a TOML file or a bundled name, see ``resolve_scenario``);
+    ``InputError`` (exit 2) on any problem."""
+    path = resolve_scenario(path)
     src = str(path)
     try:
         text = path.read_bytes()

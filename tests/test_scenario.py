@@ -63,6 +63,71 @@ BAD = {
     "duplicate name": (_edit('name = "A1"', 'name = "R1"'), "threats[1].name"),
 }
 
+# A misspelt or newer key in any table is refused: the file would mean something else.
+UNKNOWN_KEYS = {
+    "top level": (_edit('name = "scenario1"', 'name = "scenario1"\nauthor = "me"'), "author",
+                  "name, description, world, mission, aircraft, formation, threats"),
+    "world": (_edit("size_m = [15000, 20000, 5000]", "size_m = [15000, 20000, 5000]\nterrain = 1"),
+              "world.terrain", "size_m, home"),
+    "world.home": (_edit("alt_amsl_m = 584.0", "alt_amsl_m = 584.0, alt_m = 3"), "world.home.alt_m",
+                   "lat, lon, alt_amsl_m"),
+    "mission": (_edit("planning_buffer_m = 200", "planning_buffer_m = 200\nbuffer_m = 300"),
+                "mission.buffer_m", "start_m, goal_m, planning_buffer_m"),
+    "aircraft": (_edit("cruise_mps = 60", "cruise_mps = 60\ncruise_speed = 70"), "aircraft.cruise_speed",
+                 "cruise_mps, min_speed_mps"),
+    "formation": (_edit("[formation]", "[formation]\nspacing_m = 50"), "formation.spacing_m", "offsets_m"),
+    "formation.followers": (GOOD + "\n[[formation.followers]]\noffset_m = [1, 2, 3]\n",
+                            "formation.followers", "offsets_m"),
+    "radar": (_edit("radius_m = 1900", "radius_m = 1900\nappears_at_s = 60"), "threats[0].appears_at_s",
+              "kind, name, center_m, radius_m"),
+    "radar with a height": (_edit("radius_m = 1900", "radius_m = 1900\nheight_m = 3000"),
+                            "threats[0].height_m", "kind, name, center_m, radius_m"),
+    "aaa": (_edit("height_m = 4200", "height_m = 4200\nradius = 5"), "threats[1].radius",
+            "kind, name, center_m, radius_m, height_m"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(UNKNOWN_KEYS))
+def test_unknown_keys_in_every_table_are_refused(case, tmp_path, capsys):
+    text, field, known = UNKNOWN_KEYS[case]
+    path = tmp_path / "typo.toml"
+    path.write_text(text)
+    assert main(["scenario", "check", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"{path}: {field}: unknown field (known: {known}" in err, err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_bundled_scenarios_by_name_from_any_folder(tmp_path, monkeypatch, capsys):
+    from mission_planner.scenario import bundled_scenarios, resolve_scenario
+    monkeypatch.chdir(tmp_path)                           # nothing here: names are not paths
+    bundled = bundled_scenarios()
+    assert sorted(bundled) == [p.stem for p in SCENARIOS]
+    assert resolve_scenario("scenario2") == resolve_scenario("scenario2.toml") == bundled["scenario2"]
+    assert load_scenario("scenario3").name == "scenario3"
+    own = tmp_path / "scenario1.toml"                      # a file of that name here wins
+    own.write_text(GOOD.replace('name = "scenario1"', 'name = "mine"'))
+    assert resolve_scenario("scenario1.toml").resolve() == own.resolve()
+    assert resolve_scenario("scenario1") == bundled["scenario1"]
+    assert main(["scenario", "list"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split() == ["name", "threats", "description"] and len(lines) == 1 + len(SCENARIOS)
+    for line, path in zip(lines[1:], SCENARIOS):
+        sc = load_scenario(path)
+        assert line.split()[:2] == [sc.name, str(len(sc.world.threats))] and line.endswith(sc.description)
+
+
+@pytest.mark.parametrize("arg, says", [("scenario9", "unknown scenario 'scenario9'"),
+                                       ("nope.toml", "nope.toml: no such file"),
+                                       ("sub/scenario1.toml", "sub/scenario1.toml: no such file")])
+def test_unknown_scenario_names_the_bundled_ones(arg, says, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    for argv in (["scenario", "check", arg], ["plan", arg, "-o", "out.json"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert says in err and "scenario1, scenario2, scenario3" in err, err
+    assert list(tmp_path.iterdir()) == []
+
 
 @pytest.mark.parametrize("case", sorted(BAD))
 def test_bad_scenarios_name_file_and_field(case, tmp_path):

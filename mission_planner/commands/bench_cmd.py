@@ -9,11 +9,9 @@ from concurrent.futures import ProcessPoolExecutor
 
 from ..atomic import write_text_atomic
 from ..errors import InputError
-from ..scenario import load_scenario
+from ..scenario import bundled_scenarios, load_scenario, resolve_scenario
 
 __all__ = ["register"]
-
-_DEFAULT_SCENARIOS = ["missions/scenario1.toml", "missions/scenario2.toml", "missions/scenario3.toml"]
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -22,7 +20,7 @@ def _run(args: argparse.Namespace) -> int:
     from ..planning.planner import PLANNERS
     from ..planning.sampling import GOAL_BIAS_POLICIES
 
-    scen = args.scenarios or _DEFAULT_SCENARIOS
+    scen = [str(resolve_scenario(s)) for s in args.scenarios] or [str(p) for p in bundled_scenarios().values()]
     for s in scen:
         load_scenario(s)                                     # bad input fails before any run
     planners = [p.strip() for p in args.planners.split(",") if p.strip()]
@@ -81,7 +79,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="benchmark the planners (paper Tables 1 and 4), optionally vs OMPL")
-    p.add_argument("scenarios", nargs="*", help="scenario TOML files (default: missions/scenario{1,2,3}.toml)")
+    p.add_argument("scenarios", nargs="*", help="bundled scenario names or TOML files (default: every bundled scenario)")
     p.add_argument("--runs", type=int, default=50, help="seeded runs per scenario and planner")
     p.add_argument("--planners", default="rrt,rrtstar,improved")
     p.add_argument("--budget-s", type=float, default=None, help="wall-time budget per run (default 1 s)")

@@ -4,13 +4,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ..scenario import DEFAULT_SCENARIO
+
 __all__ = ["register"]
 
 
 def _run(args: argparse.Namespace) -> int:
     from ..demo import DemoConfig, run_demo, summary_table
 
-    cfg = DemoConfig(scenario=Path(args.scenario), followers=args.followers, speedup=args.speedup,
+    cfg = DemoConfig(scenario=args.scenario, followers=args.followers, speedup=args.speedup,
                      planner=args.planner, seed=args.seed, budget_s=args.budget_s, out=Path(args.out),
                      flavour=args.flavour, base_port=args.base_port,
                      formation_aware=not args.no_formation_aware, rate_hz=args.rate,
@@ -29,7 +31,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "uploads and verifies the mission, flies the leader in AUTO with one "
                        "`follow` process per follower, and writes report.json, tracks.png, "
                        "forces.png, tracks.kml and mission.plan to --out.")
-    p.add_argument("scenario", nargs="?", default="missions/scenario1.toml")
+    p.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO,
+                   help=f"bundled scenario name (see `scenario list`) or TOML file ({DEFAULT_SCENARIO})")
     p.add_argument("--followers", type=int, default=1)
     p.add_argument("--speedup", type=float, default=20.0,
                    help="sim seconds per wall second (20: 2 cores keep 3 followers at 10 Hz sim-time "

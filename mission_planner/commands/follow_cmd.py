@@ -79,7 +79,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--follower-sysid", type=int, default=None)
     p.add_argument("--offset", metavar="X,Y,Z", help="slot in the leader's body frame: right, forward, up (m)")
     p.add_argument("--index", type=int, default=0, help="which of the scenario's offsets (default 0)")
-    p.add_argument("--scenario", metavar="FILE", help="threats, aircraft limits and offsets")
+    p.add_argument("--scenario", metavar="SCENARIO",
+                   help="bundled scenario name or TOML file: threats, aircraft limits and offsets")
     p.add_argument("--rate", type=float, default=10.0, metavar="HZ", help="ticks per sim second (10)")
     p.add_argument("--profile", choices=("px4", "ardupilot"), default="px4")
     p.add_argument("--peer", action="append", default=[], metavar="URL[#SYSID]",

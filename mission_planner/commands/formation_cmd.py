@@ -143,7 +143,8 @@ def _run(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("formation", help="offline formation study: APF off vs on (paper Tables 3 and 4)")
-    p.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario TOML file(s)")
+    p.add_argument("scenarios", nargs="+", metavar="SCENARIO",
+                   help="bundled scenario name(s) (see `scenario list`) or TOML file(s)")
     p.add_argument("--followers", type=int, default=None,
                    help="followers per formation (default: the scenario's offsets; extra slots are "
                         "mirrored/echeloned)")

@@ -97,7 +97,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     from ..planning.sampling import GOAL_BIAS_POLICIES
 
     p = sub.add_parser("plan", help="plan the leader's path (improved RRT*, RRT*, RRT)")
-    p.add_argument("scenario", help="scenario TOML file")
+    p.add_argument("scenario", help="bundled scenario name (see `scenario list`) or TOML file")
     p.add_argument("--planner", choices=PLANNERS, default="improved")
     p.add_argument("--seed", type=int, default=0)
     g = p.add_mutually_exclusive_group()

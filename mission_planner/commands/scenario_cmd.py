@@ -1,13 +1,14 @@
-"""`mission-planner scenario check|show FILE`: validate a scenario, print a summary, draw it."""
+"""`mission-planner scenario list|check|show`: the bundled scenarios; validate a scenario, print a
+summary, draw it. SCENARIO is a bundled name (``scenario1``) or a TOML file."""
 from __future__ import annotations
 
 import argparse
 
 
-from ..scenario import Scenario, load_scenario
+from ..scenario import Scenario, bundled_scenarios, load_scenario
 from ..world import AAA, World
 
-__all__ = ["register", "summary"]
+__all__ = ["register", "summary", "listing"]
 
 
 def summary(sc: Scenario) -> str:
@@ -35,15 +36,29 @@ def summary(sc: Scenario) -> str:
     return "\n".join(lines)
 
 
+def listing() -> str:
+    """One line per bundled scenario: name, number of threats, description."""
+    scs = [load_scenario(path) for path in bundled_scenarios().values()]
+    width = max([len("name")] + [len(sc.name) for sc in scs])
+    lines = [f"{'name':{width}s}  threats  description"]
+    lines += [f"{sc.name:{width}s}  {len(sc.world.threats):7d}  {sc.description}" for sc in scs]
+    return "\n".join(lines)
+
+
+def _list(args: argparse.Namespace) -> int:
+    print(listing())
+    return 0
+
+
 def _check(args: argparse.Namespace) -> int:
-    print(summary(load_scenario(args.file)))
+    print(summary(load_scenario(args.scenario)))
     return 0
 
 
 def _show(args: argparse.Namespace) -> int:
     from ..plot import draw_world, save_figure
 
-    sc = load_scenario(args.file)
+    sc = load_scenario(args.scenario)
     fig = draw_world(sc.world, points={"start": sc.start, "goal": sc.goal},
                      title=f"{sc.name}: {sc.description}")
     save_figure(fig, args.output)
@@ -52,12 +67,14 @@ def _show(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("scenario", help="validate or draw a scenario file")
+    p = sub.add_parser("scenario", help="list the bundled scenarios, validate or draw a scenario")
     ss = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    lst = ss.add_parser("list", help="the bundled scenarios: name, threats, description")
+    lst.set_defaults(func=_list)
     c = ss.add_parser("check", help="validate and print a summary")
-    c.add_argument("file")
+    c.add_argument("scenario", help="bundled scenario name (see `scenario list`) or TOML file")
     c.set_defaults(func=_check)
     s = ss.add_parser("show", help="draw the top view and a 3-D view (PNG)")
-    s.add_argument("file")
+    s.add_argument("scenario", help="bundled scenario name (see `scenario list`) or TOML file")
     s.add_argument("-o", "--output", default="scenario.png", help="PNG to write")
     s.set_defaults(func=_show)
