@@ -3,15 +3,16 @@ from __future__ import annotations
 
 import json
 import math
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, given, reject, settings
 from hypothesis import strategies as st
 
 from mission_planner.cli import main
-from mission_planner.errors import PlanningError
+from mission_planner.errors import InputError, PlanningError
 from mission_planner.planning import Plan, plan_path
 from mission_planner.planning.smooth import curvature, smooth_path
 from mission_planner.planning.tree import make_edge_check
@@ -70,20 +71,35 @@ threat_st = st.tuples(st.floats(3000, 12000), st.floats(4000, 15000), st.floats(
                       st.sampled_from(["radar", "aaa"]))
 
 
-@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.lists(threat_st, min_size=1, max_size=4), st.integers(0, 1000))
-def test_property_every_returned_path_is_clear(threats, seed):
-    ts = [{"kind": k, "name": f"T{i}", "center_m": [x, y, 0], "radius_m": r, **({"height_m": 4000} if k == "aaa" else {})}
-          for i, (x, y, r, k) in enumerate(threats)]
-    try:
-        sc = scenario_from_dict(_base(ts))
-    except Exception:
-        return                            # start or goal inside a threat: not a planning case
-    try:
-        plan = plan_path(sc, "improved", seed=seed, iterations=800)
-    except PlanningError:
-        return
-    _check_flyable(plan, sc)
+PROPERTY_EXAMPLES = 6
+#: planned examples the property needs (measured: 39 of 40 valid random layouts plan in 800
+#: iterations), so that it cannot pass on layouts that all fail to plan
+MIN_PLANNED = 4
+
+
+def test_property_every_returned_path_is_clear():
+    outcomes: Counter = Counter()
+
+    @settings(max_examples=PROPERTY_EXAMPLES, deadline=None,
+              suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+    @given(st.lists(threat_st, min_size=1, max_size=4), st.integers(0, 1000))
+    def check(threats, seed):
+        ts = [{"kind": k, "name": f"T{i}", "center_m": [x, y, 0], "radius_m": r,
+               **({"height_m": 4000} if k == "aaa" else {})} for i, (x, y, r, k) in enumerate(threats)]
+        try:
+            sc = scenario_from_dict(_base(ts))
+        except InputError:
+            reject()                      # start or goal inside a threat: not a planning case
+        try:
+            plan = plan_path(sc, "improved", seed=seed, iterations=800)
+        except PlanningError:
+            outcomes["no path"] += 1
+            return
+        _check_flyable(plan, sc)
+        outcomes["planned"] += 1
+
+    check()
+    assert outcomes["planned"] >= MIN_PLANNED, outcomes
 
 
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
