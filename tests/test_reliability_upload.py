@@ -56,6 +56,10 @@ LOSS = LinkProfile(drop=0.30, duplicate=0.05, reorder=0.05, reorder_delay_s=0.05
 DEFAULT = TransferConfig()
 #: Bounds that outlast the vehicle's own retries (sitl_sim: 5 re-requests 0.5 s apart).
 PATIENT = TransferConfig(item_timeout_s=0.25, overall_timeout_s=3.0, max_retries=12)
+#: Floor on the default client's verified uploads of the 100 trials: it verified 58 when this
+#: floor was set (``python tests/test_reliability_upload.py --config default``; the trials are
+#: lock-stepped and seeded, so the count does not depend on the machine). Raise it with the client.
+DEFAULT_MIN_VERIFIED = 55
 _STREAMS_OFF = ("SYS_STATUS", "SYSTEM_TIME", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "ATTITUDE",
                 "VFR_HUD", "HOME_POSITION", "MISSION_CURRENT", "EXTENDED_SYS_STATE")
 
@@ -270,11 +274,13 @@ def test_100_lossy_uploads_patient_client():
 @pytest.mark.sitl
 @pytest.mark.slow
 def test_100_lossy_uploads_default_client():
-    """What `mission-planner upload` does today at this loss: failures are clean, never false."""
+    """What `mission-planner upload` does at this loss: failures are clean, never false, and at
+    least ``DEFAULT_MIN_VERIFIED`` of the 100 get through."""
     s = run_trials(100, DEFAULT, "default (TransferConfig())")
     print("\n" + s.table())
     _check(s)
     assert len(s.trials) == 100
+    assert s.count("success") >= DEFAULT_MIN_VERIFIED, s.table()
 
 
 @pytest.mark.sitl
