@@ -10,6 +10,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from .autopilot import ACCEPTED, DENIED, Autopilot, Setpoint
 from .endpoint import Endpoint
+from .faults import record_handler_error
 from .flavours import Flavour, get_flavour
 from .geo import LocalFrame, offset_geodetic
 from .mission import AMSL_FRAMES, MISSION, MissionServer, home_mission_item
@@ -287,6 +288,7 @@ class Vehicle:
                 try:
                     h(m, addr)
                 except Exception as exc:   # a message we fail on must never take the vehicle down
+                    record_handler_error(self.sysid, m.get_type(), now, exc)     # but tests see it
                     self.statustext(f"error handling {m.get_type()}: {type(exc).__name__}", C.MAV_SEVERITY_ERROR)
             if self.ap.events:
                 self._drain_events()

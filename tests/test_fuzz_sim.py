@@ -1,6 +1,6 @@
-"""Hostile input to the SITL: a seeded, time-bounded fuzz over UDP, then a health check.
+"""Hostile input to the SITL's parse and dispatch, then a health check.
 
-Inputs (one datagram each, sometimes several frames per datagram):
+Inputs (one datagram each, often several frames per datagram; ``datagram``):
 * random bytes;
 * valid frames truncated at a random byte, or with random bits flipped (CRC then wrong);
 * valid-CRC MAVLink 2 frames with random field values (random payload bytes, random length:
@@ -8,9 +8,15 @@ Inputs (one datagram each, sometimes several frames per datagram):
   ``Vehicle._handlers``), addressed to the vehicle (target 1/1 or 0) most of the time, so that
   the handlers themselves run on garbage numbers (NaN, inf, huge counts, bad enums).
 
-Afterwards the simulator thread is alive, HEARTBEAT keeps its 1 Hz (sim), and a fresh client
-gets normal answers: PARAM_VALUE, a mission download, COMMAND_ACK. The number of inputs and the
-handler exceptions the vehicle caught (it reports them as STATUSTEXT) are printed.
+Three drivers of the same generator:
+* real time over UDP against the running simulator thread (time-bounded, seeded);
+* lock-step, one datagram at a time through the real receive path (seeded, deterministic): it
+  fails on the first handler exception, when some handled type never reached dispatch, or when
+  the vehicle no longer answers HEARTBEAT / PARAM_REQUEST_READ afterwards;
+* atheris (the optional ``fuzz`` extra), coverage-guided, drawing the same structured inputs
+  from its byte stream (``python tests/test_fuzz_sim.py -runs=N``).
+
+A handler exception also fails any test through ``tests/conftest.py``.
 """
 from __future__ import annotations
 
@@ -19,6 +25,7 @@ import random
 import re
 import socket
 import struct
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -27,10 +34,16 @@ import pytest
 from pymavlink.dialects.v20 import common as C
 from pymavlink.generator.mavcrc import x25crc
 
+if __name__ == "__main__":      # the atheris run: coverage-instrument the SITL as it is imported
+    import atheris
+    with atheris.instrument_imports(include=["sitl_sim"]):
+        import sitl_sim  # noqa: F401
+
 sys.path.insert(0, str(Path(__file__).resolve().parent / "sitl"))
 from sitl_helpers import HOME, Link, zigzag_mission  # noqa: E402
 
 from sitl_sim import Simulator, VehicleConfig  # noqa: E402
+from sitl_sim.faults import handler_errors  # noqa: E402
 
 FUZZ_SECONDS = float(os.environ.get("FUZZ_SECONDS", "6"))
 SEED = int(os.environ.get("FUZZ_SEED", "20240611"))
@@ -91,6 +104,20 @@ def corrupt(buf: bytes, rng: random.Random) -> bytes:
     return bytes(b)
 
 
+def _drained(vehicle, quiet_s: float = 0.3, limit_s: float = 30.0) -> bool:
+    """True once the vehicle's receive counters stop moving (the flood's backlog is handled): a
+    new client's first datagram queues behind it, so its answers wait for that."""
+    ep = vehicle.endpoint
+    last, end = -1, time.monotonic() + limit_s
+    while time.monotonic() < end:
+        n = ep.rx_msgs + ep.rx_bad + ep.rx_foreign
+        if n == last:
+            return True
+        last = n
+        time.sleep(quiet_s)
+    return False
+
+
 @pytest.mark.sitl
 @pytest.mark.slow
 def test_fuzz_then_the_vehicle_still_answers():
@@ -105,42 +132,33 @@ def test_fuzz_then_the_vehicle_still_answers():
         assert {"COMMAND_LONG", "MISSION_ITEM_INT", "SET_POSITION_TARGET_GLOBAL_INT", "PARAM_SET"} <= \
             {c.msgname for c in classes}
         addr = ("127.0.0.1", v.port)
-        counts = {"random bytes": 0, "truncated/corrupted": 0, "valid CRC, random fields": 0}
+        counts = {"garbage (random, truncated, flipped)": 0, "valid CRC, random fields": 0}
         per_msg = {c.msgname: 0 for c in classes}
         seq = 0
         end = time.monotonic() + FUZZ_SECONDS
         while time.monotonic() < end:
-            frames = []
-            for _ in range(rng.choice((1, 1, 1, 2, 5))):
-                r = rng.random()
-                seq += 1
-                if r < 0.15:
-                    frames.append(bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 300))))
-                    counts["random bytes"] += 1
-                else:
-                    cls = rng.choice(classes)
-                    f = random_valid(cls, rng, seq)
-                    if r < 0.35:
-                        f = corrupt(f, rng)
-                        counts["truncated/corrupted"] += 1
-                    else:
-                        counts["valid CRC, random fields"] += 1
-                        per_msg[cls.msgname] += 1
-                    frames.append(f)
+            seq += 1
+            data, kinds = datagram(rng, classes, seq)
+            for k in kinds:
+                counts["garbage (random, truncated, flipped)" if k is None else "valid CRC, random fields"] += 1
+                if k is not None:
+                    per_msg[k] += 1
             try:
-                sock.sendto(b"".join(frames), addr)
+                sock.sendto(data, addr)
             except OSError:
                 pass
             if seq % 200 == 0:
                 time.sleep(0.002)          # let the vehicle drain its socket now and then
         total = sum(counts.values())
-        time.sleep(0.2)
+        assert _drained(v), "the vehicle never caught up with its socket backlog"
         assert sim._thread is not None and sim._thread.is_alive(), "the simulator thread died"
-        errors = [t for _, t in v.statustexts if t.startswith("error handling")]
         print(f"\nfuzz: {total} inputs in {FUZZ_SECONDS:g} s (seed {SEED}): {counts}; "
               f"rx_bad {v.endpoint.rx_bad}, rx_foreign {v.endpoint.rx_foreign}, handled "
-              f"{v.endpoint.rx_msgs}; handler exceptions caught: {len(errors)} {sorted(set(errors))[:5]}")
+              f"{v.endpoint.rx_msgs}")
         assert total > 1000 and min(per_msg.values()) > 0, per_msg
+        assert v.endpoint.rx_msgs > 1000                     # garbage did not stop the parser
+        assert handler_errors() == [], handler_errors()[0]
+        assert not [t for _, t in v.statustexts if t.startswith("error handling")]
         # a fresh client: heartbeat at rate, params, mission upload + download, command ack
         link = Link(sim)
         link.wait("HEARTBEAT")
@@ -171,52 +189,153 @@ def test_fuzz_then_the_vehicle_still_answers():
         sim.close()
 
 
-def test_atheris_harness_when_installed():
-    """Optional coverage-guided harness over the vehicle's parse + dispatch (``Vehicle.on_readable``
-    fed through a socket pair would be slow; this feeds ``Endpoint._parse`` and the handlers)."""
-    atheris = pytest.importorskip("atheris")
-    sim = Simulator([VehicleConfig(home=HOME, airborne=(150.0, 0.0))], lockstep=True, base_port=0)
+class ProviderRng:
+    """The few ``random.Random`` methods the generators use, drawn from atheris'
+    ``FuzzedDataProvider``: the coverage-guided fuzzer then steers the same structured inputs."""
+
+    def __init__(self, fdp) -> None:
+        self.fdp = fdp
+
+    def random(self) -> float:
+        return self.fdp.ConsumeProbability()
+
+    def randint(self, a: int, b: int) -> int:
+        return self.fdp.ConsumeIntInRange(a, b)
+
+    def randrange(self, a: int, b: int | None = None) -> int:
+        lo, hi = (0, a) if b is None else (a, b)
+        return self.fdp.ConsumeIntInRange(lo, max(lo, hi - 1))
+
+    def choice(self, seq):
+        return seq[self.fdp.ConsumeIntInRange(0, len(seq) - 1)]
+
+    def getrandbits(self, k: int) -> int:
+        return self.fdp.ConsumeIntInRange(0, (1 << k) - 1)
+
+
+class DispatchTarget:
+    """A lock-stepped vehicle fed one datagram at a time through its real receive path
+    (socket, ``Endpoint`` parse, ``Vehicle`` dispatch), sim time stepping now and then."""
+
+    STEP_EVERY = 20                      # inputs between physics steps (timers see garbage state)
+
+    def __init__(self) -> None:
+        self.sim = Simulator([VehicleConfig(home=HOME, airborne=(150.0, 0.0))], lockstep=True, base_port=0)
+        self.vehicle = self.sim.vehicles[0]
+        self.classes = handled_classes(self.vehicle)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.addr = ("127.0.0.1", self.vehicle.port)
+        self.inputs = 0
+        self.seq = 0
+        self.accepted: dict[str, int] = {c.msgname: 0 for c in self.classes}
+
+    def feed(self, rng) -> None:
+        """One structured datagram from ``rng``: handler errors are raised here, not swallowed."""
+        self.seq += 1
+        data, kinds = datagram(rng, self.classes, self.seq)
+        ep = self.vehicle.endpoint
+        before = ep.rx_msgs
+        self.sock.sendto(data, self.addr)
+        self.sim.poll()
+        if ep.rx_msgs > before and len(kinds) == 1 and kinds[0] is not None:
+            self.accepted[kinds[0]] += 1         # a valid frame of this type reached dispatch
+        self.inputs += 1
+        if self.inputs % self.STEP_EVERY == 0:
+            self.sim.step()
+        errors = handler_errors()
+        if errors:
+            raise AssertionError(f"a handler raised on fuzz input {self.inputs} ({data.hex()}):\n{errors[0]}")
+
+    def check_health(self) -> None:
+        """A fresh client gets a HEARTBEAT and PARAM_VALUE; the vehicle kept its socket."""
+        link = Link(self.sim)
+        try:
+            link.wait("HEARTBEAT", sim_timeout=3.0)
+            link.mav.param_request_read_send(self.vehicle.sysid, 1, b"", 0)
+            assert link.wait("PARAM_VALUE", lambda m: m.param_index == 0, sim_timeout=5.0)
+        finally:
+            link.close()
+
+    def close(self) -> None:
+        self.sock.close()
+        self.sim.close()
+
+
+def datagram(rng, classes: list, seq: int) -> tuple[bytes, list]:
+    """1-5 pieces in one datagram: random bytes, truncated or bit-flipped frames, valid-CRC
+    frames with random fields. Returns the bytes and, per piece, the message name of a valid
+    frame (else None)."""
+    pieces, kinds = [], []
+    for _ in range(rng.choice((1, 1, 1, 2, 5))):
+        r = rng.random()
+        if r < 0.15:
+            pieces.append(bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 300))))
+            kinds.append(None)
+            continue
+        cls = rng.choice(classes)
+        f = random_valid(cls, rng, seq)
+        if r < 0.35:
+            pieces.append(corrupt(f, rng))
+            kinds.append(None)
+        else:
+            pieces.append(f)
+            kinds.append(cls.msgname)
+    return b"".join(pieces), kinds
+
+
+SEEDED_INPUTS = int(os.environ.get("FUZZ_INPUTS", "8000"))
+
+
+@pytest.mark.sitl
+def test_structured_fuzz_of_parse_and_dispatch():
+    """Seeded structured fuzz through the real receive path; every handler stays quiet, every
+    handled message type reaches dispatch, and the vehicle answers afterwards."""
+    rng = random.Random(SEED)
+    target = DispatchTarget()
     try:
-        v = sim.vehicles[0]
-        from sitl_sim.endpoint import _Peer
-        peer = _Peer(v.endpoint._new_parser())
-        runs = [0]
-
-        def one(data: bytes) -> None:
-            runs[0] += 1
-            for m in v.endpoint._parse(peer, data):
-                h = v._handlers.get(m.get_type())
-                if h is not None:
-                    h(m, ("127.0.0.1", 9))
-
-        for _ in range(2000):        # a bounded smoke run of the same entry point
-            one(os.urandom(random.randint(1, 280)))
-        assert runs[0] == 2000 and atheris is not None
+        assert {"COMMAND_LONG", "MISSION_ITEM_INT", "PARAM_SET", "SET_POSITION_TARGET_GLOBAL_INT"} <= \
+            set(target.accepted)
+        for _ in range(SEEDED_INPUTS):
+            target.feed(rng)
+        assert min(target.accepted.values()) > 0, target.accepted     # the fuzz reached every handler
+        assert handler_errors() == []
+        target.check_health()
     finally:
-        sim.close()
+        target.close()
 
 
-def fuzz_main() -> None:  # pragma: no cover - run by hand: python tests/test_fuzz_sim.py
-    """Coverage-guided fuzzing with atheris (pip install atheris) of parse + dispatch."""
+@pytest.mark.sitl
+def test_atheris_coverage_guided_fuzz(tmp_path):
+    """With the ``fuzz`` extra installed: atheris drives the same structured inputs (its own
+    process, as libFuzzer exits when done); a handler exception or a failed health check is a
+    crash, a non-zero exit. libFuzzer writes any crash input into ``tmp_path``."""
+    pytest.importorskip("atheris")
+    runs, every = 20000, 2000
+    r = subprocess.run([sys.executable, str(Path(__file__).resolve()), f"-runs={runs}", "-seed=1"],
+                       capture_output=True, text=True, timeout=240, cwd=tmp_path,
+                       env={**os.environ, "FUZZ_HEALTH_EVERY": str(every)})
+    assert r.returncode == 0, r.stderr[-4000:]
+    assert f"Done {runs} runs" in r.stderr, r.stderr[-2000:]
+    assert r.stderr.count("fuzz: healthy after") >= runs // every - 1, r.stderr[-2000:]
+    cov = re.search(r"DONE +cov: (\d+)", r.stderr)
+    assert cov and int(cov.group(1)) > 100, r.stderr[-2000:]     # the SITL was instrumented
+
+
+def fuzz_main() -> None:  # pragma: no cover - run by the test above, or by hand with libFuzzer flags
+    """Coverage-guided fuzzing (atheris) of parse + dispatch: ``python tests/test_fuzz_sim.py
+    [-runs=N] [-max_total_time=S]``; a handler exception or a failed health check is a crash."""
     import atheris
-    with atheris.instrument_imports():
-        from sitl_sim.endpoint import _Peer
-    sim = Simulator([VehicleConfig(home=HOME, airborne=(150.0, 0.0))], lockstep=True, base_port=0)
-    v = sim.vehicles[0]
-    peer = _Peer(v.endpoint._new_parser())
+    target = DispatchTarget()
+    every = int(os.environ.get("FUZZ_HEALTH_EVERY", "1000"))
 
     def one(data: bytes) -> None:
-        for m in v.endpoint._parse(peer, data):
-            h = v._handlers.get(m.get_type())
-            if h is not None:
-                h(m, ("127.0.0.1", 9))
+        target.feed(ProviderRng(atheris.FuzzedDataProvider(data)))
+        if target.inputs % every == 0:
+            target.check_health()
+            print(f"fuzz: healthy after {target.inputs} inputs", file=sys.stderr, flush=True)
 
     atheris.Setup(sys.argv, one)
     atheris.Fuzz()
-
-
-if __name__ == "__main__":  # pragma: no cover
-    fuzz_main()
 
 
 @pytest.mark.sitl
@@ -234,3 +353,7 @@ def test_heartbeat_cannot_be_silenced_by_message_interval():
     finally:
         link.close()
         sim.close()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    fuzz_main()
