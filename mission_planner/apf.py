@@ -455,6 +455,29 @@ def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead
     p = _rows(p)
     v_now = _rows(v_now)
     n = len(p)
+    v_des, u_tot = _desired_velocity(forces, v_lead, params)
+    v_cmd = _clamp_to_limits(v_des, v_now, limits, params)
+
+    # Priority rule. The clamp can lose the escape (over a radar dome the outward normal is
+    # nearly vertical and the climb is already at its limit) or break separation; then the
+    # command becomes the reachable velocity that best satisfies, in this order, the
+    # separation barrier, the escape speed, and the APF's wish.
+    threat = _ThreatTerms(forces, v_des, u_tot, params)
+    sep = _Separation.of(p, v_cmd, neighbours_p, neighbours_v, neighbour_mask, params)
+    slack = sep.slack
+    sep_override = slack < 0.0
+    thr_override = threat.overridden(v_cmd, params) if threat.any_thr else np.zeros(n, bool)
+    idx = np.flatnonzero(sep_override | thr_override)
+    if len(idx):
+        _override_with_reachable(idx, v_cmd, slack, v_des, v_now, sep, threat, limits, params)
+    return ApfCommand(v_cmd, v_des, forces, sep_override, thr_override, slack)
+
+
+def _desired_velocity(forces: ApfForces, v_lead: np.ndarray, params: ApfParams
+                      ) -> tuple[np.ndarray, np.ndarray | None]:
+    """The APF's wish ``(F, 3)``: the leader's velocity plus a capped slot correction along the
+    attractive force, and inside a threat shell enough speed along the total force to leave it.
+    Returns it with the unit total force ``(F, 3)`` (None when no follower is in a shell)."""
     w = forces.threat_weight[:, None]
     total = forces.total
     u_att, _ = _unit(total - forces.threat)
@@ -470,50 +493,76 @@ def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead
         base = np.asarray(v_lead, float)[None, :] + (1.0 - w) * corr + w * tang
     else:
         base = np.asarray(v_lead, float)[None, :] + (1.0 - w) * corr
-    if shell:
-        # Escape: enough speed along the force to leave the shell at v_threat. Adding a fixed
-        # vector instead fails head-on (v_lead - 20 n is just a slower approach for a fixed
-        # wing that cannot fly below stall); this turns the aircraft away.
-        escape = np.maximum(params.v_threat_mps - np.einsum("ij,ij->i", u_tot, base), 0.0)[:, None]
-        v_des = base + w * escape * u_tot
-    else:
-        v_des = base
-    v_cmd = _clamp_to_limits(v_des, v_now, limits, params)
+    if not shell:
+        return base, None
+    # Escape: enough speed along the force to leave the shell at v_threat. Adding a fixed
+    # vector instead fails head-on (v_lead - 20 n is just a slower approach for a fixed
+    # wing that cannot fly below stall); this turns the aircraft away.
+    escape = np.maximum(params.v_threat_mps - np.einsum("ij,ij->i", u_tot, base), 0.0)[:, None]
+    return base + w * escape * u_tot, u_tot
 
-    # Priority rule. The clamp can lose the escape (over a radar dome the outward normal is
-    # nearly vertical and the climb is already at its limit) or break separation; then the
-    # command becomes the reachable velocity that best satisfies, in this order, the
-    # separation barrier, the escape speed, and the APF's wish.
-    if shell:
-        esc_need = np.where(w[:, 0] > 0.0, np.minimum(np.einsum("ij,ij->i", u_tot, v_des),
-                                                      params.v_threat_mps), -np.inf)
 
-    def esc_deficit(v: np.ndarray, rows: np.ndarray) -> np.ndarray:      # v (B, K, 3)
-        if not shell:                                    # esc_need would be -inf everywhere
+class _ThreatTerms:
+    """The priority rule's threat side, measured on candidate velocities ``v`` ``(B, K, 3)`` of
+    followers ``rows``: the escape deficit (speed along the force short of the escape speed,
+    inside a shell) and the threat barrier's violation (n_i . v >= -gamma_t (d_i - keep) for
+    every threat within the barrier range)."""
+
+    def __init__(self, forces: ApfForces, v_des: np.ndarray, u_tot: np.ndarray | None,
+                 params: ApfParams) -> None:
+        self.u_tot = u_tot
+        self.gamma, self.keep = params.threat_gamma, params.threat_keep_m
+        if u_tot is not None:
+            self.esc_need = np.where(forces.threat_weight > 0.0,
+                                     np.minimum(np.einsum("ij,ij->i", u_tot, v_des), params.v_threat_mps),
+                                     -np.inf)
+        self.thr_d = forces.threat_distances
+        self.thr_n = forces.threat_normals
+        self.thr_on = self.thr_d <= params.threat_barrier_range_m
+        self.any_thr = bool(self.thr_on.any())
+        if self.any_thr:
+            self.thr_on &= _norm(self.thr_n) > 0.0
+            self.any_thr = bool(self.thr_on.any())
+
+    def escape_deficit(self, v: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """``(B, K)``, >= 0."""
+        if self.u_tot is None:                           # esc_need would be -inf everywhere
             return np.zeros(v.shape[:2])
-        got = np.einsum("bkc,bc->bk", v, u_tot[rows])
-        return np.maximum(esc_need[rows][:, None] - got, 0.0)
+        got = np.einsum("bkc,bc->bk", v, self.u_tot[rows])
+        return np.maximum(self.esc_need[rows][:, None] - got, 0.0)
 
-    # Threat barrier: n_i . v >= -gamma_t (d_i - keep) for every threat within the barrier range.
-    thr_d = forces.threat_distances
-    thr_n = forces.threat_normals
-    thr_on = thr_d <= params.threat_barrier_range_m
-    any_thr = bool(thr_on.any())
-    if any_thr:
-        thr_on &= _norm(thr_n) > 0.0
-        any_thr = bool(thr_on.any())
-
-    def thr_violation(v: np.ndarray, rows: np.ndarray) -> np.ndarray:    # v (B, K, 3)
-        if not any_thr:                                  # the common case: no shell nearby
+    def violation(self, v: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """``(B, K)``, >= 0: the worst threat barrier's shortfall."""
+        if not self.any_thr:                             # the common case: no shell nearby
             return np.zeros(v.shape[:2])
-        rate = np.einsum("bkc,btc->bkt", v, thr_n[rows])
-        need = -params.threat_gamma * (thr_d[rows] - params.threat_keep_m)
-        viol = np.maximum(need[:, None, :] - rate, 0.0) * thr_on[rows][:, None, :]   # >= 0: off -> 0
+        rate = np.einsum("bkc,btc->bkt", v, self.thr_n[rows])
+        need = -self.gamma * (self.thr_d[rows] - self.keep)
+        viol = np.maximum(need[:, None, :] - rate, 0.0) * self.thr_on[rows][:, None, :]   # >= 0: off -> 0
         return viol.max(axis=2)
 
-    all_rows = np.arange(n)
-    have_nb = neighbours_p is not None and len(neighbours_p) > 0
-    if have_nb:
+    def overridden(self, v_cmd: np.ndarray, params: ApfParams) -> np.ndarray:
+        """``(F,)``: the clamped command breaks the threat barrier or loses the escape."""
+        one, rows = v_cmd[:, None, :], np.arange(len(v_cmd))
+        return ((self.violation(one, rows)[:, 0] > 0.0)
+                | (self.escape_deficit(one, rows)[:, 0] > params.escape_tolerance_mps))
+
+
+class _Separation:
+    """The separation barrier against the neighbours, and the clamped command's slack."""
+
+    def __init__(self, geom, mask, each_now, slack: np.ndarray) -> None:
+        self.geom, self.mask, self.each_now, self.slack = geom, mask, each_now, slack
+
+    @property
+    def have(self) -> bool:
+        return self.geom is not None
+
+    @classmethod
+    def of(cls, p: np.ndarray, v_cmd: np.ndarray, neighbours_p, neighbours_v, neighbour_mask,
+           params: ApfParams) -> "_Separation":
+        n = len(p)
+        if neighbours_p is None or len(neighbours_p) == 0:
+            return cls(None, None, None, np.full(n, np.inf))
         nb_p = np.asarray(neighbours_p, float).reshape(1, -1, 3)
         nb_v = np.asarray(neighbours_v, float).reshape(1, -1, 3)
         if n > 1:
@@ -523,33 +572,31 @@ def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead
                    else np.asarray(neighbour_mask, bool))
         geom = _barrier_geometry(p, nb_p, nb_v, params)
         each_now = _barrier_slack_each(v_cmd[:, None, :], geom)          # (F, 1, M)
-        slack = _barrier_slack(each_now, nb_mask)[:, 0]
+        return cls(geom, nb_mask, each_now, _barrier_slack(each_now, nb_mask)[:, 0])
+
+
+def _override_with_reachable(idx: np.ndarray, v_cmd: np.ndarray, slack: np.ndarray,
+                             v_des: np.ndarray, v_now: np.ndarray, sep: _Separation,
+                             threat: _ThreatTerms, limits: Limits, params: ApfParams) -> None:
+    """For followers ``idx``: replace the command (and its slack, in place) by the reachable
+    velocity scoring best on separation, then threat barrier, then escape, then closeness to
+    the APF's wish (nudged by the passing rule)."""
+    cand = np.concatenate([v_cmd[idx][:, None, :], _reachable_grid(v_now[idx], limits, params)], axis=1)
+    if sep.have:
+        g_idx = tuple(g[idx] for g in sep.geom)
+        s = _barrier_slack(_barrier_slack_each(cand, g_idx), sep.mask[idx])
     else:
-        slack = np.full(n, np.inf)
-    one = v_cmd[:, None, :]
-    sep_override = slack < 0.0
-    thr_override = (((thr_violation(one, all_rows)[:, 0] > 0.0)
-                     | (esc_deficit(one, all_rows)[:, 0] > params.escape_tolerance_mps))
-                    if any_thr else np.zeros(n, bool))
-    idx = np.flatnonzero(sep_override | thr_override)
-    if len(idx):
-        cand = np.concatenate([v_cmd[idx][:, None, :], _reachable_grid(v_now[idx], limits, params)], axis=1)
-        if have_nb:
-            g_idx = tuple(g[idx] for g in geom)
-            s = _barrier_slack(_barrier_slack_each(cand, g_idx), nb_mask[idx])
-        else:
-            s = np.full(cand.shape[:2], np.inf)
-        target = v_des[idx]
-        if have_nb and params.separation_pass_mps > 0:
-            target = target + _passing_bias(each_now[idx, 0], g_idx, nb_mask[idx], params)
-        cost = _norm(cand - target[:, None, :])
-        score = (1e6 * np.maximum(-s, 0.0) + 1e4 * thr_violation(cand, idx)
-                 + 1e3 * esc_deficit(cand, idx) + cost)
-        best = score.argmin(axis=1)
-        rows = np.arange(len(idx))
-        v_cmd[idx] = cand[rows, best]
-        slack[idx] = s[rows, best]
-    return ApfCommand(v_cmd, v_des, forces, sep_override, thr_override, slack)
+        s = np.full(cand.shape[:2], np.inf)
+    target = v_des[idx]
+    if sep.have and params.separation_pass_mps > 0:
+        target = target + _passing_bias(sep.each_now[idx, 0], g_idx, sep.mask[idx], params)
+    cost = _norm(cand - target[:, None, :])
+    score = (1e6 * np.maximum(-s, 0.0) + 1e4 * threat.violation(cand, idx)
+             + 1e3 * threat.escape_deficit(cand, idx) + cost)
+    best = score.argmin(axis=1)
+    rows = np.arange(len(idx))
+    v_cmd[idx] = cand[rows, best]
+    slack[idx] = s[rows, best]
 
 
 def _reachable_grid(v_now: np.ndarray, limits: Limits, params: ApfParams) -> np.ndarray:
