@@ -232,100 +232,116 @@ def write_plan(mission: Mission, path: str | Path, *, firmware: str = "px4") -> 
     write_text_atomic(path, plan_text(mission, firmware=firmware))
 
 
+class _JsonReader:
+    """Typed access to a parsed ``.plan`` that names the file and the JSON field on every error."""
+
+    def __init__(self, src: str) -> None:
+        self.src = src
+
+    def fail(self, message: str, field: str) -> InputError:
+        return InputError(message, file=self.src, field=field)
+
+    def number(self, v: Any, field: str, *, allow_null: bool = False) -> float:
+        if v is None and allow_null:
+            return math.nan
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise self.fail(f"must be a finite number, got {v!r}", field)
+        return float(v)
+
+    def integer(self, v: Any, field: str) -> int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise self.fail(f"must be an integer, got {v!r}", field)
+        return v
+
+
 def _parse_plan(text: str, src: str) -> Mission:
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as e:
         raise InputError(f"not a mission file: not valid JSON ({e.msg}, column {e.colno})",
                          file=src, line=e.lineno) from None
-
-    def fail(message: str, field: str) -> InputError:
-        return InputError(message, file=src, field=field)
-
+    r = _JsonReader(src)
     if not isinstance(doc, dict) or doc.get("fileType") != "Plan":
         got = doc.get("fileType") if isinstance(doc, dict) else type(doc).__name__
-        raise fail(f"not a QGroundControl plan (fileType {got!r}, expected 'Plan')", "fileType")
+        raise r.fail(f"not a QGroundControl plan (fileType {got!r}, expected 'Plan')", "fileType")
     m = doc.get("mission")
     if not isinstance(m, dict):
-        raise fail("missing or not an object", "mission")
+        raise r.fail("missing or not an object", "mission")
     raw_items = m.get("items")
     if not isinstance(raw_items, list):
-        raise fail("missing or not a list", "mission.items")
-
-    def number(v: Any, field: str, *, allow_null: bool = False) -> float:
-        if v is None and allow_null:
-            return math.nan
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise fail(f"must be a finite number, got {v!r}", field)
-        return float(v)
-
-    def integer(v: Any, field: str) -> int:
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise fail(f"must be an integer, got {v!r}", field)
-        return v
-
-    items: list[MissionItem] = []
-    for i, raw in enumerate(raw_items):
-        where = f"mission.items[{i}]"
-        if not isinstance(raw, dict):
-            raise fail("must be an object", where)
-        if raw.get("type") != "SimpleItem":
-            raise fail(f"unsupported item type {raw.get('type')!r} (only SimpleItem; complex "
-                       f"items such as surveys must be converted in QGroundControl first)",
-                       f"{where}.type")
-        command = integer(raw.get("command"), f"{where}.command")
-        frame = integer(raw.get("frame"), f"{where}.frame")
-        params = raw.get("params")
-        if not isinstance(params, list) or len(params) != 7:
-            raise fail(f"must be a list of 7 numbers, got {params!r}", f"{where}.params")
-        p = [number(v, f"{where}.params[{k}]", allow_null=True) for k, v in enumerate(params[:4])]
-        auto = raw.get("autoContinue", True)
-        if not isinstance(auto, bool):
-            raise fail(f"must be true or false, got {auto!r}", f"{where}.autoContinue")
-        positional = has_position(frame)
-        lat = number(params[4], f"{where}.params[4]", allow_null=not positional)
-        lon = number(params[5], f"{where}.params[5]", allow_null=not positional)
-        z = number(params[6], f"{where}.params[6]", allow_null=not positional)
-        lat, lon, z = (0.0 if math.isnan(v) else v for v in (lat, lon, z))
-
-        def item_fail(message: str, field: str, _w: str = where) -> InputError:
-            col = {"COMMAND": "command", "FRAME": "frame", "AUTOCONTINUE": "autoContinue",
-                   "LAT": "params[4]", "LON": "params[5]"}.get(field, field)
-            return fail(message, f"{_w}.{col}")
-
-        _check_item(item_fail, command, frame, 0, int(auto), lat if positional else None,
-                    lon if positional else None)
-        x, y = (_e7_from(lat), _e7_from(lon)) if positional else (int(round(lat)), int(round(lon)))
-        items.append(MissionItem(i, frame, command, 0, int(auto), *p, x=x, y=y, z=z))
-
-    home = None
-    hp = m.get("plannedHomePosition")
-    if hp is not None:
-        if not isinstance(hp, list) or len(hp) != 3:
-            raise fail(f"must be [lat, lon, alt], got {hp!r}", "mission.plannedHomePosition")
-        lat, lon, alt = (number(v, f"mission.plannedHomePosition[{k}]") for k, v in enumerate(hp))
-        if not -90.0 <= lat <= 90.0 or not -180.0 <= lon <= 180.0:
-            raise fail(f"lat/lon out of range: {hp!r}", "mission.plannedHomePosition")
-        if (lat, lon, alt) != (0.0, 0.0, 0.0):
-            home = GeoPoint(lat, lon, alt)
+        raise r.fail("missing or not a list", "mission.items")
+    items = [_plan_item(r, raw, i) for i, raw in enumerate(raw_items)]
+    home = _plan_home(r, m.get("plannedHomePosition"))
     cruise = m.get("cruiseSpeed")
-    cruise_mps = number(cruise, "mission.cruiseSpeed") if cruise is not None else None
-    fence: list[FenceCircle] = []
+    cruise_mps = r.number(cruise, "mission.cruiseSpeed") if cruise is not None else None
+    return Mission(tuple(items), home=home, cruise_mps=cruise_mps or None, fence=_plan_fence(r, doc))
+
+
+def _plan_item(r: _JsonReader, raw: Any, i: int) -> MissionItem:
+    """``mission.items[i]``: a SimpleItem -> ``MissionItem`` (positions in 1e-7 degrees)."""
+    where = f"mission.items[{i}]"
+    if not isinstance(raw, dict):
+        raise r.fail("must be an object", where)
+    if raw.get("type") != "SimpleItem":
+        raise r.fail(f"unsupported item type {raw.get('type')!r} (only SimpleItem; complex "
+                     f"items such as surveys must be converted in QGroundControl first)",
+                     f"{where}.type")
+    command = r.integer(raw.get("command"), f"{where}.command")
+    frame = r.integer(raw.get("frame"), f"{where}.frame")
+    params = raw.get("params")
+    if not isinstance(params, list) or len(params) != 7:
+        raise r.fail(f"must be a list of 7 numbers, got {params!r}", f"{where}.params")
+    p = [r.number(v, f"{where}.params[{k}]", allow_null=True) for k, v in enumerate(params[:4])]
+    auto = raw.get("autoContinue", True)
+    if not isinstance(auto, bool):
+        raise r.fail(f"must be true or false, got {auto!r}", f"{where}.autoContinue")
+    positional = has_position(frame)
+    lat = r.number(params[4], f"{where}.params[4]", allow_null=not positional)
+    lon = r.number(params[5], f"{where}.params[5]", allow_null=not positional)
+    z = r.number(params[6], f"{where}.params[6]", allow_null=not positional)
+    lat, lon, z = (0.0 if math.isnan(v) else v for v in (lat, lon, z))
+
+    def item_fail(message: str, field: str) -> InputError:
+        col = {"COMMAND": "command", "FRAME": "frame", "AUTOCONTINUE": "autoContinue",
+               "LAT": "params[4]", "LON": "params[5]"}.get(field, field)
+        return r.fail(message, f"{where}.{col}")
+
+    _check_item(item_fail, command, frame, 0, int(auto), lat if positional else None,
+                lon if positional else None)
+    x, y = (_e7_from(lat), _e7_from(lon)) if positional else (int(round(lat)), int(round(lon)))
+    return MissionItem(i, frame, command, 0, int(auto), *p, x=x, y=y, z=z)
+
+
+def _plan_home(r: _JsonReader, hp: Any) -> GeoPoint | None:
+    """``mission.plannedHomePosition`` ([lat, lon, alt]; absent or all zero: unknown)."""
+    if hp is None:
+        return None
+    if not isinstance(hp, list) or len(hp) != 3:
+        raise r.fail(f"must be [lat, lon, alt], got {hp!r}", "mission.plannedHomePosition")
+    lat, lon, alt = (r.number(v, f"mission.plannedHomePosition[{k}]") for k, v in enumerate(hp))
+    if not -90.0 <= lat <= 90.0 or not -180.0 <= lon <= 180.0:
+        raise r.fail(f"lat/lon out of range: {hp!r}", "mission.plannedHomePosition")
+    return GeoPoint(lat, lon, alt) if (lat, lon, alt) != (0.0, 0.0, 0.0) else None
+
+
+def _plan_fence(r: _JsonReader, doc: dict) -> tuple[FenceCircle, ...]:
+    """``geoFence.circles`` (its polygons are not read)."""
     gf = doc.get("geoFence") or {}
     circles = gf.get("circles", []) if isinstance(gf, dict) else None
     if not isinstance(circles, list):
-        raise fail("must be a list", "geoFence.circles")
+        raise r.fail("must be a list", "geoFence.circles")
+    fence: list[FenceCircle] = []
     for k, c in enumerate(circles):
         where = f"geoFence.circles[{k}]"
         try:
             (clat, clon), radius = c["circle"]["center"], c["circle"]["radius"]
         except (KeyError, TypeError, ValueError):
-            raise fail("must be {circle: {center: [lat, lon], radius}, inclusion}", where) from None
-        fence.append(FenceCircle(number(clat, f"{where}.circle.center[0]"),
-                                 number(clon, f"{where}.circle.center[1]"),
-                                 number(radius, f"{where}.circle.radius"),
+            raise r.fail("must be {circle: {center: [lat, lon], radius}, inclusion}", where) from None
+        fence.append(FenceCircle(r.number(clat, f"{where}.circle.center[0]"),
+                                 r.number(clon, f"{where}.circle.center[1]"),
+                                 r.number(radius, f"{where}.circle.radius"),
                                  inclusion=bool(c.get("inclusion", False))))
-    return Mission(tuple(items), home=home, cruise_mps=cruise_mps or None, fence=tuple(fence))
+    return tuple(fence)
 
 
 def read_plan(path: str | Path) -> Mission:
