@@ -5,7 +5,7 @@ knows nothing of MAVLink: the ``follow`` process converts telemetry (``frames``)
 :func:`follower_command` once per tick; the offline study (``formation``) calls the same
 function for all followers at once.
 
-Readings of the paper (SPEC "APF follower"):
+Readings of the paper (docs/paper.md, "The APF follower"):
 
 * **Ideal position** ``P_ideal = P_lead + R . Delta`` with ``Delta`` in the leader's body frame
   (x right, y forward, z up). The leader's heading is its ENU *azimuth* psi (counter-clockwise
@@ -26,7 +26,7 @@ Readings of the paper (SPEC "APF follower"):
   direction is the surface's outward normal (``Threat.gradient``): for a radar that is exactly
   the paper's radial ``(P - centre)/|P - centre|``; for a cylinder the surface normal is the
   geometric reading of "away from the threat". Unlike the paper (zero inside) we keep repelling
-  inside (SPEC). ``threat_law="smooth"`` replaces the on/off switch by a smoothstep weight that
+  inside (docs/paper.md). ``threat_law="smooth"`` replaces the on/off switch by a smoothstep weight that
   rises from 0 at the shell's edge to 1 at the surface.
 
 Force to motion (the paper is silent) -- :func:`command_velocity`, the ONE mapping::
@@ -105,7 +105,7 @@ class ApfParams:
     The first block holds the paper's Table 2 values; the rest is ours (the paper is silent),
     judged with the offline formation study over many leader paths -- the three bundled
     scenarios plus random layouts, e.g.
-    ``mission-planner formation missions/scenario{1,2,3}.toml --random-layouts 3 --runs 12
+    ``mission-planner formation scenario1 scenario2 scenario3 --random-layouts 3 --runs 12
     --set v_threat_mps=10`` -- never over one path: ``k_p`` gives a 12.5 s slot-capture time
     constant (the SITL's own tracking gain); ``v_corr_max`` < ``v_threat`` so that the threat
     term wins on the shell; ``v_threat = 20`` sits between 10 (more shell toggles) and 30

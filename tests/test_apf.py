@@ -108,7 +108,7 @@ def test_threat_force_radar_matches_the_papers_radial_law():
     np.testing.assert_allclose(f[0], params.m * radial, rtol=1e-6)
     np.testing.assert_allclose(f[1], 0.0)
     assert wt.tolist() == [1.0, 0.0, 1.0]
-    # SPEC: we keep repelling inside the zone (the paper's force is zero there)
+    # docs/paper.md: we keep repelling inside the zone (the paper's force is zero there)
     inside_dir = (pts[2] - np.array(r.center)) / np.linalg.norm(pts[2] - np.array(r.center))
     np.testing.assert_allclose(f[2], params.m * inside_dir, rtol=1e-6)
     assert d[2, 0] < 0

@@ -266,7 +266,7 @@ def test_mavsdk_imports_our_plan(two_flavours):
 def test_mavproxy_loads_our_waypoints(two_flavours):
     """`wp load` of our .waypoints in MAVProxy puts exactly our items on the vehicle.
 
-    ``--cmd`` races vehicle detection unless the target is given, so it is (MAVLINK-NOTES)."""
+    ``--cmd`` races vehicle detection unless the target is given, so it is (docs/mavlink.md)."""
     sim = two_flavours
     src = MISSIONS / "scenario3.waypoints"
     m = read_mission(src)

@@ -86,7 +86,7 @@ def test_altitude_profile_respects_every_bound():
 
 def test_smooth_decoupled_climbs_a_switchback_it_needs():
     # A dome right after the start: the corner the path turns at is where it gains height;
-    # filleting it would lose the ground distance the climb needs (issue 3), pushing it out not.
+    # filleting it would lose the ground distance the climb needs, pushing it out not.
     w = _world(Radar("R", (4000.0, 4000.0, 0.0), 1500.0))
     kappa = 9.80665 / 60.0 ** 2
     path = np.array([[1500, 2000, 200], [2800, 700, 300], [4000, 4000, 2000], [6000, 8000, 1500]], float)

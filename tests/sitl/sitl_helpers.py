@@ -103,7 +103,7 @@ class Link:
         return self.wait("COMMAND_ACK", lambda m: m.command == cmd, sim_timeout).result
 
     def set_mode(self, mode: str) -> int:
-        """DO_SET_MODE with the flavour's numbers (see MAVLINK-NOTES.md); waits for the heartbeat."""
+        """DO_SET_MODE with the flavour's numbers (docs/mavlink.md, "Mode numbers"); waits for the heartbeat."""
         v = self.vehicle
         if v.flavour.name == "px4":
             main, sub = {"AUTO": (4, 4), "GUIDED": (6, 0), "LOITER": (4, 3), "RTL": (4, 5), "TAKEOFF": (4, 2)}[mode]
