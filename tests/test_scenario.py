@@ -165,3 +165,12 @@ def test_vector_options_may_start_with_a_minus_sign():
     assert attach_negative_values(["follow", "--offset", "-150,-150,-150", "--rate", "5"]) == \
         ["follow", "--offset=-150,-150,-150", "--rate", "5"]
     assert attach_negative_values(["--offset", "--rate"]) == ["--offset", "--rate"]
+
+
+def test_stale_editable_install_falls_back_to_the_source_tree(monkeypatch):
+    """An editable install made before missions/ became a package cannot import it: the source
+    tree's folder (found from the package's own file, not the current folder) serves instead."""
+    from mission_planner import scenario
+    monkeypatch.setattr(scenario, "BUNDLED_PACKAGE", "mission_planner._no_such_package")
+    assert scenario.bundled_dir().resolve() == MISSIONS.resolve()
+    assert sorted(scenario.bundled_scenarios()) == [p.stem for p in SCENARIOS]
