@@ -1,0 +1,255 @@
+"""Start and stop the real ArduPlane and PX4 SITL builds for the ``peer`` tests.
+
+Where they come from, first found wins:
+  * ``ARDUPLANE_SITL`` / ``PX4_SITL``: the folder holding ``run`` (or the ``run`` script itself);
+  * ``PEERS_DIR``: a folder with ``arduplane/`` and ``px4/``;
+  * ``peers/`` in the folder that holds this repository's checkout's parent (``../shared/peers``
+    beside the checkout, where this project's machines lay them).
+Absent: the tests are skipped and the reason names the variables above.
+
+The distribution may arrive copied without its symbolic links and execute bits (PX4's
+``bin/px4-<module>`` aliases become 3-byte text files holding ``px4``): ``stage`` makes a
+runnable copy under the temp folder once per distribution (links restored, bits set) and
+reuses it.
+
+Ports (see docs/real-autopilots.md): ArduPlane instance N serves MAVLink on TCP 5760+10N and
+boots only once a client connects there; PX4 instance N (system id N+1) sends its API link to
+UDP 14540+N, its GCS link to ``PX4_GCS_PORT`` (we point it at an unused port).
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _candidates(kind: str) -> list[Path]:
+    env = os.environ.get("ARDUPLANE_SITL" if kind == "arduplane" else "PX4_SITL")
+    out = []
+    if env:
+        p = Path(env)
+        out.append(p.parent if p.is_file() else p)
+    if os.environ.get("PEERS_DIR"):
+        out.append(Path(os.environ["PEERS_DIR"]) / kind)
+    out.append(REPO.parent / "shared" / "peers" / kind)
+    return out
+
+
+def find(kind: str) -> Path | None:
+    """The folder of the ``kind`` ('arduplane' | 'px4') distribution holding ``run``, or None."""
+    for c in _candidates(kind):
+        if (c / "run").is_file():
+            return c
+    return None
+
+
+def missing_reason(kind: str) -> str:
+    return (f"real {kind} SITL not found (set {'ARDUPLANE_SITL' if kind == 'arduplane' else 'PX4_SITL'}"
+            f" or PEERS_DIR; looked in {', '.join(str(c) for c in _candidates(kind))})")
+
+
+def stage(src: Path) -> Path:
+    """A runnable copy of the distribution folder ``src`` (links and exec bits restored)."""
+    st = src.stat()
+    key = hashlib.sha1(f"{src.resolve()}:{st.st_mtime_ns}".encode()).hexdigest()[:10]
+    dst = Path(tempfile.gettempdir()) / f"formation-peers-{key}" / src.name
+    if (dst / ".staged").exists():
+        return dst
+    tmp = dst.with_name(dst.name + f".tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp, symlinks=True)
+    for p in tmp.rglob("*"):
+        if p.is_symlink() or not p.is_file():
+            continue
+        mode = p.stat().st_mode | 0o600
+        if p.stat().st_size < 64 and p.parent.name == "bin":
+            target = p.read_text(errors="replace").strip()
+            if target and "/" not in target and (p.parent / target).is_file() and target != p.name:
+                p.unlink()
+                p.symlink_to(target)
+                continue
+        if p.name in ("run", "arduplane", "px4") or p.suffix == ".sh" or p.parent.name == "bin" \
+                or "init.d" in p.parts:
+            mode |= 0o700
+        p.chmod(mode)
+    tmp.chmod(0o755)
+    (tmp / ".staged").write_text("ok\n")
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        tmp.rename(dst)
+    except OSError:            # another process staged it first
+        shutil.rmtree(tmp, ignore_errors=True)
+    return dst
+
+
+def _tcp_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+            return True
+        except OSError:
+            return False
+
+
+def _udp_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("0.0.0.0", port))
+            return True
+        except OSError:
+            return False
+
+
+@dataclass
+class PeerSITL:
+    """One running real SITL process (use as a context manager; stops on exit)."""
+
+    kind: str
+    instance: int
+    url: str                      # pymavlink URL of its API link
+    mavsdk_url: str               # the same link in MAVSDK's spelling
+    sysid: int
+    speedup: float
+    proc: subprocess.Popen
+    workdir: Path
+    log_path: Path
+    extra: dict = field(default_factory=dict)
+
+    def __enter__(self) -> "PeerSITL":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def log_tail(self, n: int = 30) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
+        except OSError:
+            return ""
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(5)
+        if self.kind == "px4":
+            sock, lock = Path(f"/tmp/px4-sock-{self.instance}"), Path(f"/tmp/px4_lock-{self.instance}")
+            if sock.exists() and not lock.exists():
+                sock.unlink(missing_ok=True)
+        shutil.rmtree(self.workdir, ignore_errors=True)
+
+
+def _pick_instance(kind: str, first: int, last: int) -> int:
+    for n in range(first, last + 1):
+        if kind == "arduplane":
+            ok = all(_tcp_free(5760 + 10 * n + k) for k in (0, 2, 3))
+        else:
+            ok = _udp_free(14540 + n) and _udp_free(14580 + n) and _udp_free(18570 + n) \
+                and not Path(f"/tmp/px4_lock-{n}").exists()
+        if ok:
+            return n
+    raise RuntimeError(f"no free {kind} SITL instance in {first}..{last}")
+
+
+def start_arduplane(*, speedup: float = 10.0, home: tuple[float, float, float, float],
+                    instance: int | None = None, extra_args: tuple[str, ...] = ()) -> PeerSITL:
+    """Start ArduPlane SITL (``plane`` model); connect to ``url`` to make it boot.
+
+    ``home`` is (lat, lon, alt AMSL, heading deg). Instances 10..29 are tried unless given.
+    """
+    src = find("arduplane")
+    if src is None:
+        raise FileNotFoundError(missing_reason("arduplane"))
+    dist = stage(src)
+    n = instance if instance is not None else _pick_instance("arduplane", 10, 29)
+    work = Path(tempfile.mkdtemp(prefix=f"arduplane-{n}-"))
+    log = work / "arduplane.log"
+    env = dict(os.environ, PEERS_WORK=str(work))
+    h = ",".join(f"{v:.7f}" if i < 2 else f"{v:g}" for i, v in enumerate(home))
+    with open(log, "wb") as f:
+        proc = subprocess.Popen([str(dist / "run"), "-I", str(n), "--speedup", f"{speedup:g}",
+                                 "--home", h, "--wipe", *extra_args],
+                                stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                env=env, start_new_session=True)
+    port = 5760 + 10 * n
+    return PeerSITL("arduplane", n, f"tcp:127.0.0.1:{port}", f"tcp://127.0.0.1:{port}", 1,
+                    speedup, proc, work, log)
+
+
+def start_px4(*, speedup: float = 10.0, home: tuple[float, float, float],
+              instance: int | None = None, params: dict[str, float] | None = None) -> PeerSITL:
+    """Start PX4 SITL (SIH airplane); its API link arrives on UDP 14540+instance.
+
+    ``home`` is (lat, lon, alt AMSL). ``params`` are set after its start script (by default
+    MIS_TKO_LAND_REQ=0: missions need not end with a landing). Instances 1..9 are tried: PX4's
+    start script sends the API link to 14540+N only up to N = 9.
+    """
+    src = find("px4")
+    if src is None:
+        raise FileNotFoundError(missing_reason("px4"))
+    dist = stage(src)
+    n = instance if instance is not None else _pick_instance("px4", 1, 9)
+    work = Path(tempfile.mkdtemp(prefix=f"px4-{n}-"))
+    log = work / "px4.log"
+    post = {"MIS_TKO_LAND_REQ": 0}
+    post.update(params or {})
+    gcs = 24550 + n            # keep its GCS link away from a real ground station on 14550
+    env = dict(os.environ, PEERS_WORK=str(work), PX4_SIM_SPEED_FACTOR=f"{speedup:g}",
+               PX4_HOME_LAT=f"{home[0]:.7f}", PX4_HOME_LON=f"{home[1]:.7f}",
+               PX4_HOME_ALT=f"{home[2]:g}", PX4_GCS_PORT=str(gcs),
+               SIH_POST_PARAMS=" ".join(f"{k}={v:g}" for k, v in post.items()))
+    with open(log, "wb") as f:
+        proc = subprocess.Popen([str(dist / "run"), str(n), "--fresh"],
+                                stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                env=env, start_new_session=True)
+    port = 14540 + n
+    return PeerSITL("px4", n, f"udpin:0.0.0.0:{port}", f"udpin://0.0.0.0:{port}", n + 1,
+                    speedup, proc, work, log, extra={"gcs_port": gcs})
+
+
+def wait_heartbeat(conn, sysid: int, timeout_s: float = 60.0, proc: PeerSITL | None = None):
+    """The first HEARTBEAT of ``sysid`` component 1 on a pymavlink ``conn`` (TimeoutError)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc is not None and not proc.alive():
+            raise RuntimeError(f"{proc.kind} SITL exited:\n{proc.log_tail()}")
+        m = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=1)
+        if m is not None and m.get_srcSystem() == sysid and m.get_srcComponent() == 1:
+            return m
+    raise TimeoutError(f"no HEARTBEAT from system {sysid} in {timeout_s:g} s")
+
+
+def connect(peer: PeerSITL, *, source_system: int = 245, timeout_s: float = 60.0):
+    """A pymavlink connection to ``peer``'s API link, after its first HEARTBEAT."""
+    from pymavlink import mavutil
+    deadline = time.monotonic() + timeout_s
+    conn = None
+    while conn is None:
+        try:
+            conn = mavutil.mavlink_connection(peer.url, source_system=source_system,
+                                              autoreconnect=False)
+        except OSError:
+            if time.monotonic() > deadline or not peer.alive():
+                raise
+            time.sleep(0.2)
+    wait_heartbeat(conn, peer.sysid, max(1.0, deadline - time.monotonic()), peer)
+    return conn
