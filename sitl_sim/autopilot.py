@@ -23,6 +23,11 @@ TAKEOFF_ACCEL_MPS2 = 4.0      # ground roll
 FLARE_ALT_M = 8.0
 FLARE_SINK_MPS = 1.2
 LAND_SLOPE = math.tan(math.radians(4.0))
+# Ground contact counts as a landing only in a landing phase, sinking slower than this and wings
+# nearly level; any other contact with the ground is a crash.
+LAND_MAX_SINK_MPS = 3.0
+LAND_MAX_BANK_RAD = math.radians(10.0)
+TAKEOFF_MIN_CLIMB = 0.3       # x max_climb_mps: the takeoff pitch floor while far below the target
 # Navigation (guidance) runs at 10 Hz like ArduPlane's navigate(); the model integrates every step
 # with the last command held in between.
 NAV_PERIOD_S = 0.1
@@ -40,6 +45,18 @@ class Setpoint:
     stream: bool = True            # from SET_POSITION_TARGET_* (keep-alive), not a one-shot reposition
     radius: float | None = None
     clockwise: bool = True
+
+
+@dataclass(frozen=True)
+class Crash:
+    """Where and how an aircraft hit the ground (home NED frame, sim time)."""
+
+    t: float
+    position_ned: tuple[float, float, float]
+    sink_mps: float
+    airspeed_mps: float
+    bank_deg: float
+    reason: str
 
 
 @dataclass
@@ -82,6 +99,8 @@ class Autopilot:
         self.landed_state = C.MAV_LANDED_STATE_ON_GROUND if on_ground else C.MAV_LANDED_STATE_IN_AIR
         self._cmd: Command | None = None
         self._next_nav = 0.0
+        self.crash: Crash | None = None
+        self._stall_reported = False
 
     # -- small helpers ---------------------------------------------------------------------------
     @property
@@ -109,10 +128,22 @@ class Autopilot:
         return any(self._nav[i] is not None or self.mission[i].command not in DO_COMMANDS
                    for i in range(self.first_seq, len(self.mission)))
 
+    @property
+    def crashed(self) -> bool:
+        return self.crash is not None
+
+    def _refuse_crashed(self, what: str) -> bool:
+        if self.crash is None:
+            return False
+        self._say(f"{what} denied: crashed", C.MAV_SEVERITY_CRITICAL)
+        return True
+
     # -- arming, modes ---------------------------------------------------------------------------
     def arm(self, arm: bool, force: bool = False) -> int:
-        """COMPONENT_ARM_DISARM. Disarming in the air needs ``force``."""
+        """COMPONENT_ARM_DISARM. Disarming in the air needs ``force``; a crashed aircraft never arms."""
         if arm:
+            if self._refuse_crashed("Arming"):
+                return DENIED
             if not self.armed:
                 self.armed = True
                 self._say("Armed")
@@ -127,6 +158,8 @@ class Autopilot:
 
     def set_mode(self, mode: str, announce: bool = True) -> int:
         """Switch to an internal mode; DENIED when its preconditions are not met."""
+        if mode != self.mode and self._refuse_crashed("Mode change"):
+            return DENIED
         if mode == "GUIDED" and self.flavour.guided_needs_setpoint and not self._fresh_setpoint():
             self._say("Offboard denied: no setpoint stream", C.MAV_SEVERITY_WARNING)
             return DENIED
@@ -162,6 +195,8 @@ class Autopilot:
     # -- commands --------------------------------------------------------------------------------
     def command_takeoff(self, alt_rel: float | None) -> int:
         """MAV_CMD_NAV_TAKEOFF: climb out to ``alt_rel`` (None: the default) then loiter."""
+        if self._refuse_crashed("Takeoff"):
+            return DENIED
         if not self.armed:
             self._say("Takeoff denied: disarmed", C.MAV_SEVERITY_WARNING)
             return DENIED
@@ -275,6 +310,8 @@ class Autopilot:
 
     def mission_start(self, first: int | None) -> int:
         """MAV_CMD_MISSION_START."""
+        if self._refuse_crashed("Mission start"):
+            return DENIED
         if not self.has_mission:
             return DENIED
         if first is not None:
@@ -378,7 +415,8 @@ class Autopilot:
             return
         if not self.armed:
             p = self.params
-            cmd = Command(p.min_speed_mps, -p.max_sink_mps, bank_rad=0.0)   # unpowered glide
+            # unpowered: wings level, no thrust, the pitch loop holds the slowest safe speed
+            cmd = Command(p.min_speed_mps, -p.max_sink_mps, bank_rad=0.0, throttle=0.0, speed_weight=2.0)
         elif self._cmd is None or t >= self._next_nav - 1e-9:
             cmd = self._cmd = self._command()
             self._next_nav = t + NAV_PERIOD_S
@@ -387,12 +425,20 @@ class Autopilot:
         if self.on_ground:
             return
         self.state = step(self.state, self.params, cmd, dt)
+        if self.state.stalled != self._stall_reported:
+            self._stall_reported = self.state.stalled
+            if self.state.stalled:
+                self._say(f"Stall: {self.state.airspeed:.0f} m/s at {math.degrees(self.state.bank):.0f} deg bank",
+                          C.MAV_SEVERITY_CRITICAL)
+            else:
+                self._say("Stall recovered", C.MAV_SEVERITY_WARNING)
         if self.state.d > 0.0:
-            if self._landing() or not self.armed:
+            s = self.state
+            if self._landing() and -s.climb <= LAND_MAX_SINK_MPS and abs(s.bank) <= LAND_MAX_BANK_RAD:
                 self._touchdown()
             else:
-                self.state.d = 0.0
-                self.state.climb = max(self.state.climb, 0.0)
+                self._crash()
+                return
         if self.setpoint is not None and self.mode == "GUIDED" and self.setpoint.stream \
                 and t - self.setpoint.t_rx > self.fs_timeout:
             self.setpoint = None
@@ -418,9 +464,28 @@ class Autopilot:
             self._takeoff_heading = s.heading
             self._say("Airborne")
 
+    def _crash(self) -> None:
+        """Ground contact outside the landing envelope: the aircraft is wrecked where it hit."""
+        s = self.state
+        sink, bank = -s.climb, math.degrees(s.bank)
+        if not self._landing():
+            reason = "ground contact outside a landing"
+        elif sink > LAND_MAX_SINK_MPS:
+            reason = f"sink {sink:.1f} m/s > {LAND_MAX_SINK_MPS:g} m/s"
+        else:
+            reason = f"bank {bank:.0f} deg at touchdown"
+        self.crash = Crash(self.t, (s.n, s.e, 0.0), sink, s.airspeed, bank, reason)
+        self.state = replace(s, d=0.0, airspeed=0.0, climb=0.0, bank=0.0, turn_rate=0.0, roll_rate=0.0,
+                             pitch_rate=0.0, throttle=0.0, load_factor=1.0, stalled=False)
+        self.on_ground = True
+        self.armed = False
+        self.landed_state = C.MAV_LANDED_STATE_ON_GROUND
+        self._say(f"Crash: hit the ground at {sink:.1f} m/s sink, {s.airspeed:.0f} m/s", C.MAV_SEVERITY_EMERGENCY)
+
     def _touchdown(self) -> None:
         s = self.state
-        self.state = replace(s, d=0.0, airspeed=0.0, climb=0.0, bank=0.0, turn_rate=0.0)
+        self.state = replace(s, d=0.0, airspeed=0.0, climb=0.0, bank=0.0, turn_rate=0.0, roll_rate=0.0,
+                             pitch_rate=0.0, throttle=0.0, load_factor=1.0, stalled=False)
         self.on_ground = True
         self.landed_state = C.MAV_LANDED_STATE_ON_GROUND
         if self._landing():
@@ -435,6 +500,8 @@ class Autopilot:
         alt = self._takeoff_alt
         climb = p.max_climb_mps if s.alt < alt - 10.0 else guidance.climb_for_altitude(s, p, alt)
         cmd = guidance.course_command(s, p, self._takeoff_heading, max(self.target_airspeed, p.cruise_mps), climb)
+        if s.alt < alt - 10.0:    # like a takeoff pitch minimum: never trade the climb-out for speed
+            cmd.climb_min_mps = TAKEOFF_MIN_CLIMB * p.max_climb_mps
         done = s.alt >= alt - 1.0
         self.landed_state = C.MAV_LANDED_STATE_TAKEOFF if not done else C.MAV_LANDED_STATE_IN_AIR
         return cmd, done
@@ -551,9 +618,13 @@ class Autopilot:
         alt_t = max(to_go, 0.0) * LAND_SLOPE
         speed = self.target_airspeed
         cmd = guidance.l1_leg_command(s, p, a, far, speed, alt_t)
-        if s.alt < FLARE_ALT_M:
+        # flare high enough to arrest the present sink with the vertical-acceleration limit
+        sink = max(-s.climb, FLARE_SINK_MPS)
+        flare_alt = max(FLARE_ALT_M, 1.5 * (sink * sink - FLARE_SINK_MPS ** 2) / (2.0 * p.max_vert_accel_mps2))
+        if s.alt < flare_alt:
             cmd.climb_mps = -FLARE_SINK_MPS
             cmd.airspeed_mps = p.min_speed_mps
+            cmd.speed_weight = 0.0     # the flare holds the sink rate; speed bleeds off
         else:
             cmd.climb_mps = min(cmd.climb_mps, 0.0)
         self.landed_state = C.MAV_LANDED_STATE_LANDING

@@ -4,6 +4,12 @@ Frame: local NED (metres), heading clockwise from north (rad). ``heading`` is th
 (air-relative) direction; with wind the ground course differs (``AircraftState.course``).
 Coordinated turn: heading rate = g * tan(bank) / V. No MAVLink, no sockets: the planner's
 offline studies import this module.
+
+Energy: thrust and drag per unit weight (a parabolic drag polar), so climbing costs speed and
+diving gains it; the inner speed/height loop is total-energy style (throttle for the total
+energy rate, pitch for the split between climb and acceleration). Lift is bounded by the stall
+speed, which rises with the load factor: V_s * sqrt(n). The autopilot's envelope protection
+(``Command.protect``) keeps the bank within what the speed supports; a forced command stalls.
 """
 from __future__ import annotations
 
@@ -12,6 +18,14 @@ from dataclasses import dataclass, fields, replace
 from typing import Any, Mapping
 
 G = 9.80665
+
+STALL_MARGIN = 1.1        # protected flight keeps V >= 1.1 * V_s * sqrt(n)
+CLIMB_MARGIN = 1.2        # automatic thrust: full-thrust climb at cruise = 1.2 x max_climb_mps
+MIN_DRAG_SPEED_RATIO = 1.3  # speed of best lift/drag = 1.3 x stall speed
+AUTO_STALL_RATIO = 0.8    # automatic stall speed = 0.8 x min_speed_mps
+SPEED_GAIN = 1.0          # 1/s: speed error -> demanded acceleration (then limited to max_accel_mps2)
+POST_STALL_LIFT = 0.7     # fraction of the maximum lift left once the wing has stalled
+SPEED_PROTECT_BAND = 2.0  # m/s: within this of min/max speed the pitch loop turns to speed priority
 
 
 def wrap_pi(a: float) -> float:
@@ -29,13 +43,13 @@ class AircraftParams:
     """Per-aircraft limits. The first six names match a scenario's ``[aircraft]`` table."""
 
     cruise_mps: float = 60.0
-    min_speed_mps: float = 45.0
-    max_speed_mps: float = 80.0
+    min_speed_mps: float = 45.0          # slowest speed the autopilot flies (above the stall speed)
+    max_speed_mps: float = 80.0          # fastest speed the autopilot flies (a dive can exceed it)
     max_bank_deg: float = 45.0
     max_climb_mps: float = 10.0
     max_sink_mps: float = 10.0
     max_roll_rate_dps: float = 30.0
-    max_accel_mps2: float = 3.0          # airspeed change rate
+    max_accel_mps2: float = 3.0          # largest acceleration the speed loop asks for
     max_vert_accel_mps2: float = 3.0     # climb-rate change rate
     wind_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     loiter_radius_m: float = 0.0         # 0: 1.3 x the minimum turn radius at cruise
@@ -44,6 +58,9 @@ class AircraftParams:
     rtl_alt_m: float = 100.0             # return altitude above home
     heading_gain: float = 0.5            # heading-hold: commanded turn rate per rad of error (1/s)
     height_gain: float = 0.3             # height-hold: commanded climb per m of error (1/s)
+    stall_speed_mps: float = 0.0         # wings-level stall speed; 0: 0.8 x min_speed_mps
+    glide_ratio: float = 0.0             # best lift/drag (at 1.3 x stall); 0: idle descent at cruise = max_sink_mps
+    thrust_to_weight: float = 0.0        # full thrust / weight; 0: climbs 1.2 x max_climb_mps at cruise
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -72,9 +89,27 @@ class AircraftParams:
                 raise ValueError(f"aircraft parameter {name} must be > 0")
         if self.loiter_radius_m < 0:
             raise ValueError("aircraft parameter loiter_radius_m must be >= 0 (0 = automatic)")
+        vs = self.stall_speed_mps or AUTO_STALL_RATIO * self.min_speed_mps
+        if vs >= self.min_speed_mps:
+            raise ValueError(f"aircraft parameter stall_speed_mps ({vs:g}) must be below min_speed_mps "
+                             f"({self.min_speed_mps:g}): the autopilot would fly at the stall")
+        vmd = MIN_DRAG_SPEED_RATIO * vs
+        f_cruise = (self.cruise_mps / vmd) ** 2 + (vmd / self.cruise_mps) ** 2
+        # the scenario's limits are what the aircraft does at cruise: idle descends at max_sink_mps
+        # (unless a glide ratio is given), full thrust climbs CLIMB_MARGIN x max_climb_mps
+        k = 0.5 / self.glide_ratio if self.glide_ratio > 0 else self.max_sink_mps / (self.cruise_mps * f_cruise)
+        d_cruise = k * f_cruise
+        tw = self.thrust_to_weight or d_cruise + CLIMB_MARGIN * self.max_climb_mps / self.cruise_mps
+        if tw <= d_cruise:
+            raise ValueError(f"aircraft parameter thrust_to_weight ({tw:g}) cannot hold level flight at cruise "
+                             f"(drag/weight there is {d_cruise:.3f})")
         # derived constants for the hot path (not fields: not part of equality or the TOML names)
         object.__setattr__(self, "_bank_rad", math.radians(self.max_bank_deg))
         object.__setattr__(self, "_roll_rate_rad", math.radians(self.max_roll_rate_dps))
+        object.__setattr__(self, "_vs", vs)
+        object.__setattr__(self, "_vmd", vmd)
+        object.__setattr__(self, "_k", k)
+        object.__setattr__(self, "_tw", tw)
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any]) -> "AircraftParams":
@@ -93,6 +128,16 @@ class AircraftParams:
     def max_bank_rad(self) -> float:
         return self._bank_rad
 
+    @property
+    def stall_speed(self) -> float:
+        """Wings-level (n = 1) stall speed (m/s)."""
+        return self._vs
+
+    @property
+    def thrust_weight(self) -> float:
+        """Full thrust per weight (explicit or derived)."""
+        return self._tw
+
     def turn_radius(self, speed_mps: float | None = None, bank_rad: float | None = None) -> float:
         """Coordinated-turn radius V**2 / (g tan(bank)), by default at cruise and max bank."""
         v = self.cruise_mps if speed_mps is None else speed_mps
@@ -103,6 +148,33 @@ class AircraftParams:
     def loiter_radius(self) -> float:
         """Effective loiter radius (m)."""
         return self.loiter_radius_m if self.loiter_radius_m > 0 else 1.3 * self.turn_radius()
+
+
+def drag_to_weight(params: AircraftParams, speed_mps: float, load_factor: float = 1.0) -> float:
+    """Drag / weight from the parabolic polar: parasitic ~ V**2, induced ~ (n / V)**2."""
+    r = params._vmd / max(speed_mps, 1e-3)
+    return params._k * (1.0 / (r * r) + load_factor * load_factor * r * r)
+
+
+def stall_speed(params: AircraftParams, bank_rad: float = 0.0) -> float:
+    """Stall speed in a level turn at ``bank_rad``: V_s * sqrt(n), n = 1 / cos(bank)."""
+    c = math.cos(bank_rad)
+    return math.inf if c <= 0 else params._vs / math.sqrt(c)
+
+
+def max_bank_for_speed(params: AircraftParams, speed_mps: float) -> float:
+    """Largest bank (rad) the protected autopilot flies at ``speed_mps``: within ``max_bank_deg`` and
+    with V >= STALL_MARGIN * V_s * sqrt(n); 0 when even wings level is inside the margin."""
+    r = STALL_MARGIN * params._vs / max(speed_mps, 1e-3)
+    c = r * r
+    if c >= 1.0:
+        return 0.0
+    return min(params._bank_rad, math.acos(c))
+
+
+def sustained_climb(params: AircraftParams, speed_mps: float, bank_rad: float = 0.0) -> float:
+    """Steady climb rate (m/s) at full thrust, constant ``speed_mps`` and ``bank_rad``."""
+    return speed_mps * (params._tw - drag_to_weight(params, speed_mps, 1.0 / math.cos(bank_rad)))
 
 
 @dataclass(slots=True)
@@ -118,6 +190,11 @@ class AircraftState:
     bank: float = 0.0         # rad, positive = right wing down (turning right)
     turn_rate: float = 0.0    # rad/s, last step's heading rate (for telemetry)
     wind: tuple[float, float, float] = (0.0, 0.0, 0.0)  # NED m/s, copied from the params
+    roll_rate: float = 0.0    # rad/s, last step's bank rate
+    pitch_rate: float = 0.0   # rad/s, last step's flight-path-angle rate
+    throttle: float = 0.0     # 0..1, last step's throttle
+    load_factor: float = 1.0  # lift / weight in the last step
+    stalled: bool = False     # the wing could not give the lift asked of it in the last step
 
     @property
     def alt(self) -> float:
@@ -159,15 +236,39 @@ class AircraftState:
             return 0.0
         return math.asin(clamp(self.climb / self.airspeed, -1.0, 1.0))
 
+    @property
+    def body_rates(self) -> tuple[float, float, float]:
+        """(roll, pitch, yaw) body rates (rad/s) from the Euler-angle rates of the last step.
+
+        In a steady coordinated turn the heading rate shows up as pitch rate ψ̇·sinφ and yaw
+        rate ψ̇·cosφ, as a gyro would measure it.
+        """
+        phi, theta = self.bank, self.pitch
+        dphi, dtheta, dpsi = self.roll_rate, self.pitch_rate, self.turn_rate
+        sphi, cphi = math.sin(phi), math.cos(phi)
+        sth, cth = math.sin(theta), math.cos(theta)
+        return (dphi - dpsi * sth, dtheta * cphi + dpsi * sphi * cth, -dtheta * sphi + dpsi * cphi * cth)
+
 
 @dataclass(slots=True)
 class Command:
-    """Low-level command: airspeed, climb rate and either a bank angle or a heading to hold."""
+    """Low-level command to the inner loops: airspeed, climb rate and a bank angle or heading.
+
+    ``throttle`` None: the speed/height controller sets it; a number in [0, 1] holds it (the pitch
+    loop then shares what that thrust gives). ``speed_weight`` is the pitch loop's priority when
+    thrust cannot give both (0 height first, 1 shared, 2 speed first). ``climb_min_mps``: a pitch
+    floor (takeoff). ``protect`` False switches off envelope protection (bank limited for the
+    speed, speed held in [min, max], stall recovery): the model then stalls if asked to.
+    """
 
     airspeed_mps: float
     climb_mps: float = 0.0
     bank_rad: float | None = None
     heading_rad: float | None = None
+    throttle: float | None = None
+    speed_weight: float = 1.0
+    climb_min_mps: float | None = None
+    protect: bool = True
 
 
 def heading_hold_bank(state: AircraftState, params: AircraftParams, heading_rad: float) -> float:
@@ -180,41 +281,109 @@ def heading_hold_bank(state: AircraftState, params: AircraftParams, heading_rad:
 
 
 def step(state: AircraftState, params: AircraftParams, cmd: Command, dt: float) -> AircraftState:
-    """Advance the aircraft by ``dt`` seconds under ``cmd``; returns a new state (pure)."""
-    if cmd.bank_rad is not None:
+    """Advance the aircraft by ``dt`` seconds under ``cmd``; returns a new state (pure).
+
+    Inner loops first (bank with roll-rate limit; total-energy speed/height control), then the
+    point-mass physics: V' = g (T/W - D/W - sin(gamma)), lift bounded by (V / V_s)**2.
+    """
+    p = params
+    protect = cmd.protect
+    v0 = state.airspeed if state.airspeed > 1.0 else 1.0
+    h0 = state.climb
+    recovering = protect and state.stalled
+
+    # -- lateral: bank demand, envelope limit, roll-rate limit
+    if recovering:
+        phi_c = 0.0
+    elif cmd.bank_rad is not None:
         phi_c = cmd.bank_rad
     elif cmd.heading_rad is not None:
-        phi_c = heading_hold_bank(state, params, cmd.heading_rad)
+        phi_c = heading_hold_bank(state, p, cmd.heading_rad)
     else:
         phi_c = 0.0
-    lim = params._bank_rad
+    lim = max_bank_for_speed(p, v0) if protect else p._bank_rad
     phi_c = lim if phi_c > lim else -lim if phi_c < -lim else phi_c
-    dphi = params._roll_rate_rad * dt
+    dphi = p._roll_rate_rad * dt
     phi0 = state.bank
     x = phi_c - phi0
     phi1 = phi0 + (dphi if x > dphi else -dphi if x < -dphi else x)
+    phi_m = 0.5 * (phi0 + phi1)
+    cos_phi = math.cos(phi_m)
 
-    v0 = state.airspeed
+    # -- longitudinal demands
     v_c = cmd.airspeed_mps
-    v_c = params.min_speed_mps if v_c < params.min_speed_mps else params.max_speed_mps if v_c > params.max_speed_mps else v_c
-    dv = params.max_accel_mps2 * dt
-    x = v_c - v0
-    v1 = v0 + (dv if x > dv else -dv if x < -dv else x)
+    if protect:
+        v_c = p.min_speed_mps if v_c < p.min_speed_mps else p.max_speed_mps if v_c > p.max_speed_mps else v_c
+    a_lim = p.max_accel_mps2
+    vdot_c = clamp(SPEED_GAIN * (v_c - v0), -a_lim, a_lim)
+    h_c = clamp(cmd.climb_mps, -p.max_sink_mps, p.max_climb_mps)
+    if recovering:
+        h_c, vdot_c = -p.max_sink_mps, a_lim
+    cos_g0 = math.sqrt(max(1.0 - (h0 / v0) ** 2, 0.0))
+    d0 = drag_to_weight(p, v0, cos_g0 / cos_phi)
+    tw = p._tw
+    # total energy rate per (V g): climb share x plus acceleration share y
+    x, y = h_c / v0, vdot_c / G
+    if recovering:
+        s = tw - d0
+    elif cmd.throttle is not None:
+        s = clamp(cmd.throttle, 0.0, 1.0) * tw - d0
+    else:
+        s = clamp(x + y, -d0, tw - d0)
+    short = s - (x + y)           # < 0: thrust cannot give it all; > 0: idle cannot shed it all
+    w = clamp(cmd.speed_weight, 0.0, 2.0)
+    if protect:                   # near the speed limits the pitch loop protects the speed first
+        under = (p.min_speed_mps + SPEED_PROTECT_BAND - v0) / SPEED_PROTECT_BAND
+        over = (v0 - p.max_speed_mps + SPEED_PROTECT_BAND) / SPEED_PROTECT_BAND
+        guard = under if under > over else over
+        if guard > 0.0:
+            w = w + (2.0 - w) * (guard if guard < 1.0 else 1.0)
+    h_dem = v0 * (x + 0.5 * w * short)
+    h_dem = clamp(h_dem, -p.max_sink_mps, p.max_climb_mps)
+    if cmd.climb_min_mps is not None and not recovering:
+        h_dem = max(h_dem, min(cmd.climb_min_mps, p.max_climb_mps))
 
-    h0 = state.climb
-    h_c = cmd.climb_mps
-    h_c = -params.max_sink_mps if h_c < -params.max_sink_mps else params.max_climb_mps if h_c > params.max_climb_mps else h_c
-    dh = params.max_vert_accel_mps2 * dt
-    x = h_c - h0
-    h1 = h0 + (dh if x > dh else -dh if x < -dh else x)
+    # -- vertical acceleration within the rate limit and, protected, within the lift margin
+    n_max = (v0 / p._vs) ** 2
+    up = p.max_vert_accel_mps2
+    if protect:
+        up = min(up, G * (n_max / (STALL_MARGIN * STALL_MARGIN) * cos_phi - cos_g0))
+        up = max(up, -p.max_vert_accel_mps2)
+    x = h_dem - h0
+    h1 = h0 + clamp(x, -p.max_vert_accel_mps2 * dt, up * dt)
+    # load factor this needs (lift along the flight path, turn and pull-up); the wing gives at most n_max
+    n_req = (cos_g0 + (h1 - h0) / (dt * G)) / cos_phi
+    stalled = n_req > n_max
+    if stalled:
+        n_lift = POST_STALL_LIFT * n_max
+        h1 = h0 + G * (n_lift * cos_phi - cos_g0) * dt
+        omega = G * n_lift * math.sin(phi_m) / (v0 * max(cos_g0, 0.1))
+    else:
+        n_lift = n_req if n_req > 0.0 else 0.0
+        omega = G * math.tan(phi_m) / v0
+    h_m = 0.5 * (h0 + h1)
+
+    # -- speed from the energy equation; throttle for the energy the pitch loop left to speed
+    d_m = drag_to_weight(p, v0, n_lift)
+    if recovering:
+        thr = 1.0
+    elif cmd.throttle is not None:
+        thr = clamp(cmd.throttle, 0.0, 1.0)
+    else:
+        y_eff = y + (1.0 - 0.5 * w) * short
+        thr = clamp((h_m / v0 + y_eff + d_m) / tw, 0.0, 1.0)
+    v1 = v0 + G * (thr * tw - d_m - h_m / v0) * dt
+    if v1 < 1.0:
+        v1 = 1.0
+    if h1 > v1:
+        h1 = v1
+    elif h1 < -v1:
+        h1 = -v1
 
     # Average bank and speed over the step, then integrate the constant-rate arc exactly:
     # this keeps the turn radius right even at coarse steps.
-    phi_m = 0.5 * (phi0 + phi1)
-    v_m = max(0.5 * (v0 + v1), 1e-3)
-    h_m = 0.5 * (h0 + h1)
+    v_m = 0.5 * (v0 + v1)
     vh = math.sqrt(max(v_m * v_m - h_m * h_m, 0.0))
-    omega = G * math.tan(phi_m) / v_m
     psi0 = state.heading
     dpsi = omega * dt
     if abs(dpsi) > 1e-9:
@@ -224,18 +393,26 @@ def step(state: AircraftState, params: AircraftParams, cmd: Command, dt: float) 
     else:
         dn = vh * dt * math.cos(psi0)
         de = vh * dt * math.sin(psi0)
-    w = params.wind_ned_mps
+    gamma0 = math.asin(clamp(h0 / v0, -1.0, 1.0))
+    gamma1 = math.asin(clamp(h1 / v1, -1.0, 1.0))
+    wnd = p.wind_ned_mps
     return AircraftState(
-        state.n + dn + w[0] * dt,
-        state.e + de + w[1] * dt,
-        state.d - h_m * dt + w[2] * dt,
+        state.n + dn + wnd[0] * dt,
+        state.e + de + wnd[1] * dt,
+        state.d - h_m * dt + wnd[2] * dt,
         v1,
         wrap_pi(psi0 + dpsi),
         h1,
         phi1,
         omega,
-        w,
+        wnd,
+        (phi1 - phi0) / dt,
+        (gamma1 - gamma0) / dt,
+        thr,
+        n_lift,
+        stalled,
     )
 
 
-__all__ = ["G", "AircraftParams", "AircraftState", "Command", "step", "heading_hold_bank", "wrap_pi", "clamp"]
+__all__ = ["G", "AircraftParams", "AircraftState", "Command", "step", "heading_hold_bank", "wrap_pi", "clamp",
+           "drag_to_weight", "stall_speed", "max_bank_for_speed", "sustained_climb", "STALL_MARGIN"]

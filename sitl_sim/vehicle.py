@@ -8,7 +8,7 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from .autopilot import ACCEPTED, DENIED, Autopilot, Setpoint
+from .autopilot import ACCEPTED, DENIED, Autopilot, Crash, Setpoint
 from .endpoint import Endpoint
 from .flavours import Flavour, get_flavour
 from .geo import LocalFrame, offset_geodetic
@@ -150,6 +150,22 @@ class Vehicle:
     @property
     def on_ground(self) -> bool:
         return self.ap.on_ground
+
+    @property
+    def crashed(self) -> bool:
+        """True once the aircraft hit the ground outside the landing envelope (it stays down)."""
+        return self.ap.crash is not None
+
+    @property
+    def crash(self) -> Crash | None:
+        """Sim time, home-NED position, sink, speed, bank and reason of the crash (None: none)."""
+        return self.ap.crash
+
+    @property
+    def crash_geodetic(self) -> tuple[float, float, float] | None:
+        """(lat deg, lon deg, alt m AMSL) of the crash site, or None."""
+        c = self.ap.crash
+        return None if c is None else self.frame.ned_to_geodetic(*c.position_ned)
 
     @property
     def mission_current(self) -> int:
@@ -528,7 +544,8 @@ class Vehicle:
             base |= C.MAV_MODE_FLAG_AUTO_ENABLED | C.MAV_MODE_FLAG_STABILIZE_ENABLED
         elif mode == "GUIDED":
             base |= C.MAV_MODE_FLAG_GUIDED_ENABLED | C.MAV_MODE_FLAG_STABILIZE_ENABLED
-        status = C.MAV_STATE_ACTIVE if ap.armed else C.MAV_STATE_STANDBY
+        status = (C.MAV_STATE_EMERGENCY if ap.crash is not None
+                  else C.MAV_STATE_ACTIVE if ap.armed else C.MAV_STATE_STANDBY)
         return (C.MAVLink_heartbeat_message, C.MAV_TYPE_FIXED_WING, self.flavour.autopilot, base,
                 self.flavour.custom_modes[mode], status, 3)
 
@@ -559,9 +576,8 @@ class Vehicle:
 
     def _attitude(self):
         s = self.ap.state
-        roll_rate = 0.0
-        return (C.MAVLink_attitude_message, int(self.t * 1000) & 0xFFFFFFFF, s.bank, s.pitch, s.heading,
-                roll_rate, 0.0, s.turn_rate)
+        p, q, r = s.body_rates
+        return (C.MAVLink_attitude_message, int(self.t * 1000) & 0xFFFFFFFF, s.bank, s.pitch, s.heading, p, q, r)
 
     def _attitude_q(self):
         s = self.ap.state
@@ -570,7 +586,7 @@ class Vehicle:
         cy, sy = math.cos(s.heading / 2), math.sin(s.heading / 2)
         q = (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
              cr * cp * sy - sr * sp * cy)
-        return C.MAVLink_attitude_quaternion_message(int(self.t * 1000) & 0xFFFFFFFF, *q, 0.0, 0.0, s.turn_rate,
+        return C.MAVLink_attitude_quaternion_message(int(self.t * 1000) & 0xFFFFFFFF, *q, *s.body_rates,
                                                      [0.0, 0.0, 0.0, 0.0])
 
     def _vfr_hud(self):
@@ -578,7 +594,10 @@ class Vehicle:
         vn, ve, _ = self.ap.velocity_ned()
         alt = self.frame.alt0 - s.d
         hdg = int(round(math.degrees(s.heading))) % 360
-        thr = 0 if self.ap.on_ground and not self.ap.armed else int(clamp(50 + 5 * s.climb, 0, 100))
+        if self.ap.on_ground:
+            thr = 100 if self.ap.armed and self.ap.landed_state == C.MAV_LANDED_STATE_TAKEOFF else 0
+        else:
+            thr = int(round(clamp(s.throttle, 0.0, 1.0) * 100))
         return (C.MAVLink_vfr_hud_message, s.airspeed, math.hypot(vn, ve), hdg, thr, alt, s.climb)
 
     def _gps_raw(self):
