@@ -1,4 +1,9 @@
-"""One vehicle's MAVLink 2 UDP endpoint: socket, peers, framing (pymavlink) and the accept filter.
+"""One vehicle's MAVLink 2 UDP endpoint: socket, peers, framing and the accept filter.
+
+Incoming bytes are a stream per peer, as an autopilot's serial-style parser sees them: a frame
+split over several datagrams is reassembled, several frames in one datagram are all read, and
+bytes that are not a CRC-valid frame are skipped one at a time until the next frame start
+(``StreamParser``). pymavlink decodes the frames that pass.
 
 Every byte in and out goes through this class, so MAVLink 2 signing lives here too: with a key,
 outgoing frames are signed and incoming frames must carry a valid, fresh signature (pymavlink's
@@ -18,6 +23,7 @@ try:   # pymavlink itself uses fastcrc when present; the fast path below needs i
     from fastcrc.crc16 import mcrf4xx as _mcrf4xx
 except ImportError:   # pragma: no cover
     _mcrf4xx = None
+from pymavlink.generator.mavcrc import x25crc as _x25crc
 
 MAX_PEERS = 16
 # MAVLink signing timestamps count 10 us units since 2015-01-01.
@@ -62,11 +68,129 @@ def _fast_spec(cls) -> tuple | None:
     return spec or None
 
 
+def _crc16(data: bytes) -> int:
+    return _mcrf4xx(data, 0xFFFF) if _mcrf4xx is not None else _x25crc(data).crc
+
+
+_STX1, _STX2 = 0xFE, 0xFD
+_MAX_FRAME = 10 + 255 + 2 + 13
+
+
+class StreamParser:
+    """MAVLink v1/v2 framing over a byte stream that arrives in arbitrary pieces.
+
+    ``feed`` returns the CRC-valid frames (bytes) completed by the new data and keeps a partial
+    frame for the next call. A candidate frame that fails its CRC (or has an unknown message id,
+    whose CRC cannot be checked) costs one byte: the scan restarts after its start byte, so
+    garbage that happens to contain a start byte never swallows the real frames behind it. A
+    partial candidate is dropped early when a complete valid frame starts inside it, so a stray
+    start byte with a large length does not delay what follows.
+    """
+
+    def __init__(self, max_buffer: int = 4 * _MAX_FRAME) -> None:
+        self.buf = bytearray()
+        self.max_buffer = max_buffer
+        self.skipped = 0         # bytes discarded outside valid frames
+        self.bad_frames = 0      # candidate frames that failed their CRC
+
+    @staticmethod
+    def _length(buf: bytearray, i: int) -> int | None:
+        """Frame length at ``buf[i]`` (a start byte), None if the header is not complete, 0 if invalid."""
+        n = len(buf) - i
+        if buf[i] == _STX2:
+            if n < 3:
+                return None
+            flags = buf[i + 2]
+            if flags & ~mavlink.MAVLINK_IFLAG_SIGNED & 0xFF:
+                return 0
+            return 12 + buf[i + 1] + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if flags & mavlink.MAVLINK_IFLAG_SIGNED
+                                      else 0)
+        if n < 2:
+            return None
+        return 8 + buf[i + 1]
+
+    @staticmethod
+    def _valid(buf: bytearray, i: int, length: int) -> bool:
+        """CRC check of the complete candidate frame buf[i:i+length]."""
+        if buf[i] == _STX2:
+            if length < 12:
+                return False
+            msgid = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
+            end = i + 10 + buf[i + 1]
+        else:
+            msgid = buf[i + 5]
+            end = i + 6 + buf[i + 1]
+        cls = mavlink.mavlink_map.get(msgid)
+        if cls is None:
+            return False
+        crc = _crc16(bytes(buf[i + 1:end]) + bytes((cls.crc_extra,)))
+        return crc == buf[end] | buf[end + 1] << 8
+
+    def _next_start(self, buf: bytearray, i: int) -> int:
+        a, b = buf.find(_STX2, i), buf.find(_STX1, i)
+        return a if b < 0 else b if a < 0 else min(a, b)
+
+    def _complete_frame_after(self, buf: bytearray, i: int) -> int:
+        """Start of the first complete valid frame at or after ``i``, or -1."""
+        while True:
+            j = self._next_start(buf, i)
+            if j < 0:
+                return -1
+            ln = self._length(buf, j)
+            if ln and j + ln <= len(buf) and self._valid(buf, j, ln):
+                return j
+            i = j + 1
+
+    def feed(self, data: bytes) -> list[bytes]:
+        """Append ``data``; return the frames it completes, in stream order."""
+        buf = self.buf
+        buf += data
+        out: list[bytes] = []
+        i = 0
+        while True:
+            j = self._next_start(buf, i)
+            if j < 0:
+                self.skipped += len(buf) - i
+                i = len(buf)
+                break
+            self.skipped += j - i
+            i = j
+            ln = self._length(buf, i)
+            if ln is None:
+                break
+            if ln == 0:
+                self.bad_frames += 1
+                self.skipped += 1
+                i += 1
+                continue
+            if i + ln > len(buf):
+                k = self._complete_frame_after(buf, i + 1)
+                if k < 0:
+                    break                     # wait for the rest of this frame
+                self.bad_frames += 1
+                self.skipped += k - i
+                i = k
+                continue
+            if self._valid(buf, i, ln):
+                out.append(bytes(buf[i:i + ln]))
+                i += ln
+            else:
+                self.bad_frames += 1
+                self.skipped += 1
+                i += 1
+        del buf[:i]
+        if len(buf) > self.max_buffer:      # never hold more than a few frames of a stalled partial
+            self.skipped += len(buf) - self.max_buffer
+            del buf[:len(buf) - self.max_buffer]
+        return out
+
+
 class _Peer:
-    __slots__ = ("parser", "sysid", "compid")
+    __slots__ = ("parser", "stream", "sysid", "compid")
 
     def __init__(self, parser: mavlink.MAVLink) -> None:
         self.parser = parser
+        self.stream = StreamParser()
         self.sysid = 255
         self.compid = 190
 
@@ -225,17 +349,18 @@ class Endpoint:
 
     def _parse(self, peer: _Peer, data: bytes) -> list:
         p = peer.parser
+        st = peer.stream
+        bad_before = st.bad_frames
+        frames = st.feed(data)
+        self.rx_bad += st.bad_frames - bad_before
         # every refused frame counts once in reject_count (a bad signature also in badsig_count)
         before = p.signing.reject_count
-        try:
-            msgs = p.parse_buffer(data) or []
-        except Exception:   # pymavlink raises on some malformed headers even when robust
-            msgs = []
-            self.rx_bad += 1
-        # A datagram carries whole frames: a truncated tail must not poison the next datagram.
-        p.buf = bytearray()
-        p.buf_index = 0
-        p.expected_length = mavlink.HEADER_LEN_V1 + 2
+        msgs = []
+        for f in frames:
+            try:
+                msgs.append(p.decode(bytearray(f)))
+            except Exception:   # signature refused, or a payload pymavlink cannot unpack
+                self.rx_bad += 1
         self.rejected_unsigned += p.signing.reject_count - before
         good = []
         for m in msgs:
