@@ -27,3 +27,102 @@ def test_fast_frames_are_byte_identical_to_pymavlink(make_sim, flavour):
         parsed = mavlink.MAVLink(None).parse_char(got)
         assert parsed is not None and parsed.get_msgId() == mid
     assert fast >= 8
+
+
+# -- the UDP input is a stream ------------------------------------------------------------------------
+import socket  # noqa: E402
+
+from sitl_sim.endpoint import StreamParser  # noqa: E402
+
+
+def _packed():
+    """Frames as a client packs them: MAVLink 2 (short and long), MAVLink 1, signed MAVLink 2."""
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    out = [mavlink.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(mav),
+           mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3).pack(mav),
+           mavlink.MAVLink_mission_item_int_message(1, 1, 7, 6, 16, 0, 1, 0, 0, 0, 0, 473977420, 85455940,
+                                                    120.0, 0).pack(mav)]
+    v1 = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    v1.WIRE_PROTOCOL_VERSION = "1.0"
+    v1.mavlink20 = lambda: False
+    out.append(mavlink.MAVLink_param_request_list_message(1, 1).pack(v1, force_mavlink1=True))
+    signed = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    signed.signing.secret_key = bytes(range(32))
+    signed.signing.sign_outgoing = True
+    out.append(mavlink.MAVLink_command_long_message(1, 1, 511, 0, 33, 1e5, 0, 0, 0, 0, 0).pack(signed))
+    assert out[3][0] == 0xFE and out[4][2] & 1
+    return out
+
+
+def test_stream_parser_reassembles_at_every_split():
+    frames = _packed()
+    data = b"".join(frames)
+    for k in range(len(data) + 1):                      # two pieces, split at every byte offset
+        p = StreamParser()
+        assert p.feed(data[:k]) + p.feed(data[k:]) == frames, k
+    for k in range(1, len(frames[0])):                  # three pieces around the first frame's end
+        p = StreamParser()
+        n0 = len(frames[0])
+        assert p.feed(data[:k]) + p.feed(data[k:n0 + k]) + p.feed(data[n0 + k:]) == frames, k
+    p = StreamParser()                                  # one byte at a time
+    assert [f for b in data for f in p.feed(bytes([b]))] == frames and p.skipped == 0 and not p.buf
+
+
+def test_stream_parser_skips_garbage_between_frames():
+    frames = _packed()
+    bad_crc = bytearray(frames[0])
+    bad_crc[-1] ^= 0xFF
+    junk = [b"hello\x00\xfe", b"\xfd\xff\x00\x00", bytes(bad_crc), frames[2][:-1], b"\xfe\xfd\xfd", b"\x55" * 300]
+    data = b"".join(j + f for j, f in zip(junk, frames)) + b"\xfd\x10"
+    for k in range(0, len(data) + 1, 7):
+        p = StreamParser()
+        assert p.feed(data[:k]) + p.feed(data[k:]) == frames, k
+        assert p.skipped > 50 and p.bad_frames >= 3
+    p = StreamParser()
+    p.feed(b"\xfe\xff" + b"\x00" * 100000)             # a partial never grows the buffer without bound
+    assert len(p.buf) <= p.max_buffer
+
+
+@pytest.mark.sitl
+def test_udp_frames_split_across_datagrams_are_executed(make_sim):
+    """A real autopilot's UDP link is a byte stream: a command split over datagrams (at any byte),
+    byte by byte, or several in one datagram after junk, is executed once and acknowledged."""
+    sim = make_sim([VehicleConfig(home=HOME, airborne=(100.0, 0.0))], lockstep=True)
+    v = sim.vehicles[0]
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.settimeout(2.0)
+    addr = ("127.0.0.1", v.port)
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    rx = mavlink.MAVLink(None)
+
+    def acks(n: int = 1) -> list[int]:
+        """The COMMAND_ACKs answering what was sent (wait for ``n``; n=0: a short look)."""
+        sim.poll()                   # lock-step: the vehicle reads and answers here, synchronously
+        got: list[int] = []
+        raw.settimeout(0.01 if n == 0 else 1.0)
+        while len(got) < max(n, 1):
+            try:
+                data, _ = raw.recvfrom(65535)
+            except socket.timeout:
+                break
+            got += [m.command for m in rx.parse_buffer(data) or [] if m.get_type() == "COMMAND_ACK"]
+        return got
+
+    def frame(cmd: int) -> bytes:    # unknown command ids: each gets its own COMMAND_ACK (UNSUPPORTED)
+        return mavlink.MAVLink_command_long_message(1, 1, cmd, 0, 0, 0, 0, 0, 0, 0, 0).pack(mav)
+
+    length = len(frame(31000))
+    for k in range(1, length):
+        f = frame(31000 + k)
+        raw.sendto(f[:k], addr)
+        assert acks(0) == [], k                          # half a frame is not a command
+        raw.sendto(f[k:], addr)
+        assert acks() == [31000 + k], k
+    f = frame(31500)
+    for b in f:
+        raw.sendto(bytes([b]), addr)
+    assert acks() == [31500]
+    raw.sendto(b"\xfd\xff\x00junk" + frame(31601) + b"\x00\xfe" + frame(31602) + frame(31603)[:9], addr)
+    raw.sendto(frame(31603)[9:], addr)
+    assert acks(3) == [31601, 31602, 31603]
+    raw.close()
