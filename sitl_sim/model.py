@@ -301,7 +301,14 @@ def step(state: AircraftState, params: AircraftParams, cmd: Command, dt: float) 
         phi_c = heading_hold_bank(state, p, cmd.heading_rad)
     else:
         phi_c = 0.0
-    lim = max_bank_for_speed(p, v0) if protect else p._bank_rad
+    lim = p._bank_rad
+    if protect:                   # max_bank_for_speed, inlined: this is the hot path
+        c = STALL_MARGIN * p._vs / v0
+        c *= c
+        if c >= 1.0:
+            lim = 0.0
+        elif math.cos(lim) < c:
+            lim = math.acos(c)
     phi_c = lim if phi_c > lim else -lim if phi_c < -lim else phi_c
     dphi = p._roll_rate_rad * dt
     phi0 = state.bank
@@ -315,12 +322,19 @@ def step(state: AircraftState, params: AircraftParams, cmd: Command, dt: float) 
     if protect:
         v_c = p.min_speed_mps if v_c < p.min_speed_mps else p.max_speed_mps if v_c > p.max_speed_mps else v_c
     a_lim = p.max_accel_mps2
-    vdot_c = clamp(SPEED_GAIN * (v_c - v0), -a_lim, a_lim)
-    h_c = clamp(cmd.climb_mps, -p.max_sink_mps, p.max_climb_mps)
+    vdot_c = SPEED_GAIN * (v_c - v0)
+    vdot_c = a_lim if vdot_c > a_lim else -a_lim if vdot_c < -a_lim else vdot_c
+    h_c = cmd.climb_mps
+    h_c = p.max_climb_mps if h_c > p.max_climb_mps else -p.max_sink_mps if h_c < -p.max_sink_mps else h_c
     if recovering:
         h_c, vdot_c = -p.max_sink_mps, a_lim
-    cos_g0 = math.sqrt(max(1.0 - (h0 / v0) ** 2, 0.0))
-    d0 = drag_to_weight(p, v0, cos_g0 / cos_phi)
+    sg = h0 / v0
+    cos_g0 = math.sqrt(1.0 - sg * sg) if sg * sg < 1.0 else 0.0
+    r2 = p._vmd / v0
+    r2 *= r2
+    par, ind = p._k / r2, p._k * r2          # drag_to_weight = par + ind * n**2, inlined
+    n0 = cos_g0 / cos_phi
+    d0 = par + ind * n0 * n0
     tw = p._tw
     # total energy rate per (V g): climb share x plus acceleration share y
     x, y = h_c / v0, vdot_c / G
@@ -364,7 +378,7 @@ def step(state: AircraftState, params: AircraftParams, cmd: Command, dt: float) 
     h_m = 0.5 * (h0 + h1)
 
     # -- speed from the energy equation; throttle for the energy the pitch loop left to speed
-    d_m = drag_to_weight(p, v0, n_lift)
+    d_m = par + ind * n_lift * n_lift
     if recovering:
         thr = 1.0
     elif cmd.throttle is not None:
