@@ -27,7 +27,7 @@ LAND_SLOPE = math.tan(math.radians(4.0))
 # nearly level; any other contact with the ground is a crash.
 LAND_MAX_SINK_MPS = 3.0
 LAND_MAX_BANK_RAD = math.radians(10.0)
-TAKEOFF_MIN_CLIMB = 0.3       # x max_climb_mps: the takeoff pitch floor while far below the target
+TAKEOFF_MIN_CLIMB = 0.3       # x max_climb_mps: the takeoff pitch floor while below the target
 # Navigation (guidance) runs at 10 Hz like ArduPlane's navigate(); the model integrates every step
 # with the last command held in between.
 NAV_PERIOD_S = 0.1
@@ -500,8 +500,8 @@ class Autopilot:
         alt = self._takeoff_alt
         climb = p.max_climb_mps if s.alt < alt - 10.0 else guidance.climb_for_altitude(s, p, alt)
         cmd = guidance.course_command(s, p, self._takeoff_heading, max(self.target_airspeed, p.cruise_mps), climb)
-        if s.alt < alt - 10.0:    # like a takeoff pitch minimum: never trade the climb-out for speed
-            cmd.climb_min_mps = TAKEOFF_MIN_CLIMB * p.max_climb_mps
+        if climb > 0.0:           # like a takeoff pitch minimum: never trade the climb-out for speed
+            cmd.climb_min_mps = min(TAKEOFF_MIN_CLIMB * p.max_climb_mps, climb)
         done = s.alt >= alt - 1.0
         self.landed_state = C.MAV_LANDED_STATE_TAKEOFF if not done else C.MAV_LANDED_STATE_IN_AIR
         return cmd, done

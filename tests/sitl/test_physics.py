@@ -234,3 +234,22 @@ def test_each_vehicle_flies_its_own_limits(make_sim, link_to):
     assert speeds[0] == pytest.approx(60.0, abs=1.0) and speeds[1] == pytest.approx(40.0, abs=1.0)
     banks = [abs(v.state.bank) for v in sim.vehicles]
     assert banks[1] <= math.radians(25.0) + 1e-9
+
+
+@pytest.mark.sitl
+@pytest.mark.parametrize("alt", [6.0, 50.0])
+def test_takeoff_from_the_ground_climbs_out_without_touching_it_again(make_sim, link_to, alt):
+    """Lift-off happens at the minimum speed, where the pitch loop would trade climb for speed:
+    the takeoff's climb floor keeps it climbing (a sink back onto the runway would be a crash)."""
+    sim = make_sim([VehicleConfig(home=HOME)], lockstep=True)
+    link = link_to(sim)
+    v = sim.vehicles[0]
+    assert link.arm() == C.MAV_RESULT_ACCEPTED
+    assert link.command(C.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, HOME[2] + alt) == C.MAV_RESULT_ACCEPTED
+    lowest_airborne = math.inf
+    for _ in range(60):
+        link.run_for(0.5)
+        if not v.on_ground:
+            lowest_airborne = min(lowest_airborne, v.state.alt)
+    assert not v.crashed and not v.on_ground and abs(v.state.alt - alt) < 2.0
+    assert lowest_airborne >= 0.0
