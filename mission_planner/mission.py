@@ -1,12 +1,16 @@
-"""The one mission model: MAVLink mission items, flavour-independent, and the one conversion
+"""The one mission model: MAVLink mission items, independent of the autopilot family, and the one conversion
 from a planned ENU path to items.
 
 Every writer (``.waypoints``, ``.plan``) and both uploaders (pymavlink, mavsdk) start from a
-``Mission`` and call ``Mission.for_flavour``, which is the only place that knows where home goes:
+``Mission`` and lay it out with the autopilot family's ``Autopilot.layout`` (``autopilots``),
+the only place that knows where home goes:
 
-* ``ardupilot``: item 0 is home (``MAV_CMD_NAV_WAYPOINT`` in ``MAV_FRAME_GLOBAL``, AMSL altitude),
+* ArduPilot: item 0 is home (``MAV_CMD_NAV_WAYPOINT`` in ``MAV_FRAME_GLOBAL``, AMSL altitude),
   the mission proper follows from seq 1 -- what ArduPilot stores and returns on download.
-* ``px4``: no home item; the mission starts at seq 0.
+* PX4: no home item; the mission starts at seq 0.
+
+What the family then *stores* of those items (rounded, dropped params) is its storage model
+(``autopilots/storage.py``).
 
 Items hold exactly what goes on the wire (``MISSION_ITEM_INT``): lat/lon as 1e-7 degree integers
 and params/altitude as float32 values, so a file round trip, an upload/download round trip and a
@@ -37,11 +41,12 @@ from .frames import GeoPoint, LocalFrame, enu_azimuth_to_ned_yaw
 from .world import nearest_threat_is_left
 
 if TYPE_CHECKING:  # only for annotations: the model does not need the threat world
+    from .autopilots import Autopilot
     from .scenario import Scenario
     from .world import World
 
 __all__ = [
-    "MissionItem", "Mission", "FenceCircle", "Flavour", "FLAVOURS", "mission_from_waypoints",
+    "MissionItem", "Mission", "FenceCircle", "mission_from_waypoints",
     "mission_for_scenario", "command_name", "frame_name", "is_known_command", "is_known_frame",
     "has_position",
     "MAV_CMD_NAV_WAYPOINT", "MAV_CMD_NAV_LOITER_UNLIM", "MAV_CMD_NAV_RETURN_TO_LAUNCH",
@@ -66,10 +71,6 @@ MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
 
 #: Frames whose x/y are a latitude/longitude (float frames carry them as 1e-7 ints on the INT wire).
 _GLOBAL_FRAMES = frozenset({0, 3, 5, 6, 10, 11})
-
-Flavour = Literal["ardupilot", "px4"]
-FLAVOURS: tuple[str, ...] = ("ardupilot", "px4")
-
 
 def _mav_enums() -> dict:
     # ardupilotmega includes common and adds ArduPilot's own commands: a file written by
@@ -173,7 +174,7 @@ def _deg_to_e7(deg: float) -> int:
 
 @dataclass(frozen=True)
 class Mission:
-    """A flavour-independent mission: items numbered from 0 with no home item, plus home.
+    """A mission independent of the autopilot family: items numbered from 0, no home item, plus home.
 
     ``home`` is the geodetic point relative altitudes refer to (None when unknown, e.g. a PX4
     download). ``fence`` and ``cruise_mps`` are carried for the ``.plan`` file only.
@@ -185,7 +186,7 @@ class Mission:
     fence: tuple[FenceCircle, ...] = field(default_factory=tuple)
 
     def __post_init__(self) -> None:
-        # Renumber so seq always equals the index; "current" is a per-flavour upload detail.
+        # Renumber so seq always equals the index; "current" is a per-family upload detail.
         object.__setattr__(self, "items", tuple(
             replace(it, seq=i, current=0) for i, it in enumerate(self.items)))
         object.__setattr__(self, "fence", tuple(self.fence))
@@ -199,35 +200,19 @@ class Mission:
         return MissionItem(seq=0, frame=MAV_FRAME_GLOBAL, command=MAV_CMD_NAV_WAYPOINT, current=0,
                            autocontinue=1, x=_deg_to_e7(h.lat), y=_deg_to_e7(h.lon), z=h.alt)
 
-    def for_flavour(self, flavour: str) -> list[MissionItem]:
-        """The items to upload or write for ``flavour``: seq 0..n-1 and exactly one current=1.
-
-        ``ardupilot``: home at seq 0 (current=1, as Mission Planner and MAVProxy write it);
-        ``px4``: no home item, the first item is current.
-        """
-        if flavour == "ardupilot":
-            items = [self.home_item()] + [replace(it, seq=i + 1) for i, it in enumerate(self.items)]
-        elif flavour == "px4":
-            items = list(self.items)
-        else:
-            raise ValueError(f"unknown flavour {flavour!r} (expected one of {', '.join(FLAVOURS)})")
-        return [replace(it, current=1 if i == 0 else 0) for i, it in enumerate(items)]
+    def for_flavour(self, autopilot: "str | Autopilot") -> list[MissionItem]:
+        """The items to upload or write for ``autopilot`` (an ``Autopilot`` or its name):
+        ``autopilot.layout(self)``. Kept as a shorthand: many callers (tests, tools) use it."""
+        from .autopilots import by_name
+        return by_name(autopilot).layout(self)
 
     @classmethod
-    def from_flavour(cls, items: Sequence[MissionItem], flavour: str, *,
+    def from_flavour(cls, items: Sequence[MissionItem], autopilot: "str | Autopilot", *,
                      cruise_mps: float | None = None,
                      fence: Iterable[FenceCircle] = (), home: GeoPoint | None = None) -> "Mission":
-        """Inverse of ``for_flavour``: for ``ardupilot`` item 0 becomes ``home`` (all-zero = unknown)."""
-        items = list(items)
-        if flavour == "ardupilot":
-            if items:
-                h = items[0]
-                if (h.x, h.y, h.z) != (0, 0, 0.0):
-                    home = GeoPoint(h.lat, h.lon, h.z)
-                items = items[1:]
-        elif flavour != "px4":
-            raise ValueError(f"unknown flavour {flavour!r} (expected one of {', '.join(FLAVOURS)})")
-        return cls(tuple(items), home=home, cruise_mps=cruise_mps, fence=tuple(fence))
+        """Inverse of ``for_flavour``: ``autopilot.unlayout(items, ...)``."""
+        from .autopilots import by_name
+        return by_name(autopilot).unlayout(items, cruise_mps=cruise_mps, fence=fence, home=home)
 
     def positions(self) -> list[tuple[int, float, float, float]]:
         """(seq, lat, lon, z) of every item that has a position (for drawing and checks)."""

@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
@@ -30,18 +30,26 @@ from .atomic import write_text_atomic
 from .errors import InputError
 from .frames import GeoPoint
 from .mission import (FenceCircle, Mission, MissionItem, has_position, is_known_command,
-                      is_known_frame)
+                      is_known_frame, mission_for_scenario)
+
+if TYPE_CHECKING:
+    from .autopilots import Autopilot
 
 __all__ = [
     "read_mission", "write_mission", "read_waypoints", "write_waypoints", "read_plan",
-    "write_plan", "waypoints_text", "plan_text", "MISSION_SUFFIXES",
+    "write_plan", "waypoints_text", "plan_text", "MISSION_SUFFIXES", "PLAN_WRITERS",
+    "write_plan_mission",
 ]
 
 WPL_HEADER = "QGC WPL 110"
 WPL_COLUMNS = "INDEX CURRENT FRAME COMMAND P1 P2 P3 P4 LAT LON ALT AUTOCONTINUE"
 MISSION_SUFFIXES = (".waypoints", ".plan")
 _MAV_TYPE_FIXED_WING = 1
-_FIRMWARE = {"px4": 12, "ardupilot": 3}     # MAV_AUTOPILOT numbers QGC stores in firmwareType
+
+
+def _ardupilot() -> "Autopilot":
+    from .autopilots import ArduPilot
+    return ArduPilot()
 
 
 # ------------------------------------------------------------------ number formatting
@@ -69,7 +77,7 @@ def _xy_text(item: MissionItem, v: int) -> str:
 def waypoints_text(mission: Mission) -> str:
     """The QGC WPL 110 text of ``mission`` (ArduPilot layout: home at row 0)."""
     lines = [WPL_HEADER]
-    for it in mission.for_flavour("ardupilot"):
+    for it in _ardupilot().layout(mission):
         cols = [str(it.seq), str(it.current), str(it.frame), str(it.command),
                 *(_f32_text(p) for p in it.params),
                 _xy_text(it, it.x), _xy_text(it, it.y), _f32_text(it.z), str(it.autocontinue)]
@@ -164,7 +172,7 @@ def _parse_waypoints(text: str, src: str) -> Mission:
     if not items:
         raise InputError("no home row: a QGC WPL 110 mission has at least row 0 (home)",
                          file=src, line=first + 1)
-    return Mission.from_flavour(items, "ardupilot")
+    return _ardupilot().unlayout(items)
 
 
 def read_waypoints(path: str | Path) -> Mission:
@@ -177,11 +185,14 @@ def _num_or_null(v: float) -> float | None:
     return None if math.isnan(v) else v
 
 
-def plan_text(mission: Mission, *, firmware: str = "px4") -> str:
+def plan_text(mission: Mission, *, firmware: "str | Autopilot" = "px4") -> str:
     """QGroundControl ``.plan`` JSON of ``mission`` (items without home, fence, cruise speed).
 
-    ``firmware`` only sets ``firmwareType`` (which QGroundControl uses to place home on upload).
+    ``firmware`` (an ``Autopilot`` or its name) only sets ``firmwareType``, the MAV_AUTOPILOT
+    number QGroundControl uses to place home on upload.
     """
+    from .autopilots import by_name
+    firmware_type = by_name(firmware).mav_autopilot
     items = []
     for it in mission.items:
         if has_position(it.frame):
@@ -208,7 +219,7 @@ def plan_text(mission: Mission, *, firmware: str = "px4") -> str:
         "groundStation": "QGroundControl",
         "mission": {
             "version": 2,
-            "firmwareType": _FIRMWARE.get(firmware, 0),
+            "firmwareType": firmware_type,
             "vehicleType": _MAV_TYPE_FIXED_WING,
             "cruiseSpeed": mission.cruise_mps if mission.cruise_mps is not None else 0,
             "hoverSpeed": 0,
@@ -227,7 +238,7 @@ def plan_text(mission: Mission, *, firmware: str = "px4") -> str:
     return json.dumps(doc, indent=4) + "\n"
 
 
-def write_plan(mission: Mission, path: str | Path, *, firmware: str = "px4") -> None:
+def write_plan(mission: Mission, path: str | Path, *, firmware: "str | Autopilot" = "px4") -> None:
     """Write a QGroundControl ``.plan`` atomically."""
     write_text_atomic(path, plan_text(mission, firmware=firmware))
 
@@ -359,7 +370,8 @@ def read_mission(path: str | Path) -> Mission:
     return _parse_waypoints(text, src)
 
 
-def write_mission(mission: Mission, path: str | Path, *, firmware: str = "px4") -> None:
+def write_mission(mission: Mission, path: str | Path, *,
+                  firmware: "str | Autopilot" = "px4") -> None:
     """Write ``mission`` as ``.waypoints`` or ``.plan`` by the file's suffix."""
     suffix = Path(path).suffix.lower()
     if suffix == ".waypoints":
@@ -369,3 +381,14 @@ def write_mission(mission: Mission, path: str | Path, *, firmware: str = "px4") 
     else:
         raise InputError(f"unknown mission file type {suffix or '(none)'!r} "
                          f"(use {' or '.join(MISSION_SUFFIXES)})", file=str(path))
+
+
+# ------------------------------------------------------------------ plan -o FILE.waypoints|.plan
+def write_plan_mission(plan, scenario, path: str | Path) -> None:
+    """``plan`` command writer: the plan's waypoints as the scenario's mission file."""
+    write_mission(mission_for_scenario(plan.waypoints, scenario), path)
+
+
+#: Mission formats of ``mission-planner plan -o FILE``: suffix -> writer(plan, scenario, path).
+PLAN_WRITERS: dict[str, Callable[[Any, Any, Path], None]] = {
+    suffix: write_plan_mission for suffix in MISSION_SUFFIXES}

@@ -6,8 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from mission_planner.commands.mission_cmd import (BUNDLE_ITERATIONS, BUNDLE_SEED, MISSIONS_DIR,
-                                                  bundled_mission_texts)
+from mission_planner.bundle import (BUNDLE_ITERATIONS, BUNDLE_SEED, MISSIONS_DIR,
+                                   bundled_mission_texts)
 from mission_planner.mission_files import read_mission
 
 BIN = Path(sys.executable).parent

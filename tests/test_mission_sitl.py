@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import sitl_sim
-from mission_planner.commands.mission_cmd import upload_file
+from mission_planner.mavlink.session import upload_file
 from mission_planner.errors import LinkError, MissionPlannerError
 from mission_planner.frames import GeoPoint, LocalFrame, enu_azimuth_to_ned_yaw
 from mission_planner.mavlink.link import connect_pymavlink, wait_heartbeat
@@ -104,7 +104,7 @@ def test_bundled_missions_upload_verify_and_fly_in_auto():
     with sim:
         for i, (n, path, via, flavour, m, _) in enumerate(cases):
             mission, got, used = upload_file(path, _url(sim, i), via=via, timeout=10)
-            assert used == flavour
+            assert used.name == flavour
             expected = m.for_flavour(flavour)
             assert differences(expected, got, home_at_seq0=flavour == "ardupilot") == []
             assert differences(expected, _held(sim, i), home_at_seq0=flavour == "ardupilot") == []
@@ -181,7 +181,7 @@ def test_cli_flavour_override_and_sysid(two_flavours):
     m = read_mission(MISSIONS / "scenario1.plan")
     # --flavour ardupilot against the PX4-flavoured vehicle: home item uploaded at seq 0
     _, got, used = upload_file(MISSIONS / "scenario1.plan", _url(sim, 0), flavour="ardupilot", sysid=1)
-    assert used == "ardupilot" and len(got) == len(m) + 1
+    assert used.name == "ardupilot" and len(got) == len(m) + 1
     with pytest.raises(LinkError, match="no HEARTBEAT from system 7"):
         upload_file(MISSIONS / "scenario1.plan", _url(sim, 0), sysid=7, timeout=1.0)
 

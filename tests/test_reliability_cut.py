@@ -20,7 +20,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from udp_relay import UdpRelay  # noqa: E402
 
-from mission_planner.commands.mission_cmd import upload_file  # noqa: E402
+from mission_planner.mavlink.session import upload_file  # noqa: E402
 from mission_planner.frames import GeoPoint, LocalFrame  # noqa: E402
 from mission_planner.mavlink.link import connect_pymavlink, wait_heartbeat  # noqa: E402
 from mission_planner.mavlink.mission_transfer import differences  # noqa: E402

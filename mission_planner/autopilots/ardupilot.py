@@ -23,3 +23,10 @@ class ArduPilot(Autopilot):
 
     def in_mode(self, custom_mode: int, mode: str) -> bool:
         return mode in self.modes and custom_mode == self.modes[mode]
+
+    # ------------------------------------------------------------------ storage model
+    @property
+    def storage(self):
+        """What this family stores of a mission (measured; autopilots/storage.py)."""
+        from .storage import ARDUPILOT_STORAGE
+        return ARDUPILOT_STORAGE

@@ -9,6 +9,7 @@ from ..mission import MissionItem
 if TYPE_CHECKING:
     from ..frames import GeoPoint
     from ..mission import FenceCircle, Mission
+    from .storage import Refusal, StorageModel
 
 #: A mode as the family numbers it: ArduPilot a custom mode number, PX4 (main, sub).
 ModeTarget = Union[int, tuple[int, int]]
@@ -28,6 +29,9 @@ class Autopilot:
 
     def __repr__(self) -> str:
         return f"<autopilot {self.name}>"
+
+    def __str__(self) -> str:
+        return self.name
 
     def __eq__(self, other: object) -> bool:
         return isinstance(other, Autopilot) and other.name == self.name
@@ -83,3 +87,19 @@ class Autopilot:
                 home = GeoPoint(h.lat, h.lon, h.z)
             items = items[1:]
         return Mission(tuple(items), home=home, cruise_mps=cruise_mps, fence=tuple(fence))
+
+    # ------------------------------------------------------------------ storage model
+    # (what the family stores of a mission it accepts: autopilots/storage.py)
+    @property
+    def storage(self) -> "StorageModel":
+        """This family's storage table."""
+        raise NotImplementedError
+
+    def normalise(self, items: Sequence[MissionItem],
+                  vehicle_home: "tuple[float, float, float] | None" = None) -> list[MissionItem]:
+        """The items (laid out for this family) as the vehicle will report them on download."""
+        return self.storage.normalise(items, vehicle_home)
+
+    def refusal(self, items: Sequence[MissionItem]) -> "Refusal | None":
+        """Why this family would refuse ``items`` (a ``Refusal``: MAV_MISSION_RESULT, item), or None."""
+        return self.storage.refusal(items)

@@ -30,3 +30,10 @@ class PX4(Autopilot):
         cm_main, cm_sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
         # sub 0: any sub mode of that main mode (OFFBOARD has none)
         return cm_main == main and (sub == 0 or cm_sub == sub)
+
+    # ------------------------------------------------------------------ storage model
+    @property
+    def storage(self):
+        """What this family stores of a mission (measured; autopilots/storage.py)."""
+        from .storage import PX4_STORAGE
+        return PX4_STORAGE

@@ -1,7 +1,7 @@
 """`mission-planner plan SCENARIO -o OUT`: plan the leader's path; OUT's extension picks the format.
 
-Writers live in ``WRITERS`` (extension -> function(plan, scenario, path)); another module adds a
-format with one entry (``register_writer(".waypoints", fn)``). Every writer writes atomically,
+Writers live in ``WRITERS`` (extension -> function(plan, scenario, path)): ``.json`` and ``.png``
+here, the mission formats from ``mission_files.PLAN_WRITERS``. Every writer writes atomically,
 and nothing is written when planning fails (exit 3) or the input is bad (exit 2).
 """
 from __future__ import annotations
@@ -13,9 +13,10 @@ from typing import Callable
 
 from ..atomic import write_text_atomic
 from ..errors import InputError
+from ..mission_files import PLAN_WRITERS
 from ..scenario import Scenario, load_scenario
 
-__all__ = ["register", "WRITERS", "register_writer", "write_plan"]
+__all__ = ["register", "WRITERS", "write_plan"]
 
 Writer = Callable[["object", Scenario, Path], None]
 
@@ -41,12 +42,7 @@ def _write_png(plan, scenario: Scenario, path: Path) -> None:
     save_figure(fig, path)
 
 
-WRITERS: dict[str, Writer] = {".json": _write_json, ".png": _write_png}
-
-
-def register_writer(ext: str, fn: Writer) -> None:
-    """Add an output format for ``plan -o FILE.ext``."""
-    WRITERS[ext.lower()] = fn
+WRITERS: dict[str, Writer] = {".json": _write_json, ".png": _write_png, **PLAN_WRITERS}
 
 
 def write_plan(plan, scenario: Scenario, path: str | Path) -> None:

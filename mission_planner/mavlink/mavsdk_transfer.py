@@ -11,9 +11,11 @@ import asyncio
 import time
 from typing import Callable, Sequence
 
-from ..errors import LinkError, VehicleError
+from ..autopilots import Autopilot, for_autopilot_id
+from ..errors import LinkError
 from ..mission import MissionItem
 from .link import parse_url
+from .mission_transfer import MissionRejected
 
 __all__ = ["MavsdkMissionClient", "to_mavsdk_items", "from_mavsdk_items"]
 
@@ -21,6 +23,11 @@ Progress = Callable[[str], None]
 
 # MissionRawResult names that mean the link, not the vehicle, failed (retried like a timeout).
 _LINK_RESULTS = {"TIMEOUT", "NO_SYSTEM", "TRANSFER_CANCELLED", "BUSY"}
+# MissionRawResult names -> the MAV_MISSION_RESULT MAVSDK mapped them from (where one is meant)
+_MISSION_RESULTS = {"TOO_MANY_MISSION_ITEMS": 4, "UNSUPPORTED": 3, "INVALID_ARGUMENT": 5,
+                    "DENIED": 14}
+# mavsdk's Autopilot enum names -> MAV_AUTOPILOT numbers (ARDUPILOTMEGA, PX4)
+_MAV_AUTOPILOT = {"ARDUPILOT": 3, "PX4": 12}
 
 
 _logs_quiet = False
@@ -70,7 +77,7 @@ class MavsdkMissionClient:
         self.sysid = sysid
         self.timeout = timeout
         self.progress = progress or (lambda s: None)
-        self.flavour: str | None = None
+        self.autopilot: Autopilot | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._sdk = None
         self._mission = None
@@ -106,7 +113,6 @@ class MavsdkMissionClient:
     async def _connect(self) -> None:
         from mavsdk.asyncio.mavsdk import Configuration, Mavsdk
         from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
-        from mavsdk.autopilot import Autopilot
         from mavsdk.component_type import ComponentType
 
         _quiet_mavsdk_logs()
@@ -119,7 +125,8 @@ class MavsdkMissionClient:
         system = await self._find_system()
         self._mission = MissionRawAsync(system)
         ap = await system.autopilot_type()
-        self.flavour = {Autopilot.ARDUPILOT: "ardupilot", Autopilot.PX4: "px4"}.get(ap)
+        # an autopilot MAVSDK does not name: generic, which uses the PX4 layout (as MAVSDK does)
+        self.autopilot = for_autopilot_id(_MAV_AUTOPILOT.get(ap.name, 0))
         self.sysid = await system.get_system_id()
         self.progress(f"mavsdk: connected to system {self.sysid} ({ap.name}) at {url}")
 
@@ -145,10 +152,11 @@ class MavsdkMissionClient:
         name = getattr(getattr(e, "result", None), "name", str(e))
         if name in _LINK_RESULTS:
             return LinkError(f"mavsdk {what} from system {self.sysid} at {self.endpoint} failed: {name}")
-        return VehicleError(f"mavsdk {what}: vehicle rejected the mission: {name}")
+        return MissionRejected(f"mavsdk {what}: vehicle rejected the mission: {name}",
+                               _MISSION_RESULTS.get(name))
 
     def upload(self, items: Sequence[MissionItem]) -> None:
-        """Upload items (already in the vehicle's flavour, seq 0..n-1, one current)."""
+        """Upload items (laid out for the vehicle's family, seq 0..n-1, one current)."""
         from mavsdk.plugins.mission_raw import MissionRawError
         self.progress(f"upload: {len(items)} items via mavsdk")
         try:

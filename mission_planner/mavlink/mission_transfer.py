@@ -30,9 +30,13 @@ Upload (https://mavlink.io/en/services/mission.html)::
 Download: MISSION_REQUEST_LIST -> MISSION_COUNT -> for each seq MISSION_REQUEST_INT(seq) ->
 MISSION_ITEM_INT(seq) (resent on timeout, same bounds) -> our MISSION_ACK(ACCEPTED).
 
-``upload_and_verify`` wraps either client (this one or ``mavsdk_transfer``'s): upload, download,
-compare item by item; a step that times out is tried again up to ``attempts`` times, a rejection
-is not. It returns only when the vehicle holds exactly the mission.
+``upload_and_verify`` wraps either client (this one or ``mavsdk_transfer``'s): refuse
+client-side what the autopilot family would refuse (nothing sent), upload, download, compare
+item by item with what the family stores of the items (its storage model,
+``autopilots/storage.py``; float32 comparisons); a step that times out is tried again up to
+``attempts`` times, a rejection is not -- except MAV_MISSION_NO_SPACE right after boot, which
+ArduPlane answers while its mission storage is not ready yet (retried for ``boot_patience_s``).
+It returns only when the vehicle holds what the model predicts.
 """
 from __future__ import annotations
 
@@ -48,12 +52,14 @@ from ..mission import (MAV_CMD_NAV_WAYPOINT, MissionItem, command_name, frame_na
 
 __all__ = [
     "TransferConfig", "PymavlinkMissionClient", "MissionClient", "MissionMismatch", "UploadUnconfirmed",
+    "MissionRejected", "MissionRefused",
     "upload", "download", "differences", "verify", "upload_and_verify", "mission_result_name",
 ]
 
 Progress = Callable[[str], None]
 
 MAV_MISSION_ACCEPTED = 0
+MAV_MISSION_NO_SPACE = 4
 MAV_MISSION_INVALID_SEQUENCE = 13
 MAV_MISSION_OPERATION_CANCELLED = 15
 MAV_MISSION_TYPE_MISSION = 0
@@ -85,6 +91,23 @@ def mission_result_name(code: int) -> str:
 
 class UploadUnconfirmed(LinkError):
     """Every item was sent but the final MISSION_ACK never came: only a download can tell."""
+
+
+class MissionRejected(VehicleError):
+    """The vehicle answered an upload with an error MISSION_ACK (``code``: MAV_MISSION_RESULT)."""
+
+    def __init__(self, message: str, code: int | None = None) -> None:
+        self.code = code
+        super().__init__(message)
+
+
+class MissionRefused(VehicleError):
+    """The autopilot family would refuse the mission (storage model): nothing was sent."""
+
+    def __init__(self, autopilot, refusal) -> None:
+        self.refusal = refusal
+        super().__init__(f"{autopilot.name} refuses this mission: {refusal}; nothing was sent, "
+                         f"the vehicle's mission is unchanged")
 
 
 class MissionMismatch(VehicleError):
@@ -216,7 +239,7 @@ class PymavlinkMissionClient:
 
     # -- upload
     def upload(self, items: Sequence[MissionItem]) -> None:
-        """Upload ``items`` (seq 0..n-1, already in the vehicle's flavour). Raises on failure."""
+        """Upload ``items`` (seq 0..n-1, laid out for the vehicle's family). Raises on failure."""
         items = list(items)
         for i, it in enumerate(items):
             if it.seq != i:
@@ -275,11 +298,11 @@ class PymavlinkMissionClient:
                     raise LinkError(f"upload to {self._where()} cancelled by the vehicle ({name}) "
                                     f"after {highest + 1} of {n} items")
                 if last_sent is None:
-                    raise VehicleError(f"vehicle rejected the mission ({n} items): {name}")
+                    raise MissionRejected(f"vehicle rejected the mission ({n} items): {name}", m.type)
                 it = items[last_sent]
-                raise VehicleError(f"vehicle rejected item {last_sent}: {name} (item {last_sent} "
-                                   f"is {command_name(it.command)} in {frame_name(it.frame)}; "
-                                   f"{last_sent} of {n} items were accepted before it)")
+                raise MissionRejected(f"vehicle rejected item {last_sent}: {name} (item {last_sent} "
+                                      f"is {command_name(it.command)} in {frame_name(it.frame)}; "
+                                      f"{last_sent} of {n} items were accepted before it)", m.type)
             seq = m.seq
             if not 0 <= seq < n:
                 self.progress(f"upload: ignoring a request for item {seq} (mission has {n})")
@@ -330,7 +353,7 @@ class PymavlinkMissionClient:
                 return m
 
     def download(self) -> list[MissionItem]:
-        """Download the vehicle's mission items (its flavour: ArduPilot's include home at 0)."""
+        """Download the vehicle's mission items (its layout: ArduPilot's include home at 0)."""
         ts, tc, mav = self.target_system, self.target_component, self.conn.mav
         self._drain()
         cm = self._exchange(lambda: mav.mission_request_list_send(ts, tc, mission_type=0),
@@ -375,18 +398,34 @@ class MissionClient(Protocol):
 
 
 def upload_and_verify(client: MissionClient, items: Sequence[MissionItem], *,
-                      home_at_seq0: bool = False, attempts: int = 3,
-                      progress: Progress | None = None) -> list[MissionItem]:
-    """Upload, download, verify; return the downloaded items only when they match exactly.
+                      autopilot=None, home_at_seq0: bool = False, attempts: int = 3,
+                      boot_patience_s: float = 15.0, progress: Progress | None = None,
+                      sleep: Callable[[float], None] = time.sleep) -> list[MissionItem]:
+    """Upload, download, verify; return the downloaded items only when they match.
+
+    With ``autopilot`` (an ``autopilots.Autopilot``): ``autopilot.refusal(items)`` first (a
+    ``MissionRefused`` before anything is sent), and the download is compared with
+    ``autopilot.normalise(items)`` -- what the family stores -- with its home rule; without it,
+    with the items themselves (``home_at_seq0`` as given).
 
     A step that times out (``LinkError``) is tried again, up to ``attempts`` times each; an
     upload whose final ACK was lost is judged by the download; a mismatch re-runs the upload
-    (within the same ``attempts``); a rejection (``VehicleError``) is final. The last error is raised when attempts run out.
+    (within the same ``attempts``); a rejection (``VehicleError``) is final, except
+    MAV_MISSION_NO_SPACE, retried once a second for ``boot_patience_s`` (a vehicle still
+    booting). The last error is raised when attempts run out.
     """
     say = progress or (lambda s: None)
     items = list(items)
+    expected = items
+    if autopilot is not None:
+        refusal = autopilot.refusal(items)
+        if refusal is not None:
+            raise MissionRefused(autopilot, refusal)
+        expected = autopilot.normalise(items)
+        home_at_seq0 = autopilot.home_at_seq0
     uploads = downloads = 0
     uploaded = False
+    no_space_since: float | None = None
     while True:
         try:
             if not uploaded:
@@ -398,9 +437,21 @@ def upload_and_verify(client: MissionClient, items: Sequence[MissionItem], *,
                 uploaded = True
             downloads += 1
             got = client.download()
-            verify(items, got, home_at_seq0=home_at_seq0)
-            say(f"verify: vehicle holds all {len(items)} items exactly")
+            verify(expected, got, home_at_seq0=home_at_seq0)
+            what = "exactly" if expected is items else "as its storage model predicts"
+            say(f"verify: vehicle holds all {len(items)} items {what}")
             return got
+        except MissionRejected as e:
+            if e.code != MAV_MISSION_NO_SPACE:
+                raise
+            now = time.monotonic()
+            no_space_since = now if no_space_since is None else no_space_since
+            if now - no_space_since >= boot_patience_s:
+                raise MissionRejected(f"{e} (still after {boot_patience_s:g} s: the mission may be "
+                                      f"too large for the vehicle)", e.code) from None
+            say(f"{e}; the vehicle may still be booting, trying again in 1 s")
+            uploads -= 1          # not a failed attempt: the vehicle was not ready
+            sleep(1.0)
         except LinkError as e:
             tries = downloads if uploaded else uploads
             if tries >= attempts:
