@@ -13,6 +13,63 @@ from pymavlink.dialects.v20 import common as mavlink
 MODES = ("MANUAL", "CRUISE", "TAKEOFF", "AUTO", "GUIDED", "LOITER", "RTL")
 
 
+@dataclass(frozen=True)
+class MissionStorage:
+    """What the autopilot keeps of a mission item it accepts, as measured on the real ones
+    (ArduPlane 4.7-dev, PX4 1.16-dev SITL: upload, download; docs/real-autopilots/missions.md).
+
+    ``params``: command -> four letters, one per param1..4 (absent: all kept)::
+
+        k kept (float32)   0 dropped (reads 0)       i integer (toward zero)
+        b 0..255 integer   w 0..65535 integer         s only the sign (-1 | 1)
+        f a 0/1 flag (>0)  t LOITER_TURNS radius (m to 255, then tens of m)
+        y a yaw kept in float32 radians (degrees -> radians -> degrees)
+    """
+
+    params: dict[int, str]
+    location_commands: frozenset[int]      # stored with a position (their frame is mapped)
+    frames: dict[int, int]                 # frame sent -> frame reported (location commands)
+    positionless_frame: int | None         # frame reported for the others (None: as sent)
+    zero_positionless: bool                # ... with x, y, z reported 0
+    alt_cm: bool                           # altitude kept in whole centimetres (truncated)
+    autocontinue_always_1: bool
+    refused: dict[int, int]                # command -> MAV_MISSION_RESULT (whole mission refused)
+    nan_checked: bool                      # NaN params refused (MAV_MISSION_INVALID_PARAMn) ...
+    nan_ok: dict[int, str]                 # ... except these ("4": param4 may be NaN)
+    jump_checked: bool                     # DO_JUMP past the mission's end: MAV_MISSION_ERROR
+    fence_params: str                      # fence items (mission_type FENCE), same letters
+    fence_frame: int | None
+    fence_autocontinue: int
+    boot_no_space_s: float                 # uploads this soon after boot: MAV_MISSION_NO_SPACE
+    accepted: frozenset[int] = frozenset()  # commands stored; any other: MAV_MISSION_UNSUPPORTED
+
+
+def _cmds(*names: str) -> frozenset[int]:
+    return frozenset(getattr(mavlink, "MAV_CMD_" + n) for n in names if hasattr(mavlink, "MAV_CMD_" + n))
+
+
+# Commands each family stores in a mission (ArduPlane: the cases of its mission-item conversion;
+# PX4: the ones measured accepted plus its VTOL/camera/ROI items); the SITL flies the navigation
+# ones it knows and skips the others, as the real ones skip what the airframe cannot do.
+_AP_ACCEPTED = _cmds(
+    "NAV_WAYPOINT", "NAV_LOITER_UNLIM", "NAV_LOITER_TURNS", "NAV_LOITER_TIME", "NAV_RETURN_TO_LAUNCH",
+    "NAV_LAND", "NAV_TAKEOFF", "NAV_CONTINUE_AND_CHANGE_ALT", "NAV_LOITER_TO_ALT", "NAV_SPLINE_WAYPOINT",
+    "NAV_GUIDED_ENABLE", "NAV_DELAY", "CONDITION_DELAY", "CONDITION_DISTANCE", "CONDITION_YAW",
+    "DO_SET_MODE", "DO_JUMP", "DO_CHANGE_SPEED", "DO_SET_HOME", "DO_SET_RELAY", "DO_REPEAT_RELAY",
+    "DO_SET_SERVO", "DO_REPEAT_SERVO", "DO_LAND_START", "DO_GO_AROUND", "DO_SET_ROI",
+    "DO_DIGICAM_CONFIGURE", "DO_DIGICAM_CONTROL", "DO_MOUNT_CONTROL", "DO_SET_CAM_TRIGG_DIST",
+    "DO_FENCE_ENABLE", "DO_PARACHUTE", "DO_INVERTED_FLIGHT", "DO_GRIPPER", "DO_GUIDED_LIMITS",
+    "DO_AUTOTUNE_ENABLE", "NAV_ALTITUDE_WAIT", "NAV_VTOL_TAKEOFF", "NAV_VTOL_LAND",
+    "DO_VTOL_TRANSITION", "DO_SET_REVERSE", "DO_ENGINE_CONTROL", "NAV_PAYLOAD_PLACE",
+    "NAV_SET_YAW_SPEED", "DO_WINCH", "DO_SET_RESUME_REPEAT_DIST")
+_PX4_ACCEPTED = _cmds(
+    "NAV_WAYPOINT", "NAV_LOITER_UNLIM", "NAV_LOITER_TIME", "NAV_RETURN_TO_LAUNCH", "NAV_LAND",
+    "NAV_TAKEOFF", "NAV_LOITER_TO_ALT", "NAV_DELAY", "NAV_VTOL_TAKEOFF", "NAV_VTOL_LAND",
+    "CONDITION_DELAY", "DO_JUMP", "DO_CHANGE_SPEED", "DO_SET_HOME", "DO_VTOL_TRANSITION",
+    "DO_SET_ROI_LOCATION", "DO_SET_ROI_NONE", "DO_DIGICAM_CONTROL", "DO_SET_CAM_TRIGG_DIST",
+    "IMAGE_START_CAPTURE", "IMAGE_STOP_CAPTURE")
+
+
 def _px4(main: int, sub: int = 0) -> int:
     return (main << 16) | (sub << 24)
 
@@ -38,6 +95,8 @@ class Flavour:
     flight_sw_version: int
     params: dict[str, str] = field(default_factory=dict)  # logical key -> this flavour's param name
     int_params: frozenset[str] = frozenset()               # logical keys that are integer params
+    mission_storage: MissionStorage | None = None          # None: items kept exactly as sent
+    gps_ready_s: float = 0.0                               # measured default of VehicleConfig
 
     def decode_custom_mode(self, custom_mode: int) -> str | None:
         """Internal mode for a HEARTBEAT/SET_MODE custom_mode, None if unknown."""
@@ -75,6 +134,67 @@ _CAPS = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CA
          | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
          | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
 
+_C = mavlink
+_PX4_STORAGE = MissionStorage(
+    params={_C.MAV_CMD_NAV_TAKEOFF: "0kky", _C.MAV_CMD_NAV_WAYPOINT: "kk0y",
+            _C.MAV_CMD_NAV_LOITER_UNLIM: "kkky", _C.MAV_CMD_NAV_LAND: "0kky"},
+    location_commands=frozenset({_C.MAV_CMD_NAV_WAYPOINT, _C.MAV_CMD_NAV_LOITER_UNLIM,
+                                 _C.MAV_CMD_NAV_LOITER_TIME, _C.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+                                 _C.MAV_CMD_NAV_LAND, _C.MAV_CMD_NAV_TAKEOFF,
+                                 _C.MAV_CMD_NAV_LOITER_TO_ALT}),
+    frames={_C.MAV_FRAME_GLOBAL: _C.MAV_FRAME_GLOBAL_INT,
+            _C.MAV_FRAME_GLOBAL_RELATIVE_ALT: _C.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+            _C.MAV_FRAME_GLOBAL_TERRAIN_ALT: _C.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT},
+    positionless_frame=None,
+    zero_positionless=False,
+    alt_cm=False,
+    autocontinue_always_1=False,
+    refused={_C.MAV_CMD_NAV_LOITER_TURNS: _C.MAV_MISSION_UNSUPPORTED,
+             _C.MAV_CMD_DO_SET_SERVO: _C.MAV_MISSION_UNSUPPORTED,
+             _C.MAV_CMD_DO_LAND_START: _C.MAV_MISSION_UNSUPPORTED},
+    nan_checked=False,
+    nan_ok={},
+    jump_checked=False,
+    fence_params="k000",
+    fence_frame=None,
+    fence_autocontinue=0,
+    boot_no_space_s=0.0,
+    accepted=_PX4_ACCEPTED,
+)
+
+_AP_STORAGE = MissionStorage(
+    params={_C.MAV_CMD_NAV_WAYPOINT: "0bb0", _C.MAV_CMD_NAV_LOITER_UNLIM: "00i0",
+            _C.MAV_CMD_NAV_LOITER_TURNS: "b0tf", _C.MAV_CMD_NAV_LOITER_TIME: "w0sf",
+            _C.MAV_CMD_NAV_RETURN_TO_LAUNCH: "0000", _C.MAV_CMD_NAV_LAND: "w00s",
+            _C.MAV_CMD_NAV_TAKEOFF: "w000", _C.MAV_CMD_NAV_LOITER_TO_ALT: "0i0f",
+            _C.MAV_CMD_NAV_DELAY: "kkkk", _C.MAV_CMD_CONDITION_DELAY: "k000",
+            _C.MAV_CMD_DO_JUMP: "wi00", _C.MAV_CMD_DO_CHANGE_SPEED: "bkk0",
+            _C.MAV_CMD_DO_SET_SERVO: "bw00", _C.MAV_CMD_DO_LAND_START: "0000"},
+    location_commands=frozenset({_C.MAV_CMD_NAV_WAYPOINT, _C.MAV_CMD_NAV_LOITER_UNLIM,
+                                 _C.MAV_CMD_NAV_LOITER_TURNS, _C.MAV_CMD_NAV_LOITER_TIME,
+                                 _C.MAV_CMD_NAV_RETURN_TO_LAUNCH, _C.MAV_CMD_NAV_LAND,
+                                 _C.MAV_CMD_NAV_TAKEOFF, _C.MAV_CMD_NAV_LOITER_TO_ALT,
+                                 _C.MAV_CMD_DO_LAND_START, _C.MAV_CMD_NAV_CONTINUE_AND_CHANGE_ALT,
+                                 _C.MAV_CMD_NAV_SPLINE_WAYPOINT, _C.MAV_CMD_DO_SET_HOME,
+                                 _C.MAV_CMD_DO_SET_ROI}),
+    frames={_C.MAV_FRAME_MISSION: _C.MAV_FRAME_GLOBAL, _C.MAV_FRAME_GLOBAL_INT: _C.MAV_FRAME_GLOBAL,
+            _C.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: _C.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+            _C.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT: _C.MAV_FRAME_GLOBAL_TERRAIN_ALT},
+    positionless_frame=_C.MAV_FRAME_GLOBAL,
+    zero_positionless=True,
+    alt_cm=True,
+    autocontinue_always_1=True,
+    refused={},
+    nan_checked=True,
+    nan_ok={_C.MAV_CMD_NAV_WAYPOINT: "4", _C.MAV_CMD_NAV_LAND: "4", _C.MAV_CMD_NAV_TAKEOFF: "4"},
+    jump_checked=True,
+    fence_params="k000",
+    fence_frame=_C.MAV_FRAME_GLOBAL,
+    fence_autocontinue=0,
+    boot_no_space_s=3.0,     # NO_SPACE at 2.0 sim-s after boot, ACCEPTED at 3.1 (measured)
+    accepted=_AP_ACCEPTED,
+)
+
 PX4 = Flavour(
     name="px4",
     autopilot=mavlink.MAV_AUTOPILOT_PX4,
@@ -99,6 +219,8 @@ PX4 = Flavour(
             "min_speed_mps": "FW_AIRSPD_MIN", "max_speed_mps": "FW_AIRSPD_MAX", "max_bank_deg": "FW_R_LIM",
             "takeoff_alt_m": "MIS_TAKEOFF_ALT", "rtl_alt_m": "RTL_RETURN_ALT"},
     int_params=frozenset({"sysid", "mis_tko_land_req"}),
+    mission_storage=_PX4_STORAGE,
+    gps_ready_s=0.0,         # a 3D fix at the first sample (3.7 sim-s); earlier not measured
 )
 
 ARDUPILOT = Flavour(
@@ -125,6 +247,8 @@ ARDUPILOT = Flavour(
             "cruise_mps": "AIRSPEED_CRUISE", "min_speed_mps": "AIRSPEED_MIN", "max_speed_mps": "AIRSPEED_MAX",
             "max_bank_deg": "ROLL_LIMIT_DEG", "takeoff_alt_m": "TKOFF_ALT", "rtl_alt_m": "RTL_ALTITUDE"},
     int_params=frozenset({"sysid", "acceptance_radius_m", "loiter_radius_m", "takeoff_alt_m"}),
+    mission_storage=_AP_STORAGE,
+    gps_ready_s=9.0,         # fix_type 0 and position ~0,0 until 9.1-9.5 sim-s (measured)
 )
 
 FLAVOURS: dict[str, Flavour] = {f.name: f for f in (PX4, ARDUPILOT)}

@@ -2,16 +2,23 @@
 
 Uploads are staged and committed only when the last item arrived valid, so an error ACK leaves
 the old mission intact. Timeouts are in sim time.
+
+What is stored is what the real autopilot of the flavour stores (``Flavour.mission_storage``,
+measured): rounded and dropped params, mapped frames, centimetre altitudes; the same refusals
+with the same MAV_MISSION_RESULT codes. Like the real ones, any command of the MAVLink dialects
+is accepted unless the flavour refuses it; the executor flies the navigation commands it knows
+and skips the rest (``flyable``).
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import struct
+from dataclasses import dataclass, replace
 from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from .flavours import Flavour
+from .flavours import Flavour, MissionStorage
 
 MAX_ITEMS = 1000
 REREQUEST_S = 0.5        # sim-time silence before an item is requested again
@@ -31,6 +38,8 @@ NAV_COMMANDS = frozenset({mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_LOIT
                           mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_NAV_LOITER_TO_ALT})
 DO_COMMANDS = frozenset({mavlink.MAV_CMD_DO_CHANGE_SPEED, mavlink.MAV_CMD_DO_JUMP,
                          mavlink.MAV_CMD_DO_LAND_START})
+#: What the executor can fly; any other accepted command is skipped in flight (``flyable``).
+FLOWN_COMMANDS = NAV_COMMANDS | DO_COMMANDS
 # Commands that carry no position: any frame is fine for them.
 POSITIONLESS = DO_COMMANDS | {mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH}
 
@@ -98,15 +107,39 @@ def _to_int(v: float) -> int:
     return max(-0x80000000, min(0x7FFFFFFF, int(round(v))))
 
 
-def validate_item(item: MissionItem, flavour: Flavour) -> int:
-    """MAV_MISSION_RESULT for one item of a MISSION-type upload (ACCEPTED if it can be flown)."""
+def _known_commands() -> frozenset[int]:
+    from pymavlink.dialects.v20 import ardupilotmega
+    return frozenset(k for k, e in ardupilotmega.enums["MAV_CMD"].items() if not e.name.endswith("ENUM_END"))
+
+
+KNOWN_COMMANDS = _known_commands()
+
+
+def validate_item(item: MissionItem, flavour: Flavour, count: int | None = None) -> int:
+    """MAV_MISSION_RESULT for one item of a MISSION-type upload of ``count`` items."""
     if item.mission_type != MISSION:
         return mavlink.MAV_MISSION_ACCEPTED
     if flavour.mission_home_at_seq0 and item.seq == 0:
         return mavlink.MAV_MISSION_ACCEPTED   # ArduPilot: the home slot, replaced by the real home
-    if item.command not in NAV_COMMANDS and item.command not in DO_COMMANDS:
+    st = flavour.mission_storage
+    if item.command not in KNOWN_COMMANDS:
         return mavlink.MAV_MISSION_UNSUPPORTED
-    if item.command not in POSITIONLESS:
+    if st is not None:
+        if item.command in st.refused:
+            return st.refused[item.command]
+        if item.command not in st.accepted:
+            return mavlink.MAV_MISSION_UNSUPPORTED
+        if st.nan_checked:
+            ok = st.nan_ok.get(item.command, "")
+            for k, p in enumerate((item.param1, item.param2, item.param3, item.param4), start=1):
+                if math.isnan(p) and str(k) not in ok:
+                    return mavlink.MAV_MISSION_INVALID_PARAM1 + k - 1
+        if st.jump_checked and item.command == mavlink.MAV_CMD_DO_JUMP and count is not None and \
+                not (math.isfinite(item.param1) and int(item.param1) < count):
+            return mavlink.MAV_MISSION_ERROR
+    elif item.command not in FLOWN_COMMANDS:
+        return mavlink.MAV_MISSION_UNSUPPORTED
+    if item.command in NAV_COMMANDS and item.command not in POSITIONLESS:
         if item.frame not in GLOBAL_FRAMES:
             return mavlink.MAV_MISSION_UNSUPPORTED_FRAME
         if not -900_000_000 <= item.x <= 900_000_000:
@@ -120,6 +153,87 @@ def validate_item(item: MissionItem, flavour: Flavour) -> int:
     if item.command == mavlink.MAV_CMD_DO_JUMP and not (math.isfinite(item.param1) and item.param1 >= 0):
         return mavlink.MAV_MISSION_INVALID_PARAM1
     return mavlink.MAV_MISSION_ACCEPTED
+
+
+# ---------------------------------------------------------------- storage (what is kept)
+def _f32(v: float) -> float:
+    return struct.unpack("<f", struct.pack("<f", v))[0] if math.isfinite(v) else v
+
+
+def _c_int(v: float) -> float:
+    return float(math.trunc(v)) if math.isfinite(v) else 0.0
+
+
+def _keep_param(code: str, v: float) -> float:
+    if code == "k":
+        return v
+    if code == "0":
+        return 0.0
+    if code == "i":
+        return _c_int(v)
+    if code == "b":
+        return min(max(_c_int(v), 0.0), 255.0)
+    if code == "w":
+        return min(max(_c_int(v), 0.0), 65535.0)
+    if code == "s":
+        return -1.0 if v < 0 else 1.0
+    if code == "f":
+        return 1.0 if v > 0 else 0.0
+    if code == "t":             # one byte: metres up to 255, tens of metres above
+        r = _c_int(abs(v))
+        if r > 255:
+            r = min(255.0, float(int(r) // 10)) * 10.0
+        return -r if v < 0 else r
+    if code == "y":             # degrees -> float32 radians -> degrees, in float32 as PX4 does
+        if not math.isfinite(v):
+            return v
+        d2r, r2d = _f32(_f32(math.pi) / _f32(180.0)), _f32(_f32(180.0) / _f32(math.pi))
+        return _f32(_f32(_f32(v) * d2r) * r2d)
+    raise ValueError(f"unknown storage code {code!r}")
+
+
+def _centimetres(z: float) -> float:
+    # int32 cm = z * 100 (float32, truncated); reported cm * 0.01 in float32
+    if not math.isfinite(z):
+        return z
+    return _f32(float(math.trunc(_f32(_f32(z) * _f32(100.0)))) * _f32(0.01))
+
+
+def stored_item(item: MissionItem, st: MissionStorage | None) -> MissionItem:
+    """``item`` as the flavour stores it (and reports it on download)."""
+    if st is None:
+        return item
+    ps = (item.param1, item.param2, item.param3, item.param4)
+    if item.mission_type == FENCE:
+        p = [_f32(_keep_param(c, v)) for c, v in zip(st.fence_params, ps)]
+        frame = item.frame if st.fence_frame is None else st.fence_frame
+        return replace(item, frame=frame, param1=p[0], param2=p[1], param3=p[2], param4=p[3],
+                       autocontinue=st.fence_autocontinue)
+    if item.mission_type != MISSION:
+        return item
+    codes = st.params.get(item.command, "kkkk")
+    p = [_f32(_keep_param(c, v)) for c, v in zip(codes, ps)]
+    frame, x, y, z = item.frame, item.x, item.y, item.z
+    if item.command in st.location_commands:
+        frame = st.frames.get(frame, frame)
+        if st.alt_cm:
+            z = _centimetres(z)
+    else:
+        if st.positionless_frame is not None:
+            frame = st.positionless_frame
+        if st.zero_positionless:
+            x, y, z = 0, 0, 0.0
+    auto = 1 if st.autocontinue_always_1 else item.autocontinue
+    return replace(item, frame=frame, param1=p[0], param2=p[1], param3=p[2], param4=p[3], x=x, y=y,
+                   z=z, autocontinue=auto)
+
+
+def flyable(items: list[MissionItem]) -> list[MissionItem]:
+    """The mission as the executor flies it: each command it cannot fly (DO_SET_SERVO,
+    CONDITION_DELAY, ...) becomes a no-op marker at the same seq, skipped in flight."""
+    return [it if it.command in FLOWN_COMMANDS else
+            replace(it, command=mavlink.MAV_CMD_DO_LAND_START, frame=mavlink.MAV_FRAME_MISSION)
+            for it in items]
 
 
 @dataclass
@@ -141,8 +255,12 @@ class MissionServer:
     """Mission protocol for one vehicle. ``send(msg, peer)`` replies; ``on_commit(type, items)`` applies."""
 
     def __init__(self, flavour: Flavour, send: Send, on_commit: Callable[[int, list[MissionItem]], None],
-                 home_item: Callable[[], MissionItem], current_seq: Callable[[], int]) -> None:
+                 home_item: Callable[[], MissionItem], current_seq: Callable[[], int],
+                 ready_s: float | None = None) -> None:
         self.flavour = flavour
+        st = flavour.mission_storage
+        # uploads before this sim time are answered NO_SPACE (ArduPlane right after boot)
+        self.ready_s = ready_s if ready_s is not None else (st.boot_no_space_s if st else 0.0)
         self._send = send
         self._on_commit = on_commit
         self._home_item = home_item
@@ -165,6 +283,9 @@ class MissionServer:
         items = list(self.stored.get(mission_type, []))
         if mission_type == MISSION and self.flavour.mission_home_at_seq0:
             home = self._home_item()
+            st = self.flavour.mission_storage
+            if st is not None and st.alt_cm:
+                home = replace(home, z=_centimetres(home.z))
             items = [home] + items[1:] if items else [home]
         return items
 
@@ -221,7 +342,7 @@ class MissionServer:
         if mtype not in self.stored:
             self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_UNSUPPORTED, mtype)
             return
-        if m.count > MAX_ITEMS:
+        if m.count > MAX_ITEMS or now < self.ready_s:
             self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_NO_SPACE, mtype)
             return
         if m.count == 0:
@@ -245,12 +366,12 @@ class MissionServer:
             self._request(up)        # out of order: ask again for the one we need
             return
         item = MissionItem.from_msg(m)
-        result = validate_item(item, self.flavour)
+        result = validate_item(item, self.flavour, up.count)
         if result != mavlink.MAV_MISSION_ACCEPTED:
             self._upload = None      # staged items dropped, old mission kept
             self._ack(peer, up.sysid, up.compid, result, up.mission_type)
             return
-        up.items.append(item)
+        up.items.append(stored_item(item, self.flavour.mission_storage))
         up.retries = 0
         if len(up.items) < up.count:
             self._request(up)
@@ -280,4 +401,5 @@ def home_mission_item(lat: float, lon: float, alt_amsl: float) -> MissionItem:
                        _to_int(lat * 1e7), _to_int(lon * 1e7), float(alt_amsl), MISSION)
 
 
-__all__ = ["MissionItem", "MissionServer", "validate_item", "home_mission_item", "NAV_COMMANDS", "DO_COMMANDS"]
+__all__ = ["MissionItem", "MissionServer", "validate_item", "stored_item", "flyable", "home_mission_item",
+           "NAV_COMMANDS", "DO_COMMANDS", "FLOWN_COMMANDS"]

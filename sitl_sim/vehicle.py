@@ -12,7 +12,7 @@ from .autopilot import ACCEPTED, DENIED, Autopilot, Setpoint
 from .endpoint import Endpoint
 from .flavours import Flavour, get_flavour
 from .geo import LocalFrame, offset_geodetic
-from .mission import AMSL_FRAMES, MISSION, MissionServer, home_mission_item
+from .mission import AMSL_FRAMES, MISSION, MissionServer, flyable, home_mission_item
 from .model import AircraftParams, AircraftState, clamp
 from .params import ParamServer
 
@@ -53,6 +53,11 @@ class VehicleConfig:
     outs: tuple[str, ...] = ()                        # extra push endpoints "udp:HOST:PORT"
     signing_key: bytes | None = None
     fs_timeout_s: float = 3.0                         # GUIDED/OFFBOARD setpoint-loss timeout (sim s)
+    # Boot like the real autopilot (None: the flavour's measured default; 0: ready at once):
+    # mission uploads before ``mission_ready_s`` are answered MAV_MISSION_NO_SPACE; until
+    # ``gps_ready_s`` GPS_RAW_INT has no fix, positions read 0,0 and home is unknown.
+    mission_ready_s: float | None = None
+    gps_ready_s: float | None = None
 
     def __post_init__(self) -> None:
         get_flavour(self.flavour)
@@ -96,7 +101,9 @@ class Vehicle:
         self.port = self.endpoint.address[1]
         self._get_speedup, self._set_speedup = get_speedup, set_speedup
         self.mission = MissionServer(self.flavour, self.endpoint.send_to, self._on_mission_commit,
-                                     self._home_item, lambda: self.ap.current)
+                                     self._home_item, lambda: self.ap.current, config.mission_ready_s)
+        self.gps_ready_s = (config.gps_ready_s if config.gps_ready_s is not None
+                            else self.flavour.gps_ready_s)
         self.params = ParamServer(self.flavour, self.get_param, self.set_param, self.endpoint.send_to,
                                   lambda text: self.statustext(text, C.MAV_SEVERITY_WARNING))
         self.mis_tko_land_req = 0
@@ -211,12 +218,17 @@ class Vehicle:
         return True
 
     # -- mission glue -------------------------------------------------------------------------------
+    @property
+    def gps_ok(self) -> bool:
+        """True once the simulated GPS/EKF has a fix (``gps_ready_s`` sim-s after boot)."""
+        return self.t >= self.gps_ready_s
+
     def _home_item(self):
-        return home_mission_item(*self.home)
+        return home_mission_item(*self.home) if self.gps_ok else home_mission_item(0.0, 0.0, 0.0)
 
     def _on_mission_commit(self, mission_type: int, items) -> None:
         if mission_type == MISSION:
-            self.ap.set_mission(items)
+            self.ap.set_mission(flyable(items))
             self._drain_events()
 
     # -- output helpers ----------------------------------------------------------------------------
@@ -264,7 +276,8 @@ class Vehicle:
         for mid, when in due.items():
             if when <= t:
                 iv = self._interval[mid]
-                ep.broadcast(self._builders[mid]())
+                if mid != C.MAVLINK_MSG_ID_HOME_POSITION or self.gps_ok:   # no home before a fix
+                    ep.broadcast(self._builders[mid]())
                 when = when + iv if when + iv > t else t + iv
                 due[mid] = when
             if when < nxt:
@@ -546,6 +559,8 @@ class Vehicle:
     def _global_position(self):
         s = self.ap.state
         lat, lon, alt = self.frame.ned_to_geodetic_fast(s.n, s.e, s.d)
+        if not self.gps_ok:          # no fix yet: the real ones report ~0,0
+            lat, lon = 0.0, 0.0
         vn, ve, vd = self.ap.velocity_ned()
         return (C.MAVLink_global_position_int_message,
             int(self.t * 1000) & 0xFFFFFFFF, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
@@ -586,6 +601,9 @@ class Vehicle:
         vn, ve, _ = self.ap.velocity_ned()
         gs = math.hypot(vn, ve)
         cog = int(round(math.degrees(math.atan2(ve, vn)) * 100)) % 36000 if gs > 0.5 else 0
+        if not self.gps_ok:
+            return (C.MAVLink_gps_raw_int_message, int(self.t * 1e6), C.GPS_FIX_TYPE_NO_FIX, 0, 0, 0,
+                    65535, 65535, 0, 0, 0, 0, 0, 0, 0, 0, 0)
         return (C.MAVLink_gps_raw_int_message, int(self.t * 1e6), C.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)),
                 int(round(lon * 1e7)), int(round(alt * 1000)), 80, 120, int(round(gs * 100)) & 0xFFFF, cog, 14,
                 int(round(alt * 1000)), 500, 800, 100, 1000, 0)

@@ -1,6 +1,8 @@
 """Fixtures for the SITL tests: a Simulator on ephemeral ports and pymavlink links to it."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 
 from sitl_helpers import HOME, Link
@@ -15,7 +17,13 @@ def make_sim():
 
     def factory(configs=None, **kw):
         kw.setdefault("base_port", 0)
-        sim = Simulator(configs if configs is not None else [VehicleConfig(home=HOME)], **kw)
+        configs = configs if configs is not None else [VehicleConfig(home=HOME)]
+        # These tests are not about the boot: ready at once unless a test asks for the
+        # measured boot (mission NO_SPACE window, GPS fix delay; tests/sitl/test_boot.py)
+        configs = [replace(c, mission_ready_s=0.0 if c.mission_ready_s is None else c.mission_ready_s,
+                           gps_ready_s=0.0 if c.gps_ready_s is None else c.gps_ready_s)
+                   for c in configs]
+        sim = Simulator(configs, **kw)
         sims.append(sim)
         return sim
 

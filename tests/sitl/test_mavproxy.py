@@ -42,7 +42,10 @@ def test_mavproxy_wp_load_and_save(make_sim, tmp_path, flavour):
     want = read_waypoints(src)
     assert len(rows) == len(want) == len(items)
     start = 1 if flavour == "ardupilot" else 0          # ArduPilot reports the real home at seq 0
-    for got, exp in zip(rows[start:], want[start:]):
+    # what the vehicle stores of each item (its flavour's storage: rounded params, mapped frames)
+    held = [[m.seq, 0, m.frame, m.command, m.param1, m.param2, m.param3, m.param4, m.x * 1e-7, m.y * 1e-7,
+             m.z, m.autocontinue] for m in v.mission.download_items(0)]
+    for got, exp in zip(rows[start:], held[start:]):
         assert got[0] == exp[0] and got[2:4] == exp[2:4] and got[11] == exp[11]   # seq, frame, command, autocont
         assert all(abs(a - b) < 1e-5 for a, b in zip(got[4:11], exp[4:11])), (got, exp)
     if flavour == "ardupilot":

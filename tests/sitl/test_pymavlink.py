@@ -7,6 +7,7 @@ import struct
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from sitl_sim.mission import MissionItem, stored_item
 from sitl_sim import AircraftParams, VehicleConfig
 from sitl_sim.geo import LocalFrame
 
@@ -62,8 +63,9 @@ def test_mission_50_items_upload_download_fly(make_sim, link_to, flavour):
         assert got[0].command == C.MAV_CMD_NAV_WAYPOINT and got[0].frame == C.MAV_FRAME_GLOBAL
         assert abs(got[0].x - round(HOME[0] * 1e7)) <= 1 and abs(got[0].z - HOME[2]) < 0.01
         first = 1
+    store = sim.vehicles[0].flavour.mission_storage       # what this flavour keeps of each item
     for a, b in zip(items[first:], got[first:]):
-        assert same_item(a, b), (a, b)
+        assert same_item(stored_item(MissionItem.from_msg(a), store), b), (a, b)
     assert link.arm() == C.MAV_RESULT_ACCEPTED
     assert link.set_mode("AUTO") == C.MAV_RESULT_ACCEPTED
     if flavour == "ardupilot":
