@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 import sitl_sim
+from mission_planner.autopilots import by_name
 from mission_planner.mavlink.session import upload_file
 from mission_planner.errors import LinkError, MissionPlannerError
 from mission_planner.frames import GeoPoint, LocalFrame, enu_azimuth_to_ned_yaw
@@ -105,7 +106,7 @@ def test_bundled_missions_upload_verify_and_fly_in_auto():
         for i, (n, path, via, flavour, m, _) in enumerate(cases):
             mission, got, used = upload_file(path, _url(sim, i), via=via, timeout=10)
             assert used.name == flavour
-            expected = m.for_flavour(flavour)
+            expected = by_name(flavour).normalise(m.for_flavour(flavour))   # what the vehicle stores
             assert differences(expected, got, home_at_seq0=flavour == "ardupilot") == []
             assert differences(expected, _held(sim, i), home_at_seq0=flavour == "ardupilot") == []
         for i in range(len(cases)):
@@ -168,12 +169,13 @@ def test_cli_same_file_both_flavours_then_download(two_flavours, tmp_path, via):
         r = _mp("upload", str(src), "--connect", _url(sim, i), "--via", via)
         assert r.returncode == 0, r.stderr
         assert f"{flavour} layout" in r.stdout and "verified" in r.stdout
-        assert differences(m.for_flavour(flavour), _held(sim, i),
+        assert differences(by_name(flavour).normalise(m.for_flavour(flavour)), _held(sim, i),
                            home_at_seq0=flavour == "ardupilot") == []
         out = tmp_path / f"down_{flavour}.plan"
         r = _mp("download", "--connect", _url(sim, i), "--via", via, "-o", str(out))
         assert r.returncode == 0, r.stderr
-        assert read_mission(out).items == m.items
+        ap = by_name(flavour)          # what the vehicle stores, family-independent again
+        assert read_mission(out).items == ap.unlayout(ap.normalise(ap.layout(m))).items
 
 
 def test_cli_flavour_override_and_sysid(two_flavours):
@@ -254,7 +256,8 @@ def test_mavsdk_imports_our_plan(two_flavours):
         data = asyncio.run(imported(two_flavours.ports[i]))
         got = from_mavsdk_items(data.mission_items)
         # MAVSDK puts plannedHomePosition at seq 0 for ArduPilot, like our ardupilot layout
-        assert differences(m.for_flavour(flavour), got, home_at_seq0=flavour == "ardupilot") == []
+        assert differences(by_name(flavour).normalise(m.for_flavour(flavour)), got,
+                           home_at_seq0=flavour == "ardupilot") == []
         if flavour == "ardupilot":
             assert (got[0].x, got[0].y) == (round(sc.home.lat * 1e7), round(sc.home.lon * 1e7))
         fence = data.geofence_items
@@ -270,7 +273,7 @@ def test_mavproxy_loads_our_waypoints(two_flavours):
     sim = two_flavours
     src = MISSIONS / "scenario3.waypoints"
     m = read_mission(src)
-    expected = m.for_flavour("ardupilot")
+    expected = by_name("ardupilot").normalise(m.for_flavour("ardupilot"))
     i = 1
     proc = subprocess.Popen(
         [str(BIN / "mavproxy.py"), f"--master=udpout:127.0.0.1:{sim.ports[i]}",
@@ -333,7 +336,7 @@ def test_lossy_link_100_items_19_of_20(capsys):
     finally:
         path.unlink(missing_ok=True)
     assert len(results) == n
-    expected = m.for_flavour("px4")
+    expected = by_name("px4").normalise(m.for_flavour("px4"))
     ok = [i for i, r in results.items() if r[0] == "ok"]
     for i in ok:
         assert differences(expected, results[i][2]) == [] and differences(expected, held[i]) == []
@@ -379,7 +382,7 @@ def test_link_cut_mid_upload_is_never_success(two_flavours):
     assert ei.value.exit_code == 4
     assert elapsed < 10
     time.sleep(0.5)                              # let the vehicle's own upload timeout pass
-    assert differences(old.for_flavour("px4"), _held(sim, 0)) == []
+    assert differences(by_name("px4").normalise(old.for_flavour("px4")), _held(sim, 0)) == []
 
 
 # ------------------------------------------------------------------ timing

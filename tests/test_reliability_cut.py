@@ -20,6 +20,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from udp_relay import UdpRelay  # noqa: E402
 
+from mission_planner.autopilots import PX4  # noqa: E402
 from mission_planner.mavlink.session import upload_file  # noqa: E402
 from mission_planner.frames import GeoPoint, LocalFrame  # noqa: E402
 from mission_planner.mavlink.link import connect_pymavlink, wait_heartbeat  # noqa: E402
@@ -86,7 +87,7 @@ def test_interrupted_upload_keeps_old_mission_flyable(tmp_path, how):
         r = subprocess.run(MP + ["download", "--connect", direct, "-o", str(back)], capture_output=True,
                            text=True, timeout=60)
         assert r.returncode == 0, r.stderr
-        old = read_mission(old_path).for_flavour("px4")
+        old = PX4().normalise(read_mission(old_path).for_flavour("px4"))   # as the vehicle stores it
         assert differences(old, read_mission(back).for_flavour("px4")) == []
         # and it flies: AUTO, the first items reached
         conn = connect_pymavlink(direct)

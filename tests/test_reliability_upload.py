@@ -42,6 +42,7 @@ from udp_relay import LinkProfile, UdpRelay  # noqa: E402
 from mission_planner.errors import MissionPlannerError  # noqa: E402
 from mission_planner.frames import GeoPoint, LocalFrame  # noqa: E402
 from mission_planner.mavlink.link import connect_pymavlink, wait_heartbeat  # noqa: E402
+from mission_planner.autopilots import PX4
 from mission_planner.mavlink.mission_transfer import (PymavlinkMissionClient,  # noqa: E402
                                                       TransferConfig, differences,
                                                       upload_and_verify)
@@ -208,7 +209,7 @@ class Bench:
             lc = LockstepConn(conn, w)
             wait_heartbeat(lc, 1, timeout=10.0, clock=w.clock)
             upload_and_verify(PymavlinkMissionClient(lc, 1, config=config, clock=w.clock), items,
-                              attempts=3)
+                              autopilot=PX4(), attempts=3)
         except MissionPlannerError as e:
             error, code = str(e), e.exit_code
         finally:
@@ -221,11 +222,12 @@ class Bench:
         t = Trial(seed, "", sim_s, wall_s, error, code,
                   dropped=st["up"].dropped + st["down"].dropped,
                   duplicated=st["up"].duplicated + st["down"].duplicated)
+        stored = PX4().normalise(items)        # what the (PX4-flavoured) vehicle keeps of them
         if not error:
-            t.outcome = "success" if differences(items, held) == [] else "false-success"
+            t.outcome = "success" if differences(stored, held) == [] else "false-success"
         else:
             t.outcome = "failure"
-            t.vehicle_holds = ("new" if differences(items, held) == [] else
+            t.vehicle_holds = ("new" if differences(stored, held) == [] else
                                "previous" if differences(previous, held) == [] else "other")
         return t
 

@@ -7,6 +7,7 @@ import os
 import pytest
 from hypothesis import given, settings, strategies as st
 
+from mission_planner.autopilots import PX4
 from mission_planner.errors import InputError
 from mission_planner.mavlink.signing import read_signing_key
 from sitl_sim.cli import _read_key as sitl_read_key
@@ -261,7 +262,7 @@ def test_signed_vehicles_obey_no_unsigned_forged_or_replayed_frame():
             got = {m.get_type() for m in a.replies()}
             assert not got & {"COMMAND_ACK", "MISSION_REQUEST_INT", "MISSION_ACK", "PARAM_VALUE"}, got
         held = PymavlinkMissionClient(conn, 1).download()
-        assert differences(mission.for_flavour("px4"), held) == []
+        assert differences(PX4().normalise(mission.for_flavour("px4")), held) == []
         own.wait(lambda: any("Signing: rejected" in t for t in own.tm.statustext), 30.0, "STATUSTEXT")
         n = max(int(t.split()[2]) for t in own.tm.statustext if t.startswith("Signing: rejected"))
         assert n >= 1
@@ -314,7 +315,8 @@ def test_upload_and_download_commands_work_signed_and_nothing_else_does(tmp_path
         out = tmp_path / "back.plan"
         r = mp("download", "--connect", url, "--signing-key", str(key), "-o", str(out))
         assert r.returncode == 0, r.stderr
-        assert differences(_mission().for_flavour("px4"), read_mission(out).for_flavour("px4")) == []
+        assert differences(PX4().normalise(_mission().for_flavour("px4")),
+                           read_mission(out).for_flavour("px4")) == []
         r = mp("download", "--connect", url, "--timeout", "3", "-o", str(tmp_path / "x.plan"))
         assert r.returncode == 4 and not (tmp_path / "x.plan").exists()
     finally:

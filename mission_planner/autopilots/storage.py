@@ -275,8 +275,8 @@ PX4_STORAGE = StorageModel(
         _LOITER_UNLIM: ("keep", "keep", "keep", "yaw_deg"),
         _LAND: ("zero", "keep", "keep", "yaw_deg"),             # abort alt dropped
     },
-    location_commands=frozenset({_WAYPOINT, _LOITER_UNLIM, _LOITER_TURNS, _LOITER_TIME, _RTL,
-                                 _LAND, _TAKEOFF, _LOITER_TO_ALT}),
+    location_commands=frozenset({_WAYPOINT, _LOITER_UNLIM, _LOITER_TIME, _RTL, _LAND, _TAKEOFF,
+                                 _LOITER_TO_ALT}),
     frames={0: 5, 3: 6, 10: 11},
     positionless_frame=None,
     zero_positionless=False,

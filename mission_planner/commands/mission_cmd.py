@@ -29,6 +29,9 @@ from ..mission_files import MISSION_SUFFIXES, write_mission
 
 __all__ = ["register"]
 
+# compatibility for callers not yet moved to the library (demo.py): import from mavlink.session
+upload_file = upload_file
+
 FLAVOUR_CHOICES = ("auto",) + NAMES
 
 
