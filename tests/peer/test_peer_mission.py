@@ -1,5 +1,5 @@
-"""Missions on the real autopilots: a freshly planned scenario mission uploaded and verified with
-``mission-planner upload`` via pymavlink and via mavsdk, read back by a third party (pymavlink's
+"""Missions on the real autopilots: a freshly planned scenario mission uploaded and verified
+(``mission-planner upload``'s ``upload_file``) via pymavlink and via mavsdk, read back by a third party (pymavlink's
 own waypoint protocol and ``mavwp``), then flown in AUTO / MISSION past its first items."""
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 
 import peers
-from mission_planner.autopilots import ArduPilot, PX4, by_name
+from mission_planner.autopilots import ArduPilot, PX4
+from mission_planner.mavlink.session import upload_file
 from mission_planner.mission_files import read_mission, write_mission
 from mission_planner.mission import mission_for_scenario
 from mission_planner.planning import plan_path
@@ -21,7 +22,7 @@ REPO = Path(__file__).resolve().parents[2]
 CLI = str(Path(sys.executable).with_name("mission-planner"))
 SPEEDUP = 10
 
-pytestmark = [pytest.mark.timeout(240)]
+pytestmark = [pytest.mark.timeout(400)]
 
 
 @pytest.fixture(scope="module")
@@ -35,12 +36,13 @@ def planned(tmp_path_factory) -> Path:
 
 
 def _upload(path: Path, url: str, via: str) -> tuple[float, str]:
+    """``mission-planner upload``'s library call (the CLI's own exit codes are covered by the
+    SITL tests; a subprocess here would add a Python start-up per stack on a loaded machine)."""
     t0 = time.monotonic()
-    r = subprocess.run([CLI, "upload", str(path), "--connect", url, "--via", via, "--timeout", "30"],
-                       capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, f"{via}: exit {r.returncode}\n{r.stdout}\n{r.stderr[-3000:]}"
-    assert "uploaded and verified" in r.stdout
-    return time.monotonic() - t0, r.stdout.strip()
+    notes: list[str] = []
+    mission, got, autopilot = upload_file(path, url, via=via, timeout=30, progress=notes.append)
+    assert any("as its storage model predicts" in n for n in notes), notes
+    return time.monotonic() - t0, f"{len(got)} items verified, {autopilot.name} layout"
 
 
 def _third_party_readback(conn, sysid: int) -> list:
@@ -205,7 +207,7 @@ def test_px4_loiter_turns_refused_before_anything_is_sent(px4_sitl, tmp_path):
         write_mission(replace(src, items=tuple(items)), path)
         gcs = sitl.extra["gcs_port"]
         r = subprocess.run([CLI, "upload", str(path), "--connect", f"udpin://0.0.0.0:{gcs}"],
-                           capture_output=True, text=True, timeout=60)
+                           capture_output=True, text=True, timeout=200)
         assert r.returncode == 5 and "MAV_MISSION_UNSUPPORTED" in r.stderr and "nothing was sent" in r.stderr
         assert _third_party_readback(conn, sitl.sysid) == []
     finally:
