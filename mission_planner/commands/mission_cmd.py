@@ -28,9 +28,7 @@ from ..mavlink.session import VIAS, download_mission, upload_file
 from ..mission_files import MISSION_SUFFIXES, write_mission
 
 __all__ = ["register"]
-
-# compatibility for callers not yet moved to the library (demo.py): import from mavlink.session
-upload_file = upload_file
+# ``upload_file`` stays importable from here only until demo.py imports it from mavlink.session.
 
 FLAVOUR_CHOICES = ("auto",) + NAMES
 

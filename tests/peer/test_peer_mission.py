@@ -21,6 +21,9 @@ from mission_planner.scenario import load_scenario
 REPO = Path(__file__).resolve().parents[2]
 CLI = str(Path(sys.executable).with_name("mission-planner"))
 SPEEDUP = 10
+# PX4 runs its mission-protocol timeouts in sim time: at 10x a client on a loaded machine had
+# ~0.5 s wall per item and PX4 answered MAV_MISSION_ERROR mid-upload (measured); 4x leaves room.
+SPEEDUP_PX4 = 4
 
 pytestmark = [pytest.mark.timeout(400)]
 
@@ -45,38 +48,46 @@ def _upload(path: Path, url: str, via: str) -> tuple[float, str]:
     return time.monotonic() - t0, f"{len(got)} items verified, {autopilot.name} layout"
 
 
-def _third_party_readback(conn, sysid: int) -> list:
-    # drop what queued up while others used the vehicle
-    while conn.recv_match(blocking=False) is not None:
-        pass
+def _third_party_readback(conn, sysid: int, attempts: int = 3) -> list:
     """The vehicle's mission as pymavlink's own client reads it (legacy float MISSION_ITEMs,
-    collected by ``mavwp.MAVWPLoader``)."""
+    collected by ``mavwp.MAVWPLoader``). A transfer the vehicle gave up on (its own timeout,
+    while a loaded machine reads a busy link) is started again, up to ``attempts`` times."""
     from pymavlink import mavwp
-    loader = mavwp.MAVWPLoader(target_system=sysid, target_component=1)
     conn.target_system, conn.target_component = sysid, 1
-    for _ in range(5):
-        conn.waypoint_request_list_send()
-        m = conn.recv_match(type="MISSION_COUNT", blocking=True, timeout=2)
-        if m is not None and m.get_srcSystem() == sysid:
-            break
-    assert m is not None, "no MISSION_COUNT"
-    for seq in range(m.count):
-        it = None
-        for _ in range(10):
-            conn.waypoint_request_send(seq)
-            end = time.monotonic() + 1.0
-            while time.monotonic() < end:
-                it = conn.recv_match(type=["MISSION_ITEM", "MISSION_ITEM_INT"], blocking=True,
-                                     timeout=max(0.01, end - time.monotonic()))
-                if it is not None and it.seq == seq and it.get_srcSystem() == sysid:
-                    break
-                it = None
-            if it is not None:
+    for attempt in range(attempts):
+        while conn.recv_match(blocking=False) is not None:     # what queued up meanwhile
+            pass
+        loader = mavwp.MAVWPLoader(target_system=sysid, target_component=1)
+        m = None
+        for _ in range(5):
+            conn.waypoint_request_list_send()
+            m = conn.recv_match(type="MISSION_COUNT", blocking=True, timeout=2)
+            if m is not None and m.get_srcSystem() == sysid:
                 break
-        assert it is not None, f"no item {seq}"
-        loader.add(it)
-    conn.mav.mission_ack_send(sysid, 1, 0, 0)
-    return [loader.wp(i) for i in range(loader.count())]
+        assert m is not None, "no MISSION_COUNT"
+        for seq in range(m.count):
+            it = None
+            for _ in range(5):
+                conn.waypoint_request_send(seq)
+                end = time.monotonic() + 1.0
+                while time.monotonic() < end:
+                    it = conn.recv_match(type=["MISSION_ITEM", "MISSION_ITEM_INT"], blocking=True,
+                                         timeout=max(0.01, end - time.monotonic()))
+                    if it is not None and it.seq == seq and it.get_srcSystem() == sysid:
+                        break
+                    it = None
+                if it is not None:
+                    break
+            if it is None:
+                break
+            loader.add(it)
+        else:
+            conn.mav.mission_ack_send(sysid, 1, 0, 0)
+            return [loader.wp(i) for i in range(loader.count())]
+    raise AssertionError(f"no complete readback in {attempts} attempts (stopped at item {seq})")
+
+
+FLOAT_FRAME = {5: 0, 6: 3, 11: 10}
 
 
 def _same_as_model(readback: list, expected: list, home_at_seq0: bool) -> list[str]:
@@ -88,8 +99,12 @@ def _same_as_model(readback: list, expected: list, home_at_seq0: bool) -> list[s
     for i, (r, e) in enumerate(zip(readback, expected)):
         if home_at_seq0 and i == 0:
             continue
-        lat, lon = (r.x, r.y) if r.get_type() == "MISSION_ITEM" else (r.x * 1e-7, r.y * 1e-7)
-        for name, a, b, tol in (("command", r.command, e.command, 0), ("frame", r.frame, e.frame, 0),
+        legacy = r.get_type() == "MISSION_ITEM"
+        lat, lon = (r.x, r.y) if legacy else (r.x * 1e-7, r.y * 1e-7)
+        # a float MISSION_ITEM names the float frame of an INT frame (PX4: 6 -> 3, 5 -> 0)
+        fr, fe = (FLOAT_FRAME.get(r.frame, r.frame), FLOAT_FRAME.get(e.frame, e.frame)) if legacy \
+            else (r.frame, e.frame)
+        for name, a, b, tol in (("command", r.command, e.command, 0), ("frame", fr, fe, 0),
                                 ("p1", r.param1, e.param1, 1e-4), ("p2", r.param2, e.param2, 1e-4),
                                 ("p3", r.param3, e.param3, 1e-4), ("p4", r.param4, e.param4, 1e-4),
                                 ("lat", lat, e.lat, 3e-5), ("lon", lon, e.lon, 3e-5),
@@ -178,7 +193,7 @@ def test_arduplane_upload_verify_readback_and_fly(arduplane_sitl, planned):
 
 
 def test_px4_upload_verify_readback_and_fly(px4_sitl, planned):
-    sitl = px4_sitl(speedup=SPEEDUP)
+    sitl = px4_sitl(speedup=SPEEDUP_PX4)
     conn = peers.connect(sitl)
     report: list[str] = []
     try:
@@ -196,7 +211,7 @@ def test_px4_upload_verify_readback_and_fly(px4_sitl, planned):
 
 def test_px4_loiter_turns_refused_before_anything_is_sent(px4_sitl, tmp_path):
     """What PX4 refuses is refused client-side (exit 5), and the vehicle's mission is unchanged."""
-    sitl = px4_sitl(speedup=SPEEDUP)
+    sitl = px4_sitl(speedup=SPEEDUP_PX4)
     conn = peers.connect(sitl)
     try:
         src = read_mission(REPO / "missions" / "scenario1.plan")
