@@ -22,7 +22,7 @@ from mission_planner.mavlink.session import upload_file
 from mission_planner.errors import LinkError, MissionPlannerError
 from mission_planner.frames import GeoPoint, LocalFrame, enu_azimuth_to_ned_yaw
 from mission_planner.mavlink.link import connect_pymavlink, wait_heartbeat
-from mission_planner.mavlink.mission_transfer import differences
+from mission_planner.mavlink.mission_transfer import MissionMismatch, differences
 from mission_planner.mission import (MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_WAYPOINT, Mission,
                                      MissionItem, mission_from_waypoints)
 from mission_planner.mission_files import read_mission, write_mission
@@ -181,9 +181,11 @@ def test_cli_same_file_both_flavours_then_download(two_flavours, tmp_path, via):
 def test_cli_flavour_override_and_sysid(two_flavours):
     sim = two_flavours
     m = read_mission(MISSIONS / "scenario1.plan")
-    # --flavour ardupilot against the PX4-flavoured vehicle: home item uploaded at seq 0
-    _, got, used = upload_file(MISSIONS / "scenario1.plan", _url(sim, 0), flavour="ardupilot", sysid=1)
-    assert used.name == "ardupilot" and len(got) == len(m) + 1
+    # --flavour ardupilot against the PX4-flavoured vehicle: home item uploaded at seq 0, and the
+    # ArduPilot storage model does not explain what a PX4 stores: a verify failure, not success
+    with pytest.raises(MissionMismatch, match="frame sent MAV_FRAME_GLOBAL_RELATIVE_ALT, vehicle holds"):
+        upload_file(MISSIONS / "scenario1.plan", _url(sim, 0), flavour="ardupilot", sysid=1)
+    assert len(_held(sim, 0)) == len(m) + 1
     with pytest.raises(LinkError, match="no HEARTBEAT from system 7"):
         upload_file(MISSIONS / "scenario1.plan", _url(sim, 0), sysid=7, timeout=1.0)
 
@@ -205,14 +207,22 @@ def test_bad_file_exit_2_and_nothing_sent(two_flavours, tmp_path):
 def test_vehicle_rejection_is_exit_5_naming_the_item(two_flavours, tmp_path):
     sim = two_flavours
     m = read_mission(MISSIONS / "scenario1.plan")
-    # MAV_CMD_DO_SET_SERVO (183) is a real command the SITL does not fly: item 5 is refused
+    # MAV_CMD_DO_SET_RELAY (181): a real command our storage model does not refuse but the
+    # px4-flavoured vehicle does not store: the vehicle refuses item 4
     items = list(m.items)
-    items[4] = MissionItem(4, 2, 183, param1=9.0, param2=1500.0)
-    path = tmp_path / "servo.plan"
+    items[4] = MissionItem(4, 2, 181, param1=1.0, param2=1.0)
+    path = tmp_path / "relay.plan"
     write_mission(Mission(tuple(items), home=m.home), path)
     r = _mp("upload", str(path), "--connect", _url(sim, 0))
     assert r.returncode == 5, r.stderr
     assert "vehicle rejected item 4: MAV_MISSION_UNSUPPORTED" in r.stderr
+    # DO_SET_SERVO (183): PX4 refuses it (measured), so the client refuses before sending
+    before = _held(sim, 0)
+    items[4] = MissionItem(4, 2, 183, param1=9.0, param2=1500.0)
+    write_mission(Mission(tuple(items), home=m.home), path)
+    r = _mp("upload", str(path), "--connect", _url(sim, 0))
+    assert r.returncode == 5 and "MAV_MISSION_UNSUPPORTED for item 4" in r.stderr, r.stderr
+    assert "nothing was sent" in r.stderr and _held(sim, 0) == before
 
 
 @pytest.mark.parametrize("via", ["pymavlink", "mavsdk"])
@@ -256,8 +266,7 @@ def test_mavsdk_imports_our_plan(two_flavours):
         data = asyncio.run(imported(two_flavours.ports[i]))
         got = from_mavsdk_items(data.mission_items)
         # MAVSDK puts plannedHomePosition at seq 0 for ArduPilot, like our ardupilot layout
-        assert differences(by_name(flavour).normalise(m.for_flavour(flavour)), got,
-                           home_at_seq0=flavour == "ardupilot") == []
+        assert differences(m.for_flavour(flavour), got, home_at_seq0=flavour == "ardupilot") == []
         if flavour == "ardupilot":
             assert (got[0].x, got[0].y) == (round(sc.home.lat * 1e7), round(sc.home.lon * 1e7))
         fence = data.geofence_items
