@@ -17,11 +17,12 @@ import numpy as np
 import pytest
 
 import sitl_sim
-from mission_planner.commands.mission_cmd import upload_file
+from mission_planner.autopilots import by_name
+from mission_planner.mavlink.session import upload_file
 from mission_planner.errors import LinkError, MissionPlannerError
 from mission_planner.frames import GeoPoint, LocalFrame, enu_azimuth_to_ned_yaw
 from mission_planner.mavlink.link import connect_pymavlink, wait_heartbeat
-from mission_planner.mavlink.mission_transfer import differences
+from mission_planner.mavlink.mission_transfer import MissionMismatch, differences
 from mission_planner.mission import (MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_WAYPOINT, Mission,
                                      MissionItem, mission_from_waypoints)
 from mission_planner.mission_files import read_mission, write_mission
@@ -104,8 +105,8 @@ def test_bundled_missions_upload_verify_and_fly_in_auto():
     with sim:
         for i, (n, path, via, flavour, m, _) in enumerate(cases):
             mission, got, used = upload_file(path, _url(sim, i), via=via, timeout=10)
-            assert used == flavour
-            expected = m.for_flavour(flavour)
+            assert used.name == flavour
+            expected = by_name(flavour).normalise(m.for_flavour(flavour))   # what the vehicle stores
             assert differences(expected, got, home_at_seq0=flavour == "ardupilot") == []
             assert differences(expected, _held(sim, i), home_at_seq0=flavour == "ardupilot") == []
         for i in range(len(cases)):
@@ -168,20 +169,23 @@ def test_cli_same_file_both_flavours_then_download(two_flavours, tmp_path, via):
         r = _mp("upload", str(src), "--connect", _url(sim, i), "--via", via)
         assert r.returncode == 0, r.stderr
         assert f"{flavour} layout" in r.stdout and "verified" in r.stdout
-        assert differences(m.for_flavour(flavour), _held(sim, i),
+        assert differences(by_name(flavour).normalise(m.for_flavour(flavour)), _held(sim, i),
                            home_at_seq0=flavour == "ardupilot") == []
         out = tmp_path / f"down_{flavour}.plan"
         r = _mp("download", "--connect", _url(sim, i), "--via", via, "-o", str(out))
         assert r.returncode == 0, r.stderr
-        assert read_mission(out).items == m.items
+        ap = by_name(flavour)          # what the vehicle stores, family-independent again
+        assert read_mission(out).items == ap.unlayout(ap.normalise(ap.layout(m))).items
 
 
 def test_cli_flavour_override_and_sysid(two_flavours):
     sim = two_flavours
     m = read_mission(MISSIONS / "scenario1.plan")
-    # --flavour ardupilot against the PX4-flavoured vehicle: home item uploaded at seq 0
-    _, got, used = upload_file(MISSIONS / "scenario1.plan", _url(sim, 0), flavour="ardupilot", sysid=1)
-    assert used == "ardupilot" and len(got) == len(m) + 1
+    # --flavour ardupilot against the PX4-flavoured vehicle: home item uploaded at seq 0, and the
+    # ArduPilot storage model does not explain what a PX4 stores: a verify failure, not success
+    with pytest.raises(MissionMismatch, match="frame sent MAV_FRAME_GLOBAL_RELATIVE_ALT, vehicle holds"):
+        upload_file(MISSIONS / "scenario1.plan", _url(sim, 0), flavour="ardupilot", sysid=1)
+    assert len(_held(sim, 0)) == len(m) + 1
     with pytest.raises(LinkError, match="no HEARTBEAT from system 7"):
         upload_file(MISSIONS / "scenario1.plan", _url(sim, 0), sysid=7, timeout=1.0)
 
@@ -203,14 +207,22 @@ def test_bad_file_exit_2_and_nothing_sent(two_flavours, tmp_path):
 def test_vehicle_rejection_is_exit_5_naming_the_item(two_flavours, tmp_path):
     sim = two_flavours
     m = read_mission(MISSIONS / "scenario1.plan")
-    # MAV_CMD_DO_SET_SERVO (183) is a real command the SITL does not fly: item 5 is refused
+    # MAV_CMD_DO_SET_RELAY (181): a real command our storage model does not refuse but the
+    # px4-flavoured vehicle does not store: the vehicle refuses item 4
     items = list(m.items)
-    items[4] = MissionItem(4, 2, 183, param1=9.0, param2=1500.0)
-    path = tmp_path / "servo.plan"
+    items[4] = MissionItem(4, 2, 181, param1=1.0, param2=1.0)
+    path = tmp_path / "relay.plan"
     write_mission(Mission(tuple(items), home=m.home), path)
     r = _mp("upload", str(path), "--connect", _url(sim, 0))
     assert r.returncode == 5, r.stderr
     assert "vehicle rejected item 4: MAV_MISSION_UNSUPPORTED" in r.stderr
+    # DO_SET_SERVO (183): PX4 refuses it (measured), so the client refuses before sending
+    before = _held(sim, 0)
+    items[4] = MissionItem(4, 2, 183, param1=9.0, param2=1500.0)
+    write_mission(Mission(tuple(items), home=m.home), path)
+    r = _mp("upload", str(path), "--connect", _url(sim, 0))
+    assert r.returncode == 5 and "MAV_MISSION_UNSUPPORTED for item 4" in r.stderr, r.stderr
+    assert "nothing was sent" in r.stderr and _held(sim, 0) == before
 
 
 @pytest.mark.parametrize("via", ["pymavlink", "mavsdk"])
@@ -270,7 +282,7 @@ def test_mavproxy_loads_our_waypoints(two_flavours):
     sim = two_flavours
     src = MISSIONS / "scenario3.waypoints"
     m = read_mission(src)
-    expected = m.for_flavour("ardupilot")
+    expected = by_name("ardupilot").normalise(m.for_flavour("ardupilot"))
     i = 1
     proc = subprocess.Popen(
         [str(BIN / "mavproxy.py"), f"--master=udpout:127.0.0.1:{sim.ports[i]}",
@@ -333,7 +345,7 @@ def test_lossy_link_100_items_19_of_20(capsys):
     finally:
         path.unlink(missing_ok=True)
     assert len(results) == n
-    expected = m.for_flavour("px4")
+    expected = by_name("px4").normalise(m.for_flavour("px4"))
     ok = [i for i, r in results.items() if r[0] == "ok"]
     for i in ok:
         assert differences(expected, results[i][2]) == [] and differences(expected, held[i]) == []
@@ -379,7 +391,7 @@ def test_link_cut_mid_upload_is_never_success(two_flavours):
     assert ei.value.exit_code == 4
     assert elapsed < 10
     time.sleep(0.5)                              # let the vehicle's own upload timeout pass
-    assert differences(old.for_flavour("px4"), _held(sim, 0)) == []
+    assert differences(by_name("px4").normalise(old.for_flavour("px4")), _held(sim, 0)) == []
 
 
 # ------------------------------------------------------------------ timing
