@@ -12,6 +12,7 @@ from typing import Callable
 from .errors import InputError
 from .mission import mission_for_scenario
 from .mission_files import plan_text, waypoints_text
+from .scenario import bundled_dir
 
 __all__ = ["BUNDLE_PLANNER", "BUNDLE_SEED", "BUNDLE_ITERATIONS", "MISSIONS_DIR",
            "bundled_mission_texts", "regen_missions"]
@@ -19,7 +20,8 @@ __all__ = ["BUNDLE_PLANNER", "BUNDLE_SEED", "BUNDLE_ITERATIONS", "MISSIONS_DIR",
 BUNDLE_PLANNER = "improved"
 BUNDLE_SEED = 1
 BUNDLE_ITERATIONS = 3000
-MISSIONS_DIR = Path(__file__).resolve().parents[1] / "missions"
+#: the bundled scenarios' folder (package data, found wherever the package is installed)
+MISSIONS_DIR = bundled_dir()
 
 
 def bundled_mission_texts(missions_dir: Path = MISSIONS_DIR,
