@@ -20,6 +20,7 @@ COMMANDS = [
     "mission_planner.commands.formation_cmd",
     "mission_planner.commands.follow_cmd",
     "mission_planner.commands.demo_cmd",
+    "mission_planner.commands.campaign_cmd",
 ]
 
 

@@ -1,0 +1,307 @@
+"""Campaign engine: grid parsing, the results table, local pool vs Dask (LocalCluster and an
+external scheduler + worker on loopback), timeouts and failures, kill and resume, summary.
+
+Runs are bounded by iterations (a wall budget makes the planner's result depend on the load), so
+two executions of the same grid give the same rows apart from the timing columns.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mission_planner.campaign import (TIMING_COLUMNS, ResultStore, campaign_from_dict, execute,
+                                      generated_scenarios, load_campaign, local_executor, run_campaign,
+                                      scenario_to_toml, summarise)
+from mission_planner.cli import main
+from mission_planner.errors import InputError
+from mission_planner.scenario import load_scenario
+
+# a short mission (about 3.5 km) so that a formation run flies about 60 sim-s
+TINY = """name = "{name}"
+[world]
+size_m = [3200, 3200, 2500]
+home = {{ lat = -35.363261, lon = 149.165230, alt_amsl_m = 584.0 }}
+[mission]
+start_m = [300, 300, 400]
+goal_m = [2900, 2900, 600]
+planning_buffer_m = 80
+[formation]
+offsets_m = [[150, -150, -150]]
+[[threats]]
+kind = "radar"
+name = "R1"
+center_m = [{cx}, {cy}, 0]
+radius_m = 420
+[[threats]]
+kind = "aaa"
+name = "A1"
+center_m = [2150, 2050, 0]
+radius_m = 300
+height_m = 2000
+"""
+
+
+def _scenarios(folder: Path) -> Path:
+    d = folder / "scen"
+    d.mkdir()
+    (d / "tiny_a.toml").write_text(TINY.format(name="tiny_a", cx=1250, cy=1350))
+    (d / "tiny_b.toml").write_text(TINY.format(name="tiny_b", cx=1350, cy=1150))
+    return d
+
+
+def _campaign_file(folder: Path, seeds: int = 3, extra: str = "") -> Path:
+    _scenarios(folder)
+    p = folder / "c.toml"
+    p.write_text(f'name = "t"\nscenarios = ["scen/*.toml"]\nplanners = ["rrt", "rrtstar"]\n'
+                 f'kinds = ["plan", "formation"]\nseeds = {seeds}\niterations = 300\ntimeout_s = 90\n{extra}')
+    return p
+
+
+def _comparable(rows: list[dict]) -> dict[str, dict]:
+    return {r["run_id"]: {k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows}
+
+
+def _assert_same(a: list[dict], b: list[dict]) -> None:
+    ca, cb = _comparable(a), _comparable(b)
+    assert ca.keys() == cb.keys()
+    for rid in ca:
+        for k, v in ca[rid].items():
+            w = cb[rid][k]
+            if isinstance(v, float) and isinstance(w, float) and np.isnan(v) and np.isnan(w):
+                continue
+            assert v == w, (rid, k, v, w)
+
+
+# ---------------------------------------------------------------------------- parsing (fast)
+def test_grid_expansion_and_identity(tmp_path: Path) -> None:
+    c = load_campaign(_campaign_file(tmp_path, seeds=3, extra='followers = [1, 2]\nlaws = ["paper", "smooth"]\n'))
+    plan = [r for r in c.runs if r.kind == "plan"]
+    form = [r for r in c.runs if r.kind == "formation"]
+    assert len(plan) == 2 * 2 * 3 and len(form) == 2 * 2 * 3 * 2 * 2
+    assert len({r.run_id for r in c.runs}) == len(c.runs)
+    # identity: stable across parses, independent of the timeout and the campaign's name
+    again = campaign_from_dict({"name": "other", "scenarios": [str(tmp_path / "scen" / "tiny_a.toml")],
+                                "planners": ["rrt"], "kinds": ["plan"], "seeds": [0], "iterations": 300,
+                                "timeout_s": 5})
+    assert again.runs[0].run_id in {r.run_id for r in plan}
+    # the scenario's content is part of the identity
+    (tmp_path / "scen" / "tiny_a.toml").write_text(TINY.format(name="tiny_a", cx=1200, cy=1350))
+    changed = load_campaign(tmp_path / "c.toml")
+    assert len({r.run_id for r in changed.runs} & {r.run_id for r in c.runs}) == len(c.runs) // 2
+
+
+@pytest.mark.parametrize("text, field", [
+    ('name = "x"\nscenarios = ["scen/*.toml"]\nplanners = ["rrt"]\nbogus = 1\n', "bogus"),
+    ('name = "x"\nscenarios = ["scen/*.toml"]\nplanners = ["nope"]\n', "planners"),
+    ('name = "x"\nscenarios = ["none/*.toml"]\nplanners = ["rrt"]\n', "scenarios[0]"),
+    ('name = "x"\nscenarios = ["scen/*.toml"]\nplanners = ["rrt"]\nkinds = ["walk"]\n', "kinds"),
+    ('name = "x"\nscenarios = ["scen/*.toml"]\nplanners = ["rrt"]\nseeds = 0\n', "seeds"),
+    ('name = "x"\nscenarios = ["scen/*.toml"]\nplanners = ["rrt"]\nfollowers = [0]\n', "followers"),
+    ('name = "x"\nlayouts = { family = "dense", count = 0 }\nplanners = ["rrt"]\n', "layouts.count"),
+    ('name = "x"\nscenarios = ["scen/*.toml"]\nplanners = ["rrt"]\napf = { k0 = -1 }\n', "apf"),
+])
+def test_bad_campaign_file(tmp_path: Path, text: str, field: str, capsys) -> None:
+    _scenarios(tmp_path)
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(InputError) as e:
+        load_campaign(p)
+    assert e.value.field == field and e.value.file == str(p)
+    out = tmp_path / "out"
+    assert main(["campaign", str(p), "--out", str(out)]) == 2
+    assert f"{p}: {field}" in capsys.readouterr().err
+    assert not out.exists()                      # nothing written
+
+
+def test_generated_layouts_are_seeded_and_valid(tmp_path: Path) -> None:
+    a = generated_scenarios("dense", 3, 7)
+    b = generated_scenarios("dense", 3, 7)
+    assert [scenario_to_toml(x) for x in a] == [scenario_to_toml(x) for x in b]
+    assert scenario_to_toml(a[0]) != scenario_to_toml(a[1])
+    assert scenario_to_toml(a[0]) != scenario_to_toml(generated_scenarios("dense", 1, 8)[0])
+    for i, sc in enumerate(a):                    # the file form reloads to the same scenario
+        p = tmp_path / f"l{i}.toml"
+        p.write_text(scenario_to_toml(sc))
+        back = load_scenario(p)
+        assert len(back.world.threats) == len(sc.world.threats)
+        np.testing.assert_array_equal(back.start, sc.start)
+        assert [t.center for t in back.world.threats] == [t.center for t in sc.world.threats]
+
+
+# ---------------------------------------------------------------------------- runs
+def test_failure_and_timeout_are_recorded_and_the_campaign_goes_on(tmp_path: Path) -> None:
+    _scenarios(tmp_path)
+    c = campaign_from_dict({"name": "f", "scenarios": ["scen/tiny_a.toml"], "planners": ["rrtstar"],
+                            "kinds": ["plan", "formation"], "seeds": [0], "iterations": 5,
+                            "timeout_s": 60}, base=tmp_path)
+    plan, form = c.runs
+    row = execute(plan)                           # 5 iterations: no path
+    assert row["status"] == "failed" and "no feasible path" in row["error"]
+    assert row["run_id"] == plan.run_id and row["seed"] == 0 and row["kind"] == "plan"
+    slow = campaign_from_dict({"name": "f", "scenarios": ["scen/tiny_a.toml"], "planners": ["rrtstar"],
+                               "kinds": ["formation"], "seeds": [0], "iterations": 300,
+                               "timeout_s": 0.05}, base=tmp_path).runs[0]
+    t0 = time.monotonic()
+    row = execute(slow)
+    assert row["status"] == "timeout" and "timeout" in row["error"]
+    assert time.monotonic() - t0 < 10.0
+    ok = execute(campaign_from_dict({"name": "f", "scenarios": ["scen/tiny_a.toml"], "planners": ["rrt"],
+                                     "kinds": ["plan"], "seeds": [0], "iterations": 300}, base=tmp_path).runs[0])
+    assert ok["status"] == "ok" and ok["error"] == "" and ok["length_m"] > ok["straight_line_m"]
+    assert ok["min_threat_distance_m"] >= 80.0            # the buffer holds
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory) -> tuple[Path, list[dict]]:
+    folder = tmp_path_factory.mktemp("campaign")
+    f = _campaign_file(folder)
+    out = folder / "local"
+    ex = local_executor(2)
+    try:
+        res = run_campaign(load_campaign(f), out, ex, progress=None)
+    finally:
+        ex.shutdown()
+    return f, res.rows
+
+
+@pytest.mark.slow
+def test_local_pool_campaign_table_and_summary(local_run, tmp_path: Path) -> None:
+    f, rows = local_run
+    c = load_campaign(f)
+    assert len(rows) == len(c.runs) == 24
+    assert {r["kind"] for r in rows} == {"plan", "formation"}
+    assert [r["run_id"] for r in rows] == [s.run_id for s in c.runs]
+    ok = [r for r in rows if r["status"] == "ok"]
+    assert len(ok) >= 18
+    for r in ok:
+        assert r["length_m"] >= r["straight_line_m"] and r["wall_s"] > 0
+        if r["kind"] == "formation":
+            assert r["formation_rms_m"] is not None and r["off_min_threat_distance_m"] is not None
+    s = summarise(rows, "t")
+    g = next(g for g in s["groups"] if g["kind"] == "formation" and g["planner"] == "rrt"
+             and g["scenario_set"] == "tiny_a")
+    v = [r["min_threat_distance_m"] for r in ok if r["kind"] == "formation" and r["planner"] == "rrt"
+         and r["scenario"] == "tiny_a"]
+    assert g["metrics"]["min_threat_distance_m"]["mean"] == pytest.approx(np.mean(v))
+    assert g["metrics"]["min_threat_distance_m"]["p50"] == pytest.approx(np.median(v))
+
+
+@pytest.mark.slow
+def test_dask_local_cluster_gives_the_local_pool_rows(local_run, tmp_path: Path) -> None:
+    distributed = pytest.importorskip("distributed")
+    from mission_planner.campaign import dask_executor
+
+    f, rows = local_run
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  dashboard_address=None) as cluster:
+        ex, client = dask_executor(cluster.scheduler_address)
+        try:
+            res = run_campaign(load_campaign(f), tmp_path / "dask", ex, progress=None)
+        finally:
+            client.close()
+    _assert_same(rows, res.rows)
+
+
+@pytest.mark.slow
+def test_external_dask_scheduler_and_worker_give_the_local_pool_rows(local_run, tmp_path: Path) -> None:
+    pytest.importorskip("distributed")
+    f, rows = local_run
+    sched_file = tmp_path / "scheduler.json"
+    procs = []
+    try:
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0",
+             "--no-dashboard", "--scheduler-file", str(sched_file)],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        deadline = time.monotonic() + 60
+        while not sched_file.exists() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        address = json.loads(sched_file.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:")
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "2",
+             "--nworkers", "1", "--no-dashboard", "--host", "127.0.0.1",
+             "--local-directory", str(tmp_path / "worker")],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        out = tmp_path / "ext"
+        r = subprocess.run([sys.executable, "-m", "mission_planner.cli", "campaign", str(f), "--out", str(out),
+                            "--scheduler", address], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        assert "campaign t: 24 runs" in r.stdout and (out / "summary.json").exists()
+        assert (out / "length_gap.png").stat().st_size > 0 and (out / "min_threat_distance.png").exists()
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in reversed(procs):
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+    ext = ResultStore(out).read()
+    assert len(ext) == 24 and len(ResultStore(out).parts()) == 1
+    assert any(r["worker"] != rows[0]["worker"] for r in ext)
+    _assert_same(rows, ext)
+
+
+def _descendants(pid: int) -> list[int]:
+    psutil = pytest.importorskip("psutil")
+    try:
+        return [c.pid for c in psutil.Process(pid).children(recursive=True)]
+    except psutil.NoSuchProcess:
+        return []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_killed_campaign_resumes_with_only_the_missing_runs(tmp_path: Path, sig: int) -> None:
+    psutil = pytest.importorskip("psutil")
+    f = _campaign_file(tmp_path, seeds=2)
+    out = tmp_path / "out"
+    store = ResultStore(out)
+    p = subprocess.Popen([sys.executable, "-m", "mission_planner.cli", "campaign", str(f), "--out", str(out),
+                          "--workers", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    kids: list[int] = []
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and len(store.done_ids()) < 3:
+            kids = _descendants(p.pid) or kids
+            time.sleep(0.1)
+        kids = _descendants(p.pid) or kids
+        assert p.poll() is None, "the campaign ended before it was killed"
+        p.send_signal(sig)
+        p.wait(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    # nothing it started outlives it (pool worker, runner)
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and any(psutil.pid_exists(k) and psutil.Process(k).status() != "zombie"
+                                              for k in kids):
+        time.sleep(0.2)
+    assert kids and not [k for k in kids if psutil.pid_exists(k) and psutil.Process(k).status() != "zombie"]
+    landed = {r["run_id"]: r for r in store.read()}
+    c = load_campaign(f)
+    assert 3 <= len(landed) < len(c.runs)
+    assert not list(store.dir.glob(".*"))            # no half-written part left behind
+    executed: list[str] = []
+    ex = local_executor(2)
+    try:
+        res = run_campaign(c, out, ex, progress=None, on_row=lambda r: executed.append(r["run_id"]))
+    finally:
+        ex.shutdown()
+    assert res.skipped == len(landed) and res.executed == len(c.runs) - len(landed)
+    assert sorted(executed) == sorted(s.run_id for s in c.runs if s.run_id not in landed)
+    after = {r["run_id"]: r for r in store.read()}
+    assert len(after) == len(c.runs)
+    for rid, r in landed.items():                    # never recomputed
+        assert after[rid]["started_unix"] == r["started_unix"]
