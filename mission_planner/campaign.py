@@ -642,10 +642,24 @@ def compute_run(spec: RunSpec) -> dict:
 
 
 # ---------------------------------------------------------------------------- runner processes
-def _die_with_parent() -> None:
-    from .procs import _die_with_parent as die
+def _die_with_parent(parent: int | None = None) -> None:
+    """Linux: this process gets SIGTERM when its parent dies (called in the process itself, never
+    between fork and exec: a forked child of a threaded parent must not run Python there)."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
 
-    die()
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+    except OSError:
+        return
+    if parent is not None and os.getppid() != parent:    # it died before the call
+        os._exit(1)
+
+
+#: Seconds a new runner may take to import the planners before its first run (not the run's
+#: timeout: a loaded machine takes a while to start Python with numpy and scipy).
+RUNNER_START_S = 180.0
 
 
 class _Runner:
@@ -655,13 +669,14 @@ class _Runner:
     def __init__(self) -> None:
         env = dict(os.environ)
         # one core per run: the pool decides the parallelism
-        env.update(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        env.update(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1",
+                   MP_CAMPAIGN_PARENT=str(os.getpid()))
         self.log = tempfile.TemporaryFile()
         self.proc = subprocess.Popen(
             [sys.executable, "-c", "from mission_planner.campaign import serve; serve()"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.log, env=env,
-            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.log, env=env)
         self.buf = b""
+        self.ready = False
 
     def alive(self) -> bool:
         return self.proc.poll() is None
@@ -679,27 +694,41 @@ class _Runner:
         except (OSError, ValueError):
             return ""
 
-    def call(self, spec: RunSpec, timeout_s: float) -> tuple[str, dict | str]:
-        """('ok', row) | ('error', text) | ('timeout', text) | ('crash', text)."""
-        try:
-            self.proc.stdin.write((json.dumps(spec.to_json()) + "\n").encode())
-            self.proc.stdin.flush()
-        except (BrokenPipeError, OSError):
-            return "crash", f"runner process exited (code {self.proc.poll()}): {self._stderr_tail()}"
+    def _line(self, timeout_s: float) -> bytes | None:
+        """The child's next line; None past the timeout; b"" when it exited."""
         deadline = time.monotonic() + timeout_s
         fd = self.proc.stdout.fileno()
         while b"\n" not in self.buf:
             left = deadline - time.monotonic()
             if left <= 0:
-                return "timeout", f"no result within the timeout of {timeout_s:g} s (run killed)"
+                return None
             r, _, _ = select.select([fd], [], [], left)
             if r:
                 chunk = os.read(fd, 1 << 16)
                 if not chunk:
-                    return "crash", (f"runner process exited (code {self.proc.wait()}): "
-                                     f"{self._stderr_tail()}")
+                    return b""
                 self.buf += chunk
         line, _, self.buf = self.buf.partition(b"\n")
+        return line
+
+    def call(self, spec: RunSpec, timeout_s: float) -> tuple[str, dict | str]:
+        """('ok', row) | ('error', text) | ('timeout', text) | ('crash', text)."""
+        if not self.ready:
+            line = self._line(RUNNER_START_S)
+            if not line:
+                return "crash", (f"runner process did not start within {RUNNER_START_S:g} s "
+                                 f"(code {self.proc.poll()}): {self._stderr_tail()}")
+            self.ready = True
+        try:
+            self.proc.stdin.write((json.dumps(spec.to_json()) + "\n").encode())
+            self.proc.stdin.flush()
+        except (BrokenPipeError, OSError):
+            return "crash", f"runner process exited (code {self.proc.poll()}): {self._stderr_tail()}"
+        line = self._line(timeout_s)
+        if line is None:
+            return "timeout", f"no result within the timeout of {timeout_s:g} s (run killed)"
+        if not line:
+            return "crash", f"runner process exited (code {self.proc.wait()}): {self._stderr_tail()}"
         msg = json.loads(line)
         if "error" in msg:
             return "error", msg["error"]
@@ -753,9 +782,15 @@ def _jsonable(v: Any) -> Any:
 
 def serve() -> None:
     """The runner child's loop: a run spec per line on stdin, a result per line on its stdout."""
+    parent = os.environ.get("MP_CAMPAIGN_PARENT")
+    _die_with_parent(int(parent) if parent else None)
     out = os.fdopen(os.dup(1), "w", buffering=1)
     os.dup2(2, 1)                 # library prints go to the log, never into the protocol
     sys.stdout = sys.stderr
+    from . import formation, planning  # noqa: F401 - imported before "ready": not in a run's time
+    from .planning import bench  # noqa: F401
+
+    out.write("ready\n")
     for line in sys.stdin:
         if not line.strip():
             continue
@@ -878,8 +913,17 @@ class Progress:
 
 # ---------------------------------------------------------------------------- executors
 def local_executor(workers: int | None = None) -> ProcessPoolExecutor:
-    """The default: a process pool over ``workers`` processes (default: the cores)."""
-    return ProcessPoolExecutor(max_workers=max(1, workers or os.cpu_count() or 1))
+    """The default: a process pool over ``workers`` processes (default: the cores), whose workers
+    die with this process (a killed campaign leaves no run going on)."""
+    return ProcessPoolExecutor(max_workers=max(1, workers or os.cpu_count() or 1),
+                               initializer=_pool_worker_init, initargs=(os.getpid(),))
+
+
+def _pool_worker_init(parent: int) -> None:
+    # a forked worker inherits the campaign's SIGTERM handler, whose KeyboardInterrupt the pool
+    # would hand back as the task's result and carry on
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    _die_with_parent(parent)
 
 
 def dask_executor(address: str):

@@ -24,14 +24,14 @@ from mission_planner.cli import main
 from mission_planner.errors import InputError
 from mission_planner.scenario import load_scenario
 
-# a short mission (about 3.5 km) so that a formation run flies about 60 sim-s
+# a short mission (about 2.7 km) so that a formation run flies under a sim-minute
 TINY = """name = "{name}"
 [world]
-size_m = [3200, 3200, 2500]
+size_m = [2400, 2400, 2500]
 home = {{ lat = -35.363261, lon = 149.165230, alt_amsl_m = 584.0 }}
 [mission]
 start_m = [300, 300, 400]
-goal_m = [2900, 2900, 600]
+goal_m = [2150, 2150, 550]
 planning_buffer_m = 80
 [formation]
 offsets_m = [[150, -150, -150]]
@@ -39,12 +39,12 @@ offsets_m = [[150, -150, -150]]
 kind = "radar"
 name = "R1"
 center_m = [{cx}, {cy}, 0]
-radius_m = 420
+radius_m = 330
 [[threats]]
 kind = "aaa"
 name = "A1"
-center_m = [2150, 2050, 0]
-radius_m = 300
+center_m = [1600, 1500, 0]
+radius_m = 220
 height_m = 2000
 """
 
@@ -52,8 +52,8 @@ height_m = 2000
 def _scenarios(folder: Path) -> Path:
     d = folder / "scen"
     d.mkdir()
-    (d / "tiny_a.toml").write_text(TINY.format(name="tiny_a", cx=1250, cy=1350))
-    (d / "tiny_b.toml").write_text(TINY.format(name="tiny_b", cx=1350, cy=1150))
+    (d / "tiny_a.toml").write_text(TINY.format(name="tiny_a", cx=900, cy=1000))
+    (d / "tiny_b.toml").write_text(TINY.format(name="tiny_b", cx=1000, cy=850))
     return d
 
 
@@ -93,7 +93,7 @@ def test_grid_expansion_and_identity(tmp_path: Path) -> None:
                                 "timeout_s": 5})
     assert again.runs[0].run_id in {r.run_id for r in plan}
     # the scenario's content is part of the identity
-    (tmp_path / "scen" / "tiny_a.toml").write_text(TINY.format(name="tiny_a", cx=1200, cy=1350))
+    (tmp_path / "scen" / "tiny_a.toml").write_text(TINY.format(name="tiny_a", cx=950, cy=1000))
     changed = load_campaign(tmp_path / "c.toml")
     assert len({r.run_id for r in changed.runs} & {r.run_id for r in c.runs}) == len(c.runs) // 2
 
