@@ -44,7 +44,8 @@ from .atomic import atomic_path, write_text_atomic
 from .errors import InputError, MissionPlannerError
 from .scenario import Scenario, load_scenario, scenario_from_dict
 
-__all__ = ["KINDS", "ScenarioRef", "RunSpec", "Campaign", "load_campaign", "campaign_from_dict",
+__all__ = ["KINDS", "ScenarioRef", "formation_run", "formation_result", "file_ref", "scenario_ref",
+           "scenario_of", "RunSpec", "Campaign", "load_campaign", "campaign_from_dict",
            "generated_scenarios", "scenario_to_toml", "execute", "compute_run", "ResultStore",
            "run_campaign", "local_executor", "dask_executor", "summarise", "format_summary",
            "draw_plots", "TIMING_COLUMNS", "SCHEMA_COLUMNS", "LAWS"]
@@ -260,9 +261,16 @@ def _scenario_files(entries: list[str], base: Path, src: str) -> list[Path]:
     return list(dict.fromkeys(out))
 
 
-def _file_ref(path: Path) -> ScenarioRef:
-    sc = load_scenario(path)                           # InputError naming the file and field
+def file_ref(path: Path) -> ScenarioRef:
+    """A scenario file as a run carries it (loaded first: ``InputError`` naming file and field)."""
+    sc = load_scenario(path)
     return ScenarioRef(sc.name, str(path), path.read_text(encoding="utf-8"), sc.name,
+                       slots=max(len(sc.offsets), 1))
+
+
+def scenario_ref(sc: Scenario, source: str, scenario_set: str | None = None) -> ScenarioRef:
+    """An in-memory scenario (e.g. a random layout) as a run carries it: its TOML text."""
+    return ScenarioRef(sc.name, source, scenario_to_toml(sc), scenario_set or sc.name,
                        slots=max(len(sc.offsets), 1))
 
 
@@ -307,7 +315,7 @@ def campaign_from_dict(data: dict, source: str = "<memory>", base: Path | None =
         raise _fail(src, "name", "missing or not a string")
     refs: list[ScenarioRef] = []
     if "scenarios" in data:
-        refs += [_file_ref(p) for p in _scenario_files(_str_list(data, "scenarios", src), base, src)]
+        refs += [file_ref(p) for p in _scenario_files(_str_list(data, "scenarios", src), base, src)]
     lay = data.get("layouts")
     if lay is not None:
         for i, one in enumerate(lay if isinstance(lay, list) else [lay]):
@@ -509,7 +517,8 @@ def _scenario_file(ref: ScenarioRef) -> Path:
     return p
 
 
-def _scenario(ref: ScenarioRef) -> Scenario:
+def scenario_of(ref: ScenarioRef) -> Scenario:
+    """The ``Scenario`` a run's reference carries."""
     return scenario_from_dict(tomllib.loads(ref.text), source=ref.source)
 
 
@@ -517,7 +526,7 @@ def _plan_row(spec: RunSpec) -> dict:
     """One benchmark task (``planning.bench.run_task``): the bench's own checks decide ``ok``."""
     from .planning.bench import Task, run_task
 
-    sc = _scenario(spec.scenario)
+    sc = scenario_of(spec.scenario)
     r = run_task(Task(str(_scenario_file(spec.scenario)), spec.planner, spec.seed, spec.budget_s,
                       spec.iterations, spec.formation_aware))
     buffer = sc.planning_buffer + (sc.formation_extent if spec.formation_aware else 0.0)
@@ -533,12 +542,13 @@ def _plan_row(spec: RunSpec) -> dict:
     return row
 
 
-def _formation_row(spec: RunSpec) -> dict:
-    """One formation-study run (``formation.run_one``) with the campaign's planner budget."""
+def formation_run(spec: RunSpec, record: bool = False):
+    """One formation-study run (``formation.run_one``) with the campaign's planner budget:
+    ``(formation.RunResult, the leader's Plan)``; ``record`` keeps the time series (figures)."""
     from .formation import LeaderPath, StudyConfig, run_one
     from .planning import plan_path
 
-    sc = _scenario(spec.scenario)
+    sc = scenario_of(spec.scenario)
     plans: list = []
 
     def leader(s: Scenario, planner: str, seed: int) -> LeaderPath:
@@ -553,9 +563,14 @@ def _formation_row(spec: RunSpec) -> dict:
                           planner, seed)
 
     r = run_one(sc, spec.planner, spec.seed, _apf_params(spec.law or "paper", spec.apf),
-                StudyConfig(followers=spec.followers or 0), leader_source=leader)
-    m = plans[0].metrics
-    row = {"length_m": r.path_length_m, "straight_line_m": sc.straight_line_length(),
+                StudyConfig(followers=spec.followers or 0), record=record, leader_source=leader)
+    return r, plans[0]
+
+
+def _formation_row(spec: RunSpec) -> dict:
+    r, plan = formation_run(spec)
+    m = plan.metrics
+    row = {"length_m": r.path_length_m, "straight_line_m": float(np.linalg.norm(plan.goal - plan.start)),
            "first_iterations": r.first_iterations, "first_time_s": m.get("first_time_s"),
            "time_s": m.get("time_s"), "iterations_done": m.get("iterations"),
            "min_clearance_m": m.get("min_clearance_m"), "max_curvature": m.get("max_curvature"),
@@ -563,6 +578,20 @@ def _formation_row(spec: RunSpec) -> dict:
     row.update({k: v for k, v in r.on.items()})
     row.update({f"off_{k}": v for k, v in r.off.items()})
     return row
+
+
+def formation_result(row: dict):
+    """A formation row back as ``formation.RunResult`` (for the study's own tables and JSON)."""
+    from .formation import RunResult
+
+    keys = ["min_threat_distance_m"] + _FORMATION_MODE
+    on = {k: row.get(k) for k in keys + ["separation_override_frac"]}
+    off = {k: row.get(f"off_{k}") for k in keys}
+    for d in (on, off):
+        for k in ("threat_entries",):
+            d[k] = None if d[k] is None else int(d[k])
+    return RunResult(row["scenario"], row["planner"], row["seed"], row["length_m"], row["first_iterations"],
+                     row["duration_s"], off, on)
 
 
 def _free_port_block(n: int) -> int:
@@ -598,7 +627,7 @@ def run_demo_once(scenario_path: Path, planner: str, seed: int, followers: int, 
 
 
 def _demo_row(spec: RunSpec) -> dict:
-    sc = _scenario(spec.scenario)
+    sc = scenario_of(spec.scenario)
     n_f = spec.followers or spec.scenario.slots
     out = Path(tempfile.gettempdir()) / f"mp-campaign-{os.getpid()}" / f"demo-{spec.run_id}"
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -952,16 +981,18 @@ class CampaignResult:
 
 
 def _stop_pool(ex: Executor) -> None:
-    try:
-        ex.shutdown(wait=False, cancel_futures=True)
-    except TypeError:
-        ex.shutdown(wait=False)
-    # a process pool's busy workers would finish their runs first; their runners die with them
-    for p in list(getattr(ex, "_processes", {}) .values()):
+    # a process pool's busy workers would finish their runs first (and shutdown forgets them):
+    # kill them, their runners die with them
+    procs = list((getattr(ex, "_processes", None) or {}).values())
+    for p in procs:
         try:
             p.kill()
         except (OSError, AttributeError):
             pass
+    try:
+        ex.shutdown(wait=False, cancel_futures=True)
+    except TypeError:
+        ex.shutdown(wait=False)
 
 
 def run_campaign(campaign: Campaign, out: str | Path, executor: Executor,

@@ -7,7 +7,6 @@ two executions of the same grid give the same rows apart from the timing columns
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -267,8 +266,9 @@ def test_killed_campaign_resumes_with_only_the_missing_runs(tmp_path: Path, sig:
     f = _campaign_file(tmp_path, seeds=2)
     out = tmp_path / "out"
     store = ResultStore(out)
+    err = open(tmp_path / "stderr.txt", "w")
     p = subprocess.Popen([sys.executable, "-m", "mission_planner.cli", "campaign", str(f), "--out", str(out),
-                          "--workers", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                          "--workers", "1"], stdout=subprocess.DEVNULL, stderr=err)
     kids: list[int] = []
     try:
         deadline = time.monotonic() + 120
@@ -283,6 +283,10 @@ def test_killed_campaign_resumes_with_only_the_missing_runs(tmp_path: Path, sig:
         if p.poll() is None:
             p.kill()
             p.wait()
+        err.close()
+    if sig == signal.SIGTERM:                        # written what it had, said so, exit 130
+        assert p.returncode == 130, (tmp_path / "stderr.txt").read_text()[-2000:]
+        assert "interrupted" in (tmp_path / "stderr.txt").read_text()
     # nothing it started outlives it (pool worker, runner)
     deadline = time.monotonic() + 15
     while time.monotonic() < deadline and any(psutil.pid_exists(k) and psutil.Process(k).status() != "zombie"

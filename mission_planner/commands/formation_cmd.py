@@ -1,6 +1,7 @@
 """`mission-planner formation SCENARIO ...`: the offline formation study (paper Tables 3 and 4).
 
-The leader flies planned paths (one per seed); the followers fly them as rigid offset copies
+A front-end of the campaign engine (``mission_planner.campaign``): every (scenario, planner,
+seed) is one formation run on its process pool. The leader flies planned paths (one per seed); the followers fly them as rigid offset copies
 ("APF off") and with the APF through sitl_sim's point-mass model ("APF on"). Prints Table 3
 (and Table 4 with several planners), writes the records as JSON and draws the first seed's
 tracks and forces.
@@ -11,14 +12,13 @@ import argparse
 import json
 import os
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, fields
 from pathlib import Path
 
 import numpy as np
 
 from ..atomic import write_text_atomic
-from ..errors import InputError
+from ..errors import InputError, PlanningError
 from ..scenario import load_scenario
 
 __all__ = ["register"]
@@ -87,9 +87,12 @@ def _apf_params(law: str, settings: list[str]):
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..formation import StudyConfig, random_layout, run_study, table3, table4
+    import tempfile
+
+    from ..campaign import (Campaign, RunSpec, file_ref, formation_result, formation_run, local_executor,
+                            run_campaign, scenario_of, scenario_ref)
+    from ..formation import StudyConfig, random_layout, summarise, table3, table4
     from ..planning import PLANNERS
-    from ..planning.bench import ProgressBar
 
     scs = [load_scenario(s) for s in args.scenarios]          # bad input fails before any run
     planners = [p.strip() for p in args.planners.split(",") if p.strip()]
@@ -104,16 +107,48 @@ def _run(args: argparse.Namespace) -> int:
         raise InputError(f"must be >= 1, got {args.followers}", field="--followers")
     if args.random_layouts < 0:
         raise InputError(f"must be >= 0, got {args.random_layouts}", field="--random-layouts")
-    scs += [random_layout(scs[0], 1000 + k) for k in range(args.random_layouts)]
+    if args.iterations is not None and args.iterations < 1:
+        raise InputError(f"must be >= 1, got {args.iterations}", field="--iterations")
+    if not args.timeout_s > 0:
+        raise InputError(f"must be > 0, got {args.timeout_s}", field="--timeout-s")
+    if args.budget_s is not None and not args.budget_s > 0:
+        raise InputError(f"must be > 0, got {args.budget_s}", field="--budget-s")
     params = _apf_params(args.threat_law, args.set)
     config = StudyConfig(followers=args.followers or 0)
-    total = len(scs) * len(planners) * args.runs
-    bar = ProgressBar(total, label="formation", stream=sys.stderr)
+    # one run per (scenario, planner, seed) on the campaign engine
+    refs = [file_ref(Path(s)) for s in args.scenarios]
+    refs += [scenario_ref(random_layout(scs[0], 1000 + k), f"random_layout:{scs[0].name}:{1000 + k}")
+             for k in range(args.random_layouts)]
+    defaults = asdict(type(params)())
+    apf = tuple(sorted((k, v) for k, v in asdict(params).items() if k != "threat_law" and v != defaults[k]))
+    budget = args.budget_s if (args.budget_s is not None or args.iterations is not None) else 1.0
+    specs = [RunSpec("formation", "formation", ref, pl, args.seed + i, budget_s=budget,
+                     iterations=args.iterations, law=params.threat_law,
+                     followers=args.followers or ref.slots, apf=apf, timeout_s=args.timeout_s)
+             for ref in refs for pl in planners for i in range(args.runs)]
     workers = args.workers or os.cpu_count() or 1
-    with ProcessPoolExecutor(max_workers=workers) as ex:
-        records, firsts = run_study(scs, planners, args.runs, params, config, seed0=args.seed,
-                                    executor=ex, record_first=bool(args.output),
-                                    progress=lambda _msg: bar.update())
+    ex = local_executor(workers)
+    with tempfile.TemporaryDirectory(prefix="formation-") as tmp:
+        try:
+            res = run_campaign(Campaign("formation", "<formation>", specs), args.out or tmp, ex,
+                               progress=sys.stderr)
+        finally:
+            ex.shutdown()
+    records, failed = [], 0
+    for ref in refs:
+        for pl in planners:
+            rows = [r for r in res.rows if r["scenario"] == ref.name and r["planner"] == pl]
+            ok = sorted((formation_result(r) for r in rows if r["status"] == "ok"), key=lambda r: r.seed)
+            failed += len(rows) - len(ok)
+            for r in rows:
+                if r["status"] != "ok":
+                    print(f"{ref.name} {pl} seed {r['seed']}: {r['status']}: {r['error']}", file=sys.stderr)
+            if not ok:
+                raise PlanningError(f"{ref.name}: no successful run of {pl} in {args.runs} run(s) (see above)")
+            rec = summarise(ok)
+            rec["followers"] = args.followers or ref.slots
+            rec["failed_runs"] = len(rows) - len(ok)
+            records.append(rec)
     changed = ", ".join(args.set)
     print(f"formation study | runs {args.runs} per scenario and planner | threat law {params.threat_law}"
           f"{' | ' + changed if changed else ''} | workers {workers}")
@@ -121,7 +156,6 @@ def _run(args: argparse.Namespace) -> int:
     if len(planners) > 1:
         print()
         print(table4(records, planners))
-    failed = sum(r.get("failed_runs", 0) for r in records)
     if failed:
         print(f"{failed} run(s) had no leader path (planning failed) and are not counted")
     if args.json:
@@ -130,13 +164,17 @@ def _run(args: argparse.Namespace) -> int:
         write_text_atomic(args.json, json.dumps(doc, indent=1))
         print(f"wrote {args.json}")
     if args.output:
-        several = len(scs) > 1
-        for sc in scs:
-            run = firsts.get((sc.name, planners[0]))
-            if run is None or run.series is None:
+        several = len(refs) > 1
+        ok_ids = {r["run_id"] for r in res.rows if r["status"] == "ok"}
+        for ref in refs:
+            first = next((sp for sp in specs if sp.scenario.name == ref.name and sp.planner == planners[0]
+                          and sp.run_id in ok_ids), None)
+            if first is None:
                 continue
-            tracks, forces = _figure_paths(args.output, sc.name, several)
-            _draw(run, sc, tracks, forces, params)
+            # the first seed flown again with its time series (the table keeps only metrics)
+            run, _ = formation_run(first, record=True)
+            tracks, forces = _figure_paths(args.output, ref.name, several)
+            _draw(run, scenario_of(ref), tracks, forces, params)
             print(f"wrote {tracks} and {forces}")
     return 0
 
@@ -157,7 +195,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="first planner seed")
     p.add_argument("--random-layouts", type=int, default=0,
                    help="also fly K random threat layouts in the first scenario's box")
+    p.add_argument("--budget-s", type=float, default=None, help="planner wall budget per run (default 1 s)")
+    p.add_argument("--iterations", type=int, default=None,
+                   help="planner iteration budget instead (a run's result then depends on its seed only)")
+    p.add_argument("--timeout-s", type=float, default=3600.0,
+                   help="wall-clock guard per run; a run past it is recorded as timed out (3600)")
     p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="keep the runs in DIR/runs.parquet (a re-run computes only the missing runs)")
     p.add_argument("--json", default=None, help="write the records to this JSON file")
     p.add_argument("-o", "--output", default=None,
                    help="PNG of the first seed's tracks (and NAME-forces.png beside it)")
