@@ -297,6 +297,9 @@ def test_killed_campaign_resumes_with_only_the_missing_runs(tmp_path: Path, sig:
     c = load_campaign(f)
     assert 3 <= len(landed) < len(c.runs)
     assert not list(store.dir.glob(".*"))            # no half-written part left behind
+    assert main(["campaign", str(f), "--out", str(out), "--summary-only"]) == 0   # runs nothing
+    assert json.loads((out / "summary.json").read_text())["runs"] == len(landed)
+    assert {r["run_id"] for r in store.read()} == set(landed)
     executed: list[str] = []
     ex = local_executor(2)
     try:
@@ -309,3 +312,18 @@ def test_killed_campaign_resumes_with_only_the_missing_runs(tmp_path: Path, sig:
     assert len(after) == len(c.runs)
     for rid, r in landed.items():                    # never recomputed
         assert after[rid]["started_unix"] == r["started_unix"]
+
+
+@pytest.mark.slow
+@pytest.mark.sitl
+def test_demo_run_as_a_campaign_task(tmp_path: Path) -> None:
+    """One closed-loop run (SITL + follower process on their own free ports) as one row."""
+    _scenarios(tmp_path)
+    c = campaign_from_dict({"name": "d", "scenarios": ["scen/tiny_a.toml"], "planners": ["improved"],
+                            "kinds": ["demo"], "seeds": [1], "iterations": 300, "timeout_s": 600,
+                            "demo": {"speedup": 20}}, base=tmp_path)
+    row = execute(c.runs[0])
+    assert row["status"] == "ok", row["error"]
+    assert row["kind"] == "demo" and row["followers"] == 1 and row["mission_completed"]
+    assert row["sim_time_s"] > 0 and row["length_m"] > row["straight_line_m"]
+    assert row["threat_entries"] == 0 and row["min_threat_distance_m"] > 0

@@ -24,6 +24,17 @@ def _run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise InputError("exists and is not a folder", file=str(out), field="--out")
+    if args.summary_only:
+        from ..campaign import ResultStore
+
+        by_id = {r["run_id"]: r for r in ResultStore(out).read()}
+        rows = [by_id[s.run_id] for s in camp.runs if s.run_id in by_id]
+        if not rows:
+            raise InputError("no run of this campaign in the table yet", file=str(out), field="--out")
+        summary = write_summary(rows, out, camp.name)
+        print(f"{len(rows)} of {len(camp.runs)} runs in the table")
+        print(format_summary(summary))
+        return 0
     client = None
     if args.scheduler:
         executor, client = dask_executor(args.scheduler)
@@ -55,4 +66,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="Dask scheduler, e.g. tcp://127.0.0.1:8786 (default: a local process pool)")
     p.add_argument("--workers", type=int, default=None, help="local pool processes (default: all cores)")
+    p.add_argument("--summary-only", action="store_true",
+                   help="summarise the runs already in DIR (e.g. of a campaign still going on); run nothing")
     p.set_defaults(func=_run)
