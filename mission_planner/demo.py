@@ -205,7 +205,7 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     from .mission import mission_for_scenario
     from .world import nearest_threat_is_left
     from .mission_files import write_plan
-    from .commands.mission_cmd import upload_file
+    from .mavlink.session import upload_file
     from .planning import plan_path
 
     wall0 = time.monotonic()
