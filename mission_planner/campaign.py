@@ -72,7 +72,7 @@ _TIMING = [("started_unix", "float64"), ("wall_s", "float64"), ("worker", "strin
 #: plan: the benchmark's per-run record; length_m is the planner's headline length (the leader's
 #: path length for formation and demo runs too), min_threat_distance_m the closest approach to
 #: a bare threat surface (plan: the path; formation: the followers with the APF on; demo: the
-#: flown followers, or the leader without followers).
+#: airborne followers, or the leader when none got airborne).
 _PLAN = [("length_m", "float64"), ("straight_line_m", "float64"), ("first_iterations", "float64"),
          ("first_time_s", "float64"), ("time_s", "float64"), ("iterations_done", "float64"),
          ("min_clearance_m", "float64"), ("max_curvature", "float64"),
@@ -648,7 +648,9 @@ def _demo_row(spec: RunSpec) -> dict:
            "sim_time_s": rep.get("sim_time_s"), "demo_wall_time_s": rep.get("wall_time_s"),
            "sim_per_wall": rep.get("sim_per_wall"), "threat_entries": rep.get("threat_entries"),
            "leader_min_threat_distance_m": leader.get("min_threat_distance_m"),
-           "min_threat_distance_m": agg("min_threat_distance_m", min) if fs else leader.get("min_threat_distance_m"),
+           # the closest airborne follower; the leader when no follower got airborne
+           "min_threat_distance_m": (agg("min_threat_distance_m", min) if agg("min_threat_distance_m", min)
+                                     is not None else leader.get("min_threat_distance_m")),
            "followers_joined": sum(bool(f.get("joined")) for f in fs),
            "join_time_s": agg("join_time_s", max), "formation_rms_m": agg("formation_rms_m", max),
            "formation_rms_settled_m": agg("formation_rms_settled_m", max),
@@ -827,8 +829,13 @@ def serve() -> None:
             spec = RunSpec.from_json(json.loads(line))
             row = {k: _jsonable(v) for k, v in compute_run(spec).items()}
             msg = {"row": row}
-        except Exception as e:  # noqa: BLE001 - every failure of a run is a recorded result
+        except MissionPlannerError as e:   # a user-facing failure: its message says it all
             msg = {"error": f"{type(e).__name__}: {e}"}
+        except Exception as e:  # noqa: BLE001 - every failure of a run is a recorded result
+            import traceback
+
+            where = traceback.extract_tb(e.__traceback__)[-1]
+            msg = {"error": f"{type(e).__name__}: {e} (at {Path(where.filename).name}:{where.lineno})"}
         out.write(json.dumps(msg) + "\n")
         out.flush()
 

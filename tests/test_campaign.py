@@ -326,4 +326,6 @@ def test_demo_run_as_a_campaign_task(tmp_path: Path) -> None:
     assert row["status"] == "ok", row["error"]
     assert row["kind"] == "demo" and row["followers"] == 1 and row["mission_completed"]
     assert row["sim_time_s"] > 0 and row["length_m"] > row["straight_line_m"]
-    assert row["threat_entries"] == 0 and row["min_threat_distance_m"] > 0
+    # a 2.7 km mission is over before the follower has climbed to join: the leader's numbers
+    assert row["threat_entries"] == 0 and row["leader_min_threat_distance_m"] > 0
+    assert row["min_threat_distance_m"] is not None
