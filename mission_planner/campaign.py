@@ -262,8 +262,13 @@ def _scenario_files(entries: list[str], base: Path, src: str) -> list[Path]:
 
 
 def file_ref(path: Path) -> ScenarioRef:
-    """A scenario file as a run carries it (loaded first: ``InputError`` naming file and field)."""
+    """A scenario file (or a bundled scenario's name) as a run carries it (loaded first:
+    ``InputError`` naming file and field)."""
+    from . import scenario as scenario_mod
+
     sc = load_scenario(path)
+    if hasattr(scenario_mod, "resolve_scenario"):
+        path = Path(scenario_mod.resolve_scenario(path))
     return ScenarioRef(sc.name, str(path), path.read_text(encoding="utf-8"), sc.name,
                        slots=max(len(sc.offsets), 1))
 
