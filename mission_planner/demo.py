@@ -52,7 +52,7 @@ class DemoConfig:
     scenario: Path = Path("missions/scenario1.toml")
     followers: int = 1
     speedup: float = 20.0
-    planner: str = "improved"
+    planner: str = "hybrid"
     seed: int = 1
     budget_s: float = 1.0
     out: Path = Path("demo-out")

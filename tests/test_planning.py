@@ -40,14 +40,14 @@ def _check_flyable(plan: Plan, sc) -> None:
         assert np.all(d[:, 2] <= h * ac.climb_gradient + 1e-6), f"{name} climbs too steeply"
         assert np.all(-d[:, 2] <= h * ac.sink_gradient + 1e-6), f"{name} sinks too steeply"
     assert plan.metrics["min_clearance_m"] > 0
-    if plan.planner == "improved" and len(plan.smooth) > 2:
+    if plan.planner == "hybrid" and len(plan.smooth) > 2:
         # Independent of the reported metric: the circle through three consecutive samples.
         a, b, c = plan.smooth[:-2], plan.smooth[1:-1], plan.smooth[2:]
         ab, bc, ca = (np.linalg.norm(v, axis=1) for v in (b - a, c - b, a - c))
         area2 = np.linalg.norm(np.cross(b - a, c - a), axis=1)
         k3 = 2.0 * area2 / np.maximum(ab * bc * ca, 1e-9)
         assert k3.max() <= ac.kappa_max * 1.02, "sampled curve turns tighter than kappa_max"
-    if plan.planner == "improved":
+    if plan.planner == "hybrid":
         # A returned plan is flyable: no corner left unsmoothed, curvature within the bank limit.
         assert plan.metrics["smoothing_failed_segments"] == 0
         assert plan.metrics["max_curvature"] <= ac.kappa_max
@@ -58,7 +58,7 @@ def sc1():
     return load_scenario(MISSIONS / "scenario1.toml")
 
 
-@pytest.mark.parametrize("planner", ["improved", "rrtstar", "rrt"])
+@pytest.mark.parametrize("planner", ["hybrid", "improved", "rrtstar", "rrt"])
 def test_paths_clear_and_climbable(sc1, planner):
     # Basic RRT stops at its first path, whose iteration count has a long tail: give it room.
     plan = plan_path(sc1, planner, seed=3, iterations=30000 if planner == "rrt" else 1500)
@@ -80,7 +80,7 @@ def test_property_every_returned_path_is_clear(threats, seed):
     except Exception:
         return                            # start or goal inside a threat: not a planning case
     try:
-        plan = plan_path(sc, "improved", seed=seed, iterations=800)
+        plan = plan_path(sc, "hybrid", seed=seed, iterations=800)
     except PlanningError:
         return
     _check_flyable(plan, sc)
@@ -93,7 +93,7 @@ def test_property_random_layouts_give_flyable_plans(layout_seed, formation_aware
     from mission_planner.formation import random_layout
 
     sc = random_layout(load_scenario(MISSIONS / "scenario1.toml"), layout_seed)
-    plan = plan_path(sc, "improved", seed=layout_seed, iterations=400, formation_aware=formation_aware)
+    plan = plan_path(sc, "hybrid", seed=layout_seed, iterations=400, formation_aware=formation_aware)
     _check_flyable(plan, sc)
 
 
@@ -103,7 +103,7 @@ def test_random_layouts_within_a_wall_time_budget(layout_seed):
     from mission_planner.formation import random_layout
 
     sc = random_layout(load_scenario(MISSIONS / "scenario2.toml"), 100 + layout_seed)
-    plan = plan_path(sc, "improved", seed=layout_seed, budget_s=1.0, formation_aware=True)
+    plan = plan_path(sc, "hybrid", seed=layout_seed, budget_s=1.0, formation_aware=True)
     _check_flyable(plan, sc)
 
 
@@ -122,9 +122,9 @@ def test_smoothing_respects_curvature_bound(sc1):
 
 
 def test_deterministic_per_seed(sc1):
-    a = plan_path(sc1, "improved", seed=11, iterations=1000)
-    b = plan_path(sc1, "improved", seed=11, iterations=1000)
-    c = plan_path(sc1, "improved", seed=12, iterations=1000)
+    a = plan_path(sc1, "hybrid", seed=11, iterations=1000)
+    b = plan_path(sc1, "hybrid", seed=11, iterations=1000)
+    c = plan_path(sc1, "hybrid", seed=12, iterations=1000)
     np.testing.assert_array_equal(a.raw, b.raw)
     np.testing.assert_array_equal(a.smooth, b.smooth)
     np.testing.assert_array_equal(a.waypoints, b.waypoints)
@@ -133,7 +133,7 @@ def test_deterministic_per_seed(sc1):
 
 def test_straight_line_clear_is_returned_at_once():
     sc = scenario_from_dict(_base([{"kind": "radar", "name": "R", "center_m": [12000, 3000, 0], "radius_m": 1000}]))
-    plan = plan_path(sc, "improved", seed=0, budget_s=5.0)
+    plan = plan_path(sc, "hybrid", seed=0, budget_s=5.0)
     assert plan.metrics["straight_line"] and plan.metrics["iterations"] == 0
     assert len(plan.raw) == 2 and len(plan.waypoints) == 2
     assert plan.metrics["time_s"] < 1.0      # "at once": no tree was grown
@@ -141,7 +141,7 @@ def test_straight_line_clear_is_returned_at_once():
 
 
 def test_json_round_trip(sc1, tmp_path):
-    plan = plan_path(sc1, "improved", seed=1, iterations=600)
+    plan = plan_path(sc1, "hybrid", seed=1, iterations=600)
     back = Plan.from_json(plan.to_json())
     for k in ("raw", "pruned", "smooth", "waypoints"):
         np.testing.assert_allclose(getattr(back, k), getattr(plan, k), atol=1e-3)
@@ -179,7 +179,7 @@ def test_cli_plan_json_and_png(tmp_path, capsys):
                "-o", str(out), "-o", str(png)])
     assert rc == 0
     d = json.loads(out.read_text())
-    assert d["planner"] == "improved" and len(d["waypoints"]) == d["metrics"]["n_waypoints"]
+    assert d["planner"] == "hybrid" and len(d["waypoints"]) == d["metrics"]["n_waypoints"]
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -201,7 +201,7 @@ def test_bench_json_contract(tmp_path, capsys):
 
     from mission_planner.planning.bench import Task, run_bench, summarise
 
-    tasks = [Task(str(MISSIONS / "scenario1.toml"), p, s, None, 300) for p in ("rrt", "improved") for s in (0, 1)]
+    tasks = [Task(str(MISSIONS / "scenario1.toml"), p, s, None, 300) for p in ("rrt", "hybrid") for s in (0, 1)]
     with ThreadPoolExecutor(1) as ex:
         recs = summarise(run_bench(tasks, ex))
     keys = {"scenario", "planner", "runs", "success_rate", "mean_length_m", "std_length_m",

@@ -1,11 +1,15 @@
-"""`mission-planner bench [SCENARIO ...]`: the planners' benchmark (paper Tables 1 and 4), optionally
-side by side with OMPL's RRTstar, InformedRRTstar and BITstar (``--vs-ompl``)."""
+"""`mission-planner bench [SCENARIO ...]`: the planners' benchmark (paper Tables 1 and 4, stage by
+stage), optionally side by side with OMPL (``--vs-ompl``), with the paper's improvements switched
+off one at a time (``--ablate``), and on generated layouts with the gap to a reference
+(``--layouts dense:20,sparse:20``)."""
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import tempfile
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 from ..atomic import write_text_atomic
 from ..errors import InputError
@@ -14,67 +18,118 @@ from ..scenario import load_scenario
 __all__ = ["register"]
 
 _DEFAULT_SCENARIOS = ["missions/scenario1.toml", "missions/scenario2.toml", "missions/scenario3.toml"]
+#: Reference budget per OMPL planner and layout when ``--layouts`` is given without ``--reference-s``.
+_LAYOUT_REFERENCE_S = 5.0
 
 
-def _run(args: argparse.Namespace) -> int:
-    from ..planning.bench import (ProgressBar, Task, format_failures, format_tables, records_json, run_bench,
-                                  summarise)
-    from ..planning.planner import PLANNERS
+def _labels(args: argparse.Namespace) -> list[str]:
+    from ..planning.bench import split_label
+    from ..planning.planner import IMPROVEMENTS, PLANNERS
     from ..planning.sampling import GOAL_BIAS_POLICIES
 
-    scen = args.scenarios or _DEFAULT_SCENARIOS
-    for s in scen:
-        load_scenario(s)                                     # bad input fails before any run
     planners = [p.strip() for p in args.planners.split(",") if p.strip()]
     for p in planners:
-        if p not in PLANNERS:
+        try:
+            name, _ = split_label(p)
+        except ValueError as e:
+            raise InputError(str(e), field="--planners") from None
+        if name not in PLANNERS:
             raise InputError(f"unknown planner {p!r} (known: {', '.join(PLANNERS)})", field="--planners")
     labels = []
     for p in planners:
-        if p == "improved" and args.goal_bias:
+        if p in ("improved", "hybrid") and args.goal_bias:
             for pol in args.goal_bias.split(","):
                 if pol not in GOAL_BIAS_POLICIES:
                     raise InputError(f"unknown goal-bias policy {pol!r} (known: "
                                      f"{', '.join(GOAL_BIAS_POLICIES)})", field="--goal-bias")
-                labels.append(f"improved[{pol}]")
+                labels.append(f"{p}[{pol}]")
         else:
             labels.append(p)
+    if args.ablate:
+        for imp in (x.strip() for x in args.ablate.split(",")):
+            if imp == "all":
+                labels += [f"improved[no-{i}]" for i in IMPROVEMENTS]
+            elif imp in IMPROVEMENTS:
+                labels.append(f"improved[no-{imp}]")
+            else:
+                raise InputError(f"unknown improvement {imp!r} (known: {', '.join(IMPROVEMENTS)}, all)",
+                                 field="--ablate")
+    return list(dict.fromkeys(labels))
+
+
+def _scenarios(args: argparse.Namespace, tmp: str) -> tuple[list[str], dict[str, str]]:
+    """Scenario files to run and, for generated layouts, scenario name -> layout family."""
+    if not args.layouts:
+        scen = [str(s) for s in (args.scenarios or _DEFAULT_SCENARIOS)]
+        for s in scen:
+            load_scenario(s)                                 # bad input fails before any run
+        return scen, {}
+    from ..layouts import layout_dict, parse_layouts, write_layouts
+
+    try:
+        spec = parse_layouts(args.layouts)
+    except ValueError as e:
+        raise InputError(str(e), field="--layouts") from None
+    out = Path(args.layouts_dir) if args.layouts_dir else Path(tmp)
+    if not out.is_dir():
+        raise InputError("directory does not exist", file=str(out), field="--layouts-dir")
+    paths = write_layouts(spec, out, args.layout_seed)
+    fam = {layout_dict(f, s)["name"]: f for f, n in spec for s in range(args.layout_seed, args.layout_seed + n)}
+    return [str(p) for p in paths] + [str(s) for s in args.scenarios], fam
+
+
+def _run(args: argparse.Namespace) -> int:
+    from ..planning.bench import (ProgressBar, Task, format_failures, format_gaps, format_tables, gap_records,
+                                  records_json, reference_tasks, run_bench, summarise)
+
+    labels = _labels(args)
     if args.runs < 1:
         raise InputError("must be >= 1", field="--runs")
     if args.budget_s is not None and args.budget_s <= 0:
         raise InputError("must be > 0", field="--budget-s")
     budget = args.budget_s if (args.budget_s is not None or args.iterations is not None) else 1.0
-    tasks = [Task(str(s), lab, seed, budget, args.iterations, args.formation_aware)
-             for s in scen for lab in labels for seed in range(args.runs)]
-    mtpc = None
-    if args.vs_ompl:
-        from ..planning.ompl_ref import OMPL_PLANNERS, ompl_available
+    with tempfile.TemporaryDirectory(prefix="bench-layouts-") as tmp:
+        scen, family_of = _scenarios(args, tmp)
+        tasks = [Task(s, lab, seed, budget, args.iterations, args.formation_aware)
+                 for s in scen for lab in labels for seed in range(args.runs)]
+        mtpc = None
+        ref_s = args.reference_s if args.reference_s else (_LAYOUT_REFERENCE_S if family_of else None)
+        if args.vs_ompl or ref_s:
+            from ..planning.ompl_ref import OMPL_PLANNERS, ompl_available
 
-        if not ompl_available():
-            raise InputError("OMPL is not installed: pip install 'formation-mission[bench]'", field="--vs-ompl")
-        tasks += [Task(str(s), f"ompl:{p}", seed, budget or 1.0, None, args.formation_aware)
-                  for s in scen for p in OMPL_PLANNERS for seed in range(args.runs)]
-        mtpc = 1     # OMPL's RNG can only be seeded before its first planner in a process
-    if args.reference_s:
-        from ..planning.bench import reference_tasks
-        from ..planning.ompl_ref import ompl_available
-
-        use_ompl = ompl_available()
-        tasks += reference_tasks([str(s) for s in scen], args.reference_s, args.reference_runs,
-                                 args.formation_aware, ompl=use_ompl)
-        mtpc = 1 if use_ompl else mtpc
-    bar = ProgressBar(len(tasks))
-    workers = args.workers or os.cpu_count() or 1
-    with ProcessPoolExecutor(max_workers=workers, max_tasks_per_child=mtpc) as ex:
-        results = run_bench(tasks, ex, progress=bar.update)
+            if not ompl_available():
+                raise InputError("OMPL is not installed: pip install 'formation-mission[bench]'",
+                                 field="--vs-ompl" if args.vs_ompl else "--reference-s")
+            mtpc = 1     # OMPL's RNG can only be seeded before its first planner in a process
+        if args.vs_ompl:
+            tasks += [Task(s, f"ompl:{p}", seed, budget or 1.0, None, args.formation_aware)
+                      for s in scen for p in OMPL_PLANNERS for seed in range(args.runs)]
+        if ref_s:
+            tasks += reference_tasks(scen, ref_s, args.reference_runs, args.formation_aware)
+        bar = ProgressBar(len(tasks))
+        workers = args.workers or os.cpu_count() or 1
+        with ProcessPoolExecutor(max_workers=workers, max_tasks_per_child=mtpc) as ex:
+            results = run_bench(tasks, ex, progress=bar.update)
     recs = summarise(results)
-    print(f"budget {budget} s" if budget else f"{args.iterations} iterations", f"| runs {args.runs} | workers {workers}")
-    print(format_tables(recs))
+    print(f"budget {budget} s" if budget else f"{args.iterations} iterations",
+          f"| runs {args.runs} | workers {workers}" + (f" | reference {ref_s:g} s x {args.reference_runs}"
+                                                      if ref_s else ""))
+    gaps = None
+    if family_of:
+        gaps = gap_records(results, family_of)
+        print(format_gaps(gaps))
+        if args.tables:
+            print(format_tables(recs))
+    else:
+        print(format_tables(recs))
     fails = format_failures(results)
     if fails:
         print(fails)
     if args.json:
-        write_text_atomic(args.json, json.dumps(records_json(recs, results), indent=1))
+        d = records_json(recs, results)
+        if gaps is not None:
+            d["gaps"] = gaps
+        write_text_atomic(args.json, json.dumps(d, indent=1))
         print(f"wrote {args.json}")
     return 0
 
@@ -83,17 +138,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="benchmark the planners (paper Tables 1 and 4), optionally vs OMPL")
     p.add_argument("scenarios", nargs="*", help="scenario TOML files (default: missions/scenario{1,2,3}.toml)")
     p.add_argument("--runs", type=int, default=50, help="seeded runs per scenario and planner")
-    p.add_argument("--planners", default="rrt,rrtstar,improved")
+    p.add_argument("--planners", default="rrt,rrtstar,improved,hybrid",
+                   help="comma list; options in brackets, e.g. improved[adaptive], improved[no-prune]")
     p.add_argument("--budget-s", type=float, default=None, help="wall-time budget per run (default 1 s)")
     p.add_argument("--iterations", type=int, default=None, help="iteration budget per run instead")
     p.add_argument("--goal-bias", default=None,
-                   help="comma list of goal-bias policies to compare for the improved planner")
+                   help="comma list of goal-bias policies to compare for the improved/hybrid planners")
+    p.add_argument("--ablate", default=None,
+                   help="also run the improved planner with each listed improvement switched off "
+                        "(goal-bias, prune, smooth, or all)")
     p.add_argument("--formation-aware", action="store_true")
     p.add_argument("--vs-ompl", action="store_true", help="also run OMPL RRTstar, InformedRRTstar, BITstar")
     p.add_argument("--reference-s", type=float, default=None,
-                   help="also run long reference runs (OMPL with this budget, the improved planner "
-                        "without deadlines) that set the 'best known' length per scenario")
-    p.add_argument("--reference-runs", type=int, default=2, help="seeds per reference planner")
+                   help="also run long OMPL reference runs (this budget each, polished by sliding) "
+                        "that set the 'best known' length per scenario")
+    p.add_argument("--reference-runs", type=int, default=1, help="seeds per reference planner")
+    p.add_argument("--layouts", default=None,
+                   help="run on generated layouts instead, e.g. dense:20,sparse:20 (families: sparse, "
+                        "dense, corridor, domes); prints the gap to the reference per class")
+    p.add_argument("--layout-seed", type=int, default=0, help="first layout seed of each family")
+    p.add_argument("--layouts-dir", default=None, help="keep the generated layout TOML files here")
+    p.add_argument("--tables", action="store_true", help="with --layouts: also print Tables 1 and 4")
     p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     p.add_argument("--json", default=None, help="write the records to this JSON file")
     p.set_defaults(func=_run)

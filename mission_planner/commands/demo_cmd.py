@@ -34,7 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speedup", type=float, default=20.0,
                    help="sim seconds per wall second (20: 2 cores keep 3 followers at 10 Hz sim-time "
                         "ticks with margin; 30 also holds 10 Hz on an idle machine)")
-    p.add_argument("--planner", choices=("improved", "rrtstar", "rrt"), default="improved")
+    p.add_argument("--planner", choices=("hybrid", "improved", "rrtstar", "rrt"), default="hybrid")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--budget-s", type=float, default=1.0, help="planning budget, wall seconds (1)")
     p.add_argument("--out", default="demo-out", metavar="DIR")

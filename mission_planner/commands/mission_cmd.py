@@ -33,9 +33,9 @@ __all__ = ["register", "upload_file", "download_mission", "regen_missions", "bun
 VIAS = ("pymavlink", "mavsdk")
 FLAVOUR_CHOICES = ("auto", "px4", "ardupilot")
 
-# The bundled missions: improved RRT*, a fixed seed and an iteration budget (deterministic;
+# The bundled missions: the hybrid planner (the default), a fixed seed and an iteration budget (deterministic;
 # a wall-clock budget would not be).
-BUNDLE_PLANNER = "improved"
+BUNDLE_PLANNER = "hybrid"
 BUNDLE_SEED = 1
 BUNDLE_ITERATIONS = 3000
 MISSIONS_DIR = Path(__file__).resolve().parents[2] / "missions"

@@ -29,7 +29,7 @@ def _write_png(plan, scenario: Scenario, path: Path) -> None:
 
     m = plan.metrics
     lines = [Line(plan.raw, f"raw {m['length_raw_m']:.0f} m", color="tab:orange", width=1.0, style="--")]
-    if plan.planner == "improved":
+    if len(plan.smooth) != len(plan.raw) or not (plan.smooth == plan.raw).all():
         lines += [Line(plan.pruned, f"pruned {m['length_pruned_m']:.0f} m", color="tab:green", width=1.0),
                   Line(plan.smooth, f"smoothed {m['length_smooth_m']:.0f} m", color="tab:blue", width=2.0)]
     fig = draw_world(scenario.world.inflated(plan.buffer_m), lines,
@@ -78,6 +78,16 @@ def _run(args: argparse.Namespace) -> int:
                 sys.stderr.write("\n")
             sys.stderr.flush()
     kw = {"goal_bias": args.goal_bias} if args.goal_bias else {}
+    if args.ablate:
+        from ..planning.planner import IMPROVEMENTS
+
+        if args.planner != "improved":
+            raise InputError("applies to --planner improved only", field="--ablate")
+        kw["ablate"] = tuple(x.strip() for x in args.ablate.split(",") if x.strip())
+        for x in kw["ablate"]:
+            if x not in IMPROVEMENTS:
+                raise InputError(f"unknown improvement {x!r} (known: {', '.join(IMPROVEMENTS)})",
+                                 field="--ablate")
     plan = plan_path(sc, args.planner, seed=args.seed, budget_s=args.budget_s, iterations=args.iterations,
                      formation_aware=args.formation_aware, progress=progress, **kw)
     m = plan.metrics
@@ -93,17 +103,21 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ..planning.planner import PLANNERS
+    from ..planning.planner import DEFAULT_PLANNER, PLANNERS
     from ..planning.sampling import GOAL_BIAS_POLICIES
 
-    p = sub.add_parser("plan", help="plan the leader's path (improved RRT*, RRT*, RRT)")
+    p = sub.add_parser("plan", help="plan the leader's path (hybrid; the paper's improved RRT*, RRT*, RRT)")
     p.add_argument("scenario", help="scenario TOML file")
-    p.add_argument("--planner", choices=PLANNERS, default="improved")
+    p.add_argument("--planner", choices=PLANNERS, default=DEFAULT_PLANNER,
+                   help="hybrid (ours, default) or the paper's improved, rrtstar, rrt")
     p.add_argument("--seed", type=int, default=0)
     g = p.add_mutually_exclusive_group()
     g.add_argument("--budget-s", type=float, default=None, help="wall-time budget (default 1 s)")
     g.add_argument("--iterations", type=int, default=None, help="iteration budget (deterministic)")
     p.add_argument("--goal-bias", choices=GOAL_BIAS_POLICIES, default=None)
+    p.add_argument("--ablate", default=None,
+                   help="improved only: comma list of the paper's improvements to switch off "
+                        "(goal-bias, prune, smooth)")
     p.add_argument("--formation-aware", action="store_true",
                    help="widen the buffer by the formation's extent (largest follower offset)")
     p.add_argument("-o", "--output", action="append", required=True,

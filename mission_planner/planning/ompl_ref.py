@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from ..scenario import Scenario
-from .prune import path_length
+from .prune import path_length, slide_along_threats
 from .tree import make_edge_check
 
 __all__ = ["OMPL_PLANNERS", "ompl_available", "run_ompl"]
@@ -38,9 +38,13 @@ def ompl_available() -> bool:
 
 
 def run_ompl(scenario: Scenario, planner: str, *, seed: int, budget_s: float,
-             formation_aware: bool = False) -> dict:
+             formation_aware: bool = False, polish: bool = False) -> dict:
     """One OMPL run: returns ok, length_m (simplified), length_raw_m, first_time_s, time_s,
-    iterations (OMPL's iteration count when exposed, else None), min_clearance_m, path."""
+    iterations (OMPL's iteration count when exposed, else None), min_clearance_m, path.
+
+    ``polish`` (reference runs): the simplified path is then shortened locally by sliding its
+    vertices along the threat surfaces (``prune.slide_along_threats``) with the same exact edge
+    test at the full limits, to convergence (no deadline)."""
     global _seeded
     from ompl import base as ob
     from ompl import geometric as og
@@ -110,12 +114,21 @@ def run_ompl(scenario: Scenario, planner: str, *, seed: int, budget_s: float,
     ps = og.PathSimplifier(si)
     ps.simplify(path, max(budget_s - t_solve, 0.1))
     simp = np.array([[path.getState(i)[k] for k in range(3)] for i in range(path.getStateCount())])
+    if polish:
+        simp = slide_along_threats(simp, edge_ok, w, spacings=_polish_spacings(simp),
+                                   max_passes=200, tol_m=0.01)
     t_all = time.perf_counter() - t0
     clr = float(w.segment_clearance(simp[:-1], simp[1:]).min())
     error = _first_bad_edge(simp, edge_ok, w, ac)
     return dict(ok=not error, length_m=path_length(simp), length_raw_m=path_length(raw),
                 first_time_s=first, time_s=t_all, iterations=None, min_clearance_m=clr, path=simp,
                 error=error)
+
+
+def _polish_spacings(path: np.ndarray) -> tuple[float, ...]:
+    """Coarse-to-fine vertex spacings scaled to the path (about 16 to 128 vertices)."""
+    L = path_length(path)
+    return tuple(L / n for n in (16, 32, 64, 128))
 
 
 def _first_bad_edge(path: np.ndarray, edge_ok, w, ac) -> str:

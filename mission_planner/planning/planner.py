@@ -1,70 +1,99 @@
-"""``plan_path``: scenario in, ``Plan`` out, for the three planners of the RRT family.
+"""``plan_path``: scenario in, ``Plan`` out, for the paper's three planners and our own.
 
-* ``rrt``      basic RRT: one step per iteration, 10 % goal bias, goal tried within a step,
-               returns its first path (raw, as the paper's baseline).
-* ``rrtstar``  the same plus choose-parent and rewiring in the RRT* radius (capped), the goal tried
-               from every new node within that radius; runs the whole budget and returns its best
-               raw path.
-* ``improved`` RRT* + goal-bias policy + connect-style steps + a goal-visibility test from every
-               new node, then the finishing stage (``_finish``): route candidates from the tree
-               (greedy pruning + a coarse slide) and from a visibility graph of the threats'
-               sections (``visgraph``), the finishing step that slides waypoints along the threat
+The paper's planners (paper section 1, read as documented in ``docs``/the planning README), all
+on one tree engine (``tree``) and all reporting the same three stages -- raw tree path, pruned
+path, smoothed curve -- so that lengths compare like for like:
+
+* ``rrt``      basic RRT: one step per iteration, a fixed 10 % goal bias, goal tried within a
+               step; stops at its first path. No pruning; the smoothed stage is the same
+               curvature-limited Bezier smoothing applied to the raw path.
+* ``rrtstar``  the same tree plus choose-parent and rewiring in the RRT* radius (capped), goal tried
+               from every new node within that radius; runs the whole budget, best raw path.
+               Smoothed stage as for ``rrt``.
+* ``improved`` the paper's improved RRT*, exactly: ``rrtstar`` + the paper's goal-bias rule
+               (``PAPER_GOAL_BIAS``) + the paper's greedy pruning (from the current node walk
+               forward to the first node k whose segment is blocked, keep k-1, repeat) + the
+               cubic Bezier smoothing of the pruned waypoints (P1 = W_i + a (W_{i+1} - W_{i-1}),
+               P2 = W_{i+1} + a (W_i - W_{i+2}); per segment a is lowered until the piece keeps
+               curvature <= kappa_max and clearance, else the corner is kept). Nothing else.
+               ``ablate`` switches the three improvements off one at a time.
+
+Our planner:
+
+* ``hybrid``   (default of ``plan`` and ``demo``) RRT* with a goal-bias policy, connect-style
+               steps and a goal-visibility test, then the finishing stage (``_finish``): route
+               candidates from the tree (greedy pruning + a coarse slide) and from a visibility
+               graph of the threats' sections (``visgraph``), sliding waypoints along the threat
                surfaces, and the smoothing: a filleted ground track with the altitude profile
-               fitted by an LP above the threats' floor (``track``), the per-corner Bezier of the
-               paper only where that fails. A curve that is not flyable is never returned: no
-               flyable route within the budget is a ``PlanningError``.
+               fitted by an LP above the threats' floor (``track``), the per-corner Bezier only
+               where that fails. A curve that is not flyable is never returned: no flyable route
+               within the budget is a ``PlanningError``.
 
-Why a visibility graph: the tree's first paths go the wrong way round the threats (1.5-2x the
-best length) and which side of each threat the path takes decides the length; the tree found the
-best route in only some seeds at 1 s. The shortest ground track round the threats' sections is a
-cheap, seed-independent candidate, and the slide then does the 3-D work.
+Why a visibility graph in ``hybrid``: the tree's first paths go the wrong way round the threats
+(1.5-2x the best length) and which side of each threat the path takes decides the length; the
+tree found the best route in only some seeds at 1 s. The shortest ground track round the threats'
+sections is a cheap, seed-independent candidate, and the slide then does the 3-D work.
 
-Planning world: the scenario's buffer (plus the formation's extent when ``formation_aware``) plus
-``PLAN_MARGIN_M``; the curve is then checked against buffer + ``CURVE_EPS_M`` so the chord-vs-curve
-gap of its sampling is covered (see ``smooth``). The tree, the pruning and the finishing step use
-``GRADIENT_SLACK`` times the climb/sink gradient, leaving room for the smoothing, which is checked
-against the full limit: a Bezier's tangent at W_i points along W_{i+1} - W_{i-1}, which climbs
-steeper than either edge when the path turns while climbing at the limit, and a fillet's ground
-track is a little shorter than the corner it cuts.
+Planning world (every planner): the scenario's buffer (plus the formation's extent when
+``formation_aware``) plus ``PLAN_MARGIN_M``; curves are checked against buffer + ``CURVE_EPS_M``
+so the chord-vs-curve gap of their sampling is covered (see ``smooth``). Trees, pruning and the
+finishing step use ``GRADIENT_SLACK`` times the climb/sink gradient, leaving room for the
+smoothing, which is checked against the full limit: a Bezier's tangent at W_i points along
+W_{i+1} - W_{i-1}, which climbs steeper than either edge when the path turns while climbing at
+the limit, and a fillet's ground track is a little shorter than the corner it cuts.
 """
 from __future__ import annotations
 
 import math
 import time
-from typing import Callable
+from dataclasses import dataclass
+from typing import Callable, Iterable
 
 import numpy as np
 
 from ..errors import PlanningError
 from ..scenario import Scenario
+from ..world import World
 from .plan import Plan
 from .prune import densify, greedy_prune, path_length, slide_along_threats
 from .sampling import make_goal_bias
-from .smooth import SmoothResult, chords_ok, sample_waypoints, smooth_with_relief
+from .smooth import SmoothResult, chords_ok, sample_waypoints, smooth_path, smooth_with_relief
 from .track import smooth_decoupled
 from .visgraph import best_track
-from .tree import TreeConfig, TreeResult, grow_tree, make_edge_check
+from .tree import EdgeCheck, TreeConfig, TreeResult, grow_tree, make_edge_check
 
-__all__ = ["PLANNERS", "DEFAULT_GOAL_BIAS", "DEFAULT_BUDGET_S", "plan_path", "tree_config",
-           "PLAN_MARGIN_M", "CURVE_EPS_M", "GRADIENT_SLACK"]
+__all__ = ["PLANNERS", "PAPER_PLANNERS", "DEFAULT_PLANNER", "IMPROVEMENTS", "DEFAULT_GOAL_BIAS",
+           "PAPER_GOAL_BIAS", "DEFAULT_BUDGET_S", "plan_path", "tree_config", "PLAN_MARGIN_M",
+           "CURVE_EPS_M", "GRADIENT_SLACK", "PAPER_ALPHA"]
 
-PLANNERS = ("improved", "rrtstar", "rrt")
-#: Chosen by measurement (``mission-planner bench --goal-bias ...``, see the planning README).
+PLANNERS = ("hybrid", "improved", "rrtstar", "rrt")
+PAPER_PLANNERS = ("improved", "rrtstar", "rrt")
+DEFAULT_PLANNER = "hybrid"
+#: The paper's improvements to RRT*, each switchable off in ``improved`` (``ablate``).
+IMPROVEMENTS = ("goal-bias", "prune", "smooth")
+#: The hybrid's goal-bias policy, chosen by measurement (``mission-planner bench --goal-bias ...``).
 DEFAULT_GOAL_BIAS = "adaptive"
+#: The paper's rule for ``improved``: p0 ~ U(0, 1), goal sampled when p <= p0 (see ``sampling``).
+PAPER_GOAL_BIAS = "uniform-per-iteration"
 DEFAULT_BUDGET_S = 1.0
 PLAN_MARGIN_M = 3.0
 CURVE_EPS_M = 1.0
 GRADIENT_SLACK = 0.9
+#: The paper's smoothness parameter alpha is not given; 1/6 makes the tangent at W_i the
+#: Catmull-Rom one (a third of the chord W_{i-1} W_{i+1} split over the two neighbours).
+PAPER_ALPHA = 1.0 / 6.0
+#: Share of a wall-time budget the paper planners' tree may use; pruning and smoothing follow.
+PAPER_TREE_SHARE = 0.95
 #: Share of the climb/sink gradient the decoupled altitude profile may use (chords of the curve
 #: are a little shorter than its arcs).
 PROFILE_SLACK = 0.97
 #: Extra clearance (beyond CURVE_EPS_M) the decoupled curve is built with, covered by its samples.
 PROFILE_MARGIN_M = 0.5
-#: Longest segment handed to the Bezier smoothing (longer ones are split evenly).
+#: Longest segment handed to the hybrid's fallback Bezier smoothing (longer ones are split evenly).
 SMOOTH_SPACING_M = 300.0
-#: Shares of a wall-time budget (cumulative, from the start) for the improved planner's stages:
+#: Shares of a wall-time budget (cumulative, from the start) for the hybrid planner's stages:
 #: the tree, the visibility-graph route, the coarse slide of the tree's routes, the fine slide.
-#: The tree's first path comes in milliseconds; the route choice decides the length (issue 3).
+#: The tree's first path comes in milliseconds; the route choice decides the length.
 TREE_SHARE = 0.1
 VG_SHARE = 0.35
 COARSE_SHARE = 0.5
@@ -74,9 +103,9 @@ HARD_TREE_SHARE = 0.8
 TREE_ROUTES = 3
 #: The visibility graph's disks are this much wider than the profile's margin (edges touch them).
 VG_EXTRA_M = 1.5
-#: Baselines' fixed goal bias. OMPL's default 5 % left basic RRT a heavy tail on our layouts
-#: (first path after up to 23-30k iterations over 40 seeds, > 1 s; 10 % in 1 s runs of the
-#: bench); at 10 % the worst of 40 seeds took 2.8-8k.
+#: Baselines' fixed goal bias (also ``improved`` with its goal bias ablated). OMPL's default 5 %
+#: left basic RRT a heavy tail on our layouts (first path after up to 23-30k iterations over 40
+#: seeds, > 1 s; 10 % in 1 s runs of the bench); at 10 % the worst of 40 seeds took 2.8-8k.
 BASELINE_GOAL_BIAS = 0.1
 
 
@@ -87,9 +116,9 @@ def tree_config(planner: str, scenario: Scenario) -> TreeConfig:
     common = dict(step_m=step, radius_cap_m=2.5 * step)
     if planner == "rrt":
         return TreeConfig(stop_at_first=True, **common)
-    if planner == "rrtstar":
+    if planner in ("rrtstar", "improved"):
         return TreeConfig(rewire=True, **common)
-    if planner == "improved":
+    if planner == "hybrid":
         return TreeConfig(rewire=True, connect=True, goal_visibility=True, **common)
     raise ValueError(f"unknown planner {planner!r} (known: {', '.join(PLANNERS)})")
 
@@ -164,7 +193,7 @@ def _smooth(fine: np.ndarray, w_margin, edge_eps, ac) -> SmoothResult:
 def _finish(scenario: Scenario, res: TreeResult, cfg: TreeConfig, start: np.ndarray, goal: np.ndarray,
             buffer: float, t0: float, budget_s: float | None, w_plan, w_margin, edge_plan, edge_eps
             ) -> tuple[np.ndarray, np.ndarray, SmoothResult, int]:
-    """The improved planner's finishing stage: routes, sliding, smoothing (see the module doc).
+    """The hybrid planner's finishing stage: routes, sliding, smoothing (see the module doc).
 
     Route candidates: up to ``TREE_ROUTES`` tree paths along different routes (greedy pruning +
     a coarse slide) and the visibility-graph route (``visgraph.best_track``, flown with the
@@ -240,56 +269,74 @@ def _trivial(scenario: Scenario, planner: str, seed: int, buffer: float, goal_bi
              length_raw_m=path_length(line), length_pruned_m=path_length(line),
              length_smooth_m=path_length(line), length_m=path_length(line), min_clearance_m=clr,
              max_curvature=0.0, n_waypoints=2, straight_line=True, smoothing_failed_segments=0,
-             curve_eps_m=CURVE_EPS_M)
+             curve_eps_m=CURVE_EPS_M, bezier_alphas=[0.0])
     m["time_s"] = time.perf_counter() - t0
     return Plan(planner, scenario.name, seed, line, line.copy(), smooth, line.copy(), m, buffer,
                 goal_bias, formation_aware, budget_s, iterations)
 
 
-def plan_path(scenario: Scenario, planner: str = "improved", *, seed: int = 0,
-              budget_s: float | None = None, iterations: int | None = None,
-              formation_aware: bool = False, goal_bias: str = DEFAULT_GOAL_BIAS,
-              progress: Callable[[float], None] | None = None) -> Plan:
-    """Plan the leader's path through ``scenario``'s threats.
+@dataclass
+class _Setup:
+    """Worlds and edge tests of one planning run (see the module doc for the margins)."""
 
-    Bounded by ``iterations`` (deterministic for a seed) and/or ``budget_s`` wall-clock seconds
-    (default ``DEFAULT_BUDGET_S`` when neither is given). ``progress(fraction)`` is called now and
-    then. A clear, climbable straight line is returned at once. Raises ``PlanningError`` (exit 3)
-    naming the scenario and the budget when no feasible path is found.
-    """
-    t0 = time.perf_counter()
-    if planner not in PLANNERS:
-        raise ValueError(f"unknown planner {planner!r} (known: {', '.join(PLANNERS)})")
-    if budget_s is None and iterations is None:
-        budget_s = DEFAULT_BUDGET_S
+    buffer: float
+    w_buf: World              # the "buffered threats" of the metrics
+    w_plan: World
+    w_margin: World
+    edge_plan: EdgeCheck      # trees, pruning, sliding: planning world, slack gradient
+    edge_eps: EdgeCheck       # curves: buffer + eps, full gradient
+    edge_buf: EdgeCheck       # waypoints: buffer, full gradient
+    start: np.ndarray
+    goal: np.ndarray
+    budget_text: str
+
+
+def _setup(scenario: Scenario, formation_aware: bool, budget_s: float | None,
+           iterations: int | None) -> _Setup:
     ac = scenario.aircraft
     buffer = scenario.planning_buffer + (scenario.formation_extent if formation_aware else 0.0)
-    w_buf = scenario.world.inflated(buffer)                  # the "buffered threats" of the metrics
+    w_buf = scenario.world.inflated(buffer)
     w_plan = scenario.world.inflated(buffer + PLAN_MARGIN_M)
     w_eps = scenario.world.inflated(buffer + CURVE_EPS_M)
     w_margin = scenario.world.inflated(buffer + CURVE_EPS_M + PROFILE_MARGIN_M)
     climb, sink = ac.climb_gradient * GRADIENT_SLACK, ac.sink_gradient * GRADIENT_SLACK
-    edge_plan = make_edge_check(w_plan, climb, sink)
-    edge_eps = make_edge_check(w_eps, ac.climb_gradient, ac.sink_gradient)
-    edge_buf = make_edge_check(w_buf, ac.climb_gradient, ac.sink_gradient)
-    start, goal = np.asarray(scenario.start, float), np.asarray(scenario.goal, float)
-    budget_text = (f"{budget_s:g} s" if budget_s is not None else "") + \
-        (" / " if budget_s is not None and iterations is not None else "") + \
-        (f"{iterations} iterations" if iterations is not None else "")
+    parts = ([f"{budget_s:g} s"] if budget_s is not None else []) + \
+        ([f"{iterations} iterations"] if iterations is not None else [])
+    return _Setup(buffer, w_buf, w_plan, w_margin, make_edge_check(w_plan, climb, sink),
+                  make_edge_check(w_eps, ac.climb_gradient, ac.sink_gradient),
+                  make_edge_check(w_buf, ac.climb_gradient, ac.sink_gradient),
+                  np.asarray(scenario.start, float), np.asarray(scenario.goal, float),
+                  " / ".join(parts))
 
-    for label, p in (("start", start), ("goal", goal)):
-        if not w_plan.point_clear_one(*map(float, p)):
-            raise PlanningError(f"scenario {scenario.name}: {label} {p.tolist()} lies within the "
-                                f"planning buffer {buffer:g} m of a threat (formation-aware="
-                                f"{formation_aware}); no path within {budget_text}")
-    if edge_plan(*start, *goal):
-        return _trivial(scenario, planner, seed, buffer, goal_bias, formation_aware, budget_s,
-                        iterations, t0, w_buf)
 
+def _check_ablate(planner: str, ablate: Iterable[str]) -> frozenset[str]:
+    off = frozenset(ablate)
+    bad = sorted(off - set(IMPROVEMENTS))
+    if bad:
+        raise ValueError(f"unknown improvement(s) {', '.join(bad)} (known: {', '.join(IMPROVEMENTS)})")
+    if off and planner != "improved":
+        raise ValueError(f"ablate applies to the improved planner only, not {planner!r}")
+    return off
+
+
+def _bias_name(planner: str, goal_bias: str | None, off: frozenset[str]) -> str:
+    """The goal-bias policy a planner uses: the paper's rule, the hybrid's policy or a fixed 10 %."""
+    if planner == "hybrid":
+        return goal_bias or DEFAULT_GOAL_BIAS
+    if planner == "improved" and "goal-bias" not in off:
+        return goal_bias or PAPER_GOAL_BIAS
+    return "fixed"
+
+
+def _grow(scenario: Scenario, planner: str, s: _Setup, bias_name: str, seed: int, t0: float,
+          budget_s: float | None, iterations: int | None,
+          progress: Callable[[float], None] | None) -> TreeResult:
+    """Grow the planner's tree within its share of the budget; ``PlanningError`` without a path."""
+    ac = scenario.aircraft
     rng = np.random.default_rng(seed)
     cfg = tree_config(planner, scenario)
-    bias = make_goal_bias(goal_bias if planner == "improved" else "fixed", rng, BASELINE_GOAL_BIAS)
-    share = TREE_SHARE if planner == "improved" else 1.0
+    bias = make_goal_bias(bias_name, rng, BASELINE_GOAL_BIAS)
+    share = TREE_SHARE if planner == "hybrid" else PAPER_TREE_SHARE
     deadline = t0 + budget_s * share if budget_s is not None else None
     tick = None
     if progress is not None:
@@ -298,46 +345,114 @@ def plan_path(scenario: Scenario, planner: str = "improved", *, seed: int = 0,
             if iterations is not None:
                 f.append(it / iterations)
             progress(min(1.0, max(f)))
-    # The improved planner's tree stops early to leave time for the finishing stage, but not
-    # before its first path (up to HARD_TREE_SHARE of the budget).
-    hard = t0 + budget_s * HARD_TREE_SHARE if budget_s is not None and planner == "improved" else None
-    res = grow_tree(w_plan, start, goal, climb, sink, cfg, bias, rng, max_iterations=iterations,
+    # The hybrid's tree stops early to leave time for the finishing stage, but not before its
+    # first path (up to HARD_TREE_SHARE of the budget).
+    hard = t0 + budget_s * HARD_TREE_SHARE if budget_s is not None and planner == "hybrid" else None
+    res = grow_tree(s.w_plan, s.start, s.goal, ac.climb_gradient * GRADIENT_SLACK,
+                    ac.sink_gradient * GRADIENT_SLACK, cfg, bias, rng, max_iterations=iterations,
                     deadline=deadline, t0=t0, progress=tick, hard_deadline=hard)
     if res.path is None:
         raise PlanningError(f"scenario {scenario.name}: no feasible path found by {planner} within "
-                            f"{budget_text} (buffer {buffer:g} m, climb gradient "
+                            f"{s.budget_text} (buffer {s.buffer:g} m, climb gradient "
                             f"{ac.climb_gradient:.3f})")
+    return res
 
+
+def _paper_stages(scenario: Scenario, planner: str, res: TreeResult, s: _Setup,
+                  off: frozenset[str]) -> tuple[np.ndarray, np.ndarray, SmoothResult]:
+    """Raw -> pruned (``improved`` only, the paper's first-blocked rule) -> Bezier smoothed.
+
+    The smoothing is the paper's per-segment cubic on the pruned waypoints themselves, alpha
+    only ever lowered from ``PAPER_ALPHA``; a segment that fails at every alpha keeps its corner
+    (listed in ``SmoothResult.failed``; the piece is then the straight chord, alpha 0).
+    """
     raw = res.path
-    if planner == "improved":
-        raw, pruned, sm, n_routes = _finish(scenario, res, cfg, start, goal, buffer, t0, budget_s,
-                                            w_plan, w_margin, edge_plan, edge_eps)
-        if sm.failed:
-            raise PlanningError(f"scenario {scenario.name}: {planner} found {n_routes} route(s) "
-                                f"within {budget_text} but none could be smoothed into a flyable "
-                                f"curve (curvature <= {ac.kappa_max:.5f} 1/m, climb gradient "
-                                f"{ac.climb_gradient:.3f}, clear of the {buffer:g} m buffer)")
-        smooth, kap = sm.points, sm.point_kappa
-        waypoints = sample_waypoints(smooth, kap, edge_buf)
-        max_k, failed = sm.max_curvature, len(sm.failed)
+    prune = planner == "improved" and "prune" not in off
+    pruned = greedy_prune(raw, s.edge_plan, rule="first-blocked") if prune else raw
+    if "smooth" in off:
+        n = len(pruned) - 1
+        return raw, pruned, SmoothResult(pruned.copy(), np.full(len(pruned), math.inf),
+                                         np.full(n, math.inf), np.zeros(n), list(range(n)),
+                                         np.zeros((0, 4, 3)))
+    sm = smooth_path(pruned, s.edge_eps, scenario.aircraft.kappa_max, alpha=PAPER_ALPHA,
+                     eps=CURVE_EPS_M, only_lower=True)
+    return raw, pruned, sm
+
+
+def _hybrid_stages(scenario: Scenario, res: TreeResult, s: _Setup, t0: float,
+                   budget_s: float | None) -> tuple[np.ndarray, np.ndarray, SmoothResult]:
+    ac = scenario.aircraft
+    cfg = tree_config("hybrid", scenario)
+    raw, pruned, sm, n_routes = _finish(scenario, res, cfg, s.start, s.goal, s.buffer, t0, budget_s,
+                                        s.w_plan, s.w_margin, s.edge_plan, s.edge_eps)
+    if sm.failed:
+        raise PlanningError(f"scenario {scenario.name}: hybrid found {n_routes} route(s) within "
+                            f"{s.budget_text} but none could be smoothed into a flyable curve "
+                            f"(curvature <= {ac.kappa_max:.5f} 1/m, climb gradient "
+                            f"{ac.climb_gradient:.3f}, clear of the {s.buffer:g} m buffer)")
+    return raw, pruned, sm
+
+
+def plan_path(scenario: Scenario, planner: str = DEFAULT_PLANNER, *, seed: int = 0,
+              budget_s: float | None = None, iterations: int | None = None,
+              formation_aware: bool = False, goal_bias: str | None = None,
+              ablate: Iterable[str] = (),
+              progress: Callable[[float], None] | None = None) -> Plan:
+    """Plan the leader's path through ``scenario``'s threats with ``planner`` (see ``PLANNERS``).
+
+    Bounded by ``iterations`` (deterministic for a seed) and/or ``budget_s`` wall-clock seconds
+    (default ``DEFAULT_BUDGET_S`` when neither is given). ``goal_bias`` overrides the policy of
+    ``improved`` and ``hybrid``; ``ablate`` (subset of ``IMPROVEMENTS``) switches the improved
+    planner's improvements off. ``progress(fraction)`` is called now and then. A clear, climbable
+    straight line is returned at once. Raises ``PlanningError`` (exit 3) naming the scenario and
+    the budget when no feasible path is found.
+    """
+    t0 = time.perf_counter()
+    if planner not in PLANNERS:
+        raise ValueError(f"unknown planner {planner!r} (known: {', '.join(PLANNERS)})")
+    off = _check_ablate(planner, ablate)
+    if budget_s is None and iterations is None:
+        budget_s = DEFAULT_BUDGET_S
+    s = _setup(scenario, formation_aware, budget_s, iterations)
+    bias_name = _bias_name(planner, goal_bias, off)
+    bias_label = bias_name if bias_name != "fixed" else f"fixed:{BASELINE_GOAL_BIAS:g}"
+    for label, p in (("start", s.start), ("goal", s.goal)):
+        if not s.w_plan.point_clear_one(*map(float, p)):
+            raise PlanningError(f"scenario {scenario.name}: {label} {p.tolist()} lies within the "
+                                f"planning buffer {s.buffer:g} m of a threat (formation-aware="
+                                f"{formation_aware}); no path within {s.budget_text}")
+    if s.edge_plan(*s.start, *s.goal):
+        return _trivial(scenario, planner, seed, s.buffer, bias_label, formation_aware, budget_s,
+                        iterations, t0, s.w_buf)
+
+    res = _grow(scenario, planner, s, bias_name, seed, t0, budget_s, iterations, progress)
+    if planner == "hybrid":
+        raw, pruned, sm = _hybrid_stages(scenario, res, s, t0, budget_s)
     else:
-        pruned = raw
-        smooth, waypoints = raw, raw
-        max_k, failed = math.inf, len(raw) - 2
-    clr = float(w_buf.segment_clearance(smooth[:-1], smooth[1:]).min())
-    metrics = dict(
-        first_iterations=res.first_iterations, first_time_s=res.first_time_s,
-        iterations=res.iterations, tree_time_s=res.time_s, tree_nodes=len(res.points),
-        length_raw_m=path_length(raw), length_pruned_m=path_length(pruned),
-        length_smooth_m=path_length(smooth),
-        length_m=path_length(smooth) if planner == "improved" else path_length(raw),
-        min_clearance_m=clr, max_curvature=max_k, kappa_max=ac.kappa_max,
-        n_waypoints=len(waypoints), smoothing_failed_segments=failed, straight_line=False,
-        curve_eps_m=CURVE_EPS_M,
-    )
+        raw, pruned, sm = _paper_stages(scenario, planner, res, s, off)
+    smooth = sm.points
+    waypoints = sample_waypoints(smooth, sm.point_kappa, s.edge_buf)
+    metrics = _metrics(scenario, res, s, raw, pruned, sm, waypoints)
+    metrics.update(improvements=[i for i in IMPROVEMENTS if i not in off] if planner == "improved" else [])
     metrics["time_s"] = time.perf_counter() - t0
     if progress is not None:
         progress(1.0)
-    return Plan(planner, scenario.name, seed, raw, pruned, smooth, waypoints, metrics, buffer,
-                goal_bias if planner == "improved" else f"fixed:{BASELINE_GOAL_BIAS:g}",
-                formation_aware, budget_s, iterations, res.points, res.parent)
+    return Plan(planner, scenario.name, seed, raw, pruned, smooth, waypoints, metrics, s.buffer,
+                bias_label, formation_aware, budget_s, iterations, res.points, res.parent)
+
+
+def _metrics(scenario: Scenario, res: TreeResult, s: _Setup, raw: np.ndarray, pruned: np.ndarray,
+             sm: SmoothResult, waypoints: np.ndarray) -> dict:
+    """The stage-by-stage metrics every planner reports (``Plan`` lists the keys)."""
+    smooth = sm.points
+    clr = float(s.w_buf.segment_clearance(smooth[:-1], smooth[1:]).min())
+    return dict(
+        first_iterations=res.first_iterations, first_time_s=res.first_time_s,
+        iterations=res.iterations, tree_time_s=res.time_s, tree_nodes=len(res.points),
+        length_raw_m=path_length(raw), length_pruned_m=path_length(pruned),
+        length_smooth_m=path_length(smooth), length_m=path_length(smooth),
+        min_clearance_m=clr, max_curvature=math.inf if sm.failed else sm.max_curvature,
+        kappa_max=scenario.aircraft.kappa_max, n_waypoints=len(waypoints),
+        smoothing_failed_segments=len(sm.failed), straight_line=False, curve_eps_m=CURVE_EPS_M,
+        bezier_alphas=[float(a) for a in sm.alphas],
+    )

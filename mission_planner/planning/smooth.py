@@ -86,12 +86,15 @@ def chords_ok(pts: list[tuple[float, float, float]], edge_ok: EdgeCheck) -> bool
 
 
 def smooth_path(w: np.ndarray, edge_ok_eps: EdgeCheck, kappa_max: float, *, alpha: float = 1.0 / 6.0,
-                eps: float = 1.0, kappa_safety: float = 0.98, min_alpha: float = 0.02) -> SmoothResult:
+                eps: float = 1.0, kappa_safety: float = 0.98, min_alpha: float = 0.02,
+                only_lower: bool = False) -> SmoothResult:
     """Smooth waypoints ``w`` into a G1 chain of cubics that passes the module's three checks.
 
     ``edge_ok_eps`` is the directed edge test against the threats inflated by buffer + ``eps``
     with the aircraft's full gradient limit. A segment that fails at every alpha down to
-    ``min_alpha`` keeps the smallest-curvature trial and is listed in ``failed``.
+    ``min_alpha`` keeps its corner (the straight chord, alpha 0) and is listed in ``failed``.
+    ``only_lower`` is the paper's rule: start at ``alpha`` and only ever lower it (by default a
+    rounder 1.5 and 2 times ``alpha`` are tried first, which helps tight corners).
     """
     w = np.asarray(w, dtype=float)
     n_seg = len(w) - 1
@@ -102,7 +105,7 @@ def smooth_path(w: np.ndarray, edge_ok_eps: EdgeCheck, kappa_max: float, *, alph
     failed: list[int] = []
     tk = np.linspace(0.0, 1.0, 64)
     # The nominal alpha first, then rounder (helps at corners), then flatter (hugs the chord).
-    trial = [alpha, 1.5 * alpha, 2.0 * alpha]
+    trial = [alpha] if only_lower else [alpha, 1.5 * alpha, 2.0 * alpha]
     a = 0.7 * alpha
     while a >= min_alpha:
         trial.append(a)
