@@ -92,7 +92,6 @@ def _run(args: argparse.Namespace) -> int:
         scen, family_of = _scenarios(args, tmp)
         tasks = [Task(s, lab, seed, budget, args.iterations, args.formation_aware)
                  for s in scen for lab in labels for seed in range(args.runs)]
-        mtpc = None
         ref_s = args.reference_s if args.reference_s else (_LAYOUT_REFERENCE_S if family_of else None)
         if args.vs_ompl or ref_s:
             from ..planning.ompl_ref import OMPL_PLANNERS, ompl_available
@@ -100,16 +99,20 @@ def _run(args: argparse.Namespace) -> int:
             if not ompl_available():
                 raise InputError("OMPL is not installed: pip install 'formation-mission[bench]'",
                                  field="--vs-ompl" if args.vs_ompl else "--reference-s")
-            mtpc = 1     # OMPL's RNG can only be seeded before its first planner in a process
+        ompl_tasks = []
         if args.vs_ompl:
-            tasks += [Task(s, f"ompl:{p}", seed, budget or 1.0, None, args.formation_aware)
-                      for s in scen for p in OMPL_PLANNERS for seed in range(args.runs)]
+            ompl_tasks += [Task(s, f"ompl:{p}", seed, budget or 1.0, None, args.formation_aware)
+                           for s in scen for p in OMPL_PLANNERS for seed in range(args.runs)]
         if ref_s:
-            tasks += reference_tasks(scen, ref_s, args.reference_runs, args.formation_aware)
-        bar = ProgressBar(len(tasks))
+            ompl_tasks += reference_tasks(scen, ref_s, args.reference_runs, args.formation_aware)
+        bar = ProgressBar(len(tasks) + len(ompl_tasks))
         workers = args.workers or os.cpu_count() or 1
-        with ProcessPoolExecutor(max_workers=workers, max_tasks_per_child=mtpc) as ex:
+        with ProcessPoolExecutor(max_workers=workers) as ex:
             results = run_bench(tasks, ex, progress=bar.update)
+        if ompl_tasks:
+            # OMPL's RNG can only be seeded before its first planner in a process: one task each.
+            with ProcessPoolExecutor(max_workers=workers, max_tasks_per_child=1) as ex:
+                results += run_bench(ompl_tasks, ex, progress=bar.update)
     recs = summarise(results)
     print(f"budget {budget} s" if budget else f"{args.iterations} iterations",
           f"| runs {args.runs} | workers {workers}" + (f" | reference {ref_s:g} s x {args.reference_runs}"

@@ -1,6 +1,6 @@
 """``plan_path``: scenario in, ``Plan`` out, for the paper's three planners and our own.
 
-The paper's planners (paper section 1, read as documented in ``docs``/the planning README), all
+The paper's planners (paper section 1; our readings of it are in the README), all
 on one tree engine (``tree``) and all reporting the same three stages -- raw tree path, pruned
 path, smoothed curve -- so that lengths compare like for like:
 
