@@ -193,3 +193,23 @@ def test_cli_bench_bad_ablate_and_layouts(capsys, tmp_path, monkeypatch):
     assert main(["plan", str(MISSIONS / "scenario1.toml"), "--planner", "hybrid", "--ablate", "prune",
                  "-o", "x.json"]) == 2
     assert not (tmp_path / "x.json").exists()
+
+
+def test_table1_stage_by_stage_and_best_known_from_references_only():
+    from mission_planner.planning.bench import best_known, format_tables, summarise
+
+    def rr(pl, L, raw, pruned):
+        return RunResult("s1", pl, 0, True, L, 10, 0.01, 1.0, 100, 5.0, None, "", raw, pruned, L, 0)
+
+    res = [rr("rrt", 1300.0, 1400.0, 1400.0), rr("rrtstar", 1100.0, 1150.0, 1150.0),
+           rr("improved", 1050.0, 1120.0, 1060.0), rr("hybrid", 990.0, 1200.0, 995.0),
+           rr("ref:ompl:BITstar", 1000.0, 1000.0, 1000.0)]
+    recs = summarise(res)
+    # The hybrid's 990 m is shorter than the reference, yet it does not set the yardstick.
+    assert best_known(recs) == {"s1": 1000.0}
+    text = format_tables(recs)
+    for stage in ("Table 1 (raw)", "Table 1 (pruned)", "Table 1 (smoothed)"):
+        assert stage in text
+    raw_block = text.split("Table 1 (raw)")[1].split("Table 1 (pruned)")[0]
+    assert "1400" in raw_block and "1120" in raw_block and "ref:" not in raw_block
+    assert "-1.00%" in text                               # hybrid vs the reference
