@@ -39,13 +39,17 @@ def _clean(v: Any) -> Any:
 class Plan:
     """A planned leader path.
 
-    ``raw`` is the tree's path (N, 3); ``pruned`` (M, 3) the path after greedy pruning and the
-    finishing step; ``smooth`` (K, 3) the dense samples of the Bezier curve (its chords stay
-    within ``metrics['curve_eps_m']`` of the curve); ``waypoints`` (W, 3) the flyable waypoints
+    ``raw`` is the tree's path (N, 3); ``pruned`` (M, 3) the path after greedy pruning (and, for
+    ``hybrid``, the finishing step; ``rrt``/``rrtstar`` do not prune: ``pruned`` is ``raw``);
+    ``smooth`` (K, 3) the dense samples of the smoothed curve (its chords stay within
+    ``metrics['curve_eps_m']`` of the curve; for the paper's planners the per-segment cubic
+    Bezier of ``pruned`` with ``metrics['bezier_alphas']``, a straight chord where a corner was
+    kept); ``waypoints`` (W, 3) the flyable waypoints
     taken from the curve. ``metrics`` keys: first_iterations, first_time_s, time_s, iterations,
     length_raw_m, length_pruned_m, length_smooth_m, length_m (the planner's headline length),
-    min_clearance_m (exact, of the smooth polyline to the buffered threats), max_curvature,
-    n_waypoints, and more. ``tree_points``/``tree_parent`` (for drawing) are not serialised.
+    min_clearance_m (exact, of the smooth polyline to the buffered threats), max_curvature (inf
+    where a corner was kept), smoothing_failed_segments (corners kept), bezier_alphas,
+    improvements (``improved``: those not ablated), n_waypoints, and more. ``tree_points``/``tree_parent`` (for drawing) are not serialised.
     """
 
     planner: str
