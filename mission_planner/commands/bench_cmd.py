@@ -99,12 +99,22 @@ def _run(args: argparse.Namespace) -> int:
             if not ompl_available():
                 raise InputError("OMPL is not installed: pip install 'formation-mission[bench]'",
                                  field="--vs-ompl" if args.vs_ompl else "--reference-s")
+        ompl_sel = None
+        if args.ompl_planners:
+            from ..planning.ompl_ref import OMPL_PLANNERS as _known
+
+            ompl_sel = tuple(x.strip() for x in args.ompl_planners.split(",") if x.strip())
+            for x in ompl_sel:
+                if x not in _known:
+                    raise InputError(f"unknown OMPL planner {x!r} (known: {', '.join(_known)})",
+                                     field="--ompl-planners")
         ompl_tasks = []
         if args.vs_ompl:
             ompl_tasks += [Task(s, f"ompl:{p}", seed, budget or 1.0, None, args.formation_aware)
-                           for s in scen for p in OMPL_PLANNERS for seed in range(args.runs)]
+                           for s in scen for p in (ompl_sel or OMPL_PLANNERS) for seed in range(args.runs)]
         if ref_s:
-            ompl_tasks += reference_tasks(scen, ref_s, args.reference_runs, args.formation_aware)
+            ompl_tasks += reference_tasks(scen, ref_s, args.reference_runs, args.formation_aware,
+                                          **({"planners": ompl_sel} if ompl_sel else {}))
         bar = ProgressBar(len(tasks) + len(ompl_tasks))
         workers = args.workers or os.cpu_count() or 1
         with ProcessPoolExecutor(max_workers=workers) as ex:
@@ -155,6 +165,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--reference-s", type=float, default=None,
                    help="also run long OMPL reference runs (this budget each, polished by sliding) "
                         "that set the 'best known' length per scenario")
+    p.add_argument("--ompl-planners", default=None,
+                   help="comma list of OMPL planners for --vs-ompl and the reference runs "
+                        "(default: RRTstar,InformedRRTstar,BITstar and InformedRRTstar,BITstar)")
     p.add_argument("--reference-runs", type=int, default=1, help="seeds per reference planner")
     p.add_argument("--layouts", default=None,
                    help="run on generated layouts instead, e.g. dense:20,sparse:20 (families: sparse, "

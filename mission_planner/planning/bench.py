@@ -66,7 +66,7 @@ REF_OMPL = ("InformedRRTstar", "BITstar")
 
 
 def reference_tasks(scenarios: list[str], budget_s: float, runs: int,
-                    formation_aware: bool = False) -> list[Task]:
+                    formation_aware: bool = False, planners: tuple[str, ...] = REF_OMPL) -> list[Task]:
     """Long runs that set the best known length per scenario, apart from the planners under test.
 
     ``ref:ompl:InformedRRTstar`` and ``ref:ompl:BITstar`` with ``budget_s`` each, same buffered
@@ -77,7 +77,7 @@ def reference_tasks(scenarios: list[str], budget_s: float, runs: int,
     below rather than competing with it.
     """
     return [Task(s, f"{REF_PREFIX}ompl:{p}", seed, budget_s, None, formation_aware)
-            for s in scenarios for p in REF_OMPL for seed in range(runs)]
+            for s in scenarios for p in planners for seed in range(runs)]
 
 
 def split_label(label: str) -> tuple[str, dict]:

@@ -44,7 +44,7 @@ def run_ompl(scenario: Scenario, planner: str, *, seed: int, budget_s: float,
 
     ``polish`` (reference runs): the simplified path is then shortened locally by sliding its
     vertices along the threat surfaces (``prune.slide_along_threats``) with the same exact edge
-    test at the full limits, to convergence (no deadline)."""
+    test at the full limits, until a pass gains < 5 cm (no deadline)."""
     global _seeded
     from ompl import base as ob
     from ompl import geometric as og
@@ -115,8 +115,7 @@ def run_ompl(scenario: Scenario, planner: str, *, seed: int, budget_s: float,
     ps.simplify(path, max(budget_s - t_solve, 0.1))
     simp = np.array([[path.getState(i)[k] for k in range(3)] for i in range(path.getStateCount())])
     if polish:
-        simp = slide_along_threats(simp, edge_ok, w, spacings=_polish_spacings(simp),
-                                   max_passes=200, tol_m=0.01)
+        simp = slide_along_threats(simp, edge_ok, w, spacings=_polish_spacings(simp))
     t_all = time.perf_counter() - t0
     clr = float(w.segment_clearance(simp[:-1], simp[1:]).min())
     error = _first_bad_edge(simp, edge_ok, w, ac)
@@ -126,9 +125,9 @@ def run_ompl(scenario: Scenario, planner: str, *, seed: int, budget_s: float,
 
 
 def _polish_spacings(path: np.ndarray) -> tuple[float, ...]:
-    """Coarse-to-fine vertex spacings scaled to the path (about 16 to 128 vertices)."""
+    """Coarse-to-fine vertex spacings scaled to the path (about 16 to 64 vertices)."""
     L = path_length(path)
-    return tuple(L / n for n in (16, 32, 64, 128))
+    return tuple(L / n for n in (16, 32, 64))
 
 
 def _first_bad_edge(path: np.ndarray, edge_ok, w, ac) -> str:
