@@ -61,7 +61,7 @@ def test_demo_report(tmp_path, scenario, followers, flavour):
     assert r.returncode == 0, r.stderr[-3000:]
     assert report["mission_completed"] is True
     assert report["threat_entries"] == 0
-    assert report["scenario"] == scenario and report["planner"] == "improved"
+    assert report["scenario"] == scenario and report["planner"] == "hybrid"
     assert report["leader"]["min_threat_distance_m"] > 0
     assert len(report["followers"]) == followers
     for f in report["followers"]:
