@@ -1,6 +1,6 @@
 """The bundled planned missions in ``missions/``: how they are planned, and their regeneration.
 
-Each ``missions/scenario*.toml`` is planned with the improved RRT*, a fixed seed and an
+Each ``missions/scenario*.toml`` is planned with the hybrid planner (the default), a fixed seed and an
 iteration budget (deterministic; a wall-clock budget would not be) and written as ``.plan`` and
 ``.waypoints`` beside it.
 """
@@ -17,7 +17,7 @@ from .scenario import bundled_dir
 __all__ = ["BUNDLE_PLANNER", "BUNDLE_SEED", "BUNDLE_ITERATIONS", "MISSIONS_DIR",
            "bundled_mission_texts", "regen_missions"]
 
-BUNDLE_PLANNER = "improved"
+BUNDLE_PLANNER = "hybrid"
 BUNDLE_SEED = 1
 BUNDLE_ITERATIONS = 3000
 #: the bundled scenarios' folder (package data, found wherever the package is installed)
