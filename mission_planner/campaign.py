@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import glob
 import hashlib
-import importlib.util
 import json
 import math
 import os
@@ -431,39 +430,13 @@ def layout_seeds(seed: int, count: int) -> list[int]:
 
 
 def generated_scenarios(family: str, count: int, seed: int) -> list[Scenario]:
-    """``count`` seeded layouts of ``family``: ``mission_planner.layouts.generate(family, s)`` when
-    that module exists, else this module's fallback generator (``_fallback_layout``)."""
-    seeds = layout_seeds(seed, count)
-    if importlib.util.find_spec("mission_planner.layouts") is not None:
-        from . import layouts   # type: ignore[attr-defined]
+    """``count`` seeded layouts of ``family`` (``mission_planner.layouts``: sparse, dense,
+    corridor, domes), one independent seed each."""
+    from .layouts import FAMILIES, generate_layout
 
-        return [layouts.generate(family, s) for s in seeds]
-    return [_fallback_layout(family, s) for s in seeds]
-
-
-#: FALLBACK generator's families: how many threats a layout gets.
-FALLBACK_FAMILIES = {"sparse": (3, 5), "moderate": (4, 9), "dense": (8, 13)}
-
-
-def _fallback_layout(family: str, seed: int) -> Scenario:
-    """FALLBACK (used only while ``mission_planner.layouts`` does not exist): random radars and
-    AAA in the first bundled scenario's box, mission and aircraft, start and goal kept clear
-    (``formation.random_layout``)."""
-    from .formation import random_layout
-
-    if family not in FALLBACK_FAMILIES:
-        raise ValueError(f"unknown layout family {family!r} (known: {', '.join(FALLBACK_FAMILIES)})")
-    lo, hi = FALLBACK_FAMILIES[family]
-    n = int(np.random.default_rng(seed).integers(lo, hi))
-    return random_layout(load_scenario(_bundled_base()), seed, n_threats=n)
-
-
-def _bundled_base() -> Path:
-    from . import scenario as scenario_mod
-
-    if hasattr(scenario_mod, "bundled_scenarios"):
-        return next(iter(scenario_mod.bundled_scenarios().values()))
-    return Path(__file__).resolve().parent.parent / "missions" / "scenario1.toml"
+    if family not in FAMILIES:
+        raise ValueError(f"unknown layout family {family!r} (known: {', '.join(FAMILIES)})")
+    return [generate_layout(family, s) for s in layout_seeds(seed, count)]
 
 
 def _toml_value(v: Any) -> str:
