@@ -76,7 +76,7 @@ def _px4(main: int, sub: int = 0) -> int:
 
 @dataclass(frozen=True)
 class Flavour:
-    """Per-autopilot behaviour (see MAVLINK-NOTES.md, "Mode numbers the clients send")."""
+    """Per-autopilot behaviour (the numbers real clients send: docs/mavlink.md, "Mode numbers")."""
 
     name: str
     autopilot: int                         # HEARTBEAT.autopilot

@@ -25,7 +25,7 @@ def path_length(path: np.ndarray) -> float:
 def greedy_prune(path: np.ndarray, edge_ok: EdgeCheck, rule: str = "farthest") -> np.ndarray:
     """Drop redundant nodes: from the current node jump to the farthest later node it sees.
 
-    ``rule="farthest"`` scans back from the goal (SPEC's reading); ``rule="first-blocked"`` is the
+    ``rule="farthest"`` scans back from the goal (our reading, docs/paper.md); ``rule="first-blocked"`` is the
     paper's literal rule (walk forward to the first blocked node k, keep k-1). Start and goal stay.
     """
     pts = [tuple(map(float, p)) for p in np.asarray(path, dtype=float)]
@@ -78,7 +78,7 @@ def slide_along_threats(path: np.ndarray, edge_ok: EdgeCheck, world: World, *,
                         tol_m: float = 0.05, deadline: float | None = None) -> np.ndarray:
     """Shorten a feasible path by moving its vertices, keeping every edge exactly clear.
 
-    Shortcut-and-midpoint relaxation stalls 1-2 % above the optimum (issue 3): a vertex that rests
+    Shortcut-and-midpoint relaxation stalls 1-2 % above the optimum (measured): a vertex that rests
     against a threat cannot move toward its neighbours' chord, because that move points into the
     threat. Here each interior vertex first tries the chord move; when that is blocked it tries the
     descent direction of its two edges' length with the inward component along the nearest

@@ -1,7 +1,7 @@
 """Goal-bias policies: how often the tree samples the goal instead of a uniform point.
 
 The paper draws ``p0 ~ U(0, 1)`` and samples the goal when ``p <= p0``; read literally per
-iteration that is a constant 50 % bias (SPEC "RRT family"). Each reading is a named policy so the
+iteration that is a constant 50 % bias (docs/paper.md, "The RRT family"). Each reading is a named policy so the
 benchmark can compare them (``mission-planner bench --goal-bias ...``):
 
 * ``fixed``                 constant probability ``p`` (default 0.1);

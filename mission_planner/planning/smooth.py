@@ -1,6 +1,6 @@
 """Cubic Bezier smoothing with the curvature limit, and flyable waypoints sampled from the curve.
 
-Control points (paper 1.3, SPEC): for segment W_i -> W_{i+1}, P0 = W_i, P3 = W_{i+1},
+Control points (paper 1.3, docs/paper.md): for segment W_i -> W_{i+1}, P0 = W_i, P3 = W_{i+1},
 P1 = W_i + a (W_{i+1} - W_{i-1}), P2 = W_{i+1} + a (W_i - W_{i+2}), with the ends mirrored
 (W_{-1} = 2 W_0 - W_1). The tangent direction at W_i does not depend on ``a``, so the curve is
 G1 whatever ``a`` each segment gets. Per segment, ``a`` is lowered from ``alpha`` until the piece

@@ -1,6 +1,6 @@
 """Decoupled smoothing: a filleted ground track, then the altitude profile along it (an LP).
 
-Why decoupled (issue 3): a 3-D Bezier through the waypoints fails where a climb at the gradient
+Why decoupled (measured): a 3-D Bezier through the waypoints fails where a climb at the gradient
 limit meets a threat -- cutting the corner loses the horizontal distance the climb needs. Both
 threat solids are height fields over the ground (a radar's hemisphere and an AAA cylinder stand on
 their base; we never plan *under* a threat, which only gives up the sliver below a raised one), so

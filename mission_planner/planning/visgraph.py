@@ -1,7 +1,7 @@
 """Route candidates from visibility graphs of the threats' horizontal sections at a few altitudes.
 
 The tree finds *a* route quickly; which side of each threat it passes is what decides the length
-(issue 3: the best routes turned up in only some seeds). The threats are height fields (see
+(measured: the best routes turned up in only some seeds). The threats are height fields (see
 ``track``), so at altitude z each one blocks a disk: a radar of buffered radius R at height h
 above its base blocks sqrt(R^2 - h^2), an AAA its buffered radius between its buffered bottom and
 top. The shortest ground track around disks is made of tangents and arcs; circumscribed polygons

@@ -3,8 +3,7 @@
 Where they come from, first found wins:
   * ``ARDUPLANE_SITL`` / ``PX4_SITL``: the folder holding ``run`` (or the ``run`` script itself);
   * ``PEERS_DIR``: a folder with ``arduplane/`` and ``px4/``;
-  * ``peers/`` in the folder that holds this repository's checkout's parent (``../shared/peers``
-    beside the checkout, where this project's machines lay them).
+  * ``shared/peers`` beside the checkout (where this project's machines and CI lay the builds).
 Absent: the tests are skipped and the reason names the variables above.
 
 The distribution may arrive copied without its symbolic links and execute bits (PX4's
