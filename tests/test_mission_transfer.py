@@ -11,7 +11,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from mission_planner.errors import LinkError, VehicleError
 from mission_planner.frames import GeoPoint, LocalFrame
-from mission_planner.mavlink.mission_transfer import (MissionMismatch, PymavlinkMissionClient,
+from mission_planner.mavlink.mission_transfer import (GUIDE_FIXED, MissionMismatch, PymavlinkMissionClient,
                                                       TransferConfig, differences,
                                                       upload_and_verify)
 from mission_planner.mission import MissionItem, mission_from_waypoints
@@ -221,11 +221,19 @@ def test_error_ack_names_the_item_and_code():
 
 def test_no_vehicle_times_out_within_the_bound():
     conn = FakeConn(FakeVehicle(silent=True))
-    cfg = TransferConfig()
+    c = _client(conn)
+    tries = c.link.tries                 # the prior's budget: nothing measured yet
+    assert 6 <= tries <= 8
     with pytest.raises(LinkError, match="timed out waiting for the first MISSION_REQUEST"):
-        _client(conn).upload(_mission(3).for_flavour("px4"))
-    assert conn.t <= cfg.overall_timeout_s + 0.06
-    assert conn.sent.count("MISSION_COUNT") == cfg.max_retries + 1
+        c.upload(_mission(3).for_flavour("px4"))
+    assert conn.t <= tries * TransferConfig().item_timeout_s + 0.06
+    assert conn.sent.count("MISSION_COUNT") == tries
+    # the guide's fixed timing: 6 sends within 1.5 s
+    conn = FakeConn(FakeVehicle(silent=True))
+    with pytest.raises(LinkError, match="timed out waiting for the first MISSION_REQUEST"):
+        PymavlinkMissionClient(conn, 1, 1, GUIDE_FIXED, clock=conn.clock).upload(
+            _mission(3).for_flavour("px4"))
+    assert conn.t <= 1.5 + 0.06 and conn.sent.count("MISSION_COUNT") == 6
 
 
 def test_out_of_sequence_and_duplicate_requests_are_answered():

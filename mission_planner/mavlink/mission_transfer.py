@@ -36,6 +36,7 @@ is not. It returns only when the vehicle holds exactly the mission.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Callable, Protocol, Sequence
@@ -47,7 +48,7 @@ from ..mission import (MAV_CMD_NAV_WAYPOINT, MissionItem, command_name, frame_na
                        has_position)
 
 __all__ = [
-    "TransferConfig", "PymavlinkMissionClient", "MissionClient", "MissionMismatch", "UploadUnconfirmed",
+    "TransferConfig", "GUIDE_FIXED", "LinkEstimate", "PymavlinkMissionClient", "MissionClient", "MissionMismatch", "UploadUnconfirmed",
     "upload", "download", "differences", "verify", "upload_and_verify", "mission_result_name",
 ]
 
@@ -63,17 +64,118 @@ MAX_REREQUESTS = 20
 
 @dataclass(frozen=True)
 class TransferConfig:
-    """Protocol timing (defaults from the MAVLink mission protocol guide) and whole-step attempts."""
+    """Protocol timing and retry bounds.
 
-    item_timeout_s: float = 0.25      # resend after this long without a reply
-    overall_timeout_s: float = 1.5    # give up after this long without an answer (we drive)
-    max_retries: int = 5              # resends of one message without an answer
-    # Upload items: the vehicle drives the retries (re-request every ~0.5 s, cancel after ~5:
-    # 2.5 s), so we wait longer than its window; with 1.5 s, at 20 % loss each way, a large
-    # share of 100-item uploads gave up while the vehicle was still trying (see
-    # tests/test_mission_transfer.py::test_upload_patience_matters_on_a_lossy_link).
+    With ``adaptive`` (the default) the per-message timeout follows the measured round trip
+    (``srtt + 4 rttvar``, as TCP does, clamped to ``min_timeout_s``..``max_timeout_s``; until a
+    round trip has been measured it is ``item_timeout_s``), and the number of tries of one message
+    is sized to the loss measured on this link: enough that the chance of every try being lost
+    stays below ``target_loss`` (at least ``max_retries`` + 1 tries, at most ``max_tries``).
+    Without it: the MAVLink guide's fixed 250 ms, 5 resends and 1.5 s per message.
+    """
+
+    item_timeout_s: float = 0.25      # resend after this long without a reply (first guess)
+    overall_timeout_s: float | None = None   # extra bound on one exchange (None: the budget's)
+    max_retries: int = 5              # fewest resends of one message without an answer
+    # Upload items: the vehicle drives the retries (sitl_sim re-requests every 0.5 s and cancels
+    # after 5, PX4 and ArduPilot retry for longer), so we wait at least this long in silence
+    # before giving up (see tests/test_mission_transfer.py::test_upload_patience_matters_on_a_lossy_link).
     upload_patience_s: float = 3.0
     attempts: int = 3                 # upload_and_verify: tries of a step that timed out
+    adaptive: bool = True             # timeouts from the measured round trip, budget from the loss
+    resume: bool = True               # a failed download keeps its items; the next asks only the rest
+    min_timeout_s: float = 0.1
+    max_timeout_s: float = 2.0
+    target_loss: float = 1e-4         # chance that every try of one message is lost
+    max_tries: int = 40
+
+
+#: The MAVLink guide's fixed timing (no adaptation, no resume): for comparisons.
+GUIDE_FIXED = TransferConfig(overall_timeout_s=1.5, adaptive=False, resume=False)
+
+
+class LinkEstimate:
+    """Round-trip time and per-round-trip loss measured on one link, across transfers.
+
+    ``rto`` is the timeout for the next try; ``tries`` the retry budget for one message:
+    the smallest k with loss**k <= target_loss. The loss starts from a prior of one lost round
+    trip in four (weight 4), so that the first exchange of a session already has a sane budget.
+    Round trips are sampled only from messages sent once (Karn's rule: a reply to a resent
+    message cannot be matched to one send). A link slower than the timeout never yields such a
+    sample (every message is resent before its reply comes), so after ``AMBIGUOUS_RUN``
+    messages in a row that all needed resends the round-trip estimate is doubled; the next
+    clean samples pull it back. There is no exponential backoff: at 50 % loss per round trip
+    (30 % each way) it made the mean wait per message several times longer, and the vehicle,
+    which paces an upload and cancels after a few re-requests of its own, lost uploads to it.
+    """
+
+    PRIOR_TRIES, PRIOR_LOST = 4.0, 1.0
+    AMBIGUOUS_RUN = 8
+
+    def __init__(self, config: TransferConfig) -> None:
+        self.config = config
+        self.srtt: float | None = None
+        self.rttvar = 0.0
+        self.sent = 0                 # tries whose fate is known
+        self.lost = 0                 # of which no reply came before the timeout
+        self.ambiguous = 0            # messages in a row answered only after a resend
+
+    def rtt_sample(self, r: float) -> None:
+        r = max(r, 0.0)
+        self.ambiguous = 0
+        if self.srtt is None:
+            self.srtt, self.rttvar = r, r / 2
+        else:
+            self.rttvar = 0.75 * self.rttvar + 0.25 * abs(self.srtt - r)
+            self.srtt = 0.875 * self.srtt + 0.125 * r
+
+    def answered(self, tries: int) -> None:
+        """One message needed ``tries`` sends: ``tries - 1`` of them timed out."""
+        self.sent += tries
+        self.lost += tries - 1
+        if tries > 1:
+            self.ambiguous += 1
+            if self.ambiguous >= self.AMBIGUOUS_RUN and self.config.adaptive:
+                # Perhaps every "loss" was a reply slower than our timeout: double the timeout.
+                rto = self.rto
+                self.srtt, self.rttvar = rto, rto / 4
+                self.ambiguous = 0
+
+    def gave_up(self, tries: int) -> None:
+        self.sent += tries
+        self.lost += tries
+
+    @property
+    def loss(self) -> float:
+        return (self.lost + self.PRIOR_LOST) / (self.sent + self.PRIOR_TRIES)
+
+    @property
+    def rto(self) -> float:
+        """Timeout of the next try: ``srtt + 4 rttvar`` (``item_timeout_s`` until measured)."""
+        cfg = self.config
+        if not cfg.adaptive or self.srtt is None:
+            return cfg.item_timeout_s
+        rto = self.srtt + max(4 * self.rttvar, 0.02)
+        return min(max(rto, cfg.min_timeout_s), cfg.max_timeout_s)
+
+    @property
+    def tries(self) -> int:
+        cfg = self.config
+        least = cfg.max_retries + 1
+        if not cfg.adaptive:
+            return least
+        p = min(self.loss, 0.999)
+        k = math.ceil(math.log(cfg.target_loss) / math.log(p))
+        return max(least, min(k, cfg.max_tries))
+
+    def exchange_bound(self) -> float | None:
+        """``overall_timeout_s`` if set (seconds per exchange), else None."""
+        return self.config.overall_timeout_s
+
+    def __str__(self) -> str:
+        rtt = "unmeasured" if self.srtt is None else f"{1000 * self.srtt:.0f} ms"
+        return (f"round trip {rtt}, timeout {1000 * self.rto:.0f} ms, loss {self.loss:.0%} "
+                f"of {self.sent} tries, budget {self.tries} tries")
 
 
 def mission_result_name(code: int) -> str:
@@ -165,7 +267,13 @@ def _item_from_msg(m) -> MissionItem:
 
 
 class PymavlinkMissionClient:
-    """Mission upload/download on an open pymavlink connection to one vehicle."""
+    """Mission upload/download on an open pymavlink connection to one vehicle.
+
+    One client keeps one ``LinkEstimate`` (``self.link``) for its whole life, so a download
+    after an upload starts with the round trip and loss the upload measured. A download that
+    fails part way keeps the items it read; the next ``download`` (same item count, no upload
+    in between) asks only for the missing ones.
+    """
 
     def __init__(self, conn, target_system: int, target_component: int = 1,
                  config: TransferConfig = TransferConfig(), progress: Progress | None = None,
@@ -176,6 +284,8 @@ class PymavlinkMissionClient:
         self.config = config
         self.progress = progress or (lambda s: None)
         self.clock = clock
+        self.link = LinkEstimate(config)
+        self._partial: tuple[int, dict[int, MissionItem]] | None = None
 
     # -- plumbing
     def _for_us(self, m) -> bool:
@@ -221,7 +331,8 @@ class PymavlinkMissionClient:
         for i, it in enumerate(items):
             if it.seq != i:
                 raise ValueError(f"item {i} has seq {it.seq}: items must be numbered 0..n-1")
-        cfg, n = self.config, len(items)
+        self._partial = None              # what a failed download read belongs to the old mission
+        cfg, est, n = self.config, self.link, len(items)
         self._drain()
         send_count = lambda: self.conn.mav.mission_count_send(  # noqa: E731
             self.target_system, self.target_component, n, mission_type=MAV_MISSION_TYPE_MISSION)
@@ -232,19 +343,27 @@ class PymavlinkMissionClient:
         retries = 0                           # our resends since the vehicle last spoke
         asked = 0                             # requests for the current highest seq
         now = self.clock()
-        last_heard, deadline = now, now + cfg.item_timeout_s
+        tries, sent_at = 1, now               # sends of the message awaiting its answer; first send
+        start = last_heard = now
+        deadline = now + est.rto
         types = ["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"]
         while True:
-            # Before the first request we drive (COUNT resends, guide bounds); after it the
-            # vehicle drives, and we wait out its own retry window.
-            patience = cfg.overall_timeout_s if last_sent is None else cfg.upload_patience_s
-            give_up_at = last_heard + patience      # compared as times: no float drift
+            # Before the first request we drive (COUNT resends within the retry budget); after
+            # it the vehicle drives, and we wait out its own retry window.
+            if last_sent is None:
+                bound = est.exchange_bound()
+                give_up_at = start + bound if bound is not None else math.inf
+            else:
+                give_up_at = last_heard + max(cfg.upload_patience_s, est.tries * est.rto)
             m = self._recv(types, min(deadline, give_up_at))
             now = self.clock()
             if m is None:
                 silent = now - last_heard
-                if now >= give_up_at or (last_sent is None and retries >= cfg.max_retries):
-                    where = f"({retries} resends, {silent:.1f} s without a word from the vehicle)"
+                out_of_tries = last_sent is None and tries >= est.tries
+                if now >= give_up_at or out_of_tries:
+                    est.gave_up(tries)
+                    where = (f"({retries} resends, {silent:.1f} s without a word from the "
+                             f"vehicle; {est})")
                     if last_sent is not None and highest == n - 1:
                         raise UploadUnconfirmed(
                             f"upload to {self._where()}: all {n} items sent but no MISSION_ACK "
@@ -254,18 +373,23 @@ class PymavlinkMissionClient:
                     raise LinkError(
                         f"upload to {self._where()} timed out waiting for {waiting} {where}; "
                         f"incomplete: the vehicle requested {highest + 1} of {n} items")
-                if retries < cfg.max_retries:
+                if last_sent is None:
                     retries += 1
-                    if last_sent is None:
-                        send_count()
-                    else:
-                        self._send_item(items[last_sent])
-                deadline = now + cfg.item_timeout_s
+                    tries += 1
+                    send_count()
+                elif retries < est.tries - 1:
+                    retries += 1
+                    tries += 1
+                    self._send_item(items[last_sent])
+                deadline = now + est.rto
                 continue
             if m.get_type() == "MISSION_ACK":
                 if m.type == MAV_MISSION_ACCEPTED:
                     if highest == n - 1:
-                        self.progress(f"upload: {n} items accepted")
+                        est.answered(tries)
+                        if tries == 1:
+                            est.rtt_sample(now - sent_at)
+                        self.progress(f"upload: {n} items accepted ({est})")
                         return
                     continue          # stale ACK of an older transfer: not ours to believe
                 if m.type == MAV_MISSION_INVALID_SEQUENCE:
@@ -288,6 +412,13 @@ class PymavlinkMissionClient:
             # re-requests on its own timeout, within its own retry bound, then cancels).
             last_heard, retries = now, 0
             if seq > highest:
+                # The message we were waiting on (COUNT, or the item before) arrived: one
+                # answered exchange for the estimate; a round trip if it was sent only once.
+                if last_sent is None or seq == last_sent + 1:
+                    est.answered(tries)
+                    if tries == 1:
+                        est.rtt_sample(now - sent_at)
+                tries, sent_at = 0, now
                 highest, asked = seq, 0
                 if seq % 25 == 0 or seq == n - 1:
                     self.progress(f"upload: item {seq + 1}/{n}")
@@ -296,28 +427,33 @@ class PymavlinkMissionClient:
                 if asked > MAX_REREQUESTS:
                     raise LinkError(f"upload to {self._where()}: the vehicle requested item {seq} "
                                     f"{asked} times; giving up")
+            if seq == highest:
+                tries += 1
             self._send_item(items[seq])
             last_sent = seq
-            deadline = now + cfg.item_timeout_s
+            deadline = now + est.rto
 
     # -- download
     def _exchange(self, send: Callable[[], None], types: list[str], accept: Callable, what: str):
-        """Send, wait for an accepted reply, resend on timeout within the bounds; the reply."""
-        cfg = self.config
+        """Send, wait for an accepted reply, resend on timeout within the retry budget."""
+        est = self.link
         send()
         start = self.clock()
-        retries = 0
-        deadline, give_up_at = start + cfg.item_timeout_s, start + cfg.overall_timeout_s
+        tries = 1
+        bound = est.exchange_bound()
+        give_up_at = start + bound if bound is not None else math.inf
+        deadline = start + est.rto
         while True:
             m = self._recv(types, min(deadline, give_up_at))
             now = self.clock()
             if m is None:
-                if now >= give_up_at or retries >= cfg.max_retries:
+                if now >= give_up_at or tries >= est.tries:
+                    est.gave_up(tries)
                     raise LinkError(f"download from {self._where()} timed out waiting for {what} "
-                                    f"({retries} resends, {now - start:.1f} s)")
-                retries += 1
+                                    f"({tries - 1} resends, {now - start:.1f} s; {est})")
+                tries += 1
                 send()
-                deadline = now + cfg.item_timeout_s
+                deadline = now + est.rto
                 continue
             if m.get_type() == "MISSION_ACK" and m.type != MAV_MISSION_ACCEPTED:
                 name = mission_result_name(m.type)
@@ -327,6 +463,9 @@ class PymavlinkMissionClient:
                     raise VehicleError(f"vehicle refused the download while waiting for {what}: {name}")
                 continue
             if accept(m):
+                est.answered(tries)
+                if tries == 1:
+                    est.rtt_sample(now - start)
                 return m
 
     def download(self) -> list[MissionItem]:
@@ -337,18 +476,27 @@ class PymavlinkMissionClient:
                             ["MISSION_COUNT", "MISSION_ACK"],
                             lambda m: m.get_type() == "MISSION_COUNT", "MISSION_COUNT")
         n = cm.count
-        self.progress(f"download: {n} items on {self._where()}")
-        items: list[MissionItem] = []
+        got: dict[int, MissionItem] = {}
+        if self.config.resume and self._partial is not None and self._partial[0] == n:
+            got = self._partial[1]
+            self.progress(f"download: {n} items on {self._where()}, resuming with "
+                          f"{n - len(got)} still to read")
+        else:
+            self.progress(f"download: {n} items on {self._where()}")
+        self._partial = (n, got)
         for seq in range(n):
+            if seq in got:
+                continue
             m = self._exchange(
                 lambda s=seq: mav.mission_request_int_send(ts, tc, s, mission_type=0),
                 ["MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_ACK"],
                 lambda m, s=seq: m.get_type() != "MISSION_ACK" and m.seq == s, f"item {seq}")
-            items.append(_item_from_msg(m))
+            got[seq] = _item_from_msg(m)
             if seq % 25 == 0 or seq == n - 1:
                 self.progress(f"download: item {seq + 1}/{n}")
         mav.mission_ack_send(ts, tc, MAV_MISSION_ACCEPTED, mission_type=0)
-        return items
+        self._partial = None
+        return [got[i] for i in range(n)]
 
 
 # ------------------------------------------------------------------ functional spellings
