@@ -1,0 +1,171 @@
+"""The pymavlink mission client's link adaptation: round-trip timeouts, the loss-sized retry
+budget and partial-download resume, against the faked vehicle of test_mission_transfer.py."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_mission_transfer import FakeConn, FakeVehicle, _mission  # noqa: E402
+
+from mission_planner.errors import LinkError  # noqa: E402
+from mission_planner.mavlink.mission_transfer import (GUIDE_FIXED, LinkEstimate,  # noqa: E402
+                                                      PymavlinkMissionClient, TransferConfig,
+                                                      differences, upload_and_verify)
+
+
+def _client(conn: FakeConn, cfg: TransferConfig = TransferConfig()) -> PymavlinkMissionClient:
+    return PymavlinkMissionClient(conn, 1, 1, cfg, clock=conn.clock)
+
+
+def test_budget_grows_with_the_measured_loss_and_is_capped():
+    est = LinkEstimate(TransferConfig())
+    first = est.tries                      # prior: one round trip in four lost
+    assert 6 <= first <= 8
+    for _ in range(200):                   # half the round trips lost
+        est.answered(2)
+    assert est.loss == pytest.approx(0.5, abs=0.01)
+    assert 0.5 ** est.tries <= 1e-4 < 0.5 ** (est.tries - 1)
+    for _ in range(2000):
+        est.gave_up(1)                     # a dead link: never beyond the cap
+    assert est.tries == TransferConfig().max_tries
+    # the guide's fixed timing ignores the loss
+    g = LinkEstimate(GUIDE_FIXED)
+    for _ in range(200):
+        g.answered(2)
+    assert g.tries == 6 and g.rto == 0.25
+
+
+def test_timeout_follows_the_round_trip_within_bounds():
+    est = LinkEstimate(TransferConfig())
+    assert est.rto == 0.25                 # nothing measured yet
+    for _ in range(50):
+        est.rtt_sample(0.6)
+    assert 0.6 < est.rto < 0.7
+    for _ in range(50):
+        est.rtt_sample(0.001)
+    assert est.rto == TransferConfig().min_timeout_s
+    for _ in range(50):
+        est.rtt_sample(30.0)
+    assert est.rto == TransferConfig().max_timeout_s
+
+
+def test_a_link_slower_than_the_first_guess_is_learnt():
+    """A 0.7 s round trip, beyond the first 0.25 s timeout, so no reply is ever to a message
+    sent once: the timeout doubles until it exceeds the round trip, then is measured, and most
+    items go once. The guide's fixed 250 ms sends every item three times."""
+    items = _mission(97).for_flavour("px4")
+
+    def requests_sent(cfg: TransferConfig) -> tuple[int, list]:
+        conn = FakeConn(FakeVehicle(), latency=0.7)
+        conn.vehicle.stored = list(items)
+        got = _client(conn, cfg).download()
+        return conn.sent.count("MISSION_REQUEST_INT"), got
+
+    n_adaptive, got = requests_sent(TransferConfig())
+    assert differences(items, got) == []
+    n_guide, _ = requests_sent(TransferConfig(overall_timeout_s=3.0, adaptive=False))
+    assert n_guide >= 3 * len(items)
+    assert n_adaptive <= 1.5 * len(items), n_adaptive
+
+
+class _GoesSilent(FakeConn):
+    """Answers download requests only while ``alive``; dies after ``die_after`` items."""
+
+    def __init__(self, vehicle, die_after: int, **kw) -> None:
+        super().__init__(vehicle, **kw)
+        self.die_after, self.alive, self.items_out = die_after, True, 0
+
+    def _deliver(self, replies):
+        keep = []
+        for r in replies:
+            if r.get_type() == "MISSION_ITEM_INT":
+                if self.items_out >= self.die_after:
+                    self.alive = False
+                if not self.alive:
+                    continue
+                self.items_out += 1
+            keep.append(r)
+        super()._deliver(keep)
+
+
+def test_failed_download_resumes_with_only_the_missing_items():
+    items = _mission(27).for_flavour("px4")
+    v = FakeVehicle()
+    v.stored = list(items)
+    conn = _GoesSilent(v, die_after=18)
+    c = _client(conn)
+    with pytest.raises(LinkError, match="timed out waiting for item 18"):
+        c.download()
+    conn.alive, conn.die_after = True, 10 ** 6
+    conn.sent.clear()
+    v.log.clear()
+    got = c.download()
+    assert differences(items, got) == []
+    asked = [e for e in v.log if e.startswith("MISSION_REQUEST_INT")]
+    assert asked == [f"MISSION_REQUEST_INT:{s}" for s in range(18, len(items))]
+
+
+def test_resume_is_dropped_after_an_upload_or_a_new_count():
+    items = _mission(17).for_flavour("px4")
+    v = FakeVehicle()
+    v.stored = list(items)
+    conn = _GoesSilent(v, die_after=7)
+    c = _client(conn)
+    with pytest.raises(LinkError):
+        c.download()
+    conn.alive, conn.die_after = True, 10 ** 6
+    other = _mission(17, seed=2).for_flavour("px4")
+    c.upload(other)                        # what was read belongs to the old mission
+    v.log.clear()
+    got = c.download()
+    assert differences(other, got) == []
+    assert sum(e.startswith("MISSION_REQUEST_INT") for e in v.log) >= len(other)
+    # a different item count: start afresh too
+    conn2 = _GoesSilent(FakeVehicle(), die_after=5)
+    conn2.vehicle.stored = list(items)
+    c2 = _client(conn2)
+    with pytest.raises(LinkError):
+        c2.download()
+    conn2.alive, conn2.die_after = True, 10 ** 6
+    conn2.vehicle.stored = list(items[:-1])
+    got = c2.download()
+    assert len(got) == len(items) - 1 and differences(items[:-1], got) == []
+
+
+def test_resume_off_reads_everything_again():
+    items = _mission(17).for_flavour("px4")
+    v = FakeVehicle()
+    v.stored = list(items)
+    conn = _GoesSilent(v, die_after=7)
+    c = _client(conn, TransferConfig(resume=False))
+    with pytest.raises(LinkError):
+        c.download()
+    conn.alive, conn.die_after = True, 10 ** 6
+    v.log.clear()
+    c.download()
+    assert sum(e.startswith("MISSION_REQUEST_INT") for e in v.log) >= len(items)
+
+
+def test_heavy_loss_fake_link_default_verifies_where_the_guide_fails():
+    """30 % drop each way, 5 % duplicates, 100 items, 20 seeded trials against a vehicle that
+    re-requests only on its own timer: the default client verifies at least 19, the guide's
+    fixed timing clearly fewer; never a false success."""
+    items = _mission(97).for_flavour("px4")
+
+    def run(cfg: TransferConfig) -> int:
+        ok = 0
+        for seed in range(20):
+            conn = FakeConn(FakeVehicle(ignore_duplicates=True), drop=0.3, dup=0.05, seed=seed)
+            try:
+                got = upload_and_verify(_client(conn, cfg), items, attempts=3)
+            except LinkError:
+                assert conn.vehicle.stored in ([], items)
+                continue
+            assert differences(items, got) == [] and conn.vehicle.stored == items
+            ok += 1
+        return ok
+    assert run(TransferConfig()) >= 19
+    assert run(GUIDE_FIXED) <= 15
