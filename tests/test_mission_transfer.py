@@ -226,8 +226,11 @@ def test_no_vehicle_times_out_within_the_bound():
     assert 6 <= tries <= 8
     with pytest.raises(LinkError, match="timed out waiting for the first MISSION_REQUEST"):
         c.upload(_mission(3).for_flavour("px4"))
-    assert conn.t <= tries * TransferConfig().item_timeout_s + 0.06
-    assert conn.sent.count("MISSION_COUNT") == tries
+    # the try budget, and at least the patience (a fade, a stalled machine), then no longer
+    cfg = TransferConfig()
+    bound = max(tries * cfg.item_timeout_s, cfg.upload_patience_s)
+    assert bound - 0.3 <= conn.t <= bound + 0.3
+    assert conn.sent.count("MISSION_COUNT") >= tries
     # the guide's fixed timing: 6 sends within 1.5 s
     conn = FakeConn(FakeVehicle(silent=True))
     with pytest.raises(LinkError, match="timed out waiting for the first MISSION_REQUEST"):

@@ -13,15 +13,25 @@ port) to judge the outcome:
 Every trial uploads a mission different from the one the vehicle holds (altitudes shifted by the
 seed), so "previous" and "new" can be told apart.
 
+Two clients are compared: ``default`` (``TransferConfig()``, what ``mission-planner upload``,
+``download`` and the demo use: timeouts from the measured round trip, retries sized to the
+measured loss, partial-download resume) and ``guide`` (``GUIDE_FIXED``: the MAVLink guide's fixed
+250 ms / 5 resends / 1.5 s, the client's default before).
+
 Determinism and speed: the simulator is lock-stepped and everything runs in one thread. The
 client's protocol clock is the simulator's clock, and whenever the client would block
 (``LockstepConn.recv_match``) the world moves on: relay pump, vehicle poll, relay pump, and only
 when nothing is in flight one physics step. Loopback UDP delivers synchronously, so the counts
 below depend only on the seeds, not on the machine's load. Times are sim seconds.
 
+``--cli N`` instead runs N real ``mission-planner upload`` processes in parallel, each through
+its own threaded relay to its own vehicle of a free-running ``Simulator`` (``--speedup``), in
+wall-clock time as a user would, and judges each the same way.
+
 Run the full table by hand::
 
-    python tests/test_reliability_upload.py --trials 100
+    python -m tests.test_reliability_upload --trials 100
+    python -m tests.test_reliability_upload --cli 5 --speedup 1
 """
 from __future__ import annotations
 
@@ -42,9 +52,9 @@ from udp_relay import LinkProfile, UdpRelay  # noqa: E402
 from mission_planner.errors import MissionPlannerError  # noqa: E402
 from mission_planner.frames import GeoPoint, LocalFrame  # noqa: E402
 from mission_planner.mavlink.link import connect_pymavlink, wait_heartbeat  # noqa: E402
-from mission_planner.mavlink.mission_transfer import (PymavlinkMissionClient,  # noqa: E402
-                                                      TransferConfig, differences,
-                                                      upload_and_verify)
+from mission_planner.mavlink.mission_transfer import (GUIDE_FIXED,  # noqa: E402
+                                                      PymavlinkMissionClient, TransferConfig,
+                                                      differences, upload_and_verify)
 from mission_planner.mission import MissionItem, mission_from_waypoints  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from sitl_sim import Simulator, VehicleConfig  # noqa: E402
@@ -52,10 +62,11 @@ from sitl_sim import Simulator, VehicleConfig  # noqa: E402
 HOME = (47.397742, 8.545594, 488.0, 0.0)
 DT = 0.05                 # physics step (sim s): the protocol clock's resolution
 LOSS = LinkProfile(drop=0.30, duplicate=0.05, reorder=0.05, reorder_delay_s=0.05)
-#: What ``mission-planner upload`` uses (the MAVLink guide's defaults).
+#: What ``mission-planner upload`` uses.
 DEFAULT = TransferConfig()
-#: Bounds that outlast the vehicle's own retries (sitl_sim: 5 re-requests 0.5 s apart).
-PATIENT = TransferConfig(item_timeout_s=0.25, overall_timeout_s=3.0, max_retries=12)
+#: The MAVLink guide's fixed timing (the default before link adaptation), for comparison.
+GUIDE = GUIDE_FIXED
+CONFIGS = {"default": DEFAULT, "guide": GUIDE}
 _STREAMS_OFF = ("SYS_STATUS", "SYSTEM_TIME", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "ATTITUDE",
                 "VFR_HUD", "HOME_POSITION", "MISSION_CURRENT", "EXTENDED_SYS_STATE")
 
@@ -256,25 +267,33 @@ def _check(summary: Summary) -> None:
 
 
 @pytest.mark.sitl
-@pytest.mark.slow
-def test_100_lossy_uploads_patient_client():
-    s = run_trials(100, PATIENT, "patient (overall 3 s, 12 resends)")
+def test_lossy_uploads_default_client_ci():
+    """CI-sized: 20 seeded trials of the default client, >= 19 verified, 0 false successes."""
+    s = run_trials(20, DEFAULT, "default")
     print("\n" + s.table())
     _check(s)
-    assert len(s.trials) == 100
-    # The link loses ~1 in 2 round trips; a client that outlasts the vehicle's own retries
-    # should get nearly every mission through in 3 attempts.
-    assert s.count("success") >= 85, s.table()
+    assert s.count("success") >= 19, s.table()
 
 
 @pytest.mark.sitl
 @pytest.mark.slow
 def test_100_lossy_uploads_default_client():
-    """What `mission-planner upload` does today at this loss: failures are clean, never false."""
-    s = run_trials(100, DEFAULT, "default (TransferConfig())")
+    s = run_trials(100, DEFAULT, "default")
     print("\n" + s.table())
     _check(s)
     assert len(s.trials) == 100
+    assert s.count("success") >= 99, s.table()
+
+
+@pytest.mark.sitl
+@pytest.mark.slow
+def test_100_lossy_uploads_guide_timing_fails_cleanly():
+    """The guide's fixed timing at this loss: many failures (the harness can tell the clients
+    apart), every one clean, none false."""
+    s = run_trials(100, GUIDE, "guide")
+    print("\n" + s.table())
+    _check(s)
+    assert s.count("success") <= 80, s.table()
 
 
 @pytest.mark.sitl
@@ -288,16 +307,99 @@ def test_trials_are_deterministic():
     assert all(t.dropped > 0 for t in a.trials)
 
 
+# ------------------------------------------------------------------ real processes, wall clock
+def run_cli(n: int, speedup: float, seed0: int = 0, attempts: int = 3) -> Summary:
+    """``n`` parallel ``mission-planner upload`` processes, each through its own threaded relay
+    (``LOSS``) to its own vehicle of a free-running simulator at ``speedup``."""
+    import subprocess
+    import tempfile
+
+    from mission_planner.mission import Mission
+    from mission_planner.mission_files import write_mission
+    from sitl_sim.vehicle import spaced_home
+
+    sim = Simulator([VehicleConfig(home=spaced_home(HOME, i, 200.0)) for i in range(n)],
+                    speedup=speedup, base_port=0)
+    sim.start()
+    out = Summary(f"cli x{n} at speed-up {speedup:g}")
+    relays, procs, clean = [], [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            for i, v in enumerate(sim.vehicles):
+                conn = connect_pymavlink(f"udpout://127.0.0.1:{v.port}")
+                wait_heartbeat(conn, v.sysid, timeout=10.0)
+                c = PymavlinkMissionClient(conn, v.sysid, config=TransferConfig(overall_timeout_s=5.0))
+                c.upload(mission_items(-1))
+                clean.append(c)
+            t0 = time.perf_counter()
+            for i, v in enumerate(sim.vehicles):
+                items = mission_items(seed0 + i)
+                path = Path(tmp) / f"m{i}.plan"
+                write_mission(Mission.from_flavour(items, "px4"), path)
+                relay = UdpRelay(("127.0.0.1", v.port), up=LOSS, down=LOSS, seed=seed0 + i).start()
+                relays.append(relay)
+                procs.append((items, subprocess.Popen(
+                    [sys.executable, "-m", "mission_planner.cli", "upload", str(path), "--connect",
+                     relay.url, "--sysid", str(v.sysid), "--attempts", str(attempts)],
+                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)))
+            for i, (items, p) in enumerate(procs):
+                so, se = p.communicate(timeout=900)
+                wall = time.perf_counter() - t0
+                held = clean[i].download()
+                err = "" if p.returncode == 0 else (se.strip().splitlines() or ["?"])[-1]
+                t = Trial(seed0 + i, "", wall * speedup, wall, err, p.returncode)
+                if p.returncode == 0:
+                    assert "uploaded and verified" in so, so
+                    t.outcome = "success" if differences(items, held) == [] else "false-success"
+                else:
+                    t.outcome = "failure"
+                    t.vehicle_holds = ("new" if differences(items, held) == [] else
+                                       "previous" if differences(mission_items(-1), held) == []
+                                       else "other")
+                out.trials.append(t)
+        finally:
+            for _, p in procs:
+                if p.poll() is None:
+                    p.kill()
+            for r in relays:
+                r.close()
+            for c in clean:
+                c.conn.close()
+            sim.close()
+    return out
+
+
+@pytest.mark.sitl
+@pytest.mark.slow
+def test_parallel_cli_uploads_through_lossy_links():
+    """As a user would: 3 `mission-planner upload` processes at once, 30 % loss each way,
+    100 items each, wall-clock timeouts (speed-up 5 to keep the test short)."""
+    s = run_cli(3, speedup=5.0)
+    print("\n" + s.table())
+    assert s.count("false-success") == 0
+    assert s.count("success") == 3, s.table()
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=100)
-    ap.add_argument("--config", choices=("patient", "default", "both"), default="both")
+    ap.add_argument("--seed0", type=int, default=0)
+    ap.add_argument("--config", choices=("default", "guide", "both"), default="both")
+    ap.add_argument("--cli", type=int, default=0, metavar="N",
+                    help="instead: N parallel `mission-planner upload` processes, wall clock")
+    ap.add_argument("--speedup", type=float, default=1.0, help="simulator speed-up for --cli")
     a = ap.parse_args(argv)
-    for name, cfg in (("default", DEFAULT), ("patient", PATIENT)):
+    if a.cli:
+        s = run_cli(a.cli, a.speedup, a.seed0)
+        print(s.table(), flush=True)
+        return 0 if s.count("false-success") == 0 else 1
+    false = 0
+    for name, cfg in CONFIGS.items():
         if a.config in (name, "both"):
-            s = run_trials(a.trials, cfg, f"{name} {cfg}")
+            s = run_trials(a.trials, cfg, f"{name} {cfg}", seed0=a.seed0)
             print(s.table(), flush=True)
-    return 0
+            false += s.count("false-success")
+    return 0 if false == 0 else 1
 
 
 if __name__ == "__main__":

@@ -5,18 +5,24 @@ Upload (https://mavlink.io/en/services/mission.html)::
     GCS MISSION_COUNT(n)  ->  vehicle MISSION_REQUEST_INT(0)  ->  GCS MISSION_ITEM_INT(0)  -> ...
     ... -> vehicle MISSION_REQUEST_INT(n-1) -> GCS MISSION_ITEM_INT(n-1) -> vehicle MISSION_ACK
 
-* MISSION_COUNT is resent (every ``item_timeout_s``) until the first request arrives; never after,
-  because a new COUNT restarts the vehicle's transfer.
+* Timing adapts to the link (``TransferConfig``, ``LinkEstimate``): every message is resent
+  after ``srtt + 4 rttvar`` of the measured round trip (250 ms until measured, 0.1..2 s), and
+  one message is tried as often as the loss measured on this link requires for all tries to be
+  lost with a chance below 1e-4 (6 tries at low loss, 14 at 50 % per round trip, at most 40),
+  and for at least ``upload_patience_s`` (3 s) of silence. ``GUIDE_FIXED`` is the MAVLink
+  guide's fixed 250 ms, 5 resends, 1.5 s.
+* MISSION_COUNT is resent until the first request arrives; never after, because a new COUNT
+  restarts the vehicle's transfer.
 * Every request is answered with the item it names, whether new, repeated (the vehicle lost our
   item) or out of sequence: the vehicle drives the transfer.
-* After an item, when neither the next request nor the ACK comes within ``item_timeout_s``, the
+* After an item, when neither the next request nor the ACK comes within the timeout, the
   item is resent (it, or the vehicle's next request, was lost). The vehicle drives the item
   retries (it re-requests on its own timeout, and cancels after its own bound), so every
-  request from it resets our clock, our resends stop after ``max_retries``, and we give up after
-  ``upload_patience_s`` without a word from the vehicle -- longer than its own retry window, so
-  that the vehicle, not we, ends a transfer it is still trying to complete (``LinkError``) --
-  or after ``MAX_REREQUESTS`` requests for one item. Before the first request (COUNT) and in
-  downloads, where we drive: ``max_retries`` resends, ``overall_timeout_s`` in all.
+  request from it resets our clock, our resends stop after the try budget, and we give up
+  after ``upload_patience_s`` (or the budget's time, if longer) without a word from the
+  vehicle -- longer than its own retry window, so that the vehicle, not we, ends a transfer it
+  is still trying to complete (``LinkError``) -- or after ``MAX_REREQUESTS`` requests for one
+  item.
 * Only an ACCEPTED ACK after the last item has been requested ends an upload successfully; an
   earlier ACCEPTED (a stale ACK from an older transfer) is ignored. A lost final ACK (vehicles
   do not repeat it) is ``UploadUnconfirmed``: ``upload_and_verify`` then lets the download
@@ -28,7 +34,9 @@ Upload (https://mavlink.io/en/services/mission.html)::
   MISSION_REQUEST: the float item would round lat/lon to float32 (~1 m).
 
 Download: MISSION_REQUEST_LIST -> MISSION_COUNT -> for each seq MISSION_REQUEST_INT(seq) ->
-MISSION_ITEM_INT(seq) (resent on timeout, same bounds) -> our MISSION_ACK(ACCEPTED).
+MISSION_ITEM_INT(seq) (resent on timeout, same bounds) -> our MISSION_ACK(ACCEPTED). A download
+that fails part way keeps what it read; the same client's next download, when the vehicle
+reports the same count and nothing was uploaded in between, requests only the missing items.
 
 ``upload_and_verify`` wraps either client (this one or ``mavsdk_transfer``'s): upload, download,
 compare item by item; a step that times out is tried again up to ``attempts`` times, a rejection
@@ -77,9 +85,11 @@ class TransferConfig:
     item_timeout_s: float = 0.25      # resend after this long without a reply (first guess)
     overall_timeout_s: float | None = None   # extra bound on one exchange (None: the budget's)
     max_retries: int = 5              # fewest resends of one message without an answer
-    # Upload items: the vehicle drives the retries (sitl_sim re-requests every 0.5 s and cancels
-    # after 5, PX4 and ArduPilot retry for longer), so we wait at least this long in silence
-    # before giving up (see tests/test_mission_transfer.py::test_upload_patience_matters_on_a_lossy_link).
+    # The least silence before giving up on any exchange, whatever the try budget says: loss on
+    # a radio comes in fades, and a loaded machine can stall a process for a second. In uploads
+    # the vehicle drives the retries (sitl_sim re-requests every 0.5 s and cancels after 5, PX4
+    # and ArduPilot retry for longer), so we wait at least this long after its last request
+    # (see tests/test_mission_transfer.py::test_upload_patience_matters_on_a_lossy_link).
     upload_patience_s: float = 3.0
     attempts: int = 3                 # upload_and_verify: tries of a step that timed out
     adaptive: bool = True             # timeouts from the measured round trip, budget from the loss
@@ -359,7 +369,8 @@ class PymavlinkMissionClient:
             now = self.clock()
             if m is None:
                 silent = now - last_heard
-                out_of_tries = last_sent is None and tries >= est.tries
+                out_of_tries = (last_sent is None and tries >= est.tries
+                                and (not cfg.adaptive or silent >= cfg.upload_patience_s))
                 if now >= give_up_at or out_of_tries:
                     est.gave_up(tries)
                     where = (f"({retries} resends, {silent:.1f} s without a word from the "
@@ -447,7 +458,8 @@ class PymavlinkMissionClient:
             m = self._recv(types, min(deadline, give_up_at))
             now = self.clock()
             if m is None:
-                if now >= give_up_at or tries >= est.tries:
+                patient = not self.config.adaptive or now - start >= self.config.upload_patience_s
+                if now >= give_up_at or (tries >= est.tries and patient):
                     est.gave_up(tries)
                     raise LinkError(f"download from {self._where()} timed out waiting for {what} "
                                     f"({tries - 1} resends, {now - start:.1f} s; {est})")
