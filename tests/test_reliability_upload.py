@@ -396,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
     false = 0
     for name, cfg in CONFIGS.items():
         if a.config in (name, "both"):
-            s = run_trials(a.trials, cfg, f"{name} {cfg}", seed0=a.seed0)
+            s = run_trials(a.trials, cfg, name, seed0=a.seed0)
             print(s.table(), flush=True)
             false += s.count("false-success")
     return 0 if false == 0 else 1

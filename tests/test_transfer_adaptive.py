@@ -97,7 +97,7 @@ def test_failed_download_resumes_with_only_the_missing_items():
     v.stored = list(items)
     conn = _GoesSilent(v, die_after=18)
     c = _client(conn)
-    with pytest.raises(LinkError, match="timed out waiting for item 18"):
+    with pytest.raises(LinkError, match="requests for item 18; gave up after 5 restarts"):
         c.download()
     conn.alive, conn.die_after = True, 10 ** 6
     conn.sent.clear()
@@ -169,3 +169,75 @@ def test_heavy_loss_fake_link_default_verifies_where_the_guide_fails():
         return ok
     assert run(TransferConfig()) >= 19
     assert run(GUIDE_FIXED) <= 15
+
+
+class StrictVehicle(FakeVehicle):
+    """Download the way PX4 serves it: after MISSION_REQUEST_LIST only the next item or the
+    last one again; any other request gets MAV_MISSION_ERROR, and then requests are ignored
+    until the next list request."""
+
+    def __init__(self, **kw) -> None:
+        super().__init__(**kw)
+        self.next_seq: int | None = None        # None: no download in progress
+        self.errors = 0
+
+    def handle(self, m, now):
+        t = m.get_type()
+        if t == "MISSION_REQUEST_LIST":
+            self.next_seq = 0
+        elif t == "MISSION_REQUEST_INT":
+            self.log.append(f"{t}:{m.seq}")
+            if self.next_seq is None:
+                return []
+            if m.seq == self.next_seq:
+                self.next_seq += 1
+            elif m.seq != self.next_seq - 1:
+                self.next_seq, self.errors = None, self.errors + 1
+                return [self.mav.mission_ack_encode(255, 190, 1)]      # MAV_MISSION_ERROR
+            self.log.pop()
+        return super().handle(m, now)
+
+
+def test_strict_vehicle_resume_falls_back_to_reading_in_order():
+    items = _mission(27).for_flavour("px4")
+    v = StrictVehicle()
+    v.stored = list(items)
+    conn = _GoesSilent(v, die_after=18)
+    c = _client(conn)
+    with pytest.raises(LinkError):
+        c.download()
+    conn.alive, conn.die_after = True, 10 ** 6
+    got = c.download()
+    assert differences(items, got) == []
+    assert v.errors >= 1 and c._random_access is False
+    # the next interrupted download goes straight to reading in order
+    v.errors = 0
+    conn.die_after, conn.items_out = 5, 0
+    with pytest.raises(LinkError):
+        c.download()
+    conn.alive, conn.die_after = True, 10 ** 6
+    assert differences(items, c.download()) == [] and v.errors == 0
+
+
+def test_a_late_duplicate_request_makes_a_strict_vehicle_drop_the_download_and_we_restart():
+    items = _mission(27).for_flavour("px4")
+    v = StrictVehicle()
+    v.stored = list(items)
+    conn = FakeConn(v)
+    real_write, state = conn.write, {"done": False}
+
+    def write(buf):
+        real_write(buf)
+        # after the request for item 12 goes out, the link delivers a stale copy of item 10's
+        if not state["done"] and "MISSION_REQUEST_INT" in conn.sent and v.next_seq == 13:
+            state["done"] = True
+            real_write(conn.mav.mission_request_int_encode(1, 1, 10).pack(conn.mav))
+    conn.write = write
+    progress: list[str] = []
+    c = PymavlinkMissionClient(conn, 1, 1, TransferConfig(), progress=progress.append,
+                               clock=conn.clock)
+    got = c.download()
+    assert differences(items, got) == []
+    # dropped once by the stale request, once more by our skip-ahead to item 13; then in order
+    assert v.errors == 2 and c._random_access is False
+    assert sum("starting again from the list" in p for p in progress) == 2

@@ -63,11 +63,14 @@ __all__ = [
 Progress = Callable[[str], None]
 
 MAV_MISSION_ACCEPTED = 0
+MAV_MISSION_ERROR = 1
 MAV_MISSION_INVALID_SEQUENCE = 13
 MAV_MISSION_OPERATION_CANCELLED = 15
 MAV_MISSION_TYPE_MISSION = 0
 #: Bound on repeated requests for one item (a vehicle that never moves on).
 MAX_REREQUESTS = 20
+#: Bound on starting a dropped download again from MISSION_REQUEST_LIST, per download.
+MAX_RESTARTS = 5
 
 
 @dataclass(frozen=True)
@@ -296,6 +299,7 @@ class PymavlinkMissionClient:
         self.clock = clock
         self.link = LinkEstimate(config)
         self._partial: tuple[int, dict[int, MissionItem]] | None = None
+        self._random_access: bool | None = None    # serves a first request past item 0?
 
     # -- plumbing
     def _for_us(self, m) -> bool:
@@ -409,6 +413,13 @@ class PymavlinkMissionClient:
                 if m.type == MAV_MISSION_OPERATION_CANCELLED:
                     raise LinkError(f"upload to {self._where()} cancelled by the vehicle ({name}) "
                                     f"after {highest + 1} of {n} items")
+                if last_sent == n - 1 and tries > 1:
+                    # We sent the last item again: a vehicle that already committed the mission
+                    # (its ACCEPTED was lost) answers the repeat with an error (ArduPilot:
+                    # MAV_MISSION_ERROR, no transfer in progress). Only a download can tell.
+                    raise UploadUnconfirmed(
+                        f"upload to {self._where()}: all {n} items sent, the vehicle answered a "
+                        f"repeated last item with {name}")
                 if last_sent is None:
                     raise VehicleError(f"vehicle rejected the mission ({n} items): {name}")
                 it = items[last_sent]
@@ -445,9 +456,17 @@ class PymavlinkMissionClient:
             deadline = now + est.rto
 
     # -- download
-    def _exchange(self, send: Callable[[], None], types: list[str], accept: Callable, what: str):
-        """Send, wait for an accepted reply, resend on timeout within the retry budget."""
-        est = self.link
+    def _exchange(self, send: Callable[[], None], types: list[str], accept: Callable, what: str,
+                  *, item: bool = False):
+        """Send, wait for an accepted reply, resend on timeout within the retry budget.
+
+        ``item`` (an item request inside a download): MAV_MISSION_ERROR or OPERATION_CANCELLED
+        from the vehicle, or half the try budget without an answer, raise ``_Dropped`` (the
+        vehicle may have left the transfer: start again from the list). Otherwise those ACKs are
+        stale ones of an earlier transfer and are ignored, and the whole budget (and at least
+        ``upload_patience_s``) is spent before a ``LinkError``.
+        """
+        est, cfg = self.link, self.config
         send()
         start = self.clock()
         tries = 1
@@ -458,7 +477,10 @@ class PymavlinkMissionClient:
             m = self._recv(types, min(deadline, give_up_at))
             now = self.clock()
             if m is None:
-                patient = not self.config.adaptive or now - start >= self.config.upload_patience_s
+                patient = not cfg.adaptive or now - start >= cfg.upload_patience_s
+                if item and cfg.adaptive and tries >= max(cfg.max_retries + 1, est.tries // 2):
+                    est.gave_up(tries)
+                    raise _Dropped(f"no answer to {tries} requests for {what}", refused=False)
                 if now >= give_up_at or (tries >= est.tries and patient):
                     est.gave_up(tries)
                     raise LinkError(f"download from {self._where()} timed out waiting for {what} "
@@ -469,8 +491,11 @@ class PymavlinkMissionClient:
                 continue
             if m.get_type() == "MISSION_ACK" and m.type != MAV_MISSION_ACCEPTED:
                 name = mission_result_name(m.type)
-                if m.type == MAV_MISSION_OPERATION_CANCELLED:
-                    raise LinkError(f"download from {self._where()} cancelled by the vehicle ({name})")
+                if m.type in (MAV_MISSION_ERROR, MAV_MISSION_OPERATION_CANCELLED):
+                    if item:
+                        raise _Dropped(f"the vehicle answered {name} while we waited for {what}",
+                                       refused=True)
+                    continue          # a stale ACK of a transfer dropped earlier
                 if m.type != MAV_MISSION_INVALID_SEQUENCE:
                     raise VehicleError(f"vehicle refused the download while waiting for {what}: {name}")
                 continue
@@ -481,34 +506,63 @@ class PymavlinkMissionClient:
                 return m
 
     def download(self) -> list[MissionItem]:
-        """Download the vehicle's mission items (its flavour: ArduPilot's include home at 0)."""
+        """Download the vehicle's mission items (its flavour: ArduPilot's include home at 0).
+
+        The vehicle may drop a download (PX4 answers a request that is neither the next item
+        nor the last one again -- e.g. a request the link delayed behind newer ones -- with
+        MAV_MISSION_ERROR and then ignores requests): up to ``MAX_RESTARTS`` times the transfer
+        starts again from MISSION_REQUEST_LIST, keeping what was read. A vehicle that refuses a
+        first request past item 0 (PX4 again) is read in order from 0 from then on, and every
+        item comes from that one pass.
+        """
         ts, tc, mav = self.target_system, self.target_component, self.conn.mav
-        self._drain()
-        cm = self._exchange(lambda: mav.mission_request_list_send(ts, tc, mission_type=0),
-                            ["MISSION_COUNT", "MISSION_ACK"],
-                            lambda m: m.get_type() == "MISSION_COUNT", "MISSION_COUNT")
-        n = cm.count
-        got: dict[int, MissionItem] = {}
-        if self.config.resume and self._partial is not None and self._partial[0] == n:
-            got = self._partial[1]
-            self.progress(f"download: {n} items on {self._where()}, resuming with "
-                          f"{n - len(got)} still to read")
-        else:
-            self.progress(f"download: {n} items on {self._where()}")
-        self._partial = (n, got)
-        for seq in range(n):
-            if seq in got:
+        restarts = 0
+        while True:
+            self._drain()
+            cm = self._exchange(lambda: mav.mission_request_list_send(ts, tc, mission_type=0),
+                                ["MISSION_COUNT", "MISSION_ACK"],
+                                lambda m: m.get_type() == "MISSION_COUNT", "MISSION_COUNT")
+            n = cm.count
+            got: dict[int, MissionItem] = {}
+            if self.config.resume and self._partial is not None and self._partial[0] == n:
+                got = self._partial[1]
+            self._partial = (n, got)
+            skip = self._random_access is not False and len(got) > 0
+            todo = [s for s in range(n) if not (skip and s in got)]
+            self.progress(f"download: {n} items on {self._where()}"
+                          + (f", {len(todo)} still to read" if len(todo) < n else ""))
+            try:
+                for k, seq in enumerate(todo):
+                    m = self._exchange(
+                        lambda s=seq: mav.mission_request_int_send(ts, tc, s, mission_type=0),
+                        ["MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_ACK"],
+                        lambda m, s=seq: m.get_type() != "MISSION_ACK" and m.seq == s,
+                        f"item {seq}", item=True)
+                    if k == 0 and seq > 0:
+                        self._random_access = True
+                    got[seq] = _item_from_msg(m)
+                    if seq % 25 == 0 or seq == n - 1:
+                        self.progress(f"download: item {seq + 1}/{n}")
+            except _Dropped as e:
+                if e.refused and todo[0] > 0 and todo[0] == seq and self._random_access is None:
+                    self._random_access = False       # it wants the items in order, from 0
+                restarts += 1
+                if restarts > MAX_RESTARTS:
+                    raise LinkError(f"download from {self._where()}: {e}; gave up after "
+                                    f"{MAX_RESTARTS} restarts ({self.link})") from None
+                self.progress(f"download: {e}; starting again from the list ({restarts})")
                 continue
-            m = self._exchange(
-                lambda s=seq: mav.mission_request_int_send(ts, tc, s, mission_type=0),
-                ["MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_ACK"],
-                lambda m, s=seq: m.get_type() != "MISSION_ACK" and m.seq == s, f"item {seq}")
-            got[seq] = _item_from_msg(m)
-            if seq % 25 == 0 or seq == n - 1:
-                self.progress(f"download: item {seq + 1}/{n}")
-        mav.mission_ack_send(ts, tc, MAV_MISSION_ACCEPTED, mission_type=0)
-        self._partial = None
-        return [got[i] for i in range(n)]
+            mav.mission_ack_send(ts, tc, MAV_MISSION_ACCEPTED, mission_type=0)
+            self._partial = None
+            return [got[i] for i in range(n)]
+
+
+class _Dropped(Exception):
+    """The vehicle seems to have left the download: start it again from the list."""
+
+    def __init__(self, message: str, *, refused: bool) -> None:
+        super().__init__(message)
+        self.refused = refused      # it said so (an error ACK), not merely fell silent
 
 
 # ------------------------------------------------------------------ functional spellings
@@ -536,12 +590,15 @@ class MissionClient(Protocol):
 
 def upload_and_verify(client: MissionClient, items: Sequence[MissionItem], *,
                       home_at_seq0: bool = False, attempts: int = 3,
-                      progress: Progress | None = None) -> list[MissionItem]:
+                      progress: Progress | None = None,
+                      verify_with: Callable[[Sequence[MissionItem], Sequence[MissionItem]],
+                                            list[str]] | None = None) -> list[MissionItem]:
     """Upload, download, verify; return the downloaded items only when they match exactly.
 
     A step that times out (``LinkError``) is tried again, up to ``attempts`` times each; an
     upload whose final ACK was lost is judged by the download; a mismatch re-runs the upload
     (within the same ``attempts``); a rejection (``VehicleError``) is final. The last error is raised when attempts run out.
+    ``verify_with(sent, downloaded)`` -> difference lines replaces ``verify`` when given.
     """
     say = progress or (lambda s: None)
     items = list(items)
@@ -558,7 +615,10 @@ def upload_and_verify(client: MissionClient, items: Sequence[MissionItem], *,
                 uploaded = True
             downloads += 1
             got = client.download()
-            verify(items, got, home_at_seq0=home_at_seq0)
+            if verify_with is None:
+                verify(items, got, home_at_seq0=home_at_seq0)
+            elif lines := verify_with(items, got):
+                raise MissionMismatch(lines)
             say(f"verify: vehicle holds all {len(items)} items exactly")
             return got
         except LinkError as e:

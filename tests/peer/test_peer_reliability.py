@@ -1,0 +1,281 @@
+"""The default mission client through the lossy relay against the real ArduPlane and PX4 SITL.
+
+Topology (both autopilots push their MAVLink link to a UDP port, so the relay sits there)::
+
+    autopilot --UDP--> relay (30 % loss each way, 5 % dup, 5 % reorder) --UDP--> our udpin port
+
+* ArduPlane: started with ``--serial1 udpclient:127.0.0.1:<relay port>`` (a second MAVLink link
+  besides its TCP SERIAL0, which it needs a client on before it boots; that clean TCP link is
+  the judge's).
+* PX4: its API link sends to UDP 14540+N; the relay listens there. The judge listens on its GCS
+  link (``PX4_GCS_PORT``), which bypasses the relay.
+
+Each trial: ``upload_and_verify`` of a planned ~60-item mission (altitudes shifted per trial)
+with the default ``PymavlinkMissionClient`` through the relay, then a second download through
+the relay and one over the judge's clean link. A trial is a *transfer success* when every item
+was acknowledged, both lossy downloads and the clean one are identical, and ``COMPARE(sent,
+downloaded)`` finds nothing.
+
+``COMPARE`` is the swap point: until the verifier models what each autopilot stores (frames,
+integer parameters, centimetre altitudes, home at seq 0), it checks only what both keep
+exactly -- item count, command sequence, and lat/lon of positional items past ArduPilot's home.
+At merge it becomes the storage model's ``differences``; ``upload_and_verify``'s own verify is
+then the same check. Until then ``upload_and_verify`` runs with ``verify_with=COMPARE``.
+
+Full run as a command (figures in the project README)::
+
+    python tests/peer/test_peer_reliability.py --kind arduplane --trials 20 --items 100
+    python tests/peer/test_peer_reliability.py --kind px4 --trials 20 --items 100
+"""
+from __future__ import annotations
+
+import argparse
+import socket
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import pytest
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent))
+import peers  # noqa: E402
+from udp_relay import LinkProfile, UdpRelay  # noqa: E402
+
+from mission_planner.errors import MissionPlannerError  # noqa: E402
+from mission_planner.frames import GeoPoint, LocalFrame  # noqa: E402
+from mission_planner.mavlink.link import connect_pymavlink, wait_heartbeat  # noqa: E402
+from mission_planner.mavlink.mission_transfer import (PymavlinkMissionClient,  # noqa: E402
+                                                      TransferConfig, upload_and_verify)
+from mission_planner.mission import MissionItem, has_position, mission_from_waypoints  # noqa: E402
+
+HOME = (-35.363261, 149.165230, 584.0, 353.0)
+LOSS = LinkProfile(drop=0.30, duplicate=0.05, reorder=0.05, reorder_delay_s=0.05)
+SPEEDUP = 5.0
+VERBOSE = False
+
+
+# ------------------------------------------------------------------ the swap point
+def transfer_differences(sent: Sequence[MissionItem], got: Sequence[MissionItem], *,
+                         home_at_seq0: bool = False) -> list[str]:
+    """What both real autopilots keep exactly: count, commands, lat/lon of positional items."""
+    out = []
+    if len(sent) != len(got):
+        out.append(f"vehicle holds {len(got)} items, {len(sent)} were sent")
+    for i, (e, d) in enumerate(zip(sent, got)):
+        if d.seq != i:
+            out.append(f"item {i}: numbered {d.seq}")
+        if home_at_seq0 and i == 0:
+            continue
+        if e.command != d.command:
+            out.append(f"item {i}: command sent {e.command}, vehicle holds {d.command}")
+        elif has_position(e.frame) and (e.x, e.y) != (d.x, d.y):
+            out.append(f"item {i}: lat/lon sent {e.x},{e.y}, vehicle holds {d.x},{d.y}")
+    return out
+
+
+#: Swapped for the storage model's ``differences`` at merge (same signature).
+COMPARE: Callable[..., list[str]] = transfer_differences
+
+
+def mismatch(a: Sequence[MissionItem], b: Sequence[MissionItem], *,
+             home_at_seq0: bool = False) -> str:
+    """Two downloads of one stored mission must be identical field by field (``current``
+    aside, NaN = NaN; ArduPilot's home at seq 0 is the vehicle's own and moves): '' if so."""
+    if len(a) != len(b):
+        return f"{len(a)} vs {len(b)} items"
+    for x, y in zip(a, b):
+        if home_at_seq0 and x.seq == 0:
+            continue
+        fx = (x.seq, x.frame, x.command, x.autocontinue, x.x, x.y)
+        fy = (y.seq, y.frame, y.command, y.autocontinue, y.x, y.y)
+        px = np.array([*x.params, x.z], dtype=np.float32)
+        py = np.array([*y.params, y.z], dtype=np.float32)
+        if fx != fy or not np.array_equal(px, py, equal_nan=True):
+            return f"item {x.seq}: {x} vs {y}"
+    return ""
+
+
+def planned_mission(kind: str, variant: int, n_items: int) -> list[MissionItem]:
+    """A planned mission near HOME of ``n_items`` in the autopilot's layout."""
+    frame = LocalFrame(GeoPoint(*HOME[:3]))
+    flavour = "ardupilot" if kind == "arduplane" else "px4"
+    extra = 4 if flavour == "ardupilot" else 3          # home, takeoff, speed, loiter-to-alt / end
+    n_wp = n_items - extra
+    rng = np.random.default_rng(7)
+    t = np.linspace(0, 2 * np.pi, n_wp, endpoint=False)
+    wp = np.column_stack([1500 * np.cos(t) + rng.uniform(-50, 50, n_wp),
+                          1500 * np.sin(t) + 1800 + rng.uniform(-50, 50, n_wp),
+                          rng.uniform(120, 400, n_wp).round() + variant])
+    items = mission_from_waypoints(wp, frame, cruise_mps=22.0).for_flavour(flavour)
+    return items
+
+
+# ------------------------------------------------------------------ one booted autopilot
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class LossyPeer:
+    """A real autopilot, a relay in front of its UDP link, a lossy client and a clean judge."""
+
+    def __init__(self, kind: str, start: Callable[..., peers.PeerSITL], speedup: float = SPEEDUP,
+                 seed: int = 0) -> None:
+        self.kind = kind
+        client_port = _free_udp_port()
+        if kind == "arduplane":
+            relay_port = _free_udp_port()
+            self.relay = UdpRelay(("127.0.0.1", client_port), up=LOSS, down=LOSS, seed=seed,
+                                  listen_port=relay_port).start()
+            self.sitl = start(speedup=speedup,
+                              extra_args=("--serial1", f"udpclient:127.0.0.1:{relay_port}"))
+            self.judge_conn = peers.connect(self.sitl)           # TCP SERIAL0: makes it boot
+        else:
+            self.sitl = start(speedup=speedup)
+            self.relay = UdpRelay(("127.0.0.1", client_port), up=LOSS, down=LOSS, seed=seed,
+                                  listen_port=14540 + self.sitl.instance).start()
+            from pymavlink import mavutil
+            self.judge_conn = mavutil.mavlink_connection(
+                f"udpin:127.0.0.1:{self.sitl.extra['gcs_port']}", source_system=246)
+            peers.wait_heartbeat(self.judge_conn, self.sitl.sysid, 60, self.sitl)
+        self.sysid = self.sitl.sysid
+        self.conn = connect_pymavlink(f"udpin://127.0.0.1:{client_port}")
+        wait_heartbeat(self.conn, self.sysid, timeout=60.0)
+        self.judge = PymavlinkMissionClient(self.judge_conn, self.sysid,
+                                            config=TransferConfig(overall_timeout_s=10.0))
+        self.home_at_seq0 = kind == "arduplane"
+
+    def warm_up(self, n_items: int, timeout_s: float = 60.0) -> None:
+        """Upload over the clean link until the autopilot accepts (ArduPlane answers NO_SPACE
+        for a few seconds after boot)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                self.judge.upload(planned_mission(self.kind, -1, n_items))
+                return
+            except MissionPlannerError:
+                if time.monotonic() > deadline or not self.sitl.alive():
+                    raise
+                time.sleep(1.0)
+
+    def close(self) -> None:
+        self.conn.close()
+        self.judge_conn.close()
+        self.relay.close()
+        self.sitl.stop()
+
+
+@dataclass
+class PeerTrial:
+    seed: int
+    ok: bool
+    wall_s: float
+    why: str = ""
+
+
+@dataclass
+class PeerSummary:
+    kind: str
+    n_items: int
+    trials: list[PeerTrial] = field(default_factory=list)
+
+    @property
+    def successes(self) -> int:
+        return sum(t.ok for t in self.trials)
+
+    def table(self) -> str:
+        ok = [t.wall_s for t in self.trials if t.ok]
+        med = float(np.median(ok)) if ok else float("nan")
+        lines = [f"{self.kind}: {len(self.trials)} trials of {self.n_items} items, loss "
+                 f"{LOSS.drop:.0%} each way, dup {LOSS.duplicate:.0%}, reorder {LOSS.reorder:.0%}: "
+                 f"{self.successes} transfer successes; wall per upload + 2 downloads p50 "
+                 f"{med:.1f} s, max {max(ok) if ok else float('nan'):.1f} s"]
+        lines += [f"  trial {t.seed}: {t.why}" for t in self.trials if not t.ok]
+        return "\n".join(lines)
+
+
+def trial(peer: LossyPeer, seed: int, n_items: int) -> PeerTrial:
+    """One upload + verify and a second download through the relay; the judge's download."""
+    sent = planned_mission(peer.kind, seed, n_items)
+    t0 = time.monotonic()
+    say = (lambda m: print(f"  [{time.monotonic() - t0:6.1f} s] {m}", file=sys.stderr,
+                           flush=True)) if VERBOSE else None
+    client = PymavlinkMissionClient(peer.conn, peer.sysid, progress=say)
+    compare = lambda a, b: COMPARE(a, b, home_at_seq0=peer.home_at_seq0)  # noqa: E731
+    try:
+        first = upload_and_verify(client, sent, home_at_seq0=peer.home_at_seq0, attempts=3,
+                                  verify_with=compare, progress=say)
+        second = client.download()
+    except MissionPlannerError as e:
+        return PeerTrial(seed, False, time.monotonic() - t0, f"exit {e.exit_code}: {e}")
+    wall = time.monotonic() - t0
+    clean = peer.judge.download()
+    h = peer.home_at_seq0
+    why = mismatch(first, second, home_at_seq0=h) or mismatch(first, clean, home_at_seq0=h)
+    if why:
+        return PeerTrial(seed, False, wall, f"downloads differ: {why}")
+    lines = compare(sent, clean)
+    if lines:
+        return PeerTrial(seed, False, wall, "FALSE SUCCESS: " + "; ".join(lines[:3]))
+    return PeerTrial(seed, True, wall)
+
+
+def run(kind: str, start: Callable[..., peers.PeerSITL], trials: int, n_items: int,
+        speedup: float = SPEEDUP, seed0: int = 0) -> PeerSummary:
+    peer = LossyPeer(kind, start, speedup=speedup, seed=seed0)
+    out = PeerSummary(kind, n_items)
+    try:
+        peer.warm_up(n_items)
+        for s in range(seed0, seed0 + trials):
+            out.trials.append(trial(peer, s, n_items))
+    finally:
+        peer.close()
+    return out
+
+
+def _assert(summary: PeerSummary, trials: int) -> None:
+    print("\n" + summary.table())
+    assert len(summary.trials) == trials
+    assert not any("FALSE SUCCESS" in t.why for t in summary.trials), summary.table()
+    assert summary.successes >= trials - 1, summary.table()
+
+
+@pytest.mark.slow
+def test_arduplane_lossy_upload_and_verify(arduplane_sitl):
+    _assert(run("arduplane", arduplane_sitl, trials=20, n_items=60), 20)
+
+
+@pytest.mark.slow
+def test_px4_lossy_upload_and_verify(px4_sitl):
+    _assert(run("px4", px4_sitl, trials=20, n_items=60), 20)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--kind", choices=("arduplane", "px4"), required=True)
+    ap.add_argument("--trials", type=int, default=20)
+    ap.add_argument("--items", type=int, default=100)
+    ap.add_argument("--speedup", type=float, default=SPEEDUP)
+    ap.add_argument("--seed0", type=int, default=0)
+    ap.add_argument("-v", "--verbose", action="store_true", help="the client's progress on stderr")
+    a = ap.parse_args(argv)
+    global VERBOSE
+    VERBOSE = a.verbose
+    if peers.find(a.kind) is None:
+        print(peers.missing_reason(a.kind), file=sys.stderr)
+        return 2
+    start = peers.start_arduplane if a.kind == "arduplane" else peers.start_px4
+    kw = {"home": HOME} if a.kind == "arduplane" else {"home": HOME[:3]}
+    s = run(a.kind, lambda **k: start(**kw, **k), a.trials, a.items, a.speedup, a.seed0)
+    print(s.table(), flush=True)
+    return 0 if s.successes >= a.trials - 1 else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
