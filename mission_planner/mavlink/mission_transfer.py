@@ -356,6 +356,7 @@ class PymavlinkMissionClient:
         highest = -1                          # highest seq requested so far
         retries = 0                           # our resends since the vehicle last spoke
         asked = 0                             # requests for the current highest seq
+        busy = ""                             # an error ACK to COUNT, taken as "not now"
         now = self.clock()
         tries, sent_at = 1, now               # sends of the message awaiting its answer; first send
         start = last_heard = now
@@ -385,6 +386,8 @@ class PymavlinkMissionClient:
                             f"came {where}")
                     waiting = ("the first MISSION_REQUEST" if last_sent is None else
                                f"the request for item {highest + 1}")
+                    if last_sent is None and busy:
+                        waiting += f" (the vehicle answered {busy})"
                     raise LinkError(
                         f"upload to {self._where()} timed out waiting for {waiting} {where}; "
                         f"incomplete: the vehicle requested {highest + 1} of {n} items")
@@ -410,6 +413,11 @@ class PymavlinkMissionClient:
                 if m.type == MAV_MISSION_INVALID_SEQUENCE:
                     continue          # an item crossed a request; the vehicle re-requests
                 name = mission_result_name(m.type)
+                if last_sent is None and m.type == MAV_MISSION_ERROR:
+                    # Before any request this may be a stale answer to a download we dropped, or
+                    # "busy" (PX4 while it still serves a download): COUNT again, within bounds.
+                    busy = name
+                    continue
                 if m.type == MAV_MISSION_OPERATION_CANCELLED:
                     raise LinkError(f"upload to {self._where()} cancelled by the vehicle ({name}) "
                                     f"after {highest + 1} of {n} items")

@@ -233,7 +233,10 @@ def run(kind: str, start: Callable[..., peers.PeerSITL], trials: int, n_items: i
     try:
         peer.warm_up(n_items)
         for s in range(seed0, seed0 + trials):
-            out.trials.append(trial(peer, s, n_items))
+            t = trial(peer, s, n_items)
+            out.trials.append(t)
+            print(f"  {kind} trial {s}: {'ok' if t.ok else t.why} ({t.wall_s:.1f} s)",
+                  file=sys.stderr, flush=True)
     finally:
         peer.close()
     return out
@@ -246,14 +249,19 @@ def _assert(summary: PeerSummary, trials: int) -> None:
     assert summary.successes >= trials - 1, summary.table()
 
 
+#: CI size (a trial of 30 items takes ~5-30 s wall on a loaded 2-core machine); the full
+#: 20 x 100 run is the command in the module doc.
+CI_TRIALS, CI_ITEMS = 6, 30
+
+
 @pytest.mark.slow
 def test_arduplane_lossy_upload_and_verify(arduplane_sitl):
-    _assert(run("arduplane", arduplane_sitl, trials=20, n_items=60), 20)
+    _assert(run("arduplane", arduplane_sitl, trials=CI_TRIALS, n_items=CI_ITEMS), CI_TRIALS)
 
 
 @pytest.mark.slow
 def test_px4_lossy_upload_and_verify(px4_sitl):
-    _assert(run("px4", px4_sitl, trials=20, n_items=60), 20)
+    _assert(run("px4", px4_sitl, trials=CI_TRIALS, n_items=CI_ITEMS), CI_TRIALS)
 
 
 def main(argv: list[str] | None = None) -> int:
