@@ -88,6 +88,28 @@ def _read_key(path: str) -> bytes:
     return key
 
 
+def parse_signing_keys(values: list[str], n_vehicles: int) -> dict[int, bytes | None]:
+    """``--signing-key`` values -> key per system id 1..n: ``FILE`` for all, ``N=FILE`` for
+    system N (which wins over the all-vehicles key). ValueError naming the option, never the key."""
+    common: bytes | None = None
+    per: dict[int, bytes] = {}
+    for v in values:
+        head, sep, rest = v.partition("=")
+        if sep and head.strip().isdigit():
+            sysid = int(head)
+            if not 1 <= sysid <= n_vehicles:
+                raise ValueError(f"--signing-key {v}: no vehicle with system id {sysid} "
+                                 f"(--vehicles {n_vehicles})")
+            if sysid in per:
+                raise ValueError(f"--signing-key {v}: system {sysid} given twice")
+            per[sysid] = _read_key(rest)
+        else:
+            if common is not None:
+                raise ValueError(f"--signing-key {v}: a key for every vehicle given twice")
+            common = _read_key(v)
+    return {i: per.get(i, common) for i in range(1, n_vehicles + 1)}
+
+
 def build_run_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="sitl-sim", description="Lightweight fixed-wing SITL speaking MAVLink 2 over UDP. "
                 "Vehicle i (0-based) has system id i+1 and listens on 127.0.0.1:BASE_PORT+10*i. "
@@ -103,7 +125,9 @@ def build_run_parser() -> argparse.ArgumentParser:
                    help="extra vehicles' homes this far apart to the right of the home heading, "
                         "negative: to the left (default 100)")
     p.add_argument("--airborne", type=_nonneg, metavar="ALT_M", help="start airborne at this height above home, loitering")
-    p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key (32 bytes raw or 64 hex digits)")
+    p.add_argument("--signing-key", action="append", default=[], metavar="[SYSID=]FILE",
+                   help="MAVLink 2 signing key (32 bytes raw or 64 hex digits) for every vehicle, "
+                        "or with SYSID= for that vehicle only (repeatable; never printed)")
     p.add_argument("--fs-timeout", type=_positive(float), default=3.0, help="setpoint-loss failsafe, sim s (default 3)")
     return p
 
@@ -146,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--base-port {a.base_port}: ports {a.base_port}..{last} must lie in 1024..65535")
     try:
         aircraft = load_aircraft(a.aircraft) if a.aircraft else AircraftParams()
-        key = _read_key(a.signing_key) if a.signing_key else None
+        keys = parse_signing_keys(a.signing_key, a.vehicles)
         from .endpoint import parse_udp_url
         for u in a.out:
             parse_udp_url(u)
@@ -158,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         hdg = home[3] if len(home) > 3 else 0.0
         configs.append(VehicleConfig(flavour=a.flavour, home=home, aircraft=aircraft, outs=tuple(a.out),
                                      airborne=None if a.airborne is None else (a.airborne, hdg),
-                                     signing_key=key, fs_timeout_s=a.fs_timeout))
+                                     signing_key=keys[i + 1], fs_timeout_s=a.fs_timeout))
     try:
         sim = Simulator(configs, speedup=a.speedup, base_port=a.base_port)
     except OSError as e:
