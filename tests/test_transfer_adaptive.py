@@ -241,3 +241,43 @@ def test_a_late_duplicate_request_makes_a_strict_vehicle_drop_the_download_and_w
     # dropped once by the stale request, once more by our skip-ahead to item 13; then in order
     assert v.errors == 2 and c._random_access is False
     assert sum("starting again from the list" in p for p in progress) == 2
+
+
+def test_mavsdk_client_retries_whole_transfers_on_link_errors_only():
+    import asyncio
+
+    from mission_planner.errors import VehicleError
+    from mission_planner.mavlink.mavsdk_transfer import MavsdkMissionClient
+
+    said: list[str] = []
+    c = MavsdkMissionClient("udpout://127.0.0.1:9", progress=said.append, transfer_tries=3,
+                            backoff_s=0.01)
+    c._loop = asyncio.new_event_loop()
+    try:
+        calls = []
+
+        def flaky():
+            calls.append(1)
+            if len(calls) < 3:
+                raise LinkError("mavsdk upload failed: TIMEOUT")
+            return "ok"
+        assert c._retrying("upload", flaky) == "ok" and len(calls) == 3
+        assert sum("try" in s for s in said) == 2
+        calls.clear()
+
+        def dead():
+            calls.append(1)
+            raise LinkError("mavsdk download failed: TIMEOUT")
+        with pytest.raises(LinkError, match=r"3 tries of the whole download"):
+            c._retrying("download", dead)
+        calls.clear()
+
+        def refused():
+            calls.append(1)
+            raise VehicleError("vehicle rejected the mission: UNSUPPORTED")
+        with pytest.raises(VehicleError):
+            c._retrying("upload", refused)
+        assert len(calls) == 1
+    finally:
+        c._loop.close()
+        c._loop = None

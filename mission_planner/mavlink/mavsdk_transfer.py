@@ -2,8 +2,13 @@
 
 The same model items as the pymavlink client (``mission.MissionItem`` <-> mavsdk's raw
 ``MissionItem`` are field-for-field MISSION_ITEM_INT), the same ``upload_and_verify`` on top.
-The protocol itself (timeouts, retries) is MAVSDK's own. ``MavsdkMissionClient`` is synchronous:
-it runs MAVSDK's asyncio API on a private event loop, so the CLI and tests need no asyncio.
+The protocol itself (per-message timeouts and retries) is MAVSDK's own and the binding exposes
+no setting for it, so what this side can do on a bad link is retry the whole transfer: a
+transfer that fails for a link reason (TIMEOUT, NO_SYSTEM, TRANSFER_CANCELLED, BUSY) is tried
+again up to ``transfer_tries`` times in all, after 0.5 s, 1 s, 2 s ... (``backoff_s``, doubling),
+and ``upload_and_verify`` verifies by download whatever the upload said.
+``MavsdkMissionClient`` is synchronous: it runs MAVSDK's asyncio API on a private event loop, so
+the CLI and tests need no asyncio.
 """
 from __future__ import annotations
 
@@ -65,8 +70,11 @@ class MavsdkMissionClient:
     """
 
     def __init__(self, url: str, sysid: int | None = None, timeout: float = 10.0,
-                 progress: Progress | None = None) -> None:
+                 progress: Progress | None = None, *, transfer_tries: int = 3,
+                 backoff_s: float = 0.5) -> None:
         self.endpoint = parse_url(url)
+        self.transfer_tries = max(1, transfer_tries)
+        self.backoff_s = backoff_s
         self.sysid = sysid
         self.timeout = timeout
         self.progress = progress or (lambda s: None)
@@ -147,25 +155,44 @@ class MavsdkMissionClient:
             return LinkError(f"mavsdk {what} from system {self.sysid} at {self.endpoint} failed: {name}")
         return VehicleError(f"mavsdk {what}: vehicle rejected the mission: {name}")
 
+    def _retrying(self, what: str, call):
+        """``call()`` until it succeeds, raises a ``VehicleError``, or the tries run out."""
+        wait = self.backoff_s
+        for k in range(1, self.transfer_tries + 1):
+            try:
+                return call()
+            except LinkError as e:
+                if k == self.transfer_tries:
+                    raise LinkError(f"{e} ({k} tries of the whole {what})") from None
+                self.progress(f"{what} try {k} failed: {e}; again in {wait:g} s")
+                self._run(asyncio.sleep(wait))      # a pause between transfers, not a loop tick
+                wait *= 2
+
     def upload(self, items: Sequence[MissionItem]) -> None:
         """Upload items (already in the vehicle's flavour, seq 0..n-1, one current)."""
         from mavsdk.plugins.mission_raw import MissionRawError
+        raw = to_mavsdk_items(items)
         self.progress(f"upload: {len(items)} items via mavsdk")
-        try:
-            self._run(self._mission.upload_mission(to_mavsdk_items(items)))
-        except MissionRawError as e:
-            raise self._error(e, "upload") from None
+
+        def once() -> None:
+            try:
+                self._run(self._mission.upload_mission(raw))
+            except MissionRawError as e:
+                raise self._error(e, "upload") from None
+        self._retrying("upload", once)
         self.progress(f"upload: {len(items)} items accepted")
 
     def download(self) -> list[MissionItem]:
         """Download the vehicle's items (ArduPilot: home at seq 0)."""
         from mavsdk.plugins.mission_raw import MissionRawError
-        try:
-            raw = self._run(self._mission.download_mission())
-        except MissionRawError as e:
-            if getattr(getattr(e, "result", None), "name", "") == "NO_MISSION_AVAILABLE":
-                return []
-            raise self._error(e, "download") from None
-        items = from_mavsdk_items(raw)
+
+        def once() -> list:
+            try:
+                return self._run(self._mission.download_mission())
+            except MissionRawError as e:
+                if getattr(getattr(e, "result", None), "name", "") == "NO_MISSION_AVAILABLE":
+                    return []
+                raise self._error(e, "download") from None
+        items = from_mavsdk_items(self._retrying("download", once))
         self.progress(f"download: {len(items)} items via mavsdk")
         return items

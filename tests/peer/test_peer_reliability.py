@@ -145,6 +145,9 @@ class LossyPeer:
                 f"udpin:127.0.0.1:{self.sitl.extra['gcs_port']}", source_system=246)
             peers.wait_heartbeat(self.judge_conn, self.sitl.sysid, 60, self.sitl)
         self.sysid = self.sitl.sysid
+        # The judge's link is not under test: no telemetry on it (ArduPlane would otherwise
+        # fill the unread TCP stream and stall its answers there).
+        self.judge_conn.mav.request_data_stream_send(self.sysid, 1, 0, 0, 0)
         self.conn = connect_pymavlink(f"udpin://127.0.0.1:{client_port}")
         wait_heartbeat(self.conn, self.sysid, timeout=60.0)
         self.judge = PymavlinkMissionClient(self.judge_conn, self.sysid,
@@ -200,6 +203,14 @@ class PeerSummary:
         return "\n".join(lines)
 
 
+def _drain(conn, quiet_s: float = 0.2) -> None:
+    """Read everything queued on ``conn`` until it has been quiet for ``quiet_s``."""
+    last = time.monotonic()
+    while time.monotonic() - last < quiet_s:
+        if conn.recv_match(blocking=True, timeout=quiet_s) is not None:
+            last = time.monotonic()
+
+
 def trial(peer: LossyPeer, seed: int, n_items: int) -> PeerTrial:
     """One upload + verify and a second download through the relay; the judge's download."""
     sent = planned_mission(peer.kind, seed, n_items)
@@ -215,7 +226,11 @@ def trial(peer: LossyPeer, seed: int, n_items: int) -> PeerTrial:
     except MissionPlannerError as e:
         return PeerTrial(seed, False, time.monotonic() - t0, f"exit {e.exit_code}: {e}")
     wall = time.monotonic() - t0
-    clean = peer.judge.download()
+    _drain(peer.judge_conn)
+    try:
+        clean = peer.judge.download()
+    except MissionPlannerError as e:
+        return PeerTrial(seed, False, wall, f"judge's clean download failed: {e}")
     h = peer.home_at_seq0
     why = mismatch(first, second, home_at_seq0=h) or mismatch(first, clean, home_at_seq0=h)
     if why:
