@@ -281,3 +281,28 @@ def test_mavsdk_client_retries_whole_transfers_on_link_errors_only():
     finally:
         c._loop.close()
         c._loop = None
+
+
+def test_error_answer_to_a_repeated_last_item_is_settled_by_the_download():
+    """ArduPilot answers our repeat of the last item with MAV_MISSION_ERROR once it has stored
+    the mission (its ACCEPTED was lost): not a rejection; the download decides."""
+    from mission_planner.mavlink.mission_transfer import UploadUnconfirmed
+    items = _mission(7).for_flavour("ardupilot")
+
+    class LoseAcceptAnswerRepeatWithError(FakeConn):
+        def _deliver(self, replies):
+            out = []
+            for r in replies:
+                if r.get_type() == "MISSION_ACK" and r.type == 0:
+                    if self.vehicle.stored and not getattr(self, "lost", False):
+                        self.lost = True
+                        continue
+                    r = self.vehicle.mav.mission_ack_encode(255, 190, 1)   # MAV_MISSION_ERROR
+                out.append(r)
+            super()._deliver(out)
+    conn = LoseAcceptAnswerRepeatWithError(FakeVehicle(repeat_ack=True))
+    with pytest.raises(UploadUnconfirmed, match="repeated last item with MAV_MISSION_ERROR"):
+        _client(conn).upload(items)
+    conn = LoseAcceptAnswerRepeatWithError(FakeVehicle(repeat_ack=True))
+    got = upload_and_verify(_client(conn), items, home_at_seq0=True)
+    assert differences(items, got, home_at_seq0=True) == [] and conn.vehicle.stored == items

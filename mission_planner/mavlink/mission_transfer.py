@@ -421,7 +421,7 @@ class PymavlinkMissionClient:
                 if m.type == MAV_MISSION_OPERATION_CANCELLED:
                     raise LinkError(f"upload to {self._where()} cancelled by the vehicle ({name}) "
                                     f"after {highest + 1} of {n} items")
-                if last_sent == n - 1 and tries > 1:
+                if last_sent == n - 1 and tries > 1 and m.type == MAV_MISSION_ERROR:
                     # We sent the last item again: a vehicle that already committed the mission
                     # (its ACCEPTED was lost) answers the repeat with an error (ArduPilot:
                     # MAV_MISSION_ERROR, no transfer in progress). Only a download can tell.
