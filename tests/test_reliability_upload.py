@@ -267,6 +267,7 @@ def _check(summary: Summary) -> None:
 
 
 @pytest.mark.sitl
+@pytest.mark.timeout(900)          # ~5 s of CPU; minutes of wall on a machine shared 10 ways
 def test_lossy_uploads_default_client_ci():
     """CI-sized: 20 seeded trials of the default client, >= 19 verified, 0 false successes."""
     s = run_trials(20, DEFAULT, "default")
@@ -277,6 +278,7 @@ def test_lossy_uploads_default_client_ci():
 
 @pytest.mark.sitl
 @pytest.mark.slow
+@pytest.mark.timeout(1800)
 def test_100_lossy_uploads_default_client():
     s = run_trials(100, DEFAULT, "default")
     print("\n" + s.table())
@@ -287,6 +289,7 @@ def test_100_lossy_uploads_default_client():
 
 @pytest.mark.sitl
 @pytest.mark.slow
+@pytest.mark.timeout(1800)
 def test_100_lossy_uploads_guide_timing_fails_cleanly():
     """The guide's fixed timing at this loss: many failures (the harness can tell the clients
     apart), every one clean, none false."""
@@ -371,6 +374,7 @@ def run_cli(n: int, speedup: float, seed0: int = 0, attempts: int = 3) -> Summar
 
 @pytest.mark.sitl
 @pytest.mark.slow
+@pytest.mark.timeout(900)
 def test_parallel_cli_uploads_through_lossy_links():
     """As a user would: 3 `mission-planner upload` processes at once, 30 % loss each way,
     100 items each, wall-clock timeouts (speed-up 5 to keep the test short)."""

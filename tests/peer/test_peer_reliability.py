@@ -270,11 +270,13 @@ CI_TRIALS, CI_ITEMS = 6, 30
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)
 def test_arduplane_lossy_upload_and_verify(arduplane_sitl):
     _assert(run("arduplane", arduplane_sitl, trials=CI_TRIALS, n_items=CI_ITEMS), CI_TRIALS)
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)
 def test_px4_lossy_upload_and_verify(px4_sitl):
     _assert(run("px4", px4_sitl, trials=CI_TRIALS, n_items=CI_ITEMS), CI_TRIALS)
 
