@@ -377,8 +377,10 @@ def run_cli(n: int, speedup: float, seed0: int = 0, attempts: int = 3) -> Summar
 @pytest.mark.timeout(900)
 def test_parallel_cli_uploads_through_lossy_links():
     """As a user would: 3 `mission-planner upload` processes at once, 30 % loss each way,
-    100 items each, wall-clock timeouts (speed-up 5 to keep the test short)."""
-    s = run_cli(3, speedup=5.0)
+    100 items each, wall-clock timeouts, the vehicles in real time (at speed-up 5 sitl_sim
+    cancels an upload after 0.5 s of wall-clock silence, which a machine shared with other
+    work does not always give a client process)."""
+    s = run_cli(3, speedup=1.0)
     print("\n" + s.table())
     assert s.count("false-success") == 0
     assert s.count("success") == 3, s.table()
