@@ -55,7 +55,10 @@ from mission_planner.mission import MissionItem, has_position, mission_from_wayp
 
 HOME = (-35.363261, 149.165230, 584.0, 353.0)
 LOSS = LinkProfile(drop=0.30, duplicate=0.05, reorder=0.05, reorder_delay_s=0.05)
-SPEEDUP = 5.0
+#: Speed-up per autopilot. Both run their protocol timeouts in sim time; PX4 drops a download
+#: after ~5 sim-s without a request, which at 5x is 1 s of wall clock -- less than our timeout
+#: on a slow, loaded link -- so PX4 runs in real time, as it flies.
+SPEEDUP = {"arduplane": 5.0, "px4": 1.0}
 VERBOSE = False
 
 
@@ -125,8 +128,9 @@ def _free_udp_port() -> int:
 class LossyPeer:
     """A real autopilot, a relay in front of its UDP link, a lossy client and a clean judge."""
 
-    def __init__(self, kind: str, start: Callable[..., peers.PeerSITL], speedup: float = SPEEDUP,
-                 seed: int = 0) -> None:
+    def __init__(self, kind: str, start: Callable[..., peers.PeerSITL],
+                 speedup: float | None = None, seed: int = 0) -> None:
+        speedup = SPEEDUP[kind] if speedup is None else speedup
         self.kind = kind
         client_port = _free_udp_port()
         if kind == "arduplane":
@@ -242,7 +246,7 @@ def trial(peer: LossyPeer, seed: int, n_items: int) -> PeerTrial:
 
 
 def run(kind: str, start: Callable[..., peers.PeerSITL], trials: int, n_items: int,
-        speedup: float = SPEEDUP, seed0: int = 0) -> PeerSummary:
+        speedup: float | None = None, seed0: int = 0) -> PeerSummary:
     peer = LossyPeer(kind, start, speedup=speedup, seed=seed0)
     out = PeerSummary(kind, n_items)
     try:
@@ -286,7 +290,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kind", choices=("arduplane", "px4"), required=True)
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--items", type=int, default=100)
-    ap.add_argument("--speedup", type=float, default=SPEEDUP)
+    ap.add_argument("--speedup", type=float, default=None,
+                    help="autopilot speed-up (default: 5 for ArduPlane, 1 for PX4)")
     ap.add_argument("--seed0", type=int, default=0)
     ap.add_argument("-v", "--verbose", action="store_true", help="the client's progress on stderr")
     a = ap.parse_args(argv)
