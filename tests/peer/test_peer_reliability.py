@@ -55,9 +55,9 @@ from mission_planner.mission import MissionItem, has_position, mission_from_wayp
 
 HOME = (-35.363261, 149.165230, 584.0, 353.0)
 LOSS = LinkProfile(drop=0.30, duplicate=0.05, reorder=0.05, reorder_delay_s=0.05)
-#: Speed-up per autopilot. Both run their protocol timeouts in sim time; PX4 drops a download
-#: after ~5 sim-s without a request, which at 5x is 1 s of wall clock -- less than our timeout
-#: on a slow, loaded link -- so PX4 runs in real time, as it flies.
+#: Speed-up per autopilot. Both run their protocol timeouts in sim time; PX4 leaves a transfer
+#: after 5 sim-s without a message ("Operation timeout"), which at 5x is 1 s of wall clock --
+#: less than our timeout on a slow, loaded link -- so PX4 runs in real time, as it flies.
 SPEEDUP = {"arduplane": 5.0, "px4": 1.0}
 VERBOSE = False
 
