@@ -207,10 +207,11 @@ class PeerSummary:
         return "\n".join(lines)
 
 
-def _drain(conn, quiet_s: float = 0.2) -> None:
-    """Read everything queued on ``conn`` until it has been quiet for ``quiet_s``."""
-    last = time.monotonic()
-    while time.monotonic() - last < quiet_s:
+def _drain(conn, quiet_s: float = 0.2, at_most_s: float = 3.0) -> None:
+    """Read what is queued on ``conn`` until it has been quiet for ``quiet_s`` (a link that
+    keeps streaming telemetry: for ``at_most_s``)."""
+    t0 = last = time.monotonic()
+    while time.monotonic() - last < quiet_s and time.monotonic() - t0 < at_most_s:
         if conn.recv_match(blocking=True, timeout=quiet_s) is not None:
             last = time.monotonic()
 
