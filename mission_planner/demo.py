@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import select
 import sys
 import tempfile
 import time
@@ -43,6 +44,8 @@ DELTA_R_M = 500.0          # the APF's threat influence range (paper, Table 2)
 JOIN_HOLD_S = 10.0
 SETTLE_S = 45.0            # after a shell pass, 3.6 time constants of the APF's slot correction
 SPAWN_SPACING_M = 150.0
+OBSERVER_PERIOD_S = 1.0    # lock-step: the observer lets the clock run at most this far ahead of it
+DEFAULT_ITERATIONS = 300   # lock-step planner budget (deterministic for a seed)
 
 
 @dataclass
@@ -51,10 +54,12 @@ class DemoConfig:
 
     scenario: Path = Path("missions/scenario1.toml")
     followers: int = 1
-    speedup: float = 20.0
+    speedup: float = 20.0                # --realtime only: sim seconds per wall second
     planner: str = "improved"
     seed: int = 1
-    budget_s: float = 1.0
+    budget_s: float = 1.0                # --realtime only: planning budget, wall seconds
+    iterations: int = DEFAULT_ITERATIONS  # lock-step: planning budget, tree iterations
+    realtime: bool = False               # paced by the wall clock (for a ground station) vs lock-step
     out: Path = Path("demo-out")
     flavour: str = "px4"                 # autopilot flavour of every aircraft = follower profile
     base_port: int = 14660
@@ -69,6 +74,10 @@ class DemoConfig:
             raise InputError(f"must be >= 0, got {self.followers}", field="--followers")
         if not self.speedup > 0:
             raise InputError(f"must be > 0, got {self.speedup}", field="--speedup")
+        if self.iterations < 1:
+            raise InputError(f"must be >= 1, got {self.iterations}", field="--iterations")
+        if not self.rate_hz > 0:
+            raise InputError(f"must be > 0, got {self.rate_hz}", field="--rate")
         if self.flavour not in ("px4", "ardupilot"):
             raise InputError(f"unknown flavour {self.flavour!r}", field="--flavour")
         if not 1024 <= self.base_port <= 65535 - 10 * (self.followers + 1):
@@ -91,6 +100,11 @@ class Track:
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return (np.array(self.t), np.array(self.p).reshape(-1, 3), np.array(self.v).reshape(-1, 3))
+
+    def truncate(self, t_end: float) -> None:
+        """Drop the samples after ``t_end``."""
+        k = int(np.searchsorted(np.array(self.t), t_end, side="right"))
+        del self.t[k:], self.p[k:], self.v[k:]
 
 
 def _say(text: str, stream: IO[str] = sys.stderr) -> None:
@@ -200,23 +214,18 @@ def _read_log(path: Path) -> dict[str, np.ndarray] | None:
     return cols
 
 
-def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
-    """Run the whole loop; returns the report (also written to ``cfg.out/report.json``)."""
+def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
+    """Plan the leader's path, write ``mission.plan``; (plan, mission, max sim-s of the flight)."""
     from .mission import mission_for_scenario
-    from .world import nearest_threat_is_left
     from .mission_files import write_plan
-    from .commands.mission_cmd import upload_file
     from .planning import plan_path
 
-    wall0 = time.monotonic()
-    sc = load_scenario(cfg.scenario)
-    offsets = formation_slots(sc.offsets, cfg.followers) if cfg.followers else np.zeros((0, 3))
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    _say(f"demo: {sc.name}, {cfg.followers} follower(s), planner {cfg.planner}, speed-up {cfg.speedup:g}", stream)
-
-    plan = plan_path(sc, cfg.planner, seed=cfg.seed, budget_s=cfg.budget_s,
-                     formation_aware=cfg.formation_aware)
+    if cfg.realtime:     # wall budget, as before (the paced mode is for watching, not repeating)
+        plan = plan_path(sc, cfg.planner, seed=cfg.seed, budget_s=cfg.budget_s,
+                         formation_aware=cfg.formation_aware)
+    else:                # iteration budget: the same plan on any machine, at any load
+        plan = plan_path(sc, cfg.planner, seed=cfg.seed, iterations=cfg.iterations,
+                         formation_aware=cfg.formation_aware)
     m = plan.metrics
     _say(f"plan: {m['length_smooth_m']:.0f} m smoothed, {m['n_waypoints']} waypoints, "
          f"min clearance {m['min_clearance_m']:.0f} m, {m['time_s'] * 1000:.0f} ms", stream)
@@ -224,126 +233,228 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     write_plan(mission, out / "mission.plan", firmware=cfg.flavour)
     expected_flight_s = (m["length_smooth_m"] + np.linalg.norm(sc.start[:2])) / sc.aircraft.cruise_mps \
         + sc.start[2] / sc.aircraft.max_climb_mps
-    max_sim_s = cfg.max_sim_s or 3.0 * expected_flight_s
+    return plan, mission, cfg.max_sim_s or 3.0 * expected_flight_s
+
+
+def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft_file: Path) -> list[str]:
+    """``sitl-sim`` for 1 + N aircraft on the runway heading of the first leg; in lock-step the
+    observer (on the leader's link, every OBSERVER_PERIOD_S) and every follower gate the clock."""
+    from .world import nearest_threat_is_left
 
     n = 1 + cfg.followers
     home = mission.home
-    first_leg = plan.waypoints[min(1, len(plan.waypoints) - 1)] - plan.waypoints[0]
-    runway_deg = math.degrees(float(enu_azimuth_to_ned_yaw(math.atan2(first_leg[1], first_leg[0])))) % 360.0
+    wp0, wp1 = plan.waypoints[0], plan.waypoints[min(1, len(plan.waypoints) - 1)]
+    runway_deg = math.degrees(float(enu_azimuth_to_ned_yaw(math.atan2((wp1 - wp0)[1], (wp1 - wp0)[0])))) % 360.0
+    # followers line up beside the leader on the side away from the nearest threat
+    spacing = SPAWN_SPACING_M if nearest_threat_is_left(sc.world, wp0, wp1) else -SPAWN_SPACING_M
+    argv = [sys.executable, "-m", "sitl_sim.cli", "--vehicles", str(n), "--base-port", str(cfg.base_port),
+            "--flavour", cfg.flavour, f"--home={home.lat:.9f},{home.lon:.9f},{home.alt:.3f},{runway_deg:.1f}",
+            "--aircraft", str(aircraft_file), f"--spacing-m={spacing:g}"]
+    if cfg.realtime:
+        argv += ["--speedup", f"{cfg.speedup:g}"]
+    else:
+        period = 1.0 / cfg.rate_hz
+        argv += ["--lockstep", ",".join([f"1:{OBSERVER_PERIOD_S:g}"] + [f"{i + 2}:{period:g}" for i in range(cfg.followers)])]
+    if cfg.signing_key:
+        argv += ["--signing-key", str(cfg.signing_key)]
+    return argv
+
+
+def _follower_argv(cfg: DemoConfig, sc: Scenario, i: int, urls: list[str], offsets: np.ndarray,
+                   log: Path) -> list[str]:
+    """One ``follow`` process (started without the other sub-commands' imports)."""
+    argv = [sys.executable, "-m", "mission_planner.commands.follow_cmd", "--leader", urls[0],
+            "--follower", urls[i + 1], "--leader-sysid", "1", "--follower-sysid", str(i + 2),
+            "--scenario", str(cfg.scenario), "--offset=" + ",".join(f"{x:g}" for x in offsets[i]),
+            "--profile", cfg.flavour, "--rate", f"{cfg.rate_hz:g}",
+            "--launch", "--takeoff-alt", f"{FOLLOWER_TAKEOFF_M:g}", "--log", str(log),
+            # join once the leader has climbed out of its start circle: no slot can be
+            # held beside a fixed wing circling at its loiter radius
+            "--join-alt", f"{max(FOLLOWER_TAKEOFF_M, sc.start[2] - 50.0):g}"]
+    argv += ["--speedup", f"{cfg.speedup:g}"] if cfg.realtime else ["--lockstep"]
+    for j, u in enumerate(urls[1:]):
+        if j != i:
+            argv += ["--peer", f"{u}#{j + 2}"]
+    if cfg.signing_key:
+        argv += ["--signing-key", str(cfg.signing_key)]
+    return argv
+
+
+class _Observer:
+    """The demo's ground station: every GLOBAL_POSITION_INT of every aircraft goes into its
+    track (on the aircraft's own sim clock), and the leader's arrival at ``last_seq`` is
+    stamped with the leader's clock -- so the tracks do not depend on how often we look."""
+
+    def __init__(self, urls: list[str], key: bytes | None, speedup: float, frame, lockstep: bool) -> None:
+        self.frame = frame
+        self.tracks = [Track() for _ in urls]
+        self.vehicles: list[Vehicle] = []
+        self.last_seq: int | None = None
+        self.end_s: float | None = None
+        self.lockstep = lockstep
+        self._answered = -1
+        for i, url in enumerate(urls):
+            conn = connect_pymavlink(url, signing_key=key)
+            hb = wait_heartbeat(conn, i + 1, timeout=10.0)
+            v = Vehicle(conn, i + 1, speedup=speedup)
+            v.on_message = self._recorder(v, self.tracks[i])
+            v.handle(hb)
+            self.vehicles.append(v)
+        for v in self.vehicles:
+            v.wait_position()
+        self.fds = [v.conn.fd for v in self.vehicles]
+
+    def _recorder(self, v: Vehicle, track: Track):
+        def on_message(msg) -> None:
+            kind = msg.get_type()
+            if kind == "GLOBAL_POSITION_INT" and msg.get_srcSystem() == v.sysid:
+                track.add(msg.time_boot_ms / 1000.0, v.position_enu(self.frame), v.velocity_enu())
+            elif kind == "MISSION_ITEM_REACHED" and v.sysid == 1 and msg.seq == self.last_seq and self.end_s is None:
+                self.end_s = v.tm.time_boot_ms / 1000.0
+        return on_message
+
+    @property
+    def lead(self) -> Vehicle:
+        return self.vehicles[0]
+
+    def pump(self, timeout_s: float) -> None:
+        """Read what has arrived on every link (waiting up to ``timeout_s`` wall s for something),
+        then, in lock-step, tell the simulator how far we have read (on the leader's link)."""
+        select.select(self.fds, [], [], timeout_s)
+        for v in self.vehicles:
+            v.pump()
+        if self.lockstep:
+            ms = min(v.tm.time_boot_ms for v in self.vehicles)
+            if ms > self._answered:
+                self._answered = ms
+                self.lead.conn.mav.system_time_send(0, ms)
+
+    def close(self) -> None:
+        for v in self.vehicles:
+            v.conn.close()
+
+
+def _launch_leader(cfg: DemoConfig, out: Path, urls: list[str], obs: _Observer, key: bytes | None,
+                   stream: IO[str]) -> None:
+    """Upload and verify the mission, arm the leader, AUTO; sets the observer's ``last_seq``."""
+    from .commands.mission_cmd import upload_file
+
+    _, items, flavour = upload_file(out / "mission.plan", urls[0], sysid=1, flavour=cfg.flavour,
+                                    progress=lambda s: None, signing_key=key)
+    obs.last_seq = _last_waypoint_seq(items)
+    _say(f"mission: {len(items)} items uploaded and verified ({flavour} layout)", stream)
+    obs.lead.arm()
+    obs.lead.start_mission()
+    _say("leader: armed, AUTO", stream)
+
+
+def _watch(obs: _Observer, kids: Children, sc: Scenario, offsets: np.ndarray, max_sim_s: float,
+           log_path: Path, stream: IO[str]) -> tuple[float, float]:
+    """Observe until the leader reaches its last waypoint or ``max_sim_s`` passes; (t0, t1) sim s."""
+    lead = obs.lead
+    t_start = lead.clock()
+    last_print = last_check = 0.0
+    while obs.end_s is None:
+        obs.pump(0.05)
+        now = lead.clock()
+        if now - t_start > max_sim_s:
+            _say(f"demo: leader did not finish within {max_sim_s:.0f} sim-s", stream)
+            return t_start, t_start + max_sim_s
+        wall = time.monotonic()
+        if wall - last_check > 0.5:
+            last_check = wall
+            for child in kids.children:
+                if not child.alive():
+                    raise MissionPlannerError(f"{child.name} exited with code {child.proc.returncode} "
+                                              f"(see {log_path})")
+        if wall - last_print > 1.0:
+            last_print = wall
+            _say(_progress_line(obs, offsets, sc.goal, now - t_start), stream)
+    return t_start, obs.end_s
+
+
+def _progress_line(obs: _Observer, offsets: np.ndarray, goal: np.ndarray, t: float) -> str:
+    leader, followers = obs.tracks[0], obs.tracks[1:]
+    p = leader.p[-1] if leader.p else np.zeros(3)
+    errs = []
+    for i, tr in enumerate(followers):
+        if tr.p and leader.v:
+            az, pitch = heading_and_pitch(np.atleast_2d(leader.v[-1]))
+            ideal = ideal_positions(p, float(az[0]), float(pitch[0]), offsets[i:i + 1])[0]
+            errs.append(f"{np.linalg.norm(tr.p[-1] - ideal):.0f}")
+    return (f"t={t:6.1f} s  leader wp {max(obs.lead.tm.mission_current, 0)}/{obs.last_seq}  "
+            f"to goal {np.linalg.norm(goal - p) / 1000:5.1f} km  alt {p[2]:5.0f} m"
+            + (f"  follower slot errors (m): {', '.join(errs)}" if errs else ""))
+
+
+def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
+    """Run the whole loop; returns the report (also written to ``cfg.out/report.json``)."""
+    wall0 = time.monotonic()
+    sc = load_scenario(cfg.scenario)
+    offsets = formation_slots(sc.offsets, cfg.followers) if cfg.followers else np.zeros((0, 3))
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    clock = f"speed-up {cfg.speedup:g}" if cfg.realtime else "lock-step"
+    _say(f"demo: {sc.name}, {cfg.followers} follower(s), planner {cfg.planner}, {clock}", stream)
+    plan, mission, max_sim_s = _plan(cfg, sc, out, stream)
+    wall_plan = time.monotonic() - wall0
+
+    n = 1 + cfg.followers
     tmp = Path(tempfile.mkdtemp(prefix="demo-"))
     aircraft_file = tmp / "aircraft.toml"
     _aircraft_toml(sc, aircraft_file)
     urls = [f"udpout://127.0.0.1:{cfg.base_port + 10 * i}" for i in range(n)]
-    sim_argv = [sys.executable, "-m", "sitl_sim.cli", "--vehicles", str(n), "--speedup", f"{cfg.speedup:g}",
-                "--base-port", str(cfg.base_port), "--flavour", cfg.flavour,
-                f"--home={home.lat:.9f},{home.lon:.9f},{home.alt:.3f},{runway_deg:.1f}",
-                "--aircraft", str(aircraft_file),
-                # followers line up beside the leader on the side away from the nearest threat
-                f"--spacing-m={SPAWN_SPACING_M if nearest_threat_is_left(sc.world, plan.waypoints[0], plan.waypoints[min(1, len(plan.waypoints) - 1)]) else -SPAWN_SPACING_M:g}"]
-    if cfg.signing_key:
-        sim_argv += ["--signing-key", str(cfg.signing_key)]
-    report: dict = {"scenario": sc.name, "planner": cfg.planner, "seed": cfg.seed,
-                    "followers_requested": cfg.followers, "flavour": cfg.flavour,
-                    "speedup_requested": cfg.speedup, "mission_completed": False,
-                    "plan": {k: m.get(k) for k in ("length_smooth_m", "length_pruned_m", "length_raw_m",
-                                                    "min_clearance_m", "max_curvature", "n_waypoints",
-                                                    "first_time_s", "time_s")}}
-    leader_track, follower_tracks = Track(), [Track() for _ in range(cfg.followers)]
     logs = [out / f"follower{i + 1}.csv" for i in range(cfg.followers)]
-    observers: list[Vehicle] = []
     key = read_signing_key(cfg.signing_key) if cfg.signing_key else None
+    # a wait the paused simulator answers comes at once; see follow_cmd.LOCKSTEP_WAIT_SPEEDUP
+    wait_speedup = cfg.speedup if cfg.realtime else 20.0
     with Children() as kids, open(out / "processes.log", "w") as plog:
-        sim = kids.start("sitl-sim", sim_argv, log=plog)
+        sim = kids.start("sitl-sim", _sim_argv(cfg, sc, plan, mission, aircraft_file), log=plog)
         sim.wait_for_line("ready", timeout_s=30.0)
         _say(f"sitl-sim: {n} aircraft on UDP {cfg.base_port}..{cfg.base_port + 10 * (n - 1)}", stream)
-        for i, url in enumerate(urls):
-            conn = connect_pymavlink(url, signing_key=key)
-            hb = wait_heartbeat(conn, i + 1, timeout=10.0)
-            v = Vehicle(conn, i + 1, speedup=cfg.speedup)
-            v.handle(hb)
-            observers.append(v)
-        for v in observers:
-            v.wait_position()
-        lead = observers[0]
-        for v in observers[1:]:
-            v.clock = lead.clock
-
-        _, items, flavour = upload_file(out / "mission.plan", urls[0], sysid=1, flavour=cfg.flavour,
-                                        progress=lambda s: None, signing_key=key)
-        last_seq = _last_waypoint_seq(items)
-        _say(f"mission: {len(items)} items uploaded and verified ({flavour} layout)", stream)
-        lead.arm()
-        lead.start_mission()
-        _say("leader: armed, AUTO", stream)
-        for i in range(cfg.followers):
-            argv = [sys.executable, "-m", "mission_planner.cli", "follow", "--leader", urls[0],
-                    "--follower", urls[i + 1], "--leader-sysid", "1", "--follower-sysid", str(i + 2),
-                    "--scenario", str(cfg.scenario), "--offset=" + ",".join(f"{x:g}" for x in offsets[i]),
-                    "--profile", cfg.flavour, "--rate", f"{cfg.rate_hz:g}", "--speedup", f"{cfg.speedup:g}",
-                    "--launch", "--takeoff-alt", f"{FOLLOWER_TAKEOFF_M:g}", "--log", str(logs[i]),
-                    # join once the leader has climbed out of its start circle: no slot can be
-                    # held beside a fixed wing circling at its loiter radius
-                    "--join-alt", f"{max(FOLLOWER_TAKEOFF_M, sc.start[2] - 50.0):g}"]
-            for j, u in enumerate(urls[1:]):
-                if j != i:
-                    argv += ["--peer", f"{u}#{j + 2}"]
-            if cfg.signing_key:
-                argv += ["--signing-key", str(cfg.signing_key)]
-            kids.start(f"follower{i + 1}", argv, log=plog)
-
-        t_start = lead.clock()
-        frame = sc.world.frame          # built once: the observer loop runs at every datagram
-        last_print = 0.0
-        goal = sc.goal
-        while True:
-            for v in observers:
-                v.pump()
-            lead.pump(0.01)
-            now = lead.clock()
-            if lead.tm.lla is not None:
-                leader_track.add(now, lead.position_enu(frame), lead.velocity_enu())
-            for v, tr in zip(observers[1:], follower_tracks):
-                if v.tm.lla is not None:
-                    tr.add(v.tm.time_boot_ms / 1000.0, v.position_enu(frame), v.velocity_enu())
-            if last_seq in lead.tm.reached:
-                report["mission_completed"] = True
-                break
-            if now - t_start > max_sim_s:
-                _say(f"demo: leader did not finish within {max_sim_s:.0f} sim-s", stream)
-                break
-            for child in kids.children:
-                if not child.alive():
-                    raise MissionPlannerError(f"{child.name} exited with code {child.proc.returncode} "
-                                              f"(see {out / 'processes.log'})")
-            if time.monotonic() - last_print > 1.0:
-                last_print = time.monotonic()
-                p = leader_track.p[-1] if leader_track.p else np.zeros(3)
-                errs = []
-                for i, tr in enumerate(follower_tracks):
-                    if tr.p and len(leader_track.v):
-                        az, pitch = heading_and_pitch(np.atleast_2d(leader_track.v[-1]))
-                        ideal = ideal_positions(p, float(az[0]), float(pitch[0]), offsets[i:i + 1])[0]
-                        errs.append(f"{np.linalg.norm(tr.p[-1] - ideal):.0f}")
-                _say(f"t={now - t_start:6.1f} s  leader wp {max(lead.tm.mission_current, 0)}/{last_seq}  "
-                     f"to goal {np.linalg.norm(goal - p) / 1000:5.1f} km  alt {p[2]:5.0f} m"
-                     + (f"  follower slot errors (m): {', '.join(errs)}" if errs else ""), stream)
-        sim_time = lead.clock() - t_start
-        for child in kids.children[1:]:
-            kids.stop(child)
-        for v in observers:
-            v.conn.close()
+        obs = _Observer(urls, key, wait_speedup, sc.world.frame, lockstep=not cfg.realtime)
+        try:
+            _launch_leader(cfg, out, urls, obs, key, stream)
+            for i in range(cfg.followers):
+                kids.start(f"follower{i + 1}", _follower_argv(cfg, sc, i, urls, offsets, logs[i]), log=plog)
+            wall_fly = time.monotonic()
+            t0, t1 = _watch(obs, kids, sc, offsets, max_sim_s, out / "processes.log", stream)
+            wall_fly = time.monotonic() - wall_fly
+            for child in kids.children[1:]:
+                kids.stop(child)
+        finally:
+            obs.close()
+    for tr in obs.tracks:        # what arrived after the end (the clock runs on a little) is not the flight
+        tr.truncate(t1)
     wall = time.monotonic() - wall0
-    summary = summarise_tracks(sc, leader_track, follower_tracks, offsets)
-    report.update({
-        "sim_time_s": sim_time, "wall_time_s": wall, "sim_per_wall": sim_time / wall if wall > 0 else None,
-        "leader": summary["leader"], "followers": summary["followers"],
-        "threat_entries": summary["threat_entries"],
-    })
-    _write_outputs(cfg, sc, plan, report, leader_track, follower_tracks, logs, out)
+    summary = summarise_tracks(sc, obs.tracks[0], obs.tracks[1:], offsets)
+    report = _report(cfg, sc, plan, obs.end_s is not None, t1 - t0, summary)
+    report["wall_time_s"] = wall
+    report["timing"] = {"wall_time_s": wall, "sim_per_wall": (t1 - t0) / wall if wall > 0 else None,
+                        "flight_wall_s": wall_fly,
+                        "flight_sim_per_wall": (t1 - t0) / wall_fly if wall_fly > 0 else None,
+                        "plan_wall_s": wall_plan, "plan_time_s": plan.metrics.get("time_s"),
+                        "plan_first_time_s": plan.metrics.get("first_time_s")}
+    _write_outputs(cfg, sc, plan, report, obs.tracks[0], obs.tracks[1:], logs, out)
     for p in tmp.iterdir():
         p.unlink()
     tmp.rmdir()
     return report
+
+
+def _report(cfg: DemoConfig, sc: Scenario, plan, completed: bool, sim_time: float, summary: dict) -> dict:
+    """The report's deterministic part (wall-clock figures go under ``timing``)."""
+    m = plan.metrics
+    return {"scenario": sc.name, "planner": cfg.planner, "seed": cfg.seed,
+            "followers_requested": cfg.followers, "flavour": cfg.flavour,
+            "clock": "realtime" if cfg.realtime else "lockstep",
+            "speedup_requested": cfg.speedup if cfg.realtime else None,
+            "planner_budget": {"budget_s": cfg.budget_s} if cfg.realtime else {"iterations": cfg.iterations},
+            "mission_completed": completed,
+            "plan": {k: m.get(k) for k in ("length_smooth_m", "length_pruned_m", "length_raw_m",
+                                            "min_clearance_m", "max_curvature", "n_waypoints")},
+            "sim_time_s": sim_time, "leader": summary["leader"], "followers": summary["followers"],
+            "threat_entries": summary["threat_entries"]}
 
 
 def _write_outputs(cfg: DemoConfig, sc: Scenario, plan, report: dict, leader: Track,
@@ -384,7 +495,7 @@ def summary_table(report: dict) -> str:
     rows = [f"scenario {report['scenario']}  planner {report['planner']}  completed "
             f"{report['mission_completed']}  threat entries {report['threat_entries']}",
             f"sim {report['sim_time_s']:.0f} s in {report['wall_time_s']:.1f} s wall "
-            f"({report['sim_per_wall']:.0f}x)  leader flew {report['leader']['path_length_m']:.0f} m, "
+            f"({report['timing']['sim_per_wall']:.0f}x, {report['clock']})  leader flew {report['leader']['path_length_m']:.0f} m, "
             f"min threat distance {report['leader']['min_threat_distance_m']:.0f} m"]
     if report["followers"]:
         rows.append(f"{'follower':>8} {'min threat m':>13} {'rms m':>8} {'max m':>8} {'settled rms':>12} "

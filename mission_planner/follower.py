@@ -20,12 +20,20 @@ telemetry stops, nothing can be ticked: the autopilot's own setpoint-loss failsa
 the loop reports it after ``leader_timeout_s / speedup`` wall seconds.
 
 Every tick can be logged to CSV (forces, commanded velocity, distances) for ``forces.png``.
+
+Lock-step (``lockstep=True``, against ``sitl-sim --lockstep``): the loop is driven by the sim
+clock alone. It ticks on the first own telemetry at or after each period boundary, once the
+leader's and the peers' telemetry of that instant has arrived too, and after every such update
+it sends a tick-done marker (SYSTEM_TIME, time_unix_usec 0, time_boot_ms = the instant
+answered) to its own vehicle; the simulator does not step past a boundary before it has it.
+On the way out it sends the leave marker (time_boot_ms 0xFFFFFFFF). See ``docs/lockstep.md``.
 """
 from __future__ import annotations
 
 import asyncio
 import csv
 import math
+import select
 import signal
 import sys
 import time
@@ -86,6 +94,7 @@ class FollowerConfig:
     connect_timeout_s: float = 30.0                     # wall seconds to find the vehicles
     duration_s: float | None = None                     # stop after this much sim time (tests)
     signing_key: bytes | None = None                    # MAVLink 2 signing on every link
+    lockstep: bool = False                              # answer the simulator's lock-step gate
 
     def __post_init__(self) -> None:
         if self.profile not in ("px4", "ardupilot"):
@@ -349,27 +358,45 @@ class Follower:
             last_own_wall = time.monotonic()
             lost_reported = False
             last_progress = time.monotonic()
+            step = _LockstepSchedule(self, period) if self.cfg.lockstep else None
+            if step is not None:
+                step.advance()          # the simulator may be waiting for our first answer now
+            fd_list = sorted(fds)
+            last_yield = time.monotonic()
             while not self._stop:
-                try:
-                    await asyncio.wait_for(readable.wait(), timeout=0.2)
-                except asyncio.TimeoutError:
-                    pass
+                if step is not None:
+                    # lock-step: every wake-up is on the clock's critical path, and an asyncio
+                    # wake-up costs several times a plain select's latency; the loop still
+                    # yields every 50 ms for its signal handlers
+                    select.select(fd_list, [], [], 0.05)
+                    if time.monotonic() - last_yield > 0.05:
+                        last_yield = time.monotonic()
+                        await asyncio.sleep(0)
+                else:
+                    try:
+                        await asyncio.wait_for(readable.wait(), timeout=0.2)
+                    except asyncio.TimeoutError:
+                        pass
                 readable.clear()
                 for v in vehicles:
                     v.pump()
                 now = self.own.clock()
-                if self.own.tm.last_position_wall > last_own_wall:
-                    last_own_wall = self.own.tm.last_position_wall
-                    if lost_reported:
-                        lost_reported = False
-                        self.say("follower vehicle telemetry back")
-                elif (time.monotonic() - last_own_wall) * self.cfg.speedup > self.cfg.leader_timeout_s and not lost_reported:
-                    lost_reported = True
-                    print("event follower vehicle telemetry lost: its own failsafe takes over",
-                          file=self.out, flush=True)
-                if now >= next_tick:
-                    self.tick(now)
-                    next_tick = max(next_tick + period, now - period)
+                if step is not None:
+                    step.advance()      # ticks on the sim clock and answers the gate
+                else:
+                    if self.own.tm.last_position_wall > last_own_wall:
+                        last_own_wall = self.own.tm.last_position_wall
+                        if lost_reported:
+                            lost_reported = False
+                            self.say("follower vehicle telemetry back")
+                    elif (time.monotonic() - last_own_wall) * self.cfg.speedup > self.cfg.leader_timeout_s \
+                            and not lost_reported:
+                        lost_reported = True
+                        print("event follower vehicle telemetry lost: its own failsafe takes over",
+                              file=self.out, flush=True)
+                    if now >= next_tick:
+                        self.tick(now)
+                        next_tick = max(next_tick + period, now - period)
                 if self.cfg.duration_s is not None and now - t0 >= self.cfg.duration_s:
                     break
                 if self.progress is not None and time.monotonic() - last_progress > 2.0:
@@ -380,6 +407,8 @@ class Follower:
             for fd in fds:
                 loop.remove_reader(fd)
             self.shutdown()
+            if self.cfg.lockstep:
+                _LockstepSchedule.leave(self.own)
         return 0
 
     def shutdown(self) -> None:
@@ -393,6 +422,73 @@ class Follower:
         if self._log_file is not None:
             self._log_file.close()
             self._log_file = None
+
+
+class _LockstepSchedule:
+    """The follower's clock in lock-step: sim time only, one tick per period, a marker per instant.
+
+    An instant is answered once the own telemetry of it has arrived and every other vehicle's
+    too (the simulator sends them all at a boundary; see ``STRAGGLER_WAIT_S`` for a lost link).
+    Times are the vehicles' ``time_boot_ms``, compared with 1 ms slack (they are truncated to
+    whole milliseconds).
+    """
+
+    LEAVE_MS = 0xFFFFFFFF
+    # wall seconds to wait for another vehicle's telemetry of an instant; one that misses it
+    # (a cut link: sim time stands still while we wait, so no sim-time timeout can fire) is
+    # not waited for again until it has caught up
+    STRAGGLER_WAIT_S = 0.5
+
+    def __init__(self, follower: "Follower", period_s: float) -> None:
+        self.f = follower
+        self.period_ms = period_s * 1000.0
+        self.others = [follower.leader, *follower.peers]
+        self.answered_ms = -1
+        self.next_ms: float | None = None
+        self.stragglers: set[int] = set()
+        self._waiting_since: float | None = None
+
+    def _others_arrived(self, ms: int) -> bool:
+        late = []
+        for v in self.others:
+            behind = ms - v.tm.time_boot_ms
+            if behind <= 1:
+                self.stragglers.discard(id(v))
+            elif id(v) not in self.stragglers:
+                late.append(v)
+        if not late:
+            self._waiting_since = None
+            return True
+        now = time.monotonic()
+        if self._waiting_since is None:
+            self._waiting_since = now
+        if now - self._waiting_since < self.STRAGGLER_WAIT_S:
+            return False                    # its message of this instant is still on the way
+        self.stragglers.update(id(v) for v in late)
+        self._waiting_since = None
+        return True
+
+    def advance(self) -> None:
+        f = self.f
+        ms = f.own.tm.time_boot_ms
+        if ms <= self.answered_ms or f.own.tm.lla is None or not self._others_arrived(ms):
+            return
+        if self.next_ms is None:
+            self.next_ms = float(ms)
+        if ms + 1 >= self.next_ms:
+            f.tick(ms / 1000.0)
+            while self.next_ms <= ms + 1:
+                self.next_ms += self.period_ms
+        self.answered_ms = ms
+        f.own.conn.mav.system_time_send(0, ms)
+
+    @classmethod
+    def leave(cls, own: Vehicle) -> None:
+        """Tell the simulator not to wait for us any more (best effort)."""
+        try:
+            own.conn.mav.system_time_send(0, cls.LEAVE_MS)
+        except Exception:   # the link may be gone already
+            pass
 
 
 _EMPTY_WORLD = World((1e9, 1e9, 1e9), (), GeoPoint(0.0, 0.0, 0.0))

@@ -93,7 +93,7 @@ def build_run_parser() -> argparse.ArgumentParser:
                 "Vehicle i (0-based) has system id i+1 and listens on 127.0.0.1:BASE_PORT+10*i. "
                 "Run 'sitl-sim bench' for the benchmark.")
     p.add_argument("--vehicles", type=_positive(int), default=1, help="number of vehicles (default 1)")
-    p.add_argument("--speedup", type=_positive(float), default=1.0, help="sim seconds per wall second (default 1)")
+    p.add_argument("--speedup", type=_positive(float), default=None, help="sim seconds per wall second (default 1)")
     p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT, help=f"UDP port of vehicle 1 (default {DEFAULT_BASE_PORT})")
     p.add_argument("--flavour", choices=sorted(FLAVOURS), default="px4", help="autopilot flavour (default px4)")
     p.add_argument("--home", type=parse_home, default=DEFAULT_HOME, help="lat,lon,alt_amsl[,heading_deg] of vehicle 1")
@@ -105,7 +105,33 @@ def build_run_parser() -> argparse.ArgumentParser:
     p.add_argument("--airborne", type=_nonneg, metavar="ALT_M", help="start airborne at this height above home, loitering")
     p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key (32 bytes raw or 64 hex digits)")
     p.add_argument("--fs-timeout", type=_positive(float), default=3.0, help="setpoint-loss failsafe, sim s (default 3)")
+    p.add_argument("--lockstep", nargs="?", const="", type=parse_participants, metavar="SYSID[:PERIOD],...",
+                   help="lock-step: run as fast as the participants allow; each listed vehicle's companion "
+                        "(or a ground station on that vehicle's link) gates the clock every PERIOD sim s "
+                        "(default --lockstep-period) with tick-done markers; unlisted ones join by sending one")
+    p.add_argument("--lockstep-period", type=_positive(float), default=0.1, metavar="S",
+                   help="default control period of a participant, sim s, a multiple of 0.02 (default 0.1)")
+    p.add_argument("--lockstep-timeout", type=_positive(float), default=5.0, metavar="WALL_S",
+                   help="drop a participant silent this many wall seconds at a boundary (default 5)")
+    p.add_argument("--lockstep-join-timeout", type=_positive(float), default=60.0, metavar="WALL_S",
+                   help="... or this many before its first marker (default 60)")
     return p
+
+
+def parse_participants(text: str) -> dict[int, float | None]:
+    """'2,3,4' or '1:1.0,2' -> {sysid: period_s or None}; '' -> {} (participants join by message)."""
+    out: dict[int, float | None] = {}
+    for part in filter(None, (x.strip() for x in text.split(","))):
+        sysid, _, period = part.partition(":")
+        try:
+            sid = int(sysid)
+            per = float(period) if period else None
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"--lockstep {text!r}: expected SYSID[:PERIOD_S],...") from None
+        if not 1 <= sid <= 255 or (per is not None and not (per > 0 and math.isfinite(per))):
+            raise argparse.ArgumentTypeError(f"--lockstep {text!r}: sysid 1..255, period > 0")
+        out[sid] = per
+    return out
 
 
 def _attach_negative_values(argv: list[str], options: tuple[str, ...]) -> list[str]:
@@ -159,8 +185,21 @@ def main(argv: list[str] | None = None) -> int:
         configs.append(VehicleConfig(flavour=a.flavour, home=home, aircraft=aircraft, outs=tuple(a.out),
                                      airborne=None if a.airborne is None else (a.airborne, hdg),
                                      signing_key=key, fs_timeout_s=a.fs_timeout))
+    gate = None
+    if a.lockstep is None:
+        a.speedup = 1.0 if a.speedup is None else a.speedup
+    else:
+        from .simulator import LockstepGate
+
+        if a.speedup is not None:
+            parser.error("--speedup and --lockstep exclude each other: lock-step runs as fast as its participants")
+        a.speedup = math.inf
+        gate = LockstepGate(a.lockstep, period_s=a.lockstep_period, timeout_s=a.lockstep_timeout,
+                            join_timeout_s=a.lockstep_join_timeout)
     try:
-        sim = Simulator(configs, speedup=a.speedup, base_port=a.base_port)
+        sim = Simulator(configs, speedup=a.speedup, base_port=a.base_port, gate=gate)
+    except ValueError as e:
+        parser.error(str(e))
     except OSError as e:
         sys.stderr.write(f"sitl-sim: error: {e}\n")
         return 1
@@ -178,11 +217,13 @@ def main(argv: list[str] | None = None) -> int:
     w0, s0 = time.monotonic(), sim.sim_time
     while not done.wait(2.0):
         w1, s1 = time.monotonic(), sim.sim_time
-        sys.stderr.write(f"sim t={s1:9.1f} s  speed-up {(s1 - s0) / max(w1 - w0, 1e-9):7.1f}x "
-                         f"(target {a.speedup:g}x)\n")
+        target = f"lock-step, {len(gate.members)} participant(s)" if gate is not None else f"target {a.speedup:g}x"
+        sys.stderr.write(f"sim t={s1:9.1f} s  speed-up {(s1 - s0) / max(w1 - w0, 1e-9):7.1f}x ({target})\n")
         sys.stderr.flush()
         w0, s0 = w1, s1
     sim.close()
+    if gate is not None and gate.dropped:
+        sys.stderr.write(f"sitl-sim: lock-step dropped silent participant(s) {sorted(set(gate.dropped))}\n")
     sys.stderr.write(f"sitl-sim: stopped at sim t={sim.sim_time:.1f} s\n")
     return 0
 

@@ -1,7 +1,18 @@
 """The simulator clock: many vehicles, one sim time, real-time (speed-up) or lock-step.
 
-Both modes run the same ``_tick`` + ``_service`` code; the real-time loop only adds waiting on
-the sockets (a selector) until the next physics tick is due in wall time.
+All modes run the same ``_tick`` + ``_service`` code; the real-time loop only adds waiting on
+the sockets (a selector) until the next physics tick is due in wall time. Two lock-steps:
+
+* ``lockstep=True``: time advances only through ``step``/``run_until`` (in-process tests);
+* ``gate=LockstepGate(...)``: the loop runs as fast as its *participants* allow -- separate
+  processes over MAVLink (a follower's companion, a ground station that must see every
+  sample). At each of a participant's control-period boundaries the simulator sends every
+  vehicle's GLOBAL_POSITION_INT and ATTITUDE, then does not step past the boundary until the
+  participant has answered with a tick-done marker (SYSTEM_TIME, ``time_unix_usec`` 0,
+  ``time_boot_ms`` = the boundary's time). Sockets are served while it waits, so commands,
+  modes and the mission protocol work as usual. A participant silent for ``timeout_s`` wall
+  seconds (``join_timeout_s`` before its first marker) is dropped with a STATUSTEXT.
+  The handshake is described in ``docs/lockstep.md``.
 """
 from __future__ import annotations
 
@@ -9,7 +20,10 @@ import math
 import selectors
 import threading
 import time
+from dataclasses import dataclass
 from typing import Iterable
+
+from pymavlink.dialects.v20 import common as mavlink
 
 from .vehicle import Vehicle, VehicleConfig
 
@@ -17,18 +31,103 @@ DEFAULT_BASE_PORT = 14560
 PORT_STRIDE = 10
 DEFAULT_DT = 0.02
 MAX_LAG_S = 0.25   # wall seconds behind schedule before the loop stops trying to catch up
+LEAVE_MS = 0xFFFFFFFF   # a tick-done marker with this time_boot_ms: the participant leaves
+
+
+@dataclass
+class Participant:
+    """One lock-step participant: the companion of vehicle ``sysid`` (or a ground station
+    answering on that vehicle's link), gating every ``period_ticks`` physics steps."""
+
+    sysid: int
+    period_ticks: int
+    answered_ms: int = -1          # time_boot_ms of its last tick-done marker
+    heard: bool = False            # a marker has arrived (before that the join timeout applies)
+
+
+class LockstepGate:
+    """Who gates the simulator's clock, and the wall timeouts that keep a run from hanging.
+
+    ``participants`` maps a vehicle's system id to its control period in sim seconds (None:
+    ``period_s``). Periods must be whole numbers of physics steps. A marker from a vehicle's
+    link that is not registered registers it (with ``period_s``) when ``accept_new``.
+    """
+
+    def __init__(self, participants: dict[int, float | None] | Iterable[int] = (), period_s: float = 0.1,
+                 timeout_s: float = 5.0, join_timeout_s: float = 60.0, accept_new: bool = True) -> None:
+        if not timeout_s > 0 or not join_timeout_s > 0:
+            raise ValueError("lock-step timeouts must be > 0")
+        self.period_s = period_s
+        self.timeout_s, self.join_timeout_s = timeout_s, join_timeout_s
+        self.accept_new = accept_new
+        items = participants.items() if isinstance(participants, dict) else ((s, None) for s in participants)
+        self._requested = {int(s): (period_s if p is None else float(p)) for s, p in items}
+        self.members: dict[int, Participant] = {}
+        self.dt = 0.0
+        self.dropped: list[int] = []
+
+    def bind(self, dt: float, nvehicles: int) -> None:
+        """Fix the physics step; checks every period and system id."""
+        self.dt = dt
+        for sysid, p in self._requested.items():
+            if not 1 <= sysid <= nvehicles:
+                raise ValueError(f"lock-step participant sysid {sysid}: no such vehicle (1..{nvehicles})")
+            self.members[sysid] = Participant(sysid, self.ticks_of(p))
+        self.ticks_of(self.period_s)
+
+    def ticks_of(self, period_s: float) -> int:
+        n = round(period_s / self.dt)
+        if n < 1 or abs(n * self.dt - period_s) > 1e-6:
+            raise ValueError(f"lock-step period {period_s:g} s is not a whole number of {self.dt:g} s steps")
+        return n
+
+    def boundary(self, ticks: int) -> bool:
+        """Does some participant gate at this step count?"""
+        return any(ticks % p.period_ticks == 0 for p in self.members.values())
+
+    def waiting_on(self, ticks: int, boundary_ms: int) -> list[Participant]:
+        """Participants whose boundary this is and who have not answered it (1 ms slack: the
+        vehicles stamp time_boot_ms by truncation)."""
+        return [p for p in self.members.values()
+                if ticks % p.period_ticks == 0 and p.answered_ms + 1 < boundary_ms]
+
+    def on_marker(self, sysid: int, ms: int) -> str | None:
+        """A tick-done marker arrived on vehicle ``sysid``'s link; returns a STATUSTEXT or None."""
+        p = self.members.get(sysid)
+        if ms == LEAVE_MS:
+            if p is None:
+                return None
+            del self.members[sysid]
+            return "Lockstep: companion left"
+        if p is None:
+            if not self.accept_new:
+                return None
+            p = self.members[sysid] = Participant(sysid, self.ticks_of(self.period_s))
+            p.answered_ms, p.heard = ms, True
+            return "Lockstep: companion joined"
+        p.answered_ms, p.heard = max(p.answered_ms, ms), True
+        return None
+
+    def expire(self, late: list[Participant], waited_s: float) -> list[int]:
+        """Drop the participants among ``late`` that have been silent too long; their sysids."""
+        gone = [p.sysid for p in late if waited_s > (self.timeout_s if p.heard else self.join_timeout_s)]
+        for s in gone:
+            del self.members[s]
+            self.dropped.append(s)
+        return gone
 
 
 class Simulator:
     """Simulated vehicles; vehicle i has system id i+1 and listens on UDP host:base_port+10*i.
 
     ``speedup`` is sim seconds per wall second (``math.inf``: as fast as possible). With
-    ``lockstep=True`` time advances only through ``step``/``run_until``.
+    ``lockstep=True`` time advances only through ``step``/``run_until``; with ``gate`` the
+    loop also waits at each participant's boundary for its tick-done marker (see module doc).
     """
 
     def __init__(self, vehicles: Iterable[VehicleConfig] | None = None, speedup: float = 1.0,
                  base_port: int = DEFAULT_BASE_PORT, lockstep: bool = False, dt: float = DEFAULT_DT,
-                 host: str = "127.0.0.1") -> None:
+                 host: str = "127.0.0.1", gate: LockstepGate | None = None) -> None:
         configs = list(vehicles) if vehicles is not None else [VehicleConfig()]
         if not configs:
             raise ValueError("at least one vehicle is needed")
@@ -36,8 +135,13 @@ class Simulator:
             raise ValueError(f"speedup must be > 0, got {speedup}")
         if not 0 < dt <= 0.2:
             raise ValueError(f"dt must be in (0, 0.2] s, got {dt}")
+        if gate is not None and lockstep:
+            raise ValueError("a gate runs the clock loop; lockstep=True advances only through step()")
         self.speedup = float(speedup)
         self.lockstep = lockstep
+        self.gate = gate
+        if gate is not None:
+            gate.bind(dt, len(configs))
         self.dt = dt
         self.base_port = base_port
         self._ticks = 0
@@ -52,6 +156,8 @@ class Simulator:
             for i, cfg in enumerate(configs):
                 port = 0 if base_port == 0 else base_port + PORT_STRIDE * i
                 v = Vehicle(i, cfg, host, port, lambda: self.speedup, self._set_speedup_param, dt)
+                if gate is not None:
+                    v.on_tick_done = self._on_marker
                 self.vehicles.append(v)
                 self._selector.register(v.endpoint.sock, selectors.EVENT_READ, v)
         except Exception:
@@ -83,8 +189,17 @@ class Simulator:
         self.speedup = float(k)
         self._reanchor = True
 
+    def _on_marker(self, sysid: int, ms: int) -> None:
+        text = self.gate.on_marker(sysid, ms)
+        if text is not None:
+            self.vehicle(sysid).statustext(text, mavlink.MAV_SEVERITY_INFO)
+
     def _tick(self) -> None:
         t, dt = self.sim_time, self.dt
+        gate = self.gate
+        if gate is not None and gate.members and gate.boundary(self._ticks + 1):
+            for v in self.vehicles:      # the positions every participant answers, at the boundary
+                v.force_due(_GATED_STREAMS, t + dt)
         for v in self.vehicles:
             v.tick(t, dt)
         self._ticks += 1
@@ -160,11 +275,37 @@ class Simulator:
         self._stop.clear()
         self._run()
 
+    def _gate_holds(self) -> bool:
+        """At a boundary some participant has not answered: serve the sockets a little, drop the
+        silent ones; True while the clock must stay."""
+        gate = self.gate
+        if not gate.members or not gate.boundary(self._ticks):
+            self._gate_since = None
+            return False
+        late = gate.waiting_on(self._ticks, int(round(self.sim_time * 1000)) & 0xFFFFFFFF)
+        if not late:
+            self._gate_since = None
+            return False
+        now = time.monotonic()
+        if self._gate_since is None:
+            self._gate_since = now
+        with self._lock:
+            for sysid in gate.expire(late, now - self._gate_since):
+                self.vehicle(sysid).statustext(f"Lockstep: companion silent, dropped at t={self.sim_time:.1f}",
+                                               mavlink.MAV_SEVERITY_WARNING)
+        self._service(0.05)
+        return True
+
     def _run(self) -> None:
         wall0, sim0 = time.monotonic(), self.sim_time
         dt = self.dt
         stop = self._stop
+        gate = self.gate
+        self._gate_since: float | None = None
         while not stop.is_set():
+            if gate is not None and self._gate_holds():
+                wall0, sim0 = time.monotonic(), self.sim_time   # a paced gated run keeps its pace after a wait
+                continue
             if self._reanchor:
                 self._reanchor = False
                 wall0, sim0 = time.monotonic(), self.sim_time
@@ -198,3 +339,6 @@ class Simulator:
             return {"sim_time": self.sim_time, "mode": v.mode, "armed": v.armed, "on_ground": v.on_ground,
                     "mission_current": v.mission_current, "position_ned": v.position_ned,
                     "position_geodetic": v.position_geodetic, "state": v.state, "custom_mode": v.custom_mode}
+
+
+_GATED_STREAMS = (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_ATTITUDE)

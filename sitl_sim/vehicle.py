@@ -123,13 +123,17 @@ class Vehicle:
         self._last_sp_warn = -1e9
         self._reported_rejects = 0
         self._last_reject_report = -1e9
+        # lock-step gate (Simulator with a LockstepGate): called with (sysid, time_boot_ms) for
+        # every tick-done marker, a SYSTEM_TIME with time_unix_usec 0 (a ground station's
+        # SYSTEM_TIME carries its wall clock, so it is never taken for one)
+        self.on_tick_done: Callable[[int, int], None] | None = None
         self._handlers: dict[str, Callable] = {
             "COMMAND_LONG": self._on_command_long, "COMMAND_INT": self._on_command_int,
             "SET_MODE": self._on_set_mode,
             "SET_POSITION_TARGET_GLOBAL_INT": self._on_sp_global,
             "SET_POSITION_TARGET_LOCAL_NED": self._on_sp_local,
             "FILE_TRANSFER_PROTOCOL": self._on_ftp, "MISSION_SET_CURRENT": self._on_mission_set_current,
-            "TIMESYNC": self._on_timesync,
+            "TIMESYNC": self._on_timesync, "SYSTEM_TIME": self._on_system_time,
         }
         for t in ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_REQUEST_LIST",
                   "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_CLEAR_ALL", "MISSION_ACK"):
@@ -255,6 +259,16 @@ class Vehicle:
         if t1 >= self._next_any:
             self._send_due(t1)
 
+    def force_due(self, msg_ids: tuple[int, ...], t: float) -> None:
+        """Make these streams (if streamed at all) due at ``t``: a lock-step boundary sends
+        them, and their next messages follow one interval later."""
+        due = self._next_due
+        for mid in msg_ids:
+            if mid in due and due[mid] > t:
+                due[mid] = t
+                if t < self._next_any:
+                    self._next_any = t
+
     def _send_due(self, t: float) -> None:
         self.t = t
         nxt = math.inf
@@ -280,6 +294,11 @@ class Vehicle:
         for addr, msgs, new in self.endpoint.receive():
             if new:
                 self.endpoint.send_to(self._heartbeat(), addr)
+                if self.on_tick_done is not None:
+                    # lock-step: the clock may be waiting for this very client, so it learns
+                    # where the vehicle is now rather than at the next boundary
+                    self.endpoint.send_to(self._global_position(), addr)
+                    self.endpoint.send_to(self._attitude(), addr)
             for m in msgs:
                 h = self._handlers.get(m.get_type())
                 if h is None:
@@ -310,6 +329,10 @@ class Vehicle:
     def _on_timesync(self, m, addr) -> None:
         if m.tc1 == 0:
             self.endpoint.send_to(C.MAVLink_timesync_message(int(self.t * 1e9), m.ts1), addr)
+
+    def _on_system_time(self, m, addr) -> None:
+        if self.on_tick_done is not None and m.time_unix_usec == 0:
+            self.on_tick_done(self.sysid, m.time_boot_ms)
 
     def _on_ftp(self, m, addr) -> None:
         # Answer every MAVFTP request with a NAK so clients (MAVProxy's param fetch) fall back at once.
@@ -365,6 +388,7 @@ class Vehicle:
         """Execute a COMMAND_LONG/COMMAND_INT; exactly one COMMAND_ACK goes back to the sender."""
         f, ap = self.flavour, self.ap
         after: Callable[[], None] | None = None
+        was_armed = ap.armed
         try:
             if cmd == C.MAV_CMD_COMPONENT_ARM_DISARM:
                 if ps[0] not in (0.0, 1.0):
@@ -433,6 +457,8 @@ class Vehicle:
         self._ack(cmd, result, m, addr)
         if after is not None:
             after()
+        if ap.armed != was_armed:
+            self.endpoint.broadcast(self._heartbeat())   # confirm arming at once, as a mode change is
         if ap.events:
             self._drain_events()
 

@@ -10,8 +10,15 @@ __all__ = ["register"]
 def _run(args: argparse.Namespace) -> int:
     from ..demo import DemoConfig, run_demo, summary_table
 
-    cfg = DemoConfig(scenario=Path(args.scenario), followers=args.followers, speedup=args.speedup,
-                     planner=args.planner, seed=args.seed, budget_s=args.budget_s, out=Path(args.out),
+    from ..errors import InputError
+
+    if not args.realtime and (args.speedup is not None or args.budget_s is not None):
+        raise InputError("--speedup and --budget-s pace the wall clock: they need --realtime",
+                         field="--speedup" if args.speedup is not None else "--budget-s")
+    cfg = DemoConfig(scenario=Path(args.scenario), followers=args.followers,
+                     speedup=20.0 if args.speedup is None else args.speedup, realtime=args.realtime,
+                     iterations=args.iterations, budget_s=1.0 if args.budget_s is None else args.budget_s,
+                     planner=args.planner, seed=args.seed, out=Path(args.out),
                      flavour=args.flavour, base_port=args.base_port,
                      formation_aware=not args.no_formation_aware, rate_hz=args.rate,
                      signing_key=Path(args.signing_key) if args.signing_key else None,
@@ -31,12 +38,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "forces.png, tracks.kml and mission.plan to --out.")
     p.add_argument("scenario", nargs="?", default="missions/scenario1.toml")
     p.add_argument("--followers", type=int, default=1)
-    p.add_argument("--speedup", type=float, default=20.0,
-                   help="sim seconds per wall second (20: 2 cores keep 3 followers at 10 Hz sim-time "
-                        "ticks with margin; 30 also holds 10 Hz on an idle machine)")
+    p.add_argument("--realtime", action="store_true",
+                   help="pace the simulation by the wall clock at --speedup (to watch it in a ground "
+                        "station); default: lock-step, as fast as the followers compute, same report every run")
+    p.add_argument("--speedup", type=float, default=None,
+                   help="with --realtime: sim seconds per wall second (20: 2 cores keep 3 followers at "
+                        "10 Hz sim-time ticks with margin)")
     p.add_argument("--planner", choices=("improved", "rrtstar", "rrt"), default="improved")
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--budget-s", type=float, default=1.0, help="planning budget, wall seconds (1)")
+    p.add_argument("--iterations", type=int, default=300,
+                   help="planning budget in tree iterations (300; deterministic for a seed)")
+    p.add_argument("--budget-s", type=float, default=None,
+                   help="with --realtime: planning budget in wall seconds instead (1)")
     p.add_argument("--out", default="demo-out", metavar="DIR")
     p.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4",
                    help="autopilot flavour of the SITL aircraft and the followers' output profile")

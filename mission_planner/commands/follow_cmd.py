@@ -10,6 +10,11 @@ from ..errors import InputError
 
 __all__ = ["register", "parse_vector", "parse_peer"]
 
+# In lock-step every answer the simulator can give while it waits for us comes at once, and a
+# sim-s wait that does not end at once never will (sim time stands still): waits end after
+# sim_s / this many wall seconds, well inside the simulator's 5 s drop timeout.
+LOCKSTEP_WAIT_SPEEDUP = 20.0
+
 
 def parse_vector(text: str, field: str, n: int = 3) -> np.ndarray:
     """'150,-150,-150' -> array; InputError naming the option otherwise."""
@@ -49,6 +54,8 @@ def _run(args: argparse.Namespace) -> int:
         offset = parse_vector(args.offset, "--offset")
     if offset is None:
         offset = np.array([150.0, -150.0, -150.0])    # the paper's slot
+    if args.speedup is None:
+        args.speedup = LOCKSTEP_WAIT_SPEEDUP if args.lockstep else 1.0
     if args.speedup <= 0:
         raise InputError(f"must be > 0, got {args.speedup}", field="--speedup")
     key = read_signing_key(args.signing_key) if args.signing_key else None
@@ -65,7 +72,7 @@ def _run(args: argparse.Namespace) -> int:
         leader_timeout_s=args.leader_timeout, speedup=args.speedup, world=world, limits=limits,
         launch=args.launch, takeoff_alt_m=args.takeoff_alt, join_min_leader_alt_m=args.join_alt,
         log_path=Path(args.log) if args.log else None, duration_s=args.duration,
-        connect_timeout_s=args.connect_timeout, signing_key=key)
+        connect_timeout_s=args.connect_timeout, signing_key=key, lockstep=args.lockstep)
     return run_follower(cfg)
 
 
@@ -86,7 +93,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="another aircraft to keep separation from (repeatable)")
     p.add_argument("--leader-timeout", type=float, default=3.0, metavar="S",
                    help="sim seconds without leader telemetry before loitering (3)")
-    p.add_argument("--speedup", type=float, default=1.0, help="sim speed-up, scales wall-clock guards (1)")
+    p.add_argument("--speedup", type=float, default=None,
+                   help="sim speed-up, scales wall-clock guards (1; with --lockstep "
+                        f"{LOCKSTEP_WAIT_SPEEDUP:g}: a reply the paused simulator can give comes at once)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="answer sitl-sim --lockstep: tick on the sim clock and send a tick-done marker "
+                        "for every instant (the simulator waits for it)")
     p.add_argument("--launch", action="store_true", help="arm and take off first")
     p.add_argument("--takeoff-alt", type=float, default=300.0, metavar="M")
     p.add_argument("--join-alt", type=float, default=300.0, metavar="M",
@@ -99,3 +111,28 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="MAVLink 2 signing key for every link (32 raw bytes or 64 hex digits, "
                         "the file sitl-sim --signing-key reads)")
     p.set_defaults(func=_run)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m mission_planner.commands.follow_cmd ARGS`` = ``mission-planner follow ARGS``,
+    without importing every other sub-command (the demo starts its followers this way: each
+    process is up in about half the time)."""
+    import sys
+
+    from ..cli import attach_negative_values
+    from ..errors import MissionPlannerError
+
+    parser = argparse.ArgumentParser(prog="mission-planner")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["follow", *attach_negative_values(sys.argv[1:] if argv is None else list(argv))])
+    try:
+        return int(args.func(args) or 0)
+    except MissionPlannerError as err:
+        print(f"mission-planner follow: error: {err}", file=sys.stderr)
+        return err.exit_code
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
