@@ -41,7 +41,7 @@ class Participant:
 
     sysid: int
     period_ticks: int
-    answered_ms: int = -1          # time_boot_ms of its last tick-done marker
+    answered_ms: int = -1000       # time_boot_ms of its last tick-done marker (none yet)
     heard: bool = False            # a marker has arrived (before that the join timeout applies)
 
 
