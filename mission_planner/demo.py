@@ -46,6 +46,7 @@ SETTLE_S = 45.0            # after a shell pass, 3.6 time constants of the APF's
 SPAWN_SPACING_M = 150.0
 OBSERVER_PERIOD_S = 1.0    # lock-step: the observer lets the clock run at most this far ahead of it
 DEFAULT_ITERATIONS = 300   # lock-step planner budget (deterministic for a seed)
+LOCKSTEP_TIMEOUT_S = 120.0  # wall s before sitl-sim drops a silent participant (see _sim_argv)
 
 
 @dataclass
@@ -254,7 +255,10 @@ def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft_file: Path)
         argv += ["--speedup", f"{cfg.speedup:g}"]
     else:
         period = 1.0 / cfg.rate_hz
-        argv += ["--lockstep", ",".join([f"1:{OBSERVER_PERIOD_S:g}"] + [f"{i + 2}:{period:g}" for i in range(cfg.followers)])]
+        argv += ["--lockstep", ",".join([f"1:{OBSERVER_PERIOD_S:g}"] + [f"{i + 2}:{period:g}" for i in range(cfg.followers)]),
+                 # the demo sees a child die at once (and stops); a live one on a loaded machine
+                 # may be starved of CPU for seconds, and dropping it would change the flight
+                 "--lockstep-timeout", f"{LOCKSTEP_TIMEOUT_S:g}"]
     if cfg.signing_key:
         argv += ["--signing-key", str(cfg.signing_key)]
     return argv

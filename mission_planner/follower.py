@@ -437,7 +437,7 @@ class _LockstepSchedule:
     # wall seconds to wait for another vehicle's telemetry of an instant; one that misses it
     # (a cut link: sim time stands still while we wait, so no sim-time timeout can fire) is
     # not waited for again until it has caught up
-    STRAGGLER_WAIT_S = 0.5
+    STRAGGLER_WAIT_S = 2.0
 
     def __init__(self, follower: "Follower", period_s: float) -> None:
         self.f = follower

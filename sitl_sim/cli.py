@@ -111,8 +111,8 @@ def build_run_parser() -> argparse.ArgumentParser:
                         "(default --lockstep-period) with tick-done markers; unlisted ones join by sending one")
     p.add_argument("--lockstep-period", type=_positive(float), default=0.1, metavar="S",
                    help="default control period of a participant, sim s, a multiple of 0.02 (default 0.1)")
-    p.add_argument("--lockstep-timeout", type=_positive(float), default=5.0, metavar="WALL_S",
-                   help="drop a participant silent this many wall seconds at a boundary (default 5)")
+    p.add_argument("--lockstep-timeout", type=_positive(float), default=10.0, metavar="WALL_S",
+                   help="drop a participant silent this many wall seconds at a boundary (default 10)")
     p.add_argument("--lockstep-join-timeout", type=_positive(float), default=60.0, metavar="WALL_S",
                    help="... or this many before its first marker (default 60)")
     return p

@@ -54,7 +54,7 @@ class LockstepGate:
     """
 
     def __init__(self, participants: dict[int, float | None] | Iterable[int] = (), period_s: float = 0.1,
-                 timeout_s: float = 5.0, join_timeout_s: float = 60.0, accept_new: bool = True) -> None:
+                 timeout_s: float = 10.0, join_timeout_s: float = 60.0, accept_new: bool = True) -> None:
         if not timeout_s > 0 or not join_timeout_s > 0:
             raise ValueError("lock-step timeouts must be > 0")
         self.period_s = period_s

@@ -1,5 +1,7 @@
 """End to end: `mission-planner demo` as a user runs it -- real processes (sitl-sim, one
-`follow` per follower), real UDP, real mission protocol -- and its report.
+`follow` per follower), real UDP, real mission protocol -- and its report. Lock-step (the
+default) everywhere but one paced `--realtime` case; in lock-step the report must be the same
+on every run.
 
 Bounds (see tests/test_follow_sitl.py for the follower's own): zero threat entries; every
 follower >= 200 m from every threat surface (the paper's Table 3 figure); >= 50 m between any
@@ -23,7 +25,8 @@ ROOT = Path(__file__).resolve().parent.parent
 FORMATION_RMS_BOUND_M = 400.0     # every shell pass included: bounded by the shell depth
 SETTLED_RMS_BOUND_M = 100.0       # settled, over a flight of many turns (the follower test: 60 m over 3)
 
-CASES = [(f"scenario{i}", n, "px4") for i in (1, 2, 3) for n in (1, 3)] + [("scenario1", 1, "ardupilot")]
+CASES = [(f"scenario{i}", n, "px4", False) for i in (1, 2, 3) for n in (1, 3)] + [
+    ("scenario1", 1, "ardupilot", False), ("scenario1", 1, "px4", True)]
 
 
 def _free_base_port(n: int) -> int:
@@ -45,20 +48,26 @@ def _free_base_port(n: int) -> int:
     raise RuntimeError("no free ports")
 
 
-@pytest.mark.sitl
-@pytest.mark.slow
-@pytest.mark.parametrize("scenario, followers, flavour", CASES)
-def test_demo_report(tmp_path, scenario, followers, flavour):
-    out = tmp_path / "out"
+def _demo(tmp_path: Path, out: Path, scenario: str, followers: int, *extra: str) -> tuple[subprocess.CompletedProcess, dict]:
     cmd = [sys.executable, "-m", "mission_planner.cli", "demo", str(ROOT / "missions" / f"{scenario}.toml"),
-           "--followers", str(followers), "--flavour", flavour, "--out", str(out),
-           "--base-port", str(_free_base_port(followers + 1))]
-    if followers > 1:
-        cmd.append("--no-plots")      # drawing is covered by the 1-follower runs
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=240, cwd=tmp_path)
-    report = json.loads((out / "report.json").read_text())
+           "--followers", str(followers), "--out", str(out), "--base-port", str(_free_base_port(followers + 1)),
+           *extra]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     print(r.stdout)
     assert r.returncode == 0, r.stderr[-3000:]
+    return r, json.loads((out / "report.json").read_text())
+
+
+@pytest.mark.sitl
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario, followers, flavour, realtime", CASES)
+def test_demo_report(tmp_path, scenario, followers, flavour, realtime):
+    out = tmp_path / "out"
+    extra = ["--flavour", flavour] + (["--no-plots"] if followers > 1 else [])  # drawing: the 1-follower runs
+    if realtime:
+        extra += ["--realtime", "--speedup", "20"]
+    r, report = _demo(tmp_path, out, scenario, followers, *extra)
+    assert report["clock"] == ("realtime" if realtime else "lockstep")
     assert report["mission_completed"] is True
     assert report["threat_entries"] == 0
     assert report["scenario"] == scenario and report["planner"] == "improved"
@@ -75,3 +84,19 @@ def test_demo_report(tmp_path, scenario, followers, flavour):
     # no child outlived the demo
     ps = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True)
     assert ps.stdout.strip() == "", ps.stdout
+
+
+@pytest.mark.sitl
+@pytest.mark.slow
+def test_demo_lockstep_report_is_the_same_every_run(tmp_path):
+    """Same scenario, seed and follower count: the same report.json, apart from the wall-clock
+    figures (``wall_time_s`` and the ``timing`` object)."""
+    reports = []
+    for k in range(2):
+        _, report = _demo(tmp_path, tmp_path / f"out{k}", "scenario1", 3, "--no-plots")
+        assert set(report["timing"]) >= {"wall_time_s", "sim_per_wall", "plan_time_s"}
+        assert report.pop("wall_time_s") == report.pop("timing")["wall_time_s"]
+        reports.append(report)
+    assert reports[0]["clock"] == "lockstep" and reports[0]["mission_completed"] is True
+    assert reports[0]["leader"]["samples"] > 1000
+    assert reports[0] == reports[1]

@@ -1,5 +1,6 @@
 """End to end: a leader flying a mission in AUTO, one follower steered by the real
-`mission-planner follow` process (px4 profile) over UDP, at a 30x speed-up.
+`mission-planner follow --lockstep` process (px4 profile) over UDP, the simulator in lock-step:
+the follower and this test (which samples the true states every 0.1 sim-s) gate its clock.
 
 Bounds on the formation error after the join (slot error = distance to the APF's ideal slot,
 computed here from the simulator's true states, over 200 sim-s with three leader turns and a
@@ -15,10 +16,9 @@ radar whose 500 m influence shell the slot passes through):
 """
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -30,12 +30,15 @@ from mission_planner.mavlink.mission_transfer import upload
 from mission_planner.mavlink.vehicle import Vehicle
 from mission_planner.mission import mission_from_waypoints
 from mission_planner.scenario import load_scenario
+from lockstep_probe import ClockProbe
 from sitl_sim import Simulator, VehicleConfig
+from sitl_sim.simulator import LockstepGate
 from udp_relay import UdpRelay
 
 HOME = (47.397742, 8.545594, 488.0, 0.0)
 OFFSET = np.array([150.0, -150.0, -150.0])
-SPEEDUP = 30.0
+WAIT_SPEEDUP = 20.0     # client waits end after sim_s / this (the paused clock answers at once)
+PERIOD_S = 0.1
 
 SCENARIO = f"""
 name = "follow-e2e"
@@ -70,9 +73,11 @@ def test_follow_process_keeps_formation_avoids_threat_and_loiters_on_leader_loss
     frame = LocalFrame(GeoPoint(*HOME[:3]))
     configs = [VehicleConfig(home=HOME, airborne=(800.0, 0.0)),
                VehicleConfig(home=HOME, airborne=(650.0, 0.0), spawn_offset=(-400.0, 300.0))]
-    with Simulator(configs, speedup=SPEEDUP, base_port=0) as sim:
+    gate = LockstepGate({1: PERIOD_S, 2: PERIOD_S})      # 1: this test's probe, 2: the follower
+    with Simulator(configs, speedup=math.inf, base_port=0, gate=gate) as sim:
+        probe = ClockProbe(sim, 1, PERIOD_S)
         conn = connect_pymavlink(f"udpout://127.0.0.1:{sim.ports[0]}")
-        lead = Vehicle(conn, 1, speedup=SPEEDUP)
+        lead = Vehicle(conn, 1, speedup=WAIT_SPEEDUP)
         lead.handle(wait_heartbeat(conn, 1, timeout=5))
         lead.wait_position()
         mission = mission_from_waypoints(LEG, frame, cruise_mps=60.0, takeoff=False)
@@ -81,18 +86,18 @@ def test_follow_process_keeps_formation_avoids_threat_and_loiters_on_leader_loss
             proc = subprocess.Popen(
                 [sys.executable, "-m", "mission_planner.cli", "follow", "--leader", relay.url,
                  "--follower", f"udpout://127.0.0.1:{sim.ports[1]}", "--scenario", str(scen),
-                 "--offset", ",".join(f"{x:g}" for x in OFFSET), "--speedup", f"{SPEEDUP:g}",
+                 "--offset", ",".join(f"{x:g}" for x in OFFSET), "--lockstep",
                  "--leader-timeout", "3", "--log", str(tmp_path / "f.csv")],
                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
             try:
-                # the leader loiters at home until the follower process is up, then sets off
+                # the clock stands at 0 until the follower process is up; then the leader sets off
                 assert "connected follower" in proc.stdout.readline()
                 lead.start_mission()
+                assert sim.sim_time == 0.0
                 errors, clearances, times = [], [], []
                 joined_at = near_since = None
-                wall_deadline = time.monotonic() + 60.0
-                while time.monotonic() < wall_deadline:
-                    time.sleep(0.05)
+                t = probe.hold()
+                while t < 600.0:
                     lp, lv = _true_enu(sim, 0, frame)
                     fp, _ = _true_enu(sim, 1, frame)
                     az, pitch = heading_and_pitch(lv)
@@ -103,15 +108,16 @@ def test_follow_process_keeps_formation_avoids_threat_and_loiters_on_leader_loss
                     if err >= 100.0:
                         near_since = None
                     elif near_since is None:
-                        near_since = sim.sim_time
-                    if joined_at is None and near_since is not None and sim.sim_time - near_since >= 10.0:
+                        near_since = t
+                    if joined_at is None and near_since is not None and t - near_since >= 10.0:
                         joined_at = near_since
                     if joined_at is not None:
                         errors.append(err)
                         clearances.append(clearance)
-                        times.append(sim.sim_time)
-                        if sim.sim_time - joined_at > 200.0:
+                        times.append(t)
+                        if t - joined_at > 200.0:
                             break
+                    t = probe.step()
                 assert joined_at is not None, "the follower never came within 100 m of its slot"
                 assert times[-1] - joined_at > 200.0
                 errors, clear = np.array(errors), np.array(clearances[-len(errors):])
@@ -133,18 +139,20 @@ def test_follow_process_keeps_formation_avoids_threat_and_loiters_on_leader_loss
 
                 # kill the leader's link: the follower must loiter within its 3 sim-s timeout
                 relay.cut()
-                cut_at = sim.sim_time
+                cut_at = t
                 while sim.snapshot(1)["mode"] != "LOITER":
-                    assert sim.sim_time - cut_at < 3.0 + 2.0, "no loiter within the timeout"
-                    time.sleep(0.01)
-                loiter_after = sim.sim_time - cut_at
+                    assert t - cut_at < 3.0 + 2.0, "no loiter within the timeout"
+                    t = probe.step()
+                loiter_after = t - cut_at
                 assert loiter_after >= 2.5          # and not before the timeout either
                 relay.restore()
-                back_at = sim.sim_time
+                back_at = t
                 while sim.snapshot(1)["mode"] != "GUIDED":
-                    assert sim.sim_time - back_at < 10.0, "did not rejoin after the link came back"
-                    time.sleep(0.01)
+                    assert t - back_at < 10.0, "did not rejoin after the link came back"
+                    t = probe.step()
+                assert gate.dropped == [], "a participant fell silent"
             finally:
+                probe.leave()
                 proc.terminate()
                 out, _ = proc.communicate(timeout=20)
             assert proc.returncode == 0

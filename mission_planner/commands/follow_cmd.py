@@ -12,7 +12,7 @@ __all__ = ["register", "parse_vector", "parse_peer"]
 
 # In lock-step every answer the simulator can give while it waits for us comes at once, and a
 # sim-s wait that does not end at once never will (sim time stands still): waits end after
-# sim_s / this many wall seconds, well inside the simulator's 5 s drop timeout.
+# sim_s / this many wall seconds, well inside the simulator's drop timeout (10 s by default).
 LOCKSTEP_WAIT_SPEEDUP = 20.0
 
 

@@ -1,0 +1,62 @@
+"""The test process as a lock-step participant, to look at a simulator at exact sim times.
+
+    sim = Simulator(configs, speedup=math.inf, base_port=0, gate=LockstepGate({1: 0.1, 2: 0.1}))
+    probe = ClockProbe(sim, sysid=1, period_s=0.1)   # answers on vehicle 1's link
+    t = probe.hold()          # the clock stands at t until ...
+    sample(sim.snapshot(0))
+    probe.release()           # ... we send the tick-done marker for t
+
+Waiting is on a sim-time condition (the clock reaching our boundary, where the gate holds it),
+never a wall-clock sleep standing in for a sim-time interval.
+"""
+from __future__ import annotations
+
+import socket
+import time
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from sitl_sim import Simulator
+from sitl_sim.simulator import LEAVE_MS
+
+
+class ClockProbe:
+    """A tick-done marker sender on vehicle ``sysid``'s link, gating every ``period_s``."""
+
+    def __init__(self, sim: Simulator, sysid: int, period_s: float, wall_timeout_s: float = 60.0) -> None:
+        self.sim, self.period_s, self.wall_timeout_s = sim, period_s, wall_timeout_s
+        self.addr = ("127.0.0.1", sim.vehicle(sysid).port)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.mav = mavlink.MAVLink(None, srcSystem=254, srcComponent=190)
+        self.k = 0
+
+    @property
+    def t(self) -> float:
+        """Our next boundary, sim seconds."""
+        return self.k * self.period_s
+
+    def hold(self) -> float:
+        """Wait until the clock stands at our next boundary; returns its sim time."""
+        deadline = time.monotonic() + self.wall_timeout_s
+        while self.sim.sim_time < self.t - 1e-9:
+            if time.monotonic() > deadline:
+                raise AssertionError(f"clock stuck at {self.sim.sim_time:.2f} before {self.t:.2f}")
+            time.sleep(0.0002)
+        return self.t
+
+    def release(self) -> None:
+        """The tick-done marker for the boundary we hold: the clock may go on to the next one."""
+        self._send(int(round(self.t * 1000)))
+        self.k += 1
+
+    def step(self) -> float:
+        """release() then hold(): one period on."""
+        self.release()
+        return self.hold()
+
+    def leave(self) -> None:
+        self._send(LEAVE_MS)
+        self.sock.close()
+
+    def _send(self, ms: int) -> None:
+        self.sock.sendto(mavlink.MAVLink_system_time_message(0, ms).pack(self.mav), self.addr)
