@@ -46,7 +46,7 @@ SETTLE_S = 45.0            # after a shell pass, 3.6 time constants of the APF's
 SPAWN_SPACING_M = 150.0
 OBSERVER_PERIOD_S = 1.0    # lock-step: the observer lets the clock run at most this far ahead of it
 DEFAULT_ITERATIONS = 300   # lock-step planner budget (deterministic for a seed)
-LOCKSTEP_TIMEOUT_S = 120.0  # wall s before sitl-sim drops a silent participant (see _sim_argv)
+LOCKSTEP_TIMEOUT_S = 300.0  # wall s before sitl-sim drops a silent participant (see _sim_argv)
 
 
 @dataclass
@@ -258,7 +258,7 @@ def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft_file: Path)
         argv += ["--lockstep", ",".join([f"1:{OBSERVER_PERIOD_S:g}"] + [f"{i + 2}:{period:g}" for i in range(cfg.followers)]),
                  # the demo sees a child die at once (and stops); a live one on a loaded machine
                  # may be starved of CPU for seconds, and dropping it would change the flight
-                 "--lockstep-timeout", f"{LOCKSTEP_TIMEOUT_S:g}"]
+                 "--lockstep-timeout", f"{LOCKSTEP_TIMEOUT_S:g}", "--lockstep-join-timeout", f"{LOCKSTEP_TIMEOUT_S:g}"]
     if cfg.signing_key:
         argv += ["--signing-key", str(cfg.signing_key)]
     return argv
@@ -414,7 +414,7 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     wait_speedup = cfg.speedup if cfg.realtime else 20.0
     with Children() as kids, open(out / "processes.log", "w") as plog:
         sim = kids.start("sitl-sim", _sim_argv(cfg, sc, plan, mission, aircraft_file), log=plog)
-        sim.wait_for_line("ready", timeout_s=30.0)
+        sim.wait_for_line("ready", timeout_s=120.0)     # a loaded machine imports slowly
         _say(f"sitl-sim: {n} aircraft on UDP {cfg.base_port}..{cfg.base_port + 10 * (n - 1)}", stream)
         obs = _Observer(urls, key, wait_speedup, sc.world.frame, lockstep=not cfg.realtime)
         try:

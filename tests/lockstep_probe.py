@@ -60,3 +60,20 @@ class ClockProbe:
 
     def _send(self, ms: int) -> None:
         self.sock.sendto(mavlink.MAVLink_system_time_message(0, ms).pack(self.mav), self.addr)
+
+
+def answer_positions(vehicle) -> None:
+    """Make a ``mission_planner`` ``Vehicle`` client a lock-step participant on its own link:
+    every GLOBAL_POSITION_INT of its vehicle it has handled is answered with a tick-done marker,
+    so the clock never runs ahead of what the client has read (no message lost in a socket
+    buffer, every wait in sim time)."""
+    previous = vehicle.on_message
+    mav = vehicle.conn.mav
+
+    def on_message(msg) -> None:
+        if msg.get_type() == "GLOBAL_POSITION_INT":
+            mav.system_time_send(0, msg.time_boot_ms)
+        if previous is not None:
+            previous(msg)
+
+    vehicle.on_message = on_message

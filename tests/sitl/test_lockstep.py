@@ -147,3 +147,19 @@ def test_gate_rejects_bad_periods_and_sysids():
         Simulator([VehicleConfig()], speedup=math.inf, base_port=0, gate=LockstepGate({1: 0.05}))
     with pytest.raises(ValueError, match="no such vehicle"):
         Simulator([VehicleConfig()], speedup=math.inf, base_port=0, gate=LockstepGate([3]))
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--lockstep", "0"], "sysid 1..255"),
+    (["--lockstep", "2,x"], "SYSID[:PERIOD_S]"),
+    (["--lockstep", "3", "--vehicles", "2"], "no such vehicle"),
+    (["--lockstep", "2:0.05", "--vehicles", "2"], "whole number"),
+    (["--lockstep", "--speedup", "5"], "exclude each other"),
+])
+def test_cli_rejects_bad_lockstep_arguments(argv, needle):
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, "-m", "sitl_sim.cli", "--base-port", "30000", *argv],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2, r.stderr
+    assert needle in r.stderr and r.stderr.count("\n") == 1, r.stderr

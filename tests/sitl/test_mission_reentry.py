@@ -1,5 +1,13 @@
 """Regression: starting a mission whose current item is already set (upload sets seq 1, then
-MISSION_START re-enters it) must fly a real leg, not a zero-length one it circles forever."""
+MISSION_START re-enters it) must fly a real leg, not a zero-length one it circles forever.
+
+Lock-step: the client answers every position of its vehicle (``answer_positions``), so the
+clock runs as fast as the client reads and every wait is in sim time.
+"""
+import math
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -9,17 +17,26 @@ from mission_planner.mavlink.mission_transfer import upload
 from mission_planner.mavlink.vehicle import Vehicle
 from mission_planner.mission import mission_from_waypoints
 from sitl_sim import Simulator, VehicleConfig
+from sitl_sim.simulator import LockstepGate
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from lockstep_probe import answer_positions  # noqa: E402
 
 HOME = (47.397742, 8.545594, 488.0, 0.0)
+
+
+def _lockstep_sim(config: VehicleConfig) -> Simulator:
+    return Simulator([config], speedup=math.inf, base_port=0, gate=LockstepGate({1: 0.1}))
 
 
 @pytest.mark.sitl
 def test_airborne_vehicle_reaches_first_waypoint_after_mission_start():
     frame = LocalFrame(GeoPoint(*HOME[:3]))
     legs = np.array([[0.0, 2000, 800], [1500, 4000, 800]])
-    with Simulator([VehicleConfig(home=HOME, airborne=(800.0, 0.0))], speedup=50, base_port=0) as sim:
+    with _lockstep_sim(VehicleConfig(home=HOME, airborne=(800.0, 0.0))) as sim:
         conn = connect_pymavlink(f"udpout://127.0.0.1:{sim.ports[0]}")
-        v = Vehicle(conn, 1, speedup=50)
+        v = Vehicle(conn, 1, speedup=1.0)      # wall bounds = sim seconds: generous, lock-step is faster
+        answer_positions(v)
         v.handle(wait_heartbeat(conn, 1, timeout=5))
         v.wait_position()
         items = mission_from_waypoints(legs, frame, cruise_mps=60.0, takeoff=False).for_flavour("px4")
@@ -34,11 +51,11 @@ def test_airborne_vehicle_reaches_first_waypoint_after_mission_start():
 def test_loiter_to_alt_honours_signed_radius_and_leaves_toward_the_next_waypoint():
     """MAV_CMD_NAV_LOITER_TO_ALT: radius and direction from param2 (negative = counter-clockwise),
     and with param1 = 1 the vehicle leaves only when its course points at the next waypoint."""
-    import math
     frame = LocalFrame(GeoPoint(*HOME[:3]))
-    with Simulator([VehicleConfig(home=HOME, airborne=(300.0, 0.0))], speedup=50, base_port=0) as sim:
+    with _lockstep_sim(VehicleConfig(home=HOME, airborne=(300.0, 0.0))) as sim:
         conn = connect_pymavlink(f"udpout://127.0.0.1:{sim.ports[0]}")
-        v = Vehicle(conn, 1, speedup=50)
+        v = Vehicle(conn, 1, speedup=1.0)
+        answer_positions(v)
         v.handle(wait_heartbeat(conn, 1, timeout=5))
         v.wait_position()
         m = mission_from_waypoints(np.array([[0.0, 0.0, 500.0], [3000.0, 0.0, 500.0]]), frame,
