@@ -1,6 +1,7 @@
 """End to end: a leader flying a mission in AUTO, one follower steered by the real
 `mission-planner follow --lockstep` process (px4 profile) over UDP, the simulator in lock-step:
-the follower and this test (which samples the true states every 0.1 sim-s) gate its clock.
+the follower (every 0.1 sim-s) and this test (sampling the true states every 0.5 sim-s) gate its
+clock.
 
 Bounds on the formation error after the join (slot error = distance to the APF's ideal slot,
 computed here from the simulator's true states, over 200 sim-s with three leader turns and a
@@ -38,7 +39,8 @@ from udp_relay import UdpRelay
 HOME = (47.397742, 8.545594, 488.0, 0.0)
 OFFSET = np.array([150.0, -150.0, -150.0])
 WAIT_SPEEDUP = 20.0     # client waits end after sim_s / this (the paused clock answers at once)
-PERIOD_S = 0.1
+PERIOD_S = 0.1          # the follower's control period
+PROBE_S = 0.5           # this test's sampling period (a gate participant too)
 
 SCENARIO = f"""
 name = "follow-e2e"
@@ -73,9 +75,9 @@ def test_follow_process_keeps_formation_avoids_threat_and_loiters_on_leader_loss
     frame = LocalFrame(GeoPoint(*HOME[:3]))
     configs = [VehicleConfig(home=HOME, airborne=(800.0, 0.0)),
                VehicleConfig(home=HOME, airborne=(650.0, 0.0), spawn_offset=(-400.0, 300.0))]
-    gate = LockstepGate({1: PERIOD_S, 2: PERIOD_S})      # 1: this test's probe, 2: the follower
+    gate = LockstepGate({1: PROBE_S, 2: PERIOD_S})      # 1: this test's probe, 2: the follower
     with Simulator(configs, speedup=math.inf, base_port=0, gate=gate) as sim:
-        probe = ClockProbe(sim, 1, PERIOD_S)
+        probe = ClockProbe(sim, 1, PROBE_S)
         conn = connect_pymavlink(f"udpout://127.0.0.1:{sim.ports[0]}")
         lead = Vehicle(conn, 1, speedup=WAIT_SPEEDUP)
         lead.handle(wait_heartbeat(conn, 1, timeout=5))
