@@ -30,7 +30,7 @@ from .apf import heading_and_pitch, ideal_positions
 from .atomic import write_text_atomic
 from .errors import InputError, MissionPlannerError
 from .formation import formation_slots
-from .frames import enu_azimuth_to_ned_yaw
+from .frames import enu_azimuth_to_ned_yaw, ned_to_enu
 from .mavlink.link import connect_pymavlink, wait_heartbeat
 from .mavlink.signing import read_signing_key
 from .mavlink.vehicle import Vehicle, mavlink
@@ -87,25 +87,38 @@ class DemoConfig:
 
 @dataclass
 class Track:
-    """Observed positions of one aircraft (its own sim clock, ENU metres)."""
+    """Observed positions of one aircraft (its own sim clock). Kept as received (geodetic, NED
+    velocity) and converted to ENU metres in one vectorised call when read: the observer must
+    keep up with every sample, and a conversion per message costs more than the rest of it."""
 
+    frame: object = None                      # frames.LocalFrame of the ENU origin
     t: list[float] = field(default_factory=list)
-    p: list[np.ndarray] = field(default_factory=list)
-    v: list[np.ndarray] = field(default_factory=list)
+    lla: list[np.ndarray] = field(default_factory=list)
+    vel_ned: list[np.ndarray] = field(default_factory=list)
 
-    def add(self, t: float, p: np.ndarray, v: np.ndarray) -> None:
+    def add(self, t: float, lla: np.ndarray, vel_ned: np.ndarray) -> None:
         if not self.t or t > self.t[-1]:
             self.t.append(t)
-            self.p.append(p)
-            self.v.append(v)
+            self.lla.append(lla)
+            self.vel_ned.append(vel_ned)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return (np.array(self.t), np.array(self.p).reshape(-1, 3), np.array(self.v).reshape(-1, 3))
+        """(t, ENU positions, ENU velocities)."""
+        if not self.t:
+            return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
+        return (np.array(self.t), self.frame.to_enu(np.array(self.lla)).reshape(-1, 3),
+                ned_to_enu(np.array(self.vel_ned)).reshape(-1, 3))
+
+    def last(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The newest (ENU position, ENU velocity), or None."""
+        if not self.t:
+            return None
+        return self.frame.to_enu(self.lla[-1]), ned_to_enu(self.vel_ned[-1])
 
     def truncate(self, t_end: float) -> None:
         """Drop the samples after ``t_end``."""
         k = int(np.searchsorted(np.array(self.t), t_end, side="right"))
-        del self.t[k:], self.p[k:], self.v[k:]
+        del self.t[k:], self.lla[k:], self.vel_ned[k:]
 
 
 def _say(text: str, stream: IO[str] = sys.stderr) -> None:
@@ -291,7 +304,7 @@ class _Observer:
 
     def __init__(self, urls: list[str], key: bytes | None, speedup: float, frame, lockstep: bool) -> None:
         self.frame = frame
-        self.tracks = [Track() for _ in urls]
+        self.tracks = [Track(frame) for _ in urls]
         self.vehicles: list[Vehicle] = []
         self.last_seq: int | None = None
         self.end_s: float | None = None
@@ -312,7 +325,7 @@ class _Observer:
         def on_message(msg) -> None:
             kind = msg.get_type()
             if kind == "GLOBAL_POSITION_INT" and msg.get_srcSystem() == v.sysid:
-                track.add(msg.time_boot_ms / 1000.0, v.position_enu(self.frame), v.velocity_enu())
+                track.add(msg.time_boot_ms / 1000.0, v.tm.lla, v.tm.vel_ned)
             elif kind == "MISSION_ITEM_REACHED" and v.sysid == 1 and msg.seq == self.last_seq and self.end_s is None:
                 self.end_s = v.tm.time_boot_ms / 1000.0
         return on_message
@@ -361,6 +374,10 @@ def _watch(obs: _Observer, kids: Children, sc: Scenario, offsets: np.ndarray, ma
     while obs.end_s is None:
         obs.pump(0.05)
         now = lead.clock()
+        if obs.end_s is None and lead.tm.mission_current > obs.last_seq:   # paced, behind: REACHED lost
+            obs.end_s = now
+        if obs.end_s is not None:
+            break
         if now - t_start > max_sim_s:
             _say(f"demo: leader did not finish within {max_sim_s:.0f} sim-s", stream)
             return t_start, t_start + max_sim_s
@@ -378,14 +395,15 @@ def _watch(obs: _Observer, kids: Children, sc: Scenario, offsets: np.ndarray, ma
 
 
 def _progress_line(obs: _Observer, offsets: np.ndarray, goal: np.ndarray, t: float) -> str:
-    leader, followers = obs.tracks[0], obs.tracks[1:]
-    p = leader.p[-1] if leader.p else np.zeros(3)
+    lead = obs.tracks[0].last()
+    p = lead[0] if lead is not None else np.zeros(3)
     errs = []
-    for i, tr in enumerate(followers):
-        if tr.p and leader.v:
-            az, pitch = heading_and_pitch(np.atleast_2d(leader.v[-1]))
+    for i, tr in enumerate(obs.tracks[1:]):
+        here = tr.last()
+        if here is not None and lead is not None:
+            az, pitch = heading_and_pitch(np.atleast_2d(lead[1]))
             ideal = ideal_positions(p, float(az[0]), float(pitch[0]), offsets[i:i + 1])[0]
-            errs.append(f"{np.linalg.norm(tr.p[-1] - ideal):.0f}")
+            errs.append(f"{np.linalg.norm(here[0] - ideal):.0f}")
     return (f"t={t:6.1f} s  leader wp {max(obs.lead.tm.mission_current, 0)}/{obs.last_seq}  "
             f"to goal {np.linalg.norm(goal - p) / 1000:5.1f} km  alt {p[2]:5.0f} m"
             + (f"  follower slot errors (m): {', '.join(errs)}" if errs else ""))
