@@ -10,6 +10,11 @@ Everything runs as it would for real, as separate processes talking MAVLink over
 
 It stops when the leader reaches the last waypoint of its mission (or a sim-time bound), stops
 every child (no orphans: see ``procs``) and writes the report, the figures and the KML.
+
+By default the simulator runs in lock-step (``docs/lockstep.md``): every follower gates its
+clock every control period and this observer every ``OBSERVER_PERIOD_S``, the planner has an
+iteration budget, so a run is as fast as the CPU allows and its report is the same every time
+(wall-clock figures apart, under ``timing``). ``realtime=True`` paces it by the wall clock.
 """
 from __future__ import annotations
 
