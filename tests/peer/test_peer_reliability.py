@@ -13,14 +13,11 @@ Topology (both autopilots push their MAVLink link to a UDP port, so the relay si
 Each trial: ``upload_and_verify`` of a planned ~60-item mission (altitudes shifted per trial)
 with the default ``PymavlinkMissionClient`` through the relay, then a second download through
 the relay and one over the judge's clean link. A trial is a *transfer success* when every item
-was acknowledged, both lossy downloads and the clean one are identical, and ``COMPARE(sent,
-downloaded)`` finds nothing.
+was acknowledged, both lossy downloads and the clean one are identical, and the clean one
+equals what the storage model says the family keeps of the items sent.
 
-``COMPARE`` is the swap point: until the verifier models what each autopilot stores (frames,
-integer parameters, centimetre altitudes, home at seq 0), it checks only what both keep
-exactly -- item count, command sequence, and lat/lon of positional items past ArduPilot's home.
-At merge it becomes the storage model's ``differences``; ``upload_and_verify``'s own verify is
-then the same check. Until then ``upload_and_verify`` runs with ``verify_with=COMPARE``.
+The verdict is the storage model's: the clean download must equal what the autopilot family
+stores of the items sent (``Autopilot.normalise``), the same check ``upload_and_verify`` makes.
 
 Full run as a command (figures in the project README)::
 
@@ -49,9 +46,11 @@ from udp_relay import LinkProfile, UdpRelay  # noqa: E402
 from mission_planner.errors import MissionPlannerError  # noqa: E402
 from mission_planner.frames import GeoPoint, LocalFrame  # noqa: E402
 from mission_planner.mavlink.link import connect_pymavlink, wait_heartbeat  # noqa: E402
+from mission_planner.autopilots import by_name  # noqa: E402
 from mission_planner.mavlink.mission_transfer import (PymavlinkMissionClient,  # noqa: E402
-                                                      TransferConfig, upload_and_verify)
-from mission_planner.mission import MissionItem, has_position, mission_from_waypoints  # noqa: E402
+                                                      TransferConfig, differences,
+                                                      upload_and_verify)
+from mission_planner.mission import MissionItem, mission_from_waypoints  # noqa: E402
 
 HOME = (-35.363261, 149.165230, 584.0, 353.0)
 LOSS = LinkProfile(drop=0.30, duplicate=0.05, reorder=0.05, reorder_delay_s=0.05)
@@ -62,27 +61,12 @@ SPEEDUP = {"arduplane": 5.0, "px4": 1.0}
 VERBOSE = False
 
 
-# ------------------------------------------------------------------ the swap point
-def transfer_differences(sent: Sequence[MissionItem], got: Sequence[MissionItem], *,
-                         home_at_seq0: bool = False) -> list[str]:
-    """What both real autopilots keep exactly: count, commands, lat/lon of positional items."""
-    out = []
-    if len(sent) != len(got):
-        out.append(f"vehicle holds {len(got)} items, {len(sent)} were sent")
-    for i, (e, d) in enumerate(zip(sent, got)):
-        if d.seq != i:
-            out.append(f"item {i}: numbered {d.seq}")
-        if home_at_seq0 and i == 0:
-            continue
-        if e.command != d.command:
-            out.append(f"item {i}: command sent {e.command}, vehicle holds {d.command}")
-        elif has_position(e.frame) and (e.x, e.y) != (d.x, d.y):
-            out.append(f"item {i}: lat/lon sent {e.x},{e.y}, vehicle holds {d.x},{d.y}")
-    return out
-
-
-#: Swapped for the storage model's ``differences`` at merge (same signature).
-COMPARE: Callable[..., list[str]] = transfer_differences
+# ------------------------------------------------------------------ the verdict
+def stored_differences(kind: str, sent: Sequence[MissionItem], got: Sequence[MissionItem]) -> list[str]:
+    """What the vehicle holds against what its family's storage model says it keeps of ``sent``
+    (the verify ``mission-planner upload`` uses)."""
+    ap = by_name("ardupilot" if kind == "arduplane" else "px4")
+    return differences(ap.normalise(sent), got, home_at_seq0=ap.home_at_seq0)
 
 
 def mismatch(a: Sequence[MissionItem], b: Sequence[MissionItem], *,
@@ -223,10 +207,9 @@ def trial(peer: LossyPeer, seed: int, n_items: int) -> PeerTrial:
     say = (lambda m: print(f"  [{time.monotonic() - t0:6.1f} s] {m}", file=sys.stderr,
                            flush=True)) if VERBOSE else None
     client = PymavlinkMissionClient(peer.conn, peer.sysid, progress=say)
-    compare = lambda a, b: COMPARE(a, b, home_at_seq0=peer.home_at_seq0)  # noqa: E731
+    autopilot = by_name("ardupilot" if peer.kind == "arduplane" else "px4")
     try:
-        first = upload_and_verify(client, sent, home_at_seq0=peer.home_at_seq0, attempts=3,
-                                  verify_with=compare, progress=say)
+        first = upload_and_verify(client, sent, autopilot=autopilot, attempts=3, progress=say)
         second = client.download()
     except MissionPlannerError as e:
         return PeerTrial(seed, False, time.monotonic() - t0, f"exit {e.exit_code}: {e}")
@@ -240,7 +223,7 @@ def trial(peer: LossyPeer, seed: int, n_items: int) -> PeerTrial:
     why = mismatch(first, second, home_at_seq0=h) or mismatch(first, clean, home_at_seq0=h)
     if why:
         return PeerTrial(seed, False, wall, f"downloads differ: {why}")
-    lines = compare(sent, clean)
+    lines = stored_differences(peer.kind, sent, clean)
     if lines:
         return PeerTrial(seed, False, wall, "FALSE SUCCESS: " + "; ".join(lines[:3]))
     return PeerTrial(seed, True, wall)
