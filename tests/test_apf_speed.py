@@ -10,7 +10,6 @@
 """
 from __future__ import annotations
 
-import importlib.util
 import math
 import subprocess
 import sys
@@ -18,7 +17,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from mission_planner import apf
 from mission_planner.apf import ApfParams

@@ -172,7 +172,7 @@ def _walled(tmp_path: Path) -> Path:
             "home = { lat = -35.36, lon = 149.16, alt_amsl_m = 584.0 }", "[mission]",
             "start_m = [1500, 2000, 800]", "goal_m = [9210, 16200, 1500]", "planning_buffer_m = 200"]
     for t in ring:
-        text += ["[[threats]]", f"kind = 'aaa'", f"name = '{t['name']}'", f"center_m = {t['center_m']}",
+        text += ["[[threats]]", "kind = 'aaa'", f"name = '{t['name']}'", f"center_m = {t['center_m']}",
                  "radius_m = 900", "height_m = 4800"]
     p = tmp_path / "walled.toml"
     p.write_text("\n".join(text))
