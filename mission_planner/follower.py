@@ -2,16 +2,16 @@
 
 Each tick (``rate_hz`` in the follower vehicle's *sim* time, default 10 Hz) it reads the leader's
 and its own telemetry (GLOBAL_POSITION_INT, ATTITUDE), runs the APF (``apf.follower_command``)
-and sends the commanded motion in the vehicle's profile:
+and sends the commanded motion the way the follower's autopilot family flies it (its
+``Autopilot.guidance`` strategy, chosen from the follower's HEARTBEAT or by ``profile``):
 
-* ``px4``: ``SET_POSITION_TARGET_GLOBAL_INT`` with position and velocity (type_mask 3520): the
-  position is where the commanded velocity takes the aircraft one tick ahead, the velocity the
-  feed-forward, so PX4's fixed-wing path mode (and our SITL) flies the APF's velocity. The
-  vehicle is put in OFFBOARD after setpoints have streamed for ``PRESTREAM_S``.
-* ``ardupilot``: ArduPlane takes only the altitude of that message, so COMMAND_INT
-  ``MAV_CMD_DO_REPOSITION`` to a lead point ahead along the commanded velocity (``LEAD_S``, at
-  least ``LEAD_MIN_M`` so that the plane does not start circling it) plus
-  ``MAV_CMD_GUIDED_CHANGE_SPEED`` when the commanded speed changes; the vehicle in GUIDED.
+* PX4: OFFBOARD, ``SET_POSITION_TARGET_GLOBAL_INT`` in path mode every tick (the direction) and
+  the trim airspeed parameter (the speed): PX4 fixed-wing ignores the velocity's magnitude;
+* ArduPilot: GUIDED, COMMAND_INT ``DO_REPOSITION`` to a lead point ahead along the commanded
+  velocity plus ``GUIDED_CHANGE_SPEED``: ArduPlane takes only the altitude of a position target.
+
+``--launch`` takes off the family's way (ArduPlane: TAKEOFF mode; PX4: NAV_TAKEOFF). Nothing is
+built on a vehicle's position before it has a 3D GPS fix and a home position.
 
 Leader-telemetry loss: no leader position for ``leader_timeout_s`` of the *follower's* clock
 (the leader's messages are stamped on arrival with it) -> the follower commands LOITER, says
@@ -36,8 +36,10 @@ from typing import IO
 import numpy as np
 
 from .apf import ApfParams, follower_command
+from .autopilots import NAMES as AUTOPILOT_NAMES
+from .autopilots import Guidance, by_name
 from .errors import InputError, LinkError, VehicleError
-from .frames import GeoPoint, LocalFrame, enu_to_ned
+from .frames import GeoPoint, LocalFrame
 from .mavlink.link import connect_pymavlink, wait_heartbeat
 from .mavlink.vehicle import Vehicle, mavlink
 from .scenario import AircraftLimits
@@ -45,11 +47,6 @@ from .world import World, nearest_threat_is_left
 
 __all__ = ["FollowerConfig", "Follower", "LOG_COLUMNS"]
 
-PRESTREAM_S = 1.0       # stream setpoints this long (sim s) before switching to OFFBOARD
-LEAD_S = 10.0           # ardupilot profile: reposition target this far ahead (sim s) ...
-LEAD_MIN_M = 1500.0     # ... but at least this far: ArduPlane circles a GUIDED target it is near
-ALT_LEAD_S = 5.0        # ... with the altitude the commanded climb reaches in this time
-SPEED_DEADBAND_MPS = 0.5
 LOITER_RADIUS_FACTOR = 1.3  # autopilot loiter radius ~ this x the minimum turn radius (SITL default)
 HOLD_MARGIN_M = 200.0       # a hold circle keeps this much clear of every threat surface
 
@@ -73,7 +70,7 @@ class FollowerConfig:
     follower_sysid: int | None = None
     peers: list[tuple[str, int | None]] = field(default_factory=list)   # other aircraft to keep clear of
     rate_hz: float = 10.0
-    profile: str = "px4"
+    profile: str = "auto"                               # autopilot family; auto: from the HEARTBEAT
     leader_timeout_s: float = 3.0
     speedup: float = 1.0                                # scales the few wall-clock guards
     world: World | None = None                          # threats (bare) and the ENU origin
@@ -88,8 +85,12 @@ class FollowerConfig:
     signing_key: bytes | None = None                    # MAVLink 2 signing on every link
 
     def __post_init__(self) -> None:
-        if self.profile not in ("px4", "ardupilot"):
-            raise InputError(f"unknown profile {self.profile!r} (px4 or ardupilot)", field="--profile")
+        if self.profile != "auto":
+            try:
+                by_name(self.profile)
+            except ValueError:
+                raise InputError(f"unknown profile {self.profile!r} (auto, {', '.join(AUTOPILOT_NAMES)})",
+                                 field="--profile") from None
         if not self.rate_hz > 0:
             raise InputError(f"must be > 0, got {self.rate_hz}", field="--rate")
         if not self.leader_timeout_s > 0:
@@ -110,9 +111,8 @@ class Follower:
         self._stop = False
         self._log: csv.writer | None = None
         self._log_file: IO[str] | None = None
-        self._last_speed = -1.0
-        self._offboard_at: float | None = None
         self._next_mode_try = 0.0
+        self.guidance: Guidance | None = None
         self._hold_at: np.ndarray | None = None
         self.frame: LocalFrame | None = None
         self.world: World | None = cfg.world.inflated(0.0) if cfg.world is not None else None
@@ -137,23 +137,25 @@ class Follower:
 
     def _request_streams(self, v: Vehicle) -> None:
         hz = max(self.cfg.rate_hz, 10.0)
-        for msg_id in (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_ATTITUDE):
-            v.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / hz), check=False,
+        for msg_id, rate in ((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, hz), (mavlink.MAVLINK_MSG_ID_ATTITUDE, hz),
+                             (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, 1.0), (mavlink.MAVLINK_MSG_ID_VFR_HUD, 2.0)):
+            v.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / rate), check=False,
                       timeout_sim_s=1.0, retries=2)
 
     def setup(self) -> None:
         cfg = self.cfg
         self.own = self._connect(cfg.follower_url, cfg.follower_sysid)
+        if cfg.profile != "auto":
+            self.own.autopilot = by_name(cfg.profile)
         self.leader = self._connect(cfg.leader_url, cfg.leader_sysid)
         self.peers = [self._connect(u, s) for u, s in cfg.peers]
         for v in [self.leader, *self.peers]:
             v.clock = self.own.clock       # stamp arrivals with the follower's sim clock
         for v in [self.own, self.leader, *self.peers]:
             self._request_streams(v)
-        self.own.wait_position()
-        self.leader.wait_position()
-        for p in self.peers:
-            p.wait_position()
+        # a real autopilot's position is garbage until its GPS/EKF is ready (~30 sim-s after boot)
+        for v in [self.own, self.leader, *self.peers]:
+            v.wait_valid_position()
         if self.world is not None:
             self.frame = self.world.frame
         else:
@@ -163,13 +165,17 @@ class Follower:
             self._log_file = open(cfg.log_path, "w", newline="")
             self._log = csv.writer(self._log_file)
             self._log.writerow(LOG_COLUMNS)
+        lim = cfg.limits
+        self.guidance = self.own.autopilot.guidance(self.own, self.frame, cfg.rate_hz,
+                                                    lambda: self._try_mode("offboard"))
+        self.guidance.start((lim.min_speed_mps, lim.cruise_mps, lim.max_speed_mps))
+        lo, hi = self.guidance.speed_limits
         self.say(f"connected follower sysid {self.own.sysid} ({self.own.flavour}) leader sysid "
-                 f"{self.leader.sysid} profile {cfg.profile}")
+                 f"{self.leader.sysid} profile {self.own.flavour}; airspeed {lo:g}..{hi:g} m/s")
 
     def launch(self) -> None:
         """Arm and take off to ``takeoff_alt_m`` above home, then hand over to the APF."""
         self.state = "launching"
-        self.own.arm()
         self.own.takeoff(self.cfg.takeoff_alt_m)
         self.say(f"launched, climbing to {self.cfg.takeoff_alt_m:g} m")
 
@@ -255,7 +261,6 @@ class Follower:
             return
         if self.state == "holding":
             self.state = "joining"
-            self._offboard_at = None
             self._hold_at = None
             self.say("leader telemetry back: rejoining")
         frame = self.frame
@@ -291,31 +296,10 @@ class Follower:
             return False
 
     def _in_control(self) -> bool:
-        return self.own.in_mode("offboard")
+        return self.guidance.in_control()
 
     def _send(self, now: float, p: np.ndarray, vel: np.ndarray) -> None:
-        own, frame = self.own, self.frame
-        if self.cfg.profile == "px4":
-            target = frame.to_geodetic(p + vel / self.cfg.rate_hz)
-            own.send_position_target(target, enu_to_ned(vel))
-            if not own.in_mode("offboard"):
-                if self._offboard_at is None:
-                    self._offboard_at = now + PRESTREAM_S
-                elif now >= self._offboard_at:
-                    self._try_mode("offboard")
-                    self._offboard_at = None
-        else:
-            if not own.in_mode("offboard") and now >= self._next_mode_try:
-                self._next_mode_try = now + 1.0
-                self._try_mode("offboard")        # GUIDED
-            vh = float(np.hypot(vel[0], vel[1]))
-            ahead = max(vh * LEAD_S, LEAD_MIN_M) / max(vh, 1e-6)
-            target = np.array([p[0] + vel[0] * ahead, p[1] + vel[1] * ahead, p[2] + vel[2] * ALT_LEAD_S])
-            own.reposition(frame.to_geodetic(target))
-            speed = float(np.linalg.norm(vel))
-            if abs(speed - self._last_speed) > SPEED_DEADBAND_MPS:
-                own.change_speed(speed)
-                self._last_speed = speed
+        self.guidance.send(now, p, vel)
 
     def _write_log(self, now: float, p, lp, cmd, others_p, v, lv, lead_az) -> None:
         f = cmd.forces
@@ -390,6 +374,11 @@ class Follower:
                 self.say("stopped: loitering")
         except Exception as err:  # the link may be gone; stopping must still succeed
             print(f"event stop: could not command loiter ({err})", file=self.out, flush=True)
+        try:
+            if self.guidance is not None:
+                self.guidance.release()
+        except Exception as err:
+            print(f"event stop: could not restore the vehicle's settings ({err})", file=self.out, flush=True)
         if self._log_file is not None:
             self._log_file.close()
             self._log_file = None

@@ -142,7 +142,9 @@ class Autopilot:
         elif mode in ("MANUAL", "CRUISE"):
             self._hold_heading, self._hold_alt = s.course, s.alt
         elif mode == "TAKEOFF":
-            self._begin_takeoff(self.params.takeoff_alt_m if self._takeoff_alt is None else self._takeoff_alt)
+            # TAKEOFF mode climbs to the takeoff-altitude parameter (TKOFF_ALT / MIS_TAKEOFF_ALT) as
+            # it is now, not to what an earlier takeoff command asked for
+            self._begin_takeoff(self.params.takeoff_alt_m)
         elif mode == "GUIDED" and prev != "GUIDED":
             self._loiter = _Loiter(s.n, s.e, s.alt)
         elif mode == "AUTO" and prev != "AUTO":
@@ -219,6 +221,16 @@ class Autopilot:
             self.setpoint.down = -alt
         self._loiter.alt = alt
         return ACCEPTED
+
+    def set_altitude_target(self, alt: float) -> None:
+        """The altitude of a SET_POSITION_TARGET_GLOBAL_INT in a flavour whose GUIDED takes only
+        that (ArduPlane): the DO_REPOSITION target (or the GUIDED circle) keeps its position; the
+        message is no keep-alive there."""
+        if self.setpoint is not None:
+            self.setpoint.down = -alt
+        self._loiter.alt = alt
+        if self.mode == "GUIDED":
+            self._cmd = None
 
     def set_setpoint(self, sp: Setpoint) -> None:
         """A streamed SET_POSITION_TARGET_*: kept as the guided target and as keep-alive."""
@@ -467,6 +479,8 @@ class Autopilot:
         if sp is None:
             return self._loiter_cmd(self._loiter)
         alt = -sp.down if sp.down is not None else self._loiter.alt
+        if self.flavour.offboard_flies_trim and sp.stream:
+            return self._offboard_trim_command(sp, alt)
         if sp.pos_ne is not None and sp.vel_ne is not None:
             age = self.t - sp.t_rx
             vd = sp.vel_d or 0.0
@@ -480,6 +494,28 @@ class Autopilot:
             return guidance.velocity_command(s, p, (sp.vel_ne[0], sp.vel_ne[1], vd))
         lo = self._loiter
         return guidance.loiter_command(s, p, (lo.n, lo.e), lo.radius, self.target_airspeed, alt, lo.clockwise)
+
+    def _offboard_trim_command(self, sp: Setpoint, alt: float) -> Command:
+        """PX4 fixed-wing OFFBOARD: at the trim airspeed (the cruise parameter) whatever the
+        setpoint's speed; position + velocity is path mode (the line through the position along
+        the velocity's direction), a position alone is flown to and circled, a velocity alone
+        gives a course."""
+        s, p = self.state, self.params
+        trim = p.cruise_mps
+        vel = sp.vel_ne if sp.vel_ne is not None and math.hypot(*sp.vel_ne) > 1e-3 else None
+        if sp.pos_ne is not None and vel is not None:
+            vh = math.hypot(*vel)
+            un, ue = vel[0] / vh, vel[1] / vh
+            a = (sp.pos_ne[0] - 1000.0 * un, sp.pos_ne[1] - 1000.0 * ue)
+            b = (sp.pos_ne[0] + 1e5 * un, sp.pos_ne[1] + 1e5 * ue)
+            return guidance.l1_leg_command(s, p, a, b, trim, alt)
+        if sp.pos_ne is not None:
+            return guidance.goto_command(s, p, (sp.pos_ne[0], sp.pos_ne[1], -alt), trim, sp.radius, sp.clockwise)
+        if vel is not None:
+            return guidance.course_command(s, p, math.atan2(vel[1], vel[0]), trim,
+                                           guidance.climb_for_altitude(s, p, alt))
+        lo = self._loiter
+        return guidance.loiter_command(s, p, (lo.n, lo.e), lo.radius, trim, alt, lo.clockwise)
 
     def _auto_command(self) -> Command:
         s, p, ctx = self.state, self.params, self._item

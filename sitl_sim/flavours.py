@@ -36,6 +36,11 @@ class Flavour:
     initial_ground_mode: str
     capabilities: int                      # AUTOPILOT_VERSION.capabilities
     flight_sw_version: int
+    # -- guided flight and takeoff, as measured on the real autopilots (docs/real-autopilots/guidance.md)
+    takeoff_command: bool = True           # serves a MAV_CMD_NAV_TAKEOFF *command* (ArduPlane: FAILED)
+    guided_target_alt_only: bool = False   # GUIDED takes only the altitude of SET_POSITION_TARGET_*
+    offboard_flies_trim: bool = False      # OFFBOARD flies the trim airspeed parameter: a setpoint's
+    #                                        velocity gives only a direction, DO_CHANGE_SPEED is void
     params: dict[str, str] = field(default_factory=dict)  # logical key -> this flavour's param name
     int_params: frozenset[str] = frozenset()               # logical keys that are integer params
 
@@ -93,6 +98,7 @@ PX4 = Flavour(
     initial_ground_mode="LOITER",
     capabilities=_CAPS | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
     flight_sw_version=(1 << 24) | (16 << 16) | (0 << 8) | 255,
+    offboard_flies_trim=True,
     params={"sysid": "MAV_SYS_ID", "speedup": "SIM_SPEEDUP", "fs_timeout": "COM_OF_LOSS_T",
             "mis_tko_land_req": "MIS_TKO_LAND_REQ", "acceptance_radius_m": "NAV_ACC_RAD",
             "loiter_radius_m": "NAV_LOITER_RAD", "cruise_mps": "FW_AIRSPD_TRIM",
@@ -120,6 +126,8 @@ ARDUPILOT = Flavour(
     capabilities=_CAPS | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
     | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY,
     flight_sw_version=(4 << 24) | (6 << 16) | (0 << 8) | 255,
+    takeoff_command=False,
+    guided_target_alt_only=True,
     params={"sysid": "SYSID_THISMAV", "speedup": "SIM_SPEEDUP", "fs_timeout": "GUID_TIMEOUT",
             "acceptance_radius_m": "WP_RADIUS", "loiter_radius_m": "WP_LOITER_RAD",
             "cruise_mps": "AIRSPEED_CRUISE", "min_speed_mps": "AIRSPEED_MIN", "max_speed_mps": "AIRSPEED_MAX",

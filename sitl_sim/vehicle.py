@@ -8,7 +8,7 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from .autopilot import ACCEPTED, DENIED, Autopilot, Setpoint
+from .autopilot import ACCEPTED, DENIED, FAILED, Autopilot, Setpoint
 from .endpoint import Endpoint
 from .flavours import Flavour, get_flavour
 from .geo import LocalFrame, offset_geodetic
@@ -371,6 +371,8 @@ class Vehicle:
                     result = DENIED
                 else:
                     result = ap.arm(ps[0] == 1.0, force=(ps[1] == _FORCE_DISARM))
+            elif cmd == C.MAV_CMD_NAV_TAKEOFF and not f.takeoff_command:
+                result = FAILED      # ArduPlane: only a QuadPlane serves it; planes use TAKEOFF mode
             elif cmd == C.MAV_CMD_NAV_TAKEOFF:
                 alt = None if f.unused(ps[6]) else self._alt_from(ps[6], frame, f.takeoff_alt_amsl)
                 result = ap.command_takeoff(alt)
@@ -488,6 +490,10 @@ class Vehicle:
         if use_alt and math.isfinite(m.alt):
             rel = m.coordinate_frame in _REL_FRAMES
             sp.down = -(m.alt if rel else m.alt - self.frame.alt0)
+        if self.flavour.guided_target_alt_only:
+            if sp.down is not None:
+                self.ap.set_altitude_target(-sp.down)
+            return
         self._finish_setpoint(sp, use_vel, use_vd, m.vx, m.vy, m.vz)
 
     def _on_sp_local(self, m, addr) -> None:

@@ -12,11 +12,11 @@ flavour table is the vehicle's side: the two tables check each other in the test
 """
 from __future__ import annotations
 
-from .base import Autopilot, ModeTarget
+from .base import Autopilot, Guidance, ModeTarget
 from .ardupilot import ArduPilot
 from .px4 import PX4
 
-__all__ = ["Autopilot", "ModeTarget", "ArduPilot", "PX4", "AUTOPILOTS", "NAMES",
+__all__ = ["Autopilot", "Guidance", "ModeTarget", "ArduPilot", "PX4", "AUTOPILOTS", "NAMES",
            "by_name", "for_autopilot_id", "for_heartbeat"]
 
 #: One instance per family; the first whose ``mav_autopilot`` matches wins, PX4 serves the rest.

@@ -1,13 +1,17 @@
 """The ``Autopilot`` base class: what a client needs to know of one autopilot family."""
 from __future__ import annotations
 
+import math
 from dataclasses import replace
-from typing import TYPE_CHECKING, ClassVar, Iterable, Sequence, Union
+from typing import TYPE_CHECKING, Callable, ClassVar, Iterable, Sequence, Union
+
+import numpy as np
 
 from ..mission import MissionItem
 
 if TYPE_CHECKING:
-    from ..frames import GeoPoint
+    from ..frames import GeoPoint, LocalFrame
+    from ..mavlink.vehicle import Vehicle
     from ..mission import FenceCircle, Mission
 
 #: A mode as the family numbers it: ArduPilot a custom mode number, PX4 (main, sub).
@@ -25,6 +29,8 @@ class Autopilot:
     modes: ClassVar[dict[str, ModeTarget]]  # client mode name -> the family's number(s)
     home_at_seq0: ClassVar[bool]            # mission item 0 is home (ArduPilot)
     unused_param: ClassVar[float]           # what this family's clients put in unused params
+    #: airspeed parameters (min, cruise/trim, max) the guidance clamps its speed command to
+    airspeed_params: ClassVar[tuple[str, str, str]]
 
     def __repr__(self) -> str:
         return f"<autopilot {self.name}>"
@@ -59,6 +65,22 @@ class Autopilot:
                 return name
         return None
 
+    # ------------------------------------------------------------------ takeoff
+    def takeoff(self, vehicle: "Vehicle", alt_rel_m: float, timeout_sim_s: float = 30.0) -> None:
+        """Get ``vehicle`` (a fixed wing on the ground) airborne, climbing to ``alt_rel_m`` above
+        home, the way this family supports it. Returns once the climb-out is commanded and the
+        vehicle is armed; the caller watches the altitude. VehicleError when refused."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ guidance
+    def guidance(self, vehicle: "Vehicle", frame: "LocalFrame", rate_hz: float,
+                 take_control: Callable[[], bool]) -> "Guidance":
+        """The strategy that turns a follower's commanded motion into messages for ``vehicle``.
+
+        ``take_control()`` asks for the guided mode (OFFBOARD / GUIDED) and reports a refusal;
+        the strategy decides when to call it."""
+        raise NotImplementedError
+
     # ------------------------------------------------------------------ mission layout
     def layout(self, mission: "Mission") -> list[MissionItem]:
         """The items to upload or write: seq 0..n-1 and exactly one current=1 (the first).
@@ -83,3 +105,43 @@ class Autopilot:
                 home = GeoPoint(h.lat, h.lon, h.z)
             items = items[1:]
         return Mission(tuple(items), home=home, cruise_mps=cruise_mps, fence=tuple(fence))
+
+
+class Guidance:
+    """How one follower's desired motion becomes setpoints for one autopilot family.
+
+    ``send`` is called once per follower tick with the follower's own position ``p`` (ENU m)
+    and the commanded ground velocity ``vel`` (ENU m/s). The speed is clamped to the vehicle's
+    own airspeed limits (read by ``start`` from ``Autopilot.airspeed_params``; the follower's
+    limits when the vehicle does not answer).
+    """
+
+    def __init__(self, autopilot: Autopilot, vehicle: "Vehicle", frame: "LocalFrame", rate_hz: float,
+                 take_control: Callable[[], bool]) -> None:
+        self.autopilot, self.vehicle, self.frame = autopilot, vehicle, frame
+        self.rate_hz = rate_hz
+        self.take_control = take_control
+        self.speed_limits: tuple[float, float] | None = None
+        self.cruise: float | None = None
+
+    def start(self, fallback: tuple[float, float, float]) -> None:
+        """Read the vehicle's (min, cruise, max) airspeed; ``fallback`` where it does not answer."""
+        got = [self.vehicle.get_param(n) for n in self.autopilot.airspeed_params]
+        lo, cr, hi = (g if g is not None and g > 0 else f for g, f in zip(got, fallback))
+        if hi < lo:
+            lo, hi = hi, lo
+        self.speed_limits, self.cruise = (lo, hi), min(max(cr, lo), hi)
+
+    def clamp_speed(self, speed: float) -> float:
+        lo, hi = self.speed_limits if self.speed_limits is not None else (0.0, math.inf)
+        return float(min(max(speed, lo), hi))
+
+    def send(self, now: float, p: np.ndarray, vel: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def in_control(self) -> bool:
+        """True while the vehicle flies our setpoints (its guided mode)."""
+        return self.vehicle.in_mode("offboard")
+
+    def release(self) -> None:
+        """Undo what ``send`` changed on the vehicle beyond the setpoints (best effort)."""

@@ -2,11 +2,22 @@
 from __future__ import annotations
 
 import math
-from typing import ClassVar
+from typing import TYPE_CHECKING, Callable, ClassVar
 
+import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from .base import Autopilot, ModeTarget
+from ..frames import enu_to_ned
+from .base import Autopilot, Guidance, ModeTarget
+
+if TYPE_CHECKING:
+    from ..frames import LocalFrame
+    from ..mavlink.vehicle import Vehicle
+
+PRESTREAM_S = 1.0          # stream setpoints this long (sim s) before asking for OFFBOARD
+TRIM_PARAM = "FW_AIRSPD_TRIM"
+TRIM_DEADBAND_MPS = 0.5
+TRIM_PERIOD_S = 1.0        # a new trim airspeed at most this often (sim s)
 
 
 class PX4(Autopilot):
@@ -18,6 +29,7 @@ class PX4(Autopilot):
         "mission": (4, 4), "offboard": (6, 0), "loiter": (4, 3), "rtl": (4, 5), "takeoff": (4, 2)}
     home_at_seq0: ClassVar[bool] = False
     unused_param: ClassVar[float] = math.nan
+    airspeed_params: ClassVar[tuple[str, str, str]] = ("FW_AIRSPD_MIN", TRIM_PARAM, "FW_AIRSPD_MAX")
 
     def set_mode_params(self, mode: str) -> tuple[float, float, float]:
         main, sub = self.mode_target(mode)  # type: ignore[misc]
@@ -30,3 +42,60 @@ class PX4(Autopilot):
         cm_main, cm_sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
         # sub 0: any sub mode of that main mode (OFFBOARD has none)
         return cm_main == main and (sub == 0 or cm_sub == sub)
+
+    # ------------------------------------------------------------------ takeoff
+    def takeoff(self, vehicle: "Vehicle", alt_rel_m: float, timeout_sim_s: float = 30.0) -> None:
+        """MAV_CMD_NAV_TAKEOFF (param7 AMSL: home + ``alt_rel_m``) puts PX4 in its takeoff mode,
+        then arm (retried while the preflight checks still refuse)."""
+        vehicle.command(mavlink.MAV_CMD_NAV_TAKEOFF,
+                        (-1, 0, 0, math.nan, math.nan, math.nan, vehicle.home_alt() + alt_rel_m))
+        vehicle.arm(retry_sim_s=timeout_sim_s)
+
+    # ------------------------------------------------------------------ guidance
+    def guidance(self, vehicle: "Vehicle", frame: "LocalFrame", rate_hz: float,
+                 take_control: Callable[[], bool]) -> Guidance:
+        return PX4Guidance(self, vehicle, frame, rate_hz, take_control)
+
+
+class PX4Guidance(Guidance):
+    """OFFBOARD: SET_POSITION_TARGET_GLOBAL_INT in path mode (position one tick ahead along the
+    commanded velocity, velocity = its direction), streamed every tick (the keep-alive), and the
+    speed through the trim-airspeed parameter.
+
+    PX4 fixed-wing in OFFBOARD flies its trim airspeed whatever the setpoint says: the velocity's
+    magnitude is ignored (only its direction is used) and DO_CHANGE_SPEED is cleared by the next
+    setpoint; a changed FW_AIRSPD_TRIM is flown at once (measured; docs/real-autopilots/guidance.md).
+    ``release`` puts the trim back.
+    """
+
+    def __init__(self, *a, **kw) -> None:
+        super().__init__(*a, **kw)
+        self._offboard_at: float | None = None
+        self._trim_sent: float | None = None
+        self._next_trim = -1e9
+        self._trim_before: float | None = None
+
+    def start(self, fallback: tuple[float, float, float]) -> None:
+        super().start(fallback)
+        self._trim_before = self.vehicle.get_param(TRIM_PARAM)
+
+    def send(self, now: float, p: np.ndarray, vel: np.ndarray) -> None:
+        own = self.vehicle
+        target = self.frame.to_geodetic(p + vel / self.rate_hz)
+        own.send_position_target(target, enu_to_ned(vel))
+        speed = self.clamp_speed(float(np.linalg.norm(vel)))
+        if now >= self._next_trim and (self._trim_sent is None or abs(speed - self._trim_sent) > TRIM_DEADBAND_MPS):
+            self._next_trim = now + TRIM_PERIOD_S
+            own.set_param(TRIM_PARAM, speed, confirm=False)
+            self._trim_sent = speed
+        if not own.in_mode("offboard"):
+            if self._offboard_at is None:
+                self._offboard_at = now + PRESTREAM_S
+            elif now >= self._offboard_at:
+                self.take_control()
+                self._offboard_at = None
+
+    def release(self) -> None:
+        if self._trim_before is not None and self._trim_sent is not None:
+            self.vehicle.set_param(TRIM_PARAM, self._trim_before, confirm=True)
+            self._trim_sent = None

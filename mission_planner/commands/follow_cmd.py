@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..autopilots import NAMES as AUTOPILOT_NAMES
 from ..errors import InputError
 
 __all__ = ["register", "parse_vector", "parse_peer"]
@@ -81,7 +82,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--index", type=int, default=0, help="which of the scenario's offsets (default 0)")
     p.add_argument("--scenario", metavar="FILE", help="threats, aircraft limits and offsets")
     p.add_argument("--rate", type=float, default=10.0, metavar="HZ", help="ticks per sim second (10)")
-    p.add_argument("--profile", choices=("px4", "ardupilot"), default="px4")
+    p.add_argument("--profile", choices=("auto", *AUTOPILOT_NAMES), default="auto",
+                   help="the follower's autopilot family (auto: from its HEARTBEAT)")
     p.add_argument("--peer", action="append", default=[], metavar="URL[#SYSID]",
                    help="another aircraft to keep separation from (repeatable)")
     p.add_argument("--leader-timeout", type=float, default=3.0, metavar="S",

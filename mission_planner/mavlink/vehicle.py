@@ -7,9 +7,8 @@ alone: PX4 at high speed-up was measured to drop ACKs while changing mode) and s
 Timeouts are given in *sim seconds* and waited as ``sim / speedup`` wall seconds: the caller
 states the speed-up it runs at (1 for a real aircraft), so nothing here assumes real time.
 
-The client-side mode table below is our knowledge of the two autopilot families (the same
-numbers MAVSDK and MAVProxy send); it is deliberately not shared with ``sitl_sim`` so that the
-simulator's table and ours check each other.
+What differs between autopilot families (mode numbers, takeoff, guidance) is asked of the
+vehicle's ``autopilots.Autopilot``, chosen from its HEARTBEAT (or given).
 """
 from __future__ import annotations
 
@@ -21,18 +20,13 @@ from typing import Callable
 import numpy as np
 from pymavlink import mavutil
 
+from ..autopilots import Autopilot, by_name, for_autopilot_id, for_heartbeat
 from ..errors import LinkError, VehicleError
 from ..frames import LocalFrame, ned_to_enu, ned_yaw_to_enu_azimuth
 
-__all__ = ["MODES", "Telemetry", "Vehicle", "flavour_of", "flavour_of_autopilot", "TYPE_MASK_POS_VEL", "TYPE_MASK_POS"]
+__all__ = ["Telemetry", "Vehicle", "flavour_of", "flavour_of_autopilot", "TYPE_MASK_POS_VEL", "TYPE_MASK_POS"]
 
 mavlink = mavutil.mavlink
-
-#: mode name -> PX4 (main, sub) / ArduPlane custom mode number
-MODES: dict[str, dict[str, tuple[int, int] | int]] = {
-    "px4": {"mission": (4, 4), "offboard": (6, 0), "loiter": (4, 3), "rtl": (4, 5), "takeoff": (4, 2)},
-    "ardupilot": {"mission": 10, "offboard": 15, "loiter": 12, "rtl": 11, "takeoff": 13},
-}
 
 # SET_POSITION_TARGET_GLOBAL_INT type_mask: ignore acceleration (bits 6-8), yaw (10), yaw rate (11);
 # position + velocity -> 0b110111000000 = 3520; position only additionally ignores velocity (3-5).
@@ -41,22 +35,13 @@ TYPE_MASK_POS = TYPE_MASK_POS_VEL | 0b0000_0000_0011_1000
 
 
 def flavour_of_autopilot(autopilot: int) -> str:
-    """HEARTBEAT.autopilot -> 'ardupilot' for MAV_AUTOPILOT_ARDUPILOTMEGA, else 'px4' (PX4 and
-    generic autopilots): the one place that decides mode numbers and mission layout."""
-    return "ardupilot" if autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA else "px4"
+    """HEARTBEAT.autopilot -> the name of its family ('ardupilot' | 'px4')."""
+    return for_autopilot_id(autopilot).name
 
 
 def flavour_of(heartbeat) -> str:
-    """The flavour of the autopilot that sent ``heartbeat``."""
-    return flavour_of_autopilot(heartbeat.autopilot)
-
-
-def _mode_matches(flavour: str, custom_mode: int, target: tuple[int, int] | int) -> bool:
-    if flavour == "px4":
-        main, sub = target  # type: ignore[misc]
-        cm_main, cm_sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-        return cm_main == main and (sub == 0 or cm_sub == sub)
-    return custom_mode == target
+    """The family name of the autopilot that sent ``heartbeat``."""
+    return for_heartbeat(heartbeat).name
 
 
 @dataclass
@@ -72,6 +57,10 @@ class Telemetry:
     time_boot_ms: int = 0                  # the vehicle's clock (sim time in a SITL)
     custom_mode: int = 0
     armed: bool = False
+    fix_type: int = 0                      # GPS_RAW_INT.fix_type (3 = 3D fix)
+    home: np.ndarray | None = None         # HOME_POSITION lat deg, lon deg, alt m (AMSL)
+    airspeed: float = 0.0                  # VFR_HUD
+    params: dict[str, float] = field(default_factory=dict)   # PARAM_VALUE by name (float value)
     mission_current: int = -1
     reached: list[int] = field(default_factory=list)
     statustext: list[str] = field(default_factory=list)
@@ -87,14 +76,19 @@ class Vehicle:
     """
 
     def __init__(self, conn, sysid: int, compid: int = 1, *, speedup: float = 1.0,
-                 flavour: str | None = None, on_message: Callable | None = None) -> None:
+                 autopilot: "Autopilot | str | None" = None, on_message: Callable | None = None) -> None:
         self.conn = conn
         self.sysid, self.compid = sysid, compid
         self.speedup = max(float(speedup), 1e-6)
-        self.flavour = flavour
+        self.autopilot: Autopilot | None = by_name(autopilot) if autopilot is not None else None
         self.tm = Telemetry()
         self.on_message = on_message
         self.clock: Callable[[], float] = lambda: self.tm.time_boot_ms / 1000.0
+
+    @property
+    def flavour(self) -> str | None:
+        """The autopilot family's name (None before the first HEARTBEAT)."""
+        return self.autopilot.name if self.autopilot is not None else None
 
     # ------------------------------------------------------------------ receiving
     def handle(self, msg) -> None:
@@ -114,12 +108,20 @@ class Vehicle:
             tm.roll, tm.pitch, tm.yaw = msg.roll, msg.pitch, msg.yaw
             tm.time_boot_ms = max(tm.time_boot_ms, msg.time_boot_ms)
         elif t == "HEARTBEAT":
-            if msg.get_srcComponent() != self.compid and self.flavour is not None:
+            if msg.get_srcComponent() != self.compid and self.autopilot is not None:
                 return
-            if self.flavour is None:
-                self.flavour = flavour_of(msg)
+            if self.autopilot is None:
+                self.autopilot = for_heartbeat(msg)
             tm.custom_mode = msg.custom_mode
             tm.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        elif t == "GPS_RAW_INT":
+            tm.fix_type = msg.fix_type
+        elif t == "HOME_POSITION":
+            tm.home = np.array([msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3])
+        elif t == "VFR_HUD":
+            tm.airspeed = float(msg.airspeed)
+        elif t == "PARAM_VALUE":
+            tm.params[msg.param_id] = float(msg.param_value)
         elif t == "MISSION_CURRENT":
             tm.mission_current = msg.seq
         elif t == "MISSION_ITEM_REACHED":
@@ -164,9 +166,25 @@ class Vehicle:
             self.pump(min(0.02, wall_timeout))
 
     def wait_position(self, timeout_sim_s: float = 30.0) -> None:
-        """Wait for the first GLOBAL_POSITION_INT (and the heartbeat that tells the flavour)."""
-        self.wait(lambda: self.tm.lla is not None and self.flavour is not None, timeout_sim_s,
+        """Wait for the first GLOBAL_POSITION_INT (and the heartbeat that tells the family)."""
+        self.wait(lambda: self.tm.lla is not None and self.autopilot is not None, timeout_sim_s,
                   "HEARTBEAT and GLOBAL_POSITION_INT")
+
+    def position_valid(self) -> bool:
+        """A 3D GPS fix, a home position and a position report: before that a real autopilot's
+        GLOBAL_POSITION_INT is not to be built on (real ArduPlane reads 0,0 until then)."""
+        tm = self.tm
+        return tm.lla is not None and tm.fix_type >= 3 and tm.home is not None \
+            and self.autopilot is not None and (tm.lla[0], tm.lla[1]) != (0.0, 0.0)
+
+    def wait_valid_position(self, timeout_sim_s: float = 120.0) -> None:
+        """Wait for ``position_valid`` (asks for GPS_RAW_INT and HOME_POSITION meanwhile)."""
+        def poke() -> None:
+            for msg_id in (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, mavlink.MAVLINK_MSG_ID_HOME_POSITION):
+                self.conn.mav.command_long_send(self.sysid, self.compid, mavlink.MAV_CMD_REQUEST_MESSAGE,
+                                                0, msg_id, 0, 0, 0, 0, 0, 0)
+        self.wait(self.position_valid, timeout_sim_s, "a 3D GPS fix and a home position",
+                  poke=poke, poke_every_sim_s=2.0)
 
     # ------------------------------------------------------------------ state in ENU
     def position_enu(self, frame: LocalFrame) -> np.ndarray:
@@ -218,42 +236,76 @@ class Vehicle:
             self.on_message = previous
         result = acks[0]
         if check and result != mavlink.MAV_RESULT_ACCEPTED:
-            raise VehicleError(f"vehicle {self.sysid} refused {_cmd_name(command)}: "
-                               f"{mavlink.enums['MAV_RESULT'][result].name if result in mavlink.enums['MAV_RESULT'] else result}")
+            raise VehicleError(f"vehicle {self.sysid} refused {_cmd_name(command)}: {_result_name(result)}")
         return result
 
+    def _need_autopilot(self, timeout_sim_s: float) -> Autopilot:
+        if self.autopilot is None:
+            self.wait(lambda: self.autopilot is not None, timeout_sim_s, "HEARTBEAT")
+        return self.autopilot  # type: ignore[return-value]
+
     def set_mode(self, name: str, timeout_sim_s: float = 10.0) -> None:
-        """Switch to ``name`` ('mission', 'offboard', 'loiter', 'rtl') and confirm by HEARTBEAT."""
-        if self.flavour is None:
-            self.wait(lambda: self.flavour is not None, timeout_sim_s, "HEARTBEAT")
-        target = MODES[self.flavour][name]
-        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if self.flavour == "px4":
-            main, sub = target  # type: ignore[misc]
-            params = (base, main, sub)
-        else:
-            params = (base, target, 0)
-        self.command(mavlink.MAV_CMD_DO_SET_MODE, params, check=False, timeout_sim_s=2.0)
-        self.wait(lambda: _mode_matches(self.flavour, self.tm.custom_mode, target), timeout_sim_s,
+        """Switch to ``name`` ('mission', 'offboard', 'loiter', 'rtl', 'takeoff') and confirm by
+        HEARTBEAT (the family's own numbers)."""
+        ap = self._need_autopilot(timeout_sim_s)
+        self.command(mavlink.MAV_CMD_DO_SET_MODE, ap.set_mode_params(name), check=False, timeout_sim_s=2.0)
+        self.wait(lambda: ap.in_mode(self.tm.custom_mode, name), timeout_sim_s,
                   f"mode {name} in HEARTBEAT", error=VehicleError)
 
     def in_mode(self, name: str) -> bool:
-        return self.flavour is not None and _mode_matches(self.flavour, self.tm.custom_mode,
-                                                          MODES[self.flavour][name])
+        return self.autopilot is not None and self.autopilot.in_mode(self.tm.custom_mode, name)
 
-    def arm(self, timeout_sim_s: float = 10.0) -> None:
-        """Arm and confirm by HEARTBEAT."""
-        self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1,))
+    def arm(self, timeout_sim_s: float = 10.0, retry_sim_s: float = 0.0) -> None:
+        """Arm and confirm by HEARTBEAT; a refusal is retried every sim second for ``retry_sim_s``
+        (a real autopilot refuses while its preflight checks settle)."""
+        start = self.clock()
+        while True:
+            result = self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1,), check=False)
+            if result == mavlink.MAV_RESULT_ACCEPTED:
+                break
+            if self.clock() - start >= retry_sim_s:
+                raise VehicleError(f"vehicle {self.sysid} refused arming: {_result_name(result)}"
+                                   + (f" ({self.tm.statustext[-1]})" if self.tm.statustext else ""))
+            t = self.clock()
+            self.wait(lambda: self.clock() - t >= 1.0, 5.0, "a sim second")
         self.wait(lambda: self.tm.armed, timeout_sim_s, "armed in HEARTBEAT", error=VehicleError)
+
+    # ------------------------------------------------------------------ parameters
+    def get_param(self, name: str, timeout_sim_s: float = 3.0) -> float | None:
+        """A parameter's value as the vehicle reports it (float), None if it does not answer."""
+        self.tm.params.pop(name, None)
+        try:
+            self.wait(lambda: name in self.tm.params, timeout_sim_s, f"PARAM_VALUE {name}",
+                      poke=lambda: self.conn.mav.param_request_read_send(self.sysid, self.compid,
+                                                                          name.encode(), -1),
+                      poke_every_sim_s=1.0)
+        except LinkError:
+            return None
+        return self.tm.params[name]
+
+    def set_param(self, name: str, value: float, *, confirm: bool = True, timeout_sim_s: float = 3.0) -> None:
+        """PARAM_SET of a float parameter; with ``confirm`` wait for the PARAM_VALUE echo
+        (VehicleError when it does not come or holds another value)."""
+        def send() -> None:
+            self.conn.mav.param_set_send(self.sysid, self.compid, name.encode(), float(value),
+                                         mavlink.MAV_PARAM_TYPE_REAL32)
+        if not confirm:
+            send()
+            return
+        self.tm.params.pop(name, None)
+        self.wait(lambda: name in self.tm.params, timeout_sim_s, f"PARAM_VALUE {name}", error=VehicleError,
+                  poke=send, poke_every_sim_s=1.0)
+        got = self.tm.params[name]
+        if abs(got - value) > 1e-3 * max(1.0, abs(value)) and abs(round(value) - got) > 1e-6:
+            raise VehicleError(f"vehicle {self.sysid} holds {name} = {got:g} after setting {value:g}")
 
     def home_alt(self) -> float:
         """Home altitude AMSL (m), from GLOBAL_POSITION_INT's alt - relative_alt."""
         return float(self.tm.lla[2] - self.tm.relative_alt) if self.tm.lla is not None else 0.0
 
     def takeoff(self, alt_rel_m: float) -> None:
-        """MAV_CMD_NAV_TAKEOFF to ``alt_rel_m`` above home (PX4 reads param7 as AMSL, ArduPilot as relative)."""
-        alt = self.home_alt() + alt_rel_m if self.flavour == "px4" else alt_rel_m
-        self.command(mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, math.nan, math.nan, math.nan, alt))
+        """Arm and climb out to ``alt_rel_m`` above home, the way the vehicle's family does it."""
+        self._need_autopilot(10.0).takeoff(self, alt_rel_m)
 
     def start_mission(self) -> None:
         """AUTO / MISSION mode, then MISSION_START (ArduPilot needs it; PX4 accepts it)."""
@@ -296,6 +348,11 @@ class Vehicle:
         self.conn.mav.command_int_send(self.sysid, self.compid, mavlink.MAV_FRAME_GLOBAL_INT,
                                        mavlink.MAV_CMD_GUIDED_CHANGE_SPEED, 0, 0,
                                        float(mavlink.SPEED_TYPE_AIRSPEED), float(airspeed), 0.0, 0.0, 0, 0, 0.0)
+
+
+def _result_name(result: int) -> str:
+    e = mavlink.enums["MAV_RESULT"].get(result)
+    return e.name if e is not None else str(result)
 
 
 def _cmd_name(command: int) -> str:

@@ -196,15 +196,29 @@ def test_commands_acks_and_capabilities(make_sim, link_to, flavour):
 
 @pytest.mark.parametrize("flavour", FLAVOURS)
 def test_takeoff_command_then_loiter(make_sim, link_to, flavour):
+    """PX4 serves a NAV_TAKEOFF command; a fixed-wing ArduPlane answers it FAILED (only QuadPlanes
+    serve it, as measured on the real one) and takes off in TAKEOFF mode to TKOFF_ALT once armed."""
     sim = make_sim([VehicleConfig(flavour=flavour, home=HOME)], lockstep=True)
     link = link_to(sim)
-    assert link.command(C.MAV_CMD_NAV_TAKEOFF, *[0.0] * 6, 80.0) == C.MAV_RESULT_DENIED   # disarmed
-    assert link.arm() == C.MAV_RESULT_ACCEPTED
-    alt = 80.0 + (HOME[2] if flavour == "px4" else 0.0)     # PX4 takes AMSL, ArduPilot relative
-    assert link.command(C.MAV_CMD_NAV_TAKEOFF, *[0.0] * 6, alt) == C.MAV_RESULT_ACCEPTED
-    loiter = sim.vehicles[0].flavour.custom_modes["LOITER"]
+    v = sim.vehicles[0]
+    if flavour == "px4":
+        assert link.command(C.MAV_CMD_NAV_TAKEOFF, *[0.0] * 6, 80.0) == C.MAV_RESULT_DENIED   # disarmed
+        assert link.arm() == C.MAV_RESULT_ACCEPTED
+        # PX4 takes AMSL
+        assert link.command(C.MAV_CMD_NAV_TAKEOFF, *[0.0] * 6, 80.0 + HOME[2]) == C.MAV_RESULT_ACCEPTED
+        end_mode = "LOITER"
+    else:
+        assert link.command(C.MAV_CMD_NAV_TAKEOFF, *[0.0] * 6, 80.0) == C.MAV_RESULT_FAILED
+        assert link.arm() == C.MAV_RESULT_ACCEPTED
+        assert link.command(C.MAV_CMD_NAV_TAKEOFF, *[0.0] * 6, 80.0) == C.MAV_RESULT_FAILED   # armed too
+        assert v.on_ground
+        link.mav.param_set_send(1, 1, b"TKOFF_ALT", 80.0, C.MAV_PARAM_TYPE_REAL32)
+        link.wait("PARAM_VALUE", lambda m: m.param_id == "TKOFF_ALT" and m.param_value == 80.0)
+        assert link.set_mode("TAKEOFF") == C.MAV_RESULT_ACCEPTED
+        end_mode = "LOITER"
+    loiter = v.flavour.custom_modes[end_mode]
     link.wait("HEARTBEAT", lambda m: m.custom_mode == loiter, sim_timeout=60.0)
-    assert abs(sim.vehicles[0].state.alt - 80.0) < 3.0 and not sim.vehicles[0].on_ground
+    assert abs(v.state.alt - 80.0) < 3.0 and not v.on_ground
 
 
 @pytest.mark.parametrize("flavour", FLAVOURS)
@@ -237,13 +251,29 @@ def test_guided_setpoints_and_failsafe(make_sim, link_to, flavour):
     send_setpoint()
     link.run_for(0.1)
     assert link.set_mode("GUIDED") == C.MAV_RESULT_ACCEPTED
+    n0, e0, _ = v.position_ned
     for _ in range(1500):                  # 150 s at 10 Hz
         send_setpoint()
         link.run_for(0.1)
     n, e = target(sim.sim_time)
     pn, pe, pd = v.position_ned
-    assert math.hypot(pn - n, pe - e) < 30.0 and abs(-pd - 180.0) < 3.0
-    assert v.mode == "GUIDED"
+    assert abs(-pd - 180.0) < 3.0 and v.mode == "GUIDED"
+    if flavour == "ardupilot":
+        # ArduPlane takes only the altitude: it circles where GUIDED began, no keep-alive needed
+        assert math.hypot(pn - n0, pe - e0) < 2.5 * v.ap.params.loiter_radius
+        link.run_for(10.0)
+        assert v.mode == "GUIDED"
+        return
+    # PX4 path mode: on the line through the target along its velocity, at the trim airspeed
+    # (not the 55 m/s sent) -- ahead of the target by now
+    assert abs(pn - start[0]) < 30.0 and pe > e + 300.0
+    assert abs(v.state.airspeed - v.ap.params.cruise_mps) < 1.0
+    # the trim parameter is the speed channel, flown at once in OFFBOARD
+    link.mav.param_set_send(1, 1, b"FW_AIRSPD_TRIM", 55.0, C.MAV_PARAM_TYPE_REAL32)
+    for _ in range(200):
+        send_setpoint()
+        link.run_for(0.1)
+    assert abs(v.state.airspeed - 55.0) < 0.5 and abs(v.position_ned[0] - start[0]) < 30.0
     # stop streaming: failsafe to loiter after the timeout, reported in STATUSTEXT
     link.wait("STATUSTEXT", lambda m: "Failsafe" in m.text, sim_timeout=5.0)
     assert 3.0 <= sim.sim_time - sent[-1] <= 3.2 and v.mode == "LOITER"
@@ -263,7 +293,11 @@ def test_local_ned_velocity_setpoint(make_sim, link_to, flavour):
             assert link.set_mode("GUIDED") == C.MAV_RESULT_ACCEPTED
         link.run_for(0.1)
     vn, ve, vd = v.state.velocity_ned
-    assert abs(vn + 50.0) < 1.0 and abs(ve - 20.0) < 1.0 and abs(vd + 2.0) < 0.3
+    if v.flavour.offboard_flies_trim:     # PX4 fixed wing: the direction, at the trim airspeed
+        assert abs(math.atan2(ve, vn) - math.atan2(20.0, -50.0)) < 0.02
+        assert abs(math.hypot(vn, ve) - v.ap.params.cruise_mps) < 1.0
+    else:
+        assert abs(vn + 50.0) < 1.0 and abs(ve - 20.0) < 1.0 and abs(vd + 2.0) < 0.3
 
 
 @pytest.mark.parametrize("flavour", FLAVOURS)
