@@ -139,8 +139,19 @@ class Follower:
         hz = max(self.cfg.rate_hz, 10.0)
         for msg_id, rate in ((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, hz), (mavlink.MAVLINK_MSG_ID_ATTITUDE, hz),
                              (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, 1.0), (mavlink.MAVLINK_MSG_ID_VFR_HUD, 2.0)):
-            v.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / rate), check=False,
-                      timeout_sim_s=1.0, retries=2)
+            try:
+                v.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / rate), check=False,
+                          timeout_sim_s=1.0, retries=2)
+            except LinkError:
+                # a link that only carries telemetry (e.g. a GCS feed) may never answer: its
+                # default streams are used; a silent vehicle is caught by the position wait
+                self.say(f"vehicle {v.sysid}: no answer to a stream request; using its default streams")
+                break
+        # PX4 streams these at up to 50 Hz of sim time on its API link (500 Hz wall at a 10x
+        # speed-up): unused here, and parsing them delays what is (per-link setting, no ACK awaited)
+        for msg_id in _UNUSED_FLOODS:
+            v.conn.mav.command_long_send(v.sysid, v.compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                         msg_id, -1, 0, 0, 0, 0, 0)
 
     def setup(self) -> None:
         cfg = self.cfg
@@ -384,6 +395,9 @@ class Follower:
             self._log_file = None
 
 
+_UNUSED_FLOODS = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
+                  mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+                  mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT)
 _EMPTY_WORLD = World((1e9, 1e9, 1e9), (), GeoPoint(0.0, 0.0, 0.0))
 
 

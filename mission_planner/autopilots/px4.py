@@ -17,7 +17,11 @@ if TYPE_CHECKING:
 PRESTREAM_S = 1.0          # stream setpoints this long (sim s) before asking for OFFBOARD
 TRIM_PARAM = "FW_AIRSPD_TRIM"
 TRIM_DEADBAND_MPS = 0.5
-TRIM_PERIOD_S = 1.0        # a new trim airspeed at most this often (sim s)
+TRIM_PERIOD_S = 0.5        # a new trim airspeed at most this often (sim s)
+#: the setpoint's altitude is where the commanded climb gets in this time: fixed-wing PX4 flies
+#: a path-mode setpoint's altitude through its altitude controller (TECS, time constant
+#: FW_T_ALT_TC, 5 s by default), not the velocity's vertical part
+ALT_LEAD_S = 4.0
 
 
 class PX4(Autopilot):
@@ -59,8 +63,9 @@ class PX4(Autopilot):
 
 class PX4Guidance(Guidance):
     """OFFBOARD: SET_POSITION_TARGET_GLOBAL_INT in path mode (position one tick ahead along the
-    commanded velocity, velocity = its direction), streamed every tick (the keep-alive), and the
-    speed through the trim-airspeed parameter.
+    commanded velocity, its altitude ``ALT_LEAD_S`` ahead; velocity = the commanded one, of
+    which PX4 uses the direction), streamed every tick (the keep-alive), and the speed through
+    the trim-airspeed parameter.
 
     PX4 fixed-wing in OFFBOARD flies its trim airspeed whatever the setpoint says: the velocity's
     magnitude is ignored (only its direction is used) and DO_CHANGE_SPEED is cleared by the next
@@ -81,7 +86,9 @@ class PX4Guidance(Guidance):
 
     def send(self, now: float, p: np.ndarray, vel: np.ndarray) -> None:
         own = self.vehicle
-        target = self.frame.to_geodetic(p + vel / self.rate_hz)
+        ahead = p + vel / self.rate_hz
+        ahead[2] = p[2] + vel[2] * ALT_LEAD_S
+        target = self.frame.to_geodetic(ahead)
         own.send_position_target(target, enu_to_ned(vel))
         speed = self.clamp_speed(float(np.linalg.norm(vel)))
         if now >= self._next_trim and (self._trim_sent is None or abs(speed - self._trim_sent) > TRIM_DEADBAND_MPS):

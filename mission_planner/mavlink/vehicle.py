@@ -134,7 +134,8 @@ class Vehicle:
             self.on_message(msg)
 
     def pump(self, timeout_s: float = 0.0) -> int:
-        """Handle every message waiting (or arriving within ``timeout_s`` wall seconds)."""
+        """Handle the messages waiting (or arriving within ``timeout_s`` wall seconds); under a
+        flood it returns after ``timeout_s`` with messages still waiting."""
         n = 0
         deadline = time.monotonic() + timeout_s
         while True:
@@ -143,6 +144,10 @@ class Vehicle:
                 n += 1
                 if msg.get_type() != "BAD_DATA":
                     self.handle(msg)
+                # a real autopilot at a speed-up streams thousands of messages a wall second:
+                # return now and then so that a caller's predicate is checked under a flood
+                if n % 200 == 0 and time.monotonic() >= deadline:
+                    return n
                 continue
             left = deadline - time.monotonic()
             if left <= 0:
@@ -152,17 +157,29 @@ class Vehicle:
     def wait(self, predicate: Callable[[], bool], timeout_sim_s: float, what: str,
              error: type[Exception] = LinkError, poke: Callable[[], None] | None = None,
              poke_every_sim_s: float = 1.0) -> None:
-        """Pump until ``predicate()``; ``poke()`` is re-sent every ``poke_every_sim_s``."""
+        """Pump until ``predicate()``; ``poke()`` is re-sent every ``poke_every_sim_s``.
+
+        The timeout is in sim time by ``clock`` (the vehicle's own clock unless set) and at least
+        the nominal ``timeout_sim_s / speedup`` wall seconds: a real autopilot's speed-up is less
+        than nominal on a loaded machine, and buffered telemetry runs the clock ahead. A silent
+        link stops that clock, so a wall-clock guard of twice the nominal time (+0.5 s) ends the
+        wait as well.
+        """
         start = time.monotonic()
-        wall_timeout = timeout_sim_s / self.speedup
-        next_poke = start
+        sim0 = self.clock()
+        nominal = timeout_sim_s / self.speedup
+        wall_timeout = 2.0 * nominal + 0.5
+        next_poke, next_poke_sim = start, sim0
         while not predicate():
-            now = time.monotonic()
-            if now - start > wall_timeout:
+            now, sim = time.monotonic(), self.clock()
+            # both clocks: a backlog of buffered telemetry advances the vehicle's clock faster
+            # than time passes, a vehicle slower than its nominal speed-up the other way
+            if (sim - sim0 > timeout_sim_s and now - start > nominal) or now - start > wall_timeout:
                 raise error(f"vehicle {self.sysid}: timed out after {timeout_sim_s:g} sim-s waiting for {what}")
-            if poke is not None and now >= next_poke:
+            if poke is not None and (now >= next_poke or sim >= next_poke_sim):
                 poke()
-                next_poke = now + poke_every_sim_s / self.speedup
+                next_poke = now + 2.0 * poke_every_sim_s / self.speedup
+                next_poke_sim = sim + poke_every_sim_s
             self.pump(min(0.02, wall_timeout))
 
     def wait_position(self, timeout_sim_s: float = 30.0) -> None:
