@@ -165,6 +165,10 @@ class Vehicle:
         link stops that clock, so a wall-clock guard of twice the nominal time (+0.5 s) ends the
         wait as well.
         """
+        # telemetry buffered while nobody read this link first: it is older than the wait
+        drain_until = time.monotonic() + 0.5
+        while self.pump() >= 200 and time.monotonic() < drain_until:
+            pass
         start = time.monotonic()
         sim0 = self.clock()
         nominal = timeout_sim_s / self.speedup

@@ -45,6 +45,7 @@ SPEEDUPS = {"arduplane": 10.0, "px4": 5.0}
 WINDOW_S = 120.0
 OFFSET = (80.0, -80.0, 0.0)          # right, behind, level: the follower takes off to 100 m
 TAKEOFF_ALT = 100.0
+OBSERVER_SYSTEM_ID = 246
 #: the real aircraft's airspeeds (ArduPlane plane.parm: AIRSPEED_MIN 10, CRUISE 22, MAX 30;
 #: PX4 SIH airplane: FW_AIRSPD_MIN 10, TRIM 15, MAX 20), with margin to the stall
 AIRCRAFT = {"arduplane": (20.0, 14.0, 28.0), "px4": (15.0, 11.0, 19.0)}
@@ -111,7 +112,9 @@ def _observer(url: str, sysid: int, speedup: float) -> Vehicle:
     deadline = time.monotonic() + 60.0
     while True:
         try:
-            conn = connect_pymavlink(url)
+            # not the follower process's system id: PX4 routes a COMMAND_ACK to the link where it
+            # last saw the commanding system, so two clients with one id lose each other's ACKs
+            conn = connect_pymavlink(url, source_system=OBSERVER_SYSTEM_ID)
             break
         except LinkError:           # a TCP server that is not listening yet
             if time.monotonic() > deadline:
@@ -190,7 +193,12 @@ def fly_formation(kind: str, workdir: Path, start) -> dict:
     try:
         foll = _observer(watch_foll_url, foll_sys, speedup)
         foll.clock = lead.clock
-        lead.wait_valid_position(120.0)
+        for v, sitl in ((lead, lead_sitl), (foll, foll_sitl)):
+            try:
+                v.wait_valid_position(120.0)
+            except LinkError as e:
+                raise AssertionError(f"{e}: fix {v.tm.fix_type}, home {v.tm.home}, position {v.tm.lla}, "
+                                     f"clock {v.clock():.1f}\n{sitl.log_tail()}") from None
         plan = plan_path(sc, "improved", seed=1, iterations=3000)
         mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True)
         items = lead.autopilot.layout(mission)
