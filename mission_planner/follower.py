@@ -179,6 +179,7 @@ class Follower:
         lim = cfg.limits
         self.guidance = self.own.autopilot.guidance(self.own, self.frame, cfg.rate_hz,
                                                     lambda: self._try_mode("offboard"))
+        self.guidance.report = self.say
         self.guidance.start((lim.min_speed_mps, lim.cruise_mps, lim.max_speed_mps))
         lo, hi = self.guidance.speed_limits
         self.say(f"connected follower sysid {self.own.sysid} ({self.own.flavour}) leader sysid "

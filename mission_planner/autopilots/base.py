@@ -121,6 +121,7 @@ class Guidance:
         self.autopilot, self.vehicle, self.frame = autopilot, vehicle, frame
         self.rate_hz = rate_hz
         self.take_control = take_control
+        self.report: Callable[[str], None] | None = None    # the follower's event lines
         self.speed_limits: tuple[float, float] | None = None
         self.cruise: float | None = None
 

@@ -15,6 +15,7 @@ if TYPE_CHECKING:
     from ..mavlink.vehicle import Vehicle
 
 PRESTREAM_S = 1.0          # stream setpoints this long (sim s) before asking for OFFBOARD
+OFFBOARD_RETRY_S = 2.0     # ask again this often while the HEARTBEAT does not show it
 TRIM_PARAM = "FW_AIRSPD_TRIM"
 TRIM_DEADBAND_MPS = 0.5
 TRIM_PERIOD_S = 0.5        # a new trim airspeed at most this often (sim s)
@@ -79,6 +80,7 @@ class PX4Guidance(Guidance):
         self._trim_sent: float | None = None
         self._next_trim = -1e9
         self._trim_before: float | None = None
+        self._mode_tries = 0
 
     def start(self, fallback: tuple[float, float, float]) -> None:
         super().start(fallback)
@@ -95,12 +97,20 @@ class PX4Guidance(Guidance):
             self._next_trim = now + TRIM_PERIOD_S
             own.set_param(TRIM_PARAM, speed, confirm=False)
             self._trim_sent = speed
-        if not own.in_mode("offboard"):
-            if self._offboard_at is None:
-                self._offboard_at = now + PRESTREAM_S
-            elif now >= self._offboard_at:
-                self.take_control()
-                self._offboard_at = None
+        if own.in_mode("offboard"):
+            self._offboard_at = None
+            self._mode_tries = 0
+        elif self._offboard_at is None:
+            self._offboard_at = now + PRESTREAM_S
+        elif now >= self._offboard_at:
+            # fire and forget, confirmed from the HEARTBEAT on later ticks: a blocking wait
+            # would starve the setpoint stream that OFFBOARD needs ("Switching to Offboard is
+            # currently not available" on the real PX4)
+            own.request_mode("offboard")
+            self._mode_tries += 1
+            if self._mode_tries % 5 == 0 and self.report is not None:
+                self.report(f"OFFBOARD not entered after {self._mode_tries} requests; still streaming")
+            self._offboard_at = now + OFFBOARD_RETRY_S
 
     def release(self) -> None:
         if self._trim_before is not None and self._trim_sent is not None:

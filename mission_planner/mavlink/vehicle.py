@@ -33,6 +33,9 @@ mavlink = mavutil.mavlink
 TYPE_MASK_POS_VEL = 0b0000_1101_1100_0000
 TYPE_MASK_POS = TYPE_MASK_POS_VEL | 0b0000_0000_0011_1000
 
+#: ``pump`` drains what is waiting, but under a flood returns this long (wall s) past its deadline
+FLOOD_SLICE_S = 0.2
+
 
 def flavour_of_autopilot(autopilot: int) -> str:
     """HEARTBEAT.autopilot -> the name of its family ('ardupilot' | 'px4')."""
@@ -146,7 +149,7 @@ class Vehicle:
                     self.handle(msg)
                 # a real autopilot at a speed-up streams thousands of messages a wall second:
                 # return now and then so that a caller's predicate is checked under a flood
-                if n % 200 == 0 and time.monotonic() >= deadline:
+                if n % 200 == 0 and time.monotonic() >= deadline + FLOOD_SLICE_S:
                     return n
                 continue
             left = deadline - time.monotonic()
@@ -272,6 +275,15 @@ class Vehicle:
         self.command(mavlink.MAV_CMD_DO_SET_MODE, ap.set_mode_params(name), check=False, timeout_sim_s=2.0)
         self.wait(lambda: ap.in_mode(self.tm.custom_mode, name), timeout_sim_s,
                   f"mode {name} in HEARTBEAT", error=VehicleError)
+
+    def request_mode(self, name: str) -> None:
+        """DO_SET_MODE for ``name`` without waiting for anything: the caller watches ``in_mode``
+        (PX4 leaves OFFBOARD again if a wait interrupts the setpoint stream)."""
+        ap = self.autopilot
+        if ap is None:
+            return
+        self.conn.mav.command_long_send(self.sysid, self.compid, mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                        *ap.set_mode_params(name), 0, 0, 0, 0)
 
     def in_mode(self, name: str) -> bool:
         return self.autopilot is not None and self.autopilot.in_mode(self.tm.custom_mode, name)
