@@ -50,11 +50,12 @@ class PX4(Autopilot):
 
     # ------------------------------------------------------------------ takeoff
     def takeoff(self, vehicle: "Vehicle", alt_rel_m: float, timeout_sim_s: float = 30.0) -> None:
-        """MAV_CMD_NAV_TAKEOFF (param7 AMSL: home + ``alt_rel_m``) puts PX4 in its takeoff mode,
-        then arm (retried while the preflight checks still refuse)."""
+        """Arm (retried while the preflight checks still refuse), then MAV_CMD_NAV_TAKEOFF
+        (param7 AMSL: home + ``alt_rel_m``), which puts PX4 in its takeoff mode: it climbs out
+        and then holds. (The real PX4 also accepts the command before arming.)"""
+        vehicle.arm(retry_sim_s=timeout_sim_s)
         vehicle.command(mavlink.MAV_CMD_NAV_TAKEOFF,
                         (-1, 0, 0, math.nan, math.nan, math.nan, vehicle.home_alt() + alt_rel_m))
-        vehicle.arm(retry_sim_s=timeout_sim_s)
 
     # ------------------------------------------------------------------ guidance
     def guidance(self, vehicle: "Vehicle", frame: "LocalFrame", rate_hz: float,
