@@ -17,8 +17,8 @@ if TYPE_CHECKING:
 PRESTREAM_S = 1.0          # stream setpoints this long (sim s) before asking for OFFBOARD
 OFFBOARD_RETRY_S = 2.0     # ask again this often while the HEARTBEAT does not show it
 TRIM_PARAM = "FW_AIRSPD_TRIM"
-TRIM_DEADBAND_MPS = 0.5
-TRIM_PERIOD_S = 0.5        # a new trim airspeed at most this often (sim s)
+TRIM_DEADBAND_MPS = 0.25
+TRIM_PERIOD_S = 0.2        # a new trim airspeed at most this often (sim s)
 #: the setpoint's altitude is where the commanded climb gets in this time: fixed-wing PX4 flies
 #: a path-mode setpoint's altitude through its altitude controller (TECS, time constant
 #: FW_T_ALT_TC, 5 s by default), not the velocity's vertical part
