@@ -291,10 +291,9 @@ def test_follower_holds_formation_on_real_arduplane(arduplane_sitl, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
-    "not yet seen passing: on the loaded 2-core build machine the follower process's commands and "
-    "parameter reads on the follower instance's API link went unanswered (no COMMAND_ACK for "
-    "NAV_TAKEOFF, no PARAM_VALUE) while the test's own links worked; the PX4 guidance itself was "
-    "measured with tests/peer/measure/px4_measure.py"))
+    "not yet seen passing on the loaded 2-core build machine: the follower's API link left stream "
+    "requests (and earlier COMMAND_ACKs) unanswered, its loop ticked at ~1 Hz and was still closing "
+    "(221 m median) at the end of the window; see docs/real-autopilots/guidance.md"))
 def test_follower_holds_formation_on_real_px4(px4_sitl, tmp_path):
     _check(fly_formation("px4", tmp_path, px4_sitl))
 
