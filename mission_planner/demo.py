@@ -33,6 +33,7 @@ import numpy as np
 
 from .apf import heading_and_pitch, ideal_positions
 from .atomic import write_text_atomic
+from .autopilots import NAMES as AUTOPILOT_NAMES
 from .errors import InputError, MissionPlannerError
 from .formation import formation_slots
 from .frames import enu_azimuth_to_ned_yaw, ned_to_enu
@@ -84,8 +85,9 @@ class DemoConfig:
             raise InputError(f"must be >= 1, got {self.iterations}", field="--iterations")
         if not self.rate_hz > 0:
             raise InputError(f"must be > 0, got {self.rate_hz}", field="--rate")
-        if self.flavour not in ("px4", "ardupilot"):
-            raise InputError(f"unknown flavour {self.flavour!r}", field="--flavour")
+        if self.flavour not in AUTOPILOT_NAMES:
+            raise InputError(f"unknown flavour {self.flavour!r} (known: {', '.join(AUTOPILOT_NAMES)})",
+                             field="--flavour")
         if not 1024 <= self.base_port <= 65535 - 10 * (self.followers + 1):
             raise InputError(f"ports {self.base_port}.. must lie in 1024..65535", field="--base-port")
 

@@ -93,27 +93,31 @@ class Flavour:
     initial_ground_mode: str
     capabilities: int                      # AUTOPILOT_VERSION.capabilities
     flight_sw_version: int
+    # -- guided flight and takeoff, as measured on the real autopilots (docs/real-autopilots/guidance.md)
+    takeoff_command: bool = True           # serves a MAV_CMD_NAV_TAKEOFF *command* (ArduPlane: FAILED)
+    guided_target_alt_only: bool = False   # GUIDED takes only the altitude of SET_POSITION_TARGET_*
+    offboard_flies_trim: bool = False      # OFFBOARD flies the trim airspeed parameter: a setpoint's
+    #                                        velocity gives only a direction, DO_CHANGE_SPEED is void
     params: dict[str, str] = field(default_factory=dict)  # logical key -> this flavour's param name
     int_params: frozenset[str] = frozenset()               # logical keys that are integer params
     mission_storage: MissionStorage | None = None          # None: items kept exactly as sent
     gps_ready_s: float = 0.0                               # measured default of VehicleConfig
+    mode_decode: dict[int, str] = field(default_factory=dict)  # custom_mode -> internal mode (what clients send)
+    set_mode_sub_mode: bool = False        # DO_SET_MODE carries (main, sub) in params 2/3 (PX4)
+    mode_mask: int = 0xFFFFFFFF            # custom_mode bits that name the mode (PX4: bytes 2 and 3)
 
     def decode_custom_mode(self, custom_mode: int) -> str | None:
         """Internal mode for a HEARTBEAT/SET_MODE custom_mode, None if unknown."""
-        if self.name == "px4":
-            main = (custom_mode >> 16) & 0xFF
-            sub = (custom_mode >> 24) & 0xFF
-            return _PX4_DECODE.get((main, sub))
-        return _AP_DECODE.get(custom_mode)
+        return self.mode_decode.get(int(custom_mode) & self.mode_mask)
 
     def decode_do_set_mode(self, p2: float, p3: float) -> str | None:
         """Internal mode for MAV_CMD_DO_SET_MODE params 2 (custom) and 3 (custom sub)."""
         if not math.isfinite(p2) or not 0 <= p2 < 256:
             return None
-        if self.name == "px4":
+        if self.set_mode_sub_mode:
             sub = int(p3) if math.isfinite(p3) and 0 <= p3 < 256 else 0
-            return _PX4_DECODE.get((int(p2), sub))
-        return _AP_DECODE.get(int(p2))
+            return self.mode_decode.get(_px4(int(p2), sub))
+        return self.mode_decode.get(int(p2))
 
     def unused(self, value: float) -> bool:
         """True if a command param means "unused / keep current" for this flavour's clients."""
@@ -197,6 +201,9 @@ _AP_STORAGE = MissionStorage(
 
 PX4 = Flavour(
     name="px4",
+    mode_decode={_px4(main, sub): mode for (main, sub), mode in _PX4_DECODE.items()},
+    set_mode_sub_mode=True,
+    mode_mask=0xFFFF0000,
     autopilot=mavlink.MAV_AUTOPILOT_PX4,
     custom_modes={"MANUAL": _px4(1), "CRUISE": _px4(3), "TAKEOFF": _px4(4, 2), "AUTO": _px4(4, 4),
                   "GUIDED": _px4(6), "LOITER": _px4(4, 3), "RTL": _px4(4, 5)},
@@ -213,6 +220,7 @@ PX4 = Flavour(
     initial_ground_mode="LOITER",
     capabilities=_CAPS | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
     flight_sw_version=(1 << 24) | (16 << 16) | (0 << 8) | 255,
+    offboard_flies_trim=True,
     params={"sysid": "MAV_SYS_ID", "speedup": "SIM_SPEEDUP", "fs_timeout": "COM_OF_LOSS_T",
             "mis_tko_land_req": "MIS_TKO_LAND_REQ", "acceptance_radius_m": "NAV_ACC_RAD",
             "loiter_radius_m": "NAV_LOITER_RAD", "cruise_mps": "FW_AIRSPD_TRIM",
@@ -225,6 +233,7 @@ PX4 = Flavour(
 
 ARDUPILOT = Flavour(
     name="ardupilot",
+    mode_decode=dict(_AP_DECODE),
     autopilot=mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
     custom_modes={"MANUAL": 0, "CRUISE": 7, "TAKEOFF": 13, "AUTO": 10, "GUIDED": 15, "LOITER": 12, "RTL": 11},
     mission_home_at_seq0=True,
@@ -242,6 +251,8 @@ ARDUPILOT = Flavour(
     capabilities=_CAPS | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
     | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY,
     flight_sw_version=(4 << 24) | (6 << 16) | (0 << 8) | 255,
+    takeoff_command=False,
+    guided_target_alt_only=True,
     params={"sysid": "SYSID_THISMAV", "speedup": "SIM_SPEEDUP", "fs_timeout": "GUID_TIMEOUT",
             "acceptance_radius_m": "WP_RADIUS", "loiter_radius_m": "WP_LOITER_RAD",
             "cruise_mps": "AIRSPEED_CRUISE", "min_speed_mps": "AIRSPEED_MIN", "max_speed_mps": "AIRSPEED_MAX",
