@@ -20,7 +20,6 @@ from typing import Any, Mapping
 G = 9.80665
 
 STALL_MARGIN = 1.1        # protected flight keeps V >= 1.1 * V_s * sqrt(n)
-CLIMB_MARGIN = 1.2        # automatic thrust: full-thrust climb at cruise = 1.2 x max_climb_mps
 MIN_DRAG_SPEED_RATIO = 1.3  # speed of best lift/drag = 1.3 x stall speed
 AUTO_STALL_RATIO = 0.8    # automatic stall speed = 0.8 x min_speed_mps
 SPEED_GAIN = 1.0          # 1/s: speed error -> demanded acceleration (then limited to max_accel_mps2)
@@ -60,7 +59,7 @@ class AircraftParams:
     height_gain: float = 0.3             # height-hold: commanded climb per m of error (1/s)
     stall_speed_mps: float = 0.0         # wings-level stall speed; 0: 0.8 x min_speed_mps
     glide_ratio: float = 0.0             # best lift/drag (at 1.3 x stall); 0: idle descent at cruise = max_sink_mps
-    thrust_to_weight: float = 0.0        # full thrust / weight; 0: climbs 1.2 x max_climb_mps at cruise
+    thrust_to_weight: float = 0.0        # full thrust / weight; 0: max_climb_mps anywhere in the envelope
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -95,11 +94,19 @@ class AircraftParams:
                              f"({self.min_speed_mps:g}): the autopilot would fly at the stall")
         vmd = MIN_DRAG_SPEED_RATIO * vs
         f_cruise = (self.cruise_mps / vmd) ** 2 + (vmd / self.cruise_mps) ** 2
-        # the scenario's limits are what the aircraft does at cruise: idle descends at max_sink_mps
-        # (unless a glide ratio is given), full thrust climbs CLIMB_MARGIN x max_climb_mps
+        # the scenario's limits are what the aircraft can do: idle descends at max_sink_mps at cruise
+        # (unless a glide ratio is given), and full thrust sustains max_climb_mps wherever the
+        # autopilot flies -- at min, cruise and max speed, in the steepest turn it allows there
         k = 0.5 / self.glide_ratio if self.glide_ratio > 0 else self.max_sink_mps / (self.cruise_mps * f_cruise)
         d_cruise = k * f_cruise
-        tw = self.thrust_to_weight or d_cruise + CLIMB_MARGIN * self.max_climb_mps / self.cruise_mps
+        tw = self.thrust_to_weight
+        if not tw:
+            for v in (self.min_speed_mps, self.cruise_mps, self.max_speed_mps):
+                c = min((STALL_MARGIN * vs / v) ** 2, 1.0)
+                bank = min(math.radians(self.max_bank_deg), math.acos(c))
+                r = vmd / v
+                n = 1.0 / math.cos(bank)
+                tw = max(tw, k * (1.0 / (r * r) + n * n * r * r) + self.max_climb_mps / v)
         if tw <= d_cruise:
             raise ValueError(f"aircraft parameter thrust_to_weight ({tw:g}) cannot hold level flight at cruise "
                              f"(drag/weight there is {d_cruise:.3f})")

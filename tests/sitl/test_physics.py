@@ -125,7 +125,7 @@ def test_forced_bank_beyond_the_speed_stalls_and_loses_height():
     v = p.min_speed_mps
     s0 = AircraftState(d=-500.0, airspeed=v)
     assert stall_speed(p, math.radians(60)) > v           # 60 deg needs n = 2: V_s sqrt(2) = 50.9 > 45
-    track = list(_fly(s0, p, Command(v, 0.0, bank_rad=math.radians(60), throttle=1.0, protect=False), 8.0))
+    track = list(_fly(s0, p, Command(v, 0.0, bank_rad=math.radians(60), throttle=0.3, protect=False), 8.0))
     stalled = [s for s in track if s.stalled]
     assert stalled, "a 60 deg bank at 45 m/s must stall"
     first = stalled[0]
