@@ -593,13 +593,16 @@ def _free_port_block(n: int) -> int:
 
 
 def run_demo_once(scenario_path: Path, planner: str, seed: int, followers: int, budget_s: float | None,
-                  out: Path, base_port: int, options: dict) -> dict:
-    """The one call into the closed loop (``demo.run_demo``): its report dict."""
-    from .demo import DemoConfig, run_demo
+                  out: Path, base_port: int, options: dict, iterations: int | None = None) -> dict:
+    """The one call into the closed loop (``demo.run_demo``, lock-step unless ``options`` say
+    ``realtime``): its report dict. Lock-step plans with ``iterations`` (deterministic)."""
+    from .demo import DEFAULT_ITERATIONS, DemoConfig, run_demo
 
     cfg = DemoConfig(scenario=scenario_path, followers=followers, planner=planner, seed=seed,
-                     budget_s=budget_s or 1.0, out=out, base_port=base_port, draw=False,
-                     **{k: v for k, v in options.items() if k in ("speedup", "flavour", "max_sim_s")})
+                     budget_s=budget_s or 1.0, iterations=iterations or DEFAULT_ITERATIONS,
+                     out=out, base_port=base_port, draw=False,
+                     **{k: v for k, v in options.items()
+                        if k in ("speedup", "flavour", "max_sim_s", "realtime")})
     with open(out.parent / f"{out.name}.log", "w") as log:
         return run_demo(cfg, stream=log)
 
@@ -610,7 +613,7 @@ def _demo_row(spec: RunSpec) -> dict:
     out = Path(tempfile.gettempdir()) / f"mp-campaign-{os.getpid()}" / f"demo-{spec.run_id}"
     out.parent.mkdir(parents=True, exist_ok=True)
     rep = run_demo_once(_scenario_file(spec.scenario), spec.planner, spec.seed, n_f, spec.budget_s,
-                        out, _free_port_block(1 + n_f), dict(spec.demo))
+                        out, _free_port_block(1 + n_f), dict(spec.demo), spec.iterations)
     fs = rep.get("followers") or []
 
     def agg(key: str, fn) -> float | None:

@@ -278,7 +278,10 @@ def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft_file: Path)
         argv += ["--lockstep", ",".join([f"1:{OBSERVER_PERIOD_S:g}"] + [f"{i + 2}:{period:g}" for i in range(cfg.followers)]),
                  # the demo sees a child die at once (and stops); a live one on a loaded machine
                  # may be starved of CPU for seconds, and dropping it would change the flight
-                 "--lockstep-timeout", f"{LOCKSTEP_TIMEOUT_S:g}", "--lockstep-join-timeout", f"{LOCKSTEP_TIMEOUT_S:g}"]
+                 "--lockstep-timeout", f"{LOCKSTEP_TIMEOUT_S:g}", "--lockstep-join-timeout", f"{LOCKSTEP_TIMEOUT_S:g}",
+                 # the follower's wait for its own GPS fix does not answer the gate yet, so in
+                 # lock-step the vehicles boot ready (the paced mode keeps the measured boot)
+                 "--boot-ready"]
     if cfg.signing_key:
         argv += ["--signing-key", str(cfg.signing_key)]
     return argv
@@ -358,11 +361,28 @@ class _Observer:
             v.conn.close()
 
 
+LEADER_READY_SIM_S = 120.0   # sim s for the leader's GPS fix and home (real ArduPlane: ~10 s)
+
+
+def _wait_leader_ready(obs: _Observer) -> None:
+    """Pump (and, in lock-step, release the clock) until the leader has a 3D fix and a home: a
+    real autopilot answers a mission upload before then with MAV_MISSION_NO_SPACE (ArduPlane) and
+    its position reads 0,0, so nothing is built on it earlier."""
+    lead = obs.lead
+    wall0 = time.monotonic()
+    while not lead.position_valid():
+        obs.pump(0.05)
+        if lead.clock() > LEADER_READY_SIM_S or time.monotonic() - wall0 > 2 * LEADER_READY_SIM_S:
+            raise MissionPlannerError(f"the leader had no GPS fix and home after "
+                                      f"{lead.clock():.0f} sim-s")
+
+
 def _launch_leader(cfg: DemoConfig, out: Path, urls: list[str], obs: _Observer, key: bytes | None,
                    stream: IO[str]) -> None:
     """Upload and verify the mission, arm the leader, AUTO; sets the observer's ``last_seq``."""
     from .mavlink.session import upload_file
 
+    _wait_leader_ready(obs)
     _, items, flavour = upload_file(out / "mission.plan", urls[0], sysid=1, flavour=cfg.flavour,
                                     progress=lambda s: None, signing_key=key)
     obs.last_seq = _last_waypoint_seq(items)
@@ -443,9 +463,11 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
         _say(f"sitl-sim: {n} aircraft on UDP {cfg.base_port}..{cfg.base_port + 10 * (n - 1)}", stream)
         obs = _Observer(urls, key, wait_speedup, sc.world.frame, lockstep=not cfg.realtime)
         try:
-            _launch_leader(cfg, out, urls, obs, key, stream)
+            # the followers first: in lock-step the clock waits for every registered participant,
+            # and the leader's autopilot needs sim time to get its GPS fix before an upload
             for i in range(cfg.followers):
                 kids.start(f"follower{i + 1}", _follower_argv(cfg, sc, i, urls, offsets, logs[i]), log=plog)
+            _launch_leader(cfg, out, urls, obs, key, stream)
             wall_fly = time.monotonic()
             t0, t1 = _watch(obs, kids, sc, offsets, max_sim_s, out / "processes.log", stream)
             wall_fly = time.monotonic() - wall_fly

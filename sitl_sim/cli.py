@@ -133,6 +133,10 @@ def build_run_parser() -> argparse.ArgumentParser:
                    help="lock-step: run as fast as the participants allow; each listed vehicle's companion "
                         "(or a ground station on that vehicle's link) gates the clock every PERIOD sim s "
                         "(default --lockstep-period) with tick-done markers; unlisted ones join by sending one")
+    p.add_argument("--boot-ready", action="store_true",
+                   help="vehicles boot with a GPS fix and their mission storage ready (default: as the "
+                        "flavour's real autopilot was measured: ArduPlane ~9 sim-s without a fix, uploads "
+                        "refused with MAV_MISSION_NO_SPACE for ~3 sim-s)")
     p.add_argument("--lockstep-period", type=_positive(float), default=0.1, metavar="S",
                    help="default control period of a participant, sim s, a multiple of 0.02 (default 0.1)")
     p.add_argument("--lockstep-timeout", type=_positive(float), default=10.0, metavar="WALL_S",
@@ -208,7 +212,8 @@ def main(argv: list[str] | None = None) -> int:
         hdg = home[3] if len(home) > 3 else 0.0
         configs.append(VehicleConfig(flavour=a.flavour, home=home, aircraft=aircraft, outs=tuple(a.out),
                                      airborne=None if a.airborne is None else (a.airborne, hdg),
-                                     signing_key=keys[i + 1], fs_timeout_s=a.fs_timeout))
+                                     signing_key=keys[i + 1], fs_timeout_s=a.fs_timeout,
+                                     **({"gps_ready_s": 0.0, "mission_ready_s": 0.0} if a.boot_ready else {})))
     gate = None
     if a.lockstep is None:
         a.speedup = 1.0 if a.speedup is None else a.speedup

@@ -319,9 +319,9 @@ def test_killed_campaign_resumes_with_only_the_missing_runs(tmp_path: Path, sig:
 def test_demo_run_as_a_campaign_task(tmp_path: Path) -> None:
     """One closed-loop run (SITL + follower process on their own free ports) as one row."""
     _scenarios(tmp_path)
-    c = campaign_from_dict({"name": "d", "scenarios": ["scen/tiny_a.toml"], "planners": ["improved"],
-                            "kinds": ["demo"], "seeds": [1], "iterations": 300, "timeout_s": 600,
-                            "demo": {"speedup": 20}}, base=tmp_path)
+    c = campaign_from_dict({"name": "d", "scenarios": ["scen/tiny_a.toml"], "planners": ["hybrid"],
+                            "kinds": ["demo"], "seeds": [1], "iterations": 300, "timeout_s": 600},
+                           base=tmp_path)
     row = execute(c.runs[0])
     assert row["status"] == "ok", row["error"]
     assert row["kind"] == "demo" and row["followers"] == 1 and row["mission_completed"]

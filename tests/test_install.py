@@ -84,7 +84,7 @@ def test_wheel_commands_from_another_folder(installed):
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:    # the leader's port, free now
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    r = _run([mp, "demo", "--followers", "0", "--speedup", "40", "--no-plots", "--budget-s", "0.5",
+    r = _run([mp, "demo", "--followers", "0", "--iterations", "200", "--no-plots",
               "--base-port", str(port), "--out", str(out)], cwd, env, 240)
     report = json.loads((out / "report.json").read_text())       # exit 0: completed, no threat entry
     assert report["scenario"] == "scenario1" and report["mission_completed"], r.stdout

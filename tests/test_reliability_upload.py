@@ -353,13 +353,14 @@ def run_cli(n: int, speedup: float, seed0: int = 0, attempts: int = 3) -> Summar
                 held = clean[i].download()
                 err = "" if p.returncode == 0 else (se.strip().splitlines() or ["?"])[-1]
                 t = Trial(seed0 + i, "", wall * speedup, wall, err, p.returncode)
+                stored, previous = PX4().normalise(items), PX4().normalise(mission_items(-1))
                 if p.returncode == 0:
                     assert "uploaded and verified" in so, so
-                    t.outcome = "success" if differences(items, held) == [] else "false-success"
+                    t.outcome = "success" if differences(stored, held) == [] else "false-success"
                 else:
                     t.outcome = "failure"
-                    t.vehicle_holds = ("new" if differences(items, held) == [] else
-                                       "previous" if differences(mission_items(-1), held) == []
+                    t.vehicle_holds = ("new" if differences(stored, held) == [] else
+                                       "previous" if differences(previous, held) == []
                                        else "other")
                 out.trials.append(t)
         finally:
