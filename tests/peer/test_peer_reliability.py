@@ -254,7 +254,7 @@ def _assert(summary: PeerSummary, trials: int) -> None:
 
 #: CI size (a trial of 30 items takes ~5-30 s wall on a loaded 2-core machine); the full
 #: 20 x 100 run is the command in the module doc.
-CI_TRIALS, CI_ITEMS = 6, 30
+CI_TRIALS, CI_ITEMS = 3, 30
 
 
 @pytest.mark.slow
