@@ -41,6 +41,7 @@ import numpy as np
 
 from .atomic import atomic_path, write_text_atomic
 from .errors import InputError, MissionPlannerError
+from .procs import free_udp_port_block
 from .scenario import Scenario, load_scenario, scenario_from_dict
 
 __all__ = ["KINDS", "ScenarioRef", "formation_run", "formation_result", "file_ref", "scenario_ref",
@@ -572,26 +573,6 @@ def formation_result(row: dict):
                      row["duration_s"], off, on)
 
 
-def _free_port_block(n: int) -> int:
-    """A base port P with UDP P, P+10, ..., P+10(n-1) free now (each demo run has its own)."""
-    rng = np.random.default_rng()
-    for _ in range(200):
-        base = int(rng.integers(20000, 60000 - 10 * n))
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + 10 * i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise MissionPlannerError("no free UDP port block for a demo run")
-
-
 def run_demo_once(scenario_path: Path, planner: str, seed: int, followers: int, budget_s: float | None,
                   out: Path, base_port: int, options: dict, iterations: int | None = None) -> dict:
     """The one call into the closed loop (``demo.run_demo``, lock-step unless ``options`` say
@@ -613,7 +594,7 @@ def _demo_row(spec: RunSpec) -> dict:
     out = Path(tempfile.gettempdir()) / f"mp-campaign-{os.getpid()}" / f"demo-{spec.run_id}"
     out.parent.mkdir(parents=True, exist_ok=True)
     rep = run_demo_once(_scenario_file(spec.scenario), spec.planner, spec.seed, n_f, spec.budget_s,
-                        out, _free_port_block(1 + n_f), dict(spec.demo), spec.iterations)
+                        out, free_udp_port_block(1 + n_f), dict(spec.demo), spec.iterations)
     fs = rep.get("followers") or []
 
     def agg(key: str, fn) -> float | None:

@@ -9,7 +9,9 @@ from __future__ import annotations
 import ctypes
 import os
 import queue
+import random
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -114,3 +116,24 @@ class Children:
 
     def __exit__(self, *exc) -> None:
         self.stop_all()
+
+
+def free_udp_port_block(n: int, stride: int = 10, lo: int = 20000, hi: int = 60000) -> int:
+    """A base port P with UDP 127.0.0.1:P, P+stride, ..., P+stride*(n-1) free now (the demo's and
+    ``sitl-sim``'s layout: vehicle i on P + 10 i). Random, so parallel runs rarely race for one."""
+    rng = random.Random()
+    for _ in range(200):
+        base = rng.randrange(lo, hi - stride * n)
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + stride * i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError(f"no block of {n} free UDP ports {stride} apart in {lo}..{hi}")

@@ -14,12 +14,13 @@ the follower out of its slot (by up to the shell depth) and the 12.5 s correctio
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from mission_planner.procs import free_udp_port_block
 
 ROOT = Path(__file__).resolve().parent.parent
 FORMATION_RMS_BOUND_M = 400.0     # every shell pass included: bounded by the shell depth
@@ -37,28 +38,9 @@ CASES = [(f"scenario{i}", n, "px4", False) if (i, n) != (3, 3) else
     ("scenario1", 1, "ardupilot", False), ("scenario1", 1, "px4", True)]
 
 
-def _free_base_port(n: int) -> int:
-    """A base port whose 10-apart ports are free now (the demo binds them through sitl-sim)."""
-    import socket
-    for base in range(20000 + (os.getpid() % 200) * 100, 60000, 100):
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + 10 * i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free ports")
-
-
 def _demo(tmp_path: Path, out: Path, scenario: str, followers: int, *extra: str) -> tuple[subprocess.CompletedProcess, dict]:
     cmd = [sys.executable, "-m", "mission_planner.cli", "demo", str(ROOT / "missions" / f"{scenario}.toml"),
-           "--followers", str(followers), "--out", str(out), "--base-port", str(_free_base_port(followers + 1)),
+           "--followers", str(followers), "--out", str(out), "--base-port", str(free_udp_port_block(followers + 1)),
            *extra]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     print(r.stdout)

@@ -14,35 +14,29 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.peer)
 
 
-@pytest.fixture
-def arduplane_sitl():
-    """Factory: arduplane_sitl(speedup=10, home=HOME) -> running PeerSITL, stopped at teardown."""
-    if peers.find("arduplane") is None:
-        pytest.skip(peers.missing_reason("arduplane"))
+def _factory(kind: str, start, home):
+    """A fixture body: skip when ``kind`` is absent, else yield a starter; stop what it started."""
+    if peers.find(kind) is None:
+        pytest.skip(peers.missing_reason(kind))
     started = []
 
     def factory(**kw):
-        kw.setdefault("home", HOME)
-        p = peers.start_arduplane(**kw)
+        kw.setdefault("home", home)
+        p = start(**kw)
         started.append(p)
         return p
     yield factory
     for p in started:
         p.stop()
+
+
+@pytest.fixture
+def arduplane_sitl():
+    """Factory: arduplane_sitl(speedup=10, home=HOME) -> running PeerSITL, stopped at teardown."""
+    yield from _factory("arduplane", peers.start_arduplane, HOME)
 
 
 @pytest.fixture
 def px4_sitl():
     """Factory: px4_sitl(speedup=10, home=HOME[:3]) -> running PeerSITL, stopped at teardown."""
-    if peers.find("px4") is None:
-        pytest.skip(peers.missing_reason("px4"))
-    started = []
-
-    def factory(**kw):
-        kw.setdefault("home", HOME[:3])
-        p = peers.start_px4(**kw)
-        started.append(p)
-        return p
-    yield factory
-    for p in started:
-        p.stop()
+    yield from _factory("px4", peers.start_px4, HOME[:3])

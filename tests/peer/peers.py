@@ -169,26 +169,35 @@ def _pick_instance(kind: str, first: int, last: int) -> int:
     raise RuntimeError(f"no free {kind} SITL instance in {first}..{last}")
 
 
+def _prepare(kind: str, instance: int | None, first: int, last: int) -> tuple[Path, int, Path, Path]:
+    """(staged distribution, instance, work folder, log file) for a new ``kind`` process."""
+    src = find(kind)
+    if src is None:
+        raise FileNotFoundError(missing_reason(kind))
+    dist = stage(src)
+    n = instance if instance is not None else _pick_instance(kind, first, last)
+    work = Path(tempfile.mkdtemp(prefix=f"{kind}-{n}-"))
+    return dist, n, work, work / f"{kind}.log"
+
+
+def _spawn(argv: list[str], env: dict, log: Path) -> subprocess.Popen:
+    """The simulator in its own session (so ``stop`` ends its whole group), output to ``log``."""
+    with open(log, "wb") as f:
+        return subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                env=env, start_new_session=True)
+
+
 def start_arduplane(*, speedup: float = 10.0, home: tuple[float, float, float, float],
                     instance: int | None = None, extra_args: tuple[str, ...] = ()) -> PeerSITL:
     """Start ArduPlane SITL (``plane`` model); connect to ``url`` to make it boot.
 
     ``home`` is (lat, lon, alt AMSL, heading deg). Instances 10..29 are tried unless given.
     """
-    src = find("arduplane")
-    if src is None:
-        raise FileNotFoundError(missing_reason("arduplane"))
-    dist = stage(src)
-    n = instance if instance is not None else _pick_instance("arduplane", 10, 29)
-    work = Path(tempfile.mkdtemp(prefix=f"arduplane-{n}-"))
-    log = work / "arduplane.log"
+    dist, n, work, log = _prepare("arduplane", instance, 10, 29)
     env = dict(os.environ, PEERS_WORK=str(work))
     h = ",".join(f"{v:.7f}" if i < 2 else f"{v:g}" for i, v in enumerate(home))
-    with open(log, "wb") as f:
-        proc = subprocess.Popen([str(dist / "run"), "-I", str(n), "--speedup", f"{speedup:g}",
-                                 "--home", h, "--wipe", *extra_args],
-                                stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                env=env, start_new_session=True)
+    proc = _spawn([str(dist / "run"), "-I", str(n), "--speedup", f"{speedup:g}", "--home", h,
+                   "--wipe", *extra_args], env, log)
     port = 5760 + 10 * n
     return PeerSITL("arduplane", n, f"tcp:127.0.0.1:{port}", f"tcp://127.0.0.1:{port}", 1,
                     speedup, proc, work, log)
@@ -202,13 +211,7 @@ def start_px4(*, speedup: float = 10.0, home: tuple[float, float, float],
     MIS_TKO_LAND_REQ=0: missions need not end with a landing). Instances 1..9 are tried: PX4's
     start script sends the API link to 14540+N only up to N = 9.
     """
-    src = find("px4")
-    if src is None:
-        raise FileNotFoundError(missing_reason("px4"))
-    dist = stage(src)
-    n = instance if instance is not None else _pick_instance("px4", 1, 9)
-    work = Path(tempfile.mkdtemp(prefix=f"px4-{n}-"))
-    log = work / "px4.log"
+    dist, n, work, log = _prepare("px4", instance, 1, 9)
     post = {"MIS_TKO_LAND_REQ": 0}
     post.update(params or {})
     gcs = 24550 + n            # keep its GCS link away from a real ground station on 14550
@@ -216,10 +219,7 @@ def start_px4(*, speedup: float = 10.0, home: tuple[float, float, float],
                PX4_HOME_LAT=f"{home[0]:.7f}", PX4_HOME_LON=f"{home[1]:.7f}",
                PX4_HOME_ALT=f"{home[2]:g}", PX4_GCS_PORT=str(gcs),
                SIH_POST_PARAMS=" ".join(f"{k}={v:g}" for k, v in post.items()))
-    with open(log, "wb") as f:
-        proc = subprocess.Popen([str(dist / "run"), str(n), "--fresh"],
-                                stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                env=env, start_new_session=True)
+    proc = _spawn([str(dist / "run"), str(n), "--fresh"], env, log)
     port = 14540 + n
     return PeerSITL("px4", n, f"udpin:0.0.0.0:{port}", f"udpin://0.0.0.0:{port}", n + 1,
                     speedup, proc, work, log, extra={"gcs_port": gcs})

@@ -1,9 +1,7 @@
 """The sitl-sim command line: port scheme, output lines, clean exit on SIGTERM/SIGINT, bad arguments."""
 from __future__ import annotations
 
-import random
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -11,32 +9,15 @@ import time
 import pytest
 from pymavlink import mavutil
 
+from mission_planner.procs import free_udp_port_block
+
 pytestmark = [pytest.mark.sitl, pytest.mark.timeout(60)]
 CLI = [sys.executable, "-m", "sitl_sim.cli"]
 
 
-def _free_base(n: int) -> int:
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randrange(20000, 60000)
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + 10 * i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range")
-
-
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_cli_two_vehicles_ports_and_clean_exit(tmp_path, sig):
-    base = _free_base(2)
+    base = free_udp_port_block(2)
     aircraft = tmp_path / "ac.toml"
     aircraft.write_text("[aircraft]\ncruise_mps = 55\nmin_speed_mps = 40\nmax_speed_mps = 75\n")
     proc = subprocess.Popen(CLI + ["--vehicles", "2", "--speedup", "20", "--base-port", str(base), "--flavour",
