@@ -40,3 +40,16 @@ def arduplane_sitl():
 def px4_sitl():
     """Factory: px4_sitl(speedup=10, home=HOME[:3]) -> running PeerSITL, stopped at teardown."""
     yield from _factory("px4", peers.start_px4, HOME[:3])
+
+
+@pytest.fixture(scope="class")
+def arduplane_sitl_shared():
+    """As ``arduplane_sitl``, stopped after the last test of its class (of its module, outside a
+    class): for tests that share one booted simulator (each uploads its own mission)."""
+    yield from _factory("arduplane", peers.start_arduplane, HOME)
+
+
+@pytest.fixture(scope="class")
+def px4_sitl_shared():
+    """As ``px4_sitl``, shared by a class's tests (see ``arduplane_sitl_shared``)."""
+    yield from _factory("px4", peers.start_px4, HOME[:3])

@@ -252,3 +252,46 @@ def connect(peer: PeerSITL, *, source_system: int = 245, timeout_s: float = 60.0
             time.sleep(0.2)
     wait_heartbeat(conn, peer.sysid, max(1.0, deadline - time.monotonic()), peer)
     return conn
+
+
+#: the real aircraft's airspeeds (cruise, min, max): ArduPlane plane.parm: AIRSPEED_MIN 10,
+#: CRUISE 22, MAX 30; PX4 SIH airplane: FW_AIRSPD_MIN 10, TRIM 15, MAX 20; with margin to the stall
+AIRCRAFT = {"arduplane": (20.0, 14.0, 28.0), "px4": (15.0, 11.0, 19.0)}
+
+#: A layout sized for these small aircraft (the bundled scenarios are for 60 m/s aircraft that
+#: take off to 800 m: the SIH airplane climbs at ~2.6 m/s, so that takeoff alone is 275 sim-s).
+SMALL_SCENARIO = """
+name = "peer-{kind}"
+[world]
+size_m = [4000, 9000, 1500]
+home = {{ lat = {lat}, lon = {lon}, alt_amsl_m = {alt} }}
+[mission]
+start_m = [0, 300, 150]
+goal_m = [300, 7000, 150]
+planning_buffer_m = 100
+[aircraft]
+cruise_mps = {cruise}
+min_speed_mps = {vmin}
+max_speed_mps = {vmax}
+max_bank_deg = 40
+max_climb_mps = 4
+max_sink_mps = 4
+[formation]
+offsets_m = [[{ox}, {oy}, {oz}]]
+[[threats]]
+kind = "radar"
+name = "R1"
+center_m = [-700, 3500, 0]
+radius_m = 350
+"""
+
+
+def small_scenario(kind: str, folder: Path, *, home: tuple[float, float, float] = (-35.363261, 149.165230, 584.0),
+                   offset: tuple[float, float, float] = (80.0, -80.0, 0.0)) -> Path:
+    """A scenario file for ``kind``'s aircraft (one radar, start 300 m north at 150 m), written
+    to ``folder``; the peer tests plan their flown missions on it."""
+    cruise, vmin, vmax = AIRCRAFT[kind]
+    p = folder / f"peer-{kind}.toml"
+    p.write_text(SMALL_SCENARIO.format(kind=kind, lat=home[0], lon=home[1], alt=home[2], cruise=cruise,
+                                       vmin=vmin, vmax=vmax, ox=offset[0], oy=offset[1], oz=offset[2]))
+    return p

@@ -46,42 +46,11 @@ WINDOW_S = 120.0
 OFFSET = (80.0, -80.0, 0.0)          # right, behind, level: the follower takes off to 100 m
 TAKEOFF_ALT = 100.0
 OBSERVER_SYSTEM_ID = 255         # as a ground station
-#: the real aircraft's airspeeds (ArduPlane plane.parm: AIRSPEED_MIN 10, CRUISE 22, MAX 30;
-#: PX4 SIH airplane: FW_AIRSPD_MIN 10, TRIM 15, MAX 20), with margin to the stall
-AIRCRAFT = {"arduplane": (20.0, 14.0, 28.0), "px4": (15.0, 11.0, 19.0)}
-
-SCENARIO = """
-name = "peer-follow-{kind}"
-[world]
-size_m = [4000, 9000, 1500]
-home = {{ lat = {lat}, lon = {lon}, alt_amsl_m = {alt} }}
-[mission]
-start_m = [0, 300, 150]
-goal_m = [300, 7000, 150]
-planning_buffer_m = 100
-[aircraft]
-cruise_mps = {cruise}
-min_speed_mps = {vmin}
-max_speed_mps = {vmax}
-max_bank_deg = 40
-max_climb_mps = 4
-max_sink_mps = 4
-[formation]
-offsets_m = [[{ox}, {oy}, {oz}]]
-[[threats]]
-kind = "radar"
-name = "R1"
-center_m = [-700, 3500, 0]
-radius_m = 350
-"""
+AIRCRAFT = peers.AIRCRAFT
 
 
 def _scenario(kind: str, folder: Path) -> Path:
-    cruise, vmin, vmax = AIRCRAFT[kind]
-    p = folder / f"peer-{kind}.toml"
-    p.write_text(SCENARIO.format(kind=kind, lat=HOME[0], lon=HOME[1], alt=HOME[2], cruise=cruise,
-                                 vmin=vmin, vmax=vmax, ox=OFFSET[0], oy=OFFSET[1], oz=OFFSET[2]))
-    return p
+    return peers.small_scenario(kind, folder, offset=OFFSET)
 
 
 def _arduplane_defaults(folder: Path) -> Path:

@@ -1,8 +1,15 @@
 """Missions on the real autopilots: a freshly planned scenario mission uploaded and verified
-(``mission-planner upload``'s ``upload_file``) via pymavlink and via mavsdk, read back by a third party (pymavlink's
-own waypoint protocol and ``mavwp``), then flown in AUTO / MISSION past its first items."""
+(``mission-planner upload``'s ``upload_file``) via pymavlink and via mavsdk, read back by a third party
+(pymavlink's own waypoint protocol and ``mavwp``); a freshly planned mission for the real aircraft
+flown in AUTO / MISSION past its takeoff; what PX4 refuses refused before anything is sent.
+
+One booted simulator per autopilot serves the whole module (each test uploads its own mission).
+Flight progress is judged on the vehicle's own clock (``time_boot_ms``): a loaded machine runs the
+simulators below their nominal speed-up, so wall-clock limits are hang guards only.
+"""
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 import time
@@ -11,7 +18,8 @@ from pathlib import Path
 import pytest
 
 import peers
-from mission_planner.autopilots import ArduPilot, PX4
+from mission_planner.autopilots import ArduPilot, PX4, for_heartbeat
+from mission_planner.mavlink.vehicle import Vehicle, mavlink
 from mission_planner.mavlink.session import upload_file
 from mission_planner.mission_files import read_mission, write_mission
 from mission_planner.mission import mission_for_scenario
@@ -21,11 +29,16 @@ from mission_planner.scenario import load_scenario
 REPO = Path(__file__).resolve().parents[2]
 CLI = str(Path(sys.executable).with_name("mission-planner"))
 SPEEDUP = 10
+#: the slowest climb we accept (sim m/s): the SIH airplane climbs out at ~2.6 m/s, ArduPlane's
+#: plane model faster; a takeoff item of altitude h gets h / MIN_CLIMB + FLY_MARGIN_S sim-s
+MIN_CLIMB_MPS = 1.5
+FLY_MARGIN_S = 60.0
+ARM_WITHIN_S = 60.0        # sim-s from the first arm request (PX4 refuses while its checks settle)
 # PX4 runs its mission-protocol timeouts in sim time: at 10x a client on a loaded machine had
 # ~0.5 s wall per item and PX4 answered MAV_MISSION_ERROR mid-upload (measured); 4x leaves room.
 SPEEDUP_PX4 = 4
 
-pytestmark = [pytest.mark.timeout(400)]
+pytestmark = [pytest.mark.timeout(300)]
 
 
 @pytest.fixture(scope="module")
@@ -114,45 +127,78 @@ def _same_as_model(readback: list, expected: list, home_at_seq0: bool) -> list[s
     return out
 
 
-def _mission_current(conn, sysid: int, timeout: float = 2.0):
-    m = conn.recv_match(type="MISSION_CURRENT", blocking=True, timeout=timeout)
-    return None if m is None or m.get_srcSystem() != sysid else m.seq
+def _fly(conn, sysid: int, autopilot, items: list, speedup: float, report: list[str]) -> None:
+    """Arm in AUTO / MISSION and fly until MISSION_CURRENT reaches the first waypoint after the
+    takeoff item, judged on the vehicle's clock; AssertionError with its STATUSTEXTs otherwise."""
+    C = mavlink
+    v = Vehicle(conn, sysid, speedup=speedup, autopilot=autopilot)
+    takeoff = next(i for i, it in enumerate(items) if it.command == C.MAV_CMD_NAV_TAKEOFF)
+    target = next(i for i, it in enumerate(items) if i > takeoff and it.command == C.MAV_CMD_NAV_WAYPOINT)
+    budget = float(items[takeoff].z) / MIN_CLIMB_MPS + FLY_MARGIN_S
+    conn.mav.request_data_stream_send(sysid, 1, C.MAV_DATA_STREAM_ALL, 4, 1)      # ArduPlane
+    for mid, us in ((C.MAVLINK_MSG_ID_MISSION_CURRENT, 5e5), (C.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 2e5),
+                    (C.MAVLINK_MSG_ID_HEARTBEAT, 5e5),
+                    # PX4's API link streams these at up to 50 sim-Hz: off, they only cost parsing
+                    *((m, -1) for m in (C.MAVLINK_MSG_ID_LOCAL_POSITION_NED, C.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
+                                        C.MAVLINK_MSG_ID_ATTITUDE_TARGET, C.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+                                        C.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED))):
+        conn.mav.command_long_send(sysid, 1, C.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid, us, 0, 0, 0, 0, 0)
+    # wall clock only as a hang guard: four times the nominal duration, plus a minute
+    wall0 = time.monotonic()
+    guard = (ARM_WITHIN_S + budget) / speedup * 4 + 60.0
+    t_first = t_armed = None
+    best, next_sim, next_wall = -1, -math.inf, 0.0
+
+    def fail(why: str) -> None:
+        raise AssertionError(
+            f"{why}: MISSION_CURRENT {best} (want {target}, takeoff item {takeoff} to {items[takeoff].z:g} m), "
+            f"mode {autopilot.mode_name(v.tm.custom_mode)}, armed {v.tm.armed}, alt {v.tm.relative_alt:.0f} m, "
+            f"sim {v.clock():.1f} s, wall {time.monotonic() - wall0:.0f} s\n" + "\n".join(report)
+            + "\nSTATUSTEXT:\n" + "\n".join(v.tm.statustext[-20:]))
+
+    while True:
+        v.pump(0.05)
+        now, wall = v.clock(), time.monotonic()
+        if wall - wall0 > guard:
+            fail(f"hang guard: {guard:.0f} s wall")
+        if t_first is None and v.tm.time_boot_ms:
+            t_first = now
+        armed = v.tm.armed and v.in_mode("mission")
+        if armed:
+            if t_armed is None:
+                t_armed = now
+                report.append(f"armed in mission mode at {now:.1f} sim-s")
+            best = max(best, v.tm.mission_current)
+            if best >= target:
+                report.append(f"item {best} after {now - t_armed:.1f} sim-s armed, at "
+                              f"{v.tm.relative_alt:.0f} m, {wall - wall0:.1f} s wall")
+                return
+            if now - t_armed > budget:
+                fail(f"not past the takeoff within {budget:.0f} sim-s")
+        elif t_first is not None and t_armed is None and now - t_first > ARM_WITHIN_S:
+            fail(f"not armed in mission mode within {ARM_WITHIN_S:g} sim-s")
+        # (re)send at most every sim second (every 2 nominal sim-s of wall time on a silent link)
+        if now < next_sim and wall < next_wall:
+            continue
+        next_sim, next_wall = now + 1.0, wall + 2.0 / speedup
+        if not v.in_mode("mission"):
+            v.request_mode("mission")
+        elif not v.tm.armed:
+            conn.mav.command_long_send(sysid, 1, C.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        elif autopilot.home_at_seq0 and v.tm.mission_current <= 0:
+            # ArduPlane in AUTO waits on the ground for MISSION_START (PX4 starts by itself)
+            conn.mav.command_long_send(sysid, 1, C.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0, 0)
 
 
-def _fly_to_item(conn, sysid: int, autopilot, seq: int, wall_s: float) -> int:
-    """Arm in AUTO/MISSION; the highest MISSION_CURRENT seen (stops at ``seq``)."""
-    from pymavlink import mavutil
-    C = mavutil.mavlink
-    conn.mav.request_data_stream_send(sysid, 1, C.MAV_DATA_STREAM_ALL, 4, 1)
-    p1, p2, p3 = autopilot.set_mode_params("mission")
-    best, deadline = -1, time.monotonic() + wall_s
-    armed = False
-    while time.monotonic() < deadline and best < seq:
-        hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=1)
-        if hb is not None and hb.get_srcSystem() == sysid and hb.get_srcComponent() == 1:
-            armed = bool(hb.base_mode & C.MAV_MODE_FLAG_SAFETY_ARMED)
-            if not autopilot.in_mode(hb.custom_mode, "mission"):
-                conn.mav.command_long_send(sysid, 1, C.MAV_CMD_DO_SET_MODE, 0, p1, p2, p3, 0, 0, 0, 0)
-            elif not armed:
-                conn.mav.command_long_send(sysid, 1, C.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
-            elif autopilot.home_at_seq0 and best < 1:
-                conn.mav.command_long_send(sysid, 1, C.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0, 0)
-        cur = _mission_current(conn, sysid, 0.2)
-        if cur is not None and armed:
-            best = max(best, cur)
-    return best
-
-
-def _wait_fix(conn, sysid: int, wall_s: float = 60.0) -> float:
-    """Wall seconds until GPS_RAW_INT reports a 3D fix (positions are garbage before)."""
-    from pymavlink import mavutil
-    conn.mav.request_data_stream_send(sysid, 1, mavutil.mavlink.MAV_DATA_STREAM_ALL, 4, 1)
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < wall_s:
-        m = conn.recv_match(type="GPS_RAW_INT", blocking=True, timeout=1)
-        if m is not None and m.get_srcSystem() == sysid and m.fix_type >= 3:
-            return time.monotonic() - t0
-    raise TimeoutError("no GPS fix")
+def _flight_plan(kind: str, folder: Path) -> tuple[Path, list]:
+    """A mission planned afresh on a layout sized for ``kind``'s aircraft (takeoff to 150 m)."""
+    sc = load_scenario(peers.small_scenario(kind, folder))
+    plan = plan_path(sc, "improved", seed=int(time.time()) % 1000, budget_s=0.5)
+    mission = mission_for_scenario(plan.waypoints, sc)
+    path = folder / f"fly-{kind}.plan"
+    write_mission(mission, path)
+    ap = ArduPilot() if kind == "arduplane" else PX4()
+    return path, ap.layout(read_mission(path))
 
 
 def _check(conn, sysid: int, path: Path, urls: dict, autopilot, report: list, reconnect=None):
@@ -167,63 +213,103 @@ def _check(conn, sysid: int, path: Path, urls: dict, autopilot, report: list, re
     return conn
 
 
-def test_arduplane_upload_verify_readback_and_fly(arduplane_sitl, planned):
+def _ap_link(sitl):
     from pymavlink import mavutil
-    sitl = arduplane_sitl(speedup=SPEEDUP)
+    return mavutil.mavlink_connection(sitl.extra["serial0"], source_system=245)
+
+
+# ------------------------------------------------------------------ one ArduPlane for its tests
+@pytest.fixture(scope="class")
+def ap(arduplane_sitl_shared):
+    """One booted ArduPlane: SERIAL0 (TCP 5760+10N) for the test's own links, SERIAL1 for the CLI."""
+    sitl = arduplane_sitl_shared(speedup=SPEEDUP)
     conn = peers.connect(sitl)          # makes it boot
+    sitl.extra["heartbeat"] = peers.wait_heartbeat(conn, sitl.sysid, 30, sitl)
     conn.close()                        # an unread TCP link would fill up meanwhile
-    report: list[str] = []
     n = sitl.instance
-    try:
+    sitl.extra.update(serial0=f"tcp:127.0.0.1:{5760 + 10 * n}", cli_pymavlink=f"tcp:127.0.0.1:{5762 + 10 * n}",
+                      cli_mavsdk=f"tcp://127.0.0.1:{5762 + 10 * n}")
+    return sitl
+
+
+class TestArduPlane:
+    """One ArduPlane SITL for these tests (stopped before the PX4 ones start)."""
+
+    def test_arduplane_boots_and_is_ardupilot(self, ap):
+        hb = ap.extra["heartbeat"]
+        assert for_heartbeat(hb).name == "ardupilot"
+        assert hb.type == 1      # MAV_TYPE_FIXED_WING
+
+    def test_arduplane_upload_verify_readback(self, ap, planned):
+        report: list[str] = []
         # right after boot ArduPlane answers NO_SPACE: the upload retries it by itself
-        conn = _check(None, sitl.sysid, planned, {"pymavlink": f"tcp:127.0.0.1:{5762 + 10 * n}",
-                                                  "mavsdk": f"tcp://127.0.0.1:{5762 + 10 * n}"},
-                      ArduPilot(), report,
-                      reconnect=lambda: mavutil.mavlink_connection(f"tcp:127.0.0.1:{5760 + 10 * n}",
-                                                                   source_system=245))
-        conn.mav.param_set_send(sitl.sysid, 1, b"ARMING_CHECK", 0, 2)
-        report.append(f"gps fix after {_wait_fix(conn, sitl.sysid):.1f} s wall")
-        best = _fly_to_item(conn, sitl.sysid, ArduPilot(), 3, 90)
-        report.append(f"reached item {best}")
-        assert best >= 2, report
-    finally:
-        if conn is not None:
-            conn.close()
-        print("\n".join(report))
-
-
-def test_px4_upload_verify_readback_and_fly(px4_sitl, planned):
-    sitl = px4_sitl(speedup=SPEEDUP_PX4)
-    conn = peers.connect(sitl)
-    report: list[str] = []
-    try:
-        gcs = sitl.extra["gcs_port"]          # the API link is ours: the CLI uses the GCS link
-        conn = _check(conn, sitl.sysid, planned, {"pymavlink": f"udpin://0.0.0.0:{gcs}",
-                                                  "mavsdk": f"udpin://0.0.0.0:{gcs}"}, PX4(), report)
-        report.append(f"gps fix after {_wait_fix(conn, sitl.sysid):.1f} s wall")
-        best = _fly_to_item(conn, sitl.sysid, PX4(), 2, 90)
-        report.append(f"reached item {best}")
-        assert best >= 2, report
-    finally:
+        conn = _check(None, ap.sysid, planned, {"pymavlink": ap.extra["cli_pymavlink"], "mavsdk": ap.extra["cli_mavsdk"]},
+                      ArduPilot(), report, reconnect=lambda: _ap_link(ap))
         conn.close()
         print("\n".join(report))
 
+    def test_arduplane_flies_a_planned_mission(self, ap, tmp_path):
+        path, items = _flight_plan("arduplane", tmp_path)
+        report = [f"arduplane: {_upload(path, ap.extra['cli_pymavlink'], 'pymavlink')[1]}"]
+        conn = _ap_link(ap)
+        try:
+            # SITL's pre-arm checks keep a fresh plane on the ground a long while (a real one is armed
+            # after its pilot's checklist)
+            Vehicle(conn, ap.sysid, speedup=SPEEDUP, autopilot="ardupilot").set_param("ARMING_CHECK", 0)
+            _fly(conn, ap.sysid, ArduPilot(), items, SPEEDUP, report)
+        finally:
+            conn.close()
+            print("\n".join(report))
 
-def test_px4_loiter_turns_refused_before_anything_is_sent(px4_sitl, tmp_path):
-    """What PX4 refuses is refused client-side (exit 5), and the vehicle's mission is unchanged."""
-    sitl = px4_sitl(speedup=SPEEDUP_PX4)
+
+# ------------------------------------------------------------------ one PX4 for its tests
+@pytest.fixture(scope="class")
+def px4(px4_sitl_shared):
+    """One booted PX4: its API link is the test's (one socket holds that port for the class),
+    the CLI uses its GCS link."""
+    sitl = px4_sitl_shared(speedup=SPEEDUP_PX4)
     conn = peers.connect(sitl)
-    try:
+    sitl.extra["heartbeat"] = peers.wait_heartbeat(conn, sitl.sysid, 30, sitl)
+    sitl.extra["conn"] = conn
+    sitl.extra["cli"] = f"udpin://0.0.0.0:{sitl.extra['gcs_port']}"
+    yield sitl
+    conn.close()
+
+
+class TestPX4:
+    """One PX4 SITL for these tests."""
+
+    def test_px4_boots_and_is_px4(self, px4):
+        hb = px4.extra["heartbeat"]
+        assert for_heartbeat(hb).name == "px4"
+        assert hb.type == 1
+
+    def test_px4_upload_verify_readback(self, px4, planned):
+        report: list[str] = []
+        cli = px4.extra["cli"]
+        _check(px4.extra["conn"], px4.sysid, planned, {"pymavlink": cli, "mavsdk": cli}, PX4(), report)
+        print("\n".join(report))
+
+    def test_px4_flies_a_planned_mission(self, px4, tmp_path):
+        path, items = _flight_plan("px4", tmp_path)
+        report = [f"px4: {_upload(path, px4.extra['cli'], 'pymavlink')[1]}"]
+        try:
+            _fly(px4.extra["conn"], px4.sysid, PX4(), items, SPEEDUP_PX4, report)
+        finally:
+            print("\n".join(report))
+
+    def test_px4_loiter_turns_refused_before_anything_is_sent(self, px4, tmp_path):
+        """What PX4 refuses is refused client-side (exit 5), and the vehicle's mission is unchanged."""
+        conn = px4.extra["conn"]
+        before = _third_party_readback(conn, px4.sysid)
         src = read_mission(REPO / "missions" / "scenario1.plan")
         from dataclasses import replace
         items = list(src.items)
         items[-1] = replace(items[-1], command=18, param1=2.0)       # LOITER_TURNS at the goal
         path = tmp_path / "turns.plan"
         write_mission(replace(src, items=tuple(items)), path)
-        gcs = sitl.extra["gcs_port"]
-        r = subprocess.run([CLI, "upload", str(path), "--connect", f"udpin://0.0.0.0:{gcs}"],
+        r = subprocess.run([CLI, "upload", str(path), "--connect", px4.extra["cli"]],
                            capture_output=True, text=True, timeout=200)
-        assert r.returncode == 5 and "MAV_MISSION_UNSUPPORTED" in r.stderr and "nothing was sent" in r.stderr
-        assert _third_party_readback(conn, sitl.sysid) == []
-    finally:
-        conn.close()
+        assert r.returncode == 5 and "MAV_MISSION_UNSUPPORTED" in r.stderr and "nothing was sent" in r.stderr, r.stderr
+        after = _third_party_readback(conn, px4.sysid)
+        assert [(w.seq, w.command, w.x, w.y, w.z) for w in after] == [(w.seq, w.command, w.x, w.y, w.z) for w in before]
