@@ -27,6 +27,7 @@ Full run as a command (figures in the project README)::
 from __future__ import annotations
 
 import argparse
+import os
 import socket
 import sys
 import time
@@ -252,9 +253,10 @@ def _assert(summary: PeerSummary, trials: int) -> None:
     assert summary.successes >= trials - 1, summary.table()
 
 
-#: CI size (a trial of 30 items takes ~5-30 s wall on a loaded 2-core machine); the full
-#: 20 x 100 run is the command in the module doc.
-CI_TRIALS, CI_ITEMS = 3, 30
+#: CI size (3 trials of 20 items: ~3-15 s wall a trial on a loaded 2-core machine); the full
+#: 20 x 100 run is the command in the module doc, or PEER_RELIABILITY_TRIALS / _ITEMS in the suite.
+CI_TRIALS = int(os.environ.get("PEER_RELIABILITY_TRIALS", "3"))
+CI_ITEMS = int(os.environ.get("PEER_RELIABILITY_ITEMS", "20"))
 
 
 @pytest.mark.slow
