@@ -199,7 +199,7 @@ class Autopilot:
         """MAV_CMD_NAV_TAKEOFF: climb out to ``alt_rel`` (None: the default) then loiter."""
         if self._refuse_crashed("Takeoff"):
             return DENIED
-        if not self.armed:
+        if not self.armed and not self.flavour.takeoff_disarmed:
             self._say("Takeoff denied: disarmed", C.MAV_SEVERITY_WARNING)
             return DENIED
         alt = self.params.takeoff_alt_m if alt_rel is None else alt_rel

@@ -95,6 +95,7 @@ class Flavour:
     flight_sw_version: int
     # -- guided flight and takeoff, as measured on the real autopilots (docs/real-autopilots/guidance.md)
     takeoff_command: bool = True           # serves a MAV_CMD_NAV_TAKEOFF *command* (ArduPlane: FAILED)
+    takeoff_disarmed: bool = False         # ... also while disarmed: takeoff mode, rolls once armed (PX4)
     guided_target_alt_only: bool = False   # GUIDED takes only the altitude of SET_POSITION_TARGET_*
     offboard_flies_trim: bool = False      # OFFBOARD flies the trim airspeed parameter: a setpoint's
     #                                        velocity gives only a direction, DO_CHANGE_SPEED is void
@@ -221,6 +222,7 @@ PX4 = Flavour(
     capabilities=_CAPS | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
     flight_sw_version=(1 << 24) | (16 << 16) | (0 << 8) | 255,
     offboard_flies_trim=True,
+    takeoff_disarmed=True,   # NAV_TAKEOFF disarmed: ACCEPTED, mode takeoff, climbs once armed (measured)
     params={"sysid": "MAV_SYS_ID", "speedup": "SIM_SPEEDUP", "fs_timeout": "COM_OF_LOSS_T",
             "mis_tko_land_req": "MIS_TKO_LAND_REQ", "acceptance_radius_m": "NAV_ACC_RAD",
             "loiter_radius_m": "NAV_LOITER_RAD", "cruise_mps": "FW_AIRSPD_TRIM",

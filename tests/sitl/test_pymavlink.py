@@ -198,16 +198,18 @@ def test_commands_acks_and_capabilities(make_sim, link_to, flavour):
 
 @pytest.mark.parametrize("flavour", FLAVOURS)
 def test_takeoff_command_then_loiter(make_sim, link_to, flavour):
-    """PX4 serves a NAV_TAKEOFF command; a fixed-wing ArduPlane answers it FAILED (only QuadPlanes
+    """PX4 serves a NAV_TAKEOFF command (disarmed too: it waits in takeoff mode for the arming); a fixed-wing ArduPlane answers it FAILED (only QuadPlanes
     serve it, as measured on the real one) and takes off in TAKEOFF mode to TKOFF_ALT once armed."""
     sim = make_sim([VehicleConfig(flavour=flavour, home=HOME)], lockstep=True)
     link = link_to(sim)
     v = sim.vehicles[0]
     if flavour == "px4":
-        assert link.command(C.MAV_CMD_NAV_TAKEOFF, *[0.0] * 6, 80.0) == C.MAV_RESULT_DENIED   # disarmed
-        assert link.arm() == C.MAV_RESULT_ACCEPTED
-        # PX4 takes AMSL
+        # accepted disarmed too, AMSL (as the real PX4): takeoff mode, on the ground until armed
         assert link.command(C.MAV_CMD_NAV_TAKEOFF, *[0.0] * 6, 80.0 + HOME[2]) == C.MAV_RESULT_ACCEPTED
+        link.wait("HEARTBEAT", lambda m: m.custom_mode == v.flavour.custom_modes["TAKEOFF"])
+        link.run_for(5.0)
+        assert v.on_ground and not v.armed
+        assert link.arm() == C.MAV_RESULT_ACCEPTED
         end_mode = "LOITER"
     else:
         assert link.command(C.MAV_CMD_NAV_TAKEOFF, *[0.0] * 6, 80.0) == C.MAV_RESULT_FAILED
