@@ -18,6 +18,7 @@ UDP 14540+N, its GCS link to ``PX4_GCS_PORT`` (we point it at an unused port).
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import shutil
 import signal
@@ -27,6 +28,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -295,3 +297,67 @@ def small_scenario(kind: str, folder: Path, *, home: tuple[float, float, float] 
     p.write_text(SMALL_SCENARIO.format(kind=kind, lat=home[0], lon=home[1], alt=home[2], cruise=cruise,
                                        vmin=vmin, vmax=vmax, ox=offset[0], oy=offset[1], oz=offset[2]))
     return p
+
+
+def start_mission(v, *, within_sim_s: float = 60.0, what: Callable[[], str] = lambda: "") -> float:
+    """Put the ``mission_planner`` ``Vehicle`` ``v`` in AUTO / MISSION, armed, its mission started;
+    returns the vehicle's clock (s) when the HEARTBEAT showed both.
+
+    Every request is fire-and-forget and confirmed from the HEARTBEAT: under load a COMMAND_ACK
+    is what gets lost on a flooded link, and a wait for it would fail a vehicle that did arm.
+    Repeated every sim second (every 2 nominal sim-s of wall time on a silent link). AssertionError
+    after ``within_sim_s`` of the vehicle's clock (a wall-clock hang guard of 4x nominal + 60 s),
+    with the vehicle's last STATUSTEXTs and ``what()``.
+    """
+    from mission_planner.mavlink.vehicle import mavlink as C
+    ap, conn, sysid = v.autopilot, v.conn, v.sysid
+    wall0 = time.monotonic()
+    guard = within_sim_s / v.speedup * 4 + 60.0
+    t0 = None
+    next_sim, next_wall = -math.inf, 0.0
+    while True:
+        v.pump(0.05)
+        now, wall = v.clock(), time.monotonic()
+        if v.tm.armed and v.in_mode("mission") and (not ap.home_at_seq0 or v.tm.mission_current > 0):
+            return now
+        if t0 is None and v.tm.time_boot_ms:
+            t0 = now
+        if (t0 is not None and now - t0 > within_sim_s) or wall - wall0 > guard:
+            raise AssertionError(
+                f"vehicle {sysid} not armed in mission mode within {within_sim_s:g} sim-s: mode "
+                f"{ap.mode_name(v.tm.custom_mode)}, armed {v.tm.armed}, MISSION_CURRENT {v.tm.mission_current}, "
+                f"sim {now:.1f} s, wall {wall - wall0:.0f} s {what()}\nSTATUSTEXT:\n" + "\n".join(v.tm.statustext[-20:]))
+        if now < next_sim and wall < next_wall:
+            continue
+        next_sim, next_wall = now + 1.0, wall + 2.0 / v.speedup
+        if not v.in_mode("mission"):
+            v.request_mode("mission")
+        elif not v.tm.armed:
+            conn.mav.command_long_send(sysid, 1, C.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        else:
+            # ArduPlane in AUTO waits on the ground for MISSION_START (PX4 starts by itself)
+            conn.mav.command_long_send(sysid, 1, C.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0, 0)
+
+
+#: What PX4's start script streams on its GCS link at 50 Hz of *sim* time (measured at a nominal
+#: 5x: ~1650 messages a wall second on that link, 7 types at ~220/s each). A ground station on
+#: a real aircraft sees 350 a second; at a speed-up it is a flood that a Python client spends its
+#: time parsing (a pymavlink mission upload on it took 171 s wall on a loaded machine).
+PX4_GCS_FLOODS = {31: -1, 32: -1, 30: -1, 83: -1, 85: -1, 36: -1, 33: 2e5}
+#               (ATTITUDE_QUATERNION, LOCAL_POSITION_NED, ATTITUDE, ATTITUDE_TARGET,
+#                POSITION_TARGET_LOCAL_NED, SERVO_OUTPUT_RAW off; GLOBAL_POSITION_INT 5 Hz)
+
+
+def quiet_px4_gcs_link(peer: PeerSITL) -> None:
+    """Bring ``peer``'s GCS link down to real-aircraft rates (SET_MESSAGE_INTERVAL is per link
+    and stays set): the sim-time 50 Hz streams of ``PX4_GCS_FLOODS`` off or slowed."""
+    from pymavlink import mavutil
+    g = mavutil.mavlink_connection(f"udpin:0.0.0.0:{peer.extra['gcs_port']}", source_system=246)
+    try:
+        wait_heartbeat(g, peer.sysid, 60.0, peer)
+        for _ in range(2):                   # UDP on one host; twice against a full socket buffer
+            for mid, us in PX4_GCS_FLOODS.items():
+                g.mav.command_long_send(peer.sysid, 1, mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                        mid, us, 0, 0, 0, 0, 0)
+    finally:
+        g.close()

@@ -179,10 +179,7 @@ def fly_formation(kind: str, workdir: Path, start) -> dict:
                     raise
                 t = lead.clock()
                 lead.wait(lambda: lead.clock() - t >= 3.0, 30.0, "3 sim-s")
-        lead.set_mode("mission")
-        lead.arm(retry_sim_s=60.0)
-        lead.command(mavlink.MAV_CMD_MISSION_START, (0, 0), check=False)
-        t_lead_armed = lead.clock()
+        t_lead_armed = peers.start_mission(lead, within_sim_s=60.0)
         # the follower: launched, airborne, joining
         airborne_at = join_at = None
         samples = []

@@ -9,7 +9,6 @@ simulators below their nominal speed-up, so wall-clock limits are hang guards on
 """
 from __future__ import annotations
 
-import math
 import subprocess
 import sys
 import time
@@ -143,11 +142,12 @@ def _fly(conn, sysid: int, autopilot, items: list, speedup: float, report: list[
                                         C.MAVLINK_MSG_ID_ATTITUDE_TARGET, C.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
                                         C.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED))):
         conn.mav.command_long_send(sysid, 1, C.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid, us, 0, 0, 0, 0, 0)
+    t_armed = peers.start_mission(v, within_sim_s=ARM_WITHIN_S)
+    report.append(f"armed in mission mode at {t_armed:.1f} sim-s")
     # wall clock only as a hang guard: four times the nominal duration, plus a minute
     wall0 = time.monotonic()
-    guard = (ARM_WITHIN_S + budget) / speedup * 4 + 60.0
-    t_first = t_armed = None
-    best, next_sim, next_wall = -1, -math.inf, 0.0
+    guard = budget / speedup * 4 + 60.0
+    best = -1
 
     def fail(why: str) -> None:
         raise AssertionError(
@@ -161,33 +161,15 @@ def _fly(conn, sysid: int, autopilot, items: list, speedup: float, report: list[
         now, wall = v.clock(), time.monotonic()
         if wall - wall0 > guard:
             fail(f"hang guard: {guard:.0f} s wall")
-        if t_first is None and v.tm.time_boot_ms:
-            t_first = now
-        armed = v.tm.armed and v.in_mode("mission")
-        if armed:
-            if t_armed is None:
-                t_armed = now
-                report.append(f"armed in mission mode at {now:.1f} sim-s")
-            best = max(best, v.tm.mission_current)
-            if best >= target:
-                report.append(f"item {best} after {now - t_armed:.1f} sim-s armed, at "
-                              f"{v.tm.relative_alt:.0f} m, {wall - wall0:.1f} s wall")
-                return
-            if now - t_armed > budget:
-                fail(f"not past the takeoff within {budget:.0f} sim-s")
-        elif t_first is not None and t_armed is None and now - t_first > ARM_WITHIN_S:
-            fail(f"not armed in mission mode within {ARM_WITHIN_S:g} sim-s")
-        # (re)send at most every sim second (every 2 nominal sim-s of wall time on a silent link)
-        if now < next_sim and wall < next_wall:
-            continue
-        next_sim, next_wall = now + 1.0, wall + 2.0 / speedup
-        if not v.in_mode("mission"):
-            v.request_mode("mission")
-        elif not v.tm.armed:
-            conn.mav.command_long_send(sysid, 1, C.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
-        elif autopilot.home_at_seq0 and v.tm.mission_current <= 0:
-            # ArduPlane in AUTO waits on the ground for MISSION_START (PX4 starts by itself)
-            conn.mav.command_long_send(sysid, 1, C.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0, 0)
+        if not (v.tm.armed and v.in_mode("mission")):
+            fail("left mission mode or disarmed")
+        best = max(best, v.tm.mission_current)
+        if best >= target:
+            report.append(f"item {best} after {now - t_armed:.1f} sim-s armed, at "
+                          f"{v.tm.relative_alt:.0f} m, {wall - wall0:.1f} s wall")
+            return
+        if now - t_armed > budget:
+            fail(f"not past the takeoff within {budget:.0f} sim-s")
 
 
 def _flight_plan(kind: str, folder: Path) -> tuple[Path, list]:
@@ -272,6 +254,7 @@ def px4(px4_sitl_shared):
     sitl.extra["heartbeat"] = peers.wait_heartbeat(conn, sitl.sysid, 30, sitl)
     sitl.extra["conn"] = conn
     sitl.extra["cli"] = f"udpin://0.0.0.0:{sitl.extra['gcs_port']}"
+    peers.quiet_px4_gcs_link(sitl)      # real-aircraft rates for the CLI (see peers.PX4_GCS_FLOODS)
     yield sitl
     conn.close()
 
