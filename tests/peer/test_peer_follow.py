@@ -45,7 +45,9 @@ SPEEDUPS = {"arduplane": 10.0, "px4": 5.0}
 WINDOW_S = 120.0
 OFFSET = (80.0, -80.0, 0.0)          # right, behind, level: the follower takes off to 100 m
 TAKEOFF_ALT = 100.0
-OBSERVER_SYSTEM_ID = 255         # as a ground station
+#: a system id of its own, not the follower process's 255: MAVLink routes replies by (system,
+#: component), and two clients with one identity on two links of one autopilot make that ambiguous
+OBSERVER_SYSTEM_ID = 250
 AIRCRAFT = peers.AIRCRAFT
 
 
@@ -140,6 +142,8 @@ def fly_formation(kind: str, workdir: Path, start) -> dict:
         foll_sitl = start(speedup=speedup, home=(foll_home[0], foll_home[1], HOME[2]))
         _wait_claimed(foll_sitl)
         lead_sys, foll_sys = lead_sitl.sysid, foll_sitl.sysid
+        for p in (lead_sitl, foll_sitl):       # real-aircraft rates (see peers.PX4_GCS_FLOODS)
+            peers.quiet_px4_gcs_link(p)
         # the test commands the leader on its API link and watches the follower on its GCS link;
         # the process reads the leader on its GCS link and flies the follower on its API link
         watch_lead_url = f"udpin://0.0.0.0:{14540 + lead_sitl.instance}"
@@ -257,9 +261,10 @@ def test_follower_holds_formation_on_real_arduplane(arduplane_sitl, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
-    "not yet seen passing on the loaded 2-core build machine: the follower's API link left stream "
-    "requests (and earlier COMMAND_ACKs) unanswered, its loop ticked at ~1 Hz and was still closing "
-    "(221 m median) at the end of the window; see docs/real-autopilots/guidance.md"))
+    "not yet seen passing on the loaded 2-core build machine (load average 23-31): the follower "
+    "process saw no COMMAND_ACK on its own API link (stream requests, then NAV_TAKEOFF within 20 sim-s) "
+    "and exited before its launch; an earlier run flew 100 % OFFBOARD but was still 221 m from the slot "
+    "(median) at the end of the window; see docs/real-autopilots/guidance.md"))
 def test_follower_holds_formation_on_real_px4(px4_sitl, tmp_path):
     _check(fly_formation("px4", tmp_path, px4_sitl))
 
