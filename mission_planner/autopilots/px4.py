@@ -57,12 +57,31 @@ class PX4(Autopilot):
 
     # ------------------------------------------------------------------ takeoff
     def takeoff(self, vehicle: "Vehicle", alt_rel_m: float, timeout_sim_s: float = 30.0) -> None:
-        """Arm (retried while the preflight checks still refuse), then MAV_CMD_NAV_TAKEOFF
-        (param7 AMSL: home + ``alt_rel_m``), which puts PX4 in its takeoff mode: it climbs out
-        and then holds. (The real PX4 also accepts the command before arming.)"""
-        vehicle.arm(retry_sim_s=timeout_sim_s)
-        vehicle.command(mavlink.MAV_CMD_NAV_TAKEOFF,
-                        (-1, 0, 0, math.nan, math.nan, math.nan, vehicle.home_alt() + alt_rel_m))
+        """MAV_CMD_NAV_TAKEOFF (param7 AMSL: home + ``alt_rel_m``), then arm; confirmed from the
+        HEARTBEAT (takeoff mode, armed), not from COMMAND_ACKs.
+
+        PX4 accepts NAV_TAKEOFF while disarmed and waits in its takeoff mode for the arming, then
+        climbs out and holds (measured; docs/real-autopilots/guidance.md). Both requests are re-sent
+        every sim second until the HEARTBEAT shows them (an ACK is what a loaded link loses, and
+        the preflight checks refuse the arming for a while after the fix). VehicleError with the
+        vehicle's last STATUSTEXT after ``timeout_sim_s``."""
+        from ..errors import VehicleError
+        C = mavlink
+        alt = vehicle.home_alt() + alt_rel_m
+
+        def poke() -> None:
+            if not vehicle.in_mode("takeoff") and not vehicle.tm.armed:
+                vehicle.conn.mav.command_long_send(vehicle.sysid, vehicle.compid, C.MAV_CMD_NAV_TAKEOFF, 0,
+                                                   -1, 0, 0, math.nan, math.nan, math.nan, alt)
+            elif not vehicle.tm.armed:
+                vehicle.conn.mav.command_long_send(vehicle.sysid, vehicle.compid,
+                                                   C.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+
+        try:
+            vehicle.wait(lambda: vehicle.tm.armed and vehicle.in_mode("takeoff"), timeout_sim_s,
+                         "armed in takeoff mode", error=VehicleError, poke=poke, poke_every_sim_s=1.0)
+        except VehicleError as err:
+            raise VehicleError(f"{err}" + (f" ({vehicle.tm.statustext[-1]})" if vehicle.tm.statustext else "")) from None
 
     # ------------------------------------------------------------------ guidance
     def guidance(self, vehicle: "Vehicle", frame: "LocalFrame", rate_hz: float,
