@@ -183,6 +183,15 @@ def fly_formation(kind: str, workdir: Path, start) -> dict:
                     raise
                 t = lead.clock()
                 lead.wait(lambda: lead.clock() - t >= 3.0, 30.0, "3 sim-s")
+        # the leader takes off once the follower is on its way up: they launch together, however
+        # long the follower process took to connect on a loaded machine (a leader 110 sim-s ahead
+        # was 1.8 km away at the join, out of reach at the follower's 5 m/s speed margin)
+        launch_guard = time.monotonic() + 300.0
+        while not reader.has("launched"):
+            if proc.poll() is not None or time.monotonic() > launch_guard:
+                raise AssertionError("the follower did not launch:\n" + "\n".join(reader.lines[-20:]))
+            lead.pump(0.05)
+            foll.pump()
         t_lead_armed = peers.start_mission(lead, within_sim_s=60.0)
         # the follower: launched, airborne, joining
         airborne_at = join_at = None
