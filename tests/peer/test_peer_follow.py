@@ -270,10 +270,11 @@ def test_follower_holds_formation_on_real_arduplane(arduplane_sitl, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
-    "not yet seen passing on the loaded 2-core build machine (load average 23-31): the follower "
-    "process saw no COMMAND_ACK on its own API link (stream requests, then NAV_TAKEOFF within 20 sim-s) "
-    "and exited before its launch; an earlier run flew 100 % OFFBOARD but was still 221 m from the slot "
-    "(median) at the end of the window; see docs/real-autopilots/guidance.md"))
+    "not yet reliable on the loaded 2-core build machine (load average 21-27): since the launch and "
+    "leader-start fixes it passed 3 of 4 runs (100 % OFFBOARD, slot error median 38 m and 80 m, RMS 44 m "
+    "and 83 m; one failure's cause not captured); "
+    "the follower process ticked at ~0.5 sim-Hz and saw no answers to its stream requests on its own "
+    "API link; see docs/real-autopilots/guidance.md"))
 def test_follower_holds_formation_on_real_px4(px4_sitl, tmp_path):
     _check(fly_formation("px4", tmp_path, px4_sitl))
 
