@@ -271,8 +271,8 @@ def test_follower_holds_formation_on_real_arduplane(arduplane_sitl, tmp_path):
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
     "not yet reliable on the loaded 2-core build machine (load average 21-27): since the launch and "
-    "leader-start fixes it passed 3 of 4 runs (100 % OFFBOARD, slot error median 38 m and 80 m, RMS 44 m "
-    "and 83 m; one failure's cause not captured); "
+    "leader-start fixes it passed 4 of 5 runs (OFFBOARD 85-100 %, slot error median 38-90 m, RMS "
+    "44-123 m: close to the bounds; one failure's cause not captured); "
     "the follower process ticked at ~0.5 sim-Hz and saw no answers to its stream requests on its own "
     "API link; see docs/real-autopilots/guidance.md"))
 def test_follower_holds_formation_on_real_px4(px4_sitl, tmp_path):
