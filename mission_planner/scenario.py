@@ -11,7 +11,14 @@ The schema (names are a contract, see README "Scenario format")::
     [mission]    start_m, goal_m, planning_buffer_m
     [aircraft]   cruise_mps, min_speed_mps, max_speed_mps, max_bank_deg, max_climb_mps, max_sink_mps
     [formation]  offsets_m = [[x_right, y_forward, z_up], ...]   (leader body frame)
-    [[threats]]  kind = "radar" | "aaa", name, center_m, radius_m, (aaa) height_m
+    [[threats]]  kind = "radar" | "aaa", name, center_m, radius_m, (aaa) height_m,
+                 (optional) appears_at_s = T: a pop-up threat, see below
+
+A threat with ``appears_at_s`` is a *pop-up*: it exists from T sim seconds after the leader's
+mission starts, and nobody knows of it before then. ``Scenario.world`` holds only the threats
+known at the start (what the planner, the leader and the followers start with);
+``Scenario.popups`` the pop-ups with their times; ``Scenario.full_world`` every threat (what the
+report counts entries against, each pop-up from its appearance on).
 
 Every table rejects keys it does not know (a misspelt or newer key would silently mean
 something else). Every error is an ``InputError`` naming the file and the field.
@@ -21,7 +28,7 @@ from __future__ import annotations
 import importlib.resources
 import math
 import tomllib
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +38,7 @@ from .errors import InputError
 from .frames import GeoPoint
 from .world import AAA, Radar, Threat, World
 
-__all__ = ["AircraftLimits", "Scenario", "load_scenario", "scenario_from_dict", "resolve_scenario",
+__all__ = ["AircraftLimits", "PopupThreat", "Scenario", "load_scenario", "scenario_from_dict", "resolve_scenario",
            "bundled_scenarios", "bundled_dir", "DEFAULT_SCENARIO"]
 
 G = 9.80665
@@ -73,6 +80,14 @@ class AircraftLimits:
 
 
 @dataclass(frozen=True)
+class PopupThreat:
+    """A threat that appears ``appears_at_s`` sim seconds after the leader's mission starts."""
+
+    threat: Threat
+    appears_at_s: float
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A validated scenario: the world, the mission, the aircraft and the formation."""
 
@@ -84,6 +99,14 @@ class Scenario:
     aircraft: AircraftLimits
     offsets: np.ndarray          # (F, 3) leader body frame: x right, y forward, z up
     source: str = "<memory>"
+    popups: tuple[PopupThreat, ...] = ()     # unknown to everyone until they appear
+
+    @property
+    def full_world(self) -> World:
+        """The world with every threat, pop-ups included (same buffer and home)."""
+        if not self.popups:
+            return self.world
+        return replace(self.world, threats=self.world.threats + tuple(p.threat for p in self.popups))
 
     @property
     def home(self) -> GeoPoint:
@@ -170,14 +193,15 @@ _WORLD_FIELDS = ("size_m", "home")
 _HOME_FIELDS = ("lat", "lon", "alt_amsl_m")
 _MISSION_FIELDS = ("start_m", "goal_m", "planning_buffer_m")
 _FORMATION_FIELDS = ("offsets_m",)
-_THREAT_FIELDS = {"radar": ("kind", "name", "center_m", "radius_m"),
-                  "aaa": ("kind", "name", "center_m", "radius_m", "height_m")}
+_THREAT_FIELDS = {"radar": ("kind", "name", "center_m", "radius_m", "appears_at_s"),
+                  "aaa": ("kind", "name", "center_m", "radius_m", "height_m", "appears_at_s")}
 
 
 _AIRCRAFT_FIELDS = tuple(AircraftLimits.__dataclass_fields__)
 
 
-def _threat(r: _Reader, t: Any, i: int) -> Threat:
+def _threat(r: _Reader, t: Any, i: int) -> tuple[Threat, float | None]:
+    """One ``[[threats]]`` entry and its ``appears_at_s`` (None: known from the start)."""
     where = f"threats[{i}]."
     if not isinstance(t, dict):
         raise r.fail(f"threats[{i}]", "must be a table")
@@ -188,11 +212,12 @@ def _threat(r: _Reader, t: Any, i: int) -> Threat:
     name = r.string(t, "name", where, default=f"T{i + 1}")
     center = r.vector(t, "center_m", where)
     radius = r.number(t, "radius_m", where, positive=True)
+    appears = (r.number(t, "appears_at_s", where, nonneg=True) if "appears_at_s" in t else None)
     if kind == "radar":
-        return Radar(name, tuple(float(c) for c in center), radius)
+        return Radar(name, tuple(float(c) for c in center), radius), appears
     if kind == "aaa":
         height = r.number(t, "height_m", where, positive=True)
-        return AAA(name, tuple(float(c) for c in center), radius, height)
+        return AAA(name, tuple(float(c) for c in center), radius, height), appears
     raise AssertionError(kind)            # unreachable: kinds checked above
 
 
@@ -248,13 +273,17 @@ def scenario_from_dict(data: dict, source: str = "<memory>") -> Scenario:
     raw_threats = data.get("threats", [])
     if not isinstance(raw_threats, list):
         raise r.fail("threats", "must be an array of tables ([[threats]])")
-    threats = tuple(_threat(r, t, i) for i, t in enumerate(raw_threats))
-    names = [t.name for t in threats]
+    entries = [_threat(r, t, i) for i, t in enumerate(raw_threats)]
+    names = [t.name for t, _ in entries]
     for i, n in enumerate(names):
         if n in names[:i]:
             raise r.fail(f"threats[{i}].name", f"duplicate threat name {n!r}")
 
+    threats = tuple(t for t, at in entries if at is None)
+    popups = tuple(PopupThreat(t, at) for t, at in entries if at is not None)
     world = World(tuple(size.tolist()), threats, GeoPoint(lat, lon, alt), buffer)
+    # start and goal are checked against the threats known at the start: a pop-up may cover
+    # either (then no safe path exists once it appears, and the leader must say so and hold)
     for label, p in (("start_m", start), ("goal_m", goal)):
         field = f"mission.{label}"
         if not world.in_box(p)[0]:
@@ -264,7 +293,7 @@ def scenario_from_dict(data: dict, source: str = "<memory>") -> Scenario:
             raise r.fail(field, f"{p.tolist()} lies inside threat {threats[idx[0]].name!r} "
                                 f"inflated by the planning buffer {buffer:g} m "
                                 f"(signed distance {d[0]:.1f} m)")
-    return Scenario(name, description, world, start, goal, aircraft, offsets, source)
+    return Scenario(name, description, world, start, goal, aircraft, offsets, source, popups)
 
 
 def bundled_dir() -> Path:

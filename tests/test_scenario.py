@@ -78,10 +78,10 @@ UNKNOWN_KEYS = {
     "formation": (_edit("[formation]", "[formation]\nspacing_m = 50"), "formation.spacing_m", "offsets_m"),
     "formation.followers": (GOOD + "\n[[formation.followers]]\noffset_m = [1, 2, 3]\n",
                             "formation.followers", "offsets_m"),
-    "radar": (_edit("radius_m = 1900", "radius_m = 1900\nappears_at_s = 60"), "threats[0].appears_at_s",
-              "kind, name, center_m, radius_m"),
+    "radar": (_edit("radius_m = 1900", "radius_m = 1900\nappears_at = 60"), "threats[0].appears_at",
+              "kind, name, center_m, radius_m, appears_at_s"),
     "radar with a height": (_edit("radius_m = 1900", "radius_m = 1900\nheight_m = 3000"),
-                            "threats[0].height_m", "kind, name, center_m, radius_m"),
+                            "threats[0].height_m", "kind, name, center_m, radius_m, appears_at_s"),
     "aaa": (_edit("height_m = 4200", "height_m = 4200\nradius = 5"), "threats[1].radius",
             "kind, name, center_m, radius_m, height_m"),
 }
