@@ -143,28 +143,35 @@ def _last_waypoint_seq(items) -> int:
 
 
 def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offsets: np.ndarray,
-                     dt: float = 0.5) -> dict:
+                     dt: float = 0.5, mission_start_s: float | None = None) -> dict:
     """Report metrics from observed tracks on a common time grid.
 
     Formation error is measured against the APF's own ideal slot (leader position and
     flight-path attitude); "after the join" starts when a follower first comes within 100 m of
     its slot while the leader is at or above its first waypoint's altitude band.
+    Pop-up threats count from their appearance (``mission_start_s`` + appears_at_s) on.
     """
+    from .popups import active_clearance
+
     bare = sc.world.inflated(0.0)
+
+    def clearance(t: np.ndarray, p: np.ndarray) -> np.ndarray:
+        return active_clearance(sc, t, p, mission_start_s) if sc.popups else bare.clearance(p)
+
     lt, lp, lv = leader.arrays()
     out: dict = {"leader": {}, "followers": []}
     all_tracks = [leader] + followers
     entries = 0
     for tr in all_tracks:
-        _, p, _ = tr.arrays()
+        t_tr, p, _ = tr.arrays()
         if len(p):
-            inside = bare.clearance(p) < 0.0
+            inside = clearance(t_tr, p) < 0.0
             entries += int(inside[0]) + int(np.count_nonzero(inside[1:] & ~inside[:-1]))
     seg = np.linalg.norm(np.diff(lp, axis=0), axis=1) if len(lp) > 1 else np.zeros(0)
     airborne = lp[:, 2] > 50.0 if len(lp) else np.zeros(0, bool)
     out["leader"] = {
         "path_length_m": float(seg[airborne[1:]].sum()) if len(seg) else 0.0,
-        "min_threat_distance_m": float(bare.clearance(lp[airborne]).min()) if airborne.any() else None,
+        "min_threat_distance_m": float(clearance(lt[airborne], lp[airborne]).min()) if airborne.any() else None,
         "samples": int(len(lt)),
     }
     if not followers or len(lt) < 2:
@@ -193,11 +200,11 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
         join = np.nonzero(run)[0]
         others = [lpos] + [q for j, q in enumerate(fpos) if j != i]
         sep = np.min([np.linalg.norm(fp - q, axis=1) for q in others], axis=0)
-        _, p_obs, _ = tr.arrays()
+        t_obs, p_obs, _ = tr.arrays()
         air = p_obs[:, 2] > 50.0
         # settled: not within the APF's influence shell (Delta R) in the last SETTLE_S seconds,
         # the same definition as the follower's end-to-end test
-        shell = bare.clearance(fp) <= DELTA_R_M
+        shell = clearance(grid, fp) <= DELTA_R_M
         last_shell = np.maximum.accumulate(np.where(shell, grid, -np.inf))
         settled = (grid - last_shell) > SETTLE_S
         after = np.zeros(len(grid), bool)
@@ -210,7 +217,7 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
             "formation_max_settled_m": float(err[after & settled].max()) if np.any(after & settled) else None,
             "settled_fraction": float(np.mean(settled[after])) if np.any(after) else None,
             "offset_m": offsets[i].tolist(),
-            "min_threat_distance_m": float(bare.clearance(p_obs[air]).min()) if air.any() else None,
+            "min_threat_distance_m": float(clearance(t_obs[air], p_obs[air]).min()) if air.any() else None,
             "joined": bool(len(join)),
             "join_time_s": float(grid[join[0]]) if len(join) else None,
             "formation_rms_m": float(np.sqrt(np.mean(err[join[0]:] ** 2))) if len(join) else None,
@@ -320,6 +327,9 @@ class _Observer:
         self.end_s: float | None = None
         self.lockstep = lockstep
         self._answered = -1
+        # called after each read, before the lock-step answer (the leader's replans run there,
+        # so the clock waits for them)
+        self.before_answer = None
         for i, url in enumerate(urls):
             conn = connect_pymavlink(url, signing_key=key)
             hb = wait_heartbeat(conn, i + 1, timeout=10.0)
@@ -350,6 +360,8 @@ class _Observer:
         select.select(self.fds, [], [], timeout_s)
         for v in self.vehicles:
             v.pump()
+        if self.before_answer is not None:
+            self.before_answer()
         if self.lockstep:
             ms = min(v.tm.time_boot_ms for v in self.vehicles)
             if ms > self._answered:
@@ -377,19 +389,52 @@ def _wait_leader_ready(obs: _Observer) -> None:
                                       f"{lead.clock():.0f} sim-s")
 
 
-def _launch_leader(cfg: DemoConfig, out: Path, urls: list[str], obs: _Observer, key: bytes | None,
-                   stream: IO[str]) -> None:
-    """Upload and verify the mission, arm the leader, AUTO; sets the observer's ``last_seq``."""
-    from .mavlink.session import upload_file
+def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs: _Observer,
+                   key: bytes | None, stream: IO[str]):
+    """The leader's companion (``lead.Leader``): upload and verify the mission, arm, AUTO, then
+    replan on threat announcements; pop-ups are announced by a ground station of ours when they
+    appear. Sets the observer's ``last_seq`` (and keeps it in step with every replan)."""
+    from .lead import LeadConfig, Leader
+    from .mavlink.threats import PopupAnnouncer, announcement_for
 
     _wait_leader_ready(obs)
-    _, items, flavour = upload_file(out / "mission.plan", urls[0], sysid=1, flavour=cfg.flavour,
-                                    progress=lambda s: None, signing_key=key)
-    obs.last_seq = _last_waypoint_seq(items)
-    _say(f"mission: {len(items)} items uploaded and verified ({flavour} layout)", stream)
-    obs.lead.arm()
-    obs.lead.start_mission()
+    lc = LeadConfig(seed=cfg.seed, formation_aware=cfg.formation_aware,
+                    iterations=None if cfg.realtime else LeadConfig.iterations,
+                    budget_s=0.15 if cfg.realtime else None,
+                    lead_time_s=0.0 if not cfg.realtime else 2.0)
+    transfer = connect_pymavlink(urls[0], signing_key=key)
+    wait_heartbeat(transfer, 1, timeout=10.0)
+    leader = Leader(obs.lead, sc, sc.world.frame, mission.home, lc, lambda s: _say(s, stream),
+                    transfer_conn=transfer)
+    leader.start(mission)
+    obs.last_seq = leader.last_seq
+    _say(f"mission: {len(leader.items)} items uploaded and verified ({obs.lead.flavour} layout)", stream)
+    gcs = None
+    if sc.popups:
+        gcs = connect_pymavlink(urls[0], signing_key=key, source_system=250)
+        sched = [(announcement_for(p.threat, sc.world.frame), p.appears_at_s) for p in sc.popups]
+        announcer = PopupAnnouncer(gcs.mav, sched)
+    period_ms = int(round(OBSERVER_PERIOD_S * 1000))
+
+    def before_answer() -> None:
+        ms = obs.lead.tm.time_boot_ms
+        # lock-step: act only at the observer's own boundary, where the clock waits for us
+        if obs.lockstep and (ms + 1) % period_ms > 1:
+            return
+        if gcs is not None:
+            for a in announcer.tick(obs.lead.clock() - leader.mission_start_s):
+                wall0 = time.monotonic()       # hang guard only: the copy comes back at once
+                while a.threat_id not in leader.listener.known and time.monotonic() - wall0 < 2.0:
+                    obs.lead.pump(0.01)
+        if leader.pending:
+            leader.service()
+            obs.last_seq = leader.last_seq
+            obs.end_s = None
+
+    obs.before_answer = before_answer
+    leader.gcs = gcs
     _say("leader: armed, AUTO", stream)
+    return leader
 
 
 def _watch(obs: _Observer, kids: Children, sc: Scenario, offsets: np.ndarray, max_sim_s: float,
@@ -462,12 +507,13 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
         sim.wait_for_line("ready", timeout_s=120.0)     # a loaded machine imports slowly
         _say(f"sitl-sim: {n} aircraft on UDP {cfg.base_port}..{cfg.base_port + 10 * (n - 1)}", stream)
         obs = _Observer(urls, key, wait_speedup, sc.world.frame, lockstep=not cfg.realtime)
+        leader = None
         try:
             # the followers first: in lock-step the clock waits for every registered participant,
             # and the leader's autopilot needs sim time to get its GPS fix before an upload
             for i in range(cfg.followers):
                 kids.start(f"follower{i + 1}", _follower_argv(cfg, sc, i, urls, offsets, logs[i]), log=plog)
-            _launch_leader(cfg, out, urls, obs, key, stream)
+            leader = _launch_leader(cfg, sc, mission, urls, obs, key, stream)
             wall_fly = time.monotonic()
             t0, t1 = _watch(obs, kids, sc, offsets, max_sim_s, out / "processes.log", stream)
             wall_fly = time.monotonic() - wall_fly
@@ -475,11 +521,17 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
                 kids.stop(child)
         finally:
             obs.close()
+            if leader is not None:
+                for c in (leader.gcs, leader.transfer_conn):
+                    if c is not None:
+                        c.close()
     for tr in obs.tracks:        # what arrived after the end (the clock runs on a little) is not the flight
         tr.truncate(t1)
     wall = time.monotonic() - wall0
-    summary = summarise_tracks(sc, obs.tracks[0], obs.tracks[1:], offsets)
-    report = _report(cfg, sc, plan, obs.end_s is not None, t1 - t0, summary)
+    summary = summarise_tracks(sc, obs.tracks[0], obs.tracks[1:], offsets,
+                               mission_start_s=leader.mission_start_s)
+    report = _report(cfg, sc, plan, obs.end_s is not None and not leader.holding, t1 - t0, summary)
+    report.update(_popup_part(sc, leader, obs))
     report["wall_time_s"] = wall
     report["timing"] = {"wall_time_s": wall, "sim_per_wall": (t1 - t0) / wall if wall > 0 else None,
                         "flight_wall_s": wall_fly,
@@ -491,6 +543,17 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
         p.unlink()
     tmp.rmdir()
     return report
+
+
+def _popup_part(sc: Scenario, leader, obs: _Observer) -> dict:
+    """The report's pop-up part: every replan (wall-clock figures inside) and per pop-up threat
+    the distances once it was known."""
+    from .popups import popup_report
+
+    known = {r["threat"]: r["time_s"] for r in leader.replans}
+    tracks = [(tr.arrays()[0], tr.arrays()[1]) for tr in obs.tracks]
+    return {"replans": leader.replans, "holding": leader.holding,
+            "popups": popup_report(sc, tracks, leader.mission_start_s, known)}
 
 
 def _report(cfg: DemoConfig, sc: Scenario, plan, completed: bool, sim_time: float, summary: dict) -> dict:

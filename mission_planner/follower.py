@@ -37,7 +37,7 @@ import select
 import signal
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO
 
@@ -185,6 +185,7 @@ class Follower:
             self._log_file = open(cfg.log_path, "w", newline="")
             self._log = csv.writer(self._log_file)
             self._log.writerow(LOG_COLUMNS)
+        self._listen_for_threats()
         lim = cfg.limits
         self.guidance = self.own.autopilot.guidance(self.own, self.frame, cfg.rate_hz,
                                                     lambda: self._try_mode("offboard"))
@@ -193,6 +194,24 @@ class Follower:
         lo, hi = self.guidance.speed_limits
         self.say(f"connected follower sysid {self.own.sysid} ({self.own.flavour}) leader sysid "
                  f"{self.leader.sysid} profile {self.own.flavour}; airspeed {lo:g}..{hi:g} m/s")
+
+    def _listen_for_threats(self) -> None:
+        """Announced threats (docs/threat-announce.md) join the APF's world at once, heard on
+        any of our links (repeats and copies from other links are dropped by the listener)."""
+        from .mavlink.threats import ThreatListener, tap
+
+        self.threats_heard = ThreatListener(self.add_threat)
+        for v in [self.own, self.leader, *self.peers]:
+            tap(v, self.threats_heard)
+
+    def add_threat(self, announcement) -> None:
+        """Add one announced threat to the field (in our ENU frame)."""
+        threat = announcement.to_threat(self.frame)
+        if self.world is None:
+            self.world = World((1e7, 1e7, 1e5), (threat,), self.frame.origin, 0.0)
+        elif all(t.name != threat.name for t in self.world.threats):
+            self.world = replace(self.world, threats=self.world.threats + (threat,))
+        self.say(f"threat announced: {threat.kind} {threat.name} radius {threat.radius:g} m")
 
     def launch(self) -> None:
         """Arm and take off to ``takeoff_alt_m`` above home, then hand over to the APF."""

@@ -158,6 +158,7 @@ class Simulator:
                 v = Vehicle(i, cfg, host, port, lambda: self.speedup, self._set_speedup_param, dt)
                 if gate is not None:
                     v.on_tick_done = self._on_marker
+                v.on_forward = self._forward
                 self.vehicles.append(v)
                 self._selector.register(v.endpoint.sock, selectors.EVENT_READ, v)
         except Exception:
@@ -188,6 +189,21 @@ class Simulator:
             raise ValueError("speedup must be > 0")
         self.speedup = float(k)
         self._reanchor = True
+
+    def _forward(self, src: Vehicle, m, addr) -> None:
+        """Forward a broadcast (TUNNEL) message, as received, to every client of every vehicle
+        but its sender: the vehicles' links stand for one routed network, as on a real one
+        (mavlink-router, the autopilots' own routing) a broadcast reaches every other link."""
+        buf = bytes(m.get_msgbuf())
+        for v in self.vehicles:
+            ep = v.endpoint
+            for peer in list(ep.peers):
+                if v is src and peer == addr:
+                    continue
+                try:
+                    ep.sock.sendto(buf, peer)
+                except OSError:
+                    pass
 
     def _on_marker(self, sysid: int, ms: int) -> None:
         text = self.gate.on_marker(sysid, ms)

@@ -135,6 +135,9 @@ class Vehicle:
         # every tick-done marker, a SYSTEM_TIME with time_unix_usec 0 (a ground station's
         # SYSTEM_TIME carries its wall clock, so it is never taken for one)
         self.on_tick_done: Callable[[int, int], None] | None = None
+        # the network stand-in (Simulator): called with (vehicle, message, sender address) for
+        # every broadcast TUNNEL, which a MAVLink router forwards to every other link
+        self.on_forward: Callable[["Vehicle", object, tuple], None] | None = None
         self._handlers: dict[str, Callable] = {
             "COMMAND_LONG": self._on_command_long, "COMMAND_INT": self._on_command_int,
             "SET_MODE": self._on_set_mode,
@@ -142,6 +145,7 @@ class Vehicle:
             "SET_POSITION_TARGET_LOCAL_NED": self._on_sp_local,
             "FILE_TRANSFER_PROTOCOL": self._on_ftp, "MISSION_SET_CURRENT": self._on_mission_set_current,
             "TIMESYNC": self._on_timesync, "SYSTEM_TIME": self._on_system_time,
+            "TUNNEL": self._on_tunnel,
         }
         for t in ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_REQUEST_LIST",
                   "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_CLEAR_ALL", "MISSION_ACK"):
@@ -360,6 +364,10 @@ class Vehicle:
     def _on_timesync(self, m, addr) -> None:
         if m.tc1 == 0:
             self.endpoint.send_to(C.MAVLink_timesync_message(int(self.t * 1e9), m.ts1), addr)
+
+    def _on_tunnel(self, m, addr) -> None:
+        if m.target_system == 0 and self.on_forward is not None:
+            self.on_forward(self, m, addr)
 
     def _on_system_time(self, m, addr) -> None:
         if self.on_tick_done is not None and m.time_unix_usec == 0:

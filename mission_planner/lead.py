@@ -1,0 +1,234 @@
+"""The leader's companion process (``mission-planner lead``): fly the mission, replan on threats.
+
+It uploads and verifies the leader's mission, arms it and starts it (AUTO / MISSION), then
+listens for threat announcements (``mavlink.threats``, docs/threat-announce.md). On a new one it
+replans from the aircraft's current state around every threat known by then
+(``planning.replan``) and replaces the remaining mission without leaving AUTO/MISSION: a full
+upload of the new remainder (no takeoff; its first item is the lead-in waypoint straight ahead
+of the aircraft), verified by download, and then that first item made current with
+MISSION_SET_CURRENT -- whatever the autopilot does with the current item on a new upload, the
+aircraft flies on along the new path. With no safe path it says so and replaces the mission by a
+hold: a loiter clear of every known threat (``replan.safe_hold_center``).
+
+Every replan is recorded in ``Leader.replans`` (sim time, threat, plan ms wall, upload ms wall,
+upload sim s, items). The class is driven by whoever reads the link (``service`` after each
+read): the ``lead`` command's own loop, or the demo's ground station, which holds the
+lock-step clock while a replan runs.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, replace
+from typing import IO, Callable
+
+import numpy as np
+
+from .frames import GeoPoint, LocalFrame
+from .mavlink.threats import ThreatAnnouncement, ThreatListener, tap
+from .mavlink.vehicle import Vehicle, mavlink
+from .mission import (MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                      Mission, MissionItem, mission_from_waypoints)
+from .planning.replan import Replan, replan_from_state
+
+__all__ = ["LeadConfig", "Leader", "last_waypoint_seq"]
+
+
+@dataclass
+class LeadConfig:
+    """Options of the replanning (times in sim seconds unless named wall)."""
+
+    planner: str = "improved"            # fast and deterministic for an iteration budget
+    iterations: int | None = 300
+    budget_s: float | None = None        # wall budget instead (paced runs)
+    seed: int = 0
+    formation_aware: bool = True
+    lead_time_s: float = 0.0             # how far ahead to start the new path (0: clock held)
+    attempts: int = 3
+
+
+def last_waypoint_seq(items: list[MissionItem], home_at_seq0: bool) -> int | None:
+    """Seq of the last NAV_WAYPOINT of an uploaded item list (where the mission is 'done')."""
+    first = 1 if home_at_seq0 else 0
+    seqs = [it.seq for it in items if it.command == MAV_CMD_NAV_WAYPOINT and it.seq >= first]
+    return max(seqs) if seqs else None
+
+
+@dataclass
+class _Pending:
+    announcement: ThreatAnnouncement
+    heard_s: float
+
+
+class Leader:
+    """Mission upload, start, and in-flight replans for one leader vehicle (see module doc)."""
+
+    def __init__(self, vehicle: Vehicle, sc, frame: LocalFrame, home: GeoPoint, cfg: LeadConfig | None = None,
+                 say: Callable[[str], None] | None = None, transfer_conn=None) -> None:
+        """``transfer_conn``: a second connection to the vehicle for the mission protocol (the
+        transfer client drops what else it reads, which on the telemetry link would lose the
+        samples a lock-step answer is built on); None: ``vehicle``'s own link."""
+        from .mavlink.mission_transfer import PymavlinkMissionClient
+
+        self.v, self.sc, self.frame, self.home = vehicle, sc, frame, home
+        self.cfg = cfg or LeadConfig()
+        self.say = say or (lambda s: print(s, file=sys.stderr, flush=True))
+        self.known = list(sc.world.threats)
+        self.pending: list[_Pending] = []
+        self.replans: list[dict] = []
+        self.items: list[MissionItem] = []
+        self.last_seq: int | None = None
+        self.mission_start_s: float | None = None
+        self.holding = False
+        self.listener = ThreatListener(lambda a: self.pending.append(_Pending(a, vehicle.clock())))
+        tap(vehicle, self.listener)
+        self.transfer_conn = transfer_conn if transfer_conn is not None else vehicle.conn
+        self.client = PymavlinkMissionClient(self.transfer_conn, vehicle.sysid, vehicle.compid)
+
+    # ------------------------------------------------------------------ mission
+    def upload(self, mission: Mission) -> list[MissionItem]:
+        """Lay out for the vehicle's family, upload, verify; the items the vehicle holds."""
+        from .mavlink.mission_transfer import upload_and_verify
+
+        ap = self.v.autopilot
+        items = ap.layout(mission)
+        got = upload_and_verify(self.client, items, autopilot=ap, attempts=self.cfg.attempts)
+        self.items = list(items)
+        self.last_seq = last_waypoint_seq(self.items, ap.home_at_seq0)
+        return got
+
+    def start(self, mission: Mission) -> None:
+        """Upload and verify ``mission``, arm, AUTO/MISSION; the pop-up clock starts here."""
+        self.upload(mission)
+        self.say(f"lead: mission of {len(self.items)} items uploaded and verified")
+        self.v.arm()
+        self.v.start_mission()
+        self.mission_start_s = self.v.clock()
+        self.say(f"lead: armed, mission started at t={self.mission_start_s:.1f} s")
+
+    # ------------------------------------------------------------------ replanning
+    def _state(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.v.position_enu(self.frame), self.v.velocity_enu()
+
+    def _mission_for(self, r: Replan) -> Mission:
+        a = self.sc.aircraft
+        world = replace(self.sc.world, threats=tuple(self.known), buffer=0.0)
+        loiter_r = float(math.ceil(1.2 / a.kappa_max))
+        if r.ok:
+            return mission_from_waypoints(r.waypoints, world, cruise_mps=a.cruise_mps, takeoff=False,
+                                          end="loiter", change_speed=False, home=self.home,
+                                          loiter_radius_m=loiter_r)
+        c = r.hold_center if r.hold_center is not None else self._state()[0]
+        lat, lon, alt = self.frame.to_geodetic(np.asarray(c, float))
+        pos = dict(x=int(round(lat * 1e7)), y=int(round(lon * 1e7)), z=float(alt - self.home.alt))
+        rel = MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+        return Mission((MissionItem(0, rel, MAV_CMD_NAV_WAYPOINT, **pos),
+                        MissionItem(0, rel, MAV_CMD_NAV_LOITER_UNLIM, param3=loiter_r, **pos)),
+                       home=self.home, cruise_mps=a.cruise_mps)
+
+    def replace_mission(self, mission: Mission) -> tuple[float, float]:
+        """Upload + verify the new remainder and make its first item current, in AUTO; (wall s, sim s)."""
+        w0, s0 = time.perf_counter(), self.v.clock()
+        self.upload(mission)
+        first = 1 if self.v.autopilot.home_at_seq0 else 0
+        self.transfer_conn.mav.mission_set_current_send(self.v.sysid, self.v.compid, first)
+        return time.perf_counter() - w0, self.v.clock() - s0
+
+    def service(self) -> int:
+        """Handle every announcement heard since the last call; the number of replans made."""
+        n = 0
+        while self.pending:
+            job = self.pending.pop(0)
+            a = job.announcement
+            threat = a.to_threat(self.frame)
+            if any(t.name == threat.name for t in self.known):
+                continue
+            self.known.append(threat)
+            if self.holding:
+                self.say(f"lead: {a.kind} {a.name} announced while holding; hold kept")
+                continue
+            t = self.v.clock()
+            p, vel = self._state()
+            c = self.cfg
+            r = replan_from_state(self.sc, tuple(self.known), p, vel, planner=c.planner, seed=c.seed,
+                                  iterations=c.iterations, budget_s=c.budget_s,
+                                  formation_aware=c.formation_aware, lead_time_s=c.lead_time_s)
+            mission = self._mission_for(r)
+            up_wall, up_sim = self.replace_mission(mission)
+            rec = {"time_s": t, "since_mission_start_s": (t - self.mission_start_s) if self.mission_start_s is not None else None,
+                   "heard_s": job.heard_s, "threat": a.name, "kind": a.kind, "ok": r.ok,
+                   "plan_ms": r.plan_ms, "upload_ms": up_wall * 1000.0, "upload_sim_s": up_sim,
+                   "items": len(self.items), "buffer_m": r.buffer_m, "formation_aware": r.formation_aware,
+                   "reason": r.reason,
+                   "distance_m": float(threat.signed_distance(p[None])[0])}
+            self.replans.append(rec)
+            if r.ok:
+                self.say(f"lead: {a.kind} {a.name} at {rec['distance_m']:.0f} m: replanned in "
+                         f"{r.plan_ms:.0f} ms, {len(self.items)} items uploaded in {up_wall * 1000:.0f} ms"
+                         + (f" ({r.reason})" if r.reason else ""))
+            else:
+                self.holding = True
+                self.say(f"lead: {r.reason}; holding at {np.round(r.hold_center).tolist() if r.hold_center is not None else 'here'}")
+            n += 1
+        return n
+
+
+def run_lead(url: str, sc, *, sysid: int = 1, cfg: LeadConfig | None = None, lockstep: bool = False,
+             speedup: float = 1.0, signing_key: bytes | None = None, max_sim_s: float | None = None,
+             out: IO[str] = sys.stdout) -> int:
+    """``mission-planner lead``: plan, upload, start, then replan on announcements until the
+    leader reaches its last waypoint (or holds, or ``max_sim_s``). Exit code 0 when the mission
+    completed, 1 when it ended in a hold or the time ran out."""
+    import json
+
+    from .mavlink.link import connect_pymavlink, wait_heartbeat
+    from .mission import mission_for_scenario
+    from .planning import plan_path
+
+    say = (lambda s: print(s, file=sys.stderr, flush=True))
+    cfg = cfg or LeadConfig()
+    plan = plan_path(sc, "hybrid" if cfg.iterations is None else cfg.planner, seed=cfg.seed,
+                     iterations=cfg.iterations, budget_s=cfg.budget_s, formation_aware=cfg.formation_aware)
+    mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True)
+    conn = connect_pymavlink(url, signing_key=signing_key)
+    try:
+        hb = wait_heartbeat(conn, sysid, timeout=30.0)
+        v = Vehicle(conn, hb.get_srcSystem(), hb.get_srcComponent(), speedup=speedup)
+        v.handle(hb)
+        transfer = None
+        if not url.startswith("tcp"):        # a UDP vehicle serves every peer: a link of its own
+            transfer = connect_pymavlink(url, signing_key=signing_key)
+            wait_heartbeat(transfer, v.sysid, timeout=30.0)
+        lead = Leader(v, sc, sc.world.frame, mission.home, cfg, say, transfer_conn=transfer)
+        answered = -1
+
+        def answer() -> None:
+            nonlocal answered
+            if lockstep and v.tm.time_boot_ms > answered:
+                answered = v.tm.time_boot_ms
+                conn.mav.system_time_send(0, answered)
+
+        v.wait_valid_position()
+        lead.start(mission)
+        done_s = None
+        while done_s is None:
+            v.pump(0.05)
+            lead.service()
+            answer()
+            now = v.clock()
+            if lead.last_seq is not None and lead.last_seq in v.tm.reached[-3:] and not lead.holding:
+                done_s = now
+            elif lead.holding and v.tm.mission_current >= (lead.last_seq or 0):
+                done_s = now
+            elif max_sim_s is not None and now - (lead.mission_start_s or 0.0) > max_sim_s:
+                break
+        if lockstep:
+            conn.mav.system_time_send(0, 0xFFFFFFFF)
+        if transfer is not None:
+            transfer.close()
+        print(json.dumps({"completed": done_s is not None and not lead.holding, "holding": lead.holding,
+                          "replans": lead.replans}), file=out, flush=True)
+        return 0 if done_s is not None and not lead.holding else 1
+    finally:
+        conn.close()
