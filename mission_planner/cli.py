@@ -21,6 +21,8 @@ COMMANDS = [
     "mission_planner.commands.follow_cmd",
     "mission_planner.commands.demo_cmd",
     "mission_planner.commands.campaign_cmd",
+    "mission_planner.commands.lead_cmd",
+    "mission_planner.commands.threat_cmd",
 ]
 
 
@@ -35,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 #: options whose value is a comma-separated vector that may start with a minus sign
-VECTOR_OPTIONS = ("--offset",)
+VECTOR_OPTIONS = ("--offset", "--center-m")
 
 
 def attach_negative_values(argv: list[str], options: tuple[str, ...] = VECTOR_OPTIONS) -> list[str]:

@@ -313,8 +313,10 @@ class PymavlinkMissionClient:
 
     def __init__(self, conn, target_system: int, target_component: int = 1,
                  config: TransferConfig = TransferConfig(), progress: Progress | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 mission_type: int = MAV_MISSION_TYPE_MISSION) -> None:
         self.conn = conn
+        self.mission_type = mission_type     # MISSION; FENCE (1) for a geofence transfer
         self.target_system = target_system
         self.target_component = target_component
         self.config = config
@@ -328,7 +330,7 @@ class PymavlinkMissionClient:
     def _for_us(self, m) -> bool:
         if m.get_srcSystem() != self.target_system:
             return False
-        if getattr(m, "mission_type", MAV_MISSION_TYPE_MISSION) != MAV_MISSION_TYPE_MISSION:
+        if getattr(m, "mission_type", MAV_MISSION_TYPE_MISSION) != self.mission_type:
             return False
         ts = getattr(m, "target_system", 0)
         return ts in (0, self.conn.mav.srcSystem)
@@ -355,7 +357,7 @@ class PymavlinkMissionClient:
         self.conn.mav.mission_item_int_send(
             self.target_system, self.target_component, it.seq, it.frame, it.command, it.current,
             it.autocontinue, it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z,
-            mission_type=MAV_MISSION_TYPE_MISSION)
+            mission_type=self.mission_type)
 
     def _where(self) -> str:
         ep = getattr(self.conn, "endpoint", None)
@@ -372,7 +374,7 @@ class PymavlinkMissionClient:
         cfg, est, n = self.config, self.link, len(items)
         self._drain()
         send_count = lambda: self.conn.mav.mission_count_send(  # noqa: E731
-            self.target_system, self.target_component, n, mission_type=MAV_MISSION_TYPE_MISSION)
+            self.target_system, self.target_component, n, mission_type=self.mission_type)
         send_count()
         self.progress(f"upload: MISSION_COUNT {n} to {self._where()}")
         last_sent: int | None = None          # seq of the last item sent; None: only COUNT so far
@@ -547,10 +549,11 @@ class PymavlinkMissionClient:
         item comes from that one pass.
         """
         ts, tc, mav = self.target_system, self.target_component, self.conn.mav
+        mt = self.mission_type
         restarts = 0
         while True:
             self._drain()
-            cm = self._exchange(lambda: mav.mission_request_list_send(ts, tc, mission_type=0),
+            cm = self._exchange(lambda: mav.mission_request_list_send(ts, tc, mission_type=mt),
                                 ["MISSION_COUNT", "MISSION_ACK"],
                                 lambda m: m.get_type() == "MISSION_COUNT", "MISSION_COUNT")
             n = cm.count
@@ -565,7 +568,7 @@ class PymavlinkMissionClient:
             try:
                 for k, seq in enumerate(todo):
                     m = self._exchange(
-                        lambda s=seq: mav.mission_request_int_send(ts, tc, s, mission_type=0),
+                        lambda s=seq: mav.mission_request_int_send(ts, tc, s, mission_type=mt),
                         ["MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_ACK"],
                         lambda m, s=seq: m.get_type() != "MISSION_ACK" and m.seq == s,
                         f"item {seq}", item=True)
@@ -583,7 +586,7 @@ class PymavlinkMissionClient:
                                     f"{MAX_RESTARTS} restarts ({self.link})") from None
                 self.progress(f"download: {e}; starting again from the list ({restarts})")
                 continue
-            mav.mission_ack_send(ts, tc, MAV_MISSION_ACCEPTED, mission_type=0)
+            mav.mission_ack_send(ts, tc, MAV_MISSION_ACCEPTED, mission_type=mt)
             self._partial = None
             return [got[i] for i in range(n)]
 
