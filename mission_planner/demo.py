@@ -137,11 +137,6 @@ def _aircraft_toml(sc: Scenario, path: Path) -> None:
     path.write_text(body)
 
 
-def _last_waypoint_seq(items) -> int:
-    seqs = [it.seq for it in items if it.command == mavlink.MAV_CMD_NAV_WAYPOINT]
-    return max(seqs)
-
-
 def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offsets: np.ndarray,
                      dt: float = 0.5, mission_start_s: float | None = None) -> dict:
     """Report metrics from observed tracks on a common time grid.
@@ -426,10 +421,11 @@ def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs:
                 wall0 = time.monotonic()       # hang guard only: the copy comes back at once
                 while a.threat_id not in leader.listener.known and time.monotonic() - wall0 < 2.0:
                     obs.lead.pump(0.01)
-        if leader.pending:
-            leader.service()
+        if leader.pending and leader.service():
             obs.last_seq = leader.last_seq
             obs.end_s = None
+            # the new mission runs from its first item; the cached MISSION_CURRENT is the old one's
+            obs.lead.tm.mission_current = 1 if obs.lead.autopilot.home_at_seq0 else 0
 
     obs.before_answer = before_answer
     leader.gcs = gcs

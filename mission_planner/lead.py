@@ -25,6 +25,7 @@ from typing import IO, Callable
 
 import numpy as np
 
+from .errors import LinkError
 from .frames import GeoPoint, LocalFrame
 from .mavlink.threats import ThreatAnnouncement, ThreatListener, tap
 from .mavlink.vehicle import Vehicle, mavlink
@@ -128,12 +129,43 @@ class Leader:
                        home=self.home, cruise_mps=a.cruise_mps)
 
     def replace_mission(self, mission: Mission) -> tuple[float, float]:
-        """Upload + verify the new remainder and make its first item current, in AUTO; (wall s, sim s)."""
+        """Upload the new remainder, make its first item current at once (the aircraft flies it
+        from the ACK on), then verify by download (a mismatch: upload and verify again);
+        (wall s, sim s) of the upload up to the set-current."""
+        from .mavlink.mission_transfer import UploadUnconfirmed, upload_and_verify, verify
+
+        ap = self.v.autopilot
+        items = ap.layout(mission)
         w0, s0 = time.perf_counter(), self.v.clock()
-        self.upload(mission)
-        first = 1 if self.v.autopilot.home_at_seq0 else 0
+        first = 1 if ap.home_at_seq0 else 0
+        try:
+            refusal = ap.refusal(items)
+            if refusal is not None:
+                raise ValueError(str(refusal))
+            self.client.upload(items)
+        except UploadUnconfirmed:
+            pass                                   # judged by the download below
+        except Exception as e:                     # noqa: BLE001 -- the full procedure decides
+            self.say(f"lead: upload failed ({e}); uploading with verify and retries")
+            upload_and_verify(self.client, items, autopilot=ap, attempts=self.cfg.attempts)
         self.transfer_conn.mav.mission_set_current_send(self.v.sysid, self.v.compid, first)
-        return time.perf_counter() - w0, self.v.clock() - s0
+        wall = time.perf_counter() - w0
+        self.items = list(items)
+        self.last_seq = last_waypoint_seq(self.items, ap.home_at_seq0)
+        try:
+            verify(ap.normalise(items), self.client.download(), home_at_seq0=ap.home_at_seq0)
+        except Exception as e:                     # noqa: BLE001
+            self.say(f"lead: verify after the replacement failed ({e}); uploading again")
+            upload_and_verify(self.client, items, autopilot=ap, attempts=self.cfg.attempts)
+            self.transfer_conn.mav.mission_set_current_send(self.v.sysid, self.v.compid, first)
+        if self.cfg.lead_time_s > 0:
+            # paced: the vehicle's clock ran during the upload; read it from fresh telemetry
+            ms0 = self.v.tm.time_boot_ms
+            try:
+                self.v.wait(lambda: self.v.tm.time_boot_ms > ms0, 5.0, "telemetry after the upload")
+            except LinkError:
+                pass
+        return wall, self.v.clock() - s0
 
     def service(self) -> int:
         """Handle every announcement heard since the last call; the number of replans made."""

@@ -1,0 +1,118 @@
+# ruff: noqa: E402
+"""Replan + mission replacement in flight on a real autopilot (docs/threat-announce.md).
+
+Usage: python tests/peer/measure/popup_measure.py arduplane|px4 [SPEEDUP]
+(ArduPlane instance 30 = TCP 6060, PX4 instance 9 = UDP 14549; prints one JSON line).
+
+The leader flies a mission planned by our planner in AUTO / MISSION through ``lead.Leader``;
+once it is on its route a radar pops up straight ahead and its announcement (the TUNNEL payload,
+decoded by the same listener as on the network) is handed to the leader, which replans and
+replaces the mission. Measured: plan ms (wall), upload ms (wall) and sim s, the sim time from
+the announcement until the vehicle reports the new mission's first item current, whether it
+stayed in AUTO/MISSION for the next 60 sim-s, and its closest approach to the pop-up.
+"""
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
+import peers
+from test_peer_follow import AIRCRAFT, SCENARIO, _arduplane_defaults, _observer, _wait_claimed
+
+from mission_planner.lead import LeadConfig, Leader
+from mission_planner.mavlink.link import connect_pymavlink
+from mission_planner.mavlink.threats import PAYLOAD_TYPE, announcement_for, encode
+from mission_planner.mavlink.vehicle import mavlink
+from mission_planner.mission import mission_for_scenario
+from mission_planner.planning import plan_path
+from mission_planner.scenario import load_scenario
+from mission_planner.world import Radar
+
+KIND = sys.argv[1]
+SPEED = float(sys.argv[2]) if len(sys.argv) > 2 else 10.0
+HOME = (-35.363261, 149.165230, 584.0)
+
+
+class _Tunnel:
+    def __init__(self, body: bytes) -> None:
+        self.payload_type, self.payload_length = PAYLOAD_TYPE, len(body)
+        self.payload = list(body) + [0] * (128 - len(body))
+
+    def get_type(self) -> str:
+        return "TUNNEL"
+
+
+def main() -> dict:
+    work = Path(f"/tmp/popup-measure-{KIND}")
+    work.mkdir(exist_ok=True)
+    cruise, vmin, vmax = AIRCRAFT[KIND]
+    sc_path = work / "sc.toml"
+    sc_path.write_text(SCENARIO.format(kind=KIND, lat=HOME[0], lon=HOME[1], alt=HOME[2], cruise=cruise,
+                                       vmin=vmin, vmax=vmax, ox=80, oy=-80, oz=0))
+    sc = load_scenario(sc_path)
+    frame = sc.world.frame
+    if KIND == "arduplane":
+        sitl = peers.start_arduplane(speedup=SPEED, home=(*HOME, 0.0), instance=30,
+                                     extra_args=("--defaults", str(_arduplane_defaults(work))))
+        _wait_claimed(sitl)
+        port = 5760 + 10 * sitl.instance
+        watch, transfer_url = f"tcp://127.0.0.1:{port}", f"tcp://127.0.0.1:{port + 2}"
+    else:
+        sitl = peers.start_px4(speedup=SPEED, home=HOME, instance=9)
+        _wait_claimed(sitl)
+        watch, transfer_url = f"udpin://0.0.0.0:{14540 + sitl.instance}", f"udpin://0.0.0.0:{sitl.extra['gcs_port']}"
+    out: dict = {"kind": KIND, "speedup": SPEED}
+    try:
+        v = _observer(watch, sitl.sysid, SPEED)
+        v.wait_valid_position(120.0)
+        transfer = connect_pymavlink(transfer_url, source_system=246)
+        transfer.wait_heartbeat(timeout=30)
+        plan = plan_path(sc, "improved", seed=1, iterations=3000)
+        mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True)
+        lead = Leader(v, sc, frame, mission.home, LeadConfig(lead_time_s=2.0), transfer_conn=transfer)
+        for attempt in range(10):            # ArduPlane: NO_SPACE right after boot
+            try:
+                lead.upload(mission)
+                break
+            except Exception:
+                if attempt == 9:
+                    raise
+                t = v.clock()
+                v.wait(lambda: v.clock() - t >= 3.0, 30.0, "3 sim-s")
+        v.set_mode("mission")
+        v.arm(retry_sim_s=60.0)
+        v.command(mavlink.MAV_CMD_MISSION_START, (0, 0), check=False)
+        lead.mission_start_s = v.clock()
+        # on the route: past the climb-out, flying north
+        v.wait(lambda: v.tm.mission_current >= 3 and v.position_enu(frame)[1] > 1200, 600.0, "on the route")
+        p, vel = v.position_enu(frame), v.velocity_enu()
+        u = np.array([vel[0], vel[1], 0.0]) / max(np.hypot(vel[0], vel[1]), 1e-6)
+        c = p + u * 1200.0
+        threat = Radar("POPUP", (float(c[0]), float(c[1]), 0.0), 350.0)
+        t_ann, w_ann = v.clock(), time.monotonic()
+        lead.listener.offer(_Tunnel(encode(announcement_for(threat, frame))))
+        lead.service()
+        rec = lead.replans[-1]
+        first = 1 if v.autopilot.home_at_seq0 else 0
+        v.wait(lambda: v.tm.mission_current == first, 30.0, "the new first item current")
+        t_cur = v.clock()
+        auto, dmin = [], np.inf
+        while v.clock() - t_ann < 60.0:
+            v.pump(0.05)
+            auto.append(v.in_mode("mission"))
+            dmin = min(dmin, float(threat.signed_distance(v.position_enu(frame)[None])[0]))
+        out.update(rec, announce_to_current_sim_s=t_cur - t_ann, announce_to_current_wall_s=None,
+                   auto_fraction_60s=float(np.mean(auto)), min_distance_to_popup_m=dmin,
+                   distance_at_announce_m=float(threat.signed_distance(p[None])[0]),
+                   wall_since_announce_s=time.monotonic() - w_ann)
+        return out
+    finally:
+        sitl.stop()
+
+
+if __name__ == "__main__":
+    print(json.dumps(main()), flush=True)

@@ -1,0 +1,138 @@
+"""Pop-up threats over real UDP: the SITL forwards an announcement to every other client, the
+`threat announce` command reaches a listener on another vehicle's link and writes the fence, and
+the closed loop in lock-step: `demo` with a pop-up on the route (3 followers) and one over the
+goal (the leader holds)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+import sitl_sim
+from mission_planner.mavlink.link import connect_pymavlink
+from mission_planner.mavlink.threats import PAYLOAD_TYPE, ThreatListener, announcement_for, send_announcement
+from mission_planner.procs import free_udp_port_block
+from mission_planner.scenario import load_scenario
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from popup_cases import popup_scenario  # noqa: E402
+
+HOME = (-35.363261, 149.165230, 584.0)
+FENCE = 1
+
+
+@pytest.fixture(scope="module")
+def sim():
+    s = sitl_sim.Simulator(vehicles=[sitl_sim.VehicleConfig(flavour="px4", home=HOME),
+                                     sitl_sim.VehicleConfig(flavour="ardupilot", home=HOME)],
+                           speedup=10, base_port=0)
+    with s:
+        yield s
+
+
+def _link(port: int, sysid: int = 255):
+    c = connect_pymavlink(f"udpout://127.0.0.1:{port}", source_system=sysid)
+    c.mav.heartbeat_send(6, 8, 0, 0, 0)          # the vehicle learns of us from a first datagram
+    c.recv_match(type="HEARTBEAT", blocking=True, timeout=5.0)
+    return c
+
+
+def _hear(conn, listener: ThreatListener, timeout_s: float = 5.0) -> list:
+    got = []
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and not listener.known:
+        m = conn.recv_match(type="TUNNEL", blocking=True, timeout=0.2)
+        if m is not None:
+            got.append(m)
+            listener.offer(m)
+    return got
+
+
+def test_sitl_forwards_a_broadcast_announcement_to_every_other_client(sim):
+    sc = load_scenario("scenario1")
+    sender, same, other = _link(sim.ports[0], 250), _link(sim.ports[0]), _link(sim.ports[1])
+    try:
+        a = announcement_for(sc.world.threats[0], sc.world.frame, threat_id=77)
+        send_announcement(sender.mav, a)
+        for conn in (same, other):                  # the sender's vehicle and another one
+            lis = ThreatListener()
+            msgs = _hear(conn, lis)
+            assert lis.known and lis.known[77].name == sc.world.threats[0].name, msgs
+            assert msgs[0].get_srcSystem() == 250 and msgs[0].payload_type == PAYLOAD_TYPE
+        assert sender.recv_match(type="TUNNEL", blocking=True, timeout=0.3) is None   # not echoed
+    finally:
+        for c in (sender, same, other):
+            c.close()
+
+
+def test_threat_announce_command_reaches_a_listener_and_writes_the_fence(sim, tmp_path):
+    listener_conn = _link(sim.ports[1])
+    try:
+        proc = subprocess.Popen([sys.executable, "-m", "mission_planner.cli", "threat", "announce",
+                                 "--connect", f"udpout://127.0.0.1:{sim.ports[0]}", "--kind", "aaa",
+                                 "--center-m", "4000,6000,0", "--radius-m", "800", "--height-m", "2500",
+                                 "--scenario", "scenario1", "--name", "POP1", "--repeat", "3",
+                                 "--interval-s", "0.05", "--fence", "1"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        lis = ThreatListener()
+        end = time.monotonic() + 120.0               # hang guard
+        while proc.poll() is None and time.monotonic() < end:
+            _hear(listener_conn, lis, 0.2)             # keep reading: the telemetry would fill the socket
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, err
+        _hear(listener_conn, lis)
+        (a,) = lis.known.values()
+        t = a.to_threat(load_scenario("scenario1").world.frame)
+        assert t.name == "POP1" and t.kind == "aaa" and abs(t.center[0] - 4000) < 0.5 and t.height == 2500
+        fence = sim.vehicle(1).mission.stored[FENCE]
+        assert len(fence) == 1 and fence[0].command == 5004 and fence[0].param1 == 800
+        bad = subprocess.run([sys.executable, "-m", "mission_planner.cli", "threat", "announce",
+                              "--connect", "udpout://127.0.0.1:9", "--kind", "aaa", "--center-m", "1,2,0",
+                              "--radius-m", "800", "--scenario", "scenario1"], capture_output=True, text=True)
+        assert bad.returncode == 2 and "--height-m" in bad.stderr
+    finally:
+        listener_conn.close()
+
+
+def _demo(tmp_path: Path, scenario: Path, followers: int) -> tuple[int, dict]:
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "mission_planner.cli", "demo", str(scenario), "--followers", str(followers),
+           "--out", str(out), "--base-port", str(free_udp_port_block(followers + 1)), "--no-plots"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    print(r.stdout, r.stderr[-3000:])
+    return r.returncode, json.loads((out / "report.json").read_text())
+
+
+@pytest.mark.sitl
+@pytest.mark.slow
+def test_closed_loop_aaa_popup_on_the_route_three_followers(tmp_path):
+    rc, rep = _demo(tmp_path, popup_scenario(tmp_path, "aaa", 1000.0), 3)
+    assert rc == 0 and rep["mission_completed"] and not rep["holding"]
+    assert rep["threat_entries"] == 0
+    (rp,) = rep["replans"]
+    assert rp["ok"] and rp["threat"] == "P1" and rp["items"] >= 3
+    assert rp["upload_sim_s"] <= 1.0               # lock-step: the clock waits for the replan
+    assert 0 < rp["plan_ms"] < 5000                # a hang guard; the 200 ms figure is measured
+    (pop,) = rep["popups"]
+    assert pop["known_sim_s"] - pop["appears_sim_s"] <= 1.0
+    for ac in pop["aircraft"]:
+        assert ac["entries"] == 0
+    for f in pop["aircraft"][1:]:
+        assert f["ok"] or "could_not" in f, f
+    assert all(f["joined"] for f in rep["followers"])
+
+
+@pytest.mark.sitl
+@pytest.mark.slow
+def test_closed_loop_popup_over_the_goal_holds_clear(tmp_path):
+    rc, rep = _demo(tmp_path, popup_scenario(tmp_path, "radar", 2500.0, block=True), 0)
+    assert rc == 1 and not rep["mission_completed"] and rep["holding"]
+    (rp,) = rep["replans"]
+    assert not rp["ok"] and "no safe path" in rp["reason"]
+    assert rep["threat_entries"] == 0 and rep["leader"]["min_threat_distance_m"] > 0
+    # the hold is clear of the threat by the buffer and the loiter radius; the leader flew to it
+    assert rp["distance_m"] > 1500 and rep["popups"][0]["aircraft"][0]["min_after_known_m"] > 200
