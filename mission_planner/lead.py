@@ -190,7 +190,7 @@ class Leader:
             up_wall, up_sim = self.replace_mission(mission)
             rec = {"time_s": t, "since_mission_start_s": (t - self.mission_start_s) if self.mission_start_s is not None else None,
                    "heard_s": job.heard_s, "threat": a.name, "kind": a.kind, "ok": r.ok,
-                   "plan_ms": r.plan_ms, "upload_ms": up_wall * 1000.0, "upload_sim_s": up_sim,
+                   "plan_ms": r.plan_ms, "plan_cpu_ms": r.plan_cpu_ms, "upload_ms": up_wall * 1000.0, "upload_sim_s": up_sim,
                    "items": len(self.items), "buffer_m": r.buffer_m, "formation_aware": r.formation_aware,
                    "reason": r.reason,
                    "distance_m": float(threat.signed_distance(p[None])[0])}

@@ -116,7 +116,8 @@ def test_closed_loop_aaa_popup_on_the_route_three_followers(tmp_path):
     (rp,) = rep["replans"]
     assert rp["ok"] and rp["threat"] == "P1" and rp["items"] >= 3
     assert rp["upload_sim_s"] <= 1.0               # lock-step: the clock waits for the replan
-    assert 0 < rp["plan_ms"] < 5000                # a hang guard; the 200 ms figure is measured
+    # CPU time: a loaded machine inflates the wall figure (reported as plan_ms), not this one
+    assert 0 < rp["plan_cpu_ms"] < 1000
     (pop,) = rep["popups"]
     assert pop["known_sim_s"] - pop["appears_sim_s"] <= 1.0
     for ac in pop["aircraft"]:

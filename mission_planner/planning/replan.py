@@ -45,6 +45,7 @@ class Replan:
     buffer_m: float | None = None         # the margin the path keeps (None: a hold)
     formation_aware: bool = False
     plan_ms: float = 0.0                  # wall time of the planning (every attempt)
+    plan_cpu_ms: float = 0.0              # its CPU time (the figure a loaded machine does not inflate)
     reason: str = ""
     metrics: dict = field(default_factory=dict)
 
@@ -109,7 +110,7 @@ def replan_from_state(sc, threats: tuple[Threat, ...], position: np.ndarray, vel
     ``Replan.ok`` False carries the hold centre and the reason."""
     from .planner import plan_path
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     a = sc.aircraft
     p = np.asarray(position, float).reshape(3)
     v = np.asarray(velocity, float).reshape(3)
@@ -149,9 +150,11 @@ def replan_from_state(sc, threats: tuple[Threat, ...], position: np.ndarray, vel
         # the mission starts at the lead-in point (plan.waypoints[0]), straight ahead of p0
         return Replan(True, p0, waypoints=np.asarray(plan.waypoints, float), buffer_m=buf, formation_aware=aware,
                       plan_ms=(time.perf_counter() - t0) * 1000.0,
+                      plan_cpu_ms=(time.process_time() - c0) * 1000.0,
                       reason="; ".join(reasons), metrics=dict(plan.metrics))
     world = base.world
     hold = safe_hold_center(world, p0, heading, math.ceil(1.2 * turn_r))
     why = "; ".join(reasons) or "no path"
     return Replan(False, p0, hold_center=hold, plan_ms=(time.perf_counter() - t0) * 1000.0,
+                  plan_cpu_ms=(time.process_time() - c0) * 1000.0,
                   reason=f"no safe path to the goal ({why})")

@@ -9,7 +9,7 @@ once it is on its route a radar pops up straight ahead and its announcement (the
 decoded by the same listener as on the network) is handed to the leader, which replans and
 replaces the mission. Measured: plan ms (wall), upload ms (wall) and sim s, the sim time from
 the announcement until the vehicle reports the new mission's first item current, whether it
-stayed in AUTO/MISSION for the next 60 sim-s, and its closest approach to the pop-up.
+stayed in AUTO/MISSION for 60 sim-s after that, and its closest approach to the pop-up.
 """
 import json
 import sys
@@ -64,13 +64,16 @@ def main() -> dict:
     else:
         sitl = peers.start_px4(speedup=SPEED, home=HOME, instance=9)
         _wait_claimed(sitl)
-        watch, transfer_url = f"udpin://0.0.0.0:{14540 + sitl.instance}", f"udpin://0.0.0.0:{sitl.extra['gcs_port']}"
+        # one link: PX4's GCS link floods a second reader with streams we cannot turn off there
+        watch, transfer_url = f"udpin://0.0.0.0:{14540 + sitl.instance}", None
     out: dict = {"kind": KIND, "speedup": SPEED}
     try:
         v = _observer(watch, sitl.sysid, SPEED)
         v.wait_valid_position(120.0)
-        transfer = connect_pymavlink(transfer_url, source_system=246)
-        transfer.wait_heartbeat(timeout=30)
+        transfer = None
+        if transfer_url is not None:
+            transfer = connect_pymavlink(transfer_url, source_system=246)
+            transfer.wait_heartbeat(timeout=30)
         plan = plan_path(sc, "improved", seed=1, iterations=3000)
         mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True)
         lead = Leader(v, sc, frame, mission.home, LeadConfig(lead_time_s=2.0), transfer_conn=transfer)
@@ -83,7 +86,13 @@ def main() -> dict:
                     raise
                 t = v.clock()
                 v.wait(lambda: v.clock() - t >= 3.0, 30.0, "3 sim-s")
-        v.set_mode("mission")
+        for _ in range(5):                     # PX4 may lose a DO_SET_MODE ACK: the HEARTBEAT decides
+            v.request_mode("mission")
+            try:
+                v.wait(lambda: v.in_mode("mission"), 5.0, "MISSION mode in HEARTBEAT")
+                break
+            except Exception:
+                continue
         v.arm(retry_sim_s=60.0)
         v.command(mavlink.MAV_CMD_MISSION_START, (0, 0), check=False)
         lead.mission_start_s = v.clock()
@@ -101,11 +110,11 @@ def main() -> dict:
         v.wait(lambda: v.tm.mission_current == first, 30.0, "the new first item current")
         t_cur = v.clock()
         auto, dmin = [], np.inf
-        while v.clock() - t_ann < 60.0:
+        while v.clock() - t_cur < 60.0:
             v.pump(0.05)
             auto.append(v.in_mode("mission"))
             dmin = min(dmin, float(threat.signed_distance(v.position_enu(frame)[None])[0]))
-        out.update(rec, announce_to_current_sim_s=t_cur - t_ann, announce_to_current_wall_s=None,
+        out.update(rec, announce_to_current_sim_s=t_cur - t_ann,
                    auto_fraction_60s=float(np.mean(auto)), min_distance_to_popup_m=dmin,
                    distance_at_announce_m=float(threat.signed_distance(p[None])[0]),
                    wall_since_announce_s=time.monotonic() - w_ann)
