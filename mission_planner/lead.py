@@ -33,7 +33,10 @@ from .mission import (MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_WAYPOINT, MAV_FRAME_
                       Mission, MissionItem, mission_from_waypoints)
 from .planning.replan import Replan, replan_from_state
 
-__all__ = ["LeadConfig", "Leader", "last_waypoint_seq"]
+__all__ = ["LeadConfig", "Leader", "last_waypoint_seq", "AIRBORNE_M"]
+
+#: height above home from which announcements are acted on (below it the takeoff runs on)
+AIRBORNE_M = 30.0
 
 
 @dataclass
@@ -120,8 +123,9 @@ class Leader:
             return mission_from_waypoints(r.waypoints, world, cruise_mps=a.cruise_mps, takeoff=False,
                                           end="loiter", change_speed=False, home=self.home,
                                           loiter_radius_m=loiter_r)
-        c = r.hold_center if r.hold_center is not None else self._state()[0]
-        lat, lon, alt = self.frame.to_geodetic(np.asarray(c, float))
+        c = np.array(r.hold_center if r.hold_center is not None else self._state()[0], float)
+        c[2] = max(c[2], float(self.sc.start[2]))      # never hold below the mission's start height
+        lat, lon, alt = self.frame.to_geodetic(c)
         pos = dict(x=int(round(lat * 1e7)), y=int(round(lon * 1e7)), z=float(alt - self.home.alt))
         rel = MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
         return Mission((MissionItem(0, rel, MAV_CMD_NAV_WAYPOINT, **pos),
@@ -170,6 +174,10 @@ class Leader:
     def service(self) -> int:
         """Handle every announcement heard since the last call; the number of replans made."""
         n = 0
+        # on the runway or in the first metres of the climb the mission's own takeoff must run:
+        # a replacement (which has none) waits until the aircraft is up
+        if self.pending and self.v.tm.relative_alt < AIRBORNE_M:
+            return 0
         while self.pending:
             job = self.pending.pop(0)
             a = job.announcement

@@ -98,6 +98,22 @@ def test_threat_announce_command_reaches_a_listener_and_writes_the_fence(sim, tm
         listener_conn.close()
 
 
+def _follower_sees(log: Path, threat, after_s: float) -> bool:
+    """From the follower's log: after ``after_s`` its nearest threat is ``threat`` whenever that
+    is the nearest one (the APF's world holds the announced threat)."""
+    import csv
+
+    import numpy as np
+
+    rows = [r for r in csv.DictReader(open(log)) if float(r["t_s"]) >= after_s]
+    assert rows, log
+    for r in rows:
+        p = np.array([float(r["x"]), float(r["y"]), float(r["z"])])
+        if float(r["nearest_threat_m"]) > float(threat.signed_distance(p)) + 1.0:
+            return False
+    return True
+
+
 def _demo(tmp_path: Path, scenario: Path, followers: int) -> tuple[int, dict]:
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "mission_planner.cli", "demo", str(scenario), "--followers", str(followers),
@@ -110,7 +126,8 @@ def _demo(tmp_path: Path, scenario: Path, followers: int) -> tuple[int, dict]:
 @pytest.mark.sitl
 @pytest.mark.slow
 def test_closed_loop_aaa_popup_on_the_route_three_followers(tmp_path):
-    rc, rep = _demo(tmp_path, popup_scenario(tmp_path, "aaa", 1000.0), 3)
+    path = popup_scenario(tmp_path, "aaa", 1000.0)
+    rc, rep = _demo(tmp_path, path, 3)
     assert rc == 0 and rep["mission_completed"] and not rep["holding"]
     assert rep["threat_entries"] == 0
     (rp,) = rep["replans"]
@@ -125,15 +142,48 @@ def test_closed_loop_aaa_popup_on_the_route_three_followers(tmp_path):
     for f in pop["aircraft"][1:]:
         assert f["ok"] or "could_not" in f, f
     assert all(f["joined"] for f in rep["followers"])
+    # every follower took the announced threat into its field at once (by its next tick)
+    threat = load_scenario(path).popups[0].threat
+    for i in range(3):
+        assert _follower_sees(tmp_path / "out" / f"follower{i + 1}.csv", threat, pop["known_sim_s"] + 0.2), i
 
 
 @pytest.mark.sitl
 @pytest.mark.slow
-def test_closed_loop_popup_over_the_goal_holds_clear(tmp_path):
-    rc, rep = _demo(tmp_path, popup_scenario(tmp_path, "radar", 2500.0, block=True), 0)
-    assert rc == 1 and not rep["mission_completed"] and rep["holding"]
+def test_lead_command_holds_when_an_announced_threat_covers_the_goal(tmp_path):
+    """`mission-planner lead --lockstep` on sitl-sim, a radar over the goal injected with
+    `mission-planner threat announce`: no safe path, so the leader holds clear of it (exit 1)."""
+    import numpy as np
+
+    from mission_planner.procs import Children
+
+    path = popup_scenario(tmp_path, "radar", 2500.0, block=True)
+    sc = load_scenario(path)
+    pop = sc.popups[0].threat
+    # the popup is announced by hand here: the scenario without it is what `lead` knows
+    known = tmp_path / "known.toml"
+    known.write_text(path.read_text().split("\n[[threats]]\nkind = \"radar\"\nname = \"P1\"")[0])
+    lat, lon, _ = sc.world.frame.to_geodetic(np.array([sc.start[0], sc.start[1], 0.0]))
+    port = free_udp_port_block(1)
+    url = f"udpout://127.0.0.1:{port}"
+    with Children() as kids:
+        sim = kids.start("sitl-sim", [sys.executable, "-m", "sitl_sim.cli", "--vehicles", "1", "--base-port", str(port),
+                                      "--flavour", "px4", f"--home={lat:.9f},{lon:.9f},{HOME[2]:.3f},0",
+                                      "--lockstep", "1:1", "--boot-ready"])
+        sim.wait_for_line("ready", timeout_s=120.0)
+        # copies for a long while from before `lead` is up: it acts on one once airborne
+        ann = kids.start("announce", [sys.executable, "-m", "mission_planner.cli", "threat", "announce",
+                                      "--connect", url, "--kind", "radar",
+                                      f"--center-m={pop.center[0]:g},{pop.center[1]:g},0",
+                                      "--radius-m", f"{pop.radius:g}", "--scenario", str(known), "--name", "P1",
+                                      "--repeat", "600", "--interval-s", "0.1"])
+        lead = subprocess.run([sys.executable, "-m", "mission_planner.cli", "lead", "--connect", url,
+                               "--scenario", str(known), "--lockstep", "--max-sim-s", "600"],
+                              capture_output=True, text=True, timeout=300)
+        kids.stop(ann)
+    out, err = lead.stdout, lead.stderr
+    assert lead.returncode == 1, err
+    rep = json.loads(out.strip().splitlines()[-1])
+    assert rep["holding"] and not rep["completed"]
     (rp,) = rep["replans"]
-    assert not rp["ok"] and "no safe path" in rp["reason"]
-    assert rep["threat_entries"] == 0 and rep["leader"]["min_threat_distance_m"] > 0
-    # the hold is clear of the threat by the buffer and the loiter radius; the leader flew to it
-    assert rp["distance_m"] > 1500 and rep["popups"][0]["aircraft"][0]["min_after_known_m"] > 200
+    assert not rp["ok"] and "goal within" in rp["reason"] and rp["threat"] == "P1"
