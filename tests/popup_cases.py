@@ -69,3 +69,17 @@ def popup_scenario(folder: Path, kind: str, warning_m: float, *, block: bool = F
     path = Path(folder) / f"{name}.toml"
     path.write_text(text)
     return path
+
+
+#: the measured set (docs/threat-announce.md): (kind, nominal warning m, blocks the goal)
+CASES = [("radar", 2000.0, False), ("radar", 500.0, False), ("aaa", 3000.0, False),
+         ("aaa", 1000.0, False), ("radar", 2500.0, True)]
+
+
+if __name__ == "__main__":
+    import sys
+
+    folder = Path(sys.argv[1] if len(sys.argv) > 1 else ".")
+    folder.mkdir(parents=True, exist_ok=True)
+    for kind, warning, block in CASES:
+        print(popup_scenario(folder, kind, warning, block=block))
