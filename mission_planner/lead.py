@@ -59,6 +59,25 @@ def last_waypoint_seq(items: list[MissionItem], home_at_seq0: bool) -> int | Non
     return max(seqs) if seqs else None
 
 
+def _discard_backlog(conn) -> None:
+    """Drop, unparsed, the datagrams a UDP transfer link has queued since its last use: the
+    vehicle streams telemetry to every peer, and parsing minutes of it (the transfer client
+    drains before it starts) cost seconds of a replan's upload on a loaded machine."""
+    from pymavlink import mavutil
+
+    if not isinstance(conn, mavutil.mavudp):
+        return                      # a stream link (TCP) cannot drop part of a frame safely
+    sock = conn.port
+    sock.setblocking(False)
+    try:
+        for _ in range(100000):
+            sock.recv(65535)
+    except (BlockingIOError, InterruptedError):
+        pass
+    except OSError:
+        pass
+
+
 @dataclass
 class _Pending:
     announcement: ThreatAnnouncement
@@ -141,6 +160,8 @@ class Leader:
         ap = self.v.autopilot
         items = ap.layout(mission)
         w0, s0 = time.perf_counter(), self.v.clock()
+        if self.transfer_conn is not self.v.conn:
+            _discard_backlog(self.transfer_conn)
         first = 1 if ap.home_at_seq0 else 0
         try:
             refusal = ap.refusal(items)
