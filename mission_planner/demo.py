@@ -39,7 +39,7 @@ from .formation import formation_slots
 from .frames import enu_azimuth_to_ned_yaw, ned_to_enu
 from .mavlink.link import connect_pymavlink, wait_heartbeat
 from .mavlink.signing import read_signing_key
-from .mavlink.vehicle import Vehicle, mavlink
+from .mavlink.vehicle import Vehicle
 from .procs import Children
 from .scenario import DEFAULT_SCENARIO, Scenario, load_scenario
 
@@ -533,7 +533,8 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
                         "flight_wall_s": wall_fly,
                         "flight_sim_per_wall": (t1 - t0) / wall_fly if wall_fly > 0 else None,
                         "plan_wall_s": wall_plan, "plan_time_s": plan.metrics.get("time_s"),
-                        "plan_first_time_s": plan.metrics.get("first_time_s")}
+                        "plan_first_time_s": plan.metrics.get("first_time_s"),
+                        "replans": report.pop("_replan_timing")}
     _write_outputs(cfg, sc, plan, report, obs.tracks[0], obs.tracks[1:], logs, out)
     for p in tmp.iterdir():
         p.unlink()
@@ -548,8 +549,13 @@ def _popup_part(sc: Scenario, leader, obs: _Observer) -> dict:
 
     known = {r["threat"]: r["time_s"] for r in leader.replans}
     tracks = [(tr.arrays()[0], tr.arrays()[1]) for tr in obs.tracks]
-    return {"replans": leader.replans, "holding": leader.holding,
-            "popups": popup_report(sc, tracks, leader.mission_start_s, known)}
+    # wall-clock figures go under timing: the rest of a lock-step report repeats exactly
+    wall = ("plan_ms", "plan_cpu_ms", "upload_ms")
+    return {"replans": [{k: v for k, v in r.items() if k not in wall} for r in leader.replans],
+            "holding": leader.holding,
+            "popups": popup_report(sc, tracks, leader.mission_start_s, known),
+            "_replan_timing": [{"time_s": r["time_s"], "threat": r["threat"], **{k: r[k] for k in wall}}
+                               for r in leader.replans]}
 
 
 def _report(cfg: DemoConfig, sc: Scenario, plan, completed: bool, sim_time: float, summary: dict) -> dict:

@@ -28,7 +28,7 @@ import numpy as np
 from .errors import LinkError
 from .frames import GeoPoint, LocalFrame
 from .mavlink.threats import ThreatAnnouncement, ThreatListener, tap
-from .mavlink.vehicle import Vehicle, mavlink
+from .mavlink.vehicle import Vehicle
 from .mission import (MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
                       Mission, MissionItem, mission_from_waypoints)
 from .planning.replan import Replan, replan_from_state

@@ -134,7 +134,8 @@ def test_closed_loop_aaa_popup_on_the_route_three_followers(tmp_path):
     assert rp["ok"] and rp["threat"] == "P1" and rp["items"] >= 3
     assert rp["upload_sim_s"] <= 1.0               # lock-step: the clock waits for the replan
     # CPU time: a loaded machine inflates the wall figure (reported as plan_ms), not this one
-    assert 0 < rp["plan_cpu_ms"] < 1000
+    (rt,) = rep["timing"]["replans"]              # wall-clock figures: under timing
+    assert 0 < rt["plan_cpu_ms"] < 1000 and rt["plan_ms"] > 0 and rt["upload_ms"] > 0
     (pop,) = rep["popups"]
     assert pop["known_sim_s"] - pop["appears_sim_s"] <= 1.0
     for ac in pop["aircraft"]:
