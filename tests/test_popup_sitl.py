@@ -69,7 +69,7 @@ def test_sitl_forwards_a_broadcast_announcement_to_every_other_client(sim):
             c.close()
 
 
-def test_threat_announce_command_reaches_a_listener_and_writes_the_fence(sim, tmp_path):
+def test_threat_announce_command_reaches_a_listener_and_writes_the_fence(sim, tmp_path, capsys):
     listener_conn = _link(sim.ports[1])
     try:
         proc = subprocess.Popen([sys.executable, "-m", "mission_planner.cli", "threat", "announce",
@@ -90,10 +90,10 @@ def test_threat_announce_command_reaches_a_listener_and_writes_the_fence(sim, tm
         assert t.name == "POP1" and t.kind == "aaa" and abs(t.center[0] - 4000) < 0.5 and t.height == 2500
         fence = sim.vehicle(1).mission.stored[FENCE]
         assert len(fence) == 1 and fence[0].command == 5004 and fence[0].param1 == 800
-        bad = subprocess.run([sys.executable, "-m", "mission_planner.cli", "threat", "announce",
-                              "--connect", "udpout://127.0.0.1:9", "--kind", "aaa", "--center-m", "1,2,0",
-                              "--radius-m", "800", "--scenario", "scenario1"], capture_output=True, text=True)
-        assert bad.returncode == 2 and "--height-m" in bad.stderr
+        from mission_planner.cli import main      # bad input: refused before any connection
+        assert main(["threat", "announce", "--connect", "udpout://127.0.0.1:9", "--kind", "aaa",
+                     "--center-m", "1,2,0", "--radius-m", "800", "--scenario", "scenario1"]) == 2
+        assert "--height-m" in capsys.readouterr().err
     finally:
         listener_conn.close()
 
