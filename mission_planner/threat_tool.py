@@ -36,7 +36,12 @@ def add_fence_exclusion(conn, sysid: int, compid: int, lat: float, lon: float, r
                          y=int(round(lon * 1e7)), z=0.0)
     items = [MissionItem(i, it.frame, it.command, 0, it.autocontinue, it.param1, it.param2, it.param3,
                          it.param4, x=it.x, y=it.y, z=it.z) for i, it in enumerate(old)] + [circle]
-    client.upload(items)
+    from .mavlink.mission_transfer import UploadUnconfirmed
+
+    try:
+        client.upload(items)
+    except UploadUnconfirmed:
+        pass                  # the final ACK lost: the download below decides
     got = client.download()
     if len(got) != len(items) or got[-1].command != MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION \
             or (got[-1].x, got[-1].y) != (circle.x, circle.y) \

@@ -1,8 +1,10 @@
 # ruff: noqa: E402
 """Replan + mission replacement in flight on a real autopilot (docs/threat-announce.md).
 
-Usage: python tests/peer/measure/popup_measure.py arduplane|px4 [SPEEDUP]
+Usage: python tests/peer/measure/popup_measure.py arduplane|px4 [SPEEDUP] [fence]
 (ArduPlane instance 30 = TCP 6060, PX4 instance 9 = UDP 14549; prints one JSON line).
+With ``fence``: only the geofence backstop -- ``threat announce --fence`` on the parked vehicle
+(an exclusion circle added to its fence and read back).
 
 The leader flies a mission planned by our planner in AUTO / MISSION through ``lead.Leader``;
 once it is on its route a radar pops up straight ahead and its announcement (the TUNNEL payload,
@@ -34,6 +36,7 @@ from mission_planner.world import Radar
 
 KIND = sys.argv[1]
 SPEED = float(sys.argv[2]) if len(sys.argv) > 2 else 10.0
+FENCE_ONLY = len(sys.argv) > 3 and sys.argv[3] == "fence"
 HOME = (-35.363261, 149.165230, 584.0)
 
 
@@ -70,6 +73,19 @@ def main() -> dict:
     try:
         v = _observer(watch, sitl.sysid, SPEED)
         v.wait_valid_position(120.0)
+        if FENCE_ONLY:
+            from mission_planner.threat_tool import announce
+
+            url = transfer_url if transfer_url is not None else f"udpin://0.0.0.0:{sitl.extra['gcs_port']}"
+            w0 = time.monotonic()
+            try:
+                rc = announce(url, sc, "radar", np.array([0.0, 3000.0, 0.0]), 350.0, None, name="FENCE1",
+                              repeat=1, fence_sysid=sitl.sysid)
+                out.update(fence_rc=rc)
+            except Exception as e:          # noqa: BLE001 -- the figure is what happened
+                out.update(fence_error=f"{type(e).__name__}: {e}")
+            out.update(fence_wall_s=time.monotonic() - w0, statustext=v.tm.statustext[-5:])
+            return out
         transfer = None
         if transfer_url is not None:
             transfer = connect_pymavlink(transfer_url, source_system=246)
