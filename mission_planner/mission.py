@@ -323,12 +323,14 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
 def mission_for_scenario(waypoints_enu: np.ndarray, scenario: "Scenario", *,
                          end: Literal["loiter", "rtl", "land"] = "loiter",
                          change_speed: bool = True, takeoff: bool = True,
-                         launch_below_start: bool = False) -> Mission:
-    """``mission_from_waypoints`` with the scenario's world, cruise speed, climb angle and a loiter
-    radius the aircraft can fly (1.2 x its minimum turn radius at cruise).
+                         launch_below_start: bool = False, n_followers: int | None = None) -> Mission:
+    """``mission_from_waypoints`` with the scenario's world, its formation speed (the leader's
+    cruise, or a speed every follower can hold: ``Scenario.formation_speed``), climb angle and
+    a loiter radius the aircraft can fly (1.2 x its minimum turn radius at cruise).
 
     ``launch_below_start``: the aircraft takes off from the ground point below the first
     waypoint (which becomes the mission's home) and circles up to it (``climb_out="loiter"``).
+    ``n_followers``: how many of the scenario's followers fly (default: all it lists).
     """
     a = scenario.aircraft
     home = None
@@ -337,7 +339,8 @@ def mission_for_scenario(waypoints_enu: np.ndarray, scenario: "Scenario", *,
         lat, lon, alt = scenario.world.frame.to_geodetic(np.array([wp0[0], wp0[1], 0.0]))
         home = GeoPoint(float(lat), float(lon), float(alt))
     return mission_from_waypoints(
-        waypoints_enu, scenario.world, cruise_mps=a.cruise_mps, takeoff=takeoff, end=end,
+        waypoints_enu, scenario.world, cruise_mps=scenario.formation_speed(n_followers).speed_mps,
+        takeoff=takeoff, end=end,
         change_speed=change_speed, home=home,
         takeoff_pitch_deg=round(math.degrees(math.atan(a.climb_gradient)), 1),
         loiter_radius_m=float(math.ceil(1.2 / a.kappa_max)),

@@ -11,6 +11,9 @@ The schema (names are a contract, see README "Scenario format")::
     [mission]    start_m, goal_m, planning_buffer_m
     [aircraft]   cruise_mps, min_speed_mps, max_speed_mps, max_bank_deg, max_climb_mps, max_sink_mps
     [formation]  offsets_m = [[x_right, y_forward, z_up], ...]   (leader body frame)
+                 or, per follower (not both, at most MAX_FOLLOWERS):
+    [[formation.followers]]   offset_m = [x_right, y_forward, z_up]
+    [formation.followers.aircraft]   any [aircraft] key: overrides it for this follower
     [[threats]]  kind = "radar" | "aaa", name, center_m, radius_m, (aaa) height_m
 
 Every table rejects keys it does not know (a misspelt or newer key would silently mean
@@ -31,7 +34,7 @@ from .errors import InputError
 from .frames import GeoPoint
 from .world import AAA, Radar, Threat, World
 
-__all__ = ["AircraftLimits", "Scenario", "load_scenario", "scenario_from_dict", "resolve_scenario",
+__all__ = ["AircraftLimits", "Scenario", "FormationSpeed", "formation_speed", "formation_envelope", "MAX_FOLLOWERS", "load_scenario", "scenario_from_dict", "resolve_scenario",
            "bundled_scenarios", "bundled_dir", "DEFAULT_SCENARIO"]
 
 G = 9.80665
@@ -40,6 +43,11 @@ G = 9.80665
 BUNDLED_PACKAGE = "mission_planner.missions"
 #: what a command uses when no scenario is given
 DEFAULT_SCENARIO = "scenario1"
+#: most followers a scenario (and a demo) may have
+MAX_FOLLOWERS = 8
+#: speed margin (m/s) the formation speed keeps from every aircraft's min and max speed, when
+#: the common speed band is wide enough: a follower catches up or drops back only with headroom
+SPEED_HEADROOM_MPS = 10.0
 
 
 @dataclass(frozen=True)
@@ -84,6 +92,19 @@ class Scenario:
     aircraft: AircraftLimits
     offsets: np.ndarray          # (F, 3) leader body frame: x right, y forward, z up
     source: str = "<memory>"
+    #: per-follower limits, one per offset (empty: every follower has ``aircraft``)
+    follower_aircraft: tuple[AircraftLimits, ...] = ()
+
+    def aircraft_of(self, i: int) -> AircraftLimits:
+        """Limits of follower ``i`` (0-based); followers beyond the listed ones fly ``aircraft``."""
+        if 0 <= i < len(self.follower_aircraft):
+            return self.follower_aircraft[i]
+        return self.aircraft
+
+    def formation_speed(self, n_followers: int | None = None) -> "FormationSpeed":
+        """The leader's speed for this formation (see ``formation_speed``)."""
+        n = len(self.offsets) if n_followers is None else n_followers
+        return formation_speed(self.aircraft, [self.aircraft_of(i) for i in range(n)])
 
     @property
     def home(self) -> GeoPoint:
@@ -100,6 +121,81 @@ class Scenario:
 
     def straight_line_length(self) -> float:
         return float(np.linalg.norm(self.goal - self.start))
+
+
+@dataclass(frozen=True)
+class FormationSpeed:
+    """The speed the leader flies so that every follower can hold its slot, and why."""
+
+    speed_mps: float
+    feasible: bool            # some speed leaves every aircraft within its own speed range
+    note: str                 # one line for the plan / report
+
+
+def formation_speed(leader: AircraftLimits, followers: list[AircraftLimits]) -> FormationSpeed:
+    """A leader speed every follower can hold, with headroom to catch up and to drop back.
+
+    The common band is [max of the min speeds, min of the max speeds] over every aircraft; the
+    speed keeps ``SPEED_HEADROOM_MPS`` (or half the band, if narrower) from both ends and is
+    otherwise the slowest cruise speed of the formation (a follower holds its own cruise best).
+    With no follower that is the leader's cruise. If the band is empty no common speed exists:
+    the leader flies its cruise and ``feasible`` is False, with the reason in ``note``.
+    """
+    every = [leader] + list(followers)
+    lo = max(a.min_speed_mps for a in every)
+    hi = min(a.max_speed_mps for a in every)
+    want = min(a.cruise_mps for a in every)
+    if lo > hi:
+        slow = min(range(len(every)), key=lambda k: every[k].max_speed_mps)
+        fast = max(range(len(every)), key=lambda k: every[k].min_speed_mps)
+        name = lambda k: "the leader" if k == 0 else f"follower {k}"   # noqa: E731
+        return FormationSpeed(leader.cruise_mps, False,
+                              f"no common speed: {name(slow)} flies at most {hi:g} m/s, "
+                              f"{name(fast)} at least {lo:g} m/s; the leader flies its cruise "
+                              f"{leader.cruise_mps:g} m/s and some slots cannot be held")
+    h = min(SPEED_HEADROOM_MPS, (hi - lo) / 2.0)
+    speed = float(min(max(want, lo + h), hi - h))
+    note = (f"formation speed {speed:g} m/s (common band {lo:g}..{hi:g} m/s, headroom {h:g} m/s)")
+    return FormationSpeed(speed, True, note)
+
+
+def _formation_kappa(v: float, x: float, a: AircraftLimits) -> float:
+    """Largest leader path curvature (1/m) at speed ``v`` that a follower with limits ``a`` at
+    lateral offset ``x`` (m, either side: the leader turns both ways) can follow in its slot.
+
+    Outside the turn the slot flies radius R + x at v (R + x) / R: within max speed and within
+    the bank limit (kappa (1 + kappa x) <= g tan(bank) / v^2); inside, v (R - x) / R must stay
+    above the min speed."""
+    c = G * math.tan(math.radians(a.max_bank_deg)) / v ** 2
+    if x <= 1e-9:
+        return c
+    bank = (-1.0 + math.sqrt(1.0 + 4.0 * x * c)) / (2.0 * x)
+    outside = max(a.max_speed_mps / v - 1.0, 0.0) / x
+    inside = max(1.0 - a.min_speed_mps / v, 0.0) / x
+    return min(bank, outside, inside)
+
+
+def formation_envelope(sc: "Scenario", n_followers: int | None = None,
+                       offsets: np.ndarray | None = None) -> AircraftLimits:
+    """The limits the leader's path must keep so that every follower can hold its slot: cruise
+    at the formation speed, the smallest climb and sink rates, and a bank limit whose curvature
+    at that speed every slot can follow (``_formation_kappa``). ``offsets`` (default: the
+    scenario's) are the slots actually flown. With no follower: the scenario's aircraft."""
+    n = len(sc.offsets) if n_followers is None else n_followers
+    if n == 0:
+        return sc.aircraft
+    offs = sc.offsets if offsets is None else np.asarray(offsets, float).reshape(-1, 3)
+    v = sc.formation_speed(n).speed_mps
+    every = [sc.aircraft] + [sc.aircraft_of(i) for i in range(n)]
+    kappa = _formation_kappa(v, 0.0, sc.aircraft)
+    for i in range(n):
+        x = abs(float(offs[i][0])) if i < len(offs) else 0.0
+        kappa = min(kappa, _formation_kappa(v, x, sc.aircraft_of(i)))
+    bank = math.degrees(math.atan(kappa * v ** 2 / G))
+    return AircraftLimits(cruise_mps=v, min_speed_mps=min(v, max(a.min_speed_mps for a in every)),
+                          max_speed_mps=max(v, min(a.max_speed_mps for a in every)),
+                          max_bank_deg=bank, max_climb_mps=min(a.max_climb_mps for a in every),
+                          max_sink_mps=min(a.max_sink_mps for a in every))
 
 
 class _Reader:
@@ -169,7 +265,8 @@ _TOP_FIELDS = ("name", "description", "world", "mission", "aircraft", "formation
 _WORLD_FIELDS = ("size_m", "home")
 _HOME_FIELDS = ("lat", "lon", "alt_amsl_m")
 _MISSION_FIELDS = ("start_m", "goal_m", "planning_buffer_m")
-_FORMATION_FIELDS = ("offsets_m",)
+_FORMATION_FIELDS = ("offsets_m", "followers")
+_FOLLOWER_FIELDS = ("offset_m", "aircraft")
 _THREAT_FIELDS = {"radar": ("kind", "name", "center_m", "radius_m"),
                   "aaa": ("kind", "name", "center_m", "radius_m", "height_m")}
 
@@ -194,6 +291,58 @@ def _threat(r: _Reader, t: Any, i: int) -> Threat:
         height = r.number(t, "height_m", where, positive=True)
         return AAA(name, tuple(float(c) for c in center), radius, height)
     raise AssertionError(kind)            # unreachable: kinds checked above
+
+
+def _aircraft(r: _Reader, a: Any, where: str, base: AircraftLimits) -> AircraftLimits:
+    """An ``[aircraft]``-style table over ``base`` (missing keys keep ``base``'s values)."""
+    if not isinstance(a, dict):
+        raise r.fail(where, "must be a table")
+    r.only(a, _AIRCRAFT_FIELDS, f"{where}.")
+    limits = AircraftLimits(**{
+        k: r.number(a, k, f"{where}.", required=False, default=getattr(base, k), positive=True)
+        for k in _AIRCRAFT_FIELDS})
+    if not limits.min_speed_mps <= limits.cruise_mps <= limits.max_speed_mps:
+        bad = next((k for k in ("cruise_mps", "min_speed_mps", "max_speed_mps") if k in a), "cruise_mps")
+        raise r.fail(f"{where}.{bad}", f"cruise_mps {limits.cruise_mps:g} must lie within "
+                                       f"[min_speed_mps {limits.min_speed_mps:g}, "
+                                       f"max_speed_mps {limits.max_speed_mps:g}]")
+    if limits.max_bank_deg >= 90.0:
+        raise r.fail(f"{where}.max_bank_deg", f"must be < 90, got {limits.max_bank_deg}")
+    return limits
+
+
+def _formation(r: _Reader, f: Any, aircraft: AircraftLimits
+               ) -> tuple[np.ndarray, tuple[AircraftLimits, ...]]:
+    """``[formation]``: (offsets ``(F, 3)``, per-follower limits, empty with ``offsets_m``)."""
+    if not isinstance(f, dict):
+        raise r.fail("formation", "must be a table")
+    r.only(f, _FORMATION_FIELDS, "formation.")
+    if "offsets_m" in f and "followers" in f:
+        raise r.fail("formation.followers", "give either offsets_m or [[formation.followers]], not both")
+    follower_aircraft: tuple[AircraftLimits, ...] = ()
+    if "followers" in f:
+        raw = f["followers"]
+        if not isinstance(raw, list) or not all(isinstance(x, dict) for x in raw):
+            raise r.fail("formation.followers", "must be an array of tables ([[formation.followers]])")
+        rows, limits = [], []
+        for i, entry in enumerate(raw):
+            where = f"formation.followers[{i}]."
+            r.only(entry, _FOLLOWER_FIELDS, where)
+            rows.append(r.vector(entry, "offset_m", where))
+            limits.append(_aircraft(r, entry.get("aircraft", {}), f"{where}aircraft", aircraft))
+        offsets = np.array(rows, dtype=float).reshape(-1, 3)
+        follower_aircraft = tuple(limits)
+        field = "formation.followers"
+    else:
+        raw = f.get("offsets_m", [])
+        if not isinstance(raw, list):
+            raise r.fail("formation.offsets_m", "must be a list of [x, y, z] offsets")
+        offsets = np.array([r.vector({f"offsets_m[{i}]": o}, f"offsets_m[{i}]", "formation.")
+                            for i, o in enumerate(raw)], dtype=float).reshape(-1, 3)
+        field = "formation.offsets_m"
+    if len(offsets) > MAX_FOLLOWERS:
+        raise r.fail(field, f"at most {MAX_FOLLOWERS} followers, got {len(offsets)}")
+    return offsets, follower_aircraft
 
 
 def scenario_from_dict(data: dict, source: str = "<memory>") -> Scenario:
@@ -222,28 +371,8 @@ def scenario_from_dict(data: dict, source: str = "<memory>") -> Scenario:
     goal = r.vector(m, "goal_m", "mission.")
     buffer = r.number(m, "planning_buffer_m", "mission.", required=False, default=0.0, nonneg=True)
 
-    a = data.get("aircraft", {})
-    if not isinstance(a, dict):
-        raise r.fail("aircraft", "must be a table")
-    r.only(a, _AIRCRAFT_FIELDS, "aircraft.")
-    defaults = AircraftLimits()
-    aircraft = AircraftLimits(**{
-        k: r.number(a, k, "aircraft.", required=False, default=getattr(defaults, k), positive=True)
-        for k in _AIRCRAFT_FIELDS})
-    if not aircraft.min_speed_mps <= aircraft.cruise_mps <= aircraft.max_speed_mps:
-        raise r.fail("aircraft.cruise_mps", "must lie within [min_speed_mps, max_speed_mps]")
-    if aircraft.max_bank_deg >= 90.0:
-        raise r.fail("aircraft.max_bank_deg", f"must be < 90, got {aircraft.max_bank_deg}")
-
-    f = data.get("formation", {})
-    if not isinstance(f, dict):
-        raise r.fail("formation", "must be a table")
-    r.only(f, _FORMATION_FIELDS, "formation.")
-    raw_offsets = f.get("offsets_m", [])
-    if not isinstance(raw_offsets, list):
-        raise r.fail("formation.offsets_m", "must be a list of [x, y, z] offsets")
-    offsets = np.array([r.vector({f"offsets_m[{i}]": o}, f"offsets_m[{i}]", "formation.")
-                        for i, o in enumerate(raw_offsets)], dtype=float).reshape(-1, 3)
+    aircraft = _aircraft(r, data.get("aircraft", {}), "aircraft", AircraftLimits())
+    offsets, follower_aircraft = _formation(r, data.get("formation", {}), aircraft)
 
     raw_threats = data.get("threats", [])
     if not isinstance(raw_threats, list):
@@ -264,7 +393,7 @@ def scenario_from_dict(data: dict, source: str = "<memory>") -> Scenario:
             raise r.fail(field, f"{p.tolist()} lies inside threat {threats[idx[0]].name!r} "
                                 f"inflated by the planning buffer {buffer:g} m "
                                 f"(signed distance {d[0]:.1f} m)")
-    return Scenario(name, description, world, start, goal, aircraft, offsets, source)
+    return Scenario(name, description, world, start, goal, aircraft, offsets, source, follower_aircraft)
 
 
 def bundled_dir() -> Path:

@@ -110,6 +110,27 @@ def parse_signing_keys(values: list[str], n_vehicles: int) -> dict[int, bytes | 
     return {i: per.get(i, common) for i in range(1, n_vehicles + 1)}
 
 
+def parse_aircraft(values: list[str], n_vehicles: int) -> dict[int, AircraftParams]:
+    """--aircraft [SYSID=]FILE values -> {sysid: AircraftParams}: a bare file is every vehicle's,
+    SYSID= overrides it for one vehicle (a formation mixes airframes)."""
+    common, per = None, {}
+    for v in values:
+        head, sep, rest = v.partition("=")
+        if sep and head.isdigit():
+            sysid = int(head)
+            if not 1 <= sysid <= n_vehicles:
+                raise ValueError(f"--aircraft {v}: no vehicle with system id {sysid} (--vehicles {n_vehicles})")
+            if sysid in per:
+                raise ValueError(f"--aircraft {v}: system {sysid} given twice")
+            per[sysid] = load_aircraft(rest)
+        else:
+            if common is not None:
+                raise ValueError(f"--aircraft {v}: an aircraft for every vehicle given twice")
+            common = load_aircraft(v)
+    base = common if common is not None else AircraftParams()
+    return {i: per.get(i, base) for i in range(1, n_vehicles + 1)}
+
+
 def build_run_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="sitl-sim", description="Lightweight fixed-wing SITL speaking MAVLink 2 over UDP. "
                 "Vehicle i (0-based) has system id i+1 and listens on 127.0.0.1:BASE_PORT+10*i. "
@@ -119,7 +140,9 @@ def build_run_parser() -> argparse.ArgumentParser:
     p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT, help=f"UDP port of vehicle 1 (default {DEFAULT_BASE_PORT})")
     p.add_argument("--flavour", choices=sorted(FLAVOURS), default="px4", help="autopilot flavour (default px4)")
     p.add_argument("--home", type=parse_home, default=DEFAULT_HOME, help="lat,lon,alt_amsl[,heading_deg] of vehicle 1")
-    p.add_argument("--aircraft", metavar="FILE", help="TOML with an [aircraft] table (cruise_mps, ...)")
+    p.add_argument("--aircraft", action="append", default=[], metavar="[SYSID=]FILE",
+                   help="TOML with an [aircraft] table (cruise_mps, ...) for every vehicle, or with "
+                        "SYSID= for that vehicle only (repeatable)")
     p.add_argument("--out", action="append", default=[], metavar="udp:HOST:PORT", help="extra push endpoint (repeatable)")
     p.add_argument("--spacing-m", type=_finite, default=100.0,
                    help="extra vehicles' homes this far apart to the right of the home heading, "
@@ -199,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     if not 1024 <= a.base_port or last > 65535:
         parser.error(f"--base-port {a.base_port}: ports {a.base_port}..{last} must lie in 1024..65535")
     try:
-        aircraft = load_aircraft(a.aircraft) if a.aircraft else AircraftParams()
+        aircraft = parse_aircraft(a.aircraft, a.vehicles)
         keys = parse_signing_keys(a.signing_key, a.vehicles)
         from .endpoint import parse_udp_url
         for u in a.out:
@@ -210,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     for i in range(a.vehicles):
         home = spaced_home(a.home, i, a.spacing_m)
         hdg = home[3] if len(home) > 3 else 0.0
-        configs.append(VehicleConfig(flavour=a.flavour, home=home, aircraft=aircraft, outs=tuple(a.out),
+        configs.append(VehicleConfig(flavour=a.flavour, home=home, aircraft=aircraft[i + 1], outs=tuple(a.out),
                                      airborne=None if a.airborne is None else (a.airborne, hdg),
                                      signing_key=keys[i + 1], fs_timeout_s=a.fs_timeout,
                                      **({"gps_ready_s": 0.0, "mission_ready_s": 0.0} if a.boot_ready else {})))

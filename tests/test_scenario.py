@@ -16,9 +16,12 @@ SCENARIOS = sorted(MISSIONS.glob("scenario*.toml"))
 GOOD = (MISSIONS / "scenario1.toml").read_text()
 
 
+PAPER_SCENARIOS = [MISSIONS / f"scenario{i}.toml" for i in (1, 2, 3)]
+
+
 def test_three_bundled_scenarios_block_the_straight_line():
-    assert len(SCENARIOS) == 3
-    for path in SCENARIOS:
+    assert set(PAPER_SCENARIOS) <= set(SCENARIOS)
+    for path in PAPER_SCENARIOS:
         sc = load_scenario(path)
         assert sc.straight_line_length() == pytest.approx(16173, abs=5)
         assert not sc.world.segment_clear(sc.start, sc.goal)[0]
@@ -29,7 +32,7 @@ def test_three_bundled_scenarios_block_the_straight_line():
 
 def test_scenario3_is_the_densest():
     counts = []
-    for path in SCENARIOS:
+    for path in PAPER_SCENARIOS:
         sc = load_scenario(path)
         w = sc.world
         counts.append(sum(not World(w.size, (t,), w.home, w.buffer).segment_clear(sc.start, sc.goal)[0]
@@ -76,8 +79,13 @@ UNKNOWN_KEYS = {
     "aircraft": (_edit("cruise_mps = 60", "cruise_mps = 60\ncruise_speed = 70"), "aircraft.cruise_speed",
                  "cruise_mps, min_speed_mps"),
     "formation": (_edit("[formation]", "[formation]\nspacing_m = 50"), "formation.spacing_m", "offsets_m"),
-    "formation.followers": (GOOD + "\n[[formation.followers]]\noffset_m = [1, 2, 3]\n",
-                            "formation.followers", "offsets_m"),
+    "formation.followers": (_edit("offsets_m = [[150, -150, -150]]",
+                                  "[[formation.followers]]\noffset_m = [1, 2, 3]\nslot = 2"),
+                            "formation.followers[0].slot", "offset_m, aircraft"),
+    "formation.followers.aircraft": (
+        _edit("offsets_m = [[150, -150, -150]]", "[[formation.followers]]\noffset_m = [1, 2, 3]\n"
+              "[formation.followers.aircraft]\ncruise = 50"),
+        "formation.followers[0].aircraft.cruise", "cruise_mps, min_speed_mps"),
     "radar": (_edit("radius_m = 1900", "radius_m = 1900\nappears_at_s = 60"), "threats[0].appears_at_s",
               "kind, name, center_m, radius_m"),
     "radar with a height": (_edit("radius_m = 1900", "radius_m = 1900\nheight_m = 3000"),
@@ -174,3 +182,79 @@ def test_stale_editable_install_falls_back_to_the_source_tree(monkeypatch):
     monkeypatch.setattr(scenario, "BUNDLED_PACKAGE", "mission_planner._no_such_package")
     assert scenario.bundled_dir().resolve() == MISSIONS.resolve()
     assert sorted(scenario.bundled_scenarios()) == [p.stem for p in SCENARIOS]
+
+
+# ------------------------------------------------------------------ heterogeneous followers
+_FOLLOWER = "[[formation.followers]]\noffset_m = [{x}, -150, -150]\n"
+_FOLLOWERS_BAD = {
+    "both forms": (_edit("offsets_m = [[150, -150, -150]]",
+                         "offsets_m = [[150, -150, -150]]\n" + _FOLLOWER.format(x=150)),
+                   "formation.followers: give either offsets_m or [[formation.followers]], not both"),
+    "nine followers": (_edit("offsets_m = [[150, -150, -150]]",
+                             "".join(_FOLLOWER.format(x=150 * k) for k in range(9))),
+                       "formation.followers: at most 8 followers, got 9"),
+    "nine offsets": (_edit("offsets_m = [[150, -150, -150]]", "offsets_m = [" + ", ".join(
+        f"[{150 * k}, -150, -150]" for k in range(9)) + "]"), "formation.offsets_m: at most 8"),
+    "missing offset": (_edit("offsets_m = [[150, -150, -150]]", _FOLLOWER.format(x=1) +
+                             "[[formation.followers]]\n[formation.followers.aircraft]\ncruise_mps = 50\n"),
+                       "formation.followers[1].offset_m: missing field"),
+    "cruise above its max": (_edit("offsets_m = [[150, -150, -150]]", _FOLLOWER.format(x=1) +
+                                   "[formation.followers.aircraft]\ncruise_mps = 85\n"),
+                             "formation.followers[0].aircraft.cruise_mps: cruise_mps 85 must lie"),
+    "negative bank": (_edit("offsets_m = [[150, -150, -150]]", _FOLLOWER.format(x=1) +
+                            "[formation.followers.aircraft]\nmax_bank_deg = -5\n"),
+                      "formation.followers[0].aircraft.max_bank_deg: must be > 0"),
+    "not a table": (_edit("offsets_m = [[150, -150, -150]]", "followers = [1, 2]"),
+                    "formation.followers: must be an array of tables"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(_FOLLOWERS_BAD))
+def test_bad_follower_entries_exit_2_naming_file_and_key(case, tmp_path, capsys):
+    text, expected = _FOLLOWERS_BAD[case]
+    path = tmp_path / "f.toml"
+    path.write_text(text)
+    assert main(["scenario", "check", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"{path}: {expected}" in err, err
+
+
+def test_heterogeneous_followers_override_the_leaders_aircraft():
+    sc = load_scenario(MISSIONS / "scenario4.toml")
+    assert sc.offsets.shape == (3, 3)
+    slow, fast, heavy = (sc.aircraft_of(i) for i in range(3))
+    assert (slow.cruise_mps, slow.max_speed_mps, slow.max_bank_deg) == (50, 65, 35)
+    assert slow.max_climb_mps == sc.aircraft.max_climb_mps          # not overridden: the leader's
+    assert fast.min_speed_mps == 50 and heavy.max_climb_mps == 6
+    assert sc.aircraft_of(3) == sc.aircraft                         # an extra follower: the leader's
+    # the leader flies a speed all can hold: band 50..65, 7.5 m/s headroom each side
+    speed = sc.formation_speed()
+    assert speed.feasible and speed.speed_mps == pytest.approx(57.5)
+    assert sc.formation_speed(0).speed_mps == sc.aircraft.cruise_mps
+    # and the mission tells the autopilot so
+    from mission_planner.mission import MAV_CMD_DO_CHANGE_SPEED, mission_for_scenario
+    m = mission_for_scenario(np.vstack([sc.start, sc.goal]), sc)
+    assert [it.param2 for it in m.items if it.command == MAV_CMD_DO_CHANGE_SPEED] == [57.5]
+
+
+def test_formation_speed_says_why_when_no_speed_fits():
+    from mission_planner.scenario import AircraftLimits, formation_speed
+    lead = AircraftLimits()
+    slow = AircraftLimits(cruise_mps=35, min_speed_mps=25, max_speed_mps=40)
+    s = formation_speed(lead, [AircraftLimits(), slow])
+    assert not s.feasible and s.speed_mps == lead.cruise_mps
+    assert "follower 2 flies at most 40 m/s" in s.note and "the leader at least 45 m/s" in s.note
+
+
+def test_formation_envelope_keeps_every_slot_flyable():
+    from mission_planner.scenario import formation_envelope
+    sc = load_scenario(MISSIONS / "scenario1.toml")
+    env = formation_envelope(sc)
+    # slot 150 m to the side at 60 m/s: the inner one must not drop below 45 m/s -> R >= 600 m
+    assert 1.0 / env.kappa_max == pytest.approx(600.0, rel=1e-6)
+    assert formation_envelope(sc, 0) == sc.aircraft
+    het = load_scenario(MISSIONS / "scenario4.toml")
+    e4 = formation_envelope(het)
+    # the slow follower outside a turn may fly at most 65 m/s: R >= 150 * 57.5 / 7.5 = 1150 m
+    assert 1.0 / e4.kappa_max == pytest.approx(1150.0, rel=1e-6)
+    assert (e4.cruise_mps, e4.max_climb_mps, e4.max_sink_mps) == (57.5, 6, 7)

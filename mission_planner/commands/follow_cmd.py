@@ -45,8 +45,8 @@ def _run(args: argparse.Namespace) -> int:
     world, limits, offset = None, AircraftLimits(), None
     if args.scenario:
         sc = load_scenario(args.scenario)
-        world, limits = sc.world, sc.aircraft
-        if len(sc.offsets):
+        world, limits = sc.world, sc.aircraft_of(args.index)
+        if len(sc.offsets) and args.offset is None:
             if not 0 <= args.index < len(sc.offsets):
                 raise InputError(f"scenario has {len(sc.offsets)} offset(s), got index {args.index}",
                                  file=args.scenario, field="--index")
@@ -86,7 +86,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--leader-sysid", type=int, default=None)
     p.add_argument("--follower-sysid", type=int, default=None)
     p.add_argument("--offset", metavar="X,Y,Z", help="slot in the leader's body frame: right, forward, up (m)")
-    p.add_argument("--index", type=int, default=0, help="which of the scenario's offsets (default 0)")
+    p.add_argument("--index", type=int, default=0,
+                   help="which of the scenario's followers: its offset (unless --offset) and its "
+                        "aircraft limits; past the listed ones, the scenario's [aircraft] (default 0)")
     p.add_argument("--scenario", metavar="SCENARIO",
                    help="bundled scenario name or TOML file: threats, aircraft limits and offsets")
     p.add_argument("--rate", type=float, default=10.0, metavar="HZ", help="ticks per sim second (10)")
