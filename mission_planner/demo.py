@@ -25,7 +25,7 @@ import select
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO
 
@@ -41,13 +41,15 @@ from .mavlink.link import connect_pymavlink, wait_heartbeat
 from .mavlink.signing import read_signing_key
 from .mavlink.vehicle import Vehicle, mavlink
 from .procs import Children
-from .scenario import DEFAULT_SCENARIO, Scenario, load_scenario
+from .scenario import (DEFAULT_SCENARIO, MAX_FOLLOWERS, AircraftLimits, Scenario, formation_envelope,
+                       load_scenario)
 
 __all__ = ["DemoConfig", "run_demo", "summarise_tracks"]
 
 FOLLOWER_TAKEOFF_M = 100.0
 DELTA_R_M = 500.0          # the APF's threat influence range (paper, Table 2)
 JOIN_HOLD_S = 10.0
+OFF_SLOT_M = 100.0         # report: time spent farther than this from the slot
 SETTLE_S = 45.0            # after a shell pass, 3.6 time constants of the APF's slot correction
 SPAWN_SPACING_M = 150.0
 OBSERVER_PERIOD_S = 1.0    # lock-step: the observer lets the clock run at most this far ahead of it
@@ -77,8 +79,8 @@ class DemoConfig:
     draw: bool = True
 
     def __post_init__(self) -> None:
-        if self.followers < 0:
-            raise InputError(f"must be >= 0, got {self.followers}", field="--followers")
+        if not 0 <= self.followers <= MAX_FOLLOWERS:
+            raise InputError(f"must be within 0..{MAX_FOLLOWERS}, got {self.followers}", field="--followers")
         if not self.speedup > 0:
             raise InputError(f"must be > 0, got {self.speedup}", field="--speedup")
         if self.iterations < 1:
@@ -132,9 +134,24 @@ def _say(text: str, stream: IO[str] = sys.stderr) -> None:
     print(text, file=stream, flush=True)
 
 
-def _aircraft_toml(sc: Scenario, path: Path) -> None:
-    body = "[aircraft]\n" + "".join(f"{k} = {float(v)!r}\n" for k, v in sc.aircraft.as_dict().items())
+def _aircraft_toml(limits: AircraftLimits, path: Path) -> None:
+    body = "[aircraft]\n" + "".join(f"{k} = {float(v)!r}\n" for k, v in limits.as_dict().items())
     path.write_text(body)
+
+
+def _aircraft_files(sc: Scenario, followers: int, folder: Path) -> list[str]:
+    """``sitl-sim --aircraft`` values: the scenario's aircraft for every vehicle, and
+    ``SYSID=FILE`` for each follower whose airframe differs (follower i is system i + 2)."""
+    files = [folder / "aircraft.toml"]
+    _aircraft_toml(sc.aircraft, files[0])
+    values = [str(files[0])]
+    for i in range(followers):
+        limits = sc.aircraft_of(i)
+        if limits != sc.aircraft:
+            path = folder / f"aircraft{i + 2}.toml"
+            _aircraft_toml(limits, path)
+            values.append(f"{i + 2}={path}")
+    return values
 
 
 def _last_waypoint_seq(items) -> int:
@@ -149,6 +166,13 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
     Formation error is measured against the APF's own ideal slot (leader position and
     flight-path attitude); "after the join" starts when a follower first comes within 100 m of
     its slot while the leader is at or above its first waypoint's altitude band.
+
+    ``first_shell_entry_s`` (top level) is when the leader first comes within the APF's
+    influence shell (``DELTA_R_M`` of a bare threat surface): the formation's defended part.
+    From then to the end a follower's ``formation_rms_m``, ``formation_max_m`` and
+    ``time_off_slot_s`` (more than ``OFF_SLOT_M`` from its slot) are measured, whether it had
+    joined by then or not (``joined_before_shell``); with no shell entry, from its join.
+    ``formation_rms_after_join_m`` keeps the whole flight after the join.
     """
     bare = sc.world.inflated(0.0)
     lt, lp, lv = leader.arrays()
@@ -162,6 +186,9 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
             entries += int(inside[0]) + int(np.count_nonzero(inside[1:] & ~inside[:-1]))
     seg = np.linalg.norm(np.diff(lp, axis=0), axis=1) if len(lp) > 1 else np.zeros(0)
     airborne = lp[:, 2] > 50.0 if len(lp) else np.zeros(0, bool)
+    shell_lead = (bare.clearance(lp) <= DELTA_R_M) & airborne if len(lp) else np.zeros(0, bool)
+    first_shell = float(lt[np.argmax(shell_lead)]) if shell_lead.any() else None
+    out["first_shell_entry_s"] = first_shell
     out["leader"] = {
         "path_length_m": float(seg[airborne[1:]].sum()) if len(seg) else 0.0,
         "min_threat_distance_m": float(bare.clearance(lp[airborne]).min()) if airborne.any() else None,
@@ -203,6 +230,9 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
         after = np.zeros(len(grid), bool)
         if len(join):
             after[join[0]:] = True
+        # the defended part: from the leader's first shell entry (or, with none, the join) on
+        start = first_shell if first_shell is not None else (grid[join[0]] if len(join) else None)
+        window = grid >= start if start is not None else np.zeros(len(grid), bool)
         rec = {
             "sysid": i + 2,
             "formation_rms_settled_m": (float(np.sqrt(np.mean(err[after & settled] ** 2)))
@@ -213,8 +243,11 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
             "min_threat_distance_m": float(bare.clearance(p_obs[air]).min()) if air.any() else None,
             "joined": bool(len(join)),
             "join_time_s": float(grid[join[0]]) if len(join) else None,
-            "formation_rms_m": float(np.sqrt(np.mean(err[join[0]:] ** 2))) if len(join) else None,
-            "formation_max_m": float(err[join[0]:].max()) if len(join) else None,
+            "joined_before_shell": bool(len(join)) and (first_shell is None or grid[join[0]] <= first_shell),
+            "formation_rms_m": float(np.sqrt(np.mean(err[window] ** 2))) if window.any() else None,
+            "formation_max_m": float(err[window].max()) if window.any() else None,
+            "time_off_slot_s": float(np.count_nonzero(err[window] > OFF_SLOT_M) * dt) if window.any() else None,
+            "formation_rms_after_join_m": float(np.sqrt(np.mean(err[join[0]:] ** 2))) if len(join) else None,
             "min_separation_m": float(sep[join[0]:].min()) if len(join) else float(sep.min()),
             "min_separation_overall_m": float(sep.min()),
         }
@@ -241,23 +274,34 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
     from .mission_files import write_plan
     from .planning import plan_path
 
+    psc = sc
+    if cfg.formation_aware and cfg.followers:
+        # the leader's path keeps every slot flyable: curvature, climb and speed of the
+        # formation (scenario.formation_envelope), not only of the leader's airframe
+        env = formation_envelope(sc, cfg.followers, formation_slots(sc.offsets, cfg.followers))
+        psc = replace(sc, aircraft=env)
+        _say(f"plan: formation envelope: min turn radius {1.0 / env.kappa_max:.0f} m "
+             f"(leader alone {1.0 / sc.aircraft.kappa_max:.0f} m), climb {env.max_climb_mps:g} m/s", stream)
     if cfg.realtime:     # wall budget, as before (the paced mode is for watching, not repeating)
-        plan = plan_path(sc, cfg.planner, seed=cfg.seed, budget_s=cfg.budget_s,
+        plan = plan_path(psc, cfg.planner, seed=cfg.seed, budget_s=cfg.budget_s,
                          formation_aware=cfg.formation_aware)
     else:                # iteration budget: the same plan on any machine, at any load
-        plan = plan_path(sc, cfg.planner, seed=cfg.seed, iterations=cfg.iterations,
+        plan = plan_path(psc, cfg.planner, seed=cfg.seed, iterations=cfg.iterations,
                          formation_aware=cfg.formation_aware)
     m = plan.metrics
     _say(f"plan: {m['length_smooth_m']:.0f} m smoothed, {m['n_waypoints']} waypoints, "
          f"min clearance {m['min_clearance_m']:.0f} m, {m['time_s'] * 1000:.0f} ms", stream)
-    mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True)
+    speed = sc.formation_speed(cfg.followers)
+    _say(("" if speed.feasible else "WARNING: ") + speed.note, stream)
+    mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True,
+                                   n_followers=cfg.followers)
     write_plan(mission, out / "mission.plan", firmware=cfg.flavour)
-    expected_flight_s = (m["length_smooth_m"] + np.linalg.norm(sc.start[:2])) / sc.aircraft.cruise_mps \
+    expected_flight_s = (m["length_smooth_m"] + np.linalg.norm(sc.start[:2])) / speed.speed_mps \
         + sc.start[2] / sc.aircraft.max_climb_mps
     return plan, mission, cfg.max_sim_s or 3.0 * expected_flight_s
 
 
-def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft_file: Path) -> list[str]:
+def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft: list[str]) -> list[str]:
     """``sitl-sim`` for 1 + N aircraft on the runway heading of the first leg; in lock-step the
     observer (on the leader's link, every OBSERVER_PERIOD_S) and every follower gate the clock."""
     from .world import nearest_threat_is_left
@@ -270,7 +314,7 @@ def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft_file: Path)
     spacing = SPAWN_SPACING_M if nearest_threat_is_left(sc.world, wp0, wp1) else -SPAWN_SPACING_M
     argv = [sys.executable, "-m", "sitl_sim.cli", "--vehicles", str(n), "--base-port", str(cfg.base_port),
             "--flavour", cfg.flavour, f"--home={home.lat:.9f},{home.lon:.9f},{home.alt:.3f},{runway_deg:.1f}",
-            "--aircraft", str(aircraft_file), f"--spacing-m={spacing:g}"]
+            *[f"--aircraft={a}" for a in aircraft], f"--spacing-m={spacing:g}"]
     if cfg.realtime:
         argv += ["--speedup", f"{cfg.speedup:g}"]
     else:
@@ -292,7 +336,8 @@ def _follower_argv(cfg: DemoConfig, sc: Scenario, i: int, urls: list[str], offse
     """One ``follow`` process (started without the other sub-commands' imports)."""
     argv = [sys.executable, "-m", "mission_planner.commands.follow_cmd", "--leader", urls[0],
             "--follower", urls[i + 1], "--leader-sysid", "1", "--follower-sysid", str(i + 2),
-            "--scenario", str(cfg.scenario), "--offset=" + ",".join(f"{x:g}" for x in offsets[i]),
+            "--scenario", str(cfg.scenario), "--index", str(i),
+            "--offset=" + ",".join(f"{x:g}" for x in offsets[i]),
             "--profile", cfg.flavour, "--rate", f"{cfg.rate_hz:g}",
             "--launch", "--takeoff-alt", f"{FOLLOWER_TAKEOFF_M:g}", "--log", str(log),
             # join once the leader has climbed out of its start circle: no slot can be
@@ -450,15 +495,14 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
 
     n = 1 + cfg.followers
     tmp = Path(tempfile.mkdtemp(prefix="demo-"))
-    aircraft_file = tmp / "aircraft.toml"
-    _aircraft_toml(sc, aircraft_file)
+    aircraft = _aircraft_files(sc, cfg.followers, tmp)
     urls = [f"udpout://127.0.0.1:{cfg.base_port + 10 * i}" for i in range(n)]
     logs = [out / f"follower{i + 1}.csv" for i in range(cfg.followers)]
     key = read_signing_key(cfg.signing_key) if cfg.signing_key else None
     # a wait the paused simulator answers comes at once; see follow_cmd.LOCKSTEP_WAIT_SPEEDUP
     wait_speedup = cfg.speedup if cfg.realtime else 20.0
     with Children() as kids, open(out / "processes.log", "w") as plog:
-        sim = kids.start("sitl-sim", _sim_argv(cfg, sc, plan, mission, aircraft_file), log=plog)
+        sim = kids.start("sitl-sim", _sim_argv(cfg, sc, plan, mission, aircraft), log=plog)
         sim.wait_for_line("ready", timeout_s=120.0)     # a loaded machine imports slowly
         _say(f"sitl-sim: {n} aircraft on UDP {cfg.base_port}..{cfg.base_port + 10 * (n - 1)}", stream)
         obs = _Observer(urls, key, wait_speedup, sc.world.frame, lockstep=not cfg.realtime)
@@ -504,7 +548,9 @@ def _report(cfg: DemoConfig, sc: Scenario, plan, completed: bool, sim_time: floa
             "mission_completed": completed,
             "plan": {k: m.get(k) for k in ("length_smooth_m", "length_pruned_m", "length_raw_m",
                                             "min_clearance_m", "max_curvature", "n_waypoints")},
-            "sim_time_s": sim_time, "leader": summary["leader"], "followers": summary["followers"],
+            "sim_time_s": sim_time, "first_shell_entry_s": summary["first_shell_entry_s"],
+            "formation_speed_mps": sc.formation_speed(cfg.followers).speed_mps,
+            "leader": summary["leader"], "followers": summary["followers"],
             "threat_entries": summary["threat_entries"]}
 
 
@@ -549,12 +595,16 @@ def summary_table(report: dict) -> str:
             f"({report['timing']['sim_per_wall']:.0f}x, {report['clock']})  leader flew {report['leader']['path_length_m']:.0f} m, "
             f"min threat distance {report['leader']['min_threat_distance_m']:.0f} m"]
     if report["followers"]:
+        shell = report.get("first_shell_entry_s")
+        rows.append("from the first shell entry " + (f"at {shell:.0f} s" if shell is not None else "(none)")
+                    + ": rms, max, off-slot time")
         rows.append(f"{'follower':>8} {'min threat m':>13} {'rms m':>8} {'max m':>8} {'settled rms':>12} "
-                    f"{'min sep m':>10} {'joined s':>9}")
+                    f"{'min sep m':>10} {'joined s':>9} {'off slot s':>10}")
         for i, f in enumerate(report["followers"]):
             def fmt(x, w):
                 return f"{x:{w}.0f}" if isinstance(x, (int, float)) and x is not None else f"{'-':>{w}}"
             rows.append(f"{i + 1:>8} {fmt(f['min_threat_distance_m'], 13)} {fmt(f['formation_rms_m'], 8)} "
                         f"{fmt(f['formation_max_m'], 8)} {fmt(f['formation_rms_settled_m'], 12)} "
-                        f"{fmt(f['min_separation_m'], 10)} {fmt(f['join_time_s'], 9)}")
+                        f"{fmt(f['min_separation_m'], 10)} {fmt(f['join_time_s'], 9)} "
+                        f"{fmt(f.get('time_off_slot_s'), 10)}")
     return "\n".join(rows)

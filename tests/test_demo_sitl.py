@@ -67,7 +67,7 @@ def test_demo_report(tmp_path, scenario, followers, flavour, realtime):
         assert f["joined"], f
         assert f["min_threat_distance_m"] >= 200.0, f
         assert f["min_separation_m"] >= 50.0, f
-        assert f["formation_rms_m"] <= FORMATION_RMS_BOUND_M, f
+        assert f["formation_rms_after_join_m"] <= FORMATION_RMS_BOUND_M, f
         assert f["formation_rms_settled_m"] is not None and f["formation_rms_settled_m"] <= SETTLED_RMS_BOUND_M, f
     for name in ("tracks.kml", "mission.plan", "report.json") + (("tracks.png", "forces.png") if followers == 1 else ()):
         assert (out / name).stat().st_size > 500, name
