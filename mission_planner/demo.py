@@ -220,8 +220,9 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
         join = np.nonzero(run)[0]
         others = [lpos] + [q for j, q in enumerate(fpos) if j != i]
         sep = np.min([np.linalg.norm(fp - q, axis=1) for q in others], axis=0)
-        _, p_obs, _ = tr.arrays()
+        _, p_obs, v_obs = tr.arrays()
         air = p_obs[:, 2] > 50.0
+        speed = np.linalg.norm(v_obs[air], axis=1)
         # settled: not within the APF's influence shell (Delta R) in the last SETTLE_S seconds,
         # the same definition as the follower's end-to-end test
         shell = bare.clearance(fp) <= DELTA_R_M
@@ -240,6 +241,9 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
             "formation_max_settled_m": float(err[after & settled].max()) if np.any(after & settled) else None,
             "settled_fraction": float(np.mean(settled[after])) if np.any(after) else None,
             "offset_m": offsets[i].tolist(),
+            "aircraft": sc.aircraft_of(i).as_dict(),
+            # ground speed (no wind: airspeed) airborne, against the follower's own limits
+            "speed_flown_mps": [float(speed.min()), float(speed.max())] if len(speed) else None,
             "min_threat_distance_m": float(bare.clearance(p_obs[air]).min()) if air.any() else None,
             "joined": bool(len(join)),
             "join_time_s": float(grid[join[0]]) if len(join) else None,

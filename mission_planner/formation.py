@@ -156,9 +156,37 @@ def leader_trajectory(points: np.ndarray, speed_mps: float, dt_s: float) -> Lead
 
 
 # ---------------------------------------------------------------------------- flight
-def _aircraft(sc: Scenario):
+def _aircraft(limits):
     from sitl_sim.model import AircraftParams
-    return AircraftParams.from_mapping(sc.aircraft.as_dict())
+    return AircraftParams.from_mapping(limits.as_dict())
+
+
+def _commands(p, v, leader: "LeaderTrajectory", k: int, offsets: np.ndarray, world0: World,
+              limits: list, params: ApfParams):
+    """One APF tick for every follower, each with its own limits: one call while they share an
+    airframe; else one per follower with the others as neighbours (the same neighbour set)."""
+    if all(lim == limits[0] for lim in limits):
+        return follower_command(p, v, leader.p[k], leader.v[k], leader.azimuth[k], leader.pitch[k],
+                                offsets, world0, limits[0], params)
+    cmds = []
+    for i in range(len(p)):
+        rest = np.arange(len(p)) != i
+        cmds.append(follower_command(p[i:i + 1], v[i:i + 1], leader.p[k], leader.v[k],
+                                     leader.azimuth[k], leader.pitch[k], offsets[i:i + 1], world0,
+                                     limits[i], params, p[rest], v[rest]))
+    return _stack(cmds)
+
+
+def _stack(cmds: list):
+    """Per-follower ``ApfCommand`` results as one (rows in follower order)."""
+    from .apf import ApfCommand, ApfForces
+    f0 = cmds[0].forces
+    forces = ApfForces(**{name: np.concatenate([getattr(c.forces, name) for c in cmds])
+                          for name in f0.__dataclass_fields__})
+    return ApfCommand(*(np.concatenate([getattr(c, name) for c in cmds])
+                        for name in ("velocity", "desired")), forces,
+                      *(np.concatenate([getattr(c, name) for c in cmds])
+                        for name in ("separation_override", "escape_override", "min_barrier_slack")))
 
 
 def _reversals(rate: np.ndarray, thresh: float) -> int:
@@ -179,11 +207,12 @@ def fly_formation(sc: Scenario, leader: LeaderTrajectory, offsets: np.ndarray,
     from sitl_sim.guidance import velocity_command
     from sitl_sim.model import AircraftState, step
 
-    ap = _aircraft(sc)
     world0 = sc.world.inflated(0.0)
-    limits = sc.aircraft
     offsets = np.asarray(offsets, float).reshape(-1, 3)
     nf = len(offsets)
+    each = [sc.aircraft_of(i) for i in range(nf)]           # every follower its own airframe
+    aps = [_aircraft(lim) for lim in each]
+    limits = sc.aircraft
     dt = 1.0 / config.control_hz
     n_sub = max(1, int(round(dt / config.model_dt_s)))
     h = dt / n_sub
@@ -208,8 +237,7 @@ def fly_formation(sc: Scenario, leader: LeaderTrajectory, offsets: np.ndarray,
     for k in range(T):
         p = ned_to_enu(np.array([s.position_ned for s in states]))
         v = ned_to_enu(np.array([s.velocity_ned for s in states]))
-        cmd = follower_command(p, v, leader.p[k], leader.v[k], leader.azimuth[k], leader.pitch[k],
-                               offsets, world0, limits, params)
+        cmd = _commands(p, v, leader, k, offsets, world0, each, params)
         f = cmd.forces
         pos[k], ideal[k] = p, f.ideal
         near_on[k], shell_on[k] = f.nearest_threat_m, f.shell_active
@@ -223,7 +251,7 @@ def fly_formation(sc: Scenario, leader: LeaderTrajectory, offsets: np.ndarray,
         for i in range(nf):
             s = states[i]
             for _ in range(n_sub):
-                s = step(s, ap, velocity_command(s, ap, v_ned[i]), h)
+                s = step(s, aps[i], velocity_command(s, aps[i], v_ned[i]), h)
             states[i] = s
 
     minutes = max(leader.t[-1], dt) / 60.0
@@ -284,7 +312,7 @@ def run_one(scenario: Scenario | str, planner: str, seed: int, params: ApfParams
     lp = (leader_source or plan_leader)(sc, planner, seed)
     n = config.followers or max(len(sc.offsets), 1)
     offsets = formation_slots(sc.offsets, n, config.min_slot_spacing_m)
-    traj = leader_trajectory(lp.points, sc.aircraft.cruise_mps, 1.0 / config.control_hz)
+    traj = leader_trajectory(lp.points, sc.formation_speed(n).speed_mps, 1.0 / config.control_hz)
     off, on, series = fly_formation(sc, traj, offsets, params, config, record)
     if series is not None:
         series["offsets"] = offsets

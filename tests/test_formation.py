@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mission_planner import cli
-from mission_planner.apf import ApfParams
+from mission_planner.apf import ApfParams, ideal_positions
 from mission_planner.formation import (METRIC_KEYS, LeaderPath, StudyConfig, fly_formation,
                                        formation_slots, leader_trajectory, random_layout, run_one,
                                        run_study, summarise, table3)
@@ -148,3 +148,72 @@ def test_cli_formation_end_to_end(tmp_path, capsys):
     assert rec["apf_on"]["min_threat_distance_m"] >= 200.0
     assert rec["apf_on"]["min_separation_m"] >= 50.0
     assert png.stat().st_size > 10000 and (tmp_path / "view-forces.png").stat().st_size > 10000
+
+
+def test_heterogeneous_followers_fly_their_own_airframes_offline():
+    """Each follower of the offline study flies its own limits: starting 300 m behind their
+    slots, scenario4's slow trainer catches up at no more than its 65 m/s, the fast one uses
+    more, and nobody flies below its own min speed."""
+    sc = load_scenario("missions/scenario4.toml")
+    speed = sc.formation_speed().speed_mps
+    traj = leader_trajectory(np.array([[12000.0, 2000.0, 1000.0], [12000.0, 5000.0, 1000.0]]), speed, 0.1)
+    assert sc.world.inflated(0.0).clearance(traj.p).min() > 1000.0       # no threat: only the catch-up
+    slots = ideal_positions(traj.p[0], traj.azimuth[0], 0.0, sc.offsets)
+    _, on, series = fly_formation(sc, traj, sc.offsets, record=True,
+                                  start_p=slots - np.array([0.0, 300.0, 0.0]))
+    v = np.linalg.norm(series["v_cmd"], axis=2)                 # commanded, per follower
+    for i in range(3):
+        lim = sc.aircraft_of(i)
+        assert lim.min_speed_mps - 1e-6 <= v[:, i].min() and v[:, i].max() <= lim.max_speed_mps + 1e-6
+    assert v[:, 0].max() == pytest.approx(65.0, abs=0.5)        # the slow one at its own limit
+    assert v[:, 1].max() > 66.0                                # the fast one past it
+    err = series["slot_error"]
+    assert err[-1].max() < 30.0 and on["min_separation_m"] >= 50.0     # and all caught up
+
+
+def test_demo_report_measures_the_formation_from_the_first_shell_entry():
+    """summarise_tracks on synthetic tracks: the leader flies north past a radar; follower 1
+    sits in its slot from the start, follower 2 joins 40 s after the leader's first shell entry."""
+    from mission_planner.demo import DELTA_R_M, Track, summarise_tracks
+    from mission_planner.frames import enu_to_ned
+    sc = _scenario([Radar("R", (2700.0, 6000.0, 0.0), 900.0)],
+                   offsets=((150.0, -150.0, -150.0), (-150.0, -150.0, -150.0)))
+    frame = sc.world.frame
+    t = np.arange(0.0, 200.0, 0.5)
+    v = np.array([0.0, 60.0, 0.0])
+    lead = np.column_stack([np.full_like(t, 2000.0), 1000.0 + 60.0 * t, np.full_like(t, 1000.0)])
+    slots = lead[:, None, :] + np.array([[150.0, -150.0, -150.0], [-150.0, -150.0, -150.0]])[None]
+    d = sc.world.inflated(0.0).clearance(lead)
+    assert (d <= DELTA_R_M).any() and d.min() > 0
+    t_shell = t[np.argmax(d <= DELTA_R_M)]
+    late = np.where(t < t_shell + 40.0, 400.0, 0.0)               # 400 m off its slot until then
+    f2 = slots[:, 1] + np.column_stack([late, np.zeros_like(t), np.zeros_like(t)])
+    tracks = [Track(frame), Track(frame), Track(frame)]
+    for tr, p in zip(tracks, (lead, slots[:, 0], f2)):
+        lla = frame.to_geodetic(p)
+        for k in range(len(t)):
+            tr.add(float(t[k]), lla[k], enu_to_ned(v))
+    rep = summarise_tracks(sc, tracks[0], tracks[1:], sc.offsets)
+    assert rep["first_shell_entry_s"] == pytest.approx(t_shell)
+    f1, f2r = rep["followers"]
+    assert f1["joined_before_shell"] and f1["formation_rms_m"] < 1.0 and f1["time_off_slot_s"] == 0.0
+    assert not f2r["joined_before_shell"] and f2r["join_time_s"] == pytest.approx(t_shell + 40.0, abs=1.0)
+    assert f2r["time_off_slot_s"] == pytest.approx(40.0, abs=1.0)
+    window = t >= t_shell                                          # the rms counts from the entry
+    assert f2r["formation_rms_m"] == pytest.approx(float(np.sqrt(np.mean(late[window] ** 2))), rel=0.02)
+    assert f2r["formation_rms_after_join_m"] < 1.0
+    assert f1["speed_flown_mps"] == pytest.approx([60.0, 60.0], abs=0.1)
+
+
+def test_sitl_aircraft_per_vehicle(tmp_path):
+    """sitl-sim --aircraft FILE for every vehicle, SYSID=FILE for one: a mixed formation."""
+    from sitl_sim.cli import parse_aircraft
+    (tmp_path / "all.toml").write_text("[aircraft]\ncruise_mps = 55\n")
+    (tmp_path / "slow.toml").write_text("[aircraft]\ncruise_mps = 50\nmax_speed_mps = 65\n")
+    got = parse_aircraft([str(tmp_path / "all.toml"), f"3={tmp_path / 'slow.toml'}"], 3)
+    assert [got[i].cruise_mps for i in (1, 2, 3)] == [55, 55, 50] and got[3].max_speed_mps == 65
+    assert parse_aircraft([], 2)[2].cruise_mps == 60                  # the model's default
+    for bad, msg in (([f"4={tmp_path / 'slow.toml'}"], "no vehicle with system id 4"),
+                     ([f"2={tmp_path / 'slow.toml'}"] * 2, "system 2 given twice")):
+        with pytest.raises(ValueError, match=msg):
+            parse_aircraft(bad, 3)
