@@ -45,7 +45,7 @@ from .world import AAA, Radar, World
 
 __all__ = ["LeaderPath", "LeaderTrajectory", "RunResult", "StudyConfig", "formation_slots",
            "leader_trajectory", "fly_formation", "run_one", "run_study", "summarise",
-           "random_layout", "table3", "table4", "METRIC_KEYS"]
+           "random_layout", "table3", "table4", "METRIC_KEYS", "FormUp", "form_up_orbit"]
 
 #: The JSON contract's per-mode metrics.
 METRIC_KEYS = ("min_threat_distance_m", "std_nearest_threat_m", "formation_rms_m",
@@ -127,6 +127,80 @@ def formation_slots(offsets: np.ndarray, n: int, min_spacing_m: float = 120.0) -
     if len(slots) < n:
         raise ValueError(f"cannot place {n} slots {min_spacing_m} m apart")
     return np.array(slots[:n])
+
+
+# ---------------------------------------------------------------------------- form-up
+@dataclass(frozen=True)
+class FormUp:
+    """Where the formation forms up before the defended area: the leader orbits ``centre``
+    (clockwise, ``radius_m``) until its followers hold their slots, then flies back to the
+    centre and on to planned waypoint ``rejoin``."""
+
+    centre: np.ndarray        # (3,) ENU, at the altitude the orbit is flown
+    radius_m: float
+    rejoin: int               # index into the planned waypoints
+    note: str
+
+
+def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m: float,
+                  shell_m: float, max_gradient: float, spacing_m: float = 250.0
+                  ) -> tuple[FormUp | None, str]:
+    """Choose a form-up orbit before the first threat (pure geometry; ``world`` buffered).
+
+    Candidates are centres on a ``spacing_m`` grid at the first waypoint's altitude whose whole
+    orbit, with every slot (``extent_m``) around it, stays ``shell_m`` (the APF's influence
+    range) from every bare threat surface and inside the box. The leader flies from the first
+    waypoint to the centre and from the centre to a planned waypoint ``rejoin`` that comes before
+    the path's first leg within ``shell_m + extent_m`` of a surface; both legs must stay as far
+    out (else, second choice, the planning buffer plus ``extent_m``) and climb within
+    ``max_gradient``. The cheapest detour wins: ``|wp0 c| + |c wp_j| - s_j`` (``s_j`` the path
+    length to waypoint j). Returns (None, why) when no candidate exists.
+    """
+    wp = np.asarray(waypoints, float).reshape(-1, 3)
+    bare = world.inflated(0.0)
+    need = radius_m + extent_m + shell_m
+    seg = bare.segment_clearance(wp[:-1], wp[1:]) if len(wp) > 1 else np.zeros(0)
+    defended = np.flatnonzero(seg <= shell_m + extent_m)
+    last = int(defended[0]) if len(defended) else len(wp) - 1       # rejoin at or before it
+    s_path = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(wp, axis=0), axis=1))])
+    margin = radius_m + extent_m
+    size = np.asarray(world.size, float)
+    xs = np.arange(margin, size[0] - margin + 1e-9, spacing_m)
+    ys = np.arange(margin, size[1] - margin + 1e-9, spacing_m)
+    if not len(xs) or not len(ys):
+        return None, f"no orbit of radius {radius_m:.0f} m (+ {extent_m:.0f} m of slots) fits in the box"
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    grid = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, wp[0, 2])])
+    grid = grid[bare.clearance(grid) >= need]
+    if not len(grid):
+        return None, (f"no orbit of radius {radius_m:.0f} m with its slots stays {shell_m:.0f} m "
+                      f"from every threat surface")
+    for leg_keep, label in ((shell_m + extent_m, "outside every influence shell"),
+                            (world.buffer + extent_m, "within the planning buffer only")):
+        legs = bare.inflated(leg_keep)
+        ok = legs.segment_clear(np.broadcast_to(wp[0], grid.shape), grid)
+        cand = grid[ok]
+        if not len(cand):
+            continue
+        best = None
+        for j in range(0, last + 1):
+            d_h = np.hypot(*(wp[j, :2] - cand[:, :2]).T)
+            fine = (np.abs(wp[j, 2] - cand[:, 2]) <= max_gradient * d_h + 1.0)
+            fine &= legs.segment_clear(cand, np.broadcast_to(wp[j], cand.shape))
+            if not fine.any():
+                continue
+            cost = np.linalg.norm(cand - wp[0], axis=1) + np.linalg.norm(cand - wp[j], axis=1) - s_path[j]
+            cost = np.where(fine, cost, np.inf)
+            k = int(cost.argmin())
+            if best is None or cost[k] < best[0]:
+                best = (float(cost[k]), cand[k].copy(), j)
+        if best is not None:
+            detour, centre, j = best
+            return FormUp(centre, float(radius_m), j,
+                          f"form-up orbit r={radius_m:.0f} m at ({centre[0]:.0f}, {centre[1]:.0f}, "
+                          f"{centre[2]:.0f}) m, legs {label}, rejoin at waypoint {j}, detour "
+                          f"{detour + s_path[j]:.0f} m to reach waypoint {j}"), ""
+    return None, "no leg to a form-up orbit and back onto the path keeps clear of the threats"
 
 
 # ---------------------------------------------------------------------------- leader

@@ -21,8 +21,12 @@ Plan -> mission (``mission_from_waypoints``)::
     NAV_TAKEOFF        at the first waypoint, its altitude; param1 = climb pitch, param4 = the
                        first leg's heading, so the climb-out points along the first leg
     DO_CHANGE_SPEED    airspeed = cruise (optional)
-    NAV_WAYPOINT ...   every planned waypoint, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-                       relative alt = geodetic alt - home alt
+    [form-up]          NAV_LOITER_UNLIM at the form-up centre (param3 = orbit radius, clockwise),
+                       NAV_WAYPOINT at the centre; the companion side ends the orbit with
+                       MISSION_SET_CURRENT to that waypoint once the followers hold their slots
+                       (docs/real-autopilots/missions.md, "Form-up")
+    NAV_WAYPOINT ...   every planned waypoint (with a form-up: from its rejoin waypoint),
+                       MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, relative alt = geodetic alt - home alt
     end                NAV_LOITER_UNLIM at the goal | NAV_RETURN_TO_LAUNCH | NAV_LAND at the goal
 
 The first waypoint is kept as a NAV_WAYPOINT after the takeoff because ArduPlane ends a takeoff
@@ -239,7 +243,8 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
                            loiter_radius_m: float = 0.0,
                            acceptance_radius_m: float = 0.0,
                            climb_out: Literal["direct", "loiter"] = "direct",
-                           takeoff_alt_m: float = 100.0) -> Mission:
+                           takeoff_alt_m: float = 100.0,
+                           form_up: "tuple[np.ndarray, float, int] | None" = None) -> Mission:
     """Turn a planned path (``(W, 3)`` ENU metres) into a ``Mission``.
 
     ``frame`` is the ``LocalFrame`` of the ENU coordinates, or a ``World`` (its frame, and its
@@ -252,6 +257,10 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
     then NAV_LOITER_TO_ALT circling the first waypoint up to its altitude, then the rest of the
     path -- a fixed wing cannot climb hundreds of metres on the spot, and a straight climb-out
     would overfly the start and have to turn back through whatever lies beyond it.
+
+    ``form_up`` (centre ENU, radius m, rejoin waypoint index): after the climb-out an orbit the
+    leader keeps until told to go on (``MISSION_SET_CURRENT``), then the centre, then the
+    planned path from waypoint ``rejoin``.
     """
     wp = np.asarray(waypoints_enu, dtype=float)
     if wp.ndim != 2 or wp.shape[1] != 3 or len(wp) < 1:
@@ -305,6 +314,15 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
         items.append(MissionItem(0, rel, MAV_CMD_NAV_LOITER_TO_ALT, param1=1.0,
                                  param2=radius, **pos(0)))
         start = 1 if len(wp) > 1 else 0
+    if form_up is not None:
+        centre, radius, rejoin = form_up
+        if not 0 <= rejoin < len(wp) or not radius > 0:
+            raise ValueError(f"form_up: rejoin {rejoin} outside 0..{len(wp) - 1} or radius {radius} <= 0")
+        c = np.atleast_2d(local.to_geodetic(np.asarray(centre, float).reshape(1, 3)))[0]
+        here = dict(x=_deg_to_e7(c[0]), y=_deg_to_e7(c[1]), z=c[2] - home.alt)
+        items.append(MissionItem(0, rel, MAV_CMD_NAV_LOITER_UNLIM, param3=float(round(radius)), **here))
+        items.append(MissionItem(0, rel, MAV_CMD_NAV_WAYPOINT, param2=acceptance_radius_m, **here))
+        start = rejoin
     for i in range(start, len(wp)):
         items.append(MissionItem(0, rel, MAV_CMD_NAV_WAYPOINT, param2=acceptance_radius_m, **pos(i)))
     last = len(wp) - 1
@@ -323,7 +341,8 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
 def mission_for_scenario(waypoints_enu: np.ndarray, scenario: "Scenario", *,
                          end: Literal["loiter", "rtl", "land"] = "loiter",
                          change_speed: bool = True, takeoff: bool = True,
-                         launch_below_start: bool = False, n_followers: int | None = None) -> Mission:
+                         launch_below_start: bool = False, n_followers: int | None = None,
+                         form_up: "tuple[np.ndarray, float, int] | None" = None) -> Mission:
     """``mission_from_waypoints`` with the scenario's world, its formation speed (the leader's
     cruise, or a speed every follower can hold: ``Scenario.formation_speed``), climb angle and
     a loiter radius the aircraft can fly (1.2 x its minimum turn radius at cruise).
@@ -344,4 +363,4 @@ def mission_for_scenario(waypoints_enu: np.ndarray, scenario: "Scenario", *,
         change_speed=change_speed, home=home,
         takeoff_pitch_deg=round(math.degrees(math.atan(a.climb_gradient)), 1),
         loiter_radius_m=float(math.ceil(1.2 / a.kappa_max)),
-        climb_out="loiter" if launch_below_start else "direct")
+        climb_out="loiter" if launch_below_start else "direct", form_up=form_up)

@@ -217,3 +217,35 @@ def test_sitl_aircraft_per_vehicle(tmp_path):
                      ([f"2={tmp_path / 'slow.toml'}"] * 2, "system 2 given twice")):
         with pytest.raises(ValueError, match=msg):
             parse_aircraft(bad, 3)
+
+
+@pytest.mark.sitl
+@pytest.mark.slow
+def test_demo_heterogeneous_formation_closed_loop(tmp_path):
+    """scenario4 end to end (lock-step SITL, three follow processes, real UDP): three different
+    airframes, each flown by its own SITL model and follower limits, the leader at the formation
+    speed in the formation envelope; bounds as the paper's demo plus the report's new fields."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from mission_planner.procs import free_udp_port_block
+    root = Path(__file__).resolve().parent.parent
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "mission_planner.cli", "demo", str(root / "missions" / "scenario4.toml"),
+                        "--followers", "3", "--no-plots", "--out", str(out),
+                        "--base-port", str(free_udp_port_block(4))],
+                       capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "formation speed 57.5 m/s" in r.stderr and "min turn radius 1150 m" in r.stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["mission_completed"] and report["threat_entries"] == 0
+    assert report["formation_speed_mps"] == 57.5
+    sc = load_scenario(root / "missions" / "scenario4.toml")
+    for i, f in enumerate(report["followers"]):
+        lim = sc.aircraft_of(i)
+        assert f["aircraft"] == lim.as_dict()
+        lo, hi = f["speed_flown_mps"]
+        assert lim.min_speed_mps - 3.0 <= lo and hi <= lim.max_speed_mps + 3.0, (i, f)
+        assert f["joined"] and f["min_threat_distance_m"] >= 200.0 and f["min_separation_m"] >= 50.0, f
+        assert f["formation_rms_after_join_m"] <= 60.0 and f["formation_rms_settled_m"] <= 30.0, f
