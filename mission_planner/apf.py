@@ -82,7 +82,7 @@ from .world import World
 __all__ = [
     "ApfParams", "Limits", "ApfForces", "ApfCommand", "rotation_matrices", "ideal_positions",
     "formation_force", "leader_force", "threat_force", "threat_weight", "compute_forces",
-    "command_velocity", "follower_command", "heading_and_pitch", "G",
+    "command_velocity", "follower_command", "heading_and_pitch", "slot_velocities", "G",
 ]
 
 G = 9.80665
@@ -132,6 +132,7 @@ class ApfParams:
     v_corr_max_mps: float = 15.0         # cap of that correction
     v_threat_mps: float = 20.0           # fixed correction while a threat shell is active
     turn_horizon_s: float = 2.0          # heading change allowed = max turn rate x this
+    slot_feedforward: bool = True        # feed forward the slot's velocity in a turn (slot_velocities)
     shell_keeps_tangential: bool = False  # in a shell, keep the correction's part along the surface
     escape_tolerance_mps: float = 0.5    # escape speed the clamp may lose before the grid search
     # --- threat barrier (hard constraint, below separation in priority)
@@ -447,7 +448,7 @@ def command_velocity(forces: ApfForces, p: np.ndarray, v_now: np.ndarray, v_lead
                      neighbour_mask: np.ndarray | None = None) -> ApfCommand:
     """The ONE force -> commanded-velocity mapping (see the module docstring).
 
-    ``p``, ``v_now``: followers' positions and ground velocities ``(F, 3)``; ``v_lead`` ``(3,)``;
+    ``p``, ``v_now``: followers' positions and ground velocities ``(F, 3)``; ``v_lead`` ``(3,)`` (or per follower ``(F, 3)``: the feed-forward);
     ``neighbours_p``/``_v`` ``(M, 3)``: every aircraft to keep separation from;
     ``neighbour_mask`` ``(F, M)``: which of them apply to which follower (default all; pass
     False where a neighbour row is the follower itself). Returns velocities within the limits.
@@ -490,9 +491,9 @@ def _desired_velocity(forces: ApfForces, v_lead: np.ndarray, params: ApfParams
         # Inside a shell the threat owns the normal direction; the formation correction keeps
         # its part along the surface, so a follower riding the shell still catches up.
         tang = corr - np.einsum("ij,ij->i", corr, u_tot)[:, None] * u_tot
-        base = np.asarray(v_lead, float)[None, :] + (1.0 - w) * corr + w * tang
+        base = np.asarray(v_lead, float).reshape(-1, 3) + (1.0 - w) * corr + w * tang
     else:
-        base = np.asarray(v_lead, float)[None, :] + (1.0 - w) * corr
+        base = np.asarray(v_lead, float).reshape(-1, 3) + (1.0 - w) * corr
     if not shell:
         return base, None
     # Escape: enough speed along the force to leave the shell at v_threat. Adding a fixed
@@ -631,18 +632,35 @@ def _grid_constants(v_min: float, v_max: float, sink: float, climb: float, n_h: 
     return h, P, C, vh
 
 
+def slot_velocities(lead_v: np.ndarray, ideal: np.ndarray, lead_p: np.ndarray,
+                    lead_turn_rate: float) -> np.ndarray:
+    """Velocities ``(F, 3)`` of the slots ``ideal`` of a leader turning at ``lead_turn_rate``
+    (rad/s, ENU azimuth rate): v_lead + omega z x (P_ideal - P_lead). In a steady turn a slot
+    moves faster (outside) or slower (inside) than the leader; with the leader's velocity as the
+    feed-forward the slot correction has to make up the difference from the slot error, a
+    steady lag of |omega| |Delta| / k_p (~120 m for a 210 m slot in a 1.3 km orbit)."""
+    r = np.asarray(ideal, float) - np.asarray(lead_p, float)[None, :]
+    out = np.repeat(np.asarray(lead_v, float)[None, :], len(r), axis=0)
+    out[:, 0] -= lead_turn_rate * r[:, 1]
+    out[:, 1] += lead_turn_rate * r[:, 0]
+    return out
+
+
 def follower_command(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: np.ndarray,
                      lead_azimuth: float, lead_pitch: float, offsets: np.ndarray, world: World,
                      limits: Limits, params: ApfParams = ApfParams(),
                      others_p: np.ndarray | None = None,
-                     others_v: np.ndarray | None = None) -> ApfCommand:
+                     others_v: np.ndarray | None = None,
+                     lead_turn_rate: float = 0.0) -> ApfCommand:
     """One APF tick for followers ``(F, 3)``: forces, then the velocity mapping.
 
     This is what the ``follow`` process calls each tick (F = 1) and what the offline study
     calls for all its followers. ``world`` should hold the bare threats (``inflated(0)``).
     ``lead_azimuth`` is ENU (``frames.ned_yaw_to_enu_azimuth(ATTITUDE.yaw)``); ``lead_pitch``
     nose-up positive (rad). The leader, the other followers of this call and ``others_*``
-    ``(M, 3)`` are all kept at the separation target.
+    ``(M, 3)`` are all kept at the separation target. ``lead_turn_rate`` (rad/s, ENU azimuth
+    rate; ``Vehicle.turn_rate_enu``): the feed-forward is each slot's velocity
+    (``slot_velocities``), not the leader's; 0 gives the leader's.
     """
     p = _rows(p)
     v = _rows(v)
@@ -657,5 +675,7 @@ def follower_command(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: n
     nb_p, nb_v = np.concatenate(nb_p), np.concatenate(nb_v)
     mask = np.ones((len(p), len(nb_p)), bool)
     mask[np.arange(len(p)), 1 + np.arange(len(p))] = False        # a follower is not its own neighbour
-    return command_velocity(forces, p, v, lead_v, limits, params, nb_p, nb_v, mask)
+    v_ff = (slot_velocities(lead_v, forces.ideal, lead_p, lead_turn_rate)
+            if params.slot_feedforward and lead_turn_rate != 0.0 else lead_v)
+    return command_velocity(forces, p, v, v_ff, limits, params, nb_p, nb_v, mask)
 

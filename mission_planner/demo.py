@@ -49,6 +49,10 @@ __all__ = ["DemoConfig", "run_demo", "summarise_tracks"]
 FOLLOWER_TAKEOFF_M = 100.0
 DELTA_R_M = 500.0          # the APF's threat influence range (paper, Table 2)
 JOIN_HOLD_S = 10.0
+FORM_UP_SLOT_M = 100.0     # form-up: a follower is in its slot within this distance (the join test) ...
+FORM_UP_HOLD_S = 20.0      # ... for this long (sim s, every follower at once)
+FORM_UP_TIMEOUT_S = 600.0  # sim s in the orbit before the leader goes on without the missing
+FORM_UP_RADIUS_FACTOR = 1.1  # orbit radius over the formation envelope's min turn radius
 OFF_SLOT_M = 100.0         # report: time spent farther than this from the slot
 SETTLE_S = 45.0            # after a shell pass, 3.6 time constants of the APF's slot correction
 SPAWN_SPACING_M = 150.0
@@ -77,6 +81,8 @@ class DemoConfig:
     signing_key: Path | None = None
     max_sim_s: float | None = None       # default: 3x the planned flight time
     draw: bool = True
+    form_up: bool = False                # orbit before the first threat until the followers hold their slots
+    form_up_timeout_s: float = FORM_UP_TIMEOUT_S   # sim s in the orbit before going on without the missing
 
     def __post_init__(self) -> None:
         if not 0 <= self.followers <= MAX_FOLLOWERS:
@@ -85,6 +91,8 @@ class DemoConfig:
             raise InputError(f"must be > 0, got {self.speedup}", field="--speedup")
         if self.iterations < 1:
             raise InputError(f"must be >= 1, got {self.iterations}", field="--iterations")
+        if not self.form_up_timeout_s > 0:
+            raise InputError(f"must be > 0, got {self.form_up_timeout_s}", field="--form-up-timeout")
         if not self.rate_hz > 0:
             raise InputError(f"must be > 0, got {self.rate_hz}", field="--rate")
         if self.flavour not in AUTOPILOT_NAMES:
@@ -247,7 +255,7 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
             "min_threat_distance_m": float(bare.clearance(p_obs[air]).min()) if air.any() else None,
             "joined": bool(len(join)),
             "join_time_s": float(grid[join[0]]) if len(join) else None,
-            "joined_before_shell": bool(len(join)) and (first_shell is None or grid[join[0]] <= first_shell),
+            "joined_before_shell": bool(len(join)) and bool(first_shell is None or grid[join[0]] <= first_shell),
             "formation_rms_m": float(np.sqrt(np.mean(err[window] ** 2))) if window.any() else None,
             "formation_max_m": float(err[window].max()) if window.any() else None,
             "time_off_slot_s": float(np.count_nonzero(err[window] > OFF_SLOT_M) * dt) if window.any() else None,
@@ -273,7 +281,8 @@ def _read_log(path: Path) -> dict[str, np.ndarray] | None:
 
 
 def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
-    """Plan the leader's path, write ``mission.plan``; (plan, mission, max sim-s of the flight)."""
+    """Plan the leader's path, write ``mission.plan``; (plan, mission, max sim-s of the flight,
+    the form-up orbit or None)."""
     from .mission import mission_for_scenario
     from .mission_files import write_plan
     from .planning import plan_path
@@ -297,12 +306,23 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
          f"min clearance {m['min_clearance_m']:.0f} m, {m['time_s'] * 1000:.0f} ms", stream)
     speed = sc.formation_speed(cfg.followers)
     _say(("" if speed.feasible else "WARNING: ") + speed.note, stream)
+    fu = None
+    if cfg.form_up and cfg.followers:
+        from .formation import form_up_orbit
+        slots = formation_slots(sc.offsets, cfg.followers)
+        env = psc.aircraft
+        fu, why = form_up_orbit(sc.world, plan.waypoints, FORM_UP_RADIUS_FACTOR / env.kappa_max,
+                                float(np.linalg.norm(slots, axis=1).max()), DELTA_R_M, env.climb_gradient)
+        _say(f"plan: {fu.note}" if fu is not None else f"plan: no form-up: {why}", stream)
     mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True,
-                                   n_followers=cfg.followers)
+                                   n_followers=cfg.followers,
+                                   form_up=None if fu is None else (fu.centre, fu.radius_m, fu.rejoin))
     write_plan(mission, out / "mission.plan", firmware=cfg.flavour)
     expected_flight_s = (m["length_smooth_m"] + np.linalg.norm(sc.start[:2])) / speed.speed_mps \
         + sc.start[2] / sc.aircraft.max_climb_mps
-    return plan, mission, cfg.max_sim_s or 3.0 * expected_flight_s
+    if fu is not None:
+        expected_flight_s += cfg.form_up_timeout_s + 4.0 * math.pi * fu.radius_m / speed.speed_mps
+    return plan, mission, cfg.max_sim_s or 3.0 * expected_flight_s, fu
 
 
 def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft: list[str]) -> list[str]:
@@ -367,6 +387,7 @@ class _Observer:
         self.vehicles: list[Vehicle] = []
         self.last_seq: int | None = None
         self.end_s: float | None = None
+        self.form_up = _FormUpWait() 
         self.lockstep = lockstep
         self._answered = -1
         for i, url in enumerate(urls):
@@ -435,14 +456,83 @@ def _launch_leader(cfg: DemoConfig, out: Path, urls: list[str], obs: _Observer, 
     _, items, flavour = upload_file(out / "mission.plan", urls[0], sysid=1, flavour=cfg.flavour,
                                     progress=lambda s: None, signing_key=key)
     obs.last_seq = _last_waypoint_seq(items)
+    loiters = [it.seq for it in items if it.command == mavlink.MAV_CMD_NAV_LOITER_UNLIM]
+    if cfg.form_up and len(loiters) > 1:           # the first is the form-up, the last the goal's
+        obs.form_up.seq = loiters[0]
     _say(f"mission: {len(items)} items uploaded and verified ({flavour} layout)", stream)
     obs.lead.arm()
     obs.lead.start_mission()
     _say("leader: armed, AUTO", stream)
 
 
+@dataclass
+class _FormUpWait:
+    """The companion side of the form-up: the leader orbits (mission item ``seq``) until every
+    follower has been within FORM_UP_SLOT_M of its slot for FORM_UP_HOLD_S, or the timeout;
+    then MISSION_SET_CURRENT to the next item (the orbit's centre) sends it on."""
+
+    seq: int | None = None
+    arrived_s: float | None = None
+    released_s: float | None = None
+    reason: str = ""
+    missing: list[int] = field(default_factory=list)
+    _ok_since: dict[int, float] = field(default_factory=dict)
+    _sent_s: float = -math.inf
+
+    def step(self, obs: "_Observer", offsets: np.ndarray, now: float, timeout_s: float,
+             stream: IO[str]) -> None:
+        lead = obs.lead
+        if self.seq is None or self.released_s is not None and lead.tm.mission_current != self.seq:
+            return
+        if self.released_s is not None:               # told to go on, not yet: ask again
+            if now - self._sent_s > 2.0:
+                lead.set_mission_current(self.seq + 1)
+                self._sent_s = now
+            return
+        if lead.tm.mission_current != self.seq:
+            return
+        if self.arrived_s is None:
+            self.arrived_s = now
+            _say(f"form-up: leader in the orbit at {now:.0f} sim-s; waiting for the followers", stream)
+        here = obs.tracks[0].last()
+        if here is None:
+            return
+        az, pitch = heading_and_pitch(np.atleast_2d(here[1]))
+        ideal = ideal_positions(here[0], float(az[0]), float(pitch[0]), offsets)
+        in_slot = []
+        for i, tr in enumerate(obs.tracks[1:]):
+            f = tr.last()
+            ok = f is not None and float(np.linalg.norm(f[0] - ideal[i])) <= FORM_UP_SLOT_M
+            if ok:
+                self._ok_since.setdefault(i, now)
+            else:
+                self._ok_since.pop(i, None)
+            in_slot.append(ok and now - self._ok_since[i] >= FORM_UP_HOLD_S)
+        if all(in_slot):
+            self.reason = "every follower in its slot"
+        elif now - self.arrived_s >= timeout_s:
+            self.missing = [i + 1 for i, ok in enumerate(in_slot) if not ok]
+            self.reason = (f"timeout after {timeout_s:.0f} sim-s: going on without follower(s) "
+                           f"{', '.join(map(str, self.missing))}")
+        else:
+            return
+        self.released_s = now
+        _say(f"form-up: {self.reason}; leader goes on at {now:.0f} sim-s", stream)
+        lead.set_mission_current(self.seq + 1)
+        self._sent_s = now
+
+    def report(self) -> dict | None:
+        if self.seq is None:
+            return None
+        return {"mission_seq": self.seq, "arrived_s": self.arrived_s, "released_s": self.released_s,
+                "waited_s": (self.released_s - self.arrived_s) if self.released_s is not None
+                and self.arrived_s is not None else None,
+                "reason": self.reason, "missing_followers": self.missing}
+
+
 def _watch(obs: _Observer, kids: Children, sc: Scenario, offsets: np.ndarray, max_sim_s: float,
-           log_path: Path, stream: IO[str]) -> tuple[float, float]:
+           log_path: Path, stream: IO[str], form_up_timeout_s: float = FORM_UP_TIMEOUT_S
+           ) -> tuple[float, float]:
     """Observe until the leader reaches its last waypoint or ``max_sim_s`` passes; (t0, t1) sim s."""
     lead = obs.lead
     t_start = lead.clock()
@@ -454,6 +544,7 @@ def _watch(obs: _Observer, kids: Children, sc: Scenario, offsets: np.ndarray, ma
             obs.end_s = now
         if obs.end_s is not None:
             break
+        obs.form_up.step(obs, offsets, now, form_up_timeout_s, stream)
         if now - t_start > max_sim_s:
             _say(f"demo: leader did not finish within {max_sim_s:.0f} sim-s", stream)
             return t_start, t_start + max_sim_s
@@ -494,7 +585,7 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     clock = f"speed-up {cfg.speedup:g}" if cfg.realtime else "lock-step"
     _say(f"demo: {sc.name}, {cfg.followers} follower(s), planner {cfg.planner}, {clock}", stream)
-    plan, mission, max_sim_s = _plan(cfg, sc, out, stream)
+    plan, mission, max_sim_s, fu = _plan(cfg, sc, out, stream)
     wall_plan = time.monotonic() - wall0
 
     n = 1 + cfg.followers
@@ -517,7 +608,8 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
                 kids.start(f"follower{i + 1}", _follower_argv(cfg, sc, i, urls, offsets, logs[i]), log=plog)
             _launch_leader(cfg, out, urls, obs, key, stream)
             wall_fly = time.monotonic()
-            t0, t1 = _watch(obs, kids, sc, offsets, max_sim_s, out / "processes.log", stream)
+            t0, t1 = _watch(obs, kids, sc, offsets, max_sim_s, out / "processes.log", stream,
+                            cfg.form_up_timeout_s)
             wall_fly = time.monotonic() - wall_fly
             for child in kids.children[1:]:
                 kids.stop(child)
@@ -528,6 +620,9 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     wall = time.monotonic() - wall0
     summary = summarise_tracks(sc, obs.tracks[0], obs.tracks[1:], offsets)
     report = _report(cfg, sc, plan, obs.end_s is not None, t1 - t0, summary)
+    report["form_up"] = None if fu is None else {
+        "centre_m": [float(x) for x in fu.centre], "radius_m": fu.radius_m, "rejoin_waypoint": fu.rejoin,
+        **(obs.form_up.report() or {})}
     report["wall_time_s"] = wall
     report["timing"] = {"wall_time_s": wall, "sim_per_wall": (t1 - t0) / wall if wall > 0 else None,
                         "flight_wall_s": wall_fly,

@@ -296,7 +296,8 @@ class Follower:
         others_v = np.array([q.velocity_enu() for q in fresh_peers]).reshape(-1, 3)
         world = self.world if self.world is not None else _EMPTY_WORLD
         cmd = follower_command(p, v, lp, lv, lead.azimuth_enu(), lead_pitch, cfg.offset[None, :],
-                               world, cfg.limits, cfg.apf, others_p, others_v)
+                               world, cfg.limits, cfg.apf, others_p, others_v,
+                               lead_turn_rate=lead.turn_rate_enu())
         vel = cmd.velocity[0]
         self._send(now, p, vel)
         self.ticks += 1

@@ -236,18 +236,18 @@ def _aircraft(limits):
 
 
 def _commands(p, v, leader: "LeaderTrajectory", k: int, offsets: np.ndarray, world0: World,
-              limits: list, params: ApfParams):
+              limits: list, params: ApfParams, turn_rate: float = 0.0):
     """One APF tick for every follower, each with its own limits: one call while they share an
     airframe; else one per follower with the others as neighbours (the same neighbour set)."""
     if all(lim == limits[0] for lim in limits):
         return follower_command(p, v, leader.p[k], leader.v[k], leader.azimuth[k], leader.pitch[k],
-                                offsets, world0, limits[0], params)
+                                offsets, world0, limits[0], params, lead_turn_rate=turn_rate)
     cmds = []
     for i in range(len(p)):
         rest = np.arange(len(p)) != i
         cmds.append(follower_command(p[i:i + 1], v[i:i + 1], leader.p[k], leader.v[k],
                                      leader.azimuth[k], leader.pitch[k], offsets[i:i + 1], world0,
-                                     limits[i], params, p[rest], v[rest]))
+                                     limits[i], params, p[rest], v[rest], lead_turn_rate=turn_rate))
     return _stack(cmds)
 
 
@@ -300,6 +300,8 @@ def fly_formation(sc: Scenario, leader: LeaderTrajectory, offsets: np.ndarray,
         states.append(AircraftState(n=n, e=e, d=d, airspeed=float(np.linalg.norm(leader.v[0])),
                                     heading=math.atan2(ve, vn), climb=-vd))
     T = len(leader.t)
+    # the leader's azimuth rate (what a follower reads from ATTITUDE): the slots' feed-forward
+    turn_rates = np.gradient(np.unwrap(leader.azimuth), leader.t) if T > 1 else np.zeros(T)
     pos = np.zeros((T, nf, 3))
     ideal = np.zeros((T, nf, 3))
     near_on = np.zeros((T, nf))
@@ -311,7 +313,7 @@ def fly_formation(sc: Scenario, leader: LeaderTrajectory, offsets: np.ndarray,
     for k in range(T):
         p = ned_to_enu(np.array([s.position_ned for s in states]))
         v = ned_to_enu(np.array([s.velocity_ned for s in states]))
-        cmd = _commands(p, v, leader, k, offsets, world0, each, params)
+        cmd = _commands(p, v, leader, k, offsets, world0, each, params, float(turn_rates[k]))
         f = cmd.forces
         pos[k], ideal[k] = p, f.ideal
         near_on[k], shell_on[k] = f.nearest_threat_m, f.shell_active

@@ -16,6 +16,7 @@ The geodesy itself is pymap3d's; this module only fixes conventions and vectoris
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,7 +24,7 @@ import pymap3d
 
 __all__ = [
     "GeoPoint", "LocalFrame", "enu_to_ned", "ned_to_enu", "ned_yaw_to_enu_azimuth",
-    "enu_azimuth_to_ned_yaw", "wrap_pi",
+    "enu_azimuth_to_ned_yaw", "wrap_pi", "body_rates_to_enu_turn_rate",
 ]
 
 
@@ -76,6 +77,15 @@ def wrap_pi(a: np.ndarray | float) -> np.ndarray | float:
 def ned_yaw_to_enu_azimuth(yaw: np.ndarray | float) -> np.ndarray | float:
     """MAVLink NED yaw (rad, clockwise from north) -> ENU azimuth (rad, counter-clockwise from east)."""
     return wrap_pi(np.pi / 2.0 - np.asarray(yaw))
+
+
+def body_rates_to_enu_turn_rate(roll: float, pitch: float, q: float, r: float) -> float:
+    """ATTITUDE's body rates (rad/s; q pitch, r yaw, body frame) -> the ENU azimuth rate
+    (rad/s, counter-clockwise positive): the Euler yaw rate (q sin(roll) + r cos(roll)) / cos(pitch),
+    which is clockwise positive in NED. In a banked turn the body yaw rate alone is short by
+    cos(roll)."""
+    c = math.cos(pitch)
+    return -(q * math.sin(roll) + r * math.cos(roll)) / (c if abs(c) > 1e-3 else 1e-3)
 
 
 def enu_azimuth_to_ned_yaw(azimuth: np.ndarray | float) -> np.ndarray | float:

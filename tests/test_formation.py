@@ -194,6 +194,7 @@ def test_demo_report_measures_the_formation_from_the_first_shell_entry():
         for k in range(len(t)):
             tr.add(float(t[k]), lla[k], enu_to_ned(v))
     rep = summarise_tracks(sc, tracks[0], tracks[1:], sc.offsets)
+    json.dumps(rep)                                                 # plain JSON types only
     assert rep["first_shell_entry_s"] == pytest.approx(t_shell)
     f1, f2r = rep["followers"]
     assert f1["joined_before_shell"] and f1["formation_rms_m"] < 1.0 and f1["time_off_slot_s"] == 0.0
@@ -249,3 +250,47 @@ def test_demo_heterogeneous_formation_closed_loop(tmp_path):
         assert lim.min_speed_mps - 3.0 <= lo and hi <= lim.max_speed_mps + 3.0, (i, f)
         assert f["joined"] and f["min_threat_distance_m"] >= 200.0 and f["min_separation_m"] >= 50.0, f
         assert f["formation_rms_after_join_m"] <= 60.0 and f["formation_rms_settled_m"] <= 30.0, f
+
+
+def test_form_up_orbit_is_outside_every_shell_and_rejoins_before_the_first():
+    """The planner side of the form-up, on a synthetic path past one radar: the chosen orbit,
+    with its slots, stays shell_m from the threat; both legs stay outside the shell; the rejoin
+    waypoint comes before the path's first shell leg; the mission flies orbit, centre, rest."""
+    from mission_planner.formation import form_up_orbit
+    from mission_planner.mission import (MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_WAYPOINT,
+                                         mission_for_scenario)
+    sc = _scenario([Radar("R", (2600.0, 7000.0, 0.0), 1500.0)])
+    wp = np.array([[2000.0, 1000.0, 1000.0], [2000.0, 3000.0, 1000.0], [800.0, 7000.0, 1000.0],
+                   [2000.0, 12000.0, 1000.0]])
+    fu, why = form_up_orbit(sc.world, wp, 1000.0, 212.0, 500.0, 10.0 / 60.0)
+    assert fu is not None, why
+    bare = sc.world.inflated(0.0)
+    assert bare.clearance(fu.centre[None])[0] >= 1000.0 + 212.0 + 500.0
+    assert bare.inflated(712.0).segment_clear(wp[0][None], fu.centre[None])[0]
+    first_shell_leg = int(np.flatnonzero(bare.segment_clearance(wp[:-1], wp[1:]) <= 712.0)[0])
+    assert fu.rejoin <= first_shell_leg
+    m = mission_for_scenario(wp, sc, launch_below_start=True, form_up=(fu.centre, fu.radius_m, fu.rejoin))
+    cmds = [it.command for it in m.items]
+    k = cmds.index(MAV_CMD_NAV_LOITER_UNLIM)
+    assert m.items[k].param3 == 1000.0 and cmds[k + 1] == MAV_CMD_NAV_WAYPOINT
+    assert (m.items[k].x, m.items[k].y) == (m.items[k + 1].x, m.items[k + 1].y)
+    assert cmds.count(MAV_CMD_NAV_WAYPOINT) == 1 + len(wp) - fu.rejoin and cmds[-1] == MAV_CMD_NAV_LOITER_UNLIM
+    # no room: an orbit bigger than the box
+    none, why = form_up_orbit(sc.world, wp, 9000.0, 212.0, 500.0, 10.0 / 60.0)
+    assert none is None and "box" in why
+
+
+def test_slot_feed_forward_is_the_slots_own_velocity():
+    """A leader turning left at omega: the right-hand slot (outside) moves faster, by omega x r."""
+    from mission_planner.apf import slot_velocities
+    from mission_planner.frames import body_rates_to_enu_turn_rate
+    lead_p, lead_v = np.zeros(3), np.array([0.0, 60.0, 0.0])       # flying north
+    ideal = ideal_positions(lead_p, math.pi / 2, 0.0, np.array([[150.0, 0.0, 0.0], [-150.0, 0.0, 0.0]]))
+    omega = 60.0 / 1200.0                                          # left turn, 1200 m radius
+    v = slot_velocities(lead_v, ideal, lead_p, omega)
+    np.testing.assert_allclose(v, [[0.0, 60.0 + omega * 150.0, 0.0], [0.0, 60.0 - omega * 150.0, 0.0]])
+    np.testing.assert_allclose(slot_velocities(lead_v, ideal, lead_p, 0.0), [lead_v, lead_v])
+    # a coordinated left turn banked at phi: NED Euler yaw rate -omega from the body rates
+    phi = math.atan(omega * 60.0 / 9.80665)
+    q, r = omega * math.sin(phi), -omega * math.cos(phi)            # body rates, banked left (-phi)
+    assert body_rates_to_enu_turn_rate(-phi, 0.0, q, r) == pytest.approx(omega)

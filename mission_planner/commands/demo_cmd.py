@@ -24,7 +24,8 @@ def _run(args: argparse.Namespace) -> int:
                      flavour=args.flavour, base_port=args.base_port,
                      formation_aware=not args.no_formation_aware, rate_hz=args.rate,
                      signing_key=Path(args.signing_key) if args.signing_key else None,
-                     draw=not args.no_plots)
+                     draw=not args.no_plots, form_up=args.form_up,
+                     form_up_timeout_s=args.form_up_timeout)
     report = run_demo(cfg)
     print(summary_table(report))
     print(f"wrote {cfg.out}/report.json, tracks.png, forces.png, tracks.kml, mission.plan")
@@ -62,4 +63,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="plan with the bare buffer (the paper's setting)")
     p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key for every link")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("--form-up", action="store_true",
+                   help="orbit outside every threat's influence shell before the defended area until "
+                        "every follower holds its slot (or --form-up-timeout sim-s), then go on")
+    p.add_argument("--form-up-timeout", type=float, default=600.0, metavar="S",
+                   help="with --form-up: sim seconds in the orbit before going on without the missing (600)")
     p.set_defaults(func=_run)

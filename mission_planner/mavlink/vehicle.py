@@ -22,7 +22,7 @@ from pymavlink import mavutil
 
 from ..autopilots import Autopilot, by_name, for_autopilot_id, for_heartbeat
 from ..errors import LinkError, VehicleError
-from ..frames import LocalFrame, ned_to_enu, ned_yaw_to_enu_azimuth
+from ..frames import LocalFrame, body_rates_to_enu_turn_rate, ned_to_enu, ned_yaw_to_enu_azimuth
 
 __all__ = ["Telemetry", "Vehicle", "flavour_of", "flavour_of_autopilot", "TYPE_MASK_POS_VEL", "TYPE_MASK_POS"]
 
@@ -57,6 +57,7 @@ class Telemetry:
     roll: float = 0.0
     pitch: float = 0.0
     yaw: float = 0.0                       # NED, clockwise from north
+    body_rates: tuple[float, float, float] = (0.0, 0.0, 0.0)   # ATTITUDE rollspeed, pitchspeed, yawspeed
     time_boot_ms: int = 0                  # the vehicle's clock (sim time in a SITL)
     custom_mode: int = 0
     armed: bool = False
@@ -109,6 +110,7 @@ class Vehicle:
             tm.last_position_clock_s = self.clock()
         elif t == "ATTITUDE":
             tm.roll, tm.pitch, tm.yaw = msg.roll, msg.pitch, msg.yaw
+            tm.body_rates = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
             tm.time_boot_ms = max(tm.time_boot_ms, msg.time_boot_ms)
         elif t == "HEARTBEAT":
             if msg.get_srcComponent() != self.compid and self.autopilot is not None:
@@ -219,6 +221,11 @@ class Vehicle:
 
     def azimuth_enu(self) -> float:
         return float(ned_yaw_to_enu_azimuth(self.tm.yaw))
+
+    def turn_rate_enu(self) -> float:
+        """Azimuth rate (rad/s, counter-clockwise positive) from ATTITUDE."""
+        tm = self.tm
+        return body_rates_to_enu_turn_rate(tm.roll, tm.pitch, tm.body_rates[1], tm.body_rates[2])
 
     # ------------------------------------------------------------------ commands
     def command(self, command: int, params: tuple[float, ...] = (), *, as_int: bool = False,
@@ -344,6 +351,11 @@ class Vehicle:
         """AUTO / MISSION mode, then MISSION_START (ArduPilot needs it; PX4 accepts it)."""
         self.set_mode("mission")
         self.command(mavlink.MAV_CMD_MISSION_START, (0, 0))
+
+    def set_mission_current(self, seq: int) -> None:
+        """MISSION_SET_CURRENT, fire and forget: the caller watches MISSION_CURRENT (ArduPlane
+        and PX4 both jump to item ``seq`` in AUTO; docs/real-autopilots/missions.md)."""
+        self.conn.mav.mission_set_current_send(self.sysid, self.compid, int(seq))
 
     def send_position_target(self, lla: np.ndarray, vel_ned: np.ndarray | None) -> None:
         """SET_POSITION_TARGET_GLOBAL_INT, relative-alt frame; velocity feed-forward if given."""
