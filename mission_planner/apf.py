@@ -132,7 +132,7 @@ class ApfParams:
     v_corr_max_mps: float = 15.0         # cap of that correction
     v_threat_mps: float = 20.0           # fixed correction while a threat shell is active
     turn_horizon_s: float = 2.0          # heading change allowed = max turn rate x this
-    slot_feedforward: bool = True        # feed forward the slot's velocity in a turn (slot_velocities)
+    slot_feedforward: bool = False       # feed forward the slot's velocity in a turn (slot_velocities; off: measured worse in the closed loop, docs/formation.md)
     shell_keeps_tangential: bool = False  # in a shell, keep the correction's part along the surface
     escape_tolerance_mps: float = 0.5    # escape speed the clamp may lose before the grid search
     # --- threat barrier (hard constraint, below separation in priority)

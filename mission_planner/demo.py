@@ -52,7 +52,8 @@ JOIN_HOLD_S = 10.0
 FORM_UP_SLOT_M = 100.0     # form-up: a follower is in its slot within this distance (the join test) ...
 FORM_UP_HOLD_S = 20.0      # ... for this long (sim s, every follower at once)
 FORM_UP_TIMEOUT_S = 600.0  # sim s in the orbit before the leader goes on without the missing
-FORM_UP_RADIUS_FACTOR = 1.1  # orbit radius over the formation envelope's min turn radius
+FORM_UP_RADIUS_FACTOR = 1.6  # orbit radius over the formation envelope's min turn radius
+FORM_UP_EXIT_DEG = 5.0     # leave the orbit this close (seen from the centre) to its exit point
 OFF_SLOT_M = 100.0         # report: time spent farther than this from the slot
 SETTLE_S = 45.0            # after a shell pass, 3.6 time constants of the APF's slot correction
 SPAWN_SPACING_M = 150.0
@@ -448,7 +449,7 @@ def _wait_leader_ready(obs: _Observer) -> None:
 
 
 def _launch_leader(cfg: DemoConfig, out: Path, urls: list[str], obs: _Observer, key: bytes | None,
-                   stream: IO[str]) -> None:
+                   stream: IO[str], fu=None) -> None:
     """Upload and verify the mission, arm the leader, AUTO; sets the observer's ``last_seq``."""
     from .mavlink.session import upload_file
 
@@ -457,8 +458,9 @@ def _launch_leader(cfg: DemoConfig, out: Path, urls: list[str], obs: _Observer, 
                                     progress=lambda s: None, signing_key=key)
     obs.last_seq = _last_waypoint_seq(items)
     loiters = [it.seq for it in items if it.command == mavlink.MAV_CMD_NAV_LOITER_UNLIM]
-    if cfg.form_up and len(loiters) > 1:           # the first is the form-up, the last the goal's
+    if fu is not None and len(loiters) > 1:        # the first is the form-up, the last the goal's
         obs.form_up.seq = loiters[0]
+        obs.form_up.centre, obs.form_up.exit_point = fu.centre, fu.exit_point
     _say(f"mission: {len(items)} items uploaded and verified ({flavour} layout)", stream)
     obs.lead.arm()
     obs.lead.start_mission()
@@ -469,9 +471,13 @@ def _launch_leader(cfg: DemoConfig, out: Path, urls: list[str], obs: _Observer, 
 class _FormUpWait:
     """The companion side of the form-up: the leader orbits (mission item ``seq``) until every
     follower has been within FORM_UP_SLOT_M of its slot for FORM_UP_HOLD_S, or the timeout;
-    then MISSION_SET_CURRENT to the next item (the orbit's centre) sends it on."""
+    then, once the leader passes the orbit's exit point (within FORM_UP_EXIT_DEG of it, seen
+    from the centre), MISSION_SET_CURRENT to the next item sends it on along the tangent."""
 
     seq: int | None = None
+    centre: np.ndarray | None = None
+    exit_point: np.ndarray | None = None
+    ready_s: float | None = None
     arrived_s: float | None = None
     released_s: float | None = None
     reason: str = ""
@@ -493,7 +499,7 @@ class _FormUpWait:
             return
         if self.arrived_s is None:
             self.arrived_s = now
-            _say(f"form-up: leader in the orbit at {now:.0f} sim-s; waiting for the followers", stream)
+            _say(f"form-up: the orbit is the leader's current item at {now:.0f} sim-s; waiting for the followers", stream)
         here = obs.tracks[0].last()
         if here is None:
             return
@@ -508,14 +514,22 @@ class _FormUpWait:
             else:
                 self._ok_since.pop(i, None)
             in_slot.append(ok and now - self._ok_since[i] >= FORM_UP_HOLD_S)
-        if all(in_slot):
-            self.reason = "every follower in its slot"
-        elif now - self.arrived_s >= timeout_s:
-            self.missing = [i + 1 for i, ok in enumerate(in_slot) if not ok]
-            self.reason = (f"timeout after {timeout_s:.0f} sim-s: going on without follower(s) "
-                           f"{', '.join(map(str, self.missing))}")
-        else:
-            return
+        if self.ready_s is None:
+            if all(in_slot):
+                self.reason = "every follower in its slot"
+            elif now - self.arrived_s >= timeout_s:
+                self.missing = [i + 1 for i, ok in enumerate(in_slot) if not ok]
+                self.reason = (f"timeout after {timeout_s:.0f} sim-s: going on without follower(s) "
+                               f"{', '.join(map(str, self.missing))}")
+            else:
+                return
+            self.ready_s = now
+        if self.centre is not None and self.exit_point is not None:
+            a = here[0][:2] - self.centre[:2]
+            b = self.exit_point[:2] - self.centre[:2]
+            ang = math.degrees(abs(math.atan2(a[0] * b[1] - a[1] * b[0], float(a @ b))))
+            if ang > FORM_UP_EXIT_DEG:
+                return                                 # not yet at the tangent toward the path
         self.released_s = now
         _say(f"form-up: {self.reason}; leader goes on at {now:.0f} sim-s", stream)
         lead.set_mission_current(self.seq + 1)
@@ -527,7 +541,7 @@ class _FormUpWait:
         return {"mission_seq": self.seq, "arrived_s": self.arrived_s, "released_s": self.released_s,
                 "waited_s": (self.released_s - self.arrived_s) if self.released_s is not None
                 and self.arrived_s is not None else None,
-                "reason": self.reason, "missing_followers": self.missing}
+                "ready_s": self.ready_s, "reason": self.reason, "missing_followers": self.missing}
 
 
 def _watch(obs: _Observer, kids: Children, sc: Scenario, offsets: np.ndarray, max_sim_s: float,
@@ -606,7 +620,7 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
             # and the leader's autopilot needs sim time to get its GPS fix before an upload
             for i in range(cfg.followers):
                 kids.start(f"follower{i + 1}", _follower_argv(cfg, sc, i, urls, offsets, logs[i]), log=plog)
-            _launch_leader(cfg, out, urls, obs, key, stream)
+            _launch_leader(cfg, out, urls, obs, key, stream, fu)
             wall_fly = time.monotonic()
             t0, t1 = _watch(obs, kids, sc, offsets, max_sim_s, out / "processes.log", stream,
                             cfg.form_up_timeout_s)

@@ -133,13 +133,14 @@ def formation_slots(offsets: np.ndarray, n: int, min_spacing_m: float = 120.0) -
 @dataclass(frozen=True)
 class FormUp:
     """Where the formation forms up before the defended area: the leader orbits ``centre``
-    (clockwise, ``radius_m``) until its followers hold their slots, then flies back to the
-    centre and on to planned waypoint ``rejoin``."""
+    (clockwise, ``radius_m``) until its followers hold their slots, then leaves it on the
+    tangent at ``exit_point`` straight for planned waypoint ``rejoin`` (no turn but the orbit's)."""
 
     centre: np.ndarray        # (3,) ENU, at the altitude the orbit is flown
     radius_m: float
     rejoin: int               # index into the planned waypoints
     note: str
+    exit_point: np.ndarray | None = None   # (3,) ENU: where the clockwise orbit's tangent meets rejoin
 
 
 def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m: float,
@@ -175,6 +176,22 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
     if not len(grid):
         return None, (f"no orbit of radius {radius_m:.0f} m with its slots stays {shell_m:.0f} m "
                       f"from every threat surface")
+    def exits(c: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Points ``(N, 3)`` where a clockwise orbit about centres ``c`` heads straight for ``q``."""
+        d = q[None, :2] - c[:, :2]
+        L = np.maximum(np.linalg.norm(d, axis=1), radius_m * (1 + 1e-9))
+        base = np.arctan2(d[:, 1], d[:, 0])
+        a = np.arccos(radius_m / L)
+        out = c.copy()
+        for sign in (1.0, -1.0):                 # the tangent whose clockwise velocity points at q
+            ang = base + sign * a
+            u = np.column_stack([np.cos(ang), np.sin(ang)])
+            vel = np.column_stack([u[:, 1], -u[:, 0]])
+            pt = c[:, :2] + radius_m * u
+            good = np.einsum("ij,ij->i", vel, q[None, :2] - pt) > 0
+            out[good, :2] = pt[good]
+        return out
+
     for leg_keep, label in ((shell_m + extent_m, "outside every influence shell"),
                             (world.buffer + extent_m, "within the planning buffer only")):
         legs = bare.inflated(leg_keep)
@@ -184,22 +201,24 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
             continue
         best = None
         for j in range(0, last + 1):
-            d_h = np.hypot(*(wp[j, :2] - cand[:, :2]).T)
-            fine = (np.abs(wp[j, 2] - cand[:, 2]) <= max_gradient * d_h + 1.0)
-            fine &= legs.segment_clear(cand, np.broadcast_to(wp[j], cand.shape))
+            far = np.hypot(*(wp[j, :2] - cand[:, :2]).T) > 1.5 * radius_m    # a tangent leg exists
+            ex = exits(cand, wp[j])
+            d_h = np.hypot(*(wp[j, :2] - ex[:, :2]).T)
+            fine = far & (np.abs(wp[j, 2] - ex[:, 2]) <= max_gradient * d_h + 1.0)
+            fine &= legs.segment_clear(ex, np.broadcast_to(wp[j], cand.shape))
             if not fine.any():
                 continue
             cost = np.linalg.norm(cand - wp[0], axis=1) + np.linalg.norm(cand - wp[j], axis=1) - s_path[j]
             cost = np.where(fine, cost, np.inf)
             k = int(cost.argmin())
             if best is None or cost[k] < best[0]:
-                best = (float(cost[k]), cand[k].copy(), j)
+                best = (float(cost[k]), cand[k].copy(), j, ex[k].copy())
         if best is not None:
-            detour, centre, j = best
+            detour, centre, j, exit_point = best
             return FormUp(centre, float(radius_m), j,
                           f"form-up orbit r={radius_m:.0f} m at ({centre[0]:.0f}, {centre[1]:.0f}, "
                           f"{centre[2]:.0f}) m, legs {label}, rejoin at waypoint {j}, detour "
-                          f"{detour + s_path[j]:.0f} m to reach waypoint {j}"), ""
+                          f"{detour + s_path[j]:.0f} m to reach waypoint {j}", exit_point), ""
     return None, "no leg to a form-up orbit and back onto the path keeps clear of the threats"
 
 

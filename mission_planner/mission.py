@@ -21,10 +21,10 @@ Plan -> mission (``mission_from_waypoints``)::
     NAV_TAKEOFF        at the first waypoint, its altitude; param1 = climb pitch, param4 = the
                        first leg's heading, so the climb-out points along the first leg
     DO_CHANGE_SPEED    airspeed = cruise (optional)
-    [form-up]          NAV_LOITER_UNLIM at the form-up centre (param3 = orbit radius, clockwise),
-                       NAV_WAYPOINT at the centre; the companion side ends the orbit with
-                       MISSION_SET_CURRENT to that waypoint once the followers hold their slots
-                       (docs/real-autopilots/missions.md, "Form-up")
+    [form-up]          NAV_LOITER_UNLIM at the form-up centre (param3 = orbit radius, clockwise);
+                       the companion side ends the orbit with MISSION_SET_CURRENT to the next
+                       item once the followers hold their slots, where the orbit's tangent
+                       points at it (docs/formation.md, "Form-up")
     NAV_WAYPOINT ...   every planned waypoint (with a form-up: from its rejoin waypoint),
                        MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, relative alt = geodetic alt - home alt
     end                NAV_LOITER_UNLIM at the goal | NAV_RETURN_TO_LAUNCH | NAV_LAND at the goal
@@ -259,8 +259,8 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
     would overfly the start and have to turn back through whatever lies beyond it.
 
     ``form_up`` (centre ENU, radius m, rejoin waypoint index): after the climb-out an orbit the
-    leader keeps until told to go on (``MISSION_SET_CURRENT``), then the centre, then the
-    planned path from waypoint ``rejoin``.
+    leader keeps until told to go on (``MISSION_SET_CURRENT``), then the planned path from
+    waypoint ``rejoin``.
     """
     wp = np.asarray(waypoints_enu, dtype=float)
     if wp.ndim != 2 or wp.shape[1] != 3 or len(wp) < 1:
@@ -321,7 +321,6 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
         c = np.atleast_2d(local.to_geodetic(np.asarray(centre, float).reshape(1, 3)))[0]
         here = dict(x=_deg_to_e7(c[0]), y=_deg_to_e7(c[1]), z=c[2] - home.alt)
         items.append(MissionItem(0, rel, MAV_CMD_NAV_LOITER_UNLIM, param3=float(round(radius)), **here))
-        items.append(MissionItem(0, rel, MAV_CMD_NAV_WAYPOINT, param2=acceptance_radius_m, **here))
         start = rejoin
     for i in range(start, len(wp)):
         items.append(MissionItem(0, rel, MAV_CMD_NAV_WAYPOINT, param2=acceptance_radius_m, **pos(i)))

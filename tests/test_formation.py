@@ -267,14 +267,18 @@ def test_form_up_orbit_is_outside_every_shell_and_rejoins_before_the_first():
     bare = sc.world.inflated(0.0)
     assert bare.clearance(fu.centre[None])[0] >= 1000.0 + 212.0 + 500.0
     assert bare.inflated(712.0).segment_clear(wp[0][None], fu.centre[None])[0]
+    assert bare.inflated(712.0).segment_clear(fu.exit_point[None], wp[fu.rejoin][None])[0]
+    r = fu.exit_point - fu.centre                # on the orbit, heading (clockwise) at the rejoin
+    assert np.linalg.norm(r[:2]) == pytest.approx(1000.0)
+    to = wp[fu.rejoin, :2] - fu.exit_point[:2]
+    assert np.cross(np.r_[r[:2], 0], np.r_[to, 0])[2] < 0 and abs(np.dot(r[:2], to)) < 1e-6 * np.linalg.norm(to) * 1000
     first_shell_leg = int(np.flatnonzero(bare.segment_clearance(wp[:-1], wp[1:]) <= 712.0)[0])
     assert fu.rejoin <= first_shell_leg
     m = mission_for_scenario(wp, sc, launch_below_start=True, form_up=(fu.centre, fu.radius_m, fu.rejoin))
     cmds = [it.command for it in m.items]
     k = cmds.index(MAV_CMD_NAV_LOITER_UNLIM)
     assert m.items[k].param3 == 1000.0 and cmds[k + 1] == MAV_CMD_NAV_WAYPOINT
-    assert (m.items[k].x, m.items[k].y) == (m.items[k + 1].x, m.items[k + 1].y)
-    assert cmds.count(MAV_CMD_NAV_WAYPOINT) == 1 + len(wp) - fu.rejoin and cmds[-1] == MAV_CMD_NAV_LOITER_UNLIM
+    assert cmds.count(MAV_CMD_NAV_WAYPOINT) == len(wp) - fu.rejoin and cmds[-1] == MAV_CMD_NAV_LOITER_UNLIM
     # no room: an orbit bigger than the box
     none, why = form_up_orbit(sc.world, wp, 9000.0, 212.0, 500.0, 10.0 / 60.0)
     assert none is None and "box" in why

@@ -28,6 +28,10 @@ def summary(sc: Scenario) -> str:
         f"{sc.aircraft.max_climb_mps:g} / sink {sc.aircraft.max_sink_mps:g} m/s, "
         f"min turn radius {1.0 / sc.aircraft.kappa_max:.0f} m",
         f"  formation: {len(sc.offsets)} follower(s) {sc.offsets.tolist()}",
+        *[f"    follower {i + 1}: cruise {a.cruise_mps:g} m/s, speed {a.min_speed_mps:g}-{a.max_speed_mps:g}, "
+          f"bank {a.max_bank_deg:g} deg, climb {a.max_climb_mps:g} / sink {a.max_sink_mps:g} m/s"
+          for i, a in enumerate(sc.follower_aircraft)],
+        f"  {sc.formation_speed().note}",
         f"  threats ({len(w.threats)}):",
     ]
     for t in w.threats:
