@@ -25,7 +25,7 @@ import select
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO
 
@@ -39,15 +39,22 @@ from .formation import formation_slots
 from .frames import enu_azimuth_to_ned_yaw, ned_to_enu
 from .mavlink.link import connect_pymavlink, wait_heartbeat
 from .mavlink.signing import read_signing_key
-from .mavlink.vehicle import Vehicle
+from .mavlink.vehicle import Vehicle, mavlink
 from .procs import Children
-from .scenario import DEFAULT_SCENARIO, Scenario, load_scenario
+from .scenario import (DEFAULT_SCENARIO, MAX_FOLLOWERS, AircraftLimits, Scenario, formation_envelope,
+                       load_scenario)
 
 __all__ = ["DemoConfig", "run_demo", "summarise_tracks"]
 
 FOLLOWER_TAKEOFF_M = 100.0
 DELTA_R_M = 500.0          # the APF's threat influence range (paper, Table 2)
 JOIN_HOLD_S = 10.0
+FORM_UP_SLOT_M = 100.0     # form-up: a follower is in its slot within this distance (the join test) ...
+FORM_UP_HOLD_S = 20.0      # ... for this long (sim s, every follower at once)
+FORM_UP_TIMEOUT_S = 600.0  # sim s in the orbit before the leader goes on without the missing
+FORM_UP_RADIUS_FACTOR = 1.6  # orbit radius over the formation envelope's min turn radius
+FORM_UP_EXIT_DEG = 5.0     # leave the orbit this close (seen from the centre) to its exit point
+OFF_SLOT_M = 100.0         # report: time spent farther than this from the slot
 SETTLE_S = 45.0            # after a shell pass, 3.6 time constants of the APF's slot correction
 SPAWN_SPACING_M = 150.0
 OBSERVER_PERIOD_S = 1.0    # lock-step: the observer lets the clock run at most this far ahead of it
@@ -75,14 +82,18 @@ class DemoConfig:
     signing_key: Path | None = None
     max_sim_s: float | None = None       # default: 3x the planned flight time
     draw: bool = True
+    form_up: bool = False                # orbit before the first threat until the followers hold their slots
+    form_up_timeout_s: float = FORM_UP_TIMEOUT_S   # sim s in the orbit before going on without the missing
 
     def __post_init__(self) -> None:
-        if self.followers < 0:
-            raise InputError(f"must be >= 0, got {self.followers}", field="--followers")
+        if not 0 <= self.followers <= MAX_FOLLOWERS:
+            raise InputError(f"must be within 0..{MAX_FOLLOWERS}, got {self.followers}", field="--followers")
         if not self.speedup > 0:
             raise InputError(f"must be > 0, got {self.speedup}", field="--speedup")
         if self.iterations < 1:
             raise InputError(f"must be >= 1, got {self.iterations}", field="--iterations")
+        if not self.form_up_timeout_s > 0:
+            raise InputError(f"must be > 0, got {self.form_up_timeout_s}", field="--form-up-timeout")
         if not self.rate_hz > 0:
             raise InputError(f"must be > 0, got {self.rate_hz}", field="--rate")
         if self.flavour not in AUTOPILOT_NAMES:
@@ -132,9 +143,24 @@ def _say(text: str, stream: IO[str] = sys.stderr) -> None:
     print(text, file=stream, flush=True)
 
 
-def _aircraft_toml(sc: Scenario, path: Path) -> None:
-    body = "[aircraft]\n" + "".join(f"{k} = {float(v)!r}\n" for k, v in sc.aircraft.as_dict().items())
+def _aircraft_toml(limits: AircraftLimits, path: Path) -> None:
+    body = "[aircraft]\n" + "".join(f"{k} = {float(v)!r}\n" for k, v in limits.as_dict().items())
     path.write_text(body)
+
+
+def _aircraft_files(sc: Scenario, followers: int, folder: Path) -> list[str]:
+    """``sitl-sim --aircraft`` values: the scenario's aircraft for every vehicle, and
+    ``SYSID=FILE`` for each follower whose airframe differs (follower i is system i + 2)."""
+    files = [folder / "aircraft.toml"]
+    _aircraft_toml(sc.aircraft, files[0])
+    values = [str(files[0])]
+    for i in range(followers):
+        limits = sc.aircraft_of(i)
+        if limits != sc.aircraft:
+            path = folder / f"aircraft{i + 2}.toml"
+            _aircraft_toml(limits, path)
+            values.append(f"{i + 2}={path}")
+    return values
 
 
 def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offsets: np.ndarray,
@@ -145,6 +171,12 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
     flight-path attitude); "after the join" starts when a follower first comes within 100 m of
     its slot while the leader is at or above its first waypoint's altitude band.
     Pop-up threats count from their appearance (``mission_start_s`` + appears_at_s) on.
+    ``first_shell_entry_s`` (top level) is when the leader first comes within the APF's
+    influence shell (``DELTA_R_M`` of a bare threat surface): the formation's defended part.
+    From then to the end a follower's ``formation_rms_m``, ``formation_max_m`` and
+    ``time_off_slot_s`` (more than ``OFF_SLOT_M`` from its slot) are measured, whether it had
+    joined by then or not (``joined_before_shell``); with no shell entry, from its join.
+    ``formation_rms_after_join_m`` keeps the whole flight after the join.
     """
     from .popups import active_clearance
 
@@ -164,6 +196,9 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
             entries += int(inside[0]) + int(np.count_nonzero(inside[1:] & ~inside[:-1]))
     seg = np.linalg.norm(np.diff(lp, axis=0), axis=1) if len(lp) > 1 else np.zeros(0)
     airborne = lp[:, 2] > 50.0 if len(lp) else np.zeros(0, bool)
+    shell_lead = (bare.clearance(lp) <= DELTA_R_M) & airborne if len(lp) else np.zeros(0, bool)
+    first_shell = float(lt[np.argmax(shell_lead)]) if shell_lead.any() else None
+    out["first_shell_entry_s"] = first_shell
     out["leader"] = {
         "path_length_m": float(seg[airborne[1:]].sum()) if len(seg) else 0.0,
         "min_threat_distance_m": float(clearance(lt[airborne], lp[airborne]).min()) if airborne.any() else None,
@@ -195,8 +230,9 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
         join = np.nonzero(run)[0]
         others = [lpos] + [q for j, q in enumerate(fpos) if j != i]
         sep = np.min([np.linalg.norm(fp - q, axis=1) for q in others], axis=0)
-        t_obs, p_obs, _ = tr.arrays()
+        t_obs, p_obs, v_obs = tr.arrays()
         air = p_obs[:, 2] > 50.0
+        speed = np.linalg.norm(v_obs[air], axis=1)
         # settled: not within the APF's influence shell (Delta R) in the last SETTLE_S seconds,
         # the same definition as the follower's end-to-end test
         shell = clearance(grid, fp) <= DELTA_R_M
@@ -205,6 +241,9 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
         after = np.zeros(len(grid), bool)
         if len(join):
             after[join[0]:] = True
+        # the defended part: from the leader's first shell entry (or, with none, the join) on
+        start = first_shell if first_shell is not None else (grid[join[0]] if len(join) else None)
+        window = grid >= start if start is not None else np.zeros(len(grid), bool)
         rec = {
             "sysid": i + 2,
             "formation_rms_settled_m": (float(np.sqrt(np.mean(err[after & settled] ** 2)))
@@ -212,11 +251,17 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
             "formation_max_settled_m": float(err[after & settled].max()) if np.any(after & settled) else None,
             "settled_fraction": float(np.mean(settled[after])) if np.any(after) else None,
             "offset_m": offsets[i].tolist(),
+            "aircraft": sc.aircraft_of(i).as_dict(),
+            # ground speed (no wind: airspeed) airborne, against the follower's own limits
+            "speed_flown_mps": [float(speed.min()), float(speed.max())] if len(speed) else None,
             "min_threat_distance_m": float(clearance(t_obs[air], p_obs[air]).min()) if air.any() else None,
             "joined": bool(len(join)),
             "join_time_s": float(grid[join[0]]) if len(join) else None,
-            "formation_rms_m": float(np.sqrt(np.mean(err[join[0]:] ** 2))) if len(join) else None,
-            "formation_max_m": float(err[join[0]:].max()) if len(join) else None,
+            "joined_before_shell": bool(len(join)) and bool(first_shell is None or grid[join[0]] <= first_shell),
+            "formation_rms_m": float(np.sqrt(np.mean(err[window] ** 2))) if window.any() else None,
+            "formation_max_m": float(err[window].max()) if window.any() else None,
+            "time_off_slot_s": float(np.count_nonzero(err[window] > OFF_SLOT_M) * dt) if window.any() else None,
+            "formation_rms_after_join_m": float(np.sqrt(np.mean(err[join[0]:] ** 2))) if len(join) else None,
             "min_separation_m": float(sep[join[0]:].min()) if len(join) else float(sep.min()),
             "min_separation_overall_m": float(sep.min()),
         }
@@ -238,28 +283,51 @@ def _read_log(path: Path) -> dict[str, np.ndarray] | None:
 
 
 def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
-    """Plan the leader's path, write ``mission.plan``; (plan, mission, max sim-s of the flight)."""
+    """Plan the leader's path, write ``mission.plan``; (plan, mission, max sim-s of the flight,
+    the form-up orbit or None)."""
     from .mission import mission_for_scenario
     from .mission_files import write_plan
     from .planning import plan_path
 
+    psc = sc
+    if cfg.formation_aware and cfg.followers:
+        # the leader's path keeps every slot flyable: curvature, climb and speed of the
+        # formation (scenario.formation_envelope), not only of the leader's airframe
+        env = formation_envelope(sc, cfg.followers, formation_slots(sc.offsets, cfg.followers))
+        psc = replace(sc, aircraft=env)
+        _say(f"plan: formation envelope: min turn radius {1.0 / env.kappa_max:.0f} m "
+             f"(leader alone {1.0 / sc.aircraft.kappa_max:.0f} m), climb {env.max_climb_mps:g} m/s", stream)
     if cfg.realtime:     # wall budget, as before (the paced mode is for watching, not repeating)
-        plan = plan_path(sc, cfg.planner, seed=cfg.seed, budget_s=cfg.budget_s,
+        plan = plan_path(psc, cfg.planner, seed=cfg.seed, budget_s=cfg.budget_s,
                          formation_aware=cfg.formation_aware)
     else:                # iteration budget: the same plan on any machine, at any load
-        plan = plan_path(sc, cfg.planner, seed=cfg.seed, iterations=cfg.iterations,
+        plan = plan_path(psc, cfg.planner, seed=cfg.seed, iterations=cfg.iterations,
                          formation_aware=cfg.formation_aware)
     m = plan.metrics
     _say(f"plan: {m['length_smooth_m']:.0f} m smoothed, {m['n_waypoints']} waypoints, "
          f"min clearance {m['min_clearance_m']:.0f} m, {m['time_s'] * 1000:.0f} ms", stream)
-    mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True)
+    speed = sc.formation_speed(cfg.followers)
+    _say(("" if speed.feasible else "WARNING: ") + speed.note, stream)
+    fu = None
+    if cfg.form_up and cfg.followers:
+        from .formation import form_up_orbit
+        slots = formation_slots(sc.offsets, cfg.followers)
+        env = psc.aircraft
+        fu, why = form_up_orbit(sc.world, plan.waypoints, FORM_UP_RADIUS_FACTOR / env.kappa_max,
+                                float(np.linalg.norm(slots, axis=1).max()), DELTA_R_M, env.climb_gradient)
+        _say(f"plan: {fu.note}" if fu is not None else f"plan: no form-up: {why}", stream)
+    mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True,
+                                   n_followers=cfg.followers,
+                                   form_up=None if fu is None else (fu.centre, fu.radius_m, fu.rejoin))
     write_plan(mission, out / "mission.plan", firmware=cfg.flavour)
-    expected_flight_s = (m["length_smooth_m"] + np.linalg.norm(sc.start[:2])) / sc.aircraft.cruise_mps \
+    expected_flight_s = (m["length_smooth_m"] + np.linalg.norm(sc.start[:2])) / speed.speed_mps \
         + sc.start[2] / sc.aircraft.max_climb_mps
-    return plan, mission, cfg.max_sim_s or 3.0 * expected_flight_s
+    if fu is not None:
+        expected_flight_s += cfg.form_up_timeout_s + 4.0 * math.pi * fu.radius_m / speed.speed_mps
+    return plan, mission, cfg.max_sim_s or 3.0 * expected_flight_s, fu
 
 
-def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft_file: Path) -> list[str]:
+def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft: list[str]) -> list[str]:
     """``sitl-sim`` for 1 + N aircraft on the runway heading of the first leg; in lock-step the
     observer (on the leader's link, every OBSERVER_PERIOD_S) and every follower gate the clock."""
     from .world import nearest_threat_is_left
@@ -272,7 +340,7 @@ def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft_file: Path)
     spacing = SPAWN_SPACING_M if nearest_threat_is_left(sc.world, wp0, wp1) else -SPAWN_SPACING_M
     argv = [sys.executable, "-m", "sitl_sim.cli", "--vehicles", str(n), "--base-port", str(cfg.base_port),
             "--flavour", cfg.flavour, f"--home={home.lat:.9f},{home.lon:.9f},{home.alt:.3f},{runway_deg:.1f}",
-            "--aircraft", str(aircraft_file), f"--spacing-m={spacing:g}"]
+            *[f"--aircraft={a}" for a in aircraft], f"--spacing-m={spacing:g}"]
     if cfg.realtime:
         argv += ["--speedup", f"{cfg.speedup:g}"]
     else:
@@ -294,7 +362,8 @@ def _follower_argv(cfg: DemoConfig, sc: Scenario, i: int, urls: list[str], offse
     """One ``follow`` process (started without the other sub-commands' imports)."""
     argv = [sys.executable, "-m", "mission_planner.commands.follow_cmd", "--leader", urls[0],
             "--follower", urls[i + 1], "--leader-sysid", "1", "--follower-sysid", str(i + 2),
-            "--scenario", str(cfg.scenario), "--offset=" + ",".join(f"{x:g}" for x in offsets[i]),
+            "--scenario", str(cfg.scenario), "--index", str(i),
+            "--offset=" + ",".join(f"{x:g}" for x in offsets[i]),
             "--profile", cfg.flavour, "--rate", f"{cfg.rate_hz:g}",
             "--launch", "--takeoff-alt", f"{FOLLOWER_TAKEOFF_M:g}", "--log", str(log),
             # join once the leader has climbed out of its start circle: no slot can be
@@ -320,6 +389,7 @@ class _Observer:
         self.vehicles: list[Vehicle] = []
         self.last_seq: int | None = None
         self.end_s: float | None = None
+        self.form_up = _FormUpWait() 
         self.lockstep = lockstep
         self._answered = -1
         # called after each read, before the lock-step answer (the leader's replans run there,
@@ -385,7 +455,7 @@ def _wait_leader_ready(obs: _Observer) -> None:
 
 
 def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs: _Observer,
-                   key: bytes | None, stream: IO[str]):
+                   key: bytes | None, stream: IO[str], fu=None):
     """The leader's companion (``lead.Leader``): upload and verify the mission, arm, AUTO, then
     replan on threat announcements; pop-ups are announced by a ground station of ours when they
     appear. Sets the observer's ``last_seq`` (and keeps it in step with every replan)."""
@@ -403,6 +473,10 @@ def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs:
                     transfer_conn=transfer)
     leader.start(mission)
     obs.last_seq = leader.last_seq
+    loiters = [it.seq for it in leader.items if it.command == mavlink.MAV_CMD_NAV_LOITER_UNLIM]
+    if fu is not None and len(loiters) > 1:        # the first is the form-up, the last the goal's
+        obs.form_up.seq = loiters[0]
+        obs.form_up.centre, obs.form_up.exit_point = fu.centre, fu.exit_point
     _say(f"mission: {len(leader.items)} items uploaded and verified ({obs.lead.flavour} layout)", stream)
     gcs = None
     if sc.popups:
@@ -433,8 +507,86 @@ def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs:
     return leader
 
 
+@dataclass
+class _FormUpWait:
+    """The companion side of the form-up: the leader orbits (mission item ``seq``) until every
+    follower has been within FORM_UP_SLOT_M of its slot for FORM_UP_HOLD_S, or the timeout;
+    then, once the leader passes the orbit's exit point (within FORM_UP_EXIT_DEG of it, seen
+    from the centre), MISSION_SET_CURRENT to the next item sends it on along the tangent."""
+
+    seq: int | None = None
+    centre: np.ndarray | None = None
+    exit_point: np.ndarray | None = None
+    ready_s: float | None = None
+    arrived_s: float | None = None
+    released_s: float | None = None
+    reason: str = ""
+    missing: list[int] = field(default_factory=list)
+    _ok_since: dict[int, float] = field(default_factory=dict)
+    _sent_s: float = -math.inf
+
+    def step(self, obs: "_Observer", offsets: np.ndarray, now: float, timeout_s: float,
+             stream: IO[str]) -> None:
+        lead = obs.lead
+        if self.seq is None or self.released_s is not None and lead.tm.mission_current != self.seq:
+            return
+        if self.released_s is not None:               # told to go on, not yet: ask again
+            if now - self._sent_s > 2.0:
+                lead.set_mission_current(self.seq + 1)
+                self._sent_s = now
+            return
+        if lead.tm.mission_current != self.seq:
+            return
+        if self.arrived_s is None:
+            self.arrived_s = now
+            _say(f"form-up: the orbit is the leader's current item at {now:.0f} sim-s; waiting for the followers", stream)
+        here = obs.tracks[0].last()
+        if here is None:
+            return
+        az, pitch = heading_and_pitch(np.atleast_2d(here[1]))
+        ideal = ideal_positions(here[0], float(az[0]), float(pitch[0]), offsets)
+        in_slot = []
+        for i, tr in enumerate(obs.tracks[1:]):
+            f = tr.last()
+            ok = f is not None and float(np.linalg.norm(f[0] - ideal[i])) <= FORM_UP_SLOT_M
+            if ok:
+                self._ok_since.setdefault(i, now)
+            else:
+                self._ok_since.pop(i, None)
+            in_slot.append(ok and now - self._ok_since[i] >= FORM_UP_HOLD_S)
+        if self.ready_s is None:
+            if all(in_slot):
+                self.reason = "every follower in its slot"
+            elif now - self.arrived_s >= timeout_s:
+                self.missing = [i + 1 for i, ok in enumerate(in_slot) if not ok]
+                self.reason = (f"timeout after {timeout_s:.0f} sim-s: going on without follower(s) "
+                               f"{', '.join(map(str, self.missing))}")
+            else:
+                return
+            self.ready_s = now
+        if self.centre is not None and self.exit_point is not None:
+            a = here[0][:2] - self.centre[:2]
+            b = self.exit_point[:2] - self.centre[:2]
+            ang = math.degrees(abs(math.atan2(a[0] * b[1] - a[1] * b[0], float(a @ b))))
+            if ang > FORM_UP_EXIT_DEG:
+                return                                 # not yet at the tangent toward the path
+        self.released_s = now
+        _say(f"form-up: {self.reason}; leader goes on at {now:.0f} sim-s", stream)
+        lead.set_mission_current(self.seq + 1)
+        self._sent_s = now
+
+    def report(self) -> dict | None:
+        if self.seq is None:
+            return None
+        return {"mission_seq": self.seq, "arrived_s": self.arrived_s, "released_s": self.released_s,
+                "waited_s": (self.released_s - self.arrived_s) if self.released_s is not None
+                and self.arrived_s is not None else None,
+                "ready_s": self.ready_s, "reason": self.reason, "missing_followers": self.missing}
+
+
 def _watch(obs: _Observer, kids: Children, sc: Scenario, offsets: np.ndarray, max_sim_s: float,
-           log_path: Path, stream: IO[str]) -> tuple[float, float]:
+           log_path: Path, stream: IO[str], form_up_timeout_s: float = FORM_UP_TIMEOUT_S
+           ) -> tuple[float, float]:
     """Observe until the leader reaches its last waypoint or ``max_sim_s`` passes; (t0, t1) sim s."""
     lead = obs.lead
     t_start = lead.clock()
@@ -446,6 +598,7 @@ def _watch(obs: _Observer, kids: Children, sc: Scenario, offsets: np.ndarray, ma
             obs.end_s = now
         if obs.end_s is not None:
             break
+        obs.form_up.step(obs, offsets, now, form_up_timeout_s, stream)
         if now - t_start > max_sim_s:
             _say(f"demo: leader did not finish within {max_sim_s:.0f} sim-s", stream)
             return t_start, t_start + max_sim_s
@@ -486,20 +639,19 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     clock = f"speed-up {cfg.speedup:g}" if cfg.realtime else "lock-step"
     _say(f"demo: {sc.name}, {cfg.followers} follower(s), planner {cfg.planner}, {clock}", stream)
-    plan, mission, max_sim_s = _plan(cfg, sc, out, stream)
+    plan, mission, max_sim_s, fu = _plan(cfg, sc, out, stream)
     wall_plan = time.monotonic() - wall0
 
     n = 1 + cfg.followers
     tmp = Path(tempfile.mkdtemp(prefix="demo-"))
-    aircraft_file = tmp / "aircraft.toml"
-    _aircraft_toml(sc, aircraft_file)
+    aircraft = _aircraft_files(sc, cfg.followers, tmp)
     urls = [f"udpout://127.0.0.1:{cfg.base_port + 10 * i}" for i in range(n)]
     logs = [out / f"follower{i + 1}.csv" for i in range(cfg.followers)]
     key = read_signing_key(cfg.signing_key) if cfg.signing_key else None
     # a wait the paused simulator answers comes at once; see follow_cmd.LOCKSTEP_WAIT_SPEEDUP
     wait_speedup = cfg.speedup if cfg.realtime else 20.0
     with Children() as kids, open(out / "processes.log", "w") as plog:
-        sim = kids.start("sitl-sim", _sim_argv(cfg, sc, plan, mission, aircraft_file), log=plog)
+        sim = kids.start("sitl-sim", _sim_argv(cfg, sc, plan, mission, aircraft), log=plog)
         sim.wait_for_line("ready", timeout_s=120.0)     # a loaded machine imports slowly
         _say(f"sitl-sim: {n} aircraft on UDP {cfg.base_port}..{cfg.base_port + 10 * (n - 1)}", stream)
         obs = _Observer(urls, key, wait_speedup, sc.world.frame, lockstep=not cfg.realtime)
@@ -509,9 +661,10 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
             # and the leader's autopilot needs sim time to get its GPS fix before an upload
             for i in range(cfg.followers):
                 kids.start(f"follower{i + 1}", _follower_argv(cfg, sc, i, urls, offsets, logs[i]), log=plog)
-            leader = _launch_leader(cfg, sc, mission, urls, obs, key, stream)
+            leader = _launch_leader(cfg, sc, mission, urls, obs, key, stream, fu)
             wall_fly = time.monotonic()
-            t0, t1 = _watch(obs, kids, sc, offsets, max_sim_s, out / "processes.log", stream)
+            t0, t1 = _watch(obs, kids, sc, offsets, max_sim_s, out / "processes.log", stream,
+                            cfg.form_up_timeout_s)
             wall_fly = time.monotonic() - wall_fly
             for child in kids.children[1:]:
                 kids.stop(child)
@@ -528,6 +681,9 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
                                mission_start_s=leader.mission_start_s)
     report = _report(cfg, sc, plan, obs.end_s is not None and not leader.holding, t1 - t0, summary)
     report.update(_popup_part(sc, leader, obs))
+    report["form_up"] = None if fu is None else {
+        "centre_m": [float(x) for x in fu.centre], "radius_m": fu.radius_m, "rejoin_waypoint": fu.rejoin,
+        **(obs.form_up.report() or {})}
     report["wall_time_s"] = wall
     report["timing"] = {"wall_time_s": wall, "sim_per_wall": (t1 - t0) / wall if wall > 0 else None,
                         "flight_wall_s": wall_fly,
@@ -569,7 +725,9 @@ def _report(cfg: DemoConfig, sc: Scenario, plan, completed: bool, sim_time: floa
             "mission_completed": completed,
             "plan": {k: m.get(k) for k in ("length_smooth_m", "length_pruned_m", "length_raw_m",
                                             "min_clearance_m", "max_curvature", "n_waypoints")},
-            "sim_time_s": sim_time, "leader": summary["leader"], "followers": summary["followers"],
+            "sim_time_s": sim_time, "first_shell_entry_s": summary["first_shell_entry_s"],
+            "formation_speed_mps": sc.formation_speed(cfg.followers).speed_mps,
+            "leader": summary["leader"], "followers": summary["followers"],
             "threat_entries": summary["threat_entries"]}
 
 
@@ -614,12 +772,16 @@ def summary_table(report: dict) -> str:
             f"({report['timing']['sim_per_wall']:.0f}x, {report['clock']})  leader flew {report['leader']['path_length_m']:.0f} m, "
             f"min threat distance {report['leader']['min_threat_distance_m']:.0f} m"]
     if report["followers"]:
+        shell = report.get("first_shell_entry_s")
+        rows.append("from the first shell entry " + (f"at {shell:.0f} s" if shell is not None else "(none)")
+                    + ": rms, max, off-slot time")
         rows.append(f"{'follower':>8} {'min threat m':>13} {'rms m':>8} {'max m':>8} {'settled rms':>12} "
-                    f"{'min sep m':>10} {'joined s':>9}")
+                    f"{'min sep m':>10} {'joined s':>9} {'off slot s':>10}")
         for i, f in enumerate(report["followers"]):
             def fmt(x, w):
                 return f"{x:{w}.0f}" if isinstance(x, (int, float)) and x is not None else f"{'-':>{w}}"
             rows.append(f"{i + 1:>8} {fmt(f['min_threat_distance_m'], 13)} {fmt(f['formation_rms_m'], 8)} "
                         f"{fmt(f['formation_max_m'], 8)} {fmt(f['formation_rms_settled_m'], 12)} "
-                        f"{fmt(f['min_separation_m'], 10)} {fmt(f['join_time_s'], 9)}")
+                        f"{fmt(f['min_separation_m'], 10)} {fmt(f['join_time_s'], 9)} "
+                        f"{fmt(f.get('time_off_slot_s'), 10)}")
     return "\n".join(rows)
