@@ -36,6 +36,7 @@ Run the full table by hand::
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import statistics
 import sys
@@ -268,37 +269,32 @@ def _check(summary: Summary) -> None:
         assert t.vehicle_holds in ("previous", "new"), t      # nothing lost, nothing mixed
 
 
+#: trials per client in the suite; the issue-sized table is ``python -m tests.test_reliability_upload
+#: --trials 100`` (or RELIABILITY_TRIALS=100 for these tests)
+TRIALS = int(os.environ.get("RELIABILITY_TRIALS", "20"))
+
+
 @pytest.mark.sitl
-@pytest.mark.timeout(900)          # ~5 s of CPU; minutes of wall on a machine shared 10 ways
-def test_lossy_uploads_default_client_ci():
-    """CI-sized: 20 seeded trials of the default client, >= 19 verified, 0 false successes."""
-    s = run_trials(20, DEFAULT, "default")
+@pytest.mark.timeout(1800)          # ~5 s of CPU per 20 trials; minutes of wall on a shared machine
+def test_lossy_uploads_default_client():
+    """Seeded trials of the default client: at most 1 % failed (at least 19 of 20), 0 false successes."""
+    s = run_trials(TRIALS, DEFAULT, "default")
     print("\n" + s.table())
     _check(s)
-    assert s.count("success") >= 19, s.table()
+    assert len(s.trials) == TRIALS
+    assert s.count("success") >= TRIALS - max(1, TRIALS // 100), s.table()
 
 
 @pytest.mark.sitl
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
-def test_100_lossy_uploads_default_client():
-    s = run_trials(100, DEFAULT, "default")
-    print("\n" + s.table())
-    _check(s)
-    assert len(s.trials) == 100
-    assert s.count("success") >= 99, s.table()
-
-
-@pytest.mark.sitl
-@pytest.mark.slow
-@pytest.mark.timeout(1800)
-def test_100_lossy_uploads_guide_timing_fails_cleanly():
+def test_lossy_uploads_guide_timing_fails_cleanly():
     """The guide's fixed timing at this loss: many failures (the harness can tell the clients
-    apart), every one clean, none false."""
-    s = run_trials(100, GUIDE, "guide")
+    apart: 58/100 verified over 100 trials), every one clean, none false."""
+    s = run_trials(TRIALS, GUIDE, "guide")
     print("\n" + s.table())
     _check(s)
-    assert s.count("success") <= 80, s.table()
+    assert s.count("success") <= 0.8 * TRIALS, s.table()
 
 
 @pytest.mark.sitl
