@@ -32,10 +32,13 @@ SETTLED_RMS_BOUND_M = 100.0       # settled, over a flight of many turns (the fo
 #: formation work still open. Every other bound of that run holds.
 _SETTLED_RMS_OPEN = pytest.mark.xfail(strict=False, reason="scenario 3, 3 followers: settled RMS "
                                       "131 m > 100 m through the threat passes (formation work open)")
-CASES = [(f"scenario{i}", n, "px4", False) if (i, n) != (3, 3) else
-         pytest.param(f"scenario{i}", n, "px4", False, marks=_SETTLED_RMS_OPEN)
-         for i in (1, 2, 3) for n in (1, 3)] + [
-    ("scenario1", 1, "ardupilot", False), ("scenario1", 1, "px4", True)]
+#: scenario 1 with 3 followers runs twice in the determinism test (with the same checks); the
+#: 1-follower runs of scenarios 2 and 3 are covered by their 3-follower runs (each follower is
+#: judged alone) and by the follower's own end-to-end test
+CASES = [("scenario2", 3, "px4", False),
+         pytest.param("scenario3", 3, "px4", False, marks=_SETTLED_RMS_OPEN),
+         ("scenario1", 1, "px4", False), ("scenario1", 1, "ardupilot", False),
+         ("scenario1", 1, "px4", True)]
 
 
 def _demo(tmp_path: Path, out: Path, scenario: str, followers: int, *extra: str) -> tuple[subprocess.CompletedProcess, dict]:
@@ -48,15 +51,9 @@ def _demo(tmp_path: Path, out: Path, scenario: str, followers: int, *extra: str)
     return r, json.loads((out / "report.json").read_text())
 
 
-@pytest.mark.sitl
-@pytest.mark.slow
-@pytest.mark.parametrize("scenario, followers, flavour, realtime", CASES)
-def test_demo_report(tmp_path, scenario, followers, flavour, realtime):
-    out = tmp_path / "out"
-    extra = ["--flavour", flavour] + (["--no-plots"] if followers > 1 else [])  # drawing: the 1-follower runs
-    if realtime:
-        extra += ["--realtime", "--speedup", "20"]
-    r, report = _demo(tmp_path, out, scenario, followers, *extra)
+def _check_report(report: dict, out: Path, scenario: str, followers: int, realtime: bool) -> None:
+    """The demo's bounds: mission completed, no threat entry, every follower joined, clear of
+    threats and of each other, in formation; the output files written."""
     assert report["clock"] == ("realtime" if realtime else "lockstep")
     assert report["mission_completed"] is True
     assert report["threat_entries"] == 0
@@ -71,6 +68,18 @@ def test_demo_report(tmp_path, scenario, followers, flavour, realtime):
         assert f["formation_rms_settled_m"] is not None and f["formation_rms_settled_m"] <= SETTLED_RMS_BOUND_M, f
     for name in ("tracks.kml", "mission.plan", "report.json") + (("tracks.png", "forces.png") if followers == 1 else ()):
         assert (out / name).stat().st_size > 500, name
+
+
+@pytest.mark.sitl
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario, followers, flavour, realtime", CASES)
+def test_demo_report(tmp_path, scenario, followers, flavour, realtime):
+    out = tmp_path / "out"
+    extra = ["--flavour", flavour] + (["--no-plots"] if followers > 1 else [])  # drawing: the 1-follower runs
+    if realtime:
+        extra += ["--realtime", "--speedup", "20"]
+    r, report = _demo(tmp_path, out, scenario, followers, *extra)
+    _check_report(report, out, scenario, followers, realtime)
     # no child outlived the demo
     ps = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True)
     assert ps.stdout.strip() == "", ps.stdout
@@ -87,6 +96,6 @@ def test_demo_lockstep_report_is_the_same_every_run(tmp_path):
         assert set(report["timing"]) >= {"wall_time_s", "sim_per_wall", "plan_time_s"}
         assert report.pop("wall_time_s") == report.pop("timing")["wall_time_s"]
         reports.append(report)
-    assert reports[0]["clock"] == "lockstep" and reports[0]["mission_completed"] is True
+    _check_report(reports[0], tmp_path / "out0", "scenario1", 3, False)
     assert reports[0]["leader"]["samples"] > 1000
     assert reports[0] == reports[1]
