@@ -60,6 +60,7 @@ from .sampling import make_goal_bias
 from .smooth import SmoothResult, chords_ok, sample_waypoints, smooth_path, smooth_with_relief
 from .track import smooth_decoupled
 from .visgraph import best_track
+from .firstpath import footprint_path
 from .tree import EdgeCheck, TreeConfig, TreeResult, grow_tree, make_edge_check
 
 __all__ = ["PLANNERS", "PAPER_PLANNERS", "DEFAULT_PLANNER", "IMPROVEMENTS", "DEFAULT_GOAL_BIAS",
@@ -270,6 +271,7 @@ def _trivial(scenario: Scenario, planner: str, seed: int, buffer: float, goal_bi
              length_smooth_m=path_length(line), length_m=path_length(line), min_clearance_m=clr,
              max_curvature=0.0, n_waypoints=2, straight_line=True, smoothing_failed_segments=0,
              curve_eps_m=CURVE_EPS_M, bezier_alphas=[0.0])
+    m.update(first_source="straight", first_cpu_s=m["first_time_s"])
     m["time_s"] = time.perf_counter() - t0
     return Plan(planner, scenario.name, seed, line, line.copy(), smooth, line.copy(), m, buffer,
                 goal_bias, formation_aware, budget_s, iterations)
@@ -330,8 +332,11 @@ def _bias_name(planner: str, goal_bias: str | None, off: frozenset[str]) -> str:
 
 def _grow(scenario: Scenario, planner: str, s: _Setup, bias_name: str, seed: int, t0: float,
           budget_s: float | None, iterations: int | None,
-          progress: Callable[[float], None] | None) -> TreeResult:
-    """Grow the planner's tree within its share of the budget; ``PlanningError`` without a path."""
+          progress: Callable[[float], None] | None, first: np.ndarray | None = None) -> TreeResult:
+    """Grow the planner's tree within its share of the budget; ``PlanningError`` without a path.
+
+    ``first`` (hybrid): a feasible path found before the tree; then the tree keeps to its share
+    of the budget, and where it finds no path, ``first`` is its path."""
     ac = scenario.aircraft
     rng = np.random.default_rng(seed)
     cfg = tree_config(planner, scenario)
@@ -347,10 +352,13 @@ def _grow(scenario: Scenario, planner: str, s: _Setup, bias_name: str, seed: int
             progress(min(1.0, max(f)))
     # The hybrid's tree stops early to leave time for the finishing stage, but not before its
     # first path (up to HARD_TREE_SHARE of the budget).
-    hard = t0 + budget_s * HARD_TREE_SHARE if budget_s is not None and planner == "hybrid" else None
+    hard = t0 + budget_s * HARD_TREE_SHARE if budget_s is not None and planner == "hybrid" \
+        and first is None else None
     res = grow_tree(s.w_plan, s.start, s.goal, ac.climb_gradient * GRADIENT_SLACK,
                     ac.sink_gradient * GRADIENT_SLACK, cfg, bias, rng, max_iterations=iterations,
                     deadline=deadline, t0=t0, progress=tick, hard_deadline=hard)
+    if res.path is None and first is not None:
+        res.path, res.path_cost = first, path_length(first)
     if res.path is None:
         raise PlanningError(f"scenario {scenario.name}: no feasible path found by {planner} within "
                             f"{s.budget_text} (buffer {s.buffer:g} m, climb gradient "
@@ -407,7 +415,7 @@ def plan_path(scenario: Scenario, planner: str = DEFAULT_PLANNER, *, seed: int =
     straight line is returned at once. Raises ``PlanningError`` (exit 3) naming the scenario and
     the budget when no feasible path is found.
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     if planner not in PLANNERS:
         raise ValueError(f"unknown planner {planner!r} (known: {', '.join(PLANNERS)})")
     off = _check_ablate(planner, ablate)
@@ -425,7 +433,16 @@ def plan_path(scenario: Scenario, planner: str = DEFAULT_PLANNER, *, seed: int =
         return _trivial(scenario, planner, seed, s.buffer, bias_label, formation_aware, budget_s,
                         iterations, t0, s.w_buf)
 
-    res = _grow(scenario, planner, s, bias_name, seed, t0, budget_s, iterations, progress)
+    first = None
+    if planner == "hybrid":
+        # The fast first feasible path (``firstpath``): round every footprint, in 2-D.
+        ac = scenario.aircraft
+        fp = footprint_path(s.w_plan, s.start, s.goal, ac.climb_gradient * GRADIENT_SLACK,
+                            ac.sink_gradient * GRADIENT_SLACK, s.edge_plan)
+        if fp is not None:
+            first = (fp, time.perf_counter() - t0, time.process_time() - c0)
+    res = _grow(scenario, planner, s, bias_name, seed, t0, budget_s, iterations, progress,
+                first[0] if first is not None else None)
     if planner == "hybrid":
         raw, pruned, sm = _hybrid_stages(scenario, res, s, t0, budget_s)
     else:
@@ -434,6 +451,12 @@ def plan_path(scenario: Scenario, planner: str = DEFAULT_PLANNER, *, seed: int =
     waypoints = sample_waypoints(smooth, sm.point_kappa, s.edge_buf)
     metrics = _metrics(scenario, res, s, raw, pruned, sm, waypoints)
     metrics.update(improvements=[i for i in IMPROVEMENTS if i not in off] if planner == "improved" else [])
+    # first_cpu_s: process time to the first path where it is measured (the footprint path);
+    # the tree's first path reports its wall time there (an upper bound of its CPU time).
+    metrics.update(first_source="tree", first_cpu_s=metrics["first_time_s"])
+    if first is not None and (res.first_time_s is None or first[1] <= res.first_time_s):
+        metrics.update(first_source="footprint", first_time_s=first[1], first_cpu_s=first[2],
+                       first_iterations=0)
     metrics["time_s"] = time.perf_counter() - t0
     if progress is not None:
         progress(1.0)

@@ -75,29 +75,59 @@ def _segments_clear(a: np.ndarray, b: np.ndarray, disks: np.ndarray) -> np.ndarr
 
 def shortest_track(start: np.ndarray, goal: np.ndarray, disks: np.ndarray, box: tuple[float, float],
                    sides: int = 40) -> np.ndarray | None:
-    """Shortest ground polyline start->goal around ``disks`` (circumscribed ``sides``-gons), or None."""
+    """Shortest ground polyline start->goal around ``disks`` (circumscribed ``sides``-gons), or None.
+
+    Only *tangent* edges enter the graph (the reduced visibility graph): a shortest path round
+    convex polygons bends only at vertices where both of its edges are supporting lines of the
+    polygon, i.e. leave both of the vertex's polygon neighbours on one side. That exact filter is
+    cheap (two cross products per pair) and leaves a small fraction of the pairs for the disk
+    test, which dominates the cost. The disks, not the polygons, are the obstacles, so where
+    overlapping polygons pinch a gap a path may need a non-tangent vertex: when the reduced graph
+    has no path the full one is searched.
+    """
     start, goal = np.asarray(start, float)[:2], np.asarray(goal, float)[:2]
-    verts = [start, goal]
     ang = (np.arange(sides) + 0.5) * (2.0 * math.pi / sides)
     ring = np.stack([np.cos(ang), np.sin(ang)], axis=1) / math.cos(math.pi / sides)
-    for cx, cy, r in disks:
-        verts.extend(np.array([cx, cy]) + r * ring)
-    V = np.array(verts)
+    K = len(disks)
+    V = np.vstack([start, goal] + [np.array([cx, cy]) + r * ring for cx, cy, r in disks])
+    # Each polygon vertex's two ring neighbours (start and goal: themselves, i.e. no constraint).
+    idx = np.arange(sides)
+    prev = np.concatenate([[0, 1], (2 + np.arange(K)[:, None] * sides + (idx - 1) % sides).ravel()])
+    nxt = np.concatenate([[0, 1], (2 + np.arange(K)[:, None] * sides + (idx + 1) % sides).ravel()])
     inside = np.zeros(len(V), dtype=bool)
     for cx, cy, r in disks:
         inside |= np.hypot(V[:, 0] - cx, V[:, 1] - cy) < r * (1.0 - 1e-9)
     inside |= (V[:, 0] < 0) | (V[:, 1] < 0) | (V[:, 0] > box[0]) | (V[:, 1] > box[1])
     inside[:2] = False
     keep = np.nonzero(~inside)[0]
+    P, Q = V[prev[keep]], V[nxt[keep]]
     V = V[keep]
     n = len(V)
     i, j = np.triu_indices(n, 1)
-    ok = _segments_clear(V[i], V[j], disks)
-    i, j = i[ok], j[ok]
-    w = np.hypot(*(V[j] - V[i]).T)
-    g = coo_matrix((np.concatenate([w, w]), (np.concatenate([i, j]), np.concatenate([j, i]))), shape=(n, n)).tocsr()
-    dist, pred = dijkstra(g, indices=0, return_predecessors=True)
-    if not np.isfinite(dist[1]):
+    d = V[j] - V[i]
+
+    def tangent(at: np.ndarray, toward: np.ndarray) -> np.ndarray:
+        v = V[at]
+        c1 = toward[:, 0] * (P[at, 1] - v[:, 1]) - toward[:, 1] * (P[at, 0] - v[:, 0])
+        c2 = toward[:, 0] * (Q[at, 1] - v[:, 1]) - toward[:, 1] * (Q[at, 0] - v[:, 0])
+        return c1 * c2 >= 0.0
+
+    t = tangent(i, d) & tangent(j, -d)
+    for sel in (t, ~t):
+        ii, jj = i[sel], j[sel]
+        ok = _segments_clear(V[ii], V[jj], disks)
+        ii, jj = ii[ok], jj[ok]
+        if sel is t:
+            ei, ej = ii, jj
+        else:
+            ei, ej = np.concatenate([ei, ii]), np.concatenate([ej, jj])
+        w = np.hypot(*(V[ej] - V[ei]).T)
+        g = coo_matrix((np.concatenate([w, w]), (np.concatenate([ei, ej]), np.concatenate([ej, ei]))),
+                       shape=(n, n)).tocsr()
+        dist, pred = dijkstra(g, indices=0, return_predecessors=True)
+        if np.isfinite(dist[1]):
+            break
+    else:
         return None
     chain = [1]
     while chain[-1] != 0:
