@@ -57,6 +57,7 @@ class RunResult:
     length_pruned_m: float = math.nan
     length_smooth_m: float = math.nan
     kept_corners: int | None = None
+    first_cpu_s: float | None = None
 
 
 #: Label prefix of the reference runs (long budgets) that only feed the "best known" lengths.
@@ -66,8 +67,13 @@ REF_OMPL = ("InformedRRTstar", "BITstar")
 
 
 def reference_tasks(scenarios: list[str], budget_s: float, runs: int,
-                    formation_aware: bool = False, planners: tuple[str, ...] = REF_OMPL) -> list[Task]:
+                    formation_aware: bool = False, planners: tuple[str, ...] = REF_OMPL,
+                    roadmap: bool = True) -> list[Task]:
     """Long runs that set the best known length per scenario, apart from the planners under test.
+
+    With ``roadmap`` (default) also ``ref:roadmap`` runs (``reference.run_reference``: a roadmap
+    over the box and the threat shells, Dijkstra, the same polish), which find the narrow
+    passages that OMPL's trees miss within the budget.
 
     ``ref:ompl:InformedRRTstar`` and ``ref:ompl:BITstar`` with ``budget_s`` each, same buffered
     threats, same exact directed edge test (clearance and climb/sink gradient) as the motion
@@ -76,8 +82,14 @@ def reference_tasks(scenarios: list[str], budget_s: float, runs: int,
     limits). A polyline without the curvature limit: it bounds a flyable curve's length from
     below rather than competing with it.
     """
-    return [Task(s, f"{REF_PREFIX}ompl:{p}", seed, budget_s, None, formation_aware)
-            for s in scenarios for p in planners for seed in range(runs)]
+    tasks = [Task(s, f"{REF_PREFIX}ompl:{p}", seed, budget_s, None, formation_aware)
+             for s in scenarios for p in planners for seed in range(runs)]
+    if roadmap:
+        from .reference import REFERENCE_NAME
+
+        tasks += [Task(s, f"{REF_PREFIX}{REFERENCE_NAME}", seed, budget_s, None, formation_aware)
+                  for s in scenarios for seed in range(runs)]
+    return tasks
 
 
 def split_label(label: str) -> tuple[str, dict]:
@@ -123,6 +135,16 @@ def run_task(task: Task) -> RunResult:
     label = task.planner[len(REF_PREFIX):] if reference else task.planner
     if label.startswith("ompl:"):
         return _run_ompl_task(task, sc, label, reference)
+    if reference:
+        from .reference import REFERENCE_NAME, run_reference
+
+        if label != REFERENCE_NAME:
+            raise ValueError(f"unknown reference {label!r} (known: ompl:NAME, {REFERENCE_NAME})")
+        r = run_reference(sc, seed=task.seed, budget_s=task.budget_s or 5.0,
+                          formation_aware=task.formation_aware)
+        return RunResult(sc.name, task.planner, task.seed, r["ok"], r["length_m"], None,
+                         r["first_time_s"], r["time_s"], r["iterations"], r["min_clearance_m"], None,
+                         r.get("error", ""), r["length_raw_m"], r["length_m"], r["length_m"])
     from . import plan_path
 
     name, kw = split_label(label)
@@ -146,7 +168,7 @@ def run_task(task: Task) -> RunResult:
                      m["first_time_s"], m["time_s"], m["iterations"], m["min_clearance_m"],
                      m["max_curvature"] if math.isfinite(m["max_curvature"]) else None, error,
                      m["length_raw_m"], m["length_pruned_m"], m["length_smooth_m"],
-                     m["smoothing_failed_segments"])
+                     m["smoothing_failed_segments"], m.get("first_cpu_s"))
 
 
 class ProgressBar:
@@ -352,41 +374,40 @@ def gap_records(results: list[RunResult], family_of: dict[str, str]) -> list[dic
     for r in results:
         if not r.planner.startswith(REF_PREFIX) and r.scenario in ref:
             groups.setdefault((family_of.get(r.scenario, "?"), r.planner), []).append(r)
-    out = []
-    for (fam, pl), rs in sorted(groups.items()):
+
+    def row(fam: str, pl: str, rs: list[RunResult]) -> dict:
         ok = [r for r in rs if r.ok]
         gaps = [100.0 * (r.length_m - ref[r.scenario]) / ref[r.scenario] for r in ok]
         ft = [r.first_time_s for r in ok if r.first_time_s is not None]
-        out.append(dict(family=fam, planner=pl, layouts=len({r.scenario for r in rs}), runs=len(rs),
-                        success_rate=len(ok) / len(rs), median_gap_pct=_median(gaps),
-                        p95_gap_pct=_pct(gaps, 95), max_gap_pct=max(gaps) if gaps else None,
-                        median_first_ms=None if not ft else 1e3 * float(np.median(ft)),
-                        p90_first_ms=None if not ft else 1e3 * float(np.percentile(ft, 90))))
+        fc = [r.first_cpu_s for r in ok if r.first_cpu_s is not None]
+        ms = lambda v, q: None if not v else 1e3 * float(np.percentile(v, q))  # noqa: E731
+        return dict(family=fam, planner=pl, layouts=len({r.scenario for r in rs}), runs=len(rs),
+                    success_rate=len(ok) / len(rs), median_gap_pct=_median(gaps),
+                    p95_gap_pct=_pct(gaps, 95), max_gap_pct=max(gaps) if gaps else None,
+                    median_first_ms=ms(ft, 50), p90_first_ms=ms(ft, 90),
+                    median_first_cpu_ms=ms(fc, 50), p90_first_cpu_ms=ms(fc, 90))
+
+    out = [row(fam, pl, rs) for (fam, pl), rs in sorted(groups.items())]
     by_pl: dict[str, list[RunResult]] = {}
     for (fam, pl), rs in groups.items():
         by_pl.setdefault(pl, []).extend(rs)
-    for pl, rs in by_pl.items():
-        ok = [r for r in rs if r.ok]
-        gaps = [100.0 * (r.length_m - ref[r.scenario]) / ref[r.scenario] for r in ok]
-        ft = [r.first_time_s for r in ok if r.first_time_s is not None]
-        out.append(dict(family="all", planner=pl, layouts=len({r.scenario for r in rs}), runs=len(rs),
-                        success_rate=len(ok) / len(rs), median_gap_pct=_median(gaps),
-                        p95_gap_pct=_pct(gaps, 95), max_gap_pct=max(gaps) if gaps else None,
-                        median_first_ms=None if not ft else 1e3 * float(np.median(ft)),
-                        p90_first_ms=None if not ft else 1e3 * float(np.percentile(ft, 90))))
+    out += [row("all", pl, rs) for pl, rs in by_pl.items()]
     n_lay = len(set(family_of)) if family_of else 0
     out.append(dict(family="(reference found a path)", planner="", layouts=len(ref), runs=n_lay,
                     success_rate=None, median_gap_pct=None, p95_gap_pct=None, max_gap_pct=None,
-                    median_first_ms=None, p90_first_ms=None))
+                    median_first_ms=None, p90_first_ms=None, median_first_cpu_ms=None,
+                    p90_first_cpu_ms=None))
     return out
 
 
 def format_gaps(recs: list[dict]) -> str:
     """The gap distribution per layout class and planner as a text table."""
     head = (f"{'class':10s} {'planner':28s}{'layouts':>8s}{'runs':>6s}{'ok %':>6s}{'gap med %':>10s}"
-            f"{'p95 %':>8s}{'max %':>8s}{'1st ms med':>11s}{'1st ms p90':>11s}")
-    lines = ["Gap to the reference length per layout class (reference: OMPL long runs polished by "
-             "sliding, exact edge test, no curvature limit)", head, "-" * len(head)]
+            f"{'p95 %':>8s}{'max %':>8s}{'1st ms med':>11s}{'1st ms p90':>11s}{'cpu med':>8s}{'cpu p90':>8s}")
+    lines = ["Gap to the reference length per layout class (reference: the shortest of the OMPL long "
+             "runs and the roadmap runs, polished by sliding, exact edge test, no curvature limit; "
+             "1st ms: wall time to the first feasible path, cpu: its process time)", head,
+             "-" * len(head)]
     for r in recs:
         if r["success_rate"] is None:
             lines.append(f"reference found a path on {r['layouts']} of {r['runs']} layouts")
@@ -394,5 +415,6 @@ def format_gaps(recs: list[dict]) -> str:
         lines.append(f"{r['family']:10s} {r['planner'][:28]:28s}{r['layouts']:8d}{r['runs']:6d}"
                      f"{100 * r['success_rate']:6.0f}{_f(r['median_gap_pct'], '10.2f')}"
                      f"{_f(r['p95_gap_pct'], '8.2f')}{_f(r['max_gap_pct'], '8.2f')}"
-                     f"{_f(r['median_first_ms'], '11.2f')}{_f(r['p90_first_ms'], '11.2f')}")
+                     f"{_f(r['median_first_ms'], '11.2f')}{_f(r['p90_first_ms'], '11.2f')}"
+                     f"{_f(r.get('median_first_cpu_ms'), '8.2f')}{_f(r.get('p90_first_cpu_ms'), '8.2f')}")
     return "\n".join(lines)

@@ -23,7 +23,7 @@ from ..world import AAA, Radar, World
 from .smooth import SmoothResult
 from .track import smooth_decoupled
 
-__all__ = ["section_disks", "disks_along", "shortest_track", "best_track"]
+__all__ = ["section_disks", "disks_along", "shortest_track", "best_track", "critical_altitudes"]
 
 
 def section_disks(world: World, z: float) -> np.ndarray:
@@ -40,6 +40,66 @@ def section_disks(world: World, z: float) -> np.ndarray:
             if z0 - B <= z <= z0 + t.height + B:
                 out.append((cx, cy, t.radius + B))
     return np.array(out, dtype=float).reshape(-1, 3)
+
+
+def _section_radius(t, B: float, z: float) -> float:
+    cx, cy, z0 = t.center
+    if isinstance(t, Radar):
+        R, h = t.radius + B, z - z0
+        return math.sqrt(R * R - h * h) if 0.0 <= h < R else 0.0
+    return t.radius + B if z0 - B <= z <= z0 + t.height + B else 0.0
+
+
+def critical_altitudes(world: World, top: float, near: tuple[np.ndarray, np.ndarray] | None = None,
+                       reach: float = math.inf) -> list[float]:
+    """Altitudes (<= ``top``) where the sections' topology changes: the 3-D route classes.
+
+    Above the saddle altitude of two overlapping threats (a dome's section shrinks with height,
+    a cylinder's ends at its top) a gap opens between their sections; above a threat's top it is
+    gone. Each such altitude, a little above it (a gap as wide as a twentieth of the smaller
+    section), is a slice where the visibility graph sees a route the lower slices do not: through
+    that saddle, over that cylinder. ``near`` = (start, goal) keeps only threats within ``reach``
+    of the ground segment between them. The threats' own sizes set every altitude.
+    """
+    B = world.buffer
+    ts = list(world.threats)
+    if near is not None:
+        a, b = (np.asarray(p, float)[:2] for p in near)
+        ab = b - a
+        L2 = float(ab @ ab) or 1.0
+
+        def dist(t) -> float:
+            c = np.asarray(t.center[:2])
+            u = min(max(float((c - a) @ ab) / L2, 0.0), 1.0)
+            return float(np.linalg.norm(a + u * ab - c)) - (t.radius + B)
+
+        ts = [t for t in ts if dist(t) <= reach]
+    out = []
+    for t in ts:
+        ztop = t.center[2] + (t.radius if isinstance(t, Radar) else t.height) + B
+        if 0.0 < ztop < top:
+            out.append(ztop * 1.001 + 1.0)
+    for i in range(len(ts)):
+        for j in range(i + 1, len(ts)):
+            ti, tj = ts[i], ts[j]
+            d = math.hypot(ti.center[0] - tj.center[0], ti.center[1] - tj.center[1])
+            lo = max(ti.center[2], tj.center[2], 0.0)
+            ri, rj = _section_radius(ti, B, lo), _section_radius(tj, B, lo)
+            if ri + rj <= d or ri <= 0.0 or rj <= 0.0:
+                continue                         # apart at their bases: no saddle between them
+            hi = top
+            # Gap of a twentieth of the smaller section (at the base) on the far side of the saddle.
+            want = d - 0.05 * min(ri, rj)
+            if _section_radius(ti, B, hi) + _section_radius(tj, B, hi) > want:
+                continue                         # still joined at the highest useful altitude
+            for _ in range(40):                  # the sum of the radii does not grow with height
+                mid = 0.5 * (lo + hi)
+                if _section_radius(ti, B, mid) + _section_radius(tj, B, mid) > want:
+                    lo = mid
+                else:
+                    hi = mid
+            out.append(hi)
+    return sorted(set(round(z, 1) for z in out))
 
 
 def disks_along(world: World, curve: np.ndarray) -> np.ndarray:
@@ -135,6 +195,12 @@ def shortest_track(start: np.ndarray, goal: np.ndarray, disks: np.ndarray, box: 
     return V[chain[::-1]]
 
 
+#: A flown curve is at least about this share of its ground track's length: fillets cut the
+#: corners by R (2 tan(a/2) - a) each, a few metres on a route of kilometres (measured: flown
+#: curves 0.05-0.2 % longer than their tracks). A bound, not a guarantee: it only orders the work.
+_GROUND_BOUND = 0.999
+
+
 def _lift(track: np.ndarray, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
     f = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(track, axis=0).T))])
     f = f / f[-1] if f[-1] > 0 else f
@@ -144,12 +210,16 @@ def _lift(track: np.ndarray, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
 def best_track(world_vg: World, world_profile: World, start: np.ndarray, goal: np.ndarray,
                kappa_max: float, climb: float, sink: float, *, n_slices: int = 5, rounds: int = 3,
                sides: int = 24, deadline: float | None = None,
-               hard_deadline: float | None = None) -> SmoothResult | None:
+               hard_deadline: float | None = None, critical: bool = True) -> SmoothResult | None:
     """The shortest flyable curve over visibility-graph tracks (None when none can be flown).
 
     Slices: the shortest track at ``n_slices`` altitudes from the ground to the highest the
-    aircraft could reach half-way; each is flown with the altitude profile (``smooth_decoupled``
-    against ``world_profile``, gradients ``climb``/``sink``). Then, from the best, ``rounds`` of
+    aircraft could reach half-way, and (``critical``) at the ``critical_altitudes`` of the threats
+    near the start-goal line (saddles, tops: the 3-D route classes). Tracks are flown shortest
+    first with the altitude profile (``smooth_decoupled`` against ``world_profile``, gradients
+    ``climb``/``sink``); a track whose ground length alone exceeds the best flown curve cannot
+    win (a curve is no shorter than its ground track, up to the fillets' cut corners, a fraction
+    of a percent) and is skipped. Then, from the best, ``rounds`` of
     altitude consistency: every threat's disk is taken at the altitude the current curve passes
     it at, the track recomputed and kept while it gets shorter. ``world_vg`` must be inflated a
     little more than ``world_profile`` (the polygons' edges touch their disks). ``deadline``
@@ -168,12 +238,25 @@ def best_track(world_vg: World, world_profile: World, start: np.ndarray, goal: n
         seen.append(track)
         return smooth_decoupled(_lift(track, start, goal), world_profile, kappa_max, climb, sink)
 
-    for z in np.linspace(0.0, top, n_slices):
-        if deadline is not None and best is not None and time.perf_counter() > deadline:
+    zs = [float(z) for z in np.linspace(0.0, top, n_slices)]
+    if critical:
+        span = float(np.hypot(*(goal - start)[:2]))
+        zs += [z for z in critical_altitudes(world_vg, top, (start, goal), 0.25 * span) if z not in zs]
+    tracks = []
+    for k, z in enumerate(zs):
+        # The regular slices always; the critical ones until the deadline.
+        if k >= n_slices and deadline is not None and time.perf_counter() > deadline:
             break
-        tr = shortest_track(start, goal, section_disks(world_vg, float(z)), box, sides)
-        if tr is None:
-            continue
+        tr = shortest_track(start, goal, section_disks(world_vg, z), box, sides)
+        if tr is not None:
+            tracks.append((float(np.hypot(*np.diff(tr, axis=0).T).sum()), k, tr))
+    tracks.sort(key=lambda x: (x[0], x[1]))
+    # Slices a few metres apart often give the same track up to rounding: fly one of each.
+    tracks = [t for n, t in enumerate(tracks) if n == 0 or t[0] - tracks[n - 1][0] > 0.5]
+    for L2d, _, tr in tracks:
+        if best is not None and (L2d * _GROUND_BOUND > best.length or (
+                deadline is not None and time.perf_counter() > deadline)):
+            break
         sm = fly(tr)
         if sm is not None and (best is None or sm.length < best.length):
             best = sm
