@@ -15,8 +15,9 @@ local polish:
 2. **Polish**: the route is shortened locally by sliding its vertices along the threat surfaces
    (``prune.slide_along_threats``, every move re-checked with the exact edge test at the full
    limits) until a pass gains < 5 cm.
-3. Rounds double the roadmap (the Halton prefix is nested) while the budget lasts; the shortest
-   polished route wins. Everything scales with the layout (box, threat radii, buffer); the
+3. Rounds double the roadmap (the Halton prefix is nested) for a share of the budget, each
+   giving a few alternative routes (penalty method); the shortest of them after greedy pruning
+   are polished, shortest first, while the budget lasts; the shortest polished route wins. Everything scales with the layout (box, threat radii, buffer); the
    result is a polyline without the curvature limit, a lower bound-like yardstick for a curve.
 """
 from __future__ import annotations
@@ -35,15 +36,24 @@ from ..world import AAA, Radar, World
 from .prune import greedy_prune, path_length, slide_along_threats
 from .tree import make_edge_check
 
-__all__ = ["roadmap_route", "run_reference", "REFERENCE_NAME"]
+__all__ = ["roadmap_route", "roadmap_routes", "run_reference", "REFERENCE_NAME"]
 
 #: The label of this solver in the benchmark (``ref:roadmap``).
 REFERENCE_NAME = "roadmap"
 #: Roadmap size of the first round (doubled each round) and neighbours per node.
-_N0 = 1500
+_N0 = 3000
 _K = 14
 #: Share of the nodes placed on the threat shells.
 _SURFACE_SHARE = 0.5
+#: Cost factor on edges at earlier routes' nodes when looking for alternatives.
+_PENALTY = 3.0
+#: Alternative routes per roadmap, and how many of the shortest (after pruning) get polished.
+_ROUTES = 8
+_POLISHED = 3
+#: A pruned route longer than this times the best polished one is not polished.
+_PROMISING = 1.03
+#: Share of the budget (process time) for growing roadmaps; the rest polishes their routes.
+_ROADMAP_SHARE = 0.5
 
 
 def _surface_points(world: World, n: int, rng: np.random.Generator, gap: float) -> np.ndarray:
@@ -78,7 +88,18 @@ def _surface_points(world: World, n: int, rng: np.random.Generator, gap: float) 
 
 def roadmap_route(world: World, start: np.ndarray, goal: np.ndarray, climb: float, sink: float,
                   n: int, seed: int = 0) -> np.ndarray | None:
-    """Shortest route start->goal on a roadmap of about ``n`` nodes (None when disconnected).
+    """Shortest route start->goal on a roadmap of about ``n`` nodes (None when disconnected)."""
+    routes = roadmap_routes(world, start, goal, climb, sink, n, seed, 1)
+    return routes[0] if routes else None
+
+
+def roadmap_routes(world: World, start: np.ndarray, goal: np.ndarray, climb: float, sink: float,
+                   n: int, seed: int = 0, k_routes: int = 6) -> list[np.ndarray]:
+    """Up to ``k_routes`` different routes start->goal on a roadmap of about ``n`` nodes.
+
+    The first is the roadmap's shortest; each next one is the shortest after the edges at the
+    previous routes' nodes cost ``_PENALTY`` times more (the penalty method for alternative
+    routes), so they tend to pass the threats on other sides. Empty when disconnected.
 
     Uniform nodes fill the box up to the highest altitude a route could use (half the start-goal
     distance at the climb gradient above the higher end, at most the box's top). Neighbours are
@@ -133,25 +154,36 @@ def roadmap_route(world: World, start: np.ndarray, goal: np.ndarray, climb: floa
     src = np.concatenate([a[fwd], b[bwd]])
     dst = np.concatenate([b[fwd], a[bwd]])
     w = np.concatenate([L[fwd], L[bwd]])
-    g = coo_matrix((w, (src, dst)), shape=(N, N)).tocsr()
-    dist, pred = dijkstra(g, indices=0, return_predecessors=True)
-    if not np.isfinite(dist[1]):
-        return None
-    chain = [1]
-    while chain[-1] != 0:
-        chain.append(int(pred[chain[-1]]))
-    return pts[chain[::-1]]
+    routes = []
+    used = np.zeros(N, dtype=bool)
+    for _ in range(k_routes):
+        wk = np.where(used[src] | used[dst], w * _PENALTY, w)
+        g = coo_matrix((wk, (src, dst)), shape=(N, N)).tocsr()
+        dist, pred = dijkstra(g, indices=0, return_predecessors=True)
+        if not np.isfinite(dist[1]):
+            break
+        chain = [1]
+        while chain[-1] != 0:
+            chain.append(int(pred[chain[-1]]))
+        chain = chain[::-1]
+        routes.append(pts[chain])
+        used[chain[1:-1]] = True
+    return routes
 
 
 def run_reference(scenario: Scenario, *, seed: int, budget_s: float, formation_aware: bool = False) -> dict:
-    """Roadmap rounds + polish within ``budget_s`` (the polish of the last round may overrun it).
+    """Roadmap rounds + polish within ``budget_s`` seconds of *process* time (the last round may
+    overrun it by about its own cost).
+
+    Process time, not wall time: the yardstick must not get shorter or longer with the machine's
+    load (it competes with nothing; the planners under test keep their wall-time budgets).
 
     Returns the keys of ``ompl_ref.run_ompl``: ok, length_m, length_raw_m (the roadmap route),
     first_time_s, time_s, iterations (roadmap nodes of the best round), min_clearance_m, path,
     error."""
     from .ompl_ref import _first_bad_edge, _polish_spacings
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     ac = scenario.aircraft
     buffer = scenario.planning_buffer + (scenario.formation_extent if formation_aware else 0.0)
     w = scenario.world.inflated(buffer)
@@ -160,23 +192,31 @@ def run_reference(scenario: Scenario, *, seed: int, budget_s: float, formation_a
     best = None
     first = None
     n = _N0
+    cands = []
+    # Roadmaps first (cheap, and the route class is what a bigger roadmap finds), then the polish
+    # of the shortest pruned routes of every round.
     while True:
-        route = roadmap_route(w, start, goal, ac.climb_gradient, ac.sink_gradient, n, seed)
-        if route is not None:
-            if first is None:
-                first = time.perf_counter() - t0
-            cut = greedy_prune(route, edge_ok)
-            pol = slide_along_threats(cut, edge_ok, w, spacings=_polish_spacings(cut))
-            if not _first_bad_edge(pol, edge_ok, w, ac) and (best is None or path_length(pol) < best[0]):
-                best = (path_length(pol), pol, path_length(route), n)
+        routes = roadmap_routes(w, start, goal, ac.climb_gradient, ac.sink_gradient, n, seed, _ROUTES)
+        if routes and first is None:
+            first = time.perf_counter() - t0
+        for r in routes:
+            cut = greedy_prune(r, edge_ok)
+            cands.append((path_length(cut), len(cands), cut, r, n))
         n *= 2
-        if time.perf_counter() - t0 > budget_s / 3.0:     # the next round costs about twice this one
+        if time.process_time() - c0 > _ROADMAP_SHARE * budget_s:    # the next round costs twice this one
             break
+    cands.sort(key=lambda x: x[:2])
+    for Lc, _, cut, route, nodes in cands:
+        if best is not None and (Lc > _PROMISING * best[0] or time.process_time() - c0 > budget_s):
+            break                                # polishing gains a few percent, not more
+        pol = slide_along_threats(cut, edge_ok, w, spacings=_polish_spacings(cut))
+        if not _first_bad_edge(pol, edge_ok, w, ac) and (best is None or path_length(pol) < best[0]):
+            best = (path_length(pol), pol, path_length(route), nodes)
     t_all = time.perf_counter() - t0
     if best is None:
         return dict(ok=False, length_m=math.nan, length_raw_m=math.nan, first_time_s=None,
                     time_s=t_all, iterations=None, min_clearance_m=math.nan, path=None,
-                    error=f"roadmap of {n // 2} nodes found no route within {budget_s:g} s")
+                    error=f"roadmaps up to {n // 2} nodes found no route within {budget_s:g} s")
     L, pol, raw, nodes = best
     clr = float(w.segment_clearance(pol[:-1], pol[1:]).min())
     return dict(ok=True, length_m=L, length_raw_m=raw, first_time_s=first, time_s=t_all,
