@@ -359,6 +359,17 @@ def _grow(scenario: Scenario, planner: str, s: _Setup, bias_name: str, seed: int
                     deadline=deadline, t0=t0, progress=tick, hard_deadline=hard)
     if res.path is None and first is not None:
         res.path, res.path_cost = first, path_length(first)
+    if res.path is None and planner == "hybrid":
+        # Round no footprint and no tree path: the visibility graph's slices go over the
+        # threats (saddles, tops); its flown curve, if its chords pass the planning edge test,
+        # is a feasible path for the finishing stage.
+        vg = best_track(s.w_plan.inflated(s.w_plan.buffer + VG_EXTRA_M),
+                        s.w_plan.inflated(s.w_plan.buffer + PROFILE_MARGIN_M), s.start, s.goal,
+                        ac.kappa_max, ac.climb_gradient * GRADIENT_SLACK * PROFILE_SLACK,
+                        ac.sink_gradient * GRADIENT_SLACK * PROFILE_SLACK, rounds=0)
+        if vg is not None and chords_ok([tuple(p) for p in vg.points.tolist()], s.edge_plan):
+            res.path = greedy_prune(vg.points, s.edge_plan)
+            res.path_cost = path_length(res.path)
     if res.path is None:
         raise PlanningError(f"scenario {scenario.name}: no feasible path found by {planner} within "
                             f"{s.budget_text} (buffer {s.buffer:g} m, climb gradient "
