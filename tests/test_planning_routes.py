@@ -138,7 +138,7 @@ def test_hybrid_flies_through_the_saddle_of_a_dome_wall():
 @pytest.mark.parametrize("family, seed", [("dense", 1), ("domes", 3)])
 def test_hybrid_first_path_comes_from_the_footprints(family, seed):
     p = plan_path(generate_layout(family, seed), "hybrid", seed=0, budget_s=0.3)
-    assert p.metrics["first_source"] == "footprint" and p.metrics["first_iterations"] == 0
+    assert p.metrics["first_source"] == "footprint" and p.metrics["first_iterations"] >= 1
     assert 0 < p.metrics["first_cpu_s"] <= p.metrics["time_s"]
 
 

@@ -20,8 +20,10 @@ path, smoothed curve -- so that lengths compare like for like:
 
 Our planner:
 
-* ``hybrid``   (default of ``plan`` and ``demo``) RRT* with a goal-bias policy, connect-style
-               steps and a goal-visibility test, then the finishing stage (``_finish``): route
+* ``hybrid``   (default of ``plan`` and ``demo``) first a fast feasible path round every threat's
+               footprint (``firstpath``: a 2-D visibility graph, milliseconds), then RRT* with
+               a goal-bias policy, connect-style steps and a goal-visibility test, then the
+               finishing stage (``_finish``): route
                candidates from the tree (greedy pruning + a coarse slide) and from a visibility
                graph of the threats' sections (``visgraph``), sliding waypoints along the threat
                surfaces, and the smoothing: a filleted ground track with the altitude profile
@@ -32,7 +34,12 @@ Our planner:
 Why a visibility graph in ``hybrid``: the tree's first paths go the wrong way round the threats
 (1.5-2x the best length) and which side of each threat the path takes decides the length; the
 tree found the best route in only some seeds at 1 s. The shortest ground track round the threats'
-sections is a cheap, seed-independent candidate, and the slide then does the 3-D work.
+sections is a cheap, seed-independent candidate, and the slide then does the 3-D work. The
+sections are taken at regular altitudes and at the threats' critical altitudes (``visgraph.
+critical_altitudes``: where a saddle between two threats opens, above a threat's top), so the
+3-D route classes -- over domes, through saddles, between cylinders -- are candidates too; each
+is flown with the exact altitude profile (``track``) before it competes. docs/planners.md has the
+measurements.
 
 Planning world (every planner): the scenario's buffer (plus the formation's extent when
 ``formation_aware``) plus ``PLAN_MARGIN_M``; curves are checked against buffer + ``CURVE_EPS_M``
@@ -466,8 +473,8 @@ def plan_path(scenario: Scenario, planner: str = DEFAULT_PLANNER, *, seed: int =
     # the tree's first path reports its wall time there (an upper bound of its CPU time).
     metrics.update(first_source="tree", first_cpu_s=metrics["first_time_s"])
     if first is not None and (res.first_time_s is None or first[1] <= res.first_time_s):
-        metrics.update(first_source="footprint", first_time_s=first[1], first_cpu_s=first[2],
-                       first_iterations=0)
+        # first_iterations stays the tree's (the paper's metric, of the tree's first path).
+        metrics.update(first_source="footprint", first_time_s=first[1], first_cpu_s=first[2])
     metrics["time_s"] = time.perf_counter() - t0
     if progress is not None:
         progress(1.0)
