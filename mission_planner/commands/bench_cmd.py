@@ -161,8 +161,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--formation-aware", action="store_true")
     p.add_argument("--vs-ompl", action="store_true", help="also run OMPL RRTstar, InformedRRTstar, BITstar")
     p.add_argument("--reference-s", type=float, default=None,
-                   help="also run long OMPL reference runs (this budget each, polished by sliding) "
-                        "that set the 'best known' length per scenario")
+                   help="also run reference runs (OMPL long runs of this wall budget and the roadmap "
+                        "reference of this process-time budget, each polished by sliding) that set the "
+                        "'best known' length per scenario")
     p.add_argument("--ompl-planners", default=None,
                    help="comma list of OMPL planners for --vs-ompl and the reference runs "
                         "(default: RRTstar,InformedRRTstar,BITstar and InformedRRTstar,BITstar)")
