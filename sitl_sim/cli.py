@@ -1,4 +1,5 @@
-"""``sitl-sim``: run simulated vehicles, or ``sitl-sim bench`` to measure the real-time factor."""
+"""``sitl-sim``: run simulated vehicles, ``sitl-sim bench`` to measure the real-time factor, or
+``sitl-sim fuzz`` to fuzz the receive path."""
 from __future__ import annotations
 
 import argparse
@@ -113,7 +114,7 @@ def parse_signing_keys(values: list[str], n_vehicles: int) -> dict[int, bytes | 
 def build_run_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="sitl-sim", description="Lightweight fixed-wing SITL speaking MAVLink 2 over UDP. "
                 "Vehicle i (0-based) has system id i+1 and listens on 127.0.0.1:BASE_PORT+10*i. "
-                "Run 'sitl-sim bench' for the benchmark.")
+                "Run 'sitl-sim bench' for the benchmark, 'sitl-sim fuzz' to fuzz the receive path.")
     p.add_argument("--vehicles", type=_positive(int), default=1, help="number of vehicles (default 1)")
     p.add_argument("--speedup", type=_positive(float), default=None, help="sim seconds per wall second (default 1)")
     p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT, help=f"UDP port of vehicle 1 (default {DEFAULT_BASE_PORT})")
@@ -193,6 +194,9 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] == "bench":
         from .bench import main as bench_main
         return bench_main(argv[1:])
+    if argv and argv[0] == "fuzz":
+        from .fuzz import main as fuzz_main
+        return fuzz_main(argv[1:])
     parser = build_run_parser()
     a = parser.parse_args(_attach_negative_values(argv, ("--home", "--spacing-m")))
     last = a.base_port + PORT_STRIDE * (a.vehicles - 1)

@@ -1,18 +1,14 @@
 """Hostile input to the SITL's parse and dispatch, then a health check.
 
-Inputs (one datagram each, often several frames per datagram; ``datagram``):
-* random bytes;
-* valid frames truncated at a random byte, or with random bits flipped (CRC then wrong);
-* valid-CRC MAVLink 2 frames with random field values (random payload bytes, random length:
-  MAVLink 2 trims trailing zeros) for every message the vehicle handles (its dispatch table,
-  ``Vehicle._handlers``), addressed to the vehicle (target 1/1 or 0) most of the time, so that
-  the handlers themselves run on garbage numbers (NaN, inf, huge counts, bad enums).
+The structured inputs come from ``sitl_sim.fuzz`` (one generator: random bytes, truncated or
+bit-flipped frames, valid-CRC frames with random fields for every handled message type, frames
+split across datagrams); ``sitl-sim fuzz --datagrams 1000000 --seed 1`` is the long run.
 
-Three drivers of the same generator:
+Drivers of the same generator here:
 * real time over UDP against the running simulator thread (time-bounded, seeded);
-* lock-step, one datagram at a time through the real receive path (seeded, deterministic): it
-  fails on the first handler exception, when some handled type never reached dispatch, or when
-  the vehicle no longer answers HEARTBEAT / PARAM_REQUEST_READ afterwards;
+* lock-step through the real receive path (``run_fuzz``, the CI size of the long run): no
+  handler exception, no crash, every handled type reached its handler, every split frame
+  reassembled, the vehicle answers HEARTBEAT / PARAM_REQUEST_READ / COMMAND_LONG afterwards;
 * atheris (the optional ``fuzz`` extra), coverage-guided, drawing the same structured inputs
   from its byte stream (``python tests/test_fuzz_sim.py -runs=N``).
 
@@ -20,11 +16,11 @@ A handler exception also fails any test through ``tests/conftest.py``.
 """
 from __future__ import annotations
 
+import json
 import os
 import random
 import re
 import socket
-import struct
 import subprocess
 import sys
 import time
@@ -32,7 +28,6 @@ from pathlib import Path
 
 import pytest
 from pymavlink.dialects.v20 import common as C
-from pymavlink.generator.mavcrc import x25crc
 
 if __name__ == "__main__":      # the atheris run: coverage-instrument the SITL as it is imported
     import atheris
@@ -44,64 +39,11 @@ from sitl_helpers import HOME, Link, zigzag_mission  # noqa: E402
 
 from sitl_sim import Simulator, VehicleConfig  # noqa: E402
 from sitl_sim.faults import handler_errors  # noqa: E402
+from sitl_sim.fuzz import FuzzReport, FuzzTarget, datagram, handled_classes, run_fuzz  # noqa: E402
+from sitl_sim.fuzz import main as fuzz_cli  # noqa: E402
 
 FUZZ_SECONDS = float(os.environ.get("FUZZ_SECONDS", "6"))
 SEED = int(os.environ.get("FUZZ_SEED", "20240611"))
-_TOKEN = re.compile(r"(\d*)([a-zA-Z?])")
-
-
-def handled_classes(vehicle) -> list:
-    """The pymavlink classes of every message type in the vehicle's dispatch table."""
-    by_name = {cls.msgname: cls for cls in C.mavlink_map.values()}
-    return [by_name[name] for name in sorted(vehicle._handlers)]
-
-
-def _offsets(cls) -> dict[str, tuple[int, int]]:
-    """field -> (wire offset, size) from the class's struct format (arrays are one token)."""
-    tokens = _TOKEN.findall(cls.unpacker.format.lstrip("<"))
-    out, off = {}, 0
-    for name, (count, ch) in zip(cls.ordered_fieldnames, tokens):
-        size = struct.calcsize(f"<{count}{ch}")
-        out[name] = (off, size)
-        off += size
-    return out
-
-
-def frame(cls, payload: bytes, seq: int, sysid: int = 255, compid: int = 190) -> bytes:
-    """A MAVLink 2 frame with a valid CRC around ``payload`` (no zero trimming here)."""
-    hdr = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, seq & 0xFF, sysid, compid,
-                      cls.id & 0xFFFF, cls.id >> 16)
-    crc = x25crc(hdr[1:] + payload)
-    crc.accumulate(bytes([cls.crc_extra]))
-    return hdr + payload + struct.pack("<H", crc.crc)
-
-
-def random_valid(cls, rng: random.Random, seq: int) -> bytes:
-    """A valid-CRC frame of ``cls`` with random field values, usually addressed to system 1."""
-    size = cls.unpacker.size
-    payload = bytearray(rng.getrandbits(8) for _ in range(size))
-    offs = _offsets(cls)
-    if rng.random() < 0.85:
-        for name, value in (("target_system", rng.choice((0, 1))), ("target_component", rng.choice((0, 1)))):
-            if name in offs:
-                payload[offs[name][0]] = value
-        if "mission_type" in offs and rng.random() < 0.7:
-            payload[offs["mission_type"][0]] = 0
-        if "command" in offs and rng.random() < 0.6:     # commands the vehicle knows, odd params
-            cmd = rng.choice((400, 176, 20, 21, 22, 192, 178, 300, 224, 511, 512, 410, 520, 43003,
-                              246, 17, 252))
-            struct.pack_into("<H", payload, offs["command"][0], cmd)
-    n = rng.randint(1, size) if rng.random() < 0.3 else size    # trimmed / short payloads
-    return frame(cls, bytes(payload[:n]), seq)
-
-
-def corrupt(buf: bytes, rng: random.Random) -> bytes:
-    b = bytearray(buf)
-    if rng.random() < 0.5:
-        return bytes(b[: rng.randrange(0, len(b))])              # truncated
-    for _ in range(rng.randint(1, 4)):
-        b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)      # bit flips
-    return bytes(b)
 
 
 def _drained(vehicle, quiet_s: float = 0.3, limit_s: float = 30.0) -> bool:
@@ -212,96 +154,59 @@ class ProviderRng:
     def getrandbits(self, k: int) -> int:
         return self.fdp.ConsumeIntInRange(0, (1 << k) - 1)
 
+    def randbytes(self, n: int) -> bytes:
+        return self.fdp.ConsumeBytes(n).ljust(n, b"\0")
 
-class DispatchTarget:
-    """A lock-stepped vehicle fed one datagram at a time through its real receive path
-    (socket, ``Endpoint`` parse, ``Vehicle`` dispatch), sim time stepping now and then."""
-
-    STEP_EVERY = 20                      # inputs between physics steps (timers see garbage state)
-
-    def __init__(self) -> None:
-        self.sim = Simulator([VehicleConfig(home=HOME, airborne=(150.0, 0.0))], lockstep=True, base_port=0)
-        self.vehicle = self.sim.vehicles[0]
-        self.classes = handled_classes(self.vehicle)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.addr = ("127.0.0.1", self.vehicle.port)
-        self.inputs = 0
-        self.seq = 0
-        self.accepted: dict[str, int] = {c.msgname: 0 for c in self.classes}
-
-    def feed(self, rng) -> None:
-        """One structured datagram from ``rng``: handler errors are raised here, not swallowed."""
-        self.seq += 1
-        data, kinds = datagram(rng, self.classes, self.seq)
-        ep = self.vehicle.endpoint
-        before = ep.rx_msgs
-        self.sock.sendto(data, self.addr)
-        self.sim.poll()
-        if ep.rx_msgs > before and len(kinds) == 1 and kinds[0] is not None:
-            self.accepted[kinds[0]] += 1         # a valid frame of this type reached dispatch
-        self.inputs += 1
-        if self.inputs % self.STEP_EVERY == 0:
-            self.sim.step()
-        errors = handler_errors()
-        if errors:
-            raise AssertionError(f"a handler raised on fuzz input {self.inputs} ({data.hex()}):\n{errors[0]}")
-
-    def check_health(self) -> None:
-        """A fresh client gets a HEARTBEAT and PARAM_VALUE; the vehicle kept its socket."""
-        link = Link(self.sim)
-        try:
-            link.wait("HEARTBEAT", sim_timeout=3.0)
-            link.mav.param_request_read_send(self.vehicle.sysid, 1, b"", 0)
-            assert link.wait("PARAM_VALUE", lambda m: m.param_index == 0, sim_timeout=5.0)
-        finally:
-            link.close()
-
-    def close(self) -> None:
-        self.sock.close()
-        self.sim.close()
+    def sample(self, population, k: int) -> list:
+        pool = list(population)
+        return [pool.pop(self.fdp.ConsumeIntInRange(0, len(pool) - 1)) for _ in range(k)]
 
 
-def datagram(rng, classes: list, seq: int) -> tuple[bytes, list]:
-    """1-5 pieces in one datagram: random bytes, truncated or bit-flipped frames, valid-CRC
-    frames with random fields. Returns the bytes and, per piece, the message name of a valid
-    frame (else None)."""
-    pieces, kinds = [], []
-    for _ in range(rng.choice((1, 1, 1, 2, 5))):
-        r = rng.random()
-        if r < 0.15:
-            pieces.append(bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 300))))
-            kinds.append(None)
-            continue
-        cls = rng.choice(classes)
-        f = random_valid(cls, rng, seq)
-        if r < 0.35:
-            pieces.append(corrupt(f, rng))
-            kinds.append(None)
-        else:
-            pieces.append(f)
-            kinds.append(cls.msgname)
-    return b"".join(pieces), kinds
-
-
-SEEDED_INPUTS = int(os.environ.get("FUZZ_INPUTS", "8000"))
+SEEDED_INPUTS = int(os.environ.get("FUZZ_INPUTS", "6000"))
 
 
 @pytest.mark.sitl
 def test_structured_fuzz_of_parse_and_dispatch():
-    """Seeded structured fuzz through the real receive path; every handler stays quiet, every
-    handled message type reaches dispatch, and the vehicle answers afterwards."""
-    rng = random.Random(SEED)
-    target = DispatchTarget()
-    try:
-        assert {"COMMAND_LONG", "MISSION_ITEM_INT", "PARAM_SET", "SET_POSITION_TARGET_GLOBAL_INT"} <= \
-            set(target.accepted)
-        for _ in range(SEEDED_INPUTS):
-            target.feed(rng)
-        assert min(target.accepted.values()) > 0, target.accepted     # the fuzz reached every handler
-        assert handler_errors() == []
-        target.check_health()
-    finally:
-        target.close()
+    """The CI size of ``sitl-sim fuzz``: seeded structured inputs through the real receive
+    path; every handler stays quiet, every handled message type reaches its handler, every
+    split frame is reassembled, and the vehicle answers afterwards."""
+    r = run_fuzz(SEEDED_INPUTS, SEED, health_every=SEEDED_INPUTS // 2)
+    print("\n" + r.summary())
+    assert {"COMMAND_LONG", "MISSION_ITEM_INT", "PARAM_SET", "SET_POSITION_TARGET_GLOBAL_INT"} <= set(r.handled)
+    assert r.datagrams == SEEDED_INPUTS and r.crashes == 0, r.crash
+    assert r.handler_errors == 0, r.first_handler_error
+    assert min(r.handled.values()) > 0, r.handled            # the fuzz reached every handler
+    assert r.split_frames > 50 and r.split_datagrams >= 2 * r.split_frames
+    assert r.split_bytes_skipped == 0                         # split frames came out whole
+    assert r.health_checks == 2 and r.health_failures == 0
+    assert r.rx_bad > 0 and r.rx_msgs > SEEDED_INPUTS // 2    # garbage seen, valid frames kept flowing
+    assert r.ok
+
+
+def test_fuzz_report_is_not_ok_when_something_went_wrong():
+    """The verdict can fail: each failure kind alone flips it."""
+    good = dict(seed=1, datagrams=10, health_checks=1, handled={"HEARTBEAT": 1})
+    assert FuzzReport(**good).ok
+    for bad in ({"handler_errors": 1}, {"crashes": 1}, {"health_failures": 1}, {"health_checks": 0},
+                {"handled": {"HEARTBEAT": 1, "PARAM_SET": 0}}, {"split_bytes_skipped": 3}):
+        assert not FuzzReport(**{**good, **bad}).ok, bad
+
+
+def test_fuzz_command(tmp_path, capsys):
+    """``sitl-sim fuzz``: a short run writes its JSON report; bad arguments exit 2, naming the
+    option, and write nothing."""
+    out = tmp_path / "fuzz.json"
+    assert fuzz_cli(["--datagrams", "400", "--seed", "3", "--health-every", "400", "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["ok"] and rep["datagrams"] == 400 and rep["seed"] == 3 and rep["health_checks"] == 1
+    assert "inputs/s" in capsys.readouterr().out
+    for argv, word in ((["--datagrams", "0"], "--datagrams"), (["--datagrams", "x"], "--datagrams"),
+                       (["--json", str(tmp_path / "no" / "r.json")], "--json")):
+        with pytest.raises(SystemExit) as e:
+            fuzz_cli(argv)
+        assert e.value.code == 2
+        assert word in capsys.readouterr().err
+    assert not (tmp_path / "no").exists()
 
 
 @pytest.mark.sitl
@@ -325,13 +230,18 @@ def fuzz_main() -> None:  # pragma: no cover - run by the test above, or by hand
     """Coverage-guided fuzzing (atheris) of parse + dispatch: ``python tests/test_fuzz_sim.py
     [-runs=N] [-max_total_time=S]``; a handler exception or a failed health check is a crash."""
     import atheris
-    target = DispatchTarget()
+    target = FuzzTarget()
+    report = FuzzReport(seed=0)
     every = int(os.environ.get("FUZZ_HEALTH_EVERY", "1000"))
 
     def one(data: bytes) -> None:
-        target.feed(ProviderRng(atheris.FuzzedDataProvider(data)))
+        target.feed(ProviderRng(atheris.FuzzedDataProvider(data)), report)
+        errors = handler_errors()
+        if errors:
+            raise AssertionError(f"a handler raised on fuzz input {target.inputs}:\n{errors[0]}")
         if target.inputs % every == 0:
-            target.check_health()
+            if not target.healthy():
+                raise AssertionError(f"the vehicle stopped answering after {target.inputs} inputs")
             print(f"fuzz: healthy after {target.inputs} inputs", file=sys.stderr, flush=True)
 
     atheris.Setup(sys.argv, one)
