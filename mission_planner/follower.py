@@ -274,7 +274,9 @@ class Follower:
         if not self._leader_fresh(now):
             if self.state != "holding":
                 self.state = "holding"
-                self.say(f"leader telemetry lost for {cfg.leader_timeout_s:g} s: loitering")
+                # the last position's arrival on our clock: the delay to this event is checkable
+                self.say(f"leader telemetry lost for {cfg.leader_timeout_s:g} s: loitering "
+                         f"(last leader position at t={lead.tm.last_position_clock_s:.1f})")
                 self._next_mode_try = now
             if now >= self._next_mode_try and self._hold_at is None:
                 self._next_mode_try = now + 1.0
