@@ -356,9 +356,10 @@ def run_fuzz(datagrams: int, seed: int, health_every: int = 50_000, progress=Non
     report.handler_errors = len(errs)
     report.first_handler_error = str(errs[0]).splitlines()[0] if errs else ""
     report.inputs_per_s = report.datagrams / max(report.wall_s, 1e-9)
-    report.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if len(report.rss_mb) == 1:
         report.rss_mb.append(rss_mb())
+    # ru_maxrss and /proc's current RSS count slightly differently: the peak is the larger
+    report.peak_rss_mb = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, *report.rss_mb)
     return report
 
 
