@@ -331,6 +331,8 @@ class World:
     def nearest_threat(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Index of the nearest threat, its signed distance and its outward unit normal, per point."""
         p = np.atleast_2d(np.asarray(points, dtype=float))
+        if not self.threats:            # nothing to be near: infinitely far, no direction
+            return np.zeros(len(p), dtype=int), np.full(len(p), np.inf), np.zeros_like(p)
         d = self.threat_distances(p)
         idx = d.argmin(axis=1)
         normals = np.zeros_like(p)
@@ -396,6 +398,8 @@ class World:
 def nearest_threat_is_left(world: "World", start: np.ndarray, toward: np.ndarray) -> bool:
     """Whether the threat nearest ``start`` lies left of the heading start->toward: then a
     clockwise climb circle (right turns) and aircraft lined up to the right stay away from it."""
+    if not world.threats:
+        return True
     idx, _, _ = world.nearest_threat(np.asarray(start, dtype=float))
     c = np.asarray(world.threats[int(idx[0])].center, dtype=float)
     h = np.asarray(toward, dtype=float)[:2] - np.asarray(start, dtype=float)[:2]

@@ -110,3 +110,18 @@ def test_inflation_is_exact_offset_and_nearest_threat():
     # stepping along the normal increases the distance to that threat by about the step
     step = w0.threat_distances(p + 5.0 * n)[np.arange(len(p)), idx]
     assert np.allclose(step - d, 5.0, atol=0.05)
+
+
+def test_a_world_without_threats_is_infinitely_clear(tmp_path):
+    """A scenario with no ``[[threats]]`` loads and plans (it used to fail on an empty argmin)."""
+    from mission_planner.planning import plan_path
+    from mission_planner.scenario import load_scenario
+    f = tmp_path / "empty.toml"
+    f.write_text('name = "empty"\n[world]\nsize_m = [10000, 10000, 3000]\n'
+                 'home = { lat = -35.36, lon = 149.16, alt_amsl_m = 584 }\n'
+                 '[mission]\nstart_m = [1000, 1000, 500]\ngoal_m = [9000, 9000, 500]\nplanning_buffer_m = 200\n')
+    sc = load_scenario(f)
+    idx, d, n = sc.world.nearest_threat(np.array([[5000.0, 5000.0, 500.0]]))
+    assert np.isinf(d).all() and not n.any()
+    plan = plan_path(sc, "hybrid", seed=0, iterations=50)
+    assert plan.waypoints[0] == pytest.approx(sc.start) and plan.waypoints[-1] == pytest.approx(sc.goal)
