@@ -44,7 +44,7 @@ from .errors import InputError, MissionPlannerError
 from .procs import free_udp_port_block
 from .scenario import Scenario, load_scenario, scenario_from_dict
 
-__all__ = ["KINDS", "ScenarioRef", "formation_run", "formation_result", "file_ref", "scenario_ref",
+__all__ = ["KINDS", "ScenarioRef", "formation_run", "formation_result", "bench_result", "file_ref", "scenario_ref",
            "scenario_of", "RunSpec", "Campaign", "load_campaign", "campaign_from_dict",
            "generated_scenarios", "scenario_to_toml", "execute", "compute_run", "ResultStore",
            "run_campaign", "local_executor", "dask_executor", "summarise", "format_summary",
@@ -76,7 +76,8 @@ _TIMING = [("started_unix", "float64"), ("wall_s", "float64"), ("worker", "strin
 _PLAN = [("length_m", "float64"), ("straight_line_m", "float64"), ("first_iterations", "float64"),
          ("first_time_s", "float64"), ("time_s", "float64"), ("iterations_done", "float64"),
          ("min_clearance_m", "float64"), ("max_curvature", "float64"),
-         ("min_threat_distance_m", "float64")]
+         ("min_threat_distance_m", "float64"), ("length_raw_m", "float64"),
+         ("length_pruned_m", "float64"), ("length_smooth_m", "float64"), ("kept_corners", "int64")]
 _FORMATION_MODE = ["formation_rms_m", "max_formation_error_m", "min_separation_m",
                    "shell_toggles_per_min", "turn_reversals_per_min", "threat_entries",
                    "time_in_shell_frac"]
@@ -512,13 +513,33 @@ def _plan_row(spec: RunSpec) -> dict:
     row = {"length_m": r.length_m, "straight_line_m": sc.straight_line_length(),
            "first_iterations": r.first_iterations, "first_time_s": r.first_time_s, "time_s": r.time_s,
            "iterations_done": r.iterations, "min_clearance_m": r.min_clearance_m,
-           "max_curvature": r.max_curvature,
+           "max_curvature": r.max_curvature, "length_raw_m": r.length_raw_m,
+           "length_pruned_m": r.length_pruned_m, "length_smooth_m": r.length_smooth_m,
+           "kept_corners": r.kept_corners,
            # the clearance is exact against the buffered threats; a buffer shifts a radar's or an
            # AAA's signed distance by exactly its width
            "min_threat_distance_m": r.min_clearance_m + buffer}
     if not r.ok:
         row["__failed__"] = r.error or "planning failed"
     return row
+
+
+def bench_result(row: dict):
+    """A plan row back as ``planning.bench.RunResult`` (for the benchmark's own tables and JSON);
+    a run that timed out or crashed is a failed result carrying the row's error text."""
+    from .planning.bench import RunResult
+
+    def num(k: str, default: float | None = math.nan) -> float | None:
+        v = row.get(k)
+        return default if v is None else float(v)
+
+    return RunResult(row["scenario"], row["planner"], int(row["seed"]), row["status"] == "ok",
+                     num("length_m"), num("first_iterations", None), num("first_time_s", None),
+                     num("time_s", row.get("budget_s") or math.nan), num("iterations_done", None),
+                     num("min_clearance_m"), num("max_curvature", None),
+                     "" if row["status"] == "ok" else (row.get("error") or row["status"]),
+                     num("length_raw_m"), num("length_pruned_m"), num("length_smooth_m"),
+                     None if row.get("kept_corners") is None else int(row["kept_corners"]))
 
 
 def formation_run(spec: RunSpec, record: bool = False):
@@ -750,7 +771,7 @@ def execute(spec: RunSpec) -> dict:
     if outcome in ("timeout", "crash"):
         runner.kill()
         _LOCAL.runner = None
-    elif spec.planner.startswith("ompl:"):
+    elif "ompl:" in spec.planner:                   # ompl:NAME and the bench's ref:ompl:NAME
         # OMPL seeds its RNG only before the first planner of a process: a fresh one per run
         runner.kill()
         _LOCAL.runner = None

@@ -213,13 +213,10 @@ def test_cli_bad_input(argv, code, needle, capsys, tmp_path, monkeypatch):
 
 
 def test_bench_json_contract(tmp_path, capsys):
-    from concurrent.futures import ThreadPoolExecutor
-
-    from mission_planner.planning.bench import Task, run_bench, summarise
+    from mission_planner.planning.bench import Task, run_task, summarise
 
     tasks = [Task(str(MISSIONS / "scenario1.toml"), p, s, None, 300) for p in ("rrt", "hybrid") for s in (0, 1)]
-    with ThreadPoolExecutor(1) as ex:
-        recs = summarise(run_bench(tasks, ex))
+    recs = summarise([run_task(t) for t in tasks])
     keys = {"scenario", "planner", "runs", "success_rate", "mean_length_m", "std_length_m",
             "mean_first_iterations", "mean_first_time_s", "mean_time_s", "min_clearance_m"}
     assert len(recs) == 2 and all(keys <= set(r) for r in recs)

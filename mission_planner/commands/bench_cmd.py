@@ -1,14 +1,18 @@
 """`mission-planner bench [SCENARIO ...]`: the planners' benchmark (paper Tables 1 and 4, stage by
 stage), optionally side by side with OMPL (``--vs-ompl``), with the paper's improvements switched
 off one at a time (``--ablate``), and on generated layouts with the gap to a reference
-(``--layouts dense:20,sparse:20``)."""
+(``--layouts dense:20,sparse:20``).
+
+A front-end of the campaign engine (``mission_planner.campaign``): every (scenario, planner label,
+seed) is one ``plan`` run on its process pool; the tables and JSON come from the runs' rows.
+"""
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import sys
 import tempfile
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from ..atomic import write_text_atomic
@@ -76,17 +80,34 @@ def _scenarios(args: argparse.Namespace, tmp: str) -> tuple[list[str], dict[str,
     return [str(p) for p in paths] + [str(s) for s in args.scenarios], fam
 
 
+def _specs(tasks: list, refs: dict, timeout_s: float) -> list:
+    """The benchmark's tasks as plan runs of the campaign engine (``refs``: path -> ScenarioRef)."""
+    from ..campaign import RunSpec
+
+    return [RunSpec("bench", "plan", refs[t.scenario_path], t.planner, t.seed, budget_s=t.budget_s,
+                    iterations=t.iterations, formation_aware=t.formation_aware, timeout_s=timeout_s)
+            for t in tasks]
+
+
 def _run(args: argparse.Namespace) -> int:
-    from ..planning.bench import (ProgressBar, Task, format_failures, format_gaps, format_tables, gap_records,
-                                  records_json, reference_tasks, run_bench, summarise)
+    from ..campaign import Campaign, bench_result, file_ref, local_executor, run_campaign
+    from ..planning.bench import (Task, format_failures, format_gaps, format_tables, gap_records,
+                                  records_json, reference_tasks, summarise)
 
     labels = _labels(args)
     if args.runs < 1:
         raise InputError("must be >= 1", field="--runs")
     if args.budget_s is not None and args.budget_s <= 0:
         raise InputError("must be > 0", field="--budget-s")
+    if not args.timeout_s > 0:
+        raise InputError(f"must be > 0, got {args.timeout_s}", field="--timeout-s")
+    if args.workers is not None and args.workers < 1:
+        raise InputError(f"must be >= 1, got {args.workers}", field="--workers")
+    out_dir = Path(args.out) if args.out else None
+    if out_dir is not None and out_dir.exists() and not out_dir.is_dir():
+        raise InputError("exists and is not a folder", file=str(out_dir), field="--out")
     budget = args.budget_s if (args.budget_s is not None or args.iterations is not None) else 1.0
-    with tempfile.TemporaryDirectory(prefix="bench-layouts-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="bench-") as tmp:
         scen, family_of = _scenarios(args, tmp)
         tasks = [Task(s, lab, seed, budget, args.iterations, args.formation_aware)
                  for s in scen for lab in labels for seed in range(args.runs)]
@@ -106,21 +127,25 @@ def _run(args: argparse.Namespace) -> int:
                 if x not in _known:
                     raise InputError(f"unknown OMPL planner {x!r} (known: {', '.join(_known)})",
                                      field="--ompl-planners")
-        ompl_tasks = []
         if args.vs_ompl:
-            ompl_tasks += [Task(s, f"ompl:{p}", seed, budget or 1.0, None, args.formation_aware)
-                           for s in scen for p in (ompl_sel or OMPL_PLANNERS) for seed in range(args.runs)]
+            tasks += [Task(s, f"ompl:{p}", seed, budget or 1.0, None, args.formation_aware)
+                      for s in scen for p in (ompl_sel or OMPL_PLANNERS) for seed in range(args.runs)]
         if ref_s:
-            ompl_tasks += reference_tasks(scen, ref_s, args.reference_runs, args.formation_aware,
-                                          **({"planners": ompl_sel} if ompl_sel else {}))
-        bar = ProgressBar(len(tasks) + len(ompl_tasks))
+            tasks += reference_tasks(scen, ref_s, args.reference_runs, args.formation_aware,
+                                     **({"planners": ompl_sel} if ompl_sel else {}))
+        # every task is one plan run of the campaign engine (its runner gives an OMPL run a fresh
+        # process: OMPL's RNG can only be seeded before its first planner in a process)
+        refs = {s: file_ref(Path(s)) for s in dict.fromkeys(scen)}
+        specs = _specs(tasks, refs, args.timeout_s)
         workers = args.workers or os.cpu_count() or 1
-        with ProcessPoolExecutor(max_workers=workers) as ex:
-            results = run_bench(tasks, ex, progress=bar.update)
-        if ompl_tasks:
-            # OMPL's RNG can only be seeded before its first planner in a process: one task each.
-            with ProcessPoolExecutor(max_workers=workers, max_tasks_per_child=1) as ex:
-                results += run_bench(ompl_tasks, ex, progress=bar.update)
+        ex = local_executor(workers)
+        try:
+            res = run_campaign(Campaign("bench", "<bench>", specs), out_dir or Path(tmp) / "runs", ex,
+                               progress=sys.stderr)
+        finally:
+            ex.shutdown()
+    by_id = {r["run_id"]: r for r in res.rows}
+    results = [bench_result(by_id[sp.run_id]) for sp in specs if sp.run_id in by_id]
     recs = summarise(results)
     print(f"budget {budget} s" if budget else f"{args.iterations} iterations",
           f"| runs {args.runs} | workers {workers}" + (f" | reference {ref_s:g} s x {args.reference_runs}"
@@ -174,5 +199,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--layouts-dir", default=None, help="keep the generated layout TOML files here")
     p.add_argument("--tables", action="store_true", help="with --layouts: also print Tables 1 and 4")
     p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument("--timeout-s", type=float, default=3600.0,
+                   help="wall-clock guard per run; a run past it is recorded as failed (timed out)")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="keep the runs in DIR/runs.parquet (a re-run computes only the missing runs)")
     p.add_argument("--json", default=None, help="write the records to this JSON file")
     p.set_defaults(func=_run)

@@ -3,8 +3,8 @@
 Tables are shaped like the paper's Table 1 (mean path length per scenario, reduction vs RRT* and
 vs RRT), once per stage -- raw tree path, pruned, smoothed -- so every column compares the same
 stage of every planner, and Table 4 (per planner: length, iterations and time to the first feasible path, success
-rate, minimum threat distance). Runs go through an ``Executor`` passed in (a process pool by
-default) so a cluster executor can replace it. JSON: one record per (scenario, planner) with the
+rate, minimum threat distance). ``run_task`` is one run; the campaign engine
+(``mission_planner.campaign``, a ``plan`` run) executes them on a pool or a cluster. JSON: one record per (scenario, planner) with the
 contract keys ``scenario, planner, runs, success_rate, mean_length_m, std_length_m,
 mean_first_iterations, mean_first_time_s, mean_time_s, min_clearance_m`` (plus medians and the
 per-stage means). "Best known" lengths come only from reference runs (``ref:`` labels), never from
@@ -14,15 +14,12 @@ distribution to the reference per layout class.
 from __future__ import annotations
 
 import math
-import sys
-from concurrent.futures import Executor, as_completed
 from dataclasses import asdict, dataclass
-from typing import Callable, Iterable
 
 import numpy as np
 
-__all__ = ["Task", "RunResult", "run_task", "run_bench", "summarise", "format_tables", "format_failures",
-           "ProgressBar", "reference_tasks", "split_label", "best_known", "gap_records", "format_gaps"]
+__all__ = ["Task", "RunResult", "run_task", "summarise", "format_tables", "format_failures",
+           "reference_tasks", "split_label", "best_known", "gap_records", "format_gaps"]
 
 
 @dataclass(frozen=True)
@@ -147,35 +144,6 @@ def run_task(task: Task) -> RunResult:
                      m["max_curvature"] if math.isfinite(m["max_curvature"]) else None, error,
                      m["length_raw_m"], m["length_pruned_m"], m["length_smooth_m"],
                      m["smoothing_failed_segments"])
-
-
-class ProgressBar:
-    """A one-line progress bar on stderr."""
-
-    def __init__(self, total: int, label: str = "bench", stream=sys.stderr) -> None:
-        self.total, self.label, self.stream, self.done = total, label, stream, 0
-
-    def update(self, n: int = 1) -> None:
-        self.done += n
-        width = 30
-        fill = int(width * self.done / max(self.total, 1))
-        self.stream.write(f"\r{self.label} [{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total}")
-        if self.done >= self.total:
-            self.stream.write("\n")
-        self.stream.flush()
-
-
-def run_bench(tasks: Iterable[Task], executor: Executor,
-              progress: Callable[[], None] | None = None) -> list[RunResult]:
-    """Run every task on ``executor``; results in task order."""
-    tasks = list(tasks)
-    futs = {executor.submit(run_task, t): i for i, t in enumerate(tasks)}
-    out: list[RunResult | None] = [None] * len(tasks)
-    for f in as_completed(futs):
-        out[futs[f]] = f.result()
-        if progress is not None:
-            progress()
-    return [r for r in out if r is not None]
 
 
 def _mean(v: list) -> float | None:
