@@ -893,8 +893,8 @@ class Progress:
     """done / failed / remaining and an estimate of the time left, on one stderr line."""
 
     def __init__(self, total: int, skipped: int = 0, stream: IO[str] | None = None,
-                 min_interval_s: float = 0.2) -> None:
-        self.total, self.skipped, self.stream = total, skipped, stream
+                 min_interval_s: float = 0.2, label: str = "campaign") -> None:
+        self.total, self.skipped, self.stream, self.label = total, skipped, stream, label
         self.done = self.failed = self.timeout = 0
         self.t0 = time.monotonic()
         self.last = 0.0
@@ -913,7 +913,7 @@ class Progress:
         width = 24
         fill = int(width * self.done / max(self.total, 1))
         eta_s = "--:--" if not math.isfinite(eta) else f"{int(eta) // 60:02d}:{int(eta) % 60:02d}"
-        return (f"campaign [{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total} done, "
+        return (f"{self.label} [{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total} done, "
                 f"{self.failed} failed, {self.timeout} timeout, {left} remaining"
                 + (f" ({self.skipped} already in the table)" if self.skipped else "")
                 + f", {el:.0f} s, ETA {eta_s}")
@@ -987,10 +987,11 @@ def _stop_pool(ex: Executor) -> None:
 
 def run_campaign(campaign: Campaign, out: str | Path, executor: Executor,
                  progress: IO[str] | None = sys.stderr, flush_s: float = 1.0,
-                 on_row: Callable[[dict], None] | None = None) -> CampaignResult:
+                 on_row: Callable[[dict], None] | None = None, label: str = "campaign") -> CampaignResult:
     """Run every run of ``campaign`` not yet in ``out/runs.parquet`` on ``executor``.
 
-    Rows are appended as runs finish (a part at most every ``flush_s`` seconds); SIGTERM and
+    Rows are appended as runs finish (a part at most every ``flush_s`` seconds; ``label`` names
+    the progress line: the front-ends' own name); SIGTERM and
     Ctrl-C write what has finished and re-raise ``KeyboardInterrupt``. Returns the grid's rows
     (from the table, so earlier sessions' rows included), in grid order.
     """
@@ -1000,7 +1001,7 @@ def run_campaign(campaign: Campaign, out: str | Path, executor: Executor,
     pending = [s for s in campaign.runs if s.run_id not in done]
     pending = list({s.run_id: s for s in pending}.values())
     skipped = len(campaign.runs) - len(pending)
-    bar = Progress(len(pending), skipped, progress)
+    bar = Progress(len(pending), skipped, progress, label=label)
     bar.show(force=True)
     buf: list[dict] = []
     last_flush = time.monotonic()

@@ -2,7 +2,10 @@
 external scheduler + worker on loopback), timeouts and failures, kill and resume, summary.
 
 Runs are bounded by iterations (a wall budget makes the planner's result depend on the load), so
-two executions of the same grid give the same rows apart from the timing columns.
+two executions of the same grid give the same rows apart from the timing columns. Lean on purpose:
+one 20-run grid (plan + formation on a short mission) is the local-pool reference that a Dask
+LocalCluster (one per module, its runner processes reused across tests), an external scheduler +
+worker pair and a killed-and-resumed campaign must reproduce.
 """
 from __future__ import annotations
 
@@ -12,6 +15,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import pytest
@@ -48,19 +52,46 @@ height_m = 2000
 """
 
 
+# shorter still (a 2.0-2.7 km path, a formation run flies 35-45 sim-s): the campaign grids' scenario
+MINI = """name = "{name}"
+[world]
+size_m = [1700, 1700, 2500]
+home = {{ lat = -35.363261, lon = 149.165230, alt_amsl_m = 584.0 }}
+[mission]
+start_m = [250, 250, 400]
+goal_m = [1450, 1450, 500]
+planning_buffer_m = 60
+[formation]
+offsets_m = [[120, -120, -120]]
+[[threats]]
+kind = "radar"
+name = "R1"
+center_m = [{cx}, {cy}, 0]
+radius_m = 260
+[[threats]]
+kind = "aaa"
+name = "A1"
+center_m = [1150, 1000, 0]
+radius_m = 120
+height_m = 2000
+"""
+
+
 def _scenarios(folder: Path) -> Path:
     d = folder / "scen"
-    d.mkdir()
+    d.mkdir(exist_ok=True)
     (d / "tiny_a.toml").write_text(TINY.format(name="tiny_a", cx=900, cy=1000))
-    (d / "tiny_b.toml").write_text(TINY.format(name="tiny_b", cx=1000, cy=850))
+    (d / "mini_a.toml").write_text(MINI.format(name="mini_a", cx=780, cy=820))
+    (d / "mini_b.toml").write_text(MINI.format(name="mini_b", cx=850, cy=720))
     return d
 
 
-def _campaign_file(folder: Path, seeds: int = 3, extra: str = "") -> Path:
+def _campaign_file(folder: Path, seeds: int = 5, extra: str = "", scenarios: str = "scen/mini_a.toml") -> Path:
+    """The contract grid: 2 planners x ``seeds`` x plan + formation (20 runs by default)."""
     _scenarios(folder)
     p = folder / "c.toml"
-    p.write_text(f'name = "t"\nscenarios = ["scen/*.toml"]\nplanners = ["rrt", "rrtstar"]\n'
-                 f'kinds = ["plan", "formation"]\nseeds = {seeds}\niterations = 300\ntimeout_s = 90\n{extra}')
+    p.write_text(f'name = "t"\nscenarios = ["{scenarios}"]\nplanners = ["rrt", "rrtstar"]\n'
+                 f'kinds = ["plan", "formation"]\nseeds = {seeds}\niterations = 200\ntimeout_s = 300\n{extra}')
     return p
 
 
@@ -81,18 +112,19 @@ def _assert_same(a: list[dict], b: list[dict]) -> None:
 
 # ---------------------------------------------------------------------------- parsing (fast)
 def test_grid_expansion_and_identity(tmp_path: Path) -> None:
-    c = load_campaign(_campaign_file(tmp_path, seeds=3, extra='followers = [1, 2]\nlaws = ["paper", "smooth"]\n'))
+    c = load_campaign(_campaign_file(tmp_path, seeds=3, scenarios="scen/mini_*.toml",
+                                     extra='followers = [1, 2]\nlaws = ["paper", "smooth"]\n'))
     plan = [r for r in c.runs if r.kind == "plan"]
     form = [r for r in c.runs if r.kind == "formation"]
     assert len(plan) == 2 * 2 * 3 and len(form) == 2 * 2 * 3 * 2 * 2
     assert len({r.run_id for r in c.runs}) == len(c.runs)
     # identity: stable across parses, independent of the timeout and the campaign's name
-    again = campaign_from_dict({"name": "other", "scenarios": [str(tmp_path / "scen" / "tiny_a.toml")],
-                                "planners": ["rrt"], "kinds": ["plan"], "seeds": [0], "iterations": 300,
+    again = campaign_from_dict({"name": "other", "scenarios": [str(tmp_path / "scen" / "mini_a.toml")],
+                                "planners": ["rrt"], "kinds": ["plan"], "seeds": [0], "iterations": 200,
                                 "timeout_s": 5})
     assert again.runs[0].run_id in {r.run_id for r in plan}
     # the scenario's content is part of the identity
-    (tmp_path / "scen" / "tiny_a.toml").write_text(TINY.format(name="tiny_a", cx=950, cy=1000))
+    (tmp_path / "scen" / "mini_a.toml").write_text(MINI.format(name="mini_a", cx=790, cy=820))
     changed = load_campaign(tmp_path / "c.toml")
     assert len({r.run_id for r in changed.runs} & {r.run_id for r in c.runs}) == len(c.runs) // 2
 
@@ -138,74 +170,81 @@ def test_generated_layouts_are_seeded_and_valid(tmp_path: Path) -> None:
 # ---------------------------------------------------------------------------- runs
 def test_failure_and_timeout_are_recorded_and_the_campaign_goes_on(tmp_path: Path) -> None:
     _scenarios(tmp_path)
-    c = campaign_from_dict({"name": "f", "scenarios": ["scen/tiny_a.toml"], "planners": ["rrtstar"],
-                            "kinds": ["plan", "formation"], "seeds": [0], "iterations": 5,
-                            "timeout_s": 60}, base=tmp_path)
-    plan, form = c.runs
-    row = execute(plan)                           # 5 iterations: no path
+
+    def one(**kw) -> dict:
+        return campaign_from_dict({"name": "f", "scenarios": ["scen/mini_a.toml"], "seeds": [0],
+                                   "timeout_s": 60, **kw}, base=tmp_path).runs[0]
+
+    ok = execute(one(planners=["rrt"], kinds=["plan"], iterations=200))
+    assert ok["status"] == "ok" and ok["error"] == "" and ok["length_m"] > ok["straight_line_m"]
+    assert ok["min_threat_distance_m"] >= 60.0            # the buffer holds
+    assert ok["length_raw_m"] > 0 and ok["length_smooth_m"] > 0            # the bench's stages too
+    plan = one(planners=["rrtstar"], kinds=["plan"], iterations=5)
+    row = execute(plan)                                   # 5 iterations: no path
     assert row["status"] == "failed" and "no feasible path" in row["error"]
     assert row["run_id"] == plan.run_id and row["seed"] == 0 and row["kind"] == "plan"
-    slow = campaign_from_dict({"name": "f", "scenarios": ["scen/tiny_a.toml"], "planners": ["rrtstar"],
-                               "kinds": ["formation"], "seeds": [0], "iterations": 300,
-                               "timeout_s": 0.05}, base=tmp_path).runs[0]
-    t0 = time.monotonic()
-    row = execute(slow)
+    t0 = time.monotonic()                                 # the runner is warm: only the timeout counts
+    row = execute(one(planners=["rrtstar"], kinds=["formation"], iterations=200, timeout_s=0.05))
     assert row["status"] == "timeout" and "timeout" in row["error"]
     assert time.monotonic() - t0 < 10.0
-    ok = execute(campaign_from_dict({"name": "f", "scenarios": ["scen/tiny_a.toml"], "planners": ["rrt"],
-                                     "kinds": ["plan"], "seeds": [0], "iterations": 300}, base=tmp_path).runs[0])
-    assert ok["status"] == "ok" and ok["error"] == "" and ok["length_m"] > ok["straight_line_m"]
-    assert ok["min_threat_distance_m"] >= 80.0            # the buffer holds
 
 
 @pytest.fixture(scope="module")
 def local_run(tmp_path_factory) -> tuple[Path, list[dict]]:
+    """The reference: the contract grid on the local process pool."""
     folder = tmp_path_factory.mktemp("campaign")
     f = _campaign_file(folder)
-    out = folder / "local"
     ex = local_executor(2)
     try:
-        res = run_campaign(load_campaign(f), out, ex, progress=None)
+        res = run_campaign(load_campaign(f), folder / "local", ex, progress=None)
     finally:
         ex.shutdown()
     return f, res.rows
 
 
+@pytest.fixture(scope="module")
+def dask_cluster():
+    """One in-process LocalCluster (two worker threads) for the module: its start-up and its
+    threads' runner processes are paid once. Yields ``(executor, client)``."""
+    distributed = pytest.importorskip("distributed")
+    from mission_planner.campaign import dask_executor
+
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  dashboard_address=None) as cluster:
+        ex, client = dask_executor(cluster.scheduler_address)
+        try:
+            yield ex, client
+        finally:
+            client.close()
+
+
 @pytest.mark.slow
-def test_local_pool_campaign_table_and_summary(local_run, tmp_path: Path) -> None:
+def test_local_pool_campaign_table_and_summary(local_run) -> None:
     f, rows = local_run
     c = load_campaign(f)
-    assert len(rows) == len(c.runs) == 24
+    assert len(rows) == len(c.runs) == 20
     assert {r["kind"] for r in rows} == {"plan", "formation"}
     assert [r["run_id"] for r in rows] == [s.run_id for s in c.runs]
     ok = [r for r in rows if r["status"] == "ok"]
-    assert len(ok) >= 18
+    assert len(ok) >= 16
     for r in ok:
         assert r["length_m"] >= r["straight_line_m"] and r["wall_s"] > 0
         if r["kind"] == "formation":
             assert r["formation_rms_m"] is not None and r["off_min_threat_distance_m"] is not None
     s = summarise(rows, "t")
     g = next(g for g in s["groups"] if g["kind"] == "formation" and g["planner"] == "rrt"
-             and g["scenario_set"] == "tiny_a")
-    v = [r["min_threat_distance_m"] for r in ok if r["kind"] == "formation" and r["planner"] == "rrt"
-         and r["scenario"] == "tiny_a"]
+             and g["scenario_set"] == "mini_a")
+    v = [r["min_threat_distance_m"] for r in ok if r["kind"] == "formation" and r["planner"] == "rrt"]
     assert g["metrics"]["min_threat_distance_m"]["mean"] == pytest.approx(np.mean(v))
     assert g["metrics"]["min_threat_distance_m"]["p50"] == pytest.approx(np.median(v))
 
 
 @pytest.mark.slow
-def test_dask_local_cluster_gives_the_local_pool_rows(local_run, tmp_path: Path) -> None:
-    distributed = pytest.importorskip("distributed")
-    from mission_planner.campaign import dask_executor
-
+def test_dask_local_cluster_gives_the_local_pool_rows(local_run, dask_cluster, tmp_path: Path) -> None:
     f, rows = local_run
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
-                                  dashboard_address=None) as cluster:
-        ex, client = dask_executor(cluster.scheduler_address)
-        try:
-            res = run_campaign(load_campaign(f), tmp_path / "dask", ex, progress=None)
-        finally:
-            client.close()
+    ex, _ = dask_cluster
+    res = run_campaign(load_campaign(f), tmp_path / "dask", ex, progress=None)
+    assert res.executed == 20 and {r["worker"] for r in res.rows} != {r["worker"] for r in rows}
     _assert_same(rows, res.rows)
 
 
@@ -220,9 +259,9 @@ def test_external_dask_scheduler_and_worker_give_the_local_pool_rows(local_run, 
             [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0",
              "--no-dashboard", "--scheduler-file", str(sched_file)],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 120
         while not sched_file.exists() and time.monotonic() < deadline:
-            time.sleep(0.2)
+            time.sleep(0.1)
         address = json.loads(sched_file.read_text())["address"]
         assert address.startswith("tcp://127.0.0.1:")
         procs.append(subprocess.Popen(
@@ -232,9 +271,9 @@ def test_external_dask_scheduler_and_worker_give_the_local_pool_rows(local_run, 
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         out = tmp_path / "ext"
         r = subprocess.run([sys.executable, "-m", "mission_planner.cli", "campaign", str(f), "--out", str(out),
-                            "--scheduler", address], capture_output=True, text=True, timeout=300)
+                            "--scheduler", address], capture_output=True, text=True, timeout=280)
         assert r.returncode == 0, r.stderr
-        assert "campaign t: 24 runs" in r.stdout and (out / "summary.json").exists()
+        assert "campaign t: 20 runs" in r.stdout and (out / "summary.json").exists()
         assert (out / "length_gap.png").stat().st_size > 0 and (out / "min_threat_distance.png").exists()
     finally:
         for p in reversed(procs):
@@ -246,72 +285,121 @@ def test_external_dask_scheduler_and_worker_give_the_local_pool_rows(local_run, 
                 p.kill()
                 p.wait()
     ext = ResultStore(out).read()
-    assert len(ext) == 24 and len(ResultStore(out).parts()) == 1
-    assert any(r["worker"] != rows[0]["worker"] for r in ext)
+    assert len(ext) == 20 and len(ResultStore(out).parts()) == 1
+    assert not {r["worker"] for r in ext} & {r["worker"] for r in rows}
     _assert_same(rows, ext)
 
 
-def _descendants(pid: int) -> list[int]:
-    psutil = pytest.importorskip("psutil")
-    try:
-        return [c.pid for c in psutil.Process(pid).children(recursive=True)]
-    except psutil.NoSuchProcess:
-        return []
+def _alive(pids: list[int]) -> list[int]:
+    import psutil
+
+    out = []
+    for k in pids:
+        try:
+            if psutil.Process(k).status() != psutil.STATUS_ZOMBIE:
+                out.append(k)
+        except psutil.NoSuchProcess:
+            pass
+    return out
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
-def test_killed_campaign_resumes_with_only_the_missing_runs(tmp_path: Path, sig: int) -> None:
+def _kill_when(f: Path, out: Path, log: Path, sig: int, ready: Callable[[], bool]) -> None:
+    """Run the campaign CLI (one local worker), send ``sig`` once ``ready()``; check that what it
+    started dies with it (pool worker, runner) and, for SIGTERM, that it said so and exited 130."""
     psutil = pytest.importorskip("psutil")
-    f = _campaign_file(tmp_path, seeds=2)
-    out = tmp_path / "out"
-    store = ResultStore(out)
-    err = open(tmp_path / "stderr.txt", "w")
+    err = open(log, "w")
     p = subprocess.Popen([sys.executable, "-m", "mission_planner.cli", "campaign", str(f), "--out", str(out),
                           "--workers", "1"], stdout=subprocess.DEVNULL, stderr=err)
     kids: list[int] = []
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and len(store.done_ids()) < 3:
-            kids = _descendants(p.pid) or kids
-            time.sleep(0.1)
-        kids = _descendants(p.pid) or kids
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and not ready():
+            kids = [c.pid for c in psutil.Process(p.pid).children(recursive=True)] or kids
+            time.sleep(0.05)
+        kids = [c.pid for c in psutil.Process(p.pid).children(recursive=True)] or kids
         assert p.poll() is None, "the campaign ended before it was killed"
         p.send_signal(sig)
-        p.wait(timeout=30)
+        p.wait(timeout=60)
     finally:
         if p.poll() is None:
             p.kill()
             p.wait()
         err.close()
     if sig == signal.SIGTERM:                        # written what it had, said so, exit 130
-        assert p.returncode == 130, (tmp_path / "stderr.txt").read_text()[-2000:]
-        assert "interrupted" in (tmp_path / "stderr.txt").read_text()
-    # nothing it started outlives it (pool worker, runner)
-    deadline = time.monotonic() + 15
-    while time.monotonic() < deadline and any(psutil.pid_exists(k) and psutil.Process(k).status() != "zombie"
-                                              for k in kids):
-        time.sleep(0.2)
-    assert kids and not [k for k in kids if psutil.pid_exists(k) and psutil.Process(k).status() != "zombie"]
-    landed = {r["run_id"]: r for r in store.read()}
+        assert p.returncode == 130, log.read_text()[-2000:]
+        assert "interrupted" in log.read_text()
+    deadline = time.monotonic() + 30                 # nothing it started outlives it
+    while time.monotonic() < deadline and _alive(kids):
+        time.sleep(0.1)
+    assert kids and not _alive(kids)
+
+
+@pytest.mark.slow
+def test_killed_campaign_resumes_with_only_the_missing_runs(local_run, dask_cluster, tmp_path: Path) -> None:
+    """SIGTERM mid-way, a re-run SIGKILLed mid-way, a third run completes: each computes only the
+    runs not in the table, never one twice, and the result is the local pool's."""
+    import pyarrow.parquet as pq
+
+    f, reference = local_run
+    out = tmp_path / "out"
+    store = ResultStore(out)
     c = load_campaign(f)
-    assert 3 <= len(landed) < len(c.runs)
+
+    def ids_in_parts() -> list[str]:
+        return [i for p in store.parts() for i in pq.read_table(p, columns=["run_id"]).column("run_id").to_pylist()]
+
+    _kill_when(f, out, tmp_path / "term.txt", signal.SIGTERM, lambda: len(store.done_ids()) >= 3)
+    first = {r["run_id"]: r for r in store.read()}
+    assert 3 <= len(first) < len(c.runs)
+    _kill_when(f, out, tmp_path / "kill.txt", signal.SIGKILL, lambda: len(store.done_ids()) > len(first))
+    second = {r["run_id"]: r for r in store.read()}
+    assert len(first) < len(second) < len(c.runs)
     assert not list(store.dir.glob(".*"))            # no half-written part left behind
+    ids = ids_in_parts()
+    assert len(ids) == len(set(ids))                 # the re-run recomputed none of the first's runs
+    assert all(second[k]["started_unix"] == r["started_unix"] for k, r in first.items())
     assert main(["campaign", str(f), "--out", str(out), "--summary-only"]) == 0   # runs nothing
-    assert json.loads((out / "summary.json").read_text())["runs"] == len(landed)
-    assert {r["run_id"] for r in store.read()} == set(landed)
+    assert json.loads((out / "summary.json").read_text())["runs"] == len(second)
+    assert set(ids_in_parts()) == set(second)
     executed: list[str] = []
-    ex = local_executor(2)
-    try:
-        res = run_campaign(c, out, ex, progress=None, on_row=lambda r: executed.append(r["run_id"]))
-    finally:
-        ex.shutdown()
-    assert res.skipped == len(landed) and res.executed == len(c.runs) - len(landed)
-    assert sorted(executed) == sorted(s.run_id for s in c.runs if s.run_id not in landed)
+    ex, _ = dask_cluster
+    res = run_campaign(c, out, ex, progress=None, on_row=lambda r: executed.append(r["run_id"]))
+    assert res.skipped == len(second) and res.executed == len(c.runs) - len(second)
+    assert sorted(executed) == sorted(s.run_id for s in c.runs if s.run_id not in second)
     after = {r["run_id"]: r for r in store.read()}
     assert len(after) == len(c.runs)
-    for rid, r in landed.items():                    # never recomputed
+    for rid, r in second.items():                    # never recomputed
         assert after[rid]["started_unix"] == r["started_unix"]
+    _assert_same(reference, res.rows)                # three sessions, two executors: the same rows
+
+
+@pytest.mark.slow
+def test_bench_is_a_front_end_of_the_engine(tmp_path: Path, capsys) -> None:
+    """`bench --out DIR`: its runs are plan rows of the table, its JSON the bench's own numbers,
+    and a re-run computes nothing."""
+    from dataclasses import asdict
+
+    from mission_planner.planning.bench import Task, run_task
+
+    _scenarios(tmp_path)
+    sc = str(tmp_path / "scen" / "mini_a.toml")
+    out, js = tmp_path / "bench", tmp_path / "b.json"
+    argv = ["bench", sc, "--runs", "2", "--iterations", "200", "--planners", "rrt,rrtstar", "--workers", "1",
+            "--out", str(out), "--json", str(js)]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "Table 4" in text and "mini_a" in text
+    rows = ResultStore(out).read()
+    assert len(rows) == 4 and {(r["kind"], r["campaign"]) for r in rows} == {("plan", "bench")}
+    doc = json.loads(js.read_text())
+    timing = {"first_time_s", "time_s"}
+    direct = [asdict(run_task(Task(sc, p, s, None, 200))) for p in ("rrt", "rrtstar") for s in (0, 1)]
+    assert [{k: v for k, v in r.items() if k not in timing} for r in doc["runs"]] == \
+        [{k: v for k, v in r.items() if k not in timing} for r in direct]
+    assert [r["runs"] for r in doc["records"]] == [2, 2]
+    parts = ResultStore(out).parts()
+    assert main(argv) == 0                           # everything in the table: nothing computed
+    assert ResultStore(out).parts() == parts and json.loads(js.read_text())["runs"] == doc["runs"]
 
 
 @pytest.mark.slow

@@ -141,7 +141,7 @@ def _run(args: argparse.Namespace) -> int:
         ex = local_executor(workers)
         try:
             res = run_campaign(Campaign("bench", "<bench>", specs), out_dir or Path(tmp) / "runs", ex,
-                               progress=sys.stderr)
+                               progress=sys.stderr, label="bench")
         finally:
             ex.shutdown()
     by_id = {r["run_id"]: r for r in res.rows}

@@ -131,7 +131,7 @@ def _run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="formation-") as tmp:
         try:
             res = run_campaign(Campaign("formation", "<formation>", specs), args.out or tmp, ex,
-                               progress=sys.stderr)
+                               progress=sys.stderr, label="formation")
         finally:
             ex.shutdown()
     records, failed = [], 0
