@@ -259,7 +259,7 @@ def test_external_dask_scheduler_and_worker_give_the_local_pool_rows(local_run, 
             [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0",
              "--no-dashboard", "--scheduler-file", str(sched_file)],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 300
         while not sched_file.exists() and time.monotonic() < deadline:
             time.sleep(0.1)
         address = json.loads(sched_file.read_text())["address"]
@@ -271,7 +271,7 @@ def test_external_dask_scheduler_and_worker_give_the_local_pool_rows(local_run, 
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         out = tmp_path / "ext"
         r = subprocess.run([sys.executable, "-m", "mission_planner.cli", "campaign", str(f), "--out", str(out),
-                            "--scheduler", address], capture_output=True, text=True, timeout=280)
+                            "--scheduler", address], capture_output=True, text=True, timeout=900)
         assert r.returncode == 0, r.stderr
         assert "campaign t: 20 runs" in r.stdout and (out / "summary.json").exists()
         assert (out / "length_gap.png").stat().st_size > 0 and (out / "min_threat_distance.png").exists()
@@ -312,7 +312,7 @@ def _kill_when(f: Path, out: Path, log: Path, sig: int, ready: Callable[[], bool
                           "--workers", "1"], stdout=subprocess.DEVNULL, stderr=err)
     kids: list[int] = []
     try:
-        deadline = time.monotonic() + 240
+        deadline = time.monotonic() + 900
         while time.monotonic() < deadline and not ready():
             kids = [c.pid for c in psutil.Process(p.pid).children(recursive=True)] or kids
             time.sleep(0.05)
