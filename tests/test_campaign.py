@@ -266,7 +266,7 @@ def test_external_dask_scheduler_and_worker_give_the_local_pool_rows(local_run, 
         assert address.startswith("tcp://127.0.0.1:")
         procs.append(subprocess.Popen(
             [sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "2",
-             "--nworkers", "1", "--no-dashboard", "--host", "127.0.0.1",
+             "--no-nanny", "--no-dashboard", "--host", "127.0.0.1",
              "--local-directory", str(tmp_path / "worker")],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         out = tmp_path / "ext"
@@ -276,14 +276,9 @@ def test_external_dask_scheduler_and_worker_give_the_local_pool_rows(local_run, 
         assert "campaign t: 20 runs" in r.stdout and (out / "summary.json").exists()
         assert (out / "length_gap.png").stat().st_size > 0 and (out / "min_threat_distance.png").exists()
     finally:
-        for p in reversed(procs):
-            p.terminate()
-        for p in reversed(procs):
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        for p in reversed(procs):        # no graceful shutdown to wait for: the results are in
+            p.kill()                     # the table, the worker's runners die with its threads
+            p.wait()
     ext = ResultStore(out).read()
     assert len(ext) == 20 and len(ResultStore(out).parts()) == 1
     assert not {r["worker"] for r in ext} & {r["worker"] for r in rows}
