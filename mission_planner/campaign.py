@@ -57,8 +57,8 @@ DEFAULT_TIMEOUT_S = 120.0
 #: Columns that measure wall time or where a run ran: they differ between two runs of the same
 #: parameters; every other column is a deterministic function of them when the planner is
 #: bounded by ``iterations`` only.
-TIMING_COLUMNS = ("started_unix", "wall_s", "worker", "time_s", "first_time_s", "demo_wall_time_s",
-                  "sim_per_wall")
+TIMING_COLUMNS = ("started_unix", "wall_s", "worker", "time_s", "first_time_s", "first_cpu_s",
+                  "demo_wall_time_s", "sim_per_wall")
 
 # ---------------------------------------------------------------------------- table schema
 #: (column, arrow type name): parameters, outcome, timing, then every metric of every kind.
@@ -77,7 +77,8 @@ _PLAN = [("length_m", "float64"), ("straight_line_m", "float64"), ("first_iterat
          ("first_time_s", "float64"), ("time_s", "float64"), ("iterations_done", "float64"),
          ("min_clearance_m", "float64"), ("max_curvature", "float64"),
          ("min_threat_distance_m", "float64"), ("length_raw_m", "float64"),
-         ("length_pruned_m", "float64"), ("length_smooth_m", "float64"), ("kept_corners", "int64")]
+         ("length_pruned_m", "float64"), ("length_smooth_m", "float64"), ("kept_corners", "int64"),
+         ("first_cpu_s", "float64")]
 _FORMATION_MODE = ["formation_rms_m", "max_formation_error_m", "min_separation_m",
                    "shell_toggles_per_min", "turn_reversals_per_min", "threat_entries",
                    "time_in_shell_frac"]
@@ -515,7 +516,7 @@ def _plan_row(spec: RunSpec) -> dict:
            "iterations_done": r.iterations, "min_clearance_m": r.min_clearance_m,
            "max_curvature": r.max_curvature, "length_raw_m": r.length_raw_m,
            "length_pruned_m": r.length_pruned_m, "length_smooth_m": r.length_smooth_m,
-           "kept_corners": r.kept_corners,
+           "kept_corners": r.kept_corners, "first_cpu_s": getattr(r, "first_cpu_s", None),
            # the clearance is exact against the buffered threats; a buffer shifts a radar's or an
            # AAA's signed distance by exactly its width
            "min_threat_distance_m": r.min_clearance_m + buffer}
@@ -527,19 +528,23 @@ def _plan_row(spec: RunSpec) -> dict:
 def bench_result(row: dict):
     """A plan row back as ``planning.bench.RunResult`` (for the benchmark's own tables and JSON);
     a run that timed out or crashed is a failed result carrying the row's error text."""
+    from dataclasses import fields
+
     from .planning.bench import RunResult
 
     def num(k: str, default: float | None = math.nan) -> float | None:
         v = row.get(k)
         return default if v is None else float(v)
 
+    # the record's optional fields the table has a column for
+    extra = {f.name: num(f.name, None) for f in fields(RunResult) if f.name in ("first_cpu_s",)}
     return RunResult(row["scenario"], row["planner"], int(row["seed"]), row["status"] == "ok",
                      num("length_m"), num("first_iterations", None), num("first_time_s", None),
                      num("time_s", row.get("budget_s") or math.nan), num("iterations_done", None),
                      num("min_clearance_m"), num("max_curvature", None),
                      "" if row["status"] == "ok" else (row.get("error") or row["status"]),
                      num("length_raw_m"), num("length_pruned_m"), num("length_smooth_m"),
-                     None if row.get("kept_corners") is None else int(row["kept_corners"]))
+                     None if row.get("kept_corners") is None else int(row["kept_corners"]), **extra)
 
 
 def formation_run(spec: RunSpec, record: bool = False):

@@ -387,7 +387,7 @@ def test_bench_is_a_front_end_of_the_engine(tmp_path: Path, capsys) -> None:
     rows = ResultStore(out).read()
     assert len(rows) == 4 and {(r["kind"], r["campaign"]) for r in rows} == {("plan", "bench")}
     doc = json.loads(js.read_text())
-    timing = {"first_time_s", "time_s"}
+    timing = {"first_time_s", "time_s", "first_cpu_s"}
     direct = [asdict(run_task(Task(sc, p, s, None, 200))) for p in ("rrt", "rrtstar") for s in (0, 1)]
     assert [{k: v for k, v in r.items() if k not in timing} for r in doc["runs"]] == \
         [{k: v for k, v in r.items() if k not in timing} for r in direct]
