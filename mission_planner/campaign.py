@@ -44,7 +44,7 @@ from .errors import InputError, MissionPlannerError
 from .procs import free_udp_port_block
 from .scenario import Scenario, load_scenario, scenario_from_dict
 
-__all__ = ["KINDS", "ScenarioRef", "formation_run", "formation_result", "file_ref", "scenario_ref",
+__all__ = ["KINDS", "ScenarioRef", "formation_run", "formation_result", "bench_result", "file_ref", "scenario_ref",
            "scenario_of", "RunSpec", "Campaign", "load_campaign", "campaign_from_dict",
            "generated_scenarios", "scenario_to_toml", "execute", "compute_run", "ResultStore",
            "run_campaign", "local_executor", "dask_executor", "summarise", "format_summary",
@@ -57,8 +57,8 @@ DEFAULT_TIMEOUT_S = 120.0
 #: Columns that measure wall time or where a run ran: they differ between two runs of the same
 #: parameters; every other column is a deterministic function of them when the planner is
 #: bounded by ``iterations`` only.
-TIMING_COLUMNS = ("started_unix", "wall_s", "worker", "time_s", "first_time_s", "demo_wall_time_s",
-                  "sim_per_wall")
+TIMING_COLUMNS = ("started_unix", "wall_s", "worker", "time_s", "first_time_s", "first_cpu_s",
+                  "demo_wall_time_s", "sim_per_wall")
 
 # ---------------------------------------------------------------------------- table schema
 #: (column, arrow type name): parameters, outcome, timing, then every metric of every kind.
@@ -76,7 +76,9 @@ _TIMING = [("started_unix", "float64"), ("wall_s", "float64"), ("worker", "strin
 _PLAN = [("length_m", "float64"), ("straight_line_m", "float64"), ("first_iterations", "float64"),
          ("first_time_s", "float64"), ("time_s", "float64"), ("iterations_done", "float64"),
          ("min_clearance_m", "float64"), ("max_curvature", "float64"),
-         ("min_threat_distance_m", "float64")]
+         ("min_threat_distance_m", "float64"), ("length_raw_m", "float64"),
+         ("length_pruned_m", "float64"), ("length_smooth_m", "float64"), ("kept_corners", "int64"),
+         ("first_cpu_s", "float64")]
 _FORMATION_MODE = ["formation_rms_m", "max_formation_error_m", "min_separation_m",
                    "shell_toggles_per_min", "turn_reversals_per_min", "threat_entries",
                    "time_in_shell_frac"]
@@ -512,13 +514,37 @@ def _plan_row(spec: RunSpec) -> dict:
     row = {"length_m": r.length_m, "straight_line_m": sc.straight_line_length(),
            "first_iterations": r.first_iterations, "first_time_s": r.first_time_s, "time_s": r.time_s,
            "iterations_done": r.iterations, "min_clearance_m": r.min_clearance_m,
-           "max_curvature": r.max_curvature,
+           "max_curvature": r.max_curvature, "length_raw_m": r.length_raw_m,
+           "length_pruned_m": r.length_pruned_m, "length_smooth_m": r.length_smooth_m,
+           "kept_corners": r.kept_corners, "first_cpu_s": getattr(r, "first_cpu_s", None),
            # the clearance is exact against the buffered threats; a buffer shifts a radar's or an
            # AAA's signed distance by exactly its width
            "min_threat_distance_m": r.min_clearance_m + buffer}
     if not r.ok:
         row["__failed__"] = r.error or "planning failed"
     return row
+
+
+def bench_result(row: dict):
+    """A plan row back as ``planning.bench.RunResult`` (for the benchmark's own tables and JSON);
+    a run that timed out or crashed is a failed result carrying the row's error text."""
+    from dataclasses import fields
+
+    from .planning.bench import RunResult
+
+    def num(k: str, default: float | None = math.nan) -> float | None:
+        v = row.get(k)
+        return default if v is None else float(v)
+
+    # the record's optional fields the table has a column for
+    extra = {f.name: num(f.name, None) for f in fields(RunResult) if f.name in ("first_cpu_s",)}
+    return RunResult(row["scenario"], row["planner"], int(row["seed"]), row["status"] == "ok",
+                     num("length_m"), num("first_iterations", None), num("first_time_s", None),
+                     num("time_s", row.get("budget_s") or math.nan), num("iterations_done", None),
+                     num("min_clearance_m"), num("max_curvature", None),
+                     "" if row["status"] == "ok" else (row.get("error") or row["status"]),
+                     num("length_raw_m"), num("length_pruned_m"), num("length_smooth_m"),
+                     None if row.get("kept_corners") is None else int(row["kept_corners"]), **extra)
 
 
 def formation_run(spec: RunSpec, record: bool = False):
@@ -750,7 +776,7 @@ def execute(spec: RunSpec) -> dict:
     if outcome in ("timeout", "crash"):
         runner.kill()
         _LOCAL.runner = None
-    elif spec.planner.startswith("ompl:"):
+    elif "ompl:" in spec.planner:                   # ompl:NAME and the bench's ref:ompl:NAME
         # OMPL seeds its RNG only before the first planner of a process: a fresh one per run
         runner.kill()
         _LOCAL.runner = None
@@ -872,8 +898,8 @@ class Progress:
     """done / failed / remaining and an estimate of the time left, on one stderr line."""
 
     def __init__(self, total: int, skipped: int = 0, stream: IO[str] | None = None,
-                 min_interval_s: float = 0.2) -> None:
-        self.total, self.skipped, self.stream = total, skipped, stream
+                 min_interval_s: float = 0.2, label: str = "campaign") -> None:
+        self.total, self.skipped, self.stream, self.label = total, skipped, stream, label
         self.done = self.failed = self.timeout = 0
         self.t0 = time.monotonic()
         self.last = 0.0
@@ -892,7 +918,7 @@ class Progress:
         width = 24
         fill = int(width * self.done / max(self.total, 1))
         eta_s = "--:--" if not math.isfinite(eta) else f"{int(eta) // 60:02d}:{int(eta) % 60:02d}"
-        return (f"campaign [{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total} done, "
+        return (f"{self.label} [{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total} done, "
                 f"{self.failed} failed, {self.timeout} timeout, {left} remaining"
                 + (f" ({self.skipped} already in the table)" if self.skipped else "")
                 + f", {el:.0f} s, ETA {eta_s}")
@@ -966,10 +992,11 @@ def _stop_pool(ex: Executor) -> None:
 
 def run_campaign(campaign: Campaign, out: str | Path, executor: Executor,
                  progress: IO[str] | None = sys.stderr, flush_s: float = 1.0,
-                 on_row: Callable[[dict], None] | None = None) -> CampaignResult:
+                 on_row: Callable[[dict], None] | None = None, label: str = "campaign") -> CampaignResult:
     """Run every run of ``campaign`` not yet in ``out/runs.parquet`` on ``executor``.
 
-    Rows are appended as runs finish (a part at most every ``flush_s`` seconds); SIGTERM and
+    Rows are appended as runs finish (a part at most every ``flush_s`` seconds; ``label`` names
+    the progress line: the front-ends' own name); SIGTERM and
     Ctrl-C write what has finished and re-raise ``KeyboardInterrupt``. Returns the grid's rows
     (from the table, so earlier sessions' rows included), in grid order.
     """
@@ -979,7 +1006,7 @@ def run_campaign(campaign: Campaign, out: str | Path, executor: Executor,
     pending = [s for s in campaign.runs if s.run_id not in done]
     pending = list({s.run_id: s for s in pending}.values())
     skipped = len(campaign.runs) - len(pending)
-    bar = Progress(len(pending), skipped, progress)
+    bar = Progress(len(pending), skipped, progress, label=label)
     bar.show(force=True)
     buf: list[dict] = []
     last_flush = time.monotonic()
