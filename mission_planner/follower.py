@@ -57,6 +57,7 @@ __all__ = ["FollowerConfig", "Follower", "LOG_COLUMNS"]
 
 LOITER_RADIUS_FACTOR = 1.3  # autopilot loiter radius ~ this x the minimum turn radius (SITL default)
 HOLD_MARGIN_M = 200.0       # a hold circle keeps this much clear of every threat surface
+PREFLIGHT_SIM_S = 120.0     # sim s for every vehicle's GPS fix and home (real ArduPlane: ~10 s)
 
 LOG_COLUMNS = [
     "t_s", "state", "x", "y", "z", "lead_x", "lead_y", "lead_z", "ideal_x", "ideal_y", "ideal_z",
@@ -125,6 +126,7 @@ class Follower:
         self._hold_at: np.ndarray | None = None
         self.frame: LocalFrame | None = None
         self.world: World | None = cfg.world.inflated(0.0) if cfg.world is not None else None
+        self._step: _LockstepSchedule | None = None       # lock-step: the sim-clock schedule
 
     # ------------------------------------------------------------------ reporting
     def say(self, text: str) -> None:
@@ -174,8 +176,15 @@ class Follower:
         for v in [self.own, self.leader, *self.peers]:
             self._request_streams(v)
         # a real autopilot's position is garbage until its GPS/EKF is ready (~30 sim-s after boot)
-        for v in [self.own, self.leader, *self.peers]:
-            v.wait_valid_position()
+        everyone = [self.own, self.leader, *self.peers]
+        if cfg.lockstep:
+            # the clock waits for us: the wait itself must answer every instant, or no fix comes
+            self._step = _LockstepSchedule(self, 1.0 / cfg.rate_hz)
+            self._step.wait_until(lambda: all(v.position_valid() for v in everyone), PREFLIGHT_SIM_S,
+                                  "a 3D GPS fix and a home position on every vehicle")
+        else:
+            for v in everyone:
+                v.wait_valid_position(PREFLIGHT_SIM_S)
         if self.world is not None:
             self.frame = self.world.frame
         else:
@@ -354,7 +363,7 @@ class Follower:
             last_own_wall = time.monotonic()
             lost_reported = False
             last_progress = time.monotonic()
-            step = _LockstepSchedule(self, period) if self.cfg.lockstep else None
+            step = self._step if self.cfg.lockstep else None
             if step is not None:
                 step.advance()          # the simulator may be waiting for our first answer now
             fd_list = sorted(fds)
@@ -404,7 +413,7 @@ class Follower:
                 loop.remove_reader(fd)
             self.shutdown()
             if self.cfg.lockstep:
-                _LockstepSchedule.leave(self.own)
+                _LockstepSchedule.leave(self.own, self._step)
         return 0
 
     def shutdown(self) -> None:
@@ -430,6 +439,31 @@ _UNUSED_FLOODS = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG
                   mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT)
 
 
+class _WriteBatch:
+    """Lock-step: everything written to a connection goes out in one datagram, at ``flush()`` or
+    before the connection is next read (so a command that waits for its reply is never held
+    back). A tick's setpoint, speed command and tick-done marker then cost one ``sendto`` --
+    on loopback the system call (it wakes the simulator) costs more than the encoding. MAVLink
+    over UDP is a byte stream cut into datagrams: several frames in one are parsed in order."""
+
+    def __init__(self, conn) -> None:
+        self.conn = conn
+        self.pending: list[bytes] = []
+        self._write, self._recv = conn.write, conn.recv
+        conn.write = self.pending.append
+        conn.recv = self._recv_flushed
+
+    def flush(self) -> None:
+        if self.pending:
+            data = b"".join(self.pending)
+            self.pending.clear()
+            self._write(data)
+
+    def _recv_flushed(self, n=None):
+        self.flush()
+        return self._recv(n)
+
+
 class _LockstepSchedule:
     """The follower's clock in lock-step: sim time only, one tick per period, a marker per instant.
 
@@ -444,6 +478,7 @@ class _LockstepSchedule:
     # (a cut link: sim time stands still while we wait, so no sim-time timeout can fire) is
     # not waited for again until it has caught up
     STRAGGLER_WAIT_S = 2.0
+    STALL_WALL_S = 120.0    # pre-flight: wall s of a standing clock before we give up (a dead simulator)
 
     def __init__(self, follower: "Follower", period_s: float) -> None:
         self.f = follower
@@ -453,6 +488,7 @@ class _LockstepSchedule:
         self.next_ms: float | None = None
         self.stragglers: set[int] = set()
         self._waiting_since: float | None = None
+        self.batch = _WriteBatch(follower.own.conn)
 
     def _others_arrived(self, ms: int) -> bool:
         late = []
@@ -487,12 +523,48 @@ class _LockstepSchedule:
                 self.next_ms += self.period_ms
         self.answered_ms = ms
         f.own.conn.mav.system_time_send(0, ms)
+        self.batch.flush()
+
+    def wait_until(self, ready, timeout_sim_s: float, what: str) -> None:
+        """Pre-flight: answer every instant until ``ready()`` holds at one of our tick instants
+        (the simulator stands there until we answer it, so what follows -- launch commands, the
+        first tick -- happens at that instant on every run). LinkError after ``timeout_sim_s``
+        of the own vehicle's clock, or when that clock stands still for ``STALL_WALL_S`` wall s
+        (the simulator gone)."""
+        f = self.f
+        fds = sorted({v.conn.fd for v in [f.own, *self.others] if v.conn.fd is not None})
+        t0 = f.own.tm.time_boot_ms
+        last_ms, last_move = t0, time.monotonic()
+        while True:
+            for v in [f.own, *self.others]:
+                v.pump()
+            ms = f.own.tm.time_boot_ms
+            now = time.monotonic()
+            if ms != last_ms:
+                last_ms, last_move = ms, now
+            if ms > self.answered_ms and f.own.tm.lla is not None and self._others_arrived(ms):
+                if self.next_ms is None:
+                    self.next_ms = float(ms)
+                if ms + 1 >= self.next_ms:
+                    if ready():
+                        return              # unanswered: run() ticks this instant, then answers it
+                    while self.next_ms <= ms + 1:
+                        self.next_ms += self.period_ms
+                self.answered_ms = ms
+                f.own.conn.mav.system_time_send(0, ms)
+                self.batch.flush()
+            if (ms - t0) / 1000.0 > timeout_sim_s or now - last_move > self.STALL_WALL_S:
+                raise LinkError(f"vehicle {f.own.sysid}: timed out after {(ms - t0) / 1000.0:g} sim-s "
+                                f"waiting for {what}")
+            select.select(fds, [], [], 0.05)
 
     @classmethod
-    def leave(cls, own: Vehicle) -> None:
+    def leave(cls, own: Vehicle, step: "_LockstepSchedule | None" = None) -> None:
         """Tell the simulator not to wait for us any more (best effort)."""
         try:
             own.conn.mav.system_time_send(0, cls.LEAVE_MS)
+            if step is not None:
+                step.batch.flush()
         except Exception:   # the link may be gone already
             pass
 
