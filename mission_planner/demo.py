@@ -21,6 +21,8 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
+import resource
 import select
 import sys
 import tempfile
@@ -126,6 +128,15 @@ class Track:
         """Drop the samples after ``t_end``."""
         k = int(np.searchsorted(np.array(self.t), t_end, side="right"))
         del self.t[k:], self.lla[k:], self.vel_ned[k:]
+
+
+def _cpu_s(pid: int) -> float | None:
+    """CPU seconds (user + system) a live process has used so far; None where /proc is absent."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def _say(text: str, stream: IO[str] = sys.stderr) -> None:
@@ -278,10 +289,9 @@ def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft_file: Path)
         argv += ["--lockstep", ",".join([f"1:{OBSERVER_PERIOD_S:g}"] + [f"{i + 2}:{period:g}" for i in range(cfg.followers)]),
                  # the demo sees a child die at once (and stops); a live one on a loaded machine
                  # may be starved of CPU for seconds, and dropping it would change the flight
-                 "--lockstep-timeout", f"{LOCKSTEP_TIMEOUT_S:g}", "--lockstep-join-timeout", f"{LOCKSTEP_TIMEOUT_S:g}",
-                 # the follower's wait for its own GPS fix does not answer the gate yet, so in
-                 # lock-step the vehicles boot ready (the paced mode keeps the measured boot)
-                 "--boot-ready"]
+                 "--lockstep-timeout", f"{LOCKSTEP_TIMEOUT_S:g}", "--lockstep-join-timeout", f"{LOCKSTEP_TIMEOUT_S:g}"]
+        # no --boot-ready: the followers' pre-flight waits answer the gate, so the vehicles
+        # boot as the real ones do (no fix, no mission storage for the first sim seconds)
     if cfg.signing_key:
         argv += ["--signing-key", str(cfg.signing_key)]
     return argv
@@ -439,6 +449,9 @@ def _progress_line(obs: _Observer, offsets: np.ndarray, goal: np.ndarray, t: flo
 def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     """Run the whole loop; returns the report (also written to ``cfg.out/report.json``)."""
     wall0 = time.monotonic()
+    cpu0 = time.process_time()
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    children0 = ru.ru_utime + ru.ru_stime
     sc = load_scenario(cfg.scenario)
     offsets = formation_slots(sc.offsets, cfg.followers) if cfg.followers else np.zeros((0, 3))
     out = Path(cfg.out)
@@ -469,8 +482,11 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
                 kids.start(f"follower{i + 1}", _follower_argv(cfg, sc, i, urls, offsets, logs[i]), log=plog)
             _launch_leader(cfg, out, urls, obs, key, stream)
             wall_fly = time.monotonic()
+            wall_launch = wall_fly - wall0 - wall_plan
             t0, t1 = _watch(obs, kids, sc, offsets, max_sim_s, out / "processes.log", stream)
             wall_fly = time.monotonic() - wall_fly
+            # per-process CPU before they stop (the children's total is read once all are reaped)
+            cpu = {c.name: _cpu_s(c.proc.pid) for c in kids.children}
             for child in kids.children[1:]:
                 kids.stop(child)
         finally:
@@ -478,6 +494,9 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     for tr in obs.tracks:        # what arrived after the end (the clock runs on a little) is not the flight
         tr.truncate(t1)
     wall = time.monotonic() - wall0
+    cpu["demo"] = time.process_time() - cpu0
+    cpu["children_total"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime \
+        + resource.getrusage(resource.RUSAGE_CHILDREN).ru_stime - children0
     summary = summarise_tracks(sc, obs.tracks[0], obs.tracks[1:], offsets)
     report = _report(cfg, sc, plan, obs.end_s is not None, t1 - t0, summary)
     report["wall_time_s"] = wall
@@ -485,7 +504,10 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
                         "flight_wall_s": wall_fly,
                         "flight_sim_per_wall": (t1 - t0) / wall_fly if wall_fly > 0 else None,
                         "plan_wall_s": wall_plan, "plan_time_s": plan.metrics.get("time_s"),
-                        "plan_first_time_s": plan.metrics.get("first_time_s")}
+                        "plan_first_time_s": plan.metrics.get("first_time_s"),
+                        "launch_wall_s": wall_launch,
+                        # CPU seconds per process (Linux /proc; None elsewhere): where the time goes
+                        "cpu_s": cpu}
     _write_outputs(cfg, sc, plan, report, obs.tracks[0], obs.tracks[1:], logs, out)
     for p in tmp.iterdir():
         p.unlink()
