@@ -334,11 +334,15 @@ class Follower:
     def _write_log(self, now: float, p, lp, cmd, others_p, v, lv, lead_az) -> None:
         f = cmd.forces
         peer_d = float(np.min(np.linalg.norm(others_p - p, axis=1))) if len(others_p) else math.nan
-        row = [f"{now:.2f}", self.state, *np.round(p, 2), *np.round(lp, 2), *np.round(f.ideal[0], 2),
-               round(float(f.slot_error[0]), 2), *f.formation[0], *f.leader[0], *f.neighbours[0],
-               *f.threat[0], round(float(f.threat_weight[0]), 3), round(float(f.nearest_threat_m[0]), 2),
-               round(float(np.linalg.norm(lp - p)), 2), peer_d, *np.round(cmd.velocity[0], 3),
-               round(float(np.linalg.norm(cmd.velocity[0])), 3), *np.round(v, 3), *np.round(lv, 3),
+        # one rounding per group (a numpy call per field cost more than the rest of the tick's log)
+        pos = np.round(np.concatenate([p, lp, f.ideal[0]]), 2).tolist()
+        vel = np.round(np.concatenate([cmd.velocity[0], v, lv]), 3).tolist()
+        forces = np.concatenate([f.formation[0], f.leader[0], f.neighbours[0], f.threat[0]]).tolist()
+        row = [f"{now:.2f}", self.state, *pos,
+               round(float(f.slot_error[0]), 2), *forces, round(float(f.threat_weight[0]), 3),
+               round(float(f.nearest_threat_m[0]), 2),
+               round(float(np.linalg.norm(lp - p)), 2), peer_d, *vel[:3],
+               round(float(np.linalg.norm(cmd.velocity[0])), 3), *vel[3:],
                round(math.degrees(lead_az), 2)]
         self._log.writerow(row)
 
