@@ -307,7 +307,9 @@ def _follower_argv(cfg: DemoConfig, sc: Scenario, i: int, urls: list[str], offse
             "--launch", "--takeoff-alt", f"{FOLLOWER_TAKEOFF_M:g}", "--log", str(log),
             # join once the leader has climbed out of its start circle: no slot can be
             # held beside a fixed wing circling at its loiter radius
-            "--join-alt", f"{max(FOLLOWER_TAKEOFF_M, sc.start[2] - 50.0):g}"]
+            "--join-alt", f"{max(FOLLOWER_TAKEOFF_M, sc.start[2] - 50.0):g}",
+            # started before the plan and the simulator: they wait for it (a dead run is seen at once)
+            "--connect-timeout", f"{LOCKSTEP_TIMEOUT_S:g}"]
     argv += ["--speedup", f"{cfg.speedup:g}"] if cfg.realtime else ["--lockstep"]
     for j, u in enumerate(urls[1:]):
         if j != i:
@@ -329,7 +331,7 @@ class _Observer:
         self.last_seq: int | None = None
         self.end_s: float | None = None
         self.lockstep = lockstep
-        self._answered = -1
+        self._answered = -2            # (ms + 1) // period: boundary 0 is answered too
         for i, url in enumerate(urls):
             conn = connect_pymavlink(url, signing_key=key)
             hb = wait_heartbeat(conn, i + 1, timeout=10.0)
@@ -361,8 +363,11 @@ class _Observer:
         for v in self.vehicles:
             v.pump()
         if self.lockstep:
+            # only our own boundaries need an answer (every OBSERVER_PERIOD_S; the 1 ms slack of
+            # the vehicles' truncated stamps): a marker per 0.1 s instant is 10x the datagrams
             ms = min(v.tm.time_boot_ms for v in self.vehicles)
-            if ms > self._answered:
+            period_ms = OBSERVER_PERIOD_S * 1000.0
+            if ms > self._answered and (ms + 1) // period_ms > (self._answered + 1) // period_ms:
                 self._answered = ms
                 self.lead.conn.mav.system_time_send(0, ms)
 
@@ -458,9 +463,6 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     clock = f"speed-up {cfg.speedup:g}" if cfg.realtime else "lock-step"
     _say(f"demo: {sc.name}, {cfg.followers} follower(s), planner {cfg.planner}, {clock}", stream)
-    plan, mission, max_sim_s = _plan(cfg, sc, out, stream)
-    wall_plan = time.monotonic() - wall0
-
     n = 1 + cfg.followers
     tmp = Path(tempfile.mkdtemp(prefix="demo-"))
     aircraft_file = tmp / "aircraft.toml"
@@ -471,15 +473,21 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     # a wait the paused simulator answers comes at once; see follow_cmd.LOCKSTEP_WAIT_SPEEDUP
     wait_speedup = cfg.speedup if cfg.realtime else 20.0
     with Children() as kids, open(out / "processes.log", "w") as plog:
+        # the followers first, while we plan: they need no plan, their start-up (imports) is
+        # most of a short run's set-up, and until the simulator is up they call it every 0.5 s.
+        # In lock-step the clock then waits for every registered participant from t = 0.
+        followers = [kids.start(f"follower{i + 1}", _follower_argv(cfg, sc, i, urls, offsets, logs[i]), log=plog)
+                     for i in range(cfg.followers)]
+        wall_plan = time.monotonic()
+        plan, mission, max_sim_s = _plan(cfg, sc, out, stream)
+        wall_plan = time.monotonic() - wall_plan
         sim = kids.start("sitl-sim", _sim_argv(cfg, sc, plan, mission, aircraft_file), log=plog)
         sim.wait_for_line("ready", timeout_s=120.0)     # a loaded machine imports slowly
         _say(f"sitl-sim: {n} aircraft on UDP {cfg.base_port}..{cfg.base_port + 10 * (n - 1)}", stream)
         obs = _Observer(urls, key, wait_speedup, sc.world.frame, lockstep=not cfg.realtime)
         try:
-            # the followers first: in lock-step the clock waits for every registered participant,
-            # and the leader's autopilot needs sim time to get its GPS fix before an upload
-            for i in range(cfg.followers):
-                kids.start(f"follower{i + 1}", _follower_argv(cfg, sc, i, urls, offsets, logs[i]), log=plog)
+            # the leader's autopilot needs sim time (the followers answer the gate) to get its
+            # GPS fix before an upload
             _launch_leader(cfg, out, urls, obs, key, stream)
             wall_fly = time.monotonic()
             wall_launch = wall_fly - wall0 - wall_plan
@@ -487,7 +495,7 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
             wall_fly = time.monotonic() - wall_fly
             # per-process CPU before they stop (the children's total is read once all are reaped)
             cpu = {c.name: _cpu_s(c.proc.pid) for c in kids.children}
-            for child in kids.children[1:]:
+            for child in followers:      # they leave their aircraft loitering, then the SITL stops
                 kids.stop(child)
         finally:
             obs.close()

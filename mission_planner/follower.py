@@ -58,6 +58,7 @@ __all__ = ["FollowerConfig", "Follower", "LOG_COLUMNS"]
 LOITER_RADIUS_FACTOR = 1.3  # autopilot loiter radius ~ this x the minimum turn radius (SITL default)
 HOLD_MARGIN_M = 200.0       # a hold circle keeps this much clear of every threat surface
 PREFLIGHT_SIM_S = 120.0     # sim s for every vehicle's GPS fix and home (real ArduPlane: ~10 s)
+PREFLIGHT_POKE_MS = 1000    # lock-step pre-flight: ask for the fix and home every this many sim ms
 
 LOG_COLUMNS = [
     "t_s", "state", "x", "y", "z", "lead_x", "lead_y", "lead_z", "ideal_x", "ideal_y", "ideal_z",
@@ -438,6 +439,28 @@ class Follower:
             self._log_file = None
 
 
+def _request_now(v: Vehicle, msg_ids: tuple[int, ...]) -> None:
+    """REQUEST_MESSAGE each of ``msg_ids`` and wait until every one has arrived (its ACK may
+    come before or after it)."""
+    got: set[int] = set()
+    previous = v.on_message
+
+    def on_message(msg) -> None:
+        if msg.get_srcSystem() == v.sysid and msg.get_msgId() in msg_ids:
+            got.add(msg.get_msgId())
+        if previous is not None:
+            previous(msg)
+
+    v.on_message = on_message
+    try:
+        for msg_id in msg_ids:
+            v.command(mavlink.MAV_CMD_REQUEST_MESSAGE, (msg_id,), check=False, timeout_sim_s=5.0, retries=2)
+        v.wait(lambda: got >= set(msg_ids), 5.0, "the requested messages")
+    finally:
+        v.on_message = previous
+
+
+_PREFLIGHT_MSGS = (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
 _UNUSED_FLOODS = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
                   mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
                   mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT)
@@ -539,6 +562,7 @@ class _LockstepSchedule:
         fds = sorted({v.conn.fd for v in [f.own, *self.others] if v.conn.fd is not None})
         t0 = f.own.tm.time_boot_ms
         last_ms, last_move = t0, time.monotonic()
+        next_poke_ms = t0
         while True:
             for v in [f.own, *self.others]:
                 v.pump()
@@ -550,6 +574,13 @@ class _LockstepSchedule:
                 if self.next_ms is None:
                     self.next_ms = float(ms)
                 if ms + 1 >= self.next_ms:
+                    if not ready() and ms >= next_poke_ms:
+                        # the clock stands here until we answer: what the autopilots can tell at
+                        # once is asked now, and their answers (of this instant) awaited
+                        next_poke_ms = ms + PREFLIGHT_POKE_MS
+                        for v in [f.own, *self.others]:
+                            if not v.position_valid():
+                                _request_now(v, _PREFLIGHT_MSGS)
                     if ready():
                         return              # unanswered: run() ticks this instant, then answers it
                     while self.next_ms <= ms + 1:
