@@ -372,13 +372,17 @@ class Follower:
             if step is not None:
                 step.advance()          # the simulator may be waiting for our first answer now
             fd_list = sorted(fds)
+            readable_fds: set[int] | None = None      # lock-step: this wake-up's readable links
+            sliced: set[Vehicle] = set()
             last_yield = time.monotonic()
             while not self._stop:
                 if step is not None:
                     # lock-step: every wake-up is on the clock's critical path, and an asyncio
                     # wake-up costs several times a plain select's latency; the loop still
                     # yields every 50 ms for its signal handlers
-                    select.select(fd_list, [], [], 0.05)
+                    # only the links with something to read: pymavlink leaves nothing buffered
+                    # after a pump, and an empty read is a system call per link per wake-up
+                    readable_fds = set(select.select(fd_list, [], [], 0.05)[0])
                     if time.monotonic() - last_yield > 0.05:
                         last_yield = time.monotonic()
                         await asyncio.sleep(0)
@@ -389,7 +393,13 @@ class Follower:
                         pass
                 readable.clear()
                 for v in vehicles:
-                    v.pump()
+                    if readable_fds is None or v.conn.fd in readable_fds or v.conn.fd is None or v in sliced:
+                        n = v.pump()
+                        # a pump cut short under a flood may leave parsed bytes behind: read it again
+                        if n and n % 200 == 0:
+                            sliced.add(v)
+                        else:
+                            sliced.discard(v)
                 now = self.own.clock()
                 if step is not None:
                     step.advance()      # ticks on the sim clock and answers the gate
