@@ -45,7 +45,7 @@ from .world import AAA, Radar, World
 
 __all__ = ["LeaderPath", "LeaderTrajectory", "RunResult", "StudyConfig", "formation_slots",
            "leader_trajectory", "fly_formation", "run_one", "run_study", "summarise",
-           "random_layout", "table3", "table4", "METRIC_KEYS"]
+           "random_layout", "table3", "table4", "METRIC_KEYS", "FormUp", "form_up_orbit"]
 
 #: The JSON contract's per-mode metrics.
 METRIC_KEYS = ("min_threat_distance_m", "std_nearest_threat_m", "formation_rms_m",
@@ -129,6 +129,99 @@ def formation_slots(offsets: np.ndarray, n: int, min_spacing_m: float = 120.0) -
     return np.array(slots[:n])
 
 
+# ---------------------------------------------------------------------------- form-up
+@dataclass(frozen=True)
+class FormUp:
+    """Where the formation forms up before the defended area: the leader orbits ``centre``
+    (clockwise, ``radius_m``) until its followers hold their slots, then leaves it on the
+    tangent at ``exit_point`` straight for planned waypoint ``rejoin`` (no turn but the orbit's)."""
+
+    centre: np.ndarray        # (3,) ENU, at the altitude the orbit is flown
+    radius_m: float
+    rejoin: int               # index into the planned waypoints
+    note: str
+    exit_point: np.ndarray | None = None   # (3,) ENU: where the clockwise orbit's tangent meets rejoin
+
+
+def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m: float,
+                  shell_m: float, max_gradient: float, spacing_m: float = 250.0
+                  ) -> tuple[FormUp | None, str]:
+    """Choose a form-up orbit before the first threat (pure geometry; ``world`` buffered).
+
+    Candidates are centres on a ``spacing_m`` grid at the first waypoint's altitude whose whole
+    orbit, with every slot (``extent_m``) around it, stays ``shell_m`` (the APF's influence
+    range) from every bare threat surface and inside the box. The leader flies from the first
+    waypoint to the centre and from the centre to a planned waypoint ``rejoin`` that comes before
+    the path's first leg within ``shell_m + extent_m`` of a surface; both legs must stay as far
+    out (else, second choice, the planning buffer plus ``extent_m``) and climb within
+    ``max_gradient``. The cheapest detour wins: ``|wp0 c| + |c wp_j| - s_j`` (``s_j`` the path
+    length to waypoint j). Returns (None, why) when no candidate exists.
+    """
+    wp = np.asarray(waypoints, float).reshape(-1, 3)
+    bare = world.inflated(0.0)
+    need = radius_m + extent_m + shell_m
+    seg = bare.segment_clearance(wp[:-1], wp[1:]) if len(wp) > 1 else np.zeros(0)
+    defended = np.flatnonzero(seg <= shell_m + extent_m)
+    last = int(defended[0]) if len(defended) else len(wp) - 1       # rejoin at or before it
+    s_path = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(wp, axis=0), axis=1))])
+    margin = radius_m + extent_m
+    size = np.asarray(world.size, float)
+    xs = np.arange(margin, size[0] - margin + 1e-9, spacing_m)
+    ys = np.arange(margin, size[1] - margin + 1e-9, spacing_m)
+    if not len(xs) or not len(ys):
+        return None, f"no orbit of radius {radius_m:.0f} m (+ {extent_m:.0f} m of slots) fits in the box"
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    grid = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, wp[0, 2])])
+    grid = grid[bare.clearance(grid) >= need]
+    if not len(grid):
+        return None, (f"no orbit of radius {radius_m:.0f} m with its slots stays {shell_m:.0f} m "
+                      f"from every threat surface")
+    def exits(c: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Points ``(N, 3)`` where a clockwise orbit about centres ``c`` heads straight for ``q``."""
+        d = q[None, :2] - c[:, :2]
+        L = np.maximum(np.linalg.norm(d, axis=1), radius_m * (1 + 1e-9))
+        base = np.arctan2(d[:, 1], d[:, 0])
+        a = np.arccos(radius_m / L)
+        out = c.copy()
+        for sign in (1.0, -1.0):                 # the tangent whose clockwise velocity points at q
+            ang = base + sign * a
+            u = np.column_stack([np.cos(ang), np.sin(ang)])
+            vel = np.column_stack([u[:, 1], -u[:, 0]])
+            pt = c[:, :2] + radius_m * u
+            good = np.einsum("ij,ij->i", vel, q[None, :2] - pt) > 0
+            out[good, :2] = pt[good]
+        return out
+
+    for leg_keep, label in ((shell_m + extent_m, "outside every influence shell"),
+                            (world.buffer + extent_m, "within the planning buffer only")):
+        legs = bare.inflated(leg_keep)
+        ok = legs.segment_clear(np.broadcast_to(wp[0], grid.shape), grid)
+        cand = grid[ok]
+        if not len(cand):
+            continue
+        best = None
+        for j in range(0, last + 1):
+            far = np.hypot(*(wp[j, :2] - cand[:, :2]).T) > 1.5 * radius_m    # a tangent leg exists
+            ex = exits(cand, wp[j])
+            d_h = np.hypot(*(wp[j, :2] - ex[:, :2]).T)
+            fine = far & (np.abs(wp[j, 2] - ex[:, 2]) <= max_gradient * d_h + 1.0)
+            fine &= legs.segment_clear(ex, np.broadcast_to(wp[j], cand.shape))
+            if not fine.any():
+                continue
+            cost = np.linalg.norm(cand - wp[0], axis=1) + np.linalg.norm(cand - wp[j], axis=1) - s_path[j]
+            cost = np.where(fine, cost, np.inf)
+            k = int(cost.argmin())
+            if best is None or cost[k] < best[0]:
+                best = (float(cost[k]), cand[k].copy(), j, ex[k].copy())
+        if best is not None:
+            detour, centre, j, exit_point = best
+            return FormUp(centre, float(radius_m), j,
+                          f"form-up orbit r={radius_m:.0f} m at ({centre[0]:.0f}, {centre[1]:.0f}, "
+                          f"{centre[2]:.0f}) m, legs {label}, rejoin at waypoint {j}, detour "
+                          f"{detour + s_path[j]:.0f} m to reach waypoint {j}", exit_point), ""
+    return None, "no leg to a form-up orbit and back onto the path keeps clear of the threats"
+
+
 # ---------------------------------------------------------------------------- leader
 def leader_trajectory(points: np.ndarray, speed_mps: float, dt_s: float) -> LeaderTrajectory:
     """Sample a polyline at constant speed every ``dt_s``; attitude from the local tangent."""
@@ -156,9 +249,37 @@ def leader_trajectory(points: np.ndarray, speed_mps: float, dt_s: float) -> Lead
 
 
 # ---------------------------------------------------------------------------- flight
-def _aircraft(sc: Scenario):
+def _aircraft(limits):
     from sitl_sim.model import AircraftParams
-    return AircraftParams.from_mapping(sc.aircraft.as_dict())
+    return AircraftParams.from_mapping(limits.as_dict())
+
+
+def _commands(p, v, leader: "LeaderTrajectory", k: int, offsets: np.ndarray, world0: World,
+              limits: list, params: ApfParams, turn_rate: float = 0.0):
+    """One APF tick for every follower, each with its own limits: one call while they share an
+    airframe; else one per follower with the others as neighbours (the same neighbour set)."""
+    if all(lim == limits[0] for lim in limits):
+        return follower_command(p, v, leader.p[k], leader.v[k], leader.azimuth[k], leader.pitch[k],
+                                offsets, world0, limits[0], params, lead_turn_rate=turn_rate)
+    cmds = []
+    for i in range(len(p)):
+        rest = np.arange(len(p)) != i
+        cmds.append(follower_command(p[i:i + 1], v[i:i + 1], leader.p[k], leader.v[k],
+                                     leader.azimuth[k], leader.pitch[k], offsets[i:i + 1], world0,
+                                     limits[i], params, p[rest], v[rest], lead_turn_rate=turn_rate))
+    return _stack(cmds)
+
+
+def _stack(cmds: list):
+    """Per-follower ``ApfCommand`` results as one (rows in follower order)."""
+    from .apf import ApfCommand, ApfForces
+    f0 = cmds[0].forces
+    forces = ApfForces(**{name: np.concatenate([getattr(c.forces, name) for c in cmds])
+                          for name in f0.__dataclass_fields__})
+    return ApfCommand(*(np.concatenate([getattr(c, name) for c in cmds])
+                        for name in ("velocity", "desired")), forces,
+                      *(np.concatenate([getattr(c, name) for c in cmds])
+                        for name in ("separation_override", "escape_override", "min_barrier_slack")))
 
 
 def _reversals(rate: np.ndarray, thresh: float) -> int:
@@ -179,11 +300,12 @@ def fly_formation(sc: Scenario, leader: LeaderTrajectory, offsets: np.ndarray,
     from sitl_sim.guidance import velocity_command
     from sitl_sim.model import AircraftState, step
 
-    ap = _aircraft(sc)
     world0 = sc.world.inflated(0.0)
-    limits = sc.aircraft
     offsets = np.asarray(offsets, float).reshape(-1, 3)
     nf = len(offsets)
+    each = [sc.aircraft_of(i) for i in range(nf)]           # every follower its own airframe
+    aps = [_aircraft(lim) for lim in each]
+    limits = sc.aircraft
     dt = 1.0 / config.control_hz
     n_sub = max(1, int(round(dt / config.model_dt_s)))
     h = dt / n_sub
@@ -197,6 +319,8 @@ def fly_formation(sc: Scenario, leader: LeaderTrajectory, offsets: np.ndarray,
         states.append(AircraftState(n=n, e=e, d=d, airspeed=float(np.linalg.norm(leader.v[0])),
                                     heading=math.atan2(ve, vn), climb=-vd))
     T = len(leader.t)
+    # the leader's azimuth rate (what a follower reads from ATTITUDE): the slots' feed-forward
+    turn_rates = np.gradient(np.unwrap(leader.azimuth), leader.t) if T > 1 else np.zeros(T)
     pos = np.zeros((T, nf, 3))
     ideal = np.zeros((T, nf, 3))
     near_on = np.zeros((T, nf))
@@ -208,8 +332,7 @@ def fly_formation(sc: Scenario, leader: LeaderTrajectory, offsets: np.ndarray,
     for k in range(T):
         p = ned_to_enu(np.array([s.position_ned for s in states]))
         v = ned_to_enu(np.array([s.velocity_ned for s in states]))
-        cmd = follower_command(p, v, leader.p[k], leader.v[k], leader.azimuth[k], leader.pitch[k],
-                               offsets, world0, limits, params)
+        cmd = _commands(p, v, leader, k, offsets, world0, each, params, float(turn_rates[k]))
         f = cmd.forces
         pos[k], ideal[k] = p, f.ideal
         near_on[k], shell_on[k] = f.nearest_threat_m, f.shell_active
@@ -223,7 +346,7 @@ def fly_formation(sc: Scenario, leader: LeaderTrajectory, offsets: np.ndarray,
         for i in range(nf):
             s = states[i]
             for _ in range(n_sub):
-                s = step(s, ap, velocity_command(s, ap, v_ned[i]), h)
+                s = step(s, aps[i], velocity_command(s, aps[i], v_ned[i]), h)
             states[i] = s
 
     minutes = max(leader.t[-1], dt) / 60.0
@@ -284,7 +407,7 @@ def run_one(scenario: Scenario | str, planner: str, seed: int, params: ApfParams
     lp = (leader_source or plan_leader)(sc, planner, seed)
     n = config.followers or max(len(sc.offsets), 1)
     offsets = formation_slots(sc.offsets, n, config.min_slot_spacing_m)
-    traj = leader_trajectory(lp.points, sc.aircraft.cruise_mps, 1.0 / config.control_hz)
+    traj = leader_trajectory(lp.points, sc.formation_speed(n).speed_mps, 1.0 / config.control_hz)
     off, on, series = fly_formation(sc, traj, offsets, params, config, record)
     if series is not None:
         series["offsets"] = offsets

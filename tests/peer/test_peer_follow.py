@@ -45,43 +45,14 @@ SPEEDUPS = {"arduplane": 10.0, "px4": 5.0}
 WINDOW_S = 120.0
 OFFSET = (80.0, -80.0, 0.0)          # right, behind, level: the follower takes off to 100 m
 TAKEOFF_ALT = 100.0
-OBSERVER_SYSTEM_ID = 255         # as a ground station
-#: the real aircraft's airspeeds (ArduPlane plane.parm: AIRSPEED_MIN 10, CRUISE 22, MAX 30;
-#: PX4 SIH airplane: FW_AIRSPD_MIN 10, TRIM 15, MAX 20), with margin to the stall
-AIRCRAFT = {"arduplane": (20.0, 14.0, 28.0), "px4": (15.0, 11.0, 19.0)}
-
-SCENARIO = """
-name = "peer-follow-{kind}"
-[world]
-size_m = [4000, 9000, 1500]
-home = {{ lat = {lat}, lon = {lon}, alt_amsl_m = {alt} }}
-[mission]
-start_m = [0, 300, 150]
-goal_m = [300, 7000, 150]
-planning_buffer_m = 100
-[aircraft]
-cruise_mps = {cruise}
-min_speed_mps = {vmin}
-max_speed_mps = {vmax}
-max_bank_deg = 40
-max_climb_mps = 4
-max_sink_mps = 4
-[formation]
-offsets_m = [[{ox}, {oy}, {oz}]]
-[[threats]]
-kind = "radar"
-name = "R1"
-center_m = [-700, 3500, 0]
-radius_m = 350
-"""
+#: a system id of its own, not the follower process's 255: MAVLink routes replies by (system,
+#: component), and two clients with one identity on two links of one autopilot make that ambiguous
+OBSERVER_SYSTEM_ID = 250
+AIRCRAFT = peers.AIRCRAFT
 
 
 def _scenario(kind: str, folder: Path) -> Path:
-    cruise, vmin, vmax = AIRCRAFT[kind]
-    p = folder / f"peer-{kind}.toml"
-    p.write_text(SCENARIO.format(kind=kind, lat=HOME[0], lon=HOME[1], alt=HOME[2], cruise=cruise,
-                                 vmin=vmin, vmax=vmax, ox=OFFSET[0], oy=OFFSET[1], oz=OFFSET[2]))
-    return p
+    return peers.small_scenario(kind, folder, offset=OFFSET)
 
 
 def _arduplane_defaults(folder: Path) -> Path:
@@ -171,6 +142,8 @@ def fly_formation(kind: str, workdir: Path, start) -> dict:
         foll_sitl = start(speedup=speedup, home=(foll_home[0], foll_home[1], HOME[2]))
         _wait_claimed(foll_sitl)
         lead_sys, foll_sys = lead_sitl.sysid, foll_sitl.sysid
+        for p in (lead_sitl, foll_sitl):       # real-aircraft rates (see peers.PX4_GCS_FLOODS)
+            peers.quiet_px4_gcs_link(p)
         # the test commands the leader on its API link and watches the follower on its GCS link;
         # the process reads the leader on its GCS link and flies the follower on its API link
         watch_lead_url = f"udpin://0.0.0.0:{14540 + lead_sitl.instance}"
@@ -210,10 +183,16 @@ def fly_formation(kind: str, workdir: Path, start) -> dict:
                     raise
                 t = lead.clock()
                 lead.wait(lambda: lead.clock() - t >= 3.0, 30.0, "3 sim-s")
-        lead.set_mode("mission")
-        lead.arm(retry_sim_s=60.0)
-        lead.command(mavlink.MAV_CMD_MISSION_START, (0, 0), check=False)
-        t_lead_armed = lead.clock()
+        # the leader takes off once the follower is on its way up: they launch together, however
+        # long the follower process took to connect on a loaded machine (a leader 110 sim-s ahead
+        # was 1.8 km away at the join, out of reach at the follower's 5 m/s speed margin)
+        launch_guard = time.monotonic() + 300.0
+        while not reader.has("launched"):
+            if proc.poll() is not None or time.monotonic() > launch_guard:
+                raise AssertionError("the follower did not launch:\n" + "\n".join(reader.lines[-20:]))
+            lead.pump(0.05)
+            foll.pump()
+        t_lead_armed = peers.start_mission(lead, within_sim_s=60.0)
         # the follower: launched, airborne, joining
         airborne_at = join_at = None
         samples = []
@@ -291,9 +270,11 @@ def test_follower_holds_formation_on_real_arduplane(arduplane_sitl, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
-    "not yet seen passing on the loaded 2-core build machine: the follower's API link left stream "
-    "requests (and earlier COMMAND_ACKs) unanswered, its loop ticked at ~1 Hz and was still closing "
-    "(221 m median) at the end of the window; see docs/real-autopilots/guidance.md"))
+    "not yet reliable on the loaded 2-core build machine (load average 21-27): since the launch and "
+    "leader-start fixes it passed 4 of 5 runs (OFFBOARD 85-100 %, slot error median 38-90 m, RMS "
+    "44-123 m: close to the bounds; one failure's cause not captured); "
+    "the follower process ticked at ~0.5 sim-Hz and saw no answers to its stream requests on its own "
+    "API link; see docs/real-autopilots/guidance.md"))
 def test_follower_holds_formation_on_real_px4(px4_sitl, tmp_path):
     _check(fly_formation("px4", tmp_path, px4_sitl))
 
