@@ -21,6 +21,8 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
+import resource
 import select
 import sys
 import tempfile
@@ -137,6 +139,15 @@ class Track:
         """Drop the samples after ``t_end``."""
         k = int(np.searchsorted(np.array(self.t), t_end, side="right"))
         del self.t[k:], self.lla[k:], self.vel_ned[k:]
+
+
+def _cpu_s(pid: int) -> float | None:
+    """CPU seconds (user + system) a live process has used so far; None where /proc is absent."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def _say(text: str, stream: IO[str] = sys.stderr) -> None:
@@ -348,10 +359,9 @@ def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft: list[str])
         argv += ["--lockstep", ",".join([f"1:{OBSERVER_PERIOD_S:g}"] + [f"{i + 2}:{period:g}" for i in range(cfg.followers)]),
                  # the demo sees a child die at once (and stops); a live one on a loaded machine
                  # may be starved of CPU for seconds, and dropping it would change the flight
-                 "--lockstep-timeout", f"{LOCKSTEP_TIMEOUT_S:g}", "--lockstep-join-timeout", f"{LOCKSTEP_TIMEOUT_S:g}",
-                 # the follower's wait for its own GPS fix does not answer the gate yet, so in
-                 # lock-step the vehicles boot ready (the paced mode keeps the measured boot)
-                 "--boot-ready"]
+                 "--lockstep-timeout", f"{LOCKSTEP_TIMEOUT_S:g}", "--lockstep-join-timeout", f"{LOCKSTEP_TIMEOUT_S:g}"]
+        # no --boot-ready: the followers' pre-flight waits answer the gate, so the vehicles
+        # boot as the real ones do (no fix, no mission storage for the first sim seconds)
     if cfg.signing_key:
         argv += ["--signing-key", str(cfg.signing_key)]
     return argv
@@ -368,7 +378,9 @@ def _follower_argv(cfg: DemoConfig, sc: Scenario, i: int, urls: list[str], offse
             "--launch", "--takeoff-alt", f"{FOLLOWER_TAKEOFF_M:g}", "--log", str(log),
             # join once the leader has climbed out of its start circle: no slot can be
             # held beside a fixed wing circling at its loiter radius
-            "--join-alt", f"{max(FOLLOWER_TAKEOFF_M, sc.start[2] - 50.0):g}"]
+            "--join-alt", f"{max(FOLLOWER_TAKEOFF_M, sc.start[2] - 50.0):g}",
+            # started before the plan and the simulator: they wait for it (a dead run is seen at once)
+            "--connect-timeout", f"{LOCKSTEP_TIMEOUT_S:g}"]
     argv += ["--speedup", f"{cfg.speedup:g}"] if cfg.realtime else ["--lockstep"]
     for j, u in enumerate(urls[1:]):
         if j != i:
@@ -391,7 +403,7 @@ class _Observer:
         self.end_s: float | None = None
         self.form_up = _FormUpWait() 
         self.lockstep = lockstep
-        self._answered = -1
+        self._answered = -2            # (ms + 1) // period: boundary 0 is answered too
         # called after each read, before the lock-step answer (the leader's replans run there,
         # so the clock waits for them)
         self.before_answer = None
@@ -428,8 +440,11 @@ class _Observer:
         if self.before_answer is not None:
             self.before_answer()
         if self.lockstep:
+            # only our own boundaries need an answer (every OBSERVER_PERIOD_S; the 1 ms slack of
+            # the vehicles' truncated stamps): a marker per 0.1 s instant is 10x the datagrams
             ms = min(v.tm.time_boot_ms for v in self.vehicles)
-            if ms > self._answered:
+            period_ms = OBSERVER_PERIOD_S * 1000.0
+            if ms > self._answered and (ms + 1) // period_ms > (self._answered + 1) // period_ms:
                 self._answered = ms
                 self.lead.conn.mav.system_time_send(0, ms)
 
@@ -633,15 +648,15 @@ def _progress_line(obs: _Observer, offsets: np.ndarray, goal: np.ndarray, t: flo
 def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     """Run the whole loop; returns the report (also written to ``cfg.out/report.json``)."""
     wall0 = time.monotonic()
+    cpu0 = time.process_time()
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    children0 = ru.ru_utime + ru.ru_stime
     sc = load_scenario(cfg.scenario)
     offsets = formation_slots(sc.offsets, cfg.followers) if cfg.followers else np.zeros((0, 3))
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     clock = f"speed-up {cfg.speedup:g}" if cfg.realtime else "lock-step"
     _say(f"demo: {sc.name}, {cfg.followers} follower(s), planner {cfg.planner}, {clock}", stream)
-    plan, mission, max_sim_s, fu = _plan(cfg, sc, out, stream)
-    wall_plan = time.monotonic() - wall0
-
     n = 1 + cfg.followers
     tmp = Path(tempfile.mkdtemp(prefix="demo-"))
     aircraft = _aircraft_files(sc, cfg.followers, tmp)
@@ -651,22 +666,31 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     # a wait the paused simulator answers comes at once; see follow_cmd.LOCKSTEP_WAIT_SPEEDUP
     wait_speedup = cfg.speedup if cfg.realtime else 20.0
     with Children() as kids, open(out / "processes.log", "w") as plog:
+        # the followers first, while we plan: they need no plan, their start-up (imports) is
+        # most of a short run's set-up, and until the simulator is up they call it every 0.5 s.
+        # In lock-step the clock then waits for every registered participant from t = 0.
+        followers = [kids.start(f"follower{i + 1}", _follower_argv(cfg, sc, i, urls, offsets, logs[i]), log=plog)
+                     for i in range(cfg.followers)]
+        wall_plan = time.monotonic()
+        plan, mission, max_sim_s, fu = _plan(cfg, sc, out, stream)
+        wall_plan = time.monotonic() - wall_plan
         sim = kids.start("sitl-sim", _sim_argv(cfg, sc, plan, mission, aircraft), log=plog)
         sim.wait_for_line("ready", timeout_s=120.0)     # a loaded machine imports slowly
         _say(f"sitl-sim: {n} aircraft on UDP {cfg.base_port}..{cfg.base_port + 10 * (n - 1)}", stream)
         obs = _Observer(urls, key, wait_speedup, sc.world.frame, lockstep=not cfg.realtime)
         leader = None
         try:
-            # the followers first: in lock-step the clock waits for every registered participant,
-            # and the leader's autopilot needs sim time to get its GPS fix before an upload
-            for i in range(cfg.followers):
-                kids.start(f"follower{i + 1}", _follower_argv(cfg, sc, i, urls, offsets, logs[i]), log=plog)
+            # the leader's autopilot needs sim time (the followers answer the gate) to get its
+            # GPS fix before an upload
             leader = _launch_leader(cfg, sc, mission, urls, obs, key, stream, fu)
             wall_fly = time.monotonic()
+            wall_launch = wall_fly - wall0 - wall_plan
             t0, t1 = _watch(obs, kids, sc, offsets, max_sim_s, out / "processes.log", stream,
                             cfg.form_up_timeout_s)
             wall_fly = time.monotonic() - wall_fly
-            for child in kids.children[1:]:
+            # per-process CPU before they stop (the children's total is read once all are reaped)
+            cpu = {c.name: _cpu_s(c.proc.pid) for c in kids.children}
+            for child in followers:      # they leave their aircraft loitering, then the SITL stops
                 kids.stop(child)
         finally:
             obs.close()
@@ -677,6 +701,9 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     for tr in obs.tracks:        # what arrived after the end (the clock runs on a little) is not the flight
         tr.truncate(t1)
     wall = time.monotonic() - wall0
+    cpu["demo"] = time.process_time() - cpu0
+    cpu["children_total"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime \
+        + resource.getrusage(resource.RUSAGE_CHILDREN).ru_stime - children0
     summary = summarise_tracks(sc, obs.tracks[0], obs.tracks[1:], offsets,
                                mission_start_s=leader.mission_start_s)
     report = _report(cfg, sc, plan, obs.end_s is not None and not leader.holding, t1 - t0, summary)
@@ -690,6 +717,9 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
                         "flight_sim_per_wall": (t1 - t0) / wall_fly if wall_fly > 0 else None,
                         "plan_wall_s": wall_plan, "plan_time_s": plan.metrics.get("time_s"),
                         "plan_first_time_s": plan.metrics.get("first_time_s"),
+                        "launch_wall_s": wall_launch,
+                        # CPU seconds per process (Linux /proc; None elsewhere): where the time goes
+                        "cpu_s": cpu,
                         "replans": report.pop("_replan_timing")}
     _write_outputs(cfg, sc, plan, report, obs.tracks[0], obs.tracks[1:], logs, out)
     for p in tmp.iterdir():

@@ -57,6 +57,8 @@ __all__ = ["FollowerConfig", "Follower", "LOG_COLUMNS"]
 
 LOITER_RADIUS_FACTOR = 1.3  # autopilot loiter radius ~ this x the minimum turn radius (SITL default)
 HOLD_MARGIN_M = 200.0       # a hold circle keeps this much clear of every threat surface
+PREFLIGHT_SIM_S = 120.0     # sim s for every vehicle's GPS fix and home (real ArduPlane: ~10 s)
+PREFLIGHT_POKE_MS = 1000    # lock-step pre-flight: ask for the fix and home every this many sim ms
 
 LOG_COLUMNS = [
     "t_s", "state", "x", "y", "z", "lead_x", "lead_y", "lead_z", "ideal_x", "ideal_y", "ideal_z",
@@ -125,6 +127,7 @@ class Follower:
         self._hold_at: np.ndarray | None = None
         self.frame: LocalFrame | None = None
         self.world: World | None = cfg.world.inflated(0.0) if cfg.world is not None else None
+        self._step: _LockstepSchedule | None = None       # lock-step: the sim-clock schedule
 
     # ------------------------------------------------------------------ reporting
     def say(self, text: str) -> None:
@@ -174,8 +177,15 @@ class Follower:
         for v in [self.own, self.leader, *self.peers]:
             self._request_streams(v)
         # a real autopilot's position is garbage until its GPS/EKF is ready (~30 sim-s after boot)
-        for v in [self.own, self.leader, *self.peers]:
-            v.wait_valid_position()
+        everyone = [self.own, self.leader, *self.peers]
+        if cfg.lockstep:
+            # the clock waits for us: the wait itself must answer every instant, or no fix comes
+            self._step = _LockstepSchedule(self, 1.0 / cfg.rate_hz)
+            self._step.wait_until(lambda: all(v.position_valid() for v in everyone), PREFLIGHT_SIM_S,
+                                  "a 3D GPS fix and a home position on every vehicle")
+        else:
+            for v in everyone:
+                v.wait_valid_position(PREFLIGHT_SIM_S)
         if self.world is not None:
             self.frame = self.world.frame
         else:
@@ -347,11 +357,15 @@ class Follower:
     def _write_log(self, now: float, p, lp, cmd, others_p, v, lv, lead_az) -> None:
         f = cmd.forces
         peer_d = float(np.min(np.linalg.norm(others_p - p, axis=1))) if len(others_p) else math.nan
-        row = [f"{now:.2f}", self.state, *np.round(p, 2), *np.round(lp, 2), *np.round(f.ideal[0], 2),
-               round(float(f.slot_error[0]), 2), *f.formation[0], *f.leader[0], *f.neighbours[0],
-               *f.threat[0], round(float(f.threat_weight[0]), 3), round(float(f.nearest_threat_m[0]), 2),
-               round(float(np.linalg.norm(lp - p)), 2), peer_d, *np.round(cmd.velocity[0], 3),
-               round(float(np.linalg.norm(cmd.velocity[0])), 3), *np.round(v, 3), *np.round(lv, 3),
+        # one rounding per group (a numpy call per field cost more than the rest of the tick's log)
+        pos = np.round(np.concatenate([p, lp, f.ideal[0]]), 2).tolist()
+        vel = np.round(np.concatenate([cmd.velocity[0], v, lv]), 3).tolist()
+        forces = np.concatenate([f.formation[0], f.leader[0], f.neighbours[0], f.threat[0]]).tolist()
+        row = [f"{now:.2f}", self.state, *pos,
+               round(float(f.slot_error[0]), 2), *forces, round(float(f.threat_weight[0]), 3),
+               round(float(f.nearest_threat_m[0]), 2),
+               round(float(np.linalg.norm(lp - p)), 2), peer_d, *vel[:3],
+               round(float(np.linalg.norm(cmd.velocity[0])), 3), *vel[3:],
                round(math.degrees(lead_az), 2)]
         self._log.writerow(row)
 
@@ -376,17 +390,21 @@ class Follower:
             last_own_wall = time.monotonic()
             lost_reported = False
             last_progress = time.monotonic()
-            step = _LockstepSchedule(self, period) if self.cfg.lockstep else None
+            step = self._step if self.cfg.lockstep else None
             if step is not None:
                 step.advance()          # the simulator may be waiting for our first answer now
             fd_list = sorted(fds)
+            readable_fds: set[int] | None = None      # lock-step: this wake-up's readable links
+            sliced: set[Vehicle] = set()
             last_yield = time.monotonic()
             while not self._stop:
                 if step is not None:
                     # lock-step: every wake-up is on the clock's critical path, and an asyncio
                     # wake-up costs several times a plain select's latency; the loop still
                     # yields every 50 ms for its signal handlers
-                    select.select(fd_list, [], [], 0.05)
+                    # only the links with something to read: pymavlink leaves nothing buffered
+                    # after a pump, and an empty read is a system call per link per wake-up
+                    readable_fds = set(select.select(fd_list, [], [], 0.05)[0])
                     if time.monotonic() - last_yield > 0.05:
                         last_yield = time.monotonic()
                         await asyncio.sleep(0)
@@ -397,7 +415,13 @@ class Follower:
                         pass
                 readable.clear()
                 for v in vehicles:
-                    v.pump()
+                    if readable_fds is None or v.conn.fd in readable_fds or v.conn.fd is None or v in sliced:
+                        n = v.pump()
+                        # a pump cut short under a flood may leave parsed bytes behind: read it again
+                        if n and n % 200 == 0:
+                            sliced.add(v)
+                        else:
+                            sliced.discard(v)
                 now = self.own.clock()
                 if step is not None:
                     step.advance()      # ticks on the sim clock and answers the gate
@@ -426,7 +450,7 @@ class Follower:
                 loop.remove_reader(fd)
             self.shutdown()
             if self.cfg.lockstep:
-                _LockstepSchedule.leave(self.own)
+                _LockstepSchedule.leave(self.own, self._step)
         return 0
 
     def shutdown(self) -> None:
@@ -447,9 +471,56 @@ class Follower:
             self._log_file = None
 
 
+def _request_now(v: Vehicle, msg_ids: tuple[int, ...]) -> None:
+    """REQUEST_MESSAGE each of ``msg_ids`` and wait until every one has arrived (its ACK may
+    come before or after it)."""
+    got: set[int] = set()
+    previous = v.on_message
+
+    def on_message(msg) -> None:
+        if msg.get_srcSystem() == v.sysid and msg.get_msgId() in msg_ids:
+            got.add(msg.get_msgId())
+        if previous is not None:
+            previous(msg)
+
+    v.on_message = on_message
+    try:
+        for msg_id in msg_ids:
+            v.command(mavlink.MAV_CMD_REQUEST_MESSAGE, (msg_id,), check=False, timeout_sim_s=5.0, retries=2)
+        v.wait(lambda: got >= set(msg_ids), 5.0, "the requested messages")
+    finally:
+        v.on_message = previous
+
+
+_PREFLIGHT_MSGS = (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
 _UNUSED_FLOODS = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
                   mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
                   mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT)
+
+
+class _WriteBatch:
+    """Lock-step: everything written to a connection goes out in one datagram, at ``flush()`` or
+    before the connection is next read (so a command that waits for its reply is never held
+    back). A tick's setpoint, speed command and tick-done marker then cost one ``sendto`` --
+    on loopback the system call (it wakes the simulator) costs more than the encoding. MAVLink
+    over UDP is a byte stream cut into datagrams: several frames in one are parsed in order."""
+
+    def __init__(self, conn) -> None:
+        self.conn = conn
+        self.pending: list[bytes] = []
+        self._write, self._recv = conn.write, conn.recv
+        conn.write = self.pending.append
+        conn.recv = self._recv_flushed
+
+    def flush(self) -> None:
+        if self.pending:
+            data = b"".join(self.pending)
+            self.pending.clear()
+            self._write(data)
+
+    def _recv_flushed(self, n=None):
+        self.flush()
+        return self._recv(n)
 
 
 class _LockstepSchedule:
@@ -466,6 +537,7 @@ class _LockstepSchedule:
     # (a cut link: sim time stands still while we wait, so no sim-time timeout can fire) is
     # not waited for again until it has caught up
     STRAGGLER_WAIT_S = 2.0
+    STALL_WALL_S = 120.0    # pre-flight: wall s of a standing clock before we give up (a dead simulator)
 
     def __init__(self, follower: "Follower", period_s: float) -> None:
         self.f = follower
@@ -475,6 +547,7 @@ class _LockstepSchedule:
         self.next_ms: float | None = None
         self.stragglers: set[int] = set()
         self._waiting_since: float | None = None
+        self.batch = _WriteBatch(follower.own.conn)
 
     def _others_arrived(self, ms: int) -> bool:
         late = []
@@ -509,12 +582,56 @@ class _LockstepSchedule:
                 self.next_ms += self.period_ms
         self.answered_ms = ms
         f.own.conn.mav.system_time_send(0, ms)
+        self.batch.flush()
+
+    def wait_until(self, ready, timeout_sim_s: float, what: str) -> None:
+        """Pre-flight: answer every instant until ``ready()`` holds at one of our tick instants
+        (the simulator stands there until we answer it, so what follows -- launch commands, the
+        first tick -- happens at that instant on every run). LinkError after ``timeout_sim_s``
+        of the own vehicle's clock, or when that clock stands still for ``STALL_WALL_S`` wall s
+        (the simulator gone)."""
+        f = self.f
+        fds = sorted({v.conn.fd for v in [f.own, *self.others] if v.conn.fd is not None})
+        t0 = f.own.tm.time_boot_ms
+        last_ms, last_move = t0, time.monotonic()
+        next_poke_ms = t0
+        while True:
+            for v in [f.own, *self.others]:
+                v.pump()
+            ms = f.own.tm.time_boot_ms
+            now = time.monotonic()
+            if ms != last_ms:
+                last_ms, last_move = ms, now
+            if ms > self.answered_ms and f.own.tm.lla is not None and self._others_arrived(ms):
+                if self.next_ms is None:
+                    self.next_ms = float(ms)
+                if ms + 1 >= self.next_ms:
+                    if not ready() and ms >= next_poke_ms:
+                        # the clock stands here until we answer: what the autopilots can tell at
+                        # once is asked now, and their answers (of this instant) awaited
+                        next_poke_ms = ms + PREFLIGHT_POKE_MS
+                        for v in [f.own, *self.others]:
+                            if not v.position_valid():
+                                _request_now(v, _PREFLIGHT_MSGS)
+                    if ready():
+                        return              # unanswered: run() ticks this instant, then answers it
+                    while self.next_ms <= ms + 1:
+                        self.next_ms += self.period_ms
+                self.answered_ms = ms
+                f.own.conn.mav.system_time_send(0, ms)
+                self.batch.flush()
+            if (ms - t0) / 1000.0 > timeout_sim_s or now - last_move > self.STALL_WALL_S:
+                raise LinkError(f"vehicle {f.own.sysid}: timed out after {(ms - t0) / 1000.0:g} sim-s "
+                                f"waiting for {what}")
+            select.select(fds, [], [], 0.05)
 
     @classmethod
-    def leave(cls, own: Vehicle) -> None:
+    def leave(cls, own: Vehicle, step: "_LockstepSchedule | None" = None) -> None:
         """Tell the simulator not to wait for us any more (best effort)."""
         try:
             own.conn.mav.system_time_send(0, cls.LEAVE_MS)
+            if step is not None:
+                step.batch.flush()
         except Exception:   # the link may be gone already
             pass
 
