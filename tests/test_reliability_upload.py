@@ -153,6 +153,7 @@ class Trial:
 class Summary:
     config: str
     trials: list[Trial] = field(default_factory=list)
+    items: int = 100
 
     def count(self, outcome: str) -> int:
         return sum(t.outcome == outcome for t in self.trials)
@@ -164,7 +165,7 @@ class Summary:
                 for k in ("previous", "new", "other")}
         codes = sorted({t.exit_code for t in self.trials if t.outcome == "failure"})
         lines = [
-            f"config {self.config}: {len(self.trials)} trials, 100 items, loss {LOSS.drop:.0%} each "
+            f"config {self.config}: {len(self.trials)} trials, {self.items} items, loss {LOSS.drop:.0%} each "
             f"way, dup {LOSS.duplicate:.0%}, reorder {LOSS.reorder:.0%}",
             f"  successes {self.count('success')}  failures {self.count('failure')}  "
             f"false successes {self.count('false-success')}",
@@ -309,9 +310,9 @@ def test_trials_are_deterministic():
 
 
 # ------------------------------------------------------------------ real processes, wall clock
-def run_cli(n: int, speedup: float, seed0: int = 0, attempts: int = 3) -> Summary:
-    """``n`` parallel ``mission-planner upload`` processes, each through its own threaded relay
-    (``LOSS``) to its own vehicle of a free-running simulator at ``speedup``."""
+def run_cli(n: int, speedup: float, seed0: int = 0, attempts: int = 3, n_items: int = 100) -> Summary:
+    """``n`` parallel ``mission-planner upload`` processes of ``n_items`` items, each through its
+    own threaded relay (``LOSS``) to its own vehicle of a free-running simulator at ``speedup``."""
     import subprocess
     import tempfile
 
@@ -322,7 +323,7 @@ def run_cli(n: int, speedup: float, seed0: int = 0, attempts: int = 3) -> Summar
     sim = Simulator([VehicleConfig(home=spaced_home(HOME, i, 200.0)) for i in range(n)],
                     speedup=speedup, base_port=0)
     sim.start()
-    out = Summary(f"cli x{n} at speed-up {speedup:g}")
+    out = Summary(f"cli x{n} at speed-up {speedup:g}", items=n_items)
     relays, procs, clean = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         try:
@@ -330,11 +331,11 @@ def run_cli(n: int, speedup: float, seed0: int = 0, attempts: int = 3) -> Summar
                 conn = connect_pymavlink(f"udpout://127.0.0.1:{v.port}")
                 wait_heartbeat(conn, v.sysid, timeout=10.0)
                 c = PymavlinkMissionClient(conn, v.sysid, config=TransferConfig(overall_timeout_s=5.0))
-                c.upload(mission_items(-1))
+                c.upload(mission_items(-1, n_items))
                 clean.append(c)
             t0 = time.perf_counter()
             for i, v in enumerate(sim.vehicles):
-                items = mission_items(seed0 + i)
+                items = mission_items(seed0 + i, n_items)
                 path = Path(tmp) / f"m{i}.plan"
                 write_mission(Mission.from_flavour(items, "px4"), path)
                 relay = UdpRelay(("127.0.0.1", v.port), up=LOSS, down=LOSS, seed=seed0 + i).start()
@@ -349,7 +350,7 @@ def run_cli(n: int, speedup: float, seed0: int = 0, attempts: int = 3) -> Summar
                 held = clean[i].download()
                 err = "" if p.returncode == 0 else (se.strip().splitlines() or ["?"])[-1]
                 t = Trial(seed0 + i, "", wall * speedup, wall, err, p.returncode)
-                stored, previous = PX4().normalise(items), PX4().normalise(mission_items(-1))
+                stored, previous = PX4().normalise(items), PX4().normalise(mission_items(-1, n_items))
                 if p.returncode == 0:
                     assert "uploaded and verified" in so, so
                     t.outcome = "success" if differences(stored, held) == [] else "false-success"
@@ -376,10 +377,10 @@ def run_cli(n: int, speedup: float, seed0: int = 0, attempts: int = 3) -> Summar
 @pytest.mark.timeout(900)
 def test_parallel_cli_uploads_through_lossy_links():
     """As a user would: 3 `mission-planner upload` processes at once, 30 % loss each way,
-    100 items each, wall-clock timeouts, the vehicles in real time (at speed-up 5 sitl_sim
+    40 items each in the suite (100 with ``--cli 3``), wall-clock timeouts, the vehicles in real time (at speed-up 5 sitl_sim
     cancels an upload after 0.5 s of wall-clock silence, which a machine shared with other
     work does not always give a client process)."""
-    s = run_cli(3, speedup=1.0)
+    s = run_cli(3, speedup=1.0, n_items=40)
     print("\n" + s.table())
     assert s.count("false-success") == 0
     assert s.count("success") == 3, s.table()

@@ -308,7 +308,7 @@ def test_upload_and_download_commands_work_signed_and_nothing_else_does(tmp_path
         r = mp("upload", str(plan), "--connect", url, "--signing-key", str(key))
         assert r.returncode == 0 and "uploaded and verified" in r.stdout, r.stderr
         for bad in ([], ["--signing-key", str(wrong)]):
-            r = mp("upload", str(other), "--connect", url, "--timeout", "3", *bad)
+            r = mp("upload", str(other), "--connect", url, "--timeout", "3", "--attempts", "1", *bad)
             assert r.returncode == 4, (bad, r.returncode, r.stderr)
             last = r.stderr.strip().splitlines()[-1]
             assert last.startswith("mission-planner upload: error: ") and "Traceback" not in r.stderr, r.stderr

@@ -143,8 +143,10 @@ class PeerSITL:
 
     def stop(self) -> None:
         if self.proc.poll() is None:
+            # PX4 removes its instance lock on SIGINT; ArduPlane ignores SIGINT (5 s lost per
+            # stop) and ends at once on SIGTERM, with nothing of its run worth keeping
             try:
-                os.killpg(self.proc.pid, signal.SIGINT)
+                os.killpg(self.proc.pid, signal.SIGINT if self.kind == "px4" else signal.SIGTERM)
             except ProcessLookupError:
                 pass
             try:

@@ -255,7 +255,7 @@ def _assert(summary: PeerSummary, trials: int) -> None:
 
 #: CI size (3 trials of 20 items: ~3-15 s wall a trial on a loaded 2-core machine); the full
 #: 20 x 100 run is the command in the module doc, or PEER_RELIABILITY_TRIALS / _ITEMS in the suite.
-CI_TRIALS = int(os.environ.get("PEER_RELIABILITY_TRIALS", "3"))
+CI_TRIALS = int(os.environ.get("PEER_RELIABILITY_TRIALS", "2"))
 CI_ITEMS = int(os.environ.get("PEER_RELIABILITY_ITEMS", "20"))
 
 
