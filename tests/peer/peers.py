@@ -11,7 +11,7 @@ The distribution may arrive copied without its symbolic links and execute bits (
 runnable copy under the temp folder once per distribution (links restored, bits set) and
 reuses it.
 
-Ports (see docs/real-autopilots.md): ArduPlane instance N serves MAVLink on TCP 5760+10N and
+Ports (see docs/real-autopilots/missions.md): ArduPlane instance N serves MAVLink on TCP 5760+10N and
 boots only once a client connects there; PX4 instance N (system id N+1) sends its API link to
 UDP 14540+N, its GCS link to ``PX4_GCS_PORT`` (we point it at an unused port).
 """
