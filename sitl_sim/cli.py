@@ -10,11 +10,14 @@ import threading
 import time
 import tomllib
 from pathlib import Path
+from typing import Callable, TypeVar
 
 from .flavours import FLAVOURS
 from .model import AircraftParams
 from .simulator import DEFAULT_BASE_PORT, PORT_STRIDE, Simulator
 from .vehicle import DEFAULT_HOME, VehicleConfig, spaced_home
+
+T = TypeVar("T")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -89,45 +92,41 @@ def _read_key(path: str) -> bytes:
     return key
 
 
-def parse_signing_keys(values: list[str], n_vehicles: int) -> dict[int, bytes | None]:
-    """``--signing-key`` values -> key per system id 1..n: ``FILE`` for all, ``N=FILE`` for
-    system N (which wins over the all-vehicles key). ValueError naming the option, never the key."""
-    common: bytes | None = None
-    per: dict[int, bytes] = {}
+def _per_vehicle(option: str, values: list[str], n_vehicles: int, load: Callable[[str], T]
+                 ) -> tuple[T | None, dict[int, T]]:
+    """``option`` values ``[SYSID=]VALUE`` -> (the every-vehicle value, {sysid: value}); each
+    VALUE is ``load``ed once. ValueError names the option and the value as given, never what
+    was loaded (a key)."""
+    common: T | None = None
+    per: dict[int, T] = {}
     for v in values:
         head, sep, rest = v.partition("=")
         if sep and head.strip().isdigit():
             sysid = int(head)
             if not 1 <= sysid <= n_vehicles:
-                raise ValueError(f"--signing-key {v}: no vehicle with system id {sysid} "
+                raise ValueError(f"{option} {v}: no vehicle with system id {sysid} "
                                  f"(--vehicles {n_vehicles})")
             if sysid in per:
-                raise ValueError(f"--signing-key {v}: system {sysid} given twice")
-            per[sysid] = _read_key(rest)
+                raise ValueError(f"{option} {v}: system {sysid} given twice")
+            per[sysid] = load(rest)
         else:
             if common is not None:
-                raise ValueError(f"--signing-key {v}: a key for every vehicle given twice")
-            common = _read_key(v)
+                raise ValueError(f"{option} {v}: a value for every vehicle given twice")
+            common = load(v)
+    return common, per
+
+
+def parse_signing_keys(values: list[str], n_vehicles: int) -> dict[int, bytes | None]:
+    """``--signing-key`` values -> key per system id 1..n: ``FILE`` for all, ``N=FILE`` for
+    system N (which wins over the all-vehicles key). ValueError naming the option, never the key."""
+    common, per = _per_vehicle("--signing-key", values, n_vehicles, _read_key)
     return {i: per.get(i, common) for i in range(1, n_vehicles + 1)}
 
 
 def parse_aircraft(values: list[str], n_vehicles: int) -> dict[int, AircraftParams]:
     """--aircraft [SYSID=]FILE values -> {sysid: AircraftParams}: a bare file is every vehicle's,
     SYSID= overrides it for one vehicle (a formation mixes airframes)."""
-    common, per = None, {}
-    for v in values:
-        head, sep, rest = v.partition("=")
-        if sep and head.isdigit():
-            sysid = int(head)
-            if not 1 <= sysid <= n_vehicles:
-                raise ValueError(f"--aircraft {v}: no vehicle with system id {sysid} (--vehicles {n_vehicles})")
-            if sysid in per:
-                raise ValueError(f"--aircraft {v}: system {sysid} given twice")
-            per[sysid] = load_aircraft(rest)
-        else:
-            if common is not None:
-                raise ValueError(f"--aircraft {v}: an aircraft for every vehicle given twice")
-            common = load_aircraft(v)
+    common, per = _per_vehicle("--aircraft", values, n_vehicles, load_aircraft)
     base = common if common is not None else AircraftParams()
     return {i: per.get(i, base) for i in range(1, n_vehicles + 1)}
 
