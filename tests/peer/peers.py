@@ -25,6 +25,7 @@ import signal
 import socket
 import subprocess
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -363,3 +364,28 @@ def quiet_px4_gcs_link(peer: PeerSITL) -> None:
                                         mid, us, 0, 0, 0, 0, 0)
     finally:
         g.close()
+
+
+class LineReader(threading.Thread):
+    """Collects a child process's stdout lines (a follower's events) as they come."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        super().__init__(daemon=True)
+        self.proc, self.lines = proc, []
+
+    def run(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip())
+
+    def has(self, text: str) -> bool:
+        return any(text in ln for ln in list(self.lines))
+
+    def count(self, text: str) -> int:
+        return sum(text in ln for ln in list(self.lines))
+
+    def last_t(self, text: str) -> float:
+        """The t= (the follower's own sim clock) of the last event line holding ``text``."""
+        for ln in reversed(list(self.lines)):
+            if text in ln and ln.startswith("event t="):
+                return float(ln.split()[1][2:])
+        raise AssertionError(f"no event {text!r}")

@@ -19,7 +19,6 @@ import math
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -62,21 +61,6 @@ def _arduplane_defaults(folder: Path) -> Path:
     extra = folder / "peer-follow.parm"
     extra.write_text("ARMING_CHECK 0\n")
     return Path(f"{dist / 'plane.parm'},{extra}")
-
-
-class _Reader(threading.Thread):
-    """Collects the follower process's stdout lines (events)."""
-
-    def __init__(self, proc: subprocess.Popen) -> None:
-        super().__init__(daemon=True)
-        self.proc, self.lines = proc, []
-
-    def run(self) -> None:
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip())
-
-    def has(self, text: str) -> bool:
-        return any(text in ln for ln in self.lines)
 
 
 def _observer(url: str, sysid: int, speedup: float, source_system: int = OBSERVER_SYSTEM_ID) -> Vehicle:
@@ -166,7 +150,7 @@ def fly_formation(kind: str, workdir: Path, start) -> dict:
                 "--log", str(workdir / "follower.csv")]
         err = open(workdir / "follower.err", "w")
         proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True)
-        reader = _Reader(proc)
+        reader = peers.LineReader(proc)
         reader.start()
         foll = _observer(watch_foll_url, foll_sys, speedup)
         foll.clock = lead.clock

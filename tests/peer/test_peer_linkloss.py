@@ -24,7 +24,6 @@ from __future__ import annotations
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -88,28 +87,6 @@ radius_m = 100
 """
 
 
-class _Reader(threading.Thread):
-    """Collects the follower process's stdout lines (its events)."""
-
-    def __init__(self, proc: subprocess.Popen) -> None:
-        super().__init__(daemon=True)
-        self.proc, self.lines = proc, []
-
-    def run(self) -> None:
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip())
-
-    def count(self, text: str) -> int:
-        return sum(text in ln for ln in list(self.lines))
-
-    def last_t(self, text: str) -> float:
-        """The t= (the follower's own sim clock) of the last event line holding ``text``."""
-        for ln in reversed(list(self.lines)):
-            if text in ln and ln.startswith("event t="):
-                return float(ln.split()[1][2:])
-        raise AssertionError(f"no event {text!r}")
-
-
 def _observer(url: str, sysid: int, proc: subprocess.Popen, err_path: Path) -> Vehicle:
     """The follower aircraft on its second link, position at 10 Hz of sim time."""
     deadline = time.monotonic() + 60.0
@@ -134,7 +111,7 @@ def _observer(url: str, sysid: int, proc: subprocess.Popen, err_path: Path) -> V
 class _Flight:
     """The follower observed on its own clock; every wait is in its sim time."""
 
-    def __init__(self, foll: Vehicle, proc: subprocess.Popen, reader: _Reader, frame: LocalFrame) -> None:
+    def __init__(self, foll: Vehicle, proc: subprocess.Popen, reader: peers.LineReader, frame: LocalFrame) -> None:
         self.foll, self.proc, self.reader, self.frame = foll, proc, reader, frame
         self.track: list[tuple[float, float, float, float, bool]] = []   # t, e, n, rel alt, armed
 
@@ -200,7 +177,7 @@ def fly_linkloss(workdir: Path, start) -> dict:
             "--log", str(workdir / "follower.csv")]
     err = open(workdir / "follower.err", "w")
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True)
-    reader = _Reader(proc)
+    reader = peers.LineReader(proc)
     reader.start()
     try:
         foll = _observer(f"tcp://127.0.0.1:{port + 2}", 2, proc, workdir / "follower.err")
