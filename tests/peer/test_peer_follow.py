@@ -254,11 +254,11 @@ def test_follower_holds_formation_on_real_arduplane(arduplane_sitl, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
-    "not yet reliable on the loaded 2-core build machine (load average 21-27): since the launch and "
-    "leader-start fixes it passed 4 of 5 runs (OFFBOARD 85-100 %, slot error median 38-90 m, RMS "
-    "44-123 m: close to the bounds; one failure's cause not captured); "
-    "the follower process ticked at ~0.5 sim-Hz and saw no answers to its stream requests on its own "
-    "API link; see docs/real-autopilots/guidance.md"))
+    "not yet reliable: at load 21-27 it passed 4 of 5 runs (OFFBOARD 85-100 %, slot error median "
+    "38-90 m, RMS 44-123 m), but on an idle machine (load ~1, 2026-12-15) it failed with OFFBOARD "
+    "100 % and a slot error median / RMS of 134 / 149 m: joined at 99 m, then held a steady lag "
+    "(the follower does not close the last 100 m on PX4's trim-airspeed path following, which our "
+    "px4 flavour flies more leniently); see docs/real-autopilots/guidance.md"))
 def test_follower_holds_formation_on_real_px4(px4_sitl, tmp_path):
     _check(fly_formation("px4", tmp_path, px4_sitl))
 
