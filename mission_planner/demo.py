@@ -492,7 +492,6 @@ def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs:
     if fu is not None and len(loiters) > 1:        # the first is the form-up, the last the goal's
         obs.form_up.seq = loiters[0]
         obs.form_up.centre, obs.form_up.exit_point = fu.centre, fu.exit_point
-    _say(f"mission: {len(leader.items)} items uploaded and verified ({obs.lead.flavour} layout)", stream)
     gcs = None
     if sc.popups:
         gcs = connect_pymavlink(urls[0], signing_key=key, source_system=250)
@@ -518,7 +517,6 @@ def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs:
 
     obs.before_answer = before_answer
     leader.gcs = gcs
-    _say("leader: armed, AUTO", stream)
     return leader
 
 

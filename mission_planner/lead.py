@@ -124,7 +124,7 @@ class Leader:
     def start(self, mission: Mission) -> None:
         """Upload and verify ``mission``, arm, AUTO/MISSION; the pop-up clock starts here."""
         self.upload(mission)
-        self.say(f"lead: mission of {len(self.items)} items uploaded and verified")
+        self.say(f"lead: mission of {len(self.items)} items uploaded and verified ({self.v.autopilot.name} layout)")
         self.v.arm()
         self.v.start_mission()
         self.mission_start_s = self.v.clock()
