@@ -32,7 +32,9 @@ import tempfile
 import threading
 import time
 import tomllib
+from collections import deque
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, wait, FIRST_COMPLETED
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any, Callable, Iterable, Sequence
@@ -936,11 +938,23 @@ class Progress:
 
 
 # ---------------------------------------------------------------------------- executors
-def local_executor(workers: int | None = None) -> ProcessPoolExecutor:
-    """The default: a process pool over ``workers`` processes (default: the cores), whose workers
-    die with this process (a killed campaign leaves no run going on)."""
-    return ProcessPoolExecutor(max_workers=max(1, workers or os.cpu_count() or 1),
-                               initializer=_pool_worker_init, initargs=(os.getpid(),))
+class LocalPool(ProcessPoolExecutor):
+    """A process pool whose workers die with this process (a killed campaign leaves no run going
+    on) and that can make a fresh copy of itself when a worker dies and breaks it."""
+
+    def __init__(self, workers: int) -> None:
+        self.workers = workers
+        super().__init__(max_workers=workers, initializer=_pool_worker_init, initargs=(os.getpid(),))
+
+    def respawn(self) -> "LocalPool":
+        """A new pool of the same size (this one is broken: ``concurrent.futures`` never reuses one)."""
+        _stop_pool(self)
+        return LocalPool(self.workers)
+
+
+def local_executor(workers: int | None = None) -> LocalPool:
+    """The default: a process pool over ``workers`` processes (default: the cores)."""
+    return LocalPool(max(1, workers or os.cpu_count() or 1))
 
 
 def _pool_worker_init(parent: int) -> None:
@@ -990,6 +1004,97 @@ def _stop_pool(ex: Executor) -> None:
         ex.shutdown(wait=False)
 
 
+def _failed_row(spec: RunSpec, error: str) -> dict:
+    row = dict(spec.params())
+    row.update(status="failed", error=error, started_unix=time.time(), wall_s=math.nan, worker="")
+    return _coerce(row)
+
+
+class _Scheduler:
+    """Feeds runs to an executor and survives a worker process that dies.
+
+    A local pool whose worker dies (killed, out of memory) is broken for good, and every future
+    in it fails with ``BrokenProcessPool``, the culprit's and its neighbours' alike. The runs that
+    were in flight become suspects: each is retried alone on a fresh pool, so only a run that
+    breaks the pool by itself is recorded ``failed`` ("worker process died"); the others complete.
+    At most two runs per worker are in flight on a local pool (so a break touches few runs); a
+    Dask cluster gets them all at once and its own errors (e.g. ``KilledWorker``) become failed rows.
+    """
+
+    def __init__(self, executor: Executor, pending: Sequence[RunSpec]) -> None:
+        self.executor = executor
+        self.queue = deque(pending)
+        self.suspects: deque[RunSpec] = deque()
+        self.inflight: dict[Future, RunSpec] = {}
+        self.alone: Future | None = None        # the suspect now running by itself
+        workers = getattr(executor, "_max_workers", None)
+        self.window = 2 * workers if isinstance(executor, ProcessPoolExecutor) and workers else len(pending) or 1
+
+    def busy(self) -> bool:
+        return bool(self.queue or self.suspects or self.inflight)
+
+    def _submit(self, spec: RunSpec) -> Future | None:
+        try:
+            f = self.executor.submit(execute, spec)
+        except BrokenProcessPool:             # it broke between two steps: the run never started
+            return None
+        self.inflight[f] = spec
+        return f
+
+    def _fill(self) -> bool:
+        """Submit what may run now; False when the pool turned out broken."""
+        if self.suspects:
+            if not self.inflight:
+                spec = self.suspects.popleft()
+                self.alone = self._submit(spec)
+                if self.alone is None:
+                    self.suspects.appendleft(spec)
+                    return False
+            return True
+        while self.queue and len(self.inflight) < self.window:
+            spec = self.queue.popleft()
+            if self._submit(spec) is None:
+                self.queue.appendleft(spec)
+                return False
+        return True
+
+    def _collect(self, f: Future, rows: list[dict]) -> bool:
+        """The row of finished ``f`` into ``rows``; True when ``f`` failed because the pool broke."""
+        spec = self.inflight.pop(f)
+        alone, self.alone = f is self.alone, (None if f is self.alone else self.alone)
+        try:
+            rows.append(f.result())
+        except BrokenProcessPool as e:
+            if alone:
+                rows.append(_failed_row(spec, f"worker process died while running it ({e})"))
+            else:
+                self.suspects.append(spec)
+            return True
+        except Exception as e:  # noqa: BLE001 -- a cluster's error is this run's result
+            rows.append(_failed_row(spec, f"{type(e).__name__}: {e}"))
+        return False
+
+    def step(self, timeout_s: float, rows: list[dict]) -> None:
+        """Wait up to ``timeout_s`` for runs to finish; their rows go to ``rows`` (also when this
+        raises: the pool broke and cannot be replaced)."""
+        broken = not self._fill()
+        if not broken:
+            ready, _ = wait(set(self.inflight), timeout=timeout_s, return_when=FIRST_COMPLETED)
+            for f in ready:
+                broken |= self._collect(f, rows)
+        if broken:
+            respawn = getattr(self.executor, "respawn", None)
+            if respawn is None:
+                raise MissionPlannerError("a worker process of the campaign's pool died and the pool "
+                                          "cannot be replaced; re-run to resume")
+            # every other future of the broken pool fails as well (or has finished): wait for them
+            wait(set(self.inflight))
+            for f in list(self.inflight):
+                self._collect(f, rows)
+            self.alone = None
+            self.executor = respawn()
+
+
 def run_campaign(campaign: Campaign, out: str | Path, executor: Executor,
                  progress: IO[str] | None = sys.stderr, flush_s: float = 1.0,
                  on_row: Callable[[dict], None] | None = None, label: str = "campaign") -> CampaignResult:
@@ -1016,28 +1121,30 @@ def run_campaign(campaign: Campaign, out: str | Path, executor: Executor,
         def _term(signum, frame):  # noqa: ARG001
             raise KeyboardInterrupt
         old_term = signal.signal(signal.SIGTERM, _term)
-    futs: set[Future] = set()
+    sched = _Scheduler(executor, pending)
     try:
-        futs = {executor.submit(execute, s) for s in pending}
-        while futs:
-            ready, futs = wait(futs, timeout=flush_s, return_when=FIRST_COMPLETED)
-            for f in ready:
-                row = f.result()
-                buf.append(row)
-                bar.update(row["status"])
-                if on_row:
-                    on_row(row)
-            if buf and (time.monotonic() - last_flush >= flush_s or not futs):
+        while sched.busy():
+            n = len(buf)
+            try:
+                sched.step(flush_s, buf)
+            finally:
+                for row in buf[n:]:
+                    bar.update(row["status"])
+                    if on_row:
+                        on_row(row)
+            if buf and (time.monotonic() - last_flush >= flush_s or not sched.busy()):
                 store.append(buf)
                 buf, last_flush = [], time.monotonic()
     except BaseException:
         store.append(buf)
         buf = []
-        _stop_pool(executor)
+        _stop_pool(sched.executor)
         raise
     finally:
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
+        if sched.executor is not executor:     # a pool made here after a worker died
+            _stop_pool(sched.executor)
     store.append(buf)
     store.compact()
     by_id = {r["run_id"]: r for r in store.read()}
