@@ -43,7 +43,7 @@ from typing import IO
 
 import numpy as np
 
-from .apf import ApfParams, follower_command
+from .apf import ApfParams, follower_command, slot_velocities
 from .autopilots import NAMES as AUTOPILOT_NAMES
 from .autopilots import Guidance, by_name
 from .errors import InputError, LinkError, VehicleError
@@ -326,10 +326,12 @@ class Follower:
         others_p = np.array([q.position_enu(frame) for q in fresh_peers]).reshape(-1, 3)
         others_v = np.array([q.velocity_enu() for q in fresh_peers]).reshape(-1, 3)
         world = self.world if self.world is not None else _EMPTY_WORLD
+        turn_rate = lead.turn_rate_enu()
         cmd = follower_command(p, v, lp, lv, lead.azimuth_enu(), lead_pitch, cfg.offset[None, :],
                                world, cfg.limits, cfg.apf, others_p, others_v,
-                               lead_turn_rate=lead.turn_rate_enu())
+                               lead_turn_rate=turn_rate)
         vel = cmd.velocity[0]
+        self.guidance.set_slot(cmd.forces.ideal[0], slot_velocities(lv, cmd.forces.ideal, lp, turn_rate)[0])
         self._send(now, p, vel)
         self.ticks += 1
         if self.state == "joining" and cmd.forces.slot_error[0] < 100.0 and self._in_control():

@@ -144,6 +144,8 @@ class Guidance:
         self.report: Callable[[str], None] | None = None    # the follower's event lines
         self.speed_limits: tuple[float, float] | None = None
         self.cruise: float | None = None
+        #: the follower's slot this tick (position ENU m, velocity ENU m/s), from ``set_slot``
+        self.slot: tuple[np.ndarray, np.ndarray] | None = None
 
     def start(self, fallback: tuple[float, float, float]) -> None:
         """Read the vehicle's (min, cruise, max) airspeed; ``fallback`` where it does not answer."""
@@ -156,6 +158,11 @@ class Guidance:
     def clamp_speed(self, speed: float) -> float:
         lo, hi = self.speed_limits if self.speed_limits is not None else (0.0, math.inf)
         return float(min(max(speed, lo), hi))
+
+    def set_slot(self, position: np.ndarray, velocity: np.ndarray) -> None:
+        """The slot the follower is steering for this tick (ENU m, ENU m/s), given before ``send``:
+        a strategy whose speed channel needs its own loop on the slot error uses it."""
+        self.slot = (np.asarray(position, float), np.asarray(velocity, float))
 
     def send(self, now: float, p: np.ndarray, vel: np.ndarray) -> None:
         raise NotImplementedError
