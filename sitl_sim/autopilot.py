@@ -31,6 +31,14 @@ TAKEOFF_MIN_CLIMB = 0.3       # x max_climb_mps: the takeoff pitch floor while b
 # Navigation (guidance) runs at 10 Hz like ArduPlane's navigate(); the model integrates every step
 # with the last command held in between.
 NAV_PERIOD_S = 0.1
+#: PX4 fixed-wing slews its airspeed setpoint at this rate (m/s^2; its lateral-longitudinal
+#: controller's constant), so a new trim airspeed is reached over seconds, not at once
+PX4_AIRSPEED_SLEW_MPS2 = 1.0
+
+
+def isa_density_ratio(alt_amsl_m: float) -> float:
+    """Air density over sea-level density in the standard atmosphere (troposphere)."""
+    return max(1.0 - 2.25577e-5 * alt_amsl_m, 0.05) ** 4.25588
 
 
 @dataclass
@@ -98,6 +106,8 @@ class Autopilot:
         self._takeoff_heading = state.heading
         self.landed_state = C.MAV_LANDED_STATE_ON_GROUND if on_ground else C.MAV_LANDED_STATE_IN_AIR
         self._cmd: Command | None = None
+        self._offboard_eas: float | None = None   # px4 OFFBOARD: the slewed airspeed setpoint (EAS)
+        self._offboard_eas_t = 0.0
         self._next_nav = 0.0
         self.crash: Crash | None = None
         self._stall_reported = False
@@ -566,9 +576,9 @@ class Autopilot:
         """PX4 fixed-wing OFFBOARD: at the trim airspeed (the cruise parameter) whatever the
         setpoint's speed; position + velocity is path mode (the line through the position along
         the velocity's direction), a position alone is flown to and circled, a velocity alone
-        gives a course."""
+        gives a course. The speed is ``_offboard_true_airspeed``."""
         s, p = self.state, self.params
-        trim = p.cruise_mps
+        trim = self._offboard_true_airspeed()
         vel = sp.vel_ne if sp.vel_ne is not None and math.hypot(*sp.vel_ne) > 1e-3 else None
         if sp.pos_ne is not None and vel is not None:
             vh = math.hypot(*vel)
@@ -583,6 +593,23 @@ class Autopilot:
                                            guidance.climb_for_altitude(s, p, alt))
         lo = self._loiter
         return guidance.loiter_command(s, p, (lo.n, lo.e), lo.radius, trim, alt, lo.clockwise)
+
+    def _offboard_true_airspeed(self) -> float:
+        """The true airspeed PX4 fixed-wing flies in OFFBOARD: its trim parameter is an equivalent
+        airspeed, clamped to the min..max airspeed parameters and slewed at
+        ``PX4_AIRSPEED_SLEW_MPS2``; the model flies true airspeed, faster by the air density at
+        the vehicle's altitude (standard atmosphere): ~3.5 % at 700 m, ~7 % at 1400 m AMSL."""
+        p, s = self.params, self.state
+        target = min(max(p.cruise_mps, p.min_speed_mps), p.max_speed_mps)
+        root_sigma = math.sqrt(isa_density_ratio(self.frame.alt0 + s.alt))
+        dt = self.t - self._offboard_eas_t
+        if self._offboard_eas is None or dt > 1.0:
+            self._offboard_eas = s.airspeed * root_sigma     # (re)entered: from the speed flown
+        else:
+            lim = PX4_AIRSPEED_SLEW_MPS2 * dt
+            self._offboard_eas += clamp(target - self._offboard_eas, -lim, lim)
+        self._offboard_eas_t = self.t
+        return self._offboard_eas / root_sigma
 
     def _auto_command(self) -> Command:
         s, p, ctx = self.state, self.params, self._item
