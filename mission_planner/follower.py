@@ -148,9 +148,22 @@ class Follower:
         return v
 
     def _request_streams(self, v: Vehicle) -> None:
+        # PX4 streams these at up to 50 Hz of sim time on its API link (500 Hz wall at a 10x
+        # speed-up): unused here, and parsing them delays what is (per-link setting, no ACK
+        # awaited); switched off first, so that the answers below are not lost in them
+        for msg_id in _UNUSED_FLOODS:
+            v.conn.mav.command_long_send(v.sysid, v.compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                         msg_id, -1, 0, 0, 0, 0, 0)
         hz = max(self.cfg.rate_hz, 10.0)
+        answered = True
         for msg_id, rate in ((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, hz), (mavlink.MAVLINK_MSG_ID_ATTITUDE, hz),
                              (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, 1.0), (mavlink.MAVLINK_MSG_ID_VFR_HUD, 2.0)):
+            if not answered:
+                # still asked, unconfirmed: an ACK lost in a flood (PX4's API link streams ATTITUDE
+                # at 100 Hz of sim time) does not mean the request was
+                v.conn.mav.command_long_send(v.sysid, v.compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                             msg_id, 1e6 / rate, 0, 0, 0, 0, 0)
+                continue
             try:
                 v.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / rate), check=False,
                           timeout_sim_s=1.0, retries=2)
@@ -158,12 +171,7 @@ class Follower:
                 # a link that only carries telemetry (e.g. a GCS feed) may never answer: its
                 # default streams are used; a silent vehicle is caught by the position wait
                 self.say(f"vehicle {v.sysid}: no answer to a stream request; using its default streams")
-                break
-        # PX4 streams these at up to 50 Hz of sim time on its API link (500 Hz wall at a 10x
-        # speed-up): unused here, and parsing them delays what is (per-link setting, no ACK awaited)
-        for msg_id in _UNUSED_FLOODS:
-            v.conn.mav.command_long_send(v.sysid, v.compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                         msg_id, -1, 0, 0, 0, 0, 0)
+                answered = False
 
     def setup(self) -> None:
         cfg = self.cfg
@@ -497,7 +505,13 @@ def _request_now(v: Vehicle, msg_ids: tuple[int, ...]) -> None:
 _PREFLIGHT_MSGS = (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
 _UNUSED_FLOODS = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
                   mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
-                  mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT)
+                  mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT,
+                  # the rest of PX4's API-link defaults at >= 10 Hz of sim time (its "onboard"
+                  # stream set: HIGHRES_IMU 50, ODOMETRY 30, RC_CHANNELS 20, ALTITUDE, NAV_CONTROLLER_OUTPUT
+                  # and WIND_COV 10): ~700 messages a wall second at 5x that the follower does not read
+                  mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 331,      # 331: ODOMETRY (a MAVLink 2 message)
+                  mavlink.MAVLINK_MSG_ID_RC_CHANNELS, mavlink.MAVLINK_MSG_ID_ALTITUDE,
+                  mavlink.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT, mavlink.MAVLINK_MSG_ID_WIND_COV)
 
 
 class _WriteBatch:
