@@ -50,8 +50,21 @@ OBSERVER_SYSTEM_ID = 250
 AIRCRAFT = peers.AIRCRAFT
 
 
+#: PX4's formation flies below the SIH airplane's top speed: it tops out at ~13.5 m/s airspeed
+#: (full throttle; FW_AIRSPD_MAX 20 is beyond it), so a leader at the stock trim of 15 flies as
+#: fast as its follower can, and the follower held a steady lag of 134 m behind its slot. A leader
+#: at 11 m/s leaves the follower ~2.5 m/s to close with (docs/real-autopilots/guidance.md).
+PX4_FORMATION_AIRCRAFT = (11.0, 10.0, 14.0)      # cruise, min, max (m/s)
+
+
 def _scenario(kind: str, folder: Path) -> Path:
-    return peers.small_scenario(kind, folder, offset=OFFSET)
+    if kind != "px4":
+        return peers.small_scenario(kind, folder, offset=OFFSET)
+    cruise, vmin, vmax = PX4_FORMATION_AIRCRAFT
+    p = folder / "peer-px4-formation.toml"
+    p.write_text(peers.SMALL_SCENARIO.format(kind=kind, lat=HOME[0], lon=HOME[1], alt=HOME[2], cruise=cruise,
+                                             vmin=vmin, vmax=vmax, ox=OFFSET[0], oy=OFFSET[1], oz=OFFSET[2]))
+    return p
 
 
 def _arduplane_defaults(folder: Path) -> Path:
@@ -105,6 +118,9 @@ def fly_formation(kind: str, workdir: Path, start) -> dict:
     frame = sc.world.frame
     speedup = SPEEDUPS[kind]
     wall0 = time.monotonic()
+    # planned before the simulators start: they run their clocks meanwhile
+    plan = plan_path(sc, "improved", seed=1, iterations=3000)
+    mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True)
     if kind == "arduplane":
         defaults = _arduplane_defaults(workdir)
         lead_sitl = start(speedup=speedup, home=(*HOME, 0.0), extra_args=("--defaults", str(defaults)))
@@ -135,28 +151,32 @@ def fly_formation(kind: str, workdir: Path, start) -> dict:
         proc_lead_url = f"udpin://0.0.0.0:{lead_sitl.extra['gcs_port']}"
         watch_foll_url = f"udpin://0.0.0.0:{foll_sitl.extra['gcs_port']}"
 
-    lead = _observer(watch_lead_url, lead_sys, speedup)
-    proc = None
+    argv = [sys.executable, "-m", "mission_planner.cli", "follow", "--leader", proc_lead_url,
+            "--follower", proc_foll_url, "--leader-sysid", str(lead_sys), "--follower-sysid", str(foll_sys),
+            "--scenario", str(sc_path), "--speedup", f"{speedup:g}", "--launch",
+            "--takeoff-alt", f"{TAKEOFF_ALT:g}", "--join-alt", "80", "--connect-timeout", "60",
+            "--log", str(workdir / "follower.csv")]
+    err = open(workdir / "follower.err", "w")
+    lead = proc = None
+    if kind == "arduplane":
+        # the test's link on SERIAL0 boots the leader; the process's SERIAL1 comes up with it
+        lead = _observer(watch_lead_url, lead_sys, speedup)
+    # PX4: the follower process first (it waits for its vehicle's position itself): its start-up
+    # (a Python process, its links, the stream requests) is the longest wall-clock wait here
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True)
     try:
+        reader = peers.LineReader(proc)
+        reader.start()
+        if lead is None:
+            lead = _observer(watch_lead_url, lead_sys, speedup)
         try:
             lead.wait_valid_position(120.0)
         except LinkError as e:
             raise AssertionError(f"{e}: fix {lead.tm.fix_type}, home {lead.tm.home}, position {lead.tm.lla}, "
                                  f"clock {lead.clock():.1f}\n{lead_sitl.log_tail()}") from None
-        argv = [sys.executable, "-m", "mission_planner.cli", "follow", "--leader", proc_lead_url,
-                "--follower", proc_foll_url, "--leader-sysid", str(lead_sys), "--follower-sysid", str(foll_sys),
-                "--scenario", str(sc_path), "--speedup", f"{speedup:g}", "--launch",
-                "--takeoff-alt", f"{TAKEOFF_ALT:g}", "--join-alt", "80", "--connect-timeout", "60",
-                "--log", str(workdir / "follower.csv")]
-        err = open(workdir / "follower.err", "w")
-        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True)
-        reader = peers.LineReader(proc)
-        reader.start()
         foll = _observer(watch_foll_url, foll_sys, speedup)
         foll.clock = lead.clock
         # the follower launches meanwhile and circles clear of threats until the leader is up
-        plan = plan_path(sc, "improved", seed=1, iterations=3000)
-        mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True)
         items = lead.autopilot.layout(mission)
         for attempt in range(10):      # ArduPlane answers NO_SPACE to an upload right after boot
             try:
@@ -222,13 +242,12 @@ def fly_formation(kind: str, workdir: Path, start) -> dict:
             "events": [ln for ln in reader.lines if ln.startswith("event")][:12],
         }
     finally:
-        if proc is not None:
-            proc.terminate()
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-            err.close()
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        err.close()
 
 
 def _event_t(lines: list[str]) -> float:
