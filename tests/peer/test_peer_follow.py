@@ -11,6 +11,9 @@ second half of a 120 sim-s window that starts when the follower begins to join:
   course) is <= 100 m,
 * it stays >= 100 m from every threat surface.
 
+PX4's formation flies at 11 m/s (``PX4_FORMATION_AIRCRAFT``): below the SIH airplane's top speed,
+so that the follower has a margin to close with.
+
 Run directly (``python tests/peer/test_peer_follow.py arduplane|px4``) to print the figures.
 """
 from __future__ import annotations
@@ -273,11 +276,11 @@ def test_follower_holds_formation_on_real_arduplane(arduplane_sitl, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
-    "not yet reliable: at load 21-27 it passed 4 of 5 runs (OFFBOARD 85-100 %, slot error median "
-    "38-90 m, RMS 44-123 m), but on an idle machine (load ~1, 2026-12-15) it failed with OFFBOARD "
-    "100 % and a slot error median / RMS of 134 / 149 m: joined at 99 m, then held a steady lag "
-    "(the follower does not close the last 100 m on PX4's trim-airspeed path following, which our "
-    "px4 flavour flies more leniently); see docs/real-autopilots/guidance.md"))
+    "not yet shown reliable: the steady 134 m lag of the idle-machine run (2026-12-15, OFFBOARD 100 %) "
+    "came from a leader flying at the SIH airplane's top speed (~13.5 m/s); the formation now flies at "
+    "11 m/s and the follower has its own along-track speed loop on FW_AIRSPD_TRIM, but the two runs "
+    "since (load average 20-39) starved the follower process (12 APF ticks in ~100 sim-s; once no "
+    "arming within 30 sim-s) and gave no figures; see docs/real-autopilots/guidance.md"))
 def test_follower_holds_formation_on_real_px4(px4_sitl, tmp_path):
     _check(fly_formation("px4", tmp_path, px4_sitl))
 
