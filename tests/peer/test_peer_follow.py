@@ -102,8 +102,9 @@ def _observer(url: str, sysid: int, speedup: float, source_system: int = OBSERVE
 
 
 def _wait_claimed(sitl) -> None:
-    """Until ``sitl`` holds its instance's ports (the next start would pick the same instance)."""
-    deadline = time.monotonic() + 20.0
+    """Until ``sitl`` holds its instance's ports (the next start would pick the same instance);
+    a hang guard of 90 wall-s (PX4 took more than 20 to boot at load average 25)."""
+    deadline = time.monotonic() + 90.0
     while time.monotonic() < deadline and sitl.alive():
         if sitl.kind == "px4" and Path(f"/tmp/px4_lock-{sitl.instance}").exists() \
                 and not peers._udp_free(14580 + sitl.instance):
