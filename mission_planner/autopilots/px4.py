@@ -22,16 +22,17 @@ TRIM_PERIOD_S = 0.2        # a new trim airspeed at most this often (sim s)
 #: the trim is sent again this often even when unchanged: a PARAM_SET lost on a loaded link
 #: would otherwise leave the vehicle on a stale speed for as long as the command stays put
 TRIM_REFRESH_S = 2.0
-#: along-track speed loop near the slot: PI on the along-track slot error (m behind the slot,
+#: along-track speed loop near the slot: PID on the along-track slot error (m behind the slot,
 #: positive) around the slot's own ground speed. KP matches the APF's slot-capture gain (12.5 s);
-#: the integral takes out what proportional control alone leaves as a steady lag: the
+#: the integral takes out what proportional control alone leaves as a steady offset: the
 #: difference between the commanded trim (an equivalent airspeed) and the ground speed flown
-#: (measured on the SIH airplane: 1-3 m/s below the trim; docs/real-autopilots/guidance.md)
+#: (the SIH airplane flies 0.2-1 m/s under its trim; true airspeed is a few % above equivalent
+#: airspeed; docs/real-autopilots/guidance.md)
 SPEED_KP = 0.08            # (m/s) per m
 SPEED_KI = 0.002           # (m/s) per m s: damping ratio ~0.9 with KP
 #: and a damping term on the error's rate (the slot's speed minus the speed flown along it): the
-#: SIH airplane reaches a new trim over 4-20 s, and without it the PI overshot a slot it closed
-#: at 2.4 m/s by 22 m
+#: SIH airplane reaches a new trim over 4-23 s, and without it the PI overshot a slot it closed
+#: at ~2 m/s by 22 m
 SPEED_KD = 0.5             # (m/s) per (m/s)
 #: the loop runs within this slot error; further out the APF's speed is flown, integral held
 SPEED_LOOP_RANGE_M = 150.0
