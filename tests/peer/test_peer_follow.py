@@ -11,6 +11,9 @@ second half of a 120 sim-s window that starts when the follower begins to join:
   course) is <= 100 m,
 * it stays >= 100 m from every threat surface.
 
+PX4's formation flies at 11 m/s (``PX4_FORMATION_AIRCRAFT``): below the SIH airplane's top speed,
+so that the follower has a margin to close with.
+
 Run directly (``python tests/peer/test_peer_follow.py arduplane|px4``) to print the figures.
 """
 from __future__ import annotations
@@ -50,8 +53,21 @@ OBSERVER_SYSTEM_ID = 250
 AIRCRAFT = peers.AIRCRAFT
 
 
+#: PX4's formation flies below the SIH airplane's top speed: it tops out at ~13.5 m/s airspeed
+#: (full throttle; FW_AIRSPD_MAX 20 is beyond it), so a leader at the stock trim of 15 flies as
+#: fast as its follower can, and the follower held a steady lag of 134 m behind its slot. A leader
+#: at 11 m/s leaves the follower ~2.5 m/s to close with (docs/real-autopilots/guidance.md).
+PX4_FORMATION_AIRCRAFT = (11.0, 10.0, 14.0)      # cruise, min, max (m/s)
+
+
 def _scenario(kind: str, folder: Path) -> Path:
-    return peers.small_scenario(kind, folder, offset=OFFSET)
+    if kind != "px4":
+        return peers.small_scenario(kind, folder, offset=OFFSET)
+    cruise, vmin, vmax = PX4_FORMATION_AIRCRAFT
+    p = folder / "peer-px4-formation.toml"
+    p.write_text(peers.SMALL_SCENARIO.format(kind=kind, lat=HOME[0], lon=HOME[1], alt=HOME[2], cruise=cruise,
+                                             vmin=vmin, vmax=vmax, ox=OFFSET[0], oy=OFFSET[1], oz=OFFSET[2]))
+    return p
 
 
 def _arduplane_defaults(folder: Path) -> Path:
@@ -86,8 +102,9 @@ def _observer(url: str, sysid: int, speedup: float, source_system: int = OBSERVE
 
 
 def _wait_claimed(sitl) -> None:
-    """Until ``sitl`` holds its instance's ports (the next start would pick the same instance)."""
-    deadline = time.monotonic() + 20.0
+    """Until ``sitl`` holds its instance's ports (the next start would pick the same instance);
+    a hang guard of 90 wall-s (PX4 took more than 20 to boot at load average 25)."""
+    deadline = time.monotonic() + 90.0
     while time.monotonic() < deadline and sitl.alive():
         if sitl.kind == "px4" and Path(f"/tmp/px4_lock-{sitl.instance}").exists() \
                 and not peers._udp_free(14580 + sitl.instance):
@@ -105,6 +122,9 @@ def fly_formation(kind: str, workdir: Path, start) -> dict:
     frame = sc.world.frame
     speedup = SPEEDUPS[kind]
     wall0 = time.monotonic()
+    # planned before the simulators start: they run their clocks meanwhile
+    plan = plan_path(sc, "improved", seed=1, iterations=3000)
+    mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True)
     if kind == "arduplane":
         defaults = _arduplane_defaults(workdir)
         lead_sitl = start(speedup=speedup, home=(*HOME, 0.0), extra_args=("--defaults", str(defaults)))
@@ -135,28 +155,32 @@ def fly_formation(kind: str, workdir: Path, start) -> dict:
         proc_lead_url = f"udpin://0.0.0.0:{lead_sitl.extra['gcs_port']}"
         watch_foll_url = f"udpin://0.0.0.0:{foll_sitl.extra['gcs_port']}"
 
-    lead = _observer(watch_lead_url, lead_sys, speedup)
-    proc = None
+    argv = [sys.executable, "-m", "mission_planner.cli", "follow", "--leader", proc_lead_url,
+            "--follower", proc_foll_url, "--leader-sysid", str(lead_sys), "--follower-sysid", str(foll_sys),
+            "--scenario", str(sc_path), "--speedup", f"{speedup:g}", "--launch",
+            "--takeoff-alt", f"{TAKEOFF_ALT:g}", "--join-alt", "80", "--connect-timeout", "60",
+            "--log", str(workdir / "follower.csv")]
+    err = open(workdir / "follower.err", "w")
+    lead = proc = None
+    if kind == "arduplane":
+        # the test's link on SERIAL0 boots the leader; the process's SERIAL1 comes up with it
+        lead = _observer(watch_lead_url, lead_sys, speedup)
+    # PX4: the follower process first (it waits for its vehicle's position itself): its start-up
+    # (a Python process, its links, the stream requests) is the longest wall-clock wait here
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True)
     try:
+        reader = peers.LineReader(proc)
+        reader.start()
+        if lead is None:
+            lead = _observer(watch_lead_url, lead_sys, speedup)
         try:
             lead.wait_valid_position(120.0)
         except LinkError as e:
             raise AssertionError(f"{e}: fix {lead.tm.fix_type}, home {lead.tm.home}, position {lead.tm.lla}, "
                                  f"clock {lead.clock():.1f}\n{lead_sitl.log_tail()}") from None
-        argv = [sys.executable, "-m", "mission_planner.cli", "follow", "--leader", proc_lead_url,
-                "--follower", proc_foll_url, "--leader-sysid", str(lead_sys), "--follower-sysid", str(foll_sys),
-                "--scenario", str(sc_path), "--speedup", f"{speedup:g}", "--launch",
-                "--takeoff-alt", f"{TAKEOFF_ALT:g}", "--join-alt", "80", "--connect-timeout", "60",
-                "--log", str(workdir / "follower.csv")]
-        err = open(workdir / "follower.err", "w")
-        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True)
-        reader = peers.LineReader(proc)
-        reader.start()
         foll = _observer(watch_foll_url, foll_sys, speedup)
         foll.clock = lead.clock
         # the follower launches meanwhile and circles clear of threats until the leader is up
-        plan = plan_path(sc, "improved", seed=1, iterations=3000)
-        mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True)
         items = lead.autopilot.layout(mission)
         for attempt in range(10):      # ArduPlane answers NO_SPACE to an upload right after boot
             try:
@@ -222,13 +246,12 @@ def fly_formation(kind: str, workdir: Path, start) -> dict:
             "events": [ln for ln in reader.lines if ln.startswith("event")][:12],
         }
     finally:
-        if proc is not None:
-            proc.terminate()
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-            err.close()
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        err.close()
 
 
 def _event_t(lines: list[str]) -> float:
@@ -254,11 +277,11 @@ def test_follower_holds_formation_on_real_arduplane(arduplane_sitl, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
-    "not yet reliable: at load 21-27 it passed 4 of 5 runs (OFFBOARD 85-100 %, slot error median "
-    "38-90 m, RMS 44-123 m), but on an idle machine (load ~1, 2026-12-15) it failed with OFFBOARD "
-    "100 % and a slot error median / RMS of 134 / 149 m: joined at 99 m, then held a steady lag "
-    "(the follower does not close the last 100 m on PX4's trim-airspeed path following, which our "
-    "px4 flavour flies more leniently); see docs/real-autopilots/guidance.md"))
+    "not yet shown reliable: the steady 134 m lag of the idle-machine run (2026-12-15, OFFBOARD 100 %) "
+    "came from a leader flying at the SIH airplane's top speed (~13.5 m/s); the formation now flies at "
+    "11 m/s and the follower has its own along-track speed loop on FW_AIRSPD_TRIM, but the two runs "
+    "since (load average 20-39) starved the follower process (12 APF ticks in ~100 sim-s; once no "
+    "arming within 30 sim-s) and gave no figures; see docs/real-autopilots/guidance.md"))
 def test_follower_holds_formation_on_real_px4(px4_sitl, tmp_path):
     _check(fly_formation("px4", tmp_path, px4_sitl))
 
