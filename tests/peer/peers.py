@@ -17,6 +17,7 @@ UDP 14540+N, its GCS link to ``PX4_GCS_PORT`` (we point it at an unused port).
 """
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import math
 import os
@@ -160,10 +161,44 @@ class PeerSITL:
             if sock.exists() and not lock.exists():
                 sock.unlink(missing_ok=True)
         shutil.rmtree(self.workdir, ignore_errors=True)
+        release(self.kind, self.instance)
+
+
+#: instance reservations this process holds: (kind, n) -> the open lock file (flock'd)
+_reserved: dict[tuple[str, int], int] = {}
+
+
+def _reserve(kind: str, n: int) -> bool:
+    """Take instance ``n`` of ``kind`` for this process (an exclusive ``flock`` on a file in the
+    temp folder, held until ``release``): two test processes (``pytest -n``, or two suites on one
+    machine) never pick the same instance between the port check and the simulator's bind. The
+    kernel drops the lock when the process dies, so a crash leaves nothing stale."""
+    if (kind, n) in _reserved:
+        return True
+    path = Path(tempfile.gettempdir()) / f"formation-peer-{kind}-{n}.lock"
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return False
+    _reserved[(kind, n)] = fd
+    return True
+
+
+def release(kind: str, n: int) -> None:
+    """Give instance ``n`` of ``kind`` back (a no-op when this process does not hold it)."""
+    fd = _reserved.pop((kind, n), None)
+    if fd is not None:
+        os.close(fd)         # closing the descriptor drops the flock
 
 
 def _pick_instance(kind: str, first: int, last: int) -> int:
+    """The first instance in ``first..last`` that this process could reserve and whose ports
+    are free; it stays reserved for this process until ``release`` (``PeerSITL.stop`` does it)."""
     for n in range(first, last + 1):
+        if (kind, n) in _reserved or not _reserve(kind, n):    # ours already, or another process's
+            continue
         if kind == "arduplane":
             ok = all(_tcp_free(5760 + 10 * n + k) for k in (0, 2, 3))
         else:
@@ -171,6 +206,7 @@ def _pick_instance(kind: str, first: int, last: int) -> int:
                 and not Path(f"/tmp/px4_lock-{n}").exists()
         if ok:
             return n
+        release(kind, n)
     raise RuntimeError(f"no free {kind} SITL instance in {first}..{last}")
 
 
@@ -181,6 +217,8 @@ def _prepare(kind: str, instance: int | None, first: int, last: int) -> tuple[Pa
         raise FileNotFoundError(missing_reason(kind))
     dist = stage(src)
     n = instance if instance is not None else _pick_instance(kind, first, last)
+    if instance is not None:
+        _reserve(kind, n)         # held already when it came from _pick_instance
     work = Path(tempfile.mkdtemp(prefix=f"{kind}-{n}-"))
     return dist, n, work, work / f"{kind}.log"
 
