@@ -167,8 +167,9 @@ class Vehicle:
         The timeout is in sim time by ``clock`` (the vehicle's own clock unless set) and at least
         the nominal ``timeout_sim_s / speedup`` wall seconds: a real autopilot's speed-up is less
         than nominal on a loaded machine, and buffered telemetry runs the clock ahead. A silent
-        link stops that clock, so a wall-clock guard of twice the nominal time (+0.5 s) ends the
-        wait as well.
+        link stops that clock, so a wall-clock guard ends the wait as well: twice the nominal
+        time (+2 s) *without the clock moving*. A vehicle slowed by a loaded machine still moves
+        its clock and is judged by it; only silence trips the guard.
         """
         # telemetry buffered while nobody read this link first: it is older than the wait
         drain_until = time.monotonic() + 0.5
@@ -177,13 +178,16 @@ class Vehicle:
         start = time.monotonic()
         sim0 = self.clock()
         nominal = timeout_sim_s / self.speedup
-        wall_timeout = 2.0 * nominal + 0.5
+        wall_timeout = 2.0 * nominal + 2.0
         next_poke, next_poke_sim = start, sim0
+        moved_at, last_sim = start, sim0
         while not predicate():
             now, sim = time.monotonic(), self.clock()
+            if sim != last_sim:
+                moved_at, last_sim = now, sim
             # both clocks: a backlog of buffered telemetry advances the vehicle's clock faster
             # than time passes, a vehicle slower than its nominal speed-up the other way
-            if (sim - sim0 > timeout_sim_s and now - start > nominal) or now - start > wall_timeout:
+            if (sim - sim0 > timeout_sim_s and now - start > nominal) or now - moved_at > wall_timeout:
                 raise error(f"vehicle {self.sysid}: timed out after {timeout_sim_s:g} sim-s waiting for {what}")
             if poke is not None and (now >= next_poke or sim >= next_poke_sim):
                 poke()
