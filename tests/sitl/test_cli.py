@@ -61,19 +61,40 @@ def test_cli_two_vehicles_ports_and_clean_exit(tmp_path, sig):
     (["--base-port", "65530", "--vehicles", "3"], "--base-port"),
     (["--aircraft", "/nonexistent.toml"], "--aircraft"),
 ])
-def test_cli_bad_arguments_exit_2_one_line(args, needle):
-    r = subprocess.run(CLI + args, capture_output=True, text=True, timeout=30)
+def test_cli_bad_arguments_exit_2_one_line(args, needle, capsys):
+    """In-process through the entry point (argparse's SystemExit(2) is what a shell sees); the
+    real process is the next test's."""
+    code, out, err = _main(args, capsys)
+    assert code == 2
+    err = err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
+    assert out == ""
+
+
+def test_cli_bad_argument_from_the_real_process():
+    """One real ``python -m sitl_sim.cli`` for the console path: exit 2, one line, no stdout."""
+    r = subprocess.run(CLI + ["--flavour", "inav"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     err = r.stderr.strip().splitlines()
-    assert len(err) == 1 and needle in err[0], r.stderr
+    assert len(err) == 1 and "--flavour" in err[0], r.stderr
     assert r.stdout == ""
 
 
-def test_cli_aircraft_unknown_key(tmp_path):
+def _main(args: list[str], capsys) -> tuple[int, str, str]:
+    from sitl_sim.cli import main
+    try:
+        code = main(args)
+    except SystemExit as e:
+        code = e.code
+    cap = capsys.readouterr()
+    return int(code), cap.out, cap.err
+
+
+def test_cli_aircraft_unknown_key(tmp_path, capsys):
     f = tmp_path / "bad.toml"
     f.write_text("cruise_mps = 60\nwing_colour = 3\n")
-    r = subprocess.run(CLI + ["--aircraft", str(f)], capture_output=True, text=True, timeout=30)
-    assert r.returncode == 2 and "wing_colour" in r.stderr and str(f) in r.stderr
+    code, _, err = _main(["--aircraft", str(f)], capsys)
+    assert code == 2 and "wing_colour" in err and str(f) in err
 
 
 def test_southern_home_needs_no_equals_sign():

@@ -156,10 +156,14 @@ def test_gate_rejects_bad_periods_and_sysids():
     (["--lockstep", "2:0.05", "--vehicles", "2"], "whole number"),
     (["--lockstep", "--speedup", "5"], "exclude each other"),
 ])
-def test_cli_rejects_bad_lockstep_arguments(argv, needle):
-    import subprocess
-    import sys
-    r = subprocess.run([sys.executable, "-m", "sitl_sim.cli", "--base-port", "30000", *argv],
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 2, r.stderr
-    assert needle in r.stderr and r.stderr.count("\n") == 1, r.stderr
+def test_cli_rejects_bad_lockstep_arguments(argv, needle, capsys):
+    """In-process through ``sitl_sim.cli.main`` (every check comes before a socket is bound;
+    tests/sitl/test_cli.py runs the real process for the console path)."""
+    from sitl_sim.cli import main
+    try:
+        code = main(["--base-port", "30000", *argv])
+    except SystemExit as e:
+        code = e.code
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert needle in err and err.count("\n") == 1, err
