@@ -677,8 +677,9 @@ def _die_with_parent(parent: int | None = None) -> None:
 
 
 #: Seconds a new runner may take to import the planners before its first run (not the run's
-#: timeout: a loaded machine takes a while to start Python with numpy and scipy).
-RUNNER_START_S = 180.0
+#: timeout: a loaded machine takes a while to start Python with numpy and scipy; at load 35-40 on
+#: 2 cores that was measured above 180 s). A hang guard only: a runner that starts answers at once.
+RUNNER_START_S = 600.0
 
 
 class _Runner:

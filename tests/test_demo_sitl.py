@@ -72,6 +72,7 @@ def _check_report(report: dict, out: Path, scenario: str, followers: int, realti
 
 @pytest.mark.sitl
 @pytest.mark.slow
+@pytest.mark.timeout(700)     # hang guards: the demo's own subprocess timeout is 600 s
 @pytest.mark.parametrize("scenario, followers, flavour, realtime", CASES)
 def test_demo_report(tmp_path, scenario, followers, flavour, realtime):
     out = tmp_path / "out"
@@ -87,6 +88,7 @@ def test_demo_report(tmp_path, scenario, followers, flavour, realtime):
 
 @pytest.mark.sitl
 @pytest.mark.slow
+@pytest.mark.timeout(1300)    # two demos
 def test_demo_lockstep_report_is_the_same_every_run(tmp_path):
     """Same scenario, seed and follower count: the same report.json, apart from the wall-clock
     figures (``wall_time_s`` and the ``timing`` object)."""
