@@ -4,14 +4,13 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 from pymavlink import mavutil
 
 from mission_planner.procs import free_udp_port_block
 
-pytestmark = [pytest.mark.sitl, pytest.mark.timeout(60)]
+pytestmark = [pytest.mark.sitl]
 CLI = [sys.executable, "-m", "sitl_sim.cli"]
 
 
@@ -32,19 +31,23 @@ def test_cli_two_vehicles_ports_and_clean_exit(tmp_path, sig):
         for i in range(2):
             c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{base + 10 * i}", source_system=255)
             c.mav.heartbeat_send(6, 8, 0, 0, 0)
-            hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
+            hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=30)   # hang guards only
             assert hb is not None and hb.get_srcSystem() == i + 1 and hb.custom_mode == 12   # LOITER
-            vfr = c.recv_match(type="VFR_HUD", blocking=True, timeout=5)
+            vfr = c.recv_match(type="VFR_HUD", blocking=True, timeout=30)
             assert abs(vfr.airspeed - 55) < 1
-            home = c.recv_match(type="HOME_POSITION", blocking=True, timeout=10)
+            home = c.recv_match(type="HOME_POSITION", blocking=True, timeout=30)
             positions.append((home.latitude, home.longitude))
             c.close()
         assert positions[0] != positions[1]          # laid out beside each other, not co-located
-        time.sleep(2.5)
+        # its status line (every 2 wall s), read rather than slept for: a loaded machine delays it
+        before = []
+        while not before or "speed-up" not in before[-1]:
+            before.append(proc.stderr.readline())
+            assert before[-1], "stderr closed before a status line: " + "".join(before)
         proc.send_signal(sig)
-        assert proc.wait(10) == 0
+        assert proc.wait(30) == 0
         err = proc.stderr.read()
-        assert "speed-up" in err
+        assert "stopped at sim t=" in err, err
     finally:
         if proc.poll() is None:
             proc.kill()
