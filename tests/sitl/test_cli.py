@@ -4,14 +4,13 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 from pymavlink import mavutil
 
 from mission_planner.procs import free_udp_port_block
 
-pytestmark = [pytest.mark.sitl, pytest.mark.timeout(60)]
+pytestmark = [pytest.mark.sitl]
 CLI = [sys.executable, "-m", "sitl_sim.cli"]
 
 
@@ -32,19 +31,23 @@ def test_cli_two_vehicles_ports_and_clean_exit(tmp_path, sig):
         for i in range(2):
             c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{base + 10 * i}", source_system=255)
             c.mav.heartbeat_send(6, 8, 0, 0, 0)
-            hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
+            hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=30)   # hang guards only
             assert hb is not None and hb.get_srcSystem() == i + 1 and hb.custom_mode == 12   # LOITER
-            vfr = c.recv_match(type="VFR_HUD", blocking=True, timeout=5)
+            vfr = c.recv_match(type="VFR_HUD", blocking=True, timeout=30)
             assert abs(vfr.airspeed - 55) < 1
-            home = c.recv_match(type="HOME_POSITION", blocking=True, timeout=10)
+            home = c.recv_match(type="HOME_POSITION", blocking=True, timeout=30)
             positions.append((home.latitude, home.longitude))
             c.close()
         assert positions[0] != positions[1]          # laid out beside each other, not co-located
-        time.sleep(2.5)
+        # its status line (every 2 wall s), read rather than slept for: a loaded machine delays it
+        before = []
+        while not before or "speed-up" not in before[-1]:
+            before.append(proc.stderr.readline())
+            assert before[-1], "stderr closed before a status line: " + "".join(before)
         proc.send_signal(sig)
-        assert proc.wait(10) == 0
+        assert proc.wait(30) == 0
         err = proc.stderr.read()
-        assert "speed-up" in err
+        assert "stopped at sim t=" in err, err
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -61,19 +64,40 @@ def test_cli_two_vehicles_ports_and_clean_exit(tmp_path, sig):
     (["--base-port", "65530", "--vehicles", "3"], "--base-port"),
     (["--aircraft", "/nonexistent.toml"], "--aircraft"),
 ])
-def test_cli_bad_arguments_exit_2_one_line(args, needle):
-    r = subprocess.run(CLI + args, capture_output=True, text=True, timeout=30)
+def test_cli_bad_arguments_exit_2_one_line(args, needle, capsys):
+    """In-process through the entry point (argparse's SystemExit(2) is what a shell sees); the
+    real process is the next test's."""
+    code, out, err = _main(args, capsys)
+    assert code == 2
+    err = err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
+    assert out == ""
+
+
+def test_cli_bad_argument_from_the_real_process():
+    """One real ``python -m sitl_sim.cli`` for the console path: exit 2, one line, no stdout."""
+    r = subprocess.run(CLI + ["--flavour", "inav"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     err = r.stderr.strip().splitlines()
-    assert len(err) == 1 and needle in err[0], r.stderr
+    assert len(err) == 1 and "--flavour" in err[0], r.stderr
     assert r.stdout == ""
 
 
-def test_cli_aircraft_unknown_key(tmp_path):
+def _main(args: list[str], capsys) -> tuple[int, str, str]:
+    from sitl_sim.cli import main
+    try:
+        code = main(args)
+    except SystemExit as e:
+        code = e.code
+    cap = capsys.readouterr()
+    return int(code), cap.out, cap.err
+
+
+def test_cli_aircraft_unknown_key(tmp_path, capsys):
     f = tmp_path / "bad.toml"
     f.write_text("cruise_mps = 60\nwing_colour = 3\n")
-    r = subprocess.run(CLI + ["--aircraft", str(f)], capture_output=True, text=True, timeout=30)
-    assert r.returncode == 2 and "wing_colour" in r.stderr and str(f) in r.stderr
+    code, _, err = _main(["--aircraft", str(f)], capsys)
+    assert code == 2 and "wing_colour" in err and str(f) in err
 
 
 def test_southern_home_needs_no_equals_sign():
