@@ -88,6 +88,9 @@ class Vehicle:
         self.tm = Telemetry()
         self.on_message = on_message
         self.clock: Callable[[], float] = lambda: self.tm.time_boot_ms / 1000.0
+        #: message ids this reader has no use for: ``pump`` drops them undecoded (UDP links)
+        self.skip_ids: frozenset[int] = frozenset()
+        self._udp = type(conn).__name__ == "mavudp" and hasattr(conn, "recv") and hasattr(conn, "mav")
 
     @property
     def flavour(self) -> str | None:
@@ -140,7 +143,13 @@ class Vehicle:
 
     def pump(self, timeout_s: float = 0.0) -> int:
         """Handle the messages waiting (or arriving within ``timeout_s`` wall seconds); under a
-        flood it returns after ``timeout_s`` with messages still waiting."""
+        flood it returns after ``timeout_s`` with messages still waiting.
+
+        On a UDP link whole datagrams are read and split into frames here (``_pump_udp``):
+        pymavlink's own path costs a system call and its bookkeeping per message, and frames
+        whose id is in ``skip_ids`` are not decoded at all."""
+        if self._udp:
+            return self._pump_udp(timeout_s)
         n = 0
         deadline = time.monotonic() + timeout_s
         while True:
@@ -158,6 +167,60 @@ class Vehicle:
             if left <= 0:
                 return n
             self.conn.select(left)
+
+    def _pump_udp(self, timeout_s: float) -> int:
+        """``pump`` for a UDP link: a datagram at a time, each cut into its frames by their
+        headers (MAVLink 2: length byte 1, signed flag in byte 2, message id in bytes 7-9;
+        MAVLink 1: length byte 1, id byte 5); only frames not in ``skip_ids`` go through
+        pymavlink's ``decode`` (CRC, signature, unpack). Whatever does not cut cleanly -- a
+        frame split over datagrams, garbage -- goes through pymavlink's stream parser, which
+        keeps the partial frame for the next datagram."""
+        conn = self.conn
+        mav = conn.mav
+        skip = self.skip_ids
+        handle = self.handle
+        n = 0
+        deadline = time.monotonic() + timeout_s
+        while True:
+            data = conn.recv()
+            if not data:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return n
+                conn.select(left)
+                continue
+            if conn.first_byte:
+                conn.auto_mavlink_version(data)
+            i, size = 0, len(data)
+            if mav.buf_len() == 0:
+                while i < size:
+                    stx = data[i]
+                    if stx == 0xFD and i + 10 <= size and not data[i + 2] & 0xFE:
+                        end = i + 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+                        mid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+                    elif stx == 0xFE and i + 6 <= size:
+                        end = i + 8 + data[i + 1]
+                        mid = data[i + 5]
+                    else:
+                        break
+                    if end > size:
+                        break
+                    if mid not in skip:
+                        try:
+                            msg = mav.decode(bytearray(data[i:end]))
+                        except Exception:       # bad CRC or signature: as pymavlink's BAD_DATA
+                            msg = None
+                        n += 1
+                        if msg is not None:
+                            handle(msg)
+                    i = end
+            if i < size:
+                for msg in mav.parse_buffer(data[i:]) or ():
+                    n += 1
+                    if msg.get_type() != "BAD_DATA" and msg.get_msgId() not in skip:
+                        handle(msg)
+            if n >= 200 and time.monotonic() >= deadline + FLOOD_SLICE_S:
+                return n
 
     def wait(self, predicate: Callable[[], bool], timeout_sim_s: float, what: str,
              error: type[Exception] = LinkError, poke: Callable[[], None] | None = None,
