@@ -390,6 +390,12 @@ def _follower_argv(cfg: DemoConfig, sc: Scenario, i: int, urls: list[str], offse
     return argv
 
 
+_UNREAD_BY_OBSERVER = frozenset((mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
+                                 mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mavlink.MAVLINK_MSG_ID_BATTERY_STATUS,
+                                 mavlink.MAVLINK_MSG_ID_VFR_HUD))
+_FOLLOWER_ATTITUDE = frozenset((mavlink.MAVLINK_MSG_ID_ATTITUDE,))
+
+
 class _Observer:
     """The demo's ground station: every GLOBAL_POSITION_INT of every aircraft goes into its
     track (on the aircraft's own sim clock), and the leader's arrival at ``last_seq`` is
@@ -412,6 +418,8 @@ class _Observer:
             hb = wait_heartbeat(conn, i + 1, timeout=10.0)
             v = Vehicle(conn, i + 1, speedup=speedup)
             v.on_message = self._recorder(v, self.tracks[i])
+            # the tracks are GLOBAL_POSITION_INT; the rest of a follower's streams goes unread
+            v.skip_ids = _UNREAD_BY_OBSERVER if i == 0 else _UNREAD_BY_OBSERVER | _FOLLOWER_ATTITUDE
             v.handle(hb)
             self.vehicles.append(v)
         for v in self.vehicles:

@@ -174,6 +174,11 @@ class Follower:
         self.peers = [self._connect(u, s) for u, s in cfg.peers]
         for v in [self.leader, *self.peers]:
             v.clock = self.own.clock       # stamp arrivals with the follower's sim clock
+        # what the loop never reads is not decoded (a third of the telemetry of 4 aircraft)
+        for v in [self.own, self.leader]:
+            v.skip_ids = _UNREAD
+        for v in self.peers:
+            v.skip_ids = _UNREAD_FROM_PEERS
         for v in [self.own, self.leader, *self.peers]:
             self._request_streams(v)
         # a real autopilot's position is garbage until its GPS/EKF is ready (~30 sim-s after boot)
@@ -492,6 +497,12 @@ def _request_now(v: Vehicle, msg_ids: tuple[int, ...]) -> None:
         v.on_message = previous
 
 
+# telemetry the follower reads from nobody (it streams by default; Vehicle.pump skips it)
+_UNREAD = frozenset((mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
+                     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mavlink.MAVLINK_MSG_ID_BATTERY_STATUS))
+# and from the peers, whose position and velocity (GLOBAL_POSITION_INT) are all the APF uses
+_UNREAD_FROM_PEERS = _UNREAD | {mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_VFR_HUD,
+                                mavlink.MAVLINK_MSG_ID_MISSION_CURRENT}
 _PREFLIGHT_MSGS = (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
 _UNUSED_FLOODS = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
                   mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
