@@ -116,6 +116,8 @@ class LocalFrame:
 def enu_to_ned(v: np.ndarray) -> np.ndarray:
     """ENU vectors ``(..., 3)`` -> NED (swap x/y, negate z)."""
     v = np.asarray(v, dtype=float)
+    if v.shape == (3,):     # one vector (every tick, several times): np.stack costs 5x this
+        return np.array((v[1], v[0], -v[2]))
     return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
 
 

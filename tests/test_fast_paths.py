@@ -1,5 +1,6 @@
-"""Vehicle.pump's UDP path (datagrams cut into frames, skipped ids not decoded) hands on
-exactly what pymavlink's own per-message path does, over a real UDP socket."""
+"""The follower's hot paths give exactly what the general ones do: Vehicle.pump's UDP path
+(datagrams cut into frames, skipped ids not decoded) hands on what pymavlink's own
+per-message path does, over a real UDP socket; a single vector's frame swap is the array one."""
 import random
 import socket
 import time
@@ -8,6 +9,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
+from mission_planner.frames import enu_to_ned, ned_to_enu
 from mission_planner.mavlink.link import connect_pymavlink
 from mission_planner.mavlink.vehicle import Vehicle
 
@@ -116,3 +118,15 @@ def test_skipped_ids_are_not_handed_on():
     kinds = {k for k, *_ in got}
     assert "GLOBAL_POSITION_INT" in kinds and "HEARTBEAT" in kinds
     assert "ATTITUDE" not in kinds and v.tm.yaw == 0.0
+
+
+def test_one_vector_frame_swap_is_the_array_swap():
+    rows = np.random.default_rng(4).normal(size=(50, 3)) * 1e3
+    rows[0] = (0.0, -0.0, 0.0)
+    for f in (enu_to_ned, ned_to_enu):
+        many = f(rows)
+        for r, m in zip(rows, many):
+            one = f(r)
+            assert one.shape == (3,) and one.dtype == np.float64
+            assert one.tobytes() == m.tobytes()           # bit for bit, signed zeros included
+    assert enu_to_ned([1, 2, 3]).tolist() == [2.0, 1.0, -3.0]
