@@ -336,7 +336,11 @@ class Simulator:
                     wall0, sim0 = now, self.sim_time
             with self._lock:
                 self._tick()
-            self._service(0)
+            # gated: between boundaries nobody who gates is due to send, and what others send
+            # (a mission upload, a GCS) is served at the next boundary, where the gate serves
+            # every socket anyway -- a poll per physics step is a system call for nothing
+            if gate is None or not gate.members or gate.boundary(self._ticks):
+                self._service(0)
             self.wall_elapsed = now - self._wall_start
 
     # -- read access -----------------------------------------------------------------------------------
