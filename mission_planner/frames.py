@@ -20,7 +20,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import pymap3d
 
 __all__ = [
     "GeoPoint", "LocalFrame", "enu_to_ned", "ned_to_enu", "ned_yaw_to_enu_azimuth",
@@ -99,6 +98,7 @@ class LocalFrame:
         enu = np.asarray(enu, dtype=float)
         if enu.shape == (3,):
             return self._point_to_geodetic(float(enu[0]), float(enu[1]), float(enu[2]))
+        import pymap3d      # arrays only: its import (with dateutil) costs a process ~0.5 CPU-s
         o = self.origin
         lat, lon, alt = pymap3d.enu2geodetic(enu[..., 0], enu[..., 1], enu[..., 2], o.lat, o.lon, o.alt)
         return np.stack([np.asarray(lat), np.asarray(lon), np.asarray(alt)], axis=-1)
@@ -108,6 +108,7 @@ class LocalFrame:
         lla = np.asarray(lla, dtype=float)
         if lla.shape == (3,):
             return self._point_to_enu(float(lla[0]), float(lla[1]), float(lla[2]))
+        import pymap3d
         o = self.origin
         e, n, u = pymap3d.geodetic2enu(lla[..., 0], lla[..., 1], lla[..., 2], o.lat, o.lon, o.alt)
         return np.stack([np.asarray(e), np.asarray(n), np.asarray(u)], axis=-1)
