@@ -28,6 +28,18 @@ Readings of the paper (docs/paper.md, "The APF follower"):
   geometric reading of "away from the threat". Unlike the paper (zero inside) we keep repelling
   inside (docs/paper.md). ``threat_law="smooth"`` replaces the on/off switch by a smoothstep weight that
   rises from 0 at the shell's edge to 1 at the surface.
+* **The safety filter** (``threat_law="cbf"``, the default; not in the paper): no threat force
+  at all. The wish is the formation's alone (leader feed-forward plus slot correction), and the
+  threat barrier below becomes the working constraint: with ``h_i = d_i - cbf_keep_m`` every
+  threat within ``cbf_range_m`` must satisfy ``dh_i/dt = n_i . v >= -cbf_alpha h_i`` (a
+  control-barrier-function condition: h can only decay exponentially, never cross zero). The
+  command is the wish projected onto those half-spaces (the least change of it), clamped to the
+  aircraft's reachable set; where the clamp breaks the condition (a head-on approach the turn
+  rate cannot undo within the horizon) the priority rule's grid picks the reachable velocity
+  closest to it. A follower therefore leaves its slot only where the slot itself comes within
+  ``cbf_keep_m`` of a threat, and only as far as that, where the paper's law holds it at the
+  500 m shell's edge. The keep distance (240 m) is the 200 m requirement plus what a turning
+  fixed wing overshoots; alpha 0.12/s lets the barrier act from ~700 m at cruise speed.
 
 Force to motion (the paper is silent) -- :func:`command_velocity`, the ONE mapping::
 
@@ -52,7 +64,8 @@ priority over that clamped wish, in this order:
    d_safe = min_separation + margin, the neighbour assumed to keep its velocity); the
    paper's weak ``c = 0.1`` term alone let followers come within 2-50 m of each other;
 2. a threat barrier, the same condition against every threat surface within
-   ``threat_barrier_range_m`` (700 m: from there a follower at full speed can still turn away):
+   ``threat_barrier_range_m`` (700 m: from there a follower at full speed can still turn away;
+   with the "cbf" law: ``cbf_range_m``, ``cbf_keep_m`` and ``cbf_alpha`` instead, ``ApfParams.barrier``):
    ``n_i . v >= -gamma_t (d_i - threat_keep)``, so that no sum of equal-magnitude paper forces
    (in a gap the normals of two threats partly cancel) can drive a follower into one of them;
 3. the threat escape: inside a shell the command must keep ``n . v >= min(n . v_des, v_threat)``
@@ -83,9 +96,12 @@ __all__ = [
     "ApfParams", "Limits", "ApfForces", "ApfCommand", "rotation_matrices", "ideal_positions",
     "formation_force", "leader_force", "threat_force", "threat_weight", "compute_forces",
     "command_velocity", "follower_command", "heading_and_pitch", "slot_velocities", "G",
+    "THREAT_LAWS",
 ]
 
 G = 9.80665
+#: The threat laws: the paper's on/off shell, a smoothstep shell, and the safety filter.
+THREAT_LAWS = ("paper", "smooth", "cbf")
 
 
 class Limits(Protocol):
@@ -124,7 +140,7 @@ class ApfParams:
     lambda_m: float = 30.0               # dead band half width around d_des (paper: unstated)
     m: float = 1e10                      # threat repulsion gain
     delta_r_m: float = 500.0             # threat influence range beyond the surface
-    threat_law: str = "paper"            # "paper" (on/off) or "smooth" (smoothstep weight)
+    threat_law: str = "cbf"              # "cbf" (safety filter), "smooth" (smoothstep weight) or "paper" (on/off)
     rotation: str = "geometric"          # "geometric" R_Yaw.R_Pitch or "paper" R_Pitch.R_Yaw
     leader_as_printed: bool = False      # the paper's printed F_leader signs (see module doc)
     # --- force -> velocity mapping
@@ -139,6 +155,10 @@ class ApfParams:
     threat_keep_m: float = 300.0         # barrier holds every threat surface at least this far
     threat_gamma: float = 0.2            # allowed approach speed per metre above threat_keep_m (1/s)
     threat_barrier_range_m: float = 700.0  # barrier watches threats this close (>= keep + v_max/gamma)
+    # --- the "cbf" law's safety filter (replaces the threat force and the shell escape)
+    cbf_keep_m: float = 240.0            # h = surface distance - this; the filter keeps h >= 0
+    cbf_alpha: float = 0.12              # ... with dh/dt >= -alpha h (1/s)
+    cbf_range_m: float = 1000.0          # threats watched (>= keep + v_max / alpha: beyond, no limit binds)
     # --- separation (hard constraint)
     min_separation_m: float = 50.0       # the requirement
     separation_margin_m: float = 40.0    # barrier keeps d >= min + margin (aircraft lag)
@@ -149,14 +169,22 @@ class ApfParams:
     grid_climbs: int = 5
 
     def __post_init__(self) -> None:
-        if self.threat_law not in ("paper", "smooth"):
-            raise ValueError(f"threat_law must be 'paper' or 'smooth', got {self.threat_law!r}")
+        if self.threat_law not in THREAT_LAWS:
+            raise ValueError(f"threat_law must be one of {', '.join(THREAT_LAWS)}, got {self.threat_law!r}")
         if self.rotation not in ("geometric", "paper"):
             raise ValueError(f"rotation must be 'geometric' or 'paper', got {self.rotation!r}")
         for name in ("k0", "c", "m", "delta_r_m", "k_p", "v_corr_max_mps", "v_threat_mps",
-                     "turn_horizon_s", "separation_gamma", "threat_gamma"):
+                     "turn_horizon_s", "separation_gamma", "threat_gamma", "cbf_alpha", "cbf_range_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ApfParams.{name} must be > 0, got {getattr(self, name)!r}")
+
+    @property
+    def barrier(self) -> tuple[float, float, float]:
+        """The threat barrier's (keep distance, rate gamma, watched range): the "cbf" law's own
+        filter, else the backstop below the paper's shell."""
+        if self.threat_law == "cbf":
+            return self.cbf_keep_m, self.cbf_alpha, self.cbf_range_m
+        return self.threat_keep_m, self.threat_gamma, self.threat_barrier_range_m
 
     @property
     def separation_target_m(self) -> float:
@@ -308,6 +336,8 @@ def threat_weight(d: np.ndarray, params: ApfParams = ApfParams()) -> np.ndarray:
     d = np.asarray(d, float)
     if params.threat_law == "paper":
         return (d <= params.delta_r_m).astype(float)
+    if params.threat_law == "cbf":         # no force: the safety filter alone keeps the distance
+        return np.zeros_like(d)
     x = _clip((params.delta_r_m - d) / params.delta_r_m, 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
 
@@ -324,7 +354,7 @@ def threat_force(p: np.ndarray, world: World, params: ApfParams = ApfParams()
     p = _rows(p)
     # Normals out to the barrier's range too: a follower arriving head-on at the shell at
     # 70 m/s is already past what a linear barrier started at 500 m can turn away from.
-    reach = max(params.delta_r_m, params.threat_barrier_range_m)
+    reach = max(params.delta_r_m, params.barrier[2])
     d, normals = world.threat_distances_and_normals(p, reach)    # (F, T), (F, T, 3)
     if d.shape[1] == 0:
         return np.zeros_like(p), np.zeros(len(p)), d, normals
@@ -512,14 +542,14 @@ class _ThreatTerms:
     def __init__(self, forces: ApfForces, v_des: np.ndarray, u_tot: np.ndarray | None,
                  params: ApfParams) -> None:
         self.u_tot = u_tot
-        self.gamma, self.keep = params.threat_gamma, params.threat_keep_m
+        self.keep, self.gamma, reach = params.barrier
         if u_tot is not None:
             self.esc_need = np.where(forces.threat_weight > 0.0,
                                      np.minimum(np.einsum("ij,ij->i", u_tot, v_des), params.v_threat_mps),
                                      -np.inf)
         self.thr_d = forces.threat_distances
         self.thr_n = forces.threat_normals
-        self.thr_on = self.thr_d <= params.threat_barrier_range_m
+        self.thr_on = self.thr_d <= reach
         self.any_thr = bool(self.thr_on.any())
         if self.any_thr:
             self.thr_on &= _norm(self.thr_n) > 0.0
@@ -540,6 +570,23 @@ class _ThreatTerms:
         need = -self.gamma * (self.thr_d[rows] - self.keep)
         viol = np.maximum(need[:, None, :] - rate, 0.0) * self.thr_on[rows][:, None, :]   # >= 0: off -> 0
         return viol.max(axis=2)
+
+    def projected(self, v: np.ndarray, rows: np.ndarray, passes: int = 4) -> np.ndarray:
+        """``v`` ``(B, 3)`` projected onto the barrier's half-spaces n_i . v >= -gamma (d_i - keep)
+        (cyclic projection; exact for one active threat): the safety filter's least change of
+        the wish, before the aircraft's limits."""
+        out = np.array(v, float)
+        if not self.any_thr:
+            return out
+        n = self.thr_n[rows]                                             # (B, T, 3)
+        need = -self.gamma * (self.thr_d[rows] - self.keep)              # (B, T)
+        on = self.thr_on[rows]
+        nn = np.maximum(np.einsum("btc,btc->bt", n, n), 1e-12)
+        for _ in range(passes):
+            for t in range(n.shape[1]):
+                short = np.maximum(need[:, t] - np.einsum("bc,bc->b", out, n[:, t]), 0.0) * on[:, t]
+                out += (short / nn[:, t])[:, None] * n[:, t]
+        return out
 
     def overridden(self, v_cmd: np.ndarray, params: ApfParams) -> np.ndarray:
         """``(F,)``: the clamped command breaks the threat barrier or loses the escape."""
@@ -582,7 +629,14 @@ def _override_with_reachable(idx: np.ndarray, v_cmd: np.ndarray, slack: np.ndarr
     """For followers ``idx``: replace the command (and its slack, in place) by the reachable
     velocity scoring best on separation, then threat barrier, then escape, then closeness to
     the APF's wish (nudged by the passing rule)."""
-    cand = np.concatenate([v_cmd[idx][:, None, :], _reachable_grid(v_now[idx], limits, params)], axis=1)
+    parts = [v_cmd[idx][:, None, :]]
+    if threat.any_thr:
+        # the filter's least change of the wish, within the limits: usually the best candidate,
+        # the grid only where the clamp breaks the projection (turn rate, stall speed)
+        proj = _clamp_to_limits(threat.projected(v_des[idx], idx), v_now[idx], limits, params)
+        parts.append(proj[:, None, :])
+    parts.append(_reachable_grid(v_now[idx], limits, params))
+    cand = np.concatenate(parts, axis=1)
     if sep.have:
         g_idx = tuple(g[idx] for g in sep.geom)
         s = _barrier_slack(_barrier_slack_each(cand, g_idx), sep.mask[idx])

@@ -568,7 +568,8 @@ def formation_run(spec: RunSpec, record: bool = False):
                           planner, seed)
 
     r = run_one(sc, spec.planner, spec.seed, _apf_params(spec.law or "paper", spec.apf),
-                StudyConfig(followers=spec.followers or 0), record=record, leader_source=leader)
+                StudyConfig(followers=spec.followers or 0, formation_aware=spec.formation_aware),
+                record=record, leader_source=leader)
     return r, plans[0]
 
 

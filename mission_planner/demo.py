@@ -27,23 +27,23 @@ import select
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
 import numpy as np
 
-from .apf import heading_and_pitch, ideal_positions
+from .apf import THREAT_LAWS, ApfParams, heading_and_pitch, ideal_positions
 from .atomic import write_text_atomic
 from .autopilots import NAMES as AUTOPILOT_NAMES
 from .errors import InputError, MissionPlannerError
-from .formation import formation_slots
+from .formation import formation_slots, planning_scenario
 from .frames import enu_azimuth_to_ned_yaw, ned_to_enu
 from .mavlink.link import connect_pymavlink, wait_heartbeat
 from .mavlink.signing import read_signing_key
 from .mavlink.vehicle import Vehicle, mavlink
 from .procs import Children
-from .scenario import (DEFAULT_SCENARIO, MAX_FOLLOWERS, AircraftLimits, Scenario, formation_envelope,
+from .scenario import (DEFAULT_SCENARIO, MAX_FOLLOWERS, AircraftLimits, Scenario,
                        load_scenario)
 
 __all__ = ["DemoConfig", "run_demo", "summarise_tracks"]
@@ -86,6 +86,7 @@ class DemoConfig:
     draw: bool = True
     form_up: bool = False                # orbit before the first threat until the followers hold their slots
     form_up_timeout_s: float = FORM_UP_TIMEOUT_S   # sim s in the orbit before going on without the missing
+    threat_law: str = ApfParams().threat_law       # every follower's APF threat term (apf.THREAT_LAWS)
 
     def __post_init__(self) -> None:
         if not 0 <= self.followers <= MAX_FOLLOWERS:
@@ -96,6 +97,9 @@ class DemoConfig:
             raise InputError(f"must be >= 1, got {self.iterations}", field="--iterations")
         if not self.form_up_timeout_s > 0:
             raise InputError(f"must be > 0, got {self.form_up_timeout_s}", field="--form-up-timeout")
+        if self.threat_law not in THREAT_LAWS:
+            raise InputError(f"must be one of {', '.join(THREAT_LAWS)}, got {self.threat_law!r}",
+                             field="--threat-law")
         if not self.rate_hz > 0:
             raise InputError(f"must be > 0, got {self.rate_hz}", field="--rate")
         if self.flavour not in AUTOPILOT_NAMES:
@@ -304,8 +308,8 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
     if cfg.formation_aware and cfg.followers:
         # the leader's path keeps every slot flyable: curvature, climb and speed of the
         # formation (scenario.formation_envelope), not only of the leader's airframe
-        env = formation_envelope(sc, cfg.followers, formation_slots(sc.offsets, cfg.followers))
-        psc = replace(sc, aircraft=env)
+        psc = planning_scenario(sc, cfg.followers)
+        env = psc.aircraft
         _say(f"plan: formation envelope: min turn radius {1.0 / env.kappa_max:.0f} m "
              f"(leader alone {1.0 / sc.aircraft.kappa_max:.0f} m), climb {env.max_climb_mps:g} m/s", stream)
     if cfg.realtime:     # wall budget, as before (the paced mode is for watching, not repeating)
@@ -374,7 +378,7 @@ def _follower_argv(cfg: DemoConfig, sc: Scenario, i: int, urls: list[str], offse
             "--follower", urls[i + 1], "--leader-sysid", "1", "--follower-sysid", str(i + 2),
             "--scenario", str(cfg.scenario), "--index", str(i),
             "--offset=" + ",".join(f"{x:g}" for x in offsets[i]),
-            "--profile", cfg.flavour, "--rate", f"{cfg.rate_hz:g}",
+            "--profile", cfg.flavour, "--rate", f"{cfg.rate_hz:g}", "--threat-law", cfg.threat_law,
             "--launch", "--takeoff-alt", f"{FOLLOWER_TAKEOFF_M:g}", "--log", str(log),
             # join once the leader has climbed out of its start circle: no slot can be
             # held beside a fixed wing circling at its loiter radius
@@ -754,6 +758,7 @@ def _report(cfg: DemoConfig, sc: Scenario, plan, completed: bool, sim_time: floa
             "plan": {k: m.get(k) for k in ("length_smooth_m", "length_pruned_m", "length_raw_m",
                                             "min_clearance_m", "max_curvature", "n_waypoints")},
             "sim_time_s": sim_time, "first_shell_entry_s": summary["first_shell_entry_s"],
+            "threat_law": cfg.threat_law,
             "formation_speed_mps": sc.formation_speed(cfg.followers).speed_mps,
             "leader": summary["leader"], "followers": summary["followers"],
             "threat_entries": summary["threat_entries"]}

@@ -45,7 +45,8 @@ from .world import AAA, Radar, World
 
 __all__ = ["LeaderPath", "LeaderTrajectory", "RunResult", "StudyConfig", "formation_slots",
            "leader_trajectory", "fly_formation", "run_one", "run_study", "summarise",
-           "random_layout", "table3", "table4", "METRIC_KEYS", "FormUp", "form_up_orbit"]
+           "random_layout", "table3", "table4", "METRIC_KEYS", "FormUp", "form_up_orbit",
+           "planning_scenario"]
 
 #: The JSON contract's per-mode metrics.
 METRIC_KEYS = ("min_threat_distance_m", "std_nearest_threat_m", "formation_rms_m",
@@ -83,6 +84,7 @@ class StudyConfig:
     model_dt_s: float = 0.05             # aircraft model step
     min_slot_spacing_m: float = 120.0    # extra slots keep this from every slot and the leader
     reversal_frac: float = 0.5           # turn reversal: |rate| above this x max turn rate
+    formation_aware: bool = False        # plan the leader in the formation's envelope (planning_scenario)
 
 
 @dataclass
@@ -399,14 +401,30 @@ def plan_leader(sc: Scenario, planner: str, seed: int) -> LeaderPath:
     return LeaderPath(pts, float(length), None if first is None else float(first), planner, seed)
 
 
+def planning_scenario(sc: Scenario, n_followers: int, slots: np.ndarray | None = None) -> Scenario:
+    """The scenario a formation-aware leader path is planned in (the demo's and the study's
+    ``--formation-aware``): the formation's envelope (``scenario.formation_envelope``: speed,
+    turn radius that every slot ``slots`` can follow, climb); the buffer then grows by the
+    scenario's own offsets (``Scenario.formation_extent``). Growing it by every flown slot (the
+    study's extra echelon slots too) measured worse: the larger buffer leaves corners the
+    smoother cannot fillet (docs/formation.md)."""
+    from .scenario import formation_envelope
+
+    if n_followers < 1:
+        return sc
+    slots = formation_slots(sc.offsets, n_followers) if slots is None else np.asarray(slots, float)
+    return replace(sc, aircraft=formation_envelope(sc, n_followers, slots))
+
+
 def run_one(scenario: Scenario | str, planner: str, seed: int, params: ApfParams = ApfParams(),
             config: StudyConfig = StudyConfig(), record: bool = False,
             leader_source: Callable[[Scenario, str, int], LeaderPath] | None = None) -> RunResult:
     """Plan one leader path and fly the formation along it (the unit of work of the pool)."""
     sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-    lp = (leader_source or plan_leader)(sc, planner, seed)
     n = config.followers or max(len(sc.offsets), 1)
     offsets = formation_slots(sc.offsets, n, config.min_slot_spacing_m)
+    psc = planning_scenario(sc, n, offsets) if config.formation_aware else sc
+    lp = (leader_source or plan_leader)(psc, planner, seed)
     traj = leader_trajectory(lp.points, sc.formation_speed(n).speed_mps, 1.0 / config.control_hz)
     off, on, series = fly_formation(sc, traj, offsets, params, config, record)
     if series is not None:

@@ -13,6 +13,7 @@ from mission_planner.scenario import AircraftLimits
 from mission_planner.world import AAA, Radar, World
 
 LIM = AircraftLimits()
+PAPER = ApfParams(threat_law="paper")      # the paper's on/off shell (the default is the safety filter)
 PAPER_OFFSET = np.array([[150.0, -150.0, -150.0]])
 HOME = GeoPoint(-35.0, 149.0, 500.0)
 
@@ -99,7 +100,7 @@ def test_leader_force_dead_band(d, sign):
 def test_threat_force_radar_matches_the_papers_radial_law():
     r = Radar("R", (5000.0, 5000.0, 0.0), 1000.0)
     w = world(r)
-    params = ApfParams()
+    params = PAPER
     pts = np.array([[5000.0 + 1300.0, 5000.0, 200.0],      # ~318 m from the dome: in the shell
                     [5000.0 + 2000.0, 5000.0, 0.0],        # 1000 m: outside
                     [5000.0, 5000.0 + 900.0, 100.0]])       # inside the zone
@@ -118,7 +119,7 @@ def test_threat_force_cylinder_uses_the_surface_normal_and_sums_threats():
     a = AAA("A", (3000.0, 3000.0, 0.0), 500.0, 3000.0)
     b = AAA("B", (4600.0, 3000.0, 0.0), 500.0, 3000.0)
     w = world(a, b)
-    params = ApfParams()
+    params = PAPER
     p = np.array([[3800.0, 3100.0, 1000.0]])       # 306 m from A's wall, 304 from B's: both shells
     f, _, d, n = apf.threat_force(p, w, params)
     assert np.all(d[0] < params.delta_r_m)
@@ -134,7 +135,7 @@ def test_smooth_threat_weight_is_continuous_and_bounded():
     assert w[0] == 1.0 and w[-1] == 0.0
     assert np.all(np.diff(w) <= 1e-12)                                      # monotone
     assert np.max(np.abs(np.diff(w))) < 0.004                               # no jump
-    paper = apf.threat_weight(d, ApfParams())
+    paper = apf.threat_weight(d, PAPER)
     assert set(np.unique(paper)) == {0.0, 1.0}
     assert paper[d <= 500.0].min() == 1.0 and paper[d > 500.0].max() == 0.0
 
@@ -195,7 +196,7 @@ def test_mapping_respects_the_aircraft_limits():
 def test_inside_a_shell_the_follower_moves_away_at_the_escape_speed():
     a = AAA("A", (5000.0, 5000.0, 0.0), 800.0, 4000.0)
     w = world(a)
-    params = ApfParams()
+    params = PAPER
     lead_p = np.array([5000.0 + 800 + 300, 5000.0, 1000.0])         # leader passing north, 300 m out
     lead_v = np.array([0.0, 60.0, 0.0])
     p = np.array([[5000.0 + 800 + 150, 4850.0, 850.0]])              # in its slot, 150 m from the wall
@@ -211,7 +212,7 @@ def test_head_on_into_a_shell_the_follower_turns_instead_of_slowing():
     v = np.array([[0.0, 60.0, 0.0]])                                 # flying straight at it
     lead_p = p[0] + [0.0, 212.0, 150.0]                              # leader ahead, slot right here
     cmd = apf.follower_command(p, v, lead_p, v[0], math.pi / 2, 0.0, np.array([[0.0, -212.0, -150.0]]),
-                               w, LIM)
+                               w, LIM, PAPER)
     out = cmd.velocity[0]
     turn = abs(math.degrees(math.atan2(out[0], out[1])))
     omega = apf.G * math.tan(math.radians(LIM.max_bank_deg)) / 60.0
@@ -254,3 +255,63 @@ def test_scalar_rotation_matches_the_matrix_products():
         for order in ("geometric", "paper"):
             np.testing.assert_allclose(apf._rotation(az, th, order),
                                        apf.rotation_matrices(az, th, order)[0], atol=1e-12)
+
+
+# ---------------------------------------------------------------- the "cbf" safety filter
+CBF = ApfParams(threat_law="cbf")
+
+
+def test_cbf_far_from_threats_flies_the_formation_wish_unchanged():
+    # 400 m from the wall, inside the paper's 500 m shell: the paper law already escapes, the
+    # filter leaves the slot-keeping wish alone (its barrier allows alpha * h of approach).
+    a = AAA("A", (5000.0, 5000.0, 0.0), 800.0, 4000.0)
+    w = world(a)
+    lead_v = np.array([0.0, 60.0, 0.0])
+    p = np.array([[5000.0 + 800 + 400, 4850.0, 850.0]])
+    lead_p = p[0] + [-150.0, 150.0, 150.0]                          # the follower sits in its slot
+    free = apf.follower_command(p, lead_v[None], lead_p, lead_v, math.pi / 2, 0.0, PAPER_OFFSET, world(), LIM, CBF)
+    cmd = apf.follower_command(p, lead_v[None], lead_p, lead_v, math.pi / 2, 0.0, PAPER_OFFSET, w, LIM, CBF)
+    np.testing.assert_allclose(cmd.velocity, free.velocity, atol=1e-9)
+    assert np.all(cmd.forces.threat == 0.0) and cmd.forces.shell_active[0]
+    paper = apf.follower_command(p, lead_v[None], lead_p, lead_v, math.pi / 2, 0.0, PAPER_OFFSET, w, LIM,
+                                 ApfParams(threat_law="paper"))
+    assert paper.velocity[0, 0] > cmd.velocity[0, 0] + 10.0       # the paper's shell pushes out
+
+
+@pytest.mark.parametrize("gap_m, heading_deg", [(300.0, 0.0), (300.0, 80.0), (150.0, 0.0)])
+def test_cbf_command_keeps_the_barrier_condition_within_the_limits(gap_m, heading_deg):
+    # The slot lies inside the wall: the wish flies at it; the filter must keep
+    # n . v >= -alpha (d - keep) (or the best reachable approach) and stay flyable.
+    a = AAA("A", (5000.0, 5000.0, 0.0), 800.0, 4000.0)
+    w = world(a)
+    p = np.array([[5000.0 + 800 + gap_m, 5000.0, 1000.0]])
+    hd = math.radians(heading_deg)
+    v = np.array([[-60.0 * math.cos(hd), 60.0 * math.sin(hd), 0.0]])     # toward the wall (-x)
+    lead_p = p[0] + [0.0, 212.0, 150.0]
+    offset = np.array([[-400.0, -212.0, -150.0]])                     # slot 400 m toward the wall
+    cmd = apf.follower_command(p, v, lead_p, np.array([0.0, 60.0, 0.0]), math.pi / 2, 0.0, offset, w, LIM, CBF)
+    out = cmd.velocity[0]
+    need = -CBF.cbf_alpha * (gap_m - CBF.cbf_keep_m)
+    assert cmd.desired[0, 0] < 0.0                                    # the wish flies at the wall
+    assert LIM.min_speed_mps - 1e-6 <= np.linalg.norm(out) <= LIM.max_speed_mps + 1e-6
+    turn = abs(wrap(math.atan2(out[1], out[0]) - math.atan2(v[0, 1], v[0, 0])))
+    omega = apf.G * math.tan(math.radians(LIM.max_bank_deg)) / 60.0
+    assert turn <= omega * CBF.turn_horizon_s + 1e-6                  # reachable in the horizon
+    if heading_deg > 0.0:                      # a 10 deg turn reaches the barrier's set
+        assert out[0] >= need - 1e-6
+        assert out[0] <= need + 2.0                                   # ... and no more than that
+    else:
+        # head-on: out of reach within the horizon; the best reachable is a max-rate turn away
+        assert turn >= 0.9 * omega * CBF.turn_horizon_s
+
+
+def wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def test_cbf_law_is_known_and_validated():
+    assert "cbf" in apf.THREAT_LAWS
+    with pytest.raises(ValueError):
+        ApfParams(threat_law="cbf", cbf_alpha=0.0)
+    assert ApfParams(threat_law="cbf").barrier == (240.0, 0.12, 1000.0)
+    assert ApfParams(threat_law="paper").barrier == (300.0, 0.2, 700.0)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -298,3 +299,27 @@ def test_slot_feed_forward_is_the_slots_own_velocity():
     phi = math.atan(omega * 60.0 / 9.80665)
     q, r = omega * math.sin(phi), -omega * math.cos(phi)            # body rates, banked left (-phi)
     assert body_rates_to_enu_turn_rate(-phi, 0.0, q, r) == pytest.approx(omega)
+
+
+def test_safety_filter_holds_the_slots_past_a_threat_where_the_papers_shell_does_not():
+    # Three followers along a straight leg 330 m from a cylinder's wall: the right slot lies 180 m
+    # from it, the far echelon slot 30 m. The default law (the safety filter) keeps every
+    # follower >= 200 m from the wall and leaves a slot only by what the wall takes; the paper's
+    # on/off shell holds them at its 500 m edge.
+    a = AAA("A", (2000.0 + 330.0 + 800.0, 4500.0, 0.0), 800.0, 4000.0)
+    sc = replace(_scenario([a]), goal=np.array([2000.0, 7000.0, 1000.0]))
+    assert ApfParams().threat_law == "cbf"
+    slots = formation_slots(sc.offsets, 3)
+    traj = leader_trajectory(np.linspace(sc.start, sc.goal, 20), 60.0, 0.1)
+    off, on, s = fly_formation(sc, traj, slots, ApfParams(), StudyConfig(followers=3), record=True)
+    _, paper, _ = fly_formation(sc, traj, slots, ApfParams(threat_law="paper"), StudyConfig(followers=3))
+    assert off["min_threat_distance_m"] < 50.0                       # the rigid copy grazes the wall
+    assert on["min_threat_distance_m"] >= 200.0 and on["threat_entries"] == 0
+    assert on["min_separation_m"] >= 50.0
+    # each follower leaves its slot by about what the keep distance (240 m) takes, no more
+    # (plus the turn's overshoot): 60 m for the right slot, 210 m for the far one
+    worst = s["slot_error"].max(axis=0)
+    keep = ApfParams().cbf_keep_m
+    assert worst[0] <= keep - 180.0 + 120.0 and worst[2] <= keep - 30.0 + 120.0, worst
+    assert worst[1] <= 20.0                                           # the left slot: untouched
+    assert paper["formation_rms_m"] > 2.0 * on["formation_rms_m"]     # measured 176 vs 76 m

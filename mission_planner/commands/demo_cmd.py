@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ..apf import THREAT_LAWS, ApfParams
 from ..scenario import DEFAULT_SCENARIO
 
 __all__ = ["register"]
@@ -25,7 +26,7 @@ def _run(args: argparse.Namespace) -> int:
                      formation_aware=not args.no_formation_aware, rate_hz=args.rate,
                      signing_key=Path(args.signing_key) if args.signing_key else None,
                      draw=not args.no_plots, form_up=args.form_up,
-                     form_up_timeout_s=args.form_up_timeout)
+                     form_up_timeout_s=args.form_up_timeout, threat_law=args.threat_law)
     report = run_demo(cfg)
     print(summary_table(report))
     print(f"wrote {cfg.out}/report.json, tracks.png, forces.png, tracks.kml, mission.plan")
@@ -68,4 +69,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "every follower holds its slot (or --form-up-timeout sim-s), then go on")
     p.add_argument("--form-up-timeout", type=float, default=600.0, metavar="S",
                    help="with --form-up: sim seconds in the orbit before going on without the missing (600)")
+    p.add_argument("--threat-law", choices=THREAT_LAWS, default=ApfParams().threat_law,
+                   help="the followers' APF threat term (default %(default)s; 'paper': the paper's on/off shell)")
     p.set_defaults(func=_run)

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..apf import THREAT_LAWS, ApfParams
 from ..autopilots import NAMES as AUTOPILOT_NAMES
 from ..errors import InputError
 
@@ -73,7 +74,8 @@ def _run(args: argparse.Namespace) -> int:
         leader_timeout_s=args.leader_timeout, speedup=args.speedup, world=world, limits=limits,
         launch=args.launch, takeoff_alt_m=args.takeoff_alt, join_min_leader_alt_m=args.join_alt,
         log_path=Path(args.log) if args.log else None, duration_s=args.duration,
-        connect_timeout_s=args.connect_timeout, signing_key=key, lockstep=args.lockstep)
+        connect_timeout_s=args.connect_timeout, signing_key=key, lockstep=args.lockstep,
+        apf=ApfParams(threat_law=args.threat_law))
     return run_follower(cfg)
 
 
@@ -108,6 +110,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--takeoff-alt", type=float, default=300.0, metavar="M")
     p.add_argument("--join-alt", type=float, default=300.0, metavar="M",
                    help="join only once the leader is this high above its home (300)")
+    p.add_argument("--threat-law", choices=THREAT_LAWS, default=ApfParams().threat_law,
+                   help="the APF's threat term: 'cbf' safety filter (default), 'smooth' shell, or the "
+                        "paper's on/off 'paper' shell")
     p.add_argument("--log", metavar="CSV", help="log every tick (forces, velocity, distances)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S sim seconds")
     p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..apf import THREAT_LAWS, ApfParams
 from ..atomic import write_text_atomic
 from ..errors import InputError, PlanningError
 from ..scenario import load_scenario
@@ -114,7 +115,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.budget_s is not None and not args.budget_s > 0:
         raise InputError(f"must be > 0, got {args.budget_s}", field="--budget-s")
     params = _apf_params(args.threat_law, args.set)
-    config = StudyConfig(followers=args.followers or 0)
+    config = StudyConfig(followers=args.followers or 0, formation_aware=args.formation_aware)
     # one run per (scenario, planner, seed) on the campaign engine
     refs = [file_ref(Path(s)) for s in args.scenarios]
     refs += [scenario_ref(random_layout(scs[0], 1000 + k), f"random_layout:{scs[0].name}:{1000 + k}")
@@ -124,7 +125,8 @@ def _run(args: argparse.Namespace) -> int:
     budget = args.budget_s if (args.budget_s is not None or args.iterations is not None) else 1.0
     specs = [RunSpec("formation", "formation", ref, pl, args.seed + i, budget_s=budget,
                      iterations=args.iterations, law=params.threat_law,
-                     followers=args.followers or ref.slots, apf=apf, timeout_s=args.timeout_s)
+                     followers=args.followers or ref.slots, apf=apf, timeout_s=args.timeout_s,
+                     formation_aware=args.formation_aware)
              for ref in refs for pl in planners for i in range(args.runs)]
     workers = args.workers or os.cpu_count() or 1
     ex = local_executor(workers)
@@ -151,6 +153,7 @@ def _run(args: argparse.Namespace) -> int:
             records.append(rec)
     changed = ", ".join(args.set)
     print(f"formation study | runs {args.runs} per scenario and planner | threat law {params.threat_law}"
+          f"{' | formation-aware leader' if args.formation_aware else ''}"
           f"{' | ' + changed if changed else ''} | workers {workers}")
     print(table3(records))
     if len(planners) > 1:
@@ -189,8 +192,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--runs", type=int, default=20, help="leader paths (planner seeds) per scenario")
     p.add_argument("--planners", default="improved",
                    help="comma list of planners (several: also print Table 4)")
-    p.add_argument("--threat-law", choices=("paper", "smooth"), default="paper",
-                   help="the paper's on/off threat term or the smooth one")
+    p.add_argument("--threat-law", choices=THREAT_LAWS, default=ApfParams().threat_law,
+                   help="the threat term: 'cbf' safety filter, 'smooth' shell, 'paper' on/off shell "
+                        "(Table 3 of the paper; default %(default)s)")
+    p.add_argument("--formation-aware", action="store_true",
+                   help="plan the leader as the demo does: in the formation's envelope, with the "
+                        "buffer grown by the formation's extent (default: the paper's leader paths)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override an ApfParams field (repeatable), e.g. --set v_threat_mps=10")
     p.add_argument("--seed", type=int, default=0, help="first planner seed")
