@@ -175,27 +175,32 @@ def _candidates(res: TreeResult, scenario: Scenario, goal: np.ndarray, k: int, r
     return out
 
 
-def _smooth(fine: np.ndarray, w_margin, edge_eps, ac) -> SmoothResult:
+def _smooth(fine: np.ndarray, w_margin, edge_eps, ac, relief: bool = True) -> SmoothResult:
     """The flyable curve along a finished route; ``failed`` is non-empty when there is none.
 
     First the decoupled smoothing (filleted ground track + LP altitude profile, ``track``), checked
     exactly: every chord of its dense samples clear of buffer + eps with the full gradient, and
     its curvature bound within kappa_max. Where that fails, the per-corner Bezier with relief
-    (``smooth``) gets its turn; a result is accepted only with no failed segment.
+    (``smooth``) gets its turn (with ``relief``: the budget may have no room for it); a result is
+    accepted only with no failed segment.
     """
     sm = smooth_decoupled(fine, w_margin, ac.kappa_max, ac.climb_gradient * PROFILE_SLACK,
                           ac.sink_gradient * PROFILE_SLACK)
     if sm is not None and sm.max_curvature <= ac.kappa_max and chords_ok(
             [tuple(p) for p in sm.points.tolist()], edge_eps):
         return sm
-    # Relief may cut a corner within the curve's own tolerance (full gradient, buffer + eps):
-    # the gradient slack of the planning stages is what makes such corners cuttable.
-    bz, _ = smooth_with_relief(densify(fine, SMOOTH_SPACING_M), edge_eps, edge_eps, ac.kappa_max,
-                               eps=CURVE_EPS_M)
-    if not bz.failed and bz.max_curvature <= ac.kappa_max:
-        return bz
-    return bz if sm is None else SmoothResult(sm.points, sm.point_kappa, sm.kappa, sm.alphas, [0],
-                                              sm.controls)
+    if relief:
+        # Relief may cut a corner within the curve's own tolerance (full gradient, buffer + eps):
+        # the gradient slack of the planning stages is what makes such corners cuttable.
+        bz, _ = smooth_with_relief(densify(fine, SMOOTH_SPACING_M), edge_eps, edge_eps, ac.kappa_max,
+                                   eps=CURVE_EPS_M)
+        if not bz.failed and bz.max_curvature <= ac.kappa_max:
+            return bz
+        if sm is None:
+            return bz
+    base = sm if sm is not None else SmoothResult(fine, np.zeros(len(fine)), np.zeros(0), np.zeros(0),
+                                                  [0], np.zeros((0, 4, 3)))
+    return SmoothResult(base.points, base.point_kappa, base.kappa, base.alphas, [0], base.controls)
 
 
 def _finish(scenario: Scenario, res: TreeResult, cfg: TreeConfig, start: np.ndarray, goal: np.ndarray,
@@ -210,32 +215,50 @@ def _finish(scenario: Scenario, res: TreeResult, cfg: TreeConfig, start: np.ndar
     the first one that smooths into a flyable curve wins, and is compared with the visibility-graph
     curve flown directly at the full limits. Returns raw (the tree path), pruned (the finished
     polyline), the curve, and how many routes were tried.
+
+    The budget is a budget: every step checks the clock before it starts, and once the budget
+    has passed the shortest *verified* flyable curve so far is the result (a step already under
+    way finishes: the overrun is at most one step). Only while no curve is verified yet does
+    the work go on past the budget.
     """
     ac = scenario.aircraft
     climb, sink = ac.climb_gradient * GRADIENT_SLACK, ac.sink_gradient * GRADIENT_SLACK
     finish_deadline = t0 + budget_s * FINISH_SHARE if budget_s is not None else None
+    end = t0 + budget_s if budget_s is not None else None
 
     def share(f: float) -> float | None:
         return t0 + budget_s * f if budget_s is not None else None
 
+    def over(t: float | None) -> bool:
+        return t is not None and time.perf_counter() > t
+
+    best = None                  # (raw, polyline, curve): the shortest verified flyable curve
     coarse = []
     vg = best_track(scenario.world.inflated(buffer + PLAN_MARGIN_M + VG_EXTRA_M),
                     scenario.world.inflated(buffer + PLAN_MARGIN_M + PROFILE_MARGIN_M),
                     start, goal, ac.kappa_max, climb * PROFILE_SLACK, sink * PROFILE_SLACK,
-                    deadline=share(VG_SHARE), hard_deadline=share(COARSE_SHARE))
-    vg_direct = vg_poly = None
-    if vg is not None:
+                    deadline=share(VG_SHARE), hard_deadline=share(COARSE_SHARE), end=end)
+    if vg is not None and over(end):
+        # No time for the slide: the flown track itself (built with the planning stages' margin
+        # and gradient, so normally within the full limits) if it passes the curve's checks.
+        if vg.max_curvature <= ac.kappa_max and chords_ok([tuple(p) for p in vg.points.tolist()],
+                                                          edge_eps):
+            best = (res.path, vg.points, vg)
+    elif vg is not None:
         vg_poly = vg.points
         if chords_ok([tuple(p) for p in vg.points.tolist()], edge_plan):
             vg_poly = greedy_prune(vg.points, edge_plan)
             coarse.append((path_length(vg_poly), -1, vg_poly, res.path))
         vg_direct = smooth_decoupled(vg.points, w_margin, ac.kappa_max, ac.climb_gradient * PROFILE_SLACK,
                                      ac.sink_gradient * PROFILE_SLACK)
-        if vg_direct is not None and not (vg_direct.max_curvature <= ac.kappa_max and chords_ok(
-                [tuple(p) for p in vg_direct.points.tolist()], edge_eps)):
-            vg_direct = None
-    cands = _candidates(res, scenario, goal, TREE_ROUTES, reach=buffer + cfg.step_m)
+        if vg_direct is not None and vg_direct.max_curvature <= ac.kappa_max and chords_ok(
+                [tuple(p) for p in vg_direct.points.tolist()], edge_eps):
+            best = (res.path, vg_poly, vg_direct)
+    cands = [] if best is not None and over(end) else \
+        _candidates(res, scenario, goal, TREE_ROUTES, reach=buffer + cfg.step_m)
     for i, cand in enumerate(cands):
+        if best is not None and over(end):
+            break
         dl = None
         if budget_s is not None:
             now = time.perf_counter()
@@ -244,22 +267,21 @@ def _finish(scenario: Scenario, res: TreeResult, cfg: TreeConfig, start: np.ndar
                                  spacings=(1000.0,), deadline=dl)
         coarse.append((path_length(pr), i, pr, cand))
     coarse.sort(key=lambda c: (c[0], c[1]))
-    chosen = None
+    failed = None                # a route whose curve failed: reported when none is flyable
     for _, _, pr, cand in coarse:
-        # Past the finishing deadline only a route that still has an unsmoothable corner
-        # may try the next one, and only until the budget's end.
-        if chosen is not None and budget_s is not None and time.perf_counter() > (
-                t0 + budget_s if chosen[2].failed else finish_deadline):
+        # Past the budget only while no curve is verified, and then only the first route.
+        if over(end) and (best is not None or failed is not None):
             break
         fine = slide_along_threats(pr, edge_plan, w_plan, spacings=(500.0, 250.0),
                                    deadline=finish_deadline)
-        sm = _smooth(fine, w_margin, edge_eps, ac)
-        if chosen is None or (chosen[2].failed and not sm.failed):
-            chosen = (cand, fine, sm)
-        if not sm.failed:
-            break
-    if vg_direct is not None and (chosen is None or chosen[2].failed or vg_direct.length < chosen[2].length):
-        chosen = (res.path, vg_poly, vg_direct)
+        sm = _smooth(fine, w_margin, edge_eps, ac, relief=best is None or not over(end))
+        if sm.failed:
+            failed = failed or (cand, fine, sm)
+            continue
+        if best is None or sm.length < best[2].length:
+            best = (cand, fine, sm)
+        break
+    chosen = best or failed
     if chosen is None:           # no route at all (cannot happen with a tree path): report it
         chosen = (res.path, res.path, SmoothResult(res.path, np.zeros(len(res.path)), np.zeros(0),
                                                    np.zeros(0), [0], np.zeros((0, 4, 3))))

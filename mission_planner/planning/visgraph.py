@@ -23,23 +23,51 @@ from ..world import AAA, Radar, World
 from .smooth import SmoothResult
 from .track import smooth_decoupled
 
-__all__ = ["section_disks", "disks_along", "shortest_track", "best_track", "critical_altitudes"]
+__all__ = ["section_disks", "reachable_altitudes", "disks_along", "shortest_track", "best_track", "critical_altitudes"]
 
 
-def section_disks(world: World, z: float) -> np.ndarray:
-    """Disks ``(K, 3)`` [cx, cy, radius] that ``world``'s buffered threats block at altitude z."""
+def section_disks(world: World, z: float, cap: np.ndarray | None = None) -> np.ndarray:
+    """Disks ``(K, 3)`` [cx, cy, radius] that ``world``'s buffered threats block at altitude z.
+
+    ``cap`` (one altitude per threat, ``reachable_altitudes``): threat k is sectioned at
+    min(z, cap[k]), the highest altitude any route can pass it at.
+    """
     out = []
     B = world.buffer
-    for t in world.threats:
+    for k, t in enumerate(world.threats):
         cx, cy, z0 = t.center
+        zk = z if cap is None else min(z, float(cap[k]))
         if isinstance(t, Radar):
-            R, h = t.radius + B, max(z - z0, 0.0)
+            R, h = t.radius + B, max(zk - z0, 0.0)
             if h < R:
                 out.append((cx, cy, math.sqrt(R * R - h * h)))
         elif isinstance(t, AAA):
-            if z0 - B <= z <= z0 + t.height + B:
+            if z0 - B <= zk <= z0 + t.height + B:
                 out.append((cx, cy, t.radius + B))
     return np.array(out, dtype=float).reshape(-1, 3)
+
+
+def reachable_altitudes(world: World, start: np.ndarray, goal: np.ndarray, climb: float,
+                        sink: float) -> np.ndarray:
+    """Per threat, the highest altitude a route can have where it first meets its buffered footprint.
+
+    Any route reaches the footprint after at least the straight ground distance from the start
+    to its edge, and leaves it at least that far from the goal, so it is there at most
+    ``start_z + climb * d_start`` and ``goal_z + sink * d_goal`` high (and within the box). A slice
+    above that altitude shows a threat's section smaller than a route can meet it: its track
+    hugs a dome too closely to be flown. Sectioning each threat at the lower of the slice and
+    this altitude gives the track of a route that climbs as it goes; the section is if anything
+    too wide (the route climbs on while it passes), which the altitude-consistency rounds of
+    ``best_track`` then narrow.
+    """
+    B = world.buffer
+    if not world.threats:
+        return np.zeros(0)
+    c = np.array([t.center[:2] for t in world.threats], float)
+    r = np.array([t.radius + B for t in world.threats], float)
+    ds = np.maximum(np.hypot(*(c - np.asarray(start, float)[:2]).T) - r, 0.0)
+    dg = np.maximum(np.hypot(*(c - np.asarray(goal, float)[:2]).T) - r, 0.0)
+    return np.minimum(np.minimum(start[2] + climb * ds, goal[2] + sink * dg), float(world.size[2]))
 
 
 def _section_radius(t, B: float, z: float) -> float:
@@ -121,16 +149,27 @@ def disks_along(world: World, curve: np.ndarray) -> np.ndarray:
 
 
 def _segments_clear(a: np.ndarray, b: np.ndarray, disks: np.ndarray) -> np.ndarray:
-    """Which 2-D segments a->b ``(N, 2)`` miss every disk (a segment touching one is clear)."""
-    ok = np.ones(len(a), dtype=bool)
+    """Which 2-D segments a->b ``(N, 2)`` miss every disk (a segment touching one is clear).
+
+    Every (segment, disk) pair in one broadcast: the closest point of each segment to each
+    centre, in chunks that keep the temporaries small."""
+    n, K = len(a), len(disks)
+    if not n or not K:
+        return np.ones(n, dtype=bool)
+    c, r2 = disks[:, :2], (disks[:, 2] * (1.0 - 1e-9)) ** 2
     ab = b - a
     L2 = np.einsum("ij,ij->i", ab, ab)
-    for cx, cy, r in disks:
-        c = np.array([cx, cy])
-        s = np.clip(np.einsum("ij,ij->i", c - a, ab) / np.where(L2 > 0, L2, 1.0), 0.0, 1.0)
-        d2 = np.sum((a + s[:, None] * ab - c) ** 2, axis=1)
-        ok &= d2 >= (r * (1.0 - 1e-9)) ** 2
-    return ok
+    inv = 1.0 / np.where(L2 > 0, L2, 1.0)
+    out = np.empty(n, dtype=bool)
+    step = max(1, 65536 // K)
+    for k in range(0, n, step):
+        sl = slice(k, k + step)
+        ux, uy = ab[sl, 0:1], ab[sl, 1:2]
+        ex, ey = c[None, :, 0] - a[sl, 0:1], c[None, :, 1] - a[sl, 1:2]       # (n, K)
+        t = np.clip((ex * ux + ey * uy) * inv[sl, None], 0.0, 1.0)
+        dx, dy = ex - t * ux, ey - t * uy
+        out[sl] = np.all(dx * dx + dy * dy >= r2, axis=1)
+    return out
 
 
 def shortest_track(start: np.ndarray, goal: np.ndarray, disks: np.ndarray, box: tuple[float, float],
@@ -210,7 +249,8 @@ def _lift(track: np.ndarray, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
 def best_track(world_vg: World, world_profile: World, start: np.ndarray, goal: np.ndarray,
                kappa_max: float, climb: float, sink: float, *, n_slices: int = 5, rounds: int = 3,
                sides: int = 24, deadline: float | None = None,
-               hard_deadline: float | None = None, critical: bool = True) -> SmoothResult | None:
+               hard_deadline: float | None = None, critical: bool = True,
+               end: float | None = None) -> SmoothResult | None:
     """The shortest flyable curve over visibility-graph tracks (None when none can be flown).
 
     Slices: the shortest track at ``n_slices`` altitudes from the ground to the highest the
@@ -223,7 +263,9 @@ def best_track(world_vg: World, world_profile: World, start: np.ndarray, goal: n
     altitude consistency: every threat's disk is taken at the altitude the current curve passes
     it at, the track recomputed and kept while it gets shorter. ``world_vg`` must be inflated a
     little more than ``world_profile`` (the polygons' edges touch their disks). ``deadline``
-    stops the slices (after the first flyable one), ``hard_deadline`` the rounds too.
+    stops the slices (after the first flyable one), ``hard_deadline`` the rounds too; after ``end``
+    (the caller's whole budget, perf_counter) nothing new starts, and the best so far (maybe None)
+    is returned.
     """
     start, goal = np.asarray(start, float), np.asarray(goal, float)
     box = (world_vg.size[0], world_vg.size[1])
@@ -238,22 +280,30 @@ def best_track(world_vg: World, world_profile: World, start: np.ndarray, goal: n
         seen.append(track)
         return smooth_decoupled(_lift(track, start, goal), world_profile, kappa_max, climb, sink)
 
+    cap = reachable_altitudes(world_vg, start, goal, climb, sink)
     zs = [float(z) for z in np.linspace(0.0, top, n_slices)]
     if critical:
         span = float(np.hypot(*(goal - start)[:2]))
         zs += [z for z in critical_altitudes(world_vg, top, (start, goal), 0.25 * span) if z not in zs]
+    def over(t: float | None) -> bool:
+        return t is not None and time.perf_counter() > t
+
     tracks = []
     for k, z in enumerate(zs):
+        if over(end):
+            break
         # The regular slices always; the critical ones until the deadline.
         if k >= n_slices and deadline is not None and time.perf_counter() > deadline:
             break
-        tr = shortest_track(start, goal, section_disks(world_vg, z), box, sides)
+        tr = shortest_track(start, goal, section_disks(world_vg, z, cap), box, sides)
         if tr is not None:
             tracks.append((float(np.hypot(*np.diff(tr, axis=0).T).sum()), k, tr))
     tracks.sort(key=lambda x: (x[0], x[1]))
     # Slices a few metres apart often give the same track up to rounding: fly one of each.
     tracks = [t for n, t in enumerate(tracks) if n == 0 or t[0] - tracks[n - 1][0] > 0.5]
     for L2d, _, tr in tracks:
+        if over(end):
+            break
         if best is not None and (L2d * _GROUND_BOUND > best.length or (
                 deadline is not None and time.perf_counter() > deadline)):
             break
@@ -263,7 +313,7 @@ def best_track(world_vg: World, world_profile: World, start: np.ndarray, goal: n
     for _ in range(rounds if best is not None else 0):
         # The rounds decide the route (a route that ignores the altitude it flies at ends in
         # another local optimum of the slide), so only the hard deadline stops them.
-        if hard_deadline is not None and time.perf_counter() > hard_deadline:
+        if over(hard_deadline) or over(end):
             break
         tr = shortest_track(start, goal, disks_along(world_vg, best.points), box, sides)
         sm = fly(tr) if tr is not None else None
