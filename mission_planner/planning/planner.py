@@ -67,7 +67,7 @@ from .sampling import make_goal_bias
 from .smooth import SmoothResult, chords_ok, sample_waypoints, smooth_path, smooth_with_relief
 from .track import smooth_decoupled
 from .visgraph import best_track
-from .firstpath import footprint_path
+from .firstpath import footprint_disks, footprint_path
 from .tree import EdgeCheck, TreeConfig, TreeResult, grow_tree, make_edge_check
 
 __all__ = ["PLANNERS", "PAPER_PLANNERS", "DEFAULT_PLANNER", "IMPROVEMENTS", "DEFAULT_GOAL_BIAS",
@@ -504,11 +504,40 @@ def plan_path(scenario: Scenario, planner: str = DEFAULT_PLANNER, *, seed: int =
                 bias_label, formation_aware, budget_s, iterations, res.points, res.parent)
 
 
+def _min_clearance(world: World, pts: np.ndarray) -> float:
+    """``world.segment_clearance`` of the polyline's chords, minimum; the same value, cheaper.
+
+    A chord's clearance is at least its ground track's distance beyond the nearest buffered
+    footprint disk (both threat solids lie over their footprints). So after the exact value of
+    the chord with the smallest such bound, only chords whose bound is below it can hold the
+    minimum, and only those are evaluated exactly.
+    """
+    a, b = pts[:-1], pts[1:]
+    try:
+        disks = footprint_disks(world)
+    except TypeError:
+        disks = np.zeros((0, 3))
+    if not len(a) or not len(disks) or len(disks) != len(world.threats):
+        return float(world.segment_clearance(a, b).min()) if len(a) else math.inf
+    d = b - a
+    L2 = np.einsum("ij,ij->i", d[:, :2], d[:, :2])
+    L2 = np.where(L2 > 0, L2, 1.0)
+    lb = np.full(len(a), np.inf)
+    for cx, cy, r in disks:
+        ex, ey = cx - a[:, 0], cy - a[:, 1]
+        t = np.clip((ex * d[:, 0] + ey * d[:, 1]) / L2, 0.0, 1.0)
+        lb = np.minimum(lb, np.hypot(ex - t * d[:, 0], ey - t * d[:, 1]) - r)
+    k = int(lb.argmin())
+    upper = float(world.segment_clearance(a[k:k + 1], b[k:k + 1])[0])
+    near = np.flatnonzero(lb <= upper)
+    return min(upper, float(world.segment_clearance(a[near], b[near]).min())) if len(near) else upper
+
+
 def _metrics(scenario: Scenario, res: TreeResult, s: _Setup, raw: np.ndarray, pruned: np.ndarray,
              sm: SmoothResult, waypoints: np.ndarray) -> dict:
     """The stage-by-stage metrics every planner reports (``Plan`` lists the keys)."""
     smooth = sm.points
-    clr = float(s.w_buf.segment_clearance(smooth[:-1], smooth[1:]).min())
+    clr = _min_clearance(s.w_buf, smooth)
     return dict(
         first_iterations=res.first_iterations, first_time_s=res.first_time_s,
         iterations=res.iterations, tree_time_s=res.time_s, tree_nodes=len(res.points),

@@ -81,8 +81,33 @@ class SmoothResult:
 
 
 def chords_ok(pts: list[tuple[float, float, float]], edge_ok: EdgeCheck) -> bool:
-    """Every chord between consecutive points passes the directed edge test (exact)."""
-    return all(edge_ok(*pts[j], *pts[j + 1]) for j in range(len(pts) - 1))
+    """Every chord between consecutive points passes the directed edge test (exact).
+
+    With a test from ``tree.make_edge_check`` (it says its world and gradients), a chord that is
+    plainly within the gradients (by more than a micrometre per metre) and whose ground track
+    misses every threat's buffered footprint disk is passed without the scalar test: both
+    threat solids lie over their footprints, so such a chord is clear at any altitude. Every
+    other chord gets the scalar test; the answer is the scalar test's.
+    """
+    world = getattr(edge_ok, "world", None)
+    if world is None or len(pts) < 8 or not world.threats:
+        return all(edge_ok(*pts[j], *pts[j + 1]) for j in range(len(pts) - 1))
+    from .firstpath import footprint_disks
+
+    try:
+        disks = footprint_disks(world)
+    except TypeError:                            # a solid without a footprint: no screening
+        return all(edge_ok(*pts[j], *pts[j + 1]) for j in range(len(pts) - 1))
+    P = np.asarray(pts, dtype=float)
+    a, d = P[:-1], np.diff(P, axis=0)
+    h = np.hypot(d[:, 0], d[:, 1])
+    plain = (d[:, 2] < h * edge_ok.climb - 1e-6 * h) & (-d[:, 2] < h * edge_ok.sink - 1e-6 * h)
+    L2 = np.where(h > 0, h * h, 1.0)
+    for cx, cy, r in disks:
+        ex, ey = cx - a[:, 0], cy - a[:, 1]
+        t = np.clip((ex * d[:, 0] + ey * d[:, 1]) / L2, 0.0, 1.0)
+        plain &= (ex - t * d[:, 0]) ** 2 + (ey - t * d[:, 1]) ** 2 > (r + 1e-3) ** 2
+    return all(edge_ok(*pts[j], *pts[j + 1]) for j in np.flatnonzero(~plain).tolist())
 
 
 def smooth_path(w: np.ndarray, edge_ok_eps: EdgeCheck, kappa_max: float, *, alpha: float = 1.0 / 6.0,

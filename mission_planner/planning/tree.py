@@ -45,6 +45,9 @@ def make_edge_check(world: World, climb: float, sink: float) -> EdgeCheck:
             return False
         return clear(ax, ay, az, bx, by, bz)
 
+    # What the test is made of, for batched callers that screen out the plainly clear edges
+    # (``smooth.chords_ok``) and ask it only about the rest.
+    edge_ok.world, edge_ok.climb, edge_ok.sink = world, climb, sink
     return edge_ok
 
 
@@ -342,7 +345,7 @@ def grow_tree(world: World, start: np.ndarray, goal: np.ndarray, climb: float, s
     while tree.it < limit:
         tree.it += 1
         it = tree.it
-        if deadline is not None and (it & 15) == 0 and time.perf_counter() > deadline and (
+        if deadline is not None and (it & 3) == 0 and time.perf_counter() > deadline and (
                 tree.first_iter is not None or hard_deadline is None or time.perf_counter() > hard_deadline):
             tree.it -= 1
             break

@@ -264,8 +264,8 @@ def best_track(world_vg: World, world_profile: World, start: np.ndarray, goal: n
     it at, the track recomputed and kept while it gets shorter. ``world_vg`` must be inflated a
     little more than ``world_profile`` (the polygons' edges touch their disks). ``deadline``
     stops the slices (after the first flyable one), ``hard_deadline`` the rounds too; after ``end``
-    (the caller's whole budget, perf_counter) nothing new starts, and the best so far (maybe None)
-    is returned.
+    (the caller's whole budget, perf_counter) nothing new starts but the first track and the first
+    flyable curve (the caller may have no other), and the best so far is returned.
     """
     start, goal = np.asarray(start, float), np.asarray(goal, float)
     box = (world_vg.size[0], world_vg.size[1])
@@ -290,7 +290,7 @@ def best_track(world_vg: World, world_profile: World, start: np.ndarray, goal: n
 
     tracks = []
     for k, z in enumerate(zs):
-        if over(end):
+        if over(end) and tracks:
             break
         # The regular slices always; the critical ones until the deadline.
         if k >= n_slices and deadline is not None and time.perf_counter() > deadline:
@@ -302,7 +302,7 @@ def best_track(world_vg: World, world_profile: World, start: np.ndarray, goal: n
     # Slices a few metres apart often give the same track up to rounding: fly one of each.
     tracks = [t for n, t in enumerate(tracks) if n == 0 or t[0] - tracks[n - 1][0] > 0.5]
     for L2d, _, tr in tracks:
-        if over(end):
+        if over(end) and best is not None:
             break
         if best is not None and (L2d * _GROUND_BOUND > best.length or (
                 deadline is not None and time.perf_counter() > deadline)):
