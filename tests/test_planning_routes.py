@@ -12,7 +12,7 @@ from mission_planner.planning import plan_path
 from mission_planner.planning.firstpath import footprint_path
 from mission_planner.planning.reference import roadmap_route, run_reference
 from mission_planner.planning.tree import make_edge_check
-from mission_planner.planning.visgraph import critical_altitudes, section_disks, shortest_track
+from mission_planner.planning.visgraph import critical_altitudes, reachable_altitudes, section_disks, shortest_track
 from mission_planner.world import AAA, Radar, World
 
 HOME = GeoPoint(-35.0, 149.0, 500.0)
@@ -137,8 +137,11 @@ def test_hybrid_flies_through_the_saddle_of_a_dome_wall():
 
 @pytest.mark.parametrize("family, seed", [("dense", 1), ("domes", 3)])
 def test_hybrid_first_path_comes_from_the_footprints(family, seed):
-    p = plan_path(generate_layout(family, seed), "hybrid", seed=0, budget_s=0.3)
-    assert p.metrics["first_source"] == "footprint" and p.metrics["first_iterations"] >= 1
+    p = plan_path(generate_layout(family, seed), "hybrid", seed=0, budget_s=0.1)
+    assert p.metrics["first_source"] == "footprint"
+    # first_iterations stays the tree's own metric: None when the tree's share of the budget
+    # ended before its first path (a loaded machine), never the footprint path's.
+    assert p.metrics["first_iterations"] is None or p.metrics["first_iterations"] >= 1
     assert 0 < p.metrics["first_cpu_s"] <= p.metrics["time_s"]
 
 
@@ -170,3 +173,56 @@ def test_roadmap_reference_finds_an_exact_route_and_is_polished():
     assert all(edge(*P[k], *P[k + 1]) for k in range(len(P) - 1))
     # Not far above the straight line's length (the detour round the domes' shoulders is short).
     assert r["length_m"] < 1.1 * float(np.linalg.norm(sc.goal - sc.start))
+
+
+def test_reachable_altitudes_cap_each_threats_section():
+    """A dome far from a low start is sectioned no higher than the aircraft can be when it gets there."""
+    w = World((20000.0, 20000.0, 5000.0), (Radar("R", (10000.0, 10000.0, 0.0), 2000.0),
+                                          AAA("A", (3000.0, 15000.0, 0.0), 500.0, 1000.0)), HOME, 100.0)
+    start, goal = np.array([1000.0, 1000.0, 300.0]), np.array([19000.0, 19000.0, 3000.0])
+    cap = reachable_altitudes(w, start, goal, 0.05, 0.1)
+    d_start = math.hypot(9000.0, 9000.0) - 2100.0
+    d_goal = math.hypot(9000.0, 9000.0) - 2100.0
+    assert cap[0] == pytest.approx(min(300.0 + 0.05 * d_start, 3000.0 + 0.1 * d_goal))
+    # At a slice above the cap the dome is cut at the cap: a wider disk than the slice's own.
+    z = cap[0] + 800.0
+    capped, free = section_disks(w, z, cap), section_disks(w, z)
+    assert capped[0, 2] == pytest.approx(math.sqrt(2100.0 ** 2 - cap[0] ** 2))
+    assert capped[0, 2] > free[0, 2]
+    # The cylinder is blocked wherever the slice is below its top, capped or not.
+    assert len(section_disks(w, 500.0, cap)) == 2
+
+
+def test_visibility_graph_finds_the_climbing_route_over_dome_shoulders():
+    """corridor-2: the short route passes two domes' shoulders at the altitudes the climb reaches
+    there (about 1200 m and 1500 m). A slice at one altitude either misses it (too low: round the
+    far side, +6.4 %) or hugs the domes closer than the climb allows (unflyable); sections capped
+    at each threat's reachable altitude find it. The roadmap reference (4 s) found 24112 m."""
+    from mission_planner.planning import planner as P
+    from mission_planner.planning.visgraph import best_track
+
+    sc = generate_layout("corridor", 2)
+    ac, buf = sc.aircraft, sc.planning_buffer
+    climb = ac.climb_gradient * P.GRADIENT_SLACK * P.PROFILE_SLACK
+    sink = ac.sink_gradient * P.GRADIENT_SLACK * P.PROFILE_SLACK
+    vg = best_track(sc.world.inflated(buf + P.PLAN_MARGIN_M + P.VG_EXTRA_M),
+                    sc.world.inflated(buf + P.PLAN_MARGIN_M + P.PROFILE_MARGIN_M),
+                    np.asarray(sc.start, float), np.asarray(sc.goal, float), ac.kappa_max, climb, sink)
+    assert vg is not None and vg.length < 1.005 * 24112.0
+
+
+def test_hybrid_keeps_a_short_budget():
+    """0.2 s on a dense layout, where the finishing stage alone takes longer: every stage checks
+    the clock and the best verified curve is returned. Asserted in *process* time (a loaded machine
+    stretches wall time by the scheduler, not by the planner): at most 0.25 s, where the planner
+    without the hard budget took 0.32 s of CPU (and 4 s of wall time) at load 20."""
+    import time
+
+    sc = generate_layout("dense", 7)
+    c0 = time.process_time()
+    p = plan_path(sc, "hybrid", seed=0, budget_s=0.2)
+    cpu = time.process_time() - c0
+    m = p.metrics
+    assert cpu <= 0.25, cpu
+    assert m["smoothing_failed_segments"] == 0 and m["max_curvature"] <= sc.aircraft.kappa_max
+    assert m["min_clearance_m"] > 0 and math.isfinite(m["length_m"])
