@@ -29,7 +29,9 @@ Our planner:
                surfaces, and the smoothing: a filleted ground track with the altitude profile
                fitted by an LP above the threats' floor (``track``), the per-corner Bezier only
                where that fails. A curve that is not flyable is never returned: no flyable route
-               within the budget is a ``PlanningError``.
+               within the budget is a ``PlanningError``. The wall budget holds: every stage
+               checks the clock before each step, and once it has passed the shortest verified
+               flyable curve so far is returned (``_finish``).
 
 Why a visibility graph in ``hybrid``: the tree's first paths go the wrong way round the threats
 (1.5-2x the best length) and which side of each threat the path takes decides the length; the
