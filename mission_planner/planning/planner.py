@@ -29,7 +29,9 @@ Our planner:
                surfaces, and the smoothing: a filleted ground track with the altitude profile
                fitted by an LP above the threats' floor (``track``), the per-corner Bezier only
                where that fails. A curve that is not flyable is never returned: no flyable route
-               within the budget is a ``PlanningError``.
+               within the budget is a ``PlanningError``. The wall budget holds: every stage
+               checks the clock before each step, and once it has passed the shortest verified
+               flyable curve so far is returned (``_finish``).
 
 Why a visibility graph in ``hybrid``: the tree's first paths go the wrong way round the threats
 (1.5-2x the best length) and which side of each threat the path takes decides the length; the
@@ -67,7 +69,7 @@ from .sampling import make_goal_bias
 from .smooth import SmoothResult, chords_ok, sample_waypoints, smooth_path, smooth_with_relief
 from .track import smooth_decoupled
 from .visgraph import best_track
-from .firstpath import footprint_path
+from .firstpath import footprint_disks, footprint_path
 from .tree import EdgeCheck, TreeConfig, TreeResult, grow_tree, make_edge_check
 
 __all__ = ["PLANNERS", "PAPER_PLANNERS", "DEFAULT_PLANNER", "IMPROVEMENTS", "DEFAULT_GOAL_BIAS",
@@ -175,27 +177,32 @@ def _candidates(res: TreeResult, scenario: Scenario, goal: np.ndarray, k: int, r
     return out
 
 
-def _smooth(fine: np.ndarray, w_margin, edge_eps, ac) -> SmoothResult:
+def _smooth(fine: np.ndarray, w_margin, edge_eps, ac, relief: bool = True) -> SmoothResult:
     """The flyable curve along a finished route; ``failed`` is non-empty when there is none.
 
     First the decoupled smoothing (filleted ground track + LP altitude profile, ``track``), checked
     exactly: every chord of its dense samples clear of buffer + eps with the full gradient, and
     its curvature bound within kappa_max. Where that fails, the per-corner Bezier with relief
-    (``smooth``) gets its turn; a result is accepted only with no failed segment.
+    (``smooth``) gets its turn (with ``relief``: the budget may have no room for it); a result is
+    accepted only with no failed segment.
     """
     sm = smooth_decoupled(fine, w_margin, ac.kappa_max, ac.climb_gradient * PROFILE_SLACK,
                           ac.sink_gradient * PROFILE_SLACK)
     if sm is not None and sm.max_curvature <= ac.kappa_max and chords_ok(
             [tuple(p) for p in sm.points.tolist()], edge_eps):
         return sm
-    # Relief may cut a corner within the curve's own tolerance (full gradient, buffer + eps):
-    # the gradient slack of the planning stages is what makes such corners cuttable.
-    bz, _ = smooth_with_relief(densify(fine, SMOOTH_SPACING_M), edge_eps, edge_eps, ac.kappa_max,
-                               eps=CURVE_EPS_M)
-    if not bz.failed and bz.max_curvature <= ac.kappa_max:
-        return bz
-    return bz if sm is None else SmoothResult(sm.points, sm.point_kappa, sm.kappa, sm.alphas, [0],
-                                              sm.controls)
+    if relief:
+        # Relief may cut a corner within the curve's own tolerance (full gradient, buffer + eps):
+        # the gradient slack of the planning stages is what makes such corners cuttable.
+        bz, _ = smooth_with_relief(densify(fine, SMOOTH_SPACING_M), edge_eps, edge_eps, ac.kappa_max,
+                                   eps=CURVE_EPS_M)
+        if not bz.failed and bz.max_curvature <= ac.kappa_max:
+            return bz
+        if sm is None:
+            return bz
+    base = sm if sm is not None else SmoothResult(fine, np.zeros(len(fine)), np.zeros(0), np.zeros(0),
+                                                  [0], np.zeros((0, 4, 3)))
+    return SmoothResult(base.points, base.point_kappa, base.kappa, base.alphas, [0], base.controls)
 
 
 def _finish(scenario: Scenario, res: TreeResult, cfg: TreeConfig, start: np.ndarray, goal: np.ndarray,
@@ -210,32 +217,50 @@ def _finish(scenario: Scenario, res: TreeResult, cfg: TreeConfig, start: np.ndar
     the first one that smooths into a flyable curve wins, and is compared with the visibility-graph
     curve flown directly at the full limits. Returns raw (the tree path), pruned (the finished
     polyline), the curve, and how many routes were tried.
+
+    The budget is a budget: every step checks the clock before it starts, and once the budget
+    has passed the shortest *verified* flyable curve so far is the result (a step already under
+    way finishes: the overrun is at most one step). Only while no curve is verified yet does
+    the work go on past the budget.
     """
     ac = scenario.aircraft
     climb, sink = ac.climb_gradient * GRADIENT_SLACK, ac.sink_gradient * GRADIENT_SLACK
     finish_deadline = t0 + budget_s * FINISH_SHARE if budget_s is not None else None
+    end = t0 + budget_s if budget_s is not None else None
 
     def share(f: float) -> float | None:
         return t0 + budget_s * f if budget_s is not None else None
 
+    def over(t: float | None) -> bool:
+        return t is not None and time.perf_counter() > t
+
+    best = None                  # (raw, polyline, curve): the shortest verified flyable curve
     coarse = []
     vg = best_track(scenario.world.inflated(buffer + PLAN_MARGIN_M + VG_EXTRA_M),
                     scenario.world.inflated(buffer + PLAN_MARGIN_M + PROFILE_MARGIN_M),
                     start, goal, ac.kappa_max, climb * PROFILE_SLACK, sink * PROFILE_SLACK,
-                    deadline=share(VG_SHARE), hard_deadline=share(COARSE_SHARE))
-    vg_direct = vg_poly = None
-    if vg is not None:
+                    deadline=share(VG_SHARE), hard_deadline=share(COARSE_SHARE), end=end)
+    if vg is not None and over(end):
+        # No time for the slide: the flown track itself (built with the planning stages' margin
+        # and gradient, so normally within the full limits) if it passes the curve's checks.
+        if vg.max_curvature <= ac.kappa_max and chords_ok([tuple(p) for p in vg.points.tolist()],
+                                                          edge_eps):
+            best = (res.path, vg.points, vg)
+    elif vg is not None:
         vg_poly = vg.points
         if chords_ok([tuple(p) for p in vg.points.tolist()], edge_plan):
             vg_poly = greedy_prune(vg.points, edge_plan)
             coarse.append((path_length(vg_poly), -1, vg_poly, res.path))
         vg_direct = smooth_decoupled(vg.points, w_margin, ac.kappa_max, ac.climb_gradient * PROFILE_SLACK,
                                      ac.sink_gradient * PROFILE_SLACK)
-        if vg_direct is not None and not (vg_direct.max_curvature <= ac.kappa_max and chords_ok(
-                [tuple(p) for p in vg_direct.points.tolist()], edge_eps)):
-            vg_direct = None
-    cands = _candidates(res, scenario, goal, TREE_ROUTES, reach=buffer + cfg.step_m)
+        if vg_direct is not None and vg_direct.max_curvature <= ac.kappa_max and chords_ok(
+                [tuple(p) for p in vg_direct.points.tolist()], edge_eps):
+            best = (res.path, vg_poly, vg_direct)
+    cands = [] if best is not None and over(end) else \
+        _candidates(res, scenario, goal, TREE_ROUTES, reach=buffer + cfg.step_m)
     for i, cand in enumerate(cands):
+        if best is not None and over(end):
+            break
         dl = None
         if budget_s is not None:
             now = time.perf_counter()
@@ -244,22 +269,21 @@ def _finish(scenario: Scenario, res: TreeResult, cfg: TreeConfig, start: np.ndar
                                  spacings=(1000.0,), deadline=dl)
         coarse.append((path_length(pr), i, pr, cand))
     coarse.sort(key=lambda c: (c[0], c[1]))
-    chosen = None
+    failed = None                # a route whose curve failed: reported when none is flyable
     for _, _, pr, cand in coarse:
-        # Past the finishing deadline only a route that still has an unsmoothable corner
-        # may try the next one, and only until the budget's end.
-        if chosen is not None and budget_s is not None and time.perf_counter() > (
-                t0 + budget_s if chosen[2].failed else finish_deadline):
+        # Past the budget only while no curve is verified, and then only the first route.
+        if over(end) and (best is not None or failed is not None):
             break
         fine = slide_along_threats(pr, edge_plan, w_plan, spacings=(500.0, 250.0),
                                    deadline=finish_deadline)
-        sm = _smooth(fine, w_margin, edge_eps, ac)
-        if chosen is None or (chosen[2].failed and not sm.failed):
-            chosen = (cand, fine, sm)
-        if not sm.failed:
-            break
-    if vg_direct is not None and (chosen is None or chosen[2].failed or vg_direct.length < chosen[2].length):
-        chosen = (res.path, vg_poly, vg_direct)
+        sm = _smooth(fine, w_margin, edge_eps, ac, relief=best is None or not over(end))
+        if sm.failed:
+            failed = failed or (cand, fine, sm)
+            continue
+        if best is None or sm.length < best[2].length:
+            best = (cand, fine, sm)
+        break
+    chosen = best or failed
     if chosen is None:           # no route at all (cannot happen with a tree path): report it
         chosen = (res.path, res.path, SmoothResult(res.path, np.zeros(len(res.path)), np.zeros(0),
                                                    np.zeros(0), [0], np.zeros((0, 4, 3))))
@@ -482,11 +506,40 @@ def plan_path(scenario: Scenario, planner: str = DEFAULT_PLANNER, *, seed: int =
                 bias_label, formation_aware, budget_s, iterations, res.points, res.parent)
 
 
+def _min_clearance(world: World, pts: np.ndarray) -> float:
+    """``world.segment_clearance`` of the polyline's chords, minimum; the same value, cheaper.
+
+    A chord's clearance is at least its ground track's distance beyond the nearest buffered
+    footprint disk (both threat solids lie over their footprints). So after the exact value of
+    the chord with the smallest such bound, only chords whose bound is below it can hold the
+    minimum, and only those are evaluated exactly.
+    """
+    a, b = pts[:-1], pts[1:]
+    try:
+        disks = footprint_disks(world)
+    except TypeError:
+        disks = np.zeros((0, 3))
+    if not len(a) or not len(disks) or len(disks) != len(world.threats):
+        return float(world.segment_clearance(a, b).min()) if len(a) else math.inf
+    d = b - a
+    L2 = np.einsum("ij,ij->i", d[:, :2], d[:, :2])
+    L2 = np.where(L2 > 0, L2, 1.0)
+    lb = np.full(len(a), np.inf)
+    for cx, cy, r in disks:
+        ex, ey = cx - a[:, 0], cy - a[:, 1]
+        t = np.clip((ex * d[:, 0] + ey * d[:, 1]) / L2, 0.0, 1.0)
+        lb = np.minimum(lb, np.hypot(ex - t * d[:, 0], ey - t * d[:, 1]) - r)
+    k = int(lb.argmin())
+    upper = float(world.segment_clearance(a[k:k + 1], b[k:k + 1])[0])
+    near = np.flatnonzero(lb <= upper)
+    return min(upper, float(world.segment_clearance(a[near], b[near]).min())) if len(near) else upper
+
+
 def _metrics(scenario: Scenario, res: TreeResult, s: _Setup, raw: np.ndarray, pruned: np.ndarray,
              sm: SmoothResult, waypoints: np.ndarray) -> dict:
     """The stage-by-stage metrics every planner reports (``Plan`` lists the keys)."""
     smooth = sm.points
-    clr = float(s.w_buf.segment_clearance(smooth[:-1], smooth[1:]).min())
+    clr = _min_clearance(s.w_buf, smooth)
     return dict(
         first_iterations=res.first_iterations, first_time_s=res.first_time_s,
         iterations=res.iterations, tree_time_s=res.time_s, tree_nodes=len(res.points),
