@@ -30,8 +30,8 @@ from .frames import GeoPoint, LocalFrame
 from .mavlink.threats import ThreatAnnouncement, ThreatListener, tap
 from .mavlink.vehicle import Vehicle
 from .mission import (MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-                      Mission, MissionItem, mission_from_waypoints)
-from .planning.replan import Replan, replan_from_state
+                      Mission, MissionItem, has_position, mission_from_waypoints)
+from .planning.replan import Replan, interim_target, replan_from_state, track_entry_m
 
 __all__ = ["LeadConfig", "Leader", "last_waypoint_seq", "AIRBORNE_M"]
 
@@ -50,6 +50,12 @@ class LeadConfig:
     formation_aware: bool = True
     lead_time_s: float = 0.0             # how far ahead to start the new path (0: clock held)
     attempts: int = 3
+    partial: bool = True                 # partial writes where the autopilot serves them
+    #: an interim goto while a full upload is in flight (on a partial write: the new path's
+    #: first item written and made current before the rest): "auto" when the track ahead enters
+    #: a buffered threat within the predicted upload time (x ``interim_margin``), "always", "never"
+    interim: str = "auto"
+    interim_margin: float = 2.0
 
 
 def last_waypoint_seq(items: list[MissionItem], home_at_seq0: bool) -> int | None:
@@ -104,6 +110,7 @@ class Leader:
         self.last_seq: int | None = None
         self.mission_start_s: float | None = None
         self.holding = False
+        self._resume_mission_at: float | None = None    # after an interim goto: back to AUTO/MISSION
         self.listener = ThreatListener(lambda a: self.pending.append(_Pending(a, vehicle.clock())))
         tap(vehicle, self.listener)
         self.transfer_conn = transfer_conn if transfer_conn is not None else vehicle.conn
@@ -151,18 +158,134 @@ class Leader:
                         MissionItem(0, rel, MAV_CMD_NAV_LOITER_UNLIM, param3=loiter_r, **pos)),
                        home=self.home, cruise_mps=a.cruise_mps)
 
-    def replace_mission(self, mission: Mission) -> tuple[float, float]:
+    # ------------------------------------------------------------------ the track ahead
+    def _item_enu(self, it: MissionItem) -> np.ndarray:
+        from .mission import MAV_FRAME_GLOBAL, MAV_FRAME_GLOBAL_INT
+        alt = it.z if it.frame in (MAV_FRAME_GLOBAL, MAV_FRAME_GLOBAL_INT) else self.home.alt + it.z
+        return self.frame.to_enu(np.array([it.lat, it.lon, alt]))
+
+    def track_ahead(self) -> np.ndarray:
+        """The aircraft's position, then the positioned items it flies next (to the first loiter)."""
+        pts = [self._state()[0]]
+        first = 1 if self.v.autopilot.home_at_seq0 else 0
+        for it in self.items[max(self.v.tm.mission_current, first):]:
+            if has_position(it.frame) and (it.x, it.y) != (0, 0):
+                pts.append(self._item_enu(it))
+            if it.command == MAV_CMD_NAV_LOITER_UNLIM:
+                break
+        return np.array(pts)
+
+    def predicted_upload_sim_s(self, n_items: int) -> float:
+        """Sim seconds the aircraft flies on before ``n_items`` written items take over: a round
+        trip per item and two more, from the round trip the transfer link measured, times the
+        speed-up, plus the replan's lead time; 0 when the clock waits for us (lock-step)."""
+        if self.cfg.lead_time_s <= 0.0:
+            return 0.0
+        est = self.client.link
+        rtt = est.srtt if est.srtt is not None else est.rto
+        return (n_items + 2) * rtt * self.v.speedup + self.cfg.lead_time_s
+
+    def _buffered_world(self):
+        return replace(self.sc.world, threats=tuple(self.known)).inflated(self.sc.planning_buffer)
+
+    def _interim_needed(self, n_items: int) -> tuple[bool, float | None, float]:
+        """(interim?, metres ahead to the first entry into a buffered threat along the track within
+        the predicted upload time x margin or None, that predicted time)."""
+        t_up = self.predicted_upload_sim_s(n_items)
+        if self.cfg.interim == "never":
+            return False, None, t_up
+        speed = float(np.linalg.norm(self._state()[1]))
+        entry = track_entry_m(self._buffered_world(), self.track_ahead(), speed * t_up * self.cfg.interim_margin)
+        return self.cfg.interim == "always" or entry is not None, entry, t_up
+
+    # ------------------------------------------------------------------ replacing the mission
+    def replace_mission(self, mission: Mission, r: Replan | None = None) -> dict:
+        """Replace the rest of the flying mission by ``mission`` (see the module doc): a partial
+        write after the item being flown where the autopilot serves it, else a full upload; an
+        interim action first when the aircraft would enter a threat before the new items take
+        over. A dict: ``wall_s``/``sim_s`` of the write up to the set-current, ``write``
+        ('partial' | 'full'), ``interim`` (None | 'first item' | 'reposition'), ``entry_ahead_m``,
+        ``predicted_upload_sim_s``."""
+        ap = self.v.autopilot
+        w0, s0 = time.perf_counter(), self.v.clock()
+        if self.transfer_conn is not self.v.conn:
+            _discard_backlog(self.transfer_conn)
+        partial = (self.cfg.partial and ap.partial_mission_write and bool(self.items)
+                   and self.v.tm.mission_current >= 0)
+        n = len(mission.items) + (0 if partial or not ap.home_at_seq0 else 1)
+        interim, entry, t_up = self._interim_needed(n)
+        out = {"write": "partial" if partial else "full", "interim": None, "entry_ahead_m": entry,
+               "predicted_upload_sim_s": t_up}
+        done = False
+        if partial:
+            try:
+                self._replace_partial(mission, interim)
+                out["interim"] = "first item" if interim else None
+                done = True
+            except Exception as e:                 # noqa: BLE001 -- the full upload decides
+                self.say(f"lead: partial write failed ({e}); uploading the whole mission")
+                out["write"] = "full"
+        if not done:
+            out["interim"] = self._replace_full(mission, r, interim)
+        out["wall_s"] = time.perf_counter() - w0
+        out["items"] = len(mission.items) + (1 if out["write"] == "full" and ap.home_at_seq0 else 0)
+        if self.cfg.lead_time_s > 0:
+            # paced: the vehicle's clock ran during the upload; read it from fresh telemetry
+            ms0 = self.v.tm.time_boot_ms
+            try:
+                self.v.wait(lambda: self.v.tm.time_boot_ms > ms0, 5.0, "telemetry after the upload")
+            except LinkError:
+                pass
+        out["sim_s"] = self.v.clock() - s0
+        return out
+
+    def _replace_partial(self, mission: Mission, first_item_first: bool) -> None:
+        """Write ``mission``'s items after the one being flown (MISSION_WRITE_PARTIAL_LIST), make
+        the first of them current, verify by download. ``first_item_first``: that first item
+        (the lead-in, straight ahead and clear) is written and made current on its own first,
+        so the aircraft turns onto the new path one round trip after the replan."""
+        from .mavlink.mission_transfer import MissionRefused, verify, write_partial
+
+        ap = self.v.autopilot
+        first = 1 if ap.home_at_seq0 else 0
+        start = min(max(self.v.tm.mission_current + 1, first), len(self.items))
+        new = [replace(it, seq=start + i, current=0) for i, it in enumerate(mission.items)]
+        full = self.items[:start] + new + self.items[start + len(new):]
+        refusal = ap.refusal(full)
+        if refusal is not None:
+            raise MissionRefused(ap, refusal)
+        count = len(self.items)
+        if first_item_first and len(new) > 1:
+            count = write_partial(self.client, new[:1], count)
+            self.transfer_conn.mav.mission_set_current_send(self.v.sysid, self.v.compid, start)
+            count = write_partial(self.client, new[1:], count)
+        else:
+            count = write_partial(self.client, new, count)
+            self.transfer_conn.mav.mission_set_current_send(self.v.sysid, self.v.compid, start)
+        verify(ap.normalise(full), self.client.download(), home_at_seq0=ap.home_at_seq0)
+        self.items = full
+        self.last_seq = last_waypoint_seq(new, ap.home_at_seq0)
+
+    def _replace_full(self, mission: Mission, r: Replan | None, interim: bool) -> str | None:
         """Upload the new remainder, make its first item current at once (the aircraft flies it
-        from the ACK on), then verify by download (a mismatch: upload and verify again);
-        (wall s, sim s) of the upload up to the set-current."""
+        from the ACK on), then verify by download (a mismatch: upload and verify again). With
+        ``interim`` and a path: a DO_REPOSITION first to a point of the new path (``interim_target``),
+        where the autopilot holds if the upload is slower; the item of that point is then made
+        current and AUTO/MISSION asked for again. The interim action taken, if any."""
         from .mavlink.mission_transfer import UploadUnconfirmed, upload_and_verify, verify
 
         ap = self.v.autopilot
         items = ap.layout(mission)
-        w0, s0 = time.perf_counter(), self.v.clock()
-        if self.transfer_conn is not self.v.conn:
-            _discard_backlog(self.transfer_conn)
         first = 1 if ap.home_at_seq0 else 0
+        how, current = None, first
+        if interim and r is not None and r.ok:
+            a = self.sc.aircraft
+            loiter_r = float(math.ceil(1.2 / a.kappa_max))
+            p, vel = self._state()
+            idx, q = interim_target(self._buffered_world(), p, r.waypoints, loiter_r, heading=vel)
+            if q is not None:
+                self.v.reposition(self.frame.to_geodetic(np.asarray(q, float)))
+                how, current = "reposition", first + (idx or 0)
         try:
             refusal = ap.refusal(items)
             if refusal is not None:
@@ -173,8 +296,10 @@ class Leader:
         except Exception as e:                     # noqa: BLE001 -- the full procedure decides
             self.say(f"lead: upload failed ({e}); uploading with verify and retries")
             upload_and_verify(self.client, items, autopilot=ap, attempts=self.cfg.attempts)
-        self.transfer_conn.mav.mission_set_current_send(self.v.sysid, self.v.compid, first)
-        wall = time.perf_counter() - w0
+        self.transfer_conn.mav.mission_set_current_send(self.v.sysid, self.v.compid, current)
+        if how is not None:
+            self.v.request_mode("mission")
+            self._resume_mission_at = self.v.clock()
         self.items = list(items)
         self.last_seq = last_waypoint_seq(self.items, ap.home_at_seq0)
         try:
@@ -182,19 +307,24 @@ class Leader:
         except Exception as e:                     # noqa: BLE001
             self.say(f"lead: verify after the replacement failed ({e}); uploading again")
             upload_and_verify(self.client, items, autopilot=ap, attempts=self.cfg.attempts)
-            self.transfer_conn.mav.mission_set_current_send(self.v.sysid, self.v.compid, first)
-        if self.cfg.lead_time_s > 0:
-            # paced: the vehicle's clock ran during the upload; read it from fresh telemetry
-            ms0 = self.v.tm.time_boot_ms
-            try:
-                self.v.wait(lambda: self.v.tm.time_boot_ms > ms0, 5.0, "telemetry after the upload")
-            except LinkError:
-                pass
-        return wall, self.v.clock() - s0
+            self.transfer_conn.mav.mission_set_current_send(self.v.sysid, self.v.compid, current)
+        return how
+
+    def _resume(self) -> None:
+        """After an interim goto: ask for AUTO/MISSION again every sim second until the HEARTBEAT
+        shows it (a lost COMMAND_ACK or mode request must not leave the aircraft holding)."""
+        if self._resume_mission_at is None:
+            return
+        if self.v.in_mode("mission"):
+            self._resume_mission_at = None
+        elif self.v.clock() - self._resume_mission_at >= 1.0:
+            self.v.request_mode("mission")
+            self._resume_mission_at = self.v.clock()
 
     def service(self) -> int:
         """Handle every announcement heard since the last call; the number of replans made."""
         n = 0
+        self._resume()
         # on the runway or in the first metres of the climb the mission's own takeoff must run:
         # a replacement (which has none) waits until the aircraft is up
         if self.pending and self.v.tm.relative_alt < AIRBORNE_M:
@@ -216,17 +346,20 @@ class Leader:
                                   iterations=c.iterations, budget_s=c.budget_s,
                                   formation_aware=c.formation_aware, lead_time_s=c.lead_time_s)
             mission = self._mission_for(r)
-            up_wall, up_sim = self.replace_mission(mission)
+            w = self.replace_mission(mission, r)
+            up_wall, up_sim = w["wall_s"], w["sim_s"]
             rec = {"time_s": t, "since_mission_start_s": (t - self.mission_start_s) if self.mission_start_s is not None else None,
                    "heard_s": job.heard_s, "threat": a.name, "kind": a.kind, "ok": r.ok,
                    "plan_ms": r.plan_ms, "plan_cpu_ms": r.plan_cpu_ms, "upload_ms": up_wall * 1000.0, "upload_sim_s": up_sim,
-                   "items": len(self.items), "buffer_m": r.buffer_m, "formation_aware": r.formation_aware,
-                   "reason": r.reason,
+                   "items": w["items"], "buffer_m": r.buffer_m, "formation_aware": r.formation_aware,
+                   "reason": r.reason, "write": w["write"], "interim": w["interim"],
+                   "entry_ahead_m": w["entry_ahead_m"], "predicted_upload_sim_s": w["predicted_upload_sim_s"],
                    "distance_m": float(threat.signed_distance(p[None])[0])}
             self.replans.append(rec)
             if r.ok:
                 self.say(f"lead: {a.kind} {a.name} at {rec['distance_m']:.0f} m: replanned in "
-                         f"{r.plan_ms:.0f} ms, {len(self.items)} items uploaded in {up_wall * 1000:.0f} ms"
+                         f"{r.plan_ms:.0f} ms, {len(mission.items)} items written ({w['write']}"
+                         + (f", interim {w['interim']}" if w["interim"] else "") + f") in {up_wall * 1000:.0f} ms"
                          + (f" ({r.reason})" if r.reason else ""))
             else:
                 self.holding = True

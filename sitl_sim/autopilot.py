@@ -278,8 +278,9 @@ class Autopilot:
         return self.set_mode("RTL")
 
     # -- mission ---------------------------------------------------------------------------------
-    def set_mission(self, items: list[MissionItem]) -> None:
-        """Commit a new mission (the MISSION-type list as uploaded)."""
+    def set_mission(self, items: list[MissionItem], keep_current: bool = False) -> None:
+        """Commit a new mission (the MISSION-type list as uploaded). ``keep_current``: a partial
+        write changed some items; the item being flown flies on and stays current."""
         self.mission = list(items)
         home_alt = self.frame.alt0
         nav: list[tuple[float, float, float] | None] = []
@@ -295,6 +296,8 @@ class Autopilot:
                 n, e, _ = self.frame.geodetic_to_ned(it.lat, it.lon, home_alt)
                 nav.append((n, e, alt))
         self._nav = nav
+        if keep_current and not self.mission_done and self.first_seq <= self.current < len(self.mission):
+            return
         self._jumps.clear()
         self.mission_done = False
         self.current = self.first_seq

@@ -106,6 +106,9 @@ class Flavour:
     mode_decode: dict[int, str] = field(default_factory=dict)  # custom_mode -> internal mode (what clients send)
     set_mode_sub_mode: bool = False        # DO_SET_MODE carries (main, sub) in params 2/3 (PX4)
     mode_mask: int = 0xFFFFFFFF            # custom_mode bits that name the mode (PX4: bytes 2 and 3)
+    #: serves MISSION_WRITE_PARTIAL_LIST (ArduPilot: items replaced in place, one appended at the
+    #: end, the item being flown kept); False: the message is ignored without an answer (PX4)
+    mission_partial_write: bool = False
 
     def decode_custom_mode(self, custom_mode: int) -> str | None:
         """Internal mode for a HEARTBEAT/SET_MODE custom_mode, None if unknown."""
@@ -255,6 +258,7 @@ ARDUPILOT = Flavour(
     flight_sw_version=(4 << 24) | (6 << 16) | (0 << 8) | 255,
     takeoff_command=False,
     guided_target_alt_only=True,
+    mission_partial_write=True,
     params={"sysid": "SYSID_THISMAV", "speedup": "SIM_SPEEDUP", "fs_timeout": "GUID_TIMEOUT",
             "acceptance_radius_m": "WP_RADIUS", "loiter_radius_m": "WP_LOITER_RAD",
             "cruise_mps": "AIRSPEED_CRUISE", "min_speed_mps": "AIRSPEED_MIN", "max_speed_mps": "AIRSPEED_MAX",

@@ -246,15 +246,18 @@ class _Upload:
     items: list
     last_rx: float
     retries: int = 0
+    start: int = 0                # first seq of a partial write (MISSION_WRITE_PARTIAL_LIST)
+    partial: bool = False
 
 
 Send = Callable[[object, object], None]   # (message, peer address)
 
 
 class MissionServer:
-    """Mission protocol for one vehicle. ``send(msg, peer)`` replies; ``on_commit(type, items)`` applies."""
+    """Mission protocol for one vehicle. ``send(msg, peer)`` replies; ``on_commit(type, items[,
+    partial])`` applies (``partial``: a partial write changed items; the one being flown stays)."""
 
-    def __init__(self, flavour: Flavour, send: Send, on_commit: Callable[[int, list[MissionItem]], None],
+    def __init__(self, flavour: Flavour, send: Send, on_commit: Callable[..., None],
                  home_item: Callable[[], MissionItem], current_seq: Callable[[], int],
                  ready_s: float | None = None) -> None:
         self.flavour = flavour
@@ -275,7 +278,7 @@ class MissionServer:
         self._send(mavlink.MAVLink_mission_ack_message(sysid, compid, result, mission_type), peer)
 
     def _request(self, up: _Upload) -> None:
-        self._send(mavlink.MAVLink_mission_request_int_message(up.sysid, up.compid, len(up.items),
+        self._send(mavlink.MAVLink_mission_request_int_message(up.sysid, up.compid, up.start + len(up.items),
                                                                up.mission_type), up.peer)
 
     def download_items(self, mission_type: int) -> list[MissionItem]:
@@ -303,6 +306,9 @@ class MissionServer:
             self._on_count(m, peer, src_sys, src_comp, mtype, now)
         elif t in ("MISSION_ITEM_INT", "MISSION_ITEM"):
             self._on_item(m, peer, now)
+        elif t == "MISSION_WRITE_PARTIAL_LIST":
+            if self.flavour.mission_partial_write:      # else ignored without an answer, as PX4 does
+                self._on_partial_list(m, peer, src_sys, src_comp, mtype, now)
         elif t == "MISSION_REQUEST_LIST":
             if mtype not in self.stored:
                 self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_UNSUPPORTED, mtype)
@@ -354,11 +360,46 @@ class MissionServer:
         self._upload = _Upload(peer, src_sys, src_comp, mtype, m.count, [], now)
         self._request(self._upload)
 
+    def _on_partial_list(self, m, peer, src_sys, src_comp, mtype, now) -> None:
+        """ArduPilot's partial write: start and end (inclusive) at most the current item count,
+        end >= start (else MAV_MISSION_ERROR); the items then replace those at their seq, or
+        append one at the end, each as it arrives (not atomic: ArduPilot writes each to storage)."""
+        up = self._upload
+        if up is not None and up.peer != peer:
+            self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_DENIED, mtype)
+            return
+        if mtype not in self.stored:
+            self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_UNSUPPORTED, mtype)
+            return
+        n = len(self.stored[mtype])
+        if not (0 <= m.start_index <= n and m.end_index <= n and m.end_index >= m.start_index):
+            self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_ERROR, mtype)
+            return
+        self._upload = _Upload(peer, src_sys, src_comp, mtype, m.end_index + 1, [], now,
+                               start=m.start_index, partial=True)
+        self._request(self._upload)
+
+    def _on_partial_item(self, up: _Upload, item: MissionItem) -> None:
+        stored = list(self.stored[up.mission_type])
+        if item.seq < len(stored):
+            stored[item.seq] = item
+        else:
+            stored.append(item)
+        self.stored[up.mission_type] = stored
+        up.items.append(item)
+        up.retries = 0
+        self._on_commit(up.mission_type, stored, True)
+        if up.start + len(up.items) < up.count:
+            self._request(up)
+            return
+        self._upload = None
+        self._ack(up.peer, up.sysid, up.compid, mavlink.MAV_MISSION_ACCEPTED, up.mission_type)
+
     def _on_item(self, m, peer, now) -> None:
         up = self._upload
         if up is None or up.peer != peer or getattr(m, "mission_type", MISSION) != up.mission_type:
             return
-        expected = len(up.items)
+        expected = up.start + len(up.items)
         if m.seq < expected:
             return                   # a duplicate of an item we already hold
         up.last_rx = now
@@ -366,10 +407,14 @@ class MissionServer:
             self._request(up)        # out of order: ask again for the one we need
             return
         item = MissionItem.from_msg(m)
-        result = validate_item(item, self.flavour, up.count)
+        result = validate_item(item, self.flavour, max(up.count, len(self.stored[up.mission_type])) if up.partial
+                               else up.count)
         if result != mavlink.MAV_MISSION_ACCEPTED:
-            self._upload = None      # staged items dropped, old mission kept
-            self._ack(peer, up.sysid, up.compid, result, up.mission_type)
+            self._upload = None      # staged items dropped, old mission kept (a partial write: the
+            self._ack(peer, up.sysid, up.compid, result, up.mission_type)   # items before it stay)
+            return
+        if up.partial:
+            self._on_partial_item(up, stored_item(item, self.flavour.mission_storage))
             return
         up.items.append(stored_item(item, self.flavour.mission_storage))
         up.retries = 0

@@ -148,7 +148,8 @@ class Vehicle:
             "TUNNEL": self._on_tunnel,
         }
         for t in ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_REQUEST_LIST",
-                  "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_CLEAR_ALL", "MISSION_ACK"):
+                  "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_CLEAR_ALL", "MISSION_ACK",
+                  "MISSION_WRITE_PARTIAL_LIST"):
             self._handlers[t] = self._on_mission
         for t in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
             self._handlers[t] = self._on_param
@@ -251,9 +252,9 @@ class Vehicle:
     def _home_item(self):
         return home_mission_item(*self.home) if self.gps_ok else home_mission_item(0.0, 0.0, 0.0)
 
-    def _on_mission_commit(self, mission_type: int, items) -> None:
+    def _on_mission_commit(self, mission_type: int, items, partial: bool = False) -> None:
         if mission_type == MISSION:
-            self.ap.set_mission(flyable(items))
+            self.ap.set_mission(flyable(items), keep_current=partial)
             self._drain_events()
 
     # -- output helpers ----------------------------------------------------------------------------

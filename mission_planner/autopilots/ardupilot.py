@@ -33,6 +33,9 @@ class ArduPilot(Autopilot):
     home_at_seq0: ClassVar[bool] = True
     unused_param: ClassVar[float] = 0.0
     airspeed_params: ClassVar[tuple[str, str, str]] = ("AIRSPEED_MIN", "AIRSPEED_CRUISE", "AIRSPEED_MAX")
+    #: ArduPlane: start and end at most its item count (one item appended per write), each item
+    #: stored as it arrives, the item being flown flies on (measured, docs/threat-announce.md)
+    partial_mission_write: ClassVar[bool] = True
 
     def set_mode_params(self, mode: str) -> tuple[float, float, float]:
         return (float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(self.mode_target(mode)), 0.0)

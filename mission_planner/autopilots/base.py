@@ -32,6 +32,9 @@ class Autopilot:
     unused_param: ClassVar[float]           # what this family's clients put in unused params
     #: airspeed parameters (min, cruise/trim, max) the guidance clamps its speed command to
     airspeed_params: ClassVar[tuple[str, str, str]]
+    #: serves MISSION_WRITE_PARTIAL_LIST (items replaced in place while the mission flies on;
+    #: measured, docs/threat-announce.md); False: only a full upload replaces a mission
+    partial_mission_write: ClassVar[bool] = False
 
     def __repr__(self) -> str:
         return f"<autopilot {self.name}>"

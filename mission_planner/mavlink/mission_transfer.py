@@ -63,6 +63,7 @@ __all__ = [
     "TransferConfig", "GUIDE_FIXED", "LinkEstimate", "PymavlinkMissionClient", "MissionClient",
     "MissionMismatch", "UploadUnconfirmed", "MissionRejected", "MissionRefused",
     "upload", "download", "differences", "verify", "upload_and_verify", "mission_result_name",
+    "write_partial",
 ]
 
 Progress = Callable[[str], None]
@@ -612,6 +613,117 @@ def download(conn, target_system: int, target_component: int = 1,
     """Download the mission over a pymavlink connection."""
     return PymavlinkMissionClient(conn, target_system, target_component, config,
                                   progress).download()
+
+
+def write_partial(client: PymavlinkMissionClient, items: Sequence[MissionItem], onboard_count: int) -> int:
+    """Overwrite part of the vehicle's mission with MISSION_WRITE_PARTIAL_LIST; the vehicle's item
+    count afterwards.
+
+    ``items`` carry consecutive seqs (the vehicle's own numbering, ArduPilot's home at 0
+    included) from ``start`` = ``items[0].seq`` on; ``onboard_count`` is how many items the
+    vehicle holds now. Items below ``start`` and above the last one written stay as they are.
+    The exchange, per write::
+
+        GCS MISSION_WRITE_PARTIAL_LIST(start, end) -> vehicle MISSION_REQUEST(_INT)(start) ->
+        GCS MISSION_ITEM_INT(start) -> ... -> MISSION_ITEM_INT(end) -> vehicle MISSION_ACK
+
+    ArduPilot (the family that serves it; PX4 ignores the message without an answer) refuses an
+    ``end`` past its current count with MAV_MISSION_ERROR, so a write that grows the mission goes
+    out as one write up to the count (one item appended) and then one more write per further
+    item. Timing and resends follow the client's ``LinkEstimate``: the list message is resent
+    until the first request comes, an item when neither the next request nor the ACK follows.
+    An error ACK is ``MissionRejected`` (the items before it are written: ArduPilot stores each
+    as it arrives); silence is ``LinkError``; a lost final ACK ``UploadUnconfirmed``.
+    """
+    items = list(items)
+    if not items:
+        return onboard_count
+    start = items[0].seq
+    for i, it in enumerate(items):
+        if it.seq != start + i:
+            raise ValueError(f"item {i} has seq {it.seq}: a partial write needs consecutive seqs from {start}")
+    if not 0 <= start <= onboard_count:
+        raise ValueError(f"a partial write from seq {start} on a vehicle holding {onboard_count} items")
+    count, k = onboard_count, 0
+    while k < len(items):
+        end = min(items[-1].seq, max(count, start + k))
+        chunk = items[k:k + end - (start + k) + 1]
+        _write_partial_once(client, chunk)
+        count = max(count, end + 1)
+        k += len(chunk)
+    return count
+
+
+def _write_partial_once(client: PymavlinkMissionClient, items: list[MissionItem]) -> None:
+    """One MISSION_WRITE_PARTIAL_LIST exchange for ``items`` (consecutive seqs)."""
+    cfg, est = client.config, client.link
+    ts, tc, mav, mt = client.target_system, client.target_component, client.conn.mav, client.mission_type
+    first, last = items[0].seq, items[-1].seq
+    by_seq = {it.seq: it for it in items}
+    client._partial = None                 # a resumed download would mix old and new items
+    client._drain()
+    send_list = lambda: mav.mission_write_partial_list_send(ts, tc, first, last, mission_type=mt)  # noqa: E731
+    send_list()
+    now = client.clock()
+    last_sent: int | None = None
+    highest = first - 1
+    tries, sent_at, last_heard = 1, now, now
+    deadline = now + est.rto
+    where = client._where()
+    while True:
+        give_up_at = last_heard + max(cfg.upload_patience_s, est.tries * est.rto)
+        m = client._recv(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], min(deadline, give_up_at))
+        now = client.clock()
+        if m is None:
+            if now >= give_up_at or (last_sent is None and tries >= est.tries):
+                est.gave_up(tries)
+                if last_sent == last:
+                    raise UploadUnconfirmed(f"partial write to {where}: items {first}..{last} sent, no MISSION_ACK")
+                what = ("an answer to MISSION_WRITE_PARTIAL_LIST" if last_sent is None
+                        else f"the request for item {highest + 1}")
+                raise LinkError(f"partial write to {where} timed out waiting for {what} ({tries} tries, {est})")
+            tries += 1
+            if last_sent is None:
+                send_list()
+            else:
+                client._send_item(by_seq[last_sent])
+            deadline = now + est.rto
+            continue
+        last_heard = now
+        if m.get_type() == "MISSION_ACK":
+            if m.type == MAV_MISSION_ACCEPTED:
+                if highest == last and last_sent == last:
+                    est.answered(tries)
+                    if tries == 1:
+                        est.rtt_sample(now - sent_at)
+                    client.progress(f"partial write: items {first}..{last} accepted")
+                    return
+                continue                     # stale ACK of an older transfer
+            if m.type == MAV_MISSION_INVALID_SEQUENCE:
+                continue
+            name = mission_result_name(m.type)
+            if m.type == MAV_MISSION_OPERATION_CANCELLED:
+                raise LinkError(f"partial write to {where} cancelled by the vehicle ({name})")
+            if last_sent == last and tries > 1 and m.type == MAV_MISSION_ERROR:
+                # our repeat of the last item after a lost ACCEPTED: only a download can tell
+                raise UploadUnconfirmed(f"partial write to {where}: the vehicle answered a repeated "
+                                        f"last item with {name}")
+            if last_sent is None:
+                raise MissionRejected(f"vehicle refused the partial write of items {first}..{last}: {name}", m.type)
+            it = by_seq[last_sent]
+            raise MissionRejected(f"vehicle rejected item {last_sent} of a partial write: {name} (item {last_sent} "
+                                  f"is {command_name(it.command)} in {frame_name(it.frame)})", m.type)
+        seq = m.seq
+        if seq not in by_seq:
+            continue
+        if seq > highest:
+            est.answered(tries)
+            if tries == 1:
+                est.rtt_sample(now - sent_at)
+            highest, tries, sent_at = seq, 1, now
+        client._send_item(by_seq[seq])
+        last_sent = seq
+        deadline = now + est.rto
 
 
 class MissionClient(Protocol):

@@ -29,7 +29,8 @@ import numpy as np
 from ..errors import PlanningError
 from ..world import Threat, World
 
-__all__ = ["Replan", "replan_from_state", "safe_hold_center", "known_scenario"]
+__all__ = ["Replan", "replan_from_state", "safe_hold_center", "known_scenario", "track_entry_m",
+           "interim_target"]
 
 _LEAD_IN_FRACTIONS = (1.0, 0.5, 0.25)
 
@@ -158,3 +159,55 @@ def replan_from_state(sc, threats: tuple[Threat, ...], position: np.ndarray, vel
     return Replan(False, p0, hold_center=hold, plan_ms=(time.perf_counter() - t0) * 1000.0,
                   plan_cpu_ms=(time.process_time() - c0) * 1000.0,
                   reason=f"no safe path to the goal ({why})")
+
+
+def track_entry_m(world: World, track: np.ndarray, length_m: float, step_m: float = 10.0) -> float | None:
+    """How far along the polyline ``track`` ``(K, 3)`` (its first point: the aircraft now) it
+    first enters a threat of ``world`` (buffered as ``world`` has it), looking ``length_m`` ahead;
+    None when that stretch stays clear. Beyond the track's last point it goes straight on along
+    the last leg (a track of one point: nowhere)."""
+    track = np.atleast_2d(np.asarray(track, float))
+    if length_m <= 0.0 or not world.threats or len(track) < 2:
+        return None
+    legs = np.diff(track, axis=0)
+    lens = np.linalg.norm(legs, axis=1)
+    keep = lens > 1e-6
+    if not keep.any():
+        return None
+    legs, lens, starts = legs[keep], lens[keep], track[:-1][keep]
+    total = float(lens.sum())
+    if total < length_m:                      # straight on past the end
+        lens = lens.copy()
+        lens[-1] += length_m - total
+    s = np.arange(0.0, length_m + step_m, step_m)
+    s[-1] = min(s[-1], length_m)
+    cum = np.concatenate(([0.0], np.cumsum(lens)))
+    k = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(lens) - 1)
+    u = legs[k] / np.linalg.norm(legs[k], axis=1)[:, None]
+    pts = starts[k] + u * (s - cum[k])[:, None]
+    inside = world.clearance(pts) <= 0.0
+    return float(s[int(np.argmax(inside))]) if inside.any() else None
+
+
+def interim_target(world: World, position: np.ndarray, waypoints: np.ndarray, loiter_radius_m: float,
+                   heading: np.ndarray | None = None) -> tuple[int | None, np.ndarray | None]:
+    """Where to send the aircraft while its new mission is still being uploaded (a goto the
+    autopilot loiters at if it gets there first): the new path's first corner after the lead-in
+    (index 1) when the straight line there and a loiter circle around it are clear of every
+    threat of ``world`` (buffered); else the lead-in point (index 0) on the same terms; else a
+    hold centre clear of everything (index None, ``safe_hold_center``). (index, point); the point
+    is None when there is none."""
+    p = np.asarray(position, float)
+    wps = np.asarray(waypoints, float)
+    for i in (1, 0):
+        if i >= len(wps):
+            continue
+        q = wps[i]
+        ok_line = world.segment_clear_one(*map(float, p), *map(float, q)) if world.threats else True
+        ok_circle = (not world.threats) or world.clearance(q[None])[0] > loiter_radius_m
+        if ok_line and ok_circle:
+            return i, q.copy()
+    h = heading if heading is not None else (wps[0] - p if len(wps) else np.array([1.0, 0.0, 0.0]))
+    hold = safe_hold_center(world, p, _unit_heading(np.asarray(h, float), np.array([1.0, 0.0, 0.0])),
+                            loiter_radius_m)
+    return None, hold
