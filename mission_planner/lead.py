@@ -111,6 +111,8 @@ class Leader:
         self.mission_start_s: float | None = None
         self.holding = False
         self._resume_mission_at: float | None = None    # after an interim goto: back to AUTO/MISSION
+        self.current_seq: int | None = None             # the item last made current by a replacement
+        self._current_sent_at = 0.0
         self.listener = ThreatListener(lambda a: self.pending.append(_Pending(a, vehicle.clock())))
         tap(vehicle, self.listener)
         self.transfer_conn = transfer_conn if transfer_conn is not None else vehicle.conn
@@ -227,7 +229,9 @@ class Leader:
                 out["write"] = "full"
         if not done:
             out["interim"] = self._replace_full(mission, r, interim)
-        out["wall_s"] = time.perf_counter() - w0
+        out["wall_s"] = self._current_sent_at - w0
+        out["total_wall_s"] = time.perf_counter() - w0
+        out["current_seq"] = self.current_seq
         out["items"] = len(mission.items) + (1 if out["write"] == "full" and ap.home_at_seq0 else 0)
         if self.cfg.lead_time_s > 0:
             # paced: the vehicle's clock ran during the upload; read it from fresh telemetry
@@ -257,11 +261,11 @@ class Leader:
         count = len(self.items)
         if first_item_first and len(new) > 1:
             count = write_partial(self.client, new[:1], count)
-            self.transfer_conn.mav.mission_set_current_send(self.v.sysid, self.v.compid, start)
+            self._set_current(start)
             count = write_partial(self.client, new[1:], count)
         else:
             count = write_partial(self.client, new, count)
-            self.transfer_conn.mav.mission_set_current_send(self.v.sysid, self.v.compid, start)
+            self._set_current(start)
         verify(ap.normalise(full), self.client.download(), home_at_seq0=ap.home_at_seq0)
         self.items = full
         self.last_seq = last_waypoint_seq(new, ap.home_at_seq0)
@@ -296,7 +300,7 @@ class Leader:
         except Exception as e:                     # noqa: BLE001 -- the full procedure decides
             self.say(f"lead: upload failed ({e}); uploading with verify and retries")
             upload_and_verify(self.client, items, autopilot=ap, attempts=self.cfg.attempts)
-        self.transfer_conn.mav.mission_set_current_send(self.v.sysid, self.v.compid, current)
+        self._set_current(current)
         if how is not None:
             self.v.request_mode("mission")
             self._resume_mission_at = self.v.clock()
@@ -309,6 +313,12 @@ class Leader:
             upload_and_verify(self.client, items, autopilot=ap, attempts=self.cfg.attempts)
             self.transfer_conn.mav.mission_set_current_send(self.v.sysid, self.v.compid, current)
         return how
+
+    def _set_current(self, seq: int) -> None:
+        """MISSION_SET_CURRENT on the transfer link (the new items take over from here)."""
+        self.transfer_conn.mav.mission_set_current_send(self.v.sysid, self.v.compid, seq)
+        self._current_sent_at = time.perf_counter()
+        self.current_seq = seq
 
     def _resume(self) -> None:
         """After an interim goto: ask for AUTO/MISSION again every sim second until the HEARTBEAT
@@ -354,6 +364,7 @@ class Leader:
                    "items": w["items"], "buffer_m": r.buffer_m, "formation_aware": r.formation_aware,
                    "reason": r.reason, "write": w["write"], "interim": w["interim"],
                    "entry_ahead_m": w["entry_ahead_m"], "predicted_upload_sim_s": w["predicted_upload_sim_s"],
+                   "current_seq": w["current_seq"],
                    "distance_m": float(threat.signed_distance(p[None])[0])}
             self.replans.append(rec)
             if r.ok:

@@ -162,3 +162,39 @@ def test_entries_count_popups_only_from_their_appearance(cases):
     d = active_clearance(sc, t, p, mission_start_s=0.0)
     assert count_entries(d < 0) == 1 and np.isfinite(d[0])
     assert count_entries(active_clearance(sc, t, p, None) < 0) == 2
+
+
+def test_track_entry_looks_along_the_track_and_straight_on_past_its_end(cases):
+    from mission_planner.planning.replan import track_entry_m
+
+    sc = cases["radar"]
+    world = sc.full_world.inflated(sc.planning_buffer)
+    pop = sc.popups[0].threat
+    start = np.array(START)
+    # the straight route north meets the buffered dome where its surface is `buffer` away
+    d = track_entry_m(world, np.array([start, GOAL]), 9000.0)
+    u = (np.array(GOAL) - start) / np.linalg.norm(np.array(GOAL) - start)
+    surface = float(pop.signed_distance((start + u * d)[None])[0])
+    assert d is not None and 0.0 < sc.planning_buffer - surface <= 10.0      # within one 10 m step
+    assert track_entry_m(world, np.array([start, GOAL]), d - 50.0) is None     # not that far yet
+    short = np.array([start, start + 100.0 * u])                                # straight on past the end
+    assert abs(track_entry_m(world, short, 9000.0) - d) <= 10.0
+    # a turn away before the dome: clear
+    away = np.array([start, start + [0.0, 1000.0, 0.0], start + [-3000.0, 1000.0, 0.0]])
+    assert track_entry_m(world, away, 3500.0) is None
+    assert track_entry_m(world, start[None], 5000.0) is None
+
+
+def test_interim_target_is_on_the_new_path_or_a_clear_hold(cases):
+    from mission_planner.planning.replan import interim_target
+
+    sc = cases["radar"]
+    world = sc.full_world.inflated(sc.planning_buffer)
+    p, v = np.array([START[0], START[1] + 2500.0, START[2]]), np.array([0.0, 60.0, 0.0])
+    r = replan_from_state(sc, sc.full_world.threats, p, v, seed=1)
+    idx, q = interim_target(world, p, r.waypoints, 150.0, heading=v)
+    assert idx in (0, 1) and np.allclose(q, r.waypoints[idx])
+    assert world.segment_clear_one(*p, *q) and world.clearance(q[None])[0] > 150.0
+    inside = np.array(sc.popups[0].threat.center) + [0.0, 0.0, 100.0]
+    idx, q = interim_target(world, p, np.array([inside, inside]), 150.0, heading=v)
+    assert idx is None and world.clearance(q[None])[0] > 150.0

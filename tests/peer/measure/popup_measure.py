@@ -1,10 +1,16 @@
 # ruff: noqa: E402
 """Replan + mission replacement in flight on a real autopilot (docs/threat-announce.md).
 
-Usage: python tests/peer/measure/popup_measure.py arduplane|px4 [SPEEDUP] [fence]
-(ArduPlane instance 30 = TCP 6060, PX4 instance 9 = UDP 14549; prints one JSON line).
+Usage: python tests/peer/measure/popup_measure.py arduplane|px4 [SPEEDUP] [fence|full|nointerim]
+(free instances picked automatically; prints one JSON line).
 With ``fence``: only the geofence backstop -- ``threat announce --fence`` on the parked vehicle
-(an exclusion circle added to its fence and read back).
+(an exclusion circle added to its fence and read back). ``full``: no partial write even where
+the autopilot serves one; ``nointerim``: no interim action during the upload (the behaviour
+before both existed, for a side-by-side figure).
+
+Before the flight, on the parked vehicle holding its mission: a partial write
+(MISSION_WRITE_PARTIAL_LIST) of the mission's own items 1..2 back onto themselves -- answered
+or not, its latency, and the mission read back unchanged.
 
 The leader flies a mission planned by our planner in AUTO / MISSION through ``lead.Leader``;
 once it is on its route a radar pops up straight ahead and its announcement (the TUNNEL payload,
@@ -36,7 +42,8 @@ from mission_planner.world import Radar
 
 KIND = sys.argv[1]
 SPEED = float(sys.argv[2]) if len(sys.argv) > 2 else 10.0
-FENCE_ONLY = len(sys.argv) > 3 and sys.argv[3] == "fence"
+VARIANT = sys.argv[3] if len(sys.argv) > 3 else ""
+FENCE_ONLY = VARIANT == "fence"
 HOME = (-35.363261, 149.165230, 584.0)
 
 
@@ -59,17 +66,17 @@ def main() -> dict:
     sc = load_scenario(sc_path)
     frame = sc.world.frame
     if KIND == "arduplane":
-        sitl = peers.start_arduplane(speedup=SPEED, home=(*HOME, 0.0), instance=30,
+        sitl = peers.start_arduplane(speedup=SPEED, home=(*HOME, 0.0),
                                      extra_args=("--defaults", str(_arduplane_defaults(work))))
         _wait_claimed(sitl)
         port = 5760 + 10 * sitl.instance
         watch, transfer_url = f"tcp://127.0.0.1:{port}", f"tcp://127.0.0.1:{port + 2}"
     else:
-        sitl = peers.start_px4(speedup=SPEED, home=HOME, instance=9)
+        sitl = peers.start_px4(speedup=SPEED, home=HOME)
         _wait_claimed(sitl)
         # one link: PX4's GCS link floods a second reader with streams we cannot turn off there
         watch, transfer_url = f"udpin://0.0.0.0:{14540 + sitl.instance}", None
-    out: dict = {"kind": KIND, "speedup": SPEED}
+    out: dict = {"kind": KIND, "speedup": SPEED, "variant": VARIANT or "default", "instance": sitl.instance}
     try:
         v = _observer(watch, sitl.sysid, SPEED)
         v.wait_valid_position(120.0)
@@ -92,7 +99,9 @@ def main() -> dict:
             transfer.wait_heartbeat(timeout=30)
         plan = plan_path(sc, "improved", seed=1, iterations=3000)
         mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True)
-        lead = Leader(v, sc, frame, mission.home, LeadConfig(lead_time_s=2.0), transfer_conn=transfer)
+        cfg = LeadConfig(lead_time_s=2.0, partial=VARIANT != "full",
+                         interim="never" if VARIANT == "nointerim" else "auto")
+        lead = Leader(v, sc, frame, mission.home, cfg, transfer_conn=transfer)
         for attempt in range(10):            # ArduPlane: NO_SPACE right after boot
             try:
                 lead.upload(mission)
@@ -102,6 +111,7 @@ def main() -> dict:
                     raise
                 t = v.clock()
                 v.wait(lambda: v.clock() - t >= 3.0, 30.0, "3 sim-s")
+        out.update(_probe_partial(lead))
         for _ in range(5):                     # PX4 may lose a DO_SET_MODE ACK: the HEARTBEAT decides
             v.request_mode("mission")
             try:
@@ -122,21 +132,60 @@ def main() -> dict:
         lead.listener.offer(_Tunnel(encode(announcement_for(threat, frame))))
         lead.service()
         rec = lead.replans[-1]
-        first = 1 if v.autopilot.home_at_seq0 else 0
-        v.wait(lambda: v.tm.mission_current == first, 30.0, "the new first item current")
+        w_done = time.monotonic()
+        dmin = float(threat.signed_distance(v.position_enu(frame)[None])[0])
+        cur = rec["current_seq"]
+        v.wait(lambda: cur <= v.tm.mission_current and v.in_mode("mission"), 60.0,
+               "the new mission current in AUTO/MISSION")
         t_cur = v.clock()
-        auto, dmin = [], np.inf
+        auto, n0, w0 = [], 0, time.monotonic()
         while v.clock() - t_cur < 60.0:
-            v.pump(0.05)
+            n0 += v.pump(0.05)
+            lead.service()
             auto.append(v.in_mode("mission"))
             dmin = min(dmin, float(threat.signed_distance(v.position_enu(frame)[None])[0]))
+        est = lead.client.link
         out.update(rec, announce_to_current_sim_s=t_cur - t_ann,
                    auto_fraction_60s=float(np.mean(auto)), min_distance_to_popup_m=dmin,
                    distance_at_announce_m=float(threat.signed_distance(p[None])[0]),
-                   wall_since_announce_s=time.monotonic() - w_ann)
+                   replace_wall_s=w_done - w_ann, wall_since_announce_s=time.monotonic() - w_ann,
+                   link_rtt_ms=None if est.srtt is None else est.srtt * 1000.0, link_loss=est.loss,
+                   telemetry_msgs_per_wall_s=n0 / max(time.monotonic() - w0, 1e-6),
+                   sim_per_wall=60.0 / max(time.monotonic() - w0, 1e-6))
         return out
     finally:
         sitl.stop()
+
+
+def _probe_partial(lead: Leader) -> dict:
+    """Write items 1..2 of the vehicle's mission back onto themselves with a partial write:
+    answered or not (a short patience: PX4 does not answer), wall ms, the mission unchanged."""
+    from dataclasses import replace as dc_replace
+
+    from mission_planner.errors import LinkError
+    from mission_planner.mavlink.mission_transfer import (PymavlinkMissionClient, TransferConfig, verify,
+                                                          write_partial)
+
+    ap = lead.v.autopilot
+    cl = PymavlinkMissionClient(lead.transfer_conn, lead.v.sysid, lead.v.compid,
+                                TransferConfig(upload_patience_s=3.0))
+    items = [dc_replace(it, current=0) for it in lead.items[1:3]]
+    w0 = time.monotonic()
+    try:
+        write_partial(cl, items, len(lead.items))
+        res = "accepted"
+    except LinkError as e:
+        res = f"no answer ({e})"
+    except Exception as e:                 # noqa: BLE001 -- the figure is what happened
+        res = f"{type(e).__name__}: {e}"
+    ms = (time.monotonic() - w0) * 1000.0
+    try:
+        verify(ap.normalise(lead.items), cl.download(), home_at_seq0=ap.home_at_seq0)
+        same = True
+    except Exception as e:                 # noqa: BLE001
+        same = f"{e}"
+    return {"probe_partial": res, "probe_partial_ms": ms, "probe_mission_unchanged": same,
+            "probe_items_on_board": len(lead.items)}
 
 
 if __name__ == "__main__":
