@@ -72,6 +72,7 @@ MAV_MISSION_ACCEPTED = 0
 MAV_MISSION_ERROR = 1
 MAV_MISSION_NO_SPACE = 4
 MAV_MISSION_INVALID_SEQUENCE = 13
+MAV_MISSION_DENIED = 14
 MAV_MISSION_OPERATION_CANCELLED = 15
 MAV_MISSION_TYPE_MISSION = 0
 #: Bound on repeated requests for one item (a vehicle that never moves on).
@@ -615,7 +616,8 @@ def download(conn, target_system: int, target_component: int = 1,
                                   progress).download()
 
 
-def write_partial(client: PymavlinkMissionClient, items: Sequence[MissionItem], onboard_count: int) -> int:
+def write_partial(client: PymavlinkMissionClient, items: Sequence[MissionItem], onboard_count: int,
+                  attempts: int = 3) -> int:
     """Overwrite part of the vehicle's mission with MISSION_WRITE_PARTIAL_LIST; the vehicle's item
     count afterwards.
 
@@ -633,7 +635,8 @@ def write_partial(client: PymavlinkMissionClient, items: Sequence[MissionItem], 
     item. Timing and resends follow the client's ``LinkEstimate``: the list message is resent
     until the first request comes, an item when neither the next request nor the ACK follows.
     An error ACK is ``MissionRejected`` (the items before it are written: ArduPilot stores each
-    as it arrives); silence is ``LinkError``; a lost final ACK ``UploadUnconfirmed``.
+    as it arrives); silence is ``LinkError``. Each write is tried up to ``attempts`` times after
+    silence or MAV_MISSION_DENIED; a lost final ACK is left to the caller's download to judge.
     """
     items = list(items)
     if not items:
@@ -648,7 +651,21 @@ def write_partial(client: PymavlinkMissionClient, items: Sequence[MissionItem], 
     while k < len(items):
         end = min(items[-1].seq, max(count, start + k))
         chunk = items[k:k + end - (start + k) + 1]
-        _write_partial_once(client, chunk)
+        for attempt in range(1, attempts + 1):
+            try:
+                _write_partial_once(client, chunk)
+                break
+            except UploadUnconfirmed as e:
+                client.progress(f"{e}; the download decides")
+                break
+            except (LinkError, MissionRejected) as e:
+                # Rewriting a chunk is idempotent (the same items at the same seqs). DENIED is
+                # "busy with another transfer" (measured once on a loaded machine mid-flight,
+                # where the same write went through when tried again); any other refusal is final.
+                retry = not isinstance(e, MissionRejected) or e.code == MAV_MISSION_DENIED
+                if not retry or attempt == attempts:
+                    raise
+                client.progress(f"{e}; writing items {chunk[0].seq}..{chunk[-1].seq} again")
         count = max(count, end + 1)
         k += len(chunk)
     return count

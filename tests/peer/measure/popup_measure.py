@@ -1,12 +1,13 @@
 # ruff: noqa: E402
 """Replan + mission replacement in flight on a real autopilot (docs/threat-announce.md).
 
-Usage: python tests/peer/measure/popup_measure.py arduplane|px4 [SPEEDUP] [fence|full|nointerim]
+Usage: python tests/peer/measure/popup_measure.py arduplane|px4 [SPEEDUP] [fence|full|nointerim|quiet]
 (free instances picked automatically; prints one JSON line).
 With ``fence``: only the geofence backstop -- ``threat announce --fence`` on the parked vehicle
 (an exclusion circle added to its fence and read back). ``full``: no partial write even where
 the autopilot serves one; ``nointerim``: no interim action during the upload (the behaviour
-before both existed, for a side-by-side figure).
+before both existed, for a side-by-side figure); ``quiet``: the streams the companion never
+reads switched off on its link first (``QUIET``), to see what the telemetry flood costs.
 
 Before the flight, on the parked vehicle holding its mission: a partial write
 (MISSION_WRITE_PARTIAL_LIST) of the mission's own items 1..2 back onto themselves -- answered
@@ -29,7 +30,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
 import peers
-from test_peer_follow import AIRCRAFT, SCENARIO, _arduplane_defaults, _observer, _wait_claimed
+from test_peer_follow import _arduplane_defaults, _observer, _wait_claimed
 
 from mission_planner.lead import LeadConfig, Leader
 from mission_planner.mavlink.link import connect_pymavlink
@@ -59,10 +60,7 @@ class _Tunnel:
 def main() -> dict:
     work = Path(f"/tmp/popup-measure-{KIND}")
     work.mkdir(exist_ok=True)
-    cruise, vmin, vmax = AIRCRAFT[KIND]
-    sc_path = work / "sc.toml"
-    sc_path.write_text(SCENARIO.format(kind=KIND, lat=HOME[0], lon=HOME[1], alt=HOME[2], cruise=cruise,
-                                       vmin=vmin, vmax=vmax, ox=80, oy=-80, oz=0))
+    sc_path = peers.small_scenario(KIND, work)
     sc = load_scenario(sc_path)
     frame = sc.world.frame
     if KIND == "arduplane":
@@ -102,9 +100,15 @@ def main() -> dict:
         cfg = LeadConfig(lead_time_s=2.0, partial=VARIANT != "full",
                          interim="never" if VARIANT == "nointerim" else "auto")
         lead = Leader(v, sc, frame, mission.home, cfg, transfer_conn=transfer)
+        if VARIANT == "quiet":
+            _quiet(v, lead.transfer_conn)
         for attempt in range(10):            # ArduPlane: NO_SPACE right after boot
             try:
+                w_up = time.monotonic()
                 lead.upload(mission)
+                est = lead.client.link
+                out.update(initial_upload_wall_s=time.monotonic() - w_up, initial_items=len(lead.items),
+                           initial_rtt_ms=None if est.srtt is None else est.srtt * 1000.0)
                 break
             except Exception:
                 if attempt == 9:
@@ -120,7 +124,10 @@ def main() -> dict:
             except Exception:
                 continue
         v.arm(retry_sim_s=60.0)
-        v.command(mavlink.MAV_CMD_MISSION_START, (0, 0), check=False)
+        try:                                   # a loaded machine loses ACKs: the mission's progress decides
+            v.command(mavlink.MAV_CMD_MISSION_START, (0, 0), check=False)
+        except Exception:                      # noqa: BLE001
+            pass
         lead.mission_start_s = v.clock()
         # on the route: past the climb-out, flying north
         v.wait(lambda: v.tm.mission_current >= 3 and v.position_enu(frame)[1] > 1200, 600.0, "on the route")
@@ -155,6 +162,21 @@ def main() -> dict:
         return out
     finally:
         sitl.stop()
+
+
+#: streams the leader's companion never reads (PX4's API link sends them at up to 50 Hz sim)
+QUIET = ("HIGHRES_IMU", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ODOMETRY", "ALTITUDE",
+         "DISTANCE_SENSOR", "ATTITUDE_TARGET", "POSITION_TARGET_LOCAL_NED", "SERVO_OUTPUT_RAW")
+
+
+def _quiet(v, conn) -> None:
+    """SET_MESSAGE_INTERVAL -1 (off) for ``QUIET`` on the link ``conn`` (fire and forget, twice)."""
+    for _ in range(2):
+        for name in QUIET:
+            msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
+            conn.mav.command_long_send(v.sysid, v.compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                       msg_id, -1, 0, 0, 0, 0, 0)
+        v.pump(0.3)
 
 
 def _probe_partial(lead: Leader) -> dict:
