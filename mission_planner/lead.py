@@ -178,14 +178,19 @@ class Leader:
         return np.array(pts)
 
     def predicted_upload_sim_s(self, n_items: int) -> float:
-        """Sim seconds the aircraft flies on before ``n_items`` written items take over: a round
-        trip per item and two more, from the round trip the transfer link measured, times the
-        speed-up, plus the replan's lead time; 0 when the clock waits for us (lock-step)."""
+        """Sim seconds the aircraft flies on before ``n_items`` written items take over: an
+        exchange per item and two more, each a round trip plus the timeouts of the tries its
+        loss makes likely (loss / (1 - loss) of them), from what the transfer link measured,
+        times the speed-up, plus the replan's lead time; 0 when the clock waits for us
+        (lock-step). (PX4's link at 10x lost every second exchange on a loaded machine:
+        docs/threat-announce.md.)"""
         if self.cfg.lead_time_s <= 0.0:
             return 0.0
         est = self.client.link
         rtt = est.srtt if est.srtt is not None else est.rto
-        return (n_items + 2) * rtt * self.v.speedup + self.cfg.lead_time_s
+        loss = min(est.loss, 0.9)
+        per = rtt + loss / (1.0 - loss) * est.rto
+        return (n_items + 2) * per * self.v.speedup + self.cfg.lead_time_s
 
     def _buffered_world(self):
         return replace(self.sc.world, threats=tuple(self.known)).inflated(self.sc.planning_buffer)
@@ -387,7 +392,7 @@ def run_lead(url: str, sc, *, sysid: int = 1, cfg: LeadConfig | None = None, loc
     completed, 1 when it ended in a hold or the time ran out."""
     import json
 
-    from .mavlink.link import connect_pymavlink, wait_heartbeat
+    from .mavlink.link import connect_pymavlink, parse_url, wait_heartbeat
     from .mission import mission_for_scenario
     from .planning import plan_path
 
@@ -402,7 +407,10 @@ def run_lead(url: str, sc, *, sysid: int = 1, cfg: LeadConfig | None = None, loc
         v = Vehicle(conn, hb.get_srcSystem(), hb.get_srcComponent(), speedup=speedup)
         v.handle(hb)
         transfer = None
-        if not url.startswith("tcp"):        # a UDP vehicle serves every peer: a link of its own
+        # a vehicle we send to over UDP serves every peer: a link of its own for the transfers.
+        # Not on a listening socket (udpin, PX4's API link): a second one on the same port would
+        # split the vehicle's datagrams between the two; nor on TCP (one stream)
+        if parse_url(url).kind == "udpout":
             transfer = connect_pymavlink(url, signing_key=signing_key)
             wait_heartbeat(transfer, v.sysid, timeout=30.0)
         lead = Leader(v, sc, sc.world.frame, mission.home, cfg, say, transfer_conn=transfer)

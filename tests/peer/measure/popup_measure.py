@@ -171,9 +171,11 @@ QUIET = ("HIGHRES_IMU", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ODOMETRY",
 
 def _quiet(v, conn) -> None:
     """SET_MESSAGE_INTERVAL -1 (off) for ``QUIET`` on the link ``conn`` (fire and forget, twice)."""
+    from pymavlink.dialects.v20 import common
+
     for _ in range(2):
         for name in QUIET:
-            msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
+            msg_id = getattr(common, f"MAVLINK_MSG_ID_{name}")
             conn.mav.command_long_send(v.sysid, v.compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                        msg_id, -1, 0, 0, 0, 0, 0)
         v.pump(0.3)
