@@ -66,12 +66,12 @@ def main() -> dict:
     if KIND == "arduplane":
         sitl = peers.start_arduplane(speedup=SPEED, home=(*HOME, 0.0),
                                      extra_args=("--defaults", str(_arduplane_defaults(work))))
-        _wait_claimed(sitl)
+        _claimed_or_stop(sitl)
         port = 5760 + 10 * sitl.instance
         watch, transfer_url = f"tcp://127.0.0.1:{port}", f"tcp://127.0.0.1:{port + 2}"
     else:
         sitl = peers.start_px4(speedup=SPEED, home=HOME)
-        _wait_claimed(sitl)
+        _claimed_or_stop(sitl)
         # one link: PX4's GCS link floods a second reader with streams we cannot turn off there
         watch, transfer_url = f"udpin://0.0.0.0:{14540 + sitl.instance}", None
     out: dict = {"kind": KIND, "speedup": SPEED, "variant": VARIANT or "default", "instance": sitl.instance}
@@ -179,6 +179,16 @@ def _quiet(v, conn) -> None:
             conn.mav.command_long_send(v.sysid, v.compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                        msg_id, -1, 0, 0, 0, 0, 0)
         v.pump(0.3)
+
+
+def _claimed_or_stop(sitl) -> None:
+    """``_wait_claimed``, stopping the simulator when it does not come up in time (a loaded
+    machine): never leave one running."""
+    try:
+        _wait_claimed(sitl)
+    except BaseException:
+        sitl.stop()
+        raise
 
 
 def _probe_partial(lead: Leader) -> dict:
