@@ -3,12 +3,17 @@
 It uploads and verifies the leader's mission, arms it and starts it (AUTO / MISSION), then
 listens for threat announcements (``mavlink.threats``, docs/threat-announce.md). On a new one it
 replans from the aircraft's current state around every threat known by then
-(``planning.replan``) and replaces the remaining mission without leaving AUTO/MISSION: a full
-upload of the new remainder (no takeoff; its first item is the lead-in waypoint straight ahead
-of the aircraft), verified by download, and then that first item made current with
-MISSION_SET_CURRENT -- whatever the autopilot does with the current item on a new upload, the
-aircraft flies on along the new path. With no safe path it says so and replaces the mission by a
-hold: a loiter clear of every known threat (``replan.safe_hold_center``).
+(``planning.replan``) and replaces the remaining mission without leaving AUTO/MISSION: where the
+autopilot serves partial writes (``Autopilot.partial_mission_write``: ArduPilot) the new items
+are written behind the item being flown (``mission_transfer.write_partial``), else the new
+remainder is uploaded in full (no takeoff; its first item is the lead-in waypoint straight ahead
+of the aircraft); either is verified by download and its first item made current with
+MISSION_SET_CURRENT. When the old mission would take the aircraft into a known threat before the
+new items land (predicted from the transfer link's measured round trip and loss), an interim
+action comes first: the lead-in written and made current on its own (partial writes), or a
+DO_REPOSITION onto the new path while the full upload runs, then AUTO/MISSION again. With no
+safe path it says so and replaces the mission by a hold: a loiter clear of every known threat
+(``replan.safe_hold_center``).
 
 Every replan is recorded in ``Leader.replans`` (sim time, threat, plan ms wall, upload ms wall,
 upload sim s, items). The class is driven by whoever reads the link (``service`` after each
