@@ -123,7 +123,15 @@ def main() -> dict:
                 break
             except Exception:
                 continue
-        v.arm(retry_sim_s=60.0)
+        for attempt in range(5):               # a loaded machine loses COMMAND_ACKs: the HEARTBEAT decides
+            try:
+                v.arm(retry_sim_s=60.0)
+                break
+            except Exception:                  # noqa: BLE001
+                if v.tm.armed:
+                    break
+                if attempt == 4:
+                    raise
         try:                                   # a loaded machine loses ACKs: the mission's progress decides
             v.command(mavlink.MAV_CMD_MISSION_START, (0, 0), check=False)
         except Exception:                      # noqa: BLE001
