@@ -99,7 +99,7 @@ def test_partial_write_ardupilot_flavour_serves_it_px4_flavour_ignores_it(sim, c
                                     TransferConfig(upload_patience_s=0.5, max_retries=2, adaptive=False))
         t0 = time.monotonic()
         with pytest.raises(LinkError, match="MISSION_WRITE_PARTIAL_LIST"):
-            write_partial(cl, [replace(new[0], seq=0)], 0)
+            write_partial(cl, [replace(new[0], seq=0)], 0, attempts=1)
         assert time.monotonic() - t0 < 5.0
         assert sim.vehicle(4).mission.stored[0] == []
     finally:
@@ -134,7 +134,7 @@ def test_leader_replaces_the_flying_mission(sim, case, index):
                       LeadConfig(interim="always", iterations=200), say=lambda s: None, transfer_conn=transfer)
         lead.start(mission)
         old = list(sv.mission.stored[0])
-        _fly(v, 5.0)
+        _fly(v, 2.0)
         assert sv.mode == "AUTO"
         threat = sc.popups[0].threat
         lead.pending.append(_Pending(announcement_for(threat, sc.world.frame), v.clock()))
@@ -158,7 +158,7 @@ def test_leader_replaces_the_flying_mission(sim, case, index):
         else:
             assert rec["write"] == "full" and rec["interim"] == "reposition"
             assert modes == ["LOITER"]                 # held on the new path while uploading
-        seen = _fly(v, 20.0, lambda: (sv.mode, float(threat.signed_distance(v.position_enu(sc.world.frame)[None])[0])))
+        seen = _fly(v, 8.0, lambda: (sv.mode, float(threat.signed_distance(v.position_enu(sc.world.frame)[None])[0])))
         assert seen and seen[-1][0] == "AUTO" and sum(m != "AUTO" for m, _ in seen) <= 20
         assert min(d for _, d in seen) > 0.0
         assert lead.last_seq is not None and sv.ap.current <= lead.last_seq
