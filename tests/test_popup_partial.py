@@ -58,7 +58,9 @@ def _conn(port: int):
 def _vehicle(port: int) -> Vehicle:
     c = _conn(port)
     hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=5.0)
-    v = Vehicle(c, hb.get_srcSystem(), hb.get_srcComponent(), speedup=SPEEDUP)
+    # speed-up 1 for the wall-clock hang guards of Vehicle.wait (nominal x 2): a loaded machine
+    # runs this simulator far below its nominal 20x; every condition here is in sim time
+    v = Vehicle(c, hb.get_srcSystem(), hb.get_srcComponent(), speedup=1.0)
     v.handle(hb)
     v.wait_valid_position(30.0)
     return v
