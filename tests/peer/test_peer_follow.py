@@ -277,11 +277,12 @@ def test_follower_holds_formation_on_real_arduplane(arduplane_sitl, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
-    "not yet shown reliable: the steady 134 m lag of the idle-machine run (2026-12-15, OFFBOARD 100 %) "
-    "came from a leader flying at the SIH airplane's top speed (~13.5 m/s); the formation now flies at "
-    "11 m/s and the follower has its own along-track speed loop on FW_AIRSPD_TRIM, but the two runs "
-    "since (load average 20-39) starved the follower process (12 APF ticks in ~100 sim-s; once no "
-    "arming within 30 sim-s) and gave no figures; see docs/real-autopilots/guidance.md"))
+    "not met on an idle machine: with the formation at 11 m/s and the along-track speed loop on "
+    "FW_AIRSPD_TRIM, two idle runs (2026-12-15) gave a median slot error of 138 m and 122 m (OFFBOARD "
+    "100 % and 98.5 %): about 10-40 sim-s after reaching 80-100 m BOTH SIH airplanes, the leader in "
+    "its mission and the follower, sank at ~4.5 m/s at ~7 m/s ground speed to the ground and moved "
+    "along it, so the window measured a leader on the ground and then spiralling up again; the cause "
+    "is on the PX4 side and not found (see docs/real-autopilots/guidance.md)"))
 def test_follower_holds_formation_on_real_px4(px4_sitl, tmp_path):
     _check(fly_formation("px4", tmp_path, px4_sitl))
 
