@@ -70,6 +70,7 @@ Progress = Callable[[str], None]
 MAV_MISSION_ACCEPTED = 0
 MAV_MISSION_ERROR = 1
 MAV_MISSION_NO_SPACE = 4
+MAV_MISSION_DENIED = 14
 MAV_MISSION_INVALID_SEQUENCE = 13
 MAV_MISSION_OPERATION_CANCELLED = 15
 MAV_MISSION_TYPE_MISSION = 0
@@ -77,6 +78,14 @@ MAV_MISSION_TYPE_MISSION = 0
 MAX_REREQUESTS = 20
 #: Bound on starting a dropped download again from MISSION_REQUEST_LIST, per download.
 MAX_RESTARTS = 5
+#: Bound on starting an upload the vehicle left again from MISSION_COUNT, per upload.
+MAX_UPLOAD_RESTARTS = 4
+#: After an error answer mid-upload, this long without a request means the vehicle left the
+#: transfer (PX4 re-requests every 0.25 s and ArduPilot every 1 s while a transfer is open).
+ABORT_GRACE_S = 2.0
+#: Resend pace once the try budget of a message is spent but the stage is not given up yet: keeps
+#: the vehicle's own transfer timer from running out (PX4 resets it on every item it receives).
+KEEPALIVE_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -100,6 +109,12 @@ class TransferConfig:
     # and ArduPilot retry for longer), so we wait at least this long after its last request
     # (see tests/test_mission_transfer.py::test_upload_patience_matters_on_a_lossy_link).
     upload_patience_s: float = 3.0
+    # The longest we wait on a vehicle that still talks (any message from it within
+    # ``upload_patience_s``) but does not answer the transfer: twice PX4's own 5 s transfer
+    # timeout, so that a vehicle still closing an earlier transfer on its clock (PX4 ignores a
+    # MISSION_REQUEST_LIST and answers MISSION_COUNT with an error until then) is waited out.
+    # A vehicle that says nothing at all is given up after ``upload_patience_s`` as before.
+    stage_floor_s: float = 10.0
     attempts: int = 3                 # upload_and_verify: tries of a step that timed out
     adaptive: bool = True             # timeouts from the measured round trip, budget from the loss
     resume: bool = True               # a failed download keeps its items; the next asks only the rest
@@ -325,6 +340,7 @@ class PymavlinkMissionClient:
         self.link = LinkEstimate(config)
         self._partial: tuple[int, dict[int, MissionItem]] | None = None
         self._random_access: bool | None = None    # serves a first request past item 0?
+        self._last_any = -math.inf        # clock of the vehicle's last message of any kind
 
     # -- plumbing
     def _for_us(self, m) -> bool:
@@ -336,16 +352,43 @@ class PymavlinkMissionClient:
         return ts in (0, self.conn.mav.srcSystem)
 
     def _recv(self, types: list[str], deadline: float):
-        """Next message of ``types`` for us before ``deadline``, else None."""
+        """Next message of ``types`` for us before ``deadline``, else None. Every message from
+        the vehicle, of any type, is noted (``_alive``)."""
         while True:
             remaining = deadline - self.clock()
             if remaining <= 0:
                 return None
-            m = self.conn.recv_match(type=types, blocking=True, timeout=remaining)
+            m = self.conn.recv_match(blocking=True, timeout=remaining)
             if m is None:
                 continue
-            if self._for_us(m):
+            try:
+                if m.get_srcSystem() != self.target_system:
+                    continue
+            except AttributeError:         # a bad-data marker, no header
+                continue
+            self._last_any = self.clock()
+            if m.get_type() in types and self._for_us(m):
                 return m
+
+    def _may_give_up(self, since: float, now: float) -> bool:
+        """Whether a stage silent since ``since`` may be given up: after ``upload_patience_s``
+        when nothing at all came from the vehicle for that long (the link or the vehicle is
+        gone), after ``stage_floor_s`` when it still talks (it may be closing a transfer of
+        its own, or starved of CPU for a while)."""
+        cfg = self.config
+        if not cfg.adaptive:
+            return True
+        quiet = now - since
+        if quiet >= max(cfg.stage_floor_s, cfg.upload_patience_s):
+            return True
+        return quiet >= cfg.upload_patience_s and now - self._last_any >= cfg.upload_patience_s
+
+    def _next_wake(self, now: float, pace: float, since: float) -> float:
+        """``now + pace``, or earlier when ``_may_give_up(since, ...)`` may turn true sooner."""
+        cfg = self.config
+        marks = (since + cfg.upload_patience_s, self._last_any + cfg.upload_patience_s,
+                 since + cfg.stage_floor_s)
+        return min([now + pace] + [t for t in marks if t > now])
 
     def _drain(self) -> None:
         """Drop what is already queued (stale replies of an earlier transfer)."""
@@ -365,12 +408,41 @@ class PymavlinkMissionClient:
 
     # -- upload
     def upload(self, items: Sequence[MissionItem]) -> None:
-        """Upload ``items`` (seq 0..n-1, laid out for the vehicle's family). Raises on failure."""
+        """Upload ``items`` (seq 0..n-1, laid out for the vehicle's family). Raises on failure.
+
+        A transfer the vehicle left part way (OPERATION_CANCELLED, or an error answer followed
+        by silence: it is idle again) is started again from MISSION_COUNT, up to
+        ``MAX_UPLOAD_RESTARTS`` times; an error answer to the same item twice in a row is the
+        vehicle's verdict on that item (``MissionRejected``).
+        """
         items = list(items)
         for i, it in enumerate(items):
             if it.seq != i:
                 raise ValueError(f"item {i} has seq {it.seq}: items must be numbered 0..n-1")
         self._partial = None              # what a failed download read belongs to the old mission
+        refused_at: int | None = None     # the item an error answer followed last time
+        restarts = 0
+        while True:
+            try:
+                self._upload_once(items)
+                return
+            except _Left as e:
+                if e.code == MAV_MISSION_ERROR and e.item is not None and e.item == refused_at:
+                    it = items[e.item]
+                    raise MissionRejected(
+                        f"vehicle rejected item {e.item}: {mission_result_name(e.code)} (item "
+                        f"{e.item} is {command_name(it.command)} in {frame_name(it.frame)}; "
+                        f"twice in a row, {e.item} of {len(items)} items were accepted before "
+                        f"it)", e.code) from None
+                refused_at = e.item if e.code == MAV_MISSION_ERROR else None
+                restarts += 1
+                if restarts > MAX_UPLOAD_RESTARTS:
+                    raise LinkError(f"upload to {self._where()}: {e}; gave up after "
+                                    f"{MAX_UPLOAD_RESTARTS} restarts ({self.link})") from None
+                self.progress(f"upload: {e}; starting again from MISSION_COUNT ({restarts})")
+
+    def _upload_once(self, items: list[MissionItem]) -> None:
+        """One transfer from MISSION_COUNT; ``_Left`` when the vehicle left it part way."""
         cfg, est, n = self.config, self.link, len(items)
         self._drain()
         send_count = lambda: self.conn.mav.mission_count_send(  # noqa: E731
@@ -382,6 +454,7 @@ class PymavlinkMissionClient:
         retries = 0                           # our resends since the vehicle last spoke
         asked = 0                             # requests for the current highest seq
         busy = ""                             # an error ACK to COUNT, taken as "not now"
+        error: tuple[float, int] | None = None   # (when, code) of an error answer mid-upload
         now = self.clock()
         tries, sent_at = 1, now               # sends of the message awaiting its answer; first send
         start = last_heard = now
@@ -395,13 +468,24 @@ class PymavlinkMissionClient:
                 give_up_at = start + bound if bound is not None else math.inf
             else:
                 give_up_at = last_heard + max(cfg.upload_patience_s, est.tries * est.rto)
-            m = self._recv(types, min(deadline, give_up_at))
+            if error is not None:
+                give_up_at = min(give_up_at, error[0] + ABORT_GRACE_S)
+            # Past give_up_at but not given up (the vehicle still talks): wait at resend pace.
+            m = self._recv(types, min(deadline, give_up_at) if give_up_at > now else deadline)
             now = self.clock()
             if m is None:
                 silent = now - last_heard
+                if error is not None and now >= error[0] + ABORT_GRACE_S:
+                    # An error answer and no request since: the vehicle is idle again (it left
+                    # the transfer on its own timeout, or refused the item).
+                    est.gave_up(tries)
+                    raise _Left(f"the vehicle answered {mission_result_name(error[1])} after "
+                                f"item {last_sent} and fell silent", error[1], last_sent)
                 out_of_tries = (last_sent is None and tries >= est.tries
-                                and (not cfg.adaptive or silent >= cfg.upload_patience_s))
-                if now >= give_up_at or out_of_tries:
+                                and self._may_give_up(last_heard, now))
+                late = now >= give_up_at and (last_sent is None or
+                                              self._may_give_up(last_heard, now))
+                if late or out_of_tries:
                     est.gave_up(tries)
                     where = (f"({retries} resends, {silent:.1f} s without a word from the "
                              f"vehicle; {est})")
@@ -416,15 +500,18 @@ class PymavlinkMissionClient:
                     raise LinkError(
                         f"upload to {self._where()} timed out waiting for {waiting} {where}; "
                         f"incomplete: the vehicle requested {highest + 1} of {n} items")
+                # Resend within the try budget at the round trip's pace; past it, slowly, so
+                # that the vehicle's own transfer timer does not run out while we wait.
+                within = retries < est.tries - 1
+                retries += 1
+                if within:
+                    tries += 1
                 if last_sent is None:
-                    retries += 1
-                    tries += 1
                     send_count()
-                elif retries < est.tries - 1:
-                    retries += 1
-                    tries += 1
+                else:
                     self._send_item(items[last_sent])
-                deadline = now + est.rto
+                deadline = (now + est.rto if within else
+                            self._next_wake(now, max(est.rto, KEEPALIVE_S), last_heard))
                 continue
             if m.get_type() == "MISSION_ACK":
                 if m.type == MAV_MISSION_ACCEPTED:
@@ -438,21 +525,33 @@ class PymavlinkMissionClient:
                 if m.type == MAV_MISSION_INVALID_SEQUENCE:
                     continue          # an item crossed a request; the vehicle re-requests
                 name = mission_result_name(m.type)
-                if last_sent is None and m.type == MAV_MISSION_ERROR:
+                if last_sent is None and m.type in (MAV_MISSION_ERROR, MAV_MISSION_DENIED):
                     # Before any request this may be a stale answer to a download we dropped, or
-                    # "busy" (PX4 while it still serves a download): COUNT again, within bounds.
+                    # "busy" (PX4 while it still serves a download, ArduPilot while it still
+                    # waits on an upload of another client): COUNT again, within bounds.
                     busy = name
                     continue
                 if m.type == MAV_MISSION_OPERATION_CANCELLED:
-                    raise LinkError(f"upload to {self._where()} cancelled by the vehicle ({name}) "
-                                    f"after {highest + 1} of {n} items")
-                if last_sent == n - 1 and tries > 1 and m.type == MAV_MISSION_ERROR:
-                    # We sent the last item again: a vehicle that already committed the mission
-                    # (its ACCEPTED was lost) answers the repeat with an error (ArduPilot:
-                    # MAV_MISSION_ERROR, no transfer in progress). Only a download can tell.
+                    if last_sent is None:
+                        continue      # a late cancel of a transfer we already left
+                    est.gave_up(tries)
+                    raise _Left(f"upload cancelled by the vehicle ({name}) after {highest + 1} "
+                                f"of {n} items", m.type, None)
+                if m.type == MAV_MISSION_ERROR and highest == n - 1:
+                    # The last item was sent: a vehicle that already committed the mission (its
+                    # ACCEPTED was lost) answers a repeat with an error (ArduPilot: no transfer
+                    # in progress), and so might one whose storage failed. Only a download can
+                    # tell which.
                     raise UploadUnconfirmed(
-                        f"upload to {self._where()}: all {n} items sent, the vehicle answered a "
-                        f"repeated last item with {name}")
+                        f"upload to {self._where()}: all {n} items sent, the vehicle answered "
+                        f"{name}")
+                if m.type == MAV_MISSION_ERROR:
+                    # PX4 answers MAV_MISSION_ERROR to a late duplicate MISSION_COUNT and goes on
+                    # with the transfer; both stacks answer it to an item once they are idle
+                    # again (after their own timeout). Requests that follow decide which.
+                    if error is None:
+                        error = (now, m.type)
+                    continue
                 if last_sent is None:
                     raise MissionRejected(f"vehicle rejected the mission ({n} items): {name}", m.type)
                 it = items[last_sent]
@@ -465,7 +564,7 @@ class PymavlinkMissionClient:
                 continue
             # A request, new or repeated, shows the vehicle is still driving the transfer (it
             # re-requests on its own timeout, within its own retry bound, then cancels).
-            last_heard, retries = now, 0
+            last_heard, retries, error = now, 0, None
             if seq > highest:
                 # The message we were waiting on (COUNT, or the item before) arrived: one
                 # answered exchange for the estimate; a round trip if it was sent only once.
@@ -494,7 +593,7 @@ class PymavlinkMissionClient:
         """Send, wait for an accepted reply, resend on timeout within the retry budget.
 
         ``item`` (an item request inside a download): MAV_MISSION_ERROR or OPERATION_CANCELLED
-        from the vehicle, or half the try budget without an answer, raise ``_Dropped`` (the
+        from the vehicle, or the try budget without an answer, raise ``_Dropped`` (the
         vehicle may have left the transfer: start again from the list). Otherwise those ACKs are
         stale ones of an earlier transfer and are ignored, and the whole budget (and at least
         ``upload_patience_s``) is spent before a ``LinkError``.
@@ -510,17 +609,23 @@ class PymavlinkMissionClient:
             m = self._recv(types, min(deadline, give_up_at))
             now = self.clock()
             if m is None:
-                patient = not cfg.adaptive or now - start >= cfg.upload_patience_s
-                if item and cfg.adaptive and tries >= max(cfg.max_retries + 1, est.tries // 2):
+                # The whole budget, not half: on PX4 a restart reads every item again from 0,
+                # and at 50 % loss per round trip half the budget (7 tries) all fail on about
+                # one item in a hundred.
+                if item and cfg.adaptive and tries >= est.tries:
                     est.gave_up(tries)
                     raise _Dropped(f"no answer to {tries} requests for {what}", refused=False)
-                if now >= give_up_at or (tries >= est.tries and patient):
+                if now >= give_up_at or (tries >= est.tries and self._may_give_up(start, now)):
                     est.gave_up(tries)
                     raise LinkError(f"download from {self._where()} timed out waiting for {what} "
                                     f"({tries - 1} resends, {now - start:.1f} s; {est})")
+                # Past the try budget (a vehicle that still talks, e.g. PX4 ignoring the list
+                # request while it closes an upload): resend slowly until the stage floor.
+                within = tries < est.tries
                 tries += 1
                 send()
-                deadline = now + est.rto
+                deadline = (now + est.rto if within else
+                            self._next_wake(now, max(est.rto, KEEPALIVE_S), start))
                 continue
             if m.get_type() == "MISSION_ACK" and m.type != MAV_MISSION_ACCEPTED:
                 name = mission_result_name(m.type)
@@ -529,6 +634,8 @@ class PymavlinkMissionClient:
                         raise _Dropped(f"the vehicle answered {name} while we waited for {what}",
                                        refused=True)
                     continue          # a stale ACK of a transfer dropped earlier
+                if m.type == MAV_MISSION_DENIED and not item:
+                    continue          # ArduPilot while an upload is open on its side: busy
                 if m.type != MAV_MISSION_INVALID_SEQUENCE:
                     raise VehicleError(f"vehicle refused the download while waiting for {what}: {name}")
                 continue
@@ -586,9 +693,21 @@ class PymavlinkMissionClient:
                                     f"{MAX_RESTARTS} restarts ({self.link})") from None
                 self.progress(f"download: {e}; starting again from the list ({restarts})")
                 continue
+            # Twice: PX4 holds the download open until this ACK (or its 5 s timeout) and answers
+            # a MISSION_COUNT meanwhile with an error; a repeated ACK is ignored by every stack.
+            mav.mission_ack_send(ts, tc, MAV_MISSION_ACCEPTED, mission_type=mt)
             mav.mission_ack_send(ts, tc, MAV_MISSION_ACCEPTED, mission_type=mt)
             self._partial = None
             return [got[i] for i in range(n)]
+
+
+class _Left(Exception):
+    """The vehicle left an upload part way: start it again from MISSION_COUNT."""
+
+    def __init__(self, message: str, code: int, item: int | None) -> None:
+        super().__init__(message)
+        self.code = code            # the MAV_MISSION_RESULT it answered
+        self.item = item            # the item the error answer followed (None: cancelled)
 
 
 class _Dropped(Exception):
