@@ -3,6 +3,12 @@
 Uploads are staged and committed only when the last item arrived valid, so an error ACK leaves
 the old mission intact. Timeouts are in sim time.
 
+Stray messages are answered as the real stacks answer them (docs/mission-transfer.md): an item
+while no upload is open gets MAV_MISSION_ERROR (a repeat of the last item of the upload just
+committed: ACCEPTED again on PX4); a repeated MISSION_COUNT once items have arrived restarts the
+upload on ArduPilot, and on PX4 gets MAV_MISSION_ERROR while the upload goes on; PX4 leaves an
+upload on its own timeout without a word, ArduPilot with OPERATION_CANCELLED.
+
 What is stored is what the real autopilot of the flavour stores (``Flavour.mission_storage``,
 measured): rounded and dropped params, mapped frames, centimetre altitudes; the same refusals
 with the same MAV_MISSION_RESULT codes. Like the real ones, any command of the MAVLink dialects
@@ -268,6 +274,8 @@ class MissionServer:
         self.stored: dict[int, list[MissionItem]] = {MISSION: [], FENCE: [], RALLY: []}
         self._upload: _Upload | None = None
         self.last_result: int | None = None
+        self._px4 = flavour.autopilot == mavlink.MAV_AUTOPILOT_PX4
+        self._committed: tuple[object, int, int] | None = None   # (peer, mission_type, count)
 
     # -- helpers -------------------------------------------------------------------------------
     def _ack(self, peer, sysid: int, compid: int, result: int, mission_type: int) -> None:
@@ -339,6 +347,12 @@ class MissionServer:
         if up is not None and up.peer != peer:
             self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_DENIED, mtype)   # busy with another peer
             return
+        if up is not None and self._px4 and up.items:
+            # PX4: "already receiving" -- an error answer, the upload goes on
+            up.last_rx = now
+            self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_ERROR, mtype)
+            return
+        self._committed = None
         if mtype not in self.stored:
             self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_UNSUPPORTED, mtype)
             return
@@ -356,7 +370,15 @@ class MissionServer:
 
     def _on_item(self, m, peer, now) -> None:
         up = self._upload
-        if up is None or up.peer != peer or getattr(m, "mission_type", MISSION) != up.mission_type:
+        mtype = getattr(m, "mission_type", MISSION)
+        if up is None:
+            # No upload open: ERROR (PX4: ACCEPTED again for a repeat of the last item committed)
+            c = self._committed
+            again = self._px4 and c is not None and c == (peer, mtype, m.seq + 1)
+            self._ack(peer, m.get_srcSystem(), m.get_srcComponent(),
+                      mavlink.MAV_MISSION_ACCEPTED if again else mavlink.MAV_MISSION_ERROR, mtype)
+            return
+        if up.peer != peer or mtype != up.mission_type:
             return
         expected = len(up.items)
         if m.seq < expected:
@@ -377,6 +399,7 @@ class MissionServer:
             self._request(up)
             return
         self._upload = None
+        self._committed = (peer, up.mission_type, up.count)
         self.stored[up.mission_type] = up.items
         self._on_commit(up.mission_type, up.items)
         self._ack(peer, up.sysid, up.compid, mavlink.MAV_MISSION_ACCEPTED, up.mission_type)
@@ -388,7 +411,9 @@ class MissionServer:
             return
         if up.retries >= MAX_RETRIES:
             self._upload = None
-            self._ack(up.peer, up.sysid, up.compid, mavlink.MAV_MISSION_OPERATION_CANCELLED, up.mission_type)
+            if not self._px4:                # PX4 goes idle without a word ("Operation timeout")
+                self._ack(up.peer, up.sysid, up.compid, mavlink.MAV_MISSION_OPERATION_CANCELLED,
+                          up.mission_type)
             return
         up.retries += 1
         up.last_rx = now

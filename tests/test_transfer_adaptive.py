@@ -301,8 +301,186 @@ def test_error_answer_to_a_repeated_last_item_is_settled_by_the_download():
                 out.append(r)
             super()._deliver(out)
     conn = LoseAcceptAnswerRepeatWithError(FakeVehicle(repeat_ack=True))
-    with pytest.raises(UploadUnconfirmed, match="repeated last item with MAV_MISSION_ERROR"):
+    with pytest.raises(UploadUnconfirmed, match="all 11 items sent, the vehicle answered MAV_MISSION_ERROR"):
         _client(conn).upload(items)
     conn = LoseAcceptAnswerRepeatWithError(FakeVehicle(repeat_ack=True))
     got = upload_and_verify(_client(conn), items, home_at_seq0=True)
     assert differences(items, got, home_at_seq0=True) == [] and conn.vehicle.stored == items
+
+
+# ------------------------------------------------------------------ the autopilots' own behaviour
+class Px4LikeVehicle(FakeVehicle):
+    """Upload the way PX4 runs it (docs/mission-transfer.md): a repeated MISSION_COUNT after
+    item 0 arrived gets MAV_MISSION_ERROR and the upload goes on; after ``leave_s`` without a
+    message it leaves the upload silently; an item while idle gets MAV_MISSION_ERROR."""
+
+    def __init__(self, *, leave_s: float = 5.0, **kw) -> None:
+        super().__init__(rerequest_s=0.25, **kw)
+        self.leave_s = leave_s
+        self.errors = 0
+        self.last_tx = 0.0
+
+    def handle(self, m, now):
+        t = m.get_type()
+        if t == "MISSION_COUNT" and self.receiving:
+            self.last_rx = now
+            self.errors += 1
+            return [self.mav.mission_ack_encode(255, 190, 1)]           # busy: ERROR, goes on
+        if t in ("MISSION_ITEM_INT", "MISSION_ITEM") and self.receiving is None and \
+                not (self.stored and m.seq == len(self.stored) - 1):
+            self.errors += 1
+            return [self.mav.mission_ack_encode(255, 190, 1)]           # no transfer: ERROR
+        return super().handle(m, now)
+
+    def tick(self, now):
+        out = []
+        if now - getattr(self, "last_hb", -1.0) >= 1.0:                # it keeps talking
+            self.last_hb = now
+            out.append(self.mav.heartbeat_encode(1, 12, 0, 0, 0))
+        return out + self._tick(now)
+
+    def _tick(self, now):
+        # Its timeout counts from the last message received, its re-requests from the last sent.
+        if self.receiving is not None and now - self.last_rx > self.leave_s:
+            self.receiving = None                                       # "Operation timeout"
+            return []
+        if self.receiving is not None and now - max(self.last_rx, self.last_tx) >= self.rerequest_s:
+            self.last_tx = now
+            return [self._request(len(self.receiving))]
+        return []
+
+
+def test_error_answer_to_a_late_duplicate_count_does_not_end_the_upload():
+    """PX4 answers a late copy of our MISSION_COUNT with MAV_MISSION_ERROR and goes on: the
+    client keeps answering its requests and the upload completes, not a rejection."""
+    items = _mission(20).for_flavour("px4")
+
+    class LateCount(FakeConn):
+        def write(self, buf):
+            super().write(buf)
+            if self.sent.count("MISSION_ITEM_INT") == 3 and not getattr(self, "done", False):
+                self.done = True
+                self.mav.mission_count_send(1, 1, len(items))          # the link's late copy
+    conn = LateCount(Px4LikeVehicle())
+    progress: list[str] = []
+    c = PymavlinkMissionClient(conn, 1, 1, TransferConfig(), progress=progress.append,
+                               clock=conn.clock)
+    c.upload(items)
+    assert conn.vehicle.errors == 1 and conn.vehicle.stored == items
+    assert conn.sent.count("MISSION_COUNT") == 2                        # ours and the copy
+    assert not any("starting again" in p for p in progress)
+
+
+def test_a_vehicle_that_left_the_upload_is_started_again_from_count():
+    """The up-link fades for 6 s part way: the vehicle (still heard: heartbeats) leaves the
+    upload on its own 5 s timeout without a word and then answers our items with
+    MAV_MISSION_ERROR. The client does not give up on a vehicle it still hears, and starts
+    again from MISSION_COUNT when the error is followed by silence; the upload completes."""
+    items = _mission(12).for_flavour("px4")
+
+    class Fade(FakeConn):
+        """Our messages lost for 6 s once the vehicle holds 5 items."""
+        fade_from = None
+
+        def _fading(self) -> bool:
+            v = self.vehicle
+            if self.fade_from is None and v.receiving is not None and len(v.receiving) >= 5:
+                self.fade_from = self.t
+            return self.fade_from is not None and self.t < self.fade_from + 6.0
+
+        def write(self, buf):
+            if self._fading():
+                self.sent.extend(m.get_type() for m in self._vparse.parse_buffer(bytes(buf)) or [])
+                return
+            super().write(buf)
+    conn = Fade(Px4LikeVehicle(leave_s=5.0), latency=0.02)
+    progress: list[str] = []
+    c = PymavlinkMissionClient(conn, 1, 1, TransferConfig(), progress=progress.append,
+                               clock=conn.clock)
+    c.upload(items)
+    assert conn.vehicle.stored == items and conn.vehicle.errors >= 1
+    assert any("starting again from MISSION_COUNT" in p for p in progress), progress
+    assert conn.t < conn.fade_from + 6.0 + TransferConfig().stage_floor_s
+
+
+def test_an_error_on_the_same_item_twice_is_the_vehicles_verdict():
+    """An item the vehicle refuses with a plain MAV_MISSION_ERROR (PX4: a storage failure, a
+    fence command in a mission) on two transfers in a row is a rejection naming the item."""
+    from mission_planner.mavlink.mission_transfer import MissionRejected
+    items = _mission(10).for_flavour("px4")
+    conn = FakeConn(FakeVehicle(reject=(6, 1)))
+    with pytest.raises(MissionRejected, match=r"rejected item 6: MAV_MISSION_ERROR .*twice"):
+        _client(conn).upload(items)
+    assert conn.sent.count("MISSION_COUNT") == 2 and conn.vehicle.stored == []
+
+
+def test_a_busy_vehicle_that_still_talks_is_waited_out_a_silent_one_is_not():
+    """PX4 answers MISSION_COUNT with MAV_MISSION_ERROR while it still holds a download open
+    (up to its 5 s timeout): the client waits that out (stage floor) and uploads. A vehicle that
+    says nothing at all is still given up within the patience."""
+    items = _mission(8).for_flavour("px4")
+
+    class BusyFor(FakeVehicle):
+        def handle(self, m, now):
+            if m.get_type() == "MISSION_COUNT" and now < 5.0:
+                return [self.mav.mission_ack_encode(255, 190, 1)]
+            return super().handle(m, now)
+    conn = FakeConn(BusyFor())
+    _client(conn).upload(items)
+    assert conn.vehicle.stored == items and conn.t >= 5.0
+    cfg = TransferConfig()
+    assert cfg.stage_floor_s >= 2 * 5.0
+    conn = FakeConn(FakeVehicle(silent=True))
+    with pytest.raises(LinkError):
+        _client(conn).upload(items)
+    assert conn.t <= cfg.upload_patience_s + 0.5
+
+
+def test_sitl_px4_flavour_answers_stray_messages_as_px4_does():
+    """sitl_sim's mission server, PX4 flavour: a repeated COUNT mid-upload gets
+    MAV_MISSION_ERROR and the upload goes on; after the commit a repeat of the last item gets
+    ACCEPTED, any other item MAV_MISSION_ERROR; ArduPilot flavour: an item while idle is an ERROR,
+    a repeated COUNT restarts the upload."""
+    from pymavlink.dialects.v20 import common as mav
+    from sitl_sim.flavours import get_flavour
+    from sitl_sim.mission import MissionServer, home_mission_item
+
+    def server(flavour: str):
+        sent: list = []
+        s = MissionServer(get_flavour(flavour), lambda m, peer: sent.append(m),
+                          lambda t, items: None, lambda: home_mission_item(0, 0, 0), lambda: 0,
+                          ready_s=0.0)
+        return s, sent
+
+    def item(seq: int):
+        m = mav.MAVLink_mission_item_int_message(1, 1, seq, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                                                 mav.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0,
+                                                 473977420, 85455940, 100.0)
+        m._header = mav.MAVLink_header(m.id, srcSystem=255, srcComponent=190)
+        return m
+
+    def count(n: int):
+        m = mav.MAVLink_mission_count_message(1, 1, n)
+        m._header = mav.MAVLink_header(m.id, srcSystem=255, srcComponent=190)
+        return m
+
+    acks = lambda sent: [m.type for m in sent if m.get_type() == "MISSION_ACK"]  # noqa: E731
+    s, sent = server("px4")
+    s.handle(count(3), "gcs", 0.0)
+    s.handle(item(0), "gcs", 0.1)
+    s.handle(count(3), "gcs", 0.2)                     # late copy: ERROR, upload goes on
+    assert acks(sent) == [mav.MAV_MISSION_ERROR] and s.uploading
+    s.handle(item(1), "gcs", 0.3)
+    s.handle(item(2), "gcs", 0.4)
+    assert acks(sent)[-1] == mav.MAV_MISSION_ACCEPTED and len(s.stored[0]) == 3
+    s.handle(item(2), "gcs", 0.5)                      # its ACK was lost: ACCEPTED again
+    s.handle(item(1), "gcs", 0.6)                      # anything else: no transfer, ERROR
+    assert acks(sent)[-2:] == [mav.MAV_MISSION_ACCEPTED, mav.MAV_MISSION_ERROR]
+    s, sent = server("ardupilot")
+    s.handle(item(0), "gcs", 0.0)
+    assert acks(sent) == [mav.MAV_MISSION_ERROR]
+    s.handle(count(3), "gcs", 0.1)
+    s.handle(item(0), "gcs", 0.2)
+    s.handle(count(3), "gcs", 0.3)                     # ArduPilot: starts the upload again
+    reqs = [m.seq for m in sent if m.get_type() == "MISSION_REQUEST_INT"]
+    assert reqs == [0, 1, 0] and acks(sent) == [mav.MAV_MISSION_ERROR]
