@@ -19,14 +19,19 @@ equals what the storage model says the family keeps of the items sent.
 The verdict is the storage model's: the clean download must equal what the autopilot family
 stores of the items sent (``Autopilot.normalise``), the same check ``upload_and_verify`` makes.
 
-Full run as a command (figures in the project README)::
+Full run as a command (figures in docs/reliability.md), the one copy of this measurement::
 
-    python tests/peer/test_peer_reliability.py --kind arduplane --trials 20 --items 100
-    python tests/peer/test_peer_reliability.py --kind px4 --trials 20 --items 100
+    python -m tests.peer.test_peer_reliability --autopilot arduplane --trials 20 --items 100
+    python -m tests.peer.test_peer_reliability --autopilot px4 --trials 20 --items 100
+
+Exit 0 when at least ``trials - 1`` trials succeeded and none was a false success, 1 otherwise,
+2 when the autopilot is absent. Instances are picked like the fixtures pick them (the first free
+one), so the command can run beside the test suite's peer tests.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import socket
 import sys
@@ -273,14 +278,18 @@ def test_px4_lossy_upload_and_verify(px4_sitl):
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--kind", choices=("arduplane", "px4"), required=True)
+    ap.add_argument("--autopilot", "--kind", dest="kind", choices=("arduplane", "px4"),
+                    required=True)
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--items", type=int, default=100)
     ap.add_argument("--speedup", type=float, default=None,
                     help="autopilot speed-up (default: 5 for ArduPlane, 1 for PX4)")
     ap.add_argument("--seed0", type=int, default=0)
+    ap.add_argument("--json", metavar="FILE", help="also write the per-trial figures as JSON")
     ap.add_argument("-v", "--verbose", action="store_true", help="the client's progress on stderr")
     a = ap.parse_args(argv)
+    if a.trials < 1 or a.items < 10:
+        ap.error("--trials must be >= 1 and --items >= 10")
     global VERBOSE
     VERBOSE = a.verbose
     if peers.find(a.kind) is None:
@@ -290,7 +299,14 @@ def main(argv: list[str] | None = None) -> int:
     kw = {"home": HOME} if a.kind == "arduplane" else {"home": HOME[:3]}
     s = run(a.kind, lambda **k: start(**kw, **k), a.trials, a.items, a.speedup, a.seed0)
     print(s.table(), flush=True)
-    return 0 if s.successes >= a.trials - 1 else 1
+    false = sum("FALSE SUCCESS" in t.why for t in s.trials)
+    if a.json:
+        Path(a.json).write_text(json.dumps(
+            {"autopilot": a.kind, "trials": a.trials, "items": a.items, "successes": s.successes,
+             "false_successes": false,
+             "per_trial": [{"seed": t.seed, "ok": t.ok, "wall_s": round(t.wall_s, 2), "why": t.why}
+                           for t in s.trials]}, indent=1))
+    return 0 if s.successes >= a.trials - 1 and false == 0 else 1
 
 
 if __name__ == "__main__":
