@@ -17,25 +17,29 @@ Upload (https://mavlink.io/en/services/mission.html)::
   item) or out of sequence: the vehicle drives the transfer.
 * After an item, when neither the next request nor the ACK comes within the timeout, the
   item is resent (it, or the vehicle's next request, was lost). The vehicle drives the item
-  retries (it re-requests on its own timeout, and cancels after its own bound), so every
-  request from it resets our clock, our resends stop after the try budget, and we give up
-  after ``upload_patience_s`` (or the budget's time, if longer) without a word from the
-  vehicle -- longer than its own retry window, so that the vehicle, not we, ends a transfer it
-  is still trying to complete (``LinkError``) -- or after ``MAX_REREQUESTS`` requests for one
-  item.
+  retries (it re-requests on its own timeout, and leaves after its own bound), so every
+  request from it resets our clock; past the try budget we resend once a second (an item
+  keeps PX4's upload open). We give up after ``upload_patience_s`` (or the budget's time, if
+  longer) when nothing at all came from the vehicle for that long, or after ``stage_floor_s``
+  when it still talks but does not answer (it may be closing a transfer on its own clock)
+  (``LinkError``) -- or after ``MAX_REREQUESTS`` requests for one item.
 * Only an ACCEPTED ACK after the last item has been requested ends an upload successfully; an
   earlier ACCEPTED (a stale ACK from an older transfer) is ignored. A lost final ACK (vehicles
-  do not repeat it) is ``UploadUnconfirmed``: ``upload_and_verify`` then lets the download
-  decide, never the upload alone.
-* An error ACK is a ``VehicleError`` naming the item; ``MAV_MISSION_INVALID_SEQUENCE`` only says
-  an item crossed a request and the transfer goes on; ``MAV_MISSION_OPERATION_CANCELLED`` (the
-  vehicle gave up) is a ``LinkError``, retried like a timeout.
+  do not repeat it), or an error ACK once the last item was sent, is ``UploadUnconfirmed``:
+  ``upload_and_verify`` then lets the download decide, never the upload alone.
+* MAV_MISSION_ERROR mid-upload is not a verdict (PX4 answers it to a late copy of our COUNT
+  and goes on; both stacks answer it to items once they left the upload): a request that
+  follows clears it; silence for ``ABORT_GRACE_S`` means the vehicle left, and the upload starts
+  again from MISSION_COUNT, as after OPERATION_CANCELLED (at most ``MAX_UPLOAD_RESTARTS``
+  times). An error after the same item on two transfers in a row, or any other error code, is a
+  ``MissionRejected`` (a ``VehicleError``) naming the item. ``MAV_MISSION_INVALID_SEQUENCE``
+  only says an item crossed a request and the transfer goes on.
 * Requests are answered with MISSION_ITEM_INT even when the vehicle uses the legacy
   MISSION_REQUEST: the float item would round lat/lon to float32 (~1 m).
 
 Download: MISSION_REQUEST_LIST -> MISSION_COUNT -> for each seq MISSION_REQUEST_INT(seq) ->
-MISSION_ITEM_INT(seq) (resent on timeout, same bounds) -> our MISSION_ACK(ACCEPTED). A download
-that fails part way keeps what it read; the same client's next download, when the vehicle
+MISSION_ITEM_INT(seq) (resent on timeout, same bounds) -> our MISSION_ACK(ACCEPTED), sent twice
+(PX4 holds a download open until it). A download that fails part way keeps what it read; the same client's next download, when the vehicle
 reports the same count and nothing was uploaded in between, requests only the missing items.
 
 ``upload_and_verify`` wraps either client (this one or ``mavsdk_transfer``'s): refuse
