@@ -301,7 +301,7 @@ def test_error_answer_to_a_repeated_last_item_is_settled_by_the_download():
                 out.append(r)
             super()._deliver(out)
     conn = LoseAcceptAnswerRepeatWithError(FakeVehicle(repeat_ack=True))
-    with pytest.raises(UploadUnconfirmed, match="all 11 items sent, the vehicle answered MAV_MISSION_ERROR"):
+    with pytest.raises(UploadUnconfirmed, match="all 11 items sent, the vehicle answered a repeated last item with MAV_MISSION_ERROR"):
         _client(conn).upload(items)
     conn = LoseAcceptAnswerRepeatWithError(FakeVehicle(repeat_ack=True))
     got = upload_and_verify(_client(conn), items, home_at_seq0=True)

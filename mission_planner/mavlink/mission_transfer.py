@@ -543,14 +543,20 @@ class PymavlinkMissionClient:
                     est.gave_up(tries)
                     raise _Left(f"upload cancelled by the vehicle ({name}) after {highest + 1} "
                                 f"of {n} items", m.type, None)
-                if m.type == MAV_MISSION_ERROR and highest == n - 1:
-                    # The last item was sent: a vehicle that already committed the mission (its
-                    # ACCEPTED was lost) answers a repeat with an error (ArduPilot: no transfer
-                    # in progress), and so might one whose storage failed. Only a download can
-                    # tell which.
+                if m.type == MAV_MISSION_ERROR and highest == n - 1 and tries > 1:
+                    # We sent the last item again: a vehicle that already committed the mission
+                    # (its ACCEPTED was lost) answers the repeat with an error (ArduPilot: no
+                    # transfer in progress), and so might one whose storage failed. Only a
+                    # download can tell which.
                     raise UploadUnconfirmed(
-                        f"upload to {self._where()}: all {n} items sent, the vehicle answered "
-                        f"{name}")
+                        f"upload to {self._where()}: all {n} items sent, the vehicle answered a "
+                        f"repeated last item with {name}")
+                if m.type == MAV_MISSION_ERROR and highest == n - 1:
+                    # The answer to the last item's first copy: the vehicle's verdict on it (both
+                    # stacks answer an item they cannot store this way), or, rarely, a vehicle that
+                    # left the transfer on its own timeout just before. The vehicle is idle either
+                    # way: start again, and the same answer twice in a row is the verdict.
+                    raise _Left(f"the vehicle answered item {n - 1} with {name}", m.type, n - 1)
                 if m.type == MAV_MISSION_ERROR:
                     # PX4 answers MAV_MISSION_ERROR to a late duplicate MISSION_COUNT and goes on
                     # with the transfer; both stacks answer it to an item once they are idle

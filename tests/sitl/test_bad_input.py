@@ -98,19 +98,29 @@ def test_bad_mission_item_keeps_old_mission(make_sim, link_to, flavour, bad, exp
     assert sim.vehicles[0].ap.mission[-1].x == old[-1].x
 
 
-def test_upload_abandoned_then_restarted(make_sim, link_to):
-    sim = make_sim([VehicleConfig(home=HOME)], lockstep=True)
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_upload_abandoned_then_restarted(make_sim, link_to, flavour):
+    sim = make_sim([VehicleConfig(flavour=flavour, home=HOME)], lockstep=True)
     link = link_to(sim)
-    items, _ = zigzag_mission("px4", n_waypoints=4)
+    items, _ = zigzag_mission(flavour, n_waypoints=4)
     link.mav.mission_count_send(1, 1, len(items), 0)
     link.wait("MISSION_REQUEST_INT")
     link.mav.send(item_with_target(items[0], 1))
-    # silence: bounded re-requests in sim time, then the upload is cancelled
-    reqs = [m for m in link.run_for(5.0) if m.get_type() == "MISSION_REQUEST_INT"]
-    assert 5 <= len(reqs) <= 7 and all(r.seq == 1 for r in reqs)
+    # silence: bounded re-requests in sim time, then the vehicle leaves the upload: ArduPilot
+    # with OPERATION_CANCELLED, PX4 without a word (the real stacks do the same)
+    msgs = link.run_for(10.0)
+    reqs = [m for m in msgs if m.get_type() == "MISSION_REQUEST_INT"]
+    assert reqs and all(r.seq == 1 for r in reqs)
     acks = [m for m in link.history if m.get_type() == "MISSION_ACK"]
-    assert acks and acks[-1].type == C.MAV_MISSION_OPERATION_CANCELLED
-    assert len(link.download()) == 0
+    if flavour == "ardupilot":
+        assert acks and acks[-1].type == C.MAV_MISSION_OPERATION_CANCELLED
+    else:
+        assert not acks
+        assert not [m for m in link.run_for(2.0) if m.get_type() == "MISSION_REQUEST_INT"]
+        # idle again: a late item gets an error, nothing is stored
+        link.mav.send(item_with_target(items[1], 1))
+        assert link.wait("MISSION_ACK").type == C.MAV_MISSION_ERROR
+    assert len(link.download()) == (1 if flavour == "ardupilot" else 0)      # ArduPilot: home only
     assert link.upload(items).type == C.MAV_MISSION_ACCEPTED
 
 

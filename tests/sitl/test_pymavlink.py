@@ -8,6 +8,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from sitl_sim.mission import MissionItem, stored_item
+from sitl_sim.autopilot import isa_density_ratio
 from sitl_sim import AircraftParams, VehicleConfig
 from sitl_sim.geo import LocalFrame
 
@@ -271,13 +272,15 @@ def test_guided_setpoints_and_failsafe(make_sim, link_to, flavour):
     # PX4 path mode: on the line through the target along its velocity, at the trim airspeed
     # (not the 55 m/s sent) -- ahead of the target by now
     assert abs(pn - start[0]) < 30.0 and pe > e + 300.0
-    assert abs(v.state.airspeed - v.ap.params.cruise_mps) < 1.0
+    # PX4 takes the trim as an equivalent airspeed: the true airspeed is higher up high
+    tas = lambda eas: eas / math.sqrt(isa_density_ratio(HOME[2] - v.position_ned[2]))  # noqa: E731
+    assert abs(v.state.airspeed - tas(v.ap.params.cruise_mps)) < 1.0
     # the trim parameter is the speed channel, flown at once in OFFBOARD
     link.mav.param_set_send(1, 1, b"FW_AIRSPD_TRIM", 55.0, C.MAV_PARAM_TYPE_REAL32)
     for _ in range(200):
         send_setpoint()
         link.run_for(0.1)
-    assert abs(v.state.airspeed - 55.0) < 0.5 and abs(v.position_ned[0] - start[0]) < 30.0
+    assert abs(v.state.airspeed - tas(55.0)) < 0.5 and abs(v.position_ned[0] - start[0]) < 30.0
     # stop streaming: failsafe to loiter after the timeout, reported in STATUSTEXT
     link.wait("STATUSTEXT", lambda m: "Failsafe" in m.text, sim_timeout=5.0)
     assert 3.0 <= sim.sim_time - sent[-1] <= 3.2 and v.mode == "LOITER"
@@ -299,7 +302,8 @@ def test_local_ned_velocity_setpoint(make_sim, link_to, flavour):
     vn, ve, vd = v.state.velocity_ned
     if v.flavour.offboard_flies_trim:     # PX4 fixed wing: the direction, at the trim airspeed
         assert abs(math.atan2(ve, vn) - math.atan2(20.0, -50.0)) < 0.02
-        assert abs(math.hypot(vn, ve) - v.ap.params.cruise_mps) < 1.0
+        eas = v.ap.params.cruise_mps          # flown as an equivalent airspeed (true: higher up high)
+        assert abs(math.hypot(vn, ve) - eas / math.sqrt(isa_density_ratio(HOME[2] - v.position_ned[2]))) < 1.0
     else:
         assert abs(vn + 50.0) < 1.0 and abs(ve - 20.0) < 1.0 and abs(vd + 2.0) < 0.3
 
