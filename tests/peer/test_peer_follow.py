@@ -19,6 +19,7 @@ Run directly (``python tests/peer/test_peer_follow.py arduplane|px4``) to print 
 from __future__ import annotations
 
 import math
+import os
 import subprocess
 import sys
 import tempfile
@@ -276,6 +277,9 @@ def test_follower_holds_formation_on_real_arduplane(arduplane_sitl, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("PEER_PX4_FOLLOW") != "1", reason=(
+    "known to fail (the reason of the xfail below, measured on every run so far): 45-50 s of the "
+    "suite's budget for no news; PEER_PX4_FOLLOW=1 runs it"))
 @pytest.mark.xfail(strict=False, reason=(
     "not met on an idle machine: with the formation at 11 m/s and the along-track speed loop on "
     "FW_AIRSPD_TRIM, two idle runs (2026-12-15) gave a median slot error of 138 m and 122 m (OFFBOARD "
