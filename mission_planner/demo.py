@@ -49,6 +49,8 @@ from .scenario import (DEFAULT_SCENARIO, MAX_FOLLOWERS, AircraftLimits, Scenario
 __all__ = ["DemoConfig", "run_demo", "summarise_tracks"]
 
 FOLLOWER_TAKEOFF_M = 100.0
+LEADER_TAKEOFF_M = 100.0   # the mission's NAV_TAKEOFF height (mission_from_waypoints' default)
+JOIN_ABOVE_TAKEOFF_M = 50.0  # with a form-up: join once the slot is this far above the takeoff height
 DELTA_R_M = 500.0          # the APF's threat influence range (paper, Table 2)
 JOIN_HOLD_S = 10.0
 FORM_UP_SLOT_M = 100.0     # form-up: a follower is in its slot within this distance (the join test) ...
@@ -56,6 +58,8 @@ FORM_UP_HOLD_S = 20.0      # ... for this long (sim s, every follower at once)
 FORM_UP_TIMEOUT_S = 600.0  # sim s in the orbit before the leader goes on without the missing
 FORM_UP_RADIUS_FACTOR = 1.6  # orbit radius over the formation envelope's min turn radius
 FORM_UP_EXIT_DEG = 5.0     # leave the orbit this close (seen from the centre) to its exit point
+FORM_UP_ALT_M = 30.0       # ... and only once the leader is this close to the orbit's height
+CLIMB_STEP_M = 25.0        # mission export: no leg climbs more than this (mission.split_climbs)
 OFF_SLOT_M = 100.0         # report: time spent farther than this from the slot
 SETTLE_S = 45.0            # after a shell pass, 3.6 time constants of the APF's slot correction
 SPAWN_SPACING_M = 150.0
@@ -84,7 +88,7 @@ class DemoConfig:
     signing_key: Path | None = None
     max_sim_s: float | None = None       # default: 3x the planned flight time
     draw: bool = True
-    form_up: bool = False                # orbit before the first threat until the followers hold their slots
+    form_up: bool = True                 # orbit before the first threat until the followers hold their slots
     form_up_timeout_s: float = FORM_UP_TIMEOUT_S   # sim s in the orbit before going on without the missing
     threat_law: str = ApfParams().threat_law       # every follower's APF threat term (apf.THREAT_LAWS)
 
@@ -179,7 +183,8 @@ def _aircraft_files(sc: Scenario, followers: int, folder: Path) -> list[str]:
 
 
 def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offsets: np.ndarray,
-                     dt: float = 0.5, mission_start_s: float | None = None) -> dict:
+                     dt: float = 0.5, mission_start_s: float | None = None,
+                     formed_up_s: float | None = None) -> dict:
     """Report metrics from observed tracks on a common time grid.
 
     Formation error is measured against the APF's own ideal slot (leader position and
@@ -190,8 +195,12 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
     influence shell (``DELTA_R_M`` of a bare threat surface): the formation's defended part.
     From then to the end a follower's ``formation_rms_m``, ``formation_max_m`` and
     ``time_off_slot_s`` (more than ``OFF_SLOT_M`` from its slot) are measured, whether it had
-    joined by then or not (``joined_before_shell``); with no shell entry, from its join.
-    ``formation_rms_after_join_m`` keeps the whole flight after the join.
+    joined by then or not (``joined_before_shell``); with no shell entry, from its join or the
+    form-up's release (``formed_up_s``), whichever is later. ``formation_rms_settled_m`` is the
+    RMS over that window where the follower has been out of every shell for SETTLE_S (the
+    form-up orbit, where the slots lag by design, is not the formation's flight);
+    ``formation_rms_after_join_m`` and ``formation_rms_settled_after_join_m`` keep the whole
+    flight after the join.
     """
     from .popups import active_clearance
 
@@ -257,13 +266,16 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
         if len(join):
             after[join[0]:] = True
         # the defended part: from the leader's first shell entry (or, with none, the join) on
-        start = first_shell if first_shell is not None else (grid[join[0]] if len(join) else None)
+        start = first_shell if first_shell is not None else (
+            max(grid[join[0]], formed_up_s or -math.inf) if len(join) else None)
         window = grid >= start if start is not None else np.zeros(len(grid), bool)
+        calm = window & settled
         rec = {
             "sysid": i + 2,
-            "formation_rms_settled_m": (float(np.sqrt(np.mean(err[after & settled] ** 2)))
-                                        if np.any(after & settled) else None),
-            "formation_max_settled_m": float(err[after & settled].max()) if np.any(after & settled) else None,
+            "formation_rms_settled_m": float(np.sqrt(np.mean(err[calm] ** 2))) if calm.any() else None,
+            "formation_max_settled_m": float(err[calm].max()) if calm.any() else None,
+            "formation_rms_settled_after_join_m": (float(np.sqrt(np.mean(err[after & settled] ** 2)))
+                                                   if np.any(after & settled) else None),
             "settled_fraction": float(np.mean(settled[after])) if np.any(after) else None,
             "offset_m": offsets[i].tolist(),
             "aircraft": sc.aircraft_of(i).as_dict(),
@@ -308,10 +320,11 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
     if cfg.formation_aware and cfg.followers:
         # the leader's path keeps every slot flyable: curvature, climb and speed of the
         # formation (scenario.formation_envelope), not only of the leader's airframe
-        psc = planning_scenario(sc, cfg.followers)
+        psc = planning_scenario(sc, cfg.followers, grow_by_slots=True)
         env = psc.aircraft
         _say(f"plan: formation envelope: min turn radius {1.0 / env.kappa_max:.0f} m "
-             f"(leader alone {1.0 / sc.aircraft.kappa_max:.0f} m), climb {env.max_climb_mps:g} m/s", stream)
+             f"(leader alone {1.0 / sc.aircraft.kappa_max:.0f} m), climb {env.max_climb_mps:g} m/s, "
+             f"buffer {sc.planning_buffer:g} + {psc.formation_extent:.0f} m of slots", stream)
     if cfg.realtime:     # wall budget, as before (the paced mode is for watching, not repeating)
         plan = plan_path(psc, cfg.planner, seed=cfg.seed, budget_s=cfg.budget_s,
                          formation_aware=cfg.formation_aware)
@@ -328,21 +341,25 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
         from .formation import form_up_orbit
         slots = formation_slots(sc.offsets, cfg.followers)
         env = psc.aircraft
+        wp0 = plan.waypoints[0]
         fu, why = form_up_orbit(sc.world, plan.waypoints, FORM_UP_RADIUS_FACTOR / env.kappa_max,
-                                float(np.linalg.norm(slots, axis=1).max()), DELTA_R_M, env.climb_gradient)
-        _say(f"plan: {fu.note}" if fu is not None else f"plan: no form-up: {why}", stream)
+                                float(np.linalg.norm(slots, axis=1).max()), DELTA_R_M, env.climb_gradient,
+                                launch=np.array([wp0[0], wp0[1], min(LEADER_TAKEOFF_M, wp0[2])]))
+        _say(f"plan: {fu.note}" if fu is not None else
+             f"plan: no form-up: {why}; the followers join on the way", stream)
     mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True,
-                                   n_followers=cfg.followers,
-                                   form_up=None if fu is None else (fu.centre, fu.radius_m, fu.rejoin))
+                                   n_followers=cfg.followers, form_up=fu,
+                                   climb_step_m=CLIMB_STEP_M if cfg.followers else 0.0)
     write_plan(mission, out / "mission.plan", firmware=cfg.flavour)
     expected_flight_s = (m["length_smooth_m"] + np.linalg.norm(sc.start[:2])) / speed.speed_mps \
         + sc.start[2] / sc.aircraft.max_climb_mps
     if fu is not None:
-        expected_flight_s += cfg.form_up_timeout_s + 4.0 * math.pi * fu.radius_m / speed.speed_mps
+        expected_flight_s += (cfg.form_up_timeout_s + 4.0 * math.pi * fu.radius_m + max(fu.detour_m, 0.0)) \
+            / speed.speed_mps
     return plan, mission, cfg.max_sim_s or 3.0 * expected_flight_s, fu
 
 
-def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft: list[str]) -> list[str]:
+def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft: list[str], fu=None) -> list[str]:
     """``sitl-sim`` for 1 + N aircraft on the runway heading of the first leg; in lock-step the
     observer (on the leader's link, every OBSERVER_PERIOD_S) and every follower gate the clock."""
     from .world import nearest_threat_is_left
@@ -350,6 +367,8 @@ def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft: list[str])
     n = 1 + cfg.followers
     home = mission.home
     wp0, wp1 = plan.waypoints[0], plan.waypoints[min(1, len(plan.waypoints) - 1)]
+    if fu is not None and len(fu.entry):      # the takeoff points at the form-up's way in
+        wp1 = fu.entry[0]
     runway_deg = math.degrees(float(enu_azimuth_to_ned_yaw(math.atan2((wp1 - wp0)[1], (wp1 - wp0)[0])))) % 360.0
     # followers line up beside the leader on the side away from the nearest threat
     spacing = SPAWN_SPACING_M if nearest_threat_is_left(sc.world, wp0, wp1) else -SPAWN_SPACING_M
@@ -371,6 +390,21 @@ def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft: list[str])
     return argv
 
 
+def _join_alt(cfg: DemoConfig, sc: Scenario, offset: np.ndarray) -> float:
+    """The leader's height above home at which a follower starts to chase its slot.
+
+    Without a form-up: once the leader has climbed out of its start circle (no slot can be held
+    beside a fixed wing circling at its loiter radius). With one (the climb goes on along the way
+    in and in the orbit, both flyable by the slots): as soon as the slot is JOIN_ABOVE_TAKEOFF_M
+    above the follower's own takeoff height, so that it climbs with the leader instead of after
+    it -- a follower climbing at its limit flies near its minimum speed (energy), so a late
+    climb is what made the joins late. The followers start before the plan, so this holds
+    also where no orbit is found (the leader then climbs in its start circle with them)."""
+    if not cfg.form_up:
+        return max(FOLLOWER_TAKEOFF_M, sc.start[2] - 50.0)
+    return FOLLOWER_TAKEOFF_M + JOIN_ABOVE_TAKEOFF_M + max(0.0, -float(offset[2]))
+
+
 def _follower_argv(cfg: DemoConfig, sc: Scenario, i: int, urls: list[str], offsets: np.ndarray,
                    log: Path) -> list[str]:
     """One ``follow`` process (started without the other sub-commands' imports)."""
@@ -380,9 +414,7 @@ def _follower_argv(cfg: DemoConfig, sc: Scenario, i: int, urls: list[str], offse
             "--offset=" + ",".join(f"{x:g}" for x in offsets[i]),
             "--profile", cfg.flavour, "--rate", f"{cfg.rate_hz:g}", "--threat-law", cfg.threat_law,
             "--launch", "--takeoff-alt", f"{FOLLOWER_TAKEOFF_M:g}", "--log", str(log),
-            # join once the leader has climbed out of its start circle: no slot can be
-            # held beside a fixed wing circling at its loiter radius
-            "--join-alt", f"{max(FOLLOWER_TAKEOFF_M, sc.start[2] - 50.0):g}",
+            "--join-alt", f"{_join_alt(cfg, sc, offsets[i]):g}",
             # started before the plan and the simulator: they wait for it (a dead run is seen at once)
             "--connect-timeout", f"{LOCKSTEP_TIMEOUT_S:g}"]
     argv += ["--speedup", f"{cfg.speedup:g}"] if cfg.realtime else ["--lockstep"]
@@ -504,6 +536,7 @@ def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs:
     if fu is not None and len(loiters) > 1:        # the first is the form-up, the last the goal's
         obs.form_up.seq = loiters[0]
         obs.form_up.centre, obs.form_up.exit_point = fu.centre, fu.exit_point
+        obs.form_up.radius_m, obs.form_up.speed_mps = fu.radius_m, sc.formation_speed(cfg.followers).speed_mps
     gcs = None
     if sc.popups:
         gcs = connect_pymavlink(urls[0], signing_key=key, source_system=250)
@@ -534,14 +567,24 @@ def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs:
 
 @dataclass
 class _FormUpWait:
-    """The companion side of the form-up: the leader orbits (mission item ``seq``) until every
-    follower has been within FORM_UP_SLOT_M of its slot for FORM_UP_HOLD_S, or the timeout;
-    then, once the leader passes the orbit's exit point (within FORM_UP_EXIT_DEG of it, seen
-    from the centre), MISSION_SET_CURRENT to the next item sends it on along the tangent."""
+    """The companion side of the form-up: the leader orbits (mission item ``seq``) until it is at
+    the orbit's height and every follower has held its orbit station for FORM_UP_HOLD_S, or the
+    timeout; then, once the leader passes the orbit's exit point (within FORM_UP_EXIT_DEG of it,
+    seen from the centre), MISSION_SET_CURRENT to the next item sends it on along the tangent.
+
+    A follower's orbit station is its slot within FORM_UP_SLOT_M plus the steady lag the APF
+    has in a turn at the orbit's rate omega: its slot correction (gain k_p) makes up the slot's
+    speed difference omega |Delta| from the slot error, a lag omega |Delta| / k_p (165 m for
+    a slot 424 m out in a 1.9 km orbit at 60 m/s). On the straight way out that lag decays with
+    1 / k_p (12.5 s), before the shell: the report's join test (FORM_UP_SLOT_M) sees it."""
 
     seq: int | None = None
     centre: np.ndarray | None = None
     exit_point: np.ndarray | None = None
+    radius_m: float = math.inf
+    speed_mps: float = 0.0
+    k_p: float = ApfParams().k_p
+    station_m: list[float] = field(default_factory=list)
     ready_s: float | None = None
     arrived_s: float | None = None
     released_s: float | None = None
@@ -568,12 +611,16 @@ class _FormUpWait:
         here = obs.tracks[0].last()
         if here is None:
             return
+        if not self.station_m:
+            omega = self.speed_mps / self.radius_m
+            self.station_m = [FORM_UP_SLOT_M + omega * float(np.linalg.norm(o[:2])) / self.k_p for o in offsets]
         az, pitch = heading_and_pitch(np.atleast_2d(here[1]))
         ideal = ideal_positions(here[0], float(az[0]), float(pitch[0]), offsets)
+        at_height = self.centre is None or abs(float(here[0][2]) - float(self.centre[2])) <= FORM_UP_ALT_M
         in_slot = []
         for i, tr in enumerate(obs.tracks[1:]):
             f = tr.last()
-            ok = f is not None and float(np.linalg.norm(f[0] - ideal[i])) <= FORM_UP_SLOT_M
+            ok = at_height and f is not None and float(np.linalg.norm(f[0] - ideal[i])) <= self.station_m[i]
             if ok:
                 self._ok_since.setdefault(i, now)
             else:
@@ -606,7 +653,8 @@ class _FormUpWait:
         return {"mission_seq": self.seq, "arrived_s": self.arrived_s, "released_s": self.released_s,
                 "waited_s": (self.released_s - self.arrived_s) if self.released_s is not None
                 and self.arrived_s is not None else None,
-                "ready_s": self.ready_s, "reason": self.reason, "missing_followers": self.missing}
+                "ready_s": self.ready_s, "reason": self.reason, "missing_followers": self.missing,
+                "station_m": self.station_m}
 
 
 def _watch(obs: _Observer, kids: Children, sc: Scenario, offsets: np.ndarray, max_sim_s: float,
@@ -684,7 +732,7 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
         wall_plan = time.monotonic()
         plan, mission, max_sim_s, fu = _plan(cfg, sc, out, stream)
         wall_plan = time.monotonic() - wall_plan
-        sim = kids.start("sitl-sim", _sim_argv(cfg, sc, plan, mission, aircraft), log=plog)
+        sim = kids.start("sitl-sim", _sim_argv(cfg, sc, plan, mission, aircraft, fu), log=plog)
         sim.wait_for_line("ready", timeout_s=120.0)     # a loaded machine imports slowly
         _say(f"sitl-sim: {n} aircraft on UDP {cfg.base_port}..{cfg.base_port + 10 * (n - 1)}", stream)
         obs = _Observer(urls, key, wait_speedup, sc.world.frame, lockstep=not cfg.realtime)
@@ -715,11 +763,12 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     cpu["children_total"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime \
         + resource.getrusage(resource.RUSAGE_CHILDREN).ru_stime - children0
     summary = summarise_tracks(sc, obs.tracks[0], obs.tracks[1:], offsets,
-                               mission_start_s=leader.mission_start_s)
+                               mission_start_s=leader.mission_start_s, formed_up_s=obs.form_up.released_s)
     report = _report(cfg, sc, plan, obs.end_s is not None and not leader.holding, t1 - t0, summary)
     report.update(_popup_part(sc, leader, obs))
     report["form_up"] = None if fu is None else {
-        "centre_m": [float(x) for x in fu.centre], "radius_m": fu.radius_m, "rejoin_waypoint": fu.rejoin,
+        "centre_m": [float(x) for x in fu.centre], "radius_m": fu.radius_m, "clockwise": fu.clockwise,
+        "rejoin_waypoint": fu.rejoin, "detour_m": fu.detour_m,
         **(obs.form_up.report() or {})}
     report["wall_time_s"] = wall
     report["timing"] = {"wall_time_s": wall, "sim_per_wall": (t1 - t0) / wall if wall > 0 else None,

@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 import os
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Callable, Sequence
 
 import numpy as np
@@ -45,7 +45,7 @@ from .world import AAA, Radar, World
 
 __all__ = ["LeaderPath", "LeaderTrajectory", "RunResult", "StudyConfig", "formation_slots",
            "leader_trajectory", "fly_formation", "run_one", "run_study", "summarise",
-           "random_layout", "table3", "table4", "METRIC_KEYS", "FormUp", "form_up_orbit",
+           "random_layout", "table3", "table4", "METRIC_KEYS", "FormUp", "form_up_orbit", "circle_tangent", "arc_points",
            "planning_scenario"]
 
 #: The JSON contract's per-mode metrics.
@@ -134,94 +134,169 @@ def formation_slots(offsets: np.ndarray, n: int, min_spacing_m: float = 120.0) -
 # ---------------------------------------------------------------------------- form-up
 @dataclass(frozen=True)
 class FormUp:
-    """Where the formation forms up before the defended area: the leader orbits ``centre``
-    (clockwise, ``radius_m``) until its followers hold their slots, then leaves it on the
-    tangent at ``exit_point`` straight for planned waypoint ``rejoin`` (no turn but the orbit's)."""
+    """Where the formation forms up before the defended area, as flown by the leader:
+
+    launch -> ``entry`` (straight, to the orbit's tangent point) -> orbit about ``centre``
+    (``radius_m``, ``clockwise`` or not) until the followers hold their slots -> leave it at
+    ``exit_point`` on the tangent -> ``exit_route`` (the straight's end, then an arc of
+    ``radius_m`` tangent to the path) -> planned waypoint ``rejoin`` heading along the path.
+    Every turn of the route is the orbit's or an arc of the same radius: no corner the
+    formation cannot follow."""
 
     centre: np.ndarray        # (3,) ENU, at the altitude the orbit is flown
     radius_m: float
     rejoin: int               # index into the planned waypoints
     note: str
-    exit_point: np.ndarray | None = None   # (3,) ENU: where the clockwise orbit's tangent meets rejoin
+    exit_point: np.ndarray | None = None   # (3,) ENU: where the orbit's tangent leaves for the rejoin arc
+    clockwise: bool = True
+    entry: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))       # (K, 3) waypoints before the orbit
+    exit_route: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (M, 3) after it, before ``rejoin``
+    detour_m: float = 0.0     # route length (orbit laps apart) minus the planned path's up to ``rejoin``
+
+
+def _perp(t: np.ndarray) -> np.ndarray:
+    """Left normals of unit vectors ``(..., 2)``."""
+    return np.stack([-t[..., 1], t[..., 0]], axis=-1)
+
+
+def circle_tangent(c_a: np.ndarray, rho_a: float | np.ndarray, c_b: np.ndarray, rho_b: float | np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The common tangent flown from circle a to circle b (pure geometry, batched over rows).
+
+    ``c_*`` ``(N, 2)`` centres; ``rho_*`` signed radii: positive = turning left
+    (counter-clockwise), negative = right, 0 = a point. A point on a circle flown with unit
+    velocity t is c - rho * perp(t) (the centre lies on the turn's side). Returns (t, p_a, p_b,
+    L): the straight's direction, where it leaves a and meets b, and its length; rows with no
+    such tangent (one circle inside the other's reach) have L = NaN.
+    """
+    c_a, c_b = np.atleast_2d(c_a)[:, :2], np.atleast_2d(c_b)[:, :2]
+    d = c_b - c_a
+    k = np.broadcast_to(np.asarray(rho_b, float) - np.asarray(rho_a, float), (len(d),))
+    dd = np.einsum("ij,ij->i", d, d)
+    with np.errstate(invalid="ignore"):
+        L = np.sqrt(dd - k * k)                       # D = L t + k perp(t), |D|^2 = L^2 + k^2
+    phi = np.arctan2(d[:, 1], d[:, 0]) - np.arctan2(k, L)
+    t = np.column_stack([np.cos(phi), np.sin(phi)])
+    ra = np.broadcast_to(np.asarray(rho_a, float), (len(d),))[:, None]
+    rb = np.broadcast_to(np.asarray(rho_b, float), (len(d),))[:, None]
+    return t, c_a - ra * _perp(t), c_b - rb * _perp(t), L
+
+
+def arc_points(centre: np.ndarray, rho: float, a: np.ndarray, b: np.ndarray, step_deg: float = 10.0
+               ) -> np.ndarray:
+    """Points ``(K, 2)`` along the circle about ``centre`` flown with signed radius ``rho``
+    (positive = counter-clockwise) from ``a`` to ``b`` (both on it), ``b`` included, ``a`` not;
+    at most ``step_deg`` apart (an L1 follower flies the chords: sagitta r (1 - cos(step/2)))."""
+    r = abs(rho)
+    s = 1.0 if rho > 0 else -1.0
+    a0 = math.atan2(a[1] - centre[1], a[0] - centre[0])
+    b0 = math.atan2(b[1] - centre[1], b[0] - centre[0])
+    sweep = (s * (b0 - a0)) % (2.0 * math.pi)
+    n = max(1, int(math.ceil(math.degrees(sweep) / step_deg)))
+    ang = a0 + s * sweep * np.arange(1, n + 1) / n
+    return np.column_stack([centre[0] + r * np.cos(ang), centre[1] + r * np.sin(ang)])
 
 
 def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m: float,
-                  shell_m: float, max_gradient: float, spacing_m: float = 250.0
-                  ) -> tuple[FormUp | None, str]:
-    """Choose a form-up orbit before the first threat (pure geometry; ``world`` buffered).
+                  shell_m: float, max_gradient: float, spacing_m: float = 250.0,
+                  launch: np.ndarray | None = None) -> tuple[FormUp | None, str]:
+    """Choose a form-up orbit and the route to and from it (pure geometry; ``world`` buffered).
 
-    Candidates are centres on a ``spacing_m`` grid at the first waypoint's altitude whose whole
-    orbit, with every slot (``extent_m``) around it, stays ``shell_m`` (the APF's influence
-    range) from every bare threat surface and inside the box. The leader flies from the first
-    waypoint to the centre and from the centre to a planned waypoint ``rejoin`` that comes before
-    the path's first leg within ``shell_m + extent_m`` of a surface; both legs must stay as far
-    out (else, second choice, the planning buffer plus ``extent_m``) and climb within
-    ``max_gradient``. The cheapest detour wins: ``|wp0 c| + |c wp_j| - s_j`` (``s_j`` the path
-    length to waypoint j). Returns (None, why) when no candidate exists.
+    Candidates are centres on a ``spacing_m`` grid at the first waypoint's altitude whose orbit,
+    with every slot (``extent_m``) around it, stays ``keep = max(shell_m, buffer + extent_m)``
+    from every bare threat surface (the leader outside the APF's influence shell, every slot
+    outside the planning buffer) and inside the box, flown either way round. The leader comes
+    from ``launch`` (default: the first waypoint at 100 m, where the takeoff ends) straight to
+    the orbit's tangent point, and leaves it on a tangent to an arc of the same radius that
+    meets planned waypoint j heading along the path, for a j before the path's first leg within
+    ``keep`` of a surface. Both ways stay ``shell_m`` out (the leader must not enter the shell
+    before its followers have formed up; second choice for the way out: ``buffer + extent_m``),
+    and the way out climbs within ``max_gradient``. The shortest detour wins. Returns
+    (None, why) when no candidate exists.
     """
     wp = np.asarray(waypoints, float).reshape(-1, 3)
     bare = world.inflated(0.0)
-    need = radius_m + extent_m + shell_m
+    keep = max(shell_m, world.buffer + extent_m)
+    need = radius_m + keep
     seg = bare.segment_clearance(wp[:-1], wp[1:]) if len(wp) > 1 else np.zeros(0)
-    defended = np.flatnonzero(seg <= shell_m + extent_m)
-    last = int(defended[0]) if len(defended) else len(wp) - 1       # rejoin at or before it
+    defended = np.flatnonzero(seg <= keep)
+    last = int(defended[0]) if len(defended) else len(wp) - 2       # rejoin at or before it
+    last = max(0, min(last, len(wp) - 2))
     s_path = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(wp, axis=0), axis=1))])
     margin = radius_m + extent_m
     size = np.asarray(world.size, float)
     xs = np.arange(margin, size[0] - margin + 1e-9, spacing_m)
     ys = np.arange(margin, size[1] - margin + 1e-9, spacing_m)
-    if not len(xs) or not len(ys):
+    if not len(xs) or not len(ys) or len(wp) < 2:
         return None, f"no orbit of radius {radius_m:.0f} m (+ {extent_m:.0f} m of slots) fits in the box"
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
-    grid = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, wp[0, 2])])
+    z0 = wp[0, 2]
+    grid = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, z0)])
     grid = grid[bare.clearance(grid) >= need]
     if not len(grid):
-        return None, (f"no orbit of radius {radius_m:.0f} m with its slots stays {shell_m:.0f} m "
+        return None, (f"no orbit of radius {radius_m:.0f} m with its slots stays {keep:.0f} m "
                       f"from every threat surface")
-    def exits(c: np.ndarray, q: np.ndarray) -> np.ndarray:
-        """Points ``(N, 3)`` where a clockwise orbit about centres ``c`` heads straight for ``q``."""
-        d = q[None, :2] - c[:, :2]
-        L = np.maximum(np.linalg.norm(d, axis=1), radius_m * (1 + 1e-9))
-        base = np.arctan2(d[:, 1], d[:, 0])
-        a = np.arccos(radius_m / L)
-        out = c.copy()
-        for sign in (1.0, -1.0):                 # the tangent whose clockwise velocity points at q
-            ang = base + sign * a
-            u = np.column_stack([np.cos(ang), np.sin(ang)])
-            vel = np.column_stack([u[:, 1], -u[:, 0]])
-            pt = c[:, :2] + radius_m * u
-            good = np.einsum("ij,ij->i", vel, q[None, :2] - pt) > 0
-            out[good, :2] = pt[good]
-        return out
-
-    for leg_keep, label in ((shell_m + extent_m, "outside every influence shell"),
-                            (world.buffer + extent_m, "within the planning buffer only")):
-        legs = bare.inflated(leg_keep)
-        ok = legs.segment_clear(np.broadcast_to(wp[0], grid.shape), grid)
-        cand = grid[ok]
-        if not len(cand):
-            continue
-        best = None
-        for j in range(0, last + 1):
-            far = np.hypot(*(wp[j, :2] - cand[:, :2]).T) > 1.5 * radius_m    # a tangent leg exists
-            ex = exits(cand, wp[j])
-            d_h = np.hypot(*(wp[j, :2] - ex[:, :2]).T)
-            fine = far & (np.abs(wp[j, 2] - ex[:, 2]) <= max_gradient * d_h + 1.0)
-            fine &= legs.segment_clear(ex, np.broadcast_to(wp[j], cand.shape))
-            if not fine.any():
+    src = np.array([wp[0, 0], wp[0, 1], min(100.0, z0)]) if launch is None else np.asarray(launch, float)
+    n = len(grid)
+    shell_w = bare.inflated(shell_m)
+    best = None
+    for label, out_keep in (("outside every influence shell", shell_m),
+                            ("within the planning buffer and slots", world.buffer + extent_m)):
+        out_w = bare.inflated(out_keep)
+        for cw in (True, False):
+            rho1 = -radius_m if cw else radius_m
+            # in: from the launch point (a circle of radius 0) to the orbit
+            t_in, _, p_in, L_in = circle_tangent(np.broadcast_to(src[:2], (n, 2)), 0.0, grid[:, :2], rho1)
+            ok_in = np.isfinite(L_in)
+            entry = np.column_stack([np.where(ok_in[:, None], p_in, src[:2]), np.full(n, z0)])
+            ok_in &= shell_w.segment_clear(np.broadcast_to(src, (n, 3)), entry)
+            if not ok_in.any():
                 continue
-            cost = np.linalg.norm(cand - wp[0], axis=1) + np.linalg.norm(cand - wp[j], axis=1) - s_path[j]
-            cost = np.where(fine, cost, np.inf)
-            k = int(cost.argmin())
-            if best is None or cost[k] < best[0]:
-                best = (float(cost[k]), cand[k].copy(), j, ex[k].copy())
+            for j in range(0, last + 1):
+                u = wp[j + 1, :2] - wp[j, :2]
+                if np.linalg.norm(u) < 1e-6:
+                    continue
+                u = u / np.linalg.norm(u)
+                for rho2 in (radius_m, -radius_m):
+                    c2 = wp[j, :2] + rho2 * _perp(u)      # wp_j = c2 - rho2 perp(u)
+                    t_o, p_ex, p_arc, L_o = circle_tangent(grid[:, :2], rho1, np.broadcast_to(c2, (n, 2)), rho2)
+                    L_o = np.where(np.isfinite(L_o), L_o, -1.0)
+                    # arc from p_arc to wp_j, swept in rho2's direction
+                    s2 = 1.0 if rho2 > 0 else -1.0
+                    a0 = np.arctan2(p_arc[:, 1] - c2[1], p_arc[:, 0] - c2[0])
+                    bj = math.atan2(wp[j, 1] - c2[1], wp[j, 0] - c2[0])
+                    sweep = (s2 * (bj - a0)) % (2.0 * math.pi)
+                    horiz = L_o + radius_m * sweep
+                    ok = ok_in & np.isfinite(L_o) & (L_o > 0.75 * radius_m)   # a straight to settle on
+                    ok &= np.abs(wp[j, 2] - z0) <= max_gradient * horiz + 1.0
+                    if not ok.any():
+                        continue
+                    cost = L_in + horiz - s_path[j]
+                    cost = np.where(ok, cost, np.inf)
+                    for k in np.argsort(cost)[:8]:          # the cheapest that is also clear
+                        if not np.isfinite(cost[k]) or (best is not None and cost[k] >= best[0]):
+                            break
+                        z_ex = z0
+                        arc = arc_points(c2, rho2, p_arc[k], wp[j, :2])
+                        route_xy = np.vstack([p_arc[k][None], arc[:-1]]) if len(arc) > 1 else p_arc[k][None]
+                        # altitude: linear in horizontal distance from the exit to wp_j
+                        pts_xy = np.vstack([p_ex[k][None], route_xy, wp[j, :2][None]])
+                        dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts_xy, axis=0), axis=1))])
+                        zz = z_ex + (wp[j, 2] - z_ex) * dist / max(dist[-1], 1e-9)
+                        pts = np.column_stack([pts_xy, zz])
+                        if not out_w.segment_clear(pts[:-1], pts[1:]).all():
+                            continue
+                        best = (float(cost[k]), grid[k].copy(), j, pts[0].copy(), cw, entry[k].copy(),
+                                pts[1:-1].copy(), label)
+                        break
         if best is not None:
-            detour, centre, j, exit_point = best
+            detour, centre, j, exit_point, cw, entry_pt, route, label = best
             return FormUp(centre, float(radius_m), j,
-                          f"form-up orbit r={radius_m:.0f} m at ({centre[0]:.0f}, {centre[1]:.0f}, "
-                          f"{centre[2]:.0f}) m, legs {label}, rejoin at waypoint {j}, detour "
-                          f"{detour + s_path[j]:.0f} m to reach waypoint {j}", exit_point), ""
-    return None, "no leg to a form-up orbit and back onto the path keeps clear of the threats"
+                          f"form-up orbit r={radius_m:.0f} m {'clockwise' if cw else 'counter-clockwise'} at "
+                          f"({centre[0]:.0f}, {centre[1]:.0f}, {centre[2]:.0f}) m, ways in and out {label}, "
+                          f"rejoin at waypoint {j} on an arc of the same radius, detour {detour:.0f} m",
+                          exit_point, cw, entry_pt[None], route, detour), ""
+    return None, "no way to a form-up orbit and back onto the path keeps clear of the threats"
 
 
 # ---------------------------------------------------------------------------- leader
@@ -401,19 +476,24 @@ def plan_leader(sc: Scenario, planner: str, seed: int) -> LeaderPath:
     return LeaderPath(pts, float(length), None if first is None else float(first), planner, seed)
 
 
-def planning_scenario(sc: Scenario, n_followers: int, slots: np.ndarray | None = None) -> Scenario:
+def planning_scenario(sc: Scenario, n_followers: int, slots: np.ndarray | None = None,
+                      grow_by_slots: bool = False) -> Scenario:
     """The scenario a formation-aware leader path is planned in (the demo's and the study's
     ``--formation-aware``): the formation's envelope (``scenario.formation_envelope``: speed,
     turn radius that every slot ``slots`` can follow, climb); the buffer then grows by the
     scenario's own offsets (``Scenario.formation_extent``). Growing it by every flown slot (the
     study's extra echelon slots too) measured worse: the larger buffer leaves corners the
-    smoother cannot fillet (docs/formation.md)."""
+    smoother cannot fillet (docs/formation.md) with the paper's planner; ``grow_by_slots`` does
+    it (the demo's choice: its hybrid planner fillets them, and a slot the buffer does not cover
+    comes within the safety filter's keep distance of a threat and leaves its slot there)."""
     from .scenario import formation_envelope
 
     if n_followers < 1:
         return sc
     slots = formation_slots(sc.offsets, n_followers) if slots is None else np.asarray(slots, float)
-    return replace(sc, aircraft=formation_envelope(sc, n_followers, slots))
+    env = formation_envelope(sc, n_followers, slots)
+    # the planners grow the buffer by Scenario.formation_extent, the largest of these offsets
+    return replace(sc, aircraft=env, offsets=slots) if grow_by_slots else replace(sc, aircraft=env)
 
 
 def run_one(scenario: Scenario | str, planner: str, seed: int, params: ApfParams = ApfParams(),

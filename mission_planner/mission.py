@@ -21,10 +21,13 @@ Plan -> mission (``mission_from_waypoints``)::
     NAV_TAKEOFF        at the first waypoint, its altitude; param1 = climb pitch, param4 = the
                        first leg's heading, so the climb-out points along the first leg
     DO_CHANGE_SPEED    airspeed = cruise (optional)
-    [form-up]          NAV_LOITER_UNLIM at the form-up centre (param3 = orbit radius, clockwise);
-                       the companion side ends the orbit with MISSION_SET_CURRENT to the next
-                       item once the followers hold their slots, where the orbit's tangent
-                       points at it (docs/formation.md, "Form-up")
+    [form-up]          instead of the climb-out circle: NAV_WAYPOINT at the orbit's tangent
+                       point, NAV_LOITER_UNLIM at the form-up centre (param3 = orbit radius,
+                       positive = clockwise); the companion side ends the orbit with
+                       MISSION_SET_CURRENT to the next item once the followers hold their
+                       slots, where the orbit's tangent leaves for it; then NAV_WAYPOINTs on
+                       the way out (a straight and an arc of the orbit's radius onto the path)
+                       (docs/formation.md, "Form-up")
     NAV_WAYPOINT ...   every planned waypoint (with a form-up: from its rejoin waypoint),
                        MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, relative alt = geodetic alt - home alt
     end                NAV_LOITER_UNLIM at the goal | NAV_RETURN_TO_LAUNCH | NAV_LAND at the goal
@@ -46,11 +49,12 @@ from .world import nearest_threat_is_left
 
 if TYPE_CHECKING:  # only for annotations: the model does not need the threat world
     from .autopilots import Autopilot
+    from .formation import FormUp
     from .scenario import Scenario
     from .world import World
 
 __all__ = [
-    "MissionItem", "Mission", "FenceCircle", "mission_from_waypoints",
+    "MissionItem", "Mission", "FenceCircle", "mission_from_waypoints", "split_climbs",
     "mission_for_scenario", "command_name", "frame_name", "is_known_command", "is_known_frame",
     "has_position",
     "MAV_CMD_NAV_WAYPOINT", "MAV_CMD_NAV_LOITER_UNLIM", "MAV_CMD_NAV_RETURN_TO_LAUNCH",
@@ -244,7 +248,8 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
                            acceptance_radius_m: float = 0.0,
                            climb_out: Literal["direct", "loiter"] = "direct",
                            takeoff_alt_m: float = 100.0,
-                           form_up: "tuple[np.ndarray, float, int] | None" = None) -> Mission:
+                           form_up: "FormUp | None" = None,
+                           climb_step_m: float = 0.0) -> Mission:
     """Turn a planned path (``(W, 3)`` ENU metres) into a ``Mission``.
 
     ``frame`` is the ``LocalFrame`` of the ENU coordinates, or a ``World`` (its frame, and its
@@ -258,9 +263,15 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
     path -- a fixed wing cannot climb hundreds of metres on the spot, and a straight climb-out
     would overfly the start and have to turn back through whatever lies beyond it.
 
-    ``form_up`` (centre ENU, radius m, rejoin waypoint index): after the climb-out an orbit the
-    leader keeps until told to go on (``MISSION_SET_CURRENT``), then the planned path from
-    waypoint ``rejoin``.
+    ``form_up`` (``formation.FormUp``: its ``entry`` points, orbit ``centre``, ``radius_m`` and
+    direction, ``exit_route`` points, ``rejoin`` waypoint index): after the takeoff the way to an
+    orbit the leader keeps until told to go on (``MISSION_SET_CURRENT``), the way out, then the
+    planned path from waypoint ``rejoin``. It replaces the climb-out circle (the climb goes on
+    along the way in and in the orbit) and points the takeoff at the first entry point.
+
+    ``climb_step_m`` > 0 (``split_climbs``): legs after the climb-out that climb or sink more
+    than this get waypoints in between, so an autopilot that climbs at its own limit to the
+    next waypoint's height (PX4's, the bundled SITL's) keeps the planned gradient.
     """
     wp = np.asarray(waypoints_enu, dtype=float)
     if wp.ndim != 2 or wp.shape[1] != 3 or len(wp) < 1:
@@ -289,10 +300,18 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
 
     rel = MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
     items: list[MissionItem] = []
+    if form_up is not None:
+        rejoin = int(form_up.rejoin)
+        if not 0 <= rejoin < len(wp) or not form_up.radius_m > 0:
+            raise ValueError(f"form_up: rejoin {rejoin} outside 0..{len(wp) - 1} or radius "
+                             f"{form_up.radius_m} <= 0")
+        entry = np.asarray(form_up.entry, float).reshape(-1, 3)
+        exit_route = np.asarray(form_up.exit_route, float).reshape(-1, 3)
     if takeoff:
         yaw_deg = 0.0
-        if len(wp) > 1:
-            d = wp[1] - wp[0]
+        toward = entry[0] if form_up is not None and len(entry) else (wp[1] if len(wp) > 1 else wp[0])
+        if len(wp) > 1 or form_up is not None:
+            d = toward - wp[0]
             if math.hypot(d[0], d[1]) > 0:
                 azimuth = math.atan2(d[1], d[0])
                 yaw_deg = math.degrees(float(enu_azimuth_to_ned_yaw(azimuth))) % 360.0
@@ -306,7 +325,7 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
         items.append(MissionItem(0, MAV_FRAME_MISSION, MAV_CMD_DO_CHANGE_SPEED, param1=0.0,
                                  param2=float(cruise_mps), param3=-1.0))
     start = 0
-    if climb_out == "loiter" and takeoff:
+    if climb_out == "loiter" and takeoff and form_up is None:
         # param1 1: leave only when heading toward the next waypoint; param2 radius (0 = default)
         radius = loiter_radius_m if loiter_radius_m > 0 else 0.0
         if fence and len(wp) > 1 and radius > 0 and not nearest_threat_is_left(frame, wp[0], wp[1]):
@@ -314,16 +333,25 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
         items.append(MissionItem(0, rel, MAV_CMD_NAV_LOITER_TO_ALT, param1=1.0,
                                  param2=radius, **pos(0)))
         start = 1 if len(wp) > 1 else 0
+    def at(p: np.ndarray) -> dict:
+        g = np.atleast_2d(local.to_geodetic(np.asarray(p, float).reshape(1, 3)))[0]
+        return dict(x=_deg_to_e7(g[0]), y=_deg_to_e7(g[1]), z=g[2] - home.alt)
+
+    flown = wp[start:]
+    prev = wp[start - 1] if start > 0 else None
     if form_up is not None:
-        centre, radius, rejoin = form_up
-        if not 0 <= rejoin < len(wp) or not radius > 0:
-            raise ValueError(f"form_up: rejoin {rejoin} outside 0..{len(wp) - 1} or radius {radius} <= 0")
-        c = np.atleast_2d(local.to_geodetic(np.asarray(centre, float).reshape(1, 3)))[0]
-        here = dict(x=_deg_to_e7(c[0]), y=_deg_to_e7(c[1]), z=c[2] - home.alt)
-        items.append(MissionItem(0, rel, MAV_CMD_NAV_LOITER_UNLIM, param3=float(round(radius)), **here))
-        start = rejoin
-    for i in range(start, len(wp)):
-        items.append(MissionItem(0, rel, MAV_CMD_NAV_WAYPOINT, param2=acceptance_radius_m, **pos(i)))
+        for p in entry:
+            items.append(MissionItem(0, rel, MAV_CMD_NAV_WAYPOINT, param2=acceptance_radius_m, **at(p)))
+        # param3: radius, its sign the direction (positive = clockwise), as both families store it
+        signed = float(round(form_up.radius_m)) * (1.0 if getattr(form_up, "clockwise", True) else -1.0)
+        items.append(MissionItem(0, rel, MAV_CMD_NAV_LOITER_UNLIM, param3=signed, **at(form_up.centre)))
+        flown = np.vstack([exit_route, wp[rejoin:]])
+        exit_point = getattr(form_up, "exit_point", None)
+        prev = None if exit_point is None else np.asarray(exit_point, float)
+    if climb_step_m > 0 and prev is not None:
+        flown = split_climbs(np.vstack([prev, flown]), climb_step_m)[1:]
+    for p in flown:
+        items.append(MissionItem(0, rel, MAV_CMD_NAV_WAYPOINT, param2=acceptance_radius_m, **at(p)))
     last = len(wp) - 1
     if end == "loiter":
         items.append(MissionItem(0, rel, MAV_CMD_NAV_LOITER_UNLIM, param3=loiter_radius_m,
@@ -337,11 +365,29 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
     return Mission(tuple(items), home=home, cruise_mps=cruise_mps, fence=fence)
 
 
+def split_climbs(points: np.ndarray, step_m: float) -> np.ndarray:
+    """``points`` ``(W, 3)`` with every leg that climbs or sinks more than ``step_m`` cut into
+    equal pieces that do not (pure geometry; the ground track is unchanged).
+
+    Why: an autopilot that flies to each waypoint's height at its own climb limit (PX4's TECS,
+    the bundled SITL) climbs a long leg at the start and levels off, steeper than planned; a
+    follower with a smaller climb limit (the formation envelope's) falls behind its slot."""
+    pts = np.asarray(points, float).reshape(-1, 3)
+    if len(pts) < 2 or not step_m > 0:
+        return pts.copy()
+    out = [pts[:1]]
+    for a, b in zip(pts[:-1], pts[1:]):
+        n = max(1, int(math.ceil(abs(b[2] - a[2]) / step_m - 1e-9)))
+        f = np.arange(1, n + 1)[:, None] / n
+        out.append(a + f * (b - a))
+    return np.vstack(out)
+
+
 def mission_for_scenario(waypoints_enu: np.ndarray, scenario: "Scenario", *,
                          end: Literal["loiter", "rtl", "land"] = "loiter",
                          change_speed: bool = True, takeoff: bool = True,
                          launch_below_start: bool = False, n_followers: int | None = None,
-                         form_up: "tuple[np.ndarray, float, int] | None" = None) -> Mission:
+                         form_up: "FormUp | None" = None, climb_step_m: float = 0.0) -> Mission:
     """``mission_from_waypoints`` with the scenario's world, its formation speed (the leader's
     cruise, or a speed every follower can hold: ``Scenario.formation_speed``), climb angle and
     a loiter radius the aircraft can fly (1.2 x its minimum turn radius at cruise).
@@ -362,4 +408,5 @@ def mission_for_scenario(waypoints_enu: np.ndarray, scenario: "Scenario", *,
         change_speed=change_speed, home=home,
         takeoff_pitch_deg=round(math.degrees(math.atan(a.climb_gradient)), 1),
         loiter_radius_m=float(math.ceil(1.2 / a.kappa_max)),
-        climb_out="loiter" if launch_below_start else "direct", form_up=form_up)
+        climb_out="loiter" if launch_below_start else "direct", form_up=form_up,
+        climb_step_m=climb_step_m)

@@ -253,33 +253,105 @@ def test_demo_heterogeneous_formation_closed_loop(tmp_path):
         assert f["formation_rms_after_join_m"] <= 60.0 and f["formation_rms_settled_m"] <= 30.0, f
 
 
-def test_form_up_orbit_is_outside_every_shell_and_rejoins_before_the_first():
-    """The planner side of the form-up, on a synthetic path past one radar: the chosen orbit,
-    with its slots, stays shell_m from the threat; both legs stay outside the shell; the rejoin
-    waypoint comes before the path's first shell leg; the mission flies orbit, centre, rest."""
+def _heading(a: np.ndarray, b: np.ndarray) -> float:
+    d = np.asarray(b, float)[:2] - np.asarray(a, float)[:2]
+    return math.atan2(d[1], d[0])
+
+
+def _turn_deg(h0: float, h1: float) -> float:
+    return abs(math.degrees((h1 - h0 + math.pi) % (2 * math.pi) - math.pi))
+
+
+@pytest.mark.parametrize("rho_a, rho_b", [(-800.0, -500.0), (-800.0, 500.0), (800.0, -500.0),
+                                          (800.0, 500.0), (0.0, -500.0), (0.0, 500.0)])
+def test_circle_tangent_leaves_and_meets_each_circle_in_its_own_direction(rho_a, rho_b):
+    """The straight from circle a to circle b (signed radii: + left / counter-clockwise, 0 a
+    point) starts and ends on the circles, perpendicular to the radius there, and the circles
+    are flown the given way round (the centre on the turn's side)."""
+    from mission_planner.formation import _perp, circle_tangent
+    rng = np.random.default_rng(3)
+    ca = rng.uniform(-3000, 3000, (20, 2))
+    cb = ca + rng.uniform(2000, 6000, (20, 1)) * np.column_stack(
+        [np.cos(a := rng.uniform(0, 2 * np.pi, 20)), np.sin(a)])
+    t, pa, pb, L = circle_tangent(ca, rho_a, cb, rho_b)
+    assert np.all(np.isfinite(L)) and np.all(L > 0)
+    np.testing.assert_allclose(np.linalg.norm(pa - ca, axis=1), abs(rho_a), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(pb - cb, axis=1), abs(rho_b), atol=1e-6)
+    np.testing.assert_allclose(pb - pa, L[:, None] * t, atol=1e-6)
+    np.testing.assert_allclose(ca - pa, rho_a * _perp(t), atol=1e-6)
+    np.testing.assert_allclose(cb - pb, rho_b * _perp(t), atol=1e-6)
+    # one circle within reach of the other: no tangent
+    _, _, _, L = circle_tangent(np.zeros((1, 2)), 800.0, np.array([[500.0, 0.0]]), -500.0)
+    assert np.isnan(L[0])
+
+
+def test_arc_points_sweep_the_given_way_in_small_steps():
+    from mission_planner.formation import arc_points
+    c = np.array([100.0, 200.0])
+    a, b = c + [1000.0, 0.0], c + [0.0, 1000.0]
+    ccw = arc_points(c, 1000.0, a, b, step_deg=10.0)        # a quarter turn left
+    cw = arc_points(c, -1000.0, a, b, step_deg=10.0)        # three quarters right
+    assert len(ccw) == 9 and len(cw) == 27
+    for pts in (ccw, cw):
+        np.testing.assert_allclose(np.linalg.norm(pts - c, axis=1), 1000.0)
+        np.testing.assert_allclose(pts[-1], b, atol=1e-9)
+        step = np.linalg.norm(np.diff(np.vstack([a, pts]), axis=0), axis=1)
+        assert step.max() <= 2 * 1000.0 * math.sin(math.radians(5.0)) + 1e-6
+    cross = lambda u, v: u[0] * v[1] - u[1] * v[0]     # noqa: E731
+    assert cross(ccw[0] - a, ccw[1] - ccw[0]) > 0 and cross(cw[0] - a, cw[1] - cw[0]) < 0
+
+
+def test_form_up_route_has_no_corner_and_stays_out_of_every_shell():
+    """The planner side of the form-up, on a synthetic path past one radar: launch -> tangent
+    point -> orbit (with its slots >= keep from the threat) -> tangent -> arc of the orbit's
+    radius -> the rejoin waypoint, heading along the path; every leg outside the shell; no turn
+    anywhere sharper than the arcs' 10 degree steps; the mission flies exactly that."""
     from mission_planner.formation import form_up_orbit
-    from mission_planner.mission import (MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_WAYPOINT,
-                                         mission_for_scenario)
+    from mission_planner.mission import (MAV_CMD_DO_CHANGE_SPEED, MAV_CMD_NAV_LOITER_TO_ALT,
+                                         MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_TAKEOFF,
+                                         MAV_CMD_NAV_WAYPOINT, mission_for_scenario)
     sc = _scenario([Radar("R", (2600.0, 7000.0, 0.0), 1500.0)])
     wp = np.array([[2000.0, 1000.0, 1000.0], [2000.0, 3000.0, 1000.0], [800.0, 7000.0, 1000.0],
                    [2000.0, 12000.0, 1000.0]])
-    fu, why = form_up_orbit(sc.world, wp, 1000.0, 212.0, 500.0, 10.0 / 60.0)
+    launch = np.array([2000.0, 1000.0, 100.0])
+    R, extent, shell = 1000.0, 212.0, 500.0
+    fu, why = form_up_orbit(sc.world, wp, R, extent, shell, 10.0 / 60.0, launch=launch)
     assert fu is not None, why
+    keep = max(shell, sc.world.buffer + extent)
     bare = sc.world.inflated(0.0)
-    assert bare.clearance(fu.centre[None])[0] >= 1000.0 + 212.0 + 500.0
-    assert bare.inflated(712.0).segment_clear(wp[0][None], fu.centre[None])[0]
-    assert bare.inflated(712.0).segment_clear(fu.exit_point[None], wp[fu.rejoin][None])[0]
-    r = fu.exit_point - fu.centre                # on the orbit, heading (clockwise) at the rejoin
-    assert np.linalg.norm(r[:2]) == pytest.approx(1000.0)
-    to = wp[fu.rejoin, :2] - fu.exit_point[:2]
-    assert np.cross(np.r_[r[:2], 0], np.r_[to, 0])[2] < 0 and abs(np.dot(r[:2], to)) < 1e-6 * np.linalg.norm(to) * 1000
-    first_shell_leg = int(np.flatnonzero(bare.segment_clearance(wp[:-1], wp[1:]) <= 712.0)[0])
+    assert bare.clearance(fu.centre[None])[0] >= R + keep
+    route = np.vstack([launch, fu.entry, fu.exit_point, fu.exit_route, wp[fu.rejoin]])
+    legs = np.vstack([launch, fu.entry]), np.vstack([fu.exit_point, fu.exit_route, wp[fu.rejoin]])
+    for leg in legs:
+        assert bare.inflated(shell).segment_clear(leg[:-1], leg[1:]).all()
+    s = 1.0 if not fu.clockwise else -1.0                    # + counter-clockwise
+    for p in (fu.entry[0], fu.exit_point):                   # both on the orbit ...
+        assert np.linalg.norm(p[:2] - fu.centre[:2]) == pytest.approx(R)
+    orbit_dir = lambda p: math.atan2(*(s * np.array([p[0] - fu.centre[0], -(p[1] - fu.centre[1])])))  # noqa: E731
+    # ... and the straights are the orbit's tangents, flown its way round
+    assert _turn_deg(_heading(launch, fu.entry[0]), orbit_dir(fu.entry[0])) < 0.1
+    assert _turn_deg(orbit_dir(fu.exit_point), _heading(fu.exit_point, fu.exit_route[0])) < 0.1
+    out = legs[1]
+    turns = [_turn_deg(_heading(out[k - 1], out[k]), _heading(out[k], out[k + 1])) for k in range(1, len(out) - 1)]
+    assert max(turns) <= 10.0 + 1e-6
+    # ... meeting the path heading along it (within the last half step)
+    assert _turn_deg(_heading(out[-2], out[-1]), _heading(wp[fu.rejoin], wp[fu.rejoin + 1])) <= 5.0 + 1e-6
+    first_shell_leg = int(np.flatnonzero(bare.segment_clearance(wp[:-1], wp[1:]) <= keep)[0])
     assert fu.rejoin <= first_shell_leg
-    m = mission_for_scenario(wp, sc, launch_below_start=True, form_up=(fu.centre, fu.radius_m, fu.rejoin))
+    assert len(route) >= 5
+    m = mission_for_scenario(wp, sc, launch_below_start=True, form_up=fu)
     cmds = [it.command for it in m.items]
+    assert MAV_CMD_NAV_LOITER_TO_ALT not in cmds              # the climb is on the way and in the orbit
     k = cmds.index(MAV_CMD_NAV_LOITER_UNLIM)
-    assert m.items[k].param3 == 1000.0 and cmds[k + 1] == MAV_CMD_NAV_WAYPOINT
-    assert cmds.count(MAV_CMD_NAV_WAYPOINT) == len(wp) - fu.rejoin and cmds[-1] == MAV_CMD_NAV_LOITER_UNLIM
+    assert cmds[:k] == [MAV_CMD_NAV_TAKEOFF, MAV_CMD_DO_CHANGE_SPEED] + [MAV_CMD_NAV_WAYPOINT] * len(fu.entry)
+    assert m.items[k].param3 == (R if fu.clockwise else -R)
+    assert cmds[k + 1:-1] == [MAV_CMD_NAV_WAYPOINT] * (len(fu.exit_route) + len(wp) - fu.rejoin)
+    assert cmds[-1] == MAV_CMD_NAV_LOITER_UNLIM
+    frame = sc.world.frame
+    lat, lon, _ = frame.to_geodetic(fu.entry[0])
+    assert (m.items[2].x, m.items[2].y) == (round(lat * 1e7), round(lon * 1e7))
+    # the takeoff points at the way in
+    assert _turn_deg(math.radians(90.0 - m.items[0].param4), _heading(launch, fu.entry[0])) < 0.5
     # no room: an orbit bigger than the box
     none, why = form_up_orbit(sc.world, wp, 9000.0, 212.0, 500.0, 10.0 / 60.0)
     assert none is None and "box" in why

@@ -64,11 +64,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="plan with the bare buffer (the paper's setting)")
     p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key for every link")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
-    p.add_argument("--form-up", action="store_true",
-                   help="orbit outside every threat's influence shell before the defended area until "
-                        "every follower holds its slot (or --form-up-timeout sim-s), then go on")
+    fu = p.add_mutually_exclusive_group()
+    fu.add_argument("--form-up", dest="form_up", action="store_true", default=True,
+                    help="(the default) orbit outside every threat's influence shell before the defended "
+                         "area until every follower holds its slot (or --form-up-timeout sim-s), then go on")
+    fu.add_argument("--no-form-up", dest="form_up", action="store_false",
+                    help="no form-up: the leader flies the path at once, the followers join on the way")
     p.add_argument("--form-up-timeout", type=float, default=600.0, metavar="S",
-                   help="with --form-up: sim seconds in the orbit before going on without the missing (600)")
+                   help="sim seconds in the form-up orbit before going on without the missing (600)")
     p.add_argument("--threat-law", choices=THREAT_LAWS, default=ApfParams().threat_law,
                    help="the followers' APF threat term (default %(default)s; 'paper': the paper's on/off shell)")
     p.set_defaults(func=_run)
