@@ -223,6 +223,7 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
     shell_lead = (bare.clearance(lp) <= DELTA_R_M) & airborne if len(lp) else np.zeros(0, bool)
     first_shell = float(lt[np.argmax(shell_lead)]) if shell_lead.any() else None
     out["first_shell_entry_s"] = first_shell
+    out["first_slot_shell_entry_s"] = None
     out["leader"] = {
         "path_length_m": float(seg[airborne[1:]].sum()) if len(seg) else 0.0,
         "min_threat_distance_m": float(clearance(lt[airborne], lp[airborne]).min()) if airborne.any() else None,
@@ -243,9 +244,17 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
     lvel = np.column_stack([np.interp(grid, lt, lv[:, k]) for k in range(3)])
     az, pitch = heading_and_pitch(lvel)
     fpos = [interp(f) for f in followers]
+    ideals = [np.array([ideal_positions(lpos[k], float(az[k]), float(pitch[k]), offsets[i:i + 1])[0]
+                        for k in range(len(grid))]) for i in range(len(followers))]
+    # the formation's own first threat: a slot within the shell (a formation-aware plan keeps the
+    # leader itself out of it), after the form-up's release
+    slot_shell = np.any([bare.clearance(q) <= DELTA_R_M for q in ideals], axis=0) & (lpos[:, 2] > 50.0)
+    if formed_up_s is not None:
+        slot_shell &= grid >= formed_up_s
+    first_slot_shell = float(grid[np.argmax(slot_shell)]) if slot_shell.any() else None
+    out["first_slot_shell_entry_s"] = first_slot_shell
     for i, (tr, fp) in enumerate(zip(followers, fpos)):
-        ideal = np.array([ideal_positions(lpos[k], float(az[k]), float(pitch[k]), offsets[i:i + 1])[0]
-                          for k in range(len(grid))])
+        ideal = ideals[i]
         err = np.linalg.norm(fp - ideal, axis=1)
         # joined: within 100 m of the slot for JOIN_HOLD_S in a row (a crossing is not a join)
         near = (err < 100.0) & (lpos[:, 2] > FOLLOWER_TAKEOFF_M)
@@ -285,6 +294,8 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
             "joined": bool(len(join)),
             "join_time_s": float(grid[join[0]]) if len(join) else None,
             "joined_before_shell": bool(len(join)) and bool(first_shell is None or grid[join[0]] <= first_shell),
+            "joined_before_slot_shell": bool(len(join)) and bool(first_slot_shell is None
+                                                                 or grid[join[0]] <= first_slot_shell),
             "formation_rms_m": float(np.sqrt(np.mean(err[window] ** 2))) if window.any() else None,
             "formation_max_m": float(err[window].max()) if window.any() else None,
             "time_off_slot_s": float(np.count_nonzero(err[window] > OFF_SLOT_M) * dt) if window.any() else None,
@@ -390,7 +401,7 @@ def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft: list[str],
     return argv
 
 
-def _join_alt(cfg: DemoConfig, sc: Scenario, offset: np.ndarray) -> float:
+def _join_alt(sc: Scenario, offset: np.ndarray, fu=None) -> float:
     """The leader's height above home at which a follower starts to chase its slot.
 
     Without a form-up: once the leader has climbed out of its start circle (no slot can be held
@@ -398,15 +409,16 @@ def _join_alt(cfg: DemoConfig, sc: Scenario, offset: np.ndarray) -> float:
     in and in the orbit, both flyable by the slots): as soon as the slot is JOIN_ABOVE_TAKEOFF_M
     above the follower's own takeoff height, so that it climbs with the leader instead of after
     it -- a follower climbing at its limit flies near its minimum speed (energy), so a late
-    climb is what made the joins late. The followers start before the plan, so this holds
-    also where no orbit is found (the leader then climbs in its start circle with them)."""
-    if not cfg.form_up:
+    climb is what made the joins late. Not without one: chasing slots around the start circle
+    near a threat measured worse (scenario 3: a follower 182 m from a threat, settled RMS
+    179-410 m)."""
+    if fu is None:
         return max(FOLLOWER_TAKEOFF_M, sc.start[2] - 50.0)
     return FOLLOWER_TAKEOFF_M + JOIN_ABOVE_TAKEOFF_M + max(0.0, -float(offset[2]))
 
 
 def _follower_argv(cfg: DemoConfig, sc: Scenario, i: int, urls: list[str], offsets: np.ndarray,
-                   log: Path) -> list[str]:
+                   log: Path, fu=None) -> list[str]:
     """One ``follow`` process (started without the other sub-commands' imports)."""
     argv = [sys.executable, "-m", "mission_planner.commands.follow_cmd", "--leader", urls[0],
             "--follower", urls[i + 1], "--leader-sysid", "1", "--follower-sysid", str(i + 2),
@@ -414,7 +426,7 @@ def _follower_argv(cfg: DemoConfig, sc: Scenario, i: int, urls: list[str], offse
             "--offset=" + ",".join(f"{x:g}" for x in offsets[i]),
             "--profile", cfg.flavour, "--rate", f"{cfg.rate_hz:g}", "--threat-law", cfg.threat_law,
             "--launch", "--takeoff-alt", f"{FOLLOWER_TAKEOFF_M:g}", "--log", str(log),
-            "--join-alt", f"{_join_alt(cfg, sc, offsets[i]):g}",
+            "--join-alt", f"{_join_alt(sc, offsets[i], fu):g}",
             # started before the plan and the simulator: they wait for it (a dead run is seen at once)
             "--connect-timeout", f"{LOCKSTEP_TIMEOUT_S:g}"]
     argv += ["--speedup", f"{cfg.speedup:g}"] if cfg.realtime else ["--lockstep"]
@@ -513,6 +525,28 @@ def _wait_leader_ready(obs: _Observer) -> None:
                                       f"{lead.clock():.0f} sim-s")
 
 
+FORM_UP_LAUNCH_WAIT_S = 120.0   # sim s the leader waits on the ground for its followers' takeoff
+
+
+def _wait_followers_airborne(obs: _Observer, stream: IO[str]) -> None:
+    """With a form-up the leader takes off once every follower is airborne (or after
+    FORM_UP_LAUNCH_WAIT_S sim-s): a follower that starts chasing from kilometres behind can be
+    held off its slot by a threat between them for minutes (the safety filter is no path
+    planner); one that starts beside the leader's runway follows its way in."""
+    lead = obs.lead
+    t0 = lead.clock()
+    wall0 = time.monotonic()
+    while True:
+        up = [tr.last() is not None and float(tr.last()[0][2]) - float(lead.position_enu(obs.frame)[2])
+              >= 0.5 * FOLLOWER_TAKEOFF_M for tr in obs.tracks[1:]]
+        waited = lead.clock() - t0
+        if all(up) or waited > FORM_UP_LAUNCH_WAIT_S or time.monotonic() - wall0 > 4 * FORM_UP_LAUNCH_WAIT_S:
+            _say(f"form-up: {sum(up)}/{len(up)} follower(s) airborne; the leader takes off "
+                 f"after {waited:.0f} sim-s", stream)
+            return
+        obs.pump(0.05)
+
+
 def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs: _Observer,
                    key: bytes | None, stream: IO[str], fu=None):
     """The leader's companion (``lead.Leader``): upload and verify the mission, arm, AUTO, then
@@ -530,6 +564,8 @@ def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs:
     wait_heartbeat(transfer, 1, timeout=10.0)
     leader = Leader(obs.lead, sc, sc.world.frame, mission.home, lc, lambda s: _say(s, stream),
                     transfer_conn=transfer)
+    if fu is not None:
+        _wait_followers_airborne(obs, stream)
     leader.start(mission)
     obs.last_seq = leader.last_seq
     loiters = [it.seq for it in leader.items if it.command == mavlink.MAV_CMD_NAV_LOITER_UNLIM]
@@ -727,11 +763,18 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
         # the followers first, while we plan: they need no plan, their start-up (imports) is
         # most of a short run's set-up, and until the simulator is up they call it every 0.5 s.
         # In lock-step the clock then waits for every registered participant from t = 0.
-        followers = [kids.start(f"follower{i + 1}", _follower_argv(cfg, sc, i, urls, offsets, logs[i]), log=plog)
-                     for i in range(cfg.followers)]
+        def start_followers(fu) -> list:
+            return [kids.start(f"follower{i + 1}", _follower_argv(cfg, sc, i, urls, offsets, logs[i], fu),
+                               log=plog) for i in range(cfg.followers)]
+
+        # with a form-up the followers' join height depends on whether an orbit was found, so
+        # they start after the plan (its wall time is then not hidden behind their imports)
+        followers = [] if cfg.form_up else start_followers(None)
         wall_plan = time.monotonic()
         plan, mission, max_sim_s, fu = _plan(cfg, sc, out, stream)
         wall_plan = time.monotonic() - wall_plan
+        if cfg.form_up:
+            followers = start_followers(fu)
         sim = kids.start("sitl-sim", _sim_argv(cfg, sc, plan, mission, aircraft, fu), log=plog)
         sim.wait_for_line("ready", timeout_s=120.0)     # a loaded machine imports slowly
         _say(f"sitl-sim: {n} aircraft on UDP {cfg.base_port}..{cfg.base_port + 10 * (n - 1)}", stream)
@@ -815,6 +858,7 @@ def _report(cfg: DemoConfig, sc: Scenario, plan, completed: bool, sim_time: floa
             "plan": {k: m.get(k) for k in ("length_smooth_m", "length_pruned_m", "length_raw_m",
                                             "min_clearance_m", "max_curvature", "n_waypoints")},
             "sim_time_s": sim_time, "first_shell_entry_s": summary["first_shell_entry_s"],
+            "first_slot_shell_entry_s": summary.get("first_slot_shell_entry_s"),
             "threat_law": cfg.threat_law,
             "formation_speed_mps": sc.formation_speed(cfg.followers).speed_mps,
             "leader": summary["leader"], "followers": summary["followers"],

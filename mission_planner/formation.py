@@ -208,18 +208,19 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
     outside the planning buffer) and inside the box, flown either way round. The leader comes
     from ``launch`` (default: the first waypoint at 100 m, where the takeoff ends) straight to
     the orbit's tangent point, and leaves it on a tangent to an arc of the same radius that
-    meets planned waypoint j heading along the path, for a j before the path's first leg within
-    ``keep`` of a surface. Both ways stay ``shell_m`` out (the leader must not enter the shell
-    before its followers have formed up; second choice for the way out: ``buffer + extent_m``),
-    and the way out climbs within ``max_gradient``. The shortest detour wins. Returns
-    (None, why) when no candidate exists.
+    meets planned waypoint j heading along the path, for a j at or before the formation's first
+    threat: the first planned leg within ``shell_m + extent_m`` of a surface (a slot in the
+    shell). The way in stays ``shell_m`` out (the leader must not enter the shell before its
+    followers have formed up). The way out climbs within ``max_gradient`` and keeps its slots
+    outside every shell if it can, else the leader outside them, else the slots outside the
+    planning buffer. The shortest detour wins. Returns (None, why) when no candidate exists.
     """
     wp = np.asarray(waypoints, float).reshape(-1, 3)
     bare = world.inflated(0.0)
     keep = max(shell_m, world.buffer + extent_m)
     need = radius_m + keep
     seg = bare.segment_clearance(wp[:-1], wp[1:]) if len(wp) > 1 else np.zeros(0)
-    defended = np.flatnonzero(seg <= keep)
+    defended = np.flatnonzero(seg <= shell_m + extent_m)      # the formation's first threat
     last = int(defended[0]) if len(defended) else len(wp) - 2       # rejoin at or before it
     last = max(0, min(last, len(wp) - 2))
     s_path = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(wp, axis=0), axis=1))])
@@ -240,8 +241,9 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
     n = len(grid)
     shell_w = bare.inflated(shell_m)
     best = None
-    for label, out_keep in (("outside every influence shell", shell_m),
-                            ("within the planning buffer and slots", world.buffer + extent_m)):
+    for label, out_keep in (("outside every influence shell, slots too", shell_m + extent_m),
+                            ("the leader outside every influence shell", keep),
+                            ("the slots outside the planning buffer", world.buffer + extent_m)):
         out_w = bare.inflated(out_keep)
         for cw in (True, False):
             rho1 = -radius_m if cw else radius_m

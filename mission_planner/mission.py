@@ -365,9 +365,11 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
     return Mission(tuple(items), home=home, cruise_mps=cruise_mps, fence=fence)
 
 
-def split_climbs(points: np.ndarray, step_m: float) -> np.ndarray:
+def split_climbs(points: np.ndarray, step_m: float, min_leg_m: float = 300.0) -> np.ndarray:
     """``points`` ``(W, 3)`` with every leg that climbs or sinks more than ``step_m`` cut into
-    equal pieces that do not (pure geometry; the ground track is unchanged).
+    equal pieces that do not, none shorter than ``min_leg_m`` over the ground (a waypoint
+    closer than a few acceptance radii is "reached" before the turn toward it began); pure
+    geometry, the ground track is unchanged.
 
     Why: an autopilot that flies to each waypoint's height at its own climb limit (PX4's TECS,
     the bundled SITL) climbs a long leg at the start and levels off, steeper than planned; a
@@ -377,7 +379,10 @@ def split_climbs(points: np.ndarray, step_m: float) -> np.ndarray:
         return pts.copy()
     out = [pts[:1]]
     for a, b in zip(pts[:-1], pts[1:]):
-        n = max(1, int(math.ceil(abs(b[2] - a[2]) / step_m - 1e-9)))
+        n = int(math.ceil(abs(b[2] - a[2]) / step_m - 1e-9))
+        if min_leg_m > 0:
+            n = min(n, int(math.hypot(b[0] - a[0], b[1] - a[1]) // min_leg_m))
+        n = max(1, n)
         f = np.arange(1, n + 1)[:, None] / n
         out.append(a + f * (b - a))
     return np.vstack(out)

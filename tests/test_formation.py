@@ -336,7 +336,7 @@ def test_form_up_route_has_no_corner_and_stays_out_of_every_shell():
     assert max(turns) <= 10.0 + 1e-6
     # ... meeting the path heading along it (within the last half step)
     assert _turn_deg(_heading(out[-2], out[-1]), _heading(wp[fu.rejoin], wp[fu.rejoin + 1])) <= 5.0 + 1e-6
-    first_shell_leg = int(np.flatnonzero(bare.segment_clearance(wp[:-1], wp[1:]) <= keep)[0])
+    first_shell_leg = int(np.flatnonzero(bare.segment_clearance(wp[:-1], wp[1:]) <= shell + extent)[0])
     assert fu.rejoin <= first_shell_leg
     assert len(route) >= 5
     m = mission_for_scenario(wp, sc, launch_below_start=True, form_up=fu)
@@ -395,3 +395,19 @@ def test_safety_filter_holds_the_slots_past_a_threat_where_the_papers_shell_does
     assert worst[0] <= keep - 180.0 + 120.0 and worst[2] <= keep - 30.0 + 120.0, worst
     assert worst[1] <= 20.0                                           # the left slot: untouched
     assert paper["formation_rms_m"] > 2.0 * on["formation_rms_m"]     # measured 176 vs 76 m
+
+
+def test_split_climbs_keeps_the_ground_track_and_caps_each_legs_climb():
+    from mission_planner.mission import split_climbs
+    pts = np.array([[0.0, 0.0, 800.0], [3000.0, 0.0, 1000.0], [3000.0, 2000.0, 1000.0], [3000.0, 2100.0, 940.0]])
+    out = split_climbs(pts, 25.0, min_leg_m=0.0)
+    assert np.abs(np.diff(out[:, 2])).max() <= 25.0 + 1e-9
+    assert len(out) == 1 + 8 + 1 + 3
+    for p in pts:                                         # every original point is kept ...
+        assert np.min(np.linalg.norm(out - p, axis=1)) < 1e-9
+    # ... and the new ones lie on the original legs, evenly
+    np.testing.assert_allclose(out[1:9, 0], np.arange(1, 9) * 375.0)
+    np.testing.assert_allclose(out[1:9, 2], 800.0 + np.arange(1, 9) * 25.0)
+    np.testing.assert_allclose(split_climbs(pts, 0.0), pts)
+    # no piece shorter than min_leg_m over the ground: the 100 m leg stays whole
+    assert len(split_climbs(pts, 25.0, min_leg_m=300.0)) == 1 + 8 + 1 + 1
