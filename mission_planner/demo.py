@@ -60,6 +60,7 @@ FORM_UP_RADIUS_FACTOR = 1.6  # orbit radius over the formation envelope's min tu
 FORM_UP_EXIT_DEG = 5.0     # leave the orbit this close (seen from the centre) to its exit point
 FORM_UP_ALT_M = 30.0       # ... and only once the leader is this close to the orbit's height
 CLIMB_STEP_M = 25.0        # mission export: no leg climbs more than this (mission.split_climbs)
+REJOIN_M = 150.0           # report: the leader is back on the path within this of the rejoin waypoint
 OFF_SLOT_M = 100.0         # report: time spent farther than this from the slot
 SETTLE_S = 45.0            # after a shell pass, 3.6 time constants of the APF's slot correction
 SPAWN_SPACING_M = 150.0
@@ -184,7 +185,7 @@ def _aircraft_files(sc: Scenario, followers: int, folder: Path) -> list[str]:
 
 def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offsets: np.ndarray,
                      dt: float = 0.5, mission_start_s: float | None = None,
-                     formed_up_s: float | None = None) -> dict:
+                     formed_up_s: float | None = None, rejoined_s: float | None = None) -> dict:
     """Report metrics from observed tracks on a common time grid.
 
     Formation error is measured against the APF's own ideal slot (leader position and
@@ -196,9 +197,11 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
     From then to the end a follower's ``formation_rms_m``, ``formation_max_m`` and
     ``time_off_slot_s`` (more than ``OFF_SLOT_M`` from its slot) are measured, whether it had
     joined by then or not (``joined_before_shell``); with no shell entry, from its join or the
-    form-up's release (``formed_up_s``), whichever is later. ``formation_rms_settled_m`` is the
-    RMS over that window where the follower has been out of every shell for SETTLE_S (the
-    form-up orbit, where the slots lag by design, is not the formation's flight);
+    end of the form-up -- the leader back on the path (``rejoined_s``) or the formation's first
+    threat (``first_slot_shell_entry_s``: a slot within the shell after the release
+    ``formed_up_s``), whichever comes first -- whichever is later. ``formation_rms_settled_m`` is the
+    RMS over that window after the join where the follower has been out of every shell for
+    SETTLE_S (the form-up orbit, where the slots lag by design, is not the formation's flight);
     ``formation_rms_after_join_m`` and ``formation_rms_settled_after_join_m`` keep the whole
     flight after the join.
     """
@@ -253,6 +256,7 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
         slot_shell &= grid >= formed_up_s
     first_slot_shell = float(grid[np.argmax(slot_shell)]) if slot_shell.any() else None
     out["first_slot_shell_entry_s"] = first_slot_shell
+    out["rejoined_s"] = rejoined_s
     for i, (tr, fp) in enumerate(zip(followers, fpos)):
         ideal = ideals[i]
         err = np.linalg.norm(fp - ideal, axis=1)
@@ -275,10 +279,11 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
         if len(join):
             after[join[0]:] = True
         # the defended part: from the leader's first shell entry (or, with none, the join) on
+        formed = min([x for x in (rejoined_s, first_slot_shell) if x is not None] or [formed_up_s or -math.inf])
         start = first_shell if first_shell is not None else (
-            max(grid[join[0]], formed_up_s or -math.inf) if len(join) else None)
+            max(grid[join[0]], formed) if len(join) else None)
         window = grid >= start if start is not None else np.zeros(len(grid), bool)
-        calm = window & settled
+        calm = window & after & settled          # settled: joined, and out of every shell for SETTLE_S
         rec = {
             "sysid": i + 2,
             "formation_rms_settled_m": float(np.sqrt(np.mean(err[calm] ** 2))) if calm.any() else None,
@@ -306,6 +311,16 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
         out["followers"].append(rec)
     out["threat_entries"] = entries
     return out
+
+
+def _rejoined_s(leader: Track, released_s: float | None, rejoin: np.ndarray | None) -> float | None:
+    """When the leader, released from the form-up orbit, reaches the rejoin waypoint (within
+    REJOIN_M): the end of the form-up's way out (its arc is flown at the orbit's radius)."""
+    if released_s is None or rejoin is None:
+        return None
+    t, p, _ = leader.arrays()
+    near = (t >= released_s) & (np.linalg.norm(p[:, :2] - np.asarray(rejoin)[None, :2], axis=1) <= REJOIN_M)
+    return float(t[np.argmax(near)]) if near.any() else None
 
 
 def _read_log(path: Path) -> dict[str, np.ndarray] | None:
@@ -355,7 +370,10 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
         wp0 = plan.waypoints[0]
         fu, why = form_up_orbit(sc.world, plan.waypoints, FORM_UP_RADIUS_FACTOR / env.kappa_max,
                                 float(np.linalg.norm(slots, axis=1).max()), DELTA_R_M, env.climb_gradient,
-                                launch=np.array([wp0[0], wp0[1], min(LEADER_TAKEOFF_M, wp0[2])]))
+                                launch=np.array([wp0[0], wp0[1], min(LEADER_TAKEOFF_M, wp0[2])]),
+                                # the takeoff climbs at about half the gradient (pitch floor); room for it
+                                min_entry_m=2.0 * LEADER_TAKEOFF_M / sc.aircraft.climb_gradient
+                                + 0.5 / env.kappa_max)
         _say(f"plan: {fu.note}" if fu is not None else
              f"plan: no form-up: {why}; the followers join on the way", stream)
     mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True,
@@ -805,8 +823,10 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     cpu["demo"] = time.process_time() - cpu0
     cpu["children_total"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime \
         + resource.getrusage(resource.RUSAGE_CHILDREN).ru_stime - children0
+    rejoined_s = _rejoined_s(obs.tracks[0], obs.form_up.released_s, None if fu is None else plan.waypoints[fu.rejoin])
     summary = summarise_tracks(sc, obs.tracks[0], obs.tracks[1:], offsets,
-                               mission_start_s=leader.mission_start_s, formed_up_s=obs.form_up.released_s)
+                               mission_start_s=leader.mission_start_s, formed_up_s=obs.form_up.released_s,
+                               rejoined_s=rejoined_s)
     report = _report(cfg, sc, plan, obs.end_s is not None and not leader.holding, t1 - t0, summary)
     report.update(_popup_part(sc, leader, obs))
     report["form_up"] = None if fu is None else {
@@ -859,8 +879,10 @@ def _report(cfg: DemoConfig, sc: Scenario, plan, completed: bool, sim_time: floa
                                             "min_clearance_m", "max_curvature", "n_waypoints")},
             "sim_time_s": sim_time, "first_shell_entry_s": summary["first_shell_entry_s"],
             "first_slot_shell_entry_s": summary.get("first_slot_shell_entry_s"),
+            "rejoined_s": summary.get("rejoined_s"),
             "threat_law": cfg.threat_law,
             "formation_speed_mps": sc.formation_speed(cfg.followers).speed_mps,
+            "planning_buffer_m": sc.planning_buffer,
             "leader": summary["leader"], "followers": summary["followers"],
             "threat_entries": summary["threat_entries"]}
 
@@ -904,18 +926,27 @@ def summary_table(report: dict) -> str:
             f"{report['mission_completed']}  threat entries {report['threat_entries']}",
             f"sim {report['sim_time_s']:.0f} s in {report['wall_time_s']:.1f} s wall "
             f"({report['timing']['sim_per_wall']:.0f}x, {report['clock']})  leader flew {report['leader']['path_length_m']:.0f} m, "
-            f"min threat distance {report['leader']['min_threat_distance_m']:.0f} m"]
+            f"min threat distance {report['leader']['min_threat_distance_m']:.0f} m"
+            + (f" (planning buffer {report['planning_buffer_m']:g} m)" if report.get("planning_buffer_m") is not None else "")]
+    fu = report.get("form_up")
+    if fu is not None:
+        rows.append(f"form-up: orbit r={fu['radius_m']:.0f} m, arrived {fu.get('arrived_s') or 0:.0f} s, "
+                    f"released {fu.get('released_s') or 0:.0f} s ({fu.get('reason')}), back on the path "
+                    + (f"{report['rejoined_s']:.0f} s" if report.get("rejoined_s") is not None else "-"))
     if report["followers"]:
         shell = report.get("first_shell_entry_s")
-        rows.append("from the first shell entry " + (f"at {shell:.0f} s" if shell is not None else "(none)")
-                    + ": rms, max, off-slot time")
+        slot = report.get("first_slot_shell_entry_s")
+        rows.append("leader's first shell entry " + (f"{shell:.0f} s" if shell is not None else "none")
+                    + ", a slot's after the release " + (f"{slot:.0f} s" if slot is not None else "none")
+                    + "; rms, max, off-slot time from then (with none: from the end of the form-up)")
         rows.append(f"{'follower':>8} {'min threat m':>13} {'rms m':>8} {'max m':>8} {'settled rms':>12} "
-                    f"{'min sep m':>10} {'joined s':>9} {'off slot s':>10}")
+                    f"{'min sep m':>10} {'joined s':>9} {'off slot s':>10} {'before':>7}")
         for i, f in enumerate(report["followers"]):
             def fmt(x, w):
                 return f"{x:{w}.0f}" if isinstance(x, (int, float)) and x is not None else f"{'-':>{w}}"
             rows.append(f"{i + 1:>8} {fmt(f['min_threat_distance_m'], 13)} {fmt(f['formation_rms_m'], 8)} "
                         f"{fmt(f['formation_max_m'], 8)} {fmt(f['formation_rms_settled_m'], 12)} "
                         f"{fmt(f['min_separation_m'], 10)} {fmt(f['join_time_s'], 9)} "
-                        f"{fmt(f.get('time_off_slot_s'), 10)}")
+                        f"{fmt(f.get('time_off_slot_s'), 10)} "
+                        f"{'yes' if f.get('joined_before_shell') and f.get('joined_before_slot_shell') else 'no':>7}")
     return "\n".join(rows)

@@ -199,7 +199,8 @@ def arc_points(centre: np.ndarray, rho: float, a: np.ndarray, b: np.ndarray, ste
 
 def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m: float,
                   shell_m: float, max_gradient: float, spacing_m: float = 250.0,
-                  launch: np.ndarray | None = None) -> tuple[FormUp | None, str]:
+                  launch: np.ndarray | None = None, min_entry_m: float = 0.0
+                  ) -> tuple[FormUp | None, str]:
     """Choose a form-up orbit and the route to and from it (pure geometry; ``world`` buffered).
 
     Candidates are centres on a ``spacing_m`` grid at the first waypoint's altitude whose orbit,
@@ -207,7 +208,8 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
     from every bare threat surface (the leader outside the APF's influence shell, every slot
     outside the planning buffer) and inside the box, flown either way round. The leader comes
     from ``launch`` (default: the first waypoint at 100 m, where the takeoff ends) straight to
-    the orbit's tangent point, and leaves it on a tangent to an arc of the same radius that
+    the orbit's tangent point (at least ``min_entry_m`` away: the takeoff's straight climb must
+    end before it), and leaves it on a tangent to an arc of the same radius that
     meets planned waypoint j heading along the path, for a j at or before the formation's first
     threat: the first planned leg within ``shell_m + extent_m`` of a surface (a slot in the
     shell). The way in stays ``shell_m`` out (the leader must not enter the shell before its
@@ -249,7 +251,8 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
             rho1 = -radius_m if cw else radius_m
             # in: from the launch point (a circle of radius 0) to the orbit
             t_in, _, p_in, L_in = circle_tangent(np.broadcast_to(src[:2], (n, 2)), 0.0, grid[:, :2], rho1)
-            ok_in = np.isfinite(L_in)
+            # the takeoff runs straight toward the entry point: it must not be passed on the climb
+            ok_in = np.isfinite(L_in) & (L_in >= min_entry_m)
             entry = np.column_stack([np.where(ok_in[:, None], p_in, src[:2]), np.full(n, z0)])
             ok_in &= shell_w.segment_clear(np.broadcast_to(src, (n, 3)), entry)
             if not ok_in.any():

@@ -77,6 +77,9 @@ def _check_report(report: dict, out: Path, scenario: str, followers: int, realti
 def test_demo_report(tmp_path, scenario, followers, flavour, realtime):
     out = tmp_path / "out"
     extra = ["--flavour", flavour] + (["--no-plots"] if followers > 1 else [])  # drawing: the 1-follower runs
+    # these cases measure the demo's own bounds; the default form-up (longer flights) has its
+    # own end-to-end test (tests/test_formation_sitl.py)
+    extra += ["--no-form-up"]
     if realtime:
         extra += ["--realtime", "--speedup", "20"]
     r, report = _demo(tmp_path, out, scenario, followers, *extra)
@@ -94,7 +97,7 @@ def test_demo_lockstep_report_is_the_same_every_run(tmp_path):
     figures (``wall_time_s`` and the ``timing`` object)."""
     reports = []
     for k in range(2):
-        _, report = _demo(tmp_path, tmp_path / f"out{k}", "scenario1", 3, "--no-plots")
+        _, report = _demo(tmp_path, tmp_path / f"out{k}", "scenario1", 3, "--no-plots", "--no-form-up")
         assert set(report["timing"]) >= {"wall_time_s", "sim_per_wall", "plan_time_s"}
         assert report.pop("wall_time_s") == report.pop("timing")["wall_time_s"]
         reports.append(report)

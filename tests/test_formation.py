@@ -235,7 +235,7 @@ def test_demo_heterogeneous_formation_closed_loop(tmp_path):
     root = Path(__file__).resolve().parent.parent
     out = tmp_path / "out"
     r = subprocess.run([sys.executable, "-m", "mission_planner.cli", "demo", str(root / "missions" / "scenario4.toml"),
-                        "--followers", "3", "--no-plots", "--out", str(out),
+                        "--followers", "3", "--no-plots", "--out", str(out), "--no-form-up",
                         "--base-port", str(free_udp_port_block(4))],
                        capture_output=True, text=True, timeout=900, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
