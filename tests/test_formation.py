@@ -411,3 +411,21 @@ def test_split_climbs_keeps_the_ground_track_and_caps_each_legs_climb():
     np.testing.assert_allclose(split_climbs(pts, 0.0), pts)
     # no piece shorter than min_leg_m over the ground: the 100 m leg stays whole
     assert len(split_climbs(pts, 25.0, min_leg_m=300.0)) == 1 + 8 + 1 + 1
+
+
+def test_demo_forms_up_by_default_and_the_followers_climb_with_the_leader():
+    """`demo` forms up unless told --no-form-up; with an orbit a follower joins once its slot
+    clears its own takeoff height (it climbs with the leader), without one once the leader has
+    left its start circle."""
+    import argparse
+
+    from mission_planner.commands import demo_cmd
+    from mission_planner.demo import FOLLOWER_TAKEOFF_M, JOIN_ABOVE_TAKEOFF_M, DemoConfig, _join_alt
+    p = argparse.ArgumentParser()
+    demo_cmd.register(p.add_subparsers())
+    assert p.parse_args(["demo"]).form_up is True and DemoConfig().form_up is True
+    assert p.parse_args(["demo", "--no-form-up"]).form_up is False
+    sc = _scenario([])
+    slot = np.array([150.0, -150.0, -150.0])
+    assert _join_alt(sc, slot, None) == sc.start[2] - 50.0
+    assert _join_alt(sc, slot, object()) == FOLLOWER_TAKEOFF_M + JOIN_ABOVE_TAKEOFF_M + 150.0
