@@ -363,7 +363,11 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
     speed = sc.formation_speed(cfg.followers)
     _say(("" if speed.feasible else "WARNING: ") + speed.note, stream)
     fu = None
-    if cfg.form_up and cfg.followers:
+    if cfg.form_up and cfg.followers and sc.popups:
+        # a replan replaces the mission from the leader's position: the orbit's item, its exit
+        # and the companion's wait would not survive it
+        _say("plan: no form-up: the scenario has pop-up threats (a replan would drop the orbit)", stream)
+    elif cfg.form_up and cfg.followers:
         from .formation import form_up_orbit
         slots = formation_slots(sc.offsets, cfg.followers)
         env = psc.aircraft
