@@ -337,7 +337,8 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
         g = np.atleast_2d(local.to_geodetic(np.asarray(p, float).reshape(1, 3)))[0]
         return dict(x=_deg_to_e7(g[0]), y=_deg_to_e7(g[1]), z=g[2] - home.alt)
 
-    flown = wp[start:]
+    # what is flown as NAV_WAYPOINTs: ("wp", index) for a planned waypoint, ("pt", point) else
+    flown: list = [("wp", i) for i in range(start, len(wp))]
     prev = wp[start - 1] if start > 0 else None
     if form_up is not None:
         for p in entry:
@@ -345,13 +346,20 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
         # param3: radius, its sign the direction (positive = clockwise), as both families store it
         signed = float(round(form_up.radius_m)) * (1.0 if getattr(form_up, "clockwise", True) else -1.0)
         items.append(MissionItem(0, rel, MAV_CMD_NAV_LOITER_UNLIM, param3=signed, **at(form_up.centre)))
-        flown = np.vstack([exit_route, wp[rejoin:]])
+        flown = [("pt", p) for p in exit_route] + [("wp", i) for i in range(rejoin, len(wp))]
         exit_point = getattr(form_up, "exit_point", None)
         prev = None if exit_point is None else np.asarray(exit_point, float)
     if climb_step_m > 0 and prev is not None:
-        flown = split_climbs(np.vstack([prev, flown]), climb_step_m)[1:]
-    for p in flown:
-        items.append(MissionItem(0, rel, MAV_CMD_NAV_WAYPOINT, param2=acceptance_radius_m, **at(p)))
+        split: list = []
+        for kind, v in flown:
+            q = wp[v] if kind == "wp" else v
+            split += [("pt", m) for m in _climb_steps(prev, q, climb_step_m)]
+            split.append((kind, v))
+            prev = q
+        flown = split
+    for kind, v in flown:
+        items.append(MissionItem(0, rel, MAV_CMD_NAV_WAYPOINT, param2=acceptance_radius_m,
+                                 **(pos(v) if kind == "wp" else at(v))))
     last = len(wp) - 1
     if end == "loiter":
         items.append(MissionItem(0, rel, MAV_CMD_NAV_LOITER_UNLIM, param3=loiter_radius_m,
@@ -379,13 +387,18 @@ def split_climbs(points: np.ndarray, step_m: float, min_leg_m: float = 300.0) ->
         return pts.copy()
     out = [pts[:1]]
     for a, b in zip(pts[:-1], pts[1:]):
-        n = int(math.ceil(abs(b[2] - a[2]) / step_m - 1e-9))
-        if min_leg_m > 0:
-            n = min(n, int(math.hypot(b[0] - a[0], b[1] - a[1]) // min_leg_m))
-        n = max(1, n)
-        f = np.arange(1, n + 1)[:, None] / n
-        out.append(a + f * (b - a))
+        out += [_climb_steps(a, b, step_m, min_leg_m), b[None]]
     return np.vstack(out)
+
+
+def _climb_steps(a: np.ndarray, b: np.ndarray, step_m: float, min_leg_m: float = 300.0) -> np.ndarray:
+    """The points ``(K, 3)`` strictly between ``a`` and ``b`` that ``split_climbs`` inserts."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    n = int(math.ceil(abs(b[2] - a[2]) / step_m - 1e-9))
+    if min_leg_m > 0:
+        n = min(n, int(math.hypot(b[0] - a[0], b[1] - a[1]) // min_leg_m))
+    n = max(1, n)
+    return a + (np.arange(1, n)[:, None] / n) * (b - a)
 
 
 def mission_for_scenario(waypoints_enu: np.ndarray, scenario: "Scenario", *,
