@@ -791,11 +791,12 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
 
         # with a form-up the followers' join height depends on whether an orbit was found, so
         # they start after the plan (its wall time is then not hidden behind their imports)
-        followers = [] if cfg.form_up else start_followers(None)
+        may_form_up = cfg.form_up and not sc.popups          # as _plan decides
+        followers = [] if may_form_up else start_followers(None)
         wall_plan = time.monotonic()
         plan, mission, max_sim_s, fu = _plan(cfg, sc, out, stream)
         wall_plan = time.monotonic() - wall_plan
-        if cfg.form_up:
+        if may_form_up:
             followers = start_followers(fu)
         sim = kids.start("sitl-sim", _sim_argv(cfg, sc, plan, mission, aircraft, fu), log=plog)
         sim.wait_for_line("ready", timeout_s=120.0)     # a loaded machine imports slowly
