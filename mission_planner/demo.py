@@ -432,8 +432,7 @@ def _join_alt(sc: Scenario, offset: np.ndarray, fu=None) -> float:
     above the follower's own takeoff height, so that it climbs with the leader instead of after
     it -- a follower climbing at its limit flies near its minimum speed (energy), so a late
     climb is what made the joins late. Not without one: chasing slots around the start circle
-    near a threat measured worse (scenario 3: a follower 182 m from a threat, settled RMS
-    179-410 m)."""
+    near a threat was worse (docs/formation.md, form-up)."""
     if fu is None:
         return max(FOLLOWER_TAKEOFF_M, sc.start[2] - 50.0)
     return FOLLOWER_TAKEOFF_M + JOIN_ABOVE_TAKEOFF_M + max(0.0, -float(offset[2]))
