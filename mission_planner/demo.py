@@ -49,6 +49,8 @@ from .scenario import (DEFAULT_SCENARIO, MAX_FOLLOWERS, AircraftLimits, Scenario
 __all__ = ["DemoConfig", "run_demo", "summarise_tracks"]
 
 FOLLOWER_TAKEOFF_M = 100.0
+LEADER_TAKEOFF_M = 100.0   # the mission's NAV_TAKEOFF height (mission_from_waypoints' default)
+JOIN_ABOVE_TAKEOFF_M = 50.0  # with a form-up: join once the slot is this far above the takeoff height
 DELTA_R_M = 500.0          # the APF's threat influence range (paper, Table 2)
 JOIN_HOLD_S = 10.0
 FORM_UP_SLOT_M = 100.0     # form-up: a follower is in its slot within this distance (the join test) ...
@@ -56,6 +58,9 @@ FORM_UP_HOLD_S = 20.0      # ... for this long (sim s, every follower at once)
 FORM_UP_TIMEOUT_S = 600.0  # sim s in the orbit before the leader goes on without the missing
 FORM_UP_RADIUS_FACTOR = 1.6  # orbit radius over the formation envelope's min turn radius
 FORM_UP_EXIT_DEG = 5.0     # leave the orbit this close (seen from the centre) to its exit point
+FORM_UP_ALT_M = 30.0       # ... and only once the leader is this close to the orbit's height
+CLIMB_STEP_M = 25.0        # mission export: no leg climbs more than this (mission.split_climbs)
+REJOIN_M = 150.0           # report: the leader is back on the path within this of the rejoin waypoint
 OFF_SLOT_M = 100.0         # report: time spent farther than this from the slot
 SETTLE_S = 45.0            # after a shell pass, 3.6 time constants of the APF's slot correction
 SPAWN_SPACING_M = 150.0
@@ -84,7 +89,7 @@ class DemoConfig:
     signing_key: Path | None = None
     max_sim_s: float | None = None       # default: 3x the planned flight time
     draw: bool = True
-    form_up: bool = False                # orbit before the first threat until the followers hold their slots
+    form_up: bool = True                 # orbit before the first threat until the followers hold their slots
     form_up_timeout_s: float = FORM_UP_TIMEOUT_S   # sim s in the orbit before going on without the missing
     threat_law: str = ApfParams().threat_law       # every follower's APF threat term (apf.THREAT_LAWS)
 
@@ -179,7 +184,8 @@ def _aircraft_files(sc: Scenario, followers: int, folder: Path) -> list[str]:
 
 
 def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offsets: np.ndarray,
-                     dt: float = 0.5, mission_start_s: float | None = None) -> dict:
+                     dt: float = 0.5, mission_start_s: float | None = None,
+                     formed_up_s: float | None = None, rejoined_s: float | None = None) -> dict:
     """Report metrics from observed tracks on a common time grid.
 
     Formation error is measured against the APF's own ideal slot (leader position and
@@ -190,8 +196,14 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
     influence shell (``DELTA_R_M`` of a bare threat surface): the formation's defended part.
     From then to the end a follower's ``formation_rms_m``, ``formation_max_m`` and
     ``time_off_slot_s`` (more than ``OFF_SLOT_M`` from its slot) are measured, whether it had
-    joined by then or not (``joined_before_shell``); with no shell entry, from its join.
-    ``formation_rms_after_join_m`` keeps the whole flight after the join.
+    joined by then or not (``joined_before_shell``); with no shell entry, from its join or the
+    end of the form-up -- the leader back on the path (``rejoined_s``) or the formation's first
+    threat (``first_slot_shell_entry_s``: a slot within the shell after the release
+    ``formed_up_s``), whichever comes first -- whichever is later. ``formation_rms_settled_m`` is the
+    RMS over that window after the join where the follower has been out of every shell for
+    SETTLE_S (the form-up orbit, where the slots lag by design, is not the formation's flight);
+    ``formation_rms_after_join_m`` and ``formation_rms_settled_after_join_m`` keep the whole
+    flight after the join.
     """
     from .popups import active_clearance
 
@@ -214,6 +226,7 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
     shell_lead = (bare.clearance(lp) <= DELTA_R_M) & airborne if len(lp) else np.zeros(0, bool)
     first_shell = float(lt[np.argmax(shell_lead)]) if shell_lead.any() else None
     out["first_shell_entry_s"] = first_shell
+    out["first_slot_shell_entry_s"] = None
     out["leader"] = {
         "path_length_m": float(seg[airborne[1:]].sum()) if len(seg) else 0.0,
         "min_threat_distance_m": float(clearance(lt[airborne], lp[airborne]).min()) if airborne.any() else None,
@@ -234,9 +247,18 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
     lvel = np.column_stack([np.interp(grid, lt, lv[:, k]) for k in range(3)])
     az, pitch = heading_and_pitch(lvel)
     fpos = [interp(f) for f in followers]
+    ideals = [np.array([ideal_positions(lpos[k], float(az[k]), float(pitch[k]), offsets[i:i + 1])[0]
+                        for k in range(len(grid))]) for i in range(len(followers))]
+    # the formation's own first threat: a slot within the shell (a formation-aware plan keeps the
+    # leader itself out of it), after the form-up's release
+    slot_shell = np.any([bare.clearance(q) <= DELTA_R_M for q in ideals], axis=0) & (lpos[:, 2] > 50.0)
+    if formed_up_s is not None:
+        slot_shell &= grid >= formed_up_s
+    first_slot_shell = float(grid[np.argmax(slot_shell)]) if slot_shell.any() else None
+    out["first_slot_shell_entry_s"] = first_slot_shell
+    out["rejoined_s"] = rejoined_s
     for i, (tr, fp) in enumerate(zip(followers, fpos)):
-        ideal = np.array([ideal_positions(lpos[k], float(az[k]), float(pitch[k]), offsets[i:i + 1])[0]
-                          for k in range(len(grid))])
+        ideal = ideals[i]
         err = np.linalg.norm(fp - ideal, axis=1)
         # joined: within 100 m of the slot for JOIN_HOLD_S in a row (a crossing is not a join)
         near = (err < 100.0) & (lpos[:, 2] > FOLLOWER_TAKEOFF_M)
@@ -257,13 +279,17 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
         if len(join):
             after[join[0]:] = True
         # the defended part: from the leader's first shell entry (or, with none, the join) on
-        start = first_shell if first_shell is not None else (grid[join[0]] if len(join) else None)
+        formed = min([x for x in (rejoined_s, first_slot_shell) if x is not None] or [formed_up_s or -math.inf])
+        start = first_shell if first_shell is not None else (
+            max(grid[join[0]], formed) if len(join) else None)
         window = grid >= start if start is not None else np.zeros(len(grid), bool)
+        calm = window & after & settled          # settled: joined, and out of every shell for SETTLE_S
         rec = {
             "sysid": i + 2,
-            "formation_rms_settled_m": (float(np.sqrt(np.mean(err[after & settled] ** 2)))
-                                        if np.any(after & settled) else None),
-            "formation_max_settled_m": float(err[after & settled].max()) if np.any(after & settled) else None,
+            "formation_rms_settled_m": float(np.sqrt(np.mean(err[calm] ** 2))) if calm.any() else None,
+            "formation_max_settled_m": float(err[calm].max()) if calm.any() else None,
+            "formation_rms_settled_after_join_m": (float(np.sqrt(np.mean(err[after & settled] ** 2)))
+                                                   if np.any(after & settled) else None),
             "settled_fraction": float(np.mean(settled[after])) if np.any(after) else None,
             "offset_m": offsets[i].tolist(),
             "aircraft": sc.aircraft_of(i).as_dict(),
@@ -273,6 +299,8 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
             "joined": bool(len(join)),
             "join_time_s": float(grid[join[0]]) if len(join) else None,
             "joined_before_shell": bool(len(join)) and bool(first_shell is None or grid[join[0]] <= first_shell),
+            "joined_before_slot_shell": bool(len(join)) and bool(first_slot_shell is None
+                                                                 or grid[join[0]] <= first_slot_shell),
             "formation_rms_m": float(np.sqrt(np.mean(err[window] ** 2))) if window.any() else None,
             "formation_max_m": float(err[window].max()) if window.any() else None,
             "time_off_slot_s": float(np.count_nonzero(err[window] > OFF_SLOT_M) * dt) if window.any() else None,
@@ -283,6 +311,16 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
         out["followers"].append(rec)
     out["threat_entries"] = entries
     return out
+
+
+def _rejoined_s(leader: Track, released_s: float | None, rejoin: np.ndarray | None) -> float | None:
+    """When the leader, released from the form-up orbit, reaches the rejoin waypoint (within
+    REJOIN_M): the end of the form-up's way out (its arc is flown at the orbit's radius)."""
+    if released_s is None or rejoin is None:
+        return None
+    t, p, _ = leader.arrays()
+    near = (t >= released_s) & (np.linalg.norm(p[:, :2] - np.asarray(rejoin)[None, :2], axis=1) <= REJOIN_M)
+    return float(t[np.argmax(near)]) if near.any() else None
 
 
 def _read_log(path: Path) -> dict[str, np.ndarray] | None:
@@ -308,10 +346,11 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
     if cfg.formation_aware and cfg.followers:
         # the leader's path keeps every slot flyable: curvature, climb and speed of the
         # formation (scenario.formation_envelope), not only of the leader's airframe
-        psc = planning_scenario(sc, cfg.followers)
+        psc = planning_scenario(sc, cfg.followers, grow_by_slots=True)
         env = psc.aircraft
         _say(f"plan: formation envelope: min turn radius {1.0 / env.kappa_max:.0f} m "
-             f"(leader alone {1.0 / sc.aircraft.kappa_max:.0f} m), climb {env.max_climb_mps:g} m/s", stream)
+             f"(leader alone {1.0 / sc.aircraft.kappa_max:.0f} m), climb {env.max_climb_mps:g} m/s, "
+             f"buffer {sc.planning_buffer:g} + {psc.formation_extent:.0f} m of slots", stream)
     if cfg.realtime:     # wall budget, as before (the paced mode is for watching, not repeating)
         plan = plan_path(psc, cfg.planner, seed=cfg.seed, budget_s=cfg.budget_s,
                          formation_aware=cfg.formation_aware)
@@ -324,25 +363,36 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
     speed = sc.formation_speed(cfg.followers)
     _say(("" if speed.feasible else "WARNING: ") + speed.note, stream)
     fu = None
-    if cfg.form_up and cfg.followers:
+    if cfg.form_up and cfg.followers and sc.popups:
+        # a replan replaces the mission from the leader's position: the orbit's item, its exit
+        # and the companion's wait would not survive it
+        _say("plan: no form-up: the scenario has pop-up threats (a replan would drop the orbit)", stream)
+    elif cfg.form_up and cfg.followers:
         from .formation import form_up_orbit
         slots = formation_slots(sc.offsets, cfg.followers)
         env = psc.aircraft
+        wp0 = plan.waypoints[0]
         fu, why = form_up_orbit(sc.world, plan.waypoints, FORM_UP_RADIUS_FACTOR / env.kappa_max,
-                                float(np.linalg.norm(slots, axis=1).max()), DELTA_R_M, env.climb_gradient)
-        _say(f"plan: {fu.note}" if fu is not None else f"plan: no form-up: {why}", stream)
+                                float(np.linalg.norm(slots, axis=1).max()), DELTA_R_M, env.climb_gradient,
+                                launch=np.array([wp0[0], wp0[1], min(LEADER_TAKEOFF_M, wp0[2])]),
+                                # the takeoff climbs at about half the gradient (pitch floor); room for it
+                                min_entry_m=2.0 * LEADER_TAKEOFF_M / sc.aircraft.climb_gradient
+                                + 0.5 / env.kappa_max)
+        _say(f"plan: {fu.note}" if fu is not None else
+             f"plan: no form-up: {why}; the followers join on the way", stream)
     mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True,
-                                   n_followers=cfg.followers,
-                                   form_up=None if fu is None else (fu.centre, fu.radius_m, fu.rejoin))
+                                   n_followers=cfg.followers, form_up=fu,
+                                   climb_step_m=CLIMB_STEP_M if cfg.followers else 0.0)
     write_plan(mission, out / "mission.plan", firmware=cfg.flavour)
     expected_flight_s = (m["length_smooth_m"] + np.linalg.norm(sc.start[:2])) / speed.speed_mps \
         + sc.start[2] / sc.aircraft.max_climb_mps
     if fu is not None:
-        expected_flight_s += cfg.form_up_timeout_s + 4.0 * math.pi * fu.radius_m / speed.speed_mps
+        expected_flight_s += (cfg.form_up_timeout_s + 4.0 * math.pi * fu.radius_m + max(fu.detour_m, 0.0)) \
+            / speed.speed_mps
     return plan, mission, cfg.max_sim_s or 3.0 * expected_flight_s, fu
 
 
-def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft: list[str]) -> list[str]:
+def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft: list[str], fu=None) -> list[str]:
     """``sitl-sim`` for 1 + N aircraft on the runway heading of the first leg; in lock-step the
     observer (on the leader's link, every OBSERVER_PERIOD_S) and every follower gate the clock."""
     from .world import nearest_threat_is_left
@@ -350,6 +400,8 @@ def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft: list[str])
     n = 1 + cfg.followers
     home = mission.home
     wp0, wp1 = plan.waypoints[0], plan.waypoints[min(1, len(plan.waypoints) - 1)]
+    if fu is not None and len(fu.entry):      # the takeoff points at the form-up's way in
+        wp1 = fu.entry[0]
     runway_deg = math.degrees(float(enu_azimuth_to_ned_yaw(math.atan2((wp1 - wp0)[1], (wp1 - wp0)[0])))) % 360.0
     # followers line up beside the leader on the side away from the nearest threat
     spacing = SPAWN_SPACING_M if nearest_threat_is_left(sc.world, wp0, wp1) else -SPAWN_SPACING_M
@@ -371,8 +423,23 @@ def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft: list[str])
     return argv
 
 
+def _join_alt(sc: Scenario, offset: np.ndarray, fu=None) -> float:
+    """The leader's height above home at which a follower starts to chase its slot.
+
+    Without a form-up: once the leader has climbed out of its start circle (no slot can be held
+    beside a fixed wing circling at its loiter radius). With one (the climb goes on along the way
+    in and in the orbit, both flyable by the slots): as soon as the slot is JOIN_ABOVE_TAKEOFF_M
+    above the follower's own takeoff height, so that it climbs with the leader instead of after
+    it -- a follower climbing at its limit flies near its minimum speed (energy), so a late
+    climb is what made the joins late. Not without one: chasing slots around the start circle
+    near a threat was worse (docs/formation.md, form-up)."""
+    if fu is None:
+        return max(FOLLOWER_TAKEOFF_M, sc.start[2] - 50.0)
+    return FOLLOWER_TAKEOFF_M + JOIN_ABOVE_TAKEOFF_M + max(0.0, -float(offset[2]))
+
+
 def _follower_argv(cfg: DemoConfig, sc: Scenario, i: int, urls: list[str], offsets: np.ndarray,
-                   log: Path) -> list[str]:
+                   log: Path, fu=None) -> list[str]:
     """One ``follow`` process (started without the other sub-commands' imports)."""
     argv = [sys.executable, "-m", "mission_planner.commands.follow_cmd", "--leader", urls[0],
             "--follower", urls[i + 1], "--leader-sysid", "1", "--follower-sysid", str(i + 2),
@@ -380,9 +447,7 @@ def _follower_argv(cfg: DemoConfig, sc: Scenario, i: int, urls: list[str], offse
             "--offset=" + ",".join(f"{x:g}" for x in offsets[i]),
             "--profile", cfg.flavour, "--rate", f"{cfg.rate_hz:g}", "--threat-law", cfg.threat_law,
             "--launch", "--takeoff-alt", f"{FOLLOWER_TAKEOFF_M:g}", "--log", str(log),
-            # join once the leader has climbed out of its start circle: no slot can be
-            # held beside a fixed wing circling at its loiter radius
-            "--join-alt", f"{max(FOLLOWER_TAKEOFF_M, sc.start[2] - 50.0):g}",
+            "--join-alt", f"{_join_alt(sc, offsets[i], fu):g}",
             # started before the plan and the simulator: they wait for it (a dead run is seen at once)
             "--connect-timeout", f"{LOCKSTEP_TIMEOUT_S:g}"]
     argv += ["--speedup", f"{cfg.speedup:g}"] if cfg.realtime else ["--lockstep"]
@@ -481,6 +546,28 @@ def _wait_leader_ready(obs: _Observer) -> None:
                                       f"{lead.clock():.0f} sim-s")
 
 
+FORM_UP_LAUNCH_WAIT_S = 120.0   # sim s the leader waits on the ground for its followers' takeoff
+
+
+def _wait_followers_airborne(obs: _Observer, stream: IO[str]) -> None:
+    """With a form-up the leader takes off once every follower is airborne (or after
+    FORM_UP_LAUNCH_WAIT_S sim-s): a follower that starts chasing from kilometres behind can be
+    held off its slot by a threat between them for minutes (the safety filter is no path
+    planner); one that starts beside the leader's runway follows its way in."""
+    lead = obs.lead
+    t0 = lead.clock()
+    wall0 = time.monotonic()
+    while True:
+        up = [tr.last() is not None and float(tr.last()[0][2]) - float(lead.position_enu(obs.frame)[2])
+              >= 0.5 * FOLLOWER_TAKEOFF_M for tr in obs.tracks[1:]]
+        waited = lead.clock() - t0
+        if all(up) or waited > FORM_UP_LAUNCH_WAIT_S or time.monotonic() - wall0 > 4 * FORM_UP_LAUNCH_WAIT_S:
+            _say(f"form-up: {sum(up)}/{len(up)} follower(s) airborne; the leader takes off "
+                 f"after {waited:.0f} sim-s", stream)
+            return
+        obs.pump(0.05)
+
+
 def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs: _Observer,
                    key: bytes | None, stream: IO[str], fu=None):
     """The leader's companion (``lead.Leader``): upload and verify the mission, arm, AUTO, then
@@ -498,12 +585,15 @@ def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs:
     wait_heartbeat(transfer, 1, timeout=10.0)
     leader = Leader(obs.lead, sc, sc.world.frame, mission.home, lc, lambda s: _say(s, stream),
                     transfer_conn=transfer)
+    if fu is not None:
+        _wait_followers_airborne(obs, stream)
     leader.start(mission)
     obs.last_seq = leader.last_seq
     loiters = [it.seq for it in leader.items if it.command == mavlink.MAV_CMD_NAV_LOITER_UNLIM]
     if fu is not None and len(loiters) > 1:        # the first is the form-up, the last the goal's
         obs.form_up.seq = loiters[0]
         obs.form_up.centre, obs.form_up.exit_point = fu.centre, fu.exit_point
+        obs.form_up.radius_m, obs.form_up.speed_mps = fu.radius_m, sc.formation_speed(cfg.followers).speed_mps
     gcs = None
     if sc.popups:
         gcs = connect_pymavlink(urls[0], signing_key=key, source_system=250)
@@ -534,14 +624,24 @@ def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs:
 
 @dataclass
 class _FormUpWait:
-    """The companion side of the form-up: the leader orbits (mission item ``seq``) until every
-    follower has been within FORM_UP_SLOT_M of its slot for FORM_UP_HOLD_S, or the timeout;
-    then, once the leader passes the orbit's exit point (within FORM_UP_EXIT_DEG of it, seen
-    from the centre), MISSION_SET_CURRENT to the next item sends it on along the tangent."""
+    """The companion side of the form-up: the leader orbits (mission item ``seq``) until it is at
+    the orbit's height and every follower has held its orbit station for FORM_UP_HOLD_S, or the
+    timeout; then, once the leader passes the orbit's exit point (within FORM_UP_EXIT_DEG of it,
+    seen from the centre), MISSION_SET_CURRENT to the next item sends it on along the tangent.
+
+    A follower's orbit station is its slot within FORM_UP_SLOT_M plus the steady lag the APF
+    has in a turn at the orbit's rate omega: its slot correction (gain k_p) makes up the slot's
+    speed difference omega |Delta| from the slot error, a lag omega |Delta| / k_p (165 m for
+    a slot 424 m out in a 1.9 km orbit at 60 m/s). On the straight way out that lag decays with
+    1 / k_p (12.5 s), before the shell: the report's join test (FORM_UP_SLOT_M) sees it."""
 
     seq: int | None = None
     centre: np.ndarray | None = None
     exit_point: np.ndarray | None = None
+    radius_m: float = math.inf
+    speed_mps: float = 0.0
+    k_p: float = ApfParams().k_p
+    station_m: list[float] = field(default_factory=list)
     ready_s: float | None = None
     arrived_s: float | None = None
     released_s: float | None = None
@@ -568,12 +668,16 @@ class _FormUpWait:
         here = obs.tracks[0].last()
         if here is None:
             return
+        if not self.station_m:
+            omega = self.speed_mps / self.radius_m
+            self.station_m = [FORM_UP_SLOT_M + omega * float(np.linalg.norm(o[:2])) / self.k_p for o in offsets]
         az, pitch = heading_and_pitch(np.atleast_2d(here[1]))
         ideal = ideal_positions(here[0], float(az[0]), float(pitch[0]), offsets)
+        at_height = self.centre is None or abs(float(here[0][2]) - float(self.centre[2])) <= FORM_UP_ALT_M
         in_slot = []
         for i, tr in enumerate(obs.tracks[1:]):
             f = tr.last()
-            ok = f is not None and float(np.linalg.norm(f[0] - ideal[i])) <= FORM_UP_SLOT_M
+            ok = at_height and f is not None and float(np.linalg.norm(f[0] - ideal[i])) <= self.station_m[i]
             if ok:
                 self._ok_since.setdefault(i, now)
             else:
@@ -606,7 +710,8 @@ class _FormUpWait:
         return {"mission_seq": self.seq, "arrived_s": self.arrived_s, "released_s": self.released_s,
                 "waited_s": (self.released_s - self.arrived_s) if self.released_s is not None
                 and self.arrived_s is not None else None,
-                "ready_s": self.ready_s, "reason": self.reason, "missing_followers": self.missing}
+                "ready_s": self.ready_s, "reason": self.reason, "missing_followers": self.missing,
+                "station_m": self.station_m}
 
 
 def _watch(obs: _Observer, kids: Children, sc: Scenario, offsets: np.ndarray, max_sim_s: float,
@@ -679,12 +784,20 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
         # the followers first, while we plan: they need no plan, their start-up (imports) is
         # most of a short run's set-up, and until the simulator is up they call it every 0.5 s.
         # In lock-step the clock then waits for every registered participant from t = 0.
-        followers = [kids.start(f"follower{i + 1}", _follower_argv(cfg, sc, i, urls, offsets, logs[i]), log=plog)
-                     for i in range(cfg.followers)]
+        def start_followers(fu) -> list:
+            return [kids.start(f"follower{i + 1}", _follower_argv(cfg, sc, i, urls, offsets, logs[i], fu),
+                               log=plog) for i in range(cfg.followers)]
+
+        # with a form-up the followers' join height depends on whether an orbit was found, so
+        # they start after the plan (its wall time is then not hidden behind their imports)
+        may_form_up = cfg.form_up and not sc.popups          # as _plan decides
+        followers = [] if may_form_up else start_followers(None)
         wall_plan = time.monotonic()
         plan, mission, max_sim_s, fu = _plan(cfg, sc, out, stream)
         wall_plan = time.monotonic() - wall_plan
-        sim = kids.start("sitl-sim", _sim_argv(cfg, sc, plan, mission, aircraft), log=plog)
+        if may_form_up:
+            followers = start_followers(fu)
+        sim = kids.start("sitl-sim", _sim_argv(cfg, sc, plan, mission, aircraft, fu), log=plog)
         sim.wait_for_line("ready", timeout_s=120.0)     # a loaded machine imports slowly
         _say(f"sitl-sim: {n} aircraft on UDP {cfg.base_port}..{cfg.base_port + 10 * (n - 1)}", stream)
         obs = _Observer(urls, key, wait_speedup, sc.world.frame, lockstep=not cfg.realtime)
@@ -714,12 +827,15 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     cpu["demo"] = time.process_time() - cpu0
     cpu["children_total"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime \
         + resource.getrusage(resource.RUSAGE_CHILDREN).ru_stime - children0
+    rejoined_s = _rejoined_s(obs.tracks[0], obs.form_up.released_s, None if fu is None else plan.waypoints[fu.rejoin])
     summary = summarise_tracks(sc, obs.tracks[0], obs.tracks[1:], offsets,
-                               mission_start_s=leader.mission_start_s)
+                               mission_start_s=leader.mission_start_s, formed_up_s=obs.form_up.released_s,
+                               rejoined_s=rejoined_s)
     report = _report(cfg, sc, plan, obs.end_s is not None and not leader.holding, t1 - t0, summary)
     report.update(_popup_part(sc, leader, obs))
     report["form_up"] = None if fu is None else {
-        "centre_m": [float(x) for x in fu.centre], "radius_m": fu.radius_m, "rejoin_waypoint": fu.rejoin,
+        "centre_m": [float(x) for x in fu.centre], "radius_m": fu.radius_m, "clockwise": fu.clockwise,
+        "rejoin_waypoint": fu.rejoin, "detour_m": fu.detour_m,
         **(obs.form_up.report() or {})}
     report["wall_time_s"] = wall
     report["timing"] = {"wall_time_s": wall, "sim_per_wall": (t1 - t0) / wall if wall > 0 else None,
@@ -766,8 +882,11 @@ def _report(cfg: DemoConfig, sc: Scenario, plan, completed: bool, sim_time: floa
             "plan": {k: m.get(k) for k in ("length_smooth_m", "length_pruned_m", "length_raw_m",
                                             "min_clearance_m", "max_curvature", "n_waypoints")},
             "sim_time_s": sim_time, "first_shell_entry_s": summary["first_shell_entry_s"],
+            "first_slot_shell_entry_s": summary.get("first_slot_shell_entry_s"),
+            "rejoined_s": summary.get("rejoined_s"),
             "threat_law": cfg.threat_law,
             "formation_speed_mps": sc.formation_speed(cfg.followers).speed_mps,
+            "planning_buffer_m": sc.planning_buffer,
             "leader": summary["leader"], "followers": summary["followers"],
             "threat_entries": summary["threat_entries"]}
 
@@ -811,18 +930,27 @@ def summary_table(report: dict) -> str:
             f"{report['mission_completed']}  threat entries {report['threat_entries']}",
             f"sim {report['sim_time_s']:.0f} s in {report['wall_time_s']:.1f} s wall "
             f"({report['timing']['sim_per_wall']:.0f}x, {report['clock']})  leader flew {report['leader']['path_length_m']:.0f} m, "
-            f"min threat distance {report['leader']['min_threat_distance_m']:.0f} m"]
+            f"min threat distance {report['leader']['min_threat_distance_m']:.0f} m"
+            + (f" (planning buffer {report['planning_buffer_m']:g} m)" if report.get("planning_buffer_m") is not None else "")]
+    fu = report.get("form_up")
+    if fu is not None:
+        rows.append(f"form-up: orbit r={fu['radius_m']:.0f} m, arrived {fu.get('arrived_s') or 0:.0f} s, "
+                    f"released {fu.get('released_s') or 0:.0f} s ({fu.get('reason')}), back on the path "
+                    + (f"{report['rejoined_s']:.0f} s" if report.get("rejoined_s") is not None else "-"))
     if report["followers"]:
         shell = report.get("first_shell_entry_s")
-        rows.append("from the first shell entry " + (f"at {shell:.0f} s" if shell is not None else "(none)")
-                    + ": rms, max, off-slot time")
+        slot = report.get("first_slot_shell_entry_s")
+        rows.append("leader's first shell entry " + (f"{shell:.0f} s" if shell is not None else "none")
+                    + ", a slot's after the release " + (f"{slot:.0f} s" if slot is not None else "none")
+                    + "; rms, max, off-slot time from then (with none: from the end of the form-up)")
         rows.append(f"{'follower':>8} {'min threat m':>13} {'rms m':>8} {'max m':>8} {'settled rms':>12} "
-                    f"{'min sep m':>10} {'joined s':>9} {'off slot s':>10}")
+                    f"{'min sep m':>10} {'joined s':>9} {'off slot s':>10} {'before':>7}")
         for i, f in enumerate(report["followers"]):
             def fmt(x, w):
                 return f"{x:{w}.0f}" if isinstance(x, (int, float)) and x is not None else f"{'-':>{w}}"
             rows.append(f"{i + 1:>8} {fmt(f['min_threat_distance_m'], 13)} {fmt(f['formation_rms_m'], 8)} "
                         f"{fmt(f['formation_max_m'], 8)} {fmt(f['formation_rms_settled_m'], 12)} "
                         f"{fmt(f['min_separation_m'], 10)} {fmt(f['join_time_s'], 9)} "
-                        f"{fmt(f.get('time_off_slot_s'), 10)}")
+                        f"{fmt(f.get('time_off_slot_s'), 10)} "
+                        f"{'yes' if f.get('joined_before_shell') and f.get('joined_before_slot_shell') else 'no':>7}")
     return "\n".join(rows)
