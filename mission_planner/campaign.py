@@ -209,7 +209,7 @@ class Campaign:
 
 _KEYS = ("name", "scenarios", "layouts", "planners", "kinds", "seeds", "budget_s", "iterations",
          "followers", "laws", "timeout_s", "formation_aware", "apf", "demo")
-_DEMO_KEYS = ("speedup", "flavour", "max_sim_s")
+_DEMO_KEYS = ("speedup", "flavour", "max_sim_s", "form_up")
 
 
 def _fail(src: str, fld: str, msg: str) -> InputError:
@@ -387,6 +387,8 @@ def campaign_from_dict(data: dict, source: str = "<memory>", base: Path | None =
     demo = data.get("demo", {})
     if not isinstance(demo, dict) or any(k not in _DEMO_KEYS for k in demo):
         raise _fail(src, "demo", f"must be a table with keys among {', '.join(_DEMO_KEYS)}")
+    if "form_up" in demo and not isinstance(demo["form_up"], bool):
+        raise _fail(src, "demo.form_up", f"must be true or false, got {demo['form_up']!r}")
     demo_items = tuple(sorted(demo.items()))
 
     runs: list[RunSpec] = []
@@ -612,7 +614,7 @@ def run_demo_once(scenario_path: Path, planner: str, seed: int, followers: int, 
                      budget_s=budget_s or 1.0, iterations=iterations or DEFAULT_ITERATIONS,
                      out=out, base_port=base_port, draw=False,
                      **{k: v for k, v in options.items()
-                        if k in ("speedup", "flavour", "max_sim_s", "realtime")})
+                        if k in ("speedup", "flavour", "max_sim_s", "realtime", "form_up")})
     with open(out.parent / f"{out.name}.log", "w") as log:
         return run_demo(cfg, stream=log)
 

@@ -138,6 +138,7 @@ def test_grid_expansion_and_identity(tmp_path: Path) -> None:
     ('name = "x"\nscenarios = ["scen/*.toml"]\nplanners = ["rrt"]\nfollowers = [0]\n', "followers"),
     ('name = "x"\nlayouts = { family = "dense", count = 0 }\nplanners = ["rrt"]\n', "layouts.count"),
     ('name = "x"\nscenarios = ["scen/*.toml"]\nplanners = ["rrt"]\napf = { k0 = -1 }\n', "apf"),
+    ('name = "x"\nscenarios = ["scen/*.toml"]\nplanners = ["rrt"]\ndemo = { form_up = "yes" }\n', "demo.form_up"),
 ])
 def test_bad_campaign_file(tmp_path: Path, text: str, field: str, capsys) -> None:
     _scenarios(tmp_path)
