@@ -484,3 +484,67 @@ def test_sitl_px4_flavour_answers_stray_messages_as_px4_does():
     s.handle(count(3), "gcs", 0.3)                     # ArduPilot: starts the upload again
     reqs = [m.seq for m in sent if m.get_type() == "MISSION_REQUEST_INT"]
     assert reqs == [0, 1, 0] and acks(sent) == [mav.MAV_MISSION_ERROR]
+
+
+# ------------------------------------------------------------------ the vehicle's clock rate
+class OwnClockVehicle(FakeVehicle):
+    """Its clock runs ``rate`` times ours (a starved or sped-up SITL) and shows in the
+    ``time_boot_ms`` of a SYSTEM_TIME it sends every 0.25 s of ours; it answers MISSION_COUNT
+    with MAV_MISSION_ERROR until its own clock reaches ``busy_until_s`` (PX4 closing a download
+    on its own timeout), and never at all with ``deaf``."""
+
+    def __init__(self, rate: float, busy_until_s: float = 0.0, deaf: bool = False, **kw) -> None:
+        super().__init__(**kw)
+        self.rate, self.busy_until_s, self.deaf, self.last_st = rate, busy_until_s, deaf, -1.0
+
+    def handle(self, m, now):
+        if m.get_type() == "MISSION_COUNT" and (self.deaf or now * self.rate < self.busy_until_s):
+            return [] if self.deaf else [self.mav.mission_ack_encode(255, 190, 1)]
+        return super().handle(m, now)
+
+    def tick(self, now):
+        out = super().tick(now)
+        if now - self.last_st >= 0.25:
+            self.last_st = now
+            out.append(self.mav.system_time_encode(0, int(now * self.rate * 1000)))
+        return out
+
+
+def test_stage_floor_follows_the_vehicles_clock_rate():
+    """A vehicle whose clock runs at 0.2x ours stays busy for 5 s of its clock (25 s of ours):
+    the floor, 10 s of its clock, becomes 50 s of ours and the upload goes through; unscaled, the
+    client gave up after 10 s. A vehicle at 5x that talks but never answers is given up after
+    the silent-vehicle guard (3 s), not 10 s, and never sooner; one at 0.01x after at most
+    ``floor_max_scale`` times the floor."""
+    from mission_planner.mavlink.mission_transfer import VehicleClock
+    items = _mission(8).for_flavour("px4")
+    cfg = TransferConfig()
+    conn = FakeConn(OwnClockVehicle(0.2, busy_until_s=5.0))
+    c = _client(conn)
+    c.upload(items)
+    assert conn.vehicle.stored == items and conn.t >= 25.0
+    assert c.vehicle_clock.rate == pytest.approx(0.2, rel=0.05)
+    conn = FakeConn(OwnClockVehicle(0.2, busy_until_s=5.0))
+    with pytest.raises(LinkError, match="the vehicle answered MAV_MISSION_ERROR"):
+        _client(conn, TransferConfig(clock_scaled=False)).upload(items)
+    assert conn.t < 25.0
+    for rate, low, high in ((5.0, cfg.upload_patience_s, cfg.upload_patience_s + 1.0),
+                            (0.01, 90.0, cfg.floor_max_scale * cfg.stage_floor_s + 1.0)):
+        conn = FakeConn(OwnClockVehicle(rate, deaf=True))
+        conn.vehicle.tick(0.0)
+        c = _client(conn)
+        with pytest.raises(LinkError, match=r"vehicle clock .*x ours, stage floor"):
+            c.upload(items)
+        assert low <= conn.t <= high, (rate, conn.t)
+    # the estimate: reordered and burst samples do not move it, a reboot starts it again
+    vc = VehicleClock()
+    for k in range(40):
+        vc.sample(0.5 * k, 1000.0 * 0.5 * k * 0.3)
+        vc.sample(0.5 * k + 0.01, 1000.0 * (0.5 * k - 0.4) * 0.3)     # an older one, reordered
+    vc.sample(20.3, 1000.0 * 19.0 * 0.3)                                  # older than the last
+    vc.sample(25.0, 1000.0 * 22.0 * 0.3)                 # sent at 22, read at 25 after a stall
+    for k in range(8):
+        vc.sample(25.3 + 0.3 * k, 1000.0 * (25.3 + 0.3 * k) * 0.3)
+    assert vc.rate == pytest.approx(0.3, rel=0.02)
+    vc.sample(21.0, 100.0)
+    assert vc.rate is None and vc.scaled(10.0, 3.0, 10.0) == 10.0

@@ -20,13 +20,17 @@ Upload (https://mavlink.io/en/services/mission.html)::
   retries (it re-requests on its own timeout, and leaves after its own bound), so every
   request from it resets our clock; past the try budget we resend once a second (an item
   keeps PX4's upload open). We give up after ``upload_patience_s`` (or the budget's time, if
-  longer) when nothing at all came from the vehicle for that long, or after ``stage_floor_s``
+  longer) when nothing at all came from the vehicle for that long, or after the stage floor
   when it still talks but does not answer (it may be closing a transfer on its own clock)
-  (``LinkError``) -- or after ``MAX_REREQUESTS`` requests for one item.
+  (``LinkError``) -- or after ``MAX_REREQUESTS`` requests for one item. The floor
+  (``stage_floor_s``) and ``ABORT_GRACE_S`` are times of the vehicle's clock: where the client
+  sees that clock run (``time_boot_ms`` of what the vehicle sends anyway, ``VehicleClock``)
+  they are scaled by its rate, clamped (never below ``upload_patience_s`` / ``ABORT_GRACE_S``).
 * Only an ACCEPTED ACK after the last item has been requested ends an upload successfully; an
   earlier ACCEPTED (a stale ACK from an older transfer) is ignored. A lost final ACK (vehicles
-  do not repeat it), or an error ACK once the last item was sent, is ``UploadUnconfirmed``:
-  ``upload_and_verify`` then lets the download decide, never the upload alone.
+  do not repeat it), or an error ACK to a repeat of the last item, is ``UploadUnconfirmed``:
+  ``upload_and_verify`` then lets the download decide, never the upload alone. An error ACK to
+  the last item's first copy starts the upload again (below).
 * MAV_MISSION_ERROR mid-upload is not a verdict (PX4 answers it to a late copy of our COUNT
   and goes on; both stacks answer it to items once they left the upload): a request that
   follows clears it; silence for ``ABORT_GRACE_S`` means the vehicle left, and the upload starts
@@ -34,6 +38,9 @@ Upload (https://mavlink.io/en/services/mission.html)::
   times). An error after the same item on two transfers in a row, or any other error code, is a
   ``MissionRejected`` (a ``VehicleError``) naming the item. ``MAV_MISSION_INVALID_SEQUENCE``
   only says an item crossed a request and the transfer goes on.
+* The same loop (``PymavlinkMissionClient._serve``) serves a partial write
+  (``write_partial``): only the opening message (MISSION_WRITE_PARTIAL_LIST instead of
+  MISSION_COUNT) and the seq range differ.
 * Requests are answered with MISSION_ITEM_INT even when the vehicle uses the legacy
   MISSION_REQUEST: the float item would round lat/lon to float32 (~1 m).
 
@@ -54,6 +61,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Callable, Protocol, Sequence
 
@@ -121,6 +129,12 @@ class TransferConfig:
     # MISSION_REQUEST_LIST and answers MISSION_COUNT with an error until then) is waited out.
     # A vehicle that says nothing at all is given up after ``upload_patience_s`` as before.
     stage_floor_s: float = 10.0
+    # The floor and ABORT_GRACE_S are times of the vehicle's clock (its transfer timeout, its
+    # re-request pace): where its clock rate is seen (``VehicleClock``) they are scaled by it, so
+    # a starved autopilot is waited out longer and a sped-up one shorter -- never below
+    # ``upload_patience_s`` (resp. ABORT_GRACE_S), never above ``floor_max_scale`` times the value.
+    clock_scaled: bool = True
+    floor_max_scale: float = 10.0
     attempts: int = 3                 # upload_and_verify: tries of a step that timed out
     adaptive: bool = True             # timeouts from the measured round trip, budget from the loss
     resume: bool = True               # a failed download keeps its items; the next asks only the rest
@@ -216,6 +230,64 @@ class LinkEstimate:
         rtt = "unmeasured" if self.srtt is None else f"{1000 * self.srtt:.0f} ms"
         return (f"round trip {rtt}, timeout {1000 * self.rto:.0f} ms, loss {self.loss:.0%} "
                 f"of {self.sent} tries, budget {self.tries} tries")
+
+
+class VehicleClock:
+    """How fast the vehicle's clock runs against ours, from the ``time_boot_ms`` of the messages
+    it sends anyway (SYSTEM_TIME, ATTITUDE, GLOBAL_POSITION_INT ...).
+
+    An autopilot runs its own transfer timeouts on its own clock: a simulator at speed-up S
+    runs them S times faster, one starved of CPU slower than real time. ``rate`` is vehicle
+    seconds per second of our clock, measured across the samples of the last ``WINDOW_S`` (None until they span ``MIN_SPAN_S``), each end taken as the sample
+    of its third of the window that arrived with the least delay. Samples are kept at most one
+    per ``STEP_S`` (a burst of queued messages read at once then counts once); a sample older
+    than the newest (the link reordered it) is skipped; a clock that jumps back by more than
+    ``REBOOT_S`` (a reboot, another component) starts the measurement again.
+    """
+
+    WINDOW_S, MIN_SPAN_S, STEP_S, REBOOT_S = 20.0, 2.0, 0.25, 1.0
+
+    def __init__(self) -> None:
+        self._samples: deque[tuple[float, float]] = deque()   # (our clock, vehicle clock) s
+
+    def sample(self, ours: float, boot_ms: float) -> None:
+        """One message's ``time_boot_ms``, received at ``ours`` on our clock."""
+        veh = boot_ms / 1000.0
+        s = self._samples
+        if s:
+            last_ours, last_veh = s[-1]
+            if veh < last_veh - self.REBOOT_S:
+                s.clear()
+            elif veh <= last_veh or ours - last_ours < self.STEP_S:
+                return
+        s.append((ours, veh))
+        while len(s) > 2 and ours - s[1][0] >= self.WINDOW_S:
+            s.popleft()
+
+    @property
+    def rate(self) -> float | None:
+        s = self._samples
+        if len(s) < 3 or s[-1][0] - s[0][0] < self.MIN_SPAN_S:
+            return None
+        # A message is never received before it was sent, only later: at each end of the window
+        # the sample that arrived with the least delay (least ours - vehicle) stands for it.
+        third = max(1, len(s) // 3)
+        old = min(list(s)[:third], key=lambda p: p[0] - p[1])
+        new = min(list(s)[-third:], key=lambda p: p[0] - p[1])
+        if new[0] - old[0] < self.MIN_SPAN_S / 2:
+            return None
+        return (new[1] - old[1]) / (new[0] - old[0])
+
+    def scaled(self, vehicle_s: float, least: float, most_scale: float) -> float:
+        """``vehicle_s`` of the vehicle's clock in seconds of ours, clamped to ``least`` ..
+        ``vehicle_s * most_scale`` (unmeasured: ``vehicle_s``, at least ``least``)."""
+        r = self.rate
+        ours = vehicle_s if r is None or r <= 0 else vehicle_s / r
+        return max(least, min(ours, vehicle_s * most_scale))
+
+    def __str__(self) -> str:
+        r = self.rate
+        return "vehicle clock unmeasured" if r is None else f"vehicle clock {r:.2f}x ours"
 
 
 def mission_result_name(code: int) -> str:
@@ -347,6 +419,7 @@ class PymavlinkMissionClient:
         self._partial: tuple[int, dict[int, MissionItem]] | None = None
         self._random_access: bool | None = None    # serves a first request past item 0?
         self._last_any = -math.inf        # clock of the vehicle's last message of any kind
+        self.vehicle_clock = VehicleClock()
 
     # -- plumbing
     def _for_us(self, m) -> bool:
@@ -373,27 +446,49 @@ class PymavlinkMissionClient:
             except AttributeError:         # a bad-data marker, no header
                 continue
             self._last_any = self.clock()
+            boot_ms = getattr(m, "time_boot_ms", None)
+            if boot_ms is not None and m.get_srcComponent() == self.target_component:
+                self.vehicle_clock.sample(self._last_any, boot_ms)
             if m.get_type() in types and self._for_us(m):
                 return m
 
     def _may_give_up(self, since: float, now: float) -> bool:
         """Whether a stage silent since ``since`` may be given up: after ``upload_patience_s``
         when nothing at all came from the vehicle for that long (the link or the vehicle is
-        gone), after ``stage_floor_s`` when it still talks (it may be closing a transfer of
-        its own, or starved of CPU for a while)."""
+        gone), after the stage floor when it still talks (it may be closing a transfer of
+        its own, or starved of CPU for a while): ``stage_floor_s`` of the vehicle's clock."""
         cfg = self.config
         if not cfg.adaptive:
             return True
         quiet = now - since
-        if quiet >= max(cfg.stage_floor_s, cfg.upload_patience_s):
+        if quiet >= max(self._floor(), cfg.upload_patience_s):
             return True
         return quiet >= cfg.upload_patience_s and now - self._last_any >= cfg.upload_patience_s
+
+    def _vehicle_s(self, vehicle_s: float, least: float) -> float:
+        """``vehicle_s`` seconds of the vehicle's clock on ours (see ``TransferConfig.clock_scaled``)."""
+        cfg = self.config
+        if not (cfg.adaptive and cfg.clock_scaled):
+            return max(vehicle_s, least)
+        return self.vehicle_clock.scaled(vehicle_s, least, cfg.floor_max_scale)
+
+    def _floor(self) -> float:
+        """The stage floor on our clock."""
+        return self._vehicle_s(self.config.stage_floor_s, self.config.upload_patience_s)
+
+    def _grace(self) -> float:
+        """``ABORT_GRACE_S`` on our clock (never shorter)."""
+        return self._vehicle_s(ABORT_GRACE_S, ABORT_GRACE_S)
+
+    def _clock_note(self) -> str:
+        r = self.vehicle_clock.rate
+        return "" if r is None else f"; {self.vehicle_clock}, stage floor {self._floor():.1f} s"
 
     def _next_wake(self, now: float, pace: float, since: float) -> float:
         """``now + pace``, or earlier when ``_may_give_up(since, ...)`` may turn true sooner."""
         cfg = self.config
         marks = (since + cfg.upload_patience_s, self._last_any + cfg.upload_patience_s,
-                 since + cfg.stage_floor_s)
+                 since + self._floor())
         return min([now + pace] + [t for t in marks if t > now])
 
     def _drain(self) -> None:
@@ -412,7 +507,7 @@ class PymavlinkMissionClient:
         ep = getattr(self.conn, "endpoint", None)
         return f"system {self.target_system}" + (f" at {ep}" if ep is not None else "")
 
-    # -- upload
+    # -- upload and partial write: one item-serving loop
     def upload(self, items: Sequence[MissionItem]) -> None:
         """Upload ``items`` (seq 0..n-1, laid out for the vehicle's family). Raises on failure.
 
@@ -425,49 +520,62 @@ class PymavlinkMissionClient:
         for i, it in enumerate(items):
             if it.seq != i:
                 raise ValueError(f"item {i} has seq {it.seq}: items must be numbered 0..n-1")
+        n = len(items)
+        self._serve(items, lambda: self.conn.mav.mission_count_send(
+            self.target_system, self.target_component, n, mission_type=self.mission_type),
+            "MISSION_COUNT", "upload")
+
+    def _serve(self, items: list[MissionItem], send_open: Callable[[], None], opening: str,
+               what: str) -> None:
+        """Open a transfer with ``send_open()`` (the message named ``opening``) and serve the
+        vehicle's requests for ``items`` (consecutive seqs) until its ACK; start again from the
+        opening when the vehicle left part way (``_Left``), up to ``MAX_UPLOAD_RESTARTS`` times.
+        An error after the same item on two transfers in a row is the vehicle's verdict."""
         self._partial = None              # what a failed download read belongs to the old mission
+        first = items[0].seq if items else 0
         refused_at: int | None = None     # the item an error answer followed last time
         restarts = 0
         while True:
             try:
-                self._upload_once(items)
+                self._serve_once(items, first, send_open, opening, what)
                 return
             except _Left as e:
                 if e.code == MAV_MISSION_ERROR and e.item is not None and e.item == refused_at:
-                    it = items[e.item]
+                    it = items[e.item - first]
                     raise MissionRejected(
                         f"vehicle rejected item {e.item}: {mission_result_name(e.code)} (item "
                         f"{e.item} is {command_name(it.command)} in {frame_name(it.frame)}; "
-                        f"twice in a row, {e.item} of {len(items)} items were accepted before "
-                        f"it)", e.code) from None
+                        f"twice in a row, {e.item - first} of {len(items)} items were accepted "
+                        f"before it)", e.code) from None
                 refused_at = e.item if e.code == MAV_MISSION_ERROR else None
                 restarts += 1
                 if restarts > MAX_UPLOAD_RESTARTS:
-                    raise LinkError(f"upload to {self._where()}: {e}; gave up after "
+                    raise LinkError(f"{what} to {self._where()}: {e}; gave up after "
                                     f"{MAX_UPLOAD_RESTARTS} restarts ({self.link})") from None
-                self.progress(f"upload: {e}; starting again from MISSION_COUNT ({restarts})")
+                self.progress(f"{what}: {e}; starting again from {opening} ({restarts})")
 
-    def _upload_once(self, items: list[MissionItem]) -> None:
-        """One transfer from MISSION_COUNT; ``_Left`` when the vehicle left it part way."""
+    def _serve_once(self, items: list[MissionItem], first: int, send_open: Callable[[], None],
+                    opening: str, what: str) -> None:
+        """One transfer from the opening message; ``_Left`` when the vehicle left it part way."""
         cfg, est, n = self.config, self.link, len(items)
+        last = first + n - 1
+        span = f"{n} items" if first == 0 else f"items {first}..{last}"
         self._drain()
-        send_count = lambda: self.conn.mav.mission_count_send(  # noqa: E731
-            self.target_system, self.target_component, n, mission_type=self.mission_type)
-        send_count()
-        self.progress(f"upload: MISSION_COUNT {n} to {self._where()}")
-        last_sent: int | None = None          # seq of the last item sent; None: only COUNT so far
-        highest = -1                          # highest seq requested so far
+        send_open()
+        self.progress(f"{what}: {opening} for {span} to {self._where()}")
+        last_sent: int | None = None          # seq of the last item sent; None: only the opening
+        highest = first - 1                   # highest seq requested so far
         retries = 0                           # our resends since the vehicle last spoke
         asked = 0                             # requests for the current highest seq
-        busy = ""                             # an error ACK to COUNT, taken as "not now"
-        error: tuple[float, int] | None = None   # (when, code) of an error answer mid-upload
+        busy = ""                             # an error ACK to the opening, taken as "not now"
+        error: tuple[float, int] | None = None   # (when, code) of an error answer mid-transfer
         now = self.clock()
         tries, sent_at = 1, now               # sends of the message awaiting its answer; first send
         start = last_heard = now
         deadline = now + est.rto
         types = ["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"]
         while True:
-            # Before the first request we drive (COUNT resends within the retry budget); after
+            # Before the first request we drive (opening resends within the retry budget); after
             # it the vehicle drives, and we wait out its own retry window.
             if last_sent is None:
                 bound = est.exchange_bound()
@@ -475,13 +583,13 @@ class PymavlinkMissionClient:
             else:
                 give_up_at = last_heard + max(cfg.upload_patience_s, est.tries * est.rto)
             if error is not None:
-                give_up_at = min(give_up_at, error[0] + ABORT_GRACE_S)
+                give_up_at = min(give_up_at, error[0] + self._grace())
             # Past give_up_at but not given up (the vehicle still talks): wait at resend pace.
             m = self._recv(types, min(deadline, give_up_at) if give_up_at > now else deadline)
             now = self.clock()
             if m is None:
                 silent = now - last_heard
-                if error is not None and now >= error[0] + ABORT_GRACE_S:
+                if error is not None and now >= error[0] + self._grace():
                     # An error answer and no request since: the vehicle is idle again (it left
                     # the transfer on its own timeout, or refused the item).
                     est.gave_up(tries)
@@ -493,19 +601,19 @@ class PymavlinkMissionClient:
                                               self._may_give_up(last_heard, now))
                 if late or out_of_tries:
                     est.gave_up(tries)
-                    where = (f"({retries} resends, {silent:.1f} s without a word from the "
-                             f"vehicle; {est})")
-                    if last_sent is not None and highest == n - 1:
+                    where = (f"({retries} resends, {silent:.1f} s without an answer from the "
+                             f"vehicle; {est}{self._clock_note()})")
+                    if last_sent is not None and highest == last:
                         raise UploadUnconfirmed(
-                            f"upload to {self._where()}: all {n} items sent but no MISSION_ACK "
+                            f"{what} to {self._where()}: all {n} items sent but no MISSION_ACK "
                             f"came {where}")
-                    waiting = ("the first MISSION_REQUEST" if last_sent is None else
-                               f"the request for item {highest + 1}")
+                    waiting = (f"the first MISSION_REQUEST (after {opening})" if last_sent is None
+                               else f"the request for item {highest + 1}")
                     if last_sent is None and busy:
                         waiting += f" (the vehicle answered {busy})"
                     raise LinkError(
-                        f"upload to {self._where()} timed out waiting for {waiting} {where}; "
-                        f"incomplete: the vehicle requested {highest + 1} of {n} items")
+                        f"{what} to {self._where()} timed out waiting for {waiting} {where}; "
+                        f"incomplete: the vehicle requested {highest + 1 - first} of {n} items")
                 # Resend within the try budget at the round trip's pace; past it, slowly, so
                 # that the vehicle's own transfer timer does not run out while we wait.
                 within = retries < est.tries - 1
@@ -513,50 +621,51 @@ class PymavlinkMissionClient:
                 if within:
                     tries += 1
                 if last_sent is None:
-                    send_count()
+                    send_open()
                 else:
-                    self._send_item(items[last_sent])
+                    self._send_item(items[last_sent - first])
                 deadline = (now + est.rto if within else
                             self._next_wake(now, max(est.rto, KEEPALIVE_S), last_heard))
                 continue
             if m.get_type() == "MISSION_ACK":
                 if m.type == MAV_MISSION_ACCEPTED:
-                    if highest == n - 1:
+                    if highest == last:
                         est.answered(tries)
                         if tries == 1:
                             est.rtt_sample(now - sent_at)
-                        self.progress(f"upload: {n} items accepted ({est})")
+                        self.progress(f"{what}: {span} accepted ({est})")
                         return
                     continue          # stale ACK of an older transfer: not ours to believe
                 if m.type == MAV_MISSION_INVALID_SEQUENCE:
                     continue          # an item crossed a request; the vehicle re-requests
                 name = mission_result_name(m.type)
                 if last_sent is None and m.type in (MAV_MISSION_ERROR, MAV_MISSION_DENIED):
-                    # Before any request this may be a stale answer to a download we dropped, or
-                    # "busy" (PX4 while it still serves a download, ArduPilot while it still
-                    # waits on an upload of another client): COUNT again, within bounds.
+                    # Before any request this may be a stale answer to a transfer we dropped
+                    # (a download, a repeated item), or "busy" (PX4 while it still serves a
+                    # download, ArduPilot while it still waits on an upload of another client):
+                    # the opening again, within bounds.
                     busy = name
                     continue
                 if m.type == MAV_MISSION_OPERATION_CANCELLED:
                     if last_sent is None:
                         continue      # a late cancel of a transfer we already left
                     est.gave_up(tries)
-                    raise _Left(f"upload cancelled by the vehicle ({name}) after {highest + 1} "
-                                f"of {n} items", m.type, None)
-                if m.type == MAV_MISSION_ERROR and highest == n - 1 and tries > 1:
-                    # We sent the last item again: a vehicle that already committed the mission
+                    raise _Left(f"{what} cancelled by the vehicle ({name}) after "
+                                f"{highest + 1 - first} of {n} items", m.type, None)
+                if m.type == MAV_MISSION_ERROR and highest == last and tries > 1:
+                    # We sent the last item again: a vehicle that already committed the items
                     # (its ACCEPTED was lost) answers the repeat with an error (ArduPilot: no
                     # transfer in progress), and so might one whose storage failed. Only a
                     # download can tell which.
                     raise UploadUnconfirmed(
-                        f"upload to {self._where()}: all {n} items sent, the vehicle answered a "
+                        f"{what} to {self._where()}: all {n} items sent, the vehicle answered a "
                         f"repeated last item with {name}")
-                if m.type == MAV_MISSION_ERROR and highest == n - 1:
+                if m.type == MAV_MISSION_ERROR and highest == last:
                     # The answer to the last item's first copy: the vehicle's verdict on it (both
                     # stacks answer an item they cannot store this way), or, rarely, a vehicle that
                     # left the transfer on its own timeout just before. The vehicle is idle either
                     # way: start again, and the same answer twice in a row is the verdict.
-                    raise _Left(f"the vehicle answered item {n - 1} with {name}", m.type, n - 1)
+                    raise _Left(f"the vehicle answered item {last} with {name}", m.type, last)
                 if m.type == MAV_MISSION_ERROR:
                     # PX4 answers MAV_MISSION_ERROR to a late duplicate MISSION_COUNT and goes on
                     # with the transfer; both stacks answer it to an item once they are idle
@@ -565,20 +674,21 @@ class PymavlinkMissionClient:
                         error = (now, m.type)
                     continue
                 if last_sent is None:
-                    raise MissionRejected(f"vehicle rejected the mission ({n} items): {name}", m.type)
-                it = items[last_sent]
+                    raise MissionRejected(f"vehicle rejected the {what} ({span}): {name}", m.type)
+                it = items[last_sent - first]
                 raise MissionRejected(f"vehicle rejected item {last_sent}: {name} (item {last_sent} "
                                       f"is {command_name(it.command)} in {frame_name(it.frame)}; "
-                                      f"{last_sent} of {n} items were accepted before it)", m.type)
+                                      f"{last_sent - first} of {n} items were accepted before it)",
+                                      m.type)
             seq = m.seq
-            if not 0 <= seq < n:
-                self.progress(f"upload: ignoring a request for item {seq} (mission has {n})")
+            if not first <= seq <= last:
+                self.progress(f"{what}: ignoring a request for item {seq} (not in {span})")
                 continue
             # A request, new or repeated, shows the vehicle is still driving the transfer (it
             # re-requests on its own timeout, within its own retry bound, then cancels).
             last_heard, retries, error = now, 0, None
             if seq > highest:
-                # The message we were waiting on (COUNT, or the item before) arrived: one
+                # The message we were waiting on (the opening, or the item before) arrived: one
                 # answered exchange for the estimate; a round trip if it was sent only once.
                 if last_sent is None or seq == last_sent + 1:
                     est.answered(tries)
@@ -586,16 +696,17 @@ class PymavlinkMissionClient:
                         est.rtt_sample(now - sent_at)
                 tries, sent_at = 0, now
                 highest, asked = seq, 0
-                if seq % 25 == 0 or seq == n - 1:
-                    self.progress(f"upload: item {seq + 1}/{n}")
+                k = seq - first + 1
+                if k % 25 == 1 or seq == last:
+                    self.progress(f"{what}: item {k}/{n}")
             elif seq == highest:
                 asked += 1
                 if asked > MAX_REREQUESTS:
-                    raise LinkError(f"upload to {self._where()}: the vehicle requested item {seq} "
+                    raise LinkError(f"{what} to {self._where()}: the vehicle requested item {seq} "
                                     f"{asked} times; giving up")
             if seq == highest:
                 tries += 1
-            self._send_item(items[seq])
+            self._send_item(items[seq - first])
             last_sent = seq
             deadline = now + est.rto
 
@@ -630,7 +741,7 @@ class PymavlinkMissionClient:
                 if now >= give_up_at or (tries >= est.tries and self._may_give_up(start, now)):
                     est.gave_up(tries)
                     raise LinkError(f"download from {self._where()} timed out waiting for {what} "
-                                    f"({tries - 1} resends, {now - start:.1f} s; {est})")
+                                    f"({tries - 1} resends, {now - start:.1f} s; {est}{self._clock_note()})")
                 # Past the try budget (a vehicle that still talks, e.g. PX4 ignoring the list
                 # request while it closes an upload): resend slowly until the stage floor.
                 within = tries < est.tries
@@ -761,11 +872,15 @@ def write_partial(client: PymavlinkMissionClient, items: Sequence[MissionItem], 
     ArduPilot (the family that serves it; PX4 ignores the message without an answer) refuses an
     ``end`` past its current count with MAV_MISSION_ERROR, so a write that grows the mission goes
     out as one write up to the count (one item appended) and then one more write per further
-    item. Timing and resends follow the client's ``LinkEstimate``: the list message is resent
-    until the first request comes, an item when neither the next request nor the ACK follows.
-    An error ACK is ``MissionRejected`` (the items before it are written: ArduPilot stores each
-    as it arrives); silence is ``LinkError``. Each write is tried up to ``attempts`` times after
-    silence or MAV_MISSION_DENIED; a lost final ACK is left to the caller's download to judge.
+    item. Each write is served by the same loop as a full upload (``PymavlinkMissionClient``'s
+    ``_serve``, the opening message aside): timing and resends follow the client's
+    ``LinkEstimate``, an error ACK before the first request is "busy" (the list message again,
+    within bounds), an error mid-write followed by silence or an error to the last item starts
+    the write again from the list message, and the same error after the same item twice in a row
+    is ``MissionRejected`` (the items before it are written: ArduPilot stores each as it
+    arrives), as is any other error code at once; silence is ``LinkError``. Each write is tried
+    up to ``attempts`` times after a ``LinkError`` or MAV_MISSION_DENIED; a lost final ACK is
+    left to the caller's download to judge.
     """
     items = list(items)
     if not items:
@@ -780,9 +895,12 @@ def write_partial(client: PymavlinkMissionClient, items: Sequence[MissionItem], 
     while k < len(items):
         end = min(items[-1].seq, max(count, start + k))
         chunk = items[k:k + end - (start + k) + 1]
+        first, last = chunk[0].seq, chunk[-1].seq
+        open_ = lambda f=first, t=last: client.conn.mav.mission_write_partial_list_send(  # noqa: E731
+            client.target_system, client.target_component, f, t, mission_type=client.mission_type)
         for attempt in range(1, attempts + 1):
             try:
-                _write_partial_once(client, chunk)
+                client._serve(chunk, open_, "MISSION_WRITE_PARTIAL_LIST", "partial write")
                 break
             except UploadUnconfirmed as e:
                 client.progress(f"{e}; the download decides")
@@ -794,82 +912,10 @@ def write_partial(client: PymavlinkMissionClient, items: Sequence[MissionItem], 
                 retry = not isinstance(e, MissionRejected) or e.code == MAV_MISSION_DENIED
                 if not retry or attempt == attempts:
                     raise
-                client.progress(f"{e}; writing items {chunk[0].seq}..{chunk[-1].seq} again")
+                client.progress(f"{e}; writing items {first}..{last} again")
         count = max(count, end + 1)
         k += len(chunk)
     return count
-
-
-def _write_partial_once(client: PymavlinkMissionClient, items: list[MissionItem]) -> None:
-    """One MISSION_WRITE_PARTIAL_LIST exchange for ``items`` (consecutive seqs)."""
-    cfg, est = client.config, client.link
-    ts, tc, mav, mt = client.target_system, client.target_component, client.conn.mav, client.mission_type
-    first, last = items[0].seq, items[-1].seq
-    by_seq = {it.seq: it for it in items}
-    client._partial = None                 # a resumed download would mix old and new items
-    client._drain()
-    send_list = lambda: mav.mission_write_partial_list_send(ts, tc, first, last, mission_type=mt)  # noqa: E731
-    send_list()
-    now = client.clock()
-    last_sent: int | None = None
-    highest = first - 1
-    tries, sent_at, last_heard = 1, now, now
-    deadline = now + est.rto
-    where = client._where()
-    while True:
-        give_up_at = last_heard + max(cfg.upload_patience_s, est.tries * est.rto)
-        m = client._recv(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], min(deadline, give_up_at))
-        now = client.clock()
-        if m is None:
-            if now >= give_up_at or (last_sent is None and tries >= est.tries):
-                est.gave_up(tries)
-                if last_sent == last:
-                    raise UploadUnconfirmed(f"partial write to {where}: items {first}..{last} sent, no MISSION_ACK")
-                what = ("an answer to MISSION_WRITE_PARTIAL_LIST" if last_sent is None
-                        else f"the request for item {highest + 1}")
-                raise LinkError(f"partial write to {where} timed out waiting for {what} ({tries} tries, {est})")
-            tries += 1
-            if last_sent is None:
-                send_list()
-            else:
-                client._send_item(by_seq[last_sent])
-            deadline = now + est.rto
-            continue
-        last_heard = now
-        if m.get_type() == "MISSION_ACK":
-            if m.type == MAV_MISSION_ACCEPTED:
-                if highest == last and last_sent == last:
-                    est.answered(tries)
-                    if tries == 1:
-                        est.rtt_sample(now - sent_at)
-                    client.progress(f"partial write: items {first}..{last} accepted")
-                    return
-                continue                     # stale ACK of an older transfer
-            if m.type == MAV_MISSION_INVALID_SEQUENCE:
-                continue
-            name = mission_result_name(m.type)
-            if m.type == MAV_MISSION_OPERATION_CANCELLED:
-                raise LinkError(f"partial write to {where} cancelled by the vehicle ({name})")
-            if last_sent == last and tries > 1 and m.type == MAV_MISSION_ERROR:
-                # our repeat of the last item after a lost ACCEPTED: only a download can tell
-                raise UploadUnconfirmed(f"partial write to {where}: the vehicle answered a repeated "
-                                        f"last item with {name}")
-            if last_sent is None:
-                raise MissionRejected(f"vehicle refused the partial write of items {first}..{last}: {name}", m.type)
-            it = by_seq[last_sent]
-            raise MissionRejected(f"vehicle rejected item {last_sent} of a partial write: {name} (item {last_sent} "
-                                  f"is {command_name(it.command)} in {frame_name(it.frame)})", m.type)
-        seq = m.seq
-        if seq not in by_seq:
-            continue
-        if seq > highest:
-            est.answered(tries)
-            if tries == 1:
-                est.rtt_sample(now - sent_at)
-            highest, tries, sent_at = seq, 1, now
-        client._send_item(by_seq[seq])
-        last_sent = seq
-        deadline = now + est.rto
 
 
 class MissionClient(Protocol):
