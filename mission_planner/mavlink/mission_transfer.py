@@ -633,7 +633,7 @@ class PymavlinkMissionClient:
                         est.answered(tries)
                         if tries == 1:
                             est.rtt_sample(now - sent_at)
-                        self.progress(f"{what}: {span} accepted ({est})")
+                        self.progress(f"{what}: {span} accepted ({est}; {self.vehicle_clock})")
                         return
                     continue          # stale ACK of an older transfer: not ours to believe
                 if m.type == MAV_MISSION_INVALID_SEQUENCE:
