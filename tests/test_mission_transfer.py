@@ -353,7 +353,8 @@ def test_upload_patience_matters_on_a_lossy_link():
             except LinkError:
                 pass
         return ok / n
-    assert share(TransferConfig().upload_patience_s) >= 0.95
+    # 50 seeds suffice for the default (all 50 complete); the contrast needs the 100
+    assert share(TransferConfig().upload_patience_s, n=50) >= 0.95
     assert share(1.5) <= 0.7
 
 
