@@ -548,3 +548,66 @@ def test_stage_floor_follows_the_vehicles_clock_rate():
     assert vc.rate == pytest.approx(0.3, rel=0.02)
     vc.sample(21.0, 100.0)
     assert vc.rate is None and vc.scaled(10.0, 3.0, 10.0) == 10.0
+
+
+# ------------------------------------------------------------------ partial writes, same loop
+class ServerVehicle:
+    """sitl_sim's own mission server (ArduPilot flavour: it serves partial writes) behind the
+    faked link. ``error_once``: the first copy of that seq is answered MAV_MISSION_ERROR instead
+    of reaching the server (a vehicle that left the write just before)."""
+
+    def __init__(self, error_once: int | None = None) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink
+        from sitl_sim.flavours import get_flavour
+        from sitl_sim.mission import MissionServer, home_mission_item
+        self.out: list = []
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.server = MissionServer(get_flavour("ardupilot"), lambda m, peer: self.out.append(m),
+                                    lambda *a: None, lambda: home_mission_item(0, 0, 0),
+                                    lambda: 0, ready_s=0.0)
+        self.error_once = error_once
+
+    def _take(self) -> list:
+        out, self.out = self.out, []
+        return out
+
+    def handle(self, m, now):
+        if m.get_type() == "MISSION_ITEM_INT" and m.seq == self.error_once:
+            self.error_once = None
+            return [self.mav.mission_ack_encode(255, 190, 1)]
+        self.server.handle(m, "gcs", now)
+        return self._take()
+
+    def tick(self, now):
+        self.server.tick(now)
+        return self._take()
+
+
+def test_partial_write_errors_are_served_like_an_upload():
+    """The partial write runs the upload's loop: an error answer to the last item's first copy
+    starts the write again from MISSION_WRITE_PARTIAL_LIST (it then goes through); the same
+    answer twice in a row (here ArduPilot's refusal of a DO_JUMP past the mission's end) is the
+    vehicle's verdict, naming the item."""
+    from dataclasses import replace
+
+    from mission_planner.autopilots import ArduPilot
+    from mission_planner.mavlink.mission_transfer import MissionRejected, write_partial
+    items = _mission(4).for_flavour("ardupilot")
+    n = len(items)
+    conn = FakeConn(ServerVehicle())
+    progress: list[str] = []
+    c = PymavlinkMissionClient(conn, 1, 1, TransferConfig(), progress=progress.append,
+                               clock=conn.clock)
+    c.upload(items)
+    conn.vehicle.error_once = n - 1
+    new = [replace(it, seq=2 + i, z=it.z + 5.0) for i, it in enumerate(items[2:])]
+    assert write_partial(c, new, n) == n
+    ap = ArduPilot()
+    assert differences(ap.normalise(items[:2] + new), c.download(), home_at_seq0=True) == []
+    assert conn.sent.count("MISSION_WRITE_PARTIAL_LIST") == 2
+    assert sum("starting again from MISSION_WRITE_PARTIAL_LIST" in p for p in progress) == 1
+    jump = replace(items[-1], command=177, frame=2, param1=50.0, param2=1.0, x=0, y=0, z=0.0)
+    conn.sent.clear()
+    with pytest.raises(MissionRejected, match=rf"rejected item {n - 1}: MAV_MISSION_ERROR .*twice"):
+        write_partial(c, [jump], n)
+    assert conn.sent.count("MISSION_WRITE_PARTIAL_LIST") == 2
