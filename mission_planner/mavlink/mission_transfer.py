@@ -238,11 +238,12 @@ class VehicleClock:
 
     An autopilot runs its own transfer timeouts on its own clock: a simulator at speed-up S
     runs them S times faster, one starved of CPU slower than real time. ``rate`` is vehicle
-    seconds per second of our clock, measured across the samples of the last ``WINDOW_S`` (None until they span ``MIN_SPAN_S``), each end taken as the sample
-    of its third of the window that arrived with the least delay. Samples are kept at most one
-    per ``STEP_S`` (a burst of queued messages read at once then counts once); a sample older
-    than the newest (the link reordered it) is skipped; a clock that jumps back by more than
-    ``REBOOT_S`` (a reboot, another component) starts the measurement again.
+    seconds per second of our clock, measured across the samples of the last ``WINDOW_S``
+    (None until they span ``MIN_SPAN_S``), each end taken as the sample of its third of the
+    window that arrived with the least delay. Samples are kept at most one per ``STEP_S`` (a
+    burst of queued messages read at once then counts once); a sample older than the newest
+    (the link reordered it) is skipped, as is a zero (a sender that does not know its time); a
+    clock that jumps back by more than ``REBOOT_S`` (a reboot) starts the measurement again.
     """
 
     WINDOW_S, MIN_SPAN_S, STEP_S, REBOOT_S = 20.0, 2.0, 0.25, 1.0
@@ -252,6 +253,8 @@ class VehicleClock:
 
     def sample(self, ours: float, boot_ms: float) -> None:
         """One message's ``time_boot_ms``, received at ``ours`` on our clock."""
+        if boot_ms <= 0:
+            return
         veh = boot_ms / 1000.0
         s = self._samples
         if s:
