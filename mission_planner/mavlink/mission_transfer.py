@@ -816,8 +816,9 @@ class PymavlinkMissionClient:
                 restarts += 1
                 if restarts > MAX_RESTARTS:
                     raise LinkError(f"download from {self._where()}: {e}; gave up after "
-                                    f"{MAX_RESTARTS} restarts ({self.link})") from None
-                self.progress(f"download: {e}; starting again from the list ({restarts})")
+                                    f"{MAX_RESTARTS} restarts ({self.link}{self._clock_note()})") from None
+                self.progress(f"download: {e}; starting again from the list ({restarts}; "
+                              f"{self.vehicle_clock})")
                 continue
             # Twice: PX4 holds the download open until this ACK (or its 5 s timeout) and answers
             # a MISSION_COUNT meanwhile with an error; a repeated ACK is ignored by every stack.
