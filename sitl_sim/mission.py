@@ -7,7 +7,12 @@ Stray messages are answered as the real stacks answer them (docs/mission-transfe
 while no upload is open gets MAV_MISSION_ERROR (a repeat of the last item of the upload just
 committed: ACCEPTED again on PX4); a repeated MISSION_COUNT once items have arrived restarts the
 upload on ArduPilot, and on PX4 gets MAV_MISSION_ERROR while the upload goes on; PX4 leaves an
-upload on its own timeout without a word, ArduPilot with OPERATION_CANCELLED.
+upload on its own timeout without a word, ArduPilot with OPERATION_CANCELLED. A PX4 download is
+a transfer too: after MISSION_REQUEST_LIST it serves only the next item or the last one again,
+answers any other request with MAV_MISSION_ERROR and closes the download; it closes on the
+client's MISSION_ACK or after PX4_DOWNLOAD_TIMEOUT_S without a mission message, and answers a
+MISSION_COUNT meanwhile with MAV_MISSION_ERROR (busy). (A request while no download is open is
+served as ArduPilot serves it; PX4 ignores it.)
 
 What is stored is what the real autopilot of the flavour stores (``Flavour.mission_storage``,
 measured): rounded and dropped params, mapped frames, centimetre altitudes; the same refusals
@@ -29,6 +34,7 @@ from .flavours import Flavour, MissionStorage
 MAX_ITEMS = 1000
 REREQUEST_S = 0.5        # sim-time silence before an item is requested again
 MAX_RETRIES = 5
+PX4_DOWNLOAD_TIMEOUT_S = 5.0   # PX4 holds a download open this long (sim s) without a message
 
 GLOBAL_FRAMES = frozenset({mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
                            mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
@@ -256,6 +262,14 @@ class _Upload:
     partial: bool = False
 
 
+@dataclass
+class _Download:
+    peer: object
+    mission_type: int
+    next_seq: int                 # the request it expects next (the one before it: served again)
+    last_rx: float
+
+
 Send = Callable[[object, object], None]   # (message, peer address)
 
 
@@ -279,6 +293,7 @@ class MissionServer:
         self.last_result: int | None = None
         self._px4 = flavour.autopilot == mavlink.MAV_AUTOPILOT_PX4
         self._committed: tuple[object, int, int] | None = None   # (peer, mission_type, count)
+        self._download: _Download | None = None   # PX4: the download open, if any
 
     # -- helpers -------------------------------------------------------------------------------
     def _ack(self, peer, sysid: int, compid: int, result: int, mission_type: int) -> None:
@@ -322,9 +337,21 @@ class MissionServer:
                 self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_UNSUPPORTED, mtype)
                 return
             n = len(self.download_items(mtype))
+            if self._px4:
+                self._download = _Download(peer, mtype, 0, now)    # a new list request restarts it
             self._send(mavlink.MAVLink_mission_count_message(src_sys, src_comp, n, mtype), peer)
         elif t in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
             items = self.download_items(mtype) if mtype in self.stored else []
+            d = self._download
+            if d is not None and d.peer == peer and d.mission_type == mtype:
+                d.last_rx = now
+                if m.seq == d.next_seq and m.seq < len(items):
+                    d.next_seq += 1
+                elif m.seq != d.next_seq - 1:
+                    # PX4: "Req. WP was unexpected", the download is over
+                    self._download = None
+                    self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_ERROR, mtype)
+                    return
             if not 0 <= m.seq < len(items):
                 self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_INVALID_SEQUENCE, mtype)
                 return
@@ -346,12 +373,18 @@ class MissionServer:
                 self._on_commit(x, [])
             self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_ACCEPTED, mtype)
         elif t == "MISSION_ACK":
-            pass   # end of a download: nothing is held per download
+            d = self._download                 # end of a download (PX4 holds it open until then)
+            if d is not None and d.peer == peer and d.mission_type == mtype:
+                self._download = None
 
     def _on_count(self, m, peer, src_sys, src_comp, mtype, now) -> None:
         up = self._upload
         if up is not None and up.peer != peer:
             self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_DENIED, mtype)   # busy with another peer
+            return
+        if up is None and self._download is not None:
+            # PX4 while a download is open: "busy", an error answer; the download stays open
+            self._ack(peer, src_sys, src_comp, mavlink.MAV_MISSION_ERROR, mtype)
             return
         if up is not None and self._px4 and up.items:
             # PX4: "already receiving" -- an error answer, the upload goes on
@@ -450,7 +483,11 @@ class MissionServer:
         self._ack(peer, up.sysid, up.compid, mavlink.MAV_MISSION_ACCEPTED, up.mission_type)
 
     def tick(self, now: float) -> None:
-        """Re-request a missing item after REREQUEST_S of sim-time silence; give up after MAX_RETRIES."""
+        """Re-request a missing item after REREQUEST_S of sim-time silence; give up after MAX_RETRIES.
+        PX4: close a download left without a message for PX4_DOWNLOAD_TIMEOUT_S."""
+        d = self._download
+        if d is not None and now - d.last_rx >= PX4_DOWNLOAD_TIMEOUT_S:
+            self._download = None
         up = self._upload
         if up is None or now - up.last_rx < REREQUEST_S:
             return

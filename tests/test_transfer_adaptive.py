@@ -611,3 +611,56 @@ def test_partial_write_errors_are_served_like_an_upload():
     with pytest.raises(MissionRejected, match=rf"rejected item {n - 1}: MAV_MISSION_ERROR .*twice"):
         write_partial(c, [jump], n)
     assert conn.sent.count("MISSION_WRITE_PARTIAL_LIST") == 2
+
+
+def test_sitl_px4_flavour_serves_a_download_in_order_as_px4_does():
+    """sitl_sim's PX4 flavour holds a download open after MISSION_REQUEST_LIST: the next item or
+    the last one again are served, any other request gets MAV_MISSION_ERROR and ends it;
+    MISSION_COUNT meanwhile gets MAV_MISSION_ERROR (busy) until the client's ACK or 5 s of
+    silence close it. The ArduPilot flavour serves requests in any order."""
+    from pymavlink.dialects.v20 import common as mav
+    from sitl_sim.flavours import get_flavour
+    from sitl_sim.mission import MissionItem as SimItem
+    from sitl_sim.mission import MissionServer, home_mission_item
+
+    def msg(m):
+        m._header = mav.MAVLink_header(m.id, srcSystem=255, srcComponent=190)
+        return m
+
+    def server(flavour: str):
+        sent: list = []
+        s = MissionServer(get_flavour(flavour), lambda m, peer: sent.append(m),
+                          lambda t, items: None, lambda: home_mission_item(0, 0, 0), lambda: 0,
+                          ready_s=0.0)
+        items = _mission(3).for_flavour(flavour)
+        s.stored[0] = [SimItem(it.seq, it.frame, it.command, it.current, it.autocontinue,
+                               *it.params, it.x, it.y, it.z) for it in items]
+        return s, sent
+
+    def got(sent):
+        return [(m.get_type(), getattr(m, "seq", getattr(m, "type", None))) for m in sent]
+
+    req = lambda seq: msg(mav.MAVLink_mission_request_int_message(1, 1, seq))  # noqa: E731
+    s, sent = server("px4")
+    s.handle(msg(mav.MAVLink_mission_request_list_message(1, 1)), "gcs", 0.0)
+    for seq, t in ((0, 0.1), (0, 0.2), (1, 0.3), (3, 0.4)):            # 3: skips item 2
+        s.handle(req(seq), "gcs", t)
+    assert got(sent)[1:] == [("MISSION_ITEM_INT", 0), ("MISSION_ITEM_INT", 0),
+                             ("MISSION_ITEM_INT", 1), ("MISSION_ACK", mav.MAV_MISSION_ERROR)]
+    sent.clear()
+    s.handle(msg(mav.MAVLink_mission_request_list_message(1, 1)), "gcs", 1.0)
+    s.handle(msg(mav.MAVLink_mission_count_message(1, 1, 3)), "gcs", 1.1)      # busy
+    s.tick(5.9)
+    s.handle(msg(mav.MAVLink_mission_count_message(1, 1, 3)), "gcs", 5.95)     # still busy
+    s.tick(6.0)
+    s.handle(msg(mav.MAVLink_mission_count_message(1, 1, 3)), "gcs", 6.05)     # 5 s: closed
+    assert got(sent)[1:] == [("MISSION_ACK", mav.MAV_MISSION_ERROR)] * 2 + [("MISSION_REQUEST_INT", 0)]
+    s, sent = server("px4")
+    s.handle(msg(mav.MAVLink_mission_request_list_message(1, 1)), "gcs", 0.0)
+    s.handle(msg(mav.MAVLink_mission_ack_message(1, 1, 0)), "gcs", 0.1)        # closed by the ACK
+    s.handle(msg(mav.MAVLink_mission_count_message(1, 1, 3)), "gcs", 0.2)
+    assert got(sent)[-1] == ("MISSION_REQUEST_INT", 0)
+    s, sent = server("ardupilot")
+    s.handle(msg(mav.MAVLink_mission_request_list_message(1, 1)), "gcs", 0.0)
+    s.handle(req(4), "gcs", 0.1)
+    assert got(sent)[-1] == ("MISSION_ITEM_INT", 4)
