@@ -484,3 +484,183 @@ def test_sitl_px4_flavour_answers_stray_messages_as_px4_does():
     s.handle(count(3), "gcs", 0.3)                     # ArduPilot: starts the upload again
     reqs = [m.seq for m in sent if m.get_type() == "MISSION_REQUEST_INT"]
     assert reqs == [0, 1, 0] and acks(sent) == [mav.MAV_MISSION_ERROR]
+
+
+# ------------------------------------------------------------------ the vehicle's clock rate
+class OwnClockVehicle(FakeVehicle):
+    """Its clock runs ``rate`` times ours (a starved or sped-up SITL) and shows in the
+    ``time_boot_ms`` of a SYSTEM_TIME it sends every 0.25 s of ours; it answers MISSION_COUNT
+    with MAV_MISSION_ERROR until its own clock reaches ``busy_until_s`` (PX4 closing a download
+    on its own timeout), and never at all with ``deaf``."""
+
+    def __init__(self, rate: float, busy_until_s: float = 0.0, deaf: bool = False, **kw) -> None:
+        super().__init__(**kw)
+        self.rate, self.busy_until_s, self.deaf, self.last_st = rate, busy_until_s, deaf, -1.0
+
+    def handle(self, m, now):
+        if m.get_type() == "MISSION_COUNT" and (self.deaf or now * self.rate < self.busy_until_s):
+            return [] if self.deaf else [self.mav.mission_ack_encode(255, 190, 1)]
+        return super().handle(m, now)
+
+    def tick(self, now):
+        out = super().tick(now)
+        if now - self.last_st >= 0.25:
+            self.last_st = now
+            out.append(self.mav.system_time_encode(0, int(now * self.rate * 1000)))
+        return out
+
+
+def test_stage_floor_follows_the_vehicles_clock_rate():
+    """A vehicle whose clock runs at 0.2x ours stays busy for 5 s of its clock (25 s of ours):
+    the floor, 10 s of its clock, becomes 50 s of ours and the upload goes through; unscaled, the
+    client gave up after 10 s. A vehicle at 5x that talks but never answers is given up after
+    the silent-vehicle guard (3 s), not 10 s, and never sooner; one at 0.01x after at most
+    ``floor_max_scale`` times the floor."""
+    from mission_planner.mavlink.mission_transfer import VehicleClock
+    items = _mission(8).for_flavour("px4")
+    cfg = TransferConfig()
+    conn = FakeConn(OwnClockVehicle(0.2, busy_until_s=5.0))
+    c = _client(conn)
+    c.upload(items)
+    assert conn.vehicle.stored == items and conn.t >= 25.0
+    assert c.vehicle_clock.rate == pytest.approx(0.2, rel=0.05)
+    conn = FakeConn(OwnClockVehicle(0.2, busy_until_s=5.0))
+    with pytest.raises(LinkError, match="the vehicle answered MAV_MISSION_ERROR"):
+        _client(conn, TransferConfig(clock_scaled=False)).upload(items)
+    assert conn.t < 25.0
+    for rate, low, high in ((5.0, cfg.upload_patience_s, cfg.upload_patience_s + 1.0),
+                            (0.01, 90.0, cfg.floor_max_scale * cfg.stage_floor_s + 1.0)):
+        conn = FakeConn(OwnClockVehicle(rate, deaf=True))
+        conn.vehicle.tick(0.0)
+        c = _client(conn)
+        with pytest.raises(LinkError, match=r"vehicle clock .*x ours, stage floor"):
+            c.upload(items)
+        assert low <= conn.t <= high, (rate, conn.t)
+    # the estimate: reordered and burst samples do not move it, a reboot starts it again
+    vc = VehicleClock()
+    for k in range(40):
+        vc.sample(0.5 * k, 1000.0 * 0.5 * k * 0.3)
+        vc.sample(0.5 * k + 0.01, 1000.0 * (0.5 * k - 0.4) * 0.3)     # an older one, reordered
+    vc.sample(20.3, 1000.0 * 19.0 * 0.3)                                  # older than the last
+    vc.sample(25.0, 1000.0 * 22.0 * 0.3)                 # sent at 22, read at 25 after a stall
+    for k in range(8):
+        vc.sample(25.3 + 0.3 * k, 1000.0 * (25.3 + 0.3 * k) * 0.3)
+    assert vc.rate == pytest.approx(0.3, rel=0.02)
+    vc.sample(21.0, 100.0)
+    assert vc.rate is None and vc.scaled(10.0, 3.0, 10.0) == 10.0
+
+
+# ------------------------------------------------------------------ partial writes, same loop
+class ServerVehicle:
+    """sitl_sim's own mission server (ArduPilot flavour: it serves partial writes) behind the
+    faked link. ``error_once``: the first copy of that seq is answered MAV_MISSION_ERROR instead
+    of reaching the server (a vehicle that left the write just before)."""
+
+    def __init__(self, error_once: int | None = None) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink
+        from sitl_sim.flavours import get_flavour
+        from sitl_sim.mission import MissionServer, home_mission_item
+        self.out: list = []
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.server = MissionServer(get_flavour("ardupilot"), lambda m, peer: self.out.append(m),
+                                    lambda *a: None, lambda: home_mission_item(0, 0, 0),
+                                    lambda: 0, ready_s=0.0)
+        self.error_once = error_once
+
+    def _take(self) -> list:
+        out, self.out = self.out, []
+        return out
+
+    def handle(self, m, now):
+        if m.get_type() == "MISSION_ITEM_INT" and m.seq == self.error_once:
+            self.error_once = None
+            return [self.mav.mission_ack_encode(255, 190, 1)]
+        self.server.handle(m, "gcs", now)
+        return self._take()
+
+    def tick(self, now):
+        self.server.tick(now)
+        return self._take()
+
+
+def test_partial_write_errors_are_served_like_an_upload():
+    """The partial write runs the upload's loop: an error answer to the last item's first copy
+    starts the write again from MISSION_WRITE_PARTIAL_LIST (it then goes through); the same
+    answer twice in a row (here ArduPilot's refusal of a DO_JUMP past the mission's end) is the
+    vehicle's verdict, naming the item."""
+    from dataclasses import replace
+
+    from mission_planner.autopilots import ArduPilot
+    from mission_planner.mavlink.mission_transfer import MissionRejected, write_partial
+    items = _mission(4).for_flavour("ardupilot")
+    n = len(items)
+    conn = FakeConn(ServerVehicle())
+    progress: list[str] = []
+    c = PymavlinkMissionClient(conn, 1, 1, TransferConfig(), progress=progress.append,
+                               clock=conn.clock)
+    c.upload(items)
+    conn.vehicle.error_once = n - 1
+    new = [replace(it, seq=2 + i, z=it.z + 5.0) for i, it in enumerate(items[2:])]
+    assert write_partial(c, new, n) == n
+    ap = ArduPilot()
+    assert differences(ap.normalise(items[:2] + new), c.download(), home_at_seq0=True) == []
+    assert conn.sent.count("MISSION_WRITE_PARTIAL_LIST") == 2
+    assert sum("starting again from MISSION_WRITE_PARTIAL_LIST" in p for p in progress) == 1
+    jump = replace(items[-1], command=177, frame=2, param1=50.0, param2=1.0, x=0, y=0, z=0.0)
+    conn.sent.clear()
+    with pytest.raises(MissionRejected, match=rf"rejected item {n - 1}: MAV_MISSION_ERROR .*twice"):
+        write_partial(c, [jump], n)
+    assert conn.sent.count("MISSION_WRITE_PARTIAL_LIST") == 2
+
+
+def test_sitl_px4_flavour_serves_a_download_in_order_as_px4_does():
+    """sitl_sim's PX4 flavour holds a download open after MISSION_REQUEST_LIST: the next item or
+    the last one again are served, any other request gets MAV_MISSION_ERROR and ends it;
+    MISSION_COUNT meanwhile gets MAV_MISSION_ERROR (busy) until the client's ACK or 5 s of
+    silence close it. The ArduPilot flavour serves requests in any order."""
+    from pymavlink.dialects.v20 import common as mav
+    from sitl_sim.flavours import get_flavour
+    from sitl_sim.mission import MissionItem as SimItem
+    from sitl_sim.mission import MissionServer, home_mission_item
+
+    def msg(m):
+        m._header = mav.MAVLink_header(m.id, srcSystem=255, srcComponent=190)
+        return m
+
+    def server(flavour: str):
+        sent: list = []
+        s = MissionServer(get_flavour(flavour), lambda m, peer: sent.append(m),
+                          lambda t, items: None, lambda: home_mission_item(0, 0, 0), lambda: 0,
+                          ready_s=0.0)
+        items = _mission(3).for_flavour(flavour)
+        s.stored[0] = [SimItem(it.seq, it.frame, it.command, it.current, it.autocontinue,
+                               *it.params, it.x, it.y, it.z) for it in items]
+        return s, sent
+
+    def got(sent):
+        return [(m.get_type(), getattr(m, "seq", getattr(m, "type", None))) for m in sent]
+
+    req = lambda seq: msg(mav.MAVLink_mission_request_int_message(1, 1, seq))  # noqa: E731
+    s, sent = server("px4")
+    s.handle(msg(mav.MAVLink_mission_request_list_message(1, 1)), "gcs", 0.0)
+    for seq, t in ((0, 0.1), (0, 0.2), (1, 0.3), (3, 0.4)):            # 3: skips item 2
+        s.handle(req(seq), "gcs", t)
+    assert got(sent)[1:] == [("MISSION_ITEM_INT", 0), ("MISSION_ITEM_INT", 0),
+                             ("MISSION_ITEM_INT", 1), ("MISSION_ACK", mav.MAV_MISSION_ERROR)]
+    sent.clear()
+    s.handle(msg(mav.MAVLink_mission_request_list_message(1, 1)), "gcs", 1.0)
+    s.handle(msg(mav.MAVLink_mission_count_message(1, 1, 3)), "gcs", 1.1)      # busy
+    s.tick(5.9)
+    s.handle(msg(mav.MAVLink_mission_count_message(1, 1, 3)), "gcs", 5.95)     # still busy
+    s.tick(6.0)
+    s.handle(msg(mav.MAVLink_mission_count_message(1, 1, 3)), "gcs", 6.05)     # 5 s: closed
+    assert got(sent)[1:] == [("MISSION_ACK", mav.MAV_MISSION_ERROR)] * 2 + [("MISSION_REQUEST_INT", 0)]
+    s, sent = server("px4")
+    s.handle(msg(mav.MAVLink_mission_request_list_message(1, 1)), "gcs", 0.0)
+    s.handle(msg(mav.MAVLink_mission_ack_message(1, 1, 0)), "gcs", 0.1)        # closed by the ACK
+    s.handle(msg(mav.MAVLink_mission_count_message(1, 1, 3)), "gcs", 0.2)
+    assert got(sent)[-1] == ("MISSION_REQUEST_INT", 0)
+    s, sent = server("ardupilot")
+    s.handle(msg(mav.MAVLink_mission_request_list_message(1, 1)), "gcs", 0.0)
+    s.handle(req(4), "gcs", 0.1)
+    assert got(sent)[-1] == ("MISSION_ITEM_INT", 4)
