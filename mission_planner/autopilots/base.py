@@ -79,6 +79,11 @@ class Autopilot:
         vehicle is armed; the caller watches the altitude. VehicleError when refused."""
         raise NotImplementedError
 
+    def before_takeoff(self, vehicle: "Vehicle", timeout_sim_s: float = 10.0) -> bool:
+        """Prepare ``vehicle`` (disarmed, on the ground, position valid) for a takeoff, its own
+        or a mission's takeoff item; True when something was done. Nothing for most families."""
+        return False
+
     # ------------------------------------------------------------------ guidance
     def guidance(self, vehicle: "Vehicle", frame: "LocalFrame", rate_hz: float,
                  take_control: Callable[[], bool]) -> "Guidance":

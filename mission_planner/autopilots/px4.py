@@ -42,6 +42,31 @@ SPEED_LOOP_RANGE_M = 150.0
 SPEED_TRACK_TOL_MPS = 1.0
 #: the integral's bound, a fraction of the slot speed (TAS over EAS is 1.07 at 1400 m AMSL)
 SPEED_I_MAX_FRAC = 0.2
+#: before a takeoff: OFFBOARD with attitude setpoints for this long (sim s). In fixed-wing PX4
+#: 1.16 the altitude controller (TECS) starts its altitude reference at 0 m AMSL at boot, before
+#: the position is global, and ramps it at the climb-rate setpoint (3 m/s) towards the vehicle's
+#: altitude; nothing resets it on the ground. A takeoff sooner than altitude AMSL / 3 m/s after
+#: boot ends with the reference hundreds of metres below the aircraft, and TECS then sinks at its
+#: maximum rate (FW_T_SINK_MAX) until the reference catches up -- into the ground if it is far
+#: enough below. TECS re-initialises at the current altitude when it has not run for more than
+#: 1 s, and the controller skips it in a mode without altitude control (OFFBOARD attitude)
+#: (measured on the SIH airplane and read in the source; docs/real-autopilots/guidance.md)
+TECS_RESET_GAP_S = 1.5
+#: OFFBOARD refusals tolerated before the reset is given up (an autopilot that does not serve
+#: attitude setpoints; the takeoff goes on without it)
+TECS_RESET_DENIALS = 2
+#: path stretching: a follower ahead of its slot by more than this while its speed command is at
+#: the minimum airspeed weaves (S-turns) about its course. The SIH airplane flies its minimum
+#: trim (FW_AIRSPD_MIN 10) at about the leader's ground speed, so after overshooting a slot at the
+#: join it dropped back at 0.5-1 m/s only (90 m ahead for over a minute)
+STRETCH_START_M = 15.0
+#: the largest weave angle (deg): cos 35 deg loses 18 % of the along-track speed
+STRETCH_MAX_DEG = 35.0
+#: each leg of the weave lasts this long (sim s; the first one half of it, so that the weave
+#: straddles the course: at 11 m/s and 35 deg the course is left by ~+-25 m)
+STRETCH_LEG_S = 8.0
+#: the along-track lead is to be lost in about this time (sets the weave angle below its maximum)
+STRETCH_CLOSE_S = 20.0
 #: the setpoint's altitude is where the commanded climb gets in this time: fixed-wing PX4 flies
 #: a path-mode setpoint's altitude through its altitude controller (TECS, time constant
 #: FW_T_ALT_TC, 5 s by default), not the velocity's vertical part
@@ -79,9 +104,66 @@ class PX4(Autopilot):
         return PX4_STORAGE
 
     # ------------------------------------------------------------------ takeoff
+    def before_takeoff(self, vehicle: "Vehicle", timeout_sim_s: float = 10.0) -> bool:
+        """Re-initialise the fixed-wing altitude controller (TECS) at the vehicle's altitude: OFFBOARD
+        with level attitude setpoints at zero thrust for ``TECS_RESET_GAP_S`` (no altitude control,
+        so TECS does not run and re-initialises on its next run), then hold; disarmed only.
+
+        Without it a PX4 1.16 that takes off within (altitude AMSL / 3 m/s) of its boot sinks at
+        its maximum rate after the climb-out (``TECS_RESET_GAP_S``). Requests are fire-and-forget
+        and confirmed from the HEARTBEAT. False (and nothing left changed) when the vehicle is
+        armed, refuses OFFBOARD ``TECS_RESET_DENIALS`` times or the reset does not finish within
+        ``timeout_sim_s``; the takeoff then goes on without it."""
+        from ..errors import LinkError, VehicleError
+        C = mavlink
+        if vehicle.tm.armed:
+            return False
+        st = {"t_in": None, "next_req": vehicle.clock() + PRESTREAM_S, "denied": 0, "leaving": False}
+
+        def on_ack(msg) -> None:
+            if msg.get_type() == "COMMAND_ACK" and msg.command == C.MAV_CMD_DO_SET_MODE \
+                    and msg.get_srcSystem() == vehicle.sysid and not st["leaving"] \
+                    and msg.result in (C.MAV_RESULT_DENIED, C.MAV_RESULT_FAILED, C.MAV_RESULT_UNSUPPORTED,
+                                       C.MAV_RESULT_TEMPORARILY_REJECTED):
+                st["denied"] += 1
+
+        def poke() -> None:
+            now = vehicle.clock()
+            # level, zero thrust, body rates ignored (type_mask bits 0-2)
+            vehicle.conn.mav.set_attitude_target_send(vehicle.tm.time_boot_ms, vehicle.sysid, vehicle.compid,
+                                                      0b111, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.0)
+            if vehicle.in_mode("offboard") and st["t_in"] is None:
+                st["t_in"] = now
+            if st["t_in"] is not None and not st["leaving"] and now - st["t_in"] >= TECS_RESET_GAP_S:
+                st["leaving"], st["next_req"] = True, now
+            if now >= st["next_req"]:
+                if st["leaving"]:
+                    vehicle.request_mode("loiter")      # still streaming: no offboard-loss failsafe
+                elif st["t_in"] is None:
+                    vehicle.request_mode("offboard")
+                st["next_req"] = now + 1.0
+
+        def done() -> bool:
+            if vehicle.tm.armed:
+                return True
+            if st["denied"] >= TECS_RESET_DENIALS and st["t_in"] is None:
+                return True
+            return st["leaving"] and not vehicle.in_mode("offboard")
+
+        previous = vehicle.on_message
+        vehicle.on_message = (lambda m: (on_ack(m), previous(m))) if previous else on_ack
+        try:
+            vehicle.wait(done, timeout_sim_s, "the altitude controller reset (OFFBOARD attitude, then hold)",
+                         error=VehicleError, poke=poke, poke_every_sim_s=0.1)
+        except (VehicleError, LinkError):
+            return False
+        finally:
+            vehicle.on_message = previous
+        return st["leaving"] and not vehicle.tm.armed
+
     def takeoff(self, vehicle: "Vehicle", alt_rel_m: float, timeout_sim_s: float = 30.0) -> None:
-        """MAV_CMD_NAV_TAKEOFF (param7 AMSL: home + ``alt_rel_m``), then arm; confirmed from the
-        HEARTBEAT (takeoff mode, armed), not from COMMAND_ACKs.
+        """``before_takeoff``, then MAV_CMD_NAV_TAKEOFF (param7 AMSL: home + ``alt_rel_m``), then
+        arm; confirmed from the HEARTBEAT (takeoff mode, armed), not from COMMAND_ACKs.
 
         PX4 accepts NAV_TAKEOFF while disarmed and waits in its takeoff mode for the arming, then
         climbs out and holds (measured; docs/real-autopilots/guidance.md). Both requests are re-sent
@@ -90,6 +172,7 @@ class PX4(Autopilot):
         vehicle's last STATUSTEXT after ``timeout_sim_s``."""
         from ..errors import VehicleError
         C = mavlink
+        self.before_takeoff(vehicle)
         alt = vehicle.home_alt() + alt_rel_m
 
         def poke() -> None:
@@ -154,6 +237,32 @@ class AlongTrackSpeed:
         return float(min(max(v_slot + self.kp * along + damping + self.integral, lo), hi))
 
 
+class PathStretch:
+    """S-turns that lose along-track distance when the speed cannot (pure): the weave angle (rad,
+    signed: the legs alternate) for a vehicle at its minimum speed ahead of its slot, else 0."""
+
+    def __init__(self, max_deg: float = STRETCH_MAX_DEG, leg_s: float = STRETCH_LEG_S) -> None:
+        self.max_rad, self.leg_s = math.radians(max_deg), leg_s
+        self._sign = 1.0
+        self._flip_at: float | None = None
+
+    def angle(self, now: float, along_m: float, at_min_speed: bool, v_slot: float, v_own: float) -> float:
+        """``along_m``: the along-track slot error (m, + = behind the slot); ``v_slot``/``v_own``:
+        the slot's and the vehicle's horizontal speeds (m/s); ``now`` in s."""
+        if along_m >= -STRETCH_START_M or not at_min_speed or v_slot < 1.0 or v_own < 1.0:
+            self._flip_at = None
+            return 0.0
+        if self._flip_at is None:
+            self._flip_at = now + 0.5 * self.leg_s
+        elif now >= self._flip_at:
+            self._sign = -self._sign
+            self._flip_at = now + self.leg_s
+        # the along-track speed that loses the lead in STRETCH_CLOSE_S, at most a third of it
+        want = v_slot - min(-along_m / STRETCH_CLOSE_S, v_slot / 3.0)
+        c = min(max(want / v_own, math.cos(self.max_rad)), 1.0)
+        return self._sign * math.acos(c)
+
+
 class PX4Guidance(Guidance):
     """OFFBOARD: SET_POSITION_TARGET_GLOBAL_INT in path mode (position one tick ahead along the
     commanded velocity, its altitude ``ALT_LEAD_S`` ahead; velocity = the commanded one, of
@@ -179,6 +288,7 @@ class PX4Guidance(Guidance):
         self._trim_before: float | None = None
         self._mode_tries = 0
         self._speed = AlongTrackSpeed()
+        self._stretch = PathStretch()
 
     def start(self, fallback: tuple[float, float, float]) -> None:
         super().start(fallback)
@@ -190,13 +300,34 @@ class PX4Guidance(Guidance):
         lo, hi = self.speed_limits if self.speed_limits is not None else (0.0, math.inf)
         return self._speed.update(now, p, self.vehicle.velocity_enu(), self.slot, fallback, lo, hi)
 
+    def stretched(self, now: float, p: np.ndarray, vel: np.ndarray, speed: float) -> np.ndarray:
+        """``vel`` turned by the ``PathStretch`` weave angle (unchanged unless the vehicle is ahead of
+        its slot with ``speed`` at the minimum)."""
+        if self.slot is None or self.speed_limits is None:
+            return vel
+        slot_p, slot_v = self.slot
+        v_slot = float(np.hypot(slot_v[0], slot_v[1]))
+        if v_slot < 1.0:
+            return vel
+        along = float((slot_p - p)[:2] @ (slot_v[:2] / v_slot))
+        own_v = self.vehicle.velocity_enu()
+        a = self._stretch.angle(now, along, speed <= self.speed_limits[0] + 1e-6, v_slot,
+                                float(np.hypot(own_v[0], own_v[1])))
+        if a == 0.0:
+            return vel
+        c, s_ = math.cos(a), math.sin(a)
+        out = np.array(vel, float)
+        out[0], out[1] = c * vel[0] - s_ * vel[1], s_ * vel[0] + c * vel[1]
+        return out
+
     def send(self, now: float, p: np.ndarray, vel: np.ndarray) -> None:
         own = self.vehicle
+        speed = self.speed_command(now, p, vel)
+        vel = self.stretched(now, p, vel, speed)
         ahead = p + vel / self.rate_hz
         ahead[2] = p[2] + vel[2] * ALT_LEAD_S
         target = self.frame.to_geodetic(ahead)
         own.send_position_target(target, enu_to_ned(vel))
-        speed = self.speed_command(now, p, vel)
         changed = self._trim_sent is None or abs(speed - self._trim_sent) > TRIM_DEADBAND_MPS
         if (now >= self._next_trim and changed) or now >= self._trim_refresh:
             self._next_trim = now + TRIM_PERIOD_S

@@ -44,7 +44,7 @@ from mission_planner.scenario import load_scenario
 HOME = (-35.363261, 149.165230, 584.0)
 #: PX4 streams its API link at sim-time rates (thousands of messages a wall second at 10x): at 5x
 #: the two instances, the follower and this test keep up on a 2-core machine
-SPEEDUPS = {"arduplane": 10.0, "px4": 5.0}
+SPEEDUPS = {"arduplane": 10.0, "px4": float(os.environ.get("PEER_PX4_SPEEDUP", 5.0))}
 WINDOW_S = 120.0
 OFFSET = (80.0, -80.0, 0.0)          # right, behind, level: the follower takes off to 100 m
 TAKEOFF_ALT = 100.0
@@ -58,7 +58,7 @@ AIRCRAFT = peers.AIRCRAFT
 #: (full throttle; FW_AIRSPD_MAX 20 is beyond it), so a leader at the stock trim of 15 flies as
 #: fast as its follower can, and the follower held a steady lag of 134 m behind its slot. A leader
 #: at 11 m/s leaves the follower ~2.5 m/s to close with (docs/real-autopilots/guidance.md).
-PX4_FORMATION_AIRCRAFT = (11.0, 10.0, 14.0)      # cruise, min, max (m/s)
+PX4_FORMATION_AIRCRAFT = (12.0, 10.0, 14.0)      # cruise, min, max (m/s)
 
 
 def _scenario(kind: str, folder: Path) -> Path:
@@ -100,6 +100,30 @@ def _observer(url: str, sysid: int, speedup: float, source_system: int = OBSERVE
                                         mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE))):
         conn.mav.command_long_send(sysid, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid, us, 0, 0, 0, 0, 0)
     return v
+
+
+class _Modes:
+    """A vehicle's HEARTBEAT mode history (on PX4 its navigation state: a failsafe shows there) and
+    its STATUSTEXTs with the time they came, for a failure message (hooked on ``on_message``)."""
+
+    def __init__(self, v: Vehicle) -> None:
+        self.v, self.modes, self.texts = v, [], []
+        v.on_message = self
+
+    def __call__(self, msg) -> None:
+        t, v = msg.get_type(), self.v
+        if t == "HEARTBEAT" and msg.get_srcComponent() == 1:
+            state = (msg.custom_mode, bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED))
+            if not self.modes or self.modes[-1][1:] != state:
+                self.modes.append((v.clock(), *state))
+        elif t == "STATUSTEXT":
+            self.texts.append(f"[{v.clock():.1f}] {msg.text}")
+
+    def summary(self) -> str:
+        ap = self.v.autopilot
+        hist = ", ".join(f"{t:.1f} {(ap.mode_name(cm) if ap else None) or hex(cm)}{'' if armed else ' (disarmed)'}"
+                         for t, cm, armed in self.modes[-30:])
+        return f"modes: {hist}\nSTATUSTEXT:\n  " + "\n  ".join(self.texts[-25:])
 
 
 def _wait_claimed(sitl) -> None:
@@ -169,83 +193,23 @@ def fly_formation(kind: str, workdir: Path, start) -> dict:
     # PX4: the follower process first (it waits for its vehicle's position itself): its start-up
     # (a Python process, its links, the stream requests) is the longest wall-clock wait here
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True)
+    reader = peers.LineReader(proc)
+    seen: dict[str, _Modes] = {}
+
+    def diagnostics() -> str:
+        """What a failure message needs: both vehicles' mode history and STATUSTEXTs, the follower
+        process's last lines, each simulator's console tail."""
+        out = []
+        for name, sitl in (("leader", lead_sitl), ("follower", foll_sitl)):
+            if name in seen:
+                out.append(f"--- {name} {seen[name].summary()}")
+            out.append(f"--- {name} console:\n{sitl.log_tail(15)}")
+        return "\n".join(out + ["--- follower process:", *reader.lines[-15:], *_tail(workdir / "follower.err", 8)])
     try:
-        reader = peers.LineReader(proc)
-        reader.start()
-        if lead is None:
-            lead = _observer(watch_lead_url, lead_sys, speedup)
-        try:
-            lead.wait_valid_position(120.0)
-        except LinkError as e:
-            raise AssertionError(f"{e}: fix {lead.tm.fix_type}, home {lead.tm.home}, position {lead.tm.lla}, "
-                                 f"clock {lead.clock():.1f}\n{lead_sitl.log_tail()}") from None
-        foll = _observer(watch_foll_url, foll_sys, speedup)
-        foll.clock = lead.clock
-        # the follower launches meanwhile and circles clear of threats until the leader is up
-        items = lead.autopilot.layout(mission)
-        for attempt in range(10):      # ArduPlane answers NO_SPACE to an upload right after boot
-            try:
-                upload(lead.conn, items, lead_sys)
-                break
-            except Exception:
-                if attempt == 9:
-                    raise
-                t = lead.clock()
-                lead.wait(lambda: lead.clock() - t >= 3.0, 30.0, "3 sim-s")
-        # the leader takes off once the follower is on its way up: they launch together, however
-        # long the follower process took to connect on a loaded machine (a leader 110 sim-s ahead
-        # was 1.8 km away at the join, out of reach at the follower's 5 m/s speed margin)
-        launch_guard = time.monotonic() + 300.0
-        while not reader.has("launched"):
-            if proc.poll() is not None or time.monotonic() > launch_guard:
-                raise AssertionError("the follower did not launch:\n" + "\n".join(reader.lines[-20:]))
-            lead.pump(0.05)
-            foll.pump()
-        t_lead_armed = peers.start_mission(lead, within_sim_s=60.0)
-        # the follower: launched, airborne, joining
-        airborne_at = join_at = None
-        samples = []
-        deadline = time.monotonic() + 600.0 / speedup * 3
-        while time.monotonic() < deadline:
-            lead.pump(0.02)
-            foll.pump()
-            now = lead.clock()
-            if proc.poll() is not None:
-                raise AssertionError("follower process exited:\n" + "\n".join(reader.lines[-20:]))
-            if airborne_at is None and reader.has("launched") and foll.tm.relative_alt > 0.8 * TAKEOFF_ALT:
-                airborne_at = foll.tm.time_boot_ms / 1000.0      # the follower's clock, as its events
-            if join_at is None and reader.has("joining"):
-                join_at = now
-            if join_at is None or foll.tm.lla is None or lead.tm.lla is None:
-                continue
-            if samples and now - samples[-1][0] < 0.2:
-                continue
-            lp, fp = frame.to_enu(lead.tm.lla), frame.to_enu(foll.tm.lla)
-            lv = lead.velocity_enu()
-            az, pitch = heading_and_pitch(lv)
-            ideal = ideal_positions(lp, float(az[0]), float(pitch[0]), np.array([OFFSET]))[0]
-            samples.append((now, float(np.linalg.norm(fp - ideal)), float(sc.world.clearance(fp)[0]),
-                            foll.in_mode("offboard")))
-            if now - join_at >= WINDOW_S:
-                break
-        assert join_at is not None, "the follower never started to join:\n" + "\n".join(reader.lines[-20:])
-        assert samples and samples[-1][0] - join_at >= WINDOW_S, "window not completed"
-        arr = np.array([(t, e, c, m) for t, e, c, m in samples], dtype=float)
-        second = arr[arr[:, 0] >= join_at + WINDOW_S / 2]
-        first_launch = [ln for ln in reader.lines if "launched" in ln]
-        return {
-            "kind": kind,
-            "autopilot": by_name("ardupilot" if kind == "arduplane" else "px4").name,
-            "airborne_after_launch_s": None if airborne_at is None else airborne_at - _event_t(first_launch),
-            "leader_armed_at_s": t_lead_armed,
-            "slot_error_median_m": float(np.median(second[:, 1])),
-            "slot_error_rms_m": float(np.sqrt(np.mean(second[:, 1] ** 2))),
-            "guided_pct": float(100.0 * second[:, 3].mean()),
-            "min_threat_m": float(arr[:, 2].min()),
-            "samples": len(second),
-            "wall_s": time.monotonic() - wall0,
-            "events": [ln for ln in reader.lines if ln.startswith("event")][:12],
-        }
+        return _fly(kind, sc, frame, speedup, wall0, mission, proc, reader, lead, seen,
+                    watch_lead_url, watch_foll_url, lead_sys, foll_sys, lead_sitl, diagnostics)
+    except AssertionError as e:
+        raise AssertionError(f"{e}\n{diagnostics()}") from None
     finally:
         proc.terminate()
         try:
@@ -253,6 +217,103 @@ def fly_formation(kind: str, workdir: Path, start) -> dict:
         except subprocess.TimeoutExpired:
             proc.kill()
         err.close()
+
+
+def _tail(path: Path, n: int) -> list[str]:
+    try:
+        return path.read_text(errors="replace").splitlines()[-n:]
+    except OSError:
+        return []
+
+
+def _fly(kind, sc, frame, speedup, wall0, mission, proc, reader, lead, seen, watch_lead_url, watch_foll_url,
+         lead_sys, foll_sys, lead_sitl, diagnostics) -> dict:
+    """``fly_formation`` once both simulators and the follower process run."""
+    reader.start()
+    if lead is None:
+        lead = _observer(watch_lead_url, lead_sys, speedup)
+    seen["leader"] = _Modes(lead)
+    try:
+        lead.wait_valid_position(120.0)
+    except LinkError as e:
+        raise AssertionError(f"{e}: fix {lead.tm.fix_type}, home {lead.tm.home}, position {lead.tm.lla}, "
+                             f"clock {lead.clock():.1f}\n{lead_sitl.log_tail()}") from None
+    marks = {"leader position valid": time.monotonic() - wall0}
+    foll = _observer(watch_foll_url, foll_sys, speedup)
+    foll.clock = lead.clock
+    seen["follower"] = _Modes(foll)
+    # the follower launches meanwhile and circles clear of threats until the leader is up
+    items = lead.autopilot.layout(mission)
+    for attempt in range(10):      # ArduPlane answers NO_SPACE to an upload right after boot
+        try:
+            upload(lead.conn, items, lead_sys)
+            break
+        except Exception:
+            if attempt == 9:
+                raise
+            t = lead.clock()
+            lead.wait(lambda: lead.clock() - t >= 3.0, 30.0, "3 sim-s")
+    # PX4: its altitude controller re-initialised at the field's altitude before the mission's
+    # takeoff (``PX4.before_takeoff``; without it the leader sinks after its climb-out)
+    lead.autopilot.before_takeoff(lead)
+    # the leader takes off once the follower is on its way up: they launch together, however
+    # long the follower process took to connect on a loaded machine (a leader 110 sim-s ahead
+    # was 1.8 km away at the join, out of reach at the follower's 5 m/s speed margin)
+    launch_guard = time.monotonic() + 300.0
+    while not reader.has("launched"):
+        if proc.poll() is not None or time.monotonic() > launch_guard:
+            raise AssertionError("the follower did not launch:\n" + "\n".join(reader.lines[-20:]))
+        lead.pump(0.05)
+        foll.pump()
+    marks["follower launched"] = time.monotonic() - wall0
+    t_lead_armed = peers.start_mission(lead, within_sim_s=60.0)
+    # the follower: launched, airborne, joining
+    airborne_at = join_at = None
+    samples = []
+    deadline = time.monotonic() + 600.0 / speedup * 3
+    while time.monotonic() < deadline:
+        lead.pump(0.02)
+        foll.pump()
+        now = lead.clock()
+        if proc.poll() is not None:
+            raise AssertionError("follower process exited:\n" + "\n".join(reader.lines[-20:]))
+        if airborne_at is None and reader.has("launched") and foll.tm.relative_alt > 0.8 * TAKEOFF_ALT:
+            airborne_at = foll.tm.time_boot_ms / 1000.0      # the follower's clock, as its events
+        if join_at is None and reader.has("joining"):
+            join_at = now
+            marks["joining"] = time.monotonic() - wall0
+        if join_at is None or foll.tm.lla is None or lead.tm.lla is None:
+            continue
+        if samples and now - samples[-1][0] < 0.2:
+            continue
+        lp, fp = frame.to_enu(lead.tm.lla), frame.to_enu(foll.tm.lla)
+        lv = lead.velocity_enu()
+        az, pitch = heading_and_pitch(lv)
+        ideal = ideal_positions(lp, float(az[0]), float(pitch[0]), np.array([OFFSET]))[0]
+        samples.append((now, float(np.linalg.norm(fp - ideal)), float(sc.world.clearance(fp)[0]),
+                        foll.in_mode("offboard")))
+        if now - join_at >= WINDOW_S:
+            break
+    assert join_at is not None, "the follower never started to join:\n" + "\n".join(reader.lines[-20:])
+    assert samples and samples[-1][0] - join_at >= WINDOW_S, "window not completed"
+    arr = np.array([(t, e, c, m) for t, e, c, m in samples], dtype=float)
+    second = arr[arr[:, 0] >= join_at + WINDOW_S / 2]
+    first_launch = [ln for ln in reader.lines if "launched" in ln]
+    return {
+        "kind": kind,
+        "autopilot": by_name("ardupilot" if kind == "arduplane" else "px4").name,
+        "airborne_after_launch_s": None if airborne_at is None else airborne_at - _event_t(first_launch),
+        "leader_armed_at_s": t_lead_armed,
+        "slot_error_median_m": float(np.median(second[:, 1])),
+        "slot_error_rms_m": float(np.sqrt(np.mean(second[:, 1] ** 2))),
+        "guided_pct": float(100.0 * second[:, 3].mean()),
+        "min_threat_m": float(arr[:, 2].min()),
+        "samples": len(second),
+        "wall_s": time.monotonic() - wall0,
+        "wall_marks_s": {k: round(v, 1) for k, v in marks.items()},
+        "events": [ln for ln in reader.lines if ln.startswith("event")][:12],
+        "diagnostics": diagnostics(),
+    }
 
 
 def _event_t(lines: list[str]) -> float:
@@ -265,10 +326,12 @@ def _event_t(lines: list[str]) -> float:
 
 
 def _check(r: dict) -> None:
-    print(r)
-    assert r["guided_pct"] >= 80.0, r
-    assert r["slot_error_median_m"] <= 100.0, r
-    assert r["min_threat_m"] >= 100.0, r
+    figures = {k: v for k, v in r.items() if k != "diagnostics"}
+    print(figures)
+    why = f"{figures}\n{r.get('diagnostics', '')}"
+    assert r["guided_pct"] >= 80.0, why
+    assert r["slot_error_median_m"] <= 100.0, why
+    assert r["min_threat_m"] >= 100.0, why
 
 
 @pytest.mark.slow

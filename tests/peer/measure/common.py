@@ -26,21 +26,23 @@ class Obs:
                 if left <= 0: return
                 self.c.select(min(left, 0.05)); continue
             if m.get_srcSystem() != self.sysid: continue
-            t = m.get_type()
-            if t == "GLOBAL_POSITION_INT":
-                self.lla = np.array([m.lat*1e-7, m.lon*1e-7, m.alt*1e-3]); self.rel = m.relative_alt*1e-3
-                self.vel = np.array([m.vx, m.vy, m.vz])*0.01; self.t = max(self.t, m.time_boot_ms/1000)
-            elif t == "GPS_RAW_INT": self.fix = m.fix_type
-            elif t == "HEARTBEAT" and m.get_srcComponent() == 1:
-                self.cm = m.custom_mode; self.armed = bool(m.base_mode & 128)
-            elif t == "VFR_HUD": self.air, self.gs, self.throttle = m.airspeed, m.groundspeed, m.throttle
-            elif t == "HOME_POSITION": self.home = (m.latitude*1e-7, m.longitude*1e-7, m.altitude*1e-3)
-            elif t == "STATUSTEXT":
-                self.texts.append((round(self.t,1), m.text)); print(f"  [{self.t:.1f}] {m.text}", flush=True)
-            elif t == "COMMAND_ACK": self.acks.append((m.command, m.result))
-            elif t == "PARAM_VALUE": self.params[m.param_id] = m.param_value
-            elif t == "ATTITUDE": self.yaw = m.yaw
-            elif t == "SYSTEM_TIME": self.t = max(self.t, m.time_boot_ms/1000)
+            self.handle(m)
+    def handle(self, m):
+        t = m.get_type()
+        if t == "GLOBAL_POSITION_INT":
+            self.lla = np.array([m.lat*1e-7, m.lon*1e-7, m.alt*1e-3]); self.rel = m.relative_alt*1e-3
+            self.vel = np.array([m.vx, m.vy, m.vz])*0.01; self.t = max(self.t, m.time_boot_ms/1000)
+        elif t == "GPS_RAW_INT": self.fix = m.fix_type
+        elif t == "HEARTBEAT" and m.get_srcComponent() == 1:
+            self.cm = m.custom_mode; self.armed = bool(m.base_mode & 128)
+        elif t == "VFR_HUD": self.air, self.gs, self.throttle = m.airspeed, m.groundspeed, m.throttle
+        elif t == "HOME_POSITION": self.home = (m.latitude*1e-7, m.longitude*1e-7, m.altitude*1e-3)
+        elif t == "STATUSTEXT":
+            self.texts.append((round(self.t,1), m.text)); print(f"  [{self.t:.1f}] {m.text}", flush=True)
+        elif t == "COMMAND_ACK": self.acks.append((m.command, m.result))
+        elif t == "PARAM_VALUE": self.params[m.param_id] = m.param_value
+        elif t == "ATTITUDE": self.yaw = m.yaw
+        elif t == "SYSTEM_TIME": self.t = max(self.t, m.time_boot_ms/1000)
     def wait(self, pred, sim_s, speed):
         end = time.monotonic() + sim_s / speed * 1.5 + 2
         while not pred():
