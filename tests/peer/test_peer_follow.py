@@ -11,8 +11,12 @@ second half of a 120 sim-s window that starts when the follower begins to join:
   course) is <= 100 m,
 * it stays >= 100 m from every threat surface.
 
-PX4's formation flies at 11 m/s (``PX4_FORMATION_AIRCRAFT``): below the SIH airplane's top speed,
-so that the follower has a margin to close with.
+PX4's formation flies at 12 m/s (``PX4_FORMATION_AIRCRAFT``): below the SIH airplane's top speed,
+so that the follower has a margin to close with. Both PX4s have their altitude controller
+re-initialised before their takeoff (``PX4.before_takeoff``: without it they sank to the ground
+after the climb-out). A failure message holds both vehicles' mode history, their STATUSTEXTs,
+the follower process's last lines and each simulator's console tail. ``PEER_PX4_SPEEDUP`` sets
+PX4's speed-up (5 by default: at 6-8 the follower process was starved on a loaded machine).
 
 Run directly (``python tests/peer/test_peer_follow.py arduplane|px4``) to print the figures.
 """
@@ -56,8 +60,10 @@ AIRCRAFT = peers.AIRCRAFT
 
 #: PX4's formation flies below the SIH airplane's top speed: it tops out at ~13.5 m/s airspeed
 #: (full throttle; FW_AIRSPD_MAX 20 is beyond it), so a leader at the stock trim of 15 flies as
-#: fast as its follower can, and the follower held a steady lag of 134 m behind its slot. A leader
-#: at 11 m/s leaves the follower ~2.5 m/s to close with (docs/real-autopilots/guidance.md).
+#: fast as its follower can, and the follower held a steady lag of 134 m behind its slot. With a
+#: cruise of 12 the leader flew 10.4-11.1 m/s airspeed over the window (its TECS settles slowly
+#: below its setpoint), between the follower's minimum and its top speed
+#: (docs/real-autopilots/guidance.md).
 PX4_FORMATION_AIRCRAFT = (12.0, 10.0, 14.0)      # cruise, min, max (m/s)
 
 
@@ -341,15 +347,8 @@ def test_follower_holds_formation_on_real_arduplane(arduplane_sitl, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.skipif(os.environ.get("PEER_PX4_FOLLOW") != "1", reason=(
-    "known to fail (the reason of the xfail below, measured on every run so far): 45-50 s of the "
-    "suite's budget for no news; PEER_PX4_FOLLOW=1 runs it"))
-@pytest.mark.xfail(strict=False, reason=(
-    "not met on an idle machine: with the formation at 11 m/s and the along-track speed loop on "
-    "FW_AIRSPD_TRIM, two idle runs (2026-12-15) gave a median slot error of 138 m and 122 m (OFFBOARD "
-    "100 % and 98.5 %): about 10-40 sim-s after reaching 80-100 m BOTH SIH airplanes, the leader in "
-    "its mission and the follower, sank at ~4.5 m/s at ~7 m/s ground speed to the ground and moved "
-    "along it, so the window measured a leader on the ground and then spiralling up again; the cause "
-    "is on the PX4 side and not found (see docs/real-autopilots/guidance.md)"))
+    "passes (median slot error 15-43 m in four runs in a row, one beside a CPU hog) but costs 40 s "
+    "(idle) to 85 s (load 15) of wall time, over this test's budget of 35 s: PEER_PX4_FOLLOW=1 runs it"))
 def test_follower_holds_formation_on_real_px4(px4_sitl, tmp_path):
     _check(fly_formation("px4", tmp_path, px4_sitl))
 
