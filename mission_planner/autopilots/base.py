@@ -35,6 +35,9 @@ class Autopilot:
     #: serves MISSION_WRITE_PARTIAL_LIST (items replaced in place while the mission flies on;
     #: measured, docs/threat-announce.md); False: only a full upload replaces a mission
     partial_mission_write: ClassVar[bool] = False
+    #: DO_REPOSITION's altitude (param 7) is taken as AMSL whatever the COMMAND_INT frame says, so
+    #: a client sends it in MAV_FRAME_GLOBAL_INT (measured on PX4: docs/real-autopilots/guidance.md)
+    reposition_alt_amsl: ClassVar[bool] = False
 
     def __repr__(self) -> str:
         return f"<autopilot {self.name}>"

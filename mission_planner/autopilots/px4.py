@@ -83,6 +83,9 @@ class PX4(Autopilot):
     home_at_seq0: ClassVar[bool] = False
     unused_param: ClassVar[float] = math.nan
     airspeed_params: ClassVar[tuple[str, str, str]] = ("FW_AIRSPD_MIN", TRIM_PARAM, "FW_AIRSPD_MAX")
+    #: PX4 1.16 put a relative-frame DO_REPOSITION's altitude into its hold setpoint as AMSL: a hold
+    #: asked for at 114 m above home aimed at 114 m AMSL and sank at 2 m/s towards it
+    reposition_alt_amsl: ClassVar[bool] = True
 
     def set_mode_params(self, mode: str) -> tuple[float, float, float]:
         main, sub = self.mode_target(mode)  # type: ignore[misc]

@@ -443,17 +443,18 @@ class Vehicle:
         set the loiter circle as the MAVLink spec has it for planes: param3 radius, param4
         (yaw) 0 = clockwise, 1 = counter-clockwise.
         """
-        home_alt = self.home_alt()
         x, y = int(round(lla[0] * 1e7)), int(round(lla[1] * 1e7))
         direction = math.nan if clockwise is None else (0.0 if clockwise else 1.0)
         params = (-1.0, mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, float(radius_m), direction)
-        if ack:
-            self.command(mavlink.MAV_CMD_DO_REPOSITION, params, as_int=True,
-                         frame=mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, x=x, y=y, z=float(lla[2] - home_alt))
+        if self.autopilot is not None and self.autopilot.reposition_alt_amsl:
+            frame, z = mavlink.MAV_FRAME_GLOBAL_INT, float(lla[2])       # the family reads it as AMSL
         else:
-            self.conn.mav.command_int_send(self.sysid, self.compid, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-                                           mavlink.MAV_CMD_DO_REPOSITION, 0, 0, *params, x, y,
-                                           float(lla[2] - home_alt))
+            frame, z = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, float(lla[2] - self.home_alt())
+        if ack:
+            self.command(mavlink.MAV_CMD_DO_REPOSITION, params, as_int=True, frame=frame, x=x, y=y, z=z)
+        else:
+            self.conn.mav.command_int_send(self.sysid, self.compid, frame, mavlink.MAV_CMD_DO_REPOSITION, 0, 0,
+                                           *params, x, y, z)
 
     def change_speed(self, airspeed: float) -> None:
         """COMMAND_INT GUIDED_CHANGE_SPEED (airspeed, no slew limit), fire and forget."""

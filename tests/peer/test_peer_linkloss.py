@@ -21,6 +21,7 @@ Run directly (``python tests/peer/test_peer_linkloss.py``) to print the figures.
 """
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import tempfile
@@ -151,17 +152,31 @@ class _Flight:
         return arr[(arr[:, 0] >= t0) & (arr[:, 0] <= t1)]
 
 
-def fly_linkloss(workdir: Path, start) -> dict:
-    """Launch the follower on a real ArduPlane, cut its leader link per ``CUTS``; the figures."""
+def fly_linkloss(workdir: Path, start, kind: str = "arduplane") -> dict:
+    """Launch the follower on a real ArduPlane (``kind`` 'arduplane') or PX4 ('px4'), cut its
+    leader link per ``CUTS``; the figures."""
     wall0 = time.monotonic()
     sc_path = workdir / "linkloss.toml"
-    sc_path.write_text(SCENARIO.format(lat=HOME[0], lon=HOME[1], alt=HOME[2]))
-    dist = peers.stage(peers.find("arduplane"))
-    parm = workdir / "linkloss.parm"
-    parm.write_text("ARMING_CHECK 0\n")     # SITL's pre-arm checks would keep it on the ground a while
-    n = peers._pick_instance("arduplane", *INSTANCES)
-    foll_sitl = start(speedup=SPEEDUP, home=(*HOME, 0.0), instance=n,
-                      extra_args=("--defaults", f"{dist / 'plane.parm'},{parm}", "--sysid", "2"))
+    text = SCENARIO.format(lat=HOME[0], lon=HOME[1], alt=HOME[2])
+    if kind == "px4":       # the SIH airplane's speeds (tests/peer/test_peer_follow.py)
+        text = text.replace("cruise_mps = 20", "cruise_mps = 12").replace("min_speed_mps = 14", "min_speed_mps = 10") \
+            .replace("max_speed_mps = 28", "max_speed_mps = 14")
+    sc_path.write_text(text)
+    if kind == "arduplane":
+        dist = peers.stage(peers.find("arduplane"))
+        parm = workdir / "linkloss.parm"
+        parm.write_text("ARMING_CHECK 0\n")     # SITL's pre-arm checks would keep it on the ground a while
+        n = peers._pick_instance("arduplane", *INSTANCES)
+        foll_sitl = start(speedup=SPEEDUP, home=(*HOME, 0.0), instance=n,
+                          extra_args=("--defaults", f"{dist / 'plane.parm'},{parm}", "--sysid", "2"))
+        foll_sys, port = 2, 5760 + 10 * n
+        foll_url, watch_url = f"tcp://127.0.0.1:{port}", f"tcp://127.0.0.1:{port + 2}"
+    else:
+        foll_sitl = start(speedup=SPEEDUP, home=HOME)
+        peers.quiet_px4_gcs_link(foll_sitl)      # real-aircraft rates on the observer's link
+        foll_sys = foll_sitl.sysid
+        foll_url = f"udpin://0.0.0.0:{14540 + foll_sitl.instance}"
+        watch_url = f"udpin://0.0.0.0:{foll_sitl.extra['gcs_port']}"
     frame = LocalFrame(GeoPoint(*HOME))
     lead_home = frame.to_geodetic(np.array([0.0, 500.0, 0.0]))
     sim = Simulator([VehicleConfig(flavour="ardupilot", home=(lead_home[0], lead_home[1], HOME[2], 0.0),
@@ -169,9 +184,8 @@ def fly_linkloss(workdir: Path, start) -> dict:
                     speedup=SPEEDUP, base_port=0)
     sim.start()
     relay = UdpRelay(("127.0.0.1", sim.ports[0])).start()
-    port = 5760 + 10 * n
     argv = [sys.executable, "-m", "mission_planner.commands.follow_cmd", "--leader", relay.url,
-            "--follower", f"tcp://127.0.0.1:{port}", "--leader-sysid", "1", "--follower-sysid", "2",
+            "--follower", foll_url, "--leader-sysid", "1", "--follower-sysid", str(foll_sys),
             "--scenario", str(sc_path), "--speedup", f"{SPEEDUP:g}", "--launch", "--takeoff-alt", "100",
             "--join-alt", "80", "--leader-timeout", f"{LEADER_TIMEOUT_S:g}", "--connect-timeout", "60",
             "--log", str(workdir / "follower.csv")]
@@ -180,7 +194,7 @@ def fly_linkloss(workdir: Path, start) -> dict:
     reader = peers.LineReader(proc)
     reader.start()
     try:
-        foll = _observer(f"tcp://127.0.0.1:{port + 2}", 2, proc, workdir / "follower.err")
+        foll = _observer(watch_url, foll_sys, proc, workdir / "follower.err")
         fl = _Flight(foll, proc, reader, frame)
         fl.until(lambda: reader.count("joining") > 0 and foll.in_mode("offboard"), 240.0,
                  "launch and join (GUIDED)")
@@ -226,7 +240,7 @@ def fly_linkloss(workdir: Path, start) -> dict:
                 t = fl.clock()
                 fl.until(lambda: fl.clock() - t >= 3.0, 10.0, "3 sim-s of following")
         return {"cuts": cuts, "relay": {k: vars(v) for k, v in relay.stats.items()},
-                "follower_alive": proc.poll() is None, "wall_s": round(time.monotonic() - wall0, 1),
+                "follower_alive": proc.poll() is None, "wall_s": round(time.monotonic() - wall0, 1), "kind": kind,
                 "events": [ln for ln in reader.lines if ln.startswith("event")][-12:]}
     finally:
         proc.terminate()
@@ -249,7 +263,9 @@ def check(r: dict) -> None:
         assert c["min_rel_alt_m"] >= SAFE_REL_ALT_M, c
         assert c["max_drift_m"] <= LOITER_DRIFT_M, c                   # circling, not flying away
         if c["cut_s"] is None or c["cut_s"] >= 30:
-            assert c["turned_deg"] >= 270.0, c                          # a circle, not a straight line
+            # a circle, not a straight line: ArduPlane (22 m/s) turns 270 deg and more in 30 s on its
+            # 80 m circle; the SIH airplane (11 m/s on NAV_LOITER_RAD 80) about 235 deg
+            assert c["turned_deg"] >= (270.0 if r.get("kind", "arduplane") == "arduplane" else 180.0), c
         if c["cut_s"] is not None:
             assert c["rejoin_after_s"] <= REJOIN_WITHIN_S, c
 
@@ -259,15 +275,24 @@ def test_follower_loiters_and_rejoins_when_the_leader_link_drops_real_arduplane(
     check(fly_linkloss(tmp_path, arduplane_sitl))
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("PEER_PX4_LINKLOSS") != "1", reason=(
+    "the real PX4 takes 60-90 s of wall time here (boot, takeoff, join, three cuts at a 5x "
+    "speed-up), over this test's budget of 25 s: PEER_PX4_LINKLOSS=1 runs it"))
+def test_follower_loiters_and_rejoins_when_the_leader_link_drops_real_px4(px4_sitl, tmp_path):
+    check(fly_linkloss(tmp_path, px4_sitl, "px4"))
+
+
 if __name__ == "__main__":
+    kind = sys.argv[1] if len(sys.argv) > 1 else "arduplane"
     started = []
 
     def _start(**kw):
-        p = peers.start_arduplane(**kw)
+        p = (peers.start_arduplane if kind == "arduplane" else peers.start_px4)(**kw)
         started.append(p)
         return p
     try:
-        res = fly_linkloss(Path(tempfile.mkdtemp()), _start)
+        res = fly_linkloss(Path(tempfile.mkdtemp()), _start, kind)
         check(res)
     finally:
         for p in started:
