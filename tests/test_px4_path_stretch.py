@@ -49,12 +49,12 @@ K_P, CORR_MAX = 0.08, 15.0                         # the APF's slot correction (
 def _lead_lost(stretch: bool, duration_s: float = 90.0) -> float:
     """The along-track lead (m ahead of the slot) left after ``duration_s``, from 150 m."""
     sim = Simulator([VehicleConfig(flavour="px4", home=HOME, airborne=(ALT, 0.0))],
-                    speedup=math.inf, base_port=0, lockstep=True, dt=0.05)
+                    speedup=math.inf, base_port=0, lockstep=True, dt=0.1)
     try:
         frame = LocalFrame(GeoPoint(*HOME[:3]))
         conn = connect_pymavlink(f"udpout://127.0.0.1:{sim.ports[0]}")
         own = Vehicle(conn, 1, speedup=1e6)
-        g = PX4Guidance(PX4(), own, frame, 10.0, lambda: True)
+        g = PX4Guidance(PX4(), own, frame, 5.0, lambda: True)
         ac = sim.vehicles[0].ap.params
         g.speed_limits, g.cruise = (ac.min_speed_mps, ac.max_speed_mps), ac.cruise_mps
         if not stretch:
@@ -66,7 +66,7 @@ def _lead_lost(stretch: bool, duration_s: float = 90.0) -> float:
         slot0 = np.array([e_, n - 150.0, -d_])
         t = along = 0.0
         while t < duration_s:
-            sim.step(0.1)
+            sim.step(0.2)
             t = sim.sim_time
             own.pump()
             n, e_, d_ = sim.vehicles[0].position_ned

@@ -279,7 +279,9 @@ class PX4Guidance(Guidance):
     speed loop of our own (``AlongTrackSpeed``): within ``SPEED_LOOP_RANGE_M`` of the slot a PI on
     the along-track slot error around the slot's ground speed (``set_slot``), clamped to
     FW_AIRSPD_MIN..MAX; further out (or without a slot) the commanded speed. The trim goes out
-    when it changes and every ``TRIM_REFRESH_S`` regardless. ``release`` puts the trim back.
+    when it changes and every ``TRIM_REFRESH_S`` regardless. Ahead of the slot with the trim at
+    the minimum, the path's direction weaves (``PathStretch``): the only way left to drop back.
+    ``release`` puts the trim back.
     """
 
     def __init__(self, *a, **kw) -> None:

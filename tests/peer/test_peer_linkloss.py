@@ -1,4 +1,4 @@
-"""The follower's leader link drops, on the REAL ArduPlane: loiter within the timeout, rejoin.
+"""The follower's leader link drops, on the REAL ArduPlane (and PX4): loiter within the timeout, rejoin.
 
 The follower is a real ArduPlane SITL (instance 40-49, system id 2) flown by the real
 ``mission-planner follow --launch`` process. Its leader is our SITL (an airborne aircraft
@@ -17,7 +17,12 @@ circle (DO_REPOSITION with radius and direction) at a centre clear of every thre
 plain LOITER. Both count as loitering here; what is measured is the aircraft's track: it stays
 within ``LOITER_DRIFT_M`` of where the cut found it, turns (circles), and keeps its height.
 
-Run directly (``python tests/peer/test_peer_linkloss.py``) to print the figures.
+The same on the real PX4 (SIH airplane, ``kind="px4"``: its API link for the process, its quieted
+GCS link for the test): opt-in with ``PEER_PX4_LINKLOSS=1`` (it costs more than its budget); its
+circles are slower, so it is held to 180 degrees turned in 30 s. ``PEER_LINKLOSS_SPEEDUP`` sets the
+speed-up (5; at 8 the PX4 follower process did not get airborne on a loaded machine).
+
+Run directly (``python tests/peer/test_peer_linkloss.py [arduplane|px4]``) to print the figures.
 """
 from __future__ import annotations
 
@@ -46,7 +51,7 @@ from sitl_sim import Simulator, VehicleConfig  # noqa: E402
 HOME = (-35.363261, 149.165230, 584.0)
 #: the follower loop's tick rate is wall-bound on a loaded machine (about 10 wall Hz seen: 1 tick
 #: per sim-s at 10x); at 5x a late tick costs half the sim time
-SPEEDUP = 5.0
+SPEEDUP = float(os.environ.get("PEER_LINKLOSS_SPEEDUP", 5.0))
 INSTANCES = (40, 49)              # ArduPlane instances this test may use
 LEADER_TIMEOUT_S = 3.0
 #: sim seconds past the timeout the follower may take to decide (on its own clock, from the last
