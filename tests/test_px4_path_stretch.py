@@ -14,7 +14,8 @@ import math
 import numpy as np
 import pytest
 
-from mission_planner.autopilots.px4 import PX4, STRETCH_LEG_S, STRETCH_MAX_DEG, PathStretch, PX4Guidance
+from mission_planner.autopilots.px4 import (PX4, STRETCH_HOLD_S, STRETCH_LEG_S, STRETCH_MAX_DEG, PathStretch,
+                                           PX4Guidance)
 from mission_planner.frames import GeoPoint, LocalFrame
 from mission_planner.mavlink.link import connect_pymavlink
 from mission_planner.mavlink.vehicle import Vehicle
@@ -22,7 +23,11 @@ from sitl_sim import Simulator, VehicleConfig
 
 
 def test_path_stretch_weaves_only_ahead_of_the_slot_at_the_minimum_speed():
-    ps = PathStretch()
+    ps = PathStretch(hold_s=0.0)
+    assert ps.angle(0.0, -50.0, True, 11.0, 11.0, slot_turn_dps=5.0) == 0.0     # the slot turns
+    held = PathStretch()
+    assert held.angle(0.0, -50.0, True, 11.0, 11.0) == 0.0                     # not for long enough yet
+    assert held.angle(STRETCH_HOLD_S + 0.1, -50.0, True, 11.0, 11.0) != 0.0
     assert ps.angle(0.0, 50.0, True, 11.0, 11.0) == 0.0          # behind the slot
     assert ps.angle(0.0, -50.0, False, 11.0, 11.0) == 0.0        # ahead, but the speed can still drop
     assert ps.angle(0.0, -10.0, True, 11.0, 11.0) == 0.0         # within the dead band
@@ -37,7 +42,7 @@ def test_path_stretch_weaves_only_ahead_of_the_slot_at_the_minimum_speed():
     assert flips[0] * 0.5 == pytest.approx(0.5 * STRETCH_LEG_S, abs=0.5)
     assert (flips[1] - flips[0]) * 0.5 == pytest.approx(STRETCH_LEG_S, abs=0.5)
     # a small lead needs a small angle: the along-track speed wanted is v_slot - lead / 20 s
-    small = abs(PathStretch().angle(0.0, -30.0, True, 11.0, 11.0))
+    small = abs(PathStretch(hold_s=0.0).angle(0.0, -30.0, True, 11.0, 11.0))
     assert small == pytest.approx(math.acos((11.0 - 1.5) / 11.0), rel=1e-6)
 
 
