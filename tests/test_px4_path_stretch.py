@@ -24,7 +24,6 @@ from sitl_sim import Simulator, VehicleConfig
 
 def test_path_stretch_weaves_only_ahead_of_the_slot_at_the_minimum_speed():
     ps = PathStretch(hold_s=0.0)
-    assert ps.angle(0.0, -50.0, True, 11.0, 11.0, slot_turn_dps=5.0) == 0.0     # the slot turns
     held = PathStretch()
     assert held.angle(0.0, -50.0, True, 11.0, 11.0) == 0.0                     # not for long enough yet
     assert held.angle(STRETCH_HOLD_S + 0.1, -50.0, True, 11.0, 11.0) != 0.0

@@ -67,11 +67,9 @@ STRETCH_MAX_DEG = 35.0
 STRETCH_LEG_S = 8.0
 #: the along-track lead is to be lost in about this time (sets the weave angle below its maximum)
 STRETCH_CLOSE_S = 20.0
-#: only on a straight slot track (its course turning slower than this, deg/s) and after the
-#: condition has held this long (s): in a turn the slot inside it moves slower than the minimum
-#: speed for a while, and a weave there only added to the error (our SITL's bundled follow test:
-#: RMS 124 m instead of under 60)
-STRETCH_MAX_TURN_DPS = 2.0
+#: only once the condition has held this long (s): a slot inside a turn moves slower than the
+#: minimum speed for a while, and weaving at once there only added to the error (our SITL's
+#: bundled follow test: RMS 124 m instead of under 60)
 STRETCH_HOLD_S = 5.0
 #: the setpoint's altitude is where the commanded climb gets in this time: fixed-wing PX4 flies
 #: a path-mode setpoint's altitude through its altitude controller (TECS, time constant
@@ -257,13 +255,10 @@ class PathStretch:
         self._flip_at: float | None = None
         self._since: float | None = None
 
-    def angle(self, now: float, along_m: float, at_min_speed: bool, v_slot: float, v_own: float,
-              slot_turn_dps: float = 0.0) -> float:
+    def angle(self, now: float, along_m: float, at_min_speed: bool, v_slot: float, v_own: float) -> float:
         """``along_m``: the along-track slot error (m, + = behind the slot); ``v_slot``/``v_own``:
-        the slot's and the vehicle's horizontal speeds (m/s); ``slot_turn_dps`` the slot course's
-        rate of turn; ``now`` in s."""
-        if along_m >= -STRETCH_START_M or not at_min_speed or v_slot < 1.0 or v_own < 1.0 \
-                or abs(slot_turn_dps) > STRETCH_MAX_TURN_DPS:
+        the slot's and the vehicle's horizontal speeds (m/s); ``now`` in s."""
+        if along_m >= -STRETCH_START_M or not at_min_speed or v_slot < 1.0 or v_own < 1.0:
             self._flip_at = self._since = None
             return 0.0
         if self._since is None:
@@ -309,7 +304,6 @@ class PX4Guidance(Guidance):
         self._mode_tries = 0
         self._speed = AlongTrackSpeed()
         self._stretch = PathStretch()
-        self._slot_course: tuple[float, float] | None = None    # (time, the slot's course, rad)
 
     def start(self, fallback: tuple[float, float, float]) -> None:
         super().start(fallback)
@@ -332,14 +326,8 @@ class PX4Guidance(Guidance):
             return vel
         along = float((slot_p - p)[:2] @ (slot_v[:2] / v_slot))
         own_v = self.vehicle.velocity_enu()
-        course = math.atan2(slot_v[0], slot_v[1])
-        turn = 0.0
-        if self._slot_course is not None and now > self._slot_course[0]:
-            d = (course - self._slot_course[1] + math.pi) % (2 * math.pi) - math.pi
-            turn = math.degrees(d) / (now - self._slot_course[0])
-        self._slot_course = (now, course)
         a = self._stretch.angle(now, along, speed <= self.speed_limits[0] + 1e-6, v_slot,
-                                float(np.hypot(own_v[0], own_v[1])), turn)
+                                float(np.hypot(own_v[0], own_v[1])))
         if a == 0.0:
             return vel
         c, s_ = math.cos(a), math.sin(a)
