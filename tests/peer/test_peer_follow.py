@@ -347,8 +347,9 @@ def test_follower_holds_formation_on_real_arduplane(arduplane_sitl, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.skipif(os.environ.get("PEER_PX4_FOLLOW") != "1", reason=(
-    "passes (median slot error 15-43 m in four runs in a row, one beside a CPU hog) but costs 40 s "
-    "(idle) to 85 s (load 15) of wall time, over this test's budget of 35 s: PEER_PX4_FOLLOW=1 runs it"))
+    "passes (median slot error 15-90 m in eight runs, one beside a CPU hog; it fails when the follower "
+    "process is starved) but costs 40 s (idle) to 85 s (load 15) of wall time, over this test's budget "
+    "of 35 s: PEER_PX4_FOLLOW=1 runs it"))
 def test_follower_holds_formation_on_real_px4(px4_sitl, tmp_path):
     _check(fly_formation("px4", tmp_path, px4_sitl))
 
