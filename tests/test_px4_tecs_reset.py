@@ -1,0 +1,103 @@
+"""``PX4.before_takeoff``: the altitude-controller reset before a PX4 takeoff.
+
+PX4 1.16's fixed-wing TECS starts its altitude reference at 0 m AMSL at boot and only re-initialises
+it after more than 1 s without running, which an attitude-only OFFBOARD gives
+(docs/real-autopilots/guidance.md). The sequence is checked against a fake vehicle that switches
+modes the way the real one did (a unit test: no link); the give-up path against our SITL's px4
+flavour, which refuses such an OFFBOARD (real UDP, a free-running simulator at 20x).
+"""
+from __future__ import annotations
+
+import pytest
+
+from mission_planner.autopilots.px4 import PX4, TECS_RESET_GAP_S
+from mission_planner.mavlink.link import connect_pymavlink, wait_heartbeat
+from mission_planner.mavlink.vehicle import Vehicle
+from sitl_sim import Simulator, VehicleConfig
+
+
+class _FakeMav:
+    def __init__(self, log: list) -> None:
+        self.log = log
+
+    def set_attitude_target_send(self, t_ms, sysid, compid, mask, q, r, p, y, thrust) -> None:
+        self.log.append(("attitude", mask, tuple(q), thrust))
+
+
+class _FakePX4:
+    """Mode switches as measured: OFFBOARD 0.3 s after the request once setpoints stream, hold at once."""
+
+    def __init__(self, armed: bool = False) -> None:
+        self.autopilot = PX4()
+        self.log: list = []
+        self.conn = type("C", (), {})()
+        self.conn.mav = _FakeMav(self.log)
+        self.sysid, self.compid, self.on_message = 1, 1, None
+        self.tm = type("T", (), {"armed": armed, "time_boot_ms": 0})()
+        self.t, self.mode, self._pending = 0.0, "loiter", None
+        self.modes: list[tuple[float, str]] = []
+
+    def clock(self) -> float:
+        return self.t
+
+    def request_mode(self, name: str) -> None:
+        self.log.append(("mode", name, self.t))
+        streaming = any(e[0] == "attitude" for e in self.log)
+        if name == "offboard" and streaming:
+            self._pending = (self.t + 0.3, "offboard")
+        elif name == "loiter":
+            self._pending = (self.t, "loiter")
+
+    def in_mode(self, name: str) -> bool:
+        return self.mode == name
+
+    def wait(self, predicate, timeout_sim_s, what, error=Exception, poke=None, poke_every_sim_s=1.0) -> None:
+        start, next_poke = self.t, self.t
+        while not predicate():
+            if self.t - start > timeout_sim_s:
+                raise error(f"timed out waiting for {what}")
+            if poke is not None and self.t >= next_poke - 1e-9:
+                poke()
+                next_poke = self.t + poke_every_sim_s
+            self.t = round(self.t + 0.05, 6)
+            if self._pending is not None and self.t >= self._pending[0]:
+                self.mode, self._pending = self._pending[1], None
+                self.modes.append((self.t, self.mode))
+
+
+def test_before_takeoff_holds_an_attitude_offboard_past_the_tecs_gap_then_hold():
+    v = _FakePX4()
+    assert PX4().before_takeoff(v) is True
+    assert v.mode == "loiter"
+    t_off = next(t for t, m in v.modes if m == "offboard")
+    t_back = next(t for t, m in v.modes if m == "loiter" and t > t_off)
+    assert t_back - t_off >= TECS_RESET_GAP_S > 1.0          # more than TECS's 1 s without running
+    att = [e for e in v.log if e[0] == "attitude"]
+    assert att and all(e[1] == 0b111 and e[2] == (1.0, 0.0, 0.0, 0.0) and e[3] == 0.0 for e in att)
+    # streamed before the OFFBOARD request and still while hold was asked for
+    first_req = next(i for i, e in enumerate(v.log) if e[:2] == ("mode", "offboard"))
+    hold_req = next(i for i, e in enumerate(v.log) if e[:2] == ("mode", "loiter"))
+    assert any(e[0] == "attitude" for e in v.log[:first_req])
+    assert v.log[hold_req - 1][0] == "attitude"
+    assert v.on_message is None                                  # its COMMAND_ACK hook removed
+
+
+def test_before_takeoff_does_nothing_when_armed():
+    v = _FakePX4(armed=True)
+    assert PX4().before_takeoff(v) is False
+    assert v.log == []
+
+
+@pytest.mark.sitl
+def test_before_takeoff_gives_up_quickly_where_attitude_offboard_is_refused():
+    cfg = VehicleConfig(flavour="px4", home=(-35.363261, 149.165230, 584.0), gps_ready_s=0.0, mission_ready_s=0.0)
+    with Simulator([cfg], speedup=20.0, base_port=0) as sim:
+        conn = connect_pymavlink(f"udpout://127.0.0.1:{sim.ports[0]}")
+        v = Vehicle(conn, 1, speedup=20.0)
+        v.handle(wait_heartbeat(conn, 1, timeout=10))
+        v.wait_valid_position(30.0)
+        t0 = v.clock()
+        assert PX4().before_takeoff(v) is False           # refused twice: the takeoff goes on
+        assert v.clock() - t0 < 5.0
+        assert sim.vehicles[0].mode == "LOITER" and not v.tm.armed
+        conn.close()
