@@ -15,7 +15,7 @@ import sitl_sim
 from mission_planner.autopilots import ArduPilot, PX4
 from mission_planner.errors import VehicleError
 from mission_planner.mavlink.link import connect_pymavlink, wait_heartbeat
-from mission_planner.mavlink.mission_transfer import (MissionRefused, MissionRejected,
+from mission_planner.mavlink.mission_transfer import (MissionRefused, MissionRejected, TransferConfig,
                                                       PymavlinkMissionClient, differences,
                                                       upload_and_verify)
 from mission_planner.mission import MissionItem
@@ -143,10 +143,16 @@ def two_sitls():
         yield sim
 
 
+# A lossless local link: the test is about what the flavours store and answer, so the client
+# never resends an item for a slow answer (on a loaded machine a resend of the last item crossing
+# its rejection is rightly "unconfirmed", which is the link's story, not the storage's).
+_PATIENT = TransferConfig(item_timeout_s=3.0, min_timeout_s=3.0, max_timeout_s=6.0)
+
+
 def _client(sim, i):
     conn = connect_pymavlink(f"udpout://127.0.0.1:{sim.vehicles[i].port}")
     hb = wait_heartbeat(conn, i + 1, 5)
-    return conn, PymavlinkMissionClient(conn, i + 1, hb.get_srcComponent())
+    return conn, PymavlinkMissionClient(conn, i + 1, hb.get_srcComponent(), config=_PATIENT)
 
 
 @pytest.mark.sitl
