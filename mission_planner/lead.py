@@ -139,6 +139,9 @@ class Leader:
         """Upload and verify ``mission``, arm, AUTO/MISSION; the pop-up clock starts here."""
         self.upload(mission)
         self.say(f"lead: mission of {len(self.items)} items uploaded and verified ({self.v.autopilot.name} layout)")
+        # PX4 re-initialises its altitude controller here (its reference starts at 0 m AMSL at
+        # boot and a takeoff soon after sinks after the climb-out); a no-op for ArduPilot.
+        self.v.autopilot.before_takeoff(self.v)
         self.v.arm()
         self.v.start_mission()
         self.mission_start_s = self.v.clock()

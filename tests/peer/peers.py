@@ -352,6 +352,7 @@ def start_mission(v, *, within_sim_s: float = 60.0, what: Callable[[], str] = la
     """
     from mission_planner.mavlink.vehicle import mavlink as C
     ap, conn, sysid = v.autopilot, v.conn, v.sysid
+    ap.before_takeoff(v)        # PX4: its altitude controller's reset (a no-op for ArduPilot / when armed)
     wall0 = time.monotonic()
     guard = within_sim_s / v.speedup * 4 + 60.0
     t0 = None

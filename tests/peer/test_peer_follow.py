@@ -259,9 +259,6 @@ def _fly(kind, sc, frame, speedup, wall0, mission, proc, reader, lead, seen, wat
                 raise
             t = lead.clock()
             lead.wait(lambda: lead.clock() - t >= 3.0, 30.0, "3 sim-s")
-    # PX4: its altitude controller re-initialised at the field's altitude before the mission's
-    # takeoff (``PX4.before_takeoff``; without it the leader sinks after its climb-out)
-    lead.autopilot.before_takeoff(lead)
     # the leader takes off once the follower is on its way up: they launch together, however
     # long the follower process took to connect on a loaded machine (a leader 110 sim-s ahead
     # was 1.8 km away at the join, out of reach at the follower's 5 m/s speed margin)
@@ -272,6 +269,8 @@ def _fly(kind, sc, frame, speedup, wall0, mission, proc, reader, lead, seen, wat
         lead.pump(0.05)
         foll.pump()
     marks["follower launched"] = time.monotonic() - wall0
+    # (PX4: start_mission re-initialises its altitude controller first, ``PX4.before_takeoff``;
+    # without it the leader sinks after its climb-out)
     t_lead_armed = peers.start_mission(lead, within_sim_s=60.0)
     # the follower: launched, airborne, joining
     airborne_at = join_at = None
