@@ -226,3 +226,59 @@ def test_hybrid_keeps_a_short_budget():
     assert cpu <= 0.25, cpu
     assert m["smoothing_failed_segments"] == 0 and m["max_curvature"] <= sc.aircraft.kappa_max
     assert m["min_clearance_m"] > 0 and math.isfinite(m["length_m"])
+
+
+def test_a_cylinder_the_climb_clears_only_past_its_rim_is_overflown():
+    """The route's altitude where it enters a threat's footprint is capped, but a buffered AAA
+    zone has a rounded rim of the buffer's radius: a climb that meets the footprint a little below
+    the buffered top is above it over the cylinder itself. Such a threat must vanish from the
+    slices above its top (the cap of that threat is the box's top), an unreachable one must not."""
+    B = 200.0
+    low = AAA("low", (10000.0, 10000.0, 0.0), 1000.0, 1500.0)      # buffered top 1700 m
+    high = AAA("high", (10000.0, 16000.0, 0.0), 1000.0, 2500.0)    # buffered top 2700 m
+    w = World((20000.0, 20000.0, 5000.0), (low, high), HOME, B)
+    start, goal = np.array([1000.0, 10000.0, 500.0]), np.array([19000.0, 10000.0, 500.0])
+    # Entering low's footprint (7800 m away) the climb is at most 500 + 0.15 * 7800 = 1670 m, under
+    # its buffered top; over the cylinder's own radius (200 m further in) it is 1700 m.
+    climb = 0.15
+    assert start[2] + climb * (9000.0 - 1000.0 - B) < low.height + B
+    cap = reachable_altitudes(w, start, goal, climb, climb)
+    assert cap[0] == pytest.approx(5000.0)
+    assert cap[1] < high.height + B
+    z = low.height + B + 5.0
+    d = section_disks(w, z, cap)
+    assert len(d) == 1 and d[0, 1] == pytest.approx(16000.0)   # only the unreachable one blocks
+    # A little less climb and the rim is out of reach too: low blocks every slice.
+    cap2 = reachable_altitudes(w, start, goal, 0.14, 0.14)
+    assert cap2[0] < low.height + B and len(section_disks(w, z, cap2)) == 2
+
+
+@pytest.mark.parametrize("family, seed, reference", [("dense", 7, 16994.0), ("dense", 10, 20162.0)])
+def test_visibility_graph_flies_over_a_cylinder_top_the_climb_just_reaches(family, seed, reference):
+    """dense-7: OMPL's InformedRRT* (4 s, polished) flies 16 994 m over cylinder A12's top, 7 m
+    above its buffered top, after a climb at 87 % of the gradient; our sections capped A12 at
+    its footprint edge 1 m under its top, so every slice showed it and the hybrid flew 17 925 m
+    round it (+5.5 %). dense-10: the route over A1's top then sinks to a low goal at 85 % of the
+    sink limit, feasible at the aircraft's gradients but not at the planning stages' slack ones
+    (OMPL 20 162 m, the hybrid 20 273 m round it). Both lengths are OMPL's, polylines without
+    the curvature limit; the flown curves come within 0.1 % of them (or below)."""
+    from mission_planner.planning import planner as P
+    from mission_planner.planning.visgraph import best_track
+
+    sc = generate_layout(family, seed)
+    ac, buf = sc.aircraft, sc.planning_buffer
+    climb = ac.climb_gradient * P.GRADIENT_SLACK * P.PROFILE_SLACK
+    sink = ac.sink_gradient * P.GRADIENT_SLACK * P.PROFILE_SLACK
+    full = (sc.world.inflated(buf + P.CURVE_EPS_M + P.PROFILE_MARGIN_M),
+            ac.climb_gradient * P.PROFILE_SLACK, ac.sink_gradient * P.PROFILE_SLACK)
+    vg = best_track(sc.world.inflated(buf + P.PLAN_MARGIN_M + P.VG_EXTRA_M),
+                    sc.world.inflated(buf + P.PLAN_MARGIN_M + P.PROFILE_MARGIN_M),
+                    np.asarray(sc.start, float), np.asarray(sc.goal, float), ac.kappa_max, climb, sink,
+                    full=full)
+    assert vg is not None and vg.length < 1.001 * reference
+    # The curve passes the final exact checks as it is.
+    edge_eps = make_edge_check(sc.world.inflated(buf + P.CURVE_EPS_M), ac.climb_gradient, ac.sink_gradient)
+    pts = vg.points
+    assert vg.max_curvature <= ac.kappa_max
+    assert all(edge_eps(*pts[k], *pts[k + 1]) for k in range(len(pts) - 1))
+    assert vg.plan_curve is None or not vg.plan_curve.full_only

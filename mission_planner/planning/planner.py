@@ -239,7 +239,8 @@ def _finish(scenario: Scenario, res: TreeResult, cfg: TreeConfig, start: np.ndar
     vg = best_track(scenario.world.inflated(buffer + PLAN_MARGIN_M + VG_EXTRA_M),
                     scenario.world.inflated(buffer + PLAN_MARGIN_M + PROFILE_MARGIN_M),
                     start, goal, ac.kappa_max, climb * PROFILE_SLACK, sink * PROFILE_SLACK,
-                    deadline=share(VG_SHARE), hard_deadline=share(COARSE_SHARE), end=end)
+                    deadline=share(VG_SHARE), hard_deadline=share(COARSE_SHARE), end=end,
+                    full=(w_margin, ac.climb_gradient * PROFILE_SLACK, ac.sink_gradient * PROFILE_SLACK))
     if vg is not None and over(end):
         # No time for the slide: the flown track itself (built with the planning stages' margin
         # and gradient, so normally within the full limits) if it passes the curve's checks.
@@ -248,9 +249,14 @@ def _finish(scenario: Scenario, res: TreeResult, cfg: TreeConfig, start: np.ndar
             best = (res.path, vg.points, vg)
     elif vg is not None:
         vg_poly = vg.points
-        if chords_ok([tuple(p) for p in vg.points.tolist()], edge_plan):
-            vg_poly = greedy_prune(vg.points, edge_plan)
-            coarse.append((path_length(vg_poly), -1, vg_poly, res.path))
+        # A curve that needs the full gradients is flown as it is; the shortest one of the
+        # planning gradients is still a start for the slide.
+        plan_curve = vg.plan_curve
+        if plan_curve is not None and chords_ok([tuple(p) for p in plan_curve.points.tolist()], edge_plan):
+            pc_poly = greedy_prune(plan_curve.points, edge_plan)
+            coarse.append((path_length(pc_poly), -1, pc_poly, res.path))
+            if plan_curve is vg:
+                vg_poly = pc_poly
         vg_direct = smooth_decoupled(vg.points, w_margin, ac.kappa_max, ac.climb_gradient * PROFILE_SLACK,
                                      ac.sink_gradient * PROFILE_SLACK)
         if vg_direct is not None and vg_direct.max_curvature <= ac.kappa_max and chords_ok(

@@ -76,13 +76,20 @@ def _surface_points(world: World, n: int, rng: np.random.Generator, gap: float) 
             u /= np.linalg.norm(u, axis=1, keepdims=True)
             out.append(np.array([cx, cy, z0]) + R * u)
         elif isinstance(t, AAA):
-            side = int(m * 0.7)
+            # The buffered zone is the cylinder grown by B in every direction: a wall up to the
+            # cylinder's top, a quarter-round rim of radius B, a flat top over the cylinder's
+            # radius. Routes that just clear the top touch the rim, so it is sampled as it is.
+            r, rb, z1 = t.radius, B + gap, z0 + t.height
+            w_side, w_rim = R * t.height, 0.5 * math.pi * rb * (r + rb)
+            n_side = int(m * 0.7 * w_side / (w_side + w_rim))
+            n_rim = int(m * 0.7) - n_side
             a = rng.uniform(0, 2 * math.pi, m)
-            z = rng.uniform(z0, z0 + t.height + B, side)
-            rr = R * np.sqrt(rng.uniform(0, 1, m - side))
-            out.append(np.column_stack([cx + R * np.cos(a[:side]), cy + R * np.sin(a[:side]), z]))
-            out.append(np.column_stack([cx + rr * np.cos(a[side:]), cy + rr * np.sin(a[side:]),
-                                        np.full(m - side, z0 + t.height + B + gap)]))
+            phi = rng.uniform(0, 0.5 * math.pi, n_rim)
+            rho = np.concatenate([np.full(n_side, R), r + rb * np.cos(phi),
+                                  r * np.sqrt(rng.uniform(0, 1, m - n_side - n_rim))])
+            z = np.concatenate([rng.uniform(z0, z1, n_side), z1 + rb * np.sin(phi),
+                                np.full(m - n_side - n_rim, z1 + rb)])
+            out.append(np.column_stack([cx + rho * np.cos(a), cy + rho * np.sin(a), z]))
     return np.vstack(out) if out else np.zeros((0, 3))
 
 
@@ -112,14 +119,15 @@ def roadmap_routes(world: World, start: np.ndarray, goal: np.ndarray, climb: flo
     top = min(size[2], max(start[2], goal[2]) + 0.5 * float(np.hypot(*(goal - start)[:2])) * climb)
     halton = qmc.Halton(d=3, scramble=True, seed=seed).random(int(n * (1 - _SURFACE_SHARE)))
     gap = 0.01 * max(world.buffer, 1.0) + 1.0
-    pts = np.vstack([start, goal, halton * np.array([size[0], size[1], top]),
-                     _surface_points(world, int(n * _SURFACE_SHARE), rng, gap)])
+    shell = _surface_points(world, int(n * _SURFACE_SHARE), rng, gap)
+    pts = np.vstack([start, goal, halton * np.array([size[0], size[1], top]), shell])
+    on_shell = np.arange(len(pts)) >= len(pts) - len(shell)
     inside = np.all((pts >= 0) & (pts <= size), axis=1)
     inside[:2] = True
-    pts = pts[inside]
-    free = world.clearance(pts) > 0
+    free = inside.copy()
+    free[inside] = world.clearance(pts[inside]) > 0
     free[:2] = True
-    pts = pts[free]
+    pts, on_shell = pts[free], on_shell[free]
     N = len(pts)
     stretch = np.array([1.0, 1.0, 1.0 / max(min(climb, sink), 1e-3)])
     tree = cKDTree(pts * stretch)
@@ -131,6 +139,22 @@ def roadmap_routes(world: World, start: np.ndarray, goal: np.ndarray, climb: flo
     reach = 4.0 * float(np.median(dk[:, -1]))
     for end in (0, 1):
         extra = np.asarray(tree.query_ball_point(pts[end] * stretch, reach), dtype=int)
+        i = np.concatenate([i, np.full(len(extra), end)])
+        j = np.concatenate([j, extra])
+    # And every shell node a *steep* straight edge reaches (at least half the gradient, away from
+    # the start or into the goal, at any distance): the highest a route can be anywhere is on the
+    # straight climb from the start (sink into the goal), and a chain of roadmap hops, each within
+    # the gradient, climbs only as fast as its nodes happen to lie on that line. Routes over a
+    # cylinder's top or a dome that the climb only just reaches are such straight climbs, to the
+    # first threat surface they touch (a shortest route bends only where it touches a threat:
+    # elsewhere its corner can be cut within the gradient, which is convex).
+    for end, up, down in ((0, climb, sink), (1, sink, climb)):
+        dv = pts - pts[end]
+        hv = np.hypot(dv[:, 0], dv[:, 1])
+        rise = dv[:, 2]                           # the node's height above this end
+        steep = ((rise >= 0.5 * up * hv) & (rise <= up * hv)) | \
+            ((-rise >= 0.5 * down * hv) & (-rise <= down * hv))
+        extra = np.nonzero(steep & on_shell)[0]
         i = np.concatenate([i, np.full(len(extra), end)])
         j = np.concatenate([j, extra])
     a, b = np.minimum(i, j), np.maximum(i, j)

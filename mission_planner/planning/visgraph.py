@@ -65,9 +65,49 @@ def reachable_altitudes(world: World, start: np.ndarray, goal: np.ndarray, climb
         return np.zeros(0)
     c = np.array([t.center[:2] for t in world.threats], float)
     r = np.array([t.radius + B for t in world.threats], float)
-    ds = np.maximum(np.hypot(*(c - np.asarray(start, float)[:2]).T) - r, 0.0)
-    dg = np.maximum(np.hypot(*(c - np.asarray(goal, float)[:2]).T) - r, 0.0)
-    return np.minimum(np.minimum(start[2] + climb * ds, goal[2] + sink * dg), float(world.size[2]))
+    Ds = np.hypot(*(c - np.asarray(start, float)[:2]).T)
+    Dg = np.hypot(*(c - np.asarray(goal, float)[:2]).T)
+    ds = np.maximum(Ds - r, 0.0)
+    dg = np.maximum(Dg - r, 0.0)
+    zmax = float(world.size[2])
+    cap = np.minimum(np.minimum(start[2] + climb * ds, goal[2] + sink * dg), zmax)
+    for k, t in enumerate(world.threats):
+        if _overflyable(t, B, Ds[k], Dg[k], start[2], goal[2], climb, sink, zmax):
+            cap[k] = zmax
+    return cap
+
+
+def _overflyable(t, B: float, Ds: float, Dg: float, zs: float, zg: float, climb: float, sink: float,
+                 zmax: float, levels: int = 64) -> bool:
+    """Whether a route can pass over the buffered threat ``t`` at all, by the climb/sink bounds.
+
+    The footprint-edge cap of ``reachable_altitudes`` is the route's highest altitude where it
+    *enters* the footprint; over it the solid falls away (a dome's shell, an AAA zone's rounded rim
+    of the buffer's radius), so the route climbs on while the section shrinks. At altitude z the
+    section has radius rho(z); a route there is at least ``D - rho(z)`` from the start (D: to the
+    axis), so at most ``zs + climb (D - rho(z))`` high (likewise from the goal). It can cross the
+    circle rho(z) above the solid only if z is within that bound, and it gets over the top only if
+    that holds at every altitude up to the top (checked on ``levels`` altitudes). Then no slice
+    above the top should show the threat: a route over a cylinder whose buffered top the climb
+    reaches only past the rim (it enters the footprint a little below it) is otherwise never seen.
+    """
+    z0 = float(t.center[2])
+    if isinstance(t, Radar):
+        R = t.radius + B
+        top = z0 + R
+        z = np.linspace(z0, top, levels + 1)
+        rho = np.sqrt(np.maximum(R * R - (z - z0) ** 2, 0.0))
+    elif isinstance(t, AAA):
+        top = z0 + t.height + B
+        z = np.linspace(z0, top, levels + 1)
+        over = np.maximum(z - (z0 + t.height), 0.0)
+        rho = t.radius + np.sqrt(np.maximum(B * B - over * over, 0.0))
+    else:
+        return False
+    if top >= zmax:
+        return False
+    h = np.minimum(zs + climb * np.maximum(Ds - rho, 0.0), zg + sink * np.maximum(Dg - rho, 0.0))
+    return bool(np.all(z <= h))
 
 
 def _section_radius(t, B: float, z: float) -> float:
@@ -250,7 +290,8 @@ def best_track(world_vg: World, world_profile: World, start: np.ndarray, goal: n
                kappa_max: float, climb: float, sink: float, *, n_slices: int = 5, rounds: int = 3,
                sides: int = 24, deadline: float | None = None,
                hard_deadline: float | None = None, critical: bool = True,
-               end: float | None = None) -> SmoothResult | None:
+               end: float | None = None,
+               full: tuple[World, float, float] | None = None) -> SmoothResult | None:
     """The shortest flyable curve over visibility-graph tracks (None when none can be flown).
 
     Slices: the shortest track at ``n_slices`` altitudes from the ground to the highest the
@@ -266,19 +307,48 @@ def best_track(world_vg: World, world_profile: World, start: np.ndarray, goal: n
     stops the slices (after the first flyable one), ``hard_deadline`` the rounds too; after ``end``
     (the caller's whole budget, perf_counter) nothing new starts but the first track and the first
     flyable curve (the caller may have no other), and the best so far is returned.
+
+    ``full`` = (world, climb, sink): the margin and gradients the caller's final curve is held
+    to, when ``climb``/``sink`` keep a slack below them. A track that cannot be flown with the
+    slack is then flown at these; such a curve has ``full_only`` True (a flown track of the
+    planning gradients has it False). The result's ``plan_curve`` is the shortest curve flown
+    with the planning gradients (itself, unless it is ``full_only``; None when there is none).
     """
     start, goal = np.asarray(start, float), np.asarray(goal, float)
     box = (world_vg.size[0], world_vg.size[1])
     reach = 0.5 * float(np.hypot(*(goal - start)[:2])) * climb
     top = min(float(world_vg.size[2]), max(start[2], goal[2]) + reach)
     best: SmoothResult | None = None
+    best_plan: SmoothResult | None = None      # the shortest flown at the planning gradients
     seen: list[np.ndarray] = []
 
     def fly(track: np.ndarray) -> SmoothResult | None:
         if any(len(o) == len(track) and np.allclose(o, track) for o in seen):
             return None
         seen.append(track)
-        return smooth_decoupled(_lift(track, start, goal), world_profile, kappa_max, climb, sink)
+        lifted = _lift(track, start, goal)
+        sm = smooth_decoupled(lifted, world_profile, kappa_max, climb, sink)
+        if sm is not None:
+            sm.full_only = False
+            return sm
+        if full is None:
+            return None
+        # A route that needs the climb or sink beyond the planning stages' slack (a climb over a
+        # cylinder's top just before the descent to a low goal) is still a route: flown at the
+        # limits the final curve is checked at, it can only be returned as it is (no slide).
+        sm = smooth_decoupled(lifted, full[0], kappa_max, full[1], full[2])
+        if sm is not None:
+            sm.full_only = True
+        return sm
+
+    def keep(sm: SmoothResult | None) -> None:
+        nonlocal best, best_plan
+        if sm is None:
+            return
+        if not sm.full_only and (best_plan is None or sm.length < best_plan.length):
+            best_plan = sm
+        if best is None or sm.length < best.length:
+            best = sm
 
     cap = reachable_altitudes(world_vg, start, goal, climb, sink)
     zs = [float(z) for z in np.linspace(0.0, top, n_slices)]
@@ -307,9 +377,7 @@ def best_track(world_vg: World, world_profile: World, start: np.ndarray, goal: n
         if best is not None and (L2d * _GROUND_BOUND > best.length or (
                 deadline is not None and time.perf_counter() > deadline)):
             break
-        sm = fly(tr)
-        if sm is not None and (best is None or sm.length < best.length):
-            best = sm
+        keep(fly(tr))
     for _ in range(rounds if best is not None else 0):
         # The rounds decide the route (a route that ignores the altitude it flies at ends in
         # another local optimum of the slide), so only the hard deadline stops them.
@@ -319,5 +387,7 @@ def best_track(world_vg: World, world_profile: World, start: np.ndarray, goal: n
         sm = fly(tr) if tr is not None else None
         if sm is None or sm.length >= best.length - 0.5:
             break
-        best = sm
+        keep(sm)
+    if best is not None:
+        best.plan_curve = best_plan if best.full_only else best
     return best
