@@ -23,7 +23,9 @@ def _length(p: np.ndarray) -> float:
 
 
 def _brute_shortest(start, goal, disks, box, sides):
-    """Shortest track on the full visibility graph (every pair), Floyd-free Dijkstra by hand."""
+    """Shortest track on the full visibility graph (every pair), Dijkstra by hand.
+
+    Every pair's disk test in one broadcast, written apart from the module's own test."""
     ang = (np.arange(sides) + 0.5) * (2.0 * math.pi / sides)
     ring = np.stack([np.cos(ang), np.sin(ang)], axis=1) / math.cos(math.pi / sides)
     V = [np.asarray(start[:2], float), np.asarray(goal[:2], float)]
@@ -31,29 +33,26 @@ def _brute_shortest(start, goal, disks, box, sides):
         V += [np.array([cx, cy]) + r * q for q in ring]
     V = [v for k, v in enumerate(V) if k < 2 or (all(np.hypot(*(v - d[:2])) >= d[2] * (1 - 1e-9) for d in disks)
                                               and 0 <= v[0] <= box[0] and 0 <= v[1] <= box[1])]
-
-    def clear(a, b):
-        ab = b - a
-        for cx, cy, r in disks:
-            c = np.array([cx, cy])
-            s = np.clip((c - a) @ ab / max(ab @ ab, 1e-12), 0, 1)
-            if np.sum((a + s * ab - c) ** 2) < (r * (1 - 1e-9)) ** 2:
-                return False
-        return True
-
+    V = np.array(V)
     n = len(V)
-    dist = [math.inf] * n
+    A, Bp = V[:, None, None, :], V[None, :, None, :]                # (n, n, 1, 2)
+    C, R = np.asarray(disks)[None, None, :, :2], np.asarray(disks)[None, None, :, 2]
+    ab = Bp - A
+    s = np.clip(np.sum((C - A) * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-12), 0, 1)
+    near = A + s[..., None] * ab - C
+    clear = np.all(np.sum(near * near, axis=-1) >= (R * (1 - 1e-9)) ** 2, axis=-1)
+    L = np.hypot(*(V[None, :, :] - V[:, None, :]).transpose(2, 0, 1))
+    dist = np.full(n, math.inf)
     dist[0] = 0.0
-    done = [False] * n
+    done = np.zeros(n, dtype=bool)
     for _ in range(n):
-        u = min((k for k in range(n) if not done[k]), key=lambda k: dist[k])
-        if not math.isfinite(dist[u]):
+        u = int(np.argmin(np.where(done, math.inf, dist)))
+        if done[u] or not math.isfinite(dist[u]):
             break
         done[u] = True
-        for v in range(n):
-            if not done[v] and clear(V[u], V[v]):
-                dist[v] = min(dist[v], dist[u] + float(np.hypot(*(V[v] - V[u]))))
-    return dist[1]
+        upd = clear[u] & ~done
+        dist[upd] = np.minimum(dist[upd], dist[u] + L[u, upd])
+    return float(dist[1])
 
 
 def test_reduced_visibility_graph_gives_the_full_graphs_shortest_track():
