@@ -76,20 +76,13 @@ def _surface_points(world: World, n: int, rng: np.random.Generator, gap: float) 
             u /= np.linalg.norm(u, axis=1, keepdims=True)
             out.append(np.array([cx, cy, z0]) + R * u)
         elif isinstance(t, AAA):
-            # The buffered zone is the cylinder grown by B in every direction: a wall up to the
-            # cylinder's top, a quarter-round rim of radius B, a flat top over the cylinder's
-            # radius. Routes that just clear the top touch the rim, so it is sampled as it is.
-            r, rb, z1 = t.radius, B + gap, z0 + t.height
-            w_side, w_rim = R * t.height, 0.5 * math.pi * rb * (r + rb)
-            n_side = int(m * 0.7 * w_side / (w_side + w_rim))
-            n_rim = int(m * 0.7) - n_side
+            side = int(m * 0.7)
             a = rng.uniform(0, 2 * math.pi, m)
-            phi = rng.uniform(0, 0.5 * math.pi, n_rim)
-            rho = np.concatenate([np.full(n_side, R), r + rb * np.cos(phi),
-                                  r * np.sqrt(rng.uniform(0, 1, m - n_side - n_rim))])
-            z = np.concatenate([rng.uniform(z0, z1, n_side), z1 + rb * np.sin(phi),
-                                np.full(m - n_side - n_rim, z1 + rb)])
-            out.append(np.column_stack([cx + rho * np.cos(a), cy + rho * np.sin(a), z]))
+            z = rng.uniform(z0, z0 + t.height + B, side)
+            rr = R * np.sqrt(rng.uniform(0, 1, m - side))
+            out.append(np.column_stack([cx + R * np.cos(a[:side]), cy + R * np.sin(a[:side]), z]))
+            out.append(np.column_stack([cx + rr * np.cos(a[side:]), cy + rr * np.sin(a[side:]),
+                                        np.full(m - side, z0 + t.height + B + gap)]))
     return np.vstack(out) if out else np.zeros((0, 3))
 
 
