@@ -254,8 +254,8 @@ def test_a_cylinder_the_climb_clears_only_past_its_rim_is_overflown():
 
 @pytest.mark.parametrize("family, seed, reference", [("dense", 7, 16994.0), ("dense", 10, 20162.0)])
 def test_visibility_graph_flies_over_a_cylinder_top_the_climb_just_reaches(family, seed, reference):
-    """dense-7: OMPL's InformedRRT* (4 s, polished) flies 16 994 m over cylinder A12's top, 7 m
-    above its buffered top, after a climb at 87 % of the gradient; our sections capped A12 at
+    """dense-7: OMPL's InformedRRT* (4 s, polished) flies 16 994 m over cylinder A12's top, 8 m
+    above its buffered top, after a climb at 85 % of the gradient; our sections capped A12 at
     its footprint edge 1 m under its top, so every slice showed it and the hybrid flew 17 925 m
     round it (+5.5 %). dense-10: the route over A1's top then sinks to a low goal at 85 % of the
     sink limit, feasible at the aircraft's gradients but not at the planning stages' slack ones
