@@ -58,7 +58,9 @@ def reachable_altitudes(world: World, start: np.ndarray, goal: np.ndarray, climb
     hugs a dome too closely to be flown. Sectioning each threat at the lower of the slice and
     this altitude gives the track of a route that climbs as it goes; the section is if anything
     too wide (the route climbs on while it passes), which the altitude-consistency rounds of
-    ``best_track`` then narrow.
+    ``best_track`` then narrow. A threat a route can get over at all (``_overflyable``: the
+    section shrinks inside the footprint) gets the box's top instead, so the slices above its
+    top do not show it.
     """
     B = world.buffer
     if not world.threats:
