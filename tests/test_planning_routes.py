@@ -162,10 +162,10 @@ def test_roadmap_reference_finds_an_exact_route_and_is_polished():
     sc = scenario_from_dict(d, source="test")
     w = sc.world.inflated(sc.planning_buffer)
     ac = sc.aircraft
-    raw = roadmap_route(w, sc.start, sc.goal, ac.climb_gradient, ac.sink_gradient, 1500, 0)
+    raw = roadmap_route(w, sc.start, sc.goal, ac.climb_gradient, ac.sink_gradient, 800, 0)
     edge = make_edge_check(w, ac.climb_gradient, ac.sink_gradient)
     assert raw is not None and all(edge(*raw[k], *raw[k + 1]) for k in range(len(raw) - 1))
-    r = run_reference(sc, seed=0, budget_s=0.3)
+    r = run_reference(sc, seed=0, budget_s=0.15)
     assert r["ok"] and r["min_clearance_m"] > 0
     assert r["length_m"] < r["length_raw_m"]
     P = r["path"]
