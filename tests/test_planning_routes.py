@@ -23,7 +23,9 @@ def _length(p: np.ndarray) -> float:
 
 
 def _brute_shortest(start, goal, disks, box, sides):
-    """Shortest track on the full visibility graph (every pair), Floyd-free Dijkstra by hand."""
+    """Shortest track on the full visibility graph (every pair), Dijkstra by hand.
+
+    Every pair's disk test in one broadcast, written apart from the module's own test."""
     ang = (np.arange(sides) + 0.5) * (2.0 * math.pi / sides)
     ring = np.stack([np.cos(ang), np.sin(ang)], axis=1) / math.cos(math.pi / sides)
     V = [np.asarray(start[:2], float), np.asarray(goal[:2], float)]
@@ -31,29 +33,26 @@ def _brute_shortest(start, goal, disks, box, sides):
         V += [np.array([cx, cy]) + r * q for q in ring]
     V = [v for k, v in enumerate(V) if k < 2 or (all(np.hypot(*(v - d[:2])) >= d[2] * (1 - 1e-9) for d in disks)
                                               and 0 <= v[0] <= box[0] and 0 <= v[1] <= box[1])]
-
-    def clear(a, b):
-        ab = b - a
-        for cx, cy, r in disks:
-            c = np.array([cx, cy])
-            s = np.clip((c - a) @ ab / max(ab @ ab, 1e-12), 0, 1)
-            if np.sum((a + s * ab - c) ** 2) < (r * (1 - 1e-9)) ** 2:
-                return False
-        return True
-
+    V = np.array(V)
     n = len(V)
-    dist = [math.inf] * n
+    A, Bp = V[:, None, None, :], V[None, :, None, :]                # (n, n, 1, 2)
+    C, R = np.asarray(disks)[None, None, :, :2], np.asarray(disks)[None, None, :, 2]
+    ab = Bp - A
+    s = np.clip(np.sum((C - A) * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-12), 0, 1)
+    near = A + s[..., None] * ab - C
+    clear = np.all(np.sum(near * near, axis=-1) >= (R * (1 - 1e-9)) ** 2, axis=-1)
+    L = np.hypot(*(V[None, :, :] - V[:, None, :]).transpose(2, 0, 1))
+    dist = np.full(n, math.inf)
     dist[0] = 0.0
-    done = [False] * n
+    done = np.zeros(n, dtype=bool)
     for _ in range(n):
-        u = min((k for k in range(n) if not done[k]), key=lambda k: dist[k])
-        if not math.isfinite(dist[u]):
+        u = int(np.argmin(np.where(done, math.inf, dist)))
+        if done[u] or not math.isfinite(dist[u]):
             break
         done[u] = True
-        for v in range(n):
-            if not done[v] and clear(V[u], V[v]):
-                dist[v] = min(dist[v], dist[u] + float(np.hypot(*(V[v] - V[u]))))
-    return dist[1]
+        upd = clear[u] & ~done
+        dist[upd] = np.minimum(dist[upd], dist[u] + L[u, upd])
+    return float(dist[1])
 
 
 def test_reduced_visibility_graph_gives_the_full_graphs_shortest_track():
@@ -163,10 +162,10 @@ def test_roadmap_reference_finds_an_exact_route_and_is_polished():
     sc = scenario_from_dict(d, source="test")
     w = sc.world.inflated(sc.planning_buffer)
     ac = sc.aircraft
-    raw = roadmap_route(w, sc.start, sc.goal, ac.climb_gradient, ac.sink_gradient, 1500, 0)
+    raw = roadmap_route(w, sc.start, sc.goal, ac.climb_gradient, ac.sink_gradient, 800, 0)
     edge = make_edge_check(w, ac.climb_gradient, ac.sink_gradient)
     assert raw is not None and all(edge(*raw[k], *raw[k + 1]) for k in range(len(raw) - 1))
-    r = run_reference(sc, seed=0, budget_s=0.3)
+    r = run_reference(sc, seed=0, budget_s=0.15)
     assert r["ok"] and r["min_clearance_m"] > 0
     assert r["length_m"] < r["length_raw_m"]
     P = r["path"]
@@ -226,3 +225,59 @@ def test_hybrid_keeps_a_short_budget():
     assert cpu <= 0.25, cpu
     assert m["smoothing_failed_segments"] == 0 and m["max_curvature"] <= sc.aircraft.kappa_max
     assert m["min_clearance_m"] > 0 and math.isfinite(m["length_m"])
+
+
+def test_a_cylinder_the_climb_clears_only_past_its_rim_is_overflown():
+    """The route's altitude where it enters a threat's footprint is capped, but a buffered AAA
+    zone has a rounded rim of the buffer's radius: a climb that meets the footprint a little below
+    the buffered top is above it over the cylinder itself. Such a threat must vanish from the
+    slices above its top (the cap of that threat is the box's top), an unreachable one must not."""
+    B = 200.0
+    low = AAA("low", (10000.0, 10000.0, 0.0), 1000.0, 1500.0)      # buffered top 1700 m
+    high = AAA("high", (10000.0, 16000.0, 0.0), 1000.0, 2500.0)    # buffered top 2700 m
+    w = World((20000.0, 20000.0, 5000.0), (low, high), HOME, B)
+    start, goal = np.array([1000.0, 10000.0, 500.0]), np.array([19000.0, 10000.0, 500.0])
+    # Entering low's footprint (7800 m away) the climb is at most 500 + 0.15 * 7800 = 1670 m, under
+    # its buffered top; over the cylinder's own radius (200 m further in) it is 1700 m.
+    climb = 0.15
+    assert start[2] + climb * (9000.0 - 1000.0 - B) < low.height + B
+    cap = reachable_altitudes(w, start, goal, climb, climb)
+    assert cap[0] == pytest.approx(5000.0)
+    assert cap[1] < high.height + B
+    z = low.height + B + 5.0
+    d = section_disks(w, z, cap)
+    assert len(d) == 1 and d[0, 1] == pytest.approx(16000.0)   # only the unreachable one blocks
+    # A little less climb and the rim is out of reach too: low blocks every slice.
+    cap2 = reachable_altitudes(w, start, goal, 0.14, 0.14)
+    assert cap2[0] < low.height + B and len(section_disks(w, z, cap2)) == 2
+
+
+@pytest.mark.parametrize("family, seed, reference", [("dense", 7, 16994.0), ("dense", 10, 20162.0)])
+def test_visibility_graph_flies_over_a_cylinder_top_the_climb_just_reaches(family, seed, reference):
+    """dense-7: OMPL's InformedRRT* (4 s, polished) flies 16 994 m over cylinder A12's top, 8 m
+    above its buffered top, after a climb at 85 % of the gradient; our sections capped A12 at
+    its footprint edge 1 m under its top, so every slice showed it and the hybrid flew 17 925 m
+    round it (+5.5 %). dense-10: the route over A1's top then sinks to a low goal at 85 % of the
+    sink limit, feasible at the aircraft's gradients but not at the planning stages' slack ones
+    (OMPL 20 162 m, the hybrid 20 273 m round it). Both lengths are OMPL's, polylines without
+    the curvature limit; the flown curves come within 0.1 % of them (or below)."""
+    from mission_planner.planning import planner as P
+    from mission_planner.planning.visgraph import best_track
+
+    sc = generate_layout(family, seed)
+    ac, buf = sc.aircraft, sc.planning_buffer
+    climb = ac.climb_gradient * P.GRADIENT_SLACK * P.PROFILE_SLACK
+    sink = ac.sink_gradient * P.GRADIENT_SLACK * P.PROFILE_SLACK
+    full = (sc.world.inflated(buf + P.CURVE_EPS_M + P.PROFILE_MARGIN_M),
+            ac.climb_gradient * P.PROFILE_SLACK, ac.sink_gradient * P.PROFILE_SLACK)
+    vg = best_track(sc.world.inflated(buf + P.PLAN_MARGIN_M + P.VG_EXTRA_M),
+                    sc.world.inflated(buf + P.PLAN_MARGIN_M + P.PROFILE_MARGIN_M),
+                    np.asarray(sc.start, float), np.asarray(sc.goal, float), ac.kappa_max, climb, sink,
+                    full=full)
+    assert vg is not None and vg.length < 1.001 * reference
+    # The curve passes the final exact checks as it is.
+    edge_eps = make_edge_check(sc.world.inflated(buf + P.CURVE_EPS_M), ac.climb_gradient, ac.sink_gradient)
+    pts = vg.points
+    assert vg.max_curvature <= ac.kappa_max
+    assert all(edge_eps(*pts[k], *pts[k + 1]) for k in range(len(pts) - 1))
+    assert vg.plan_curve is None or not vg.plan_curve.full_only
