@@ -446,9 +446,21 @@ class _Observer:
     def pump(self, timeout_s: float) -> None:
         """Read what has arrived on every link (waiting up to ``timeout_s`` wall s for something),
         then, in lock-step, tell the simulator how far we have read (on the leader's link)."""
-        select.select(self.fds, [], [], timeout_s)
-        for v in self.vehicles:
-            v.pump()
+        if self.lockstep:
+            # wake on the leader's link alone: the simulator sends each instant to its gating
+            # participant's link (ours: the leader's) after every other vehicle's, so that
+            # wake-up finds the whole instant in our buffers (one wake-up, not four)
+            # (a wait elsewhere may have read the leader's link already: after a quiet timeout
+            # every link is read)
+            ready = self.fds if not select.select(self.fds[:1], [], [], timeout_s)[0] \
+                else select.select(self.fds, [], [], 0)[0]
+            for v in self.vehicles:
+                if v.conn.fd in ready:
+                    v.pump()
+        else:
+            select.select(self.fds, [], [], timeout_s)
+            for v in self.vehicles:
+                v.pump()
         if self.before_answer is not None:
             self.before_answer()
         if self.lockstep:

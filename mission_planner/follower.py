@@ -409,6 +409,7 @@ class Follower:
             if step is not None:
                 step.advance()          # the simulator may be waiting for our first answer now
             fd_list = sorted(fds)
+            own_fd = self.own.conn.fd
             readable_fds: set[int] | None = None      # lock-step: this wake-up's readable links
             sliced: set[Vehicle] = set()
             last_yield = time.monotonic()
@@ -419,7 +420,18 @@ class Follower:
                     # yields every 50 ms for its signal handlers
                     # only the links with something to read: pymavlink leaves nothing buffered
                     # after a pump, and an empty read is a system call per link per wake-up
-                    readable_fds = set(select.select(fd_list, [], [], 0.05)[0])
+                    # until our own vehicle's next instant is here, wake on its link alone: the
+                    # simulator sends a boundary's telemetry to each participant's own link
+                    # after every other vehicle's (loopback: already in our buffers by then),
+                    # so one wake-up finds the whole instant; a timeout reads every link
+                    if own_fd is not None and self.own.tm.time_boot_ms <= step.answered_ms \
+                            and not sliced:
+                        if select.select((own_fd,), [], [], 0.05)[0]:
+                            readable_fds = set(select.select(fd_list, [], [], 0)[0])
+                        else:
+                            readable_fds = set(fd_list)
+                    else:
+                        readable_fds = set(select.select(fd_list, [], [], 0.05)[0])
                     if time.monotonic() - last_yield > 0.05:
                         last_yield = time.monotonic()
                         await asyncio.sleep(0)

@@ -225,6 +225,11 @@ class Endpoint:
         self.peers: OrderedDict[tuple, _Peer] = OrderedDict()
         self._targets: list[tuple] = list(self.outs)
         self._batch: list[bytes] | None = None
+        # lock-step boundary output: ``hold`` keeps flushed datagrams until ``release``, which
+        # serves ``last_peer`` (the participant gating on this vehicle) after everyone else
+        self.hold = False
+        self.last_peer: tuple | None = None
+        self._held: list[bytes] = []
         self.rx_msgs = self.rx_bad = self.rx_foreign = self.tx_msgs = 0
         self.rejected_unsigned = 0
 
@@ -287,19 +292,50 @@ class Endpoint:
         self._batch = []
 
     def flush(self) -> None:
-        """Send the queued frames, packed into datagrams of at most ~1400 bytes."""
+        """Send the queued frames, packed into datagrams of at most ~1400 bytes (kept for
+        ``release`` while ``hold`` is set)."""
         frames, self._batch = self._batch, None
         if not frames or not self._targets:
             return
+        send = self._held.append if self.hold else self._send_all
         chunk: list[bytes] = []
         size = 0
         for f in frames:
             if size + len(f) > 1400 and chunk:
-                self._send_all(b"".join(chunk))
+                send(b"".join(chunk))
                 chunk, size = [], 0
             chunk.append(f)
             size += len(f)
-        self._send_all(b"".join(chunk))
+        send(b"".join(chunk))
+
+    def release(self, last: bool) -> None:
+        """Send the held datagrams: ``last=False`` to every target but ``last_peer``,
+        ``last=True`` to ``last_peer`` (then the hold is over). A participant's own vehicle's
+        datagram then reaches it after every other vehicle's of the same instant, so one
+        wake-up on its own link finds the whole instant waiting (loopback delivers a datagram
+        into the receiver's buffer before ``sendto`` returns)."""
+        held, lp = self._held, self.last_peer
+        if not held:
+            self.hold = False
+            return
+        send = self.sock.sendto
+        if not last:
+            for addr in self._targets:
+                if addr != lp:
+                    for buf in held:
+                        try:
+                            send(buf, addr)
+                        except OSError:
+                            pass
+            return
+        if lp is not None and lp in self._targets:
+            for buf in held:
+                try:
+                    send(buf, lp)
+                except OSError:
+                    pass
+        self._held = []
+        self.hold = False
 
     def send_to(self, msg, addr) -> None:
         """Send to one address (None: broadcast)."""

@@ -213,11 +213,22 @@ class Simulator:
     def _tick(self) -> None:
         t, dt = self.sim_time, self.dt
         gate = self.gate
+        vehicles = self.vehicles
         if gate is not None and gate.members and gate.boundary(self._ticks + 1):
-            for v in self.vehicles:      # the positions every participant answers, at the boundary
+            for v in vehicles:           # the positions every participant answers, at the boundary
                 v.force_due(_GATED_STREAMS, t + dt)
-        for v in self.vehicles:
-            v.tick(t, dt)
+                v.endpoint.hold = True
+            for v in vehicles:
+                v.tick(t, dt)
+            # all of the instant goes out after all the physics, each participant's own
+            # vehicle last: one wake-up per participant per boundary, not one per vehicle
+            for v in vehicles:
+                v.endpoint.release(False)
+            for v in vehicles:
+                v.endpoint.release(True)
+        else:
+            for v in vehicles:
+                v.tick(t, dt)
         self._ticks += 1
         self.sim_time = self._ticks * dt
 

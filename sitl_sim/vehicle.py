@@ -372,6 +372,8 @@ class Vehicle:
 
     def _on_system_time(self, m, addr) -> None:
         if self.on_tick_done is not None and m.time_unix_usec == 0:
+            # the boundary's telemetry reaches the participant last (Endpoint.release)
+            self.endpoint.last_peer = None if m.time_boot_ms == 0xFFFFFFFF else addr
             self.on_tick_done(self.sysid, m.time_boot_ms)
 
     def _on_ftp(self, m, addr) -> None:

@@ -167,3 +167,36 @@ def test_cli_rejects_bad_lockstep_arguments(argv, needle, capsys):
     err = capsys.readouterr().err
     assert code == 2, err
     assert needle in err and err.count("\n") == 1, err
+
+
+def test_boundary_reaches_the_participants_own_link_after_every_other_vehicles():
+    """The follower's one wake-up per boundary relies on this: when its own vehicle's telemetry
+    of an instant arrives, the other vehicles' telemetry of that instant is already waiting.
+    The participant gates on vehicle 1, whose physics and telemetry come first in a step."""
+    sim = _gated({1: 0.1})
+    try:
+        own, other = _link(sim, 0), _link(sim, 1)
+        for c in (own, other):
+            assert c.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=5) is not None
+        answered = 0
+        for _ in range(10):
+            own.mav.system_time_send(0, answered)
+            boundary = answered + 100
+            while True:      # the stream may also send one between boundaries
+                m = own.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=5)
+                assert m is not None
+                if m.time_boot_ms >= boundary - 1:
+                    break
+            answered = m.time_boot_ms
+            # no waiting: the other vehicle's message of the same instant is in the buffer
+            seen = []
+            while True:
+                o = other.recv_match(type="GLOBAL_POSITION_INT", blocking=False)
+                if o is None:
+                    break
+                seen.append(o.time_boot_ms)
+            assert seen and abs(seen[-1] - answered) <= 1, (answered, seen)
+        own.close()
+        other.close()
+    finally:
+        sim.close()
