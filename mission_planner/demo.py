@@ -127,11 +127,19 @@ class Track:
             self.vel_ned.append(vel_ned)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(t, ENU positions, ENU velocities)."""
+        """(t, ENU positions, ENU velocities), read-only (the report reads them ~10 times:
+        converted once per length of the track)."""
         if not self.t:
             return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
-        return (np.array(self.t), self.frame.to_enu(np.array(self.lla)).reshape(-1, 3),
-                ned_to_enu(np.array(self.vel_ned)).reshape(-1, 3))
+        cached = self.__dict__.get("_arrays")
+        if cached is not None and cached[0] == len(self.t):
+            return cached[1]
+        out = (np.array(self.t), self.frame.to_enu(np.array(self.lla)).reshape(-1, 3),
+               ned_to_enu(np.array(self.vel_ned)).reshape(-1, 3))
+        for a in out:
+            a.flags.writeable = False
+        self.__dict__["_arrays"] = (len(self.t), out)
+        return out
 
     def last(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The newest (ENU position, ENU velocity), or None."""

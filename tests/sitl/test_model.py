@@ -146,3 +146,16 @@ def test_fast_geodetic_within_1cm_of_pymap3d():
         dn, de, dd = pymap3d.geodetic2ned(*fast, *exact)
         worst = max(worst, math.sqrt(dn * dn + de * de + dd * dd))
     assert worst < 0.01
+
+
+def test_geodetic_to_ned_closed_form_equals_pymap3d():
+    rng = random.Random(7)
+    for _ in range(500):
+        lat0, lon0, alt0 = rng.uniform(-80, 80), rng.uniform(-180, 180), rng.uniform(-100, 3000)
+        f = LocalFrame(lat0, lon0, alt0)
+        lat, lon = lat0 + rng.uniform(-0.3, 0.3), lon0 + rng.uniform(-0.3, 0.3)
+        alt = alt0 + rng.uniform(-500, 3000)
+        want = pymap3d.geodetic2ned(lat, lon, alt, lat0, lon0, alt0)
+        got = f.geodetic_to_ned(lat, lon, alt)
+        assert all(isinstance(x, float) for x in got)
+        assert max(abs(float(w) - g) for w, g in zip(want, got)) < 1e-8
