@@ -183,10 +183,13 @@ def test_failure_and_timeout_are_recorded_and_the_campaign_goes_on(tmp_path: Pat
     row = execute(plan)                                   # 5 iterations: no path
     assert row["status"] == "failed" and "no feasible path" in row["error"]
     assert row["run_id"] == plan.run_id and row["seed"] == 0 and row["kind"] == "plan"
-    t0 = time.monotonic()                                 # the runner is warm: only the timeout counts
+    from mission_planner import campaign as campaign_mod
+    warm = campaign_mod._runner()                         # the runner the plan runs used
     row = execute(one(planners=["rrtstar"], kinds=["formation"], iterations=200, timeout_s=0.05))
-    assert row["status"] == "timeout" and "timeout" in row["error"]
-    assert time.monotonic() - t0 < 10.0
+    assert row["status"] == "timeout" and "timeout" in row["error"] and "run killed" in row["error"]
+    # not waited for: the runner was killed at the timeout (whatever the machine's load), and
+    # the next run gets a fresh one
+    assert not warm.alive() and getattr(campaign_mod._LOCAL, "runner", None) is None
 
 
 @pytest.fixture(scope="module")

@@ -38,6 +38,7 @@ HOME = (-35.363261, 149.165230, 584.0, 0.0)
 # The lossy-link trials run the vehicle at this speed-up (its re-request timeout is 0.5 sim-s,
 # as PX4 scales its own); LOSSY_SPEEDUP=1 reproduces real-time vehicle timing (~2x slower).
 LOSSY_SPEEDUP = float(os.environ.get("LOSSY_SPEEDUP", "10"))
+FLIGHT_SIM_S = 3000.0   # the bundled missions fly in < 1000 sim-s; past this one is lost
 
 
 def _url(sim: sitl_sim.Simulator, i: int) -> str:
@@ -117,24 +118,25 @@ def test_bundled_missions_upload_verify_and_fly_in_auto():
                 assert _command(conn, i + 1, 300, 0.0, 0.0) == 0        # MISSION_START -> AUTO
             finally:
                 conn.close()
-        sim.set_speedup(1000.0)            # as fast as the CPU allows
+        # the flight needs no client: the clock is stepped here, as fast as the CPU allows, and
+        # every condition is one of sim time
+        sim.stop()
         last_wp = {}
         for i, (n, path, via, flavour, m, _) in enumerate(cases):
             items = m.for_flavour(flavour)
             last_wp[i] = max(it.seq for it in items if it.command == MAV_CMD_NAV_WAYPOINT)
-        deadline = time.monotonic() + 90
         done: set[int] = set()
-        while len(done) < len(cases) and time.monotonic() < deadline:
+        t_end = sim.sim_time + FLIGHT_SIM_S
+        while len(done) < len(cases) and sim.sim_time < t_end:
+            sim.step(5.0)
             for i in range(len(cases)):
                 snap = sim.snapshot(i)
                 assert snap["mode"] == "AUTO", (cases[i][:4], snap["mode"])
                 if last_wp[i] in sim.vehicles[i].reached:
                     done.add(i)
-            time.sleep(0.2)
         assert done == set(range(len(cases))), \
-            f"not at the last waypoint after 90 s wall: {[cases[i][:4] for i in set(range(len(cases))) - done]}"
-        sim.set_speedup(20.0)
-        time.sleep(1.0)                    # 20 sim-s on: now loitering at the goal, still in AUTO
+            f"not at the last waypoint after {FLIGHT_SIM_S:g} sim-s: {[cases[i][:4] for i in set(range(len(cases))) - done]}"
+        sim.step(20.0)                     # now loitering at the goal, still in AUTO
         for i, (n, path, via, flavour, m, _) in enumerate(cases):
             items = m.for_flavour(flavour)
             reached = sim.vehicles[i].reached
@@ -374,23 +376,23 @@ def test_link_cut_mid_upload_is_never_success(two_flavours):
     m = _hundred_item_mission()
     path = Path(os.environ.get("TMPDIR", "/tmp")) / f"cut100_{os.getpid()}.plan"
     write_mission(m, path)
-    slow = LinkProfile(delay_s=0.004)            # ~8 ms per item: the cut lands mid-transfer
     try:
-        with UdpRelay(("127.0.0.1", sim.ports[0]), up=slow, down=slow) as relay:
-            timer = threading.Timer(0.4, relay.cut)
-            timer.start()
-            t0 = time.monotonic()
+        # the relay cuts after 40 datagrams from the client: mid-transfer, on any load
+        with UdpRelay(("127.0.0.1", sim.ports[0]), cut_after_up=40) as relay:
             with pytest.raises(LinkError) as ei:
                 upload_file(path, relay.url, timeout=5, attempts=2)
-            elapsed = time.monotonic() - t0
-            timer.cancel()
+            assert relay.is_cut
     finally:
         path.unlink(missing_ok=True)
     msg = str(ei.value)
     assert "incomplete: the vehicle requested" in msg and "gave up after 2 attempts" in msg, msg
     assert ei.value.exit_code == 4
-    assert elapsed < 10
-    time.sleep(0.5)                              # let the vehicle's own upload timeout pass
+    # the vehicle's own upload timeout (sim time) passes; the half transfer never commits
+    t0 = sim.sim_time
+    deadline = time.monotonic() + 120            # hang guard only
+    while sim.vehicles[0].mission.uploading:
+        assert sim.sim_time - t0 < 30.0 and time.monotonic() < deadline
+        time.sleep(0.01)
     assert differences(by_name("px4").normalise(old.for_flavour("px4")), _held(sim, 0)) == []
 
 

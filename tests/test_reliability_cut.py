@@ -32,6 +32,7 @@ from sitl_sim import Simulator, VehicleConfig  # noqa: E402
 
 HOME = (47.397742, 8.545594, 488.0, 0.0)
 SPEEDUP = 30.0
+FLY_SPEEDUP = 150.0     # the flight after the download, timed by sim time alone
 CUT_AFTER = 40
 MP = [sys.executable, "-m", "mission_planner.cli"]
 pytestmark = pytest.mark.sitl
@@ -58,19 +59,19 @@ def test_interrupted_upload_keeps_old_mission_flyable(tmp_path, how):
         v = sim.vehicles[0]
         direct = f"udpout://127.0.0.1:{v.port}"
         upload_file(old_path, direct)
-        with UdpRelay(("127.0.0.1", v.port)) as relay:
+        # the relay itself cuts after CUT_AFTER client datagrams (mid-transfer on any load);
+        # "kill" then kills the client, so the vehicle sees it stop at the same point
+        with UdpRelay(("127.0.0.1", v.port), cut_after_up=CUT_AFTER) as relay:
             proc = subprocess.Popen(MP + ["upload", str(new_path), "--connect", relay.url, "--attempts", "2"],
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            deadline = time.monotonic() + 30
-            while relay.stats["up"].received < CUT_AFTER and proc.poll() is None:
+            deadline = time.monotonic() + 600            # hang guard only (interpreter start-up)
+            while not relay.is_cut and proc.poll() is None:
                 assert time.monotonic() < deadline
-                time.sleep(0.0005)
-            assert v.mission.uploading, "the cut must land mid-transfer"
-            if how == "cut":
-                relay.cut()
-            else:
+                time.sleep(0.005)
+            assert relay.is_cut and v.mission.uploading, "the cut must land mid-transfer"
+            if how == "kill":
                 proc.send_signal(signal.SIGKILL)
-            out, err = proc.communicate(timeout=60)
+            out, err = proc.communicate(timeout=600)
         if how == "cut":
             assert proc.returncode == 4, err
             last = err.strip().splitlines()[-1]
@@ -89,10 +90,11 @@ def test_interrupted_upload_keeps_old_mission_flyable(tmp_path, how):
         assert r.returncode == 0, r.stderr
         old = PX4().normalise(read_mission(old_path).for_flavour("px4"))   # as the vehicle stores it
         assert differences(old, read_mission(back).for_flavour("px4")) == []
-        # and it flies: AUTO, the first items reached
+        # and it flies: AUTO, the first items reached (timed by sim time alone: fly it faster)
+        sim.set_speedup(FLY_SPEEDUP)
         conn = connect_pymavlink(direct)
         try:
-            own = Vehicle(conn, 1, speedup=SPEEDUP)
+            own = Vehicle(conn, 1, speedup=FLY_SPEEDUP)
             own.handle(wait_heartbeat(conn, 1, timeout=5.0))
             own.wait_position()
             own.arm()

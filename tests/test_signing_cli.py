@@ -85,13 +85,15 @@ def _heard(port: int, sysid: int, key: bytes | None, timeout: float = 3.0) -> bo
 def test_sitl_sim_per_vehicle_keys_and_clients_never_print_them(tmp_path):
     a, b = _files(tmp_path)
     base = _free_base_port()
+    # lock-step, both vehicles gated by participants that never answer: the clock stands at 0
+    # and every exchange is served at once, so nothing here depends on pacing or load
     sim = subprocess.Popen([sys.executable, "-m", "sitl_sim.cli", "--vehicles", "2", "--base-port",
-                            str(base), "--speedup", "5", "--signing-key", str(a),
-                            "--signing-key", f"2={b}"],
+                            str(base), "--lockstep", "1,2", "--lockstep-join-timeout", "600",
+                            "--boot-ready", "--signing-key", str(a), "--signing-key", f"2={b}"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert sim.stdout is not None
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 600           # hang guard only (interpreter start-up)
         for line in sim.stdout:
             if line.strip() == "ready" or time.monotonic() > deadline:
                 break

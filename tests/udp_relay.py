@@ -78,8 +78,12 @@ class UdpRelay:
 
     def __init__(self, target: tuple[str, int], *, up: LinkProfile = LinkProfile(),
                  down: LinkProfile = LinkProfile(), seed: int = 0, host: str = "127.0.0.1",
-                 listen_port: int = 0, clock: Callable[[], float] = time.monotonic) -> None:
+                 listen_port: int = 0, clock: Callable[[], float] = time.monotonic,
+                 cut_after_up: int | None = None) -> None:
         self.target = (target[0], int(target[1]))
+        # cut for good after this many datagrams from the client, decided as each arrives: the
+        # cut lands at the same point of an exchange however loaded the machine is
+        self.cut_after_up = cut_after_up
         self._clock = clock
         self._lock = threading.Lock()
         self._dirs = {"up": _Direction(up, random.Random(f"{seed}/up")),
@@ -191,6 +195,8 @@ class UdpRelay:
             d = self._dirs[direction]
             p, rng, st = d.profile, d.rng, d.stats
             st.received += 1
+            if direction == "up" and self.cut_after_up is not None and st.received > self.cut_after_up:
+                self._cut_until = float("inf")
             # Draw every number whatever happens, so a datagram's fate depends only on its index.
             r_drop, r_dup, r_reo = rng.random(), rng.random(), rng.random()
             jitters = (rng.random(), rng.random())
