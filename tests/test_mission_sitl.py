@@ -52,9 +52,21 @@ def _held(sim: sitl_sim.Simulator, i: int) -> list[MissionItem]:
             for it in sim.vehicles[i].mission.stored[0]]
 
 
-def _mp(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([str(BIN / "mission-planner"), *args], capture_output=True, text=True,
-                          timeout=timeout)
+def _mp(*args: str) -> subprocess.CompletedProcess:
+    """``mission-planner ARGS`` in this process (its ``main``: the same parser, commands, exit
+    codes and output): an interpreter start with its imports cost more than the command itself,
+    several seconds each on a loaded machine."""
+    import contextlib
+    import io
+
+    from mission_planner.cli import main
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(list(args))
+        except SystemExit as e:          # argparse errors
+            code = e.code if isinstance(e.code, int) else 2
+    return subprocess.CompletedProcess(["mission-planner", *args], code, out.getvalue(), err.getvalue())
 
 
 def _command(conn, sysid: int, cmd: int, *params: float, timeout: float = 3.0) -> int:
@@ -240,7 +252,7 @@ def test_no_vehicle_exit_4_within_the_bound(via):
     s.close()
     assert r.returncode == 4, r.stderr
     assert "no HEARTBEAT" in r.stderr and f"127.0.0.1:{port}" in r.stderr
-    assert elapsed < 2 + 8, elapsed          # the timeout plus interpreter start-up
+    assert elapsed < 2 + 8, elapsed          # the timeout plus the command's own work (in-process)
 
 
 def test_mavsdk_imports_our_plan(two_flavours):

@@ -62,7 +62,10 @@ def test_interrupted_upload_keeps_old_mission_flyable(tmp_path, how):
         # the relay itself cuts after CUT_AFTER client datagrams (mid-transfer on any load);
         # "kill" then kills the client, so the vehicle sees it stop at the same point
         with UdpRelay(("127.0.0.1", v.port), cut_after_up=CUT_AFTER) as relay:
-            proc = subprocess.Popen(MP + ["upload", str(new_path), "--connect", relay.url, "--attempts", "2"],
+            # --timeout 3: after the cut each of the 2 attempts waits that long (wall: a client
+            # cannot tell a dead link by anything else), not the default 10
+            proc = subprocess.Popen(MP + ["upload", str(new_path), "--connect", relay.url, "--attempts", "2",
+                                          "--timeout", "3"],
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             deadline = time.monotonic() + 600            # hang guard only (interpreter start-up)
             while not relay.is_cut and proc.poll() is None:
@@ -85,9 +88,9 @@ def test_interrupted_upload_keeps_old_mission_flyable(tmp_path, how):
             assert sim.sim_time - t0 < 10.0
             time.sleep(0.01)
         back = tmp_path / "back.plan"
-        r = subprocess.run(MP + ["download", "--connect", direct, "-o", str(back)], capture_output=True,
-                           text=True, timeout=60)
-        assert r.returncode == 0, r.stderr
+        # the download in this process (the CLI's main): no interpreter start to wait for
+        from mission_planner.cli import main
+        assert main(["download", "--connect", direct, "-o", str(back)]) == 0
         old = PX4().normalise(read_mission(old_path).for_flavour("px4"))   # as the vehicle stores it
         assert differences(old, read_mission(back).for_flavour("px4")) == []
         # and it flies: AUTO, the first items reached (timed by sim time alone: fly it faster)
