@@ -80,6 +80,18 @@ def _heard(port: int, sysid: int, key: bytes | None, timeout: float = 3.0) -> bo
         conn.close()
 
 
+def _cli(*args: str) -> tuple[int, str]:
+    """``mission-planner ARGS`` in this process: (exit code, stdout + stderr)."""
+    import contextlib
+    import io
+
+    from mission_planner.cli import main
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
+        code = main(list(args))
+    return code, buf.getvalue()
+
+
 @pytest.mark.sitl
 @pytest.mark.slow
 def test_sitl_sim_per_vehicle_keys_and_clients_never_print_them(tmp_path):
@@ -100,16 +112,15 @@ def test_sitl_sim_per_vehicle_keys_and_clients_never_print_them(tmp_path):
         assert _heard(base, 1, KEY_A) and _heard(base + 10, 2, KEY_B)
         assert not _heard(base + 10, 2, KEY_A, timeout=1.5)      # vehicle 2 has its own key
         out = tmp_path / "m.plan"
-        r = subprocess.run([sys.executable, "-m", "mission_planner.cli", "download", "--connect",
-                            f"udpout://127.0.0.1:{base + 10}", "--signing-key", str(b), "-o",
-                            str(out)], capture_output=True, text=True, timeout=120)
-        assert r.returncode == 0, r.stderr
-        _assert_no_key(r.stdout + r.stderr)
-        r = subprocess.run([sys.executable, "-m", "mission_planner.cli", "upload", str(out),
-                            "--connect", f"udpout://127.0.0.1:{base + 10}", "--signing-key",
-                            str(a), "--timeout", "2"], capture_output=True, text=True, timeout=120)
-        assert r.returncode == 4, r.stderr                       # wrong key: no vehicle heard
-        _assert_no_key(r.stdout + r.stderr)
+        # the clients' CLI in this process (its main: same options, output and exit codes)
+        code, text = _cli("download", "--connect", f"udpout://127.0.0.1:{base + 10}", "--signing-key",
+                          str(b), "-o", str(out))
+        assert code == 0, text
+        _assert_no_key(text)
+        code, text = _cli("upload", str(out), "--connect", f"udpout://127.0.0.1:{base + 10}",
+                          "--signing-key", str(a), "--timeout", "2")
+        assert code == 4, text                                   # wrong key: no vehicle heard
+        _assert_no_key(text)
     finally:
         sim.send_signal(signal.SIGINT)
         so, se = sim.communicate(timeout=30)
