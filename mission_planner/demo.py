@@ -132,11 +132,19 @@ class Track:
             self.vel_ned.append(vel_ned)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(t, ENU positions, ENU velocities)."""
+        """(t, ENU positions, ENU velocities), read-only (the report reads them ~10 times:
+        converted once per length of the track)."""
         if not self.t:
             return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
-        return (np.array(self.t), self.frame.to_enu(np.array(self.lla)).reshape(-1, 3),
-                ned_to_enu(np.array(self.vel_ned)).reshape(-1, 3))
+        cached = self.__dict__.get("_arrays")
+        if cached is not None and cached[0] == len(self.t):
+            return cached[1]
+        out = (np.array(self.t), self.frame.to_enu(np.array(self.lla)).reshape(-1, 3),
+               ned_to_enu(np.array(self.vel_ned)).reshape(-1, 3))
+        for a in out:
+            a.flags.writeable = False
+        self.__dict__["_arrays"] = (len(self.t), out)
+        return out
 
     def last(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The newest (ENU position, ENU velocity), or None."""
@@ -511,9 +519,21 @@ class _Observer:
     def pump(self, timeout_s: float) -> None:
         """Read what has arrived on every link (waiting up to ``timeout_s`` wall s for something),
         then, in lock-step, tell the simulator how far we have read (on the leader's link)."""
-        select.select(self.fds, [], [], timeout_s)
-        for v in self.vehicles:
-            v.pump()
+        if self.lockstep:
+            # wake on the leader's link alone: the simulator sends each instant to its gating
+            # participant's link (ours: the leader's) after every other vehicle's, so that
+            # wake-up finds the whole instant in our buffers (one wake-up, not four)
+            # (a wait elsewhere may have read the leader's link already: after a quiet timeout
+            # every link is read)
+            ready = self.fds if not select.select(self.fds[:1], [], [], timeout_s)[0] \
+                else select.select(self.fds, [], [], 0)[0]
+            for v in self.vehicles:
+                if v.conn.fd in ready:
+                    v.pump()
+        else:
+            select.select(self.fds, [], [], timeout_s)
+            for v in self.vehicles:
+                v.pump()
         if self.before_answer is not None:
             self.before_answer()
         if self.lockstep:

@@ -80,34 +80,47 @@ def _heard(port: int, sysid: int, key: bytes | None, timeout: float = 3.0) -> bo
         conn.close()
 
 
+def _cli(*args: str) -> tuple[int, str]:
+    """``mission-planner ARGS`` in this process: (exit code, stdout + stderr)."""
+    import contextlib
+    import io
+
+    from mission_planner.cli import main
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
+        code = main(list(args))
+    return code, buf.getvalue()
+
+
 @pytest.mark.sitl
 @pytest.mark.slow
 def test_sitl_sim_per_vehicle_keys_and_clients_never_print_them(tmp_path):
     a, b = _files(tmp_path)
     base = _free_base_port()
+    # lock-step, both vehicles gated by participants that never answer: the clock stands at 0
+    # and every exchange is served at once, so nothing here depends on pacing or load
     sim = subprocess.Popen([sys.executable, "-m", "sitl_sim.cli", "--vehicles", "2", "--base-port",
-                            str(base), "--speedup", "5", "--signing-key", str(a),
-                            "--signing-key", f"2={b}"],
+                            str(base), "--lockstep", "1,2", "--lockstep-join-timeout", "600",
+                            "--boot-ready", "--signing-key", str(a), "--signing-key", f"2={b}"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert sim.stdout is not None
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 600           # hang guard only (interpreter start-up)
         for line in sim.stdout:
             if line.strip() == "ready" or time.monotonic() > deadline:
                 break
         assert _heard(base, 1, KEY_A) and _heard(base + 10, 2, KEY_B)
         assert not _heard(base + 10, 2, KEY_A, timeout=1.5)      # vehicle 2 has its own key
         out = tmp_path / "m.plan"
-        r = subprocess.run([sys.executable, "-m", "mission_planner.cli", "download", "--connect",
-                            f"udpout://127.0.0.1:{base + 10}", "--signing-key", str(b), "-o",
-                            str(out)], capture_output=True, text=True, timeout=120)
-        assert r.returncode == 0, r.stderr
-        _assert_no_key(r.stdout + r.stderr)
-        r = subprocess.run([sys.executable, "-m", "mission_planner.cli", "upload", str(out),
-                            "--connect", f"udpout://127.0.0.1:{base + 10}", "--signing-key",
-                            str(a), "--timeout", "2"], capture_output=True, text=True, timeout=120)
-        assert r.returncode == 4, r.stderr                       # wrong key: no vehicle heard
-        _assert_no_key(r.stdout + r.stderr)
+        # the clients' CLI in this process (its main: same options, output and exit codes)
+        code, text = _cli("download", "--connect", f"udpout://127.0.0.1:{base + 10}", "--signing-key",
+                          str(b), "-o", str(out))
+        assert code == 0, text
+        _assert_no_key(text)
+        code, text = _cli("upload", str(out), "--connect", f"udpout://127.0.0.1:{base + 10}",
+                          "--signing-key", str(a), "--timeout", "2")
+        assert code == 4, text                                   # wrong key: no vehicle heard
+        _assert_no_key(text)
     finally:
         sim.send_signal(signal.SIGINT)
         so, se = sim.communicate(timeout=30)
