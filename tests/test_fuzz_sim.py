@@ -49,11 +49,14 @@ SEED = int(os.environ.get("FUZZ_SEED", "20240611"))
 def _drained(vehicle, quiet_s: float = 0.3, limit_s: float = 30.0) -> bool:
     """True once the vehicle's receive counters stop moving (the flood's backlog is handled): a
     new client's first datagram queues behind it, so its answers wait for that."""
+    import select
     ep = vehicle.endpoint
     last, end = -1, time.monotonic() + limit_s
     while time.monotonic() < end:
         n = ep.rx_msgs + ep.rx_bad + ep.rx_foreign
-        if n == last:
+        # counters that stood still while datagrams still wait in the socket mean the simulator
+        # thread was starved (a loaded machine), not that it caught up
+        if n == last and not select.select([ep.sock], [], [], 0)[0]:
             return True
         last = n
         time.sleep(quiet_s)
@@ -103,7 +106,9 @@ def test_fuzz_then_the_vehicle_still_answers():
         assert not [t for _, t in v.statustexts if t.startswith("error handling")]
         # a fresh client: heartbeat at rate, params, mission upload + download, command ack
         link = Link(sim)
-        link.wait("HEARTBEAT")
+        # its first datagram may still queue behind the flood's tail on a loaded machine; the
+        # rate is what is checked below
+        link.wait("HEARTBEAT", sim_timeout=60.0)
         t0 = sim.sim_time
         hbs = [m for m in link.run_for(10.0) if m.get_type() == "HEARTBEAT"]
         rate = len(hbs) / (sim.sim_time - t0)
