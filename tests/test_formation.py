@@ -226,7 +226,9 @@ def test_sitl_aircraft_per_vehicle(tmp_path):
 def test_demo_heterogeneous_formation_closed_loop(tmp_path):
     """scenario4 end to end (lock-step SITL, three follow processes, real UDP): three different
     airframes, each flown by its own SITL model and follower limits, the leader at the formation
-    speed in the formation envelope; bounds as the paper's demo plus the report's new fields."""
+    speed in the formation envelope, formed up first (the default); bounds as the paper's demo
+    plus the report's new fields. Without the form-up the second airframe's settled RMS sat at the
+    30 m bound (29-34 m as the takeoff timings moved)."""
     import subprocess
     import sys
     from pathlib import Path
@@ -235,7 +237,7 @@ def test_demo_heterogeneous_formation_closed_loop(tmp_path):
     root = Path(__file__).resolve().parent.parent
     out = tmp_path / "out"
     r = subprocess.run([sys.executable, "-m", "mission_planner.cli", "demo", str(root / "missions" / "scenario4.toml"),
-                        "--followers", "3", "--no-plots", "--out", str(out), "--no-form-up",
+                        "--followers", "3", "--no-plots", "--out", str(out),
                         "--base-port", str(free_udp_port_block(4))],
                        capture_output=True, text=True, timeout=900, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
