@@ -53,6 +53,8 @@ class Setpoint:
     stream: bool = True            # from SET_POSITION_TARGET_* (keep-alive), not a one-shot reposition
     radius: float | None = None
     clockwise: bool = True
+    attitude: tuple[float, float] | None = None   # (roll, pitch) rad: SET_ATTITUDE_TARGET (PX4)
+    thrust: float | None = None                    # with ``attitude``: 0..1 (None: keep the speed)
 
 
 @dataclass(frozen=True)
@@ -111,6 +113,10 @@ class Autopilot:
         self._next_nav = 0.0
         self.crash: Crash | None = None
         self._stall_reported = False
+        # PX4 TECS altitude reference (height above home); its boot value is an AMSL altitude
+        tecs = flavour.tecs
+        self._tecs_ref = (tecs.boot_ref_amsl_m - frame.alt0 if on_ground else state.alt) if tecs else 0.0
+        self._tecs_ran = 0.0             # sim time of its last run
 
     # -- small helpers ---------------------------------------------------------------------------
     @property
@@ -435,6 +441,8 @@ class Autopilot:
         """Advance the vehicle by ``dt`` (sim time ``t`` at the start of the step)."""
         self.t = t
         if self.on_ground:
+            if self.flavour.tecs is not None:
+                self._tecs_update(t, dt, self._takeoff_alt if self._wants_takeoff() else self.state.alt)
             if self.armed and self._wants_takeoff():
                 self._ground_roll(dt)
             return
@@ -449,6 +457,8 @@ class Autopilot:
             cmd = self._cmd
         if self.on_ground:
             return
+        if self.flavour.tecs is not None and self.armed:
+            cmd = self._tecs_command(t, dt, cmd)
         self.state = step(self.state, self.params, cmd, dt)
         if self.state.stalled != self._stall_reported:
             self._stall_reported = self.state.stalled
@@ -469,6 +479,52 @@ class Autopilot:
             self.setpoint = None
             self.set_mode("LOITER")
             self._say(f"Failsafe: no setpoint for {self.fs_timeout:g} s, loitering", C.MAV_SEVERITY_WARNING)
+
+    # -- PX4 TECS altitude reference ---------------------------------------------------------------
+    def _tecs_runs(self) -> bool:
+        """The altitude controller runs: any mode with altitude control (not manual/stabilised,
+        not an attitude OFFBOARD)."""
+        sp = self.setpoint
+        if self.mode == "MANUAL":
+            return False
+        return not (self.mode == "GUIDED" and sp is not None and sp.attitude is not None)
+
+    def _tecs_update(self, t: float, dt: float, alt_sp: float) -> bool:
+        """Move the reference towards ``alt_sp`` by one step; False when the controller does not
+        run now. Re-initialised at the aircraft's altitude after more than ``dt_max_s`` idle."""
+        tm = self.flavour.tecs
+        if not self._tecs_runs():
+            return False
+        if t - self._tecs_ran > tm.dt_max_s + 1e-9:
+            self._tecs_ref = self.state.alt
+        self._tecs_ran = t
+        up = tm.takeoff_climb_mps if self._wants_takeoff() else tm.climb_mps
+        self._tecs_ref += clamp(alt_sp - self._tecs_ref, -tm.sink_mps * dt, up * dt)
+        return True
+
+    def _tecs_command(self, t: float, dt: float, cmd: Command) -> Command:
+        """The mode's command with its climb taken from the TECS reference instead of the
+        setpoint. The setpoint is what the mode's height loop aims at: its climb / gain above the
+        aircraft (a saturated climb only says the setpoint is farther: the reference moves at its
+        rate limit either way). Landing keeps its own glide-slope and flare law."""
+        s, p, tm = self.state, self.params, self.flavour.tecs
+        if self._landing():
+            self._tecs_ran = t
+            self._tecs_ref = s.alt
+            return cmd
+        alt_sp = s.alt + cmd.climb_mps / max(p.height_gain, 1e-6)
+        if not self._tecs_update(t, dt, alt_sp):
+            return cmd
+        climb = clamp(p.height_gain * (self._tecs_ref - s.alt), -min(tm.max_sink_mps, p.max_sink_mps),
+                      p.max_climb_mps)
+        if cmd.climb_min_mps is not None:
+            climb = max(climb, cmd.climb_min_mps)
+        return replace(cmd, climb_mps=climb)
+
+    @property
+    def tecs_reference_m(self) -> float | None:
+        """PX4 flavour: the TECS altitude reference (height above home); None in other flavours."""
+        return self._tecs_ref if self.flavour.tecs is not None else None
 
     def _wants_takeoff(self) -> bool:
         return self.mode == "TAKEOFF" or (self.mode == "AUTO" and self._item.get("kind") == C.MAV_CMD_NAV_TAKEOFF)
@@ -558,6 +614,14 @@ class Autopilot:
         s, p, sp = self.state, self.params, self.setpoint
         if sp is None:
             return self._loiter_cmd(self._loiter)
+        if sp.attitude is not None:
+            # attitude OFFBOARD: the commanded bank; the pitch as a flight-path angle at this
+            # airspeed; the thrust held when given
+            roll, pitch = sp.attitude
+            v = max(s.airspeed, p.min_speed_mps)
+            return Command(p.cruise_mps, clamp(v * math.sin(pitch), -p.max_sink_mps, p.max_climb_mps),
+                           bank_rad=clamp(roll, -p.max_bank_rad, p.max_bank_rad),
+                           throttle=None if sp.thrust is None else clamp(sp.thrust, 0.0, 1.0))
         alt = -sp.down if sp.down is not None else self._loiter.alt
         if self.flavour.offboard_flies_trim and sp.stream:
             return self._offboard_trim_command(sp, alt)

@@ -44,6 +44,24 @@ class MissionStorage:
     accepted: frozenset[int] = frozenset()  # commands stored; any other: MAV_MISSION_UNSUPPORTED
 
 
+@dataclass(frozen=True)
+class TecsModel:
+    """PX4 1.16's fixed-wing TECS altitude reference, as read in its source and measured
+    (docs/real-autopilots/guidance.md, "the sink after the climb-out"): initialised once at the
+    first run after boot at ``boot_ref_amsl_m`` (the position is not global yet: 0 m), then moved
+    towards the altitude setpoint at no more than ``climb_mps`` (``takeoff_climb_mps`` in a takeoff)
+    up and ``sink_mps`` down; the aircraft tracks the reference at no more than ``max_sink_mps``
+    down. Re-initialised at the aircraft's altitude only after more than ``dt_max_s`` without a
+    run: the controller runs in every mode with altitude control, on the ground too, armed or not."""
+
+    boot_ref_amsl_m: float = 0.0
+    climb_mps: float = 3.0          # FW_T_CLMB_R_SP
+    takeoff_climb_mps: float = 5.0
+    sink_mps: float = 2.0           # FW_T_SINK_R_SP
+    max_sink_mps: float = 5.0       # FW_T_SINK_MAX
+    dt_max_s: float = 1.0           # DT_MAX
+
+
 def _cmds(*names: str) -> frozenset[int]:
     return frozenset(getattr(mavlink, "MAV_CMD_" + n) for n in names if hasattr(mavlink, "MAV_CMD_" + n))
 
@@ -109,6 +127,14 @@ class Flavour:
     #: serves MISSION_WRITE_PARTIAL_LIST (ArduPilot: items replaced in place, one appended at the
     #: end, the item being flown kept); False: the message is ignored without an answer (PX4)
     mission_partial_write: bool = False
+    #: DO_REPOSITION's param7 is AMSL whatever the command's frame (PX4 1.16, measured: a hold
+    #: sent in GLOBAL_RELATIVE_ALT_INT descended towards the number taken as AMSL); False: the frame decides
+    reposition_alt_amsl: bool = False
+    #: the fixed-wing altitude controller's reference (PX4 TECS): None = the altitude loop tracks
+    #: the setpoint directly; else how the reference is kept (``TecsModel``)
+    tecs: "TecsModel | None" = None
+    #: OFFBOARD takes SET_ATTITUDE_TARGET (attitude and thrust, no altitude control: PX4)
+    attitude_offboard: bool = False
 
     def decode_custom_mode(self, custom_mode: int) -> str | None:
         """Internal mode for a HEARTBEAT/SET_MODE custom_mode, None if unknown."""
@@ -225,6 +251,9 @@ PX4 = Flavour(
     capabilities=_CAPS | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
     flight_sw_version=(1 << 24) | (16 << 16) | (0 << 8) | 255,
     offboard_flies_trim=True,
+    reposition_alt_amsl=True,
+    tecs=TecsModel(),
+    attitude_offboard=True,
     takeoff_disarmed=True,   # NAV_TAKEOFF disarmed: ACCEPTED, mode takeoff, climbs once armed (measured)
     params={"sysid": "MAV_SYS_ID", "speedup": "SIM_SPEEDUP", "fs_timeout": "COM_OF_LOSS_T",
             "mis_tko_land_req": "MIS_TKO_LAND_REQ", "acceptance_radius_m": "NAV_ACC_RAD",

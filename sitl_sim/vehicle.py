@@ -143,6 +143,7 @@ class Vehicle:
             "SET_MODE": self._on_set_mode,
             "SET_POSITION_TARGET_GLOBAL_INT": self._on_sp_global,
             "SET_POSITION_TARGET_LOCAL_NED": self._on_sp_local,
+            "SET_ATTITUDE_TARGET": self._on_attitude_target,
             "FILE_TRANSFER_PROTOCOL": self._on_ftp, "MISSION_SET_CURRENT": self._on_mission_set_current,
             "TIMESYNC": self._on_timesync, "SYSTEM_TIME": self._on_system_time,
             "TUNNEL": self._on_tunnel,
@@ -449,7 +450,9 @@ class Vehicle:
                 result = ap.mission_start(first)
             elif cmd == C.MAV_CMD_DO_REPOSITION:
                 n, e = self._latlon_from(ps, frame)
-                alt = None if not math.isfinite(ps[6]) else self._alt_from(ps[6], frame, True)
+                # PX4 takes param7 as AMSL whatever the frame (measured); ArduPilot honours it
+                alt = None if not math.isfinite(ps[6]) else \
+                    self._alt_from(ps[6], None if f.reposition_alt_amsl else frame, True)
                 speed = None if f.unused(ps[0]) or ps[0] <= 0 else ps[0]
                 radius = None if f.unused(ps[2]) or ps[2] == 0 else ps[2]
                 if math.isfinite(ps[3]) and ps[3] == 1.0:   # planes: yaw 1 = counter-clockwise
@@ -581,6 +584,19 @@ class Vehicle:
         if use_alt and math.isfinite(z):
             sp.down = z + s.d if off else z
         self._finish_setpoint(sp, use_vel, use_vd, vx, vy, m.vz)
+
+    def _on_attitude_target(self, m, addr) -> None:
+        if not self.flavour.attitude_offboard:
+            return              # ArduPlane outside GUIDED attitude control: not modelled, ignored
+        q = tuple(float(x) for x in m.q)
+        if not all(math.isfinite(x) for x in q) or sum(x * x for x in q) < 1e-6:
+            self._warn_setpoint("Attitude setpoint rejected: invalid quaternion")
+            return
+        w, x, y, z = q
+        roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+        pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+        thrust = float(m.thrust) if math.isfinite(m.thrust) else None
+        self.ap.set_setpoint(Setpoint(attitude=(roll, pitch), thrust=thrust))
 
     def _finish_setpoint(self, sp: Setpoint, use_vel, use_vd, vx, vy, vz) -> None:
         if use_vel and math.isfinite(vx) and math.isfinite(vy):
