@@ -82,7 +82,7 @@ class Autopilot:
     """Fixed-wing autopilot for one vehicle."""
 
     def __init__(self, flavour: Flavour, params: AircraftParams, frame: LocalFrame, state: AircraftState,
-                 on_ground: bool) -> None:
+                 on_ground: bool, tecs: bool = True) -> None:
         self.flavour = flavour
         self.params = params
         self.frame = frame
@@ -114,7 +114,7 @@ class Autopilot:
         self.crash: Crash | None = None
         self._stall_reported = False
         # PX4 TECS altitude reference (height above home); its boot value is an AMSL altitude
-        tecs = flavour.tecs
+        self._tecs = tecs = flavour.tecs if tecs else None
         self._tecs_ref = (tecs.boot_ref_amsl_m - frame.alt0 if on_ground else state.alt) if tecs else 0.0
         self._tecs_ran = 0.0             # sim time of its last run
 
@@ -441,7 +441,7 @@ class Autopilot:
         """Advance the vehicle by ``dt`` (sim time ``t`` at the start of the step)."""
         self.t = t
         if self.on_ground:
-            if self.flavour.tecs is not None:
+            if self._tecs is not None:
                 self._tecs_update(t, dt, self._takeoff_alt if self._wants_takeoff() else self.state.alt)
             if self.armed and self._wants_takeoff():
                 self._ground_roll(dt)
@@ -457,7 +457,7 @@ class Autopilot:
             cmd = self._cmd
         if self.on_ground:
             return
-        if self.flavour.tecs is not None and self.armed:
+        if self._tecs is not None and self.armed:
             cmd = self._tecs_command(t, dt, cmd)
         self.state = step(self.state, self.params, cmd, dt)
         if self.state.stalled != self._stall_reported:
@@ -492,7 +492,7 @@ class Autopilot:
     def _tecs_update(self, t: float, dt: float, alt_sp: float) -> bool:
         """Move the reference towards ``alt_sp`` by one step; False when the controller does not
         run now. Re-initialised at the aircraft's altitude after more than ``dt_max_s`` idle."""
-        tm = self.flavour.tecs
+        tm = self._tecs
         if not self._tecs_runs():
             return False
         if t - self._tecs_ran > tm.dt_max_s + 1e-9:
@@ -507,7 +507,7 @@ class Autopilot:
         setpoint. The setpoint is what the mode's height loop aims at: its climb / gain above the
         aircraft (a saturated climb only says the setpoint is farther: the reference moves at its
         rate limit either way). Landing keeps its own glide-slope and flare law."""
-        s, p, tm = self.state, self.params, self.flavour.tecs
+        s, p, tm = self.state, self.params, self._tecs
         if self._landing():
             self._tecs_ran = t
             self._tecs_ref = s.alt
@@ -524,7 +524,7 @@ class Autopilot:
     @property
     def tecs_reference_m(self) -> float | None:
         """PX4 flavour: the TECS altitude reference (height above home); None in other flavours."""
-        return self._tecs_ref if self.flavour.tecs is not None else None
+        return self._tecs_ref if self._tecs is not None else None
 
     def _wants_takeoff(self) -> bool:
         return self.mode == "TAKEOFF" or (self.mode == "AUTO" and self._item.get("kind") == C.MAV_CMD_NAV_TAKEOFF)

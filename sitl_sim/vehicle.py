@@ -59,6 +59,10 @@ class VehicleConfig:
     # ``gps_ready_s`` GPS_RAW_INT has no fix, positions read 0,0 and home is unknown.
     mission_ready_s: float | None = None
     gps_ready_s: float | None = None
+    # The flavour's fixed-wing altitude-controller reference (PX4 TECS: from 0 m AMSL at boot, so a
+    # takeoff soon after boot sinks unless the client resets it first). Off by default until every
+    # raw-client px4 test does that reset; then the flavour's model is flown
+    tecs_model: bool = False
 
     def __post_init__(self) -> None:
         get_flavour(self.flavour)
@@ -94,7 +98,7 @@ class Vehicle:
         else:
             state = AircraftState(n0, e0, 0.0, 0.0, math.radians(heading_deg), 0.0, 0.0, 0.0, (0.0, 0.0, 0.0))
             on_ground = True
-        self.ap = Autopilot(self.flavour, params, self.frame, state, on_ground)
+        self.ap = Autopilot(self.flavour, params, self.frame, state, on_ground, tecs=config.tecs_model)
         self.ap.fs_timeout = config.fs_timeout_s
         self.dt = dt
         self.endpoint = Endpoint(self.sysid, COMPID, host, port, [parse_udp_url(u) for u in config.outs],

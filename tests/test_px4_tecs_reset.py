@@ -3,8 +3,9 @@
 PX4 1.16's fixed-wing TECS starts its altitude reference at 0 m AMSL at boot and only re-initialises
 it after more than 1 s without running, which an attitude-only OFFBOARD gives
 (docs/real-autopilots/guidance.md). The sequence is checked against a fake vehicle that switches
-modes the way the real one did (a unit test: no link); the give-up path against our SITL's px4
-flavour, which refuses such an OFFBOARD (real UDP, a free-running simulator at 20x).
+modes the way the real one did (a unit test: no link); the whole sequence against our SITL's px4
+flavour, which models the reference and takes such an OFFBOARD (real UDP, a free-running
+simulator at 20x).
 """
 from __future__ import annotations
 
@@ -89,15 +90,19 @@ def test_before_takeoff_does_nothing_when_armed():
 
 
 @pytest.mark.sitl
-def test_before_takeoff_gives_up_quickly_where_attitude_offboard_is_refused():
-    cfg = VehicleConfig(flavour="px4", home=(-35.363261, 149.165230, 584.0), gps_ready_s=0.0, mission_ready_s=0.0)
+def test_before_takeoff_reinitialises_the_sitl_px4_altitude_reference():
+    cfg = VehicleConfig(flavour="px4", home=(-35.363261, 149.165230, 584.0), gps_ready_s=0.0, mission_ready_s=0.0,
+                        tecs_model=True)
     with Simulator([cfg], speedup=20.0, base_port=0) as sim:
         conn = connect_pymavlink(f"udpout://127.0.0.1:{sim.ports[0]}")
         v = Vehicle(conn, 1, speedup=20.0)
         v.handle(wait_heartbeat(conn, 1, timeout=10))
         v.wait_valid_position(30.0)
+        ap = sim.vehicles[0].ap
+        assert ap.tecs_reference_m < -500.0               # from 0 m AMSL at boot, 3 m/s since
         t0 = v.clock()
-        assert PX4().before_takeoff(v) is False           # refused twice: the takeoff goes on
-        assert v.clock() - t0 < 5.0
+        assert PX4().before_takeoff(v) is True            # OFFBOARD (attitude) > 1 s, then hold
+        assert v.clock() - t0 < 6.0
         assert sim.vehicles[0].mode == "LOITER" and not v.tm.armed
+        assert abs(ap.tecs_reference_m) < 1.0             # re-initialised at the field
         conn.close()

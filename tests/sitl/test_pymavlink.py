@@ -319,8 +319,11 @@ def test_reposition_and_guided_change_speed(make_sim, link_to, flavour):
     if flavour == "ardupilot":   # without the CHANGE_MODE flag and outside GUIDED, ArduPlane refuses
         assert link.command_int(C.MAV_CMD_DO_REPOSITION, C.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, -1, 0, 0, 0, x, y,
                                 200.0) == C.MAV_RESULT_FAILED
-    assert link.command_int(C.MAV_CMD_DO_REPOSITION, C.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, -1,
-                            C.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0, 0, x, y, 200.0) == C.MAV_RESULT_ACCEPTED
+    # PX4 takes param7 as AMSL whatever the frame: a client sends it AMSL in GLOBAL_INT
+    fr, z = ((C.MAV_FRAME_GLOBAL_INT, HOME[2] + 200.0) if flavour == "px4"
+             else (C.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 200.0))
+    assert link.command_int(C.MAV_CMD_DO_REPOSITION, fr, -1,
+                            C.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0, 0, x, y, z) == C.MAV_RESULT_ACCEPTED
     assert link.command_int(C.MAV_CMD_GUIDED_CHANGE_SPEED, C.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0, 50.0) \
         == C.MAV_RESULT_ACCEPTED
     link.run_for(300.0)
@@ -332,6 +335,21 @@ def test_reposition_and_guided_change_speed(make_sim, link_to, flavour):
     # out-of-range lat
     assert link.command_int(C.MAV_CMD_DO_REPOSITION, C.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, -1, 1, 0, 0,
                             1_000_000_000, y, 200.0) == C.MAV_RESULT_DENIED
+
+
+def test_px4_relative_frame_hold_descends_towards_its_number_as_amsl(make_sim, link_to):
+    """The client bug PX4 1.16 showed in the field: a hold sent in GLOBAL_RELATIVE_ALT_INT is
+    flown at param7 AMSL, i.e. far under a field above sea level, at the sink-rate setpoint."""
+    sim = make_sim([VehicleConfig(flavour="px4", home=HOME, airborne=(150.0, 0.0), tecs_model=True)], lockstep=True)
+    link = link_to(sim)
+    v = sim.vehicles[0]
+    lat, lon, _ = LocalFrame(*HOME[:3]).ned_to_geodetic(0.0, 0.0, 0.0)
+    assert link.command_int(C.MAV_CMD_DO_REPOSITION, C.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, -1,
+                            C.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0, 0, int(lat * 1e7), int(lon * 1e7),
+                            150.0) == C.MAV_RESULT_ACCEPTED
+    link.run_for(10.0)
+    assert v.mode == "LOITER" and abs(v.ap._loiter.alt - (150.0 - HOME[2])) < 0.01
+    assert 150.0 - v.state.alt > 8.0 and v.state.climb < -1.0      # ~2 m/s down, not a hold at 150 m
 
 
 def test_crosswind_mission_reaches_waypoints(make_sim, link_to):
