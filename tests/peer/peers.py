@@ -405,6 +405,15 @@ def quiet_px4_gcs_link(peer: PeerSITL) -> None:
         g.close()
 
 
+def stop_process(proc: subprocess.Popen, grace_s: float = 10.0) -> None:
+    """SIGTERM a child (a ``follow`` process), SIGKILL it if it outlives ``grace_s``."""
+    proc.terminate()
+    try:
+        proc.wait(grace_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
 class LineReader(threading.Thread):
     """Collects a child process's stdout lines (a follower's events) as they come."""
 

@@ -217,11 +217,7 @@ def fly_formation(kind: str, workdir: Path, start) -> dict:
     except AssertionError as e:
         raise AssertionError(f"{e}\n{diagnostics()}") from None
     finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        peers.stop_process(proc)
         err.close()
 
 

@@ -248,11 +248,7 @@ def fly_linkloss(workdir: Path, start, kind: str = "arduplane") -> dict:
                 "follower_alive": proc.poll() is None, "wall_s": round(time.monotonic() - wall0, 1), "kind": kind,
                 "events": [ln for ln in reader.lines if ln.startswith("event")][-12:]}
     finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        peers.stop_process(proc)
         err.close()
         relay.close()
         sim.close()
