@@ -73,6 +73,7 @@ def _crc16(data: bytes) -> int:
 
 
 _STX1, _STX2 = 0xFE, 0xFD
+_ALL = ("every target",)    # a held datagram's destination: every peer and --out endpoint
 _MAX_FRAME = 10 + 255 + 2 + 13
 
 
@@ -224,12 +225,14 @@ class Endpoint:
         self.outs = [(socket.gethostbyname(h), p) for h, p in outs]
         self.peers: OrderedDict[tuple, _Peer] = OrderedDict()
         self._targets: list[tuple] = list(self.outs)
+        self._own_streams: set[tuple] = set()       # peers with their own stream table
+        self._default_targets: list[tuple] = list(self.outs)
         self._batch: list[bytes] | None = None
         # lock-step boundary output: ``hold`` keeps flushed datagrams until ``release``, which
         # serves ``last_peer`` (the participant gating on this vehicle) after everyone else
         self.hold = False
         self.last_peer: tuple | None = None
-        self._held: list[bytes] = []
+        self._held: list[tuple] = []       # (destination: _ALL, None or an address; datagram)
         self.rx_msgs = self.rx_bad = self.rx_foreign = self.tx_msgs = 0
         self.rejected_unsigned = 0
 
@@ -283,6 +286,18 @@ class Endpoint:
             except OSError:
                 pass   # a vanished peer (ICMP refused) or a full buffer: telemetry is best effort
 
+    def set_own_streams(self, addr: tuple, own: bool) -> None:
+        """Mark a peer as having its own stream table (it no longer gets the default streams)."""
+        if own:
+            self._own_streams.add(addr)
+        else:
+            self._own_streams.discard(addr)
+        self._update_targets()
+
+    def _update_targets(self) -> None:
+        self._targets = list(self.outs) + [a for a in self.peers if a not in self.outs]
+        self._default_targets = [a for a in self._targets if a not in self._own_streams]
+
     def begin_batch(self) -> None:
         """Queue broadcasts until flush(): several frames per datagram, as ArduPilot's UDP link does.
 
@@ -292,24 +307,48 @@ class Endpoint:
         self._batch = []
 
     def flush(self) -> None:
-        """Send the queued frames, packed into datagrams of at most ~1400 bytes (kept for
-        ``release`` while ``hold`` is set)."""
+        """Send the queued broadcasts to every target, packed into datagrams of <= ~1400 bytes."""
         frames, self._batch = self._batch, None
-        if not frames or not self._targets:
-            return
-        send = self._held.append if self.hold else self._send_all
+        if frames and self._targets:
+            self._pack_send(frames, _ALL)
+
+    def send_stream(self, frames: list[bytes], addr: tuple | None) -> None:
+        """Send already framed telemetry, packed into datagrams of <= ~1400 bytes, to ``addr``
+        (None: every target without its own stream table). Held for ``release`` while ``hold``."""
+        if frames and (addr is not None or self._default_targets):
+            self._pack_send(frames, addr)
+
+    def _pack_send(self, frames: list[bytes], addr) -> None:
         chunk: list[bytes] = []
         size = 0
         for f in frames:
             if size + len(f) > 1400 and chunk:
-                send(b"".join(chunk))
+                self._out(b"".join(chunk), addr)
                 chunk, size = [], 0
             chunk.append(f)
             size += len(f)
-        send(b"".join(chunk))
+        self._out(b"".join(chunk), addr)
+
+    def _out(self, buf: bytes, addr) -> None:
+        if self.hold:
+            self._held.append((addr, buf))
+            return
+        send = self.sock.sendto
+        for a in self._dests(addr):
+            try:
+                send(buf, a)
+            except OSError:
+                pass
+
+    def _dests(self, addr) -> list[tuple]:
+        if addr is _ALL:
+            return self._targets
+        if addr is None:
+            return self._default_targets
+        return [addr] if addr in self.peers else []
 
     def release(self, last: bool) -> None:
-        """Send the held datagrams: ``last=False`` to every target but ``last_peer``,
+        """Send the held datagrams: ``last=False`` to every destination but ``last_peer``,
         ``last=True`` to ``last_peer`` (then the hold is over). A participant's own vehicle's
         datagram then reaches it after every other vehicle's of the same instant, so one
         wake-up on its own link finds the whole instant waiting (loopback delivers a datagram
@@ -320,20 +359,21 @@ class Endpoint:
             return
         send = self.sock.sendto
         if not last:
-            for addr in self._targets:
-                if addr != lp:
-                    for buf in held:
+            for addr, buf in held:
+                for a in self._dests(addr):
+                    if a != lp:
                         try:
-                            send(buf, addr)
+                            send(buf, a)
                         except OSError:
                             pass
             return
-        if lp is not None and lp in self._targets:
-            for buf in held:
-                try:
-                    send(buf, lp)
-                except OSError:
-                    pass
+        if lp is not None:
+            for addr, buf in held:
+                if lp in self._dests(addr):
+                    try:
+                        send(buf, lp)
+                    except OSError:
+                        pass
         self._held = []
         self.hold = False
 
@@ -376,8 +416,8 @@ class Endpoint:
                 peer = _Peer(self._new_parser())
                 self.peers[addr] = peer
                 if len(self.peers) > MAX_PEERS:
-                    self.peers.popitem(last=False)
-                self._targets = list(self.outs) + [a for a in self.peers if a not in self.outs]
+                    self._own_streams.discard(self.peers.popitem(last=False)[0])
+                self._update_targets()
             else:
                 self.peers.move_to_end(addr)
             out.append((addr, self._parse(peer, data), new))

@@ -129,8 +129,12 @@ class Vehicle:
             C.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery_status,
         }
         self._default_interval = {getattr(C, "MAVLINK_MSG_ID_" + k): 1.0 / hz for k, hz in DEFAULT_RATES_HZ.items()}
-        self._interval: dict[int, float] = dict(self._default_interval)
-        self._next_due: dict[int, float] = {mid: 0.0 for mid in self._interval}
+        # the streams of every client that never asked for its own (and of the --out endpoints)
+        self._streams = _Streams(dict(self._default_interval))
+        self._interval = self._streams.interval
+        # per client address, once it sends SET_MESSAGE_INTERVAL: its own copy, changed by its
+        # requests alone (a real autopilot's rates are per MAVLink channel / instance)
+        self._client_streams: dict[tuple, _Streams] = {}
         self._next_any = 0.0
         self._last_sp_warn = -1e9
         self._reported_rejects = 0
@@ -299,31 +303,65 @@ class Vehicle:
             self._send_due(t1)
 
     def force_due(self, msg_ids: tuple[int, ...], t: float) -> None:
-        """Make these streams (if streamed at all) due at ``t``: a lock-step boundary sends
-        them, and their next messages follow one interval later."""
-        due = self._next_due
-        for mid in msg_ids:
-            if mid in due and due[mid] > t:
-                due[mid] = t
-                if t < self._next_any:
-                    self._next_any = t
+        """Make these streams (if streamed at all, per client) due at ``t``: a lock-step boundary
+        sends them, and their next messages follow one interval later."""
+        for st in (self._streams, *self._client_streams.values()):
+            due = st.due
+            for mid in msg_ids:
+                if mid in due and due[mid] > t:
+                    due[mid] = t
+                    if t < st.next_any:
+                        st.next_any = t
+                    if t < self._next_any:
+                        self._next_any = t
 
     def _send_due(self, t: float) -> None:
+        """Send every stream due at ``t``: each message is built and framed once per instant and
+        its bytes go to every client whose table has it due (one datagram per client)."""
         self.t = t
-        nxt = math.inf
-        due = self._next_due
         ep = self.endpoint
-        ep.begin_batch()
-        for mid, when in due.items():
-            if when <= t:
-                iv = self._interval[mid]
-                if mid != C.MAVLINK_MSG_ID_HOME_POSITION or self.gps_ok:   # no home before a fix
-                    ep.broadcast(self._builders[mid]())
-                when = when + iv if when + iv > t else t + iv
-                due[mid] = when
-            if when < nxt:
-                nxt = when
-        ep.flush()
+        frames: dict[int, bytes | None] = {}
+        builders = self._builders
+        gps_ok = self.gps_ok
+
+        def due_frames(st: _Streams) -> list[bytes]:
+            out = []
+            nxt = math.inf
+            due, interval = st.due, st.interval
+            for mid, when in due.items():
+                if when <= t:
+                    f = frames.get(mid, _UNBUILT)
+                    if f is _UNBUILT:
+                        # no home before a fix
+                        f = frames[mid] = ep.encode(builders[mid]()) \
+                            if mid != C.MAVLINK_MSG_ID_HOME_POSITION or gps_ok else None
+                    if f is not None:
+                        out.append(f)
+                    iv = interval[mid]
+                    when = when + iv if when + iv > t else t + iv
+                    due[mid] = when
+                if when < nxt:
+                    nxt = when
+            st.next_any = nxt
+            return out
+
+        st = self._streams
+        nxt = st.next_any
+        if nxt <= t:
+            ep.send_stream(due_frames(st), None)
+            nxt = st.next_any
+        clients = self._client_streams
+        if clients:
+            peers = ep.peers
+            for addr in [a for a in clients if a not in peers]:   # evicted (MAX_PEERS)
+                del clients[addr]
+                ep.set_own_streams(addr, False)
+            for addr, st in clients.items():
+                if st.next_any <= t:
+                    ep.send_stream(due_frames(st), addr)
+                if st.next_any < nxt:
+                    nxt = st.next_any
+        ep.tx_msgs += sum(f is not None for f in frames.values())
         self._next_any = nxt
 
     # -- input ---------------------------------------------------------------------------------------
@@ -481,12 +519,12 @@ class Vehicle:
             elif cmd == C.MAV_CMD_DO_SET_MISSION_CURRENT:
                 result = ACCEPTED if math.isfinite(ps[0]) and ap.set_current(int(ps[0])) else DENIED
             elif cmd == C.MAV_CMD_SET_MESSAGE_INTERVAL:
-                result = self._set_interval(ps[0], ps[1])
+                result = self._set_interval(ps[0], ps[1], addr)
             elif cmd == C.MAV_CMD_GET_MESSAGE_INTERVAL:
                 mid = int(ps[0]) if math.isfinite(ps[0]) else -1
                 if mid in self._builders:
-                    iv = self._interval.get(mid)
-                    us = -1 if iv is None else int(iv * 1e6)
+                    iv = self._client_streams.get(addr, self._streams).interval.get(mid)
+                    us = -1 if iv is None else int(round(iv * 1e6))
                     result = ACCEPTED
                     after = lambda: self.endpoint.send_to(C.MAVLink_message_interval_message(mid, us), addr)  # noqa: E731
                 else:
@@ -513,7 +551,9 @@ class Vehicle:
         if ap.events:
             self._drain_events()
 
-    def _set_interval(self, msgid: float, interval_us: float) -> int:
+    def _set_interval(self, msgid: float, interval_us: float, addr=None) -> int:
+        """SET_MESSAGE_INTERVAL from ``addr``: changes that client's streams only (its first
+        request gives it its own copy of the defaults, same phases); None: the defaults."""
         if not (math.isfinite(msgid) and math.isfinite(interval_us)):
             return DENIED
         mid = int(msgid)
@@ -521,22 +561,27 @@ class Vehicle:
             return UNSUPPORTED
         if mid == C.MAVLINK_MSG_ID_HEARTBEAT and (interval_us == -1 or interval_us > 1e6):
             return DENIED    # the link's liveness signal for every peer: never below 1 Hz
+        if interval_us < 0 and interval_us != -1:
+            return DENIED
+        st = self._streams
+        if addr is not None and addr in self.endpoint.peers:
+            st = self._client_streams.get(addr)
+            if st is None:
+                st = self._client_streams[addr] = self._streams.copy()
+                self.endpoint.set_own_streams(addr, True)
         if interval_us == -1:
-            self._interval.pop(mid, None)
-            self._next_due.pop(mid, None)
+            st.stop(mid)
             return ACCEPTED
         if interval_us == 0:
             iv = self._default_interval.get(mid)
             if iv is None:
-                self._interval.pop(mid, None)
-                self._next_due.pop(mid, None)
+                st.stop(mid)
                 return ACCEPTED
-        elif interval_us < 0:
-            return DENIED
         else:
             iv = max(interval_us * 1e-6, self.dt)
-        self._interval[mid] = iv
-        self._next_due[mid] = self.t
+        st.interval[mid] = iv
+        st.due[mid] = self.t
+        st.next_any = min(st.next_any, self.t)
         self._next_any = min(self._next_any, self.t)
         return ACCEPTED
 
@@ -724,6 +769,28 @@ class Vehicle:
 
     def close(self) -> None:
         self.endpoint.close()
+
+
+class _Streams:
+    """One stream table: interval and next due sim time per message id."""
+
+    __slots__ = ("interval", "due", "next_any")
+
+    def __init__(self, interval: dict[int, float], due: dict[int, float] | None = None,
+                 next_any: float = 0.0) -> None:
+        self.interval = interval
+        self.due = {mid: 0.0 for mid in interval} if due is None else due
+        self.next_any = next_any
+
+    def copy(self) -> "_Streams":
+        return _Streams(dict(self.interval), dict(self.due), self.next_any)
+
+    def stop(self, mid: int) -> None:
+        self.interval.pop(mid, None)
+        self.due.pop(mid, None)
+
+
+_UNBUILT = object()
 
 
 def _i16(v: float) -> int:

@@ -1,0 +1,71 @@
+"""Per-client telemetry streams: SET_MESSAGE_INTERVAL changes the asking client's streams only,
+as a real autopilot's rates are per MAVLink channel; a client that never asks keeps the defaults."""
+from __future__ import annotations
+
+from collections import Counter
+
+import pytest
+from pymavlink.dialects.v20 import common as C
+
+from sitl_helpers import HOME
+from sitl_sim import VehicleConfig
+from sitl_sim.vehicle import DEFAULT_RATES_HZ
+
+pytestmark = pytest.mark.sitl
+
+GPI, ATT = C.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, C.MAVLINK_MSG_ID_ATTITUDE
+
+
+def test_set_message_interval_is_per_client(make_sim, link_to):
+    sim = make_sim([VehicleConfig(home=HOME, airborne=(150.0, 90.0))], lockstep=True)
+    a, b = link_to(sim), link_to(sim, source_system=254)
+    a.wait("HEARTBEAT")
+    b.wait("HEARTBEAT")
+    # a: ATTITUDE off, GLOBAL_POSITION_INT at 5 Hz, SYS_STATUS off; b never asks
+    assert a.command(C.MAV_CMD_SET_MESSAGE_INTERVAL, ATT, -1) == C.MAV_RESULT_ACCEPTED
+    assert a.command(C.MAV_CMD_SET_MESSAGE_INTERVAL, GPI, 200000) == C.MAV_RESULT_ACCEPTED
+    assert a.command(C.MAV_CMD_SET_MESSAGE_INTERVAL, C.MAVLINK_MSG_ID_SYS_STATUS, -1) == C.MAV_RESULT_ACCEPTED
+    a.drain()
+    b.drain()
+    nb = len(b.history)
+    got = a.run_for(10.0)
+    b.drain()
+    mine = Counter(m.get_type() for m in got)
+    theirs = Counter(m.get_type() for m in b.history[nb:])
+    assert mine["ATTITUDE"] == 0 and mine["SYS_STATUS"] == 0
+    assert 49 <= mine["GLOBAL_POSITION_INT"] <= 51
+    assert 9 <= mine["HEARTBEAT"] <= 11 and 9 <= mine["MISSION_CURRENT"] <= 11   # its other defaults
+    # b: every default stream at its default rate, whatever a asked for
+    for name, hz in DEFAULT_RATES_HZ.items():
+        assert abs(theirs[name] - 10.0 * hz) <= 1, (name, theirs)
+    # GET_MESSAGE_INTERVAL answers each its own
+    for link, want in ((a, 200000), (b, 100000)):
+        assert link.command(C.MAV_CMD_GET_MESSAGE_INTERVAL, GPI) == C.MAV_RESULT_ACCEPTED
+        assert link.wait("MESSAGE_INTERVAL", lambda m: m.message_id == GPI).interval_us == want
+    # 0 restores a's default rate; b is still untouched
+    assert a.command(C.MAV_CMD_SET_MESSAGE_INTERVAL, ATT, 0) == C.MAV_RESULT_ACCEPTED
+    a.drain()
+    mine = Counter(m.get_type() for m in a.run_for(5.0))
+    assert 49 <= mine["ATTITUDE"] <= 51
+    # events still reach everyone: a mode change's HEARTBEAT and STATUSTEXT are not streams
+    sim.vehicles[0].statustext("hello both")
+    sim.poll()
+    for link in (a, b):
+        link.wait("STATUSTEXT", lambda m: m.text == "hello both")
+
+
+def test_a_client_with_nothing_due_gets_no_datagram(make_sim, link_to):
+    """Streams switched off are not sent at all: the client's socket stays empty but for the
+    1 Hz HEARTBEAT (which cannot be switched off) -- the simulator's cost per client follows
+    what the client asked for."""
+    sim = make_sim([VehicleConfig(home=HOME, airborne=(150.0, 90.0))], lockstep=True)
+    a = link_to(sim)
+    a.wait("HEARTBEAT")
+    for name in DEFAULT_RATES_HZ:
+        if name != "HEARTBEAT":
+            assert a.command(C.MAV_CMD_SET_MESSAGE_INTERVAL, getattr(C, f"MAVLINK_MSG_ID_{name}"), -1) \
+                == C.MAV_RESULT_ACCEPTED
+    assert a.command(C.MAV_CMD_SET_MESSAGE_INTERVAL, 0, -1) == C.MAV_RESULT_DENIED
+    a.drain()
+    got = Counter(m.get_type() for m in a.run_for(10.0))
+    assert set(got) == {"HEARTBEAT"} and 9 <= got["HEARTBEAT"] <= 11, got
