@@ -41,7 +41,7 @@ from .formation import formation_slots, planning_scenario
 from .frames import enu_azimuth_to_ned_yaw, ned_to_enu
 from .mavlink.link import connect_pymavlink, wait_heartbeat
 from .mavlink.signing import read_signing_key
-from .mavlink.vehicle import Vehicle, mavlink
+from .mavlink.vehicle import Vehicle, mavlink, streams_off
 from .procs import Children
 from .scenario import (DEFAULT_SCENARIO, MAX_FOLLOWERS, AircraftLimits, Scenario,
                        load_scenario)
@@ -471,6 +471,12 @@ _UNREAD_BY_OBSERVER = frozenset((mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVL
                                  mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mavlink.MAVLINK_MSG_ID_BATTERY_STATUS,
                                  mavlink.MAVLINK_MSG_ID_VFR_HUD))
 _FOLLOWER_ATTITUDE = frozenset((mavlink.MAVLINK_MSG_ID_ATTITUDE,))
+# the leader's transfer and pop-up links carry protocol exchanges, nobody reads their telemetry
+_TELEMETRY = (mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
+              mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_ATTITUDE,
+              mavlink.MAVLINK_MSG_ID_VFR_HUD, mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+              mavlink.MAVLINK_MSG_ID_MISSION_CURRENT, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+              mavlink.MAVLINK_MSG_ID_BATTERY_STATUS)
 
 
 class _Observer:
@@ -497,6 +503,7 @@ class _Observer:
             v.on_message = self._recorder(v, self.tracks[i])
             # the tracks are GLOBAL_POSITION_INT; the rest of a follower's streams goes unread
             v.skip_ids = _UNREAD_BY_OBSERVER if i == 0 else _UNREAD_BY_OBSERVER | _FOLLOWER_ATTITUDE
+            v.streams_off(sorted(v.skip_ids))      # and need not be sent to us at all
             v.handle(hb)
             self.vehicles.append(v)
         for v in self.vehicles:
@@ -536,6 +543,9 @@ class _Observer:
                 v.pump()
         if self.before_answer is not None:
             self.before_answer()
+        self._answer()
+
+    def _answer(self) -> None:
         if self.lockstep:
             # only our own boundaries need an answer (every OBSERVER_PERIOD_S; the 1 ms slack of
             # the vehicles' truncated stamps): a marker per 0.1 s instant is 10x the datagrams
@@ -544,6 +554,30 @@ class _Observer:
             if ms > self._answered and (ms + 1) // period_ms > (self._answered + 1) // period_ms:
                 self._answered = ms
                 self.lead.conn.mav.system_time_send(0, ms)
+
+    def answering(self):
+        """Context: while the leader's companion waits on the leader's link alone (its launch:
+        PX4's altitude-controller reset needs sim seconds), each read of that link also reads
+        the others and answers our boundaries -- in lock-step the clock waits for us, so a
+        sim-time wait that does not answer would stand still until its wall guard fires."""
+        lead, obs = self.lead, self
+        inner = lead.pump
+
+        def pump(timeout_s: float = 0.0) -> int:
+            n = inner(timeout_s)
+            for v in obs.vehicles[1:]:
+                v.pump()
+            obs._answer()
+            return n
+
+        class _Ctx:
+            def __enter__(self_) -> None:
+                if obs.lockstep:
+                    lead.pump = pump
+
+            def __exit__(self_, *exc) -> None:
+                lead.__dict__.pop("pump", None)
+        return _Ctx()
 
     def close(self) -> None:
         for v in self.vehicles:
@@ -603,11 +637,13 @@ def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs:
                     lead_time_s=0.0 if not cfg.realtime else 2.0)
     transfer = connect_pymavlink(urls[0], signing_key=key)
     wait_heartbeat(transfer, 1, timeout=10.0)
+    streams_off(transfer, 1, 1, _TELEMETRY)
     leader = Leader(obs.lead, sc, sc.world.frame, mission.home, lc, lambda s: _say(s, stream),
                     transfer_conn=transfer)
     if fu is not None:
         _wait_followers_airborne(obs, stream)
-    leader.start(mission)
+    with obs.answering():
+        leader.start(mission)
     obs.last_seq = leader.last_seq
     loiters = [it.seq for it in leader.items if it.command == mavlink.MAV_CMD_NAV_LOITER_UNLIM]
     if fu is not None and len(loiters) > 1:        # the first is the form-up, the last the goal's
@@ -617,6 +653,7 @@ def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs:
     gcs = None
     if sc.popups:
         gcs = connect_pymavlink(urls[0], signing_key=key, source_system=250)
+        streams_off(gcs, 1, 1, _TELEMETRY)
         sched = [(announcement_for(p.threat, sc.world.frame), p.appears_at_s) for p in sc.popups]
         announcer = PopupAnnouncer(gcs.mav, sched)
     period_ms = int(round(OBSERVER_PERIOD_S * 1000))

@@ -151,13 +151,14 @@ class Follower:
         # PX4 streams these at up to 50 Hz of sim time on its API link (500 Hz wall at a 10x
         # speed-up): unused here, and parsing them delays what is (per-link setting, no ACK
         # awaited); switched off first, so that the answers below are not lost in them
-        for msg_id in _UNUSED_FLOODS:
-            v.conn.mav.command_long_send(v.sysid, v.compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                         msg_id, -1, 0, 0, 0, 0, 0)
+        # and what this link's reader never decodes (skip_ids): the autopilot need not send it
+        v.streams_off(_UNUSED_FLOODS + tuple(sorted(v.skip_ids)))
         hz = max(self.cfg.rate_hz, 10.0)
         answered = True
         for msg_id, rate in ((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, hz), (mavlink.MAVLINK_MSG_ID_ATTITUDE, hz),
                              (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, 1.0), (mavlink.MAVLINK_MSG_ID_VFR_HUD, 2.0)):
+            if msg_id in v.skip_ids:
+                continue
             if not answered:
                 # still asked, unconfirmed: an ACK lost in a flood (PX4's API link streams ATTITUDE
                 # at 100 Hz of sim time) does not mean the request was

@@ -337,6 +337,12 @@ class Vehicle:
             raise VehicleError(f"vehicle {self.sysid} refused {_cmd_name(command)}: {_result_name(result)}")
         return result
 
+    def streams_off(self, msg_ids) -> None:
+        """Ask the vehicle to stop streaming these messages to this link (SET_MESSAGE_INTERVAL
+        -1: per MAVLink instance on PX4, per channel on ArduPilot, per client address in
+        sitl_sim). No ACK awaited: a refused request only costs the parsing of what still comes."""
+        streams_off(self.conn, self.sysid, self.compid, msg_ids)
+
     def _need_autopilot(self, timeout_sim_s: float) -> Autopilot:
         if self.autopilot is None:
             self.wait(lambda: self.autopilot is not None, timeout_sim_s, "HEARTBEAT")
@@ -461,6 +467,14 @@ class Vehicle:
         self.conn.mav.command_int_send(self.sysid, self.compid, mavlink.MAV_FRAME_GLOBAL_INT,
                                        mavlink.MAV_CMD_GUIDED_CHANGE_SPEED, 0, 0,
                                        float(mavlink.SPEED_TYPE_AIRSPEED), float(airspeed), 0.0, 0.0, 0, 0, 0.0)
+
+
+def streams_off(conn, sysid: int, compid: int, msg_ids) -> None:
+    """SET_MESSAGE_INTERVAL(-1) for each of ``msg_ids`` on a pymavlink connection, no ACK awaited
+    (see ``Vehicle.streams_off``)."""
+    for msg_id in msg_ids:
+        conn.mav.command_long_send(sysid, compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                   msg_id, -1, 0, 0, 0, 0, 0)
 
 
 def _result_name(result: int) -> str:
