@@ -556,18 +556,29 @@ class _Observer:
                 self.lead.conn.mav.system_time_send(0, ms)
 
     def answering(self):
-        """Context: while the leader's companion waits on the leader's link alone (its launch:
-        PX4's altitude-controller reset needs sim seconds), each read of that link also reads
-        the others and answers our boundaries -- in lock-step the clock waits for us, so a
-        sim-time wait that does not answer would stand still until its wall guard fires."""
+        """Context: the leader's companion waits on the leader's link alone during its launch
+        (PX4's altitude-controller reset needs sim seconds), so there each read of that link
+        also reads the others, answers our boundary, and returns only once the clock stands at
+        our next one: whatever the caller sends then lands at that instant on every run (in
+        lock-step the clock waits for us, so a sim-time wait that never answers would stand
+        still until its wall guard fires)."""
         lead, obs = self.lead, self
         inner = lead.pump
+        period_ms = OBSERVER_PERIOD_S * 1000.0
+
+        def standing() -> bool:          # a boundary after the one we answered last has arrived
+            return (lead.tm.time_boot_ms + 1) // period_ms > (obs._answered + 1) // period_ms
 
         def pump(timeout_s: float = 0.0) -> int:
             n = inner(timeout_s)
             for v in obs.vehicles[1:]:
                 v.pump()
             obs._answer()
+            wall0 = time.monotonic()
+            while not standing() and time.monotonic() - wall0 < LOCKSTEP_TIMEOUT_S:   # hang guard only
+                n += inner(0.05)
+                for v in obs.vehicles[1:]:
+                    v.pump()
             return n
 
         class _Ctx:

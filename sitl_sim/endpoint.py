@@ -68,6 +68,50 @@ def _fast_spec(cls) -> tuple | None:
     return spec or None
 
 
+_DEC_SPECS: dict[type, tuple] = {}
+
+
+def _dec_spec(cls) -> tuple | None:
+    """(unpacker, field order, payload size) for messages without arrays or strings, else None."""
+    spec = _DEC_SPECS.get(cls)
+    if spec is None:
+        plain = sum(cls.lengths) == len(cls.lengths) and "char" not in cls.fieldtypes
+        spec = (cls.unpacker, tuple(cls.orders), cls.unpacker.size) if plain else ()
+        _DEC_SPECS[cls] = spec
+    return spec or None
+
+
+def fast_decode(f: bytes):
+    """pymavlink's ``decode`` of one unsigned frame whose CRC has been checked (``StreamParser``),
+    for messages without arrays or strings: the same message object (fields, header, buffers)
+    without the second CRC pass and the generic per-field loops; None for anything else (signed
+    frames, arrays, strings, unknown ids), which then goes through pymavlink."""
+    if f[0] == _STX2:
+        if f[2]:
+            return None
+        hl, mid, seq, src, comp, compat = 10, f[7] | f[8] << 8 | f[9] << 16, f[4], f[5], f[6], f[3]
+    else:
+        hl, mid, seq, src, comp, compat = 6, f[5], f[2], f[3], f[4], 0
+    cls = mavlink.mavlink_map.get(mid)
+    spec = _dec_spec(cls) if cls is not None else None
+    if spec is None:
+        return None
+    unpacker, orders, size = spec
+    mlen = f[1]
+    payload = f[hl:hl + mlen]
+    if mlen < size:
+        payload += bytes(size - mlen)
+    t = unpacker.unpack(payload[:size])
+    m = cls(*[t[o] for o in orders])
+    buf = bytearray(f)
+    m._signed = False
+    m._msgbuf = buf
+    m._payload = buf[6:-2]
+    m._crc = f[-2] | f[-1] << 8
+    m._header = mavlink.MAVLink_header(mid, 0, compat, mlen, seq, src, comp)
+    return m
+
+
 def _crc16(data: bytes) -> int:
     return _mcrf4xx(data, 0xFFFF) if _mcrf4xx is not None else _x25crc(data).crc
 
@@ -432,9 +476,11 @@ class Endpoint:
         # every refused frame counts once in reject_count (a bad signature also in badsig_count)
         before = p.signing.reject_count
         msgs = []
+        fast = self.signing_key is None
         for f in frames:
             try:
-                msgs.append(p.decode(bytearray(f)))
+                m = fast_decode(f) if fast else None
+                msgs.append(m if m is not None else p.decode(bytearray(f)))
             except Exception:   # signature refused, or a payload pymavlink cannot unpack
                 self.rx_bad += 1
         self.rejected_unsigned += p.signing.reject_count - before

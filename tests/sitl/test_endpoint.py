@@ -126,3 +126,53 @@ def test_udp_frames_split_across_datagrams_are_executed(make_sim):
     raw.sendto(frame(31603)[9:], addr)
     assert acks(3) == [31601, 31602, 31603]
     raw.close()
+
+
+def test_fast_decode_equals_pymavlink_decode():
+    """The simulator's receive path decodes plain messages itself (``fast_decode``): the same
+    message object as pymavlink's ``decode`` -- fields, header, buffers -- for MAVLink 2 frames
+    (zero-truncated payloads included) and MAVLink 1; arrays, strings and signed frames are left
+    to pymavlink."""
+    import random
+
+    from sitl_sim.endpoint import fast_decode
+    rng = random.Random(7)
+    C = mavlink
+    msgs = [C.MAVLink_set_position_target_global_int_message(123456, 1, 1, 6, 0b110111111000, 473977420, 85455940,
+                                                             512.25, 1.5, -2.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+            C.MAVLink_system_time_message(0, 4294967295), C.MAVLink_system_time_message(0, 0),
+            C.MAVLink_command_long_message(1, 1, C.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 33, -1, 0, 0, 0, 0, 0),
+            C.MAVLink_command_int_message(1, 0, 6, C.MAV_CMD_DO_REPOSITION, 0, 0, -1, 1, 0, float("nan"),
+                                          473977420, -85455940, 700.0),
+            C.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3), C.MAVLink_mission_count_message(1, 1, 12, 0),
+            C.MAVLink_timesync_message(0, -123456789012), C.MAVLink_mission_request_int_message(1, 1, 300, 0)]
+    for _ in range(40):
+        msgs.append(C.MAVLink_set_position_target_global_int_message(
+            rng.randrange(2**32), 1, 1, 6, rng.randrange(2**16), rng.randrange(-2**31, 2**31),
+            rng.randrange(-2**31, 2**31), rng.uniform(-1e3, 1e4), *(rng.uniform(-50, 50) for _ in range(8))))
+    for proto in (2, 1):
+        for m in msgs:
+            sender = C.MAVLink(None, srcSystem=rng.randrange(1, 256), srcComponent=rng.randrange(256))
+            sender.seq = rng.randrange(256)
+            if proto == 1:
+                if m.id > 255:
+                    continue
+                sender.WIRE_PROTOCOL_VERSION = "1.0"
+            frame = bytes(m.pack(sender, force_mavlink1=proto == 1))
+            ref = C.MAVLink(None).decode(bytearray(frame))
+            got = fast_decode(frame)
+            assert got is not None, m.get_type()
+            assert type(got) is type(ref) and got.to_dict() == ref.to_dict() or \
+                repr(got.to_dict()) == repr(ref.to_dict()), (got.to_dict(), ref.to_dict())
+            assert vars(got._header) == vars(ref._header)
+            assert (got._msgbuf, got._payload, got._crc, got._signed) == (ref._msgbuf, ref._payload, ref._crc,
+                                                                           ref._signed)
+            assert (got.get_srcSystem(), got.get_srcComponent(), got.get_seq()) == \
+                (ref.get_srcSystem(), ref.get_srcComponent(), ref.get_seq())
+    # what it leaves to pymavlink
+    mav = C.MAVLink(None, srcSystem=255, srcComponent=190)
+    assert fast_decode(bytes(C.MAVLink_param_set_message(1, 1, b"FW_AIRSPD_TRIM", 60.0, 9).pack(mav))) is None
+    assert fast_decode(bytes(C.MAVLink_statustext_message(6, b"hello", 0, 0).pack(mav))) is None
+    mav.signing.secret_key = bytes(32)
+    mav.signing.sign_outgoing = True
+    assert fast_decode(bytes(C.MAVLink_system_time_message(0, 5).pack(mav))) is None
