@@ -66,6 +66,7 @@ SETTLE_S = 45.0            # after a shell pass, 3.6 time constants of the APF's
 SPAWN_SPACING_M = 150.0
 OBSERVER_PERIOD_S = 1.0    # lock-step: the observer lets the clock run at most this far ahead of it
 DEFAULT_ITERATIONS = 300   # lock-step planner budget (deterministic for a seed)
+FOLLOW_MODULE = "mission_planner.commands.follow_cmd"
 LOCKSTEP_TIMEOUT_S = 300.0  # wall s before sitl-sim drops a silent participant (see _sim_argv)
 
 
@@ -449,7 +450,7 @@ def _join_alt(sc: Scenario, offset: np.ndarray, fu=None) -> float:
 def _follower_argv(cfg: DemoConfig, sc: Scenario, i: int, urls: list[str], offsets: np.ndarray,
                    log: Path, fu=None) -> list[str]:
     """One ``follow`` process (started without the other sub-commands' imports)."""
-    argv = [sys.executable, "-m", "mission_planner.commands.follow_cmd", "--leader", urls[0],
+    argv = [sys.executable, "-m", FOLLOW_MODULE, "--leader", urls[0],
             "--follower", urls[i + 1], "--leader-sysid", "1", "--follower-sysid", str(i + 2),
             "--scenario", str(cfg.scenario), "--index", str(i),
             "--offset=" + ",".join(f"{x:g}" for x in offsets[i]),
@@ -849,12 +850,23 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
     # a wait the paused simulator answers comes at once; see follow_cmd.LOCKSTEP_WAIT_SPEEDUP
     wait_speedup = cfg.speedup if cfg.realtime else 20.0
     with Children() as kids, open(out / "processes.log", "w") as plog:
-        # the followers first, while we plan: they need no plan, their start-up (imports) is
-        # most of a short run's set-up, and until the simulator is up they call it every 0.5 s.
-        # In lock-step the clock then waits for every registered participant from t = 0.
+        # every child is started now, warm: it imports (most of a short run's set-up) while we
+        # plan, and runs once it has its arguments, some of which come from the plan
+        warm = {"sitl-sim": kids.prestart("sitl-sim", "sitl_sim.cli", log=plog)}
+        for i in range(cfg.followers):
+            warm[f"follower{i + 1}"] = kids.prestart(f"follower{i + 1}", FOLLOW_MODULE, log=plog)
+
+        def launch(name: str, argv: list[str]):
+            child = warm.pop(name)
+            assert argv[1:3] == ["-m", child.module], argv
+            child.go(argv[3:])
+            return child
+
+        # the followers first: they need no plan, and until the simulator is up they call it
+        # every 0.5 s. In lock-step the clock then waits for every registered participant from t = 0.
         def start_followers(fu) -> list:
-            return [kids.start(f"follower{i + 1}", _follower_argv(cfg, sc, i, urls, offsets, logs[i], fu),
-                               log=plog) for i in range(cfg.followers)]
+            return [launch(f"follower{i + 1}", _follower_argv(cfg, sc, i, urls, offsets, logs[i], fu))
+                    for i in range(cfg.followers)]
 
         # with a form-up the followers' join height depends on whether an orbit was found, so
         # they start after the plan (its wall time is then not hidden behind their imports)
@@ -865,7 +877,7 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
         wall_plan = time.monotonic() - wall_plan
         if may_form_up:
             followers = start_followers(fu)
-        sim = kids.start("sitl-sim", _sim_argv(cfg, sc, plan, mission, aircraft, fu), log=plog)
+        sim = launch("sitl-sim", _sim_argv(cfg, sc, plan, mission, aircraft, fu))
         sim.wait_for_line("ready", timeout_s=120.0)     # a loaded machine imports slowly
         _say(f"sitl-sim: {n} aircraft on UDP {cfg.base_port}..{cfg.base_port + 10 * (n - 1)}", stream)
         obs = _Observer(urls, key, wait_speedup, sc.world.frame, lockstep=not cfg.realtime)

@@ -7,6 +7,7 @@ then kills whatever did not stop within a grace period. No orphans, ever.
 from __future__ import annotations
 
 import ctypes
+import json
 import os
 import queue
 import random
@@ -29,16 +30,28 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
         pass
 
 
+# A warm child: imports its module (the start-up cost: numpy, pymavlink, ...) at once, then
+# waits for its arguments (one JSON list on stdin) and runs the module's main(argv) with them
+_WARM_STUB = ("import importlib, json, sys\n"
+              "m = importlib.import_module(sys.argv[1])\n"
+              "line = sys.stdin.readline()\n"
+              "raise SystemExit(m.main(json.loads(line)) if line.strip() else 0)\n")
+
+
 class Child:
-    """A child process whose stdout lines are read by a thread into a queue."""
+    """A child process whose stdout lines are read by a thread into a queue.
+
+    ``warm=True``: ``argv`` is ``[python, "-c", stub, module]``, started before its arguments
+    are known; ``go(args)`` hands them over (see ``Children.prestart``)."""
 
     def __init__(self, name: str, argv: Sequence[str], log: IO[str] | None = None,
-                 env: dict[str, str] | None = None) -> None:
+                 env: dict[str, str] | None = None, warm: bool = False) -> None:
         self.name = name
         self.argv = list(argv)
+        self.module = self.argv[3] if warm else None
         self.proc = subprocess.Popen(
             self.argv, stdout=subprocess.PIPE, stderr=log if log is not None else subprocess.DEVNULL,
-            stdin=subprocess.DEVNULL, text=True, bufsize=1, start_new_session=True,
+            stdin=subprocess.PIPE if warm else subprocess.DEVNULL, text=True, bufsize=1, start_new_session=True,
             preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
             env={**os.environ, **(env or {})})
         self.lines: "queue.Queue[str | None]" = queue.Queue()
@@ -53,6 +66,17 @@ class Child:
             self.output.append(line)
             self.lines.put(line)
         self.lines.put(None)
+
+    def go(self, args: Sequence[str]) -> None:
+        """A warm child: run its module's ``main(args)`` now (its imports are done or under way)."""
+        if self.module is None or self.proc.stdin is None:
+            raise RuntimeError(f"{self.name}: not a warm child")
+        self.argv = [sys.executable, "-m", self.module, *args]
+        try:
+            self.proc.stdin.write(json.dumps(list(args)) + "\n")
+            self.proc.stdin.close()
+        except OSError:          # it died meanwhile: seen by the caller's next liveness check
+            pass
 
     def wait_for_line(self, prefix: str, timeout_s: float) -> str:
         """Block until a stdout line starts with ``prefix``; RuntimeError on exit or timeout."""
@@ -91,6 +115,15 @@ class Children:
     def start(self, name: str, argv: Sequence[str], log: IO[str] | None = None,
               env: dict[str, str] | None = None) -> Child:
         child = Child(name, argv, log, env)
+        self.children.append(child)
+        return child
+
+    def prestart(self, name: str, module: str, log: IO[str] | None = None,
+                 env: dict[str, str] | None = None) -> Child:
+        """Start a warm child: it imports ``module`` now, in parallel with whatever the caller
+        does before it knows the arguments, and runs ``module.main(args)`` on ``go(args)``.
+        Stopped like any other child (a warm child never given its arguments exits then)."""
+        child = Child(name, [sys.executable, "-c", _WARM_STUB, module], log, env, warm=True)
         self.children.append(child)
         return child
 
