@@ -338,6 +338,11 @@ class Endpoint:
             self._own_streams.discard(addr)
         self._update_targets()
 
+    @property
+    def has_default_targets(self) -> bool:
+        """Does anyone (a peer without its own stream table, an --out endpoint) take the defaults?"""
+        return bool(self._default_targets)
+
     def _update_targets(self) -> None:
         self._targets = list(self.outs) + [a for a in self.peers if a not in self.outs]
         self._default_targets = [a for a in self._targets if a not in self._own_streams]

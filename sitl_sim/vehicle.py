@@ -324,13 +324,13 @@ class Vehicle:
         builders = self._builders
         gps_ok = self.gps_ok
 
-        def due_frames(st: _Streams) -> list[bytes]:
+        def due_frames(st: _Streams, build: bool = True) -> list[bytes]:
             out = []
             nxt = math.inf
             due, interval = st.due, st.interval
             for mid, when in due.items():
                 if when <= t:
-                    f = frames.get(mid, _UNBUILT)
+                    f = frames.get(mid, _UNBUILT) if build else None
                     if f is _UNBUILT:
                         # no home before a fix
                         f = frames[mid] = ep.encode(builders[mid]()) \
@@ -348,7 +348,8 @@ class Vehicle:
         st = self._streams
         nxt = st.next_any
         if nxt <= t:
-            ep.send_stream(due_frames(st), None)
+            # the defaults keep their phases while no client takes them, but nothing is built
+            ep.send_stream(due_frames(st, ep.has_default_targets), None)
             nxt = st.next_any
         clients = self._client_streams
         if clients:
