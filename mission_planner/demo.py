@@ -570,11 +570,8 @@ class _Observer:
         def standing() -> bool:          # a boundary after the one we answered last has arrived
             return (lead.tm.time_boot_ms + 1) // period_ms > (obs._answered + 1) // period_ms
 
-        def pump(timeout_s: float = 0.0) -> int:
-            n = inner(timeout_s)
-            for v in obs.vehicles[1:]:
-                v.pump()
-            obs._answer()
+        def stand() -> int:
+            n = 0
             wall0 = time.monotonic()
             while not standing() and time.monotonic() - wall0 < LOCKSTEP_TIMEOUT_S:   # hang guard only
                 n += inner(0.05)
@@ -582,9 +579,17 @@ class _Observer:
                     v.pump()
             return n
 
+        def pump(timeout_s: float = 0.0) -> int:
+            n = inner(timeout_s)
+            for v in obs.vehicles[1:]:
+                v.pump()
+            obs._answer()
+            return n + stand()
+
         class _Ctx:
             def __enter__(self_) -> None:
                 if obs.lockstep:
+                    stand()          # the clock may still be running to our next boundary
                     lead.pump = pump
 
             def __exit__(self_, *exc) -> None:
@@ -790,6 +795,18 @@ def _watch(obs: _Observer, kids: Children, sc: Scenario, offsets: np.ndarray, ma
     lead = obs.lead
     t_start = lead.clock()
     last_print = last_check = 0.0
+    period_ms = int(round(OBSERVER_PERIOD_S * 1000))
+    replans = obs.before_answer
+
+    def before_answer() -> None:
+        if replans is not None:
+            replans()
+        # lock-step: the form-up decides (and commands the leader) only at our own boundary,
+        # where the clock waits for us, so its commands land at that instant on every run
+        if obs.end_s is None and (not obs.lockstep or (lead.tm.time_boot_ms + 1) % period_ms <= 1):
+            obs.form_up.step(obs, offsets, lead.clock(), form_up_timeout_s, stream)
+
+    obs.before_answer = before_answer
     while obs.end_s is None:
         obs.pump(0.05)
         now = lead.clock()
@@ -797,7 +814,6 @@ def _watch(obs: _Observer, kids: Children, sc: Scenario, offsets: np.ndarray, ma
             obs.end_s = now
         if obs.end_s is not None:
             break
-        obs.form_up.step(obs, offsets, now, form_up_timeout_s, stream)
         if now - t_start > max_sim_s:
             _say(f"demo: leader did not finish within {max_sim_s:.0f} sim-s", stream)
             return t_start, t_start + max_sim_s
