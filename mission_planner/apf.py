@@ -720,6 +720,20 @@ def follower_command(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: n
     v = _rows(v)
     lead_p = np.asarray(lead_p, float)
     lead_v = np.asarray(lead_v, float)
+    if len(p) == 1 and np.size(offsets) == 3:
+        return _follower_command_one(p, v, lead_p, lead_v, lead_azimuth, lead_pitch, offsets, world,
+                                     limits, params, others_p, others_v, lead_turn_rate)
+    return _follower_command_arrays(p, v, lead_p, lead_v, lead_azimuth, lead_pitch, offsets, world,
+                                    limits, params, others_p, others_v, lead_turn_rate)
+
+
+def _follower_command_arrays(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: np.ndarray,
+                             lead_azimuth: float, lead_pitch: float, offsets: np.ndarray,
+                             world: World, limits: Limits, params: ApfParams,
+                             others_p: np.ndarray | None, others_v: np.ndarray | None,
+                             lead_turn_rate: float) -> ApfCommand:
+    """``follower_command`` in array code, any number of followers: the reference (the
+    offline study's batched path; ``_follower_command_one`` must give its numbers)."""
     forces = compute_forces(p, lead_p, lead_azimuth, lead_pitch, offsets, world, params, others_p)
     nb_p = [lead_p[None, :], p]
     nb_v = [lead_v[None, :], v]
@@ -733,3 +747,140 @@ def follower_command(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: n
             if params.slot_feedforward and lead_turn_rate != 0.0 else lead_v)
     return command_velocity(forces, p, v, v_ff, limits, params, nb_p, nb_v, mask)
 
+
+
+# ---------------------------------------------------------------------------- one follower, scalar
+# The follow process calls follower_command for ONE follower every tick, where numpy's per-call
+# overhead on 3-element arrays is nearly the whole cost. This is the same computation in plain
+# floats, operation for operation in the reference's order (so that the two give the same bits:
+# a 3-term dot product is summed (x0 y0 + x2 y2) + x1 y1 as numpy's einsum does here, a norm
+# (x0 x0 + x1 x1) + x2 x2 as add.reduce does; arctan2 goes through numpy, whose result differs
+# from math.atan2 in the last bit now and then). What has its own array code in the reference
+# -- the slot (a BLAS product), the threat query and threat force (World's geometry) -- is
+# called as is. The rare ticks where the priority rule overrides the clamped wish, and any tick
+# inside a threat shell (the paper's and the smooth law), go through the array path as a whole.
+# ``tests/test_apf_fast.py`` compares both on random states.
+def _unit3(x: float, y: float, z: float) -> tuple[float, float, float, float]:
+    """``_unit`` of one vector: (ux, uy, uz, norm)."""
+    n = math.sqrt(x * x + y * y + z * z)
+    if n > 1e-12:
+        return x / n, y / n, z / n, n
+    return 0.0, 0.0, 0.0, n
+
+
+def _leader_term(px: float, py: float, pz: float, q, d_des: float, params: ApfParams
+                 ) -> tuple[float, float, float]:
+    """``leader_force`` of one pair (q: the other aircraft's position, three floats)."""
+    ux, uy, uz, d = _unit3(q[0] - px, q[1] - py, q[2] - pz)
+    sign = 1.0 if d > d_des + params.lambda_m else 0.0
+    if d < d_des - params.lambda_m:
+        sign = -1.0
+    if params.leader_as_printed:
+        sign = -sign
+    k = params.c * sign
+    return k * ux, k * uy, k * uz
+
+
+def _follower_command_one(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: np.ndarray,
+                          lead_azimuth: float, lead_pitch: float, offsets: np.ndarray, world: World,
+                          limits: Limits, params: ApfParams, others_p: np.ndarray | None,
+                          others_v: np.ndarray | None, lead_turn_rate: float) -> ApfCommand:
+    """``follower_command`` for one follower (``p``, ``v`` ``(1, 3)``), in scalar code."""
+    offsets = np.asarray(offsets, float).reshape(1, 3)
+    px, py, pz = p[0].tolist()
+    lp = lead_p.tolist()
+    # --- forces (compute_forces at F = 1)
+    p_ideal = ideal_positions(lead_p, lead_azimuth, lead_pitch, offsets, params.rotation)
+    ix, iy, iz = p_ideal[0].tolist()
+    ux, uy, uz, slot_err = _unit3(ix - px, iy - py, iz - pz)
+    if slot_err > params.formation_threshold_m:
+        f_form = (params.k0 * ux, params.k0 * uy, params.k0 * uz)
+    else:
+        f_form = (0.0, 0.0, 0.0)
+    if params.d_des_m is None:
+        ox, oy, oz = offsets[0].tolist()
+        d_des = math.sqrt(ox * ox + oy * oy + oz * oz)
+    else:
+        d_des = float(params.d_des_m)
+    f_lead = _leader_term(px, py, pz, lp, d_des, params)
+    op = [] if others_p is None or not len(others_p) else np.asarray(others_p, float).reshape(-1, 3).tolist()
+    nx = ny = nz = 0.0
+    if op:
+        terms = [_leader_term(px, py, pz, q, params.separation_target_m, params) for q in op]
+        sx, sy, sz = terms[0]
+        for tx, ty, tz in terms[1:]:
+            sx, sy, sz = sx + tx, sy + ty, sz + tz
+        nx, ny, nz = 0.0 + sx, 0.0 + sy, 0.0 + sz
+    f_thr, w, d, normals = threat_force(p, world, params)
+    nearest = d.min(axis=1) if d.shape[1] else np.full(1, np.inf)
+    forces = ApfForces(p_ideal, np.array([slot_err]), np.array([f_form]), np.array([f_lead]),
+                       np.array([(nx, ny, nz)]), f_thr, w, nearest <= params.delta_r_m, nearest, d,
+                       normals)
+    v_ff = (slot_velocities(lead_v, p_ideal, lead_p, lead_turn_rate)
+            if params.slot_feedforward and lead_turn_rate != 0.0 else lead_v)
+    ww = float(w[0])
+    if ww != 0.0 or w.shape[0] != 1:
+        return _reference_command(forces, p, v, lead_p, lead_v, v_ff, limits, params, others_p, others_v)
+    # --- the wish (_desired_velocity, no shell)
+    tx, ty, tz = f_thr[0].tolist()
+    ax = f_form[0] + f_lead[0] + nx + tx - tx
+    ay = f_form[1] + f_lead[1] + ny + ty - ty
+    az = f_form[2] + f_lead[2] + nz + tz - tz
+    ux, uy, uz, _ = _unit3(ax, ay, az)
+    gain = min(params.k_p * slot_err, params.v_corr_max_mps)
+    ffx, ffy, ffz = np.asarray(v_ff, float).reshape(3).tolist()
+    dx, dy, dz = ffx + ux * gain, ffy + uy * gain, ffz + uz * gain
+    # --- the clamp (_clamp_to_limits)
+    vnx, vny, vnz = v[0].tolist()
+    cz = min(max(dz, -limits.max_sink_mps), limits.max_climb_mps)
+    speed = min(max(math.sqrt(dx * dx + dy * dy + cz * cz), limits.min_speed_mps), limits.max_speed_mps)
+    vh = math.sqrt(max(speed * speed - cz * cz, 0.0))
+    course = float(np.arctan2(vny, vnx))
+    v_cur = max(math.sqrt(vnx * vnx + vny * vny + vnz * vnz), limits.min_speed_mps)
+    dpsi = G * math.tan(math.radians(limits.max_bank_deg)) / v_cur * params.turn_horizon_s
+    want = float(np.arctan2(dy, dx))
+    turn = (want - course + math.pi) % (2.0 * math.pi) - math.pi
+    psi = course + min(max(turn, -dpsi), dpsi)
+    cx, cy = vh * math.cos(psi), vh * math.sin(psi)
+    # --- separation slack against the leader and the others (the follower itself is masked)
+    slack = math.inf
+    nbs = [(lp, lead_v.tolist())]
+    if op:
+        nbs += list(zip(op, np.asarray(others_v, float).reshape(-1, 3).tolist()))
+    gamma, target = params.separation_gamma, params.separation_target_m
+    for q, qv in nbs:
+        ex, ey, ez, dist = _unit3(px - q[0], py - q[1], pz - q[2])
+        n_vk = (ex * qv[0] + ez * qv[2]) + ey * qv[1]
+        rhs = -gamma * (dist - target)
+        each = ((ex * cx + ez * cz) + ey * cy) - n_vk - rhs
+        if each < slack:
+            slack = each
+    if slack < 0.0:
+        return _reference_command(forces, p, v, lead_p, lead_v, v_ff, limits, params, others_p, others_v)
+    # --- the threat barrier on the clamped command (_ThreatTerms.overridden, no shell)
+    keep, tgamma, reach = params.barrier
+    if d.shape[1]:
+        for dt, (qx, qy, qz) in zip(d[0].tolist(), normals[0].tolist()):
+            if dt <= reach and math.sqrt(qx * qx + qy * qy + qz * qz) > 0.0:
+                rate = (cx * qx + cz * qz) + cy * qy
+                if -tgamma * (dt - keep) - rate > 0.0:
+                    return _reference_command(forces, p, v, lead_p, lead_v, v_ff, limits, params,
+                                              others_p, others_v)
+    false = np.zeros(1, bool)
+    return ApfCommand(np.array([(cx, cy, cz)]), np.array([(dx, dy, dz)]), forces, false, false.copy(),
+                      np.array([slack]))
+
+
+def _reference_command(forces: ApfForces, p: np.ndarray, v: np.ndarray, lead_p: np.ndarray,
+                       lead_v: np.ndarray, v_ff, limits: Limits, params: ApfParams,
+                       others_p: np.ndarray | None, others_v: np.ndarray | None) -> ApfCommand:
+    """The array path's velocity mapping for one follower whose forces are known."""
+    nb_p = [lead_p[None, :], p]
+    nb_v = [lead_v[None, :], v]
+    if others_p is not None and len(others_p):
+        nb_p.append(np.asarray(others_p, float).reshape(-1, 3))
+        nb_v.append(np.asarray(others_v, float).reshape(-1, 3))
+    nb_p, nb_v = np.concatenate(nb_p), np.concatenate(nb_v)
+    mask = np.ones((1, len(nb_p)), bool)
+    mask[0, 1] = False
+    return command_velocity(forces, p, v, v_ff, limits, params, nb_p, nb_v, mask)

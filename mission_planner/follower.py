@@ -33,6 +33,7 @@ from __future__ import annotations
 import asyncio
 import csv
 import math
+import os
 import select
 import signal
 import sys
@@ -49,7 +50,7 @@ from .autopilots import Guidance, by_name
 from .errors import InputError, LinkError, VehicleError
 from .frames import GeoPoint, LocalFrame
 from .mavlink.link import connect_pymavlink, wait_heartbeat
-from .mavlink.vehicle import Vehicle, mavlink
+from .mavlink.vehicle import FAST_IDS, Vehicle, mavlink
 from .scenario import AircraftLimits
 from .world import World, nearest_threat_is_left
 
@@ -58,6 +59,8 @@ __all__ = ["FollowerConfig", "Follower", "LOG_COLUMNS"]
 LOITER_RADIUS_FACTOR = 1.3  # autopilot loiter radius ~ this x the minimum turn radius (SITL default)
 HOLD_MARGIN_M = 200.0       # a hold circle keeps this much clear of every threat surface
 PREFLIGHT_SIM_S = 120.0     # sim s for every vehicle's GPS fix and home (real ArduPlane: ~10 s)
+#: environment variable: a directory where each follower process writes a cProfile of its run
+PROFILE_ENV = "MISSION_PLANNER_FOLLOW_PROFILE"
 PREFLIGHT_POKE_MS = 1000    # lock-step pre-flight: ask for the fix and home every this many sim ms
 
 LOG_COLUMNS = [
@@ -187,6 +190,8 @@ class Follower:
             v.skip_ids = _UNREAD
         for v in self.peers:
             v.skip_ids = _UNREAD_FROM_PEERS
+        for v in [self.own, self.leader, *self.peers]:
+            v.fast_ids = FAST_IDS     # the positions and attitudes, unpacked straight into the cache
         for v in [self.own, self.leader, *self.peers]:
             self._request_streams(v)
         # a real autopilot's position is garbage until its GPS/EKF is ready (~30 sim-s after boot)
@@ -689,4 +694,15 @@ def run_follower(cfg: FollowerConfig, install_signals: bool = True) -> int:
                 loop.add_signal_handler(sig, follower.stop)
         return await follower.run()
 
-    return asyncio.run(main())
+    prof_dir = os.environ.get(PROFILE_ENV)
+    if not prof_dir:
+        return asyncio.run(main())
+    # a deterministic profile of this process (the demo passes its environment on to every
+    # follower): one file per follower, read with `python -m pstats`
+    import cProfile
+    prof = cProfile.Profile(time.process_time)     # CPU, not a loaded machine's waits
+    try:
+        return prof.runcall(asyncio.run, main())
+    finally:
+        name = f"follow-{cfg.follower_sysid if cfg.follower_sysid is not None else os.getpid()}.prof"
+        prof.dump_stats(str(Path(prof_dir) / name))

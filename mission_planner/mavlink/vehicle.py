@@ -24,7 +24,7 @@ from ..autopilots import Autopilot, by_name, for_autopilot_id, for_heartbeat
 from ..errors import LinkError, VehicleError
 from ..frames import LocalFrame, body_rates_to_enu_turn_rate, ned_to_enu, ned_yaw_to_enu_azimuth
 
-__all__ = ["Telemetry", "Vehicle", "flavour_of", "flavour_of_autopilot", "TYPE_MASK_POS_VEL", "TYPE_MASK_POS"]
+__all__ = ["Telemetry", "Vehicle", "FAST_IDS", "flavour_of", "flavour_of_autopilot", "TYPE_MASK_POS_VEL", "TYPE_MASK_POS"]
 
 mavlink = mavutil.mavlink
 
@@ -90,6 +90,10 @@ class Vehicle:
         self.clock: Callable[[], float] = lambda: self.tm.time_boot_ms / 1000.0
         #: message ids this reader has no use for: ``pump`` drops them undecoded (UDP links)
         self.skip_ids: frozenset[int] = frozenset()
+        #: ids of ``FAST_IDS`` that ``pump`` unpacks straight into the cache (UDP links, unsigned
+        #: frames, while no ``on_message`` listens): no message object, so an override of
+        #: ``handle`` does not see them either
+        self.fast_ids: frozenset[int] = frozenset()
         self._udp = type(conn).__name__ == "mavudp" and hasattr(conn, "recv") and hasattr(conn, "mav")
 
     @property
@@ -105,16 +109,10 @@ class Vehicle:
         t = msg.get_type()
         tm = self.tm
         if t == "GLOBAL_POSITION_INT":
-            tm.lla = np.array([msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3])
-            tm.relative_alt = msg.relative_alt * 1e-3
-            tm.vel_ned = np.array([msg.vx, msg.vy, msg.vz], dtype=float) * 0.01
-            tm.time_boot_ms = max(tm.time_boot_ms, msg.time_boot_ms)
-            tm.last_position_wall = time.monotonic()
-            tm.last_position_clock_s = self.clock()
+            self._position(msg.time_boot_ms, msg.lat, msg.lon, msg.alt, msg.relative_alt, msg.vx, msg.vy, msg.vz)
         elif t == "ATTITUDE":
-            tm.roll, tm.pitch, tm.yaw = msg.roll, msg.pitch, msg.yaw
-            tm.body_rates = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-            tm.time_boot_ms = max(tm.time_boot_ms, msg.time_boot_ms)
+            self._attitude(msg.time_boot_ms, msg.roll, msg.pitch, msg.yaw, msg.rollspeed, msg.pitchspeed,
+                           msg.yawspeed)
         elif t == "HEARTBEAT":
             if msg.get_srcComponent() != self.compid and self.autopilot is not None:
                 return
@@ -140,6 +138,25 @@ class Vehicle:
             del tm.statustext[:-50]
         if self.on_message is not None:
             self.on_message(msg)
+
+    def _position(self, time_boot_ms: int, lat: int, lon: int, alt: int, relative_alt: int,
+                  vx: int, vy: int, vz: int) -> None:
+        """The cache's update from GLOBAL_POSITION_INT's fields (as sent: 1e-7 deg, mm, cm/s)."""
+        tm = self.tm
+        tm.lla = np.array([lat * 1e-7, lon * 1e-7, alt * 1e-3])
+        tm.relative_alt = relative_alt * 1e-3
+        tm.vel_ned = np.array([vx, vy, vz], dtype=float) * 0.01
+        tm.time_boot_ms = max(tm.time_boot_ms, time_boot_ms)
+        tm.last_position_wall = time.monotonic()
+        tm.last_position_clock_s = self.clock()
+
+    def _attitude(self, time_boot_ms: int, roll: float, pitch: float, yaw: float, rollspeed: float,
+                  pitchspeed: float, yawspeed: float) -> None:
+        """The cache's update from ATTITUDE's fields."""
+        tm = self.tm
+        tm.roll, tm.pitch, tm.yaw = roll, pitch, yaw
+        tm.body_rates = (rollspeed, pitchspeed, yawspeed)
+        tm.time_boot_ms = max(tm.time_boot_ms, time_boot_ms)
 
     def pump(self, timeout_s: float = 0.0) -> int:
         """Handle the messages waiting (or arriving within ``timeout_s`` wall seconds); under a
@@ -179,6 +196,7 @@ class Vehicle:
         mav = conn.mav
         skip = self.skip_ids
         handle = self.handle
+        fast = self.fast_ids if _mcrf4xx is not None and mav.signing.secret_key is None else ()
         n = 0
         deadline = time.monotonic() + timeout_s
         while True:
@@ -205,7 +223,10 @@ class Vehicle:
                         break
                     if end > size:
                         break
-                    if mid not in skip:
+                    if mid in fast and self.on_message is None and not (stx == 0xFD and data[i + 2]):
+                        n += 1
+                        self._unpack_fast(data, i, end, mid, stx == 0xFD)
+                    elif mid not in skip:
                         try:
                             msg = mav.decode(bytearray(data[i:end]))
                         except Exception:       # bad CRC or signature: as pymavlink's BAD_DATA
@@ -221,6 +242,23 @@ class Vehicle:
                         handle(msg)
             if n >= 200 and time.monotonic() >= deadline + FLOOD_SLICE_S:
                 return n
+
+    def _unpack_fast(self, data: bytes, i: int, end: int, mid: int, v2: bool) -> None:
+        """One unsigned frame ``data[i:end]`` of a ``FAST_IDS`` message into the cache, checked
+        as pymavlink's ``decode`` checks it (CRC with the message's extra byte; MAVLink 2's
+        trailing zero bytes restored), else dropped as that would be."""
+        unpacker, extra, fields, apply = _FAST[mid]
+        start = i + 10 if v2 else i + 6
+        crc = _mcrf4xx(data[i + 1:end - 2], 0xFFFF)
+        if _mcrf4xx(extra, crc) != data[end - 2] | data[end - 1] << 8:
+            return
+        if data[i + 5 if v2 else i + 3] != self.sysid:       # handle() keeps its own system's
+            return
+        payload = data[start:end - 2]
+        if len(payload) < unpacker.size:
+            payload = payload + bytes(unpacker.size - len(payload))
+        t = unpacker.unpack(payload[:unpacker.size])
+        apply(self, *[t[k] for k in fields])
 
     def wait(self, predicate: Callable[[], bool], timeout_sim_s: float, what: str,
              error: type[Exception] = LinkError, poke: Callable[[], None] | None = None,
@@ -461,6 +499,26 @@ class Vehicle:
         self.conn.mav.command_int_send(self.sysid, self.compid, mavlink.MAV_FRAME_GLOBAL_INT,
                                        mavlink.MAV_CMD_GUIDED_CHANGE_SPEED, 0, 0,
                                        float(mavlink.SPEED_TYPE_AIRSPEED), float(airspeed), 0.0, 0.0, 0, 0, 0.0)
+
+
+def _fast_entry(msg_class, names: tuple[str, ...], apply) -> tuple:
+    """(payload unpacker, CRC extra byte, wire index of each of ``names``, cache update)."""
+    # pymavlink's decode: the field fieldnames[k] is the payload's item orders[k]
+    at = {f: msg_class.orders[k] for k, f in enumerate(msg_class.fieldnames)}
+    return (msg_class.unpacker, bytes((msg_class.crc_extra,)), tuple(at[f] for f in names), apply)
+
+
+_mcrf4xx = getattr(mavlink, "mcrf4xx", None)        # pymavlink's C CRC (fastcrc), if installed
+#: the telemetry ``Vehicle.fast_ids`` can take past pymavlink: the fields each cache update reads
+_FAST = {
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _fast_entry(
+        mavlink.MAVLink_global_position_int_message,
+        ("time_boot_ms", "lat", "lon", "alt", "relative_alt", "vx", "vy", "vz"), Vehicle._position),
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: _fast_entry(
+        mavlink.MAVLink_attitude_message,
+        ("time_boot_ms", "roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"), Vehicle._attitude),
+}
+FAST_IDS = frozenset(_FAST)
 
 
 def _result_name(result: int) -> str:

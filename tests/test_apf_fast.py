@@ -1,0 +1,90 @@
+"""The one-follower scalar APF (``apf._follower_command_one``, what ``follower_command`` runs at
+F = 1) against the array path (``apf._follower_command_arrays``, the reference the offline study
+runs): random ticks for every threat law, near and far from threats, inside shells, with the
+safety filter active, leaders and peers close enough for the separation override."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mission_planner import apf
+from mission_planner.apf import ApfParams
+
+from test_apf_speed import MAX_THREATS, _load, _outputs, _random_inputs
+
+N_TICKS = 250
+TOL = 1e-9
+
+
+def _call(fn, x: dict, worlds: list, limits: list, params: ApfParams, turn_rate: float):
+    n = int(x["n_peers"])
+    return fn(x["p"][None, :], x["v"][None, :], x["lead_p"], x["lead_v"], float(x["lead_az"]),
+              float(x["lead_pitch"]), x["offset"][None, :], worlds[int(x["scenario"])],
+              limits[int(x["scenario"])], params, x["others_p"][:n], x["others_v"][:n],
+              lead_turn_rate=turn_rate) if fn is apf.follower_command else \
+        fn(x["p"][None, :], x["v"][None, :], x["lead_p"], x["lead_v"], float(x["lead_az"]),
+           float(x["lead_pitch"]), x["offset"][None, :], worlds[int(x["scenario"])],
+           limits[int(x["scenario"])], params, x["others_p"][:n] if n else None,
+           x["others_v"][:n] if n else None, turn_rate)
+
+
+@pytest.mark.parametrize("law", apf.THREAT_LAWS)
+def test_scalar_path_gives_the_array_paths_numbers(law, monkeypatch):
+    worlds, limits = _load()
+    rng = np.random.default_rng({"paper": 1, "smooth": 2, "cbf": 3}[law])
+    variants = [ApfParams(threat_law=law), ApfParams(threat_law=law, slot_feedforward=True),
+                ApfParams(threat_law=law, leader_as_printed=True, rotation="paper", d_des_m=250.0)]
+    fallbacks = [0]
+    inner = apf._reference_command
+
+    def counting(*a, **kw):
+        fallbacks[0] += 1
+        return inner(*a, **kw)
+    monkeypatch.setattr(apf, "_reference_command", counting)
+    bad, exact, flags = [], 0, 0
+    for i in range(N_TICKS):
+        x = _random_inputs(rng, worlds, limits)
+        params = variants[i % len(variants)]
+        turn = float(rng.choice([0.0, rng.uniform(-0.1, 0.1)]))
+        n_thr = len(worlds[int(x["scenario"])].threats)
+        fast = _outputs(_call(apf.follower_command, x, worlds, limits, params, turn), n_thr)
+        ref = _outputs(_call(apf._follower_command_arrays, x, worlds, limits, params, turn), n_thr)
+        flags += bool(ref["separation_override"] or ref["escape_override"])
+        same = True
+        for k, r in ref.items():
+            g = fast[k]
+            if r.dtype == bool:
+                ok = bool(np.array_equal(g, r))
+            else:
+                scale = max(1.0, float(np.nanmax(np.abs(np.where(np.isfinite(r), r, 0.0)), initial=0.0)))
+                ok = bool(np.allclose(g, r, rtol=TOL, atol=TOL * scale, equal_nan=True)) \
+                    and bool(np.array_equal(np.isfinite(g), np.isfinite(r)))
+            same &= bool(np.array_equal(g, r, equal_nan=True))
+            if not ok:
+                bad.append((i, k, g, r))
+        exact += same
+    assert not bad, f"{len(bad)} mismatches, first: {bad[:3]}"
+    # the scalar branch itself must have carried most ticks (not all fell back to the arrays)
+    assert N_TICKS - fallbacks[0] >= 50, fallbacks[0]
+    assert flags >= 10                  # ... and overrides were among them
+    print(f"{law}: {exact}/{N_TICKS} bit-identical, {fallbacks[0]} through the array mapping")
+
+
+def test_dispatch_by_shape():
+    """Several followers in one call take the array path; one takes the scalar one."""
+    worlds, limits = _load()
+    rng = np.random.default_rng(5)
+    xs = [_random_inputs(rng, worlds, limits) for _ in range(3)]
+    x0 = xs[0]
+    p = np.array([x["p"] for x in xs])
+    v = np.array([x["v"] for x in xs])
+    offs = np.array([x["offset"] for x in xs])
+    w, lim = worlds[int(x0["scenario"])], limits[int(x0["scenario"])]
+    many = apf.follower_command(p, v, x0["lead_p"], x0["lead_v"], 0.3, 0.0, offs, w, lim)
+    assert many.velocity.shape == (3, 3)
+    one = apf.follower_command(p[:1], v[:1], x0["lead_p"], x0["lead_v"], 0.3, 0.0, offs[:1], w, lim,
+                               others_p=p[1:], others_v=v[1:])
+    ref = apf._follower_command_arrays(p[:1], v[:1], x0["lead_p"], x0["lead_v"], 0.3, 0.0, offs[:1],
+                                       w, lim, ApfParams(), p[1:], v[1:], 0.0)
+    np.testing.assert_allclose(one.velocity, ref.velocity, rtol=TOL, atol=TOL)
+    assert MAX_THREATS >= len(w.threats)

@@ -1,0 +1,91 @@
+"""``Vehicle.fast_ids``: GLOBAL_POSITION_INT and ATTITUDE unpacked straight into the telemetry
+cache leave it exactly as pymavlink's decode + ``handle`` do, datagram by datagram, over a real
+UDP socket: whole and split frames, garbage, bad CRCs, other systems, MAVLink 1 frames and
+MAVLink 2 payloads cut short by their trailing zeros."""
+import random
+import socket
+
+import numpy as np
+from pymavlink.dialects.v10 import ardupilotmega as mav1
+from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+from mission_planner.mavlink.link import connect_pymavlink
+from mission_planner.mavlink.vehicle import FAST_IDS, Vehicle
+from test_fast_paths import _frames, _stream
+
+
+def _more_frames(seed: int) -> list[bytes]:
+    """Zero-truncated MAVLink 2 payloads (a level, still aircraft) and MAVLink 1 frames."""
+    rng = random.Random(seed)
+    v2 = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    v1 = mav1.MAVLink(None, srcSystem=1, srcComponent=1)
+    out = []
+    for k in range(60):
+        mod, mav = (mav1, v1) if k % 3 == 0 else (mav2, v2)
+        t = 50_000 + 100 * k
+        if rng.random() < 0.5:
+            m = mod.MAVLink_global_position_int_message(t, rng.randrange(-10**9, 10**9), 0, 0,
+                                                        rng.choice([0, 1500]), 0, 0, 0, 0)
+        else:
+            m = mod.MAVLink_attitude_message(t, rng.random(), 0.0, rng.choice([0.0, -1.5]), 0.0, 0.0, 0.0)
+        out.append(bytes(m.pack(mav)))
+    return out
+
+
+def _cache(v: Vehicle) -> tuple:
+    tm = v.tm
+    return (None if tm.lla is None else tm.lla.tolist(), tm.relative_alt, tm.vel_ned.tolist(), tm.roll,
+            tm.pitch, tm.yaw, tm.body_rates, tm.time_boot_ms, tm.last_position_clock_s, tm.custom_mode)
+
+
+def test_fast_ids_leave_the_cache_as_decode_does():
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.bind(("127.0.0.1", 0))
+    port = tx.getsockname()[1]
+    fast = Vehicle(connect_pymavlink(f"udpout://127.0.0.1:{port}"), 1)
+    ref = Vehicle(connect_pymavlink(f"udpout://127.0.0.1:{port}"), 1)
+    fast.fast_ids = FAST_IDS
+    decoded = {}
+    for v in (fast, ref):
+        def counting(b, decode=v.conn.mav.decode, seen=decoded.setdefault(id(v), [])):
+            seen.append(b[7] if b[0] == 0xFD else b[5])
+            return decode(b)
+        v.conn.mav.decode = counting
+    addrs = []
+    for v in (fast, ref):
+        v.conn.mav.heartbeat_send(6, 8, 0, 0, 4)
+        addrs.append(tx.recvfrom(1000)[1])
+    frames = _frames(300, 4) + _more_frames(4)
+    datagrams = _stream(frames, 4)
+    changes = 0
+    for d in datagrams:
+        for a in addrs:
+            tx.sendto(d, a)          # loopback: in the receiver's buffer when sendto returns
+        before = _cache(ref)
+        fast.pump()
+        ref.pump()
+        assert _cache(fast) == _cache(ref)
+        changes += _cache(ref) != before
+    tx.close()
+    assert changes > 80
+    # the whole GLOBAL_POSITION_INT / ATTITUDE frames went past pymavlink's decode (the split
+    # ones and those after garbage go through its stream parser, which decodes them)
+    n_fast, n_ref = (sum(k in FAST_IDS for k in decoded[id(v)]) for v in (fast, ref))
+    assert n_fast < n_ref - 80, (n_fast, n_ref)
+
+
+def test_a_listener_sees_every_message_again():
+    """With ``on_message`` set (a command waiting for its ACK, say) nothing is taken past it."""
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.bind(("127.0.0.1", 0))
+    v = Vehicle(connect_pymavlink(f"udpout://127.0.0.1:{tx.getsockname()[1]}"), 1)
+    v.fast_ids = FAST_IDS
+    got = []
+    v.on_message = lambda m: got.append(m.get_type())
+    v.conn.mav.heartbeat_send(6, 8, 0, 0, 4)
+    addr = tx.recvfrom(1000)[1]
+    tx.sendto(b"".join(_frames(60, 3)), addr)
+    v.pump()
+    tx.close()
+    assert {"GLOBAL_POSITION_INT", "ATTITUDE"} <= set(got)
+    assert np.isfinite(v.tm.yaw) and v.tm.lla is not None
