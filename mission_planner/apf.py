@@ -811,21 +811,28 @@ def _follower_command_one(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead
         for tx, ty, tz in terms[1:]:
             sx, sy, sz = sx + tx, sy + ty, sz + tz
         nx, ny, nz = 0.0 + sx, 0.0 + sy, 0.0 + sz
-    f_thr, w, d, normals = threat_force(p, world, params)
-    nearest = d.min(axis=1) if d.shape[1] else np.full(1, np.inf)
+    # the threats (threat_force): in a shell of the paper's or the smooth law the whole tick is
+    # the array path's; the "cbf" law has no threat force
+    dl, nl = world.point_distances_and_normals(px, py, pz, max(params.delta_r_m, params.barrier[2]))
+    if params.threat_law != "cbf":
+        dr = params.delta_r_m
+        for dt in dl:
+            if (dt <= dr) if params.threat_law == "paper" else (dt < dr):     # a weight > 0
+                return _follower_command_arrays(p, v, lead_p, lead_v, lead_azimuth, lead_pitch, offsets,
+                                                world, limits, params, others_p, others_v, lead_turn_rate)
+    if dl:
+        d, normals, nearest = np.array([dl]), np.array([nl]), min(dl)
+    else:
+        d, normals, nearest = np.full((1, 0), np.inf), np.zeros((1, 0, 3)), math.inf
     forces = ApfForces(p_ideal, np.array([slot_err]), np.array([f_form]), np.array([f_lead]),
-                       np.array([(nx, ny, nz)]), f_thr, w, nearest <= params.delta_r_m, nearest, d,
-                       normals)
+                       np.array([(nx, ny, nz)]), np.zeros((1, 3)), np.zeros(1),
+                       np.array([nearest <= params.delta_r_m]), np.array([nearest]), d, normals)
     v_ff = (slot_velocities(lead_v, p_ideal, lead_p, lead_turn_rate)
             if params.slot_feedforward and lead_turn_rate != 0.0 else lead_v)
-    ww = float(w[0])
-    if ww != 0.0 or w.shape[0] != 1:
-        return _reference_command(forces, p, v, lead_p, lead_v, v_ff, limits, params, others_p, others_v)
-    # --- the wish (_desired_velocity, no shell)
-    tx, ty, tz = f_thr[0].tolist()
-    ax = f_form[0] + f_lead[0] + nx + tx - tx
-    ay = f_form[1] + f_lead[1] + ny + ty - ty
-    az = f_form[2] + f_lead[2] + nz + tz - tz
+    # --- the wish (_desired_velocity, no shell: F_total - F_threat is the rest, F_threat is 0)
+    ax = f_form[0] + f_lead[0] + nx + 0.0 - 0.0
+    ay = f_form[1] + f_lead[1] + ny + 0.0 - 0.0
+    az = f_form[2] + f_lead[2] + nz + 0.0 - 0.0
     ux, uy, uz, _ = _unit3(ax, ay, az)
     gain = min(params.k_p * slot_err, params.v_corr_max_mps)
     ffx, ffy, ffz = np.asarray(v_ff, float).reshape(3).tolist()
@@ -859,8 +866,8 @@ def _follower_command_one(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead
         return _reference_command(forces, p, v, lead_p, lead_v, v_ff, limits, params, others_p, others_v)
     # --- the threat barrier on the clamped command (_ThreatTerms.overridden, no shell)
     keep, tgamma, reach = params.barrier
-    if d.shape[1]:
-        for dt, (qx, qy, qz) in zip(d[0].tolist(), normals[0].tolist()):
+    if dl:
+        for dt, (qx, qy, qz) in zip(dl, nl):
             if dt <= reach and math.sqrt(qx * qx + qy * qy + qz * qz) > 0.0:
                 rate = (cx * qx + cz * qz) + cy * qy
                 if -tgamma * (dt - keep) - rate > 0.0:

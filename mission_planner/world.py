@@ -73,6 +73,33 @@ def _aaa_sd(p: np.ndarray, cx, cy, z0, z1, radius) -> np.ndarray:
     return np.where(inside < 0.0, inside, outside)
 
 
+def _radar_sd_point(x: float, y: float, z: float, cx: float, cy: float, cz: float, radius: float) -> float:
+    """``_radar_sd`` of one point in plain floats, operation for operation (the same bits)."""
+    dx, dy, dz = x - cx, y - cy, z - cz
+    out_above = math.sqrt(dx * dx + dy * dy + dz * dz) - radius
+    below = cz - z
+    inside = max(out_above, below)
+    if inside < 0.0:
+        return inside
+    if below > 0.0:          # numpy's hypot: math.hypot differs from it in the last bit now and then
+        outside = float(np.hypot(max(float(np.hypot(dx, dy)) - radius, 0.0), below))
+    else:
+        outside = out_above
+    return max(outside, 0.0)
+
+
+def _aaa_sd_point(x: float, y: float, z: float, cx: float, cy: float, z0: float, z1: float,
+                  radius: float) -> float:
+    """``_aaa_sd`` of one point in plain floats (the same bits)."""
+    dr = float(np.hypot(x - cx, y - cy)) - radius
+    dz = max(z0 - z, z - z1)
+    inside = max(dr, dz)
+    if inside < 0.0:
+        return inside
+    a, b = max(dr, 0.0), max(dz, 0.0)
+    return float(np.hypot(a, b)) if a and b else a + b       # hypot(a, 0) is a, exactly
+
+
 @dataclass(frozen=True)
 class Radar:
     """Radar detection zone: the half-ball of radius ``radius`` above the ground point ``center``."""
@@ -272,6 +299,11 @@ class World:
         object.__setattr__(self, "_radar_c", np.array([t.center for t in self._radars], float).reshape(-1, 3))
         object.__setattr__(self, "_radar_r", np.array([t.radius for t in self._radars], float))
         object.__setattr__(self, "_aaa_p", np.array([row for row in self._aaa_rows], float).reshape(-1, 5).T.copy())
+        # ... and per threat, in order, for one point in plain floats (point_distances_and_normals)
+        object.__setattr__(self, "_point_sd", tuple(
+            (_radar_sd_point, (*map(float, t.center), float(t.radius))) if isinstance(t, Radar) else
+            (_aaa_sd_point, (float(t.center[0]), float(t.center[1]), float(t.center[2]),
+                             float(t.center[2] + t.height), float(t.radius))) for t in self.threats))
 
     # ----------------------------------------------------------------- construction helpers
     def inflated(self, buffer: float) -> "World":
@@ -321,6 +353,25 @@ class World:
         sd = self._surface_distances(p[rows, None, None, :] + _PROBES)
         g = np.ascontiguousarray((sd[:, 0] - sd[:, 1]).transpose(0, 2, 1))       # (B, T, 3)
         normals[rows] = _unit_or_up(g) * near[rows][..., None]      # zero beyond reach
+        return d, normals
+
+    def point_distances_and_normals(self, x: float, y: float, z: float, reach: float = math.inf
+                                    ) -> tuple[list[float], list[tuple[float, float, float]]]:
+        """``threat_distances_and_normals`` of the one point (x, y, z) in plain floats, with the
+        same bits: the follower's query every tick, where numpy's per-call overhead on one point
+        is most of the cost. Distances and normals per threat, as lists."""
+        h = _GRADIENT_H
+        d = [sd(x, y, z, *prm) - self.buffer for sd, prm in self._point_sd]
+        zero = (0.0, 0.0, 0.0)
+        normals = [zero] * len(d)
+        for k, (sd, prm) in enumerate(self._point_sd):
+            if not d[k] <= reach:
+                continue
+            gx = sd(x + h, y, z, *prm) - sd(x - h, y, z, *prm)
+            gy = sd(x, y + h, z, *prm) - sd(x, y - h, z, *prm)
+            gz = sd(x, y, z + h, *prm) - sd(x, y, z - h, *prm)
+            n = math.sqrt(gx * gx + gy * gy + gz * gz)           # _unit_or_up
+            normals[k] = (gx / n, gy / n, gz / n) if n > 1e-12 else (0.0, 0.0, 1.0)
         return d, normals
 
     def clearance(self, points: np.ndarray) -> np.ndarray:

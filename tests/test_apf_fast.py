@@ -88,3 +88,27 @@ def test_dispatch_by_shape():
                                        w, lim, ApfParams(), p[1:], v[1:], 0.0)
     np.testing.assert_allclose(one.velocity, ref.velocity, rtol=TOL, atol=TOL)
     assert MAX_THREATS >= len(w.threats)
+
+
+def test_point_query_gives_the_batched_bits():
+    """``World.point_distances_and_normals`` (one point, plain floats) against the batched
+    ``threat_distances_and_normals``: random points around every kind of surface, raised radars
+    (below their base plane), inside, on top of and beside cylinders, with a buffer."""
+    from mission_planner.frames import GeoPoint
+    from mission_planner.world import AAA, Radar, World
+    rng = np.random.default_rng(11)
+    threats = (Radar("r", (1000.0, 1000.0, 0.0), 600.0), AAA("a", (2500.0, 1200.0, 100.0), 400.0, 900.0),
+               Radar("raised", (1800.0, 2600.0, 300.0), 500.0), AAA("b", (400.0, 2500.0, 0.0), 300.0, 2000.0))
+    worlds = [World((4000.0, 4000.0, 3000.0), threats, GeoPoint(0.0, 0.0, 0.0), b) for b in (0.0, 150.0)]
+    worlds += [w.inflated(0.0) for w in _load()[0]]
+    for w in worlds:
+        p = rng.uniform([-500.0, -500.0, -200.0], [4500.0, 4500.0, 3200.0], size=(300, 3))
+        for t in w.threats:                    # on and near each surface, and at its centre
+            c = np.asarray(t.center, float)
+            p = np.vstack([p, c + rng.normal(scale=1.0, size=(3, 3)),
+                           c + rng.normal(size=(20, 3)) * (t.radius + rng.uniform(-50.0, 50.0, (20, 1)))])
+        d, nrm = w.threat_distances_and_normals(p, reach=700.0)
+        for i, q in enumerate(p.tolist()):
+            dp, np_ = w.point_distances_and_normals(*q, reach=700.0)
+            assert dp == d[i].tolist(), (q, dp, d[i])
+            assert np.array_equal(np.array(np_).reshape(-1, 3), nrm[i]), (q, np_, nrm[i])
