@@ -376,17 +376,20 @@ class Follower:
 
     def _write_log(self, now: float, p, lp, cmd, others_p, v, lv, lead_az) -> None:
         f = cmd.forces
-        peer_d = float(np.min(np.linalg.norm(others_p - p, axis=1))) if len(others_p) else math.nan
-        # one rounding per group (a numpy call per field cost more than the rest of the tick's log)
-        pos = np.round(np.concatenate([p, lp, f.ideal[0]]), 2).tolist()
-        vel = np.round(np.concatenate([cmd.velocity[0], v, lv]), 3).tolist()
-        forces = np.concatenate([f.formation[0], f.leader[0], f.neighbours[0], f.threat[0]]).tolist()
-        row = [f"{now:.2f}", self.state, *pos,
-               round(float(f.slot_error[0]), 2), *forces, round(float(f.threat_weight[0]), 3),
-               round(float(f.nearest_threat_m[0]), 2),
-               round(float(np.linalg.norm(lp - p)), 2), peer_d, *vel[:3],
-               round(float(np.linalg.norm(cmd.velocity[0])), 3), *vel[3:],
-               round(math.degrees(lead_az), 2)]
+        px, py, pz = p.tolist()
+        # the same text as numpy's np.round / np.linalg.norm would give, in plain floats (a
+        # numpy call per field cost more than the rest of the tick's log)
+        peer_d = min((math.sqrt((q[0] - px) * (q[0] - px) + (q[1] - py) * (q[1] - py) + (q[2] - pz) * (q[2] - pz))
+                      for q in others_p.tolist()), default=math.nan)
+        pos = [_round(x, 100.0) for x in (px, py, pz, *lp.tolist(), *f.ideal[0].tolist())]
+        vel = cmd.velocity[0]
+        vels = [_round(x, 1000.0) for x in (*vel.tolist(), *v.tolist(), *lv.tolist())]
+        d_lead = lp - p
+        row = [f"{now:.2f}", self.state, *pos, round(float(f.slot_error[0]), 2),
+               *f.formation[0].tolist(), *f.leader[0].tolist(), *f.neighbours[0].tolist(), *f.threat[0].tolist(),
+               round(float(f.threat_weight[0]), 3), round(float(f.nearest_threat_m[0]), 2),
+               round(math.sqrt(d_lead.dot(d_lead)), 2), peer_d, *vels[:3],
+               round(math.sqrt(vel.dot(vel)), 3), *vels[3:], round(math.degrees(lead_az), 2)]
         self._log.writerow(row)
 
     # ------------------------------------------------------------------ the loop
@@ -540,6 +543,16 @@ _UNUSED_FLOODS = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG
                   mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 331,      # 331: ODOMETRY (a MAVLink 2 message)
                   mavlink.MAVLINK_MSG_ID_RC_CHANNELS, mavlink.MAVLINK_MSG_ID_ALTITUDE,
                   mavlink.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT, mavlink.MAVLINK_MSG_ID_WIND_COV)
+
+
+def _round(x: float, scale: float) -> float:
+    """``np.round(x, decimals)`` (``scale`` = 10**decimals) of one float: rint(x * scale) / scale,
+    the sign of a zero kept."""
+    y = x * scale
+    if not math.isfinite(y):
+        return y / scale
+    k = round(y)
+    return (k if k else math.copysign(0.0, y)) / scale
 
 
 class _WriteBatch:

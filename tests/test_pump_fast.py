@@ -1,4 +1,4 @@
-"""``Vehicle.fast_ids``: GLOBAL_POSITION_INT and ATTITUDE unpacked straight into the telemetry
+"""``Vehicle.fast_ids``: GLOBAL_POSITION_INT, ATTITUDE, GPS_RAW_INT and VFR_HUD unpacked straight into the telemetry
 cache leave it exactly as pymavlink's decode + ``handle`` do, datagram by datagram, over a real
 UDP socket: whole and split frames, garbage, bad CRCs, other systems, MAVLink 1 frames and
 MAVLink 2 payloads cut short by their trailing zeros."""
@@ -15,19 +15,26 @@ from test_fast_paths import _frames, _stream
 
 
 def _more_frames(seed: int) -> list[bytes]:
-    """Zero-truncated MAVLink 2 payloads (a level, still aircraft) and MAVLink 1 frames."""
+    """Zero-truncated MAVLink 2 payloads (a level, still aircraft; no fix), GPS_RAW_INT and
+    VFR_HUD, and MAVLink 1 frames (no extension fields)."""
     rng = random.Random(seed)
     v2 = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
     v1 = mav1.MAVLink(None, srcSystem=1, srcComponent=1)
     out = []
-    for k in range(60):
+    for k in range(90):
         mod, mav = (mav1, v1) if k % 3 == 0 else (mav2, v2)
         t = 50_000 + 100 * k
-        if rng.random() < 0.5:
+        r = rng.random()
+        if r < 0.3:
             m = mod.MAVLink_global_position_int_message(t, rng.randrange(-10**9, 10**9), 0, 0,
                                                         rng.choice([0, 1500]), 0, 0, 0, 0)
-        else:
+        elif r < 0.6:
             m = mod.MAVLink_attitude_message(t, rng.random(), 0.0, rng.choice([0.0, -1.5]), 0.0, 0.0, 0.0)
+        elif r < 0.8:
+            m = mod.MAVLink_gps_raw_int_message(t * 1000, rng.choice([0, 2, 3]), 470000000, 80000000, 0,
+                                                100, 100, 0, 0, rng.choice([0, 9]))
+        else:
+            m = mod.MAVLink_vfr_hud_message(rng.choice([0.0, 21.5]), 20.0, 90, 50, 300.0, 0.0)
         out.append(bytes(m.pack(mav)))
     return out
 
@@ -35,7 +42,7 @@ def _more_frames(seed: int) -> list[bytes]:
 def _cache(v: Vehicle) -> tuple:
     tm = v.tm
     return (None if tm.lla is None else tm.lla.tolist(), tm.relative_alt, tm.vel_ned.tolist(), tm.roll,
-            tm.pitch, tm.yaw, tm.body_rates, tm.time_boot_ms, tm.last_position_clock_s, tm.custom_mode)
+            tm.pitch, tm.yaw, tm.body_rates, tm.time_boot_ms, tm.last_position_clock_s, tm.custom_mode, tm.fix_type, tm.airspeed)
 
 
 def test_fast_ids_leave_the_cache_as_decode_does():
@@ -89,3 +96,18 @@ def test_a_listener_sees_every_message_again():
     tx.close()
     assert {"GLOBAL_POSITION_INT", "ATTITUDE"} <= set(got)
     assert np.isfinite(v.tm.yaw) and v.tm.lla is not None
+
+
+def test_skipped_ids_stay_skipped():
+    """``skip_ids`` wins over ``fast_ids`` (the follower skips its peers' ATTITUDE)."""
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.bind(("127.0.0.1", 0))
+    v = Vehicle(connect_pymavlink(f"udpout://127.0.0.1:{tx.getsockname()[1]}"), 1)
+    v.fast_ids = FAST_IDS
+    v.skip_ids = frozenset((mav2.MAVLINK_MSG_ID_ATTITUDE,))
+    v.conn.mav.heartbeat_send(6, 8, 0, 0, 4)
+    addr = tx.recvfrom(1000)[1]
+    tx.sendto(b"".join(_frames(60, 3)), addr)
+    v.pump()
+    tx.close()
+    assert v.tm.lla is not None and v.tm.yaw == 0.0 and v.tm.body_rates == (0.0, 0.0, 0.0)

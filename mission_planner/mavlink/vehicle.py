@@ -121,11 +121,11 @@ class Vehicle:
             tm.custom_mode = msg.custom_mode
             tm.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
         elif t == "GPS_RAW_INT":
-            tm.fix_type = msg.fix_type
+            self._gps_raw(msg.fix_type)
         elif t == "HOME_POSITION":
             tm.home = np.array([msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3])
         elif t == "VFR_HUD":
-            tm.airspeed = float(msg.airspeed)
+            self._vfr_hud(msg.airspeed)
         elif t == "PARAM_VALUE":
             tm.params[msg.param_id] = float(msg.param_value)
         elif t == "MISSION_CURRENT":
@@ -145,7 +145,7 @@ class Vehicle:
         tm = self.tm
         tm.lla = np.array([lat * 1e-7, lon * 1e-7, alt * 1e-3])
         tm.relative_alt = relative_alt * 1e-3
-        tm.vel_ned = np.array([vx, vy, vz], dtype=float) * 0.01
+        tm.vel_ned = np.array([vx * 0.01, vy * 0.01, vz * 0.01])     # == np.array([vx, vy, vz], float) * 0.01
         tm.time_boot_ms = max(tm.time_boot_ms, time_boot_ms)
         tm.last_position_wall = time.monotonic()
         tm.last_position_clock_s = self.clock()
@@ -157,6 +157,12 @@ class Vehicle:
         tm.roll, tm.pitch, tm.yaw = roll, pitch, yaw
         tm.body_rates = (rollspeed, pitchspeed, yawspeed)
         tm.time_boot_ms = max(tm.time_boot_ms, time_boot_ms)
+
+    def _gps_raw(self, fix_type: int) -> None:
+        self.tm.fix_type = fix_type
+
+    def _vfr_hud(self, airspeed: float) -> None:
+        self.tm.airspeed = float(airspeed)
 
     def pump(self, timeout_s: float = 0.0) -> int:
         """Handle the messages waiting (or arriving within ``timeout_s`` wall seconds); under a
@@ -223,10 +229,12 @@ class Vehicle:
                         break
                     if end > size:
                         break
-                    if mid in fast and self.on_message is None and not (stx == 0xFD and data[i + 2]):
+                    if mid in skip:
+                        pass
+                    elif mid in fast and self.on_message is None and not (stx == 0xFD and data[i + 2]):
                         n += 1
                         self._unpack_fast(data, i, end, mid, stx == 0xFD)
-                    elif mid not in skip:
+                    else:
                         try:
                             msg = mav.decode(bytearray(data[i:end]))
                         except Exception:       # bad CRC or signature: as pymavlink's BAD_DATA
@@ -247,18 +255,17 @@ class Vehicle:
         """One unsigned frame ``data[i:end]`` of a ``FAST_IDS`` message into the cache, checked
         as pymavlink's ``decode`` checks it (CRC with the message's extra byte; MAVLink 2's
         trailing zero bytes restored), else dropped as that would be."""
-        unpacker, extra, fields, apply = _FAST[mid]
-        start = i + 10 if v2 else i + 6
-        crc = _mcrf4xx(data[i + 1:end - 2], 0xFFFF)
-        if _mcrf4xx(extra, crc) != data[end - 2] | data[end - 1] << 8:
-            return
         if data[i + 5 if v2 else i + 3] != self.sysid:       # handle() keeps its own system's
             return
-        payload = data[start:end - 2]
-        if len(payload) < unpacker.size:
-            payload = payload + bytes(unpacker.size - len(payload))
-        t = unpacker.unpack(payload[:unpacker.size])
-        apply(self, *[t[k] for k in fields])
+        unpacker, size, extra, fields, apply = _FAST[mid]
+        if _mcrf4xx(extra, _mcrf4xx(data[i + 1:end - 2], 0xFFFF)) != data[end - 2] | data[end - 1] << 8:
+            return
+        start = i + 10 if v2 else i + 6
+        if end - 2 - start >= size:
+            t = unpacker.unpack_from(data, start)
+        else:
+            t = unpacker.unpack(data[start:end - 2] + bytes(size - (end - 2 - start)))
+        apply(self, *(t[:fields] if type(fields) is int else [t[k] for k in fields]))
 
     def wait(self, predicate: Callable[[], bool], timeout_sim_s: float, what: str,
              error: type[Exception] = LinkError, poke: Callable[[], None] | None = None,
@@ -502,10 +509,12 @@ class Vehicle:
 
 
 def _fast_entry(msg_class, names: tuple[str, ...], apply) -> tuple:
-    """(payload unpacker, CRC extra byte, wire index of each of ``names``, cache update)."""
+    """(payload unpacker, its size, CRC extra byte, where ``names`` are in the payload -- a
+    count when they are its first items in order --, the cache update taking them)."""
     # pymavlink's decode: the field fieldnames[k] is the payload's item orders[k]
-    at = {f: msg_class.orders[k] for k, f in enumerate(msg_class.fieldnames)}
-    return (msg_class.unpacker, bytes((msg_class.crc_extra,)), tuple(at[f] for f in names), apply)
+    at = tuple(msg_class.orders[msg_class.fieldnames.index(f)] for f in names)
+    where = len(at) if at == tuple(range(len(at))) else at
+    return (msg_class.unpacker, msg_class.unpacker.size, bytes((msg_class.crc_extra,)), where, apply)
 
 
 _mcrf4xx = getattr(mavlink, "mcrf4xx", None)        # pymavlink's C CRC (fastcrc), if installed
@@ -517,6 +526,9 @@ _FAST = {
     mavlink.MAVLINK_MSG_ID_ATTITUDE: _fast_entry(
         mavlink.MAVLink_attitude_message,
         ("time_boot_ms", "roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"), Vehicle._attitude),
+    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: _fast_entry(mavlink.MAVLink_gps_raw_int_message, ("fix_type",),
+                                                    Vehicle._gps_raw),
+    mavlink.MAVLINK_MSG_ID_VFR_HUD: _fast_entry(mavlink.MAVLink_vfr_hud_message, ("airspeed",), Vehicle._vfr_hud),
 }
 FAST_IDS = frozenset(_FAST)
 
