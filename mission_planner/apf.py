@@ -693,6 +693,12 @@ def slot_velocities(lead_v: np.ndarray, ideal: np.ndarray, lead_p: np.ndarray,
     moves faster (outside) or slower (inside) than the leader; with the leader's velocity as the
     feed-forward the slot correction has to make up the difference from the slot error, a
     steady lag of |omega| |Delta| / k_p (~120 m for a 210 m slot in a 1.3 km orbit)."""
+    if type(ideal) is np.ndarray and ideal.shape == (1, 3):
+        # one slot (every tick of the follow process): the same operations in plain floats
+        ix, iy, _ = ideal[0].tolist()
+        lx, ly, _ = np.asarray(lead_p, float).tolist()
+        vx, vy, vz = np.asarray(lead_v, float).tolist()
+        return np.array([(vx - lead_turn_rate * (iy - ly), vy + lead_turn_rate * (ix - lx), vz)])
     r = np.asarray(ideal, float) - np.asarray(lead_p, float)[None, :]
     out = np.repeat(np.asarray(lead_v, float)[None, :], len(r), axis=0)
     out[:, 0] -= lead_turn_rate * r[:, 1]

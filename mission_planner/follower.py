@@ -50,7 +50,7 @@ from .autopilots import Guidance, by_name
 from .errors import InputError, LinkError, VehicleError
 from .frames import GeoPoint, LocalFrame
 from .mavlink.link import connect_pymavlink, wait_heartbeat
-from .mavlink.vehicle import FAST_IDS, Vehicle, mavlink
+from .mavlink.vehicle import FAST_IDS, Vehicle, mavlink, send_fast
 from .scenario import AircraftLimits
 from .world import World, nearest_threat_is_left
 
@@ -638,7 +638,7 @@ class _LockstepSchedule:
             while self.next_ms <= ms + 1:
                 self.next_ms += self.period_ms
         self.answered_ms = ms
-        f.own.conn.mav.system_time_send(0, ms)
+        send_fast(f.own.conn.mav, mavlink.MAVLink_system_time_message, 0, ms)
         self.batch.flush()
 
     def wait_until(self, ready, timeout_sim_s: float, what: str) -> None:
@@ -675,7 +675,7 @@ class _LockstepSchedule:
                     while self.next_ms <= ms + 1:
                         self.next_ms += self.period_ms
                 self.answered_ms = ms
-                f.own.conn.mav.system_time_send(0, ms)
+                send_fast(f.own.conn.mav, mavlink.MAVLink_system_time_message, 0, ms)
                 self.batch.flush()
             if (ms - t0) / 1000.0 > timeout_sim_s or now - last_move > self.STALL_WALL_S:
                 raise LinkError(f"vehicle {f.own.sysid}: timed out after {(ms - t0) / 1000.0:g} sim-s "

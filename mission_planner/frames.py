@@ -23,7 +23,7 @@ import numpy as np
 
 __all__ = [
     "GeoPoint", "LocalFrame", "enu_to_ned", "ned_to_enu", "ned_yaw_to_enu_azimuth",
-    "enu_azimuth_to_ned_yaw", "wrap_pi", "body_rates_to_enu_turn_rate",
+    "enu_azimuth_to_ned_yaw", "wrap_pi", "body_rates_to_enu_turn_rate", "ned_yaw_to_enu_azimuth_float",
 ]
 
 
@@ -135,6 +135,12 @@ def wrap_pi(a: np.ndarray | float) -> np.ndarray | float:
 def ned_yaw_to_enu_azimuth(yaw: np.ndarray | float) -> np.ndarray | float:
     """MAVLink NED yaw (rad, clockwise from north) -> ENU azimuth (rad, counter-clockwise from east)."""
     return wrap_pi(np.pi / 2.0 - np.asarray(yaw))
+
+
+def ned_yaw_to_enu_azimuth_float(yaw: float) -> float:
+    """``ned_yaw_to_enu_azimuth`` of one angle in plain floats (the same bits: Python's float %
+    is numpy's remainder); numpy's scalar path costs ~3 us a call, every tick."""
+    return (math.pi / 2.0 - yaw + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def body_rates_to_enu_turn_rate(roll: float, pitch: float, q: float, r: float) -> float:

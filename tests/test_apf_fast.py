@@ -112,3 +112,24 @@ def test_point_query_gives_the_batched_bits():
             dp, np_ = w.point_distances_and_normals(*q, reach=700.0)
             assert dp == d[i].tolist(), (q, dp, d[i])
             assert np.array_equal(np.array(np_).reshape(-1, 3), nrm[i]), (q, np_, nrm[i])
+
+
+def test_one_slot_velocity_and_azimuth_are_the_array_ones():
+    """The per-tick scalar forms of ``slot_velocities`` (one slot) and of the NED yaw -> ENU
+    azimuth conversion give the array forms' bits."""
+    import math
+
+    from mission_planner.frames import ned_yaw_to_enu_azimuth, ned_yaw_to_enu_azimuth_float
+    rng = np.random.default_rng(12)
+    for _ in range(500):
+        ideal, lead_p = rng.normal(size=(1, 3)) * 1e3, rng.normal(size=3) * 1e3
+        lead_v, rate = rng.normal(size=3) * 50.0, float(rng.normal() * 0.1)
+        r = ideal - lead_p[None, :]
+        ref = np.repeat(lead_v[None, :], 1, axis=0)
+        ref[:, 0] -= rate * r[:, 1]
+        ref[:, 1] += rate * r[:, 0]
+        assert np.array_equal(apf.slot_velocities(lead_v, ideal, lead_p, rate), ref)
+    yaws = np.concatenate([rng.uniform(-7.0, 7.0, 3000), [0.0, -0.0, math.pi, -math.pi, 1.5 * math.pi]])
+    for y in yaws.tolist():
+        a, b = float(ned_yaw_to_enu_azimuth(y)), ned_yaw_to_enu_azimuth_float(y)
+        assert a == b and math.copysign(1.0, a) == math.copysign(1.0, b), y

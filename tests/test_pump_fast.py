@@ -111,3 +111,34 @@ def test_skipped_ids_stay_skipped():
     v.pump()
     tx.close()
     assert v.tm.lla is not None and v.tm.yaw == 0.0 and v.tm.body_rates == (0.0, 0.0, 0.0)
+
+
+def test_send_fast_writes_pymavlinks_bytes():
+    """``send_fast`` against ``mav.send(msg)``: the same frames (trailing zeros dropped, an
+    all-zero payload kept at one byte), sequence numbers and counters."""
+    from mission_planner.mavlink.vehicle import send_fast
+
+    class Sink:
+        def __init__(self) -> None:
+            self.out: list[bytes] = []
+
+        def write(self, b) -> None:
+            self.out.append(bytes(b))
+
+    rng = random.Random(8)
+    a, b = Sink(), Sink()
+    mav_a, mav_b = (mav2.MAVLink(s, srcSystem=255, srcComponent=190) for s in (a, b))
+    for k in range(300):
+        if k % 3 == 0:
+            cls, fields = mav2.MAVLink_system_time_message, (rng.choice([0, 10**12]), rng.choice([0, k, 0xFFFFFFFF]))
+        else:
+            cls = mav2.MAVLink_set_position_target_global_int_message
+            fields = (rng.choice([0, 1000 * k]), 2, 1, 6, rng.choice([3520, 3576]), rng.randrange(-10**9, 10**9),
+                      rng.choice([0, rng.randrange(-10**9, 10**9)]), rng.uniform(-50, 900),
+                      *(rng.choice([0.0, rng.uniform(-30, 30)]) for _ in range(3)), 0, 0, 0, 0, 0)
+        send_fast(mav_a, cls, *fields)
+        mav_b.send(cls(*fields))
+    assert a.out == b.out
+    assert (mav_a.seq, mav_a.total_packets_sent, mav_a.total_bytes_sent) == \
+        (mav_b.seq, mav_b.total_packets_sent, mav_b.total_bytes_sent)
+    assert any(len(f) < 12 + 12 for f in a.out[0::3])          # some payloads were cut short

@@ -13,6 +13,8 @@ vehicle's ``autopilots.Autopilot``, chosen from its HEARTBEAT (or given).
 from __future__ import annotations
 
 import math
+import struct
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -22,9 +24,9 @@ from pymavlink import mavutil
 
 from ..autopilots import Autopilot, by_name, for_autopilot_id, for_heartbeat
 from ..errors import LinkError, VehicleError
-from ..frames import LocalFrame, body_rates_to_enu_turn_rate, ned_to_enu, ned_yaw_to_enu_azimuth
+from ..frames import LocalFrame, body_rates_to_enu_turn_rate, ned_to_enu, ned_yaw_to_enu_azimuth_float
 
-__all__ = ["Telemetry", "Vehicle", "FAST_IDS", "flavour_of", "flavour_of_autopilot", "TYPE_MASK_POS_VEL", "TYPE_MASK_POS"]
+__all__ = ["Telemetry", "Vehicle", "FAST_IDS", "send_fast", "flavour_of", "flavour_of_autopilot", "TYPE_MASK_POS_VEL", "TYPE_MASK_POS"]
 
 mavlink = mavutil.mavlink
 
@@ -332,7 +334,7 @@ class Vehicle:
         return ned_to_enu(self.tm.vel_ned)
 
     def azimuth_enu(self) -> float:
-        return float(ned_yaw_to_enu_azimuth(self.tm.yaw))
+        return ned_yaw_to_enu_azimuth_float(float(self.tm.yaw))
 
     def turn_rate_enu(self) -> float:
         """Azimuth rate (rad/s, counter-clockwise positive) from ATTITUDE."""
@@ -474,11 +476,11 @@ class Vehicle:
         mask = TYPE_MASK_POS if vel_ned is None else TYPE_MASK_POS_VEL
         v = np.zeros(3) if vel_ned is None else vel_ned
         home_alt = self.home_alt()
-        self.conn.mav.set_position_target_global_int_send(
-            self.tm.time_boot_ms, self.sysid, self.compid,
-            mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mask,
-            int(round(lla[0] * 1e7)), int(round(lla[1] * 1e7)), float(lla[2] - home_alt),
-            float(v[0]), float(v[1]), float(v[2]), 0, 0, 0, 0, 0)
+        send_fast(self.conn.mav, mavlink.MAVLink_set_position_target_global_int_message,
+                  self.tm.time_boot_ms, self.sysid, self.compid,
+                  mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mask,
+                  int(round(lla[0] * 1e7)), int(round(lla[1] * 1e7)), float(lla[2] - home_alt),
+                  float(v[0]), float(v[1]), float(v[2]), 0, 0, 0, 0, 0)
 
     def reposition(self, lla: np.ndarray, *, ack: bool = False, radius_m: float = 0.0,
                    clockwise: bool | None = None) -> None:
@@ -531,6 +533,38 @@ _FAST = {
     mavlink.MAVLINK_MSG_ID_VFR_HUD: _fast_entry(mavlink.MAVLink_vfr_hud_message, ("airspeed",), Vehicle._vfr_hud),
 }
 FAST_IDS = frozenset(_FAST)
+
+
+_ENCODERS: dict[type, tuple] = {}
+_HEADER = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+
+
+def send_fast(mav, msg_class, *fields) -> None:
+    """``mav.send(msg_class(*fields))`` -- the same bytes, sequence number and counters -- without
+    the message object: pymavlink's own path costs ~14 us a message, most of a small tick's
+    output. Signed links, MAVLink 1 and a send callback take pymavlink's path."""
+    if (mav.signing.sign_outgoing or mav.send_callback is not None or _mcrf4xx is None
+            or getattr(sys.modules.get(type(mav).__module__), "WIRE_PROTOCOL_VERSION", "1.0") != "2.0"):
+        mav.send(msg_class(*fields))
+        return
+    enc = _ENCODERS.get(msg_class)
+    if enc is None:
+        # the payload packs the fields in wire order: fieldnames[k] is item orders[k]
+        perm = [0] * len(msg_class.orders)
+        for k, j in enumerate(msg_class.orders):
+            perm[j] = k
+        enc = _ENCODERS[msg_class] = (msg_class.unpacker, tuple(perm), bytes((msg_class.crc_extra,)),
+                                      msg_class.id & 0xFFFF, msg_class.id >> 16)
+    packer, perm, extra, id_lo, id_hi = enc
+    payload = packer.pack(*[fields[k] for k in perm])
+    payload = payload.rstrip(b"\0") or payload[:1]      # MAVLink 2 drops trailing zero bytes (not the first)
+    frame = _HEADER.pack(253, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, id_lo, id_hi) + payload
+    frame += _CRC.pack(_mcrf4xx(extra, _mcrf4xx(frame[1:], 0xFFFF)))
+    mav.file.write(frame)
+    mav.seq = (mav.seq + 1) % 256
+    mav.total_packets_sent += 1
+    mav.total_bytes_sent += len(frame)
 
 
 def _result_name(result: int) -> str:
