@@ -510,6 +510,16 @@ class Vehicle:
                                        float(mavlink.SPEED_TYPE_AIRSPEED), float(airspeed), 0.0, 0.0, 0, 0, 0.0)
 
 
+def _result_name(result: int) -> str:
+    e = mavlink.enums["MAV_RESULT"].get(result)
+    return e.name if e is not None else str(result)
+
+
+def _cmd_name(command: int) -> str:
+    e = mavlink.enums["MAV_CMD"].get(command)
+    return e.name if e is not None else str(command)
+
+
 def _fast_entry(msg_class, names: tuple[str, ...], apply) -> tuple:
     """(payload unpacker, its size, CRC extra byte, where ``names`` are in the payload -- a
     count when they are its first items in order --, the cache update taking them)."""
@@ -565,13 +575,3 @@ def send_fast(mav, msg_class, *fields) -> None:
     mav.seq = (mav.seq + 1) % 256
     mav.total_packets_sent += 1
     mav.total_bytes_sent += len(frame)
-
-
-def _result_name(result: int) -> str:
-    e = mavlink.enums["MAV_RESULT"].get(result)
-    return e.name if e is not None else str(result)
-
-
-def _cmd_name(command: int) -> str:
-    e = mavlink.enums["MAV_CMD"].get(command)
-    return e.name if e is not None else str(command)
