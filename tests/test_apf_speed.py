@@ -32,6 +32,8 @@ MAX_THREATS = 16
 LAWS = ("paper", "smooth")
 RTOL = 1e-9
 _PARAMS = [ApfParams(threat_law=law) for law in LAWS]   # built once: the follower does too
+TIMED_LAWS = LAWS + ("cbf",)       # the timing also runs the default law (not in the reference)
+_PARAMS.append(ApfParams(threat_law="cbf"))
 
 
 def _random_direction(rng: np.random.Generator) -> np.ndarray:
@@ -215,8 +217,8 @@ def _timing_cases(worlds: list, limits: list) -> list[tuple[str, dict]]:
         x = dict(base, p=p, lead_p=p + lead_off,
                  others_p=np.array([p + [0.0, peer_off, 0.0], p + [0.0, -2 * peer_off, 0.0]]),
                  others_v=np.array([[60.0, 0.0, 0.0], [-60.0, 0.0, 0.0]]))
-        for law in range(len(LAWS)):
-            cases.append((f"{name}, {LAWS[law]}", dict(x, law=law)))
+        for law in range(len(TIMED_LAWS)):
+            cases.append((f"{name}, {TIMED_LAWS[law]}", dict(x, law=law)))
     # the threat side of the priority rule: the first scenario-3 reference tick that needs it
     inp, out = _reference()
     hits = np.flatnonzero(out["escape_override"] & ~out["separation_override"] & (inp["scenario"] == 2))
@@ -250,6 +252,8 @@ def main(argv: list[str]) -> None:
     if before is not None:
         before_apf, convert = before
         before_worlds = [convert(w) for w in worlds]
+    # "after" is follower_command as the follow process calls it (F = 1: the scalar path,
+    # _follower_command_one, which tests/test_apf_fast.py holds to the array path's numbers)
     print(f"{'case (one follower_command tick, F = 1)':44s} {'before us':>10s} {'after us':>10s} "
           f"{'speed-up':>9s}  override(sep, esc)")
     for name, x in _timing_cases(worlds, limits):
