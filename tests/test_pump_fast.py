@@ -11,7 +11,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from mission_planner.mavlink.link import connect_pymavlink
 from mission_planner.mavlink.vehicle import FAST_IDS, Vehicle
-from test_fast_paths import _frames, _stream
+try:
+    from test_fast_paths import _frames, _stream
+except ImportError:                     # run as `python -m tests.test_pump_fast`
+    from tests.test_fast_paths import _frames, _stream
 
 
 def _more_frames(seed: int) -> list[bytes]:
@@ -142,3 +145,41 @@ def test_send_fast_writes_pymavlinks_bytes():
     assert (mav_a.seq, mav_a.total_packets_sent, mav_a.total_bytes_sent) == \
         (mav_b.seq, mav_b.total_packets_sent, mav_b.total_bytes_sent)
     assert any(len(f) < 12 + 12 for f in a.out[0::3])          # some payloads were cut short
+
+
+def main() -> None:
+    """``python -m tests.test_pump_fast``: CPU microseconds to read one lock-step instant
+    (GLOBAL_POSITION_INT + ATTITUDE in one datagram) on four links, pymavlink's decode vs
+    ``fast_ids``, side by side in one run (process time; no assertion: machines vary)."""
+    import time
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.bind(("127.0.0.1", 0))
+    port = tx.getsockname()[1]
+    vs = [Vehicle(connect_pymavlink(f"udpout://127.0.0.1:{port}"), 1) for _ in range(4)]
+    addrs = []
+    for v in vs:
+        v.conn.mav.heartbeat_send(6, 8, 0, 0, 4)
+        addrs.append(tx.recvfrom(1000)[1])
+    enc = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+
+    def run(fast: bool, n: int = 3000) -> float:
+        for v in vs:
+            v.fast_ids = FAST_IDS if fast else frozenset()
+        spent = 0.0
+        for k in range(n):
+            d = bytes(mav2.MAVLink_global_position_int_message(100 * k, 470000000 + k, 80000000, 500000, 300000,
+                                                               3000, -400, 5, 900).pack(enc)
+                      + mav2.MAVLink_attitude_message(100 * k, 0.1, 0.2, 1.3, 0.01, 0.02, 0.03).pack(enc))
+            for a in addrs:
+                tx.sendto(d, a)
+            t0 = time.process_time()
+            for v in vs:
+                v.pump()
+            spent += time.process_time() - t0
+        return spent / n * 1e6
+    for _ in range(2):
+        print(f"one instant on 4 links: decode {run(False):.1f} us, fast_ids {run(True):.1f} us")
+
+
+if __name__ == "__main__":
+    main()
