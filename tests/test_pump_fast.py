@@ -183,3 +183,22 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
+
+
+def test_send_fast_on_a_signed_link_signs():
+    """A signed link takes pymavlink's path, with the link's own (MAVLink 2) dialect even when
+    the class passed is another dialect's (``mavutil.mavlink`` may be MAVLink 1's): the frame is
+    MAVLink 2 and signed, as ``mav.system_time_send`` would write it."""
+    from pymavlink.dialects.v10 import ardupilotmega as v1
+
+    from mission_planner.mavlink.vehicle import send_fast
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.bind(("127.0.0.1", 0))
+    for key in (None, bytes(range(32))):
+        conn = connect_pymavlink(f"udpout://127.0.0.1:{tx.getsockname()[1]}", signing_key=key)
+        send_fast(conn.mav, v1.MAVLink_system_time_message, 0, 1234)
+        frame = tx.recvfrom(1000)[0]
+        assert frame[0] == 0xFD and bool(frame[2] & 1) == (key is not None)
+        conn.mav.system_time_send(0, 1234)
+        assert len(tx.recvfrom(1000)[0]) == len(frame)
+    tx.close()

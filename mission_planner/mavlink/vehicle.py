@@ -554,8 +554,12 @@ def send_fast(mav, msg_class, *fields) -> None:
     """``mav.send(msg_class(*fields))`` -- the same bytes, sequence number and counters -- without
     the message object: pymavlink's own path costs ~14 us a message, most of a small tick's
     output. Signed links, MAVLink 1 and a send callback take pymavlink's path."""
+    # the class of mav's own dialect module: ``mavutil.mavlink`` as imported here may be another
+    # one (MAVLink 1's, before the link set MAVLINK20), whose pack writes MAVLink 1 frames
+    module = sys.modules.get(type(mav).__module__)
+    msg_class = getattr(module, msg_class.__name__, msg_class)
     if (mav.signing.sign_outgoing or mav.send_callback is not None or _mcrf4xx is None
-            or getattr(sys.modules.get(type(mav).__module__), "WIRE_PROTOCOL_VERSION", "1.0") != "2.0"):
+            or getattr(module, "WIRE_PROTOCOL_VERSION", "1.0") != "2.0"):
         mav.send(msg_class(*fields))
         return
     enc = _ENCODERS.get(msg_class)
