@@ -33,6 +33,7 @@ from __future__ import annotations
 import asyncio
 import csv
 import math
+import os
 import select
 import signal
 import sys
@@ -49,7 +50,7 @@ from .autopilots import Guidance, by_name
 from .errors import InputError, LinkError, VehicleError
 from .frames import GeoPoint, LocalFrame
 from .mavlink.link import connect_pymavlink, wait_heartbeat
-from .mavlink.vehicle import Vehicle, mavlink
+from .mavlink.vehicle import FAST_IDS, Vehicle, mavlink, send_fast
 from .scenario import AircraftLimits
 from .world import World, nearest_threat_is_left
 
@@ -58,6 +59,8 @@ __all__ = ["FollowerConfig", "Follower", "LOG_COLUMNS"]
 LOITER_RADIUS_FACTOR = 1.3  # autopilot loiter radius ~ this x the minimum turn radius (SITL default)
 HOLD_MARGIN_M = 200.0       # a hold circle keeps this much clear of every threat surface
 PREFLIGHT_SIM_S = 120.0     # sim s for every vehicle's GPS fix and home (real ArduPlane: ~10 s)
+#: environment variable: a directory where each follower process writes a cProfile of its run
+PROFILE_ENV = "MISSION_PLANNER_FOLLOW_PROFILE"
 PREFLIGHT_POKE_MS = 1000    # lock-step pre-flight: ask for the fix and home every this many sim ms
 
 LOG_COLUMNS = [
@@ -188,6 +191,8 @@ class Follower:
             v.skip_ids = _UNREAD
         for v in self.peers:
             v.skip_ids = _UNREAD_FROM_PEERS
+        for v in [self.own, self.leader, *self.peers]:
+            v.fast_ids = FAST_IDS     # the positions and attitudes, unpacked straight into the cache
         for v in [self.own, self.leader, *self.peers]:
             self._request_streams(v)
         # a real autopilot's position is garbage until its GPS/EKF is ready (~30 sim-s after boot)
@@ -372,17 +377,20 @@ class Follower:
 
     def _write_log(self, now: float, p, lp, cmd, others_p, v, lv, lead_az) -> None:
         f = cmd.forces
-        peer_d = float(np.min(np.linalg.norm(others_p - p, axis=1))) if len(others_p) else math.nan
-        # one rounding per group (a numpy call per field cost more than the rest of the tick's log)
-        pos = np.round(np.concatenate([p, lp, f.ideal[0]]), 2).tolist()
-        vel = np.round(np.concatenate([cmd.velocity[0], v, lv]), 3).tolist()
-        forces = np.concatenate([f.formation[0], f.leader[0], f.neighbours[0], f.threat[0]]).tolist()
-        row = [f"{now:.2f}", self.state, *pos,
-               round(float(f.slot_error[0]), 2), *forces, round(float(f.threat_weight[0]), 3),
-               round(float(f.nearest_threat_m[0]), 2),
-               round(float(np.linalg.norm(lp - p)), 2), peer_d, *vel[:3],
-               round(float(np.linalg.norm(cmd.velocity[0])), 3), *vel[3:],
-               round(math.degrees(lead_az), 2)]
+        px, py, pz = p.tolist()
+        # the same text as numpy's np.round / np.linalg.norm would give, in plain floats (a
+        # numpy call per field cost more than the rest of the tick's log)
+        peer_d = min((math.sqrt((q[0] - px) * (q[0] - px) + (q[1] - py) * (q[1] - py) + (q[2] - pz) * (q[2] - pz))
+                      for q in others_p.tolist()), default=math.nan)
+        pos = [_round(x, 100.0) for x in (px, py, pz, *lp.tolist(), *f.ideal[0].tolist())]
+        vel = cmd.velocity[0]
+        vels = [_round(x, 1000.0) for x in (*vel.tolist(), *v.tolist(), *lv.tolist())]
+        d_lead = lp - p
+        row = [f"{now:.2f}", self.state, *pos, round(float(f.slot_error[0]), 2),
+               *f.formation[0].tolist(), *f.leader[0].tolist(), *f.neighbours[0].tolist(), *f.threat[0].tolist(),
+               round(float(f.threat_weight[0]), 3), round(float(f.nearest_threat_m[0]), 2),
+               round(math.sqrt(d_lead.dot(d_lead)), 2), peer_d, *vels[:3],
+               round(math.sqrt(vel.dot(vel)), 3), *vels[3:], round(math.degrees(lead_az), 2)]
         self._log.writerow(row)
 
     # ------------------------------------------------------------------ the loop
@@ -538,6 +546,16 @@ _UNUSED_FLOODS = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG
                   mavlink.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT, mavlink.MAVLINK_MSG_ID_WIND_COV)
 
 
+def _round(x: float, scale: float) -> float:
+    """``np.round(x, decimals)`` (``scale`` = 10**decimals) of one float: rint(x * scale) / scale,
+    the sign of a zero kept."""
+    y = x * scale
+    if not math.isfinite(y):
+        return y / scale
+    k = round(y)
+    return (k if k else math.copysign(0.0, y)) / scale
+
+
 class _WriteBatch:
     """Lock-step: everything written to a connection goes out in one datagram, at ``flush()`` or
     before the connection is next read (so a command that waits for its reply is never held
@@ -621,7 +639,7 @@ class _LockstepSchedule:
             while self.next_ms <= ms + 1:
                 self.next_ms += self.period_ms
         self.answered_ms = ms
-        f.own.conn.mav.system_time_send(0, ms)
+        send_fast(f.own.conn.mav, mavlink.MAVLink_system_time_message, 0, ms)
         self.batch.flush()
 
     def wait_until(self, ready, timeout_sim_s: float, what: str) -> None:
@@ -658,7 +676,7 @@ class _LockstepSchedule:
                     while self.next_ms <= ms + 1:
                         self.next_ms += self.period_ms
                 self.answered_ms = ms
-                f.own.conn.mav.system_time_send(0, ms)
+                send_fast(f.own.conn.mav, mavlink.MAVLink_system_time_message, 0, ms)
                 self.batch.flush()
             if (ms - t0) / 1000.0 > timeout_sim_s or now - last_move > self.STALL_WALL_S:
                 raise LinkError(f"vehicle {f.own.sysid}: timed out after {(ms - t0) / 1000.0:g} sim-s "
@@ -690,4 +708,15 @@ def run_follower(cfg: FollowerConfig, install_signals: bool = True) -> int:
                 loop.add_signal_handler(sig, follower.stop)
         return await follower.run()
 
-    return asyncio.run(main())
+    prof_dir = os.environ.get(PROFILE_ENV)
+    if not prof_dir:
+        return asyncio.run(main())
+    # a deterministic profile of this process (the demo passes its environment on to every
+    # follower): one file per follower, read with `python -m pstats`
+    import cProfile
+    prof = cProfile.Profile(time.process_time)     # CPU, not a loaded machine's waits
+    try:
+        return prof.runcall(asyncio.run, main())
+    finally:
+        name = f"follow-{cfg.follower_sysid if cfg.follower_sysid is not None else os.getpid()}.prof"
+        prof.dump_stats(str(Path(prof_dir) / name))

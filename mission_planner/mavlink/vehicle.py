@@ -13,6 +13,8 @@ vehicle's ``autopilots.Autopilot``, chosen from its HEARTBEAT (or given).
 from __future__ import annotations
 
 import math
+import struct
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -22,9 +24,9 @@ from pymavlink import mavutil
 
 from ..autopilots import Autopilot, by_name, for_autopilot_id, for_heartbeat
 from ..errors import LinkError, VehicleError
-from ..frames import LocalFrame, body_rates_to_enu_turn_rate, ned_to_enu, ned_yaw_to_enu_azimuth
+from ..frames import LocalFrame, body_rates_to_enu_turn_rate, ned_to_enu, ned_yaw_to_enu_azimuth_float
 
-__all__ = ["Telemetry", "Vehicle", "flavour_of", "flavour_of_autopilot", "TYPE_MASK_POS_VEL", "TYPE_MASK_POS"]
+__all__ = ["Telemetry", "Vehicle", "FAST_IDS", "send_fast", "flavour_of", "flavour_of_autopilot", "TYPE_MASK_POS_VEL", "TYPE_MASK_POS"]
 
 mavlink = mavutil.mavlink
 
@@ -90,6 +92,10 @@ class Vehicle:
         self.clock: Callable[[], float] = lambda: self.tm.time_boot_ms / 1000.0
         #: message ids this reader has no use for: ``pump`` drops them undecoded (UDP links)
         self.skip_ids: frozenset[int] = frozenset()
+        #: ids of ``FAST_IDS`` that ``pump`` unpacks straight into the cache (UDP links, unsigned
+        #: frames, while no ``on_message`` listens): no message object, so an override of
+        #: ``handle`` does not see them either
+        self.fast_ids: frozenset[int] = frozenset()
         self._udp = type(conn).__name__ == "mavudp" and hasattr(conn, "recv") and hasattr(conn, "mav")
 
     @property
@@ -105,16 +111,10 @@ class Vehicle:
         t = msg.get_type()
         tm = self.tm
         if t == "GLOBAL_POSITION_INT":
-            tm.lla = np.array([msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3])
-            tm.relative_alt = msg.relative_alt * 1e-3
-            tm.vel_ned = np.array([msg.vx, msg.vy, msg.vz], dtype=float) * 0.01
-            tm.time_boot_ms = max(tm.time_boot_ms, msg.time_boot_ms)
-            tm.last_position_wall = time.monotonic()
-            tm.last_position_clock_s = self.clock()
+            self._position(msg.time_boot_ms, msg.lat, msg.lon, msg.alt, msg.relative_alt, msg.vx, msg.vy, msg.vz)
         elif t == "ATTITUDE":
-            tm.roll, tm.pitch, tm.yaw = msg.roll, msg.pitch, msg.yaw
-            tm.body_rates = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-            tm.time_boot_ms = max(tm.time_boot_ms, msg.time_boot_ms)
+            self._attitude(msg.time_boot_ms, msg.roll, msg.pitch, msg.yaw, msg.rollspeed, msg.pitchspeed,
+                           msg.yawspeed)
         elif t == "HEARTBEAT":
             if msg.get_srcComponent() != self.compid and self.autopilot is not None:
                 return
@@ -123,11 +123,11 @@ class Vehicle:
             tm.custom_mode = msg.custom_mode
             tm.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
         elif t == "GPS_RAW_INT":
-            tm.fix_type = msg.fix_type
+            self._gps_raw(msg.fix_type)
         elif t == "HOME_POSITION":
             tm.home = np.array([msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3])
         elif t == "VFR_HUD":
-            tm.airspeed = float(msg.airspeed)
+            self._vfr_hud(msg.airspeed)
         elif t == "PARAM_VALUE":
             tm.params[msg.param_id] = float(msg.param_value)
         elif t == "MISSION_CURRENT":
@@ -140,6 +140,31 @@ class Vehicle:
             del tm.statustext[:-50]
         if self.on_message is not None:
             self.on_message(msg)
+
+    def _position(self, time_boot_ms: int, lat: int, lon: int, alt: int, relative_alt: int,
+                  vx: int, vy: int, vz: int) -> None:
+        """The cache's update from GLOBAL_POSITION_INT's fields (as sent: 1e-7 deg, mm, cm/s)."""
+        tm = self.tm
+        tm.lla = np.array([lat * 1e-7, lon * 1e-7, alt * 1e-3])
+        tm.relative_alt = relative_alt * 1e-3
+        tm.vel_ned = np.array([vx * 0.01, vy * 0.01, vz * 0.01])     # == np.array([vx, vy, vz], float) * 0.01
+        tm.time_boot_ms = max(tm.time_boot_ms, time_boot_ms)
+        tm.last_position_wall = time.monotonic()
+        tm.last_position_clock_s = self.clock()
+
+    def _attitude(self, time_boot_ms: int, roll: float, pitch: float, yaw: float, rollspeed: float,
+                  pitchspeed: float, yawspeed: float) -> None:
+        """The cache's update from ATTITUDE's fields."""
+        tm = self.tm
+        tm.roll, tm.pitch, tm.yaw = roll, pitch, yaw
+        tm.body_rates = (rollspeed, pitchspeed, yawspeed)
+        tm.time_boot_ms = max(tm.time_boot_ms, time_boot_ms)
+
+    def _gps_raw(self, fix_type: int) -> None:
+        self.tm.fix_type = fix_type
+
+    def _vfr_hud(self, airspeed: float) -> None:
+        self.tm.airspeed = float(airspeed)
 
     def pump(self, timeout_s: float = 0.0) -> int:
         """Handle the messages waiting (or arriving within ``timeout_s`` wall seconds); under a
@@ -179,6 +204,7 @@ class Vehicle:
         mav = conn.mav
         skip = self.skip_ids
         handle = self.handle
+        fast = self.fast_ids if _mcrf4xx is not None and mav.signing.secret_key is None else ()
         n = 0
         deadline = time.monotonic() + timeout_s
         while True:
@@ -205,7 +231,12 @@ class Vehicle:
                         break
                     if end > size:
                         break
-                    if mid not in skip:
+                    if mid in skip:
+                        pass
+                    elif mid in fast and self.on_message is None and not (stx == 0xFD and data[i + 2]):
+                        n += 1
+                        self._unpack_fast(data, i, end, mid, stx == 0xFD)
+                    else:
                         try:
                             msg = mav.decode(bytearray(data[i:end]))
                         except Exception:       # bad CRC or signature: as pymavlink's BAD_DATA
@@ -221,6 +252,22 @@ class Vehicle:
                         handle(msg)
             if n >= 200 and time.monotonic() >= deadline + FLOOD_SLICE_S:
                 return n
+
+    def _unpack_fast(self, data: bytes, i: int, end: int, mid: int, v2: bool) -> None:
+        """One unsigned frame ``data[i:end]`` of a ``FAST_IDS`` message into the cache, checked
+        as pymavlink's ``decode`` checks it (CRC with the message's extra byte; MAVLink 2's
+        trailing zero bytes restored), else dropped as that would be."""
+        if data[i + 5 if v2 else i + 3] != self.sysid:       # handle() keeps its own system's
+            return
+        unpacker, size, extra, fields, apply = _FAST[mid]
+        if _mcrf4xx(extra, _mcrf4xx(data[i + 1:end - 2], 0xFFFF)) != data[end - 2] | data[end - 1] << 8:
+            return
+        start = i + 10 if v2 else i + 6
+        if end - 2 - start >= size:
+            t = unpacker.unpack_from(data, start)
+        else:
+            t = unpacker.unpack(data[start:end - 2] + bytes(size - (end - 2 - start)))
+        apply(self, *(t[:fields] if type(fields) is int else [t[k] for k in fields]))
 
     def wait(self, predicate: Callable[[], bool], timeout_sim_s: float, what: str,
              error: type[Exception] = LinkError, poke: Callable[[], None] | None = None,
@@ -287,7 +334,7 @@ class Vehicle:
         return ned_to_enu(self.tm.vel_ned)
 
     def azimuth_enu(self) -> float:
-        return float(ned_yaw_to_enu_azimuth(self.tm.yaw))
+        return ned_yaw_to_enu_azimuth_float(float(self.tm.yaw))
 
     def turn_rate_enu(self) -> float:
         """Azimuth rate (rad/s, counter-clockwise positive) from ATTITUDE."""
@@ -435,11 +482,11 @@ class Vehicle:
         mask = TYPE_MASK_POS if vel_ned is None else TYPE_MASK_POS_VEL
         v = np.zeros(3) if vel_ned is None else vel_ned
         home_alt = self.home_alt()
-        self.conn.mav.set_position_target_global_int_send(
-            self.tm.time_boot_ms, self.sysid, self.compid,
-            mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mask,
-            int(round(lla[0] * 1e7)), int(round(lla[1] * 1e7)), float(lla[2] - home_alt),
-            float(v[0]), float(v[1]), float(v[2]), 0, 0, 0, 0, 0)
+        send_fast(self.conn.mav, mavlink.MAVLink_set_position_target_global_int_message,
+                  self.tm.time_boot_ms, self.sysid, self.compid,
+                  mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mask,
+                  int(round(lla[0] * 1e7)), int(round(lla[1] * 1e7)), float(lla[2] - home_alt),
+                  float(v[0]), float(v[1]), float(v[2]), 0, 0, 0, 0, 0)
 
     def reposition(self, lla: np.ndarray, *, ack: bool = False, radius_m: float = 0.0,
                    clockwise: bool | None = None) -> None:
@@ -485,3 +532,64 @@ def _result_name(result: int) -> str:
 def _cmd_name(command: int) -> str:
     e = mavlink.enums["MAV_CMD"].get(command)
     return e.name if e is not None else str(command)
+
+
+def _fast_entry(msg_class, names: tuple[str, ...], apply) -> tuple:
+    """(payload unpacker, its size, CRC extra byte, where ``names`` are in the payload -- a
+    count when they are its first items in order --, the cache update taking them)."""
+    # pymavlink's decode: the field fieldnames[k] is the payload's item orders[k]
+    at = tuple(msg_class.orders[msg_class.fieldnames.index(f)] for f in names)
+    where = len(at) if at == tuple(range(len(at))) else at
+    return (msg_class.unpacker, msg_class.unpacker.size, bytes((msg_class.crc_extra,)), where, apply)
+
+
+_mcrf4xx = getattr(mavlink, "mcrf4xx", None)        # pymavlink's C CRC (fastcrc), if installed
+#: the telemetry ``Vehicle.fast_ids`` can take past pymavlink: the fields each cache update reads
+_FAST = {
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _fast_entry(
+        mavlink.MAVLink_global_position_int_message,
+        ("time_boot_ms", "lat", "lon", "alt", "relative_alt", "vx", "vy", "vz"), Vehicle._position),
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: _fast_entry(
+        mavlink.MAVLink_attitude_message,
+        ("time_boot_ms", "roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"), Vehicle._attitude),
+    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: _fast_entry(mavlink.MAVLink_gps_raw_int_message, ("fix_type",),
+                                                    Vehicle._gps_raw),
+    mavlink.MAVLINK_MSG_ID_VFR_HUD: _fast_entry(mavlink.MAVLink_vfr_hud_message, ("airspeed",), Vehicle._vfr_hud),
+}
+FAST_IDS = frozenset(_FAST)
+
+
+_ENCODERS: dict[type, tuple] = {}
+_HEADER = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+
+
+def send_fast(mav, msg_class, *fields) -> None:
+    """``mav.send(msg_class(*fields))`` -- the same bytes, sequence number and counters -- without
+    the message object: pymavlink's own path costs ~14 us a message, most of a small tick's
+    output. Signed links, MAVLink 1 and a send callback take pymavlink's path."""
+    # the class of mav's own dialect module: ``mavutil.mavlink`` as imported here may be another
+    # one (MAVLink 1's, before the link set MAVLINK20), whose pack writes MAVLink 1 frames
+    module = sys.modules.get(type(mav).__module__)
+    msg_class = getattr(module, msg_class.__name__, msg_class)
+    if (mav.signing.sign_outgoing or mav.send_callback is not None or _mcrf4xx is None
+            or getattr(module, "WIRE_PROTOCOL_VERSION", "1.0") != "2.0"):
+        mav.send(msg_class(*fields))
+        return
+    enc = _ENCODERS.get(msg_class)
+    if enc is None:
+        # the payload packs the fields in wire order: fieldnames[k] is item orders[k]
+        perm = [0] * len(msg_class.orders)
+        for k, j in enumerate(msg_class.orders):
+            perm[j] = k
+        enc = _ENCODERS[msg_class] = (msg_class.unpacker, tuple(perm), bytes((msg_class.crc_extra,)),
+                                      msg_class.id & 0xFFFF, msg_class.id >> 16)
+    packer, perm, extra, id_lo, id_hi = enc
+    payload = packer.pack(*[fields[k] for k in perm])
+    payload = payload.rstrip(b"\0") or payload[:1]      # MAVLink 2 drops trailing zero bytes (not the first)
+    frame = _HEADER.pack(253, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, id_lo, id_hi) + payload
+    frame += _CRC.pack(_mcrf4xx(extra, _mcrf4xx(frame[1:], 0xFFFF)))
+    mav.file.write(frame)
+    mav.seq = (mav.seq + 1) % 256
+    mav.total_packets_sent += 1
+    mav.total_bytes_sent += len(frame)
