@@ -96,6 +96,7 @@ __all__ = [
     "ApfParams", "Limits", "ApfForces", "ApfCommand", "rotation_matrices", "ideal_positions",
     "formation_force", "leader_force", "threat_force", "threat_weight", "compute_forces",
     "command_velocity", "follower_command", "heading_and_pitch", "slot_velocities", "G",
+    "smooth_turn_rate",
     "THREAT_LAWS",
 ]
 
@@ -148,7 +149,8 @@ class ApfParams:
     v_corr_max_mps: float = 15.0         # cap of that correction
     v_threat_mps: float = 20.0           # fixed correction while a threat shell is active
     turn_horizon_s: float = 2.0          # heading change allowed = max turn rate x this
-    slot_feedforward: bool = False       # feed forward the slot's velocity in a turn (slot_velocities; off: measured worse in the closed loop, docs/formation.md)
+    slot_feedforward: bool = False       # feed forward the slot's velocity in a turn (slot_velocities), from the leader's turn rate ...
+    slot_feedforward_tau_s: float = 4.0  # ... low-passed with this time constant (smooth_turn_rate; docs/formation.md)
     shell_keeps_tangential: bool = False  # in a shell, keep the correction's part along the surface
     escape_tolerance_mps: float = 0.5    # escape speed the clamp may lose before the grid search
     # --- threat barrier (hard constraint, below separation in priority)
@@ -698,6 +700,19 @@ def slot_velocities(lead_v: np.ndarray, ideal: np.ndarray, lead_p: np.ndarray,
     out[:, 0] -= lead_turn_rate * r[:, 1]
     out[:, 1] += lead_turn_rate * r[:, 0]
     return out
+
+
+def smooth_turn_rate(previous: float, rate: float, dt_s: float, tau_s: float) -> float:
+    """One step of the first-order low-pass (time constant ``tau_s``, step ``dt_s``) that the
+    slot feed-forward reads the leader's turn rate through. A slot beside or behind a turning
+    leader swings with the rigid formation at once, faster than a follower can roll into it:
+    fed forward raw, every short turn and every chord of an arc flown as waypoints (the turn
+    rate dips between them) shook the followers; filtered, a steady turn (the form-up orbit,
+    the fillets of the leader's path) is still fed forward in full after a few ``tau_s``."""
+    if tau_s <= 0.0:
+        return float(rate)
+    a = 1.0 - math.exp(-dt_s / tau_s)
+    return float(previous + a * (rate - previous))
 
 
 def follower_command(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: np.ndarray,

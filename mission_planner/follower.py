@@ -43,7 +43,7 @@ from typing import IO
 
 import numpy as np
 
-from .apf import ApfParams, follower_command, slot_velocities
+from .apf import ApfParams, follower_command, slot_velocities, smooth_turn_rate
 from .autopilots import NAMES as AUTOPILOT_NAMES
 from .autopilots import Guidance, by_name
 from .errors import InputError, LinkError, VehicleError
@@ -128,6 +128,7 @@ class Follower:
         self.frame: LocalFrame | None = None
         self.world: World | None = cfg.world.inflated(0.0) if cfg.world is not None else None
         self._step: _LockstepSchedule | None = None       # lock-step: the sim-clock schedule
+        self._ff_rate = 0.0                                # the leader's turn rate, low-passed (slot feed-forward)
 
     # ------------------------------------------------------------------ reporting
     def say(self, text: str) -> None:
@@ -340,9 +341,11 @@ class Follower:
         others_v = np.array([q.velocity_enu() for q in fresh_peers]).reshape(-1, 3)
         world = self.world if self.world is not None else _EMPTY_WORLD
         turn_rate = lead.turn_rate_enu()
+        self._ff_rate = smooth_turn_rate(self._ff_rate, turn_rate, 1.0 / cfg.rate_hz,
+                                         cfg.apf.slot_feedforward_tau_s)
         cmd = follower_command(p, v, lp, lv, lead.azimuth_enu(), lead_pitch, cfg.offset[None, :],
                                world, cfg.limits, cfg.apf, others_p, others_v,
-                               lead_turn_rate=turn_rate)
+                               lead_turn_rate=self._ff_rate)
         vel = cmd.velocity[0]
         self.guidance.set_slot(cmd.forces.ideal[0], slot_velocities(lv, cmd.forces.ideal, lp, turn_rate)[0])
         self._send(now, p, vel)

@@ -37,7 +37,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .apf import ApfParams, follower_command, heading_and_pitch, ideal_positions
+from .apf import ApfParams, follower_command, heading_and_pitch, ideal_positions, smooth_turn_rate
 from .errors import PlanningError
 from .frames import enu_to_ned, ned_to_enu
 from .scenario import Scenario, load_scenario
@@ -47,6 +47,11 @@ __all__ = ["LeaderPath", "LeaderTrajectory", "RunResult", "StudyConfig", "format
            "leader_trajectory", "fly_formation", "run_one", "run_study", "summarise",
            "random_layout", "table3", "table4", "METRIC_KEYS", "FormUp", "form_up_orbit", "circle_tangent", "arc_points",
            "planning_scenario"]
+
+#: the form-up's way in keeps this much more than the shell from every threat surface: the
+#: takeoff and the autopilot's tracking leave the planned straight by tens of metres (scenario 3,
+#: with none: the leader 493 m from a surface, inside the 500 m shell, on its climb-out)
+WAY_IN_MARGIN_M = 50.0
 
 #: The JSON contract's per-mode metrics.
 METRIC_KEYS = ("min_threat_distance_m", "std_nearest_threat_m", "formation_rms_m",
@@ -197,10 +202,87 @@ def arc_points(centre: np.ndarray, rho: float, a: np.ndarray, b: np.ndarray, ste
     return np.column_stack([centre[0] + r * np.cos(ang), centre[1] + r * np.sin(ang)])
 
 
+def _via_points(shell_w: World, src: np.ndarray, size: np.ndarray, z: float, spacing_m: float,
+                turn_m: float, min_leg_m: float, box_margin_m: float = 0.0) -> np.ndarray:
+    """Centres ``(V, 3)`` of the turning circles (radius ``turn_m``) a two-leg way in may turn
+    on: on a ``2 spacing_m`` grid, every such circle inside the box and outside every shell
+    (``shell_w``: the world inflated by the shell), at least ``min_leg_m + turn_m`` from
+    ``src`` (the first straight must be long enough for the takeoff's climb)."""
+    m, e = turn_m, turn_m + box_margin_m
+    xs = np.arange(e, size[0] - e + 1e-9, 2.0 * spacing_m)
+    ys = np.arange(e, size[1] - e + 1e-9, 2.0 * spacing_m)
+    if not len(xs) or not len(ys):
+        return np.zeros((0, 3))
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    v = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, z)])
+    low = np.column_stack([v[:, :2], np.full(len(v), float(src[2]))])      # see _ways_in
+    return v[(shell_w.clearance(low) >= m) & (np.linalg.norm(v[:, :2] - src[:2], axis=1) >= min_leg_m + m)]
+
+
+def _ways_in(shell_w: World, src: np.ndarray, grid: np.ndarray, rho: float, min_entry_m: float,
+             vias: np.ndarray, turn_m: float = 0.0) -> tuple[np.ndarray, np.ndarray, list]:
+    """For every orbit centre of ``grid`` ``(N, 3)`` flown with signed radius ``rho``: whether a
+    way in from ``src`` stays out of every shell, its length and its waypoints (``(K, 3)``, the
+    orbit's tangent point last, at the orbit's height). The straight to the tangent point if it
+    is clear and at least ``min_entry_m`` long (the takeoff runs straight toward the first
+    point); else the shortest over the turning circles ``vias`` (``_via_points``, radius
+    ``turn_m``, flown either way round) of: straight to the circle, arc on it, straight to the
+    orbit -- no corner anywhere, every turn at least ``turn_m`` wide. The legs are checked at
+    the launch's height: the leader climbs along them, and the takeoff climbs at less than the
+    planned gradient (a radar's dome is nearer further down)."""
+    n, z0 = len(grid), float(grid[0, 2]) if len(grid) else 0.0
+    zc = float(src[2])
+    _, _, p_in, L = circle_tangent(np.broadcast_to(src[:2], (n, 2)), 0.0, grid[:, :2], rho)
+    ok = np.isfinite(L) & (L >= min_entry_m)
+    tangent = np.column_stack([np.where(ok[:, None], p_in, src[:2]), np.full(n, z0)])
+    ok &= shell_w.segment_clear(np.broadcast_to(src, (n, 3)), np.column_stack([tangent[:, :2], np.full(n, zc)]))
+    entries: list = [tangent[i][None] for i in range(n)]
+    L = np.where(ok, L, np.inf)
+    todo = np.flatnonzero(~ok)
+    for sv in (1.0, -1.0):
+        if not len(todo) or not len(vias) or not turn_m > 0:
+            break
+        rv = sv * turn_m
+        nv = len(vias)
+        # the first straight: launch -> circle, per via
+        _, _, q1, L1 = circle_tangent(np.broadcast_to(src[:2], (nv, 2)), 0.0, vias[:, :2], rv)
+        good = np.isfinite(L1) & (L1 >= min_entry_m)
+        if good.any():
+            q1z = np.column_stack([q1[good], np.full(int(good.sum()), zc)])
+            good[good] = shell_w.segment_clear(np.broadcast_to(src, q1z.shape), q1z)
+        vi = np.flatnonzero(good)
+        if not len(vi):
+            continue
+        # the second: circle -> orbit, every (via, orbit) pair at once
+        nt = len(todo)
+        cv = np.repeat(vias[vi, :2], nt, axis=0)
+        _, q2, p_o, L2 = circle_tangent(cv, rv, np.tile(grid[todo, :2], (len(vi), 1)), rho)
+        a1 = np.repeat(np.arctan2(q1[vi, 1] - vias[vi, 1], q1[vi, 0] - vias[vi, 0]), nt)
+        a2 = np.arctan2(q2[:, 1] - cv[:, 1], q2[:, 0] - cv[:, 0])
+        sweep = (sv * (a2 - a1)) % (2.0 * math.pi)
+        cost = np.repeat(L1[vi], nt) + turn_m * sweep + np.where(np.isfinite(L2), L2, np.inf)
+        fin = np.isfinite(cost) & (cost < np.tile(L[todo], len(vi)))
+        if fin.any():
+            a = np.column_stack([q2[fin], np.full(int(fin.sum()), zc)])
+            b = np.column_stack([p_o[fin], np.full(int(fin.sum()), zc)])
+            fin[fin] = shell_w.segment_clear(a, b)
+        cost = np.where(fin, cost, np.inf).reshape(len(vi), nt)
+        k = cost.argmin(axis=0)
+        for col in np.flatnonzero(np.isfinite(cost[k, np.arange(nt)])):
+            row, pair = todo[col], k[col] * nt + col
+            c = vias[vi[k[col]]]
+            arc = arc_points(c, rv, q1[vi[k[col]]], q2[pair])
+            pts = np.vstack([q1[vi[k[col]]][None], arc, p_o[pair][None]])
+            L[row] = cost[k[col], col]
+            entries[row] = np.column_stack([pts, np.full(len(pts), z0)])
+    ok = np.isfinite(L)
+    return ok, np.where(ok, L, 0.0), entries
+
+
 def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m: float,
                   shell_m: float, max_gradient: float, spacing_m: float = 250.0,
-                  launch: np.ndarray | None = None, min_entry_m: float = 0.0
-                  ) -> tuple[FormUp | None, str]:
+                  launch: np.ndarray | None = None, min_entry_m: float = 0.0,
+                  turn_radius_m: float | None = None) -> tuple[FormUp | None, str]:
     """Choose a form-up orbit and the route to and from it (pure geometry; ``world`` buffered).
 
     Candidates are centres on a ``spacing_m`` grid at the first waypoint's altitude whose orbit,
@@ -209,7 +291,10 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
     outside the planning buffer) and inside the box, flown either way round. The leader comes
     from ``launch`` (default: the first waypoint at 100 m, where the takeoff ends) straight to
     the orbit's tangent point (at least ``min_entry_m`` away: the takeoff's straight climb must
-    end before it), and leaves it on a tangent to an arc of the same radius that
+    end before it) or, where no such straight stays out of the shells (a start boxed in by
+    threats and the box's edge), by a straight, an arc of radius ``turn_radius_m`` (default the
+    orbit's; the formation's turn radius at least, so that every slot can follow it) and a
+    straight (``_ways_in``), and leaves it on a tangent to an arc of the same radius that
     meets planned waypoint j heading along the path, for a j at or before the formation's first
     threat: the first planned leg within ``shell_m + extent_m`` of a surface (a slot in the
     shell). The way in stays ``shell_m`` out (the leader must not enter the shell before its
@@ -242,65 +327,73 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
     src = np.array([wp[0, 0], wp[0, 1], min(100.0, z0)]) if launch is None else np.asarray(launch, float)
     n = len(grid)
     shell_w = bare.inflated(shell_m)
+    in_w = bare.inflated(shell_m + WAY_IN_MARGIN_M)
+    turn = radius_m if turn_radius_m is None else float(turn_radius_m)
+    ways: dict = {}                      # (direction, via or not): the ways in do not depend on the way out
     best = None
     for label, out_keep in (("outside every influence shell, slots too", shell_m + extent_m),
                             ("the leader outside every influence shell", keep),
                             ("the slots outside the planning buffer", world.buffer + extent_m)):
         out_w = bare.inflated(out_keep)
-        for cw in (True, False):
-            rho1 = -radius_m if cw else radius_m
-            # in: from the launch point (a circle of radius 0) to the orbit
-            t_in, _, p_in, L_in = circle_tangent(np.broadcast_to(src[:2], (n, 2)), 0.0, grid[:, :2], rho1)
-            # the takeoff runs straight toward the entry point: it must not be passed on the climb
-            ok_in = np.isfinite(L_in) & (L_in >= min_entry_m)
-            entry = np.column_stack([np.where(ok_in[:, None], p_in, src[:2]), np.full(n, z0)])
-            ok_in &= shell_w.segment_clear(np.broadcast_to(src, (n, 3)), entry)
-            if not ok_in.any():
-                continue
-            for j in range(0, last + 1):
-                u = wp[j + 1, :2] - wp[j, :2]
-                if np.linalg.norm(u) < 1e-6:
+        # a straight way in first; a turning point only where none gives a route with this label
+        for via in (False, True):
+            if via and "vias" not in ways:
+                # the leader inside the box (its slots may be outside: the box bounds the plan, not the air)
+                ways["vias"] = _via_points(in_w, src, size, z0, spacing_m, turn, min_entry_m)
+            for cw in (True, False):
+                rho1 = -radius_m if cw else radius_m
+                if (cw, via) not in ways:
+                    ways[(cw, via)] = _ways_in(in_w, src, grid, rho1, min_entry_m,
+                                               ways["vias"] if via else np.zeros((0, 3)), turn)
+                ok_in, L_in, entries = ways[(cw, via)]
+                if not ok_in.any():
                     continue
-                u = u / np.linalg.norm(u)
-                for rho2 in (radius_m, -radius_m):
-                    c2 = wp[j, :2] + rho2 * _perp(u)      # wp_j = c2 - rho2 perp(u)
-                    t_o, p_ex, p_arc, L_o = circle_tangent(grid[:, :2], rho1, np.broadcast_to(c2, (n, 2)), rho2)
-                    L_o = np.where(np.isfinite(L_o), L_o, -1.0)
-                    # arc from p_arc to wp_j, swept in rho2's direction
-                    s2 = 1.0 if rho2 > 0 else -1.0
-                    a0 = np.arctan2(p_arc[:, 1] - c2[1], p_arc[:, 0] - c2[0])
-                    bj = math.atan2(wp[j, 1] - c2[1], wp[j, 0] - c2[0])
-                    sweep = (s2 * (bj - a0)) % (2.0 * math.pi)
-                    horiz = L_o + radius_m * sweep
-                    ok = ok_in & np.isfinite(L_o) & (L_o > 0.75 * radius_m)   # a straight to settle on
-                    ok &= np.abs(wp[j, 2] - z0) <= max_gradient * horiz + 1.0
-                    if not ok.any():
+                for j in range(0, last + 1):
+                    u = wp[j + 1, :2] - wp[j, :2]
+                    if np.linalg.norm(u) < 1e-6:
                         continue
-                    cost = L_in + horiz - s_path[j]
-                    cost = np.where(ok, cost, np.inf)
-                    for k in np.argsort(cost)[:8]:          # the cheapest that is also clear
-                        if not np.isfinite(cost[k]) or (best is not None and cost[k] >= best[0]):
-                            break
-                        z_ex = z0
-                        arc = arc_points(c2, rho2, p_arc[k], wp[j, :2])
-                        route_xy = np.vstack([p_arc[k][None], arc[:-1]]) if len(arc) > 1 else p_arc[k][None]
-                        # altitude: linear in horizontal distance from the exit to wp_j
-                        pts_xy = np.vstack([p_ex[k][None], route_xy, wp[j, :2][None]])
-                        dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts_xy, axis=0), axis=1))])
-                        zz = z_ex + (wp[j, 2] - z_ex) * dist / max(dist[-1], 1e-9)
-                        pts = np.column_stack([pts_xy, zz])
-                        if not out_w.segment_clear(pts[:-1], pts[1:]).all():
+                    u = u / np.linalg.norm(u)
+                    for rho2 in (radius_m, -radius_m):
+                        c2 = wp[j, :2] + rho2 * _perp(u)      # wp_j = c2 - rho2 perp(u)
+                        t_o, p_ex, p_arc, L_o = circle_tangent(grid[:, :2], rho1, np.broadcast_to(c2, (n, 2)), rho2)
+                        L_o = np.where(np.isfinite(L_o), L_o, -1.0)
+                        # arc from p_arc to wp_j, swept in rho2's direction
+                        s2 = 1.0 if rho2 > 0 else -1.0
+                        a0 = np.arctan2(p_arc[:, 1] - c2[1], p_arc[:, 0] - c2[0])
+                        bj = math.atan2(wp[j, 1] - c2[1], wp[j, 0] - c2[0])
+                        sweep = (s2 * (bj - a0)) % (2.0 * math.pi)
+                        horiz = L_o + radius_m * sweep
+                        ok = ok_in & np.isfinite(L_o) & (L_o > 0.75 * radius_m)   # a straight to settle on
+                        ok &= np.abs(wp[j, 2] - z0) <= max_gradient * horiz + 1.0
+                        if not ok.any():
                             continue
-                        best = (float(cost[k]), grid[k].copy(), j, pts[0].copy(), cw, entry[k].copy(),
-                                pts[1:-1].copy(), label)
-                        break
-        if best is not None:
-            detour, centre, j, exit_point, cw, entry_pt, route, label = best
-            return FormUp(centre, float(radius_m), j,
-                          f"form-up orbit r={radius_m:.0f} m {'clockwise' if cw else 'counter-clockwise'} at "
-                          f"({centre[0]:.0f}, {centre[1]:.0f}, {centre[2]:.0f}) m, ways in and out {label}, "
-                          f"rejoin at waypoint {j} on an arc of the same radius, detour {detour:.0f} m",
-                          exit_point, cw, entry_pt[None], route, detour), ""
+                        cost = L_in + horiz - s_path[j]
+                        cost = np.where(ok, cost, np.inf)
+                        for k in np.argsort(cost)[:8]:          # the cheapest that is also clear
+                            if not np.isfinite(cost[k]) or (best is not None and cost[k] >= best[0]):
+                                break
+                            z_ex = z0
+                            arc = arc_points(c2, rho2, p_arc[k], wp[j, :2])
+                            route_xy = np.vstack([p_arc[k][None], arc[:-1]]) if len(arc) > 1 else p_arc[k][None]
+                            # altitude: linear in horizontal distance from the exit to wp_j
+                            pts_xy = np.vstack([p_ex[k][None], route_xy, wp[j, :2][None]])
+                            dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts_xy, axis=0), axis=1))])
+                            zz = z_ex + (wp[j, 2] - z_ex) * dist / max(dist[-1], 1e-9)
+                            pts = np.column_stack([pts_xy, zz])
+                            if not out_w.segment_clear(pts[:-1], pts[1:]).all():
+                                continue
+                            best = (float(cost[k]), grid[k].copy(), j, pts[0].copy(), cw, entries[k],
+                                    pts[1:-1].copy(), label)
+                            break
+            if best is not None:
+                detour, centre, j, exit_point, cw, entry_pt, route, label = best
+                return FormUp(centre, float(radius_m), j,
+                              f"form-up orbit r={radius_m:.0f} m {'clockwise' if cw else 'counter-clockwise'} at "
+                              f"({centre[0]:.0f}, {centre[1]:.0f}, {centre[2]:.0f}) m, ways in and out {label}, "
+                              + (f"way in turning on a {turn:.0f} m arc from ({entry_pt[0][0]:.0f}, "
+                                 f"{entry_pt[0][1]:.0f}) m, " if len(entry_pt) > 1 else "")
+                              + f"rejoin at waypoint {j} on an arc of the same radius, detour {detour:.0f} m",
+                              exit_point, cw, entry_pt, route, detour), ""
     return None, "no way to a form-up orbit and back onto the path keeps clear of the threats"
 
 
@@ -403,6 +496,10 @@ def fly_formation(sc: Scenario, leader: LeaderTrajectory, offsets: np.ndarray,
     T = len(leader.t)
     # the leader's azimuth rate (what a follower reads from ATTITUDE): the slots' feed-forward
     turn_rates = np.gradient(np.unwrap(leader.azimuth), leader.t) if T > 1 else np.zeros(T)
+    ff = 0.0
+    for k in range(T):                      # low-passed as the follow process does
+        ff = smooth_turn_rate(ff, float(turn_rates[k]), dt, params.slot_feedforward_tau_s)
+        turn_rates[k] = ff
     pos = np.zeros((T, nf, 3))
     ideal = np.zeros((T, nf, 3))
     near_on = np.zeros((T, nf))

@@ -431,3 +431,56 @@ def test_demo_forms_up_by_default_and_the_followers_climb_with_the_leader():
     slot = np.array([150.0, -150.0, -150.0])
     assert _join_alt(sc, slot, None) == sc.start[2] - 50.0
     assert _join_alt(sc, slot, object()) == FOLLOWER_TAKEOFF_M + JOIN_ABOVE_TAKEOFF_M + 150.0
+
+
+def test_a_way_in_turns_on_an_arc_where_no_straight_to_the_orbit_stays_out_of_the_shells():
+    """A radar between the launch and the only orbit: the straight (and the tangents) to it
+    cross the shell, so the way in is straight -> arc of the turning radius -> straight to the
+    orbit's tangent point. Every leg stays out of every shell, the first is long enough for
+    the takeoff's straight climb, no turn is sharper than the arc's 10 degree steps (the
+    slots can follow it), and the last straight is the orbit's tangent flown its way round.
+    With no turning circle there is no way in."""
+    from mission_planner.formation import _via_points, _ways_in
+    w = World((20000.0, 12000.0, 5000.0), (Radar("R", (6000.0, 6000.0, 0.0), 1000.0),),
+              GeoPoint(-35.0, 149.0, 500.0), 0.0)
+    shell_w = w.inflated(500.0)
+    src = np.array([1000.0, 6000.0, 100.0])
+    grid = np.array([[11000.0, 6000.0, 1000.0]])
+    R, turn, min_entry = 1000.0, 800.0, 1500.0
+    vias = _via_points(shell_w, src, np.asarray(w.size, float), 1000.0, 250.0, turn, min_entry)
+    assert len(vias) and (shell_w.clearance(vias) >= turn).all()
+    assert (vias[:, :2] >= turn).all() and (vias[:, :2] <= np.array(w.size[:2]) - turn).all()
+    for rho in (R, -R):
+        ok, _, _ = _ways_in(shell_w, src, grid, rho, min_entry, np.zeros((0, 3)), turn)
+        assert not ok[0]                                   # the straight crosses the shell
+        ok, L, entries = _ways_in(shell_w, src, grid, rho, min_entry, vias, turn)
+        assert ok[0]
+        legs = np.vstack([src, entries[0]])
+        assert shell_w.segment_clear(legs[:-1], legs[1:]).all()
+        assert np.linalg.norm(legs[1, :2] - src[:2]) >= min_entry
+        flown = np.linalg.norm(np.diff(legs[:, :2], axis=0), axis=1).sum()
+        assert flown == pytest.approx(L[0], rel=0.01)      # the chords of the arc: a little shorter
+        turns = [_turn_deg(_heading(legs[k - 1], legs[k]), _heading(legs[k], legs[k + 1]))
+                 for k in range(1, len(legs) - 1)]
+        assert max(turns) <= 10.0 + 1e-6
+        tangent, before = entries[0][-1], entries[0][-2]
+        r = tangent[:2] - grid[0, :2]
+        d = tangent[:2] - before[:2]
+        assert np.linalg.norm(r) == pytest.approx(R)
+        assert abs(float(r @ d)) / np.linalg.norm(d) < 1e-6 * R       # tangent there ...
+        assert np.sign(r[0] * d[1] - r[1] * d[0]) == np.sign(rho)       # ... flown its way round
+
+
+def test_slot_feed_forward_reads_the_turn_rate_low_passed():
+    """The feed-forward's turn rate: a first-order low-pass (a step reaches 1 - 1/e after tau;
+    a short turn, of one tau, is fed forward by less than two thirds); tau 0 passes it raw."""
+    from mission_planner.apf import smooth_turn_rate
+    tau, dt = 4.0, 0.1
+    x, xs = 0.0, []
+    for _ in range(int(round(3 * tau / dt))):
+        x = smooth_turn_rate(x, 0.05, dt, tau)
+        xs.append(x)
+    assert xs[int(round(tau / dt)) - 1] == pytest.approx(0.05 * (1 - math.exp(-1.0)), rel=1e-9)
+    assert xs[-1] == pytest.approx(0.05 * (1 - math.exp(-3.0)), rel=1e-9)
+    assert np.all(np.diff(xs) > 0)
+    assert smooth_turn_rate(0.01, 0.05, dt, 0.0) == 0.05
