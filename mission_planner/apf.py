@@ -96,7 +96,7 @@ __all__ = [
     "ApfParams", "Limits", "ApfForces", "ApfCommand", "rotation_matrices", "ideal_positions",
     "formation_force", "leader_force", "threat_force", "threat_weight", "compute_forces",
     "command_velocity", "follower_command", "heading_and_pitch", "slot_velocities", "G",
-    "smooth_turn_rate",
+    "smooth_turn_rate", "steady_turn_rate",
     "THREAT_LAWS",
 ]
 
@@ -149,8 +149,8 @@ class ApfParams:
     v_corr_max_mps: float = 15.0         # cap of that correction
     v_threat_mps: float = 20.0           # fixed correction while a threat shell is active
     turn_horizon_s: float = 2.0          # heading change allowed = max turn rate x this
-    slot_feedforward: bool = False       # feed forward the slot's velocity in a turn (slot_velocities), from the leader's turn rate ...
-    slot_feedforward_tau_s: float = 4.0  # ... low-passed with this time constant (smooth_turn_rate; docs/formation.md)
+    slot_feedforward: bool = True        # feed forward the slot's velocity in a turn (slot_velocities), from the leader's turn rate ...
+    slot_feedforward_tau_s: float = 15.0 # ... low-passed with this time constant (smooth_turn_rate; docs/formation.md)
     shell_keeps_tangential: bool = False  # in a shell, keep the correction's part along the surface
     escape_tolerance_mps: float = 0.5    # escape speed the clamp may lose before the grid search
     # --- threat barrier (hard constraint, below separation in priority)
@@ -713,6 +713,18 @@ def smooth_turn_rate(previous: float, rate: float, dt_s: float, tau_s: float) ->
         return float(rate)
     a = 1.0 - math.exp(-dt_s / tau_s)
     return float(previous + a * (rate - previous))
+
+
+def steady_turn_rate(rate: float, lowpassed: float) -> float:
+    """The part of the leader's turn rate that the slot feed-forward uses: the smaller of the
+    raw and the low-passed rate (``smooth_turn_rate``) when they agree in sign, else 0. In a
+    steady turn both are the turn rate; at a turn's start the low-passed one is still small and
+    at its end the raw one is already 0, so a short turn (a few seconds: the follower is still
+    rolling into it when it ends) feeds nothing forward -- fed forward, it threw the slots
+    beside the leader 40-50 m off (docs/formation.md)."""
+    if rate * lowpassed <= 0.0:
+        return 0.0
+    return float(math.copysign(min(abs(rate), abs(lowpassed)), rate))
 
 
 def follower_command(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: np.ndarray,

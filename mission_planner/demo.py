@@ -49,11 +49,10 @@ from .scenario import (DEFAULT_SCENARIO, MAX_FOLLOWERS, AircraftLimits, Scenario
 __all__ = ["DemoConfig", "run_demo", "summarise_tracks"]
 
 FOLLOWER_TAKEOFF_M = 100.0
-#: follower i takes off to FOLLOWER_TAKEOFF_M + i x this: after the climb-out each circles where it
-#: is (at 80 % of its takeoff height, clear of threats) until it joins, and two such circles near
-#: a threat are pushed out to about the same place (scenario 3: two followers 10 m apart there);
-#: one height band each keeps them >= 60 m apart until the APF, with its separation barrier, flies them
-HOLD_STAGGER_M = 75.0
+#: follower i circles at 0.8 x FOLLOWER_TAKEOFF_M + i x this until it joins: after the climb-out
+#: each circles where it is, clear of threats, and two such circles near a threat are pushed out
+#: to about the same place (scenario 3: two followers 35 m apart there, at the same height)
+HOLD_STAGGER_M = 60.0
 LEADER_TAKEOFF_M = 100.0   # the mission's NAV_TAKEOFF height (mission_from_waypoints' default)
 JOIN_ABOVE_TAKEOFF_M = 50.0  # with a form-up: join once the slot is this far above the takeoff height
 DELTA_R_M = 500.0          # the APF's threat influence range (paper, Table 2)
@@ -460,8 +459,9 @@ def _follower_argv(cfg: DemoConfig, sc: Scenario, i: int, urls: list[str], offse
             "--scenario", str(cfg.scenario), "--index", str(i),
             "--offset=" + ",".join(f"{x:g}" for x in offsets[i]),
             "--profile", cfg.flavour, "--rate", f"{cfg.rate_hz:g}", "--threat-law", cfg.threat_law,
-            "--launch", "--takeoff-alt", f"{FOLLOWER_TAKEOFF_M + i * HOLD_STAGGER_M:g}", "--log", str(log),
+            "--launch", "--takeoff-alt", f"{FOLLOWER_TAKEOFF_M:g}", "--log", str(log),
             "--join-alt", f"{_join_alt(sc, offsets[i], fu):g}",
+            "--hold-alt", f"{0.8 * FOLLOWER_TAKEOFF_M + i * HOLD_STAGGER_M:g}",
             # started before the plan and the simulator: they wait for it (a dead run is seen at once)
             "--connect-timeout", f"{LOCKSTEP_TIMEOUT_S:g}"]
     argv += ["--speedup", f"{cfg.speedup:g}"] if cfg.realtime else ["--lockstep"]

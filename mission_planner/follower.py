@@ -43,7 +43,7 @@ from typing import IO
 
 import numpy as np
 
-from .apf import ApfParams, follower_command, slot_velocities, smooth_turn_rate
+from .apf import ApfParams, follower_command, slot_velocities, smooth_turn_rate, steady_turn_rate
 from .autopilots import NAMES as AUTOPILOT_NAMES
 from .autopilots import Guidance, by_name
 from .errors import InputError, LinkError, VehicleError
@@ -89,6 +89,7 @@ class FollowerConfig:
     launch: bool = False
     takeoff_alt_m: float = 300.0
     join_min_leader_alt_m: float = 300.0                # join only once the leader is this high
+    hold_alt_m: float | None = None                     # circle at this height above home until joining (None: where the climb-out ends)
     log_path: Path | None = None
     connect_timeout_s: float = 30.0                     # wall seconds to find the vehicles
     duration_s: float | None = None                     # stop after this much sim time (tests)
@@ -275,12 +276,17 @@ class Follower:
         # in a gap narrower than the circle there is no clear centre: the clearest one found
         return best
 
-    def _hold(self) -> None:
+    def _hold(self, alt_m: float | None = None) -> None:
         """Circle clear of threats: at a centre that keeps the circle HOLD_MARGIN_M off every
         threat surface, turning away from the nearest threat; plain LOITER with no threats.
-        Sets ``_hold_at`` when commanded (None: retry on a later tick)."""
+        ``alt_m``: at that height above home instead of the current one (the pre-join hold:
+        followers circling near each other get one height each). Sets ``_hold_at`` when
+        commanded (None: retry on a later tick)."""
         own = self.own
         p = own.position_enu(self.frame)
+        if alt_m is not None:
+            p = np.array(p, float)
+            p[2] += alt_m - float(own.tm.relative_alt)
         if self.world is None or not self.world.threats:
             self._hold_at = p if self._try_mode("loiter") else None
             return
@@ -306,7 +312,7 @@ class Follower:
                 return
             self.state = "waiting"
             # the climb-out ends wherever the runway heading took it: circle clear of threats
-            self._hold()
+            self._hold(cfg.hold_alt_m)
         if self.state == "waiting":
             # a slot below a leader still on the runway is underground: join once it is up
             if lead.tm.relative_alt < cfg.join_min_leader_alt_m:
@@ -345,7 +351,7 @@ class Follower:
                                          cfg.apf.slot_feedforward_tau_s)
         cmd = follower_command(p, v, lp, lv, lead.azimuth_enu(), lead_pitch, cfg.offset[None, :],
                                world, cfg.limits, cfg.apf, others_p, others_v,
-                               lead_turn_rate=self._ff_rate)
+                               lead_turn_rate=steady_turn_rate(turn_rate, self._ff_rate))
         vel = cmd.velocity[0]
         self.guidance.set_slot(cmd.forces.ideal[0], slot_velocities(lv, cmd.forces.ideal, lp, turn_rate)[0])
         self._send(now, p, vel)

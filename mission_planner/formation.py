@@ -37,7 +37,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .apf import ApfParams, follower_command, heading_and_pitch, ideal_positions, smooth_turn_rate
+from .apf import (ApfParams, follower_command, heading_and_pitch, ideal_positions, smooth_turn_rate,
+                  steady_turn_rate)
 from .errors import PlanningError
 from .frames import enu_to_ned, ned_to_enu
 from .scenario import Scenario, load_scenario
@@ -497,9 +498,9 @@ def fly_formation(sc: Scenario, leader: LeaderTrajectory, offsets: np.ndarray,
     # the leader's azimuth rate (what a follower reads from ATTITUDE): the slots' feed-forward
     turn_rates = np.gradient(np.unwrap(leader.azimuth), leader.t) if T > 1 else np.zeros(T)
     ff = 0.0
-    for k in range(T):                      # low-passed as the follow process does
+    for k in range(T):                      # the steady part, as the follow process reads it
         ff = smooth_turn_rate(ff, float(turn_rates[k]), dt, params.slot_feedforward_tau_s)
-        turn_rates[k] = ff
+        turn_rates[k] = steady_turn_rate(float(turn_rates[k]), ff)
     pos = np.zeros((T, nf, 3))
     ideal = np.zeros((T, nf, 3))
     near_on = np.zeros((T, nf))

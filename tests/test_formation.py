@@ -484,3 +484,15 @@ def test_slot_feed_forward_reads_the_turn_rate_low_passed():
     assert xs[-1] == pytest.approx(0.05 * (1 - math.exp(-3.0)), rel=1e-9)
     assert np.all(np.diff(xs) > 0)
     assert smooth_turn_rate(0.01, 0.05, dt, 0.0) == 0.05
+    # what is fed forward: the steady part -- nothing of a turn that has just begun or ended
+    from mission_planner.apf import steady_turn_rate
+    assert steady_turn_rate(0.05, 0.05) == 0.05 and steady_turn_rate(-0.05, -0.02) == -0.02
+    assert steady_turn_rate(0.0, 0.03) == 0.0 and steady_turn_rate(-0.01, 0.03) == 0.0
+    rates = np.r_[np.zeros(10), np.full(40, 0.05), np.zeros(100)]       # a 4 s turn, then straight
+    lp, fed = 0.0, []
+    for w in rates:
+        lp = smooth_turn_rate(lp, float(w), dt, tau)
+        fed.append(steady_turn_rate(float(w), lp))
+    fed = np.array(fed)
+    assert fed[:10].max() == 0.0 and fed[50:].max() == 0.0           # none before, none after
+    assert 0.0 < fed[49] < 0.05 * (1 - math.exp(-1.0)) + 1e-9          # a ramp within the turn

@@ -73,6 +73,7 @@ def _run(args: argparse.Namespace) -> int:
         peers=[parse_peer(p) for p in args.peer], rate_hz=args.rate, profile=args.profile,
         leader_timeout_s=args.leader_timeout, speedup=args.speedup, world=world, limits=limits,
         launch=args.launch, takeoff_alt_m=args.takeoff_alt, join_min_leader_alt_m=args.join_alt,
+        hold_alt_m=args.hold_alt,
         log_path=Path(args.log) if args.log else None, duration_s=args.duration,
         connect_timeout_s=args.connect_timeout, signing_key=key, lockstep=args.lockstep,
         apf=ApfParams(threat_law=args.threat_law))
@@ -110,6 +111,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--takeoff-alt", type=float, default=300.0, metavar="M")
     p.add_argument("--join-alt", type=float, default=300.0, metavar="M",
                    help="join only once the leader is this high above its home (300)")
+    p.add_argument("--hold-alt", type=float, default=None, metavar="M",
+                   help="after the climb-out circle at this height above home until joining "
+                        "(default: where the climb-out ends)")
     p.add_argument("--threat-law", choices=THREAT_LAWS, default=ApfParams().threat_law,
                    help="the APF's threat term: 'cbf' safety filter (default), 'smooth' shell, or the "
                         "paper's on/off 'paper' shell")
