@@ -49,7 +49,10 @@ Force to motion (the paper is silent) -- :func:`command_velocity`, the ONE mappi
     n      = u(F_total)                (with m = 1e10: the threat direction inside a shell)
     v_des  = v_base + w * max(0, v_threat - n . v_base) * n
 
-i.e. leader velocity as feed-forward, plus a capped correction along the (attractive) force
+i.e. leader velocity as feed-forward (with ``slot_feedforward``, the default: the slot's own
+velocity v_lead + omega z x (P_ideal - P_lead) for the steady part of the leader's turn rate
+omega, ``steady_turn_rate``; the follow process and the offline study pass it), plus a capped
+correction along the (attractive) force
 proportional to the slot error, plus -- while a shell is active -- a large correction along
 the force, sized so that the aircraft moves away from the threat at ``v_threat``: a fixed
 ``+ v_threat n`` would, head-on, only slow a fixed wing that cannot fly below stall, where

@@ -204,14 +204,14 @@ def arc_points(centre: np.ndarray, rho: float, a: np.ndarray, b: np.ndarray, ste
 
 
 def _via_points(shell_w: World, src: np.ndarray, size: np.ndarray, z: float, spacing_m: float,
-                turn_m: float, min_leg_m: float, box_margin_m: float = 0.0) -> np.ndarray:
+                turn_m: float, min_leg_m: float) -> np.ndarray:
     """Centres ``(V, 3)`` of the turning circles (radius ``turn_m``) a two-leg way in may turn
     on: on a ``2 spacing_m`` grid, every such circle inside the box and outside every shell
     (``shell_w``: the world inflated by the shell), at least ``min_leg_m + turn_m`` from
     ``src`` (the first straight must be long enough for the takeoff's climb)."""
-    m, e = turn_m, turn_m + box_margin_m
-    xs = np.arange(e, size[0] - e + 1e-9, 2.0 * spacing_m)
-    ys = np.arange(e, size[1] - e + 1e-9, 2.0 * spacing_m)
+    m = turn_m
+    xs = np.arange(m, size[0] - m + 1e-9, 2.0 * spacing_m)
+    ys = np.arange(m, size[1] - m + 1e-9, 2.0 * spacing_m)
     if not len(xs) or not len(ys):
         return np.zeros((0, 3))
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
@@ -298,7 +298,7 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
     straight (``_ways_in``), and leaves it on a tangent to an arc of the same radius that
     meets planned waypoint j heading along the path, for a j at or before the formation's first
     threat: the first planned leg within ``shell_m + extent_m`` of a surface (a slot in the
-    shell). The way in stays ``shell_m`` out (the leader must not enter the shell before its
+    shell). The way in stays ``shell_m + WAY_IN_MARGIN_M`` out (the leader must not enter the shell before its
     followers have formed up). The way out climbs within ``max_gradient`` and keeps its slots
     outside every shell if it can, else the leader outside them, else the slots outside the
     planning buffer. The shortest detour wins. Returns (None, why) when no candidate exists.
@@ -327,7 +327,6 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
                       f"from every threat surface")
     src = np.array([wp[0, 0], wp[0, 1], min(100.0, z0)]) if launch is None else np.asarray(launch, float)
     n = len(grid)
-    shell_w = bare.inflated(shell_m)
     in_w = bare.inflated(shell_m + WAY_IN_MARGIN_M)
     turn = radius_m if turn_radius_m is None else float(turn_radius_m)
     ways: dict = {}                      # (direction, via or not): the ways in do not depend on the way out

@@ -26,17 +26,13 @@ ROOT = Path(__file__).resolve().parent.parent
 FORMATION_RMS_BOUND_M = 400.0     # every shell pass included: bounded by the shell depth
 SETTLED_RMS_BOUND_M = 100.0       # settled, over a flight of many turns (the follower test: 60 m over 3)
 
-#: Known failure, measured 2026-12-15 after the SITL gained energy coupling and the low-speed bank
-#: limit: on scenario 3 with three followers follower 1 settles at 131 m RMS from its slot
-#: (bound 100 m) while the three pass the threats; holding slots through threat passes is the
-#: formation work still open. Every other bound of that run holds.
-_SETTLED_RMS_OPEN = pytest.mark.xfail(strict=False, reason="scenario 3, 3 followers: settled RMS "
-                                      "131 m > 100 m through the threat passes (formation work open)")
 #: scenario 1 with 3 followers runs twice in the determinism test (with the same checks); the
 #: 1-follower runs of scenarios 2 and 3 are covered by their 3-follower runs (each follower is
 #: judged alone) and by the follower's own end-to-end test
 CASES = [("scenario2", 3, "px4", False),
-         pytest.param("scenario3", 3, "px4", False, marks=_SETTLED_RMS_OPEN),
+         # scenario 3: its start is boxed in by a threat and the box's edge; the form-up's way in
+         # turns on an arc to reach an orbit (docs/formation.md), the followers join there
+         ("scenario3", 3, "px4", False),
          ("scenario1", 1, "px4", False), ("scenario1", 1, "ardupilot", False),
          ("scenario1", 1, "px4", True)]
 

@@ -53,6 +53,7 @@ def test_default_form_up_joins_before_the_first_threat_and_holds_the_bounds(tmp_
         assert f["min_threat_distance_m"] >= 200.0 and f["min_separation_overall_m"] >= 50.0, f
         assert f["formation_rms_m"] <= 60.0, f
     # settled RMS <= 30 m: met by the slots beside the leader; the third, echeloned slot (424 m
-    # out) lags in every turn by omega |Delta| / k_p and settles at 45 m here (docs/formation.md)
+    # out) settles at 44 m here: what the slot feed-forward of the steady turn leaves of its lag
+    # at the turns' starts and ends (docs/formation.md)
     settled = [f["formation_rms_settled_m"] for f in rep["followers"]]
     assert max(settled[:2]) <= 30.0 and settled[2] <= 60.0, settled
