@@ -280,8 +280,9 @@ class Follower:
         """Circle clear of threats: at a centre that keeps the circle HOLD_MARGIN_M off every
         threat surface, turning away from the nearest threat; plain LOITER with no threats.
         ``alt_m``: at that height above home instead of the current one (the pre-join hold:
-        followers circling near each other get one height each). Sets ``_hold_at`` when
-        commanded (None: retry on a later tick)."""
+        followers circling near each other get one height each; with no threats the plain
+        LOITER stays at the current height: nothing pushes two circles together there). Sets
+        ``_hold_at`` when commanded (None: retry on a later tick)."""
         own = self.own
         p = own.position_enu(self.frame)
         if alt_m is not None:
