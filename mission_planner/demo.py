@@ -536,6 +536,9 @@ class _Observer:
                 v.pump()
         if self.before_answer is not None:
             self.before_answer()
+        self._mark()
+
+    def _mark(self) -> None:
         if self.lockstep:
             # only our own boundaries need an answer (every OBSERVER_PERIOD_S; the 1 ms slack of
             # the vehicles' truncated stamps): a marker per 0.1 s instant is 10x the datagrams
@@ -544,6 +547,14 @@ class _Observer:
             if ms > self._answered and (ms + 1) // period_ms > (self._answered + 1) // period_ms:
                 self._answered = ms
                 self.lead.conn.mav.system_time_send(0, ms)
+
+    def answer(self) -> None:
+        """``Vehicle.idle`` of the leader while a wait on its link runs (``Leader.start``): read
+        the other links (the wait reads the leader's) and answer the lock-step clock, which
+        otherwise stands while the wait waits for sim time to pass."""
+        for v in self.vehicles[1:]:
+            v.pump()
+        self._mark()
 
     def close(self) -> None:
         for v in self.vehicles:
@@ -607,7 +618,11 @@ def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs:
                     transfer_conn=transfer)
     if fu is not None:
         _wait_followers_airborne(obs, stream)
-    leader.start(mission)
+    obs.lead.idle = obs.answer           # the takeoff's waits must let the clock run (lock-step)
+    try:
+        leader.start(mission)
+    finally:
+        obs.lead.idle = None
     obs.last_seq = leader.last_seq
     loiters = [it.seq for it in leader.items if it.command == mavlink.MAV_CMD_NAV_LOITER_UNLIM]
     if fu is not None and len(loiters) > 1:        # the first is the form-up, the last the goal's

@@ -214,6 +214,12 @@ class Follower:
                                                     lambda: self._try_mode("offboard"))
         self.guidance.report = self.say
         self.guidance.start((lim.min_speed_mps, lim.cruise_mps, lim.max_speed_mps))
+        try:        # the climb the formation envelope assumes (PX4's defaults climb at 3 m/s)
+            got = self.own.autopilot.set_climb_limits(self.own, lim.max_climb_mps, lim.max_sink_mps)
+            if got:
+                self.say("climb limits " + ", ".join(f"{k} {v:g}" for k, v in got.items()))
+        except (VehicleError, LinkError) as err:
+            self.say(f"climb limits not set ({err}); the autopilot's own are flown")
         lo, hi = self.guidance.speed_limits
         self.say(f"connected follower sysid {self.own.sysid} ({self.own.flavour}) leader sysid "
                  f"{self.leader.sysid} profile {self.own.flavour}; airspeed {lo:g}..{hi:g} m/s")
@@ -239,7 +245,13 @@ class Follower:
     def launch(self) -> None:
         """Arm and take off to ``takeoff_alt_m`` above home, then hand over to the APF."""
         self.state = "launching"
-        self.own.takeoff(self.cfg.takeoff_alt_m)
+        # lock-step: the takeoff's waits (PX4's altitude-controller reset holds a mode for sim
+        # seconds) must answer the clock, which stands until we do
+        self.own.idle = self._step.answer_only if self._step is not None else None
+        try:
+            self.own.takeoff(self.cfg.takeoff_alt_m)
+        finally:
+            self.own.idle = None
         self.say(f"launched, climbing to {self.cfg.takeoff_alt_m:g} m")
 
     # ------------------------------------------------------------------ one tick
@@ -621,6 +633,17 @@ class _LockstepSchedule:
                 self.next_ms += self.period_ms
         self.answered_ms = ms
         f.own.conn.mav.system_time_send(0, ms)
+        self.batch.flush()
+
+    def answer_only(self) -> None:
+        """Answer the own vehicle's latest instant without a tick (and read the other links): the
+        ``Vehicle.idle`` of a wait on the own link before the loop runs (the launch)."""
+        for v in self.others:
+            v.pump()
+        ms = self.f.own.tm.time_boot_ms
+        if ms > self.answered_ms:
+            self.answered_ms = ms
+            self.f.own.conn.mav.system_time_send(0, ms)
         self.batch.flush()
 
     def wait_until(self, ready, timeout_sim_s: float, what: str) -> None:

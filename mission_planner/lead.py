@@ -139,6 +139,7 @@ class Leader:
         """Upload and verify ``mission``, arm, AUTO/MISSION; the pop-up clock starts here."""
         self.upload(mission)
         self.say(f"lead: mission of {len(self.items)} items uploaded and verified ({self.v.autopilot.name} layout)")
+        self.set_climb_limits()
         # PX4 re-initialises its altitude controller here (its reference starts at 0 m AMSL at
         # boot and a takeoff soon after sinks after the climb-out); a no-op for ArduPilot.
         self.v.autopilot.before_takeoff(self.v)
@@ -146,6 +147,19 @@ class Leader:
         self.v.start_mission()
         self.mission_start_s = self.v.clock()
         self.say(f"lead: armed, mission started at t={self.mission_start_s:.1f} s")
+
+    def set_climb_limits(self) -> None:
+        """The autopilot's climb and sink rates set to the scenario aircraft's (the mission was
+        planned for them; PX4's defaults climb at 3 m/s); a refusal is reported, not fatal."""
+        from .errors import LinkError, VehicleError
+        a = self.sc.aircraft
+        try:
+            got = self.v.autopilot.set_climb_limits(self.v, a.max_climb_mps, a.max_sink_mps)
+        except (VehicleError, LinkError) as err:
+            self.say(f"lead: climb limits not set ({err}); the autopilot's own are flown")
+            return
+        if got:
+            self.say("lead: climb limits " + ", ".join(f"{k} {v:g}" for k, v in got.items()))
 
     # ------------------------------------------------------------------ replanning
     def _state(self) -> tuple[np.ndarray, np.ndarray]:
@@ -431,7 +445,11 @@ def run_lead(url: str, sc, *, sysid: int = 1, cfg: LeadConfig | None = None, loc
                 conn.mav.system_time_send(0, answered)
 
         v.wait_valid_position()
-        lead.start(mission)
+        v.idle = answer          # lock-step: the takeoff's waits let the clock run
+        try:
+            lead.start(mission)
+        finally:
+            v.idle = None
         done_s = None
         while done_s is None:
             v.pump(0.05)

@@ -106,3 +106,77 @@ def test_before_takeoff_reinitialises_the_sitl_px4_altitude_reference():
         assert sim.vehicles[0].mode == "LOITER" and not v.tm.armed
         assert abs(ap.tecs_reference_m) < 1.0             # re-initialised at the field
         conn.close()
+
+
+#: a field well above sea level: without the reset the reference is ~-580 m (above home) for minutes
+FIELD = (-35.363261, 149.165230, 584.0, 0.0)
+
+
+@pytest.mark.sitl
+def test_demo_observer_answers_the_lockstep_clock_during_the_reset():
+    """The demo's leader launch in lock-step: the observer gates the leader's clock (every 1 sim-s)
+    and answers it only in its own pump. ``Leader.start``'s reset waits for sim time on the
+    leader's link; with ``_Observer.answer`` as the vehicle's ``idle`` hook the clock runs and the
+    reset succeeds (without it the clock stood, the wait's wall guard gave up after ~2 s wall and
+    the reset failed silently)."""
+    from mission_planner.demo import _Observer
+    from mission_planner.frames import GeoPoint, LocalFrame
+    from sitl_sim.simulator import LockstepGate
+
+    cfg = VehicleConfig(flavour="px4", home=FIELD, gps_ready_s=0.0, mission_ready_s=0.0)
+    gate = LockstepGate({1: 1.0}, timeout_s=60.0, join_timeout_s=60.0)
+    with Simulator([cfg], speedup=float("inf"), base_port=0, gate=gate) as sim:
+        frame = LocalFrame(GeoPoint(*FIELD[:3]))
+        obs = _Observer([f"udpout://127.0.0.1:{sim.ports[0]}"], None, 20.0, frame, lockstep=True)
+        try:
+            ap = sim.vehicles[0].ap
+            assert ap.tecs_reference_m < -500.0
+            t0 = sim.sim_time
+            obs.lead.idle = obs.answer
+            assert PX4().before_takeoff(obs.lead) is True
+            assert sim.sim_time - t0 >= 1.0 + TECS_RESET_GAP_S     # the clock ran through the reset
+            assert abs(ap.tecs_reference_m) < 1.0                   # re-initialised at the field
+            assert sim.vehicles[0].mode == "LOITER" and not ap.armed
+            assert gate.dropped == []
+        finally:
+            obs.close()
+
+
+@pytest.mark.sitl
+def test_follower_launch_in_lockstep_resets_px4_altitude_controller():
+    """`follow --lockstep --launch` on a px4 vehicle: the launch's reset answers the follower's own
+    gate (``_LockstepSchedule.answer_only`` as ``Vehicle.idle``), so the clock runs through it and
+    the vehicle arms with its reference at the field; without it the clock stood at 0 until the
+    wait's wall guard gave up, and the vehicle armed with the reference 584 m below."""
+    import re
+    import subprocess
+    import sys
+    import time
+
+    from sitl_sim.simulator import LockstepGate
+
+    configs = [VehicleConfig(flavour="px4", home=FIELD, airborne=(300.0, 0.0)),
+               VehicleConfig(flavour="px4", home=FIELD, spawn_offset=(0.0, 150.0))]
+    gate = LockstepGate({2: 0.1}, timeout_s=60.0, join_timeout_s=60.0)
+    armed_refs = []
+    with Simulator(configs, speedup=float("inf"), base_port=0, gate=gate) as sim:
+        ap = sim.vehicles[1].ap
+        p = subprocess.Popen(
+            [sys.executable, "-m", "mission_planner.commands.follow_cmd",
+             "--leader", f"udpout://127.0.0.1:{sim.ports[0]}", "--follower", f"udpout://127.0.0.1:{sim.ports[1]}",
+             "--profile", "px4", "--lockstep", "--launch", "--takeoff-alt", "100", "--duration", "2"],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        wall0 = time.monotonic()
+        # while the follower gates the clock (it leaves at its exit, the clock then runs free)
+        while p.poll() is None and time.monotonic() - wall0 < 120.0:
+            if ap.armed:
+                armed_refs.append(ap.tecs_reference_m - ap.state.alt)
+            time.sleep(0.02)
+        out = p.communicate(timeout=30)[0]
+        dropped = list(gate.dropped)
+    assert p.returncode == 0, out[-3000:]
+    m = re.search(r"event t=([0-9.]+) launched", out)
+    assert m, out
+    assert float(m.group(1)) >= 1.0 + TECS_RESET_GAP_S, out      # the clock ran through the reset
+    assert armed_refs and min(armed_refs) > -50.0, armed_refs[:5]  # armed with the reference at the field
+    assert dropped == []

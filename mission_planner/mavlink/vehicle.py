@@ -90,6 +90,10 @@ class Vehicle:
         self.clock: Callable[[], float] = lambda: self.tm.time_boot_ms / 1000.0
         #: message ids this reader has no use for: ``pump`` drops them undecoded (UDP links)
         self.skip_ids: frozenset[int] = frozenset()
+        #: called after every read inside ``wait`` (None: nothing). In lock-step the simulator's
+        #: clock stands until this vehicle's participant answers; a wait for something that takes
+        #: sim time (a mode held for a while) needs the hook to answer it, or it never comes
+        self.idle: Callable[[], None] | None = None
         self._udp = type(conn).__name__ == "mavudp" and hasattr(conn, "recv") and hasattr(conn, "mav")
 
     @property
@@ -232,7 +236,8 @@ class Vehicle:
         than nominal on a loaded machine, and buffered telemetry runs the clock ahead. A silent
         link stops that clock, so a wall-clock guard ends the wait as well: twice the nominal
         time (+2 s) *without the clock moving*. A vehicle slowed by a loaded machine still moves
-        its clock and is judged by it; only silence trips the guard.
+        its clock and is judged by it; only silence trips the guard. ``idle`` (if set) runs after
+        every read.
         """
         # telemetry buffered while nobody read this link first: it is older than the wait
         drain_until = time.monotonic() + 0.5
@@ -257,6 +262,8 @@ class Vehicle:
                 next_poke = now + 2.0 * poke_every_sim_s / self.speedup
                 next_poke_sim = sim + poke_every_sim_s
             self.pump(min(0.02, wall_timeout))
+            if self.idle is not None:
+                self.idle()
 
     def wait_position(self, timeout_sim_s: float = 30.0) -> None:
         """Wait for the first GLOBAL_POSITION_INT (and the heartbeat that tells the family)."""
