@@ -46,20 +46,38 @@ class MissionStorage:
 
 @dataclass(frozen=True)
 class TecsModel:
-    """PX4 1.16's fixed-wing TECS altitude reference, as read in its source and measured
-    (docs/real-autopilots/guidance.md, "the sink after the climb-out"): initialised once at the
-    first run after boot at ``boot_ref_amsl_m`` (the position is not global yet: 0 m), then moved
-    towards the altitude setpoint at no more than ``climb_mps`` (``takeoff_climb_mps`` in a takeoff)
-    up and ``sink_mps`` down; the aircraft tracks the reference at no more than ``max_sink_mps``
-    down. Re-initialised at the aircraft's altitude only after more than ``dt_max_s`` without a
-    run: the controller runs in every mode with altitude control, on the ground too, armed or not."""
+    """PX4 1.16's fixed-wing TECS altitude reference, as read in its source and measured on the
+    real PX4 SIH airplane (docs/real-autopilots/guidance.md, "the sink after the climb-out" and
+    "the climb and sink parameters"): initialised once at the first run after boot at
+    ``boot_ref_amsl_m`` (the position is not global yet: 0 m), then moved towards the altitude
+    setpoint at no more than min(FW_T_CLMB_R_SP, FW_T_CLMB_MAX) up (FW_T_CLMB_MAX in a takeoff)
+    and min(FW_T_SINK_R_SP, FW_T_SINK_MAX) down; the aircraft tracks the reference at no more than
+    FW_T_CLMB_MAX up and FW_T_SINK_MAX down. Re-initialised at the aircraft's altitude only after
+    more than ``dt_max_s`` without a run: the controller runs in every mode with altitude control,
+    on the ground too, armed or not. The rates are PX4's defaults, served as its parameters
+    (``TECS_PARAMS``) and changed by PARAM_SET at once, as on the real one."""
 
     boot_ref_amsl_m: float = 0.0
-    climb_mps: float = 3.0          # FW_T_CLMB_R_SP
-    takeoff_climb_mps: float = 5.0
-    sink_mps: float = 2.0           # FW_T_SINK_R_SP
-    max_sink_mps: float = 5.0       # FW_T_SINK_MAX
+    climb_sp_mps: float = 3.0       # FW_T_CLMB_R_SP
+    sink_sp_mps: float = 2.0        # FW_T_SINK_R_SP
+    climb_max_mps: float = 5.0      # FW_T_CLMB_MAX
+    sink_max_mps: float = 5.0       # FW_T_SINK_MAX
+    sink_min_mps: float = 2.0       # FW_T_SINK_MIN (served; the model has no idle-descent law)
     dt_max_s: float = 1.0           # DT_MAX
+
+    def ref_up_mps(self, takeoff: bool) -> float:
+        """How fast the reference may rise (m/s)."""
+        return self.climb_max_mps if takeoff else min(self.climb_sp_mps, self.climb_max_mps)
+
+    def ref_down_mps(self) -> float:
+        """How fast the reference may fall (m/s)."""
+        return min(self.sink_sp_mps, self.sink_max_mps)
+
+
+#: PX4 parameter name -> ``TecsModel`` field (the parameters a PX4 user tunes the climb with)
+TECS_PARAMS: dict[str, str] = {"FW_T_CLMB_R_SP": "climb_sp_mps", "FW_T_SINK_R_SP": "sink_sp_mps",
+                               "FW_T_CLMB_MAX": "climb_max_mps", "FW_T_SINK_MAX": "sink_max_mps",
+                               "FW_T_SINK_MIN": "sink_min_mps"}
 
 
 def _cmds(*names: str) -> frozenset[int]:
@@ -135,6 +153,10 @@ class Flavour:
     tecs: "TecsModel | None" = None
     #: OFFBOARD takes SET_ATTITUDE_TARGET (attitude and thrust, no altitude control: PX4)
     attitude_offboard: bool = False
+    #: MISSION_REQUEST(_INT) is answered only inside a download (after MISSION_REQUEST_LIST, before
+    #: its MISSION_ACK); outside one it is ignored without an answer (PX4 1.16, measured, with and
+    #: without a stored mission). False: an item is served whenever asked for (ArduPilot)
+    mission_request_needs_download: bool = False
 
     def decode_custom_mode(self, custom_mode: int) -> str | None:
         """Internal mode for a HEARTBEAT/SET_MODE custom_mode, None if unknown."""
@@ -254,12 +276,14 @@ PX4 = Flavour(
     reposition_alt_amsl=True,
     tecs=TecsModel(),
     attitude_offboard=True,
+    mission_request_needs_download=True,
     takeoff_disarmed=True,   # NAV_TAKEOFF disarmed: ACCEPTED, mode takeoff, climbs once armed (measured)
     params={"sysid": "MAV_SYS_ID", "speedup": "SIM_SPEEDUP", "fs_timeout": "COM_OF_LOSS_T",
             "mis_tko_land_req": "MIS_TKO_LAND_REQ", "acceptance_radius_m": "NAV_ACC_RAD",
             "loiter_radius_m": "NAV_LOITER_RAD", "cruise_mps": "FW_AIRSPD_TRIM",
             "min_speed_mps": "FW_AIRSPD_MIN", "max_speed_mps": "FW_AIRSPD_MAX", "max_bank_deg": "FW_R_LIM",
-            "takeoff_alt_m": "MIS_TAKEOFF_ALT", "rtl_alt_m": "RTL_RETURN_ALT"},
+            "takeoff_alt_m": "MIS_TAKEOFF_ALT", "rtl_alt_m": "RTL_RETURN_ALT",
+            **{"tecs." + f: n for n, f in TECS_PARAMS.items()}},
     int_params=frozenset({"sysid", "mis_tko_land_req"}),
     mission_storage=_PX4_STORAGE,
     gps_ready_s=0.0,         # a 3D fix at the first sample (3.7 sim-s); earlier not measured

@@ -343,7 +343,10 @@ class MissionServer:
         elif t in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
             items = self.download_items(mtype) if mtype in self.stored else []
             d = self._download
-            if d is not None and d.peer == peer and d.mission_type == mtype:
+            in_download = d is not None and d.peer == peer and d.mission_type == mtype
+            if self.flavour.mission_request_needs_download and not in_download:
+                return                          # PX4: no download open, no answer
+            if in_download:
                 d.last_rx = now
                 if m.seq == d.next_seq and m.seq < len(items):
                     d.next_seq += 1

@@ -124,11 +124,17 @@ def test_upload_abandoned_then_restarted(make_sim, link_to, flavour):
     assert link.upload(items).type == C.MAV_MISSION_ACCEPTED
 
 
-def test_request_for_missing_item_and_big_count(make_sim, link_to):
-    sim = make_sim([VehicleConfig(home=HOME)], lockstep=True)
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_request_for_missing_item_and_big_count(make_sim, link_to, flavour):
+    sim = make_sim([VehicleConfig(flavour=flavour, home=HOME)], lockstep=True)
     link = link_to(sim)
     link.mav.mission_request_int_send(1, 1, 5, 0)
-    assert link.wait("MISSION_ACK").type == C.MAV_MISSION_INVALID_SEQUENCE
+    if flavour == "px4":
+        # no download open: ignored without an answer, as the real PX4 does (with a mission
+        # stored too: docs/real-autopilots/missions.md)
+        assert not [m for m in link.run_for(1.0) if m.get_type() in ("MISSION_ACK", "MISSION_ITEM_INT")]
+    else:
+        assert link.wait("MISSION_ACK").type == C.MAV_MISSION_INVALID_SEQUENCE
     link.mav.mission_count_send(1, 1, 60000, 0)
     assert link.wait("MISSION_ACK").type == C.MAV_MISSION_NO_SPACE
     link.mav.command_long_send(1, 1, C.MAV_CMD_DO_SET_MODE, 0, float("nan"), float("inf"), 0, 0, 0, 0, 0)
