@@ -113,9 +113,12 @@ class Autopilot:
         self._next_nav = 0.0
         self.crash: Crash | None = None
         self._stall_reported = False
-        # PX4 TECS altitude reference (height above home); its boot value is an AMSL altitude
-        self._tecs = tecs = flavour.tecs if tecs else None
-        self._tecs_ref = (tecs.boot_ref_amsl_m - frame.alt0 if on_ground else state.alt) if tecs else 0.0
+        # PX4 TECS altitude reference (height above home); its boot value is an AMSL altitude.
+        # ``tecs_params`` are served as parameters whether or not the model is flown
+        self.tecs_params = flavour.tecs
+        self._tecs = flavour.tecs is not None and tecs
+        tm = flavour.tecs
+        self._tecs_ref = (tm.boot_ref_amsl_m - frame.alt0 if on_ground else state.alt) if self._tecs else 0.0
         self._tecs_ran = 0.0             # sim time of its last run
 
     # -- small helpers ---------------------------------------------------------------------------
@@ -441,7 +444,7 @@ class Autopilot:
         """Advance the vehicle by ``dt`` (sim time ``t`` at the start of the step)."""
         self.t = t
         if self.on_ground:
-            if self._tecs is not None:
+            if self._tecs:
                 self._tecs_update(t, dt, self._takeoff_alt if self._wants_takeoff() else self.state.alt)
             if self.armed and self._wants_takeoff():
                 self._ground_roll(dt)
@@ -457,7 +460,7 @@ class Autopilot:
             cmd = self._cmd
         if self.on_ground:
             return
-        if self._tecs is not None and self.armed:
+        if self._tecs and self.armed:
             cmd = self._tecs_command(t, dt, cmd)
         self.state = step(self.state, self.params, cmd, dt)
         if self.state.stalled != self._stall_reported:
@@ -492,14 +495,14 @@ class Autopilot:
     def _tecs_update(self, t: float, dt: float, alt_sp: float) -> bool:
         """Move the reference towards ``alt_sp`` by one step; False when the controller does not
         run now. Re-initialised at the aircraft's altitude after more than ``dt_max_s`` idle."""
-        tm = self._tecs
+        tm = self.tecs_params
         if not self._tecs_runs():
             return False
         if t - self._tecs_ran > tm.dt_max_s + 1e-9:
             self._tecs_ref = self.state.alt
         self._tecs_ran = t
-        up = tm.takeoff_climb_mps if self._wants_takeoff() else tm.climb_mps
-        self._tecs_ref += clamp(alt_sp - self._tecs_ref, -tm.sink_mps * dt, up * dt)
+        up = tm.ref_up_mps(self._wants_takeoff())
+        self._tecs_ref += clamp(alt_sp - self._tecs_ref, -tm.ref_down_mps() * dt, up * dt)
         return True
 
     def _tecs_command(self, t: float, dt: float, cmd: Command) -> Command:
@@ -507,7 +510,7 @@ class Autopilot:
         setpoint. The setpoint is what the mode's height loop aims at: its climb / gain above the
         aircraft (a saturated climb only says the setpoint is farther: the reference moves at its
         rate limit either way). Landing keeps its own glide-slope and flare law."""
-        s, p, tm = self.state, self.params, self._tecs
+        s, p, tm = self.state, self.params, self.tecs_params
         if self._landing():
             self._tecs_ran = t
             self._tecs_ref = s.alt
@@ -515,8 +518,8 @@ class Autopilot:
         alt_sp = s.alt + cmd.climb_mps / max(p.height_gain, 1e-6)
         if not self._tecs_update(t, dt, alt_sp):
             return cmd
-        climb = clamp(p.height_gain * (self._tecs_ref - s.alt), -min(tm.max_sink_mps, p.max_sink_mps),
-                      p.max_climb_mps)
+        climb = clamp(p.height_gain * (self._tecs_ref - s.alt), -min(tm.sink_max_mps, p.max_sink_mps),
+                      min(tm.climb_max_mps, p.max_climb_mps))
         if cmd.climb_min_mps is not None:
             climb = max(climb, cmd.climb_min_mps)
         return replace(cmd, climb_mps=climb)
@@ -524,7 +527,7 @@ class Autopilot:
     @property
     def tecs_reference_m(self) -> float | None:
         """PX4 flavour: the TECS altitude reference (height above home); None in other flavours."""
-        return self._tecs_ref if self._tecs is not None else None
+        return self._tecs_ref if self._tecs else None
 
     def _wants_takeoff(self) -> bool:
         return self.mode == "TAKEOFF" or (self.mode == "AUTO" and self._item.get("kind") == C.MAV_CMD_NAV_TAKEOFF)

@@ -156,6 +156,10 @@ def build_run_parser() -> argparse.ArgumentParser:
                    help="lock-step: run as fast as the participants allow; each listed vehicle's companion "
                         "(or a ground station on that vehicle's link) gates the clock every PERIOD sim s "
                         "(default --lockstep-period) with tick-done markers; unlisted ones join by sending one")
+    p.add_argument("--no-tecs-model", action="store_true",
+                   help="px4 flavour: fly the altitude setpoint directly instead of modelling PX4's TECS "
+                        "altitude reference (from 0 m AMSL at boot, rate-limited by FW_T_CLMB_R_SP/"
+                        "FW_T_SINK_R_SP; a client resets it before takeoff)")
     p.add_argument("--boot-ready", action="store_true",
                    help="vehicles boot with a GPS fix and their mission storage ready (default: as the "
                         "flavour's real autopilot was measured: ArduPlane ~9 sim-s without a fix, uploads "
@@ -239,6 +243,7 @@ def main(argv: list[str] | None = None) -> int:
         configs.append(VehicleConfig(flavour=a.flavour, home=home, aircraft=aircraft[i + 1], outs=tuple(a.out),
                                      airborne=None if a.airborne is None else (a.airborne, hdg),
                                      signing_key=keys[i + 1], fs_timeout_s=a.fs_timeout,
+                                     tecs_model=not a.no_tecs_model,
                                      **({"gps_ready_s": 0.0, "mission_ready_s": 0.0} if a.boot_ready else {})))
     gate = None
     if a.lockstep is None:

@@ -8,7 +8,7 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from .flavours import Flavour
+from .flavours import TECS_PARAMS, Flavour
 
 
 @dataclass(frozen=True)
@@ -32,6 +32,8 @@ RANGES: dict[str, ParamRange] = {
     "max_bank_deg": ParamRange(1.0, 85.0),
     "takeoff_alt_m": ParamRange(1.0, 5000.0),
     "rtl_alt_m": ParamRange(1.0, 10000.0),
+    # PX4 TECS rates (m/s): the real PX4 took and echoed values beyond its documented ranges
+    **{"tecs." + f: ParamRange(0.1, 100.0) for f in TECS_PARAMS.values()},
 }
 
 

@@ -60,9 +60,9 @@ class VehicleConfig:
     mission_ready_s: float | None = None
     gps_ready_s: float | None = None
     # The flavour's fixed-wing altitude-controller reference (PX4 TECS: from 0 m AMSL at boot, so a
-    # takeoff soon after boot sinks unless the client resets it first). Off by default until every
-    # raw-client px4 test does that reset; then the flavour's model is flown
-    tecs_model: bool = False
+    # takeoff soon after boot sinks unless the client resets it first; its rates are the FW_T_*
+    # parameters). False: the altitude loop flies the setpoint directly (``sitl-sim --no-tecs-model``)
+    tecs_model: bool = True
 
     def __post_init__(self) -> None:
         get_flavour(self.flavour)
@@ -231,6 +231,8 @@ class Vehicle:
             return self.mis_tko_land_req
         if key == "loiter_radius_m":
             return p.loiter_radius
+        if key.startswith("tecs."):
+            return getattr(self.ap.tecs_params, key[5:])
         return getattr(p, key)
 
     def set_param(self, key: str, value: float) -> bool:
@@ -241,6 +243,9 @@ class Vehicle:
             return True
         if key == "mis_tko_land_req":
             self.mis_tko_land_req = int(value)
+            return True
+        if key.startswith("tecs."):
+            self.ap.tecs_params = replace(self.ap.tecs_params, **{key[5:]: float(value)})
             return True
         try:
             self.ap.set_params(self.ap.params.with_changes(**{key: value}))

@@ -86,7 +86,7 @@ def test_a_short_attitude_offboard_does_not_reset_it():
 def test_the_ardupilot_flavour_and_the_model_off_fly_the_setpoint():
     for r in (_Run("ardupilot"), _Run(tecs=False)):
         r.run(5.0)
-        assert r.ap.tecs_reference_m is None or r.ap._tecs is None
+        assert r.ap.tecs_reference_m is None and not r.ap._tecs
         if r.ap.flavour.name == "ardupilot":
             assert r.ap.set_mode("TAKEOFF") == 0 and r.ap.arm(True) == 0
             rest = r.run(90.0)

@@ -87,6 +87,13 @@ class Autopilot:
         or a mission's takeoff item; True when something was done. Nothing for most families."""
         return False
 
+    def set_climb_limits(self, vehicle: "Vehicle", climb_mps: float, sink_mps: float) -> dict[str, float]:
+        """Make the autopilot's altitude controller climb and sink at up to ``climb_mps`` /
+        ``sink_mps`` (the aircraft the mission was planned for), verified by the vehicle's echo;
+        returns what was set (parameter -> value). VehicleError when the vehicle does not echo a
+        value or holds another. Nothing for a family whose climb our SITL does not limit."""
+        return {}
+
     # ------------------------------------------------------------------ guidance
     def guidance(self, vehicle: "Vehicle", frame: "LocalFrame", rate_hz: float,
                  take_control: Callable[[], bool]) -> "Guidance":

@@ -55,6 +55,13 @@ TECS_RESET_GAP_S = 1.5
 #: OFFBOARD refusals tolerated before the reset is given up (an autopilot that does not serve
 #: attitude setpoints; the takeoff goes on without it)
 TECS_RESET_DENIALS = 2
+#: the altitude controller's climb and sink parameters (m/s): its reference moves at no more
+#: than min(FW_T_CLMB_R_SP, FW_T_CLMB_MAX) up (PX4 defaults 3 and 5), min(FW_T_SINK_R_SP,
+#: FW_T_SINK_MAX) down (2 and 5), and the aircraft is held to FW_T_CLMB_MAX / FW_T_SINK_MAX; a PARAM_SET
+#: of each is echoed and flown at once (measured on the SIH airplane: the reference ramped at 2.9,
+#: 4.4 and 7.5 m/s for (R_SP, MAX) = (3, 5), (6, 5), (20, 8); docs/real-autopilots/guidance.md)
+CLIMB_PARAMS = ("FW_T_CLMB_MAX", "FW_T_CLMB_R_SP")
+SINK_PARAMS = ("FW_T_SINK_MAX", "FW_T_SINK_R_SP")
 #: path stretching: a follower ahead of its slot by more than this while its speed command is at
 #: the minimum airspeed weaves (S-turns) about its course. The SIH airplane flies its minimum
 #: trim (FW_AIRSPD_MIN 10) at about the leader's ground speed, so after overshooting a slot at the
@@ -167,6 +174,18 @@ class PX4(Autopilot):
         finally:
             vehicle.on_message = previous
         return st["leaving"] and not vehicle.tm.armed
+
+    def set_climb_limits(self, vehicle: "Vehicle", climb_mps: float, sink_mps: float) -> dict[str, float]:
+        """FW_T_CLMB_MAX = FW_T_CLMB_R_SP = ``climb_mps``, FW_T_SINK_MAX = FW_T_SINK_R_SP = ``sink_mps``,
+        each confirmed by its PARAM_VALUE. PX4's defaults (3 m/s up, 2 down for altitude
+        changes) are a generic airframe's: a mission planned for a faster climb would be flown
+        below its planned altitudes, and a follower would lag its slot's climbs."""
+        got = {}
+        for names, value in ((CLIMB_PARAMS, climb_mps), (SINK_PARAMS, sink_mps)):
+            for name in names:
+                vehicle.set_param(name, float(value), confirm=True)
+                got[name] = float(value)
+        return got
 
     def takeoff(self, vehicle: "Vehicle", alt_rel_m: float, timeout_sim_s: float = 30.0) -> None:
         """``before_takeoff``, then MAV_CMD_NAV_TAKEOFF (param7 AMSL: home + ``alt_rel_m``), then
