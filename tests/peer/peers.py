@@ -340,7 +340,8 @@ def small_scenario(kind: str, folder: Path, *, home: tuple[float, float, float] 
     return p
 
 
-def start_mission(v, *, within_sim_s: float = 60.0, what: Callable[[], str] = lambda: "") -> float:
+def start_mission(v, *, within_sim_s: float = 60.0, what: Callable[[], str] = lambda: "",
+                  climb_limits: tuple[float, float] | None = None) -> float:
     """Put the ``mission_planner`` ``Vehicle`` ``v`` in AUTO / MISSION, armed, its mission started;
     returns the vehicle's clock (s) when the HEARTBEAT showed both.
 
@@ -348,10 +349,13 @@ def start_mission(v, *, within_sim_s: float = 60.0, what: Callable[[], str] = la
     is what gets lost on a flooded link, and a wait for it would fail a vehicle that did arm.
     Repeated every sim second (every 2 nominal sim-s of wall time on a silent link). AssertionError
     after ``within_sim_s`` of the vehicle's clock (a wall-clock hang guard of 4x nominal + 60 s),
-    with the vehicle's last STATUSTEXTs and ``what()``.
+    with the vehicle's last STATUSTEXTs and ``what()``. ``climb_limits`` (climb, sink m/s): the
+    aircraft the mission was planned for, set first (``Autopilot.set_climb_limits``).
     """
     from mission_planner.mavlink.vehicle import mavlink as C
     ap, conn, sysid = v.autopilot, v.conn, v.sysid
+    if climb_limits is not None:
+        ap.set_climb_limits(v, *climb_limits)
     ap.before_takeoff(v)        # PX4: its altitude controller's reset (a no-op for ArduPilot / when armed)
     wall0 = time.monotonic()
     guard = within_sim_s / v.speedup * 4 + 60.0

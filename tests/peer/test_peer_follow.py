@@ -267,7 +267,8 @@ def _fly(kind, sc, frame, speedup, wall0, mission, proc, reader, lead, seen, wat
     marks["follower launched"] = time.monotonic() - wall0
     # (PX4: start_mission re-initialises its altitude controller first, ``PX4.before_takeoff``;
     # without it the leader sinks after its climb-out)
-    t_lead_armed = peers.start_mission(lead, within_sim_s=60.0)
+    t_lead_armed = peers.start_mission(lead, within_sim_s=60.0,
+                                       climb_limits=(sc.aircraft.max_climb_mps, sc.aircraft.max_sink_mps))
     # the follower: launched, airborne, joining
     airborne_at = join_at = None
     samples = []
@@ -342,9 +343,8 @@ def test_follower_holds_formation_on_real_arduplane(arduplane_sitl, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.skipif(os.environ.get("PEER_PX4_FOLLOW") != "1", reason=(
-    "passes (median slot error 15-90 m in eight runs, one beside a CPU hog; it fails when the follower "
-    "process is starved) but costs 40 s (idle) to 85 s (load 15) of wall time, over this test's budget "
-    "of 35 s: PEER_PX4_FOLLOW=1 runs it"))
+    "two PX4s and a planned mission: 40 s (idle) to 85 s (load 15) of wall time; CI flies the PX4 "
+    "follower in tests/peer/test_peer_px4.py (one PX4, follow and a link cut): PEER_PX4_FOLLOW=1 runs it"))
 def test_follower_holds_formation_on_real_px4(px4_sitl, tmp_path):
     _check(fly_formation("px4", tmp_path, px4_sitl))
 

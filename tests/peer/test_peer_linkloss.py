@@ -279,7 +279,8 @@ def test_follower_loiters_and_rejoins_when_the_leader_link_drops_real_arduplane(
 @pytest.mark.slow
 @pytest.mark.skipif(os.environ.get("PEER_PX4_LINKLOSS") != "1", reason=(
     "the real PX4 takes 60-90 s of wall time here (boot, takeoff, join, three cuts at a 5x "
-    "speed-up), over this test's budget of 25 s: PEER_PX4_LINKLOSS=1 runs it"))
+    "speed-up); CI cuts a PX4 follower's leader link in tests/peer/test_peer_px4.py: "
+    "PEER_PX4_LINKLOSS=1 runs this one"))
 def test_follower_loiters_and_rejoins_when_the_leader_link_drops_real_px4(px4_sitl, tmp_path):
     check(fly_linkloss(tmp_path, px4_sitl, "px4"))
 
