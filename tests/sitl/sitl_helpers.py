@@ -119,6 +119,51 @@ class Link:
     def arm(self) -> int:
         return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
 
+    # -- what a PX4 user's ground station does before flying (a no-op for other flavours) --------
+    def set_param(self, name: str, value: float) -> float:
+        """PARAM_SET of a float parameter; the value the PARAM_VALUE echo reports."""
+        self.mav.param_set_send(self.sysid, 1, name.encode(), float(value), mavlink.MAV_PARAM_TYPE_REAL32)
+        return self.wait("PARAM_VALUE", lambda m: m.param_id == name).param_value
+
+    def px4_climb_limits(self, climb_mps: float | None = None, sink_mps: float | None = None) -> None:
+        """px4: FW_T_CLMB_MAX/FW_T_CLMB_R_SP and FW_T_SINK_MAX/FW_T_SINK_R_SP set to the aircraft's
+        climb and sink limits (default: the vehicle's own), as a PX4 user tunes the altitude
+        controller to an airframe; PX4's defaults climb at 3 m/s and sink at 2."""
+        v = self.vehicle
+        if v.flavour.name != "px4":
+            return
+        climb = v.ap.params.max_climb_mps if climb_mps is None else climb_mps
+        sink = v.ap.params.max_sink_mps if sink_mps is None else sink_mps
+        for name, value in (("FW_T_CLMB_MAX", climb), ("FW_T_CLMB_R_SP", climb),
+                            ("FW_T_SINK_MAX", sink), ("FW_T_SINK_R_SP", sink)):
+            assert abs(self.set_param(name, value) - value) < 1e-3, name
+
+    def px4_before_takeoff(self) -> None:
+        """px4, disarmed on the ground: the altitude controller's reset a PX4 client does before a
+        takeoff (``mission_planner.autopilots.px4.PX4.before_takeoff``, with raw messages): level
+        attitude setpoints for 1 sim-s, OFFBOARD for 1.5 sim-s (no altitude control: TECS
+        re-initialises at the field on its next run), then hold, streaming throughout. Without it
+        PX4 1.16's reference climbs from 0 m AMSL at boot and the aircraft sinks after its climb-out."""
+        v = self.vehicle
+        if v.flavour.name != "px4":
+            return
+
+        def stream(sim_s: float) -> None:
+            end = self.sim.sim_time + sim_s
+            while self.sim.sim_time < end - 1e-9:
+                self.mav.set_attitude_target_send(0, self.sysid, 1, 0b111, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.0)
+                self.run_for(0.1)
+        stream(1.0)
+        assert self.set_mode("GUIDED") == mavlink.MAV_RESULT_ACCEPTED
+        stream(1.5)
+        assert self.set_mode("LOITER") == mavlink.MAV_RESULT_ACCEPTED
+
+    def px4_setup(self, climb_mps: float | None = None, sink_mps: float | None = None) -> None:
+        """``px4_climb_limits``, then (on the ground) ``px4_before_takeoff``; nothing for ardupilot."""
+        self.px4_climb_limits(climb_mps, sink_mps)
+        if self.vehicle.ap.on_ground:
+            self.px4_before_takeoff()
+
     # -- missions ---------------------------------------------------------------------------------
     def upload(self, items: list, legacy: bool = False, skip_first_request: bool = False,
                mission_type: int = 0):

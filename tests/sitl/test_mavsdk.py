@@ -10,7 +10,8 @@ mavsdk = pytest.importorskip("mavsdk")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
 from mavsdk.asyncio.plugins.mission_raw import MissionItem, MissionRawAsync  # noqa: E402
-from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionGlobalYaw  # noqa: E402
+from mavsdk.asyncio.plugins.offboard import Attitude, OffboardAsync, PositionGlobalYaw  # noqa: E402
+from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync  # noqa: E402
 
 from sitl_helpers import HOME, zigzag_mission  # noqa: E402
@@ -41,6 +42,27 @@ async def _until(sim, pred, sim_timeout: float, what: str):
         await asyncio.sleep(0.02)
 
 
+async def _px4_before_takeoff(sim, system, v) -> None:
+    """What a MAVSDK user does before a PX4 fixed-wing takeoff: the altitude controller's climb
+    and sink parameters set to the airframe's (PX4's defaults climb at 3 m/s), then its reset --
+    OFFBOARD with level attitude setpoints for over 1 s (no altitude control: TECS re-initialises
+    at the field), then hold. Without it PX4 1.16 sinks after the climb-out."""
+    param = ParamAsync(system)
+    p = v.ap.params
+    for name, value in (("FW_T_CLMB_MAX", p.max_climb_mps), ("FW_T_CLMB_R_SP", p.max_climb_mps),
+                        ("FW_T_SINK_MAX", p.max_sink_mps), ("FW_T_SINK_R_SP", p.max_sink_mps)):
+        await param.set_param_float(name, value)
+        assert await param.get_param_float(name) == pytest.approx(value)
+    offboard = OffboardAsync(system)
+    await offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.0))
+    await offboard.start()
+    await _until(sim, lambda: v.mode == "GUIDED", 5.0, "offboard (attitude)")
+    t = sim.sim_time
+    await _until(sim, lambda: sim.sim_time - t >= 1.5, 5.0, "1.5 sim-s in offboard")
+    await offboard.stop()
+    await _until(sim, lambda: v.mode == "LOITER", 5.0, "hold")
+
+
 def test_mavsdk_mission_raw_arm_start_telemetry(make_sim):
     sim = make_sim([VehicleConfig(home=HOME)], speedup=SPEEDUP)
     sim.start()
@@ -58,6 +80,7 @@ def test_mavsdk_mission_raw_arm_start_telemetry(make_sim):
                    [(i.seq, i.command, i.frame, i.x, i.y) for i in items]
             assert all(math.isclose(g.z, i.z, abs_tol=1e-4) for g, i in zip(got, items))
             action, telemetry = ActionAsync(system), TelemetryAsync(system)
+            await _px4_before_takeoff(sim, system, v)
             await action.arm()
             await mission.start_mission()
             await _until(sim, lambda: v.mode == "AUTO" and not v.on_ground, 60.0, "takeoff in AUTO")

@@ -161,6 +161,7 @@ def test_dive_into_the_ground_is_a_crash(make_sim, link_to):
     link = link_to(sim)
     v = sim.vehicles[0]
     link.wait("HEARTBEAT", lambda m: m.system_status == C.MAV_STATE_ACTIVE)
+    link.px4_climb_limits()        # PX4's altitude controller tuned to the airframe (sink 10 m/s)
     # a ground station sends the loiter to 50 m below the ground: the autopilot flies it
     assert link.command(C.MAV_CMD_GUIDED_CHANGE_ALTITUDE, 0, 0, 0, 0, 0, 0, -50.0) == C.MAV_RESULT_ACCEPTED
     msgs = []
@@ -217,6 +218,7 @@ def test_each_vehicle_flies_its_own_limits(make_sim, link_to):
                    lockstep=True)
     links = [link_to(sim, i) for i in range(2)]
     for link in links:
+        link.px4_climb_limits()    # each PX4's altitude controller tuned to its own airframe
         assert link.command(C.MAV_CMD_GUIDED_CHANGE_ALTITUDE, 0, 0, 0, 0, 0, 0, 600.0) == C.MAV_RESULT_ACCEPTED
     climbs: list[list[float]] = [[], []]
     for _ in range(20):
@@ -244,6 +246,7 @@ def test_takeoff_from_the_ground_climbs_out_without_touching_it_again(make_sim, 
     sim = make_sim([VehicleConfig(home=HOME)], lockstep=True)
     link = link_to(sim)
     v = sim.vehicles[0]
+    link.px4_setup()               # climb parameters, altitude-controller reset (PX4 TECS)
     assert link.arm() == C.MAV_RESULT_ACCEPTED
     assert link.command(C.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, HOME[2] + alt) == C.MAV_RESULT_ACCEPTED
     lowest_airborne = math.inf

@@ -67,6 +67,7 @@ def test_mission_50_items_upload_download_fly(make_sim, link_to, flavour):
     store = sim.vehicles[0].flavour.mission_storage       # what this flavour keeps of each item
     for a, b in zip(items[first:], got[first:]):
         assert same_item(stored_item(MissionItem.from_msg(a), store), b), (a, b)
+    link.px4_setup()               # px4: climb parameters, altitude-controller reset (TECS)
     assert link.arm() == C.MAV_RESULT_ACCEPTED
     assert link.set_mode("AUTO") == C.MAV_RESULT_ACCEPTED
     if flavour == "ardupilot":
@@ -205,6 +206,7 @@ def test_takeoff_command_then_loiter(make_sim, link_to, flavour):
     link = link_to(sim)
     v = sim.vehicles[0]
     if flavour == "px4":
+        link.px4_setup()           # climb parameters, altitude-controller reset (TECS)
         # accepted disarmed too, AMSL (as the real PX4): takeoff mode, on the ground until armed
         assert link.command(C.MAV_CMD_NAV_TAKEOFF, *[0.0] * 6, 80.0 + HOME[2]) == C.MAV_RESULT_ACCEPTED
         link.wait("HEARTBEAT", lambda m: m.custom_mode == v.flavour.custom_modes["TAKEOFF"])
@@ -358,6 +360,7 @@ def test_crosswind_mission_reaches_waypoints(make_sim, link_to):
     link = link_to(sim)
     items, wps = zigzag_mission("px4", n_waypoints=12, width_m=200.0, leg_m=1500.0)
     assert link.upload(items).type == C.MAV_MISSION_ACCEPTED
+    link.px4_setup()               # climb parameters, altitude-controller reset (PX4 TECS)
     assert link.arm() == C.MAV_RESULT_ACCEPTED
     assert link.set_mode("AUTO") == C.MAV_RESULT_ACCEPTED
     closest = [math.inf] * len(wps)
