@@ -93,3 +93,50 @@ def test_the_ardupilot_flavour_and_the_model_off_fly_the_setpoint():
         else:
             rest = _after_climb_out(r.takeoff(100.0, 90.0))[1]
         assert not r.ap.crashed and rest[-1][1] > 40.0
+
+
+def test_tecs_rates_are_px4_parameters_set_by_param_set():
+    """FW_T_CLMB_R_SP, FW_T_CLMB_MAX, FW_T_SINK_R_SP, FW_T_SINK_MAX, FW_T_SINK_MIN are served with
+    PX4's defaults and a PARAM_SET changes the reference's rate at once: it rises at
+    min(R_SP, MAX), as measured on the real PX4 (2.9, 4.4 and 7.5 m/s for (3, 5), (6, 5), (20, 8)).
+    Over MAVLink to a lock-step simulator, stepped here."""
+    from pymavlink import mavutil
+
+    from sitl_sim import Simulator, VehicleConfig
+    C = mavutil.mavlink
+
+    sim = Simulator([VehicleConfig(flavour="px4", home=(-35.36, 149.16, FIELD_AMSL, 0.0), gps_ready_s=0.0)],
+                    base_port=0)          # not started: stepped here
+    try:
+        conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{sim.ports[0]}", source_system=255)
+        conn.mav.heartbeat_send(C.MAV_TYPE_GCS, C.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+
+        def value(name: str, set_to: float | None = None) -> float:
+            if set_to is None:
+                conn.mav.param_request_read_send(1, 1, name.encode(), -1)
+            else:
+                conn.mav.param_set_send(1, 1, name.encode(), set_to, C.MAV_PARAM_TYPE_REAL32)
+            for _ in range(200):
+                sim.poll()
+                m = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.05)
+                if m is not None and m.param_id == name:
+                    return m.param_value
+            raise AssertionError(f"no PARAM_VALUE {name}")
+
+        def rate(sim_s: float = 5.0) -> float:
+            ap = sim.vehicles[0].ap
+            r0 = ap.tecs_reference_m
+            sim.step(sim_s)
+            return (ap.tecs_reference_m - r0) / sim_s
+
+        assert [value(n) for n in ("FW_T_CLMB_R_SP", "FW_T_CLMB_MAX", "FW_T_SINK_R_SP", "FW_T_SINK_MAX",
+                                   "FW_T_SINK_MIN")] == [3.0, 5.0, 2.0, 5.0, 2.0]
+        assert abs(rate() - 3.0) < 1e-6                     # on the ground, far below the field
+        assert value("FW_T_CLMB_R_SP", 6.0) == 6.0
+        assert abs(rate() - 5.0) < 1e-6                     # capped by FW_T_CLMB_MAX
+        assert value("FW_T_CLMB_MAX", 8.0) == 8.0
+        assert abs(rate() - 6.0) < 1e-6
+        assert value("FW_T_SINK_MAX", 0.0) == 5.0            # out of range: refused, the old value echoed
+        conn.close()
+    finally:
+        sim.close()
