@@ -214,15 +214,15 @@ class Follower:
                                                     lambda: self._try_mode("offboard"))
         self.guidance.report = self.say
         self.guidance.start((lim.min_speed_mps, lim.cruise_mps, lim.max_speed_mps))
+        lo, hi = self.guidance.speed_limits
+        self.say(f"connected follower sysid {self.own.sysid} ({self.own.flavour}) leader sysid "
+                 f"{self.leader.sysid} profile {self.own.flavour}; airspeed {lo:g}..{hi:g} m/s")
         try:        # the climb the formation envelope assumes (PX4's defaults climb at 3 m/s)
             got = self.own.autopilot.set_climb_limits(self.own, lim.max_climb_mps, lim.max_sink_mps)
             if got:
                 self.say("climb limits " + ", ".join(f"{k} {v:g}" for k, v in got.items()))
         except (VehicleError, LinkError) as err:
             self.say(f"climb limits not set ({err}); the autopilot's own are flown")
-        lo, hi = self.guidance.speed_limits
-        self.say(f"connected follower sysid {self.own.sysid} ({self.own.flavour}) leader sysid "
-                 f"{self.leader.sysid} profile {self.own.flavour}; airspeed {lo:g}..{hi:g} m/s")
 
     def _listen_for_threats(self) -> None:
         """Announced threats (docs/threat-announce.md) join the APF's world at once, heard on
