@@ -487,6 +487,7 @@ class _Observer:
         self.form_up = _FormUpWait() 
         self.lockstep = lockstep
         self._answered = -2            # (ms + 1) // period: boundary 0 is answered too
+        self._idle_seen: int | None = None   # ``answer``: the boundary the waiter has acted at
         # called after each read, before the lock-step answer (the leader's replans run there,
         # so the clock waits for them)
         self.before_answer = None
@@ -538,23 +539,55 @@ class _Observer:
             self.before_answer()
         self._mark()
 
+    def _due(self) -> int | None:
+        """The observer's time (ms) when it stands at one of its boundaries not yet answered."""
+        ms = min(v.tm.time_boot_ms for v in self.vehicles)
+        period_ms = OBSERVER_PERIOD_S * 1000.0
+        if ms > self._answered and (ms + 1) // period_ms > (self._answered + 1) // period_ms:
+            return ms
+        return None
+
     def _mark(self) -> None:
         if self.lockstep:
             # only our own boundaries need an answer (every OBSERVER_PERIOD_S; the 1 ms slack of
             # the vehicles' truncated stamps): a marker per 0.1 s instant is 10x the datagrams
-            ms = min(v.tm.time_boot_ms for v in self.vehicles)
-            period_ms = OBSERVER_PERIOD_S * 1000.0
-            if ms > self._answered and (ms + 1) // period_ms > (self._answered + 1) // period_ms:
+            ms = self._due()
+            if ms is not None:
                 self._answered = ms
                 self.lead.conn.mav.system_time_send(0, ms)
 
-    def answer(self) -> None:
-        """``Vehicle.idle`` of the leader while a wait on its link runs (``Leader.start``): read
-        the other links (the wait reads the leader's) and answer the lock-step clock, which
-        otherwise stands while the wait waits for sim time to pass."""
-        for v in self.vehicles[1:]:
+    def _read_all(self, timeout_s: float) -> None:
+        select.select(self.fds, [], [], timeout_s)
+        for v in self.vehicles:
             v.pump()
+
+    def sync(self) -> None:
+        """Lock-step: read until the clock stands at our next boundary (unanswered), so that what
+        is sent next lands at that instant on every run."""
+        wall0 = time.monotonic()
+        while self.lockstep and self._due() is None and time.monotonic() - wall0 < LOCKSTEP_TIMEOUT_S:
+            self._read_all(0.05)
+        self._idle_seen = self._due()
+
+    def answer(self) -> None:
+        """``Vehicle.idle`` of the leader while a wait on its link runs (``Leader.start``): the
+        clock otherwise stands at our boundary, and the wait for sim time to pass never ends.
+        A boundary is answered only once the wait has run a whole round (its check and its
+        requests) at it, and then the links are read until the next boundary has arrived: every
+        request goes out while the clock stands, at the same sim instant on every run."""
+        if not self.lockstep:
+            return
+        ms = self._due()
+        if ms is None:
+            return
+        if self._idle_seen != ms:
+            self._idle_seen = ms            # the wait acts at this instant first
+            return
         self._mark()
+        wall0 = time.monotonic()
+        while self._due() is None and time.monotonic() - wall0 < LOCKSTEP_TIMEOUT_S:
+            self._read_all(0.05)
+        self._idle_seen = self._due()
 
     def close(self) -> None:
         for v in self.vehicles:
@@ -618,7 +651,8 @@ def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs:
                     transfer_conn=transfer)
     if fu is not None:
         _wait_followers_airborne(obs, stream)
-    obs.lead.idle = obs.answer           # the takeoff's waits must let the clock run (lock-step)
+    obs.sync()                           # lock-step: start at a standing boundary ...
+    obs.lead.idle = obs.answer           # ... and let the takeoff's waits run the clock
     try:
         leader.start(mission)
     finally:

@@ -598,6 +598,7 @@ class _LockstepSchedule:
         self.next_ms: float | None = None
         self.stragglers: set[int] = set()
         self._waiting_since: float | None = None
+        self._idle_seen: int | None = None   # ``answer_only``: the instant the waiter has acted at
         self.batch = _WriteBatch(follower.own.conn)
 
     def _others_arrived(self, ms: int) -> bool:
@@ -636,15 +637,34 @@ class _LockstepSchedule:
         self.batch.flush()
 
     def answer_only(self) -> None:
-        """Answer the own vehicle's latest instant without a tick (and read the other links): the
-        ``Vehicle.idle`` of a wait on the own link before the loop runs (the launch)."""
-        for v in self.others:
-            v.pump()
-        ms = self.f.own.tm.time_boot_ms
-        if ms > self.answered_ms:
-            self.answered_ms = ms
-            self.f.own.conn.mav.system_time_send(0, ms)
+        """The ``Vehicle.idle`` of a wait on the own link before the loop runs (the launch): the
+        own vehicle's instant is answered (no tick) once the wait has run a whole round at it (its
+        check and its requests), then the links are read until the next instant has arrived:
+        every request goes out while the clock stands, at the same sim instant on every run."""
+        f = self.f
+        ms = f.own.tm.time_boot_ms
+        if not self._at_boundary(ms):
+            return
+        if self._idle_seen != ms:
+            self._idle_seen = ms            # the wait acts at this instant first
+            return
+        self.answered_ms = ms
+        f.own.conn.mav.system_time_send(0, ms)
         self.batch.flush()
+        fds = sorted({v.conn.fd for v in [f.own, *self.others] if v.conn.fd is not None})
+        wall0 = time.monotonic()
+        while not self._at_boundary(f.own.tm.time_boot_ms) and time.monotonic() - wall0 < self.STALL_WALL_S:
+            select.select(fds, [], [], 0.05)
+            for v in [f.own, *self.others]:
+                v.pump()
+        self._idle_seen = f.own.tm.time_boot_ms
+
+    def _at_boundary(self, ms: int) -> bool:
+        """``ms`` is at or past one of our period boundaries not answered yet (where the
+        simulator stands until we answer; 1 ms slack for the truncated stamps)."""
+        p = self.period_ms
+        last = -1 if self.answered_ms < 0 else (self.answered_ms + 1) // p     # boundary 0 too
+        return ms > self.answered_ms and (ms + 1) // p > last
 
     def wait_until(self, ready, timeout_sim_s: float, what: str) -> None:
         """Pre-flight: answer every instant until ``ready()`` holds at one of our tick instants

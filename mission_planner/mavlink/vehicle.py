@@ -257,7 +257,9 @@ class Vehicle:
             # than time passes, a vehicle slower than its nominal speed-up the other way
             if (sim - sim0 > timeout_sim_s and now - start > nominal) or now - moved_at > wall_timeout:
                 raise error(f"vehicle {self.sysid}: timed out after {timeout_sim_s:g} sim-s waiting for {what}")
-            if poke is not None and (now >= next_poke or sim >= next_poke_sim):
+            # with an ``idle`` hook (lock-step) the clock moves only when we answer: pokes by sim
+            # time alone, so that they land at the same instants on every run
+            if poke is not None and (sim >= next_poke_sim or (self.idle is None and now >= next_poke)):
                 poke()
                 next_poke = now + 2.0 * poke_every_sim_s / self.speedup
                 next_poke_sim = sim + poke_every_sim_s
