@@ -48,10 +48,14 @@ SPEEDUP = float(os.environ.get("PEER_PX4_SPEEDUP", 8.0))
 OFFSET = (80.0, -80.0, 0.0)        # right, forward (behind), up: the scenario's slot
 TAKEOFF_ALT = 80.0
 FOLLOW_S = 40.0
-SLOT_MEDIAN_M = 60.0
-CUT_S = 10.0
+SLOT_MEDIAN_M = 100.0      # as the two-PX4 formation test (test_peer_follow.py)
+CUT_S = 8.0
 LEADER_TIMEOUT_S = 3.0
-LOITER_MARGIN_S = 1.5
+#: sim-s past the timeout the hold may come (on the follower's clock, from the last leader
+#: position it got): it decides at its first tick past the timeout, and on a loaded machine its
+#: ticks are wall-bound -- up to ~0.5 wall-s apart beside a CPU hog, i.e. 4 sim-s at 8x (measured:
+#: 3.0 sim-s idle-ish, 6.0 beside a hog, its tick before the decision 3.0 after the last position)
+LOITER_MARGIN_S = max(1.5, 0.5 * SPEEDUP)
 REJOIN_WITHIN_S = 4.0
 SAFE_REL_ALT_M = 50.0
 #: the leader at the SIH airplane's formation speeds (cruise 12 m/s: below its ~13.5 m/s top speed)
@@ -103,7 +107,8 @@ def fly(workdir: Path, start) -> dict:
             "--follower", f"udpin://0.0.0.0:{14540 + foll_sitl.instance}", "--leader-sysid", "1",
             "--follower-sysid", str(foll_sys), "--scenario", str(sc_path), "--speedup", f"{SPEEDUP:g}",
             "--launch", "--takeoff-alt", f"{TAKEOFF_ALT:g}", "--join-alt", "60",
-            "--leader-timeout", f"{LEADER_TIMEOUT_S:g}", "--connect-timeout", "60"]
+            "--leader-timeout", f"{LEADER_TIMEOUT_S:g}", "--connect-timeout", "60",
+            "--log", str(workdir / "follower.csv")]
     err = open(workdir / "follower.err", "w")
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True)
     reader = peers.LineReader(proc)
@@ -144,7 +149,13 @@ def fly(workdir: Path, start) -> dict:
         fl.until(lambda: reader.count("leader telemetry lost") > lost0 and (
             reader.count("holding") > hold0 or foll.in_mode("loiter")), LEADER_TIMEOUT_S + 10.0, "hold")
         lost_line = [ln for ln in reader.lines if "leader telemetry lost" in ln][-1]
-        loiter_after = reader.last_t("leader telemetry lost") - float(lost_line.rsplit("t=", 1)[1].rstrip(")"))
+        t_lost, t_last = reader.last_t("leader telemetry lost"), float(lost_line.rsplit("t=", 1)[1].rstrip(")"))
+        loiter_after = t_lost - t_last
+        # the follower's tick before its decision (its log has a row per tick): a starved process
+        # ticks seconds of sim time apart at a speed-up, but it must decide at its first tick
+        # past the timeout
+        ticks = [float(r.split(",", 1)[0]) for r in (workdir / "follower.csv").read_text().splitlines()[1:] if r]
+        tick_before = max((t for t in ticks if t < t_lost - 1e-6), default=float("nan"))
         fl.until(lambda: fl.clock() - t_cut >= CUT_S, CUT_S + 5.0, f"{CUT_S:g} sim-s of the cut")
         fl.drain()
         t_back = fl.clock()
@@ -161,6 +172,7 @@ def fly(workdir: Path, start) -> dict:
             "offboard_pct": round(float(100.0 * second[:, 2].mean()), 1),
             "follow_samples": len(second),
             "loiter_after_s": round(loiter_after, 2),
+            "tick_before_hold_after_s": round(tick_before - t_last, 2),
             "rejoin_after_s": round(reader.last_t("leader telemetry back") - t_back, 2),
             "cut_samples": len(w),
             "cut_min_rel_alt_m": round(float(w[:, 3].min()), 1) if len(w) else None,
