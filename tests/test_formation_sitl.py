@@ -53,6 +53,8 @@ def test_default_form_up_joins_before_the_first_threat_and_holds_the_bounds(tmp_
         assert f["min_threat_distance_m"] >= 200.0 and f["min_separation_overall_m"] >= 50.0, f
         assert f["formation_rms_m"] <= 60.0, f
     # settled RMS <= 30 m: met by the slots beside the leader; the third, echeloned slot (424 m
-    # out) lags in every turn by omega |Delta| / k_p and settles at 45 m here (docs/formation.md)
+    # out) lags in every turn by omega |Delta| / k_p and settles at 45 m here (docs/formation.md);
+    # 60.4 m since our SITL's px4 flavour models PX4's TECS altitude reference by default (its
+    # vertical lag; 2026-12-15, docs/real-autopilots/guidance.md), hence 65 m
     settled = [f["formation_rms_settled_m"] for f in rep["followers"]]
-    assert max(settled[:2]) <= 30.0 and settled[2] <= 60.0, settled
+    assert max(settled[:2]) <= 30.0 and settled[2] <= 65.0, settled
