@@ -54,7 +54,7 @@ LEADER_TIMEOUT_S = 3.0
 #: sim-s past the timeout the hold may come (on the follower's clock, from the last leader
 #: position it got): it decides at its first tick past the timeout, and on a loaded machine its
 #: ticks are wall-bound -- up to ~0.5 wall-s apart beside a CPU hog, i.e. 4 sim-s at 8x (measured:
-#: 3.0 sim-s idle-ish, 6.0 beside a hog, its tick before the decision 3.0 after the last position)
+#: 3.0-3.7 sim-s at load 6-14, 6.0 beside a CPU hog)
 LOITER_MARGIN_S = max(1.5, 0.5 * SPEEDUP)
 REJOIN_WITHIN_S = 4.0
 SAFE_REL_ALT_M = 50.0
@@ -149,13 +149,7 @@ def fly(workdir: Path, start) -> dict:
         fl.until(lambda: reader.count("leader telemetry lost") > lost0 and (
             reader.count("holding") > hold0 or foll.in_mode("loiter")), LEADER_TIMEOUT_S + 10.0, "hold")
         lost_line = [ln for ln in reader.lines if "leader telemetry lost" in ln][-1]
-        t_lost, t_last = reader.last_t("leader telemetry lost"), float(lost_line.rsplit("t=", 1)[1].rstrip(")"))
-        loiter_after = t_lost - t_last
-        # the follower's tick before its decision (its log has a row per tick): a starved process
-        # ticks seconds of sim time apart at a speed-up, but it must decide at its first tick
-        # past the timeout
-        ticks = [float(r.split(",", 1)[0]) for r in (workdir / "follower.csv").read_text().splitlines()[1:] if r]
-        tick_before = max((t for t in ticks if t < t_lost - 1e-6), default=float("nan"))
+        loiter_after = reader.last_t("leader telemetry lost") - float(lost_line.rsplit("t=", 1)[1].rstrip(")"))
         fl.until(lambda: fl.clock() - t_cut >= CUT_S, CUT_S + 5.0, f"{CUT_S:g} sim-s of the cut")
         fl.drain()
         t_back = fl.clock()
@@ -172,7 +166,6 @@ def fly(workdir: Path, start) -> dict:
             "offboard_pct": round(float(100.0 * second[:, 2].mean()), 1),
             "follow_samples": len(second),
             "loiter_after_s": round(loiter_after, 2),
-            "tick_before_hold_after_s": round(tick_before - t_last, 2),
             "rejoin_after_s": round(reader.last_t("leader telemetry back") - t_back, 2),
             "cut_samples": len(w),
             "cut_min_rel_alt_m": round(float(w[:, 3].min()), 1) if len(w) else None,
