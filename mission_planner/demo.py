@@ -500,6 +500,7 @@ class _Observer:
         self.form_up = _FormUpWait() 
         self.lockstep = lockstep
         self._answered = -2            # (ms + 1) // period: boundary 0 is answered too
+        self._idle_seen: int | None = None   # ``answer``: the boundary the waiter has acted at
         # called after each read, before the lock-step answer (the leader's replans run there,
         # so the clock waits for them)
         self.before_answer = None
@@ -550,57 +551,57 @@ class _Observer:
                 v.pump()
         if self.before_answer is not None:
             self.before_answer()
-        self._answer()
+        self._mark()
 
-    def _answer(self) -> None:
+    def _due(self) -> int | None:
+        """The observer's time (ms) when it stands at one of its boundaries not yet answered."""
+        ms = min(v.tm.time_boot_ms for v in self.vehicles)
+        period_ms = OBSERVER_PERIOD_S * 1000.0
+        if ms > self._answered and (ms + 1) // period_ms > (self._answered + 1) // period_ms:
+            return ms
+        return None
+
+    def _mark(self) -> None:
         if self.lockstep:
             # only our own boundaries need an answer (every OBSERVER_PERIOD_S; the 1 ms slack of
             # the vehicles' truncated stamps): a marker per 0.1 s instant is 10x the datagrams
-            ms = min(v.tm.time_boot_ms for v in self.vehicles)
-            period_ms = OBSERVER_PERIOD_S * 1000.0
-            if ms > self._answered and (ms + 1) // period_ms > (self._answered + 1) // period_ms:
+            ms = self._due()
+            if ms is not None:
                 self._answered = ms
                 self.lead.conn.mav.system_time_send(0, ms)
 
-    def answering(self):
-        """Context: the leader's companion waits on the leader's link alone during its launch
-        (PX4's altitude-controller reset needs sim seconds), so there each read of that link
-        also reads the others, answers our boundary, and returns only once the clock stands at
-        our next one: whatever the caller sends then lands at that instant on every run (in
-        lock-step the clock waits for us, so a sim-time wait that never answers would stand
-        still until its wall guard fires)."""
-        lead, obs = self.lead, self
-        inner = lead.pump
-        period_ms = OBSERVER_PERIOD_S * 1000.0
+    def _read_all(self, timeout_s: float) -> None:
+        select.select(self.fds, [], [], timeout_s)
+        for v in self.vehicles:
+            v.pump()
 
-        def standing() -> bool:          # a boundary after the one we answered last has arrived
-            return (lead.tm.time_boot_ms + 1) // period_ms > (obs._answered + 1) // period_ms
+    def sync(self) -> None:
+        """Lock-step: read until the clock stands at our next boundary (unanswered), so that what
+        is sent next lands at that instant on every run."""
+        wall0 = time.monotonic()
+        while self.lockstep and self._due() is None and time.monotonic() - wall0 < LOCKSTEP_TIMEOUT_S:
+            self._read_all(0.05)
+        self._idle_seen = self._due()
 
-        def stand() -> int:
-            n = 0
-            wall0 = time.monotonic()
-            while not standing() and time.monotonic() - wall0 < LOCKSTEP_TIMEOUT_S:   # hang guard only
-                n += inner(0.05)
-                for v in obs.vehicles[1:]:
-                    v.pump()
-            return n
-
-        def pump(timeout_s: float = 0.0) -> int:
-            n = inner(timeout_s)
-            for v in obs.vehicles[1:]:
-                v.pump()
-            obs._answer()
-            return n + stand()
-
-        class _Ctx:
-            def __enter__(self_) -> None:
-                if obs.lockstep:
-                    stand()          # the clock may still be running to our next boundary
-                    lead.pump = pump
-
-            def __exit__(self_, *exc) -> None:
-                lead.__dict__.pop("pump", None)
-        return _Ctx()
+    def answer(self) -> None:
+        """``Vehicle.idle`` of the leader while a wait on its link runs (``Leader.start``): the
+        clock otherwise stands at our boundary, and the wait for sim time to pass never ends.
+        A boundary is answered only once the wait has run a whole round (its check and its
+        requests) at it, and then the links are read until the next boundary has arrived: every
+        request goes out while the clock stands, at the same sim instant on every run."""
+        if not self.lockstep:
+            return
+        ms = self._due()
+        if ms is None:
+            return
+        if self._idle_seen != ms:
+            self._idle_seen = ms            # the wait acts at this instant first
+            return
+        self._mark()
+        wall0 = time.monotonic()
+        while self._due() is None and time.monotonic() - wall0 < LOCKSTEP_TIMEOUT_S:
+            self._read_all(0.05)
+        self._idle_seen = self._due()
 
     def close(self) -> None:
         for v in self.vehicles:
@@ -665,8 +666,12 @@ def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs:
                     transfer_conn=transfer)
     if fu is not None:
         _wait_followers_airborne(obs, stream)
-    with obs.answering():
+    obs.sync()                           # lock-step: start at a standing boundary ...
+    obs.lead.idle = obs.answer           # ... and let the takeoff's waits run the clock
+    try:
         leader.start(mission)
+    finally:
+        obs.lead.idle = None
     obs.last_seq = leader.last_seq
     loiters = [it.seq for it in leader.items if it.command == mavlink.MAV_CMD_NAV_LOITER_UNLIM]
     if fu is not None and len(loiters) > 1:        # the first is the form-up, the last the goal's

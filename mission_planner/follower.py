@@ -225,6 +225,12 @@ class Follower:
         lo, hi = self.guidance.speed_limits
         self.say(f"connected follower sysid {self.own.sysid} ({self.own.flavour}) leader sysid "
                  f"{self.leader.sysid} profile {self.own.flavour}; airspeed {lo:g}..{hi:g} m/s")
+        try:        # the climb the formation envelope assumes (PX4's defaults climb at 3 m/s)
+            got = self.own.autopilot.set_climb_limits(self.own, lim.max_climb_mps, lim.max_sink_mps)
+            if got:
+                self.say("climb limits " + ", ".join(f"{k} {v:g}" for k, v in got.items()))
+        except (VehicleError, LinkError) as err:
+            self.say(f"climb limits not set ({err}); the autopilot's own are flown")
 
     def _listen_for_threats(self) -> None:
         """Announced threats (docs/threat-announce.md) join the APF's world at once, heard on
@@ -247,7 +253,13 @@ class Follower:
     def launch(self) -> None:
         """Arm and take off to ``takeoff_alt_m`` above home, then hand over to the APF."""
         self.state = "launching"
-        self.own.takeoff(self.cfg.takeoff_alt_m)
+        # lock-step: the takeoff's waits (PX4's altitude-controller reset holds a mode for sim
+        # seconds) must answer the clock, which stands until we do
+        self.own.idle = self._step.answer_only if self._step is not None else None
+        try:
+            self.own.takeoff(self.cfg.takeoff_alt_m)
+        finally:
+            self.own.idle = None
         self.say(f"launched, climbing to {self.cfg.takeoff_alt_m:g} m")
 
     # ------------------------------------------------------------------ one tick
@@ -615,6 +627,7 @@ class _LockstepSchedule:
         self.next_ms: float | None = None
         self.stragglers: set[int] = set()
         self._waiting_since: float | None = None
+        self._idle_seen: int | None = None   # ``answer_only``: the instant the waiter has acted at
         self.batch = _WriteBatch(follower.own.conn)
 
     def _others_arrived(self, ms: int) -> bool:
@@ -651,6 +664,36 @@ class _LockstepSchedule:
         self.answered_ms = ms
         send_fast(f.own.conn.mav, mavlink.MAVLink_system_time_message, 0, ms)
         self.batch.flush()
+
+    def answer_only(self) -> None:
+        """The ``Vehicle.idle`` of a wait on the own link before the loop runs (the launch): the
+        own vehicle's instant is answered (no tick) once the wait has run a whole round at it (its
+        check and its requests), then the links are read until the next instant has arrived:
+        every request goes out while the clock stands, at the same sim instant on every run."""
+        f = self.f
+        ms = f.own.tm.time_boot_ms
+        if not self._at_boundary(ms):
+            return
+        if self._idle_seen != ms:
+            self._idle_seen = ms            # the wait acts at this instant first
+            return
+        self.answered_ms = ms
+        f.own.conn.mav.system_time_send(0, ms)
+        self.batch.flush()
+        fds = sorted({v.conn.fd for v in [f.own, *self.others] if v.conn.fd is not None})
+        wall0 = time.monotonic()
+        while not self._at_boundary(f.own.tm.time_boot_ms) and time.monotonic() - wall0 < self.STALL_WALL_S:
+            select.select(fds, [], [], 0.05)
+            for v in [f.own, *self.others]:
+                v.pump()
+        self._idle_seen = f.own.tm.time_boot_ms
+
+    def _at_boundary(self, ms: int) -> bool:
+        """``ms`` is at or past one of our period boundaries not answered yet (where the
+        simulator stands until we answer; 1 ms slack for the truncated stamps)."""
+        p = self.period_ms
+        last = -1 if self.answered_ms < 0 else (self.answered_ms + 1) // p     # boundary 0 too
+        return ms > self.answered_ms and (ms + 1) // p > last
 
     def wait_until(self, ready, timeout_sim_s: float, what: str) -> None:
         """Pre-flight: answer every instant until ``ready()`` holds at one of our tick instants

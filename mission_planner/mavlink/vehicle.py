@@ -96,6 +96,10 @@ class Vehicle:
         #: frames, while no ``on_message`` listens): no message object, so an override of
         #: ``handle`` does not see them either
         self.fast_ids: frozenset[int] = frozenset()
+        #: called after every read inside ``wait`` (None: nothing). In lock-step the simulator's
+        #: clock stands until this vehicle's participant answers; a wait for something that takes
+        #: sim time (a mode held for a while) needs the hook to answer it, or it never comes
+        self.idle: Callable[[], None] | None = None
         self._udp = type(conn).__name__ == "mavudp" and hasattr(conn, "recv") and hasattr(conn, "mav")
 
     @property
@@ -279,7 +283,8 @@ class Vehicle:
         than nominal on a loaded machine, and buffered telemetry runs the clock ahead. A silent
         link stops that clock, so a wall-clock guard ends the wait as well: twice the nominal
         time (+2 s) *without the clock moving*. A vehicle slowed by a loaded machine still moves
-        its clock and is judged by it; only silence trips the guard.
+        its clock and is judged by it; only silence trips the guard. ``idle`` (if set) runs after
+        every read.
         """
         # telemetry buffered while nobody read this link first: it is older than the wait
         drain_until = time.monotonic() + 0.5
@@ -299,11 +304,15 @@ class Vehicle:
             # than time passes, a vehicle slower than its nominal speed-up the other way
             if (sim - sim0 > timeout_sim_s and now - start > nominal) or now - moved_at > wall_timeout:
                 raise error(f"vehicle {self.sysid}: timed out after {timeout_sim_s:g} sim-s waiting for {what}")
-            if poke is not None and (now >= next_poke or sim >= next_poke_sim):
+            # with an ``idle`` hook (lock-step) the clock moves only when we answer: pokes by sim
+            # time alone, so that they land at the same instants on every run
+            if poke is not None and (sim >= next_poke_sim or (self.idle is None and now >= next_poke)):
                 poke()
                 next_poke = now + 2.0 * poke_every_sim_s / self.speedup
                 next_poke_sim = sim + poke_every_sim_s
             self.pump(min(0.02, wall_timeout))
+            if self.idle is not None:
+                self.idle()
 
     def wait_position(self, timeout_sim_s: float = 30.0) -> None:
         """Wait for the first GLOBAL_POSITION_INT (and the heartbeat that tells the family)."""
