@@ -1,7 +1,8 @@
 """End to end: `mission-planner demo` as a user runs it -- real processes (sitl-sim, one
 `follow` per follower), real UDP, real mission protocol -- and its report. Lock-step (the
 default) everywhere but one paced `--realtime` case; in lock-step the report must be the same
-on every run.
+on every run. The lock-step runs go two at a time in the background (``lockstep_runs``); the
+paced one runs alone once they are done.
 
 Bounds (see tests/test_follow_sitl.py for the follower's own): zero threat entries; every
 follower >= 200 m from every threat surface (the paper's Table 3 figure); >= 50 m between any
@@ -14,13 +15,17 @@ the follower out of its slot (by up to the shell depth) and the 12.5 s correctio
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+import threading
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
 
 from mission_planner.procs import free_udp_port_block
+from sitl_sim.faults import ENV_FILE
 
 ROOT = Path(__file__).resolve().parent.parent
 FORMATION_RMS_BOUND_M = 400.0     # every shell pass included: bounded by the shell depth
@@ -41,14 +46,70 @@ CASES = [("scenario2", 3, "px4", False),
          ("scenario1", 1, "px4", True)]
 
 
+def _demo_cmd(out: Path, scenario: str, followers: int, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "mission_planner.cli", "demo", str(ROOT / "missions" / f"{scenario}.toml"),
+            "--followers", str(followers), "--out", str(out), "--base-port", str(free_udp_port_block(followers + 1)),
+            *extra]
+
+
 def _demo(tmp_path: Path, out: Path, scenario: str, followers: int, *extra: str) -> tuple[subprocess.CompletedProcess, dict]:
-    cmd = [sys.executable, "-m", "mission_planner.cli", "demo", str(ROOT / "missions" / f"{scenario}.toml"),
-           "--followers", str(followers), "--out", str(out), "--base-port", str(free_udp_port_block(followers + 1)),
-           *extra]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    r = subprocess.run(_demo_cmd(out, scenario, followers, *extra), capture_output=True, text=True,
+                       timeout=600, cwd=tmp_path)
     print(r.stdout)
     assert r.returncode == 0, r.stderr[-3000:]
     return r, json.loads((out / "report.json").read_text())
+
+
+def _no_child_outlived(out: Path) -> str:
+    """The command lines of processes still running with ``out`` in them ('' when none)."""
+    return subprocess.run(["pgrep", "-af", str(out)], capture_output=True, text=True).stdout.strip()
+
+
+class _LockstepRuns:
+    """The module's lock-step demos, run two at a time in the background from the first test
+    that needs one: a lock-step demo keeps about one core busy (its processes take turns on the
+    sim clock), so on two cores two of them take little more wall time than one, and a lock-step
+    report does not depend on how busy the machine is. Each run's ``sitl-sim`` writes its handler
+    errors to its own file (the suite-wide check reads only the running test's), checked by the
+    test that takes the run. The paced (``--realtime``) case waits until none is running."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="demo")
+        self._runs: dict[str, Future] = {}
+        self._lock = threading.Lock()
+
+    def submit(self, key: str, scenario: str, followers: int, *extra: str) -> None:
+        work = self.root / key
+        work.mkdir()
+        out = work / "out"
+        env = {**os.environ, ENV_FILE: str(work / "handler-errors.log")}
+
+        def run() -> dict:
+            r = subprocess.run(_demo_cmd(out, scenario, followers, *extra), capture_output=True, text=True,
+                               timeout=600, cwd=work, env=env)
+            return {"proc": r, "out": out, "errors": Path(env[ENV_FILE]), "leftover": _no_child_outlived(out)}
+        with self._lock:
+            self._runs[key] = self._pool.submit(run)
+
+    def take(self, key: str) -> tuple[subprocess.CompletedProcess, dict, Path]:
+        """Wait for run ``key``; fail as the test of it would (exit code, handler errors, leftovers)."""
+        got = self._runs[key].result(timeout=1200)
+        r = got["proc"]
+        print(r.stdout)
+        assert r.returncode == 0, r.stderr[-3000:]
+        assert not got["errors"].exists(), ("SITL message handler exception(s) in sitl-sim:\n"
+                                            + got["errors"].read_text(encoding="utf-8")[:5000])
+        assert got["leftover"] == "", f"a child outlived the demo: {got['leftover']}"
+        return r, json.loads((got["out"] / "report.json").read_text()), got["out"]
+
+    def idle(self) -> None:
+        """Wait until no run is in progress (every submitted one has finished)."""
+        for f in list(self._runs.values()):
+            f.exception(timeout=1200)
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _check_report(report: dict, out: Path, scenario: str, followers: int, realtime: bool) -> None:
@@ -70,37 +131,68 @@ def _check_report(report: dict, out: Path, scenario: str, followers: int, realti
         assert (out / name).stat().st_size > 500, name
 
 
-@pytest.mark.sitl
-@pytest.mark.slow
-@pytest.mark.timeout(700)     # hang guards: the demo's own subprocess timeout is 600 s
-@pytest.mark.parametrize("scenario, followers, flavour, realtime", CASES)
-def test_demo_report(tmp_path, scenario, followers, flavour, realtime):
-    out = tmp_path / "out"
+def _extra(followers: int, flavour: str, realtime: bool) -> list[str]:
     extra = ["--flavour", flavour] + (["--no-plots"] if followers > 1 else [])  # drawing: the 1-follower runs
     # these cases measure the demo's own bounds; the default form-up (longer flights) has its
     # own end-to-end test (tests/test_formation_sitl.py)
     extra += ["--no-form-up"]
     if realtime:
         extra += ["--realtime", "--speedup", "20"]
-    r, report = _demo(tmp_path, out, scenario, followers, *extra)
+    return extra
+
+
+def _key(scenario: str, followers: int, flavour: str) -> str:
+    return f"{scenario}-{followers}-{flavour}"
+
+
+#: the determinism test's two runs (scenario 1, 3 followers)
+SAME_EVERY_RUN = ("scenario1", 3, "--no-plots", "--no-form-up")
+
+
+@pytest.fixture(scope="module")
+def lockstep_runs(tmp_path_factory):
+    """Every lock-step demo of this module, started at once and run two at a time."""
+    runs = _LockstepRuns(tmp_path_factory.mktemp("demos"))
+    for case in CASES:
+        scenario, followers, flavour, realtime = case.values if hasattr(case, "values") else case
+        if not realtime:
+            runs.submit(_key(scenario, followers, flavour), scenario, followers,
+                        *_extra(followers, flavour, False))
+    for k in range(2):
+        runs.submit(f"same-every-run-{k}", *SAME_EVERY_RUN)
+    yield runs
+    runs.close()
+
+
+@pytest.mark.sitl
+@pytest.mark.slow
+@pytest.mark.timeout(1300)    # hang guards: a run's own subprocess timeout is 600 s, two at a time
+@pytest.mark.parametrize("scenario, followers, flavour, realtime", CASES)
+def test_demo_report(tmp_path, lockstep_runs, scenario, followers, flavour, realtime):
+    if realtime:
+        # paced by the wall clock: alone on the machine, as the other cases' runs have finished
+        lockstep_runs.idle()
+        out = tmp_path / "out"
+        _, report = _demo(tmp_path, out, scenario, followers, *_extra(followers, flavour, True))
+        assert _no_child_outlived(out) == ""
+    else:
+        _, report, out = lockstep_runs.take(_key(scenario, followers, flavour))
     _check_report(report, out, scenario, followers, realtime)
-    # no child outlived the demo
-    ps = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True)
-    assert ps.stdout.strip() == "", ps.stdout
 
 
 @pytest.mark.sitl
 @pytest.mark.slow
 @pytest.mark.timeout(1300)    # two demos
-def test_demo_lockstep_report_is_the_same_every_run(tmp_path):
+def test_demo_lockstep_report_is_the_same_every_run(lockstep_runs):
     """Same scenario, seed and follower count: the same report.json, apart from the wall-clock
-    figures (``wall_time_s`` and the ``timing`` object)."""
-    reports = []
+    figures (``wall_time_s`` and the ``timing`` object). The two runs ran side by side."""
+    reports, outs = [], []
     for k in range(2):
-        _, report = _demo(tmp_path, tmp_path / f"out{k}", "scenario1", 3, "--no-plots", "--no-form-up")
+        _, report, out = lockstep_runs.take(f"same-every-run-{k}")
         assert set(report["timing"]) >= {"wall_time_s", "sim_per_wall", "plan_time_s"}
         assert report.pop("wall_time_s") == report.pop("timing")["wall_time_s"]
         reports.append(report)
-    _check_report(reports[0], tmp_path / "out0", "scenario1", 3, False)
+        outs.append(out)
+    _check_report(reports[0], outs[0], "scenario1", 3, False)
     assert reports[0]["leader"]["samples"] > 1000
     assert reports[0] == reports[1]
