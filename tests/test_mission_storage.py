@@ -7,6 +7,8 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -21,6 +23,9 @@ from mission_planner.mavlink.mission_transfer import (MissionRefused, MissionRej
 from mission_planner.mission import MissionItem
 from sitl_sim.flavours import get_flavour
 from sitl_sim.mission import MissionItem as SitlItem, stored_item
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from lockstep_world import LockstepConn, World  # noqa: E402
 
 DATA = Path(__file__).resolve().parent / "data"
 ROUNDTRIP = json.loads((DATA / "mission-roundtrip.json").read_text())
@@ -135,24 +140,31 @@ def test_px4_refusal_is_client_side_and_names_the_item():
 # ------------------------------------------------------------------ the bundled SITL, over UDP
 @pytest.fixture(scope="module")
 def two_sitls():
+    """Both flavours, lock-stepped: the client's waits move the clock (``LockstepConn``), so the
+    vehicle's transfer timeouts and the client's are both sim seconds, whatever the machine's load."""
     cfg = dict(home=HOME + (0.0,), mission_ready_s=0.0, gps_ready_s=0.0)
     sim = sitl_sim.Simulator(vehicles=[sitl_sim.VehicleConfig(flavour="ardupilot", **cfg),
                                        sitl_sim.VehicleConfig(flavour="px4", **cfg)],
-                             speedup=50, base_port=0)
+                             lockstep=True, base_port=0)
     with sim:
-        yield sim
+        yield World(sim)
 
 
 # A lossless local link: the test is about what the flavours store and answer, so the client
-# never resends an item for a slow answer (on a loaded machine a resend of the last item crossing
-# its rejection is rightly "unconfirmed", which is the link's story, not the storage's).
+# never resends an item for a slow answer.
 _PATIENT = TransferConfig(item_timeout_s=3.0, min_timeout_s=3.0, max_timeout_s=6.0)
 
 
-def _client(sim, i):
+def _client(sim_or_world, i):
+    """A client of vehicle ``i``: on the sim clock for a lock-stepped ``World``, else wall clock."""
+    world = sim_or_world if isinstance(sim_or_world, World) else None
+    sim = world.sim if world else sim_or_world
     conn = connect_pymavlink(f"udpout://127.0.0.1:{sim.vehicles[i].port}")
-    hb = wait_heartbeat(conn, i + 1, 5)
-    return conn, PymavlinkMissionClient(conn, i + 1, hb.get_srcComponent(), config=_PATIENT)
+    clock = world.clock if world else time.monotonic
+    if world:
+        conn = LockstepConn(conn, world)
+    hb = wait_heartbeat(conn, i + 1, 5, clock=clock)
+    return conn, PymavlinkMissionClient(conn, i + 1, hb.get_srcComponent(), config=_PATIENT, clock=clock)
 
 
 @pytest.mark.sitl

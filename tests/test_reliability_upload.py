@@ -48,6 +48,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from lockstep_world import LockstepConn, World  # noqa: E402,F401  (World: also used by other tests)
 from udp_relay import LinkProfile, UdpRelay  # noqa: E402
 
 from mission_planner.errors import MissionPlannerError  # noqa: E402
@@ -71,56 +72,6 @@ GUIDE = GUIDE_FIXED
 CONFIGS = {"default": DEFAULT, "guide": GUIDE}
 _STREAMS_OFF = ("SYS_STATUS", "SYSTEM_TIME", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "ATTITUDE",
                 "VFR_HUD", "HOME_POSITION", "MISSION_CURRENT", "EXTENDED_SYS_STATE")
-
-
-class World:
-    """A lock-stepped simulator and the relays in front of it, advanced from one thread."""
-
-    def __init__(self, sim: Simulator) -> None:
-        self.sim = sim
-        self.relays: list[UdpRelay] = []
-
-    def clock(self) -> float:
-        return self.sim.sim_time
-
-    def settle(self) -> bool:
-        """Move every datagram in flight without letting time pass; True if any moved."""
-        moved = sum(r.pump() for r in self.relays)
-        self.sim.poll()
-        moved += sum(r.pump() for r in self.relays)
-        return moved > 0
-
-    def step(self) -> None:
-        self.sim.step(self.sim.dt)
-        self.settle()
-
-    def run_for(self, seconds: float) -> None:
-        end = self.clock() + seconds
-        while self.clock() < end:
-            self.step()
-
-
-class LockstepConn:
-    """A pymavlink connection whose blocking waits advance the ``World`` (sim-second timeouts)."""
-
-    def __init__(self, conn, world: World) -> None:
-        self._conn, self._world = conn, world
-
-    def __getattr__(self, name):
-        return getattr(self._conn, name)
-
-    def recv_match(self, condition=None, type=None, blocking=False, timeout=None):
-        w = self._world
-        deadline = None if timeout is None else w.clock() + timeout
-        while True:
-            m = self._conn.recv_match(condition=condition, type=type, blocking=False)
-            if m is not None or not blocking:
-                return m
-            if w.settle():
-                continue
-            if deadline is not None and w.clock() >= deadline:
-                return None
-            w.step()
 
 
 def mission_items(variant: int, n_items: int = 100) -> list[MissionItem]:
