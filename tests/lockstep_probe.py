@@ -64,16 +64,25 @@ class ClockProbe:
 
 def answer_positions(vehicle) -> None:
     """Make a ``mission_planner`` ``Vehicle`` client a lock-step participant on its own link:
-    every GLOBAL_POSITION_INT of its vehicle it has handled is answered with a tick-done marker,
-    so the clock never runs ahead of what the client has read (no message lost in a socket
-    buffer, every wait in sim time)."""
+    every GLOBAL_POSITION_INT of its vehicle read on that connection is answered with a tick-done
+    marker, so the clock never runs ahead of what the client has read (no message lost in a socket
+    buffer, every wait in sim time). Also the ones another reader of the connection takes (a
+    mission upload's ``recv_match``): unanswered, the gate would hold the clock until its wall
+    timeout dropped the client, and the rest of the test would run ungated."""
     previous = vehicle.on_message
     mav = vehicle.conn.mav
+    last = [-1]
 
-    def on_message(msg) -> None:
-        if msg.get_type() == "GLOBAL_POSITION_INT":
+    def answer(msg) -> None:
+        if (msg.get_type() == "GLOBAL_POSITION_INT" and msg.get_srcSystem() == vehicle.sysid
+                and msg.time_boot_ms > last[0]):
+            last[0] = msg.time_boot_ms
             mav.system_time_send(0, msg.time_boot_ms)
+
+    def on_message(msg) -> None:        # Vehicle.pump's own UDP path skips pymavlink's hooks
+        answer(msg)
         if previous is not None:
             previous(msg)
 
     vehicle.on_message = on_message
+    vehicle.conn.message_hooks.append(lambda _conn, msg: answer(msg))

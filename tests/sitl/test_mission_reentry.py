@@ -44,6 +44,7 @@ def test_airborne_vehicle_reaches_first_waypoint_after_mission_start():
         v.start_mission()
         first_wp = next(i.seq for i in items if i.command == 16)
         v.wait(lambda: first_wp in v.tm.reached, 120.0, "MISSION_ITEM_REACHED of the first waypoint")
+        assert sim.gate.dropped == [], "the client stopped answering: the run went on ungated"
         conn.close()
 
 
@@ -76,4 +77,5 @@ def test_loiter_to_alt_honours_signed_radius_and_leaves_toward_the_next_waypoint
         bearing_east = math.atan2(3000.0 - st.e, 0.0 - st.n)      # next waypoint is 3 km east
         assert abs((st.course - bearing_east + math.pi) % (2 * math.pi) - math.pi) < math.radians(20)
         assert abs(math.hypot(st.n, st.e) - 600.0) < 60.0           # circled at |param2|, not the default
+        assert sim.gate.dropped == [], "the client stopped answering: the run went on ungated"
         conn.close()
