@@ -15,17 +15,16 @@ the follower out of its slot (by up to the shell depth) and the 12.5 s correctio
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
-import threading
-from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
 
 from mission_planner.procs import free_udp_port_block
-from sitl_sim.faults import ENV_FILE
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from demo_runs import LockstepRuns, no_child_outlived  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 FORMATION_RMS_BOUND_M = 400.0     # every shell pass included: bounded by the shell depth
@@ -58,58 +57,6 @@ def _demo(tmp_path: Path, out: Path, scenario: str, followers: int, *extra: str)
     print(r.stdout)
     assert r.returncode == 0, r.stderr[-3000:]
     return r, json.loads((out / "report.json").read_text())
-
-
-def _no_child_outlived(out: Path) -> str:
-    """The command lines of processes still running with ``out`` in them ('' when none)."""
-    return subprocess.run(["pgrep", "-af", str(out)], capture_output=True, text=True).stdout.strip()
-
-
-class _LockstepRuns:
-    """The module's lock-step demos, run two at a time in the background from the first test
-    that needs one: a lock-step demo keeps about one core busy (its processes take turns on the
-    sim clock), so on two cores two of them take little more wall time than one, and a lock-step
-    report does not depend on how busy the machine is. Each run's ``sitl-sim`` writes its handler
-    errors to its own file (the suite-wide check reads only the running test's), checked by the
-    test that takes the run. The paced (``--realtime``) case waits until none is running."""
-
-    def __init__(self, root: Path) -> None:
-        self.root = root
-        self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="demo")
-        self._runs: dict[str, Future] = {}
-        self._lock = threading.Lock()
-
-    def submit(self, key: str, scenario: str, followers: int, *extra: str) -> None:
-        work = self.root / key
-        work.mkdir()
-        out = work / "out"
-        env = {**os.environ, ENV_FILE: str(work / "handler-errors.log")}
-
-        def run() -> dict:
-            r = subprocess.run(_demo_cmd(out, scenario, followers, *extra), capture_output=True, text=True,
-                               timeout=600, cwd=work, env=env)
-            return {"proc": r, "out": out, "errors": Path(env[ENV_FILE]), "leftover": _no_child_outlived(out)}
-        with self._lock:
-            self._runs[key] = self._pool.submit(run)
-
-    def take(self, key: str) -> tuple[subprocess.CompletedProcess, dict, Path]:
-        """Wait for run ``key``; fail as the test of it would (exit code, handler errors, leftovers)."""
-        got = self._runs[key].result(timeout=1200)
-        r = got["proc"]
-        print(r.stdout)
-        assert r.returncode == 0, r.stderr[-3000:]
-        assert not got["errors"].exists(), ("SITL message handler exception(s) in sitl-sim:\n"
-                                            + got["errors"].read_text(encoding="utf-8")[:5000])
-        assert got["leftover"] == "", f"a child outlived the demo: {got['leftover']}"
-        return r, json.loads((got["out"] / "report.json").read_text()), got["out"]
-
-    def idle(self) -> None:
-        """Wait until no run is in progress (every submitted one has finished)."""
-        for f in list(self._runs.values()):
-            f.exception(timeout=1200)
-
-    def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _check_report(report: dict, out: Path, scenario: str, followers: int, realtime: bool) -> None:
@@ -150,16 +97,20 @@ SAME_EVERY_RUN = ("scenario1", 3, "--no-plots", "--no-form-up")
 
 
 @pytest.fixture(scope="module")
-def lockstep_runs(tmp_path_factory):
-    """Every lock-step demo of this module, started at once and run two at a time."""
-    runs = _LockstepRuns(tmp_path_factory.mktemp("demos"))
-    for case in CASES:
-        scenario, followers, flavour, realtime = case.values if hasattr(case, "values") else case
-        if not realtime:
-            runs.submit(_key(scenario, followers, flavour), scenario, followers,
-                        *_extra(followers, flavour, False))
-    for k in range(2):
-        runs.submit(f"same-every-run-{k}", *SAME_EVERY_RUN)
+def lockstep_runs(request, tmp_path_factory):
+    """Every selected lock-step demo of this module, started at once and run two at a time."""
+    runs = LockstepRuns(tmp_path_factory.mktemp("demos"))
+    here = [it for it in request.session.items if it.module is request.module]
+    for it in here:
+        params = getattr(getattr(it, "callspec", None), "params", {})
+        if it.originalname == "test_demo_report" and not params["realtime"]:
+            key = _key(params["scenario"], params["followers"], params["flavour"])
+            runs.submit(key, lambda key=key, p=params: _demo_cmd(
+                runs.out(key), p["scenario"], p["followers"], *_extra(p["followers"], p["flavour"], False)))
+        elif it.originalname == "test_demo_lockstep_report_is_the_same_every_run":
+            for k in range(2):
+                key = f"same-every-run-{k}"
+                runs.submit(key, lambda key=key: _demo_cmd(runs.out(key), *SAME_EVERY_RUN))
     yield runs
     runs.close()
 
@@ -174,9 +125,11 @@ def test_demo_report(tmp_path, lockstep_runs, scenario, followers, flavour, real
         lockstep_runs.idle()
         out = tmp_path / "out"
         _, report = _demo(tmp_path, out, scenario, followers, *_extra(followers, flavour, True))
-        assert _no_child_outlived(out) == ""
+        assert no_child_outlived(out) == ""
     else:
-        _, report, out = lockstep_runs.take(_key(scenario, followers, flavour))
+        key = _key(scenario, followers, flavour)
+        _, report = lockstep_runs.take(key)
+        out = lockstep_runs.out(key)
     _check_report(report, out, scenario, followers, realtime)
 
 
@@ -188,7 +141,8 @@ def test_demo_lockstep_report_is_the_same_every_run(lockstep_runs):
     figures (``wall_time_s`` and the ``timing`` object). The two runs ran side by side."""
     reports, outs = [], []
     for k in range(2):
-        _, report, out = lockstep_runs.take(f"same-every-run-{k}")
+        _, report = lockstep_runs.take(f"same-every-run-{k}")
+        out = lockstep_runs.out(f"same-every-run-{k}")
         assert set(report["timing"]) >= {"wall_time_s", "sim_per_wall", "plan_time_s"}
         assert report.pop("wall_time_s") == report.pop("timing")["wall_time_s"]
         reports.append(report)
