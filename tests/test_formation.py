@@ -221,28 +221,45 @@ def test_sitl_aircraft_per_vehicle(tmp_path):
             parse_aircraft(bad, 3)
 
 
+_HETEROGENEOUS = "test_demo_heterogeneous_formation_closed_loop"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _heterogeneous_run(request, tmp_path_factory):
+    """scenario4's lock-step closed loop, started when the module starts: it runs in the
+    background (on the sim clock, so its result does not depend on the load) while the offline
+    tests use the other core; its test takes the result."""
+    import sys
+    from pathlib import Path
+
+    from mission_planner.procs import free_udp_port_block
+    if not any(it.module is request.module and it.originalname == _HETEROGENEOUS for it in request.session.items):
+        yield None
+        return
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from demo_runs import LockstepRuns
+    root = Path(__file__).resolve().parent.parent
+    runs = LockstepRuns(tmp_path_factory.mktemp("heterogeneous"), workers=1)
+    runs.submit("scenario4", lambda: [sys.executable, "-m", "mission_planner.cli", "demo",
+                                      str(root / "missions" / "scenario4.toml"), "--followers", "3", "--no-plots",
+                                      "--out", str(runs.out("scenario4")), "--base-port", str(free_udp_port_block(4))],
+                timeout_s=900)
+    yield runs
+    runs.close()
+
+
 @pytest.mark.sitl
 @pytest.mark.slow
-def test_demo_heterogeneous_formation_closed_loop(tmp_path):
+def test_demo_heterogeneous_formation_closed_loop(_heterogeneous_run):
     """scenario4 end to end (lock-step SITL, three follow processes, real UDP): three different
     airframes, each flown by its own SITL model and follower limits, the leader at the formation
     speed in the formation envelope, formed up first (the default); bounds as the paper's demo
     plus the report's new fields. Without the form-up the second airframe's settled RMS sat at the
     30 m bound (29-34 m as the takeoff timings moved)."""
-    import subprocess
-    import sys
     from pathlib import Path
-
-    from mission_planner.procs import free_udp_port_block
     root = Path(__file__).resolve().parent.parent
-    out = tmp_path / "out"
-    r = subprocess.run([sys.executable, "-m", "mission_planner.cli", "demo", str(root / "missions" / "scenario4.toml"),
-                        "--followers", "3", "--no-plots", "--out", str(out),
-                        "--base-port", str(free_udp_port_block(4))],
-                       capture_output=True, text=True, timeout=900, cwd=tmp_path)
-    assert r.returncode == 0, r.stderr[-3000:]
+    r, report = _heterogeneous_run.take("scenario4")
     assert "formation speed 57.5 m/s" in r.stderr and "min turn radius 1150 m" in r.stderr
-    report = json.loads((out / "report.json").read_text())
     assert report["mission_completed"] and report["threat_entries"] == 0
     assert report["formation_speed_mps"] == 57.5
     sc = load_scenario(root / "missions" / "scenario4.toml")

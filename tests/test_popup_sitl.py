@@ -19,6 +19,7 @@ from mission_planner.procs import free_udp_port_block
 from mission_planner.scenario import load_scenario
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from demo_runs import LockstepRuns  # noqa: E402
 from popup_cases import popup_scenario  # noqa: E402
 
 HOME = (-35.363261, 149.165230, 584.0)
@@ -114,46 +115,31 @@ def _follower_sees(log: Path, threat, after_s: float) -> bool:
     return True
 
 
-def _demo(tmp_path: Path, scenario: Path, followers: int) -> tuple[int, dict]:
-    out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "mission_planner.cli", "demo", str(scenario), "--followers", str(followers),
-           "--out", str(out), "--base-port", str(free_udp_port_block(followers + 1)), "--no-plots"]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=tmp_path)
-    print(r.stdout, r.stderr[-3000:])
-    return r.returncode, json.loads((out / "report.json").read_text())
+@pytest.fixture(scope="module")
+def popup_demo(request, tmp_path_factory):
+    """The AAA pop-up closed loop (`demo`, 3 followers, lock-step), started in the background by
+    the first test that asks: the `lead` test below runs its own lock-step loop meanwhile (each
+    on its own sim clock, so neither result depends on the other's load). Not started when its
+    test is not selected."""
+    runs = LockstepRuns(tmp_path_factory.mktemp("popup-demo"), workers=1)
+    folder = runs.root / "case"
+    folder.mkdir()
+    path = popup_scenario(folder, "aaa", 1000.0)
+    if any(it.module is request.module and it.originalname == "test_closed_loop_aaa_popup_on_the_route_three_followers"
+           for it in request.session.items):
+        runs.submit("aaa-1000", lambda: [sys.executable, "-m", "mission_planner.cli", "demo", str(path),
+                                         "--followers", "3", "--out", str(runs.out("aaa-1000")),
+                                         "--base-port", str(free_udp_port_block(4)), "--no-plots"], timeout_s=900)
+    yield runs, path
+    runs.close()
 
 
 @pytest.mark.sitl
 @pytest.mark.slow
-def test_closed_loop_aaa_popup_on_the_route_three_followers(tmp_path):
-    path = popup_scenario(tmp_path, "aaa", 1000.0)
-    rc, rep = _demo(tmp_path, path, 3)
-    assert rc == 0 and rep["mission_completed"] and not rep["holding"]
-    assert rep["threat_entries"] == 0
-    (rp,) = rep["replans"]
-    assert rp["ok"] and rp["threat"] == "P1" and rp["items"] >= 3
-    assert rp["upload_sim_s"] <= 1.0               # lock-step: the clock waits for the replan
-    # CPU time: a loaded machine inflates the wall figure (reported as plan_ms), not this one
-    (rt,) = rep["timing"]["replans"]              # wall-clock figures: under timing
-    assert 0 < rt["plan_cpu_ms"] < 1000 and rt["plan_ms"] > 0 and rt["upload_ms"] > 0
-    (pop,) = rep["popups"]
-    assert pop["known_sim_s"] - pop["appears_sim_s"] <= 1.0
-    for ac in pop["aircraft"]:
-        assert ac["entries"] == 0
-    for f in pop["aircraft"][1:]:
-        assert f["ok"] or "could_not" in f, f
-    assert all(f["joined"] for f in rep["followers"])
-    # every follower took the announced threat into its field at once (by its next tick)
-    threat = load_scenario(path).popups[0].threat
-    for i in range(3):
-        assert _follower_sees(tmp_path / "out" / f"follower{i + 1}.csv", threat, pop["known_sim_s"] + 0.2), i
-
-
-@pytest.mark.sitl
-@pytest.mark.slow
-def test_lead_command_holds_when_an_announced_threat_covers_the_goal(tmp_path):
+def test_lead_command_holds_when_an_announced_threat_covers_the_goal(tmp_path, popup_demo):
     """`mission-planner lead --lockstep` on sitl-sim, a radar over the goal injected with
-    `mission-planner threat announce`: no safe path, so the leader holds clear of it (exit 1)."""
+    `mission-planner threat announce`: no safe path, so the leader holds clear of it (exit 1).
+    (``popup_demo`` only starts the next test's closed loop beside this one.)"""
     import numpy as np
 
     from mission_planner.procs import Children
@@ -188,3 +174,29 @@ def test_lead_command_holds_when_an_announced_threat_covers_the_goal(tmp_path):
     assert rep["holding"] and not rep["completed"]
     (rp,) = rep["replans"]
     assert not rp["ok"] and "goal within" in rp["reason"] and rp["threat"] == "P1"
+
+
+@pytest.mark.sitl
+@pytest.mark.slow
+def test_closed_loop_aaa_popup_on_the_route_three_followers(popup_demo):
+    runs, path = popup_demo
+    _, rep = runs.take("aaa-1000")               # exit 0, no SITL handler error, no process left
+    assert rep["mission_completed"] and not rep["holding"]
+    assert rep["threat_entries"] == 0
+    (rp,) = rep["replans"]
+    assert rp["ok"] and rp["threat"] == "P1" and rp["items"] >= 3
+    assert rp["upload_sim_s"] <= 1.0               # lock-step: the clock waits for the replan
+    # CPU time: a loaded machine inflates the wall figure (reported as plan_ms), not this one
+    (rt,) = rep["timing"]["replans"]              # wall-clock figures: under timing
+    assert 0 < rt["plan_cpu_ms"] < 1000 and rt["plan_ms"] > 0 and rt["upload_ms"] > 0
+    (pop,) = rep["popups"]
+    assert pop["known_sim_s"] - pop["appears_sim_s"] <= 1.0
+    for ac in pop["aircraft"]:
+        assert ac["entries"] == 0
+    for f in pop["aircraft"][1:]:
+        assert f["ok"] or "could_not" in f, f
+    assert all(f["joined"] for f in rep["followers"])
+    # every follower took the announced threat into its field at once (by its next tick)
+    threat = load_scenario(path).popups[0].threat
+    for i in range(3):
+        assert _follower_sees(runs.out("aaa-1000") / f"follower{i + 1}.csv", threat, pop["known_sim_s"] + 0.2), i
