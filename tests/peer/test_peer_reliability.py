@@ -264,16 +264,45 @@ CI_TRIALS = int(os.environ.get("PEER_RELIABILITY_TRIALS", "2"))
 CI_ITEMS = int(os.environ.get("PEER_RELIABILITY_ITEMS", "20"))
 
 
+@pytest.fixture(scope="module")
+def px4_trials(request):
+    """PX4's trials in a background thread, started by the first test that asks (the ArduPlane
+    one runs its own meanwhile): both are real time and spend their wall time waiting on the lossy
+    link (a fifth of a core between them), so side by side they take the time of the longer.
+    None when PX4 is absent or its test is not selected."""
+    wanted = any(it.module is request.module and it.originalname == "test_px4_lossy_upload_and_verify"
+                 for it in request.session.items)
+    if peers.find("px4") is None or not wanted:
+        yield None
+        return
+    from concurrent.futures import ThreadPoolExecutor
+    started: list[peers.PeerSITL] = []
+
+    def start(**kw) -> peers.PeerSITL:
+        kw.setdefault("home", HOME[:3])
+        p = peers.start_px4(**kw)
+        started.append(p)
+        return p
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="px4-trials")
+    future = pool.submit(run, "px4", start, CI_TRIALS, CI_ITEMS)
+    yield future
+    pool.shutdown(wait=True)
+    for p in started:
+        p.stop()
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-def test_arduplane_lossy_upload_and_verify(arduplane_sitl):
+def test_arduplane_lossy_upload_and_verify(arduplane_sitl, px4_trials):
     _assert(run("arduplane", arduplane_sitl, trials=CI_TRIALS, n_items=CI_ITEMS), CI_TRIALS)
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-def test_px4_lossy_upload_and_verify(px4_sitl):
-    _assert(run("px4", px4_sitl, trials=CI_TRIALS, n_items=CI_ITEMS), CI_TRIALS)
+def test_px4_lossy_upload_and_verify(px4_trials):
+    if px4_trials is None:
+        pytest.skip(peers.missing_reason("px4"))
+    _assert(px4_trials.result(timeout=800), CI_TRIALS)
 
 
 def main(argv: list[str] | None = None) -> int:
