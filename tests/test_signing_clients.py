@@ -307,18 +307,26 @@ def test_upload_and_download_commands_work_signed_and_nothing_else_does(tmp_path
             return subprocess.run(MP + list(args), capture_output=True, text=True, timeout=timeout)
         r = mp("upload", str(plan), "--connect", url, "--signing-key", str(key))
         assert r.returncode == 0 and "uploaded and verified" in r.stdout, r.stderr
-        for bad in ([], ["--signing-key", str(wrong)]):
-            r = mp("upload", str(other), "--connect", url, "--timeout", "3", "--attempts", "1", *bad)
-            assert r.returncode == 4, (bad, r.returncode, r.stderr)
-            last = r.stderr.strip().splitlines()[-1]
-            assert last.startswith("mission-planner upload: error: ") and "Traceback" not in r.stderr, r.stderr
+        # the three refused clients at once: each waits out its 3 s, none changes the vehicle
+        bad_runs = {f"upload {bad}": subprocess.Popen(
+            MP + ["upload", str(other), "--connect", url, "--timeout", "3", "--attempts", "1", *bad],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            for bad in ([], ["--signing-key", str(wrong)])}
+        bad_runs["download"] = subprocess.Popen(
+            MP + ["download", "--connect", url, "--timeout", "3", "-o", str(tmp_path / "x.plan")],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for what, p in bad_runs.items():
+            _, err = p.communicate(timeout=60)
+            assert p.returncode == 4, (what, p.returncode, err)
+            if what.startswith("upload"):
+                last = err.strip().splitlines()[-1]
+                assert last.startswith("mission-planner upload: error: ") and "Traceback" not in err, err
+        assert not (tmp_path / "x.plan").exists()
         out = tmp_path / "back.plan"
         r = mp("download", "--connect", url, "--signing-key", str(key), "-o", str(out))
         assert r.returncode == 0, r.stderr
         assert differences(PX4().normalise(_mission().for_flavour("px4")),
                            read_mission(out).for_flavour("px4")) == []
-        r = mp("download", "--connect", url, "--timeout", "3", "-o", str(tmp_path / "x.plan"))
-        assert r.returncode == 4 and not (tmp_path / "x.plan").exists()
     finally:
         proc.terminate()
         proc.wait(10)
