@@ -1,7 +1,8 @@
 """End to end: `mission-planner demo` as a user runs it -- real processes (sitl-sim, one
 `follow` per follower), real UDP, real mission protocol -- and its report. Lock-step (the
 default) everywhere but one paced `--realtime` case; in lock-step the report must be the same
-on every run.
+on every run. The lock-step runs go two at a time in the background (``lockstep_runs``); the
+paced one runs alone once they are done.
 
 Bounds (see tests/test_follow_sitl.py for the follower's own): zero threat entries; every
 follower >= 200 m from every threat surface (the paper's Table 3 figure); >= 50 m between any
@@ -22,6 +23,9 @@ import pytest
 
 from mission_planner.procs import free_udp_port_block
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from demo_runs import LockstepRuns, no_child_outlived  # noqa: E402
+
 ROOT = Path(__file__).resolve().parent.parent
 FORMATION_RMS_BOUND_M = 400.0     # every shell pass included: bounded by the shell depth
 SETTLED_RMS_BOUND_M = 100.0       # settled, over a flight of many turns (the follower test: 60 m over 3)
@@ -37,11 +41,15 @@ CASES = [("scenario2", 3, "px4", False),
          ("scenario1", 1, "px4", True)]
 
 
+def _demo_cmd(out: Path, scenario: str, followers: int, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "mission_planner.cli", "demo", str(ROOT / "missions" / f"{scenario}.toml"),
+            "--followers", str(followers), "--out", str(out), "--base-port", str(free_udp_port_block(followers + 1)),
+            *extra]
+
+
 def _demo(tmp_path: Path, out: Path, scenario: str, followers: int, *extra: str) -> tuple[subprocess.CompletedProcess, dict]:
-    cmd = [sys.executable, "-m", "mission_planner.cli", "demo", str(ROOT / "missions" / f"{scenario}.toml"),
-           "--followers", str(followers), "--out", str(out), "--base-port", str(free_udp_port_block(followers + 1)),
-           *extra]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    r = subprocess.run(_demo_cmd(out, scenario, followers, *extra), capture_output=True, text=True,
+                       timeout=600, cwd=tmp_path)
     print(r.stdout)
     assert r.returncode == 0, r.stderr[-3000:]
     return r, json.loads((out / "report.json").read_text())
@@ -66,37 +74,75 @@ def _check_report(report: dict, out: Path, scenario: str, followers: int, realti
         assert (out / name).stat().st_size > 500, name
 
 
-@pytest.mark.sitl
-@pytest.mark.slow
-@pytest.mark.timeout(700)     # hang guards: the demo's own subprocess timeout is 600 s
-@pytest.mark.parametrize("scenario, followers, flavour, realtime", CASES)
-def test_demo_report(tmp_path, scenario, followers, flavour, realtime):
-    out = tmp_path / "out"
+def _extra(followers: int, flavour: str, realtime: bool) -> list[str]:
     extra = ["--flavour", flavour] + (["--no-plots"] if followers > 1 else [])  # drawing: the 1-follower runs
     # these cases measure the demo's own bounds; the default form-up (longer flights) has its
     # own end-to-end test (tests/test_formation_sitl.py)
     extra += ["--no-form-up"]
     if realtime:
         extra += ["--realtime", "--speedup", "20"]
-    r, report = _demo(tmp_path, out, scenario, followers, *extra)
+    return extra
+
+
+def _key(scenario: str, followers: int, flavour: str) -> str:
+    return f"{scenario}-{followers}-{flavour}"
+
+
+#: the determinism test's two runs (scenario 1, 3 followers)
+SAME_EVERY_RUN = ("scenario1", 3, "--no-plots", "--no-form-up")
+
+
+@pytest.fixture(scope="module")
+def lockstep_runs(request, tmp_path_factory):
+    """Every selected lock-step demo of this module, started at once and run two at a time."""
+    runs = LockstepRuns(tmp_path_factory.mktemp("demos"))
+    here = [it for it in request.session.items if it.module is request.module]
+    for it in here:
+        params = getattr(getattr(it, "callspec", None), "params", {})
+        if it.originalname == "test_demo_report" and not params["realtime"]:
+            key = _key(params["scenario"], params["followers"], params["flavour"])
+            runs.submit(key, lambda key=key, p=params: _demo_cmd(
+                runs.out(key), p["scenario"], p["followers"], *_extra(p["followers"], p["flavour"], False)))
+        elif it.originalname == "test_demo_lockstep_report_is_the_same_every_run":
+            for k in range(2):
+                key = f"same-every-run-{k}"
+                runs.submit(key, lambda key=key: _demo_cmd(runs.out(key), *SAME_EVERY_RUN))
+    yield runs
+    runs.close()
+
+
+@pytest.mark.sitl
+@pytest.mark.slow
+@pytest.mark.timeout(1300)    # hang guards: a run's own subprocess timeout is 600 s, two at a time
+@pytest.mark.parametrize("scenario, followers, flavour, realtime", CASES)
+def test_demo_report(tmp_path, lockstep_runs, scenario, followers, flavour, realtime):
+    if realtime:
+        # paced by the wall clock: alone on the machine, as the other cases' runs have finished
+        lockstep_runs.idle()
+        out = tmp_path / "out"
+        _, report = _demo(tmp_path, out, scenario, followers, *_extra(followers, flavour, True))
+        assert no_child_outlived(out) == ""
+    else:
+        key = _key(scenario, followers, flavour)
+        _, report = lockstep_runs.take(key)
+        out = lockstep_runs.out(key)
     _check_report(report, out, scenario, followers, realtime)
-    # no child outlived the demo
-    ps = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True)
-    assert ps.stdout.strip() == "", ps.stdout
 
 
 @pytest.mark.sitl
 @pytest.mark.slow
 @pytest.mark.timeout(1300)    # two demos
-def test_demo_lockstep_report_is_the_same_every_run(tmp_path):
+def test_demo_lockstep_report_is_the_same_every_run(lockstep_runs):
     """Same scenario, seed and follower count: the same report.json, apart from the wall-clock
-    figures (``wall_time_s`` and the ``timing`` object)."""
-    reports = []
+    figures (``wall_time_s`` and the ``timing`` object). The two runs ran side by side."""
+    reports, outs = [], []
     for k in range(2):
-        _, report = _demo(tmp_path, tmp_path / f"out{k}", "scenario1", 3, "--no-plots", "--no-form-up")
+        _, report = lockstep_runs.take(f"same-every-run-{k}")
+        out = lockstep_runs.out(f"same-every-run-{k}")
         assert set(report["timing"]) >= {"wall_time_s", "sim_per_wall", "plan_time_s"}
         assert report.pop("wall_time_s") == report.pop("timing")["wall_time_s"]
         reports.append(report)
-    _check_report(reports[0], tmp_path / "out0", "scenario1", 3, False)
+        outs.append(out)
+    _check_report(reports[0], outs[0], "scenario1", 3, False)
     assert reports[0]["leader"]["samples"] > 1000
     assert reports[0] == reports[1]
