@@ -763,6 +763,18 @@ def follower_command(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: n
                                     limits, params, others_p, others_v, lead_turn_rate)
 
 
+def _neighbours(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: np.ndarray,
+                others_p: np.ndarray | None, others_v: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and velocities of everything a follower keeps its separation from: the leader
+    (row 0), the followers themselves (rows 1..F), then the other aircraft."""
+    nb_p = [lead_p[None, :], p]
+    nb_v = [lead_v[None, :], v]
+    if others_p is not None and len(others_p):
+        nb_p.append(np.asarray(others_p, float).reshape(-1, 3))
+        nb_v.append(np.asarray(others_v, float).reshape(-1, 3))
+    return np.concatenate(nb_p), np.concatenate(nb_v)
+
+
 def _follower_command_arrays(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: np.ndarray,
                              lead_azimuth: float, lead_pitch: float, offsets: np.ndarray,
                              world: World, limits: Limits, params: ApfParams,
@@ -771,12 +783,7 @@ def _follower_command_arrays(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, l
     """``follower_command`` in array code, any number of followers: the reference (the
     offline study's batched path; ``_follower_command_one`` must give its numbers)."""
     forces = compute_forces(p, lead_p, lead_azimuth, lead_pitch, offsets, world, params, others_p)
-    nb_p = [lead_p[None, :], p]
-    nb_v = [lead_v[None, :], v]
-    if others_p is not None and len(others_p):
-        nb_p.append(np.asarray(others_p, float).reshape(-1, 3))
-        nb_v.append(np.asarray(others_v, float).reshape(-1, 3))
-    nb_p, nb_v = np.concatenate(nb_p), np.concatenate(nb_v)
+    nb_p, nb_v = _neighbours(p, v, lead_p, lead_v, others_p, others_v)
     mask = np.ones((len(p), len(nb_p)), bool)
     mask[np.arange(len(p)), 1 + np.arange(len(p))] = False        # a follower is not its own neighbour
     v_ff = (slot_velocities(lead_v, forces.ideal, lead_p, lead_turn_rate)
@@ -918,12 +925,7 @@ def _reference_command(forces: ApfForces, p: np.ndarray, v: np.ndarray, lead_p: 
                        lead_v: np.ndarray, v_ff, limits: Limits, params: ApfParams,
                        others_p: np.ndarray | None, others_v: np.ndarray | None) -> ApfCommand:
     """The array path's velocity mapping for one follower whose forces are known."""
-    nb_p = [lead_p[None, :], p]
-    nb_v = [lead_v[None, :], v]
-    if others_p is not None and len(others_p):
-        nb_p.append(np.asarray(others_p, float).reshape(-1, 3))
-        nb_v.append(np.asarray(others_v, float).reshape(-1, 3))
-    nb_p, nb_v = np.concatenate(nb_p), np.concatenate(nb_v)
+    nb_p, nb_v = _neighbours(p, v, lead_p, lead_v, others_p, others_v)
     mask = np.ones((1, len(nb_p)), bool)
     mask[0, 1] = False
     return command_velocity(forces, p, v, v_ff, limits, params, nb_p, nb_v, mask)
