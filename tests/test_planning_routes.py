@@ -217,6 +217,10 @@ def test_hybrid_keeps_a_short_budget():
     without the hard budget took 0.32 s of CPU (and 4 s of wall time) at load 20."""
     import time
 
+    # lazy imports and first-call compilation (the suite runs without .pyc files) are not the
+    # planner's work: they cost up to 0.1 s of CPU in a fresh process, so a first plan on
+    # another layout (no cache of this world's) comes first
+    plan_path(generate_layout("sparse", 0), "hybrid", seed=0, budget_s=0.05)
     sc = generate_layout("dense", 7)
     c0 = time.process_time()
     p = plan_path(sc, "hybrid", seed=0, budget_s=0.2)
