@@ -1,5 +1,6 @@
 # ruff: noqa: E701, E702
 """Shared helpers of the guidance measurement scripts (docs/real-autopilots/guidance.md)."""
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -71,3 +72,15 @@ class Obs:
             self.c.mav.param_request_read_send(self.sysid, 1, name.encode(), -1)
             if self.wait(lambda: name in self.params, 2, speed): break
         return self.params.get(name)
+
+
+def listener(sitl, topic, keys):
+    """Fields ``keys`` of one uORB ``topic`` message, read with PX4's own listener."""
+    dist = peers.stage(peers.find("px4"))
+    try:
+        out = subprocess.run([str(dist / "bin" / "px4-listener"), "--instance", str(sitl.instance), topic, "-n", "1"],
+                             capture_output=True, text=True, timeout=10, cwd=str(sitl.workdir)).stdout
+    except subprocess.TimeoutExpired:
+        return "timeout"
+    return " ".join(ln.strip().replace(" ", "") for ln in out.splitlines()
+                    if ":" in ln and ln.strip().split(":")[0] in keys)

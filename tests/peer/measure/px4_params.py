@@ -17,26 +17,14 @@ import math
 import sys
 import time
 
-import subprocess
 
-from common import M, Obs, peers
+from common import M, Obs, listener, peers
 
 SPEED = float(sys.argv[1]) if len(sys.argv) > 1 and sys.argv[1][0].isdigit() else 5.0
 MISSION_ONLY = "--mission-only" in sys.argv
 HOME = (-35.363261, 149.165230, 584.0)
 NAMES = ("FW_T_CLMB_MAX", "FW_T_SINK_MAX", "FW_T_SINK_MIN", "FW_T_CLMB_R_SP", "FW_T_SINK_R_SP", "FW_T_ALT_TC")
 
-
-def listener(sitl, topic, keys):
-    """Fields ``keys`` of one uORB ``topic`` message, read with PX4's own listener."""
-    dist = peers.stage(peers.find("px4"))
-    try:
-        out = subprocess.run([str(dist / "bin" / "px4-listener"), "--instance", str(sitl.instance), topic, "-n", "1"],
-                             capture_output=True, text=True, timeout=10, cwd=str(sitl.workdir)).stdout
-    except subprocess.TimeoutExpired:
-        return "timeout"
-    return " ".join(ln.strip().replace(" ", "") for ln in out.splitlines()
-                    if ":" in ln and ln.strip().split(":")[0] in keys)
 
 
 def ref(sitl):

@@ -8,10 +8,9 @@ Usage: PEERS_DIR=... python tests/peer/measure/px4_sink.py [SPEEDUP] [SIM_S] [NA
 every STATUSTEXT, the vehicle's own ``vehicle_status``/``tecs_status`` (PX4's listener) every
 few sim seconds, and the PX4 console tail at the end (docs/real-autopilots/guidance.md)."""
 import math
-import subprocess
 import sys
 
-from common import M, Obs, peers
+from common import M, Obs, listener, peers
 
 SPEED = float(sys.argv[1]) if len(sys.argv) > 1 else 5.0
 SIM_S = float(sys.argv[2]) if len(sys.argv) > 2 else 150.0
@@ -41,21 +40,6 @@ class Rec(Obs):
             self.texts.append((round(self.t, 1), m.text)); print(f"  [{self.t:.1f}] STATUSTEXT {m.text}", flush=True)
         else: super().handle(m)
 
-
-def listener(sitl, topic, keys):
-    """Fields ``keys`` of one uORB ``topic`` message, read with PX4's own listener."""
-    dist = peers.stage(peers.find("px4"))
-    try:
-        out = subprocess.run([str(dist / "bin" / "px4-listener"), "--instance", str(sitl.instance), topic, "-n", "1"],
-                             capture_output=True, text=True, timeout=10, cwd=str(sitl.workdir)).stdout
-    except subprocess.TimeoutExpired:
-        return "timeout"
-    got = []
-    for ln in out.splitlines():
-        ln = ln.strip()
-        if ":" in ln and ln.split(":")[0] in keys:
-            got.append(ln.replace(" ", ""))
-    return " ".join(got)
 
 
 sitl = peers.start_px4(speedup=SPEED, home=HOME, params=PARAMS or None)
