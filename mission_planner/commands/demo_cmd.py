@@ -29,7 +29,8 @@ def _run(args: argparse.Namespace) -> int:
                      form_up_timeout_s=args.form_up_timeout, threat_law=args.threat_law)
     report = run_demo(cfg)
     print(summary_table(report))
-    print(f"wrote {cfg.out}/report.json, tracks.png, forces.png, tracks.kml, mission.plan")
+    pngs = "tracks.png, forces.png, " if cfg.draw else ""   # --no-plots draws none
+    print(f"wrote {cfg.out}/report.json, {pngs}tracks.kml, mission.plan")
     ok = report["mission_completed"] and report["threat_entries"] == 0
     return 0 if ok else 1
 
