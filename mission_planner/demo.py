@@ -59,6 +59,7 @@ DELTA_R_M = 500.0          # the APF's threat influence range (paper, Table 2)
 JOIN_HOLD_S = 10.0
 FORM_UP_SLOT_M = 100.0     # form-up: a follower is in its slot within this distance (the join test) ...
 FORM_UP_HOLD_S = 20.0      # ... for this long (sim s, every follower at once)
+FORM_UP_CLIMB_SHARE = 0.35  # the orbit's choice: a follower climbs to its slot at this share of its climb limit
 FORM_UP_TIMEOUT_S = 600.0  # sim s in the orbit before the leader goes on without the missing
 FORM_UP_RADIUS_FACTOR = 1.6  # orbit radius over the formation envelope's min turn radius
 FORM_UP_EXIT_DEG = 5.0     # leave the orbit this close (seen from the centre) to its exit point
@@ -376,11 +377,7 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
     speed = sc.formation_speed(cfg.followers)
     _say(("" if speed.feasible else "WARNING: ") + speed.note, stream)
     fu = None
-    if cfg.form_up and cfg.followers and sc.popups:
-        # a replan replaces the mission from the leader's position: the orbit's item, its exit
-        # and the companion's wait would not survive it
-        _say("plan: no form-up: the scenario has pop-up threats (a replan would drop the orbit)", stream)
-    elif cfg.form_up and cfg.followers:
+    if cfg.form_up and cfg.followers:
         from .formation import form_up_orbit
         slots = formation_slots(sc.offsets, cfg.followers)
         env = psc.aircraft
@@ -391,7 +388,10 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
                                 # the takeoff climbs at about half the gradient (pitch floor); room for it
                                 min_entry_m=2.0 * LEADER_TAKEOFF_M / sc.aircraft.climb_gradient
                                 + 0.5 / env.kappa_max,
-                                turn_radius_m=1.0 / env.kappa_max)   # a way in's turn: every slot can follow it
+                                turn_radius_m=1.0 / env.kappa_max,   # a way in's turn: every slot can follow it
+                                ready_m=_ready_m(sc, slots, sc.formation_speed(cfg.followers).speed_mps),
+                                # the slots' lag in the orbit decays over 2 / k_p before a slot meets a shell
+                                settle_m=2.0 / ApfParams().k_p * sc.formation_speed(cfg.followers).speed_mps)
         _say(f"plan: {fu.note}" if fu is not None else
              f"plan: no form-up: {why}; the followers join on the way", stream)
     mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True,
@@ -404,6 +404,25 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
         expected_flight_s += (cfg.form_up_timeout_s + 4.0 * math.pi * fu.radius_m + max(fu.detour_m, 0.0)) \
             / speed.speed_mps
     return plan, mission, cfg.max_sim_s or 3.0 * expected_flight_s, fu
+
+
+def _hold_alt(i: int) -> float:
+    """Follower i's pre-join hold height above home (``follow --hold-alt``)."""
+    return 0.8 * FOLLOWER_TAKEOFF_M + i * HOLD_STAGGER_M
+
+
+def _ready_m(sc: Scenario, slots: np.ndarray, speed_mps: float):
+    """The leader's expected flight (m, from the end of its takeoff) until every follower holds
+    its slot in a form-up orbit at height z: the slowest follower's climb from its hold height
+    to its slot at FORM_UP_CLIMB_SHARE of its climb limit (it climbs while it chases, near its
+    minimum speed, and starts only once the leader is up), then FORM_UP_HOLD_S in the slot."""
+    def ready(z: np.ndarray) -> np.ndarray:
+        z = np.asarray(z, float)
+        t = [np.maximum(0.0, z + float(slots[i, 2]) - _hold_alt(i))
+             / (FORM_UP_CLIMB_SHARE * sc.aircraft_of(i).max_climb_mps) + FORM_UP_HOLD_S
+             for i in range(len(slots))]
+        return speed_mps * np.max(t, axis=0)
+    return ready
 
 
 def _sim_argv(cfg: DemoConfig, sc: Scenario, plan, mission, aircraft: list[str], fu=None) -> list[str]:
@@ -462,7 +481,7 @@ def _follower_argv(cfg: DemoConfig, sc: Scenario, i: int, urls: list[str], offse
             "--profile", cfg.flavour, "--rate", f"{cfg.rate_hz:g}", "--threat-law", cfg.threat_law,
             "--launch", "--takeoff-alt", f"{FOLLOWER_TAKEOFF_M:g}", "--log", str(log),
             "--join-alt", f"{_join_alt(sc, offsets[i], fu):g}",
-            "--hold-alt", f"{0.8 * FOLLOWER_TAKEOFF_M + i * HOLD_STAGGER_M:g}",
+            "--hold-alt", f"{_hold_alt(i):g}",
             # started before the plan and the simulator: they wait for it (a dead run is seen at once)
             "--connect-timeout", f"{LOCKSTEP_TIMEOUT_S:g}"]
     argv += ["--speedup", f"{cfg.speedup:g}"] if cfg.realtime else ["--lockstep"]
@@ -697,6 +716,9 @@ def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs:
                 while a.threat_id not in leader.listener.known and time.monotonic() - wall0 < 2.0:
                     obs.lead.pump(0.01)
         if leader.pending and leader.service():
+            # the new mission has no orbit (and other items at its numbers): the wait is over
+            obs.form_up.abandon(obs.lead.clock(), f"a replan replaced the mission ({leader.replans[-1]['threat']})",
+                                len(obs.tracks) - 1, stream)
             obs.last_seq = leader.last_seq
             obs.end_s = None
             # the new mission runs from its first item; the cached MISSION_CURRENT is the old one's
@@ -732,13 +754,27 @@ class _FormUpWait:
     released_s: float | None = None
     reason: str = ""
     missing: list[int] = field(default_factory=list)
+    over: bool = False         # a replan replaced the mission: nothing more to wait for or command
     _ok_since: dict[int, float] = field(default_factory=dict)
     _sent_s: float = -math.inf
+
+    def abandon(self, now: float, why: str, n_followers: int, stream: IO[str]) -> None:
+        """A replan replaced the mission: its items (the orbit among them) are gone, so the
+        companion neither waits nor commands from now on; a wait still running ends here."""
+        if self.seq is None or self.over:
+            return
+        self.over = True
+        if self.released_s is None:
+            self.released_s = now
+            self.arrived_s = now if self.arrived_s is None else self.arrived_s
+            self.reason = f"abandoned: {why}"
+            self.missing = [i + 1 for i in range(n_followers) if i not in self._ok_since]
+            _say(f"form-up: {self.reason} at {now:.0f} sim-s", stream)
 
     def step(self, obs: "_Observer", offsets: np.ndarray, now: float, timeout_s: float,
              stream: IO[str]) -> None:
         lead = obs.lead
-        if self.seq is None or self.released_s is not None and lead.tm.mission_current != self.seq:
+        if self.seq is None or self.over or self.released_s is not None and lead.tm.mission_current != self.seq:
             return
         if self.released_s is not None:               # told to go on, not yet: ask again
             if now - self._sent_s > 2.0:
@@ -897,7 +933,7 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
 
         # with a form-up the followers' join height depends on whether an orbit was found, so
         # they start after the plan (its wall time is then not hidden behind their imports)
-        may_form_up = cfg.form_up and not sc.popups          # as _plan decides
+        may_form_up = cfg.form_up and cfg.followers > 0     # as _plan decides
         followers = [] if may_form_up else start_followers(None)
         wall_plan = time.monotonic()
         plan, mission, max_sim_s, fu = _plan(cfg, sc, out, stream)

@@ -203,6 +203,15 @@ def arc_points(centre: np.ndarray, rho: float, a: np.ndarray, b: np.ndarray, ste
     return np.column_stack([centre[0] + r * np.cos(ang), centre[1] + r * np.sin(ang)])
 
 
+#: a grid orbit: its cheapest this many ways out per rejoin waypoint and turn direction are
+#: checked for clearance
+GRID_TRIES = 8
+
+#: a way in over a turning circle: the cheapest this many circles per orbit are checked for a
+#: clear second straight
+VIA_TRIES = 4
+
+
 def _via_points(shell_w: World, src: np.ndarray, size: np.ndarray, z: float, spacing_m: float,
                 turn_m: float, min_leg_m: float) -> np.ndarray:
     """Centres ``(V, 3)`` of the turning circles (radius ``turn_m``) a two-leg way in may turn
@@ -262,12 +271,21 @@ def _ways_in(shell_w: World, src: np.ndarray, grid: np.ndarray, rho: float, min_
         a2 = np.arctan2(q2[:, 1] - cv[:, 1], q2[:, 0] - cv[:, 0])
         sweep = (sv * (a2 - a1)) % (2.0 * math.pi)
         cost = np.repeat(L1[vi], nt) + turn_m * sweep + np.where(np.isfinite(L2), L2, np.inf)
-        fin = np.isfinite(cost) & (cost < np.tile(L[todo], len(vi)))
-        if fin.any():
-            a = np.column_stack([q2[fin], np.full(int(fin.sum()), zc)])
-            b = np.column_stack([p_o[fin], np.full(int(fin.sum()), zc)])
-            fin[fin] = shell_w.segment_clear(a, b)
-        cost = np.where(fin, cost, np.inf).reshape(len(vi), nt)
+        cost = np.where(np.isfinite(cost) & (cost < np.tile(L[todo], len(vi))), cost, np.inf).reshape(len(vi), nt)
+        # per orbit, the cheapest via whose second straight is clear: the clearance checks
+        # (what costs time) only for each orbit's best few, not for every pair
+        clear = np.zeros(cost.shape, bool)
+        for _ in range(VIA_TRIES):
+            k = cost.argmin(axis=0)
+            cols = np.flatnonzero(np.isfinite(cost[k, np.arange(nt)]) & ~clear[k, np.arange(nt)])
+            if not len(cols):
+                break
+            pair = k[cols] * nt + cols
+            ok2 = shell_w.segment_clear(np.column_stack([q2[pair], np.full(len(pair), zc)]),
+                                        np.column_stack([p_o[pair], np.full(len(pair), zc)]))
+            clear[k[cols[ok2]], cols[ok2]] = True
+            cost[k[cols[~ok2]], cols[~ok2]] = np.inf
+        cost = np.where(clear, cost, np.inf)
         k = cost.argmin(axis=0)
         for col in np.flatnonzero(np.isfinite(cost[k, np.arange(nt)])):
             row, pair = todo[col], k[col] * nt + col
@@ -280,121 +298,292 @@ def _ways_in(shell_w: World, src: np.ndarray, grid: np.ndarray, rho: float, min_
     return ok, np.where(ok, L, 0.0), entries
 
 
+#: form-up: a metre of way in beyond the leader's flight until the followers are expected ready
+#: weighs this much in the orbit's choice: the formation forms up as early as it can (a long way
+#: in is flown unformed: an orbit at the path's end, after a straight way in along it, would
+#: cost nothing and form up nothing)
+LATE_ORBIT_WEIGHT = 10.0
+
+
+def first_threat_leg(bare: World, wp: np.ndarray, reach_m: float) -> int:
+    """The formation's first threat on a planned path: the first leg within ``reach_m`` (the
+    shell plus the slots' extent) of a bare threat surface; the last leg when there is none."""
+    seg = bare.segment_clearance(wp[:-1], wp[1:]) if len(wp) > 1 else np.zeros(0)
+    defended = np.flatnonzero(seg <= reach_m)
+    last = int(defended[0]) if len(defended) else len(wp) - 2
+    return max(0, min(last, len(wp) - 2))
+
+
+def _wait_laps(pre_m: np.ndarray, ready_m: np.ndarray, lap_m: float) -> np.ndarray:
+    """Whole laps of the orbit the leader flies past its exit before every follower is expected
+    ready: it reaches the exit first after ``pre_m`` (way in and the arc to the exit); the
+    followers are ready after ``ready_m`` of its flight."""
+    return np.ceil(np.maximum(0.0, np.asarray(ready_m, float) - pre_m) / lap_m)
+
+
+def _arc_m(centre: np.ndarray, rho: float, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Length of the arcs flown about ``centre`` (rows, ``(N, 2)``) with signed radius ``rho``
+    (positive = counter-clockwise) from ``a`` to ``b`` (``(N, 2)``, both on the circle)."""
+    s = 1.0 if rho > 0 else -1.0
+    a0 = np.arctan2(a[:, 1] - centre[:, 1], a[:, 0] - centre[:, 0])
+    b0 = np.arctan2(b[:, 1] - centre[:, 1], b[:, 0] - centre[:, 0])
+    return abs(rho) * ((s * (b0 - a0)) % (2.0 * math.pi))
+
+
+def _tangent_orbits(wp: np.ndarray, last: int, rho: float, step_m: float) -> tuple[np.ndarray, ...]:
+    """Orbits of signed radius ``rho`` tangent to the planned legs 0..``last``, flown along
+    them: (leg index, tangent point ``(N, 3)`` on the leg at its planned height, centre
+    ``(N, 3)`` at that height, distance of the tangent point along the path). The tangent
+    points lie ``step_m`` apart and at least that much before the leg's end (the next item)."""
+    legs, pts, s0 = [], [], 0.0
+    s_of = []
+    for j in range(last + 1):
+        d = wp[j + 1] - wp[j]
+        L = float(np.linalg.norm(d[:2]))
+        if L >= step_m:
+            ds = np.arange(0.0, L - step_m + 1e-9, step_m)
+            legs.append(np.full(len(ds), j))
+            pts.append(wp[j] + np.outer(ds / L, d))
+            s_of.append(s0 + ds * float(np.linalg.norm(d)) / L)
+        s0 += float(np.linalg.norm(d))
+    if not legs:
+        return np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
+    leg, p, s = np.concatenate(legs), np.vstack(pts), np.concatenate(s_of)
+    u = np.diff(wp[:, :2], axis=0)[leg]
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    c = np.column_stack([p[:, :2] + rho * _perp(u), p[:, 2]])    # a point on it: c - rho perp(u)
+    return leg, p, c, s
+
+
 def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m: float,
                   shell_m: float, max_gradient: float, spacing_m: float = 250.0,
                   launch: np.ndarray | None = None, min_entry_m: float = 0.0,
-                  turn_radius_m: float | None = None) -> tuple[FormUp | None, str]:
+                  turn_radius_m: float | None = None,
+                  ready_m: float | Callable[[np.ndarray], np.ndarray] = 0.0,
+                  tangent: bool = True, rejoin_anywhere: bool = True,
+                  settle_m: float | None = None) -> tuple[FormUp | None, str]:
     """Choose a form-up orbit and the route to and from it (pure geometry; ``world`` buffered).
 
-    Candidates are centres on a ``spacing_m`` grid at the first waypoint's altitude whose orbit,
-    with every slot (``extent_m``) around it, stays ``keep = max(shell_m, buffer + extent_m)``
-    from every bare threat surface (the leader outside the APF's influence shell, every slot
-    outside the planning buffer) and inside the box, flown either way round. The leader comes
-    from ``launch`` (default: the first waypoint at 100 m, where the takeoff ends) straight to
-    the orbit's tangent point (at least ``min_entry_m`` away: the takeoff's straight climb must
-    end before it) or, where no such straight stays out of the shells (a start boxed in by
-    threats and the box's edge), by a straight, an arc of radius ``turn_radius_m`` (default the
-    orbit's; the formation's turn radius at least, so that every slot can follow it) and a
-    straight (``_ways_in``), and leaves it on a tangent to an arc of the same radius that
-    meets planned waypoint j heading along the path, for a j at or before the formation's first
-    threat: the first planned leg within ``shell_m + extent_m`` of a surface (a slot in the
-    shell). The way in stays ``shell_m + WAY_IN_MARGIN_M`` out (the leader must not enter the shell before its
-    followers have formed up). The way out climbs within ``max_gradient`` and keeps its slots
-    outside every shell if it can, else the leader outside them, else the slots outside the
-    planning buffer. The shortest detour wins. Returns (None, why) when no candidate exists.
+    Every orbit, with every slot (``extent_m``) around it, stays ``keep = max(shell_m, buffer +
+    extent_m)`` from every bare threat surface (the leader outside the APF's influence shell,
+    every slot outside the planning buffer), the leader's circle inside the box; flown either
+    way round. Two kinds:
+
+    * tangent to a planned leg at or before the formation's first threat (the first planned leg
+      within ``shell_m + extent_m`` of a surface: a slot in the shell), at the path's height
+      there (``tangent``): the leader leaves it where it touches the path, along the path -- no
+      way out at all -- at least ``settle_m`` (default 0.75 ``radius_m``) before the path's next
+      point within ``shell_m + extent_m`` of a surface (the slots' lag in the orbit decays on
+      that straight before a slot meets a shell);
+    * centred on a ``spacing_m`` grid at the first waypoint's altitude, left on a tangent to an
+      arc of the same radius that meets planned waypoint j (at or before that leg) heading along
+      the path; the way out climbs within ``max_gradient`` and keeps its slots outside every
+      shell if it can, else the leader outside them, else the slots outside the planning buffer.
+
+    The leader comes from ``launch`` (default: the first waypoint at 100 m, where the takeoff
+    ends) straight to the orbit's tangent point (at least ``min_entry_m`` away: the takeoff's
+    straight climb must end before it) or, where no such straight stays out of the shells (a
+    start boxed in by threats and the box's edge), by a straight, an arc of radius
+    ``turn_radius_m`` (default the orbit's; the formation's turn radius at least, so that every
+    slot can follow it) and a straight (``_ways_in``); the way in stays ``shell_m +
+    WAY_IN_MARGIN_M`` out (the leader must not enter the shell before its followers have formed
+    up).
+
+    The cheapest wins: the distance the leader flies until it is back on the path, minus the
+    planned path's up to there -- way in, the orbit's arc to the exit, as many more laps as it
+    takes until every follower is expected ready (``ready_m``: the leader's flight from the
+    launch by then, a number or a function of the orbit's height) and the way out. Returns
+    (None, why) when no candidate exists.
     """
     wp = np.asarray(waypoints, float).reshape(-1, 3)
     bare = world.inflated(0.0)
     keep = max(shell_m, world.buffer + extent_m)
     need = radius_m + keep
-    seg = bare.segment_clearance(wp[:-1], wp[1:]) if len(wp) > 1 else np.zeros(0)
-    defended = np.flatnonzero(seg <= shell_m + extent_m)      # the formation's first threat
-    last = int(defended[0]) if len(defended) else len(wp) - 2       # rejoin at or before it
-    last = max(0, min(last, len(wp) - 2))
+    lap = 2.0 * math.pi * radius_m
+    ready = ready_m if callable(ready_m) else (lambda z: np.full(np.shape(z), float(ready_m)))
+    last = len(wp) - 2 if rejoin_anywhere else first_threat_leg(bare, wp, shell_m + extent_m)
     s_path = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(wp, axis=0), axis=1))])
-    margin = radius_m + extent_m
     size = np.asarray(world.size, float)
+    settle = 0.75 * radius_m if settle_m is None else float(settle_m)
+    # the path sampled every 50 m: where a slot may be within a shell
+    s_dense = np.arange(0.0, s_path[-1] + 50.0, 50.0)
+    p_dense = np.column_stack([np.interp(s_dense, s_path, wp[:, k]) for k in range(3)]) if len(wp) > 1 else wp
+    near = np.flatnonzero(bare.clearance(p_dense) <= shell_m + extent_m) if len(wp) > 1 else np.zeros(0, int)
+
+    def _threat_after(s0: np.ndarray) -> np.ndarray:
+        """Distance along the path of the first such point at or after ``s0`` (inf: none)."""
+        if not len(near):
+            return np.full(len(s0), np.inf)
+        i = np.searchsorted(s_dense[near], s0)
+        return np.where(i < len(near), s_dense[near][np.minimum(i, len(near) - 1)], np.inf)
+
+    def in_box(c: np.ndarray) -> np.ndarray:
+        return np.all((c[:, :2] >= radius_m) & (c[:, :2] <= size[:2] - radius_m), axis=1)
+
+    if len(wp) < 2 or np.any(size[:2] < 2.0 * radius_m):
+        return None, f"no orbit of radius {radius_m:.0f} m (+ {extent_m:.0f} m of slots) fits in the box"
+    margin = radius_m + extent_m             # the grid's orbits keep their slots inside the box too
     xs = np.arange(margin, size[0] - margin + 1e-9, spacing_m)
     ys = np.arange(margin, size[1] - margin + 1e-9, spacing_m)
-    if not len(xs) or not len(ys) or len(wp) < 2:
-        return None, f"no orbit of radius {radius_m:.0f} m (+ {extent_m:.0f} m of slots) fits in the box"
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
     z0 = wp[0, 2]
     grid = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, z0)])
     grid = grid[bare.clearance(grid) >= need]
-    if not len(grid):
-        return None, (f"no orbit of radius {radius_m:.0f} m with its slots stays {keep:.0f} m "
-                      f"from every threat surface")
     src = np.array([wp[0, 0], wp[0, 1], min(100.0, z0)]) if launch is None else np.asarray(launch, float)
-    n = len(grid)
     in_w = bare.inflated(shell_m + WAY_IN_MARGIN_M)
     turn = radius_m if turn_radius_m is None else float(turn_radius_m)
-    ways: dict = {}                      # (direction, via or not): the ways in do not depend on the way out
-    best = None
+    vias: list = []
+    cache: dict = {}             # the grid's ways in do not depend on the way out
+
+    def ways_in(centres: np.ndarray, rho: float, via: bool, key=None) -> tuple[np.ndarray, np.ndarray, list]:
+        if key is not None and key in cache:
+            return cache[key]
+        if via and not vias:
+            # the leader inside the box (its slots may be outside: the box bounds the plan, not the air)
+            vias.append(_via_points(in_w, src, size, z0, spacing_m, turn, min_entry_m))
+        ok, L, entries = _ways_in(in_w, src, centres, rho, min_entry_m, vias[0] if via else np.zeros((0, 3)), turn)
+        for k in np.flatnonzero(ok):            # the way in at the orbit's own height
+            entries[k] = np.column_stack([entries[k][:, :2], np.full(len(entries[k]), centres[k, 2])])
+        if key is not None:
+            cache[key] = ok, L, entries
+        return ok, L, entries
+
+    def entry_xy(entries: list, ok: np.ndarray) -> np.ndarray:
+        return np.array([e[-1, :2] if o else [np.nan, np.nan] for e, o in zip(entries, ok)]).reshape(-1, 2)
+
+    best = None                 # (cost, FormUp kwargs, label)
+    # ---- tangent to the path: the way out is the planned path itself
+    for via in ((False, True) if tangent else ()):
+        for cw in (True, False):
+            rho = -radius_m if cw else radius_m
+            leg, p_t, c, s_t = _tangent_orbits(wp, last, rho, spacing_m / 2.0)
+            fit = in_box(c) & (bare.clearance(c) >= need) if len(c) else np.zeros(0, bool)
+            if not fit.any():
+                continue
+            leg, p_t, c, s_t = leg[fit], p_t[fit], c[fit], s_t[fit]
+            fit = _threat_after(s_t) - s_t >= settle
+            if not fit.any():
+                continue
+            leg, p_t, c, s_t = leg[fit], p_t[fit], c[fit], s_t[fit]
+            ok, L_in, entries = ways_in(c, rho, via)
+            if not ok.any():
+                continue
+            pre = L_in + _arc_m(c[:, :2], rho, entry_xy(entries, ok), p_t[:, :2])
+            r_m = ready(c[:, 2])
+            cost = pre + lap * _wait_laps(pre, r_m, lap) - s_t
+            score = np.where(ok, cost + LATE_ORBIT_WEIGHT * np.maximum(0.0, L_in - r_m), np.inf)
+            k = int(np.argmin(score))
+            if best is None or score[k] < best[0]:
+                best = (float(score[k]), float(cost[k]), dict(centre=c[k].copy(), rejoin=int(leg[k]) + 1, exit_point=p_t[k].copy(),
+                                             clockwise=cw, entry=entries[k], exit_route=np.zeros((0, 3))),
+                        "left along the path")
+        if best is not None:
+            break
+    # ---- on the grid, a way out onto the path
+    routes: dict = {}
+
+    def grid_routes(via: bool) -> list:
+        """The grid's candidates with a way in (``via`` or not), cheapest first, each with its
+        way out: (score, cost, cw, grid index, j, entry, exit route points)."""
+        if via in routes:
+            return routes[via]
+        cands = []
+        n = len(grid)
+        for cw in (True, False):
+            rho1 = -radius_m if cw else radius_m
+            ok_in, L_in, entries = ways_in(grid, rho1, via, key=(cw, via))
+            if not ok_in.any():
+                continue
+            e_xy = entry_xy(entries, ok_in)
+            with np.errstate(invalid="ignore"):
+                r_m = ready(grid[:, 2])
+                late = LATE_ORBIT_WEIGHT * np.maximum(0.0, L_in - r_m)
+            for j in range(0, last + 1):
+                u = wp[j + 1, :2] - wp[j, :2]
+                if np.linalg.norm(u) < 1e-6:
+                    continue
+                u = u / np.linalg.norm(u)
+                for rho2 in (radius_m, -radius_m):
+                    c2 = wp[j, :2] + rho2 * _perp(u)      # wp_j = c2 - rho2 perp(u)
+                    t_o, p_ex, p_arc, L_o = circle_tangent(grid[:, :2], rho1, np.broadcast_to(c2, (n, 2)), rho2)
+                    L_o = np.where(np.isfinite(L_o), L_o, -1.0)
+                    # arc from p_arc to wp_j, swept in rho2's direction
+                    s2 = 1.0 if rho2 > 0 else -1.0
+                    a0 = np.arctan2(p_arc[:, 1] - c2[1], p_arc[:, 0] - c2[0])
+                    bj = math.atan2(wp[j, 1] - c2[1], wp[j, 0] - c2[0])
+                    sweep = (s2 * (bj - a0)) % (2.0 * math.pi)
+                    horiz = L_o + radius_m * sweep
+                    ok = ok_in & np.isfinite(L_o) & (L_o > 0.75 * radius_m)   # a straight to settle on
+                    ok &= np.abs(wp[j, 2] - z0) <= max_gradient * horiz + 1.0
+                    if not ok.any():
+                        continue
+                    with np.errstate(invalid="ignore"):
+                        pre = L_in + _arc_m(grid[:, :2], rho1, e_xy, p_ex)
+                        cost = pre + lap * _wait_laps(pre, r_m, lap) + horiz - s_path[j]
+                    score = np.where(ok, cost + late, np.inf)
+                    for k in np.argsort(score)[:GRID_TRIES]:
+                        if not np.isfinite(score[k]):
+                            break
+                        arc = arc_points(c2, rho2, p_arc[k], wp[j, :2])
+                        route_xy = np.vstack([p_arc[k][None], arc[:-1]]) if len(arc) > 1 else p_arc[k][None]
+                        # altitude: linear in horizontal distance from the exit to wp_j
+                        pts_xy = np.vstack([p_ex[k][None], route_xy, wp[j, :2][None]])
+                        dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts_xy, axis=0), axis=1))])
+                        zz = z0 + (wp[j, 2] - z0) * dist / max(dist[-1], 1e-9)
+                        cands.append((float(score[k]), float(cost[k]), cw, int(k), j, entries[k],
+                                      np.column_stack([pts_xy, zz])))
+        routes[via] = sorted(cands, key=lambda c: c[0])
+        return routes[via]
+
+    def first_clear(cands: list, out_w: World):
+        """The first of ``cands`` whose way out is clear in ``out_w`` (checked in batches: the
+        clearance checks are what costs time)."""
+        for i0 in range(0, len(cands), 64):
+            batch = cands[i0:i0 + 64]
+            a = np.vstack([c[6][:-1] for c in batch])
+            b = np.vstack([c[6][1:] for c in batch])
+            ok = out_w.segment_clear(a, b)
+            ends = np.cumsum([len(c[6]) - 1 for c in batch])
+            for c, seg_ok in zip(batch, np.split(ok, ends[:-1])):
+                if seg_ok.all():
+                    return c
+        return None
+
+    dubins = None
     for label, out_keep in (("outside every influence shell, slots too", shell_m + extent_m),
                             ("the leader outside every influence shell", keep),
                             ("the slots outside the planning buffer", world.buffer + extent_m)):
+        if not len(grid):
+            break
         out_w = bare.inflated(out_keep)
         # a straight way in first; a turning point only where none gives a route with this label
         for via in (False, True):
-            if via and "vias" not in ways:
-                # the leader inside the box (its slots may be outside: the box bounds the plan, not the air)
-                ways["vias"] = _via_points(in_w, src, size, z0, spacing_m, turn, min_entry_m)
-            for cw in (True, False):
-                rho1 = -radius_m if cw else radius_m
-                if (cw, via) not in ways:
-                    ways[(cw, via)] = _ways_in(in_w, src, grid, rho1, min_entry_m,
-                                               ways["vias"] if via else np.zeros((0, 3)), turn)
-                ok_in, L_in, entries = ways[(cw, via)]
-                if not ok_in.any():
-                    continue
-                for j in range(0, last + 1):
-                    u = wp[j + 1, :2] - wp[j, :2]
-                    if np.linalg.norm(u) < 1e-6:
-                        continue
-                    u = u / np.linalg.norm(u)
-                    for rho2 in (radius_m, -radius_m):
-                        c2 = wp[j, :2] + rho2 * _perp(u)      # wp_j = c2 - rho2 perp(u)
-                        t_o, p_ex, p_arc, L_o = circle_tangent(grid[:, :2], rho1, np.broadcast_to(c2, (n, 2)), rho2)
-                        L_o = np.where(np.isfinite(L_o), L_o, -1.0)
-                        # arc from p_arc to wp_j, swept in rho2's direction
-                        s2 = 1.0 if rho2 > 0 else -1.0
-                        a0 = np.arctan2(p_arc[:, 1] - c2[1], p_arc[:, 0] - c2[0])
-                        bj = math.atan2(wp[j, 1] - c2[1], wp[j, 0] - c2[0])
-                        sweep = (s2 * (bj - a0)) % (2.0 * math.pi)
-                        horiz = L_o + radius_m * sweep
-                        ok = ok_in & np.isfinite(L_o) & (L_o > 0.75 * radius_m)   # a straight to settle on
-                        ok &= np.abs(wp[j, 2] - z0) <= max_gradient * horiz + 1.0
-                        if not ok.any():
-                            continue
-                        cost = L_in + horiz - s_path[j]
-                        cost = np.where(ok, cost, np.inf)
-                        for k in np.argsort(cost)[:8]:          # the cheapest that is also clear
-                            if not np.isfinite(cost[k]) or (best is not None and cost[k] >= best[0]):
-                                break
-                            z_ex = z0
-                            arc = arc_points(c2, rho2, p_arc[k], wp[j, :2])
-                            route_xy = np.vstack([p_arc[k][None], arc[:-1]]) if len(arc) > 1 else p_arc[k][None]
-                            # altitude: linear in horizontal distance from the exit to wp_j
-                            pts_xy = np.vstack([p_ex[k][None], route_xy, wp[j, :2][None]])
-                            dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts_xy, axis=0), axis=1))])
-                            zz = z_ex + (wp[j, 2] - z_ex) * dist / max(dist[-1], 1e-9)
-                            pts = np.column_stack([pts_xy, zz])
-                            if not out_w.segment_clear(pts[:-1], pts[1:]).all():
-                                continue
-                            best = (float(cost[k]), grid[k].copy(), j, pts[0].copy(), cw, entries[k],
-                                    pts[1:-1].copy(), label)
-                            break
-            if best is not None:
-                detour, centre, j, exit_point, cw, entry_pt, route, label = best
-                return FormUp(centre, float(radius_m), j,
-                              f"form-up orbit r={radius_m:.0f} m {'clockwise' if cw else 'counter-clockwise'} at "
-                              f"({centre[0]:.0f}, {centre[1]:.0f}, {centre[2]:.0f}) m, ways in and out {label}, "
-                              + (f"way in turning on a {turn:.0f} m arc from ({entry_pt[0][0]:.0f}, "
-                                 f"{entry_pt[0][1]:.0f}) m, " if len(entry_pt) > 1 else "")
-                              + f"rejoin at waypoint {j} on an arc of the same radius, detour {detour:.0f} m",
-                              exit_point, cw, entry_pt, route, detour), ""
-    return None, "no way to a form-up orbit and back onto the path keeps clear of the threats"
+            c = first_clear(grid_routes(via), out_w)
+            if c is not None:
+                score, cost, cw, k, j, entry, pts = c
+                dubins = (score, cost, dict(centre=grid[k].copy(), rejoin=j, exit_point=pts[0].copy(),
+                                            clockwise=cw, entry=entry, exit_route=pts[1:-1].copy()),
+                          f"ways in and out {label}")
+                break
+        if dubins is not None:
+            break
+    if dubins is not None and (best is None or dubins[0] < best[0]):
+        best = dubins
+    if best is None:
+        if not len(grid) and not tangent:
+            return None, (f"no orbit of radius {radius_m:.0f} m with its slots stays {keep:.0f} m "
+                          f"from every threat surface")
+        return None, "no way to a form-up orbit and back onto the path keeps clear of the threats"
+    _, detour, kw, label = best
+    c, e = kw["centre"], kw["entry"]
+    note = (f"form-up orbit r={radius_m:.0f} m {'clockwise' if kw['clockwise'] else 'counter-clockwise'} at "
+            f"({c[0]:.0f}, {c[1]:.0f}, {c[2]:.0f}) m, "
+            + ("tangent to the path, " if label == "left along the path" else "")
+            + f"{label}, "
+            + (f"way in turning on a {turn:.0f} m arc from ({e[0][0]:.0f}, {e[0][1]:.0f}) m, " if len(e) > 1 else "")
+            + f"back on the path before waypoint {kw['rejoin']}, detour {detour:.0f} m (waits included)")
+    return FormUp(kw["centre"], float(radius_m), kw["rejoin"], note, kw["exit_point"], kw["clockwise"],
+                  kw["entry"], kw["exit_route"], detour), ""
 
 
 # ---------------------------------------------------------------------------- leader

@@ -321,10 +321,11 @@ def test_arc_points_sweep_the_given_way_in_small_steps():
 
 
 def test_form_up_route_has_no_corner_and_stays_out_of_every_shell():
-    """The planner side of the form-up, on a synthetic path past one radar: launch -> tangent
-    point -> orbit (with its slots >= keep from the threat) -> tangent -> arc of the orbit's
-    radius -> the rejoin waypoint, heading along the path; every leg outside the shell; no turn
-    anywhere sharper than the arcs' 10 degree steps; the mission flies exactly that."""
+    """The planner side of the form-up's grid orbits, on a synthetic path past one radar: launch
+    -> tangent point -> orbit (with its slots >= keep from the threat) -> tangent -> arc of the
+    orbit's radius -> the rejoin waypoint, heading along the path; every leg outside the shell;
+    no turn anywhere sharper than the arcs' 10 degree steps; the mission flies exactly that.
+    (Orbits tangent to the path are switched off here: the next test has them.)"""
     from mission_planner.formation import form_up_orbit
     from mission_planner.mission import (MAV_CMD_DO_CHANGE_SPEED, MAV_CMD_NAV_LOITER_TO_ALT,
                                          MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_TAKEOFF,
@@ -334,7 +335,7 @@ def test_form_up_route_has_no_corner_and_stays_out_of_every_shell():
                    [2000.0, 12000.0, 1000.0]])
     launch = np.array([2000.0, 1000.0, 100.0])
     R, extent, shell = 1000.0, 212.0, 500.0
-    fu, why = form_up_orbit(sc.world, wp, R, extent, shell, 10.0 / 60.0, launch=launch)
+    fu, why = form_up_orbit(sc.world, wp, R, extent, shell, 10.0 / 60.0, launch=launch, tangent=False)
     assert fu is not None, why
     keep = max(shell, sc.world.buffer + extent)
     bare = sc.world.inflated(0.0)
@@ -355,9 +356,10 @@ def test_form_up_route_has_no_corner_and_stays_out_of_every_shell():
     assert max(turns) <= 10.0 + 1e-6
     # ... meeting the path heading along it (within the last half step)
     assert _turn_deg(_heading(out[-2], out[-1]), _heading(wp[fu.rejoin], wp[fu.rejoin + 1])) <= 5.0 + 1e-6
-    first_shell_leg = int(np.flatnonzero(bare.segment_clearance(wp[:-1], wp[1:]) <= shell + extent)[0])
-    assert fu.rejoin <= first_shell_leg
     assert len(route) >= 5
+    # the way out may skip planned legs (it is checked itself), but it comes back onto the path
+    # before the path's own first threat only when that is cheaper: here the radar lies ahead
+    assert fu.rejoin <= 2
     m = mission_for_scenario(wp, sc, launch_below_start=True, form_up=fu)
     cmds = [it.command for it in m.items]
     assert MAV_CMD_NAV_LOITER_TO_ALT not in cmds              # the climb is on the way and in the orbit
@@ -374,6 +376,70 @@ def test_form_up_route_has_no_corner_and_stays_out_of_every_shell():
     # no room: an orbit bigger than the box
     none, why = form_up_orbit(sc.world, wp, 9000.0, 212.0, 500.0, 10.0 / 60.0)
     assert none is None and "box" in why
+
+
+def test_form_up_orbit_tangent_to_the_path_is_left_along_it_when_the_followers_are_ready():
+    """Room beside the path: the orbit touches a planned leg and the leader leaves it there, along
+    the leg (no way out); it is entered where the followers, expected ready after ``ready_m`` of
+    the leader's flight, are ready by the time it comes round to the exit (a whole lap more only
+    when the way in and the arc are shorter than that); and it is near the start, not where the
+    straight way in along an empty path would cost nothing (the formation forms up early)."""
+    from mission_planner.formation import LATE_ORBIT_WEIGHT, form_up_orbit
+    from mission_planner.mission import MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_WAYPOINT, mission_for_scenario
+    sc = _scenario([Radar("R", (2600.0, 9000.0, 0.0), 1500.0)])
+    wp = np.array([[2000.0, 1000.0, 1000.0], [2000.0, 5000.0, 1100.0], [800.0, 9000.0, 1100.0],
+                   [2000.0, 14000.0, 1000.0]])
+    launch = np.array([2000.0, 1000.0, 100.0])
+    R, extent, shell = 1000.0, 212.0, 500.0
+    bare = sc.world.inflated(0.0)
+    keep = max(shell, sc.world.buffer + extent)
+    laps = []
+    for ready in (0.0, 4000.0):
+        fu, why = form_up_orbit(sc.world, wp, R, extent, shell, 10.0 / 60.0, launch=launch,
+                                min_entry_m=1500.0, ready_m=ready)
+        assert fu is not None, why
+        assert "tangent to the path" in fu.note and len(fu.exit_route) == 0
+        leg = fu.rejoin - 1
+        a, b = wp[leg], wp[leg + 1]
+        u = (b - a)[:2] / np.linalg.norm((b - a)[:2])
+        # the exit lies on the leg, at the leg's planned height, and the orbit touches it there
+        w = fu.exit_point[:2] - a[:2]
+        assert abs(w[0] * u[1] - w[1] * u[0]) < 1e-6 and 0.0 <= w @ u < np.linalg.norm((b - a)[:2])
+        z_leg = a[2] + (b[2] - a[2]) * (w @ u) / np.linalg.norm((b - a)[:2])
+        assert fu.exit_point[2] == pytest.approx(z_leg) and fu.centre[2] == pytest.approx(z_leg)
+        r = fu.exit_point[:2] - fu.centre[:2]
+        assert np.linalg.norm(r) == pytest.approx(R) and abs(r @ u) < 1e-6
+        s = -1.0 if fu.clockwise else 1.0                 # flown along the leg at the exit
+        assert s * np.array([-r[1], r[0]]) @ u == pytest.approx(R)
+        assert bare.clearance(fu.centre[None])[0] >= R + keep
+        assert bare.inflated(shell).segment_clear(np.vstack([launch, fu.entry[:-1]]), fu.entry).all()
+        # the leader's flight until it first passes the exit, and the laps it waits there
+        e, c = fu.entry[-1][:2] - fu.centre[:2], r
+        sweep = (s * (math.atan2(c[1], c[0]) - math.atan2(e[1], e[0]))) % (2 * math.pi)
+        pre = float(np.linalg.norm(np.diff(np.vstack([launch, fu.entry])[:, :2], axis=0), axis=1).sum()) + R * sweep
+        n = math.ceil(max(0.0, ready - pre) / (2 * math.pi * R))
+        s_exit = float(np.linalg.norm(np.diff(wp[:leg + 1], axis=0), axis=1).sum()) + float(w @ u)
+        assert fu.detour_m == pytest.approx(pre + n * 2 * math.pi * R - s_exit, abs=1.0)
+        laps.append(n)
+        m = mission_for_scenario(wp, sc, launch_below_start=True, form_up=fu)
+        cmds = [it.command for it in m.items]
+        k = cmds.index(MAV_CMD_NAV_LOITER_UNLIM)
+        assert cmds[k + 1:-1] == [MAV_CMD_NAV_WAYPOINT] * (len(wp) - fu.rejoin)
+    assert laps[0] == 0
+    # an empty path: the cheapest orbit would be at its end after a straight way in along it;
+    # the way in is held to the followers' need instead
+    empty = _scenario([])
+    far = np.array([[2000.0, 1000.0, 1000.0], [2000.0, 19000.0, 1000.0]])
+    fu, _ = form_up_orbit(empty.world, far, R, extent, shell, 10.0 / 60.0, launch=launch,
+                          min_entry_m=1500.0, ready_m=6000.0)
+    assert fu.exit_point[1] - 1000.0 <= 6000.0 + 2 * math.pi * R and LATE_ORBIT_WEIGHT > 1.0
+
+
+def test_form_up_waits_for_the_followers_laps_by_the_expected_ready_distance():
+    from mission_planner.formation import _wait_laps
+    lap = 2 * math.pi * 1000.0
+    np.testing.assert_array_equal(_wait_laps(np.array([5000.0, 5000.0, 9000.0]), np.array([4000.0, 5001.0, 9000.0 + 2 * lap]), lap),
+                                  [0.0, 1.0, 2.0])
 
 
 def test_slot_feed_forward_is_the_slots_own_velocity():
