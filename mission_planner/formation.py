@@ -550,8 +550,9 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
         return None
 
     dubins = None
-    for label, out_keep in (("outside every influence shell, slots too", shell_m + extent_m),
-                            ("the leader outside every influence shell", keep),
+    # the way out keeps what the planned path keeps (the leader outside every shell, the slots
+    # outside the buffer), else the slots outside the buffer only; the cheapest such wins
+    for label, out_keep in (("the leader outside every influence shell", keep),
                             ("the slots outside the planning buffer", world.buffer + extent_m)):
         if not len(grid):
             break
@@ -561,6 +562,8 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
             c = first_clear(grid_routes(via), out_w)
             if c is not None:
                 score, cost, cw, k, j, entry, pts = c
+                if bare.inflated(shell_m + extent_m).segment_clear(pts[:-1], pts[1:]).all():
+                    label = "outside every influence shell, slots too"
                 dubins = (score, cost, dict(centre=grid[k].copy(), rejoin=j, exit_point=pts[0].copy(),
                                             clockwise=cw, entry=entry, exit_route=pts[1:-1].copy()),
                           f"ways in and out {label}")

@@ -85,7 +85,7 @@ def main() -> int:
     ap.add_argument("--before", type=Path, help="an older checkout to compare with (its package dir)")
     ap.add_argument("--reuse", action="store_true",
                     help="take the older checkout's and the no-form-up runs from OUTDIR where they exist")
-    a = ap.parse_args()
+    a = ap.parse_intermixed_args()
     a.out.mkdir(parents=True, exist_ok=True)
     print("| " + HEADER + " |")
     print("|" + "---|" * len(HEADER.split("|")))

@@ -178,17 +178,13 @@ def test_lead_command_holds_when_an_announced_threat_covers_the_goal(tmp_path, p
 
 @pytest.mark.sitl
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "known failure (2026-12-15): a pop-up scenario gets no form-up, so the followers chase for "
-    "the whole 282 sim-s flight, and the result is sensitive to the launch: with the leader's "
-    "PX4 altitude-controller reset done in lock-step (mission 12 sim-s later) follower 2 enters "
-    "the pop-up by 31 m; with that and the per-follower pre-join heights, followers 1 and 3 never "
-    "join (deterministic; docs/threat-announce.md). Pop-up avoidance for a formation still "
-    "joining is open work"))
 def test_closed_loop_aaa_popup_on_the_route_three_followers(popup_demo):
+    """The formation forms up before the pop-up appears (the demo's default form-up, which a
+    replan ends if it comes first), so every follower is in its slot when it has to avoid it."""
     runs, path = popup_demo
     _, rep = runs.take("aaa-1000")               # exit 0, no SITL handler error, no process left
     assert rep["mission_completed"] and not rep["holding"]
+    assert rep["form_up"] is not None
     assert rep["threat_entries"] == 0
     (rp,) = rep["replans"]
     assert rp["ok"] and rp["threat"] == "P1" and rp["items"] >= 3
@@ -203,6 +199,8 @@ def test_closed_loop_aaa_popup_on_the_route_three_followers(popup_demo):
     for f in pop["aircraft"][1:]:
         assert f["ok"] or "could_not" in f, f
     assert all(f["joined"] for f in rep["followers"])
+    # ... and joined before the pop-up was known: the form-up came first
+    assert all(f["join_time_s"] <= pop["known_sim_s"] for f in rep["followers"]), rep["followers"]
     # every follower took the announced threat into its field at once (by its next tick)
     threat = load_scenario(path).popups[0].threat
     for i in range(3):
