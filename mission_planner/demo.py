@@ -382,16 +382,18 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
         slots = formation_slots(sc.offsets, cfg.followers)
         env = psc.aircraft
         wp0 = plan.waypoints[0]
+        # the takeoff climbs at about half the gradient (pitch floor); room for it
+        min_entry_m = 2.0 * LEADER_TAKEOFF_M / sc.aircraft.climb_gradient + 0.5 / env.kappa_max
         fu, why = form_up_orbit(sc.world, plan.waypoints, FORM_UP_RADIUS_FACTOR / env.kappa_max,
                                 float(np.linalg.norm(slots, axis=1).max()), DELTA_R_M, env.climb_gradient,
                                 launch=np.array([wp0[0], wp0[1], min(LEADER_TAKEOFF_M, wp0[2])]),
-                                # the takeoff climbs at about half the gradient (pitch floor); room for it
-                                min_entry_m=2.0 * LEADER_TAKEOFF_M / sc.aircraft.climb_gradient
-                                + 0.5 / env.kappa_max,
+                                min_entry_m=min_entry_m,
                                 turn_radius_m=1.0 / env.kappa_max,   # a way in's turn: every slot can follow it
                                 ready_m=_ready_m(sc, slots, sc.formation_speed(cfg.followers).speed_mps),
                                 # the slots' lag in the orbit decays over 2 / k_p before a slot meets a shell
-                                settle_m=2.0 / ApfParams().k_p * sc.formation_speed(cfg.followers).speed_mps)
+                                settle_m=2.0 / ApfParams().k_p * sc.formation_speed(cfg.followers).speed_mps,
+                                chase_m=_chase_m(sc, slots, speed.speed_mps, wp0[2], min_entry_m,
+                                                 FORM_UP_RADIUS_FACTOR / env.kappa_max))
         _say(f"plan: {fu.note}" if fu is not None else
              f"plan: no form-up: {why}; the followers join on the way", stream)
     mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True,
@@ -404,6 +406,30 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
         expected_flight_s += (cfg.form_up_timeout_s + 4.0 * math.pi * fu.radius_m + max(fu.detour_m, 0.0)) \
             / speed.speed_mps
     return plan, mission, cfg.max_sim_s or 3.0 * expected_flight_s, fu
+
+
+def _station_m(radius_m: float, speed_mps: float, offsets: np.ndarray) -> np.ndarray:
+    """Each follower's orbit station (``_FormUpWait``): within FORM_UP_SLOT_M of its slot plus
+    the APF's steady lag omega |Delta| / k_p in the orbit's turn. The orbit keeps this much more
+    from the threats than its slots need: a follower on station, or still chasing toward it,
+    flies up to that far off its slot."""
+    omega = speed_mps / radius_m
+    return FORM_UP_SLOT_M + omega * np.linalg.norm(np.asarray(offsets, float)[:, :2], axis=1) / ApfParams().k_p
+
+
+def _chase_m(sc: Scenario, slots: np.ndarray, speed_mps: float, z: float, min_entry_m: float,
+             radius_m: float) -> tuple[float, float]:
+    """The form-up's way in, (near, catch): at most ``near`` (the takeoff's climb and one orbit
+    radius) the followers climb beneath the orbit; at least ``catch`` they catch the leader up
+    on the way: the slowest of them climbs to its slot (height ``z``) at its full rate, near
+    its minimum speed, falling behind the leader, then makes that up at its maximum speed."""
+    t = 0.0
+    for i in range(len(slots)):
+        a = sc.aircraft_of(i)
+        climb_s = max(0.0, z + float(slots[i, 2]) - _hold_alt(i)) / a.max_climb_mps
+        behind = max(0.0, speed_mps - a.min_speed_mps) * climb_s
+        t = max(t, climb_s + behind / max(a.max_speed_mps - speed_mps, 1.0))
+    return min_entry_m + radius_m, speed_mps * t
 
 
 def _hold_alt(i: int) -> float:
@@ -790,8 +816,7 @@ class _FormUpWait:
         if here is None:
             return
         if not self.station_m:
-            omega = self.speed_mps / self.radius_m
-            self.station_m = [FORM_UP_SLOT_M + omega * float(np.linalg.norm(o[:2])) / self.k_p for o in offsets]
+            self.station_m = [float(x) for x in _station_m(self.radius_m, self.speed_mps, offsets)]
         az, pitch = heading_and_pitch(np.atleast_2d(here[1]))
         ideal = ideal_positions(here[0], float(az[0]), float(pitch[0]), offsets)
         at_height = self.centre is None or abs(float(here[0][2]) - float(self.centre[2])) <= FORM_UP_ALT_M

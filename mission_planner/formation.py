@@ -361,13 +361,16 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
                   turn_radius_m: float | None = None,
                   ready_m: float | Callable[[np.ndarray], np.ndarray] = 0.0,
                   tangent: bool = True, rejoin_anywhere: bool = True,
-                  settle_m: float | None = None) -> tuple[FormUp | None, str]:
+                  settle_m: float | None = None, way_in_m: float = math.inf,
+                  orbit_margin_m: float = 0.0,
+                  chase_m: tuple[float, float] | None = None) -> tuple[FormUp | None, str]:
     """Choose a form-up orbit and the route to and from it (pure geometry; ``world`` buffered).
 
     Every orbit, with every slot (``extent_m``) around it, stays ``keep = max(shell_m, buffer +
-    extent_m)`` from every bare threat surface (the leader outside the APF's influence shell,
-    every slot outside the planning buffer), the leader's circle inside the box; flown either
-    way round. Two kinds:
+    extent_m)`` plus ``orbit_margin_m`` from every bare threat surface (the leader outside the
+    APF's influence shell, every slot outside the planning buffer, and room for the followers
+    still chasing their slots around it), the leader's circle inside the box; flown either way
+    round. Two kinds:
 
     * tangent to a planned leg at or before the formation's first threat (the first planned leg
       within ``shell_m + extent_m`` of a surface: a slot in the shell), at the path's height
@@ -392,16 +395,30 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
     The cheapest wins: the distance the leader flies until it is back on the path, minus the
     planned path's up to there -- way in, the orbit's arc to the exit, as many more laps as it
     takes until every follower is expected ready (``ready_m``: the leader's flight from the
-    launch by then, a number or a function of the orbit's height) and the way out. Returns
+    launch by then, a number or a function of the orbit's height) and the way out; a metre of
+    way in beyond that ready distance or ``way_in_m``, whichever is shorter, weighs
+    LATE_ORBIT_WEIGHT more (the way in is flown unformed, the followers chasing behind), and so
+    does a metre of way in between ``chase_m`` = (near, catch): the followers either climb
+    beneath an orbit near their launch (way in <= near) or catch the leader up on the way
+    (>= catch); in between they reach the orbit kilometres behind it and chase their slots round
+    it. Returns
     (None, why) when no candidate exists.
     """
     wp = np.asarray(waypoints, float).reshape(-1, 3)
     bare = world.inflated(0.0)
     keep = max(shell_m, world.buffer + extent_m)
-    need = radius_m + keep
+    need = radius_m + keep + orbit_margin_m
     lap = 2.0 * math.pi * radius_m
     ready = ready_m if callable(ready_m) else (lambda z: np.full(np.shape(z), float(ready_m)))
-    last = len(wp) - 2 if rejoin_anywhere else first_threat_leg(bare, wp, shell_m + extent_m)
+    first_leg = first_threat_leg(bare, wp, shell_m + extent_m)
+    last = len(wp) - 2 if rejoin_anywhere else first_leg
+    catch_m = chase_m[1] if chase_m is not None else 0.0
+
+    def may_skip(j: np.ndarray | int, L_in: np.ndarray) -> np.ndarray:
+        """Back on the path at leg/waypoint j past its first threat only after a way in the
+        followers catch the leader up on (``chase_m``): a formation that forms up beneath an
+        orbit by its launch comes back before the path's first threat, as the path would."""
+        return (np.asarray(j) <= first_leg) | (L_in >= catch_m)
     s_path = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(wp, axis=0), axis=1))])
     size = np.asarray(world.size, float)
     settle = 0.75 * radius_m if settle_m is None else float(settle_m)
@@ -417,6 +434,24 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
         i = np.searchsorted(s_dense[near], s0)
         return np.where(i < len(near), s_dense[near][np.minimum(i, len(near) - 1)], np.inf)
 
+    src = np.array([wp[0, 0], wp[0, 1], min(100.0, wp[0, 2])]) if launch is None else np.asarray(launch, float)
+
+    def low_clear(c: np.ndarray) -> np.ndarray:
+        """Clearance of orbit centres at the orbit's height and at the launch's: the followers
+        climb to the orbit below it, chasing their slots around it (a radar's dome is wider
+        further down)."""
+        return np.minimum(bare.clearance(c), bare.clearance(np.column_stack([c[:, :2], np.full(len(c), src[2])])))
+
+    def late_m(L_in: np.ndarray, r_m: np.ndarray) -> np.ndarray:
+        """The way in's penalty: beyond the ready distance (or ``way_in_m``), and between
+        ``chase_m``'s two lengths (too long for the followers to climb beneath the orbit, too
+        short for them to catch up on the way)."""
+        pen = np.maximum(0.0, L_in - np.minimum(r_m, way_in_m))
+        if chase_m is not None:
+            near, catch = chase_m
+            pen = pen + np.clip(np.minimum(L_in - near, catch - L_in), 0.0, None)
+        return LATE_ORBIT_WEIGHT * pen
+
     def in_box(c: np.ndarray) -> np.ndarray:
         return np.all((c[:, :2] >= radius_m) & (c[:, :2] <= size[:2] - radius_m), axis=1)
 
@@ -428,8 +463,7 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
     z0 = wp[0, 2]
     grid = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, z0)])
-    grid = grid[bare.clearance(grid) >= need]
-    src = np.array([wp[0, 0], wp[0, 1], min(100.0, z0)]) if launch is None else np.asarray(launch, float)
+    grid = grid[low_clear(grid) >= need]
     in_w = bare.inflated(shell_m + WAY_IN_MARGIN_M)
     turn = radius_m if turn_radius_m is None else float(turn_radius_m)
     vias: list = []
@@ -457,7 +491,7 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
         for cw in (True, False):
             rho = -radius_m if cw else radius_m
             leg, p_t, c, s_t = _tangent_orbits(wp, last, rho, spacing_m / 2.0)
-            fit = in_box(c) & (bare.clearance(c) >= need) if len(c) else np.zeros(0, bool)
+            fit = in_box(c) & (low_clear(c) >= need) if len(c) else np.zeros(0, bool)
             if not fit.any():
                 continue
             leg, p_t, c, s_t = leg[fit], p_t[fit], c[fit], s_t[fit]
@@ -466,12 +500,13 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
                 continue
             leg, p_t, c, s_t = leg[fit], p_t[fit], c[fit], s_t[fit]
             ok, L_in, entries = ways_in(c, rho, via)
+            ok = ok & may_skip(leg, L_in)
             if not ok.any():
                 continue
             pre = L_in + _arc_m(c[:, :2], rho, entry_xy(entries, ok), p_t[:, :2])
             r_m = ready(c[:, 2])
             cost = pre + lap * _wait_laps(pre, r_m, lap) - s_t
-            score = np.where(ok, cost + LATE_ORBIT_WEIGHT * np.maximum(0.0, L_in - r_m), np.inf)
+            score = np.where(ok, cost + late_m(L_in, r_m), np.inf)
             k = int(np.argmin(score))
             if best is None or score[k] < best[0]:
                 best = (float(score[k]), float(cost[k]), dict(centre=c[k].copy(), rejoin=int(leg[k]) + 1, exit_point=p_t[k].copy(),
@@ -497,7 +532,7 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
             e_xy = entry_xy(entries, ok_in)
             with np.errstate(invalid="ignore"):
                 r_m = ready(grid[:, 2])
-                late = LATE_ORBIT_WEIGHT * np.maximum(0.0, L_in - r_m)
+                late = late_m(L_in, r_m)
             for j in range(0, last + 1):
                 u = wp[j + 1, :2] - wp[j, :2]
                 if np.linalg.norm(u) < 1e-6:
@@ -514,6 +549,7 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
                     sweep = (s2 * (bj - a0)) % (2.0 * math.pi)
                     horiz = L_o + radius_m * sweep
                     ok = ok_in & np.isfinite(L_o) & (L_o > 0.75 * radius_m)   # a straight to settle on
+                    ok &= may_skip(j, L_in)
                     ok &= np.abs(wp[j, 2] - z0) <= max_gradient * horiz + 1.0
                     if not ok.any():
                         continue

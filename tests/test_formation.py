@@ -433,6 +433,12 @@ def test_form_up_orbit_tangent_to_the_path_is_left_along_it_when_the_followers_a
     fu, _ = form_up_orbit(empty.world, far, R, extent, shell, 10.0 / 60.0, launch=launch,
                           min_entry_m=1500.0, ready_m=6000.0)
     assert fu.exit_point[1] - 1000.0 <= 6000.0 + 2 * math.pi * R and LATE_ORBIT_WEIGHT > 1.0
+    # a way in the followers can neither climb beneath nor catch up on is avoided
+    for chase in ((2500.0, 9000.0), (2500.0, 3000.0)):
+        fu, _ = form_up_orbit(empty.world, far, R, extent, shell, 10.0 / 60.0, launch=launch,
+                              min_entry_m=1500.0, ready_m=12000.0, chase_m=chase)
+        L_in = float(np.linalg.norm(np.diff(np.vstack([launch, fu.entry])[:, :2], axis=0), axis=1).sum())
+        assert L_in <= chase[0] + 1.0 or L_in >= chase[1] - 1.0, (chase, L_in)
 
 
 def test_form_up_waits_for_the_followers_laps_by_the_expected_ready_distance():
