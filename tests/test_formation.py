@@ -585,3 +585,38 @@ def test_slot_feed_forward_reads_the_turn_rate_low_passed():
     fed = np.array(fed)
     assert fed[:10].max() == 0.0 and fed[50:].max() == 0.0           # none before, none after
     assert 0.0 < fed[49] < 0.05 * (1 - math.exp(-1.0)) + 1e-9          # a ramp within the turn
+
+
+def test_form_up_wait_ends_on_a_replan_and_commands_nothing_after():
+    """A replan replaces the mission (the orbit's item with it): the companion's wait ends there,
+    says who was not on station, and neither waits nor commands any more."""
+    import io
+
+    from mission_planner.demo import _FormUpWait
+    w = _FormUpWait(seq=3, centre=np.zeros(3), exit_point=np.array([1000.0, 0.0, 0.0]), radius_m=1000.0,
+                    speed_mps=60.0)
+    w._ok_since = {0: 10.0}
+    w.abandon(50.0, "a replan replaced the mission (P1)", 3, io.StringIO())
+    assert w.over and w.released_s == 50.0 and w.arrived_s == 50.0
+    assert w.reason == "abandoned: a replan replaced the mission (P1)" and w.missing == [2, 3]
+
+    class NoLeader:            # step must not touch the leader (nor command it) any more
+        lead = None
+    w.step(NoLeader(), np.zeros((3, 3)), 60.0, 600.0, io.StringIO())
+    w.abandon(70.0, "again", 3, io.StringIO())
+    assert w.released_s == 50.0 and w.report()["reason"].startswith("abandoned")
+
+
+def test_form_up_ready_and_chase_distances_follow_the_followers_climb():
+    from mission_planner.demo import _chase_m, _ready_m
+    sc = _scenario([])
+    slots = formation_slots(sc.offsets, 3)
+    ready = _ready_m(sc, slots, 60.0)
+    low, high = ready(np.array([800.0, 1400.0]))
+    assert high - low == pytest.approx(60.0 * 600.0 / (0.35 * sc.aircraft.max_climb_mps))
+    near, catch = _chase_m(sc, slots, 60.0, 800.0, 1500.0, 1900.0)
+    assert near == 3400.0
+    # the lowest hold (80 m) climbs 570 m at 10 m/s near 45 m/s, then makes up 15 m/s x 57 s at 80 m/s
+    assert catch == pytest.approx(60.0 * (57.0 + 15.0 * 57.0 / 20.0))
+    slow = replace(sc, aircraft=replace(sc.aircraft, max_climb_mps=5.0))
+    assert _chase_m(slow, slots, 60.0, 800.0, 1500.0, 1900.0)[1] == pytest.approx(2 * catch)
