@@ -145,9 +145,10 @@ class FormUp:
     launch -> ``entry`` (straight, to the orbit's tangent point) -> orbit about ``centre``
     (``radius_m``, ``clockwise`` or not) until the followers hold their slots -> leave it at
     ``exit_point`` on the tangent -> ``exit_route`` (the straight's end, then an arc of
-    ``radius_m`` tangent to the path) -> planned waypoint ``rejoin`` heading along the path.
-    Every turn of the route is the orbit's or an arc of the same radius: no corner the
-    formation cannot follow."""
+    ``radius_m`` tangent to the path) -> planned waypoint ``rejoin`` heading along the path;
+    or, for an orbit tangent to the path, from ``exit_point`` (on a planned leg) straight on
+    along it to waypoint ``rejoin`` (``exit_route`` empty). Every turn of the route is the
+    orbit's or an arc of the same radius: no corner the formation cannot follow."""
 
     centre: np.ndarray        # (3,) ENU, at the altitude the orbit is flown
     radius_m: float
@@ -157,7 +158,7 @@ class FormUp:
     clockwise: bool = True
     entry: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))       # (K, 3) waypoints before the orbit
     exit_route: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (M, 3) after it, before ``rejoin``
-    detour_m: float = 0.0     # route length (orbit laps apart) minus the planned path's up to ``rejoin``
+    detour_m: float = 0.0     # expected route (waits in the orbit included) minus the planned path it replaces
 
 
 def _perp(t: np.ndarray) -> np.ndarray:
