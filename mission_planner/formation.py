@@ -210,7 +210,7 @@ GRID_TRIES = 8
 
 #: a way in over a turning circle: the cheapest this many circles per orbit are checked for a
 #: clear second straight
-VIA_TRIES = 4
+VIA_TRIES = 16
 
 
 def _via_points(shell_w: World, src: np.ndarray, size: np.ndarray, z: float, spacing_m: float,
