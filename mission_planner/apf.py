@@ -99,7 +99,8 @@ __all__ = [
     "ApfParams", "Limits", "ApfForces", "ApfCommand", "rotation_matrices", "ideal_positions",
     "formation_force", "leader_force", "threat_force", "threat_weight", "compute_forces",
     "command_velocity", "follower_command", "heading_and_pitch", "slot_velocities", "G",
-    "smooth_turn_rate", "steady_turn_rate",
+    "smooth_turn_rate", "steady_turn_rate", "previewed_slot_velocities", "previewed_feedforward",
+    "LeaderPlan",
     "THREAT_LAWS",
 ]
 
@@ -154,6 +155,8 @@ class ApfParams:
     turn_horizon_s: float = 2.0          # heading change allowed = max turn rate x this
     slot_feedforward: bool = True        # feed forward the slot's velocity in a turn (slot_velocities), from the leader's turn rate ...
     slot_feedforward_tau_s: float = 15.0 # ... low-passed with this time constant (smooth_turn_rate; docs/formation.md)
+    slot_preview_s: float = 15.0         # with the leader's plan: the slot's speed averaged over +- this (previewed_feedforward); 0: off
+    slot_course_lead_s: float = 1.0      # ... and its course turned ahead by the leader's turn over this (the follower's course lag)
     shell_keeps_tangential: bool = False  # in a shell, keep the correction's part along the surface
     escape_tolerance_mps: float = 0.5    # escape speed the clamp may lose before the grid search
     # --- threat barrier (hard constraint, below separation in priority)
@@ -182,6 +185,9 @@ class ApfParams:
                      "turn_horizon_s", "separation_gamma", "threat_gamma", "cbf_alpha", "cbf_range_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ApfParams.{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("slot_preview_s", "slot_course_lead_s"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"ApfParams.{name} must be >= 0, got {getattr(self, name)!r}")
 
     @property
     def barrier(self) -> tuple[float, float, float]:
@@ -736,12 +742,131 @@ def steady_turn_rate(rate: float, lowpassed: float) -> float:
     return float(math.copysign(min(abs(rate), abs(lowpassed)), rate))
 
 
+def previewed_slot_velocities(past_p: np.ndarray, past_azimuth: float, ahead_p: np.ndarray,
+                              ahead_azimuth: float, span_s: float, offsets: np.ndarray,
+                              lead_v: np.ndarray, rotation: str = "geometric") -> np.ndarray:
+    """The slots' horizontal velocities ``(F, 3)`` averaged over a window around now: the rigid
+    slot where the leader will be (``ahead_*``, from its plan) minus where it was (``past_*``,
+    from its track), over the ``span_s`` between them; the vertical part is the leader's
+    (``lead_v``). The slot's own velocity jumps where a turn starts or ends (an outside slot
+    300 m out flies 5-10 m/s faster than the leader in a 1 deg/s turn), and a follower whose
+    airspeed slews at ~1 m/s^2 lags every such jump and then overshoots; fed this average it
+    starts to change speed and heading half a window early and ends half a window late, so
+    that the slot's jump becomes a ramp it can fly (docs/formation.md)."""
+    a = ideal_positions(ahead_p, ahead_azimuth, 0.0, offsets, rotation)
+    b = ideal_positions(past_p, past_azimuth, 0.0, offsets, rotation)
+    out = (a - b) / float(span_s)
+    out[:, 2] = float(np.asarray(lead_v, float).reshape(3)[2])
+    return out
+
+
+def previewed_feedforward(previewed: np.ndarray, steady: np.ndarray, lead_azimuth: float,
+                          heading_rate: float, lead_s: float) -> np.ndarray:
+    """The slot feed-forward ``(F, 3)`` of a follower that knows the leader's plan: along the
+    leader's heading the previewed slot velocity (``previewed_slot_velocities``: the speed
+    change of a turn's start or end spread over the window), across it the steady-turn one
+    (``steady``: ``slot_velocities`` at ``steady_turn_rate``, or the leader's velocity); then
+    the horizontal part turned by ``heading_rate * lead_s`` (rad/s: the leader's heading change
+    over the window), the course lag of the follower's own guidance (~1.5 s measured in the
+    SITL's turns) that otherwise leaves it outside its slot in every turn. Averaged across the
+    track as well, the slots swung outside in the turns (docs/formation.md)."""
+    prev = np.asarray(previewed, float).reshape(-1, 3)
+    out = np.array(steady, float).reshape(-1, 3)
+    fx, fy = math.cos(lead_azimuth), math.sin(lead_azimuth)
+    d = (prev[:, 0] - out[:, 0]) * fx + (prev[:, 1] - out[:, 1]) * fy
+    out[:, 0] += d * fx
+    out[:, 1] += d * fy
+    a = heading_rate * lead_s
+    if a != 0.0:
+        c, s_ = math.cos(a), math.sin(a)
+        x, y = out[:, 0].copy(), out[:, 1].copy()
+        out[:, 0], out[:, 1] = c * x - s_ * y, s_ * x + c * y
+    return out
+
+
+class LeaderPlan:
+    """The leader's mission as the slot preview reads it (pure geometry, ENU metres).
+
+    ``runs``: lists of consecutive path waypoints, each ``(seq, x, y)`` with ``seq`` the item
+    number the leader's autopilot reports as MISSION_CURRENT while flying *to* it; any item
+    without a path position (a loiter's centre, a speed change, the takeoff) ends a run. The
+    leader is placed on the run that holds its current item: a leader whose current item is in
+    no run (in a loiter, or flying a mission that has replaced this one) gets no preview.
+    """
+
+    def __init__(self, runs: list[list[tuple[int, float, float]]]) -> None:
+        self.runs = [[(int(q), float(x), float(y)) for q, x, y in run] for run in runs if len(run) >= 2]
+        self._where = {q: (r, i) for r, run in enumerate(self.runs) for i, (q, _, _) in enumerate(run)}
+
+    def __bool__(self) -> bool:
+        return bool(self.runs)
+
+    def ahead(self, x: float, y: float, current_seq: int, distance_m: float,
+              max_offset_m: float = 150.0) -> tuple[float, float, float] | None:
+        """Where the leader at ``(x, y)``, flying to item ``current_seq``, will be after
+        ``distance_m`` more along its plan: ``(x, y, azimuth)`` (azimuth: ENU, of the plan's leg
+        there), the leader's present offset across its leg carried along; None where the plan
+        does not tell (item in no run, or the leader more than ``max_offset_m`` off its legs)."""
+        at = self._where.get(int(current_seq))
+        if at is None:
+            return None
+        run = self.runs[at[0]]
+        j = at[1]
+        best = None
+        # the leg to the current item and the two after it: MISSION_CURRENT comes at ~1 Hz and
+        # an autopilot switches items before it reaches them
+        for i in range(max(j - 1, 0), min(j + 2, len(run) - 1)):
+            _, ax, ay = run[i]
+            _, bx, by = run[i + 1]
+            dx, dy = bx - ax, by - ay
+            ll = dx * dx + dy * dy
+            if ll <= 1e-9:
+                continue
+            t = ((x - ax) * dx + (y - ay) * dy) / ll
+            if j == 0 and i == 0 and t < 0.0:
+                best = (0.0, -1, 0.0, 0.0)         # still on the way to the run's first point
+                break
+            tc = min(max(t, 0.0), 1.0)
+            px, py = ax + tc * dx, ay + tc * dy
+            d = math.hypot(x - px, y - py)
+            if best is None or d < best[0]:
+                length = math.sqrt(ll)
+                # signed offset to the left of the leg
+                best = (d, i, tc, ((x - ax) * -dy + (y - ay) * dx) / length)
+        if best is None or best[0] > max_offset_m:
+            return None
+        _, i, tc, lateral = best
+        if i < 0:                                   # the leg from here to the run's first point
+            legs = [(x, y)] + [(px, py) for _, px, py in run]
+            i, tc, lateral = 0, 0.0, 0.0
+        else:
+            legs = [(px, py) for _, px, py in run]
+        left = distance_m
+        k = i
+        sx = legs[k][0] + tc * (legs[k + 1][0] - legs[k][0])
+        sy = legs[k][1] + tc * (legs[k + 1][1] - legs[k][1])
+        while True:
+            ex, ey = legs[k + 1]
+            seg = math.hypot(ex - sx, ey - sy)
+            if seg >= left or k + 2 >= len(legs):
+                # past the run's end: straight on along its last leg
+                dx, dy = legs[k + 1][0] - legs[k][0], legs[k + 1][1] - legs[k][1]
+                n = math.hypot(dx, dy)
+                ux, uy = (dx / n, dy / n) if n > 1e-9 else (0.0, 0.0)
+                qx, qy = sx + ux * left, sy + uy * left
+                return qx - uy * lateral, qy + ux * lateral, math.atan2(dy, dx)
+            left -= seg
+            sx, sy = ex, ey
+            k += 1
+
+
 def follower_command(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: np.ndarray,
                      lead_azimuth: float, lead_pitch: float, offsets: np.ndarray, world: World,
                      limits: Limits, params: ApfParams = ApfParams(),
                      others_p: np.ndarray | None = None,
                      others_v: np.ndarray | None = None,
-                     lead_turn_rate: float = 0.0) -> ApfCommand:
+                     lead_turn_rate: float = 0.0,
+                     slot_velocity: np.ndarray | None = None) -> ApfCommand:
     """One APF tick for followers ``(F, 3)``: forces, then the velocity mapping.
 
     This is what the ``follow`` process calls each tick (F = 1) and what the offline study
@@ -750,7 +875,9 @@ def follower_command(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: n
     nose-up positive (rad). The leader, the other followers of this call and ``others_*``
     ``(M, 3)`` are all kept at the separation target. ``lead_turn_rate`` (rad/s, ENU azimuth
     rate; ``Vehicle.turn_rate_enu``): the feed-forward is each slot's velocity
-    (``slot_velocities``), not the leader's; 0 gives the leader's.
+    (``slot_velocities``), not the leader's; 0 gives the leader's. ``slot_velocity`` ``(F, 3)``,
+    where the leader's plan is known (``previewed_slot_velocities``), is that feed-forward
+    itself and takes the place of the turn rate's.
     """
     p = _rows(p)
     v = _rows(v)
@@ -758,9 +885,22 @@ def follower_command(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: n
     lead_v = np.asarray(lead_v, float)
     if len(p) == 1 and np.size(offsets) == 3:
         return _follower_command_one(p, v, lead_p, lead_v, lead_azimuth, lead_pitch, offsets, world,
-                                     limits, params, others_p, others_v, lead_turn_rate)
+                                     limits, params, others_p, others_v, lead_turn_rate, slot_velocity)
     return _follower_command_arrays(p, v, lead_p, lead_v, lead_azimuth, lead_pitch, offsets, world,
-                                    limits, params, others_p, others_v, lead_turn_rate)
+                                    limits, params, others_p, others_v, lead_turn_rate, slot_velocity)
+
+
+def _feedforward(lead_v: np.ndarray, ideal: np.ndarray, lead_p: np.ndarray, lead_turn_rate: float,
+                 slot_velocity: np.ndarray | None, params: ApfParams) -> np.ndarray:
+    """The wish's feed-forward: the previewed slot velocity where given, else the slot's velocity
+    at the (steady) turn rate, else the leader's own."""
+    if not params.slot_feedforward:
+        return lead_v
+    if slot_velocity is not None:
+        return np.asarray(slot_velocity, float).reshape(-1, 3)
+    if lead_turn_rate != 0.0:
+        return slot_velocities(lead_v, ideal, lead_p, lead_turn_rate)
+    return lead_v
 
 
 def _neighbours(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: np.ndarray,
@@ -779,15 +919,14 @@ def _follower_command_arrays(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, l
                              lead_azimuth: float, lead_pitch: float, offsets: np.ndarray,
                              world: World, limits: Limits, params: ApfParams,
                              others_p: np.ndarray | None, others_v: np.ndarray | None,
-                             lead_turn_rate: float) -> ApfCommand:
+                             lead_turn_rate: float, slot_velocity: np.ndarray | None = None) -> ApfCommand:
     """``follower_command`` in array code, any number of followers: the reference (the
     offline study's batched path; ``_follower_command_one`` must give its numbers)."""
     forces = compute_forces(p, lead_p, lead_azimuth, lead_pitch, offsets, world, params, others_p)
     nb_p, nb_v = _neighbours(p, v, lead_p, lead_v, others_p, others_v)
     mask = np.ones((len(p), len(nb_p)), bool)
     mask[np.arange(len(p)), 1 + np.arange(len(p))] = False        # a follower is not its own neighbour
-    v_ff = (slot_velocities(lead_v, forces.ideal, lead_p, lead_turn_rate)
-            if params.slot_feedforward and lead_turn_rate != 0.0 else lead_v)
+    v_ff = _feedforward(lead_v, forces.ideal, lead_p, lead_turn_rate, slot_velocity, params)
     return command_velocity(forces, p, v, v_ff, limits, params, nb_p, nb_v, mask)
 
 
@@ -827,7 +966,8 @@ def _leader_term(px: float, py: float, pz: float, q, d_des: float, params: ApfPa
 def _follower_command_one(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: np.ndarray,
                           lead_azimuth: float, lead_pitch: float, offsets: np.ndarray, world: World,
                           limits: Limits, params: ApfParams, others_p: np.ndarray | None,
-                          others_v: np.ndarray | None, lead_turn_rate: float) -> ApfCommand:
+                          others_v: np.ndarray | None, lead_turn_rate: float,
+                          slot_velocity: np.ndarray | None = None) -> ApfCommand:
     """``follower_command`` for one follower (``p``, ``v`` ``(1, 3)``), in scalar code."""
     offsets = np.asarray(offsets, float).reshape(1, 3)
     px, py, pz = p[0].tolist()
@@ -862,7 +1002,8 @@ def _follower_command_one(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead
         for dt in dl:
             if (dt <= dr) if params.threat_law == "paper" else (dt < dr):     # a weight > 0
                 return _follower_command_arrays(p, v, lead_p, lead_v, lead_azimuth, lead_pitch, offsets,
-                                                world, limits, params, others_p, others_v, lead_turn_rate)
+                                                world, limits, params, others_p, others_v, lead_turn_rate,
+                                                slot_velocity)
     if dl:
         d, normals, nearest = np.array([dl]), np.array([nl]), min(dl)
     else:
@@ -870,8 +1011,7 @@ def _follower_command_one(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead
     forces = ApfForces(p_ideal, np.array([slot_err]), np.array([f_form]), np.array([f_lead]),
                        np.array([(nx, ny, nz)]), np.zeros((1, 3)), np.zeros(1),
                        np.array([nearest <= params.delta_r_m]), np.array([nearest]), d, normals)
-    v_ff = (slot_velocities(lead_v, p_ideal, lead_p, lead_turn_rate)
-            if params.slot_feedforward and lead_turn_rate != 0.0 else lead_v)
+    v_ff = _feedforward(lead_v, p_ideal, lead_p, lead_turn_rate, slot_velocity, params)
     # --- the wish (_desired_velocity, no shell: F_total - F_threat is the rest, F_threat is 0)
     ax = f_form[0] + f_lead[0] + nx + 0.0 - 0.0
     ay = f_form[1] + f_lead[1] + ny + 0.0 - 0.0

@@ -463,6 +463,8 @@ def _follower_argv(cfg: DemoConfig, sc: Scenario, i: int, urls: list[str], offse
             "--launch", "--takeoff-alt", f"{FOLLOWER_TAKEOFF_M:g}", "--log", str(log),
             "--join-alt", f"{_join_alt(sc, offsets[i], fu):g}",
             "--hold-alt", f"{0.8 * FOLLOWER_TAKEOFF_M + i * HOLD_STAGGER_M:g}",
+            # written by _plan before the simulator starts, so before the follower connects
+            "--leader-mission", str(Path(cfg.out) / "mission.plan"),
             # started before the plan and the simulator: they wait for it (a dead run is seen at once)
             "--connect-timeout", f"{LOCKSTEP_TIMEOUT_S:g}"]
     argv += ["--speedup", f"{cfg.speedup:g}"] if cfg.realtime else ["--lockstep"]

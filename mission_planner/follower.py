@@ -38,13 +38,15 @@ import select
 import signal
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO
 
 import numpy as np
 
-from .apf import ApfParams, follower_command, slot_velocities, smooth_turn_rate, steady_turn_rate
+from .apf import (ApfParams, LeaderPlan, follower_command, ideal_positions, previewed_feedforward,
+                  previewed_slot_velocities, slot_velocities, smooth_turn_rate, steady_turn_rate)
 from .autopilots import NAMES as AUTOPILOT_NAMES
 from .autopilots import Guidance, by_name
 from .errors import InputError, LinkError, VehicleError
@@ -98,6 +100,7 @@ class FollowerConfig:
     duration_s: float | None = None                     # stop after this much sim time (tests)
     signing_key: bytes | None = None                    # MAVLink 2 signing on every link
     lockstep: bool = False                              # answer the simulator's lock-step gate
+    leader_mission: Path | None = None                  # the leader's mission file: the slot preview (leader_plan)
 
     def __post_init__(self) -> None:
         if self.profile != "auto":
@@ -133,6 +136,8 @@ class Follower:
         self.world: World | None = cfg.world.inflated(0.0) if cfg.world is not None else None
         self._step: _LockstepSchedule | None = None       # lock-step: the sim-clock schedule
         self._ff_rate = 0.0                                # the leader's turn rate, low-passed (slot feed-forward)
+        self.plan: LeaderPlan | None = None                # the leader's legs, for the slot preview
+        self._lead_track: deque = deque()                  # (t, x, y, azimuth) of the leader, the preview's past
 
     # ------------------------------------------------------------------ reporting
     def say(self, text: str) -> None:
@@ -217,6 +222,10 @@ class Follower:
             self._log = csv.writer(self._log_file)
             self._log.writerow(LOG_COLUMNS)
         self._listen_for_threats()
+        if cfg.leader_mission is not None:
+            self.plan = leader_plan(cfg.leader_mission, self.leader.autopilot, self.frame)
+            self.say(f"leader's plan: {sum(len(r) for r in self.plan.runs)} waypoints in "
+                     f"{len(self.plan.runs)} run(s) for the slot preview")
         lim = cfg.limits
         self.guidance = self.own.autopilot.guidance(self.own, self.frame, cfg.rate_hz,
                                                     lambda: self._try_mode("offboard"))
@@ -368,11 +377,16 @@ class Follower:
         turn_rate = lead.turn_rate_enu()
         self._ff_rate = smooth_turn_rate(self._ff_rate, turn_rate, 1.0 / cfg.rate_hz,
                                          cfg.apf.slot_feedforward_tau_s)
+        steady = steady_turn_rate(turn_rate, self._ff_rate)
+        # with the leader's plan: the previewed speed (also the speed loop's slot speed), the
+        # course turned ahead by the follower's lag; without it the steady turn's slot velocity
+        speed_v, slot_v = self._previewed(now, p, lp, lv, lead.azimuth_enu(), lead_pitch, steady)
         cmd = follower_command(p, v, lp, lv, lead.azimuth_enu(), lead_pitch, cfg.offset[None, :],
                                world, cfg.limits, cfg.apf, others_p, others_v,
-                               lead_turn_rate=steady_turn_rate(turn_rate, self._ff_rate))
+                               lead_turn_rate=steady, slot_velocity=slot_v)
         vel = cmd.velocity[0]
-        self.guidance.set_slot(cmd.forces.ideal[0], slot_velocities(lv, cmd.forces.ideal, lp, turn_rate)[0])
+        self.guidance.set_slot(cmd.forces.ideal[0], speed_v[0] if speed_v is not None else
+                               slot_velocities(lv, cmd.forces.ideal, lp, turn_rate)[0])
         self._send(now, p, vel)
         self.ticks += 1
         if self.state == "joining" and cmd.forces.slot_error[0] < 100.0 and self._in_control():
@@ -380,6 +394,40 @@ class Follower:
             self.say(f"joined: slot error {cmd.forces.slot_error[0]:.0f} m")
         if self._log is not None:
             self._write_log(now, p, lp, cmd, others_p, v, lv, lead.azimuth_enu())
+
+    def _previewed(self, now: float, p: np.ndarray, lp: np.ndarray, lv: np.ndarray, azimuth: float,
+                   pitch: float, steady: float) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(the slot's previewed velocity, the wish's feed-forward) ``(1, 3)`` each
+        (``apf.previewed_slot_velocities``, ``apf.previewed_feedforward``): the past from the
+        leader's own track, the future from its plan at its ground speed; (None, None) -- the
+        steady-turn feed-forward then -- without a plan, or where the leader is not on a leg of
+        it (in a loiter, off its legs, on a mission that replaced the plan)."""
+        prm = self.cfg.apf
+        tau = prm.slot_preview_s
+        if self.plan is None or tau <= 0.0 or not prm.slot_feedforward:
+            return None, None
+        track = self._lead_track
+        track.append((now, float(lp[0]), float(lp[1]), azimuth))
+        while len(track) > 1 and track[1][0] <= now - tau:
+            track.popleft()
+        speed = math.hypot(float(lv[0]), float(lv[1]))
+        if speed < 1.0:
+            return None, None
+        ahead = self.plan.ahead(float(lp[0]), float(lp[1]), self.leader.tm.mission_current, speed * tau)
+        if ahead is None:
+            return None, None
+        t0, x0, y0, az0 = track[0]
+        span = now - t0 + tau
+        off = self.cfg.offset[None, :]
+        prev = previewed_slot_velocities(np.array([x0, y0, 0.0]), az0, np.array([ahead[0], ahead[1], 0.0]),
+                                         ahead[2], span, off, lv, prm.rotation)
+        if steady != 0.0:
+            base = slot_velocities(lv, ideal_positions(lp, azimuth, pitch, off, prm.rotation), lp, steady)
+        else:
+            base = np.asarray(lv, float)[None, :]
+        rate = ((ahead[2] - az0 + math.pi) % (2.0 * math.pi) - math.pi) / span
+        speed_v = previewed_feedforward(prev, base, azimuth, rate, 0.0)
+        return speed_v, previewed_feedforward(prev, base, azimuth, rate, prm.slot_course_lead_s)
 
     def _try_mode(self, name: str) -> bool:
         """Ask for a mode; a refusal or a lost confirmation is reported and retried by the caller
@@ -527,6 +575,23 @@ class Follower:
         if self._log_file is not None:
             self._log_file.close()
             self._log_file = None
+
+
+def leader_plan(path: Path, autopilot, frame: LocalFrame) -> LeaderPlan:
+    """The leader's mission file as ``apf.LeaderPlan``: runs of consecutive NAV_WAYPOINT items,
+    numbered as ``autopilot`` (the leader's family) numbers them in MISSION_CURRENT, in ENU."""
+    from .mission import MAV_CMD_NAV_WAYPOINT, has_position
+    from .mission_files import read_mission
+
+    items = read_mission(path).for_flavour(autopilot)
+    runs: list[list[tuple[int, float, float]]] = [[]]
+    for it in items:
+        if it.command == MAV_CMD_NAV_WAYPOINT and has_position(it.frame):
+            e = frame.to_enu(np.array([it.lat, it.lon, 0.0]))
+            runs[-1].append((it.seq, float(e[0]), float(e[1])))
+        elif runs[-1]:
+            runs.append([])
+    return LeaderPlan(runs)
 
 
 def _request_now(v: Vehicle, msg_ids: tuple[int, ...]) -> None:

@@ -37,7 +37,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .apf import (ApfParams, follower_command, heading_and_pitch, ideal_positions, smooth_turn_rate,
+from .apf import (ApfParams, follower_command, heading_and_pitch, ideal_positions,
+                  previewed_feedforward, previewed_slot_velocities, slot_velocities, smooth_turn_rate,
                   steady_turn_rate)
 from .errors import PlanningError
 from .frames import enu_to_ned, ned_to_enu
@@ -430,19 +431,47 @@ def _aircraft(limits):
 
 
 def _commands(p, v, leader: "LeaderTrajectory", k: int, offsets: np.ndarray, world0: World,
-              limits: list, params: ApfParams, turn_rate: float = 0.0):
+              limits: list, params: ApfParams, turn_rate: float = 0.0, slot_v: np.ndarray | None = None):
     """One APF tick for every follower, each with its own limits: one call while they share an
-    airframe; else one per follower with the others as neighbours (the same neighbour set)."""
+    airframe; else one per follower with the others as neighbours (the same neighbour set).
+    ``slot_v`` ``(F, 3)``: the previewed slot velocities (``_previewed``), or None."""
     if all(lim == limits[0] for lim in limits):
         return follower_command(p, v, leader.p[k], leader.v[k], leader.azimuth[k], leader.pitch[k],
-                                offsets, world0, limits[0], params, lead_turn_rate=turn_rate)
+                                offsets, world0, limits[0], params, lead_turn_rate=turn_rate,
+                                slot_velocity=slot_v)
     cmds = []
     for i in range(len(p)):
         rest = np.arange(len(p)) != i
         cmds.append(follower_command(p[i:i + 1], v[i:i + 1], leader.p[k], leader.v[k],
                                      leader.azimuth[k], leader.pitch[k], offsets[i:i + 1], world0,
-                                     limits[i], params, p[rest], v[rest], lead_turn_rate=turn_rate))
+                                     limits[i], params, p[rest], v[rest], lead_turn_rate=turn_rate,
+                                     slot_velocity=None if slot_v is None else slot_v[i:i + 1]))
     return _stack(cmds)
+
+
+def _previewed(leader: "LeaderTrajectory", k: int, offsets: np.ndarray, params: ApfParams,
+               steady: float) -> np.ndarray | None:
+    """The slot feed-forward ``(F, 3)`` a follower that knows the leader's plan uses at tick
+    ``k`` (``apf.previewed_feedforward`` over +- ``slot_preview_s``, as the follow process
+    computes it; the offline leader flies its plan exactly, so the sample ahead is the plan's);
+    None with the preview off."""
+    if params.slot_preview_s <= 0.0 or not params.slot_feedforward or len(leader.t) < 2:
+        return None
+    dt = float(leader.t[1] - leader.t[0])
+    n = max(1, int(round(params.slot_preview_s / dt)))
+    a, b = min(k + n, len(leader.t) - 1), max(k - n, 0)
+    if a == b:
+        return None
+    span = float(leader.t[a] - leader.t[b])
+    prev = previewed_slot_velocities(leader.p[b], leader.azimuth[b], leader.p[a], leader.azimuth[a],
+                                     span, offsets, leader.v[k], params.rotation)
+    if steady != 0.0:
+        ideal = ideal_positions(leader.p[k], leader.azimuth[k], leader.pitch[k], offsets, params.rotation)
+        base = slot_velocities(leader.v[k], ideal, leader.p[k], steady)
+    else:
+        base = np.repeat(leader.v[k][None, :], len(offsets), axis=0)
+    rate = float((leader.azimuth[a] - leader.azimuth[b] + math.pi) % (2.0 * math.pi) - math.pi) / span
+    return previewed_feedforward(prev, base, float(leader.azimuth[k]), rate, params.slot_course_lead_s)
 
 
 def _stack(cmds: list):
@@ -511,7 +540,8 @@ def fly_formation(sc: Scenario, leader: LeaderTrajectory, offsets: np.ndarray,
     for k in range(T):
         p = ned_to_enu(np.array([s.position_ned for s in states]))
         v = ned_to_enu(np.array([s.velocity_ned for s in states]))
-        cmd = _commands(p, v, leader, k, offsets, world0, each, params, float(turn_rates[k]))
+        cmd = _commands(p, v, leader, k, offsets, world0, each, params, float(turn_rates[k]),
+                        _previewed(leader, k, offsets, params, float(turn_rates[k])))
         f = cmd.forces
         pos[k], ideal[k] = p, f.ideal
         near_on[k], shell_on[k] = f.nearest_threat_m, f.shell_active
@@ -605,7 +635,8 @@ def run_one(scenario: Scenario | str, planner: str, seed: int, params: ApfParams
     sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
     n = config.followers or max(len(sc.offsets), 1)
     offsets = formation_slots(sc.offsets, n, config.min_slot_spacing_m)
-    psc = planning_scenario(sc, n, offsets) if config.formation_aware else sc
+    # as the demo plans: every flown slot inside the grown buffer (docs/formation.md)
+    psc = planning_scenario(sc, n, offsets, grow_by_slots=True) if config.formation_aware else sc
     lp = (leader_source or plan_leader)(psc, planner, seed)
     traj = leader_trajectory(lp.points, sc.formation_speed(n).speed_mps, 1.0 / config.control_hz)
     off, on, series = fly_formation(sc, traj, offsets, params, config, record)

@@ -76,7 +76,8 @@ def _run(args: argparse.Namespace) -> int:
         hold_alt_m=args.hold_alt,
         log_path=Path(args.log) if args.log else None, duration_s=args.duration,
         connect_timeout_s=args.connect_timeout, signing_key=key, lockstep=args.lockstep,
-        apf=ApfParams(threat_law=args.threat_law))
+        apf=ApfParams(threat_law=args.threat_law),
+        leader_mission=Path(args.leader_mission) if args.leader_mission else None)
     return run_follower(cfg)
 
 
@@ -117,6 +118,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threat-law", choices=THREAT_LAWS, default=ApfParams().threat_law,
                    help="the APF's threat term: 'cbf' safety filter (default), 'smooth' shell, or the "
                         "paper's on/off 'paper' shell")
+    p.add_argument("--leader-mission", metavar="FILE",
+                   help="the leader's mission (.plan or QGC WPL): the slot feed-forward previews "
+                        "the leader's turns along it while the leader flies its legs (read once the "
+                        "vehicles answer: the demo writes it while the follower starts)")
     p.add_argument("--log", metavar="CSV", help="log every tick (forces, velocity, distances)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S sim seconds")
     p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",

@@ -96,6 +96,11 @@ def _run(args: argparse.Namespace) -> int:
     from ..planning import PLANNERS
 
     scs = [load_scenario(s) for s in args.scenarios]          # bad input fails before any run
+    if args.formation_aware is None:
+        # the default law flies the demo's leader path; the paper's law (Table 3) the paper's
+        args.formation_aware = args.threat_law != "paper"
+    if args.planners is None:
+        args.planners = "hybrid" if args.formation_aware else "improved"
     planners = [p.strip() for p in args.planners.split(",") if p.strip()]
     for p in planners:
         if p not in PLANNERS:
@@ -190,14 +195,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="followers per formation (default: the scenario's offsets; extra slots are "
                         "mirrored/echeloned)")
     p.add_argument("--runs", type=int, default=20, help="leader paths (planner seeds) per scenario")
-    p.add_argument("--planners", default="improved",
-                   help="comma list of planners (several: also print Table 4)")
+    p.add_argument("--planners", default=None,
+                   help="comma list of planners (several: also print Table 4; default: hybrid for a "
+                        "formation-aware leader, as the demo plans, else the paper's improved)")
     p.add_argument("--threat-law", choices=THREAT_LAWS, default=ApfParams().threat_law,
                    help="the threat term: 'cbf' safety filter, 'smooth' shell, 'paper' on/off shell "
                         "(Table 3 of the paper; default %(default)s)")
-    p.add_argument("--formation-aware", action="store_true",
+    p.add_argument("--formation-aware", action=argparse.BooleanOptionalAction, default=None,
                    help="plan the leader as the demo does: in the formation's envelope, with the "
-                        "buffer grown by the formation's extent (default: the paper's leader paths)")
+                        "buffer grown by every flown slot (default: on, except with --threat-law "
+                        "paper: the paper's leader paths, for its Table 3)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override an ApfParams field (repeatable), e.g. --set v_threat_mps=10")
     p.add_argument("--seed", type=int, default=0, help="first planner seed")
