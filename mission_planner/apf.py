@@ -51,7 +51,9 @@ Force to motion (the paper is silent) -- :func:`command_velocity`, the ONE mappi
 
 i.e. leader velocity as feed-forward (with ``slot_feedforward``, the default: the slot's own
 velocity v_lead + omega z x (P_ideal - P_lead) for the steady part of the leader's turn rate
-omega, ``steady_turn_rate``; the follow process and the offline study pass it), plus a capped
+omega, ``steady_turn_rate``; the follow process and the offline study pass it; where the
+leader's plan is known, ``previewed_feedforward``: along the track the slot's velocity averaged
+over +- ``slot_preview_s``, the course led by ``slot_course_lead_s``), plus a capped
 correction along the (attractive) force
 proportional to the slot error, plus -- while a shell is active -- a large correction along
 the force, sized so that the aircraft moves away from the threat at ``v_threat``: a fixed

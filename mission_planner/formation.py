@@ -613,11 +613,12 @@ def planning_scenario(sc: Scenario, n_followers: int, slots: np.ndarray | None =
     """The scenario a formation-aware leader path is planned in (the demo's and the study's
     ``--formation-aware``): the formation's envelope (``scenario.formation_envelope``: speed,
     turn radius that every slot ``slots`` can follow, climb); the buffer then grows by the
-    scenario's own offsets (``Scenario.formation_extent``). Growing it by every flown slot (the
-    study's extra echelon slots too) measured worse: the larger buffer leaves corners the
-    smoother cannot fillet (docs/formation.md) with the paper's planner; ``grow_by_slots`` does
-    it (the demo's choice: its hybrid planner fillets them, and a slot the buffer does not cover
-    comes within the safety filter's keep distance of a threat and leaves its slot there)."""
+    scenario's own offsets (``Scenario.formation_extent``), or with ``grow_by_slots`` by every
+    flown slot -- the demo's and the study's choice (``run_one``): a slot the buffer does not
+    cover comes within the safety filter's keep distance of a threat and leaves its slot there.
+    With the paper's planner the larger buffer left corners its smoother could not fillet
+    (docs/formation.md); the hybrid planner (the default of a formation-aware study) fillets
+    them."""
     from .scenario import formation_envelope
 
     if n_followers < 1:

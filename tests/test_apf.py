@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -315,3 +316,63 @@ def test_cbf_law_is_known_and_validated():
         ApfParams(threat_law="cbf", cbf_alpha=0.0)
     assert ApfParams(threat_law="cbf").barrier == (240.0, 0.12, 1000.0)
     assert ApfParams(threat_law="paper").barrier == (300.0, 0.2, 700.0)
+
+
+# ---------------------------------------------------------------- the slot preview (the leader's plan)
+def test_leader_plan_walks_its_legs_from_the_current_item():
+    plan = apf.LeaderPlan([[(4, 0.0, 0.0), (5, 1000.0, 0.0), (6, 1000.0, 1000.0)]])
+    # 10 m left of the first leg, flying to item 5: 500 m to the corner, 200 m up the next leg,
+    # still 10 m to its left (west of a northbound leg)
+    x, y, az = plan.ahead(500.0, 10.0, 5, 700.0)
+    assert (x, y, az) == pytest.approx((990.0, 200.0, math.pi / 2))
+    # on the way to the run's first point (e.g. leaving an orbit): from the leader itself
+    assert plan.ahead(-300.0, 0.0, 4, 400.0) == pytest.approx((100.0, 0.0, 0.0))
+    # past the run's end: straight on along its last leg
+    assert plan.ahead(1000.0, 900.0, 6, 300.0) == pytest.approx((1000.0, 1200.0, math.pi / 2))
+    assert plan.ahead(500.0, 10.0, 3, 700.0) is None          # current item in no run (a loiter)
+    assert plan.ahead(500.0, 400.0, 5, 700.0) is None         # the leader far off its legs
+
+
+def test_previewed_feedforward_spreads_a_turns_speed_change_and_leads_the_course():
+    """The outside slot of a leader entering a 1 deg/s left turn: averaged over the window the
+    slot's speed has risen before the turn (here half way: the window is half in it), across the
+    track the feed-forward stays the steady one, and the course lead turns it by rate x lead."""
+    off = np.array([[-300.0, -300.0, 0.0]])                    # 300 m left and behind: outside of a right turn
+    v = np.array([60.0, 0.0, 0.0])
+    w = -math.radians(1.0)                                      # right turn (ENU azimuth rate)
+    tau = 10.0
+    # the leader flies east until now and turns on a 60 / w circle from now on
+    r = 60.0 / abs(w)
+    past_p, past_az = np.array([-600.0, 0.0, 0.0]), 0.0
+    ahead_az = w * tau
+    ahead_p = np.array([r * math.sin(-ahead_az), -r * (1.0 - math.cos(ahead_az)), 0.0])
+    prev = apf.previewed_slot_velocities(past_p, past_az, ahead_p, ahead_az, 2 * tau, off, v)
+    slot_in_turn = apf.slot_velocities(v, apf.ideal_positions(np.zeros(3), 0.0, 0.0, off), np.zeros(3), w)
+    along_in_turn = slot_in_turn[0, 0]
+    assert 60.0 < prev[0, 0] < along_in_turn                    # faster already, not yet the turn's speed
+    assert prev[0, 0] == pytest.approx(0.5 * (60.0 + along_in_turn), abs=1.0)
+    ff = apf.previewed_feedforward(prev, v[None, :], 0.0, 0.0, 0.0)
+    assert ff[0, 0] == pytest.approx(prev[0, 0]) and ff[0, 1] == 0.0      # across: the steady one
+    rate = (ahead_az - past_az) / (2 * tau)
+    led = apf.previewed_feedforward(prev, v[None, :], 0.0, rate, 1.0)
+    assert math.atan2(led[0, 1], led[0, 0]) == pytest.approx(rate * 1.0)
+    assert np.hypot(led[0, 0], led[0, 1]) == pytest.approx(ff[0, 0])
+
+
+def test_follower_reads_the_leaders_mission_as_its_autopilot_numbers_it(tmp_path):
+    from mission_planner.autopilots import by_name
+    from mission_planner.errors import InputError
+    from mission_planner.follower import leader_plan
+    from mission_planner.scenario import load_scenario
+
+    frame = load_scenario("missions/scenario1.toml").world.frame
+    px4 = leader_plan(Path("missions/scenario1.plan"), by_name("px4"), frame)
+    ardu = leader_plan(Path("missions/scenario1.plan"), by_name("ardupilot"), frame)
+    assert len(px4.runs) == 1 and len(px4.runs[0]) == len(ardu.runs[0]) > 10
+    # ArduPilot's seq 0 is home: every item one further on, the same places
+    assert [q for q, _, _ in ardu.runs[0]] == [q + 1 for q, _, _ in px4.runs[0]]
+    assert np.allclose([p[1:] for p in ardu.runs[0]], [p[1:] for p in px4.runs[0]])
+    bad = tmp_path / "bad.plan"
+    bad.write_text('{"fileType": 3}')
+    with pytest.raises(InputError, match="bad.plan"):
+        leader_plan(bad, by_name("px4"), frame)

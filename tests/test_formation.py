@@ -513,3 +513,58 @@ def test_slot_feed_forward_reads_the_turn_rate_low_passed():
     fed = np.array(fed)
     assert fed[:10].max() == 0.0 and fed[50:].max() == 0.0           # none before, none after
     assert 0.0 < fed[49] < 0.05 * (1 - math.exp(-1.0)) + 1e-9          # a ramp within the turn
+
+
+def _turn_path(r_m: float = 2000.0, before_m: float = 1500.0, after_m: float = 2500.0) -> np.ndarray:
+    """North ``before_m``, a 60 deg left turn of radius ``r_m``, on ``after_m`` (ENU, 1000 m up)."""
+    a = np.linspace(0.0, math.pi / 3, 30)
+    arc = np.column_stack([9000.0 - r_m + r_m * np.cos(a), 1000.0 + before_m + r_m * np.sin(a),
+                           np.full_like(a, 1000.0)])
+    out = arc[-1] + after_m * np.array([-math.sin(math.pi / 3), math.cos(math.pi / 3), 0.0])
+    return np.vstack([[9000.0, 1000.0, 1000.0], arc, out])
+
+
+def test_the_slot_preview_takes_the_turns_end_overshoot_out_of_the_echeloned_slot():
+    """The echeloned third slot (300 m right, 300 m behind: outside in this left turn) through a
+    turn of 2 km radius: with the leader's plan previewed, the slot's speed change at the
+    turn's ends is spread over the window and its course led, and the error after the turn's
+    end (the overshoot the steady-turn feed-forward alone leaves) and over the flight drop."""
+    sc = _scenario(())
+    slot = formation_slots(sc.offsets, 3)[2:]
+    assert slot[0, 0] == 300.0 and slot[0, 1] == -300.0
+    traj = leader_trajectory(_turn_path(after_m=1500.0), 60.0, 0.1)
+    err = {}
+    for name, prm in (("preview", ApfParams()), ("steady", ApfParams(slot_preview_s=0.0))):
+        _, _, series = fly_formation(sc, traj, slot, prm, StudyConfig(followers=1), record=True)
+        err[name] = series["slot_error"][:, 0]
+    end = np.searchsorted(traj.t, (1500.0 + 2000.0 * math.pi / 3) / 60.0)      # the turn's end
+    pre, steady = err["preview"][end:], err["steady"][end:]
+    assert pre.max() < 0.8 * steady.max(), (pre.max(), steady.max())
+    rms = {k: float(np.sqrt(np.mean(e ** 2))) for k, e in err.items()}
+    assert rms["preview"] < 0.8 * rms["steady"], rms
+
+
+def test_cli_formation_default_flies_the_demos_path_and_law_within_the_bounds(tmp_path, capsys):
+    """No flags: the default law on the demo's leader path (formation-aware, the hybrid planner,
+    the buffer grown by every flown slot) holds formation RMS <= 30 m with every follower
+    >= 200 m from every threat and >= 50 m from every other aircraft; ``--threat-law paper``
+    keeps the paper's leader paths (its Table 3, the command docs/paper.md gives)."""
+    out = tmp_path / "f.json"
+    assert cli.main(["formation", "missions/scenario3.toml", "--followers", "3", "--runs", "1",
+                     "--iterations", "300", "--workers", "1", "--json", str(out)]) == 0
+    assert "formation-aware leader" in capsys.readouterr().out
+    rec = json.loads(out.read_text())["records"][0]
+    assert rec["planner"] == "hybrid" and rec["followers"] == 3
+    on = rec["apf_on"]
+    assert on["formation_rms_m"] <= 30.0, on
+    assert on["min_threat_distance_m"] >= 200.0 and on["min_separation_m"] >= 50.0 and on["threat_entries"] == 0
+    from mission_planner.commands.formation_cmd import _leader_defaults
+
+    def resolved(*argv: str) -> tuple[bool, str]:
+        args = cli.build_parser().parse_args(["formation", "scenario1", *argv])
+        _leader_defaults(args)
+        return args.formation_aware, args.planners
+    assert resolved() == (True, "hybrid")
+    assert resolved("--threat-law", "paper") == (False, "improved")          # the paper's Table 3
+    assert resolved("--threat-law", "paper", "--formation-aware") == (True, "hybrid")
+    assert resolved("--no-formation-aware", "--planners", "rrt") == (False, "rrt")

@@ -7,9 +7,8 @@ formation work: every follower joined before the leader's first shell entry and 
 first comes within the shell after the release; the leader's flown track >= the planning buffer
 - 20 m from every threat surface; every follower >= 200 m from every threat surface and >= 50 m
 from every other aircraft; formation RMS from the first shell entry (with none: from the end of the
-form-up) <= 60 m; settled RMS <= 36 m for the two slots beside the leader (the bound is 30 m: the
-first slot settles at 34 m) and <= 60 m for the third, echeloned one (the open part); no threat
-entry.
+form-up) <= 60 m; settled RMS <= 30 m for every slot, the echeloned third included (the slot
+preview of the leader's plan); no threat entry.
 
 The layout: the first of the `corridor` family (a 14 x 10 km box, not the bundled one, with its
 own random aircraft). Its flight is short (about 510 sim-s), which keeps the test lean.
@@ -53,9 +52,8 @@ def test_default_form_up_joins_before_the_first_threat_and_holds_the_bounds(tmp_
         assert f["join_time_s"] <= fu["released_s"] + 60.0, f
         assert f["min_threat_distance_m"] >= 200.0 and f["min_separation_overall_m"] >= 50.0, f
         assert f["formation_rms_m"] <= 60.0, f
-    # settled RMS <= 30 m is the bound; here it is not met: the first slot settles at 34 m and
-    # the third, echeloned slot (424 m out) at 51 m (2026-12-15; without the slot feed-forward
-    # 14 and 46 m, but 47 instead of 35 m for scenario 1's third slot: docs/formation.md). The
-    # test holds the line where it stands, so that a change for the worse fails
+    # settled RMS <= 30 m for every slot, the echeloned third (424 m out) too: with the slot
+    # preview (the leader's plan) 18 / 25 / 24 m; without it (the steady-turn feed-forward alone,
+    # the main branch of 2026-12-15) 34 / 18 / 51 m (docs/formation.md)
     settled = [f["formation_rms_settled_m"] for f in rep["followers"]]
-    assert max(settled[:2]) <= 36.0 and settled[2] <= 60.0, settled
+    assert max(settled) <= 30.0, settled

@@ -61,6 +61,11 @@ def _run(args: argparse.Namespace) -> int:
     if args.speedup <= 0:
         raise InputError(f"must be > 0, got {args.speedup}", field="--speedup")
     key = read_signing_key(args.signing_key) if args.signing_key else None
+    if args.leader_mission and Path(args.leader_mission).exists():
+        # a bad file fails now, before any link (the demo writes it while the follower starts:
+        # a missing one is read once the vehicles answer, and must be there then)
+        from ..mission_files import read_mission
+        read_mission(args.leader_mission)
     for what, url in [("--leader", args.leader), ("--follower", args.follower),
                       *[("--peer", p) for p in args.peer]]:
         try:

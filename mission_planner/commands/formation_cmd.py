@@ -87,6 +87,15 @@ def _apf_params(law: str, settings: list[str]):
         raise InputError(str(e), field="--set") from None
 
 
+def _leader_defaults(args: argparse.Namespace) -> None:
+    """The leader path's defaults: the default law flies the demo's (formation-aware, hybrid
+    planner, buffer grown by every slot); the paper's law (its Table 3) the paper's own."""
+    if args.formation_aware is None:
+        args.formation_aware = args.threat_law != "paper"
+    if args.planners is None:
+        args.planners = "hybrid" if args.formation_aware else "improved"
+
+
 def _run(args: argparse.Namespace) -> int:
     import tempfile
 
@@ -96,11 +105,7 @@ def _run(args: argparse.Namespace) -> int:
     from ..planning import PLANNERS
 
     scs = [load_scenario(s) for s in args.scenarios]          # bad input fails before any run
-    if args.formation_aware is None:
-        # the default law flies the demo's leader path; the paper's law (Table 3) the paper's
-        args.formation_aware = args.threat_law != "paper"
-    if args.planners is None:
-        args.planners = "hybrid" if args.formation_aware else "improved"
+    _leader_defaults(args)
     planners = [p.strip() for p in args.planners.split(",") if p.strip()]
     for p in planners:
         if p not in PLANNERS:
