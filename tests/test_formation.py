@@ -135,19 +135,27 @@ def test_cli_formation_bad_input(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_cli_formation_end_to_end(tmp_path, capsys):
+    """No flags but the run count: the default law on the demo's leader path (formation-aware,
+    the hybrid planner, the buffer grown by every flown slot) holds formation RMS <= 30 m with
+    every follower >= 200 m from every threat and >= 50 m from every other aircraft; the JSON,
+    the overrides and the figures are written."""
     out = tmp_path / "f.json"
     png = tmp_path / "view.png"
-    rc = cli.main(["formation", "missions/scenario1.toml", "--runs", "2", "--followers", "2",
+    rc = cli.main(["formation", "missions/scenario3.toml", "--runs", "1", "--followers", "3",
+                   "--iterations", "300", "--workers", "1",
                    "--set", "v_threat_mps=25", "--json", str(out), "-o", str(png)])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "scenario1" in text and "Min dist APF on" in text
+    assert "scenario3" in text and "Min dist APF on" in text and "formation-aware leader" in text
     doc = json.loads(out.read_text())
     assert doc["params"]["v_threat_mps"] == 25.0
     rec = doc["records"][0]
-    assert rec["scenario"] == "scenario1" and rec["followers"] == 2 and rec["runs"] == 2
-    assert rec["apf_on"]["min_threat_distance_m"] >= 200.0
-    assert rec["apf_on"]["min_separation_m"] >= 50.0
+    assert rec["scenario"] == "scenario3" and rec["followers"] == 3 and rec["runs"] == 1
+    assert rec["planner"] == "hybrid"
+    on = rec["apf_on"]
+    assert on["formation_rms_m"] <= 30.0, on
+    assert on["min_threat_distance_m"] >= 200.0 and on["threat_entries"] == 0
+    assert on["min_separation_m"] >= 50.0
     assert png.stat().st_size > 10000 and (tmp_path / "view-forces.png").stat().st_size > 10000
 
 
@@ -544,20 +552,9 @@ def test_the_slot_preview_takes_the_turns_end_overshoot_out_of_the_echeloned_slo
     assert rms["preview"] < 0.8 * rms["steady"], rms
 
 
-def test_cli_formation_default_flies_the_demos_path_and_law_within_the_bounds(tmp_path, capsys):
-    """No flags: the default law on the demo's leader path (formation-aware, the hybrid planner,
-    the buffer grown by every flown slot) holds formation RMS <= 30 m with every follower
-    >= 200 m from every threat and >= 50 m from every other aircraft; ``--threat-law paper``
-    keeps the paper's leader paths (its Table 3, the command docs/paper.md gives)."""
-    out = tmp_path / "f.json"
-    assert cli.main(["formation", "missions/scenario3.toml", "--followers", "3", "--runs", "1",
-                     "--iterations", "300", "--workers", "1", "--json", str(out)]) == 0
-    assert "formation-aware leader" in capsys.readouterr().out
-    rec = json.loads(out.read_text())["records"][0]
-    assert rec["planner"] == "hybrid" and rec["followers"] == 3
-    on = rec["apf_on"]
-    assert on["formation_rms_m"] <= 30.0, on
-    assert on["min_threat_distance_m"] >= 200.0 and on["min_separation_m"] >= 50.0 and on["threat_entries"] == 0
+def test_cli_formation_defaults_follow_the_threat_law():
+    """The default law flies the demo's leader path; ``--threat-law paper`` alone keeps the
+    paper's leader paths and planner (its Table 3, the command docs/paper.md gives)."""
     from mission_planner.commands.formation_cmd import _leader_defaults
 
     def resolved(*argv: str) -> tuple[bool, str]:
@@ -565,6 +562,6 @@ def test_cli_formation_default_flies_the_demos_path_and_law_within_the_bounds(tm
         _leader_defaults(args)
         return args.formation_aware, args.planners
     assert resolved() == (True, "hybrid")
-    assert resolved("--threat-law", "paper") == (False, "improved")          # the paper's Table 3
+    assert resolved("--threat-law", "paper") == (False, "improved")
     assert resolved("--threat-law", "paper", "--formation-aware") == (True, "hybrid")
     assert resolved("--no-formation-aware", "--planners", "rrt") == (False, "rrt")
