@@ -26,12 +26,30 @@ COMMANDS = [
 ]
 
 
-def build_parser() -> argparse.ArgumentParser:
+#: the module of each sub-command: running one imports that module alone (the planner with
+#: scipy, registered by `plan` and `bench`, costs a process ~0.4 CPU-s it may not need)
+COMMAND_MODULES = {
+    "scenario": "mission_planner.commands.scenario_cmd", "plan": "mission_planner.commands.plan_cmd",
+    "bench": "mission_planner.commands.bench_cmd", "upload": "mission_planner.commands.mission_cmd",
+    "download": "mission_planner.commands.mission_cmd", "regen-missions": "mission_planner.commands.mission_cmd",
+    "formation": "mission_planner.commands.formation_cmd", "follow": "mission_planner.commands.follow_cmd",
+    "demo": "mission_planner.commands.demo_cmd", "campaign": "mission_planner.commands.campaign_cmd",
+    "lead": "mission_planner.commands.lead_cmd", "threat": "mission_planner.commands.threat_cmd",
+}
+
+
+def build_parser(modules: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser with the sub-commands of ``modules`` (default: every one in ``COMMANDS``)."""
     parser = argparse.ArgumentParser(prog="mission-planner", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in COMMANDS:
+    for name in COMMANDS if modules is None else modules:
         importlib.import_module(name).register(sub)
     return parser
+
+
+def _command_of(argv: list[str]) -> str | None:
+    """The sub-command's name: the first argument, if it is one (options come after it)."""
+    return argv[0] if argv and argv[0] in COMMAND_MODULES else None
 
 
 
@@ -57,8 +75,12 @@ def attach_negative_values(argv: list[str], options: tuple[str, ...] = VECTOR_OP
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(attach_negative_values(sys.argv[1:] if argv is None else list(argv)))
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # a known command: its own module's parser only (the full one for the top-level help and
+    # for anything else, so that argparse's own errors and listings stay as they are)
+    name = _command_of(argv)
+    parser = build_parser(None if name is None else [COMMAND_MODULES[name]])
+    args = parser.parse_args(attach_negative_values(argv))
     try:
         return int(args.func(args) or 0)
     except MissionPlannerError as err:

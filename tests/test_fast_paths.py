@@ -130,3 +130,20 @@ def test_one_vector_frame_swap_is_the_array_swap():
             assert one.shape == (3,) and one.dtype == np.float64
             assert one.tobytes() == m.tobytes()           # bit for bit, signed zeros included
     assert enu_to_ned([1, 2, 3]).tolist() == [2.0, 1.0, -3.0]
+
+
+def test_each_command_is_found_in_its_module():
+    """``cli.main`` imports only the named command's module: the table must name the module
+    that registers it, and every registered command must be in the table."""
+    import argparse
+
+    from mission_planner import cli
+
+    full = cli.build_parser()
+    sub = next(a for a in full._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) == set(cli.COMMAND_MODULES)
+    for name, module in cli.COMMAND_MODULES.items():
+        one = cli.build_parser([module])
+        got = next(a for a in one._actions if isinstance(a, argparse._SubParsersAction))
+        assert name in got.choices
+        assert got.choices[name].format_help() == sub.choices[name].format_help()
