@@ -48,6 +48,7 @@ from .apf import ApfParams, follower_command, slot_velocities, smooth_turn_rate,
 from .autopilots import NAMES as AUTOPILOT_NAMES
 from .autopilots import Guidance, by_name
 from .errors import InputError, LinkError, VehicleError
+from .floats import dot3
 from .frames import GeoPoint, LocalFrame
 from .mavlink.link import connect_pymavlink, wait_heartbeat
 from .mavlink.vehicle import FAST_IDS, Vehicle, mavlink, send_fast
@@ -157,7 +158,7 @@ class Follower:
         # speed-up): unused here, and parsing them delays what is (per-link setting, no ACK
         # awaited); switched off first, so that the answers below are not lost in them
         # and what this link's reader never decodes (skip_ids): the autopilot need not send it
-        v.streams_off(_UNUSED_FLOODS + tuple(sorted(v.skip_ids)))
+        v.streams_off(_UNUSED_FLOODS + tuple(sorted(v.skip_ids - _NOT_STREAMS)))
         hz = max(self.cfg.rate_hz, 10.0)
         answered = True
         for msg_id, rate in ((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, hz), (mavlink.MAVLINK_MSG_ID_ATTITUDE, hz),
@@ -189,8 +190,8 @@ class Follower:
         for v in [self.leader, *self.peers]:
             v.clock = self.own.clock       # stamp arrivals with the follower's sim clock
         # what the loop never reads is not decoded (a third of the telemetry of 4 aircraft)
-        for v in [self.own, self.leader]:
-            v.skip_ids = _UNREAD
+        self.own.skip_ids = _UNREAD
+        self.leader.skip_ids = _UNREAD_FROM_LEADER
         for v in self.peers:
             v.skip_ids = _UNREAD_FROM_PEERS
         for v in [self.own, self.leader, *self.peers]:
@@ -355,20 +356,23 @@ class Follower:
             self._hold_at = None
             self.say("leader telemetry back: rejoining")
         frame = self.frame
-        p = own.position_enu(frame)
-        v = own.velocity_enu()
-        lp = lead.position_enu(frame)
-        lv = lead.velocity_enu()
+        # the ENU states as floats (Vehicle.enu_state: position_enu's and velocity_enu's numbers);
+        # arrays only where the APF takes them
+        pt, vt = own.enu_state(frame)
+        lpt, lvt = lead.enu_state(frame)
+        p, v, lp, lv = np.array(pt), np.array(vt), np.array(lpt), np.array(lvt)
         # the leader's pitch from its flight path (ATTITUDE.pitch includes angle of attack)
-        lead_pitch = math.atan2(lv[2], max(math.hypot(lv[0], lv[1]), 1.0))
-        fresh_peers = [q for q in self.peers if now - q.tm.last_position_clock_s <= cfg.leader_timeout_s]
-        others_p = np.array([q.position_enu(frame) for q in fresh_peers]).reshape(-1, 3)
-        others_v = np.array([q.velocity_enu() for q in fresh_peers]).reshape(-1, 3)
+        lead_pitch = math.atan2(lvt[2], max(math.hypot(lvt[0], lvt[1]), 1.0))
+        timeout = cfg.leader_timeout_s
+        peer_states = [q.enu_state(frame) for q in self.peers if now - q.tm.last_position_clock_s <= timeout]
+        others_p = np.array([q for q, _ in peer_states]).reshape(-1, 3)
+        others_v = np.array([w for _, w in peer_states]).reshape(-1, 3)
         world = self.world if self.world is not None else _EMPTY_WORLD
         turn_rate = lead.turn_rate_enu()
         self._ff_rate = smooth_turn_rate(self._ff_rate, turn_rate, 1.0 / cfg.rate_hz,
                                          cfg.apf.slot_feedforward_tau_s)
-        cmd = follower_command(p, v, lp, lv, lead.azimuth_enu(), lead_pitch, cfg.offset[None, :],
+        lead_az = lead.azimuth_enu()
+        cmd = follower_command(p, v, lp, lv, lead_az, lead_pitch, cfg.offset[None, :],
                                world, cfg.limits, cfg.apf, others_p, others_v,
                                lead_turn_rate=steady_turn_rate(turn_rate, self._ff_rate))
         vel = cmd.velocity[0]
@@ -379,7 +383,7 @@ class Follower:
             self.state = "following"
             self.say(f"joined: slot error {cmd.forces.slot_error[0]:.0f} m")
         if self._log is not None:
-            self._write_log(now, p, lp, cmd, others_p, v, lv, lead.azimuth_enu())
+            self._write_log(now, pt, lpt, cmd, [q for q, _ in peer_states], vt, lvt, lead_az)
 
     def _try_mode(self, name: str) -> bool:
         """Ask for a mode; a refusal or a lost confirmation is reported and retried by the caller
@@ -398,21 +402,23 @@ class Follower:
         self.guidance.send(now, p, vel)
 
     def _write_log(self, now: float, p, lp, cmd, others_p, v, lv, lead_az) -> None:
+        """One CSV row; ``p``, ``lp``, ``v``, ``lv``: 3 floats each, ``others_p``: the peers'
+        positions (3 floats each)."""
         f = cmd.forces
-        px, py, pz = p.tolist()
+        px, py, pz = p
         # the same text as numpy's np.round / np.linalg.norm would give, in plain floats (a
         # numpy call per field cost more than the rest of the tick's log)
         peer_d = min((math.sqrt((q[0] - px) * (q[0] - px) + (q[1] - py) * (q[1] - py) + (q[2] - pz) * (q[2] - pz))
-                      for q in others_p.tolist()), default=math.nan)
-        pos = [_round(x, 100.0) for x in (px, py, pz, *lp.tolist(), *f.ideal[0].tolist())]
-        vel = cmd.velocity[0]
-        vels = [_round(x, 1000.0) for x in (*vel.tolist(), *v.tolist(), *lv.tolist())]
-        d_lead = lp - p
+                      for q in others_p), default=math.nan)
+        vx, vy, vz = cmd.velocity[0].tolist()
+        pos = _rounded((px, py, pz, *lp, *f.ideal[0].tolist()), 100.0)
+        vels = _rounded((vx, vy, vz, *v, *lv), 1000.0)
+        dx, dy, dz = lp[0] - px, lp[1] - py, lp[2] - pz
         row = [f"{now:.2f}", self.state, *pos, round(float(f.slot_error[0]), 2),
                *f.formation[0].tolist(), *f.leader[0].tolist(), *f.neighbours[0].tolist(), *f.threat[0].tolist(),
                round(float(f.threat_weight[0]), 3), round(float(f.nearest_threat_m[0]), 2),
-               round(math.sqrt(d_lead.dot(d_lead)), 2), peer_d, *vels[:3],
-               round(math.sqrt(vel.dot(vel)), 3), *vels[3:], round(math.degrees(lead_az), 2)]
+               round(math.sqrt(dot3(dx, dy, dz, dx, dy, dz)), 2), peer_d, *vels[:3],
+               round(math.sqrt(dot3(vx, vy, vz, vx, vy, vz)), 3), *vels[3:], round(math.degrees(lead_az), 2)]
         self._log.writerow(row)
 
     # ------------------------------------------------------------------ the loop
@@ -555,7 +561,13 @@ _UNREAD = frozenset((mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_S
                      mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mavlink.MAVLINK_MSG_ID_BATTERY_STATUS))
 # and from the peers, whose position and velocity (GLOBAL_POSITION_INT) are all the APF uses
 _UNREAD_FROM_PEERS = _UNREAD | {mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_VFR_HUD,
-                                mavlink.MAVLINK_MSG_ID_MISSION_CURRENT}
+                                mavlink.MAVLINK_MSG_ID_MISSION_CURRENT, mavlink.MAVLINK_MSG_ID_PARAM_VALUE}
+# ... nor the leader's parameters: every PARAM_VALUE goes to every client of a vehicle (each
+# follower's trim airspeed, up to 5 a sim-s, reached the other followers' peer links)
+_UNREAD_FROM_LEADER = _UNREAD | {mavlink.MAVLINK_MSG_ID_PARAM_VALUE}
+#: events, not streams: skipped where unread, but never asked off (a real autopilot's parameter
+#: answers on that link must not be switched off)
+_NOT_STREAMS = frozenset((mavlink.MAVLINK_MSG_ID_PARAM_VALUE,))
 _PREFLIGHT_MSGS = (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
 _UNUSED_FLOODS = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
                   mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
@@ -576,6 +588,19 @@ def _round(x: float, scale: float) -> float:
         return y / scale
     k = round(y)
     return (k if k else math.copysign(0.0, y)) / scale
+
+
+def _rounded(xs, scale: float) -> list[float]:
+    """``_round`` of each of ``xs`` (one call for a row's group of fields)."""
+    out = []
+    for x in xs:
+        y = x * scale
+        if y - y != 0.0:               # inf or nan
+            out.append(y / scale)
+            continue
+        k = round(y)
+        out.append((k if k else math.copysign(0.0, y)) / scale)
+    return out
 
 
 class _WriteBatch:

@@ -77,27 +77,29 @@ class LocalFrame:
         self._trig = (math.sin(lat0), math.cos(lat0), math.sin(lon0), math.cos(lon0))
         self._ecef0 = _geodetic_to_ecef(lat0, lon0, origin.alt)
 
-    def _point_to_geodetic(self, e: float, n: float, u: float) -> np.ndarray:
+    def point_to_geodetic(self, e: float, n: float, u: float) -> tuple[float, float, float]:
+        """One ENU point (floats) -> (lat_deg, lon_deg, alt_m): ``to_geodetic``'s numbers."""
         slat, clat, slon, clon = self._trig
         t = clat * u - slat * n
         x0, y0, z0 = self._ecef0
         lat, lon, alt = _ecef_to_geodetic(x0 + clon * t - slon * e, y0 + slon * t + clon * e,
                                           z0 + slat * u + clat * n)
-        return np.array([math.degrees(lat), math.degrees(lon), alt])
+        return math.degrees(lat), math.degrees(lon), alt
 
-    def _point_to_enu(self, lat: float, lon: float, alt: float) -> np.ndarray:
+    def point_to_enu(self, lat: float, lon: float, alt: float) -> tuple[float, float, float]:
+        """One geodetic point (degrees, degrees, m; floats) -> ENU: ``to_enu``'s numbers."""
         slat, clat, slon, clon = self._trig
         x, y, z = _geodetic_to_ecef(math.radians(lat), math.radians(lon), alt)
         x0, y0, z0 = self._ecef0
         du, dv, dw = x - x0, y - y0, z - z0
         t = clon * du + slon * dv
-        return np.array([-slon * du + clon * dv, -slat * t + clat * dw, clat * t + slat * dw])
+        return -slon * du + clon * dv, -slat * t + clat * dw, clat * t + slat * dw
 
     def to_geodetic(self, enu: np.ndarray) -> np.ndarray:
         """ENU points ``(..., 3)`` -> geodetic ``(..., 3)`` as (lat_deg, lon_deg, alt_m)."""
         enu = np.asarray(enu, dtype=float)
         if enu.shape == (3,):
-            return self._point_to_geodetic(float(enu[0]), float(enu[1]), float(enu[2]))
+            return np.array(self.point_to_geodetic(float(enu[0]), float(enu[1]), float(enu[2])))
         import pymap3d      # arrays only: its import (with dateutil) costs a process ~0.5 CPU-s
         o = self.origin
         lat, lon, alt = pymap3d.enu2geodetic(enu[..., 0], enu[..., 1], enu[..., 2], o.lat, o.lon, o.alt)
@@ -107,7 +109,7 @@ class LocalFrame:
         """Geodetic ``(..., 3)`` (lat_deg, lon_deg, alt_m) -> ENU metres ``(..., 3)``."""
         lla = np.asarray(lla, dtype=float)
         if lla.shape == (3,):
-            return self._point_to_enu(float(lla[0]), float(lla[1]), float(lla[2]))
+            return np.array(self.point_to_enu(float(lla[0]), float(lla[1]), float(lla[2])))
         import pymap3d
         o = self.origin
         e, n, u = pymap3d.geodetic2enu(lla[..., 0], lla[..., 1], lla[..., 2], o.lat, o.lon, o.alt)

@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING, Callable, ClassVar
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from ..frames import enu_to_ned
+from ..floats import dot2, hypot, norm3
 from .base import Autopilot, Guidance, ModeTarget
 
 if TYPE_CHECKING:
@@ -244,14 +244,18 @@ class AlongTrackSpeed:
     def _command(self, dt, p, v, slot, lo, hi) -> float | None:
         if slot is None:
             return None
-        slot_p, slot_v = np.asarray(slot[0], float), np.asarray(slot[1], float)
-        v_slot = float(np.hypot(slot_v[0], slot_v[1]))
-        err = (slot_p - np.asarray(p, float))[:2]
-        if v_slot < 1.0 or float(np.hypot(*err)) > SPEED_LOOP_RANGE_M:
+        # plain floats, operation for operation numpy's (floats.py: the same bits); a tick's
+        # dozen numpy calls on 2-vectors cost more than the loop's arithmetic
+        spx, spy = _xy(slot[0])
+        svx, svy = _xy(slot[1])
+        v_slot = float(hypot(svx, svy))
+        ex, ey = spx - float(p[0]), spy - float(p[1])
+        if v_slot < 1.0 or float(hypot(ex, ey)) > SPEED_LOOP_RANGE_M:
             return None
-        u = slot_v[:2] / v_slot
-        along = float(err @ u)
-        flown = float(np.asarray(v, float)[:2] @ u)
+        ux, uy = svx / v_slot, svy / v_slot
+        along = dot2(ex, ey, ux, uy)
+        vx, vy = _xy(v)
+        flown = dot2(vx, vy, ux, uy)
         damping = self.kd * (v_slot - flown)
         raw = v_slot + self.kp * along + damping + self.integral
         # anti-windup: not while clamped in the error's direction, nor upward while the vehicle
@@ -259,8 +263,15 @@ class AlongTrackSpeed:
         topped = along > 0 and self._last_cmd is not None and flown < self._last_cmd - SPEED_TRACK_TOL_MPS
         if not ((raw >= hi and along > 0) or (raw <= lo and along < 0) or topped):
             bound = max(1.0, SPEED_I_MAX_FRAC * v_slot)
-            self.integral = float(np.clip(self.integral + self.ki * along * dt, -bound, bound))
+            self.integral = float(min(max(self.integral + self.ki * along * dt, -bound), bound))
         return float(min(max(v_slot + self.kp * along + damping + self.integral, lo), hi))
+
+
+def _xy(a) -> tuple[float, float]:
+    """The first two items of a vector (array or sequence) as floats."""
+    if type(a) is np.ndarray:
+        return tuple(a[:2].tolist())  # type: ignore[return-value]
+    return float(a[0]), float(a[1])
 
 
 class PathStretch:
@@ -330,23 +341,31 @@ class PX4Guidance(Guidance):
 
     def speed_command(self, now: float, p: np.ndarray, vel: np.ndarray) -> float:
         """The trim airspeed to fly this tick (m/s, within the speed limits)."""
-        fallback = self.clamp_speed(float(np.linalg.norm(vel)))
+        vx, vy, vz = vel.tolist() if type(vel) is np.ndarray else (float(x) for x in vel)
+        fallback = self.clamp_speed(norm3(vx, vy, vz))
         lo, hi = self.speed_limits if self.speed_limits is not None else (0.0, math.inf)
-        return self._speed.update(now, p, self.vehicle.velocity_enu(), self.slot, fallback, lo, hi)
+        return self._speed.update(now, p, self._own_velocity(), self.slot, fallback, lo, hi)
+
+    def _own_velocity(self) -> tuple[float, float, float]:
+        """The vehicle's ENU velocity (``Vehicle.velocity_enu``'s numbers) as floats."""
+        v = self.vehicle.tm.vel_ned
+        n, e, d = v.tolist() if type(v) is np.ndarray else (float(x) for x in v)
+        return e, n, -d
 
     def stretched(self, now: float, p: np.ndarray, vel: np.ndarray, speed: float) -> np.ndarray:
         """``vel`` turned by the ``PathStretch`` weave angle (unchanged unless the vehicle is ahead of
         its slot with ``speed`` at the minimum)."""
         if self.slot is None or self.speed_limits is None:
             return vel
-        slot_p, slot_v = self.slot
-        v_slot = float(np.hypot(slot_v[0], slot_v[1]))
+        spx, spy = _xy(self.slot[0])
+        svx, svy = _xy(self.slot[1])
+        v_slot = float(hypot(svx, svy))
         if v_slot < 1.0:
             return vel
-        along = float((slot_p - p)[:2] @ (slot_v[:2] / v_slot))
-        own_v = self.vehicle.velocity_enu()
+        along = dot2(spx - float(p[0]), spy - float(p[1]), svx / v_slot, svy / v_slot)
+        ovx, ovy, _ = self._own_velocity()
         a = self._stretch.angle(now, along, speed <= self.speed_limits[0] + 1e-6, v_slot,
-                                float(np.hypot(own_v[0], own_v[1])))
+                                float(hypot(ovx, ovy)))
         if a == 0.0:
             return vel
         c, s_ = math.cos(a), math.sin(a)
@@ -358,10 +377,12 @@ class PX4Guidance(Guidance):
         own = self.vehicle
         speed = self.speed_command(now, p, vel)
         vel = self.stretched(now, p, vel, speed)
-        ahead = p + vel / self.rate_hz
-        ahead[2] = p[2] + vel[2] * ALT_LEAD_S
-        target = self.frame.to_geodetic(ahead)
-        own.send_position_target(target, enu_to_ned(vel))
+        px, py, pz = p.tolist() if type(p) is np.ndarray else (float(x) for x in p)
+        vx, vy, vz = vel.tolist() if type(vel) is np.ndarray else (float(x) for x in vel)
+        # one tick ahead along the velocity, the altitude ALT_LEAD_S ahead (as p + vel / rate)
+        target = self.frame.point_to_geodetic(px + vx / self.rate_hz, py + vy / self.rate_hz,
+                                              pz + vz * ALT_LEAD_S)
+        own.send_position_target(target, (vy, vx, -vz))        # enu_to_ned
         changed = self._trim_sent is None or abs(speed - self._trim_sent) > TRIM_DEADBAND_MPS
         if (now >= self._next_trim and changed) or now >= self._trim_refresh:
             self._next_trim = now + TRIM_PERIOD_S

@@ -342,6 +342,14 @@ class Vehicle:
     def velocity_enu(self) -> np.ndarray:
         return ned_to_enu(self.tm.vel_ned)
 
+    def enu_state(self, frame: LocalFrame) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """(``position_enu``, ``velocity_enu``) as plain floats: the same numbers, no arrays (the
+        follower reads four vehicles' every tick)."""
+        tm = self.tm
+        lat, lon, alt = tm.lla.tolist()
+        n, e, d = tm.vel_ned.tolist()
+        return frame.point_to_enu(lat, lon, alt), (e, n, -d)
+
     def azimuth_enu(self) -> float:
         return ned_yaw_to_enu_azimuth_float(float(self.tm.yaw))
 
