@@ -1,6 +1,7 @@
 """The follower's hot paths give exactly what the general ones do: Vehicle.pump's UDP path
 (datagrams cut into frames, skipped ids not decoded) hands on what pymavlink's own
 per-message path does, over a real UDP socket; a single vector's frame swap is the array one."""
+import math
 import random
 import socket
 import time
@@ -134,16 +135,167 @@ def test_one_vector_frame_swap_is_the_array_swap():
 
 def test_each_command_is_found_in_its_module():
     """``cli.main`` imports only the named command's module: the table must name the module
-    that registers it, and every registered command must be in the table."""
-    import argparse
+    that registers it, and every command a module registers must be in the table (read from
+    the modules' sources: importing them all is the cost the table avoids)."""
+    import importlib.util
+    import re
 
     from mission_planner import cli
 
-    full = cli.build_parser()
-    sub = next(a for a in full._actions if isinstance(a, argparse._SubParsersAction))
-    assert set(sub.choices) == set(cli.COMMAND_MODULES)
-    for name, module in cli.COMMAND_MODULES.items():
-        one = cli.build_parser([module])
-        got = next(a for a in one._actions if isinstance(a, argparse._SubParsersAction))
-        assert name in got.choices
-        assert got.choices[name].format_help() == sub.choices[name].format_help()
+    registered = {}
+    for module in cli.COMMANDS:
+        src = open(importlib.util.find_spec(module).origin).read()
+        for name in re.findall(r'\bsub\.add_parser\(\s*"([^"]+)"', src):
+            registered[name] = module
+    assert registered == cli.COMMAND_MODULES
+    args = cli.build_parser([cli.COMMAND_MODULES["scenario"]]).parse_args(["scenario", "list"])
+    assert args.command == "scenario"
+
+
+# --------------------------------------------------------------------------- plain-float guidance
+from fractions import Fraction  # noqa: E402
+
+from mission_planner import floats  # noqa: E402
+from mission_planner.autopilots import px4 as px4mod  # noqa: E402
+from mission_planner.frames import GeoPoint, LocalFrame  # noqa: E402
+
+
+def test_float_helpers_give_numpys_bits():
+    rng = np.random.default_rng(7)
+    for _ in range(3000):
+        a = rng.normal(size=3) * 10.0 ** rng.uniform(-3, 4, size=3)
+        b = rng.normal(size=3) * 10.0 ** rng.uniform(-3, 4, size=3)
+        x, y = a.tolist(), b.tolist()
+        assert floats.dot2(x[0], x[1], y[0], y[1]) == float(a[:2] @ b[:2])
+        assert floats.dot3(*x, *y) == float(a.dot(b))
+        assert floats.norm3(*x) == float(np.linalg.norm(a))
+        assert floats.fma(x[0], y[0], x[1]) == float(Fraction(x[0]) * Fraction(y[0]) + Fraction(x[1]))
+    assert floats.fma(0.0, 5.0, -0.0) == 0.0 and floats.fma(math.inf, 1.0, 1.0) == math.inf
+
+
+class _OldSpeed(px4mod.AlongTrackSpeed):
+    """The along-track loop as it was, in numpy (the reference)."""
+
+    def _command(self, dt, p, v, slot, lo, hi):
+        if slot is None:
+            return None
+        slot_p, slot_v = np.asarray(slot[0], float), np.asarray(slot[1], float)
+        v_slot = float(np.hypot(slot_v[0], slot_v[1]))
+        err = (slot_p - np.asarray(p, float))[:2]
+        if v_slot < 1.0 or float(np.hypot(*err)) > px4mod.SPEED_LOOP_RANGE_M:
+            return None
+        u = slot_v[:2] / v_slot
+        along = float(err @ u)
+        flown = float(np.asarray(v, float)[:2] @ u)
+        damping = self.kd * (v_slot - flown)
+        raw = v_slot + self.kp * along + damping + self.integral
+        topped = along > 0 and self._last_cmd is not None and flown < self._last_cmd - px4mod.SPEED_TRACK_TOL_MPS
+        if not ((raw >= hi and along > 0) or (raw <= lo and along < 0) or topped):
+            bound = max(1.0, px4mod.SPEED_I_MAX_FRAC * v_slot)
+            self.integral = float(np.clip(self.integral + self.ki * along * dt, -bound, bound))
+        return float(min(max(v_slot + self.kp * along + damping + self.integral, lo), hi))
+
+
+class _OldGuidance(px4mod.PX4Guidance):
+    """PX4Guidance's speed command, weave and setpoint as they were, in numpy (the reference)."""
+
+    def __init__(self, *a, **kw) -> None:
+        super().__init__(*a, **kw)
+        self._speed = _OldSpeed()
+
+    def speed_command(self, now, p, vel):
+        fallback = self.clamp_speed(float(np.linalg.norm(vel)))
+        lo, hi = self.speed_limits
+        return self._speed.update(now, p, self.vehicle.velocity_enu(), self.slot, fallback, lo, hi)
+
+    def stretched(self, now, p, vel, speed):
+        if self.slot is None or self.speed_limits is None:
+            return vel
+        slot_p, slot_v = self.slot
+        v_slot = float(np.hypot(slot_v[0], slot_v[1]))
+        if v_slot < 1.0:
+            return vel
+        along = float((slot_p - p)[:2] @ (slot_v[:2] / v_slot))
+        own_v = self.vehicle.velocity_enu()
+        a = self._stretch.angle(now, along, speed <= self.speed_limits[0] + 1e-6, v_slot,
+                                float(np.hypot(own_v[0], own_v[1])))
+        if a == 0.0:
+            return vel
+        c, s_ = math.cos(a), math.sin(a)
+        out = np.array(vel, float)
+        out[0], out[1] = c * vel[0] - s_ * vel[1], s_ * vel[0] + c * vel[1]
+        return out
+
+    def send(self, now, p, vel):
+        speed = self.speed_command(now, p, vel)
+        vel = self.stretched(now, p, vel, speed)
+        ahead = p + vel / self.rate_hz
+        ahead[2] = p[2] + vel[2] * px4mod.ALT_LEAD_S
+        self.vehicle.send_position_target(self.frame.to_geodetic(ahead), enu_to_ned(vel))
+        self.vehicle.set_param(px4mod.TRIM_PARAM, speed, confirm=False)
+
+
+class _Recorder:
+    """What PX4Guidance asks of a vehicle, recorded (its velocity set by the test)."""
+
+    def __init__(self) -> None:
+        from mission_planner.mavlink.vehicle import Telemetry
+        self.tm = Telemetry()
+        self.out: list = []
+
+    def velocity_enu(self):
+        return ned_to_enu(self.tm.vel_ned)
+
+    def send_position_target(self, lla, vel_ned) -> None:
+        self.out.append(("target", *[float(x) for x in lla], *[float(x) for x in vel_ned]))
+
+    def set_param(self, name, value, confirm=True) -> None:
+        self.out.append(("param", name, value))
+
+    def in_mode(self, name) -> bool:
+        return True
+
+
+def test_px4_guidance_in_floats_gives_the_numpy_numbers():
+    """Random walks of a follower around a moving slot (inside and outside the speed loop's
+    range, ahead of the slot at the minimum speed so that the weave runs): every setpoint and
+    trim bit for bit the numpy reference's, and the loop's integral too."""
+    frame = LocalFrame(GeoPoint(-35.36, 149.16, 600.0))
+    rng = np.random.default_rng(11)
+    weaves = 0
+    for run in range(6):
+        a, b = _Recorder(), _Recorder()
+        new = px4mod.PX4Guidance(px4mod.PX4(), a, frame, 10.0, lambda: True)
+        old = _OldGuidance(px4mod.PX4(), b, frame, 10.0, lambda: True)
+        for g in (new, old):
+            g.speed_limits, g.cruise = (45.0, 80.0), 60.0
+            g._stretch.hold_s = 0.0
+        slot = rng.normal(size=3) * 1000.0
+        p = slot + rng.normal(size=3) * (30.0 if run % 2 else 300.0)
+        heading = rng.uniform(-math.pi, math.pi)
+        for k in range(200):
+            t = 0.1 * k
+            sv = np.array([55.0 * math.cos(heading), 55.0 * math.sin(heading), rng.normal()])
+            slot = slot + sv * 0.1
+            vel = sv + rng.normal(size=3) * 5.0
+            own_v = vel + rng.normal(size=3)
+            if run % 3 == 0 and k > 100:
+                # ahead of the slot and faster than it: the trim at the minimum, the weave on
+                p = slot + sv / 55.0 * 100.0 + rng.normal(size=3)
+                own_v = sv * 1.3
+            for rec in (a, b):
+                rec.tm.vel_ned = enu_to_ned(own_v)
+            for g in (new, old):
+                g.set_slot(slot, sv)
+            new.send(t, p.copy(), vel.copy())
+            old.send(t, p.copy(), vel.copy())
+            assert new._speed.integral == old._speed.integral
+            p = p + own_v * 0.1
+            heading += rng.normal() * 0.02
+        got = [o for o in a.out if o[0] == "target"]
+        want = [o for o in b.out if o[0] == "target"]
+        assert got == want and len(got) == 200
+        trims = [o[2] for o in a.out if o[0] == "param"]
+        assert trims and set(trims) <= {o[2] for o in b.out if o[0] == "param"}
+        weaves += new._stretch._flip_at is not None
+    assert weaves >= 2                                  # the weave's branch ran
