@@ -41,7 +41,7 @@ from .formation import formation_slots, planning_scenario
 from .frames import enu_azimuth_to_ned_yaw, ned_to_enu
 from .mavlink.link import connect_pymavlink, wait_heartbeat
 from .mavlink.signing import read_signing_key
-from .mavlink.vehicle import Vehicle, mavlink, streams_off
+from .mavlink.vehicle import FAST_IDS, Vehicle, mavlink, streams_off
 from .procs import Children
 from .scenario import (DEFAULT_SCENARIO, MAX_FOLLOWERS, AircraftLimits, Scenario,
                        load_scenario)
@@ -508,7 +508,8 @@ class _Observer:
             conn = connect_pymavlink(url, signing_key=key)
             hb = wait_heartbeat(conn, i + 1, timeout=10.0)
             v = Vehicle(conn, i + 1, speedup=speedup)
-            v.on_message = self._recorder(v, self.tracks[i])
+            self._record(v, self.tracks[i])
+            v.fast_ids = FAST_IDS     # positions and attitudes unpacked straight into the cache
             # the tracks are GLOBAL_POSITION_INT; the rest of a follower's streams goes unread
             v.skip_ids = _UNREAD_BY_OBSERVER if i == 0 else _UNREAD_BY_OBSERVER | _FOLLOWER_ATTITUDE
             v.streams_off(sorted(v.skip_ids))      # and need not be sent to us at all
@@ -518,14 +519,22 @@ class _Observer:
             v.wait_position()
         self.fds = [v.conn.fd for v in self.vehicles]
 
-    def _recorder(self, v: Vehicle, track: Track):
-        def on_message(msg) -> None:
-            kind = msg.get_type()
-            if kind == "GLOBAL_POSITION_INT" and msg.get_srcSystem() == v.sysid:
-                track.add(msg.time_boot_ms / 1000.0, v.tm.lla, v.tm.vel_ned)
-            elif kind == "MISSION_ITEM_REACHED" and v.sysid == 1 and msg.seq == self.last_seq and self.end_s is None:
+    def _record(self, v: Vehicle, track: Track) -> None:
+        """Every GLOBAL_POSITION_INT of ``v`` into ``track`` (``Vehicle.on_position``: no message
+        object, so the fast unpack stays on) and the leader's arrival at ``last_seq`` (its
+        ``handle``, which every other message goes through)."""
+        v.on_position = lambda ms, lla, vel_ned: track.add(ms / 1000.0, lla, vel_ned)
+        if v.sysid != 1:
+            return
+        inner = v.handle
+
+        def handle(msg) -> None:
+            inner(msg)
+            if msg.get_type() == "MISSION_ITEM_REACHED" and msg.get_srcSystem() == v.sysid \
+                    and msg.seq == self.last_seq and self.end_s is None:
                 self.end_s = v.tm.time_boot_ms / 1000.0
-        return on_message
+
+        v.handle = handle
 
     @property
     def lead(self) -> Vehicle:

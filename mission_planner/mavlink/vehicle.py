@@ -100,6 +100,10 @@ class Vehicle:
         #: clock stands until this vehicle's participant answers; a wait for something that takes
         #: sim time (a mode held for a while) needs the hook to answer it, or it never comes
         self.idle: Callable[[], None] | None = None
+        #: called with (time_boot_ms, lla, vel_ned) after every GLOBAL_POSITION_INT of this vehicle
+        #: has updated the cache, whichever path read it (a recorder that needs every sample, but
+        #: no message object, leaves ``fast_ids`` on)
+        self.on_position: Callable[[int, np.ndarray, np.ndarray], None] | None = None
         self._udp = type(conn).__name__ == "mavudp" and hasattr(conn, "recv") and hasattr(conn, "mav")
 
     @property
@@ -155,6 +159,8 @@ class Vehicle:
         tm.time_boot_ms = max(tm.time_boot_ms, time_boot_ms)
         tm.last_position_wall = time.monotonic()
         tm.last_position_clock_s = self.clock()
+        if self.on_position is not None:
+            self.on_position(time_boot_ms, tm.lla, tm.vel_ned)
 
     def _attitude(self, time_boot_ms: int, roll: float, pitch: float, yaw: float, rollspeed: float,
                   pitchspeed: float, yawspeed: float) -> None:
