@@ -929,8 +929,8 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
             wall_fly = time.monotonic() - wall_fly
             # per-process CPU before they stop (the children's total is read once all are reaped)
             cpu = {c.name: _cpu_s(c.proc.pid) for c in kids.children}
-            for child in followers:      # they leave their aircraft loitering, then the SITL stops
-                kids.stop(child)
+            # they leave their aircraft loitering (all at once), then the SITL stops
+            kids.stop_many(followers)
         finally:
             obs.close()
             if leader is not None:

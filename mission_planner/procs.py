@@ -130,6 +130,10 @@ class Children:
     def stop(self, child: Child, timeout_s: float | None = None) -> int | None:
         """SIGTERM one child (and its group), wait, SIGKILL if it lingers; returns its code."""
         child.terminate()
+        return self._reap(child, timeout_s)
+
+    def _reap(self, child: Child, timeout_s: float | None = None) -> int | None:
+        """Wait for a child told to stop; SIGKILL if it lingers past ``timeout_s``."""
         try:
             return child.proc.wait(timeout=self.grace_s if timeout_s is None else timeout_s)
         except subprocess.TimeoutExpired:
@@ -138,6 +142,18 @@ class Children:
             except ProcessLookupError:
                 pass
             return child.proc.wait()
+
+    def stop_many(self, children: Sequence[Child], timeout_s: float | None = None) -> list[int | None]:
+        """``stop`` several children at once: SIGTERM to all first, so that their shutdowns (a
+        follower commands its aircraft to loiter and restores its settings, then exits) overlap
+        instead of queueing; then wait for each, SIGKILL for any still there after the grace."""
+        for child in children:
+            child.terminate()
+        grace = self.grace_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + grace
+        # one SIGTERM each: a second one could come after the child's handler is gone (its
+        # interpreter exiting) and kill it before its last words
+        return [self._reap(child, max(0.0, deadline - time.monotonic())) for child in children]
 
     def stop_all(self) -> None:
         """Stop children newest first: followers leave their aircraft loitering, then the SITL."""

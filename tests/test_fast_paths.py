@@ -299,3 +299,31 @@ def test_px4_guidance_in_floats_gives_the_numpy_numbers():
         assert trims and set(trims) <= {o[2] for o in b.out if o[0] == "param"}
         weaves += new._stretch._flip_at is not None
     assert weaves >= 2                                  # the weave's branch ran
+
+
+def test_stop_many_tells_every_child_before_waiting(tmp_path):
+    """The demo stops its followers together: each child here exits (code 0) only once every
+    child has been sent SIGTERM -- with one stop after the other the first would wait for the
+    others until the SIGKILL after the grace."""
+    import sys
+
+    from mission_planner.procs import Children
+
+    told = tmp_path / "told"
+    stub = ("import os, signal, sys, time\n"
+            "def on_term(*_):\n"
+            f"    open({str(told)!r}, 'a').write(sys.argv[1] + '\\n')\n"
+            "    t0 = time.monotonic()\n"
+            f"    while len(open({str(told)!r}).read().split()) < 3 and time.monotonic() - t0 < 30:\n"
+            "        time.sleep(0.01)\n"
+            "    sys.exit(0)\n"
+            "signal.signal(signal.SIGTERM, on_term)\n"
+            "print('up', flush=True)\n"
+            "while True:\n"
+            "    time.sleep(1)\n")
+    with Children(grace_s=30.0) as kids:
+        children = [kids.start(f"c{i}", [sys.executable, "-c", stub, f"c{i}"]) for i in range(3)]
+        for c in children:
+            c.wait_for_line("up", timeout_s=30.0)
+        assert kids.stop_many(children) == [0, 0, 0]
+    assert sorted(told.read_text().split()) == ["c0", "c1", "c2"]
