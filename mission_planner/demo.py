@@ -478,6 +478,9 @@ _UNREAD_BY_OBSERVER = frozenset((mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVL
                                  mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mavlink.MAVLINK_MSG_ID_BATTERY_STATUS,
                                  mavlink.MAVLINK_MSG_ID_VFR_HUD))
 _FOLLOWER_ATTITUDE = frozenset((mavlink.MAVLINK_MSG_ID_ATTITUDE,))
+# nor their parameters (each follower's trim airspeed echo, up to 5 a sim-s): skipped, never
+# asked off (an event, not a stream; the leader's link needs its own for the launch)
+_FOLLOWER_PARAMS = frozenset((mavlink.MAVLINK_MSG_ID_PARAM_VALUE,))
 # the leader's transfer and pop-up links carry protocol exchanges, nobody reads their telemetry
 _TELEMETRY = (mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
               mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_ATTITUDE,
@@ -513,6 +516,8 @@ class _Observer:
             # the tracks are GLOBAL_POSITION_INT; the rest of a follower's streams goes unread
             v.skip_ids = _UNREAD_BY_OBSERVER if i == 0 else _UNREAD_BY_OBSERVER | _FOLLOWER_ATTITUDE
             v.streams_off(sorted(v.skip_ids))      # and need not be sent to us at all
+            if i:
+                v.skip_ids = v.skip_ids | _FOLLOWER_PARAMS
             v.handle(hb)
             self.vehicles.append(v)
         for v in self.vehicles:
@@ -941,6 +946,9 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
         tr.truncate(t1)
     wall = time.monotonic() - wall0
     cpu["demo"] = time.process_time() - cpu0
+    # the whole demo process, its interpreter start and imports before run_demo included
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    cpu["demo_process"] = me.ru_utime + me.ru_stime
     cpu["children_total"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime \
         + resource.getrusage(resource.RUSAGE_CHILDREN).ru_stime - children0
     rejoined_s = _rejoined_s(obs.tracks[0], obs.form_up.released_s, None if fu is None else plan.waypoints[fu.rejoin])

@@ -316,7 +316,12 @@ class Vehicle:
                 poke()
                 next_poke = now + 2.0 * poke_every_sim_s / self.speedup
                 next_poke_sim = sim + poke_every_sim_s
-            self.pump(min(0.02, wall_timeout))
+            # read what is there (a batched write goes out first), then wait for the next
+            # datagram -- not ``pump(0.02)``, which reads on for the whole 0.02 s: an answer that
+            # came at once (an ACK, a PARAM_VALUE; in lock-step every one does) cost 20 ms
+            self.pump()
+            if not predicate() and self.conn.select(min(0.02, wall_timeout)):
+                self.pump()
             if self.idle is not None:
                 self.idle()
 
