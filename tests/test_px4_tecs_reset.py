@@ -104,6 +104,10 @@ def test_before_takeoff_reinitialises_the_sitl_px4_altitude_reference():
         assert PX4().before_takeoff(v) is True            # OFFBOARD (attitude) > 1 s, then hold
         assert v.clock() - t0 < 6.0
         assert sim.vehicles[0].mode == "LOITER" and not v.tm.armed
+        # the controller re-initialises on its next run in hold: a physics step after the mode's
+        # HEARTBEAT, which the wait may see first
+        t1 = v.clock()
+        v.wait(lambda: v.clock() >= t1 + 0.2, 5.0, "two physics steps in hold")
         assert abs(ap.tecs_reference_m) < 1.0             # re-initialised at the field
         conn.close()
 
