@@ -597,6 +597,21 @@ class _Observer:
             self._read_all(0.05)
         self._idle_seen = self._due()
 
+    def step(self) -> None:
+        """One step of a wait on the observer's side. Lock-step: answer the boundary the clock
+        stands at (if it does), then read until it stands at the next one -- a condition checked
+        after the step sees every sample up to that instant and none after it, on every run
+        (checked after whatever read came first, it was decided one boundary earlier or later
+        depending on how the processes were scheduled). Paced: one ``pump``."""
+        if not self.lockstep:
+            self.pump(0.05)
+            return
+        if self._due() is not None:
+            if self.before_answer is not None:
+                self.before_answer()
+            self._mark()
+        self.sync()
+
     def answer(self) -> None:
         """``Vehicle.idle`` of the leader while a wait on its link runs (``Leader.start``): the
         clock otherwise stands at our boundary, and the wait for sim time to pass never ends.
@@ -631,8 +646,9 @@ def _wait_leader_ready(obs: _Observer) -> None:
     its position reads 0,0, so nothing is built on it earlier."""
     lead = obs.lead
     wall0 = time.monotonic()
+    obs.sync()
     while not lead.position_valid():
-        obs.pump(0.05)
+        obs.step()
         if lead.clock() > LEADER_READY_SIM_S or time.monotonic() - wall0 > 2 * LEADER_READY_SIM_S:
             raise MissionPlannerError(f"the leader had no GPS fix and home after "
                                       f"{lead.clock():.0f} sim-s")
@@ -647,6 +663,7 @@ def _wait_followers_airborne(obs: _Observer, stream: IO[str]) -> None:
     held off its slot by a threat between them for minutes (the safety filter is no path
     planner); one that starts beside the leader's runway follows its way in."""
     lead = obs.lead
+    obs.sync()                  # decided at our own boundaries (``_Observer.step``)
     t0 = lead.clock()
     wall0 = time.monotonic()
     while True:
@@ -657,7 +674,7 @@ def _wait_followers_airborne(obs: _Observer, stream: IO[str]) -> None:
             _say(f"form-up: {sum(up)}/{len(up)} follower(s) airborne; the leader takes off "
                  f"after {waited:.0f} sim-s", stream)
             return
-        obs.pump(0.05)
+        obs.step()
 
 
 def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs: _Observer,
