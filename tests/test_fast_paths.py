@@ -327,3 +327,30 @@ def test_stop_many_tells_every_child_before_waiting(tmp_path):
             c.wait_for_line("up", timeout_s=30.0)
         assert kids.stop_many(children) == [0, 0, 0]
     assert sorted(told.read_text().split()) == ["c0", "c1", "c2"]
+
+
+def test_on_position_sees_every_position_on_either_path():
+    """The observer records its tracks by ``Vehicle.on_position``: the fast unpack and
+    pymavlink's decode must call it with the same samples, in the same order."""
+    from mission_planner.mavlink.vehicle import FAST_IDS
+
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.bind(("127.0.0.1", 0))
+    port = tx.getsockname()[1]
+    seen = {}
+    vs = []
+    for fast in (True, False):
+        v = Vehicle(connect_pymavlink(f"udpout://127.0.0.1:{port}"), 1)
+        v.fast_ids = FAST_IDS if fast else frozenset()
+        got = seen.setdefault(fast, [])
+        v.on_position = lambda ms, lla, vel, got=got: got.append((ms, lla.tolist(), vel.tolist()))
+        v.conn.mav.heartbeat_send(6, 8, 0, 0, 4)
+        vs.append((v, tx.recvfrom(1000)[1]))
+    for d in _stream(_frames(300, 5), 5):
+        for _, addr in vs:
+            tx.sendto(d, addr)
+    time.sleep(0.05)
+    for v, _ in vs:
+        v.pump(0.05)
+    tx.close()
+    assert len(seen[True]) > 30 and seen[True] == seen[False]
