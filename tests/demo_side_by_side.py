@@ -34,7 +34,8 @@ RUNS = {
 
 
 def _load() -> str:
-    return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    """The 1-minute load average."""
+    return Path("/proc/loadavg").read_text().split()[0]
 
 
 def _pair(name: str, scenario: str, extra: list[str], before: Path, out: Path) -> list[dict]:
@@ -47,13 +48,14 @@ def _pair(name: str, scenario: str, extra: list[str], before: Path, out: Path) -
         log = open(out / f"{name}-{tag}.log", "w")
         procs.append((tag, d, time.monotonic(), subprocess.Popen(argv, cwd=out, env=env, stdout=log,
                                                                   stderr=subprocess.STDOUT)))
-    rows = []
-    for tag, d, t0, p in procs:
-        p.wait()
-        wall = time.monotonic() - t0
-        rep = json.loads((d / "report.json").read_text())
-        rows.append({"tag": tag, "wall": wall, "report": rep, "dir": d})
-    return rows
+    walls: dict[str, float] = {}
+    while len(walls) < len(procs):          # each one's own end, whichever ends first
+        for tag, _, t0, p in procs:
+            if tag not in walls and p.poll() is not None:
+                walls[tag] = time.monotonic() - t0
+        time.sleep(0.05)
+    return [{"tag": tag, "wall": walls[tag], "report": json.loads((d / "report.json").read_text()), "dir": d}
+            for tag, d, _, _ in procs]
 
 
 def _same(a: dict, b: dict) -> bool:
