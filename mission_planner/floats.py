@@ -47,16 +47,18 @@ def fma(a: float, b: float, c: float) -> float:
 
 def _probe_fused() -> bool:
     """True when numpy's float64 dot product of small vectors is the fused chain (see above)."""
-    rng = np.random.default_rng(12345)
+    seed = 12345
     fused = plain = 0
     for _ in range(64):
-        x, y = rng.normal(size=2) * 1e3, rng.normal(size=2) * 1e3
-        got = float(x @ y)
-        x0, x1 = x.tolist()
-        y0, y1 = y.tolist()
+        vals = []
+        for _ in range(4):          # a small LCG: numpy.random's import would cost more than this
+            seed = (seed * 6364136223846793005 + 1442695040888963407) % 2**64
+            vals.append((seed / 2**64 - 0.5) * 1e3)
+        x0, x1, y0, y1 = vals
+        got = float(np.array([x0, x1]) @ np.array([y0, y1]))
         fused += got == fma(x1, y1, x0 * y0)
         plain += got == x0 * y0 + x1 * y1
-    return fused >= plain
+    return fused > plain
 
 
 #: numpy's BLAS sums small dot products with fused multiply-adds on this machine
