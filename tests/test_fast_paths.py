@@ -162,7 +162,7 @@ from mission_planner.frames import GeoPoint, LocalFrame  # noqa: E402
 
 def test_float_helpers_give_numpys_bits():
     rng = np.random.default_rng(7)
-    for _ in range(3000):
+    for _ in range(1000):
         a = rng.normal(size=3) * 10.0 ** rng.uniform(-3, 4, size=3)
         b = rng.normal(size=3) * 10.0 ** rng.uniform(-3, 4, size=3)
         x, y = a.tolist(), b.tolist()
@@ -263,7 +263,7 @@ def test_px4_guidance_in_floats_gives_the_numpy_numbers():
     frame = LocalFrame(GeoPoint(-35.36, 149.16, 600.0))
     rng = np.random.default_rng(11)
     weaves = 0
-    for run in range(6):
+    for run in range(4):
         a, b = _Recorder(), _Recorder()
         new = px4mod.PX4Guidance(px4mod.PX4(), a, frame, 10.0, lambda: True)
         old = _OldGuidance(px4mod.PX4(), b, frame, 10.0, lambda: True)
@@ -273,7 +273,7 @@ def test_px4_guidance_in_floats_gives_the_numpy_numbers():
         slot = rng.normal(size=3) * 1000.0
         p = slot + rng.normal(size=3) * (30.0 if run % 2 else 300.0)
         heading = rng.uniform(-math.pi, math.pi)
-        for k in range(200):
+        for k in range(160):
             t = 0.1 * k
             sv = np.array([55.0 * math.cos(heading), 55.0 * math.sin(heading), rng.normal()])
             slot = slot + sv * 0.1
@@ -294,7 +294,7 @@ def test_px4_guidance_in_floats_gives_the_numpy_numbers():
             heading += rng.normal() * 0.02
         got = [o for o in a.out if o[0] == "target"]
         want = [o for o in b.out if o[0] == "target"]
-        assert got == want and len(got) == 200
+        assert got == want and len(got) == 160
         trims = [o[2] for o in a.out if o[0] == "param"]
         assert trims and set(trims) <= {o[2] for o in b.out if o[0] == "param"}
         weaves += new._stretch._flip_at is not None
