@@ -100,6 +100,11 @@ def test_interrupted_upload_keeps_old_mission_flyable(tmp_path, how):
             own = Vehicle(conn, 1, speedup=FLY_SPEEDUP)
             own.handle(wait_heartbeat(conn, 1, timeout=5.0))
             own.wait_position()
+            # the PX4 altitude controller's reset, as every launch of ours does before arming: its
+            # reference starts at 0 m AMSL at boot and sank the aircraft into the ground when the
+            # arming came soon after the boot (the waits' rounds once took 20 ms each, 3 sim-s at
+            # this speed-up, and hid it)
+            own.autopilot.before_takeoff(own)
             own.arm()
             own.start_mission()
             own.wait(lambda: {0, 2, 3} <= set(own.tm.reached), 400.0, "MISSION_ITEM_REACHED 0..3")
