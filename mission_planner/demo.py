@@ -41,7 +41,7 @@ from .formation import formation_slots, planning_scenario
 from .frames import enu_azimuth_to_ned_yaw, ned_to_enu
 from .mavlink.link import connect_pymavlink, wait_heartbeat
 from .mavlink.signing import read_signing_key
-from .mavlink.vehicle import Vehicle, mavlink, streams_off
+from .mavlink.vehicle import FAST_IDS, Vehicle, mavlink, streams_off
 from .procs import Children
 from .scenario import (DEFAULT_SCENARIO, MAX_FOLLOWERS, AircraftLimits, Scenario,
                        load_scenario)
@@ -525,6 +525,9 @@ _UNREAD_BY_OBSERVER = frozenset((mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVL
                                  mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mavlink.MAVLINK_MSG_ID_BATTERY_STATUS,
                                  mavlink.MAVLINK_MSG_ID_VFR_HUD))
 _FOLLOWER_ATTITUDE = frozenset((mavlink.MAVLINK_MSG_ID_ATTITUDE,))
+# nor their parameters (each follower's trim airspeed echo, up to 5 a sim-s): skipped, never
+# asked off (an event, not a stream; the leader's link needs its own for the launch)
+_FOLLOWER_PARAMS = frozenset((mavlink.MAVLINK_MSG_ID_PARAM_VALUE,))
 # the leader's transfer and pop-up links carry protocol exchanges, nobody reads their telemetry
 _TELEMETRY = (mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
               mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_ATTITUDE,
@@ -555,24 +558,35 @@ class _Observer:
             conn = connect_pymavlink(url, signing_key=key)
             hb = wait_heartbeat(conn, i + 1, timeout=10.0)
             v = Vehicle(conn, i + 1, speedup=speedup)
-            v.on_message = self._recorder(v, self.tracks[i])
+            self._record(v, self.tracks[i])
+            v.fast_ids = FAST_IDS     # positions and attitudes unpacked straight into the cache
             # the tracks are GLOBAL_POSITION_INT; the rest of a follower's streams goes unread
             v.skip_ids = _UNREAD_BY_OBSERVER if i == 0 else _UNREAD_BY_OBSERVER | _FOLLOWER_ATTITUDE
             v.streams_off(sorted(v.skip_ids))      # and need not be sent to us at all
+            if i:
+                v.skip_ids = v.skip_ids | _FOLLOWER_PARAMS
             v.handle(hb)
             self.vehicles.append(v)
         for v in self.vehicles:
             v.wait_position()
         self.fds = [v.conn.fd for v in self.vehicles]
 
-    def _recorder(self, v: Vehicle, track: Track):
-        def on_message(msg) -> None:
-            kind = msg.get_type()
-            if kind == "GLOBAL_POSITION_INT" and msg.get_srcSystem() == v.sysid:
-                track.add(msg.time_boot_ms / 1000.0, v.tm.lla, v.tm.vel_ned)
-            elif kind == "MISSION_ITEM_REACHED" and v.sysid == 1 and msg.seq == self.last_seq and self.end_s is None:
+    def _record(self, v: Vehicle, track: Track) -> None:
+        """Every GLOBAL_POSITION_INT of ``v`` into ``track`` (``Vehicle.on_position``: no message
+        object, so the fast unpack stays on) and the leader's arrival at ``last_seq`` (its
+        ``handle``, which every other message goes through)."""
+        v.on_position = lambda ms, lla, vel_ned: track.add(ms / 1000.0, lla, vel_ned)
+        if v.sysid != 1:
+            return
+        inner = v.handle
+
+        def handle(msg) -> None:
+            inner(msg)
+            if msg.get_type() == "MISSION_ITEM_REACHED" and msg.get_srcSystem() == v.sysid \
+                    and msg.seq == self.last_seq and self.end_s is None:
                 self.end_s = v.tm.time_boot_ms / 1000.0
-        return on_message
+
+        v.handle = handle
 
     @property
     def lead(self) -> Vehicle:
@@ -630,6 +644,21 @@ class _Observer:
             self._read_all(0.05)
         self._idle_seen = self._due()
 
+    def step(self) -> None:
+        """One step of a wait on the observer's side. Lock-step: answer the boundary the clock
+        stands at (if it does), then read until it stands at the next one -- a condition checked
+        after the step sees every sample up to that instant and none after it, on every run
+        (checked after whatever read came first, it was decided one boundary earlier or later
+        depending on how the processes were scheduled). Paced: one ``pump``."""
+        if not self.lockstep:
+            self.pump(0.05)
+            return
+        if self._due() is not None:
+            if self.before_answer is not None:
+                self.before_answer()
+            self._mark()
+        self.sync()
+
     def answer(self) -> None:
         """``Vehicle.idle`` of the leader while a wait on its link runs (``Leader.start``): the
         clock otherwise stands at our boundary, and the wait for sim time to pass never ends.
@@ -664,8 +693,9 @@ def _wait_leader_ready(obs: _Observer) -> None:
     its position reads 0,0, so nothing is built on it earlier."""
     lead = obs.lead
     wall0 = time.monotonic()
+    obs.sync()
     while not lead.position_valid():
-        obs.pump(0.05)
+        obs.step()
         if lead.clock() > LEADER_READY_SIM_S or time.monotonic() - wall0 > 2 * LEADER_READY_SIM_S:
             raise MissionPlannerError(f"the leader had no GPS fix and home after "
                                       f"{lead.clock():.0f} sim-s")
@@ -680,6 +710,7 @@ def _wait_followers_airborne(obs: _Observer, stream: IO[str]) -> None:
     held off its slot by a threat between them for minutes (the safety filter is no path
     planner); one that starts beside the leader's runway follows its way in."""
     lead = obs.lead
+    obs.sync()                  # decided at our own boundaries (``_Observer.step``)
     t0 = lead.clock()
     wall0 = time.monotonic()
     while True:
@@ -690,7 +721,7 @@ def _wait_followers_airborne(obs: _Observer, stream: IO[str]) -> None:
             _say(f"form-up: {sum(up)}/{len(up)} follower(s) airborne; the leader takes off "
                  f"after {waited:.0f} sim-s", stream)
             return
-        obs.pump(0.05)
+        obs.step()
 
 
 def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs: _Observer,
@@ -983,8 +1014,8 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
             wall_fly = time.monotonic() - wall_fly
             # per-process CPU before they stop (the children's total is read once all are reaped)
             cpu = {c.name: _cpu_s(c.proc.pid) for c in kids.children}
-            for child in followers:      # they leave their aircraft loitering, then the SITL stops
-                kids.stop(child)
+            # they leave their aircraft loitering (all at once), then the SITL stops
+            kids.stop_many(followers)
         finally:
             obs.close()
             if leader is not None:
@@ -995,6 +1026,9 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
         tr.truncate(t1)
     wall = time.monotonic() - wall0
     cpu["demo"] = time.process_time() - cpu0
+    # the whole demo process, its interpreter start and imports before run_demo included
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    cpu["demo_process"] = me.ru_utime + me.ru_stime
     cpu["children_total"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime \
         + resource.getrusage(resource.RUSAGE_CHILDREN).ru_stime - children0
     rejoined_s = _rejoined_s(obs.tracks[0], obs.form_up.released_s, None if fu is None else plan.waypoints[fu.rejoin])

@@ -100,6 +100,10 @@ class Vehicle:
         #: clock stands until this vehicle's participant answers; a wait for something that takes
         #: sim time (a mode held for a while) needs the hook to answer it, or it never comes
         self.idle: Callable[[], None] | None = None
+        #: called with (time_boot_ms, lla, vel_ned) after every GLOBAL_POSITION_INT of this vehicle
+        #: has updated the cache, whichever path read it (a recorder that needs every sample, but
+        #: no message object, leaves ``fast_ids`` on)
+        self.on_position: Callable[[int, np.ndarray, np.ndarray], None] | None = None
         self._udp = type(conn).__name__ == "mavudp" and hasattr(conn, "recv") and hasattr(conn, "mav")
 
     @property
@@ -155,6 +159,8 @@ class Vehicle:
         tm.time_boot_ms = max(tm.time_boot_ms, time_boot_ms)
         tm.last_position_wall = time.monotonic()
         tm.last_position_clock_s = self.clock()
+        if self.on_position is not None:
+            self.on_position(time_boot_ms, tm.lla, tm.vel_ned)
 
     def _attitude(self, time_boot_ms: int, roll: float, pitch: float, yaw: float, rollspeed: float,
                   pitchspeed: float, yawspeed: float) -> None:
@@ -310,7 +316,12 @@ class Vehicle:
                 poke()
                 next_poke = now + 2.0 * poke_every_sim_s / self.speedup
                 next_poke_sim = sim + poke_every_sim_s
-            self.pump(min(0.02, wall_timeout))
+            # read what is there (a batched write goes out first), then wait for the next
+            # datagram -- not ``pump(0.02)``, which reads on for the whole 0.02 s: an answer that
+            # came at once (an ACK, a PARAM_VALUE; in lock-step every one does) cost 20 ms
+            self.pump()
+            if not predicate() and self.conn.select(min(0.02, wall_timeout)):
+                self.pump()
             if self.idle is not None:
                 self.idle()
 
@@ -341,6 +352,14 @@ class Vehicle:
 
     def velocity_enu(self) -> np.ndarray:
         return ned_to_enu(self.tm.vel_ned)
+
+    def enu_state(self, frame: LocalFrame) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """(``position_enu``, ``velocity_enu``) as plain floats: the same numbers, no arrays (the
+        follower reads four vehicles' every tick)."""
+        tm = self.tm
+        lat, lon, alt = tm.lla.tolist()
+        n, e, d = tm.vel_ned.tolist()
+        return frame.point_to_enu(lat, lon, alt), (e, n, -d)
 
     def azimuth_enu(self) -> float:
         return ned_yaw_to_enu_azimuth_float(float(self.tm.yaw))
