@@ -74,6 +74,27 @@ class TecsModel:
         return min(self.sink_sp_mps, self.sink_max_mps)
 
 
+@dataclass(frozen=True)
+class AutosaveModel:
+    """A parameter store that saves itself after a change, and a lock-step clock that stops
+    for good when a change lands in the middle of a save: the real PX4 SITL (1.16, measured
+    and read in its source; docs/real-autopilots/guidance.md). PX4 writes its parameter file
+    ``delay_s`` after the first change since its last save, at most once per
+    ``min_interval_s``, then reads it back to verify it; a change in between fails the verify,
+    and the retry sleeps on a thread that the lock-step clock waits for. The real save takes no
+    sim time and a few wall milliseconds; here it takes ``save_s`` sim-s: a changed value set at
+    or after the save's instant and less than ``save_s`` after it stops the vehicle's clock
+    (no telemetry, no physics, no command served; PARAM_SET still answered, as on the real one)."""
+
+    delay_s: float = 0.3
+    min_interval_s: float = 2.0
+    save_s: float = 0.05
+
+    def save_at(self, t: float, last_save: float) -> float:
+        """The instant of the save that a change at ``t`` starts (the last save at ``last_save``)."""
+        return max(t + self.delay_s, last_save + self.min_interval_s)
+
+
 #: PX4 parameter name -> ``TecsModel`` field (the parameters a PX4 user tunes the climb with)
 TECS_PARAMS: dict[str, str] = {"FW_T_CLMB_R_SP": "climb_sp_mps", "FW_T_SINK_R_SP": "sink_sp_mps",
                                "FW_T_CLMB_MAX": "climb_max_mps", "FW_T_SINK_MAX": "sink_max_mps",
@@ -157,6 +178,9 @@ class Flavour:
     #: its MISSION_ACK); outside one it is ignored without an answer (PX4 1.16, measured, with and
     #: without a stored mission). False: an item is served whenever asked for (ArduPilot)
     mission_request_needs_download: bool = False
+    #: parameters saved after a change, and the stall a change in a save causes (PX4 SITL in
+    #: lock-step); None: changes are never saved
+    autosave: "AutosaveModel | None" = None
 
     def decode_custom_mode(self, custom_mode: int) -> str | None:
         """Internal mode for a HEARTBEAT/SET_MODE custom_mode, None if unknown."""
@@ -277,6 +301,7 @@ PX4 = Flavour(
     tecs=TecsModel(),
     attitude_offboard=True,
     mission_request_needs_download=True,
+    autosave=AutosaveModel(),
     takeoff_disarmed=True,   # NAV_TAKEOFF disarmed: ACCEPTED, mode takeoff, climbs once armed (measured)
     params={"sysid": "MAV_SYS_ID", "speedup": "SIM_SPEEDUP", "fs_timeout": "COM_OF_LOSS_T",
             "mis_tko_land_req": "MIS_TKO_LAND_REQ", "acceptance_radius_m": "NAV_ACC_RAD",

@@ -61,11 +61,37 @@ class ParamServer:
     """PARAM_REQUEST_LIST / _READ / PARAM_SET for one vehicle."""
 
     def __init__(self, flavour: Flavour, get: Callable[[str], float], set_: Callable[[str, float], bool],
-                 send: Callable[[object, object], None], say: Callable[[str], None]) -> None:
+                 send: Callable[[object, object], None], say: Callable[[str], None],
+                 now: Callable[[], float] = lambda: 0.0) -> None:
         self.flavour = flavour
-        self._get, self._set, self._send, self._say = get, set_, send, say
+        self._get, self._set, self._send, self._say, self._now = get, set_, send, say, now
         self.names: list[str] = sorted(flavour.params.values())
         self._key = {name: key for key, name in flavour.params.items()}
+        #: the flavour's autosave (a test may widen its ``save_s``); the stall it may cause
+        self.autosave = flavour.autosave
+        self.stalled_at: float | None = None
+        self._save_at: float | None = None
+        self._last_save = -math.inf
+        self.saves: list[float] = []        # the instants of the saves done so far
+
+    @property
+    def stalled(self) -> bool:
+        """True once a change landed in a save: the vehicle's clock has stopped for good."""
+        return self.stalled_at is not None
+
+    def _changed(self, t: float) -> None:
+        """A parameter's value changed at sim time ``t``: schedule the save, or stall in one."""
+        a = self.autosave
+        if a is None:
+            return
+        if self._save_at is not None and t >= self._save_at + a.save_s:
+            self._last_save = self._save_at
+            self.saves.append(self._save_at)
+            self._save_at = None
+        if self._save_at is not None and t >= self._save_at:
+            self.stalled_at = t
+        elif self._save_at is None:
+            self._save_at = a.save_at(t, self._last_save)
 
     def value_msg(self, index: int):
         name = self.names[index]
@@ -95,8 +121,12 @@ class ParamServer:
             rng = RANGES[key]
             value = decode_value(m.param_value, m.param_type, key in self.flavour.int_params,
                                  self.flavour.param_int_bytewise)
+            before = self._get(key)
             if value is None or rng.read_only or not rng.lo <= value <= rng.hi or not self._set(key, value):
-                self._say(f"Param {name}: rejected {m.param_value!r}")
+                if not self.stalled:
+                    self._say(f"Param {name}: rejected {m.param_value!r}")
+            elif abs(self._get(key) - before) > 1.2e-7 * max(1.0, abs(before)) and not self.stalled:
+                self._changed(self._now())
             # Either way the current value goes back: that is how a client learns the outcome.
             self._send(self.value_msg(self.names.index(name)), None)
 

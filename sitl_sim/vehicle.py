@@ -110,7 +110,7 @@ class Vehicle:
         self.gps_ready_s = (config.gps_ready_s if config.gps_ready_s is not None
                             else self.flavour.gps_ready_s)
         self.params = ParamServer(self.flavour, self.get_param, self.set_param, self.endpoint.send_to,
-                                  lambda text: self.statustext(text, C.MAV_SEVERITY_WARNING))
+                                  lambda text: self.statustext(text, C.MAV_SEVERITY_WARNING), lambda: self.t)
         self.mis_tko_land_req = 0
         self.t = 0.0
         self.statustexts: list[tuple[float, str]] = []
@@ -298,6 +298,8 @@ class Vehicle:
     # -- the clock -----------------------------------------------------------------------------------
     def tick(self, t: float, dt: float) -> None:
         """Physics and protocol timers for one step starting at sim time ``t``, then due telemetry."""
+        if self.params.stalled:
+            return          # the clock stopped in a parameter save (``AutosaveModel``)
         self.t = t
         self.ap.tick(t, dt)
         self.mission.tick(t)
@@ -373,10 +375,14 @@ class Vehicle:
     # -- input ---------------------------------------------------------------------------------------
     def on_readable(self, now: float) -> None:
         """Handle every datagram waiting on the socket (event-driven, between physics steps)."""
-        self.t = now
-        self.ap.t = now
+        stalled = self.params.stalled
+        if not stalled:
+            self.t = now
+            self.ap.t = now
         for addr, msgs, new in self.endpoint.receive():
-            if new:
+            if stalled:     # the clock stopped in a parameter save: only PARAM_SET is answered
+                msgs = [m for m in msgs if m.get_type() == "PARAM_SET"]
+            elif new:
                 self.endpoint.send_to(self._heartbeat(), addr)
                 if self.on_tick_done is not None:
                     # lock-step: the clock may be waiting for this very client, so it learns

@@ -2,7 +2,8 @@
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Callable, ClassVar
+import weakref
+from typing import TYPE_CHECKING, Callable, ClassVar, Mapping
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -18,7 +19,7 @@ PRESTREAM_S = 1.0          # stream setpoints this long (sim s) before asking fo
 OFFBOARD_RETRY_S = 2.0     # ask again this often while the HEARTBEAT does not show it
 TRIM_PARAM = "FW_AIRSPD_TRIM"
 TRIM_DEADBAND_MPS = 0.1
-TRIM_PERIOD_S = 0.2        # a new trim airspeed at most this often (sim s)
+TRIM_PERIOD_S = 0.2        # a new trim airspeed at most this often (sim s; ``ParamChanges`` paces it further)
 #: the trim is sent again this often even when unchanged: a PARAM_SET lost on a loaded link
 #: would otherwise leave the vehicle on a stale speed for as long as the command stays put
 TRIM_REFRESH_S = 2.0
@@ -78,10 +79,115 @@ STRETCH_CLOSE_S = 20.0
 #: minimum speed for a while, and weaving at once there only added to the error (our SITL's
 #: bundled follow test: RMS 124 m instead of under 60)
 STRETCH_HOLD_S = 5.0
+#: PX4 writes its parameters to a file after every change (its autosave: 0.3 s after the first
+#: change, at most once per 2 s, by its own clock) and reads the file back to verify it. A change
+#: that lands between the write and the read-back fails the verify, and the retry sleeps 10 ms on
+#: the work queue that a lock-step SITL's clock waits for: the clock stops for good, and with it
+#: every stream, controller and command of the vehicle; only PARAM_SET is still answered
+#: (measured on PX4 1.16 SITL, SIH airplane: the follower's speed loop stalled it in about half
+#: its runs; read in its source; docs/real-autopilots/guidance.md). A changed value therefore goes
+#: out only when no save can be under way: the last change's echo seen, and its autosave (at the
+#: latest 2 s after the change, which came before the first telemetry after the echo) past by a
+#: margin -- this long after that telemetry, on the vehicle's clock
+AUTOSAVE_CLEAR_S = 2.5
+
+
 #: the setpoint's altitude is where the commanded climb gets in this time: fixed-wing PX4 flies
 #: a path-mode setpoint's altitude through its altitude controller (TECS, time constant
 #: FW_T_ALT_TC, 5 s by default), not the velocity's vertical part
 ALT_LEAD_S = 4.0
+
+
+class ParamChanges:
+    """When a *changed* parameter value may be sent to PX4 (pure: the vehicle's clock and its
+    PARAM_VALUE cache in, a yes or no out); see ``AUTOSAVE_CLEAR_S``.
+
+    ``sent`` records changes that went out; ``observe`` (every tick) sees their echo and then the
+    first clock reading after it, an upper bound of the instant PX4 took the change; ``may_change``
+    is True once ``clear_s`` has passed since. Sending a value again that is already sent (a
+    refresh) is always safe: PX4 saves nothing for an unchanged value, and a value it never got
+    is a first change at a quiet time."""
+
+    def __init__(self, clear_s: float = AUTOSAVE_CLEAR_S) -> None:
+        self.clear_s = clear_s
+        self._waiting: dict[str, float] = {}      # sent, echo not seen yet (float32 values)
+        self._echo_at: float | None = None        # the clock when the echoes were seen
+        self._clear_from = -math.inf              # changes may go out from this clock on
+
+    @staticmethod
+    def _f32(v: float) -> float:
+        return float(np.float32(v))
+
+    def sent(self, now: float, values: Mapping[str, float]) -> None:
+        """``values`` went out at ``now`` (changes or not: they are waited for alike)."""
+        self._waiting.update({k: self._f32(v) for k, v in values.items()})
+        self._echo_at = None
+        self._clear_from = math.inf
+
+    def observe(self, now: float, params: Mapping[str, float]) -> None:
+        """The vehicle's PARAM_VALUE cache (name -> value) at clock ``now``."""
+        if self._waiting:
+            if all(k in params and abs(self._f32(params[k]) - v) <= 1e-6 * max(1.0, abs(v))
+                   for k, v in self._waiting.items()):
+                self._waiting.clear()
+                self._echo_at = now
+        elif self._echo_at is not None and now > self._echo_at:
+            self._clear_from = now + self.clear_s
+            self._echo_at = None
+
+    def may_change(self, now: float) -> bool:
+        """No save of PX4's can be under way or pending from a change of ours at ``now``."""
+        return not self._waiting and self._echo_at is None and now >= self._clear_from
+
+    def waiting(self) -> dict[str, float]:
+        """What was sent and not echoed yet."""
+        return dict(self._waiting)
+
+
+#: one pacing per vehicle (the Autopilot objects are shared by every vehicle of a family)
+_CHANGES: "weakref.WeakKeyDictionary[Vehicle, ParamChanges]" = weakref.WeakKeyDictionary()
+
+
+def param_changes(vehicle: "Vehicle") -> ParamChanges:
+    """The ``ParamChanges`` of ``vehicle`` (made on first use)."""
+    pc = _CHANGES.get(vehicle)
+    if pc is None:
+        pc = _CHANGES[vehicle] = ParamChanges()
+    return pc
+
+
+def set_params_paced(vehicle: "Vehicle", values: Mapping[str, float], timeout_sim_s: float = 10.0) -> None:
+    """Set PX4 float parameters ``values`` once no autosave can be under way (``ParamChanges``),
+    all in one datagram (PX4 takes them in one read, long before the save they start), re-sent
+    every sim second until every echo holds its value. VehicleError when that takes longer than
+    ``timeout_sim_s`` (the wait for the quiet time included)."""
+    from ..errors import VehicleError
+    pc = param_changes(vehicle)
+    mav = vehicle.conn.mav
+    t0 = vehicle.clock()
+
+    def quiet() -> bool:
+        pc.observe(vehicle.clock(), vehicle.tm.params)
+        return pc.may_change(vehicle.clock())
+
+    def send() -> None:
+        data = b""
+        for name, value in values.items():
+            msg = mav.param_set_encode(vehicle.sysid, vehicle.compid, name.encode(), float(value),
+                                       mavlink.MAV_PARAM_TYPE_REAL32)
+            data += msg.pack(mav)
+            mav.seq = (mav.seq + 1) % 256
+        vehicle.conn.write(data)
+
+    if not quiet():
+        vehicle.wait(quiet, timeout_sim_s, "a quiet time for a parameter change (PX4's autosave)",
+                     error=VehicleError)
+    for name in values:
+        vehicle.tm.params.pop(name, None)
+    pc.sent(vehicle.clock(), values)
+    left = max(1.0, timeout_sim_s - (vehicle.clock() - t0))
+    vehicle.wait(lambda: (pc.observe(vehicle.clock(), vehicle.tm.params), not pc.waiting())[1], left,
+                 "PARAM_VALUE " + ", ".join(values), error=VehicleError, poke=send, poke_every_sim_s=1.0)
 
 
 class PX4(Autopilot):
@@ -177,14 +283,12 @@ class PX4(Autopilot):
 
     def set_climb_limits(self, vehicle: "Vehicle", climb_mps: float, sink_mps: float) -> dict[str, float]:
         """FW_T_CLMB_MAX = FW_T_CLMB_R_SP = ``climb_mps``, FW_T_SINK_MAX = FW_T_SINK_R_SP = ``sink_mps``,
-        each confirmed by its PARAM_VALUE. PX4's defaults (3 m/s up, 2 down for altitude
+        each confirmed by its PARAM_VALUE, paced against PX4's autosave (``set_params_paced``). PX4's defaults (3 m/s up, 2 down for altitude
         changes) are a generic airframe's: a mission planned for a faster climb would be flown
         below its planned altitudes, and a follower would lag its slot's climbs."""
-        got = {}
-        for names, value in ((CLIMB_PARAMS, climb_mps), (SINK_PARAMS, sink_mps)):
-            for name in names:
-                vehicle.set_param(name, float(value), confirm=True)
-                got[name] = float(value)
+        got = {name: float(value) for names, value in ((CLIMB_PARAMS, climb_mps), (SINK_PARAMS, sink_mps))
+               for name in names}
+        set_params_paced(vehicle, got)
         return got
 
     def takeoff(self, vehicle: "Vehicle", alt_rel_m: float, timeout_sim_s: float = 30.0) -> None:
@@ -307,8 +411,9 @@ class PX4Guidance(Guidance):
     in PX4's source; docs/real-autopilots/guidance.md). The trim is therefore the output of a
     speed loop of our own (``AlongTrackSpeed``): within ``SPEED_LOOP_RANGE_M`` of the slot a PI on
     the along-track slot error around the slot's ground speed (``set_slot``), clamped to
-    FW_AIRSPD_MIN..MAX; further out (or without a slot) the commanded speed. The trim goes out
-    when it changes and every ``TRIM_REFRESH_S`` regardless. Ahead of the slot with the trim at
+    FW_AIRSPD_MIN..MAX; further out (or without a slot) the commanded speed. A changed trim goes
+    out once PX4's autosave of the last one is past (``ParamChanges``: every 2.5-3 sim-s at most),
+    the last one again every ``TRIM_REFRESH_S``. Ahead of the slot with the trim at
     the minimum, the path's direction weaves (``PathStretch``): the only way left to drop back.
     ``release`` puts the trim back.
     """
@@ -363,11 +468,19 @@ class PX4Guidance(Guidance):
         target = self.frame.to_geodetic(ahead)
         own.send_position_target(target, enu_to_ned(vel))
         changed = self._trim_sent is None or abs(speed - self._trim_sent) > TRIM_DEADBAND_MPS
-        if (now >= self._next_trim and changed) or now >= self._trim_refresh:
+        pace = param_changes(own)
+        pace.observe(now, own.tm.params)
+        if now >= self._next_trim and changed and pace.may_change(now):
             self._next_trim = now + TRIM_PERIOD_S
             self._trim_refresh = now + TRIM_REFRESH_S
+            own.tm.params.pop(TRIM_PARAM, None)
             own.set_param(TRIM_PARAM, speed, confirm=False)
+            pace.sent(now, {TRIM_PARAM: speed})
             self._trim_sent = speed
+        elif now >= self._trim_refresh and self._trim_sent is not None:
+            # the value already sent, again (an unchanged value is never a hazard)
+            self._trim_refresh = now + TRIM_REFRESH_S
+            own.set_param(TRIM_PARAM, self._trim_sent, confirm=False)
         if own.in_mode("offboard"):
             self._offboard_at = None
             self._mode_tries = 0
@@ -385,5 +498,5 @@ class PX4Guidance(Guidance):
 
     def release(self) -> None:
         if self._trim_before is not None and self._trim_sent is not None:
-            self.vehicle.set_param(TRIM_PARAM, self._trim_before, confirm=True)
+            set_params_paced(self.vehicle, {TRIM_PARAM: self._trim_before})
             self._trim_sent = None
