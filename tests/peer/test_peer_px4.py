@@ -16,7 +16,10 @@ that used to need two PX4s and 40-90 s of wall time each (``test_peer_follow.py`
   follower's own clock: it reports the loss and holds within the leader timeout (+ margin), stays
   armed above ``SAFE_REL_ALT_M``, and rejoins (OFFBOARD, telemetry back) within ``REJOIN_WITHIN_S``.
 
-``PEER_PX4_SPEEDUP`` sets the speed-up (``SPEEDUP``). Run directly
+The real PX4 once "stood still" here in about half the runs: a trim change of the follower's
+speed loop landed in PX4's parameter autosave, which stops a lock-step PX4's clock for good; the
+follower now waits each save out (``mission_planner.autopilots.px4.ParamChanges``,
+docs/real-autopilots/guidance.md). ``PEER_PX4_SPEEDUP`` sets the speed-up (``SPEEDUP``). Run directly
 (``python tests/peer/test_peer_px4.py``) to print the figures.
 """
 from __future__ import annotations
@@ -94,15 +97,25 @@ def fly(workdir: Path, start) -> dict:
     """Launch the follower on a real PX4, follow, cut the leader link once; the figures."""
     wall0 = time.monotonic()
     sc_path = _scenario(workdir)
-    foll_sitl = start(speedup=SPEEDUP, home=HOME)
-    peers.quiet_px4_gcs_link(foll_sitl)          # real-aircraft rates on the observer's link
-    foll_sys = foll_sitl.sysid
     frame = LocalFrame(GeoPoint(*HOME))
     sim = Simulator([VehicleConfig(flavour="ardupilot", home=(*HOME, 0.0), aircraft=LEADER, airborne=(150.0, 0.0),
                                    spawn_offset=(800.0, 800.0), gps_ready_s=0.0, mission_ready_s=0.0)],
                     speedup=SPEEDUP, base_port=0)
     sim.start()
     relay = UdpRelay(("127.0.0.1", sim.ports[0])).start()
+    try:
+        return _fly(workdir, start, sc_path, frame, sim, relay, wall0)
+    finally:
+        relay.close()
+        sim.close()
+
+
+def _fly(workdir: Path, start, sc_path: Path, frame: LocalFrame, sim: Simulator, relay: UdpRelay,
+         wall0: float) -> dict:
+    foll_sitl = start(speedup=SPEEDUP, home=HOME)
+    foll_sys = foll_sitl.sysid
+    # the follower process starts while PX4 boots: on a loaded machine its start-up (imports, the
+    # links) took 30-40 wall-s, which PX4 spends flying its clock on at the speed-up
     argv = [sys.executable, "-m", "mission_planner.commands.follow_cmd", "--leader", relay.url,
             "--follower", f"udpin://0.0.0.0:{14540 + foll_sitl.instance}", "--leader-sysid", "1",
             "--follower-sysid", str(foll_sys), "--scenario", str(sc_path), "--speedup", f"{SPEEDUP:g}",
@@ -115,6 +128,7 @@ def fly(workdir: Path, start) -> dict:
     reader.start()
     marks: dict[str, float] = {"started": time.monotonic() - wall0}
     try:
+        peers.quiet_px4_gcs_link(foll_sitl)          # real-aircraft rates on the observer's link
         foll = _observer(f"udpin://0.0.0.0:{foll_sitl.extra['gcs_port']}", foll_sys, proc, workdir / "follower.err")
         fl = _Flight(foll, proc, reader, frame)
         fl.until(lambda: reader.has("connected"), 300.0, "the follower process connected")
@@ -171,6 +185,9 @@ def fly(workdir: Path, start) -> dict:
             "cut_min_rel_alt_m": round(float(w[:, 3].min()), 1) if len(w) else None,
             "cut_armed_pct": round(float(100.0 * w[:, 4].mean()), 1) if len(w) else None,
             "follower_alive": proc.poll() is None,
+            # PX4's parameter autosave failing its read-back: what stopped its clock
+            "px4_param_save_errors": [ln for ln in foll_sitl.log_tail(400).splitlines()
+                                      if "parameter export" in ln or "verify:" in ln],
             "wall_s": round(time.monotonic() - wall0, 1),
             "wall_marks_s": {k: round(v, 1) for k, v in marks.items()},
             "events": [ln for ln in reader.lines if ln.startswith("event")][-14:],
@@ -182,14 +199,13 @@ def fly(workdir: Path, start) -> dict:
     finally:
         peers.stop_process(proc)
         err.close()
-        relay.close()
-        sim.close()
 
 
 def check(r: dict) -> None:
     print({k: v for k, v in r.items() if k != "events"})
     why = "\n".join([str(r)] + r["events"])
     assert r["follower_alive"], why
+    assert not r["px4_param_save_errors"], why
     assert r["offboard_pct"] >= 80.0, why
     assert r["slot_error_median_m"] <= SLOT_MEDIAN_M, why
     assert r["loiter_after_s"] <= LEADER_TIMEOUT_S + LOITER_MARGIN_S, why
@@ -199,10 +215,6 @@ def check(r: dict) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "known flaky (2026-12-15): the real PX4 stood still (no telemetry for the follower: 'no "
-    "position within 5 sim-s') in 3 of 5 runs at 8x (2 beside a CPU hog, 1 near idle) and in 1 "
-    "of 4 at 4x; passes otherwise (docs/real-autopilots/guidance.md)"))
 def test_follower_on_real_px4_follows_then_holds_and_rejoins_on_leader_link_loss(px4_sitl, tmp_path):
     check(fly(tmp_path, px4_sitl))
 
