@@ -11,7 +11,7 @@ from dataclasses import dataclass, replace
 from pymavlink.dialects.v20 import common as mavlink
 
 from . import guidance
-from .flavours import Flavour
+from .flavours import ClimbLimits, Flavour
 from .geo import LocalFrame
 from .mission import AMSL_FRAMES, DO_COMMANDS, MissionItem
 from .model import AircraftParams, AircraftState, Command, clamp, step, wrap_pi
@@ -120,6 +120,8 @@ class Autopilot:
         tm = flavour.tecs
         self._tecs_ref = (tm.boot_ref_amsl_m - frame.alt0 if on_ground else state.alt) if self._tecs else 0.0
         self._tecs_ran = 0.0             # sim time of its last run
+        # ArduPlane's TECS climb and sink limits (parameters), on top of the aircraft's own
+        self.climb_limits = flavour.climb_limits
 
     # -- small helpers ---------------------------------------------------------------------------
     @property
@@ -462,6 +464,8 @@ class Autopilot:
             return
         if self._tecs and self.armed:
             cmd = self._tecs_command(t, dt, cmd)
+        if self.climb_limits is not None and self.armed:
+            cmd = _held_to(cmd, self.climb_limits)
         self.state = step(self.state, self.params, cmd, dt)
         if self.state.stalled != self._stall_reported:
             self._stall_reported = self.state.stalled
@@ -762,3 +766,12 @@ class Autopilot:
             cmd.climb_mps = min(cmd.climb_mps, 0.0)
         self.landed_state = C.MAV_LANDED_STATE_LANDING
         return cmd
+
+
+def _held_to(cmd: Command, lim: ClimbLimits) -> Command:
+    """``cmd`` with its climb (and its takeoff climb floor) within ArduPlane's TECS limits."""
+    climb = clamp(cmd.climb_mps, -lim.sink_max_mps, lim.climb_max_mps)
+    floor = cmd.climb_min_mps if cmd.climb_min_mps is None else min(cmd.climb_min_mps, lim.climb_max_mps)
+    if climb == cmd.climb_mps and floor == cmd.climb_min_mps:
+        return cmd
+    return replace(cmd, climb_mps=climb, climb_min_mps=floor)

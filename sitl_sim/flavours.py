@@ -75,6 +75,24 @@ class TecsModel:
 
 
 @dataclass(frozen=True)
+class ClimbLimits:
+    """ArduPlane's climb and sink limits (its TECS parameters): every climb the autopilot demands
+    is held to ``climb_max_mps`` (TECS_CLMB_MAX) and every sink to ``sink_max_mps``
+    (TECS_SINK_MAX), on top of what the aircraft can do; ``sink_min_mps`` (TECS_SINK_MIN, the
+    sink at idle throttle) is served only. The defaults are the real build's; a PARAM_SET is
+    flown at once (docs/real-autopilots/guidance.md, "ArduPlane: the climb and sink parameters")."""
+
+    climb_max_mps: float = 5.0
+    sink_max_mps: float = 5.0
+    sink_min_mps: float = 2.0
+
+
+#: ArduPlane parameter name -> ``ClimbLimits`` field
+CLIMB_LIMIT_PARAMS: dict[str, str] = {"TECS_CLMB_MAX": "climb_max_mps", "TECS_SINK_MAX": "sink_max_mps",
+                                      "TECS_SINK_MIN": "sink_min_mps"}
+
+
+@dataclass(frozen=True)
 class AutosaveModel:
     """A parameter store that saves itself after a change, and a lock-step clock that stops
     for good when a change lands in the middle of a save: the real PX4 SITL (1.16, measured
@@ -181,6 +199,9 @@ class Flavour:
     #: parameters saved after a change, and the stall a change in a save causes (PX4 SITL in
     #: lock-step); None: changes are never saved
     autosave: "AutosaveModel | None" = None
+    #: the climb and sink limits a client sets as parameters (ArduPlane's TECS_CLMB_MAX and
+    #: TECS_SINK_MAX); None: only the aircraft's own (PX4 has its ``tecs`` model instead)
+    climb_limits: "ClimbLimits | None" = None
 
     def decode_custom_mode(self, custom_mode: int) -> str | None:
         """Internal mode for a HEARTBEAT/SET_MODE custom_mode, None if unknown."""
@@ -340,8 +361,10 @@ ARDUPILOT = Flavour(
     params={"sysid": "SYSID_THISMAV", "speedup": "SIM_SPEEDUP", "fs_timeout": "GUID_TIMEOUT",
             "acceptance_radius_m": "WP_RADIUS", "loiter_radius_m": "WP_LOITER_RAD",
             "cruise_mps": "AIRSPEED_CRUISE", "min_speed_mps": "AIRSPEED_MIN", "max_speed_mps": "AIRSPEED_MAX",
-            "max_bank_deg": "ROLL_LIMIT_DEG", "takeoff_alt_m": "TKOFF_ALT", "rtl_alt_m": "RTL_ALTITUDE"},
+            "max_bank_deg": "ROLL_LIMIT_DEG", "takeoff_alt_m": "TKOFF_ALT", "rtl_alt_m": "RTL_ALTITUDE",
+            **{"climb." + f: n for n, f in CLIMB_LIMIT_PARAMS.items()}},
     int_params=frozenset({"sysid", "acceptance_radius_m", "loiter_radius_m", "takeoff_alt_m"}),
+    climb_limits=ClimbLimits(),
     mission_storage=_AP_STORAGE,
     gps_ready_s=9.0,         # fix_type 0 and position ~0,0 until 9.1-9.5 sim-s (measured)
 )

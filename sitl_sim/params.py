@@ -8,7 +8,7 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from .flavours import TECS_PARAMS, Flavour
+from .flavours import CLIMB_LIMIT_PARAMS, TECS_PARAMS, Flavour
 
 
 @dataclass(frozen=True)
@@ -34,6 +34,8 @@ RANGES: dict[str, ParamRange] = {
     "rtl_alt_m": ParamRange(1.0, 10000.0),
     # PX4 TECS rates (m/s): the real PX4 took and echoed values beyond its documented ranges
     **{"tecs." + f: ParamRange(0.1, 100.0) for f in TECS_PARAMS.values()},
+    # ArduPlane TECS limits (m/s)
+    **{"climb." + f: ParamRange(0.1, 100.0) for f in CLIMB_LIMIT_PARAMS.values()},
 }
 
 

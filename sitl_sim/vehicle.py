@@ -237,6 +237,8 @@ class Vehicle:
             return p.loiter_radius
         if key.startswith("tecs."):
             return getattr(self.ap.tecs_params, key[5:])
+        if key.startswith("climb."):
+            return getattr(self.ap.climb_limits, key[6:])
         return getattr(p, key)
 
     def set_param(self, key: str, value: float) -> bool:
@@ -250,6 +252,9 @@ class Vehicle:
             return True
         if key.startswith("tecs."):
             self.ap.tecs_params = replace(self.ap.tecs_params, **{key[5:]: float(value)})
+            return True
+        if key.startswith("climb."):
+            self.ap.climb_limits = replace(self.ap.climb_limits, **{key[6:]: float(value)})
             return True
         try:
             self.ap.set_params(self.ap.params.with_changes(**{key: value}))

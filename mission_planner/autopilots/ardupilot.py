@@ -21,6 +21,8 @@ LEAD_MIN_M = 400.0
 ALT_LEAD_S = 5.0           # the target's altitude is where the commanded climb reaches in this time
 SPEED_DEADBAND_MPS = 0.5
 REPOSITION_PERIOD_S = 0.2  # a new target at most this often (sim s)
+#: ArduPlane's altitude-controller limits (m/s): the fastest climb and sink it demands
+CLIMB_PARAM, SINK_PARAM = "TECS_CLMB_MAX", "TECS_SINK_MAX"
 
 
 class ArduPilot(Autopilot):
@@ -58,6 +60,17 @@ class ArduPilot(Autopilot):
         vehicle.set_param("TKOFF_ALT", float(alt_rel_m))
         vehicle.set_mode("takeoff")
         vehicle.arm(retry_sim_s=timeout_sim_s)
+
+    def set_climb_limits(self, vehicle: "Vehicle", climb_mps: float, sink_mps: float) -> dict[str, float]:
+        """TECS_CLMB_MAX = ``climb_mps``, TECS_SINK_MAX = ``sink_mps``, each confirmed by its
+        PARAM_VALUE. ArduPlane's altitude controller demands no faster climb or sink than these
+        (defaults 5 and 5 m/s), whatever the aircraft could do: a mission planned for another
+        climb is flown at the planned one (measured; docs/real-autopilots/guidance.md)."""
+        got = {}
+        for name, value in ((CLIMB_PARAM, climb_mps), (SINK_PARAM, sink_mps)):
+            vehicle.set_param(name, float(value), confirm=True)
+            got[name] = float(value)
+        return got
 
     # ------------------------------------------------------------------ guidance
     def guidance(self, vehicle: "Vehicle", frame: "LocalFrame", rate_hz: float,
