@@ -84,8 +84,9 @@ STRETCH_HOLD_S = 5.0
 #: that lands between the write and the read-back fails the verify, and the retry sleeps 10 ms on
 #: the work queue that a lock-step SITL's clock waits for: the clock stops for good, and with it
 #: every stream, controller and command of the vehicle; only PARAM_SET is still answered
-#: (measured on PX4 1.16 SITL, SIH airplane: the follower's speed loop stalled it in about half
-#: its runs; read in its source; docs/real-autopilots/guidance.md). A changed value therefore goes
+#: (measured on PX4 1.16 SITL, SIH airplane: the follower's speed loop, a changed trim every
+#: 0.2-0.4 sim-s, stopped it in about half its runs; read in its source;
+#: docs/real-autopilots/guidance.md). A changed value therefore goes
 #: out only when no save can be under way: the last change's echo seen, and its autosave (at the
 #: latest 2 s after the change, which came before the first telemetry after the echo) past by a
 #: margin -- this long after that telemetry, on the vehicle's clock
