@@ -85,7 +85,7 @@ STRETCH_HOLD_S = 5.0
 #: the work queue that a lock-step SITL's clock waits for: the clock stops for good, and with it
 #: every stream, controller and command of the vehicle; only PARAM_SET is still answered
 #: (measured on PX4 1.16 SITL, SIH airplane: the follower's speed loop, a changed trim every
-#: 0.2-0.4 sim-s, stopped it in about half its runs; read in its source;
+#: 0.2-0.4 sim-s, stopped it in 1 of 3 runs, and a storm of changes within seconds; read in its source;
 #: docs/real-autopilots/guidance.md). A changed value therefore goes
 #: out only when no save can be under way: the last change's echo seen, and its autosave (at the
 #: latest 2 s after the change, which came before the first telemetry after the echo) past by a
@@ -284,9 +284,10 @@ class PX4(Autopilot):
 
     def set_climb_limits(self, vehicle: "Vehicle", climb_mps: float, sink_mps: float) -> dict[str, float]:
         """FW_T_CLMB_MAX = FW_T_CLMB_R_SP = ``climb_mps``, FW_T_SINK_MAX = FW_T_SINK_R_SP = ``sink_mps``,
-        each confirmed by its PARAM_VALUE, paced against PX4's autosave (``set_params_paced``). PX4's defaults (3 m/s up, 2 down for altitude
-        changes) are a generic airframe's: a mission planned for a faster climb would be flown
-        below its planned altitudes, and a follower would lag its slot's climbs."""
+        each confirmed by its PARAM_VALUE, paced against PX4's autosave (``set_params_paced``).
+        PX4's defaults (3 m/s up, 2 down for altitude changes) are a generic airframe's: a
+        mission planned for a faster climb would be flown below its planned altitudes, and a
+        follower would lag its slot's climbs."""
         got = {name: float(value) for names, value in ((CLIMB_PARAMS, climb_mps), (SINK_PARAMS, sink_mps))
                for name in names}
         set_params_paced(vehicle, got)
