@@ -128,14 +128,19 @@ class Link:
     def px4_climb_limits(self, climb_mps: float | None = None, sink_mps: float | None = None) -> None:
         """px4: FW_T_CLMB_MAX/FW_T_CLMB_R_SP and FW_T_SINK_MAX/FW_T_SINK_R_SP set to the aircraft's
         climb and sink limits (default: the vehicle's own), as a PX4 user tunes the altitude
-        controller to an airframe; PX4's defaults climb at 3 m/s and sink at 2."""
+        controller to an airframe; PX4's defaults climb at 3 m/s and sink at 2. ardupilot: its
+        TECS_CLMB_MAX/TECS_SINK_MAX likewise (ArduPlane's defaults hold both to 5 m/s)."""
         v = self.vehicle
-        if v.flavour.name != "px4":
-            return
         climb = v.ap.params.max_climb_mps if climb_mps is None else climb_mps
         sink = v.ap.params.max_sink_mps if sink_mps is None else sink_mps
-        for name, value in (("FW_T_CLMB_MAX", climb), ("FW_T_CLMB_R_SP", climb),
-                            ("FW_T_SINK_MAX", sink), ("FW_T_SINK_R_SP", sink)):
+        if v.flavour.name == "px4":
+            names = (("FW_T_CLMB_MAX", climb), ("FW_T_CLMB_R_SP", climb), ("FW_T_SINK_MAX", sink),
+                     ("FW_T_SINK_R_SP", sink))
+        elif v.flavour.climb_limits is not None:
+            names = (("TECS_CLMB_MAX", climb), ("TECS_SINK_MAX", sink))
+        else:
+            return
+        for name, value in names:
             assert abs(self.set_param(name, value) - value) < 1e-3, name
 
     def px4_before_takeoff(self) -> None:
@@ -159,7 +164,7 @@ class Link:
         assert self.set_mode("LOITER") == mavlink.MAV_RESULT_ACCEPTED
 
     def px4_setup(self, climb_mps: float | None = None, sink_mps: float | None = None) -> None:
-        """``px4_climb_limits``, then (on the ground) ``px4_before_takeoff``; nothing for ardupilot."""
+        """``px4_climb_limits``, then (on the ground) ``px4_before_takeoff`` (px4 only)."""
         self.px4_climb_limits(climb_mps, sink_mps)
         if self.vehicle.ap.on_ground:
             self.px4_before_takeoff()
