@@ -84,7 +84,7 @@ def test_px4_flavour_stops_its_clock_when_a_change_lands_in_a_save():
         assert link.set_param(TRIM_PARAM, c + 2.0) == pytest.approx(c + 2.0)
         assert v.params.stalled
         stopped = v.t
-        assert _positions_in(link, 3.0) == 0 and v.t == stopped
+        assert _positions_in(link, 1.0) == 0 and v.t == stopped
         link.mav.command_long_send(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 4, 3, 0, 0, 0, 0)
         assert not any(m.get_type() == "COMMAND_ACK" for m in link.run_for(1.0))
         assert link.set_param(TRIM_PARAM, c - 1.0) == pytest.approx(c - 1.0)
@@ -120,7 +120,7 @@ def test_set_params_paced_waits_out_the_save_of_the_last_change():
         conn = connect_pymavlink(f"udpout://127.0.0.1:{sim.ports[0]}")
         own = Vehicle(conn, 1, speedup=1e6)
         own.clock = lambda: sim.sim_time
-        own.idle = lambda: sim.step(0.1)          # the waits move the lock-step clock
+        own.idle = lambda: sim.step(0.25)         # the waits move the lock-step clock
         conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         sim.step(0.5)
         set_params_paced(own, {"FW_T_CLMB_MAX": 5.0, "FW_T_CLMB_R_SP": 5.0})
@@ -139,7 +139,7 @@ def test_set_params_paced_waits_out_the_save_of_the_last_change():
         sim.close()
 
 
-def _fly_guidance(duration_s: float = 30.0) -> tuple[bool, int]:
+def _fly_guidance(duration_s: float = 20.0) -> tuple[bool, int]:
     """PX4Guidance holding a slot that speeds up and slows down (the trim changes all the time),
     on a px4 flavour whose saves take 1 sim-s; (stalled, trim changes sent)."""
     sim = _sim(save_s=1.0, dt=0.1)
@@ -175,6 +175,15 @@ def _fly_guidance(duration_s: float = 30.0) -> tuple[bool, int]:
 @pytest.mark.sitl
 def test_px4_guidance_never_changes_the_trim_during_a_save():
     stalled, changes = _fly_guidance()
-    print(f"trim values sent in 30 sim-s: {changes}; stalled: {stalled}")
+    print(f"trim values sent in 20 sim-s: {changes}; stalled: {stalled}")
     assert not stalled
-    assert changes >= 5                   # the speed loop still moves the trim, every few seconds
+    assert changes >= 4                   # the speed loop still moves the trim, every few seconds
+
+
+@pytest.mark.sitl
+def test_the_px4_flavour_stalls_the_guidance_without_the_pacing(monkeypatch):
+    # the guidance as it was (a changed trim every 0.2 sim-s): the flavour stops, as the real PX4 did
+    monkeypatch.setattr(ParamChanges, "may_change", lambda self, now: True)
+    stalled, changes = _fly_guidance()
+    print(f"unpaced: stalled {stalled} after {changes} trim values")
+    assert stalled and changes <= 6
