@@ -1015,7 +1015,9 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
             # per-process CPU before they stop (the children's total is read once all are reaped)
             cpu = {c.name: _cpu_s(c.proc.pid) for c in kids.children}
             # they leave their aircraft loitering (all at once), then the SITL stops
-            kids.stop_many(followers)
+            # the observer keeps reading and answering the clock meanwhile: their loiter
+            # command and settings restore wait for sim time, which it would otherwise hold
+            kids.stop_many(followers, idle=lambda: obs.pump(0.02))
         finally:
             obs.close()
             if leader is not None:

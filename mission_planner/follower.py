@@ -567,6 +567,11 @@ class Follower:
 
     def shutdown(self) -> None:
         """Leave the follower loitering (best effort) and close the log."""
+        # lock-step: the loiter command and the settings restore wait for sim time, and the
+        # clock stands at our instant until we answer it (as in the launch)
+        step = getattr(self, "_step", None)
+        if hasattr(self, "own"):
+            self.own.idle = step.answer_only if step is not None else None
         try:
             if hasattr(self, "own") and self.own.tm.armed and self.state != "holding":
                 self.own.set_mode("loiter", timeout_sim_s=5.0)

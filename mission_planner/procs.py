@@ -17,7 +17,7 @@ import subprocess
 import sys
 import threading
 import time
-from typing import IO, Sequence
+from typing import IO, Callable, Sequence
 
 __all__ = ["Children", "Child"]
 
@@ -143,14 +143,21 @@ class Children:
                 pass
             return child.proc.wait()
 
-    def stop_many(self, children: Sequence[Child], timeout_s: float | None = None) -> list[int | None]:
+    def stop_many(self, children: Sequence[Child], timeout_s: float | None = None,
+                  idle: Callable[[], None] | None = None) -> list[int | None]:
         """``stop`` several children at once: SIGTERM to all first, so that their shutdowns (a
         follower commands its aircraft to loiter and restores its settings, then exits) overlap
-        instead of queueing; then wait for each, SIGKILL for any still there after the grace."""
+        instead of queueing; then wait for each, SIGKILL for any still there after the grace.
+        ``idle`` (e.g. a lock-step participant's read-and-answer, which must return within a
+        fraction of a second) runs until they are all gone: their last exchanges need the
+        simulated clock to move, and a participant that stops answering holds it."""
         for child in children:
             child.terminate()
         grace = self.grace_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + grace
+        if idle is not None:
+            while time.monotonic() < deadline and any(c.proc.poll() is None for c in children):
+                idle()
         # one SIGTERM each: a second one could come after the child's handler is gone (its
         # interpreter exiting) and kill it before its last words
         return [self._reap(child, max(0.0, deadline - time.monotonic())) for child in children]
