@@ -522,7 +522,7 @@ class Autopilot:
                       min(tm.climb_max_mps, p.max_climb_mps))
         if cmd.climb_min_mps is not None:
             climb = max(climb, cmd.climb_min_mps)
-        return replace(cmd, climb_mps=climb)
+        return cmd.with_climb(climb)
 
     @property
     def tecs_reference_m(self) -> float | None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import signal
 import sys
 import threading
@@ -18,6 +19,8 @@ from .simulator import DEFAULT_BASE_PORT, PORT_STRIDE, Simulator
 from .vehicle import DEFAULT_HOME, VehicleConfig, spaced_home
 
 T = TypeVar("T")
+#: environment variable: a directory where ``sitl-sim`` writes a cProfile of its clock loop
+PROFILE_ENV = "SITL_SIM_PROFILE"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -272,6 +275,12 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    prof_dir = os.environ.get(PROFILE_ENV)
+    if prof_dir:
+        # a deterministic profile of the clock loop's thread (process time: a loaded machine's
+        # waits are not counted), read with `python -m pstats DIR/sitl-sim.prof`
+        import cProfile
+        sim.profiler = cProfile.Profile(time.process_time)
     sim.start()
     print("ready", flush=True)
     w0, s0 = time.monotonic(), sim.sim_time
@@ -282,6 +291,8 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.flush()
         w0, s0 = w1, s1
     sim.close()
+    if sim.profiler is not None:
+        sim.profiler.dump_stats(str(Path(prof_dir) / "sitl-sim.prof"))
     if gate is not None and gate.dropped:
         sys.stderr.write(f"sitl-sim: lock-step dropped silent participant(s) {sorted(set(gate.dropped))}\n")
     sys.stderr.write(f"sitl-sim: stopped at sim t={sim.sim_time:.1f} s\n")

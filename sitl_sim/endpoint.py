@@ -230,6 +230,39 @@ class StreamParser:
         return out
 
 
+def cut_frames(data: bytes) -> list[bytes] | None:
+    """The frames of a datagram that is nothing but whole, unsigned, CRC-valid frames of known
+    messages (what every client sends), cut by their headers; None for anything else, which then
+    goes through ``StreamParser`` (the same frames in that case, tested: the parser's scan and
+    bookkeeping cost ~3x this)."""
+    if _mcrf4xx is None:
+        return None
+    frames = []
+    i, n = 0, len(data)
+    get = mavlink.mavlink_map.get
+    while i < n:
+        if data[i] == _STX2:
+            if n - i < 12 or data[i + 2]:
+                return None       # cut short, signed or an incompat flag: the parser decides
+            end = i + 12 + data[i + 1]
+            cls = get(data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16)
+        elif data[i] == _STX1:
+            if n - i < 8:
+                return None
+            end = i + 8 + data[i + 1]
+            cls = get(data[i + 5])
+        else:
+            return None
+        if end > n or cls is None:
+            return None
+        if _mcrf4xx(cls.crc_extra.to_bytes(1, "little"), _mcrf4xx(data[i + 1:end - 2], 0xFFFF)) \
+                != data[end - 2] | data[end - 1] << 8:
+            return None
+        frames.append(data[i:end])
+        i = end
+    return frames
+
+
 class _Peer:
     __slots__ = ("parser", "stream", "sysid", "compid")
 
@@ -368,6 +401,9 @@ class Endpoint:
             self._pack_send(frames, addr)
 
     def _pack_send(self, frames: list[bytes], addr) -> None:
+        if len(frames) == 1:
+            self._out(frames[0], addr)
+            return
         chunk: list[bytes] = []
         size = 0
         for f in frames:
@@ -475,9 +511,11 @@ class Endpoint:
     def _parse(self, peer: _Peer, data: bytes) -> list:
         p = peer.parser
         st = peer.stream
-        bad_before = st.bad_frames
-        frames = st.feed(data)
-        self.rx_bad += st.bad_frames - bad_before
+        frames = cut_frames(data) if not st.buf and self.signing_key is None else None
+        if frames is None:
+            bad_before = st.bad_frames
+            frames = st.feed(data)
+            self.rx_bad += st.bad_frames - bad_before
         # every refused frame counts once in reject_count (a bad signature also in badsig_count)
         before = p.signing.reject_count
         msgs = []

@@ -277,6 +277,11 @@ class Command:
     climb_min_mps: float | None = None
     protect: bool = True
 
+    def with_climb(self, climb_mps: float) -> "Command":
+        """A copy with another climb rate (``dataclasses.replace`` costs ~15x more: hot path)."""
+        return Command(self.airspeed_mps, climb_mps, self.bank_rad, self.heading_rad, self.throttle,
+                       self.speed_weight, self.climb_min_mps, self.protect)
+
 
 def heading_hold_bank(state: AircraftState, params: AircraftParams, heading_rad: float) -> float:
     """Bank (rad, within limits) that turns toward ``heading_rad`` at a rate proportional to the error."""
@@ -293,11 +298,17 @@ def step(state: AircraftState, params: AircraftParams, cmd: Command, dt: float) 
     Inner loops first (bank with roll-rate limit; total-energy speed/height control), then the
     point-mass physics: V' = g (T/W - D/W - sin(gamma)), lift bounded by (V / V_s)**2.
     """
+    # the hot path of the simulator (every vehicle, every 0.02 s step): parameters are read
+    # into locals once and ``clamp`` is written out, the arithmetic is that of the plain form
     p = params
     protect = cmd.protect
     v0 = state.airspeed if state.airspeed > 1.0 else 1.0
     h0 = state.climb
     recovering = protect and state.stalled
+    v_min, v_max = p.min_speed_mps, p.max_speed_mps
+    climb_max, sink_max = p.max_climb_mps, p.max_sink_mps
+    vert_max = p.max_vert_accel_mps2
+    vs = p._vs
 
     # -- lateral: bank demand, envelope limit, roll-rate limit
     if recovering:
@@ -309,8 +320,8 @@ def step(state: AircraftState, params: AircraftParams, cmd: Command, dt: float) 
     else:
         phi_c = 0.0
     lim = p._bank_rad
-    if protect:                   # max_bank_for_speed, inlined: this is the hot path
-        c = STALL_MARGIN * p._vs / v0
+    if protect:                   # max_bank_for_speed, inlined
+        c = STALL_MARGIN * vs / v0
         c *= c
         if c >= 1.0:
             lim = 0.0
@@ -327,19 +338,20 @@ def step(state: AircraftState, params: AircraftParams, cmd: Command, dt: float) 
     # -- longitudinal demands
     v_c = cmd.airspeed_mps
     if protect:
-        v_c = p.min_speed_mps if v_c < p.min_speed_mps else p.max_speed_mps if v_c > p.max_speed_mps else v_c
+        v_c = v_min if v_c < v_min else v_max if v_c > v_max else v_c
     a_lim = p.max_accel_mps2
     vdot_c = SPEED_GAIN * (v_c - v0)
     vdot_c = a_lim if vdot_c > a_lim else -a_lim if vdot_c < -a_lim else vdot_c
     h_c = cmd.climb_mps
-    h_c = p.max_climb_mps if h_c > p.max_climb_mps else -p.max_sink_mps if h_c < -p.max_sink_mps else h_c
+    h_c = climb_max if h_c > climb_max else -sink_max if h_c < -sink_max else h_c
     if recovering:
-        h_c, vdot_c = -p.max_sink_mps, a_lim
+        h_c, vdot_c = -sink_max, a_lim
     sg = h0 / v0
     cos_g0 = math.sqrt(1.0 - sg * sg) if sg * sg < 1.0 else 0.0
     r2 = p._vmd / v0
     r2 *= r2
-    par, ind = p._k / r2, p._k * r2          # drag_to_weight = par + ind * n**2, inlined
+    k = p._k
+    par, ind = k / r2, k * r2          # drag_to_weight = par + ind * n**2, inlined
     n0 = cos_g0 / cos_phi
     d0 = par + ind * n0 * n0
     tw = p._tw
@@ -348,30 +360,34 @@ def step(state: AircraftState, params: AircraftParams, cmd: Command, dt: float) 
     if recovering:
         s = tw - d0
     elif cmd.throttle is not None:
-        s = clamp(cmd.throttle, 0.0, 1.0) * tw - d0
+        thr_c = cmd.throttle
+        s = (0.0 if thr_c < 0.0 else 1.0 if thr_c > 1.0 else thr_c) * tw - d0
     else:
-        s = clamp(x + y, -d0, tw - d0)
+        s = x + y
+        s = -d0 if s < -d0 else tw - d0 if s > tw - d0 else s
     short = s - (x + y)           # < 0: thrust cannot give it all; > 0: idle cannot shed it all
-    w = clamp(cmd.speed_weight, 0.0, 2.0)
+    w = cmd.speed_weight
+    w = 0.0 if w < 0.0 else 2.0 if w > 2.0 else w
     if protect:                   # near the speed limits the pitch loop protects the speed first
-        under = (p.min_speed_mps + SPEED_PROTECT_BAND - v0) / SPEED_PROTECT_BAND
-        over = (v0 - p.max_speed_mps + SPEED_PROTECT_BAND) / SPEED_PROTECT_BAND
+        under = (v_min + SPEED_PROTECT_BAND - v0) / SPEED_PROTECT_BAND
+        over = (v0 - v_max + SPEED_PROTECT_BAND) / SPEED_PROTECT_BAND
         guard = under if under > over else over
         if guard > 0.0:
             w = w + (2.0 - w) * (guard if guard < 1.0 else 1.0)
     h_dem = v0 * (x + 0.5 * w * short)
-    h_dem = clamp(h_dem, -p.max_sink_mps, p.max_climb_mps)
+    h_dem = -sink_max if h_dem < -sink_max else climb_max if h_dem > climb_max else h_dem
     if cmd.climb_min_mps is not None and not recovering:
-        h_dem = max(h_dem, min(cmd.climb_min_mps, p.max_climb_mps))
+        h_dem = max(h_dem, min(cmd.climb_min_mps, climb_max))
 
     # -- vertical acceleration within the rate limit and, protected, within the lift margin
-    n_max = (v0 / p._vs) ** 2
-    up = p.max_vert_accel_mps2
+    n_max = (v0 / vs) ** 2
+    up = vert_max
     if protect:
         up = min(up, G * (n_max / (STALL_MARGIN * STALL_MARGIN) * cos_phi - cos_g0))
-        up = max(up, -p.max_vert_accel_mps2)
+        up = max(up, -vert_max)
     x = h_dem - h0
-    h1 = h0 + clamp(x, -p.max_vert_accel_mps2 * dt, up * dt)
+    lo, hi = -vert_max * dt, up * dt
+    h1 = h0 + (lo if x < lo else hi if x > hi else x)
     # load factor this needs (lift along the flight path, turn and pull-up); the wing gives at most n_max
     n_req = (cos_g0 + (h1 - h0) / (dt * G)) / cos_phi
     stalled = n_req > n_max
@@ -389,10 +405,12 @@ def step(state: AircraftState, params: AircraftParams, cmd: Command, dt: float) 
     if recovering:
         thr = 1.0
     elif cmd.throttle is not None:
-        thr = clamp(cmd.throttle, 0.0, 1.0)
+        thr = cmd.throttle
+        thr = 0.0 if thr < 0.0 else 1.0 if thr > 1.0 else thr
     else:
         y_eff = y + (1.0 - 0.5 * w) * short
-        thr = clamp((h_m / v0 + y_eff + d_m) / tw, 0.0, 1.0)
+        thr = (h_m / v0 + y_eff + d_m) / tw
+        thr = 0.0 if thr < 0.0 else 1.0 if thr > 1.0 else thr
     v1 = v0 + G * (thr * tw - d_m - h_m / v0) * dt
     if v1 < 1.0:
         v1 = 1.0
@@ -414,15 +432,17 @@ def step(state: AircraftState, params: AircraftParams, cmd: Command, dt: float) 
     else:
         dn = vh * dt * math.cos(psi0)
         de = vh * dt * math.sin(psi0)
-    gamma0 = math.asin(clamp(h0 / v0, -1.0, 1.0))
-    gamma1 = math.asin(clamp(h1 / v1, -1.0, 1.0))
+    g0 = h0 / v0
+    g1 = h1 / v1
+    gamma0 = math.asin(-1.0 if g0 < -1.0 else 1.0 if g0 > 1.0 else g0)
+    gamma1 = math.asin(-1.0 if g1 < -1.0 else 1.0 if g1 > 1.0 else g1)
     wnd = p.wind_ned_mps
     return AircraftState(
         state.n + dn + wnd[0] * dt,
         state.e + de + wnd[1] * dt,
         state.d - h_m * dt + wnd[2] * dt,
         v1,
-        wrap_pi(psi0 + dpsi),
+        (psi0 + dpsi + math.pi) % (2.0 * math.pi) - math.pi,     # wrap_pi
         h1,
         phi1,
         omega,

@@ -17,7 +17,7 @@ the sockets (a selector) until the next physics tick is due in wall time. Two lo
 from __future__ import annotations
 
 import math
-import selectors
+import select
 import threading
 import time
 from dataclasses import dataclass
@@ -65,6 +65,10 @@ class LockstepGate:
         self.members: dict[int, Participant] = {}
         self.dt = 0.0
         self.dropped: list[int] = []
+        self._periods: tuple[int, ...] = ()      # the members' distinct periods (ticks), for boundary()
+
+    def _changed(self) -> None:
+        self._periods = tuple(sorted({p.period_ticks for p in self.members.values()}))
 
     def bind(self, dt: float, nvehicles: int) -> None:
         """Fix the physics step; checks every period and system id."""
@@ -74,6 +78,7 @@ class LockstepGate:
                 raise ValueError(f"lock-step participant sysid {sysid}: no such vehicle (1..{nvehicles})")
             self.members[sysid] = Participant(sysid, self.ticks_of(p))
         self.ticks_of(self.period_s)
+        self._changed()
 
     def ticks_of(self, period_s: float) -> int:
         n = round(period_s / self.dt)
@@ -83,7 +88,10 @@ class LockstepGate:
 
     def boundary(self, ticks: int) -> bool:
         """Does some participant gate at this step count?"""
-        return any(ticks % p.period_ticks == 0 for p in self.members.values())
+        for p in self._periods:          # called several times per physics step: no generator
+            if ticks % p == 0:
+                return True
+        return False
 
     def waiting_on(self, ticks: int, boundary_ms: int) -> list[Participant]:
         """Participants whose boundary this is and who have not answered it (1 ms slack: the
@@ -98,12 +106,14 @@ class LockstepGate:
             if p is None:
                 return None
             del self.members[sysid]
+            self._changed()
             return "Lockstep: companion left"
         if p is None:
             if not self.accept_new:
                 return None
             p = self.members[sysid] = Participant(sysid, self.ticks_of(self.period_s))
             p.answered_ms, p.heard = ms, True
+            self._changed()
             return "Lockstep: companion joined"
         p.answered_ms, p.heard = max(p.answered_ms, ms), True
         return None
@@ -114,6 +124,8 @@ class LockstepGate:
         for s in gone:
             del self.members[s]
             self.dropped.append(s)
+        if gone:
+            self._changed()
         return gone
 
 
@@ -150,7 +162,13 @@ class Simulator:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._reanchor = False
-        self._selector = selectors.DefaultSelector()
+        # the sockets' poller, used directly (the selectors wrapper costs ~3 us a call, and
+        # the gated loop waits several times per boundary): epoll where there is one
+        if hasattr(select, "epoll"):
+            self._poller, self._poll_scale, self._poll_in = select.epoll(), 1.0, select.EPOLLIN
+        else:   # pragma: no cover
+            self._poller, self._poll_scale, self._poll_in = select.poll(), 1000.0, select.POLLIN
+        self._by_fd: dict[int, Vehicle] = {}
         self.vehicles: list[Vehicle] = []
         try:
             for i, cfg in enumerate(configs):
@@ -160,12 +178,16 @@ class Simulator:
                     v.on_tick_done = self._on_marker
                 v.on_forward = self._forward
                 self.vehicles.append(v)
-                self._selector.register(v.endpoint.sock, selectors.EVENT_READ, v)
+                fd = v.endpoint.sock.fileno()
+                self._poller.register(fd, self._poll_in)
+                self._by_fd[fd] = v
         except Exception:
             self.close()
             raise
         self._wall_start = time.monotonic()
         self.wall_elapsed = 0.0
+        # a cProfile.Profile (``sitl-sim`` with SITL_SIM_PROFILE set): the clock loop runs under it
+        self.profiler = None
 
     # -- context manager ----------------------------------------------------------------------------
     def __enter__(self) -> "Simulator":
@@ -233,12 +255,15 @@ class Simulator:
         self.sim_time = self._ticks * dt
 
     def _service(self, timeout: float) -> None:
-        ready = self._selector.select(timeout)
+        ready = self._poller.poll(timeout * self._poll_scale)
         if ready:
+            by_fd = self._by_fd
             with self._lock:
                 now = self.sim_time
-                for key, _ in ready:
-                    key.data.on_readable(now)
+                for fd, _ in ready:
+                    v = by_fd.get(fd)
+                    if v is not None:
+                        v.on_readable(now)
 
     def poll(self) -> None:
         """Lock-step: handle datagrams already waiting, without advancing sim time."""
@@ -290,12 +315,15 @@ class Simulator:
         """Stop and release the sockets."""
         self.stop()
         for v in self.vehicles:
-            try:
-                self._selector.unregister(v.endpoint.sock)
-            except (KeyError, ValueError):
-                pass
+            fd = v.endpoint.sock.fileno()
+            if self._by_fd.pop(fd, None) is not None:
+                try:
+                    self._poller.unregister(fd)
+                except (KeyError, ValueError, OSError):
+                    pass
             v.close()
-        self._selector.close()
+        if hasattr(self._poller, "close"):
+            self._poller.close()
 
     def run_forever(self) -> None:
         """Run the real-time loop in the calling thread until stop() is called from elsewhere."""
@@ -324,6 +352,12 @@ class Simulator:
         return True
 
     def _run(self) -> None:
+        if self.profiler is not None:
+            self.profiler.runcall(self._loop)
+        else:
+            self._loop()
+
+    def _loop(self) -> None:
         wall0, sim0 = time.monotonic(), self.sim_time
         dt = self.dt
         stop = self._stop
@@ -350,8 +384,9 @@ class Simulator:
             # gated: between boundaries nobody who gates is due to send, and what others send
             # (a mission upload, a GCS) is served at the next boundary, where the gate serves
             # every socket anyway -- a poll per physics step is a system call for nothing
-            if gate is None or not gate.members or gate.boundary(self._ticks):
-                self._service(0)
+            if gate is None or not gate.members or (gate.boundary(self._ticks) and not gate.waiting_on(
+                    self._ticks, int(round(self.sim_time * 1000)) & 0xFFFFFFFF)):
+                self._service(0)     # (a boundary the gate holds is served by _gate_holds at once)
             self.wall_elapsed = now - self._wall_start
 
     # -- read access -----------------------------------------------------------------------------------

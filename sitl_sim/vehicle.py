@@ -251,6 +251,8 @@ class Vehicle:
         if key.startswith("tecs."):
             self.ap.tecs_params = replace(self.ap.tecs_params, **{key[5:]: float(value)})
             return True
+        if getattr(self.ap.params, key, None) == value:
+            return True     # a follower re-sends its trim unchanged: the same params, unvalidated again
         try:
             self.ap.set_params(self.ap.params.with_changes(**{key: value}))
         except (ValueError, TypeError):
