@@ -263,6 +263,23 @@ def cut_frames(data: bytes) -> list[bytes] | None:
     return frames
 
 
+def _pack(frames: list[bytes]) -> list[bytes]:
+    """Frames packed into datagrams of <= ~1400 bytes (a frame is never split)."""
+    if len(frames) == 1:
+        return frames
+    out: list[bytes] = []
+    chunk: list[bytes] = []
+    size = 0
+    for f in frames:
+        if size + len(f) > 1400 and chunk:
+            out.append(b"".join(chunk))
+            chunk, size = [], 0
+        chunk.append(f)
+        size += len(f)
+    out.append(b"".join(chunk))
+    return out
+
+
 class _Peer:
     __slots__ = ("parser", "stream", "sysid", "compid")
 
@@ -400,19 +417,17 @@ class Endpoint:
         if frames and (addr is not None or self._default_targets):
             self._pack_send(frames, addr)
 
+    def send_stream_to(self, frames: list[bytes], addrs: list[tuple]) -> None:
+        """``send_stream`` of the same frames to each of ``addrs``, packed once."""
+        if frames:
+            bufs = _pack(frames)
+            for a in addrs:
+                for buf in bufs:
+                    self._out(buf, a)
+
     def _pack_send(self, frames: list[bytes], addr) -> None:
-        if len(frames) == 1:
-            self._out(frames[0], addr)
-            return
-        chunk: list[bytes] = []
-        size = 0
-        for f in frames:
-            if size + len(f) > 1400 and chunk:
-                self._out(b"".join(chunk), addr)
-                chunk, size = [], 0
-            chunk.append(f)
-            size += len(f)
-        self._out(b"".join(chunk), addr)
+        for buf in _pack(frames):
+            self._out(buf, addr)
 
     def _out(self, buf: bytes, addr) -> None:
         if self.hold:

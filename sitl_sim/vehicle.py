@@ -135,6 +135,9 @@ class Vehicle:
         # per client address, once it sends SET_MESSAGE_INTERVAL: its own copy, changed by its
         # requests alone (a real autopilot's rates are per MAVLink channel / instance)
         self._client_streams: dict[tuple, _Streams] = {}
+        # clients whose tables are equal share one (copy on write): the followers' peer links and
+        # the observer's ask for the same, and a table is walked once per instant, not per client
+        self._groups: list[tuple[_Streams, list[tuple]]] = []
         self._next_any = 0.0
         self._last_sp_warn = -1e9
         self._reported_rejects = 0
@@ -312,7 +315,7 @@ class Vehicle:
     def force_due(self, msg_ids: tuple[int, ...], t: float) -> None:
         """Make these streams (if streamed at all, per client) due at ``t``: a lock-step boundary
         sends them, and their next messages follow one interval later."""
-        for st in (self._streams, *self._client_streams.values()):
+        for st in (self._streams, *(g[0] for g in self._groups)):
             due = st.due
             for mid in msg_ids:
                 if mid in due and due[mid] > t:
@@ -361,12 +364,15 @@ class Vehicle:
         clients = self._client_streams
         if clients:
             peers = ep.peers
-            for addr in [a for a in clients if a not in peers]:   # evicted (MAX_PEERS)
-                del clients[addr]
-                ep.set_own_streams(addr, False)
-            for addr, st in clients.items():
+            gone = [a for a in clients if a not in peers]    # evicted (MAX_PEERS)
+            if gone:
+                for addr in gone:
+                    del clients[addr]
+                    ep.set_own_streams(addr, False)
+                self._regroup()
+            for st, addrs in self._groups:
                 if st.next_any <= t:
-                    ep.send_stream(due_frames(st), addr)
+                    ep.send_stream_to(due_frames(st), addrs)
                 if st.next_any < nxt:
                     nxt = st.next_any
         ep.tx_msgs += sum(f is not None for f in frames.values())
@@ -572,26 +578,44 @@ class Vehicle:
         if interval_us < 0 and interval_us != -1:
             return DENIED
         st = self._streams
-        if addr is not None and addr in self.endpoint.peers:
-            st = self._client_streams.get(addr)
-            if st is None:
-                st = self._client_streams[addr] = self._streams.copy()
+        own = addr is not None and addr in self.endpoint.peers
+        if own:
+            shared = self._client_streams.get(addr)
+            if shared is None:
                 self.endpoint.set_own_streams(addr, True)
+            # the client's own table from here on (a shared one is copied first)
+            st = self._client_streams[addr] = (self._streams if shared is None else shared).copy()
+        self._change_interval(st, mid, interval_us)
+        if own:
+            for other in {id(o): o for o in self._client_streams.values()}.values():
+                if other is not st and other.same_as(st):
+                    self._client_streams[addr] = other
+                    break
+            self._regroup()
+        return ACCEPTED
+
+    def _change_interval(self, st: "_Streams", mid: int, interval_us: float) -> None:
         if interval_us == -1:
             st.stop(mid)
-            return ACCEPTED
+            return
         if interval_us == 0:
             iv = self._default_interval.get(mid)
             if iv is None:
                 st.stop(mid)
-                return ACCEPTED
+                return
         else:
             iv = max(interval_us * 1e-6, self.dt)
         st.interval[mid] = iv
         st.due[mid] = self.t
         st.next_any = min(st.next_any, self.t)
         self._next_any = min(self._next_any, self.t)
-        return ACCEPTED
+
+    def _regroup(self) -> None:
+        """The client tables and who shares each, in the clients' order."""
+        groups: dict[int, tuple[_Streams, list[tuple]]] = {}
+        for addr, st in self._client_streams.items():
+            groups.setdefault(id(st), (st, []))[1].append(addr)
+        self._groups = list(groups.values())
 
     # -- setpoints -------------------------------------------------------------------------------------
     def _warn_setpoint(self, text: str) -> None:
@@ -792,6 +816,12 @@ class _Streams:
 
     def copy(self) -> "_Streams":
         return _Streams(dict(self.interval), dict(self.due), self.next_any)
+
+    def same_as(self, other: "_Streams") -> bool:
+        """Equal rates and phases: both send the same messages at the same instants from now on."""
+        # the due table's order is the order of the frames in a datagram: it must match too
+        return (self.interval == other.interval and list(self.due.items()) == list(other.due.items())
+                and self.next_any == other.next_any)
 
     def stop(self, mid: int) -> None:
         self.interval.pop(mid, None)
