@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import resource
 import signal
 import sys
 import threading
@@ -295,7 +296,9 @@ def main(argv: list[str] | None = None) -> int:
         sim.profiler.dump_stats(str(Path(prof_dir) / "sitl-sim.prof"))
     if gate is not None and gate.dropped:
         sys.stderr.write(f"sitl-sim: lock-step dropped silent participant(s) {sorted(set(gate.dropped))}\n")
-    sys.stderr.write(f"sitl-sim: stopped at sim t={sim.sim_time:.1f} s\n")
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    sys.stderr.write(f"sitl-sim: stopped at sim t={sim.sim_time:.1f} s (CPU user {ru.ru_utime:.2f} s, "
+                     f"system {ru.ru_stime:.2f} s; {ru.ru_nvcsw} waits)\n")
     return 0
 
 

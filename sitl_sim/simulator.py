@@ -254,6 +254,23 @@ class Simulator:
         self._ticks += 1
         self.sim_time = self._ticks * dt
 
+    def _steps_between(self) -> None:
+        """Gated, as fast as it can: the physics steps before the one that ends on the next
+        boundary, vehicle by vehicle (each vehicle's state stays in the cache for its steps).
+        Nothing is read from the sockets between boundaries and vehicles do not interact, so
+        every vehicle's states and every link's datagrams are those of the step-by-step order."""
+        gate, ticks0, dt = self.gate, self._ticks, self.dt
+        n = 1
+        while not gate.boundary(ticks0 + n):
+            n += 1
+        if n == 1:
+            return
+        for v in self.vehicles:
+            for k in range(ticks0, ticks0 + n - 1):
+                v.tick(k * dt, dt)
+        self._ticks = ticks0 + n - 1
+        self.sim_time = self._ticks * dt
+
     def _service(self, timeout: float) -> None:
         ready = self._poller.poll(timeout * self._poll_scale)
         if ready:
@@ -380,6 +397,8 @@ class Simulator:
                 if now - due > MAX_LAG_S:   # CPU-bound: run as fast as we can, don't burst to catch up
                     wall0, sim0 = now, self.sim_time
             with self._lock:
+                if k == math.inf and gate is not None and gate.members:
+                    self._steps_between()
                 self._tick()
             # gated: between boundaries nobody who gates is due to send, and what others send
             # (a mission upload, a GCS) is served at the next boundary, where the gate serves

@@ -176,3 +176,30 @@ def test_fast_decode_equals_pymavlink_decode():
     mav.signing.secret_key = bytes(32)
     mav.signing.sign_outgoing = True
     assert fast_decode(bytes(C.MAVLink_system_time_message(0, 5).pack(mav))) is None
+
+
+def test_whole_frame_cut_equals_the_stream_parser():
+    """``cut_frames`` (the receive path's shortcut for a datagram of whole frames) gives the
+    parser's frames exactly, or declines (None) and leaves the datagram to the parser: fuzzed
+    datagrams (garbage, cut and bit-flipped frames, valid frames of every handled type), the
+    packed frames above (MAVLink 1, signed) and clean multi-frame datagrams."""
+    import random
+
+    from sitl_sim import fuzz
+    from sitl_sim.endpoint import cut_frames
+    rng = random.Random(11)
+    classes = list(mavlink.mavlink_map.values())
+    cases = [b"".join(_packed()[:3]), _packed()[3], _packed()[4], b"", b"\xfd", b"\xfe\x00"]
+    for seq in range(1500):
+        cases.append(fuzz.datagram(rng, classes, seq & 0xFF)[0])
+        cases.append(b"".join(fuzz.random_valid(rng.choice(classes), rng, seq & 0xFF)
+                              for _ in range(rng.randint(1, 4))))
+    cut = 0
+    for data in cases:
+        got = cut_frames(data)
+        want = StreamParser().feed(data)
+        if got is not None:
+            cut += 1
+            assert got == want, data.hex()
+            assert b"".join(got) == data
+    assert cut > 1500            # every clean datagram took the shortcut

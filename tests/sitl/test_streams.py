@@ -69,3 +69,33 @@ def test_a_client_with_nothing_due_gets_no_datagram(make_sim, link_to):
     a.drain()
     got = Counter(m.get_type() for m in a.run_for(10.0))
     assert set(got) == {"HEARTBEAT"} and 9 <= got["HEARTBEAT"] <= 11, got
+
+
+def test_clients_asking_the_same_share_a_table_until_one_asks_otherwise(make_sim, link_to):
+    """Equal per-client tables are one table (walked once per instant); a later request copies
+    it first, so the other client's streams do not change."""
+    sim = make_sim([VehicleConfig(home=HOME, airborne=(150.0, 90.0))], lockstep=True)
+    a, b = link_to(sim), link_to(sim, source_system=254)
+    a.wait("HEARTBEAT")
+    b.wait("HEARTBEAT")
+    for link in (a, b):
+        assert link.command(C.MAV_CMD_SET_MESSAGE_INTERVAL, ATT, -1) == C.MAV_RESULT_ACCEPTED
+    v = sim.vehicles[0]
+    assert len(v._client_streams) == 2 and len(v._groups) == 1
+    assert a.command(C.MAV_CMD_SET_MESSAGE_INTERVAL, ATT, 200000) == C.MAV_RESULT_ACCEPTED
+    assert len(v._groups) == 2
+    a.drain()
+    b.drain()
+    nb = len(b.history)
+    mine = Counter(m.get_type() for m in a.run_for(5.0))
+    b.drain()
+    theirs = Counter(m.get_type() for m in b.history[nb:])
+    assert 24 <= mine["ATTITUDE"] <= 26 and theirs["ATTITUDE"] == 0
+    assert 49 <= mine["GLOBAL_POSITION_INT"] <= 51 and 49 <= theirs["GLOBAL_POSITION_INT"] <= 51
+    # the same again (at another instant, so another phase): b's table is its own, not a's
+    assert b.command(C.MAV_CMD_SET_MESSAGE_INTERVAL, ATT, 200000) == C.MAV_RESULT_ACCEPTED
+    b.drain()
+    nb = len(b.history)
+    a.run_for(2.0)
+    b.drain()
+    assert 9 <= Counter(m.get_type() for m in b.history[nb:])["ATTITUDE"] <= 11
