@@ -62,20 +62,22 @@ class ClockProbe:
         self.sock.sendto(mavlink.MAVLink_system_time_message(0, ms).pack(self.mav), self.addr)
 
 
-def answer_positions(vehicle) -> None:
+def answer_positions(vehicle, until=None) -> None:
     """Make a ``mission_planner`` ``Vehicle`` client a lock-step participant on its own link:
     every GLOBAL_POSITION_INT of its vehicle read on that connection is answered with a tick-done
     marker, so the clock never runs ahead of what the client has read (no message lost in a socket
     buffer, every wait in sim time). Also the ones another reader of the connection takes (a
     mission upload's ``recv_match``): unanswered, the gate would hold the clock until its wall
-    timeout dropped the client, and the rest of the test would run ungated."""
+    timeout dropped the client, and the rest of the test would run ungated. Once ``until()`` is
+    true the client stops answering: the clock then stands at the next boundary, however long the
+    test takes to look (a fast simulator otherwise runs on while a read loop still drains)."""
     previous = vehicle.on_message
     mav = vehicle.conn.mav
     last = [-1]
 
     def answer(msg) -> None:
         if (msg.get_type() == "GLOBAL_POSITION_INT" and msg.get_srcSystem() == vehicle.sysid
-                and msg.time_boot_ms > last[0]):
+                and msg.time_boot_ms > last[0] and not (until is not None and until())):
             last[0] = msg.time_boot_ms
             mav.system_time_send(0, msg.time_boot_ms)
 

@@ -56,7 +56,9 @@ def test_loiter_to_alt_honours_signed_radius_and_leaves_toward_the_next_waypoint
     with _lockstep_sim(VehicleConfig(home=HOME, airborne=(300.0, 0.0))) as sim:
         conn = connect_pymavlink(f"udpout://127.0.0.1:{sim.ports[0]}")
         v = Vehicle(conn, 1, speedup=1.0)
-        answer_positions(v)
+        loiter_seq = [None]
+        # the clock stops at the boundary after the loiter's end, where the state is looked at
+        answer_positions(v, until=lambda: loiter_seq[0] in v.tm.reached)
         v.handle(wait_heartbeat(conn, 1, timeout=5))
         v.wait_position()
         m = mission_from_waypoints(np.array([[0.0, 0.0, 500.0], [3000.0, 0.0, 500.0]]), frame,
@@ -69,10 +71,10 @@ def test_loiter_to_alt_honours_signed_radius_and_leaves_toward_the_next_waypoint
         items = [type(it)(k, it.frame, it.command, current=int(k == 0), autocontinue=it.autocontinue,
                           param1=it.param1, param2=it.param2, param3=it.param3, param4=it.param4,
                           x=it.x, y=it.y, z=it.z) for k, it in enumerate(items)]
+        loiter_seq[0] = next(i.seq for i in items if i.command == 31)
         upload(conn, items, 1)
         v.start_mission()
-        loiter_seq = next(i.seq for i in items if i.command == 31)
-        v.wait(lambda: loiter_seq in v.tm.reached, 200.0, "LOITER_TO_ALT done")
+        v.wait(lambda: loiter_seq[0] in v.tm.reached, 200.0, "LOITER_TO_ALT done")
         st = sim.snapshot(0)["state"]
         bearing_east = math.atan2(3000.0 - st.e, 0.0 - st.n)      # next waypoint is 3 km east
         assert abs((st.course - bearing_east + math.pi) % (2 * math.pi) - math.pi) < math.radians(20)
