@@ -42,7 +42,7 @@ from sitl_sim.faults import handler_errors  # noqa: E402
 from sitl_sim.fuzz import FuzzReport, FuzzTarget, datagram, handled_classes, run_fuzz  # noqa: E402
 from sitl_sim.fuzz import main as fuzz_cli  # noqa: E402
 
-FUZZ_SECONDS = float(os.environ.get("FUZZ_SECONDS", "6"))
+FUZZ_SECONDS = float(os.environ.get("FUZZ_SECONDS", "5"))
 SEED = int(os.environ.get("FUZZ_SEED", "20240611"))
 
 

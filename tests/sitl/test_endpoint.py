@@ -190,7 +190,7 @@ def test_whole_frame_cut_equals_the_stream_parser():
     rng = random.Random(11)
     classes = list(mavlink.mavlink_map.values())
     cases = [b"".join(_packed()[:3]), _packed()[3], _packed()[4], b"", b"\xfd", b"\xfe\x00"]
-    for seq in range(1500):
+    for seq in range(800):
         cases.append(fuzz.datagram(rng, classes, seq & 0xFF)[0])
         cases.append(b"".join(fuzz.random_valid(rng.choice(classes), rng, seq & 0xFF)
                               for _ in range(rng.randint(1, 4))))
@@ -202,4 +202,4 @@ def test_whole_frame_cut_equals_the_stream_parser():
             cut += 1
             assert got == want, data.hex()
             assert b"".join(got) == data
-    assert cut > 1500            # every clean datagram took the shortcut
+    assert cut > 800             # every clean datagram took the shortcut

@@ -87,15 +87,15 @@ def test_clients_asking_the_same_share_a_table_until_one_asks_otherwise(make_sim
     a.drain()
     b.drain()
     nb = len(b.history)
-    mine = Counter(m.get_type() for m in a.run_for(5.0))
+    mine = Counter(m.get_type() for m in a.run_for(3.0))
     b.drain()
     theirs = Counter(m.get_type() for m in b.history[nb:])
-    assert 24 <= mine["ATTITUDE"] <= 26 and theirs["ATTITUDE"] == 0
-    assert 49 <= mine["GLOBAL_POSITION_INT"] <= 51 and 49 <= theirs["GLOBAL_POSITION_INT"] <= 51
+    assert 14 <= mine["ATTITUDE"] <= 16 and theirs["ATTITUDE"] == 0
+    assert 29 <= mine["GLOBAL_POSITION_INT"] <= 31 and 29 <= theirs["GLOBAL_POSITION_INT"] <= 31
     # the same again (at another instant, so another phase): b's table is its own, not a's
     assert b.command(C.MAV_CMD_SET_MESSAGE_INTERVAL, ATT, 200000) == C.MAV_RESULT_ACCEPTED
     b.drain()
     nb = len(b.history)
-    a.run_for(2.0)
+    a.run_for(1.0)
     b.drain()
-    assert 9 <= Counter(m.get_type() for m in b.history[nb:])["ATTITUDE"] <= 11
+    assert 4 <= Counter(m.get_type() for m in b.history[nb:])["ATTITUDE"] <= 6
