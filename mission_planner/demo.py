@@ -37,7 +37,7 @@ from .apf import THREAT_LAWS, ApfParams, heading_and_pitch, ideal_positions
 from .atomic import write_text_atomic
 from .autopilots import NAMES as AUTOPILOT_NAMES
 from .errors import InputError, MissionPlannerError
-from .formation import formation_slots, planning_scenario
+from .formation import formation_slots, meets_a_shell, planning_scenario
 from .frames import enu_azimuth_to_ned_yaw, ned_to_enu
 from .mavlink.link import connect_pymavlink, wait_heartbeat
 from .mavlink.signing import read_signing_key
@@ -377,9 +377,16 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
     speed = sc.formation_speed(cfg.followers)
     _say(("" if speed.feasible else "WARNING: ") + speed.note, stream)
     fu = None
-    if cfg.form_up and cfg.followers:
+    slots = formation_slots(sc.offsets, cfg.followers) if cfg.followers else np.zeros((0, 3))
+    if cfg.form_up and cfg.followers and not sc.popups and not meets_a_shell(
+            sc.world.inflated(0.0), plan.waypoints, DELTA_R_M + float(np.linalg.norm(slots, axis=1).max())):
+        # the form-up is there to have the formation formed before its first threat; where no
+        # slot meets one, an orbit anywhere only costs time (the cheapest was at the route's end).
+        # A scenario with pop-ups forms up anyway: a threat may yet appear on the route
+        _say("plan: no form-up: no slot comes within a threat's influence shell on the planned "
+             "path; the followers join on the way", stream)
+    elif cfg.form_up and cfg.followers:
         from .formation import form_up_orbit
-        slots = formation_slots(sc.offsets, cfg.followers)
         env = psc.aircraft
         wp0 = plan.waypoints[0]
         # the takeoff climbs at about half the gradient (pitch floor); room for it

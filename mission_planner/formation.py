@@ -307,6 +307,13 @@ def _ways_in(shell_w: World, src: np.ndarray, grid: np.ndarray, rho: float, min_
 LATE_ORBIT_WEIGHT = 10.0
 
 
+def meets_a_shell(bare: World, wp: np.ndarray, reach_m: float) -> bool:
+    """Whether a slot flown along the planned path ``wp`` comes within an influence shell: a leg
+    within ``reach_m`` (the shell plus the slots' extent) of a bare threat surface."""
+    wp = np.asarray(wp, float).reshape(-1, 3)
+    return len(wp) > 1 and bool(np.any(bare.segment_clearance(wp[:-1], wp[1:]) <= reach_m))
+
+
 def first_threat_leg(bare: World, wp: np.ndarray, reach_m: float) -> int:
     """The formation's first threat on a planned path: the first leg within ``reach_m`` (the
     shell plus the slots' extent) of a bare threat surface; the last leg when there is none."""
@@ -429,6 +436,12 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
     p_dense = np.column_stack([np.interp(s_dense, s_path, wp[:, k]) for k in range(3)]) if len(wp) > 1 else wp
     near = np.flatnonzero(bare.clearance(p_dense) <= shell_m + extent_m) if len(wp) > 1 else np.zeros(0, int)
 
+    # the form-up serves the defended part: the leader back on the path before the last point
+    # where a slot meets a shell (past it, an orbit -- the cheapest by the route's end, with a
+    # long straight way in -- forms a formation that meets no threat formed)
+    # (none: no restriction; the demo forms up only where a slot meets a shell, `meets_a_shell`)
+    s_last_near = float(s_dense[near[-1]]) if len(near) else np.inf
+
     def _threat_after(s0: np.ndarray) -> np.ndarray:
         """Distance along the path of the first such point at or after ``s0`` (inf: none)."""
         if not len(near):
@@ -497,7 +510,7 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
             if not fit.any():
                 continue
             leg, p_t, c, s_t = leg[fit], p_t[fit], c[fit], s_t[fit]
-            fit = _threat_after(s_t) - s_t >= settle
+            fit = (_threat_after(s_t) - s_t >= settle) & (s_t < s_last_near)
             if not fit.any():
                 continue
             leg, p_t, c, s_t = leg[fit], p_t[fit], c[fit], s_t[fit]
@@ -551,14 +564,19 @@ def form_up_orbit(world: World, waypoints: np.ndarray, radius_m: float, extent_m
                     sweep = (s2 * (bj - a0)) % (2.0 * math.pi)
                     horiz = L_o + radius_m * sweep
                     ok = ok_in & np.isfinite(L_o) & (L_o > 0.75 * radius_m)   # a straight to settle on
-                    ok &= may_skip(j, L_in)
+                    ok &= may_skip(j, L_in) & (s_path[j] < s_last_near)
+                    # as for a tangent orbit, the slots should settle before the path's next
+                    # threat: a metre short of that straight weighs as a metre of detour (a
+                    # penalty, not a bound: a path whose start is defended has no such waypoint,
+                    # and a form-up there still beats none)
+                    short = max(0.0, settle - (_threat_after(s_path[j:j + 1])[0] - s_path[j]))
                     ok &= np.abs(wp[j, 2] - z0) <= max_gradient * horiz + 1.0
                     if not ok.any():
                         continue
                     with np.errstate(invalid="ignore"):
                         pre = L_in + _arc_m(grid[:, :2], rho1, e_xy, p_ex)
                         cost = pre + lap * _wait_laps(pre, r_m, lap) + horiz - s_path[j]
-                    score = np.where(ok, cost + late, np.inf)
+                    score = np.where(ok, cost + late + short, np.inf)
                     for k in np.argsort(score)[:GRID_TRIES]:
                         if not np.isfinite(score[k]):
                             break

@@ -675,3 +675,34 @@ def test_cli_formation_defaults_follow_the_threat_law():
     assert resolved("--threat-law", "paper") == (False, "improved")
     assert resolved("--threat-law", "paper", "--formation-aware") == (True, "hybrid")
     assert resolved("--no-formation-aware", "--planners", "rrt") == (False, "rrt")
+
+
+def test_form_up_serves_the_defended_part_of_the_path():
+    """The form-up exists to have the formation formed before its threats: where no slot comes
+    within a shell on the planned path the demo plans none (``meets_a_shell``), and an orbit is
+    never left past the path's last point where a slot meets a shell. A threat early on a long
+    path with a threat-free tail and followers expected ready late (a long climb): before this
+    rule the cheapest orbit lay by the route's end, after a long straight way in past the threat
+    (scenario 1 with one follower: formed up at 341-431 s of a 428 s flight)."""
+    from mission_planner.formation import form_up_orbit, meets_a_shell
+    sc = _scenario([Radar("R", (3400.0, 5000.0, 0.0), 1800.0)])
+    bare = sc.world.inflated(0.0)
+    wp = np.array([[2000.0, 1000.0, 1000.0], [1500.0, 5000.0, 1000.0], [2000.0, 9000.0, 1000.0],
+                   [2000.0, 19000.0, 1000.0]])
+    R, extent, shell = 1000.0, 265.0, 500.0
+    assert meets_a_shell(bare, wp, shell + extent)
+    far_wp = wp.copy()
+    far_wp[:, 0] = 12000.0
+    assert not meets_a_shell(bare, far_wp, shell + extent)
+    launch = np.array([2000.0, 1000.0, 100.0])
+    fu, why = form_up_orbit(sc.world, wp, R, extent, shell, 10.0 / 60.0, launch=launch,
+                            min_entry_m=1500.0, ready_m=14000.0, chase_m=(2500.0, 3000.0))
+    assert fu is not None, why
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(wp, axis=0), axis=1))])
+    dense = np.arange(0.0, s[-1], 50.0)
+    pts = np.column_stack([np.interp(dense, s, wp[:, k]) for k in range(3)])
+    s_last = dense[np.flatnonzero(bare.clearance(pts) <= shell + extent)[-1]]
+    # back on the path (the rejoin waypoint, or the tangent exit on the leg before it) before it
+    leg = fu.rejoin - 1 if not len(fu.exit_route) else fu.rejoin
+    s_back = s[max(leg, 0)] + (np.linalg.norm((fu.exit_point - wp[leg])[:2]) if not len(fu.exit_route) else 0.0)
+    assert s_back < s_last, (fu.note, s_back, s_last)
