@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from mission_planner.autopilots.px4 import (AUTOSAVE_CLEAR_S, PX4, TRIM_PARAM, ParamChanges, PX4Guidance,
+import mission_planner.autopilots.px4 as px4  # noqa: E402
+from mission_planner.autopilots.px4 import (PX4, TRIM_PARAM, ParamChanges, PX4Guidance,
                                            set_params_paced)
 from mission_planner.frames import GeoPoint, LocalFrame
 from mission_planner.mavlink.link import connect_pymavlink
@@ -32,20 +33,39 @@ from sitl_helpers import Link  # noqa: E402
 HOME = (-35.363261, 149.165230, 584.0, 0.0)
 
 
-def test_param_changes_wait_for_the_echo_then_the_save_after_it():
-    pc = ParamChanges(clear_s=2.5)
+def test_param_changes_keep_every_change_clear_of_the_predicted_saves():
+    """PX4's schedule: the first change after a save schedules the next one 0.3 s later or 2 s
+    after the last, whichever is later; changes before it ride along. A change may go out
+    when no echo is outstanding and it is taken (within the largest lag seen) clear of the
+    pending save's window."""
+    pc = ParamChanges(guard_s=0.25, save_s=0.05)
     assert pc.may_change(0.0)
-    pc.sent(10.0, {TRIM_PARAM: 12.3})
+    pc.sent(10.0, {TRIM_PARAM: 12.3})                  # schedules a save at 10.3 .. (echo) + 0.3
     assert not pc.may_change(10.0) and pc.waiting() == {TRIM_PARAM: float(np.float32(12.3))}
-    pc.observe(10.2, {TRIM_PARAM: 12.0})                # an older value's echo: still waiting
-    assert pc.waiting() and not pc.may_change(30.0)
-    pc.observe(10.4, {TRIM_PARAM: float(np.float32(12.3))})    # the echo (float32 on the wire)
-    assert not pc.waiting() and not pc.may_change(30.0)  # nothing known yet of PX4's clock after it
-    pc.observe(10.4, {TRIM_PARAM: 12.3})                # the same clock reading: still nothing
-    assert not pc.may_change(30.0)
-    pc.observe(10.6, {TRIM_PARAM: 12.3})                # the first reading after the echo
-    assert not pc.may_change(10.6 + 2.5 - 1e-6)
-    assert pc.may_change(10.6 + 2.5)
+    pc.observe(10.1, {})                                # no answer yet (the sender drops the cache entry)
+    assert pc.waiting() and not pc.may_change(10.1)
+    pc.observe(10.2, {TRIM_PARAM: float(np.float32(12.3))})    # the echo (float32 on the wire)
+    assert not pc.waiting() and not pc.refused and not pc.may_change(10.2)  # PX4's clock after it not seen yet
+    pc.observe(10.3, {TRIM_PARAM: 12.3})                # taken by 10.3: the save at 10.3 .. 10.6
+    # no room to ride along (the save is due 0.3 s after the change); free after it and a guard
+    assert not pc.may_change(10.3) and not pc.may_change(10.8)
+    pc.observe(10.91, {TRIM_PARAM: 12.3})
+    assert pc.may_change(10.91)
+    pc.sent(11.0, {TRIM_PARAM: 13.0})                  # within 2 s of the last: the save at 12.3 ..
+    pc.observe(11.1, {TRIM_PARAM: float(np.float32(13.0))})
+    pc.observe(11.2, {TRIM_PARAM: 13.0})
+    # changes ride along until lag (0.3 s seen: 10.0 -> 10.3) + guard before the save's earliest
+    assert pc.may_change(11.2) and pc.may_change(12.3 - 0.25 - 0.3 - 1e-6)
+    assert not pc.may_change(12.3 - 0.25 - 0.3 + 1e-6)
+    pc.sent(11.5, {TRIM_PARAM: 13.5})                  # rides along: the pending save is unchanged
+    pc.observe(11.6, {TRIM_PARAM: float(np.float32(13.5))})
+    pc.observe(11.7, {TRIM_PARAM: 13.5})
+    assert pc.may_change(11.7) and not pc.may_change(12.0)
+    for t in (12.3, 12.6, 12.9):                         # inside the save and its guard: no
+        pc.observe(t, {TRIM_PARAM: 13.5})
+        assert not pc.may_change(t)
+    pc.observe(13.0, {TRIM_PARAM: 13.5})                # past the latest (11.2 + 0.3 or 12.3) + save + guard
+    assert pc.may_change(13.0)
 
 
 def _sim(save_s: float | None = None, dt: float = 0.02) -> Simulator:
@@ -119,6 +139,7 @@ def test_set_params_paced_waits_out_the_save_of_the_last_change():
     try:
         conn = connect_pymavlink(f"udpout://127.0.0.1:{sim.ports[0]}")
         own = Vehicle(conn, 1, speedup=1e6)
+        px4._CHANGES[own] = ParamChanges(save_s=1.0)     # this flavour's slow save
         own.clock = lambda: sim.sim_time
         own.idle = lambda: sim.step(0.25)         # the waits move the lock-step clock
         conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
@@ -131,7 +152,7 @@ def test_set_params_paced_waits_out_the_save_of_the_last_change():
         assert own.tm.params[TRIM_PARAM] == pytest.approx(c + 1.0)
         assert not sim.vehicles[0].params.stalled
         # the second one waited for the first one's save (0.3 s after it, 1 s long) and a margin
-        assert t2 - t1 >= AUTOSAVE_CLEAR_S
+        assert t2 - t1 >= 0.3 + 1.0                 # the save's delay and duration at least
         saves = sim.vehicles[0].params.saves
         assert len(saves) == 1 and saves[0] <= t1 + 0.3 and saves[0] + 1.0 < t2
         conn.close()
@@ -147,6 +168,7 @@ def _fly_guidance(duration_s: float = 20.0) -> tuple[bool, int]:
         frame = LocalFrame(GeoPoint(*HOME[:3]))
         conn = connect_pymavlink(f"udpout://127.0.0.1:{sim.ports[0]}")
         own = Vehicle(conn, 1, speedup=1e6)
+        px4._CHANGES[own] = ParamChanges(save_s=1.0)     # this flavour's slow save
         g = PX4Guidance(PX4(), own, frame, 5.0, lambda: True)
         ac = sim.vehicles[0].ap.params
         g.speed_limits, g.cruise = (ac.min_speed_mps, ac.max_speed_mps), ac.cruise_mps
@@ -187,3 +209,19 @@ def test_the_px4_flavour_stalls_the_guidance_without_the_pacing(monkeypatch):
     stalled, changes = _fly_guidance()
     print(f"unpaced: stalled {stalled} after {changes} trim values")
     assert stalled and changes <= 6
+
+
+def test_a_refused_change_is_an_answer_too():
+    """PX4 answers a PARAM_SET it refuses with the value it keeps: the pacing must not wait for
+    the sent value for ever (a follower whose trim went over the aircraft's limit stopped changing
+    its speed and fell behind at 12 m/s: generated layouts with faster airframes)."""
+    pc = ParamChanges()
+    pc.sent(5.0, {TRIM_PARAM: 30.0})
+    pc.observe(5.1, {TRIM_PARAM: 25.0})
+    assert not pc.waiting() and pc.refused == {TRIM_PARAM: 30.0}
+    pc.observe(5.2, {TRIM_PARAM: 25.0})
+    t = 5.2
+    while not pc.may_change(t) and t < 10.0:
+        t += 0.1
+        pc.observe(t, {TRIM_PARAM: 25.0})
+    assert t < 6.0, t                                  # free again once the save is past

@@ -90,7 +90,18 @@ STRETCH_HOLD_S = 5.0
 #: out only when no save can be under way: the last change's echo seen, and its autosave (at the
 #: latest 2 s after the change, which came before the first telemetry after the echo) past by a
 #: margin -- this long after that telemetry, on the vehicle's clock
-AUTOSAVE_CLEAR_S = 2.5
+AUTOSAVE_CLEAR_S = 2.5          # the first version's rule (a change only this long after the last one's echo)
+#: PX4's autosave schedule (its own clock): the first change since the last save schedules the
+#: next save ``AUTOSAVE_DELAY_S`` later, or ``AUTOSAVE_INTERVAL_S`` after the last save if that is
+#: later; changes before it ride along in it. So a change is safe except near a save: the pacing
+#: predicts each save's instant from when PX4 took the first change (between our send and the
+#: first telemetry after its echo) and keeps every change ``AUTOSAVE_GUARD_S`` clear of it,
+#: allowing for the lag from our send to PX4's taking it (the largest seen, at least
+#: ``TAKE_LAG_MIN_S``)
+AUTOSAVE_DELAY_S = 0.3
+AUTOSAVE_INTERVAL_S = 2.0
+AUTOSAVE_GUARD_S = 0.25
+TAKE_LAG_MIN_S = 0.2
 
 
 #: the setpoint's altitude is where the commanded climb gets in this time: fixed-wing PX4 flies
@@ -101,19 +112,25 @@ ALT_LEAD_S = 4.0
 
 class ParamChanges:
     """When a *changed* parameter value may be sent to PX4 (pure: the vehicle's clock and its
-    PARAM_VALUE cache in, a yes or no out); see ``AUTOSAVE_CLEAR_S``.
+    PARAM_VALUE cache in, a yes or no out); see ``AUTOSAVE_DELAY_S``.
 
-    ``sent`` records changes that went out; ``observe`` (every tick) sees their echo and then the
-    first clock reading after it, an upper bound of the instant PX4 took the change; ``may_change``
-    is True once ``clear_s`` has passed since. Sending a value again that is already sent (a
-    refresh) is always safe: PX4 saves nothing for an unchanged value, and a value it never got
-    is a first change at a quiet time."""
+    ``sent`` records changes that went out (the first one after a save schedules the next save);
+    ``observe`` (every tick) sees their echo and then the first clock reading after it, an upper
+    bound of the instant PX4 took the change, and retires a save once it is past; ``may_change``
+    is True when no echo is outstanding and a change sent now is taken ``guard_s`` clear of the
+    pending save (``save_s``: how long a save takes, on this clock). Sending a value again that
+    is already sent (a refresh) is always safe: PX4 saves nothing for an unchanged value."""
 
-    def __init__(self, clear_s: float = AUTOSAVE_CLEAR_S) -> None:
-        self.clear_s = clear_s
+    def __init__(self, guard_s: float = AUTOSAVE_GUARD_S, save_s: float = 0.05,
+                 delay_s: float = AUTOSAVE_DELAY_S, interval_s: float = AUTOSAVE_INTERVAL_S) -> None:
+        self.guard_s, self.save_s, self.delay_s, self.interval_s = guard_s, save_s, delay_s, interval_s
         self._waiting: dict[str, float] = {}      # sent, echo not seen yet (float32 values)
         self._echo_at: float | None = None        # the clock when the echoes were seen
-        self._clear_from = -math.inf              # changes may go out from this clock on
+        self._first_sent: float | None = None     # the pending save's first change: sent at
+        self._pending: list[float] | None = None  # [earliest, latest] instant of the pending save
+        self._last = (-math.inf, -math.inf)       # the last save's [earliest, latest]
+        self._lag = TAKE_LAG_MIN_S                # send -> taken by PX4, the largest seen
+        self.refused: dict[str, float] = {}       # the last answer's values PX4 did not take
 
     @staticmethod
     def _f32(v: float) -> float:
@@ -123,22 +140,43 @@ class ParamChanges:
         """``values`` went out at ``now`` (changes or not: they are waited for alike)."""
         self._waiting.update({k: self._f32(v) for k, v in values.items()})
         self._echo_at = None
-        self._clear_from = math.inf
+        if self._pending is None:
+            self._first_sent = now
+            lo = max(now + self.delay_s, self._last[0] + self.interval_s)
+            self._pending = [lo, math.inf]        # the latest known once the echo is
+        self._sent_at = now
 
     def observe(self, now: float, params: Mapping[str, float]) -> None:
         """The vehicle's PARAM_VALUE cache (name -> value) at clock ``now``."""
         if self._waiting:
-            if all(k in params and abs(self._f32(params[k]) - v) <= 1e-6 * max(1.0, abs(v))
-                   for k, v in self._waiting.items()):
+            # an answer for each (the cache entry is dropped when sent): PX4 echoes the value it
+            # holds, the one sent or, where it refused it, the one before
+            if all(k in params for k in self._waiting):
+                self.refused = {k: v for k, v in self._waiting.items()
+                                if abs(self._f32(params[k]) - v) > 1e-6 * max(1.0, abs(v))}
                 self._waiting.clear()
                 self._echo_at = now
         elif self._echo_at is not None and now > self._echo_at:
-            self._clear_from = now + self.clear_s
+            # PX4 took the last change by ``now``
+            self._lag = max(self._lag, now - self._sent_at)
+            if self._pending is not None and self._first_sent is not None:
+                self._pending[1] = max(self._pending[0], now + self.delay_s, self._last[1] + self.interval_s)
+                self._first_sent = None
             self._echo_at = None
+        if self._pending is not None and now > self._pending[1] + self.save_s + self.guard_s:
+            self._last = (self._pending[0], self._pending[1])
+            self._pending = None
 
     def may_change(self, now: float) -> bool:
-        """No save of PX4's can be under way or pending from a change of ours at ``now``."""
-        return not self._waiting and self._echo_at is None and now >= self._clear_from
+        """A change sent at ``now`` cannot land in one of PX4's saves."""
+        if self._waiting or self._echo_at is not None:
+            return False
+        if self._pending is None:
+            return True
+        if self._first_sent is not None:         # the save's instant not bounded yet
+            return False
+        # taken between now and now + lag: clear of [earliest - guard, latest + save + guard]
+        return now + self._lag < self._pending[0] - self.guard_s
 
     def waiting(self) -> dict[str, float]:
         """What was sent and not echoed yet."""
@@ -425,7 +463,7 @@ class PX4Guidance(Guidance):
     speed loop of our own (``AlongTrackSpeed``): within ``SPEED_LOOP_RANGE_M`` of the slot a PI on
     the along-track slot error around the slot's ground speed (``set_slot``), clamped to
     FW_AIRSPD_MIN..MAX; further out (or without a slot) the commanded speed. A changed trim goes
-    out once PX4's autosave of the last one is past (``ParamChanges``: every 2.5-3 sim-s at most),
+    out only where it cannot land in one of PX4's autosaves (``ParamChanges``),
     the last one again every ``TRIM_REFRESH_S``. Ahead of the slot with the trim at
     the minimum, the path's direction weaves (``PathStretch``): the only way left to drop back.
     ``release`` puts the trim back.
