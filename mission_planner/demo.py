@@ -378,8 +378,9 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
     _say(("" if speed.feasible else "WARNING: ") + speed.note, stream)
     fu = None
     slots = formation_slots(sc.offsets, cfg.followers) if cfg.followers else np.zeros((0, 3))
+    extent = float(np.linalg.norm(slots, axis=1).max()) if len(slots) else 0.0
     if cfg.form_up and cfg.followers and not sc.popups and not meets_a_shell(
-            sc.world.inflated(0.0), plan.waypoints, DELTA_R_M + float(np.linalg.norm(slots, axis=1).max())):
+            sc.world.inflated(0.0), plan.waypoints, DELTA_R_M + extent):
         # the form-up is there to have the formation formed before its first threat; where no
         # slot meets one, an orbit anywhere only costs time (the cheapest was at the route's end).
         # A scenario with pop-ups forms up anyway: a threat may yet appear on the route
@@ -392,7 +393,7 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
         # the takeoff climbs at about half the gradient (pitch floor); room for it
         min_entry_m = 2.0 * LEADER_TAKEOFF_M / sc.aircraft.climb_gradient + 0.5 / env.kappa_max
         fu, why = form_up_orbit(sc.world, plan.waypoints, FORM_UP_RADIUS_FACTOR / env.kappa_max,
-                                float(np.linalg.norm(slots, axis=1).max()), DELTA_R_M, env.climb_gradient,
+                                extent, DELTA_R_M, env.climb_gradient,
                                 launch=np.array([wp0[0], wp0[1], min(LEADER_TAKEOFF_M, wp0[2])]),
                                 min_entry_m=min_entry_m,
                                 turn_radius_m=1.0 / env.kappa_max,   # a way in's turn: every slot can follow it

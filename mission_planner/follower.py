@@ -384,7 +384,7 @@ class Follower:
         lead_az = lead.azimuth_enu()
         # with the leader's plan: the previewed speed (also the speed loop's slot speed), the
         # course turned ahead by the follower's lag; without it the steady turn's slot velocity
-        speed_v, slot_v = self._previewed(now, p, lp, lv, lead_az, lead_pitch, steady)
+        speed_v, slot_v = self._previewed(now, lp, lv, lead_az, lead_pitch, steady)
         cmd = follower_command(p, v, lp, lv, lead_az, lead_pitch, cfg.offset[None, :],
                                world, cfg.limits, cfg.apf, others_p, others_v,
                                lead_turn_rate=steady, slot_velocity=slot_v)
@@ -399,7 +399,7 @@ class Follower:
         if self._log is not None:
             self._write_log(now, pt, lpt, cmd, [q for q, _ in peer_states], vt, lvt, lead_az)
 
-    def _previewed(self, now: float, p: np.ndarray, lp: np.ndarray, lv: np.ndarray, azimuth: float,
+    def _previewed(self, now: float, lp: np.ndarray, lv: np.ndarray, azimuth: float,
                    pitch: float, steady: float) -> tuple[np.ndarray | None, np.ndarray | None]:
         """(the slot's previewed velocity, the wish's feed-forward) ``(1, 3)`` each
         (``apf.previewed_slot_velocities``, ``apf.previewed_feedforward``): the past from the

@@ -86,11 +86,7 @@ STRETCH_HOLD_S = 5.0
 #: every stream, controller and command of the vehicle; only PARAM_SET is still answered
 #: (measured on PX4 1.16 SITL, SIH airplane: the follower's speed loop, a changed trim every
 #: 0.2-0.4 sim-s, stopped it in 1 of 3 runs, and a storm of changes within seconds; read in its source;
-#: docs/real-autopilots/guidance.md). A changed value therefore goes
-#: out only when no save can be under way: the last change's echo seen, and its autosave (at the
-#: latest 2 s after the change, which came before the first telemetry after the echo) past by a
-#: margin -- this long after that telemetry, on the vehicle's clock
-AUTOSAVE_CLEAR_S = 2.5          # the first version's rule (a change only this long after the last one's echo)
+#: docs/real-autopilots/guidance.md).
 #: PX4's autosave schedule (its own clock): the first change since the last save schedules the
 #: next save ``AUTOSAVE_DELAY_S`` later, or ``AUTOSAVE_INTERVAL_S`` after the last save if that is
 #: later; changes before it ride along in it. So a change is safe except near a save: the pacing
@@ -131,6 +127,7 @@ class ParamChanges:
         self._last = (-math.inf, -math.inf)       # the last save's [earliest, latest]
         self._lag = TAKE_LAG_MIN_S                # send -> taken by PX4, the largest seen
         self.refused: dict[str, float] = {}       # the last answer's values PX4 did not take
+        self._sent_at = -math.inf                 # the last send
 
     @staticmethod
     def _f32(v: float) -> float:
