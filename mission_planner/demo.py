@@ -630,6 +630,15 @@ class _Observer:
             return ms
         return None
 
+    def standing(self) -> bool:
+        """Lock-step: the clock stands at one of our boundaries, not answered yet. A decision
+        taken then sees every sample up to that instant and none after it, on every run; taken
+        after any read whose last position stamp is a whole second, it also ran after the
+        answer, with whatever of the next instants had arrived (the leader's arrival at the
+        form-up orbit, an event 0.06 s after a boundary, was seen at that boundary or at the
+        next one, depending on when the read came)."""
+        return self._due() is not None
+
     def _mark(self) -> None:
         if self.lockstep:
             # only our own boundaries need an answer (every OBSERVER_PERIOD_S; the 1 ms slack of
@@ -770,12 +779,11 @@ def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs:
         streams_off(gcs, 1, 1, _TELEMETRY)
         sched = [(announcement_for(p.threat, sc.world.frame), p.appears_at_s) for p in sc.popups]
         announcer = PopupAnnouncer(gcs.mav, sched)
-    period_ms = int(round(OBSERVER_PERIOD_S * 1000))
 
     def before_answer() -> None:
-        ms = obs.lead.tm.time_boot_ms
-        # lock-step: act only at the observer's own boundary, where the clock waits for us
-        if obs.lockstep and (ms + 1) % period_ms > 1:
+        # lock-step: act only at the observer's own boundary, where the clock waits for us,
+        # and once there (``_Observer.standing``)
+        if obs.lockstep and not obs.standing():
             return
         if gcs is not None:
             for a in announcer.tick(obs.lead.clock() - leader.mission_start_s):
@@ -908,7 +916,6 @@ def _watch(obs: _Observer, kids: Children, sc: Scenario, offsets: np.ndarray, ma
     lead = obs.lead
     t_start = lead.clock()
     last_print = last_check = 0.0
-    period_ms = int(round(OBSERVER_PERIOD_S * 1000))
     replans = obs.before_answer
 
     def before_answer() -> None:
@@ -916,7 +923,7 @@ def _watch(obs: _Observer, kids: Children, sc: Scenario, offsets: np.ndarray, ma
             replans()
         # lock-step: the form-up decides (and commands the leader) only at our own boundary,
         # where the clock waits for us, so its commands land at that instant on every run
-        if obs.end_s is None and (not obs.lockstep or (lead.tm.time_boot_ms + 1) % period_ms <= 1):
+        if obs.end_s is None and (not obs.lockstep or obs.standing()):
             obs.form_up.step(obs, offsets, lead.clock(), form_up_timeout_s, stream)
 
     obs.before_answer = before_answer

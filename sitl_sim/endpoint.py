@@ -411,6 +411,22 @@ class Endpoint:
         if frames and self._targets:
             self._pack_send(frames, _ALL)
 
+    def take_batch(self) -> list[bytes]:
+        """Close the batch without sending it; its frames, for the caller to send."""
+        frames, self._batch = self._batch, None
+        return frames or []
+
+    def send_all_but(self, frames: list[bytes], addr: tuple) -> None:
+        """Send framed messages to every target but ``addr`` (packed into datagrams)."""
+        send = self.sock.sendto
+        for buf in _pack(frames):
+            for a in self._targets:
+                if a != addr:
+                    try:
+                        send(buf, a)
+                    except OSError:
+                        pass
+
     def send_stream(self, frames: list[bytes], addr: tuple | None) -> None:
         """Send already framed telemetry, packed into datagrams of <= ~1400 bytes, to ``addr``
         (None: every target without its own stream table). Held for ``release`` while ``hold``."""

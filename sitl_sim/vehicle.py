@@ -149,6 +149,10 @@ class Vehicle:
         # the network stand-in (Simulator): called with (vehicle, message, sender address) for
         # every broadcast TUNNEL, which a MAVLink router forwards to every other link
         self.on_forward: Callable[["Vehicle", object, tuple], None] | None = None
+        # lock-step: what handling a client's input broadcast while the clock stood (a mode
+        # change's HEARTBEAT, MISSION_CURRENT, STATUSTEXT, PARAM_VALUE), for every other
+        # client at the next step: (frames, the sender)
+        self._after_instant: list[tuple[list[bytes], tuple]] = []
         self._handlers: dict[str, Callable] = {
             "COMMAND_LONG": self._on_command_long, "COMMAND_INT": self._on_command_int,
             "SET_MODE": self._on_set_mode,
@@ -308,6 +312,8 @@ class Vehicle:
     # -- the clock -----------------------------------------------------------------------------------
     def tick(self, t: float, dt: float) -> None:
         """Physics and protocol timers for one step starting at sim time ``t``, then due telemetry."""
+        if self._after_instant:
+            self._send_after_instant()
         if self.params.stalled:
             return          # the clock stopped in a parameter save (``AutosaveModel``)
         self.t = t
@@ -318,6 +324,12 @@ class Vehicle:
         t1 = t + dt
         if t1 >= self._next_any:
             self._send_due(t1)
+
+    def _send_after_instant(self) -> None:
+        ep = self.endpoint
+        for frames, addr in self._after_instant:
+            ep.send_all_but(frames, addr)
+        self._after_instant = []
 
     def force_due(self, msg_ids: tuple[int, ...], t: float) -> None:
         """Make these streams (if streamed at all, per client) due at ``t``: a lock-step boundary
@@ -392,7 +404,16 @@ class Vehicle:
         if not stalled:
             self.t = now
             self.ap.t = now
-        for addr, msgs, new in self.endpoint.receive():
+        # lock-step: the clock stands at a boundary B while inputs are handled, and the other
+        # participants may be answering B at this moment. What this input makes the vehicle
+        # broadcast goes to its sender at once (a mode change waits for its HEARTBEAT) and to
+        # everyone else at the next step, so that each participant's answer for B is built on
+        # what happened up to B on every run, never on whether another's input came first
+        gated = self.on_tick_done is not None
+        ep = self.endpoint
+        for addr, msgs, new in ep.receive():
+            if gated:
+                ep.begin_batch()
             if stalled:     # the clock stopped in a parameter save: only PARAM_SET is answered
                 msgs = [m for m in msgs if m.get_type() == "PARAM_SET"]
             elif new:
@@ -413,6 +434,11 @@ class Vehicle:
                     self.statustext(f"error handling {m.get_type()}: {type(exc).__name__}", C.MAV_SEVERITY_ERROR)
             if self.ap.events:
                 self._drain_events()
+            if gated:
+                frames = ep.take_batch()
+                if frames:
+                    ep.send_stream(frames, addr)
+                    self._after_instant.append((frames, addr))
         rej = self.endpoint.rejected_unsigned
         if rej > self._reported_rejects and now - self._last_reject_report >= 10.0:
             self._reported_rejects, self._last_reject_report = rej, now
