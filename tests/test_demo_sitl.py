@@ -14,6 +14,7 @@ the follower out of its slot (by up to the shell depth) and the 12.5 s correctio
 """
 from __future__ import annotations
 
+import csv
 import json
 import subprocess
 import sys
@@ -30,9 +31,9 @@ ROOT = Path(__file__).resolve().parent.parent
 FORMATION_RMS_BOUND_M = 400.0     # every shell pass included: bounded by the shell depth
 SETTLED_RMS_BOUND_M = 100.0       # settled, over a flight of many turns (the follower test: 60 m over 3)
 
-#: scenario 1 with 3 followers runs twice in the determinism test (with the same checks); the
-#: 1-follower runs of scenarios 2 and 3 are covered by their 3-follower runs (each follower is
-#: judged alone) and by the follower's own end-to-end test
+#: scenario 1 with 3 followers runs twice in the determinism test (the default command, with the
+#: form-up, and the same checks); the 1-follower runs of scenarios 2 and 3 are covered by their
+#: 3-follower runs (each follower is judged alone) and by the follower's own end-to-end test
 CASES = [("scenario2", 3, "px4", False),
          # scenario 3: its start is boxed in by a threat and the box's edge; the form-up's way in
          # turns on an arc to reach an orbit (docs/formation.md), the followers join there
@@ -88,8 +89,8 @@ def _key(scenario: str, followers: int, flavour: str) -> str:
     return f"{scenario}-{followers}-{flavour}"
 
 
-#: the determinism test's two runs (scenario 1, 3 followers)
-SAME_EVERY_RUN = ("scenario1", 3, "--no-plots", "--no-form-up")
+#: the determinism test's two runs: the default command (scenario 1, 3 followers, the form-up)
+SAME_EVERY_RUN = ("scenario1", 3, "--no-plots")
 
 
 @pytest.fixture(scope="module")
@@ -134,7 +135,10 @@ def test_demo_report(tmp_path, lockstep_runs, scenario, followers, flavour, real
 @pytest.mark.timeout(1300)    # two demos
 def test_demo_lockstep_report_is_the_same_every_run(lockstep_runs):
     """Same scenario, seed and follower count: the same report.json, apart from the wall-clock
-    figures (``wall_time_s`` and the ``timing`` object). The two runs ran side by side."""
+    figures (``wall_time_s`` and the ``timing`` object), and the same follower logs until the
+    first follower is stopped (after the flight, at a wall-clock moment). The two runs ran side
+    by side, with the form-up: its decisions (arrival, followers on station, release) are taken
+    at the observer's boundaries and its release reaches the followers at the next step."""
     reports, outs = [], []
     for k in range(2):
         _, report = lockstep_runs.take(f"same-every-run-{k}")
@@ -145,4 +149,17 @@ def test_demo_lockstep_report_is_the_same_every_run(lockstep_runs):
         outs.append(out)
     _check_report(reports[0], outs[0], "scenario1", 3, False)
     assert reports[0]["leader"]["samples"] > 1000
+    fu = reports[0]["form_up"]
+    assert fu is not None and fu["reason"] == "every follower in its slot", fu
+    assert fu["arrived_s"] < fu["ready_s"] <= fu["released_s"], fu
+    assert reports[0]["form_up"] == reports[1]["form_up"]
+    assert reports[0]["followers"] == reports[1]["followers"]
     assert reports[0] == reports[1]
+    logs = [{p.name: list(csv.reader(p.open())) for p in sorted(out.glob("follower*.csv"))} for out in outs]
+    assert sorted(logs[0]) == sorted(logs[1]) == [f"follower{i}.csv" for i in (1, 2, 3)]
+    t_stop = min(float(rows[-1][0]) for log in logs for rows in log.values())
+    assert t_stop > fu["released_s"] + 60.0       # the logs cover the flight after the form-up
+    for name in logs[0]:
+        flown = [[r for r in log[name][1:] if float(r[0]) <= t_stop] for log in logs]
+        assert len(flown[0]) > 1000, name
+        assert flown[0] == flown[1], name
