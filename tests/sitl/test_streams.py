@@ -2,13 +2,16 @@
 as a real autopilot's rates are per MAVLink channel; a client that never asks keeps the defaults."""
 from __future__ import annotations
 
+import math
 from collections import Counter
 
 import pytest
+from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as C
 
 from sitl_helpers import HOME
-from sitl_sim import VehicleConfig
+from sitl_sim import Simulator, VehicleConfig
+from sitl_sim.simulator import LockstepGate
 from sitl_sim.vehicle import DEFAULT_RATES_HZ
 
 pytestmark = pytest.mark.sitl
@@ -99,3 +102,43 @@ def test_clients_asking_the_same_share_a_table_until_one_asks_otherwise(make_sim
     a.run_for(1.0)
     b.drain()
     assert 4 <= Counter(m.get_type() for m in b.history[nb:])["ATTITUDE"] <= 6
+
+
+def test_lockstep_what_an_input_broadcasts_reaches_the_others_after_the_instant():
+    """In lock-step a client's input is handled while the clock stands at a boundary, where the
+    participants may be answering it. What the input makes the vehicle broadcast (here the
+    PARAM_VALUE echo of a PARAM_SET) goes to its sender at once and to every other client only
+    once the clock has moved on: before the next boundary's telemetry, never while a
+    participant may still be answering the boundary (whether it saw the echo would depend on
+    which process ran first)."""
+    gate = LockstepGate({1: 0.1})
+    sim = Simulator([VehicleConfig(home=HOME, airborne=(150.0, 90.0))], speedup=math.inf, base_port=0, gate=gate)
+    sim.start()
+    links = []
+    try:
+        for src in (255, 254):
+            c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{sim.ports[0]}", source_system=src)
+            c.mav.heartbeat_send(C.MAV_TYPE_GCS, C.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            assert c.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=5) is not None
+            links.append(c)
+        part, other = links          # the participant (it answers the clock) and a ground station
+        assert sim.sim_time == 0.0   # the clock stands at 0 until the participant answers
+        other.mav.param_set_send(1, 1, b"FW_AIRSPD_TRIM", 55.0, C.MAV_PARAM_TYPE_REAL32)
+        echo = other.recv_match(type="PARAM_VALUE", blocking=True, timeout=5)
+        assert echo is not None and echo.param_value == pytest.approx(55.0)     # the sender: at once
+        assert part.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.3) is None
+        assert sim.sim_time == 0.0
+        part.mav.system_time_send(0, 0)             # the participant has answered t = 0
+        seen = []
+        while True:
+            m = part.recv_match(type=["PARAM_VALUE", "GLOBAL_POSITION_INT"], blocking=True, timeout=5)
+            assert m is not None, seen
+            if m.get_type() == "PARAM_VALUE":
+                break
+            seen.append(m.time_boot_ms)
+        assert m.param_value == pytest.approx(55.0)
+        assert all(ms == 0 for ms in seen), seen     # before the 0.1 s boundary's position
+    finally:
+        for c in links:
+            c.close()
+        sim.close()
