@@ -631,12 +631,10 @@ class _Observer:
         return None
 
     def standing(self) -> bool:
-        """Lock-step: the clock stands at one of our boundaries, not answered yet. A decision
-        taken then sees every sample up to that instant and none after it, on every run; taken
-        after any read whose last position stamp is a whole second, it also ran after the
-        answer, with whatever of the next instants had arrived (the leader's arrival at the
-        form-up orbit, an event 0.06 s after a boundary, was seen at that boundary or at the
-        next one, depending on when the read came)."""
+        """Lock-step: the clock stands at one of our boundaries, not answered yet -- the one
+        moment per boundary at which we have read every sample up to it and nothing after.
+        (Once answered, the clock runs on, and a read can bring the next instants' events,
+        e.g. the leader taking the next mission item, before any newer position.)"""
         return self._due() is not None
 
     def _mark(self) -> None:

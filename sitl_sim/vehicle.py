@@ -326,6 +326,7 @@ class Vehicle:
             self._send_due(t1)
 
     def _send_after_instant(self) -> None:
+        """The clock has left the instant: the broadcasts its inputs caused, to everyone else."""
         ep = self.endpoint
         for frames, addr in self._after_instant:
             ep.send_all_but(frames, addr)
