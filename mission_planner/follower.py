@@ -65,6 +65,11 @@ PREFLIGHT_SIM_S = 120.0     # sim s for every vehicle's GPS fix and home (real A
 #: environment variable: a directory where each follower process writes a cProfile of its run
 PROFILE_ENV = "MISSION_PLANNER_FOLLOW_PROFILE"
 PREFLIGHT_POKE_MS = 1000    # lock-step pre-flight: ask for the fix and home every this many sim ms
+#: sim s after the leader's mission changed (MISSION_CURRENT's total or a jump back) before it
+#: is read again: a replan's writes, set-current and verify are over by then (in lock-step the
+#: leader's companion holds the clock while they run)
+PLAN_SETTLE_S = 1.0
+PLAN_RETRY_S = 5.0          # sim s before a failed read of the leader's mission is tried again
 
 LOG_COLUMNS = [
     "t_s", "state", "x", "y", "z", "lead_x", "lead_y", "lead_z", "ideal_x", "ideal_y", "ideal_z",
@@ -139,6 +144,11 @@ class Follower:
         self._ff_rate = 0.0                                # the leader's turn rate, low-passed (slot feed-forward)
         self.plan: LeaderPlan | None = None                # the leader's legs, for the slot preview
         self._lead_track: deque = deque()                  # (t, x, y, azimuth) of the leader, the preview's past
+        self.plan_watch = PlanWatch()                      # when the plan is in doubt, when to read it again
+        self._plan_conn = None                             # a link of its own to the leader, for the reads
+        self._plan_items: list | None = None               # the items the plan was built from
+        self._plan_read = None                             # paced: the read running in its thread
+        self._plan_client = None                           # the mission client on that link (or the telemetry one)
 
     # ------------------------------------------------------------------ reporting
     def say(self, text: str) -> None:
@@ -224,9 +234,12 @@ class Follower:
             self._log.writerow(LOG_COLUMNS)
         self._listen_for_threats()
         if cfg.leader_mission is not None:
-            self.plan = leader_plan(cfg.leader_mission, self.leader.autopilot, self.frame)
+            from .mission_files import read_mission
+            self._plan_items = list(read_mission(cfg.leader_mission).for_flavour(self.leader.autopilot))
+            self.plan = plan_from_items(self._plan_items, self.frame)
             self.say(f"leader's plan: {sum(len(r) for r in self.plan.runs)} waypoints in "
                      f"{len(self.plan.runs)} run(s) for the slot preview")
+            self._open_plan_link()
         lim = cfg.limits
         self.guidance = self.own.autopilot.guidance(self.own, self.frame, cfg.rate_hz,
                                                     lambda: self._try_mode("offboard"))
@@ -259,6 +272,10 @@ class Follower:
         elif all(t.name != threat.name for t in self.world.threats):
             self.world = replace(self.world, threats=self.world.threats + (threat,))
         self.say(f"threat announced: {threat.kind} {threat.name} radius {threat.radius:g} m")
+        if self.plan is not None and self.plan_watch.announced(self.own.clock()):
+            # the leader replans on every new threat: its plan as we hold it is outdated
+            self.say("leader's plan in doubt (a replan follows the announcement): no slot preview "
+                     "until its new mission is read")
 
     def launch(self) -> None:
         """Arm and take off to ``takeoff_alt_m`` above home, then hand over to the APF."""
@@ -415,7 +432,8 @@ class Follower:
         while len(track) > 1 and track[1][0] <= now - tau:
             track.popleft()
         speed = math.hypot(float(lv[0]), float(lv[1]))
-        if speed < 1.0:
+        current = self._plan_current(now)
+        if speed < 1.0 or not current:
             return None, None
         ahead = self.plan.ahead(float(lp[0]), float(lp[1]), self.leader.tm.mission_current, speed * tau)
         if ahead is None:
@@ -432,6 +450,80 @@ class Follower:
         rate = ((ahead[2] - az0 + math.pi) % (2.0 * math.pi) - math.pi) / span
         speed_v = previewed_feedforward(prev, base, azimuth, rate, 0.0)
         return speed_v, previewed_feedforward(prev, base, azimuth, rate, prm.slot_course_lead_s)
+
+    # ------------------------------------------------------------------ the leader's plan, kept current
+    def _open_plan_link(self) -> None:
+        """A second link to the leader's autopilot for reading its mission: the transfer client
+        drops what else it reads, which on the telemetry link would lose leader samples. Only
+        behind ``udpout`` (a second socket on a listening port would split the vehicle's
+        datagrams; TCP is one stream); without it the telemetry link is used in lock-step,
+        where the clock stands during the read, and otherwise a changed plan is only dropped."""
+        from .mavlink.link import parse_url
+        from .mavlink.mission_transfer import PymavlinkMissionClient
+        from .mavlink.vehicle import streams_off
+
+        conn = None
+        if parse_url(self.cfg.leader_url).kind == "udpout":
+            try:
+                conn = connect_pymavlink(self.cfg.leader_url, signing_key=self.cfg.signing_key)
+                wait_heartbeat(conn, self.leader.sysid, timeout=self.cfg.connect_timeout_s)
+            except LinkError as err:
+                self.say(f"no second link to the leader for its mission ({err})")
+                conn = None
+            else:
+                # it only reads missions: the telemetry every client is sent by default is not wanted
+                streams_off(conn, self.leader.sysid, self.leader.compid, _PLAN_LINK_QUIET)
+                self._plan_conn = conn
+        elif self.cfg.lockstep:
+            conn = self.leader.conn
+        self._plan_client = (PymavlinkMissionClient(conn, self.leader.sysid, self.leader.compid)
+                             if conn is not None else None)
+
+    def _plan_current(self, now: float) -> bool:
+        """Whether ``self.plan`` is the leader's mission as far as we can tell (``PlanWatch``);
+        reads the mission again when the watch says so (lock-step: here and now, while the clock
+        stands; paced: in a thread, taken up by a later tick)."""
+        w = self.plan_watch
+        tm = self.leader.tm
+        why = w.observe(now, tm.mission_current, tm.mission_total)
+        if why is not None:
+            self.say(f"leader's plan in doubt ({why}): no slot preview until its mission is read")
+        job = self._plan_read
+        if job is not None and not job.is_alive():
+            self._plan_read = None
+            self._plan_taken(now, job.result)
+        if job is None and w.due(now):
+            if self._plan_client is None:
+                if not w.said_unreadable:
+                    w.said_unreadable = True
+                    self.say("leader's mission cannot be read on this link: no slot preview after a change")
+            elif self.cfg.lockstep:
+                self._plan_taken(now, _read_mission(self._plan_client, self._plan_conn))
+            else:
+                import threading
+                job = threading.Thread(target=lambda: setattr(job, "result", _read_mission(
+                    self._plan_client, self._plan_conn)), daemon=True, name="leader-mission")
+                job.result = None
+                self._plan_read = job
+                job.start()
+        return not w.stale
+
+    def _plan_taken(self, now: float, got: "list | str | None") -> None:
+        """A read of the leader's mission is back: its items, or an error text."""
+        if not isinstance(got, list):
+            self.plan_watch.read(now, None)
+            self.say(f"leader's mission not read ({got}); trying again in {PLAN_RETRY_S:g} s")
+            return
+        same = self._plan_items is not None and _same_plan(got, self._plan_items)
+        self.plan_watch.read(now, same)
+        if same:
+            if self.plan_watch.stale:
+                self.say("leader's mission read: unchanged so far (its replan has not landed)")
+            return
+        self._plan_items = got
+        self.plan = plan_from_items(got, self.frame)
+        self.say(f"leader's plan read from its autopilot: {sum(len(r) for r in self.plan.runs)} waypoints "
+                 f"in {len(self.plan.runs)} run(s) of {len(got)} items; slot preview on it")
 
     def _try_mode(self, name: str) -> bool:
         """Ask for a mode; a refusal or a lost confirmation is reported and retried by the caller
@@ -586,15 +678,24 @@ class Follower:
         if self._log_file is not None:
             self._log_file.close()
             self._log_file = None
+        if self._plan_conn is not None:
+            self._plan_conn.close()
+            self._plan_conn = None
 
 
 def leader_plan(path: Path, autopilot, frame: LocalFrame) -> LeaderPlan:
     """The leader's mission file as ``apf.LeaderPlan``: runs of consecutive NAV_WAYPOINT items,
     numbered as ``autopilot`` (the leader's family) numbers them in MISSION_CURRENT, in ENU."""
-    from .mission import MAV_CMD_NAV_WAYPOINT, has_position
     from .mission_files import read_mission
 
-    items = read_mission(path).for_flavour(autopilot)
+    return plan_from_items(read_mission(path).for_flavour(autopilot), frame)
+
+
+def plan_from_items(items, frame: LocalFrame) -> LeaderPlan:
+    """``apf.LeaderPlan`` of mission items in the vehicle's own layout and numbering (a file laid
+    out for the family, or what a download from the vehicle returned), in ENU."""
+    from .mission import MAV_CMD_NAV_WAYPOINT, has_position
+
     runs: list[list[tuple[int, float, float]]] = [[]]
     for it in items:
         if it.command == MAV_CMD_NAV_WAYPOINT and has_position(it.frame):
@@ -603,6 +704,87 @@ def leader_plan(path: Path, autopilot, frame: LocalFrame) -> LeaderPlan:
         elif runs[-1]:
             runs.append([])
     return LeaderPlan(runs)
+
+
+class PlanWatch:
+    """When the follower's copy of the leader's plan is in doubt, and when to read it again.
+
+    Pure: sim times and the leader's MISSION_CURRENT (seq, total) in, decisions out. The plan is
+    *stale* (no slot preview) from the moment the leader's mission may have changed: a threat
+    announcement (the leader replans on every new one), a change of MISSION_CURRENT's ``total``
+    (a new upload, a partial write that added items) or a jump back of its ``seq`` (a new mission
+    started from its first item). A read is due ``PLAN_SETTLE_S`` after the latest such change
+    (and after every later change while stale). A read that returns the plan held clears a
+    doubt that came from the mission counts, not one from an announcement: that waits for a
+    mission that differs (the next change reads again)."""
+
+    def __init__(self) -> None:
+        self.stale = False
+        self.awaiting = False                   # an announcement: a new mission is coming
+        self.seen: tuple[int, int] | None = None
+        self.read_at: float | None = None
+        self.said_unreadable = False
+
+    def announced(self, now: float) -> bool:
+        """A new threat was announced; True when this made the plan stale."""
+        was = self.stale
+        self.stale = self.awaiting = True
+        if self.read_at is None:
+            self.read_at = now + PLAN_SETTLE_S
+        return not was
+
+    def observe(self, now: float, seq: int, total: int) -> str | None:
+        """The leader's latest MISSION_CURRENT; the reason when it has just made the plan stale."""
+        if seq < 0:
+            return None                         # none heard yet
+        prev, self.seen = self.seen, (seq, total)
+        if prev is None or prev == self.seen:
+            return None
+        why = None
+        if total != prev[1]:
+            why = f"its mission count went from {prev[1]} to {total}"
+        elif seq < prev[0]:
+            why = f"its current item went back from {prev[0]} to {seq}"
+        if why is None and not self.stale:
+            return None
+        self.read_at = now + PLAN_SETTLE_S      # read once the change has settled
+        if self.stale:
+            return None
+        self.stale = True
+        return why
+
+    def due(self, now: float) -> bool:
+        """Whether a read should start now (at most once per ``read_at``)."""
+        if self.read_at is not None and now >= self.read_at:
+            self.read_at = None
+            return True
+        return False
+
+    def read(self, now: float, same: bool | None) -> None:
+        """A read came back: ``same`` (the plan held), False (a new one, now held) or None (failed)."""
+        if same is None:
+            self.read_at = now + PLAN_RETRY_S
+        elif not (same and self.awaiting):
+            self.stale = self.awaiting = False
+
+
+def _same_plan(a: list, b: list) -> bool:
+    """Two item lists lay out the same path (same numbering, commands and positions to 1e-7 deg)."""
+    def key(items):
+        return [(it.seq, it.command, it.x, it.y) for it in items]
+    return key(a) == key(b)
+
+
+def _read_mission(client, conn) -> "list | str":
+    """The leader's mission items (its layout), or the error's text; ``conn``: the link of its
+    own whose telemetry backlog is dropped first (None: the telemetry link, kept as it is)."""
+    if conn is not None:
+        from .lead import _discard_backlog
+        _discard_backlog(conn)
+    try:
+        return client.download()
+    except (LinkError, VehicleError, OSError) as err:
+        return str(err) or type(err).__name__
 
 
 def _request_now(v: Vehicle, msg_ids: tuple[int, ...]) -> None:
@@ -648,6 +830,13 @@ _UNUSED_FLOODS = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG
                   mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 331,      # 331: ODOMETRY (a MAVLink 2 message)
                   mavlink.MAVLINK_MSG_ID_RC_CHANNELS, mavlink.MAVLINK_MSG_ID_ALTITUDE,
                   mavlink.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT, mavlink.MAVLINK_MSG_ID_WIND_COV)
+
+
+#: what the plan link is sent by default and never reads (it reads missions only)
+_PLAN_LINK_QUIET = tuple(sorted({mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_ATTITUDE,
+                                 mavlink.MAVLINK_MSG_ID_VFR_HUD, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
+                                 mavlink.MAVLINK_MSG_ID_HOME_POSITION, mavlink.MAVLINK_MSG_ID_MISSION_CURRENT,
+                                 mavlink.MAVLINK_MSG_ID_MISSION_ITEM_REACHED, *_UNREAD, *_UNUSED_FLOODS}))
 
 
 def _round(x: float, scale: float) -> float:

@@ -68,6 +68,7 @@ class Telemetry:
     airspeed: float = 0.0                  # VFR_HUD
     params: dict[str, float] = field(default_factory=dict)   # PARAM_VALUE by name (float value)
     mission_current: int = -1
+    mission_total: int = -1               # MISSION_CURRENT.total: a change tells a new mission
     reached: list[int] = field(default_factory=list)
     statustext: list[str] = field(default_factory=list)
     last_position_wall: float = 0.0
@@ -140,6 +141,7 @@ class Vehicle:
             tm.params[msg.param_id] = float(msg.param_value)
         elif t == "MISSION_CURRENT":
             tm.mission_current = msg.seq
+            tm.mission_total = msg.total
         elif t == "MISSION_ITEM_REACHED":
             if not tm.reached or tm.reached[-1] != msg.seq:
                 tm.reached.append(msg.seq)
