@@ -39,6 +39,7 @@ import signal
 import sys
 import time
 from collections import deque
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO
@@ -334,21 +335,55 @@ class Follower:
             p = np.array(p, float)
             p[2] += alt_m - float(own.tm.relative_alt)
         if self.world is None or not self.world.threats:
-            self._hold_at = p if self._try_mode("loiter") else None
+            with self._streaming_to(p):
+                self._hold_at = p if self._try_mode("loiter") else None
             return
         center = self.safe_loiter_center(p)
         center = p if center is None else center
         v = own.velocity_enu()
         clockwise = nearest_threat_is_left(self.world, p, p + v)
         try:
-            own.reposition(self.frame.to_geodetic(center), ack=True,
-                           radius_m=LOITER_RADIUS_FACTOR / self.cfg.limits.kappa_max, clockwise=clockwise)
+            with self._streaming_to(center):
+                own.reposition(self.frame.to_geodetic(center), ack=True,
+                               radius_m=LOITER_RADIUS_FACTOR / self.cfg.limits.kappa_max, clockwise=clockwise)
             self._hold_at = center
             self.say(f"holding {'clockwise' if clockwise else 'counter-clockwise'}, "
                      f"{float(np.linalg.norm(center - p)):.0f} m from here, clear of threats")
         except (VehicleError, LinkError) as err:
             self._hold_at = None
             self.say(f"hold refused ({err}); retrying")
+
+    @contextmanager
+    def _streaming_to(self, target: np.ndarray):
+        """While the hold's command waits for its answer: where the guided mode needs a setpoint
+        stream (``Autopilot.offboard_stream``, PX4 OFFBOARD) and the vehicle is still in it, a
+        position setpoint at ``target`` (ENU) every tick period of the vehicle's clock. A lost
+        command is resent only after its timeout (seconds), and a gap longer than PX4's
+        COM_OF_LOSS_T (1 sim-s) would start PX4's offboard-loss failsafe at the current
+        position instead of the hold's; once the vehicle has left OFFBOARD it ignores them."""
+        own = self.own
+        ap = own.autopilot
+        if ap is None or not ap.offboard_stream or not own.in_mode("offboard"):
+            yield
+            return
+        lla = self.frame.to_geodetic(np.asarray(target, float))
+        period = 1.0 / self.cfg.rate_hz
+        due = [own.clock()]
+        previous = own.idle
+
+        def keep() -> None:
+            if own.clock() >= due[0] and own.in_mode("offboard"):
+                due[0] = own.clock() + period
+                own.send_position_target(lla, None)
+            if previous is not None:
+                previous()
+
+        keep()
+        own.idle = keep
+        try:
+            yield
+        finally:
+            own.idle = previous
 
     def tick(self, now: float) -> None:
         """Compute the APF from the latest telemetry and send one setpoint (or hold)."""

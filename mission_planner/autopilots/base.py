@@ -38,6 +38,9 @@ class Autopilot:
     #: DO_REPOSITION's altitude (param 7) is taken as AMSL whatever the COMMAND_INT frame says, so
     #: a client sends it in MAV_FRAME_GLOBAL_INT (measured on PX4: docs/real-autopilots/guidance.md)
     reposition_alt_amsl: ClassVar[bool] = False
+    #: its guided mode ("offboard") needs a setpoint stream and leaves it on a gap (PX4:
+    #: COM_OF_LOSS_T, 1 sim-s in its SITL); a client keeps streaming while a mode change is confirmed
+    offboard_stream: ClassVar[bool] = False
 
     def __repr__(self) -> str:
         return f"<autopilot {self.name}>"

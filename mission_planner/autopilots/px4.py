@@ -239,6 +239,7 @@ class PX4(Autopilot):
     #: PX4 1.16 put a relative-frame DO_REPOSITION's altitude into its hold setpoint as AMSL: a hold
     #: asked for at 114 m above home aimed at 114 m AMSL and sank at 2 m/s towards it
     reposition_alt_amsl: ClassVar[bool] = True
+    offboard_stream: ClassVar[bool] = True
 
     def set_mode_params(self, mode: str) -> tuple[float, float, float]:
         main, sub = self.mode_target(mode)  # type: ignore[misc]
