@@ -21,6 +21,11 @@ the loop reports it after ``leader_timeout_s / speedup`` wall seconds.
 
 Every tick can be logged to CSV (forces, commanded velocity, distances) for ``forces.png``.
 
+The slot preview's plan (``leader_mission``) is kept current: when the leader's mission may have
+changed (a threat announced, MISSION_CURRENT's count changed or its item went back) the preview is
+off until the mission has been read again from the leader's autopilot (``PlanWatch``;
+docs/threat-announce.md, "The follower's plan after a replan").
+
 Lock-step (``lockstep=True``, against ``sitl-sim --lockstep``): the loop is driven by the sim
 clock alone. It ticks on the first own telemetry at or after each period boundary, once the
 leader's and the peers' telemetry of that instant has arrived too, and after every such update
@@ -456,8 +461,9 @@ class Follower:
         """(the slot's previewed velocity, the wish's feed-forward) ``(1, 3)`` each
         (``apf.previewed_slot_velocities``, ``apf.previewed_feedforward``): the past from the
         leader's own track, the future from its plan at its ground speed; (None, None) -- the
-        steady-turn feed-forward then -- without a plan, or where the leader is not on a leg of
-        it (in a loiter, off its legs, on a mission that replaced the plan)."""
+        steady-turn feed-forward then -- without a plan, where the leader is not on a leg of it
+        (in a loiter, off its legs), or while the plan is in doubt (``PlanWatch``: the leader's
+        mission may have changed and has not been read again yet)."""
         prm = self.cfg.apf
         tau = prm.slot_preview_s
         if self.plan is None or tau <= 0.0 or not prm.slot_feedforward:
