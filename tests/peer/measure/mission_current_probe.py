@@ -1,5 +1,6 @@
 """What the real autopilots' MISSION_CURRENT tells another client when a mission is replaced:
-``PEERS_DIR=... python tests/peer/measure/mission_current_probe.py [px4|arduplane ...]``.
+``PEERS_DIR=... python tests/peer/measure/mission_current_probe.py [px4|arduplane|px4-flavour|ardupilot-flavour ...]``
+(the last two: our SITL's flavours, no peers needed).
 
 For each: the real SITL (``peers.py``), on the ground; a 3-waypoint mission uploaded, then a
 5-waypoint one, then (ArduPlane, which serves partial writes) 2 items rewritten in place at
@@ -48,10 +49,21 @@ def _watch(conn, sysid: int, seconds: float) -> tuple[list[tuple], bool]:
 
 def probe(kind: str) -> None:
     frame = LocalFrame(GeoPoint(*HOME[:3]))
-    ap = by_name("px4" if kind == "px4" else "ardupilot")
-    peer = peers.start_px4(speedup=2.0, home=HOME[:3]) if kind == "px4" else peers.start_arduplane(speedup=2.0, home=HOME)
+    ap = by_name("px4" if kind.startswith("px4") else "ardupilot")
+    if kind.endswith("-flavour"):                       # our SITL's flavour, the same steps
+        from sitl_sim import Simulator, VehicleConfig
+        peer = Simulator([VehicleConfig(flavour=ap.name, home=HOME, mission_ready_s=0)], speedup=10, base_port=0)
+    elif kind == "px4":
+        peer = peers.start_px4(speedup=2.0, home=HOME[:3])
+    else:
+        peer = peers.start_arduplane(speedup=2.0, home=HOME)
     with peer:
-        if kind == "px4":
+        if kind.endswith("-flavour"):
+            url = f"udpout://127.0.0.1:{peer.ports[0]}"
+            up, watcher = connect_pymavlink(url), connect_pymavlink(url, source_system=246)
+            wait_heartbeat(up, 1, timeout=10)
+            peer.sysid = 1
+        elif kind == "px4":
             up = peers.connect(peer)                    # its API link (this client uploads)
             watcher = connect_pymavlink(f"udpin://0.0.0.0:{peer.extra['gcs_port']}", source_system=246)
         else:
@@ -90,5 +102,5 @@ def probe(kind: str) -> None:
 
 
 if __name__ == "__main__":
-    for k in sys.argv[1:] or ["px4", "arduplane"]:
+    for k in sys.argv[1:] or ["px4", "arduplane", "px4-flavour", "ardupilot-flavour"]:
         probe(k)
