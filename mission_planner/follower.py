@@ -76,6 +76,7 @@ PREFLIGHT_POKE_MS = 1000    # lock-step pre-flight: ask for the fix and home eve
 #: leader's companion holds the clock while they run)
 PLAN_SETTLE_S = 1.0
 PLAN_RETRY_S = 5.0          # sim s before a failed read of the leader's mission is tried again
+PLAN_AWAIT_S = 30.0         # after an announcement, sim s of reads that find the old plan before only changes read
 
 LOG_COLUMNS = [
     "t_s", "state", "x", "y", "z", "lead_x", "lead_y", "lead_z", "ideal_x", "ideal_y", "ideal_z",
@@ -754,8 +755,9 @@ class PlanWatch:
     *stale* (no slot preview) from the moment the leader's mission may have changed: a threat
     announcement (the leader replans on every new one), a change of MISSION_CURRENT's ``total``
     (a new upload, a partial write that added items) or a jump back of its ``seq`` (a new mission
-    started from its first item). A read is due ``PLAN_SETTLE_S`` after the latest such change
-    (and after every later change while stale). A read that returns the plan held clears a
+    started from its first item). A read is due ``PLAN_SETTLE_S`` after the announcement or the
+    change, and after every later change of MISSION_CURRENT while stale (the set-current that
+    ends a replan's write usually changes the current item). A read that returns the plan held clears a
     doubt that came from the mission counts, not one from an announcement: that waits for a
     mission that differs (the next change reads again)."""
 
@@ -764,12 +766,18 @@ class PlanWatch:
         self.awaiting = False                   # an announcement: a new mission is coming
         self.seen: tuple[int, int] | None = None
         self.read_at: float | None = None
+        self.announced_at = -math.inf
         self.said_unreadable = False
 
     def announced(self, now: float) -> bool:
-        """A new threat was announced; True when this made the plan stale."""
+        """A new threat was announced; True when this made the plan stale. A read is due after
+        the settle time, and -- while it keeps returning the plan held -- every ``PLAN_RETRY_S``
+        up to ``PLAN_AWAIT_S`` after the announcement: a replan need not change MISSION_CURRENT
+        (a full upload of as many items while the leader flies to item 0), and paced, a read
+        may come before the leader's write has ended."""
         was = self.stale
         self.stale = self.awaiting = True
+        self.announced_at = now
         if self.read_at is None:
             self.read_at = now + PLAN_SETTLE_S
         return not was
@@ -807,6 +815,8 @@ class PlanWatch:
             self.read_at = now + PLAN_RETRY_S
         elif not (same and self.awaiting):
             self.stale = self.awaiting = False
+        elif self.read_at is None and now + PLAN_RETRY_S <= self.announced_at + PLAN_AWAIT_S:
+            self.read_at = now + PLAN_RETRY_S       # the replan may not have landed yet
 
 
 def _same_plan(a: list, b: list) -> bool:

@@ -9,7 +9,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from mission_planner.follower import PLAN_RETRY_S, PLAN_SETTLE_S, Follower, FollowerConfig, PlanWatch
+from mission_planner.follower import PLAN_AWAIT_S, PLAN_RETRY_S, PLAN_SETTLE_S, Follower, FollowerConfig, PlanWatch
 from mission_planner.frames import GeoPoint, LocalFrame
 from mission_planner.mission import MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MissionItem
 
@@ -41,12 +41,28 @@ def test_an_announcement_waits_for_a_mission_that_differs():
     w.observe(0.0, 2, 6)
     assert w.announced(40.0) and not w.announced(40.5)       # the second copy says nothing new
     assert w.due(40.0 + PLAN_SETTLE_S)
-    w.read(41.0, same=True)                         # the replan has not landed yet: still in doubt
-    assert w.stale and not w.due(45.0)
+    w.read(41.0, same=True)                         # the replan has not landed yet: still in doubt,
+    assert w.stale and not w.due(41.0 + PLAN_RETRY_S - 0.1)  # read again a while later
+    assert w.due(41.0 + PLAN_RETRY_S)
     assert w.observe(44.0, 3, 6) is None            # any change while in doubt reads again
     assert w.due(44.0 + PLAN_SETTLE_S)
     w.read(45.0, same=False)
     assert not w.stale
+
+
+def test_reads_after_an_announcement_stop_after_a_while_then_only_changes_read():
+    w = PlanWatch()
+    w.observe(0.0, 2, 6)
+    w.announced(10.0)
+    t, reads = 10.0, 0
+    while t < 100.0:
+        t += 0.1
+        if w.due(t):
+            reads += 1
+            w.read(t, same=True)                    # the leader never replans (e.g. it holds)
+    assert w.stale and reads == 1 + int((PLAN_AWAIT_S - PLAN_SETTLE_S) // PLAN_RETRY_S)
+    w.observe(100.0, 3, 6)
+    assert w.due(100.0 + PLAN_SETTLE_S)
 
 
 def test_a_failed_read_is_tried_again():

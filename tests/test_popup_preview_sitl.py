@@ -20,6 +20,7 @@ import math
 import re
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -58,8 +59,9 @@ planning_buffer_m = 0
 """
 
 
-def fly(folder: Path, timeout_s: float = 240.0) -> dict:
-    """Fly the case once (see the module doc); the follower's events and figures."""
+def fly(folder: Path, timeout_s: float = 240.0, paced: float | None = None) -> dict:
+    """Fly the case once (see the module doc); the follower's events and figures. ``paced``: at
+    that speed-up instead of lock-step (the follower reads the new mission in a thread)."""
     folder = Path(folder)
     frame = LocalFrame(GeoPoint(*HOME[:3]))
     scen = folder / "s.toml"
@@ -71,17 +73,17 @@ def fly(folder: Path, timeout_s: float = 240.0) -> dict:
     log = folder / "follower.csv"
     configs = [VehicleConfig(flavour="px4", home=HOME, airborne=(ALT, 0.0)),
                VehicleConfig(flavour="px4", home=HOME, airborne=(ALT, 0.0), spawn_offset=(OFFSET[1], OFFSET[0]))]
-    gate = LockstepGate({1: 0.1, 2: 0.1}, timeout_s=60.0, join_timeout_s=60.0)
+    gate = None if paced else LockstepGate({1: 0.1, 2: 0.1}, timeout_s=60.0, join_timeout_s=60.0)
     wall0 = time.monotonic()
-    with Simulator(configs, speedup=math.inf, base_port=0, gate=gate) as sim:
+    with Simulator(configs, speedup=paced or math.inf, base_port=0, gate=gate) as sim:
         url = f"udpout://127.0.0.1:{sim.ports[0]}"
         conn = connect_pymavlink(url)
-        lead = Vehicle(conn, 1)
+        lead = Vehicle(conn, 1, speedup=paced or 1.0)
         lead.handle(wait_heartbeat(conn, 1, timeout=10))
         answered = [-1]
 
         def answer() -> None:
-            if lead.tm.time_boot_ms > answered[0]:
+            if gate is not None and lead.tm.time_boot_ms > answered[0]:
                 answered[0] = lead.tm.time_boot_ms
                 conn.mav.system_time_send(0, answered[0])
 
@@ -90,14 +92,21 @@ def fly(folder: Path, timeout_s: float = 240.0) -> dict:
             [sys.executable, "-m", "mission_planner.commands.follow_cmd", "--leader", url,
              "--follower", f"udpout://127.0.0.1:{sim.ports[1]}", "--leader-sysid", "1", "--follower-sysid", "2",
              "--scenario", str(scen), "--offset=" + ",".join(f"{x:g}" for x in OFFSET), "--profile", "px4",
-             "--lockstep", "--leader-mission", str(plan_a), "--log", str(log),
+             *(["--speedup", f"{paced:g}"] if paced else ["--lockstep"]), "--leader-mission", str(plan_a), "--log", str(log),
              "--duration", f"{REPLAN_S + AFTER_S + 5.0:g}"],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        lines: list[str] = []
+        reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+        reader.start()
         try:
             lead.idle = answer
             lead.wait_position()
+            if gate is None:        # paced: the clock does not wait for the follower's set-up
+                lead.wait(lambda: any("connected follower" in ln for ln in lines) or proc.poll() is not None,
+                          600.0, "the follower connected")
             lead.start_mission()
             lead.idle = None
+            replan_at = REPLAN_S if gate is not None else lead.clock() + REPLAN_S
             replanned = None
             deadline = time.monotonic() + timeout_s
             while proc.poll() is None and time.monotonic() < deadline:
@@ -105,7 +114,7 @@ def fly(folder: Path, timeout_s: float = 240.0) -> dict:
                     conn.select(0.05)      # the next datagram (a pump with a timeout reads it all out)
                     continue
                 now = lead.clock()
-                if replanned is None and now >= REPLAN_S and lead.tm.time_boot_ms > answered[0]:
+                if replanned is None and now >= replan_at and (gate is None or lead.tm.time_boot_ms > answered[0]):
                     # at this instant, the clock held: the announcement, then the new mission
                     send_announcement(conn.mav, announcement_for(POPUP, frame, threat_id=1))
                     upload(conn, mission_b.for_flavour("px4"), 1)
@@ -114,8 +123,11 @@ def fly(folder: Path, timeout_s: float = 240.0) -> dict:
                 answer()
                 if replanned is not None and now - replanned >= AFTER_S:
                     break
-            conn.mav.system_time_send(0, 0xFFFFFFFF)      # leave: the follower's own --duration ends it
-            out, err = proc.communicate(timeout=60)
+            if gate is not None:
+                conn.mav.system_time_send(0, 0xFFFFFFFF)      # leave: the follower's own --duration ends it
+            err = proc.communicate(timeout=60)[1]
+            reader.join(timeout=10)
+            out = "".join(lines)
         finally:
             if proc.poll() is None:
                 proc.kill()
@@ -158,10 +170,11 @@ if __name__ == "__main__":
     import tempfile
 
     keep = os.environ.get("POPUP_PREVIEW_OUT")       # a folder to keep the follower's log in
+    paced = float(sys.argv[1]) if len(sys.argv) > 1 else None     # a speed-up: paced, not lock-step
     with tempfile.TemporaryDirectory() as d:
         if keep:
             Path(keep).mkdir(parents=True, exist_ok=True)
-        res = fly(Path(keep or d))
+        res = fly(Path(keep or d), paced=paced)
     for t, e in res["events"]:
         if "plan" in e or "threat" in e or "joined" in e:
             print(f"  t={t:.1f} {e}")
