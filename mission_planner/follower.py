@@ -42,6 +42,7 @@ import os
 import select
 import signal
 import sys
+import threading
 import time
 from collections import deque
 from contextlib import contextmanager
@@ -542,12 +543,8 @@ class Follower:
             elif self.cfg.lockstep:
                 self._plan_taken(now, _read_mission(self._plan_client, self._plan_conn))
             else:
-                import threading
-                job = threading.Thread(target=lambda: setattr(job, "result", _read_mission(
-                    self._plan_client, self._plan_conn)), daemon=True, name="leader-mission")
-                job.result = None
-                self._plan_read = job
-                job.start()
+                self._plan_read = _MissionRead(self._plan_client, self._plan_conn)
+                self._plan_read.start()
         return not w.stale
 
     def _plan_taken(self, now: float, got: "list | str | None") -> None:
@@ -757,9 +754,10 @@ class PlanWatch:
     (a new upload, a partial write that added items) or a jump back of its ``seq`` (a new mission
     started from its first item). A read is due ``PLAN_SETTLE_S`` after the announcement or the
     change, and after every later change of MISSION_CURRENT while stale (the set-current that
-    ends a replan's write usually changes the current item). A read that returns the plan held clears a
-    doubt that came from the mission counts, not one from an announcement: that waits for a
-    mission that differs (the next change reads again)."""
+    ends a replan's write usually changes the current item). A read that returns the plan held
+    clears a doubt that came from the mission counts, not one from an announcement: that waits
+    for a mission that differs (read again every ``PLAN_RETRY_S`` for ``PLAN_AWAIT_S``, and on
+    every change)."""
 
     def __init__(self) -> None:
         self.stale = False
@@ -824,6 +822,19 @@ def _same_plan(a: list, b: list) -> bool:
     def key(items):
         return [(it.seq, it.command, it.x, it.y) for it in items]
     return key(a) == key(b)
+
+
+class _MissionRead(threading.Thread):
+    """Paced: ``_read_mission`` in a thread of its own (a download over a radio link takes
+    seconds, and the loop must keep streaming); ``result`` once it has ended."""
+
+    def __init__(self, client, conn) -> None:
+        super().__init__(daemon=True, name="leader-mission")
+        self.client, self.conn = client, conn
+        self.result: "list | str | None" = None
+
+    def run(self) -> None:
+        self.result = _read_mission(self.client, self.conn)
 
 
 def _read_mission(client, conn) -> "list | str":
