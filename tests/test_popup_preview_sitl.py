@@ -22,6 +22,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +30,8 @@ import pytest
 
 from mission_planner.frames import GeoPoint, LocalFrame
 from mission_planner.mavlink.link import connect_pymavlink, wait_heartbeat
-from mission_planner.mavlink.mission_transfer import upload
+from mission_planner.autopilots import by_name
+from mission_planner.mavlink.mission_transfer import PymavlinkMissionClient, upload, write_partial
 from mission_planner.mavlink.threats import announcement_for, send_announcement
 from mission_planner.mavlink.vehicle import Vehicle
 from mission_planner.mission import mission_from_waypoints
@@ -59,9 +61,13 @@ planning_buffer_m = 0
 """
 
 
-def fly(folder: Path, timeout_s: float = 240.0, paced: float | None = None) -> dict:
+def fly(folder: Path, timeout_s: float = 240.0, paced: float | None = None, flavour: str = "px4",
+        after_s: float = AFTER_S) -> dict:
     """Fly the case once (see the module doc); the follower's events and figures. ``paced``: at
-    that speed-up instead of lock-step (the follower reads the new mission in a thread)."""
+    that speed-up instead of lock-step (the follower reads the new mission in a thread);
+    ``flavour`` "ardupilot": both aircraft ArduPilot, B written the way `lead` does there (a
+    partial write behind the current item, then that item + 1 made current); ``after_s``: sim-s
+    flown after the replan."""
     folder = Path(folder)
     frame = LocalFrame(GeoPoint(*HOME[:3]))
     scen = folder / "s.toml"
@@ -69,10 +75,11 @@ def fly(folder: Path, timeout_s: float = 240.0, paced: float | None = None) -> d
     plan_a = folder / "a.plan"
     mission_a = mission_from_waypoints(A, frame, cruise_mps=None, takeoff=False, change_speed=False)
     mission_b = mission_from_waypoints(B, frame, cruise_mps=None, takeoff=False, change_speed=False)
-    write_plan(mission_a, plan_a, firmware="px4")
+    write_plan(mission_a, plan_a, firmware=flavour)
+    ap = by_name(flavour)
     log = folder / "follower.csv"
-    configs = [VehicleConfig(flavour="px4", home=HOME, airborne=(ALT, 0.0)),
-               VehicleConfig(flavour="px4", home=HOME, airborne=(ALT, 0.0), spawn_offset=(OFFSET[1], OFFSET[0]))]
+    configs = [VehicleConfig(flavour=flavour, home=HOME, airborne=(ALT, 0.0), mission_ready_s=0),
+               VehicleConfig(flavour=flavour, home=HOME, airborne=(ALT, 0.0), spawn_offset=(OFFSET[1], OFFSET[0]))]
     gate = None if paced else LockstepGate({1: 0.1, 2: 0.1}, timeout_s=60.0, join_timeout_s=60.0)
     wall0 = time.monotonic()
     with Simulator(configs, speedup=paced or math.inf, base_port=0, gate=gate) as sim:
@@ -87,13 +94,14 @@ def fly(folder: Path, timeout_s: float = 240.0, paced: float | None = None) -> d
                 answered[0] = lead.tm.time_boot_ms
                 conn.mav.system_time_send(0, answered[0])
 
-        upload(conn, mission_a.for_flavour("px4"), 1)
+        items_a = mission_a.for_flavour(flavour)
+        upload(conn, items_a, 1)
         proc = subprocess.Popen(
             [sys.executable, "-m", "mission_planner.commands.follow_cmd", "--leader", url,
              "--follower", f"udpout://127.0.0.1:{sim.ports[1]}", "--leader-sysid", "1", "--follower-sysid", "2",
-             "--scenario", str(scen), "--offset=" + ",".join(f"{x:g}" for x in OFFSET), "--profile", "px4",
+             "--scenario", str(scen), "--offset=" + ",".join(f"{x:g}" for x in OFFSET), "--profile", flavour,
              *(["--speedup", f"{paced:g}"] if paced else ["--lockstep"]), "--leader-mission", str(plan_a), "--log", str(log),
-             "--duration", f"{REPLAN_S + AFTER_S + 5.0:g}"],
+             "--duration", f"{REPLAN_S + after_s + 5.0:g}"],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         lines: list[str] = []
         reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
@@ -117,11 +125,17 @@ def fly(folder: Path, timeout_s: float = 240.0, paced: float | None = None) -> d
                 if replanned is None and now >= replan_at and (gate is None or lead.tm.time_boot_ms > answered[0]):
                     # at this instant, the clock held: the announcement, then the new mission
                     send_announcement(conn.mav, announcement_for(POPUP, frame, threat_id=1))
-                    upload(conn, mission_b.for_flavour("px4"), 1)
-                    conn.mav.mission_set_current_send(1, 1, 0)
+                    if ap.partial_mission_write:
+                        start = lead.tm.mission_current + 1
+                        new = [replace(it, seq=start + k) for k, it in enumerate(mission_b.for_flavour("px4"))]
+                        write_partial(PymavlinkMissionClient(conn, 1), new, len(items_a))
+                        conn.mav.mission_set_current_send(1, 1, start)
+                    else:
+                        upload(conn, mission_b.for_flavour(flavour), 1)
+                        conn.mav.mission_set_current_send(1, 1, 0)
                     replanned = now
                 answer()
-                if replanned is not None and now - replanned >= AFTER_S:
+                if replanned is not None and now - replanned >= after_s:
                     break
             if gate is not None:
                 conn.mav.system_time_send(0, 0xFFFFFFFF)      # leave: the follower's own --duration ends it
@@ -139,7 +153,7 @@ def fly(folder: Path, timeout_s: float = 240.0, paced: float | None = None) -> d
     t = np.array([float(r["t_s"]) for r in rows])
     err_m = np.array([float(r["slot_error_m"]) for r in rows])
     p = np.array([[float(r["x"]), float(r["y"]), float(r["z"])] for r in rows])
-    win = t <= replanned + AFTER_S
+    win = t <= replanned + after_s
     return {"events": events, "replanned_s": replanned, "t": t, "slot_error": err_m,
             "rms_m": float(np.sqrt(np.mean(err_m[win] ** 2))), "max_m": float(err_m[win].max()),
             "min_popup_m": float(POPUP.signed_distance(p[win]).min()), "wall_s": time.monotonic() - wall0}
@@ -165,19 +179,34 @@ def test_follower_reads_the_replanned_mission_and_previews_the_new_path(tmp_path
     assert r["min_popup_m"] > 1000.0
 
 
-if __name__ == "__main__":
+if __name__ == "__main__":  # python tests/test_popup_preview_sitl.py [px4|ardupilot [SPEEDUP]]
     import os
     import tempfile
 
     keep = os.environ.get("POPUP_PREVIEW_OUT")       # a folder to keep the follower's log in
-    paced = float(sys.argv[1]) if len(sys.argv) > 1 else None     # a speed-up: paced, not lock-step
+    flavour = sys.argv[1] if len(sys.argv) > 1 else "px4"
+    paced = float(sys.argv[2]) if len(sys.argv) > 2 else None     # a speed-up: paced, not lock-step
     with tempfile.TemporaryDirectory() as d:
         if keep:
             Path(keep).mkdir(parents=True, exist_ok=True)
-        res = fly(Path(keep or d), paced=paced)
+        res = fly(Path(keep or d), paced=paced, flavour=flavour)
     for t, e in res["events"]:
         if "plan" in e or "threat" in e or "joined" in e:
             print(f"  t={t:.1f} {e}")
     print(f"replan at {res['replanned_s']:.1f} s; over the {AFTER_S:g} s after it: slot error RMS "
           f"{res['rms_m']:.1f} m, max {res['max_m']:.1f} m; nearest the pop-up's surface {res['min_popup_m']:.0f} m "
           f"(wall {res['wall_s']:.1f} s)")
+
+
+@pytest.mark.sitl
+def test_follower_reads_a_partial_write_behind_the_current_item(tmp_path):
+    """ArduPilot: B written behind the item being flown (MISSION_WRITE_PARTIAL_LIST), the item
+    after it made current -- to a follower's telemetry just the next item, the count grown by one;
+    the announcement raised the doubt and the read 1 sim-s later has the new items."""
+    r = fly(tmp_path, flavour="ardupilot", after_s=3.0)
+    t0 = r["replanned_s"]
+    said = [(t, e) for t, e in r["events"] if "leader's plan" in e]
+    assert any("in doubt" in e and t0 <= t <= t0 + 0.3 for t, e in said), said
+    # home, A's first waypoint (being flown), then B's 4 waypoints and its loiter
+    assert any("read from its autopilot: 6 waypoints in 1 run(s) of 7 items" in e and t0 + 0.9 <= t <= t0 + 1.5
+               for t, e in said), said
