@@ -534,35 +534,37 @@ class Follower:
         job = self._plan_read
         if job is not None and not job.is_alive():
             self._plan_read = None
-            self._plan_taken(now, job.result)
+            self._plan_taken(now, job.result, job.started_s)
         if job is None and w.due(now):
             if self._plan_client is None:
                 if not w.said_unreadable:
                     w.said_unreadable = True
                     self.say("leader's mission cannot be read on this link: no slot preview after a change")
             elif self.cfg.lockstep:
-                self._plan_taken(now, _read_mission(self._plan_client, self._plan_conn))
+                self._plan_taken(now, _read_mission(self._plan_client, self._plan_conn), now)
             else:
-                self._plan_read = _MissionRead(self._plan_client, self._plan_conn)
+                self._plan_read = _MissionRead(self._plan_client, self._plan_conn, now)
                 self._plan_read.start()
         return not w.stale
 
-    def _plan_taken(self, now: float, got: "list | str | None") -> None:
-        """A read of the leader's mission is back: its items, or an error text."""
+    def _plan_taken(self, now: float, got: "list | str | None", started_s: float) -> None:
+        """A read of the leader's mission (started at ``started_s``) is back: its items, or an
+        error text."""
+        took = f"read in {now - started_s:.1f} sim-s"
         if not isinstance(got, list):
             self.plan_watch.read(now, None)
-            self.say(f"leader's mission not read ({got}); trying again in {PLAN_RETRY_S:g} s")
+            self.say(f"leader's mission not read ({got}; {took}); trying again in {PLAN_RETRY_S:g} s")
             return
         same = self._plan_items is not None and _same_plan(got, self._plan_items)
         self.plan_watch.read(now, same)
         if same:
             if self.plan_watch.stale:
-                self.say("leader's mission read: unchanged so far (its replan has not landed)")
+                self.say(f"leader's mission {took}: unchanged so far (its replan has not landed)")
             return
         self._plan_items = got
         self.plan = plan_from_items(got, self.frame)
         self.say(f"leader's plan read from its autopilot: {sum(len(r) for r in self.plan.runs)} waypoints "
-                 f"in {len(self.plan.runs)} run(s) of {len(got)} items; slot preview on it")
+                 f"in {len(self.plan.runs)} run(s) of {len(got)} items ({took}); slot preview on it")
 
     def _try_mode(self, name: str) -> bool:
         """Ask for a mode; a refusal or a lost confirmation is reported and retried by the caller
@@ -828,9 +830,9 @@ class _MissionRead(threading.Thread):
     """Paced: ``_read_mission`` in a thread of its own (a download over a radio link takes
     seconds, and the loop must keep streaming); ``result`` once it has ended."""
 
-    def __init__(self, client, conn) -> None:
+    def __init__(self, client, conn, started_s: float) -> None:
         super().__init__(daemon=True, name="leader-mission")
-        self.client, self.conn = client, conn
+        self.client, self.conn, self.started_s = client, conn, started_s
         self.result: "list | str | None" = None
 
     def run(self) -> None:
