@@ -67,8 +67,10 @@ def test_a_lost_hold_command_does_not_start_the_offboard_loss_failsafe():
         n_texts = len(own.tm.statustext)
         f._hold()
         assert lost and f._hold_at is not None, f.events
+        # the resend landed: PX4's hold (LOITER; its HEARTBEAT may come just after the ACK), after
+        # more than the loss timeout
+        own.wait(lambda: own.in_mode("loiter"), 1.0, "LOITER")
+        assert own.clock() - lost[0] > OF_LOSS_S
         texts = own.tm.statustext[n_texts:]
         assert not any("ailsafe" in t for t in texts), texts
-        # the resend landed: PX4's hold (LOITER) at the centre, after more than the loss timeout
-        assert own.in_mode("loiter") and own.clock() - lost[0] > OF_LOSS_S
         conn.close()
