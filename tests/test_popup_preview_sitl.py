@@ -165,14 +165,15 @@ def test_follower_reads_the_replanned_mission_and_previews_the_new_path(tmp_path
     r = fly(tmp_path)
     t0 = r["replanned_s"]
     said = [(t, e) for t, e in r["events"] if "leader's plan" in e]
-    # the doubt at the announcement or the change (same instant, the clock held), the read
-    # within the settle time of the change (+ one tick), and it is mission B
+    # the doubt at the announcement or the change (same instant, the clock held; the follower's
+    # own clock may stand one tick behind the leader's there), the read within the settle time
+    # of it (+ one tick), and it is mission B
     doubt = [t for t, e in said if "in doubt" in e]
-    assert doubt and t0 <= doubt[0] <= t0 + 0.3, said
+    assert doubt and t0 - 0.15 <= doubt[0] <= t0 + 0.3, said
     reads = [(t, e) for t, e in said if "read from its autopilot" in e]
     assert reads, said
     t_read, text = reads[-1]
-    assert t0 + 0.9 <= t_read <= t0 + 1.5 and " of 5 items" in text, said   # B: 4 waypoints + the loiter
+    assert t0 + 0.8 <= t_read <= t0 + 1.5 and " of 5 items" in text, said   # B: 4 waypoints + the loiter
     # on the new plan the slot is held along B's straight leg; on A's the follower slowed for A's
     # right turn and fell ~100 m behind (the figures: the module doc)
     assert r["max_m"] < 50.0, (r["rms_m"], r["max_m"])
@@ -206,7 +207,7 @@ def test_follower_reads_a_partial_write_behind_the_current_item(tmp_path):
     r = fly(tmp_path, flavour="ardupilot", after_s=3.0)
     t0 = r["replanned_s"]
     said = [(t, e) for t, e in r["events"] if "leader's plan" in e]
-    assert any("in doubt" in e and t0 <= t <= t0 + 0.3 for t, e in said), said
+    assert any("in doubt" in e and t0 - 0.15 <= t <= t0 + 0.3 for t, e in said), said
     # home, A's first waypoint (being flown), then B's 4 waypoints and its loiter
-    assert any("read from its autopilot: 6 waypoints in 1 run(s) of 7 items" in e and t0 + 0.9 <= t <= t0 + 1.5
+    assert any("read from its autopilot: 6 waypoints in 1 run(s) of 7 items" in e and t0 + 0.8 <= t <= t0 + 1.5
                for t, e in said), said
