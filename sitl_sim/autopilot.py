@@ -120,6 +120,8 @@ class Autopilot:
         tm = flavour.tecs
         self._tecs_ref = (tm.boot_ref_amsl_m - frame.alt0 if on_ground else state.alt) if self._tecs else 0.0
         self._tecs_ran = 0.0             # sim time of its last run
+        # (tecs_params, params, the rate limits derived from them): rebuilt when either is replaced
+        self._tecs_limits: tuple = (None, None)
         # ArduPlane's TECS climb and sink limits (parameters), on top of the aircraft's own
         self.climb_limits = flavour.climb_limits
 
@@ -466,23 +468,22 @@ class Autopilot:
             cmd = self._tecs_command(t, dt, cmd)
         if self.climb_limits is not None and self.armed:
             cmd = _held_to(cmd, self.climb_limits)
-        self.state = step(self.state, self.params, cmd, dt)
-        if self.state.stalled != self._stall_reported:
-            self._stall_reported = self.state.stalled
-            if self.state.stalled:
-                self._say(f"Stall: {self.state.airspeed:.0f} m/s at {math.degrees(self.state.bank):.0f} deg bank",
+        s = self.state = step(self.state, self.params, cmd, dt)
+        if s.stalled != self._stall_reported:
+            self._stall_reported = s.stalled
+            if s.stalled:
+                self._say(f"Stall: {s.airspeed:.0f} m/s at {math.degrees(s.bank):.0f} deg bank",
                           C.MAV_SEVERITY_CRITICAL)
             else:
                 self._say("Stall recovered", C.MAV_SEVERITY_WARNING)
-        if self.state.d > 0.0:
-            s = self.state
+        if s.d > 0.0:
             if self._landing() and -s.climb <= LAND_MAX_SINK_MPS and abs(s.bank) <= LAND_MAX_BANK_RAD:
                 self._touchdown()
             else:
                 self._crash()
                 return
-        if self.setpoint is not None and self.mode == "GUIDED" and self.setpoint.stream \
-                and t - self.setpoint.t_rx > self.fs_timeout:
+        sp = self.setpoint
+        if sp is not None and self.mode == "GUIDED" and sp.stream and t - sp.t_rx > self.fs_timeout:
             self.setpoint = None
             self.set_mode("LOITER")
             self._say(f"Failsafe: no setpoint for {self.fs_timeout:g} s, loitering", C.MAV_SEVERITY_WARNING)
@@ -514,16 +515,39 @@ class Autopilot:
         setpoint. The setpoint is what the mode's height loop aims at: its climb / gain above the
         aircraft (a saturated climb only says the setpoint is farther: the reference moves at its
         rate limit either way). Landing keeps its own glide-slope and flare law."""
+        # every airborne step of every PX4 vehicle: ``_landing``, ``_tecs_update``, the flavour's
+        # rate helpers and ``clamp`` written out (the same arithmetic, the same states)
         s, p, tm = self.state, self.params, self.tecs_params
-        if self._landing():
+        mode = self.mode
+        kind = self._item.get("kind") if mode == "AUTO" else None
+        alt = -s.d
+        if kind == C.MAV_CMD_NAV_LAND:
             self._tecs_ran = t
-            self._tecs_ref = s.alt
+            self._tecs_ref = alt
             return cmd
-        alt_sp = s.alt + cmd.climb_mps / max(p.height_gain, 1e-6)
-        if not self._tecs_update(t, dt, alt_sp):
+        hg = p.height_gain
+        alt_sp = alt + cmd.climb_mps / (1e-6 if 1e-6 > hg else hg)     # max(hg, 1e-6)
+        if mode == "MANUAL":
             return cmd
-        climb = clamp(p.height_gain * (self._tecs_ref - s.alt), -min(tm.sink_max_mps, p.max_sink_mps),
-                      min(tm.climb_max_mps, p.max_climb_mps))
+        if mode == "GUIDED":
+            sp = self.setpoint
+            if sp is not None and sp.attitude is not None:
+                return cmd
+        lims = self._tecs_limits
+        if lims[0] is not tm or lims[1] is not p:
+            lims = self._tecs_limits = (
+                tm, p, min(tm.climb_sp_mps, tm.climb_max_mps), min(tm.sink_sp_mps, tm.sink_max_mps),
+                -min(tm.sink_max_mps, p.max_sink_mps), min(tm.climb_max_mps, p.max_climb_mps))
+        ref = self._tecs_ref
+        if t - self._tecs_ran > tm.dt_max_s + 1e-9:
+            ref = alt
+        self._tecs_ran = t
+        up = tm.climb_max_mps if mode == "TAKEOFF" or kind == C.MAV_CMD_NAV_TAKEOFF else lims[2]
+        x, lo, hi = alt_sp - ref, -lims[3] * dt, up * dt
+        ref += lo if x < lo else hi if x > hi else x
+        self._tecs_ref = ref
+        x, lo, hi = hg * (ref - alt), lims[4], lims[5]
+        climb = lo if x < lo else hi if x > hi else x
         if cmd.climb_min_mps is not None:
             climb = max(climb, cmd.climb_min_mps)
         return cmd.with_climb(climb)
