@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import errno
 import socket
+import collections
 import struct
 import time
 from collections import OrderedDict
@@ -110,6 +111,57 @@ def fast_decode(f: bytes):
     m._crc = f[-2] | f[-1] << 8
     m._header = mavlink.MAVLink_header(mid, 0, compat, mlen, seq, src, comp)
     return m
+
+
+class LiteMessage(tuple):
+    """A hot incoming message as a tuple: its fields in wire order under pymavlink's names, then
+    the sender's system and component ids, with the few methods the handlers call (``get_type``,
+    ``get_srcSystem``, ``get_srcComponent``). Subclassed per message by ``_lite_class``."""
+
+    __slots__ = ()
+    _type = ""
+
+    def get_type(self) -> str:
+        return self._type
+
+    def get_srcSystem(self) -> int:
+        return self[-2]
+
+    def get_srcComponent(self) -> int:
+        return self[-1]
+
+
+def _lite_class(cls) -> type:
+    names = [*cls.ordered_fieldnames, "src_system", "src_component"]
+    base = collections.namedtuple("Lite" + cls.msgname.title().replace("_", ""), names)
+    return type(base.__name__, (LiteMessage, base), {"__slots__": (), "_type": cls.msgname})
+
+
+# What every follower sends every control period: its setpoint and its tick-done marker. Each is
+# handled at every boundary, so it is unpacked straight into a tuple (``lite_decode``) rather
+# than a pymavlink object: no header, buffer or per-field attribute to build.
+_LITE: dict[int, tuple] = {}
+for _cls in (mavlink.MAVLink_set_position_target_global_int_message, mavlink.MAVLink_system_time_message):
+    _LITE[_cls.id] = (_cls.unpacker.unpack, _cls.unpacker.size, _lite_class(_cls))
+
+
+def lite_decode(f: bytes):
+    """The fields of one unsigned MAVLink 2 frame whose CRC has been checked, for the hot
+    messages of ``_LITE`` (the same values as pymavlink's ``decode``, zero-truncated payloads
+    included, tested); None for any other frame."""
+    if f[0] != _STX2 or f[2]:
+        return None
+    spec = _LITE.get(f[7] | f[8] << 8 | f[9] << 16)
+    if spec is None:
+        return None
+    unpack, size, lc = spec
+    mlen = f[1]
+    payload = f[10:10 + mlen]
+    if mlen < size:
+        payload += bytes(size - mlen)
+    elif mlen > size:
+        payload = payload[:size]
+    return tuple.__new__(lc, unpack(payload) + (f[5], f[6]))
 
 
 def _crc16(data: bytes) -> int:
@@ -537,7 +589,7 @@ class Endpoint:
         fast = self.signing_key is None
         for f in frames:
             try:
-                m = fast_decode(f) if fast else None
+                m = (lite_decode(f) or fast_decode(f)) if fast else None
                 msgs.append(m if m is not None else p.decode(bytearray(f)))
             except Exception:   # signature refused, or a payload pymavlink cannot unpack
                 self.rx_bad += 1
