@@ -27,6 +27,11 @@ POST_STALL_LIFT = 0.7     # fraction of the maximum lift left once the wing has 
 SPEED_PROTECT_BAND = 2.0  # m/s: within this of min/max speed the pitch loop turns to speed priority
 
 
+_cos, _sin, _tan, _acos, _asin, _sqrt = math.cos, math.sin, math.tan, math.acos, math.asin, math.sqrt
+_PI, _TWO_PI = math.pi, 2.0 * math.pi
+_SM2 = STALL_MARGIN * STALL_MARGIN
+
+
 def wrap_pi(a: float) -> float:
     """Wrap an angle to [-pi, pi)."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
@@ -117,6 +122,10 @@ class AircraftParams:
         object.__setattr__(self, "_vmd", vmd)
         object.__setattr__(self, "_k", k)
         object.__setattr__(self, "_tw", tw)
+        # what ``step`` reads every step, in one tuple (one attribute lookup instead of thirteen)
+        object.__setattr__(self, "_hot", (self.min_speed_mps, self.max_speed_mps, self.max_climb_mps,
+                                          self.max_sink_mps, self.max_vert_accel_mps2, vs, self._bank_rad,
+                                          self._roll_rate_rad, self.max_accel_mps2, vmd, k, tw, self.wind_ned_mps))
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any]) -> "AircraftParams":
@@ -299,16 +308,15 @@ def step(state: AircraftState, params: AircraftParams, cmd: Command, dt: float) 
     point-mass physics: V' = g (T/W - D/W - sin(gamma)), lift bounded by (V / V_s)**2.
     """
     # the hot path of the simulator (every vehicle, every 0.02 s step): parameters are read
-    # into locals once and ``clamp`` is written out, the arithmetic is that of the plain form
+    # into locals once (``AircraftParams._hot``), ``clamp``, ``min`` and ``max`` are written out
+    # (with the builtins' semantics) and ``math`` is bound at import; the arithmetic is that of
+    # the plain form, operation for operation, so the states are the same bit for bit
     p = params
     protect = cmd.protect
     v0 = state.airspeed if state.airspeed > 1.0 else 1.0
     h0 = state.climb
     recovering = protect and state.stalled
-    v_min, v_max = p.min_speed_mps, p.max_speed_mps
-    climb_max, sink_max = p.max_climb_mps, p.max_sink_mps
-    vert_max = p.max_vert_accel_mps2
-    vs = p._vs
+    v_min, v_max, climb_max, sink_max, vert_max, vs, lim, roll_rate, a_lim, vmd, k, tw, wnd = p._hot
 
     # -- lateral: bank demand, envelope limit, roll-rate limit
     if recovering:
@@ -319,27 +327,25 @@ def step(state: AircraftState, params: AircraftParams, cmd: Command, dt: float) 
         phi_c = heading_hold_bank(state, p, cmd.heading_rad)
     else:
         phi_c = 0.0
-    lim = p._bank_rad
     if protect:                   # max_bank_for_speed, inlined
         c = STALL_MARGIN * vs / v0
         c *= c
         if c >= 1.0:
             lim = 0.0
-        elif math.cos(lim) < c:
-            lim = math.acos(c)
+        elif _cos(lim) < c:
+            lim = _acos(c)
     phi_c = lim if phi_c > lim else -lim if phi_c < -lim else phi_c
-    dphi = p._roll_rate_rad * dt
+    dphi = roll_rate * dt
     phi0 = state.bank
     x = phi_c - phi0
     phi1 = phi0 + (dphi if x > dphi else -dphi if x < -dphi else x)
     phi_m = 0.5 * (phi0 + phi1)
-    cos_phi = math.cos(phi_m)
+    cos_phi = _cos(phi_m)
 
     # -- longitudinal demands
     v_c = cmd.airspeed_mps
     if protect:
         v_c = v_min if v_c < v_min else v_max if v_c > v_max else v_c
-    a_lim = p.max_accel_mps2
     vdot_c = SPEED_GAIN * (v_c - v0)
     vdot_c = a_lim if vdot_c > a_lim else -a_lim if vdot_c < -a_lim else vdot_c
     h_c = cmd.climb_mps
@@ -347,14 +353,12 @@ def step(state: AircraftState, params: AircraftParams, cmd: Command, dt: float) 
     if recovering:
         h_c, vdot_c = -sink_max, a_lim
     sg = h0 / v0
-    cos_g0 = math.sqrt(1.0 - sg * sg) if sg * sg < 1.0 else 0.0
-    r2 = p._vmd / v0
+    cos_g0 = _sqrt(1.0 - sg * sg) if sg * sg < 1.0 else 0.0
+    r2 = vmd / v0
     r2 *= r2
-    k = p._k
     par, ind = k / r2, k * r2          # drag_to_weight = par + ind * n**2, inlined
     n0 = cos_g0 / cos_phi
     d0 = par + ind * n0 * n0
-    tw = p._tw
     # total energy rate per (V g): climb share x plus acceleration share y
     x, y = h_c / v0, vdot_c / G
     if recovering:
@@ -376,15 +380,18 @@ def step(state: AircraftState, params: AircraftParams, cmd: Command, dt: float) 
             w = w + (2.0 - w) * (guard if guard < 1.0 else 1.0)
     h_dem = v0 * (x + 0.5 * w * short)
     h_dem = -sink_max if h_dem < -sink_max else climb_max if h_dem > climb_max else h_dem
-    if cmd.climb_min_mps is not None and not recovering:
-        h_dem = max(h_dem, min(cmd.climb_min_mps, climb_max))
+    floor = cmd.climb_min_mps
+    if floor is not None and not recovering:
+        floor = climb_max if climb_max < floor else floor               # min(floor, climb_max)
+        h_dem = floor if floor > h_dem else h_dem                       # max(h_dem, floor)
 
     # -- vertical acceleration within the rate limit and, protected, within the lift margin
     n_max = (v0 / vs) ** 2
     up = vert_max
     if protect:
-        up = min(up, G * (n_max / (STALL_MARGIN * STALL_MARGIN) * cos_phi - cos_g0))
-        up = max(up, -vert_max)
+        x = G * (n_max / _SM2 * cos_phi - cos_g0)
+        up = x if x < up else up                                        # min(up, x)
+        up = -vert_max if -vert_max > up else up                        # max(up, -vert_max)
     x = h_dem - h0
     lo, hi = -vert_max * dt, up * dt
     h1 = h0 + (lo if x < lo else hi if x > hi else x)
@@ -394,10 +401,10 @@ def step(state: AircraftState, params: AircraftParams, cmd: Command, dt: float) 
     if stalled:
         n_lift = POST_STALL_LIFT * n_max
         h1 = h0 + G * (n_lift * cos_phi - cos_g0) * dt
-        omega = G * n_lift * math.sin(phi_m) / (v0 * max(cos_g0, 0.1))
+        omega = G * n_lift * _sin(phi_m) / (v0 * (0.1 if 0.1 > cos_g0 else cos_g0))
     else:
         n_lift = n_req if n_req > 0.0 else 0.0
-        omega = G * math.tan(phi_m) / v0
+        omega = G * _tan(phi_m) / v0
     h_m = 0.5 * (h0 + h1)
 
     # -- speed from the energy equation; throttle for the energy the pitch loop left to speed
@@ -422,27 +429,27 @@ def step(state: AircraftState, params: AircraftParams, cmd: Command, dt: float) 
     # Average bank and speed over the step, then integrate the constant-rate arc exactly:
     # this keeps the turn radius right even at coarse steps.
     v_m = 0.5 * (v0 + v1)
-    vh = math.sqrt(max(v_m * v_m - h_m * h_m, 0.0))
+    x = v_m * v_m - h_m * h_m
+    vh = _sqrt(0.0 if 0.0 > x else x)                                   # max(x, 0.0)
     psi0 = state.heading
     dpsi = omega * dt
     if abs(dpsi) > 1e-9:
         r = vh / omega
-        dn = r * (math.sin(psi0 + dpsi) - math.sin(psi0))
-        de = r * (math.cos(psi0) - math.cos(psi0 + dpsi))
+        dn = r * (_sin(psi0 + dpsi) - _sin(psi0))
+        de = r * (_cos(psi0) - _cos(psi0 + dpsi))
     else:
-        dn = vh * dt * math.cos(psi0)
-        de = vh * dt * math.sin(psi0)
+        dn = vh * dt * _cos(psi0)
+        de = vh * dt * _sin(psi0)
     g0 = h0 / v0
     g1 = h1 / v1
-    gamma0 = math.asin(-1.0 if g0 < -1.0 else 1.0 if g0 > 1.0 else g0)
-    gamma1 = math.asin(-1.0 if g1 < -1.0 else 1.0 if g1 > 1.0 else g1)
-    wnd = p.wind_ned_mps
+    gamma0 = _asin(-1.0 if g0 < -1.0 else 1.0 if g0 > 1.0 else g0)
+    gamma1 = _asin(-1.0 if g1 < -1.0 else 1.0 if g1 > 1.0 else g1)
     return AircraftState(
         state.n + dn + wnd[0] * dt,
         state.e + de + wnd[1] * dt,
         state.d - h_m * dt + wnd[2] * dt,
         v1,
-        (psi0 + dpsi + math.pi) % (2.0 * math.pi) - math.pi,     # wrap_pi
+        (psi0 + dpsi + _PI) % _TWO_PI - _PI,     # wrap_pi
         h1,
         phi1,
         omega,
