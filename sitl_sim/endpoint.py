@@ -319,6 +319,11 @@ def _pack(frames: list[bytes]) -> list[bytes]:
     """Frames packed into datagrams of <= ~1400 bytes (a frame is never split)."""
     if len(frames) == 1:
         return frames
+    size = 0
+    for f in frames:
+        size += len(f)
+    if size <= 1400:               # what a boundary sends: one datagram (the loop below's result)
+        return [b"".join(frames)]
     out: list[bytes] = []
     chunk: list[bytes] = []
     size = 0
@@ -473,6 +478,12 @@ class Endpoint:
         """``send_stream`` of the same frames to each of ``addrs``, packed once."""
         if frames:
             bufs = _pack(frames)
+            if self.hold:              # a boundary: held for ``release`` (``_out``, written out)
+                held = self._held
+                for a in addrs:
+                    for buf in bufs:
+                        held.append((a, buf))
+                return
             for a in addrs:
                 for buf in bufs:
                     self._out(buf, a)
@@ -510,22 +521,33 @@ class Endpoint:
             self.hold = False
             return
         send = self.sock.sendto
+        peers = self.peers
         if not last:
             for addr, buf in held:
-                for a in self._dests(addr):
-                    if a != lp:
-                        try:
-                            send(buf, a)
-                        except OSError:
-                            pass
+                if addr is _ALL or addr is None:
+                    for a in (self._targets if addr is _ALL else self._default_targets):
+                        if a != lp:
+                            try:
+                                send(buf, a)
+                            except OSError:
+                                pass
+                elif addr != lp and addr in peers:      # ``_dests`` of one address, written out
+                    try:
+                        send(buf, addr)
+                    except OSError:
+                        pass
             return
         if lp is not None:
             for addr, buf in held:
-                if lp in self._dests(addr):
-                    try:
-                        send(buf, lp)
-                    except OSError:
-                        pass
+                if addr is _ALL or addr is None:
+                    if lp not in (self._targets if addr is _ALL else self._default_targets):
+                        continue
+                elif addr != lp or lp not in peers:
+                    continue
+                try:
+                    send(buf, lp)
+                except OSError:
+                    pass
         self._held = []
         self.hold = False
 

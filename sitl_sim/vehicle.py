@@ -732,10 +732,14 @@ class Vehicle:
         if not self.gps_ok:          # no fix yet: the real ones report ~0,0
             lat, lon = 0.0, 0.0
         vn, ve, vd = self.ap.velocity_ned()
+        # every vehicle at every boundary: ``round`` of a float is already an int, ``_i16`` written out
+        vn, ve, vd = round(vn * 100), round(ve * 100), round(vd * 100)
         return (C.MAVLink_global_position_int_message,
-            int(self.t * 1000) & 0xFFFFFFFF, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-            int(round(-s.d * 1000)), _i16(vn * 100), _i16(ve * 100), _i16(vd * 100),
-            int(round(math.degrees(s.heading) * 100)) % 36000)
+            int(self.t * 1000) & 0xFFFFFFFF, round(lat * 1e7), round(lon * 1e7), round(alt * 1000),
+            round(-s.d * 1000), 32767 if vn > 32767 else -32768 if vn < -32768 else vn,
+            32767 if ve > 32767 else -32768 if ve < -32768 else ve,
+            32767 if vd > 32767 else -32768 if vd < -32768 else vd,
+            round(math.degrees(s.heading) * 100) % 36000)
 
     def _local_position(self):
         s = self.ap.state
