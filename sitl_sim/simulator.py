@@ -359,12 +359,16 @@ class Simulator:
             self._gate_since = None
             return False
         now = time.monotonic()
-        if self._gate_since is None:
-            self._gate_since = now
-        with self._lock:
-            for sysid in gate.expire(late, now - self._gate_since):
-                self.vehicle(sysid).statustext(f"Lockstep: companion silent, dropped at t={self.sim_time:.1f}",
-                                               mavlink.MAV_SEVERITY_WARNING)
+        since = self._gate_since
+        if since is None:
+            since = self._gate_since = now
+        # nobody can be dropped before the shorter of the two timeouts (``expire``'s rule): at
+        # almost every boundary the wait is far shorter, and neither the lock nor ``expire`` runs
+        if now - since > min(gate.timeout_s, gate.join_timeout_s):
+            with self._lock:
+                for sysid in gate.expire(late, now - since):
+                    self.vehicle(sysid).statustext(f"Lockstep: companion silent, dropped at t={self.sim_time:.1f}",
+                                                   mavlink.MAV_SEVERITY_WARNING)
         self._service(0.05)
         return True
 
