@@ -2,6 +2,12 @@
 
     git archive main | tar -x -C /tmp/prev
     python tests/sitl/measure_pair.py --prev /tmp/prev [--runs s1f3,s1f1,cor3,s1f3rt] [--out DIR]
+    python tests/sitl/measure_pair.py --prev /tmp/prev --fingerprint
+
+``--fingerprint`` runs ``phases/fingerprint.py`` (a scripted in-process lock-step run, digest of
+every datagram and state) with each tree's ``sitl_sim``, PX4 and ArduPilot flavours, and says
+whether the digests agree: the check that a change to the simulator's hot paths left its output
+the same bit for bit (the demo's reports also depend on the other processes' scheduling).
 
 For each run the previous tree (``PYTHONPATH=PREV``, so its ``mission_planner`` and
 ``sitl_sim`` are imported) and this one start ``mission-planner demo ... --no-plots`` at the same
@@ -53,13 +59,34 @@ def _row(name: str, state: str, rep: dict, load: str, same: str) -> str:
             f"{min(fol):.2f}-{max(fol):.2f} | {cpu['demo']:.2f} | {load} | {same} |")
 
 
+def fingerprints(prev: Path) -> int:
+    """Both trees' ``fingerprint.py`` digests, per flavour; 0 if every pair agrees."""
+    script = Path(__file__).resolve().parent / "phases" / "fingerprint.py"
+    bad = 0
+    for flavour in ("px4", "ardupilot"):
+        digests = []
+        for tree in (prev, ROOT):
+            env = dict(os.environ, PYTHONPATH=str(tree) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+            out = subprocess.run([sys.executable, str(script), flavour], env=env, check=True, capture_output=True,
+                                 text=True).stdout.split()
+            digests.append(out[-1])
+        same = digests[0] == digests[1]
+        bad += not same
+        print(f"{flavour}: prev {digests[0][:16]} this {digests[1][:16]} {'identical' if same else 'DIFFER'}")
+    return 1 if bad else 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--prev", type=Path, required=True, help="the previous tree (git archive of main)")
     ap.add_argument("--runs", default="s1f3,s1f1,cor3,s1f3rt")
     ap.add_argument("--out", type=Path, default=None, help="keep the reports here (default: a temp dir)")
     ap.add_argument("--ports", default="31000,32000", help="base ports: previous tree, this tree")
+    ap.add_argument("--fingerprint", action="store_true",
+                    help="compare the simulator's output bit for bit (phases/fingerprint.py) instead of demos")
     a = ap.parse_args()
+    if a.fingerprint:
+        return fingerprints(a.prev)
     out = a.out or Path(tempfile.mkdtemp(prefix="lockstep-pair-"))
     out.mkdir(parents=True, exist_ok=True)
     corridor = out / "corridor-0.toml"
