@@ -14,6 +14,7 @@ from __future__ import annotations
 import errno
 import socket
 import collections
+import operator
 import struct
 import time
 from collections import OrderedDict
@@ -57,14 +58,17 @@ _FAST_SPECS: dict[type, tuple] = {}
 
 
 def _fast_spec(cls) -> tuple | None:
-    """(struct, wire-order permutation, crc_extra, msgid) for array-free messages, else None."""
+    """(struct pack, wire-order field picker, crc_extra, msgid low, high) for array-free
+    messages, else None."""
     spec = _FAST_SPECS.get(cls)
     if spec is None:
         if any(cls.array_lengths) or _mcrf4xx is None:
             spec = ()
         else:
-            perm = tuple(cls.fieldnames.index(n) for n in cls.ordered_fieldnames)
-            spec = (cls.unpacker, perm, bytes((cls.crc_extra,)), cls.id & 0xFFFF, cls.id >> 16)
+            # the builder tuple is (cls, fields in constructor order...): pick them in wire order
+            idx = [cls.fieldnames.index(n) + 1 for n in cls.ordered_fieldnames]
+            pick = operator.itemgetter(*idx) if len(idx) > 1 else (lambda t, i=idx[0]: (t[i],))
+            spec = (cls.unpacker.pack, pick, bytes((cls.crc_extra,)), cls.id & 0xFFFF, cls.id >> 16)
         _FAST_SPECS[cls] = spec
     return spec or None
 
@@ -408,9 +412,8 @@ class Endpoint:
             if spec is None:
                 msg = cls(*msg[1:])
             else:
-                st, perm, extra, id_lo, id_hi = spec
-                fields = msg[1:]
-                payload = st.pack(*[fields[i] for i in perm]).rstrip(b"\0") or b"\0"
+                pack, pick, extra, id_lo, id_hi = spec
+                payload = pack(*pick(msg)).rstrip(b"\0") or b"\0"
                 seq = self.mav.seq
                 self.mav.seq = (seq + 1) & 0xFF
                 hdr = _HDR.pack(0xFD, len(payload), 0, 0, seq, self.sysid, self.compid, id_lo, id_hi)

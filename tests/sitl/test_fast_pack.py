@@ -39,7 +39,8 @@ def test_encode_of_builder_tuples_equals_pymavlink_pack():
         classes = [C.MAVLink_global_position_int_message, C.MAVLink_attitude_message, C.MAVLink_heartbeat_message,
                    C.MAVLink_sys_status_message, C.MAVLink_system_time_message, C.MAVLink_gps_raw_int_message,
                    C.MAVLink_vfr_hud_message, C.MAVLink_mission_current_message,
-                   C.MAVLink_extended_sys_state_message]
+                   C.MAVLink_extended_sys_state_message,
+                   C.MAVLink_mission_item_reached_message]      # one field: the picker's other branch
         for _ in range(300):
             cls = rng.choice(classes)
             if any(cls.array_lengths):
