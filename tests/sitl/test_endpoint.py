@@ -99,11 +99,13 @@ def test_udp_frames_split_across_datagrams_are_executed(make_sim):
         """The COMMAND_ACKs answering what was sent (wait for ``n``; n=0: a short look)."""
         sim.poll()                   # lock-step: the vehicle reads and answers here, synchronously
         got: list[int] = []
-        raw.settimeout(0.01 if n == 0 else 1.0)
+        # loopback delivers a datagram before ``sendto`` returns, so whatever ``poll`` answered is
+        # waiting already: the short look needs no wait (non-blocking), the others a hang guard
+        raw.settimeout(0.0 if n == 0 else 1.0)
         while len(got) < max(n, 1):
             try:
                 data, _ = raw.recvfrom(65535)
-            except socket.timeout:
+            except (socket.timeout, BlockingIOError):
                 break
             got += [m.command for m in rx.parse_buffer(data) or [] if m.get_type() == "COMMAND_ACK"]
         return got
