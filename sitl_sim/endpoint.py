@@ -11,10 +11,10 @@ checks: signature, per-stream timestamp, replay).
 """
 from __future__ import annotations
 
-import errno
-import socket
 import collections
+import errno
 import operator
+import socket
 import struct
 import time
 from collections import OrderedDict
