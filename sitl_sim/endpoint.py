@@ -11,7 +11,9 @@ checks: signature, per-stream timestamp, replay).
 """
 from __future__ import annotations
 
+import collections
 import errno
+import operator
 import socket
 import struct
 import time
@@ -56,14 +58,17 @@ _FAST_SPECS: dict[type, tuple] = {}
 
 
 def _fast_spec(cls) -> tuple | None:
-    """(struct, wire-order permutation, crc_extra, msgid) for array-free messages, else None."""
+    """(struct pack, wire-order field picker, crc_extra, msgid low, high) for array-free
+    messages, else None."""
     spec = _FAST_SPECS.get(cls)
     if spec is None:
         if any(cls.array_lengths) or _mcrf4xx is None:
             spec = ()
         else:
-            perm = tuple(cls.fieldnames.index(n) for n in cls.ordered_fieldnames)
-            spec = (cls.unpacker, perm, bytes((cls.crc_extra,)), cls.id & 0xFFFF, cls.id >> 16)
+            # the builder tuple is (cls, fields in constructor order...): pick them in wire order
+            idx = [cls.fieldnames.index(n) + 1 for n in cls.ordered_fieldnames]
+            pick = operator.itemgetter(*idx) if len(idx) > 1 else (lambda t, i=idx[0]: (t[i],))
+            spec = (cls.unpacker.pack, pick, bytes((cls.crc_extra,)), cls.id & 0xFFFF, cls.id >> 16)
         _FAST_SPECS[cls] = spec
     return spec or None
 
@@ -110,6 +115,57 @@ def fast_decode(f: bytes):
     m._crc = f[-2] | f[-1] << 8
     m._header = mavlink.MAVLink_header(mid, 0, compat, mlen, seq, src, comp)
     return m
+
+
+class LiteMessage(tuple):
+    """A hot incoming message as a tuple: its fields in wire order under pymavlink's names, then
+    the sender's system and component ids, with the few methods the handlers call (``get_type``,
+    ``get_srcSystem``, ``get_srcComponent``). Subclassed per message by ``_lite_class``."""
+
+    __slots__ = ()
+    _type = ""
+
+    def get_type(self) -> str:
+        return self._type
+
+    def get_srcSystem(self) -> int:
+        return self[-2]
+
+    def get_srcComponent(self) -> int:
+        return self[-1]
+
+
+def _lite_class(cls) -> type:
+    names = [*cls.ordered_fieldnames, "src_system", "src_component"]
+    base = collections.namedtuple("Lite" + cls.msgname.title().replace("_", ""), names)
+    return type(base.__name__, (LiteMessage, base), {"__slots__": (), "_type": cls.msgname})
+
+
+# What every follower sends every control period: its setpoint and its tick-done marker. Each is
+# handled at every boundary, so it is unpacked straight into a tuple (``lite_decode``) rather
+# than a pymavlink object: no header, buffer or per-field attribute to build.
+_LITE: dict[int, tuple] = {}
+for _cls in (mavlink.MAVLink_set_position_target_global_int_message, mavlink.MAVLink_system_time_message):
+    _LITE[_cls.id] = (_cls.unpacker.unpack, _cls.unpacker.size, _lite_class(_cls))
+
+
+def lite_decode(f: bytes):
+    """The fields of one unsigned MAVLink 2 frame whose CRC has been checked, for the hot
+    messages of ``_LITE`` (the same values as pymavlink's ``decode``, zero-truncated payloads
+    included, tested); None for any other frame."""
+    if f[0] != _STX2 or f[2]:
+        return None
+    spec = _LITE.get(f[7] | f[8] << 8 | f[9] << 16)
+    if spec is None:
+        return None
+    unpack, size, lc = spec
+    mlen = f[1]
+    payload = f[10:10 + mlen]
+    if mlen < size:
+        payload += bytes(size - mlen)
+    elif mlen > size:
+        payload = payload[:size]
+    return tuple.__new__(lc, unpack(payload) + (f[5], f[6]))
 
 
 def _crc16(data: bytes) -> int:
@@ -267,6 +323,11 @@ def _pack(frames: list[bytes]) -> list[bytes]:
     """Frames packed into datagrams of <= ~1400 bytes (a frame is never split)."""
     if len(frames) == 1:
         return frames
+    size = 0
+    for f in frames:
+        size += len(f)
+    if size <= 1400:               # what a boundary sends: one datagram (the loop below's result)
+        return [b"".join(frames)]
     out: list[bytes] = []
     chunk: list[bytes] = []
     size = 0
@@ -351,9 +412,8 @@ class Endpoint:
             if spec is None:
                 msg = cls(*msg[1:])
             else:
-                st, perm, extra, id_lo, id_hi = spec
-                fields = msg[1:]
-                payload = st.pack(*[fields[i] for i in perm]).rstrip(b"\0") or b"\0"
+                pack, pick, extra, id_lo, id_hi = spec
+                payload = pack(*pick(msg)).rstrip(b"\0") or b"\0"
                 seq = self.mav.seq
                 self.mav.seq = (seq + 1) & 0xFF
                 hdr = _HDR.pack(0xFD, len(payload), 0, 0, seq, self.sysid, self.compid, id_lo, id_hi)
@@ -437,6 +497,12 @@ class Endpoint:
         """``send_stream`` of the same frames to each of ``addrs``, packed once."""
         if frames:
             bufs = _pack(frames)
+            if self.hold:              # a boundary: held for ``release`` (``_out``, written out)
+                held = self._held
+                for a in addrs:
+                    for buf in bufs:
+                        held.append((a, buf))
+                return
             for a in addrs:
                 for buf in bufs:
                     self._out(buf, a)
@@ -474,22 +540,33 @@ class Endpoint:
             self.hold = False
             return
         send = self.sock.sendto
+        peers = self.peers
         if not last:
             for addr, buf in held:
-                for a in self._dests(addr):
-                    if a != lp:
-                        try:
-                            send(buf, a)
-                        except OSError:
-                            pass
+                if addr is _ALL or addr is None:
+                    for a in (self._targets if addr is _ALL else self._default_targets):
+                        if a != lp:
+                            try:
+                                send(buf, a)
+                            except OSError:
+                                pass
+                elif addr != lp and addr in peers:      # ``_dests`` of one address, written out
+                    try:
+                        send(buf, addr)
+                    except OSError:
+                        pass
             return
         if lp is not None:
             for addr, buf in held:
-                if lp in self._dests(addr):
-                    try:
-                        send(buf, lp)
-                    except OSError:
-                        pass
+                if addr is _ALL or addr is None:
+                    if lp not in (self._targets if addr is _ALL else self._default_targets):
+                        continue
+                elif addr != lp or lp not in peers:
+                    continue
+                try:
+                    send(buf, lp)
+                except OSError:
+                    pass
         self._held = []
         self.hold = False
 
@@ -553,7 +630,7 @@ class Endpoint:
         fast = self.signing_key is None
         for f in frames:
             try:
-                m = fast_decode(f) if fast else None
+                m = (lite_decode(f) or fast_decode(f)) if fast else None
                 msgs.append(m if m is not None else p.decode(bytearray(f)))
             except Exception:   # signature refused, or a payload pymavlink cannot unpack
                 self.rx_bad += 1
