@@ -19,7 +19,9 @@ comparison are all exact.
 Plan -> mission (``mission_from_waypoints``)::
 
     NAV_TAKEOFF        at the first waypoint, its altitude; param1 = climb pitch, param4 = the
-                       first leg's heading, so the climb-out points along the first leg
+                       first leg's heading, so the climb-out points along the first leg; launched
+                       from the ground below that waypoint: ahead on the first leg, where the
+                       climb ends (PX4 climbs out toward the item: ``_takeoff_point``)
     DO_CHANGE_SPEED    airspeed = cruise (optional)
     [form-up]          instead of the climb-out circle: NAV_WAYPOINT at the orbit's tangent
                        point, NAV_LOITER_UNLIM at the form-up centre (param3 = orbit radius,
@@ -318,6 +320,7 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
         first = pos(0)
         if climb_out == "loiter":
             first["z"] = min(float(takeoff_alt_m), first["z"])
+        first = _takeoff_point(first, wp[0], toward, local, home, takeoff_pitch_deg)
         items.append(MissionItem(0, rel, MAV_CMD_NAV_TAKEOFF, param1=takeoff_pitch_deg,
                                  param4=yaw_deg, **first))
     if change_speed:
@@ -371,6 +374,30 @@ def mission_from_waypoints(waypoints_enu: np.ndarray, frame: "LocalFrame | World
         goal["z"] = 0.0  # land at the goal's ground point (relative alt 0 = home ground level)
         items.append(MissionItem(0, rel, MAV_CMD_NAV_LAND, **goal))
     return Mission(tuple(items), home=home, cruise_mps=cruise_mps, fence=fence)
+
+
+def _takeoff_point(first: dict, launch: np.ndarray, toward: np.ndarray, local: LocalFrame,
+                   home: GeoPoint, pitch_deg: float) -> dict:
+    """Where the NAV_TAKEOFF item goes (``first``: at the first waypoint, the takeoff height).
+
+    PX4 climbs a fixed wing out along the line from where it was launched to the takeoff item's
+    position, and on its heading at the launch where that item is the launch point itself (the
+    SIH airplane, launched facing north, climbed 200 m north before turning onto a first leg
+    40 degrees east of it: measured). A mission launched from the ground below its first
+    waypoint (home there) therefore puts the item ahead, on the first leg, where the climb at
+    the takeoff pitch would end (no farther than the leg's end), so that the climb-out follows
+    the planned leg whichever way the aircraft was launched. ArduPlane climbs out on its launch
+    heading either way and ignores the item's position (docs/real-autopilots/missions.md)."""
+    here = np.atleast_2d(local.to_enu(np.array([[home.lat, home.lon, home.alt]])))[0]
+    d = np.asarray(toward, float)[:2] - np.asarray(launch, float)[:2]
+    leg = math.hypot(d[0], d[1])
+    if math.hypot(*(here[:2] - np.asarray(launch, float)[:2])) > 1.0 or leg < 1.0:
+        return first                   # launched elsewhere: the item already gives the line
+    run = float(first["z"]) / max(math.tan(math.radians(max(pitch_deg, 1.0))), 1e-3)
+    p = np.array([launch[0], launch[1], 0.0])
+    p[:2] += d / leg * min(run, leg)
+    g = np.atleast_2d(local.to_geodetic(p.reshape(1, 3)))[0]
+    return dict(first, x=_deg_to_e7(g[0]), y=_deg_to_e7(g[1]))
 
 
 def split_climbs(points: np.ndarray, step_m: float, min_leg_m: float = 300.0) -> np.ndarray:

@@ -28,6 +28,8 @@ LAND_SLOPE = math.tan(math.radians(4.0))
 LAND_MAX_SINK_MPS = 3.0
 LAND_MAX_BANK_RAD = math.radians(10.0)
 TAKEOFF_MIN_CLIMB = 0.3       # x max_climb_mps: the takeoff pitch floor while below the target
+TAKEOFF_ITEM_MIN_M = 10.0     # Flavour.takeoff_toward_item: an item nearer the launch than this gives no line
+TAKEOFF_LOOKAHEAD_M = 100.0   # ... and the climb-out steers for a point this far ahead on the line
 # Navigation (guidance) runs at 10 Hz like ArduPlane's navigate(); the model integrates every step
 # with the last command held in between.
 NAV_PERIOD_S = 0.1
@@ -106,6 +108,7 @@ class Autopilot:
         self._hold_alt = state.alt
         self._takeoff_alt = params.takeoff_alt_m
         self._takeoff_heading = state.heading
+        self._takeoff_line: tuple[tuple[float, float], tuple[float, float]] | None = None
         self.landed_state = C.MAV_LANDED_STATE_ON_GROUND if on_ground else C.MAV_LANDED_STATE_IN_AIR
         self._cmd: Command | None = None
         self._offboard_eas: float | None = None   # px4 OFFBOARD: the slewed airspeed setpoint (EAS)
@@ -235,6 +238,7 @@ class Autopilot:
     def _begin_takeoff(self, alt: float) -> None:
         self._takeoff_alt = alt
         self._takeoff_heading = self.state.heading
+        self._takeoff_line = None
         if self.on_ground:
             self.landed_state = C.MAV_LANDED_STATE_TAKEOFF
 
@@ -404,6 +408,9 @@ class Autopilot:
                       "arrived": None, "reached": False}
         if it.command == C.MAV_CMD_NAV_TAKEOFF:
             self._begin_takeoff(max(it.z - self.frame.alt0 if it.frame in AMSL_FRAMES else it.z, 1.0))
+            if self.flavour.takeoff_toward_item and target is not None and self.on_ground \
+                    and math.hypot(target[0] - s.n, target[1] - s.e) > TAKEOFF_ITEM_MIN_M:
+                self._takeoff_line = ((s.n, s.e), (target[0], target[1]))
         self.events.append(("current", seq))
 
     def _finish_mission(self) -> None:
@@ -587,7 +594,18 @@ class Autopilot:
         s, p = self.state, self.params
         alt = self._takeoff_alt
         climb = p.max_climb_mps if s.alt < alt - 10.0 else guidance.climb_for_altitude(s, p, alt)
-        cmd = guidance.course_command(s, p, self._takeoff_heading, max(self.target_airspeed, p.cruise_mps), climb)
+        course = self._takeoff_heading
+        line = self._takeoff_line
+        if line is not None:
+            # along the line from the launch point through the item, past it if need be: steer
+            # for a point TAKEOFF_LOOKAHEAD_M ahead of the position's projection onto it
+            (an, ae), (bn, be) = line
+            dn, de = bn - an, be - ae
+            ln = math.hypot(dn, de)
+            un, ue = dn / ln, de / ln
+            along = (s.n - an) * un + (s.e - ae) * ue + TAKEOFF_LOOKAHEAD_M
+            course = math.atan2(ae + along * ue - s.e, an + along * un - s.n)
+        cmd = guidance.course_command(s, p, course, max(self.target_airspeed, p.cruise_mps), climb)
         if climb > 0.0:           # like a takeoff pitch minimum: never trade the climb-out for speed
             cmd.climb_min_mps = min(TAKEOFF_MIN_CLIMB * p.max_climb_mps, climb)
         done = s.alt >= alt - 1.0

@@ -171,6 +171,9 @@ class Flavour:
     # -- guided flight and takeoff, as measured on the real autopilots (docs/real-autopilots/guidance.md)
     takeoff_command: bool = True           # serves a MAV_CMD_NAV_TAKEOFF *command* (ArduPlane: FAILED)
     takeoff_disarmed: bool = False         # ... also while disarmed: takeoff mode, rolls once armed (PX4)
+    # a mission NAV_TAKEOFF item away from the launch point: the climb-out follows the line from
+    # the launch point through it (PX4); else (ArduPlane: always) the heading at the launch
+    takeoff_toward_item: bool = False
     guided_target_alt_only: bool = False   # GUIDED takes only the altitude of SET_POSITION_TARGET_*
     offboard_flies_trim: bool = False      # OFFBOARD flies the trim airspeed parameter: a setpoint's
     #                                        velocity gives only a direction, DO_CHANGE_SPEED is void
@@ -324,6 +327,7 @@ PX4 = Flavour(
     mission_request_needs_download=True,
     autosave=AutosaveModel(),
     takeoff_disarmed=True,   # NAV_TAKEOFF disarmed: ACCEPTED, mode takeoff, climbs once armed (measured)
+    takeoff_toward_item=True,  # launched facing north, item 400 m at 40 deg: climbed out along that line (measured)
     params={"sysid": "MAV_SYS_ID", "speedup": "SIM_SPEEDUP", "fs_timeout": "COM_OF_LOSS_T",
             "mis_tko_land_req": "MIS_TKO_LAND_REQ", "acceptance_radius_m": "NAV_ACC_RAD",
             "loiter_radius_m": "NAV_LOITER_RAD", "cruise_mps": "FW_AIRSPD_TRIM",
