@@ -269,7 +269,8 @@ def fly_formup(kind: str, sysid: int, conn, upload_url: str, planned: Planned, *
     from mission_planner.mavlink.session import upload_file
     from mission_planner.mavlink.vehicle import Vehicle, mavlink as C
 
-    say = progress or (lambda s: None)
+    w_start = time.monotonic()
+    say = (lambda s: progress(f"{s} [{time.monotonic() - w_start:.1f} s wall]")) if progress else (lambda s: None)
     sc, fu = planned.scenario, planned.form_up
     ap = ArduPilot() if kind == "arduplane" else PX4()
     fl = Flight(kind if flavour is None else f"ours/{flavour}", sc.name, float(sc.planning_buffer))
@@ -277,6 +278,7 @@ def fly_formup(kind: str, sysid: int, conn, upload_url: str, planned: Planned, *
     upload_file(planned.path, upload_url, via=via, timeout=60, progress=notes.append)
     if not any("as its storage model predicts" in n for n in notes):
         raise AssertionError(f"upload not verified: {notes}")
+    say(f"{kind}: uploaded and verified ({via})")
     layout = ap.layout(planned.mission)
     loiters = [it.seq for it in layout if it.command == C.MAV_CMD_NAV_LOITER_UNLIM]
     fl.orbit_seq = loiters[0] if fu is not None and len(loiters) > 1 else None
@@ -366,6 +368,7 @@ def fly_formup(kind: str, sysid: int, conn, upload_url: str, planned: Planned, *
         if until_seq is None and done_release and (fl.goal_reached_s is not None if to_goal else
                              now - t_armed - (fl.release_taken_s or 0.0) >= after_release_s):
             break
+    say(f"  flight ends at MISSION_CURRENT {v.tm.mission_current}, {v.clock() - t_armed:.1f} sim-s")
     fl.statustext = list(v.tm.statustext[-15:])
     v.on_position = None
     if samples:

@@ -11,6 +11,11 @@ The same flights over generated layouts, side by side with our SITL's flavours:
 """
 from __future__ import annotations
 
+import json
+import os
+import time
+from pathlib import Path
+
 import pytest
 
 import formup
@@ -19,15 +24,16 @@ from mission_planner.autopilots import ArduPilot, PX4
 
 pytestmark = [pytest.mark.timeout(240)]
 
-#: one radar across the straight line; start and goal clear of it (ENU m about the harness home)
+#: one AAA cylinder across the straight line, too tall to overfly (so the path passes beside it
+#: at the planning buffer); start and goal clear of it (ENU m about the harness home)
 SCENARIO = """
 name = "formup-{kind}"
 [world]
-size_m = [3000, 4000, 800]
+size_m = [3000, 3000, 800]
 home = {{ lat = -35.363261, lon = 149.165230, alt_amsl_m = 584.0 }}
 [mission]
 start_m = [1500, 300, 80]
-goal_m = [1500, 3500, 80]
+goal_m = [1500, 2400, 80]
 planning_buffer_m = 80
 [aircraft]
 cruise_mps = {cruise}
@@ -39,13 +45,14 @@ max_sink_mps = 3
 [formation]
 offsets_m = [[{o}, -{o}, 0]]
 [[threats]]
-kind = "radar"
-name = "R1"
-center_m = [1500, 1900, 0]
-radius_m = 300
+kind = "aaa"
+name = "A1"
+center_m = [1500, 1200, 0]
+radius_m = 250
+height_m = 600
 """
 HOLD_S = 5.0                 # sim-s in the orbit before the release (the orbit's figures: its second half)
-SPEEDUP = {"arduplane": 10.0, "px4": 8.0}
+SPEEDUP = {"arduplane": 20.0, "px4": 12.0}
 
 
 def _planned(kind: str, folder) -> formup.Planned:
@@ -61,11 +68,19 @@ def _planned(kind: str, folder) -> formup.Planned:
 
 def _fly(kind: str, sitl: peers.PeerSITL, planned: formup.Planned) -> formup.Flight:
     ap = ArduPilot() if kind == "arduplane" else PX4()
+    t0 = time.monotonic()
     conn = peers.connect(sitl)
+    print(f"{kind}: first HEARTBEAT {time.monotonic() - t0:.1f} s wall after the start")
     try:
-        return formup.fly_formup(kind, sitl.sysid, conn, formup.upload_link(sitl), planned,
+        fl = formup.fly_formup(kind, sitl.sysid, conn, formup.upload_link(sitl), planned,
                                  speedup=SPEEDUP[kind], hold_s=HOLD_S,
                                  until_seq=formup.closest_leg_end(planned, ap), progress=print)
+        fl.planned_clearance_m = formup.planned_clearance(planned)
+        if os.environ.get("PEER_FORMUP_TRACKS"):      # a folder: the flown track for a look at it
+            Path(os.environ["PEER_FORMUP_TRACKS"], f"{kind}.json").write_text(json.dumps(fl.track.round(1).tolist()))
+        return fl
+    except AssertionError as e:
+        raise AssertionError(f"{e}\n{kind} console:\n{sitl.log_tail(25)}") from None
     finally:
         conn.close()
 
@@ -98,6 +113,4 @@ def test_arduplane_forms_up_and_is_released(arduplane_sitl, tmp_path):
 def test_px4_forms_up_and_is_released(px4_sitl, tmp_path):
     planned = _planned("px4", tmp_path)
     sitl = px4_sitl(speedup=SPEEDUP["px4"], home=_home(planned)[:3])
-    fl = _fly("px4", sitl, planned)
-    import json; json.dump(fl.track.round(1).tolist(), open("/tmp/peerlead-px4test.json", "w"))
-    _check(fl, planned)
+    _check(_fly("px4", sitl, planned), planned)

@@ -1,8 +1,8 @@
 """The leader's planned mission, form-up included, flown on the real ArduPlane and PX4.
 
-    PEERS_DIR=... python tests/peer/measure/leader_track.py [--layouts corridor:2,dense:1]
-        [--autopilots arduplane,px4] [--planner hybrid] [--hold 20] [--speedup-arduplane 10]
-        [--speedup-px4 4] [--json OUT.json]
+    PEERS_DIR=... python tests/peer/measure/leader_track.py [--layouts dense:1,corridor:3]
+        [--autopilots arduplane,px4] [--planner hybrid] [--hold 20] [--speedup-arduplane 20]
+        [--speedup-px4 8] [--json OUT.json]
 
 For every generated layout (``mission_planner.layouts``, scaled to each real aircraft by
 ``formup.sized_layout``) the demo's planning step plans the path and its form-up orbit and
@@ -52,7 +52,10 @@ def ours(kind: str, planned: formup.Planned, speedup: float, **kw) -> formup.Fli
     h = planned.mission.home
     tk = next(it for it in planned.mission.items if it.command == MAV_CMD_NAV_TAKEOFF)
     flavour = "ardupilot" if kind == "arduplane" else "px4"
-    cfg = VehicleConfig(flavour=flavour, home=(h.lat, h.lon, h.alt, float(tk.param4)),
+    # launched the way the real one is: ArduPlane along the runway we give it, the SIH airplane
+    # facing north whatever the mission (its spawn heading)
+    heading = float(tk.param4) if kind == "arduplane" else 0.0
+    cfg = VehicleConfig(flavour=flavour, home=(h.lat, h.lon, h.alt, heading),
                         aircraft=AircraftParams.from_mapping(planned.scenario.aircraft.as_dict()))
     sim = Simulator([cfg], speedup=speedup, base_port=0)
     sim.start()
@@ -70,13 +73,13 @@ def ours(kind: str, planned: formup.Planned, speedup: float, **kw) -> formup.Fli
 def main(argv: list[str] | None = None) -> int:
     from mission_planner.layouts import parse_layouts
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
-    ap.add_argument("--layouts", default="corridor:2,dense:1")
+    ap.add_argument("--layouts", default="dense:1,corridor:3")
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--autopilots", default="arduplane,px4")
     ap.add_argument("--planner", default="hybrid")
     ap.add_argument("--hold", type=float, default=20.0, help="sim-s in the orbit before the release")
-    ap.add_argument("--speedup-arduplane", type=float, default=10.0)
-    ap.add_argument("--speedup-px4", type=float, default=4.0)
+    ap.add_argument("--speedup-arduplane", type=float, default=20.0)
+    ap.add_argument("--speedup-px4", type=float, default=8.0)
     ap.add_argument("--ours", action="store_true",
                     help="also fly every mission on our SITL's matching flavour (side by side)")
     ap.add_argument("--speedup-ours", type=float, default=20.0)
