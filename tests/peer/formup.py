@@ -51,7 +51,8 @@ def sized_layout(family: str, seed: int, kind: str, folder: Path, *, followers: 
     Horizontal geometry scales with the ratio of the turn radii (the real aircraft's at its
     cruise and NAV_BANK_DEG over the layout's at its cruise and bank), heights with the same
     factor; start and goal heights are brought into FLY_ALT_M, the buffer to MIN_BUFFER_M at
-    least (the scale grows where that needs it to keep start and goal clear); the formation slot one turn radius beside and behind."""
+    least (the scale grows where that needs it to keep start and goal clear); the formation
+    slot one turn radius beside and behind."""
     d = layout_dict(family, seed)
     cruise, vmin, vmax = peers.AIRCRAFT[kind]
     a = d["aircraft"]
@@ -102,7 +103,8 @@ def plan_formup(scenario_path: Path, out: Path, *, kind: str, planner: str = "hy
     from mission_planner import demo
     sc = load_scenario(scenario_path)
     cfg = demo.DemoConfig(scenario=scenario_path, followers=1, planner=planner, seed=seed,
-                          iterations=iterations, out=out, formation_aware=formation_aware, flavour="ardupilot" if kind == "arduplane" else "px4",
+                          iterations=iterations, out=out, formation_aware=formation_aware,
+                          flavour="ardupilot" if kind == "arduplane" else "px4",
                           draw=False)
     out.mkdir(parents=True, exist_ok=True)
     log = io.StringIO()
@@ -149,7 +151,8 @@ class Flight:
 
 def route_points(planned: Planned, step_m: float = 5.0) -> np.ndarray:
     """The route the mission asks for, sampled every ``step_m`` (ENU, (K, 3)): from the launch
-    point (the mission's home) the straight legs between its positioned items, each NAV_LOITER_UNLIM as its full circle (radius from param3,
+    point (the mission's home) the straight legs between its positioned items, each
+    NAV_LOITER_UNLIM as its full circle (radius from param3,
     the vehicle's default of 1.2 turn radii where 0), the leg across the form-up orbit replaced
     by the orbit itself."""
     from mission_planner.mission import MAV_CMD_NAV_LOITER_UNLIM, has_position
@@ -302,7 +305,8 @@ def fly_formup(kind: str, sysid: int, conn, upload_url: str, planned: Planned, *
         samples.append((tb / 1000.0, float(lla[0]), float(lla[1]), float(lla[2])))
     v.on_position = on_pos
     a = sc.aircraft
-    t_armed = peers.start_mission(v, within_sim_s=90.0, climb_limits=(a.max_climb_mps, a.max_sink_mps))
+    # PX4 armed 12-67 sim-s after its boot here (its checks settling), once not within 90
+    t_armed = peers.start_mission(v, within_sim_s=150.0, climb_limits=(a.max_climb_mps, a.max_sink_mps))
     fl.armed_s = t_armed
     say(f"{fl.kind} {sc.name}: armed in mission mode at {t_armed:.1f} sim-s")
     if budget_s is None:

@@ -1,7 +1,7 @@
 """The leader's planned mission, form-up included, flown on the real ArduPlane and PX4.
 
     PEERS_DIR=... python tests/peer/measure/leader_track.py [--layouts dense:1,corridor:3]
-        [--autopilots arduplane,px4] [--planner hybrid] [--hold 20] [--speedup-arduplane 20]
+        [--autopilots arduplane,px4] [--planner hybrid] [--hold 20] [--speedup-arduplane 10]
         [--speedup-px4 8] [--json OUT.json]
 
 For every generated layout (``mission_planner.layouts``, scaled to each real aircraft by
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--autopilots", default="arduplane,px4")
     ap.add_argument("--planner", default="hybrid")
     ap.add_argument("--hold", type=float, default=20.0, help="sim-s in the orbit before the release")
-    ap.add_argument("--speedup-arduplane", type=float, default=20.0)
+    ap.add_argument("--speedup-arduplane", type=float, default=10.0)
     ap.add_argument("--speedup-px4", type=float, default=8.0)
     ap.add_argument("--ours", action="store_true",
                     help="also fly every mission on our SITL's matching flavour (side by side)")
