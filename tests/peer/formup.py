@@ -124,7 +124,7 @@ class Flight:
     orbit_seq: int | None = None
     orbit_reached_s: float | None = None
     orbit_radius_m: float | None = None      # planned
-    orbit_flown_radius_m: float | None = None  # median distance from the centre over the hold
+    orbit_flown_radius_m: float | None = None  # median distance from the centre, hold/2 to the release
     orbit_clockwise: bool | None = None      # planned
     orbit_flown_clockwise: bool | None = None
     orbit_stayed: bool | None = None         # still the current item after hold_s
@@ -344,10 +344,7 @@ def fly_formup(kind: str, sysid: int, conn, upload_url: str, planned: Planned, *
             elif hold_from is not None and now - hold_from >= hold_s and cur == fl.orbit_seq:
                 if fl.orbit_stayed is None:
                     fl.orbit_stayed = True
-                    _orbit_figures(fl, samples, frame, centre, hold_from, now)
-                    say(f"  held {hold_s:g} sim-s: flown radius {fl.orbit_flown_radius_m:.0f} m "
-                        f"(planned {fl.orbit_radius_m:.0f}), clockwise {fl.orbit_flown_clockwise} "
-                        f"(planned {fl.orbit_clockwise})")
+                    say(f"  held {hold_s:g} sim-s")
                 here = v.position_enu(frame) if v.tm.lla is not None else None
                 at_exit = True
                 if exit_pt is not None and here is not None:
@@ -358,6 +355,12 @@ def fly_formup(kind: str, sysid: int, conn, upload_url: str, planned: Planned, *
                     sent_at = now
                     if fl.released_s is None:
                         fl.released_s = now - t_armed
+                        # from the hold's second half (the first may still be the way into the
+                        # circle) to the release: up to a lap more while it waits for the exit
+                        _orbit_figures(fl, samples, frame, centre, hold_from + hold_s / 2, now)
+                        say(f"  flown radius {fl.orbit_flown_radius_m or math.nan:.0f} m (planned "
+                            f"{fl.orbit_radius_m:.0f}), clockwise {fl.orbit_flown_clockwise} (planned "
+                            f"{fl.orbit_clockwise})")
                         say(f"  release sent at {fl.released_s:.1f} sim-s")
             elif hold_from is not None and cur != fl.orbit_seq and fl.released_s is None:
                 fl.orbit_stayed = False
@@ -398,9 +401,9 @@ def fly_formup(kind: str, sysid: int, conn, upload_url: str, planned: Planned, *
 
 
 def _orbit_figures(fl: Flight, samples: list, frame, centre: np.ndarray, t0: float, t1: float) -> None:
-    """The flown radius (median distance from the planned centre) and direction over the hold's
-    second half (the first may still be the way into the circle)."""
-    arr = np.array([s for s in samples if (t0 + t1) / 2 <= s[0] <= t1])
+    """The flown radius (median distance from the planned centre) and direction between the
+    vehicle's clock t0 and t1."""
+    arr = np.array([s for s in samples if t0 <= s[0] <= t1])
     if len(arr) < 3:
         return
     enu = np.atleast_2d(frame.to_enu(arr[:, 1:4]))
@@ -419,9 +422,9 @@ def row(f: Flight) -> str:
             f"{n(f.goal_reached_s)} | {n(f.planned_clearance_m)} / {f.min_clearance_m:.0f} (>= {f.bound_m:.0f}) | "
             f"{n(f.p95_deviation_m)} / {n(f.max_deviation_m)} | "
             f"{'pass' if f.ok() else 'FAIL'} | max off the route way in / orbit / after: "
-            f"{' / '.join(n(x) for x in f.deviation_by_phase) or '-'};{f.note}")
+            f"{' / '.join(n(x) for x in f.deviation_by_phase) or '-'};{f.note} |")
 
 
 HEADER = ("| autopilot | layout | orbit radius planned / flown (m) | direction planned / flown | orbit current "
           "(sim-s) | stayed | release sent -> taken (sim-s) | goal (sim-s) | clearance route / flown (bound) m | "
-          "off the route p95 / max (m) | |\n|---|---|---|---|---|---|---|---|---|---|---|")
+          "off the route p95 / max (m) | | notes |\n|---|---|---|---|---|---|---|---|---|---|---|---|")

@@ -52,7 +52,7 @@ radius_m = 250
 height_m = 600
 """
 HOLD_S = 5.0                 # sim-s in the orbit before the release (the orbit's figures: its second half)
-SPEEDUP = {"arduplane": 20.0, "px4": 12.0}
+SPEEDUP = {"arduplane": 10.0, "px4": 12.0}
 
 
 def _planned(kind: str, folder) -> formup.Planned:
@@ -90,6 +90,7 @@ def _check(fl: formup.Flight, planned: formup.Planned) -> None:
     why = f"{formup.row(fl)}\nSTATUSTEXT: {' | '.join(fl.statustext)}"
     assert fl.orbit_reached_s is not None, "the orbit never became the current item: " + why
     assert fl.orbit_stayed, "the orbit was left before the release: " + why
+    assert fl.orbit_flown_radius_m is not None, "never released: " + why
     assert abs(fl.orbit_flown_radius_m - fu.radius_m) <= max(0.25 * fu.radius_m, 25.0), why
     assert fl.orbit_flown_clockwise == fu.clockwise, why
     assert fl.release_taken_s is not None and fl.release_taken_s - fl.released_s <= 3.0, why
