@@ -22,7 +22,7 @@ import formup
 import peers
 from mission_planner.autopilots import ArduPilot, PX4
 
-pytestmark = [pytest.mark.timeout(240)]
+pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]     # ~25 s each (the real SITLs, sim time)
 
 #: one AAA cylinder across the straight line, too tall to overfly (so the path passes beside it
 #: at the planning buffer); start and goal clear of it (ENU m about the harness home)
