@@ -87,13 +87,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
     kinds = [k.strip() for k in a.autopilots.split(",") if k.strip()]
+    try:
+        spec = parse_layouts(a.layouts)
+    except ValueError as e:
+        print(f"leader_track: --layouts: {e}", file=sys.stderr)
+        return 2
+    bad = [k for k in kinds if k not in peers.AIRCRAFT]
+    if bad or not kinds:
+        print(f"leader_track: --autopilots: unknown {', '.join(bad) or '(none given)'} "
+              f"(known: {', '.join(peers.AIRCRAFT)})", file=sys.stderr)
+        return 2
     for k in kinds:
         if peers.find(k) is None:
             print(peers.missing_reason(k), file=sys.stderr)
             return 2
     work = Path(tempfile.mkdtemp(prefix="leader-track-"))
     rows, skipped, records = [], [], []
-    for fam, n in parse_layouts(a.layouts):
+    for fam, n in spec:
         for seed in range(a.first_seed, a.first_seed + n):
             for kind in kinds:
                 sp = formup.sized_layout(fam, seed, kind, work)
