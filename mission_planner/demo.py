@@ -216,6 +216,8 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
     ``formed_up_s``), whichever comes first -- whichever is later. ``formation_rms_settled_m`` is the
     RMS over that window after the join where the follower has been out of every shell for
     SETTLE_S (the form-up orbit, where the slots lag by design, is not the formation's flight);
+    ``formation_window_s`` and ``formation_settled_s`` say how long that window and its settled
+    part are; where the settled part is empty, ``formation_settled_note`` says why.
     ``formation_rms_after_join_m`` and ``formation_rms_settled_after_join_m`` keep the whole
     flight after the join.
     """
@@ -301,6 +303,11 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
         rec = {
             "sysid": i + 2,
             "formation_rms_settled_m": float(np.sqrt(np.mean(err[calm] ** 2))) if calm.any() else None,
+            # how much flight the settled figure stands on, and why there is none (a null alone
+            # reads like a failure; a window spent in back-to-back shell passes is not one)
+            "formation_window_s": float(np.count_nonzero(window) * dt),
+            "formation_settled_s": float(np.count_nonzero(calm) * dt),
+            "formation_settled_note": _settled_note(window, after, settled, dt),
             "formation_max_settled_m": float(err[calm].max()) if calm.any() else None,
             "formation_rms_settled_after_join_m": (float(np.sqrt(np.mean(err[after & settled] ** 2)))
                                                    if np.any(after & settled) else None),
@@ -325,6 +332,18 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
         out["followers"].append(rec)
     out["threat_entries"] = entries
     return out
+
+
+def _settled_note(window: np.ndarray, after: np.ndarray, settled: np.ndarray, dt: float) -> str | None:
+    """Why a follower's ``formation_rms_settled_m`` is None (None when it is not)."""
+    if np.any(window & after & settled):
+        return None
+    if not window.any():
+        return "no window (the formation never reached its defended part)"
+    if not np.any(window & after):
+        return f"not joined within the {np.count_nonzero(window) * dt:.0f} s window"
+    return (f"no settled sample: all {np.count_nonzero(window & after) * dt:.0f} s of the window after the join "
+            f"lie within {SETTLE_S:.0f} s of the follower's last pass within {DELTA_R_M:.0f} m of a threat surface")
 
 
 def _rejoined_s(leader: Track, released_s: float | None, rejoin: np.ndarray | None) -> float | None:
@@ -1167,4 +1186,6 @@ def summary_table(report: dict) -> str:
                         f"{fmt(f['min_separation_m'], 10)} {fmt(f['join_time_s'], 9)} "
                         f"{fmt(f.get('time_off_slot_s'), 10)} "
                         f"{'yes' if f.get('joined_before_shell') and f.get('joined_before_slot_shell') else 'no':>7}")
+        rows += [f"follower {i + 1}: settled rms {f['formation_settled_note']}"
+                 for i, f in enumerate(report["followers"]) if f.get("formation_settled_note")]
     return "\n".join(rows)

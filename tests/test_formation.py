@@ -213,6 +213,20 @@ def test_demo_report_measures_the_formation_from_the_first_shell_entry():
     assert f2r["formation_rms_m"] == pytest.approx(float(np.sqrt(np.mean(late[window] ** 2))), rel=0.02)
     assert f2r["formation_rms_after_join_m"] < 1.0
     assert f1["speed_flown_mps"] == pytest.approx([60.0, 60.0], abs=0.1)
+    # the settled figure says what it stands on: the window's length and its settled part
+    assert f1["formation_window_s"] == pytest.approx(float(t[-1] - t_shell), abs=1.0)
+    assert 0.0 < f1["formation_settled_s"] < f1["formation_window_s"] and f1["formation_settled_note"] is None
+    # a flight that ends inside its shell pass (every instant within SETTLE_S of it): no settled
+    # figure, and a note that says why rather than a bare null
+    cut = [Track(frame) for _ in range(3)]
+    for tr, p in zip(cut, (lead, slots[:, 0], slots[:, 1])):
+        lla = frame.to_geodetic(p)
+        for k in np.nonzero(t < t_shell + 30.0)[0]:
+            tr.add(float(t[k]), lla[k], enu_to_ned(v))
+    short = summarise_tracks(sc, cut[0], cut[1:], sc.offsets)["followers"][0]
+    assert short["formation_rms_settled_m"] is None and short["formation_rms_m"] < 1.0
+    assert short["formation_settled_s"] == 0.0 and short["formation_window_s"] == pytest.approx(30.0, abs=1.0)
+    assert "no settled sample" in short["formation_settled_note"], short["formation_settled_note"]
 
 
 def test_sitl_aircraft_per_vehicle(tmp_path):
