@@ -1,7 +1,8 @@
 """Before/after table of closed-loop formation runs: ``mission-planner demo LAYOUT --followers 3``
 with this checkout and with another source tree (e.g. ``git archive main | tar -x -C DIR``), one
 pair at a time (the two runs of a layout side by side, lock-step, so the load changes only the
-wall time).
+wall time). ``--reuse`` reads back a side already in OUT (a lock-step run repeats to within a
+metre or two of RMS: the telemetry's interleaving on a loaded machine still varies).
 
     python tests/formation_compare.py --before DIR --out OUT scenario1 scenario2 corridor-0 dense-1
 
@@ -42,7 +43,13 @@ def _row(rep: dict) -> dict:
 
     def each(key: str, fmt: str = "{:.0f}") -> str:
         return " / ".join("-" if f.get(key) is None else fmt.format(f[key]) for f in fs)
-    return {"settled": each("formation_rms_settled_m"), "window": each("formation_rms_m"),
+
+    def settled(f: dict) -> str:
+        # no settled figure: say over how long a window (all of it within SETTLE_S of a shell pass)
+        if f.get("formation_rms_settled_m") is not None:
+            return f"{f['formation_rms_settled_m']:.0f}"
+        return "-" if f.get("formation_window_s") is None else f"- ({f['formation_window_s']:.0f} s)"
+    return {"settled": " / ".join(settled(f) for f in fs), "window": each("formation_rms_m"),
             # before the leader's first shell entry and before a slot's (the formation's first threat)
             "joined": "yes" if all(f.get("joined_before_shell") is not False
                                    and f.get("joined_before_slot_shell") is not False for f in fs) else "NO",
@@ -57,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("layouts", nargs="+")
     ap.add_argument("--before", required=True, help="source tree of the 'before' side (its PYTHONPATH)")
     ap.add_argument("--out", required=True)
+    ap.add_argument("--reuse", action="store_true",
+                    help="read a side back from OUT/LAYOUT/SIDE/report.json where it exists instead of re-running it")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -70,12 +79,15 @@ def main(argv: list[str] | None = None) -> int:
         for side, tree in (("before", a.before), ("after", here)):
             d = out / Path(name).stem / side
             d.mkdir(parents=True, exist_ok=True)
+            if a.reuse and (d / "report.json").exists():
+                runs[side] = (None, d)
+                continue
             env = {**os.environ, "PYTHONPATH": tree}
             runs[side] = (subprocess.Popen(_cmd(sc, d), stdout=open(d / "demo.log", "w"), stderr=subprocess.STDOUT,
                                            env=env, cwd=d), d)
         rows = {}
         for side, (proc, d) in runs.items():
-            rc = proc.wait(timeout=900)
+            rc = 0 if proc is None else proc.wait(timeout=900)
             rows[side] = _row(json.loads((d / "report.json").read_text())) if rc == 0 else None
         b, f = rows["before"], rows["after"]
         if b is None or f is None:
