@@ -8,8 +8,9 @@ metre or two of RMS: the telemetry's interleaving on a loaded machine still vari
 
 A layout is a bundled scenario, a TOML file, or FAMILY-SEED (``layouts.write_layouts``: written
 to OUT). Prints per layout and side: settled RMS per follower, RMS in the window, the joins
-before the first shell entry, the closest threat surface, the closest pair and the threat
-entries (report.json of each run, kept in OUT).
+before the first shell entry, the closest threat surface, the closest pair, the threat
+entries, the leader's closest threat surface and the mission's sim time (report.json of each
+run, kept in OUT).
 """
 from __future__ import annotations
 
@@ -56,6 +57,7 @@ def _row(rep: dict) -> dict:
             "threat": f"{min(f['min_threat_distance_m'] for f in fs):.0f}",
             "sep": f"{min(f['min_separation_overall_m'] for f in fs):.0f}",
             "entries": str(rep["threat_entries"]),
+            "leader": f"{rep['leader']['min_threat_distance_m']:.0f}", "buffer": f"{rep['planning_buffer_m']:.0f}", "sim": f"{rep['sim_time_s']:.0f}",
             "worst": max((f.get("formation_rms_settled_m") or 0.0) for f in fs)}
 
 
@@ -71,8 +73,9 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     here = str(Path(__file__).resolve().parents[1])
     print("| layout | settled RMS before (m) | after | RMS in the window before | after | joined before the shell b/a "
-          "| min threat b/a (m) | min separation, whole flight, b/a (m) | entries b/a |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "| min threat b/a (m) | min separation, whole flight, b/a (m) | entries b/a "
+          "| leader's min threat b/a (planning buffer) (m) | sim s b/a |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name in a.layouts:
         sc = _scenario(name, out)
         runs = {}
@@ -95,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         print(f"| {Path(name).stem} | {b['settled']} | **{f['settled']}** | {b['window']} | {f['window']} | "
               f"{b['joined']} / {f['joined']} | {b['threat']} / {f['threat']} | {b['sep']} / {f['sep']} | "
-              f"{b['entries']} / {f['entries']} |", flush=True)
+              f"{b['entries']} / {f['entries']} | {b['leader']} / {f['leader']} ({f['buffer']}) | {b['sim']} / {f['sim']} |", flush=True)
     return 0
 
 

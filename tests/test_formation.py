@@ -720,3 +720,28 @@ def test_form_up_serves_the_defended_part_of_the_path():
     leg = fu.rejoin - 1 if not len(fu.exit_route) else fu.rejoin
     s_back = s[max(leg, 0)] + (np.linalg.norm((fu.exit_point - wp[leg])[:2]) if not len(fu.exit_route) else 0.0)
     assert s_back < s_last, (fu.note, s_back, s_last)
+
+
+def test_the_slot_previews_window_reaches_its_own_past_and_future():
+    """The preview's window runs from ``slot_preview_past_s`` back (the leader's track) to
+    ``slot_preview_s`` ahead (its plan): the feed-forward along the heading is the rigid slot's
+    displacement between those two instants over their span, so a shorter past part starts the
+    slot's speed change of a turn (the echeloned slot, outside a left turn, speeds up) earlier."""
+    from mission_planner.apf import previewed_slot_velocities
+    from mission_planner.formation import _previewed
+    slot = formation_slots(_scenario(()).offsets, 3)[2:]
+    traj = leader_trajectory(_turn_path(after_m=1500.0), 60.0, 0.1)
+    k = int(np.searchsorted(traj.t, 1500.0 / 60.0 - 5.0))            # 5 s before the turn starts
+    ff = {}
+    for past in (15.0, 11.25, 0.0):
+        prm = ApfParams(slot_preview_past_s=past, slot_course_lead_s=0.0)   # no course lead: exact
+        a, b = k + 150, k - int(round(past / 0.1))
+        want = previewed_slot_velocities(traj.p[b], traj.azimuth[b], traj.p[a], traj.azimuth[a],
+                                         float(traj.t[a] - traj.t[b]), slot, traj.v[k])
+        got = _previewed(traj, k, slot, prm, 0.0)
+        f = np.array([math.cos(traj.azimuth[k]), math.sin(traj.azimuth[k])])
+        ff[past] = float(got[0, :2] @ f)
+        assert ff[past] == pytest.approx(float(want[0, :2] @ f), abs=1e-6)
+    assert 60.0 < ff[15.0] < ff[11.25] < ff[0.0], ff
+    with pytest.raises(ValueError, match="slot_preview_past_s"):
+        ApfParams(slot_preview_past_s=-1.0)
