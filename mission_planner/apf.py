@@ -53,7 +53,8 @@ i.e. leader velocity as feed-forward (with ``slot_feedforward``, the default: th
 velocity v_lead + omega z x (P_ideal - P_lead) for the steady part of the leader's turn rate
 omega, ``steady_turn_rate``; the follow process and the offline study pass it; where the
 leader's plan is known, ``previewed_feedforward``: along the track the slot's velocity averaged
-over +- ``slot_preview_s``, the course led by ``slot_course_lead_s``), plus a capped
+from ``slot_preview_past_s`` back to ``slot_preview_s`` ahead, the course led by
+``slot_course_lead_s``), plus a capped
 correction along the (attractive) force
 proportional to the slot error, plus -- while a shell is active -- a large correction along
 the force, sized so that the aircraft moves away from the threat at ``v_threat``: a fixed
@@ -129,8 +130,10 @@ class ApfParams:
     judged with the offline formation study over many leader paths -- the three bundled
     scenarios plus random layouts, e.g.
     ``mission-planner formation scenario1 scenario2 scenario3 --random-layouts 3 --runs 12
-    --set v_threat_mps=10`` -- never over one path: ``k_p`` gives a 12.5 s slot-capture time
-    constant (the SITL's own tracking gain); ``v_corr_max`` < ``v_threat`` so that the threat
+    --set v_threat_mps=10`` -- never over one path: ``k_p`` gives an 8.3 s slot-capture time
+    constant (0.12 /s: the closed loop's turns on generated layouts, docs/formation.md; 0.08
+    before, which the offline tables measured before it still reproduce with ``--set
+    k_p=0.08``); ``v_corr_max`` < ``v_threat`` so that the threat
     term wins on the shell; ``v_threat = 20`` sits between 10 (more shell toggles) and 30
     (larger formation error, lower minimum distance), which measured alike otherwise.
     ``threat_keep_m`` is a backstop below the 500 m shell, not the working distance (300 m:
@@ -151,13 +154,14 @@ class ApfParams:
     rotation: str = "geometric"          # "geometric" R_Yaw.R_Pitch or "paper" R_Pitch.R_Yaw
     leader_as_printed: bool = False      # the paper's printed F_leader signs (see module doc)
     # --- force -> velocity mapping
-    k_p: float = 0.08                    # correction speed per metre of slot error (1/s)
+    k_p: float = 0.12                    # correction speed per metre of slot error (1/s; docs/formation.md "The last figures on untuned layouts")
     v_corr_max_mps: float = 15.0         # cap of that correction
     v_threat_mps: float = 20.0           # fixed correction while a threat shell is active
     turn_horizon_s: float = 2.0          # heading change allowed = max turn rate x this
     slot_feedforward: bool = True        # feed forward the slot's velocity in a turn (slot_velocities), from the leader's turn rate ...
     slot_feedforward_tau_s: float = 15.0 # ... low-passed with this time constant (smooth_turn_rate; docs/formation.md)
-    slot_preview_s: float = 15.0         # with the leader's plan: the slot's speed averaged over +- this (previewed_feedforward); 0: off
+    slot_preview_s: float = 15.0         # with the leader's plan: the slot's speed averaged from now - slot_preview_past_s to now + this (previewed_feedforward); 0: off
+    slot_preview_past_s: float = 11.25   # ... the window's past part (docs/formation.md "The last figures on untuned layouts")
     slot_course_lead_s: float = 1.0      # ... and its course turned ahead by the leader's turn over this (the follower's course lag)
     shell_keeps_tangential: bool = False  # in a shell, keep the correction's part along the surface
     escape_tolerance_mps: float = 0.5    # escape speed the clamp may lose before the grid search
@@ -187,7 +191,7 @@ class ApfParams:
                      "turn_horizon_s", "separation_gamma", "threat_gamma", "cbf_alpha", "cbf_range_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ApfParams.{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("slot_preview_s", "slot_course_lead_s"):
+        for name in ("slot_preview_s", "slot_preview_past_s", "slot_course_lead_s"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"ApfParams.{name} must be >= 0, got {getattr(self, name)!r}")
 

@@ -412,7 +412,7 @@ class Follower:
             return None, None
         track = self._lead_track
         track.append((now, float(lp[0]), float(lp[1]), azimuth))
-        while len(track) > 1 and track[1][0] <= now - tau:
+        while len(track) > 1 and track[1][0] <= now - prm.slot_preview_past_s:
             track.popleft()
         speed = math.hypot(float(lv[0]), float(lv[1]))
         if speed < 1.0:

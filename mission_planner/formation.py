@@ -699,14 +699,14 @@ def _commands(p, v, leader: "LeaderTrajectory", k: int, offsets: np.ndarray, wor
 def _previewed(leader: "LeaderTrajectory", k: int, offsets: np.ndarray, params: ApfParams,
                steady: float) -> np.ndarray | None:
     """The slot feed-forward ``(F, 3)`` a follower that knows the leader's plan uses at tick
-    ``k`` (``apf.previewed_feedforward`` over +- ``slot_preview_s``, as the follow process
+    ``k`` (``apf.previewed_feedforward`` from ``slot_preview_past_s`` back to ``slot_preview_s`` ahead, as the follow process
     computes it; the offline leader flies its plan exactly, so the sample ahead is the plan's);
     None with the preview off."""
     if params.slot_preview_s <= 0.0 or not params.slot_feedforward or len(leader.t) < 2:
         return None
     dt = float(leader.t[1] - leader.t[0])
     n = max(1, int(round(params.slot_preview_s / dt)))
-    a, b = min(k + n, len(leader.t) - 1), max(k - n, 0)
+    a, b = min(k + n, len(leader.t) - 1), max(k - int(round(params.slot_preview_past_s / dt)), 0)
     if a == b:
         return None
     span = float(leader.t[a] - leader.t[b])

@@ -54,6 +54,7 @@ def test_default_form_up_joins_before_the_first_threat_and_holds_the_bounds(tmp_
         assert f["formation_rms_m"] <= 60.0, f
     # settled RMS <= 30 m for every slot, the echeloned third (424 m out) too: with the slot
     # preview (the leader's plan) 18 / 25 / 24 m; without it (the steady-turn feed-forward alone,
-    # the main branch of 2026-12-15) 34 / 18 / 51 m (docs/formation.md)
+    # the main branch of 2026-12-15) 34 / 18 / 51 m; with k_p = 0.12 and the preview's window
+    # 11.25 s back, 15 s ahead 14 / 20 / 26 m (docs/formation.md)
     settled = [f["formation_rms_settled_m"] for f in rep["followers"]]
     assert max(settled) <= 30.0, settled
