@@ -131,9 +131,9 @@ class ApfParams:
     scenarios plus random layouts, e.g.
     ``mission-planner formation scenario1 scenario2 scenario3 --random-layouts 3 --runs 12
     --set v_threat_mps=10`` -- never over one path: ``k_p`` gives an 8.3 s slot-capture time
-    constant (0.12 /s: the closed loop's turns on generated layouts, docs/formation.md; 0.08
-    before, which the offline tables measured before it still reproduce with ``--set
-    k_p=0.08``); ``v_corr_max`` < ``v_threat`` so that the threat
+    constant (0.12 /s: the closed loop's turns on generated layouts, docs/formation.md; the
+    offline tables measured with 0.08 and the centred preview window reproduce with ``--set
+    k_p=0.08 --set slot_preview_past_s=15``); ``v_corr_max`` < ``v_threat`` so that the threat
     term wins on the shell; ``v_threat = 20`` sits between 10 (more shell toggles) and 30
     (larger formation error, lower minimum distance), which measured alike otherwise.
     ``threat_keep_m`` is a backstop below the 500 m shell, not the working distance (300 m:
