@@ -213,6 +213,20 @@ def test_demo_report_measures_the_formation_from_the_first_shell_entry():
     assert f2r["formation_rms_m"] == pytest.approx(float(np.sqrt(np.mean(late[window] ** 2))), rel=0.02)
     assert f2r["formation_rms_after_join_m"] < 1.0
     assert f1["speed_flown_mps"] == pytest.approx([60.0, 60.0], abs=0.1)
+    # the settled figure says what it stands on: the window's length and its settled part
+    assert f1["formation_window_s"] == pytest.approx(float(t[-1] - t_shell), abs=1.0)
+    assert 0.0 < f1["formation_settled_s"] < f1["formation_window_s"] and f1["formation_settled_note"] is None
+    # a flight that ends inside its shell pass (every instant within SETTLE_S of it): no settled
+    # figure, and a note that says why rather than a bare null
+    cut = [Track(frame) for _ in range(3)]
+    for tr, p in zip(cut, (lead, slots[:, 0], slots[:, 1])):
+        lla = frame.to_geodetic(p)
+        for k in np.nonzero(t < t_shell + 30.0)[0]:
+            tr.add(float(t[k]), lla[k], enu_to_ned(v))
+    short = summarise_tracks(sc, cut[0], cut[1:], sc.offsets)["followers"][0]
+    assert short["formation_rms_settled_m"] is None and short["formation_rms_m"] < 1.0
+    assert short["formation_settled_s"] == 0.0 and short["formation_window_s"] == pytest.approx(30.0, abs=1.0)
+    assert "no settled sample" in short["formation_settled_note"], short["formation_settled_note"]
 
 
 def test_sitl_aircraft_per_vehicle(tmp_path):
@@ -706,3 +720,28 @@ def test_form_up_serves_the_defended_part_of_the_path():
     leg = fu.rejoin - 1 if not len(fu.exit_route) else fu.rejoin
     s_back = s[max(leg, 0)] + (np.linalg.norm((fu.exit_point - wp[leg])[:2]) if not len(fu.exit_route) else 0.0)
     assert s_back < s_last, (fu.note, s_back, s_last)
+
+
+def test_the_slot_previews_window_reaches_its_own_past_and_future():
+    """The preview's window runs from ``slot_preview_past_s`` back (the leader's track) to
+    ``slot_preview_s`` ahead (its plan): the feed-forward along the heading is the rigid slot's
+    displacement between those two instants over their span, so a shorter past part starts the
+    slot's speed change of a turn (the echeloned slot, outside a left turn, speeds up) earlier."""
+    from mission_planner.apf import previewed_slot_velocities
+    from mission_planner.formation import _previewed
+    slot = formation_slots(_scenario(()).offsets, 3)[2:]
+    traj = leader_trajectory(_turn_path(after_m=1500.0), 60.0, 0.1)
+    k = int(np.searchsorted(traj.t, 1500.0 / 60.0 - 5.0))            # 5 s before the turn starts
+    ff = {}
+    for past in (15.0, 11.25, 0.0):
+        prm = ApfParams(slot_preview_past_s=past, slot_course_lead_s=0.0)   # no course lead: exact
+        a, b = k + 150, k - int(round(past / 0.1))
+        want = previewed_slot_velocities(traj.p[b], traj.azimuth[b], traj.p[a], traj.azimuth[a],
+                                         float(traj.t[a] - traj.t[b]), slot, traj.v[k])
+        got = _previewed(traj, k, slot, prm, 0.0)
+        f = np.array([math.cos(traj.azimuth[k]), math.sin(traj.azimuth[k])])
+        ff[past] = float(got[0, :2] @ f)
+        assert ff[past] == pytest.approx(float(want[0, :2] @ f), abs=1e-6)
+    assert 60.0 < ff[15.0] < ff[11.25] < ff[0.0], ff
+    with pytest.raises(ValueError, match="slot_preview_past_s"):
+        ApfParams(slot_preview_past_s=-1.0)
