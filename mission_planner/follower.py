@@ -499,14 +499,18 @@ class Follower:
         """A second link to the leader's autopilot for reading its mission: the transfer client
         drops what else it reads, which on the telemetry link would lose leader samples. Only
         behind ``udpout`` (a second socket on a listening port would split the vehicle's
-        datagrams; TCP is one stream); without it the telemetry link is used in lock-step,
-        where the clock stands during the read, and otherwise a changed plan is only dropped."""
+        datagrams; TCP is one stream) and only when paced: in lock-step the telemetry link is used,
+        since the clock stands during the read; paced without it a changed plan is only dropped."""
         from .mavlink.link import parse_url
         from .mavlink.mission_transfer import PymavlinkMissionClient
         from .mavlink.vehicle import streams_off
 
         conn = None
-        if parse_url(self.cfg.leader_url).kind == "udpout":
+        if self.cfg.lockstep:
+            # the clock stands while we read: nothing else arrives on the telemetry link meanwhile,
+            # and a second link would be three more clients of the leader's vehicle per boundary
+            conn = self.leader.conn
+        elif parse_url(self.cfg.leader_url).kind == "udpout":
             try:
                 conn = connect_pymavlink(self.cfg.leader_url, signing_key=self.cfg.signing_key)
                 wait_heartbeat(conn, self.leader.sysid, timeout=self.cfg.connect_timeout_s)
@@ -517,8 +521,6 @@ class Follower:
                 # it only reads missions: the telemetry every client is sent by default is not wanted
                 streams_off(conn, self.leader.sysid, self.leader.compid, _PLAN_LINK_QUIET)
                 self._plan_conn = conn
-        elif self.cfg.lockstep:
-            conn = self.leader.conn
         self._plan_client = (PymavlinkMissionClient(conn, self.leader.sysid, self.leader.compid)
                              if conn is not None else None)
 
