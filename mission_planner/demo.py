@@ -46,7 +46,7 @@ from .procs import Children
 from .scenario import (DEFAULT_SCENARIO, MAX_FOLLOWERS, AircraftLimits, Scenario,
                        load_scenario)
 
-__all__ = ["DemoConfig", "run_demo", "summarise_tracks"]
+__all__ = ["DemoConfig", "Timeline", "format_timeline", "run_demo", "summarise_tracks"]
 
 FOLLOWER_TAKEOFF_M = 100.0
 #: follower i circles at 0.8 x FOLLOWER_TAKEOFF_M + i x this until it joins: after the climb-out
@@ -171,6 +171,58 @@ def _cpu_s(pid: int) -> float | None:
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
     except (OSError, ValueError, IndexError):
         return None
+
+
+def process_start_monotonic(pid: int | str = "self") -> float | None:
+    """``time.monotonic()`` at which a process started (Linux /proc, 10 ms ticks); None elsewhere."""
+    try:
+        ticks = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19])
+        age = time.clock_gettime(time.CLOCK_BOOTTIME) - ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
+    return time.monotonic() - age if 0.0 <= age < 3600.0 else None
+
+
+class Timeline:
+    """Wall-clock stamps of a demo from its process's start (``timing.timeline`` of the report,
+    printed by ``demo --timeline``): where the command's wall time outside the flight goes."""
+
+    def __init__(self) -> None:
+        start = process_start_monotonic()
+        self.t0 = start if start is not None else time.monotonic()
+        self.events: list[tuple[float, str, float | None]] = []
+        if start is not None:
+            self.events.append((start, "demo: process started", None))
+
+    def mark(self, event: str, sim_s: float | None = None, at: float | None = None) -> None:
+        self.events.append((time.monotonic() if at is None else at, event, sim_s))
+
+    def add_children(self, kids: Children) -> None:
+        """Each child's stamps (``procs.Child``): started, imported, given its arguments, its
+        first output line (sitl-sim: its vehicles bound), told to stop, exited."""
+        for c in kids.children:
+            for at, what in ((c.started_at, "started"), (c.imported_at, "imported"),
+                             (c.go_at, "arguments given"),
+                             (c.line_times[0] if c.line_times else None, "first output line"),
+                             (c.stop_at, "told to stop"), (c.exited_at, "exited")):
+                if at is not None:
+                    self.mark(f"{c.name}: {what}", at=at)
+
+    def rows(self) -> list[dict]:
+        """``[{"t_s", "event", "sim_s"}]`` sorted by time, t_s from the process's start."""
+        return [{"t_s": round(at - self.t0, 4), "event": what, "sim_s": sim}
+                for at, what, sim in sorted(self.events, key=lambda e: e[0])]
+
+
+def format_timeline(rows: list[dict]) -> str:
+    """``timing.timeline`` as text: wall s from the demo's start, the step since the previous
+    line, the event, its sim time where it has one."""
+    out, prev = [f"{'wall s':>8} {'+s':>7}  event"], 0.0
+    for r in rows:
+        sim = f"  (sim t={r['sim_s']:.1f} s)" if r.get("sim_s") is not None else ""
+        out.append(f"{r['t_s']:8.3f} {r['t_s'] - prev:7.3f}  {r['event']}{sim}")
+        prev = r["t_s"]
+    return "\n".join(out)
 
 
 def _say(text: str, stream: IO[str] = sys.stderr) -> None:
@@ -349,12 +401,15 @@ def _read_log(path: Path) -> dict[str, np.ndarray] | None:
     return cols
 
 
-def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
+def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str], tl: Timeline | None = None):
     """Plan the leader's path, write ``mission.plan``; (plan, mission, max sim-s of the flight,
     the form-up orbit or None)."""
     from .mission import mission_for_scenario
     from .mission_files import write_plan
     from .planning import plan_path
+
+    if tl is not None:
+        tl.mark("demo: planner imported")
 
     psc = sc
     if cfg.formation_aware and cfg.followers:
@@ -372,6 +427,8 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
         plan = plan_path(psc, cfg.planner, seed=cfg.seed, iterations=cfg.iterations,
                          formation_aware=cfg.formation_aware)
     m = plan.metrics
+    if tl is not None:
+        tl.mark("demo: path planned")
     _say(f"plan: {m['length_smooth_m']:.0f} m smoothed, {m['n_waypoints']} waypoints, "
          f"min clearance {m['min_clearance_m']:.0f} m, {m['time_s'] * 1000:.0f} ms", stream)
     speed = sc.formation_speed(cfg.followers)
@@ -404,6 +461,8 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str]):
                                                  FORM_UP_RADIUS_FACTOR / env.kappa_max))
         _say(f"plan: {fu.note}" if fu is not None else
              f"plan: no form-up: {why}; the followers join on the way", stream)
+    if tl is not None and cfg.form_up and cfg.followers:
+        tl.mark("demo: form-up decided")
     mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True,
                                    n_followers=cfg.followers, form_up=fu,
                                    climb_step_m=CLIMB_STEP_M if cfg.followers else 0.0)
@@ -733,14 +792,16 @@ def _wait_followers_airborne(obs: _Observer, stream: IO[str]) -> None:
 
 
 def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs: _Observer,
-                   key: bytes | None, stream: IO[str], fu=None):
+                   key: bytes | None, stream: IO[str], fu=None, tl: Timeline | None = None):
     """The leader's companion (``lead.Leader``): upload and verify the mission, arm, AUTO, then
     replan on threat announcements; pop-ups are announced by a ground station of ours when they
     appear. Sets the observer's ``last_seq`` (and keeps it in step with every replan)."""
     from .lead import LeadConfig, Leader
     from .mavlink.threats import PopupAnnouncer, announcement_for
 
+    tl = Timeline() if tl is None else tl
     _wait_leader_ready(obs)
+    tl.mark("demo: the leader has a fix and a home", obs.lead.clock())
     lc = LeadConfig(seed=cfg.seed, formation_aware=cfg.formation_aware,
                     iterations=None if cfg.realtime else LeadConfig.iterations,
                     budget_s=0.15 if cfg.realtime else None,
@@ -748,10 +809,11 @@ def _launch_leader(cfg: DemoConfig, sc: Scenario, mission, urls: list[str], obs:
     transfer = connect_pymavlink(urls[0], signing_key=key)
     wait_heartbeat(transfer, 1, timeout=10.0)
     streams_off(transfer, 1, 1, _TELEMETRY)
-    leader = Leader(obs.lead, sc, sc.world.frame, mission.home, lc, lambda s: _say(s, stream),
-                    transfer_conn=transfer)
+    leader = Leader(obs.lead, sc, sc.world.frame, mission.home, lc,
+                    lambda s: (_say(s, stream), tl.mark(s, obs.lead.clock())), transfer_conn=transfer)
     if fu is not None:
         _wait_followers_airborne(obs, stream)
+        tl.mark("demo: the followers are airborne", obs.lead.clock())
     obs.sync()                           # lock-step: start at a standing boundary ...
     obs.lead.idle = obs.answer           # ... and let the takeoff's waits run the clock
     try:
@@ -958,9 +1020,12 @@ def _progress_line(obs: _Observer, offsets: np.ndarray, goal: np.ndarray, t: flo
             + (f"  follower slot errors (m): {', '.join(errs)}" if errs else ""))
 
 
-def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
-    """Run the whole loop; returns the report (also written to ``cfg.out/report.json``)."""
+def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr, timeline: Timeline | None = None) -> dict:
+    """Run the whole loop; returns the report (also written to ``cfg.out/report.json``).
+    ``timeline``: where its stamps go (a new one by default; ``timing.timeline`` of the report)."""
+    tl = Timeline() if timeline is None else timeline
     wall0 = time.monotonic()
+    tl.mark("demo: run_demo", at=wall0)
     cpu0 = time.process_time()
     ru = resource.getrusage(resource.RUSAGE_CHILDREN)
     children0 = ru.ru_utime + ru.ru_stime
@@ -984,6 +1049,7 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
         warm = {"sitl-sim": kids.prestart("sitl-sim", "sitl_sim.cli", log=plog)}
         for i in range(cfg.followers):
             warm[f"follower{i + 1}"] = kids.prestart(f"follower{i + 1}", FOLLOW_MODULE, log=plog)
+        tl.mark("demo: every child started (warm)")
 
         def launch(name: str, argv: list[str]):
             child = warm.pop(name)
@@ -1002,24 +1068,29 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
         may_form_up = cfg.form_up and cfg.followers > 0     # as _plan decides
         followers = [] if may_form_up else start_followers(None)
         wall_plan = time.monotonic()
-        plan, mission, max_sim_s, fu = _plan(cfg, sc, out, stream)
+        tl.mark("demo: plan started", at=wall_plan)
+        plan, mission, max_sim_s, fu = _plan(cfg, sc, out, stream, tl)
         wall_plan = time.monotonic() - wall_plan
+        tl.mark("demo: plan done, mission.plan written")
         if may_form_up:
             followers = start_followers(fu)
         sim = launch("sitl-sim", _sim_argv(cfg, sc, plan, mission, aircraft, fu))
         sim.wait_for_line("ready", timeout_s=120.0)     # a loaded machine imports slowly
+        tl.mark("sitl-sim: ready")
         _say(f"sitl-sim: {n} aircraft on UDP {cfg.base_port}..{cfg.base_port + 10 * (n - 1)}", stream)
         obs = _Observer(urls, key, wait_speedup, sc.world.frame, lockstep=not cfg.realtime)
+        tl.mark("demo: observer connected to every aircraft", obs.lead.clock())
         leader = None
         try:
             # the leader's autopilot needs sim time (the followers answer the gate) to get its
             # GPS fix before an upload
-            leader = _launch_leader(cfg, sc, mission, urls, obs, key, stream, fu)
+            leader = _launch_leader(cfg, sc, mission, urls, obs, key, stream, fu, tl)
             wall_fly = time.monotonic()
             wall_launch = wall_fly - wall0 - wall_plan
             t0, t1 = _watch(obs, kids, sc, offsets, max_sim_s, out / "processes.log", stream,
                             cfg.form_up_timeout_s)
             wall_fly = time.monotonic() - wall_fly
+            tl.mark("demo: flight over (the leader at its last waypoint)", t1)
             # per-process CPU before they stop (the children's total is read once all are reaped)
             cpu = {c.name: _cpu_s(c.proc.pid) for c in kids.children}
             # they leave their aircraft loitering (all at once), then the SITL stops
@@ -1032,6 +1103,7 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
                 for c in (leader.gcs, leader.transfer_conn):
                     if c is not None:
                         c.close()
+    tl.mark("demo: every child stopped")
     for tr in obs.tracks:        # what arrived after the end (the clock runs on a little) is not the flight
         tr.truncate(t1)
     wall = time.monotonic() - wall0
@@ -1061,7 +1133,9 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr) -> dict:
                         # CPU seconds per process (Linux /proc; None elsewhere): where the time goes
                         "cpu_s": cpu,
                         "replans": report.pop("_replan_timing")}
-    _write_outputs(cfg, sc, plan, report, obs.tracks[0], obs.tracks[1:], logs, out)
+    tl.mark("demo: report computed")
+    tl.add_children(kids)
+    _write_outputs(cfg, sc, plan, report, obs.tracks[0], obs.tracks[1:], logs, out, tl)
     for p in tmp.iterdir():
         p.unlink()
     tmp.rmdir()
@@ -1106,7 +1180,9 @@ def _report(cfg: DemoConfig, sc: Scenario, plan, completed: bool, sim_time: floa
 
 
 def _write_outputs(cfg: DemoConfig, sc: Scenario, plan, report: dict, leader: Track,
-                   followers: list[Track], logs: list[Path], out: Path) -> None:
+                   followers: list[Track], logs: list[Path], out: Path, tl: Timeline | None = None) -> None:
+    """tracks.kml, the figures (unless ``cfg.draw`` is off), then report.json (with the
+    timeline up to that point, when ``tl`` is given)."""
     from .kml import write_kml
 
     lines = [("planned path", plan.smooth), ("leader", leader.arrays()[1])]
@@ -1135,6 +1211,9 @@ def _write_outputs(cfg: DemoConfig, sc: Scenario, plan, report: dict, leader: Tr
                                       cols["slot_error_m"]))
         if series:
             save_figure(draw_forces(series, title=f"{sc.name}: APF forces"), out / "forces.png")
+    if tl is not None:
+        tl.mark("demo: tracks.kml" + (" and figures" if cfg.draw else "") + " written")
+        report["timing"]["timeline"] = tl.rows()
     write_text_atomic(out / "report.json", json.dumps(report, indent=2) + "\n")
 
 

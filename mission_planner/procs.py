@@ -3,12 +3,21 @@
 Every child is started in its own session with ``PR_SET_PDEATHSIG`` (Linux), so it gets SIGTERM
 if the parent dies by any means, including SIGKILL; ``Children`` also terminates them on exit,
 then kills whatever did not stop within a grace period. No orphans, ever.
+
+A warm child (``Children.prestart``) is, where the OS can fork, a fork of this process made once
+its module is imported here: every child of a run shares that one import (numpy, pymavlink,
+the module's own code -- each fresh interpreter spent ~0.5 CPU-s on it) instead of repeating
+it. It is still a separate process with its own session, stdin, stdout and stderr, running the
+module's ``main(args)`` exactly as ``python -m MODULE ARGS`` would.
 """
 from __future__ import annotations
 
 import ctypes
+import importlib
 import json
 import os
+import select
+import traceback
 import queue
 import random
 import signal
@@ -32,37 +41,159 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
 
 # A warm child: imports its module (the start-up cost: numpy, pymavlink, ...) at once, then
 # waits for its arguments (one JSON list on stdin) and runs the module's main(argv) with them
+_IMPORTED = "\x00warm: imported"   # the stub's own stdout line, kept out of ``Child.output``
 _WARM_STUB = ("import importlib, json, sys\n"
               "m = importlib.import_module(sys.argv[1])\n"
+              f"print({_IMPORTED!r}, flush=True)\n"
               "line = sys.stdin.readline()\n"
               "raise SystemExit(m.main(json.loads(line)) if line.strip() else 0)\n")
+
+
+class _ForkedProcess:
+    """The part of ``subprocess.Popen`` a ``Child`` uses, for a process forked from this one."""
+
+    def __init__(self, pid: int, stdin: IO[str], stdout: IO[str]) -> None:
+        self.pid = pid
+        self.stdin: IO[str] | None = stdin
+        self.stdout = stdout
+        self.returncode: int | None = None
+        self.args = [sys.executable]
+        try:        # readable once the process has exited: a wait wakes at once, no polling
+            self._pidfd: int | None = os.pidfd_open(pid)
+        except (AttributeError, OSError):
+            self._pidfd = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            try:
+                pid, status = os.waitpid(self.pid, os.WNOHANG)
+            except ChildProcessError:        # reaped elsewhere: its code is lost
+                pid, status = self.pid, 255 << 8
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)   # -N for signal N, as Popen
+                if self._pidfd is not None:
+                    os.close(self._pidfd)
+                    self._pidfd = None
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
+                raise subprocess.TimeoutExpired(self.args, timeout)
+            if self._pidfd is not None:
+                select.select([self._pidfd], [], [], left)
+            else:
+                time.sleep(0.005 if left is None else min(0.005, left))
+        return self.returncode
+
+
+def _fork_warm(module: str, log: IO[str] | None, env: dict[str, str] | None) -> _ForkedProcess:
+    """Fork a child that waits for one JSON list of arguments on its stdin and runs
+    ``module.main(args)`` with them (``module`` is imported here first, once for every child)."""
+    mod = importlib.import_module(module)
+    for f in (sys.stdout, sys.stderr):
+        if f is not None:
+            f.flush()          # nothing of ours buffered is written twice
+    parent = os.getpid()
+    in_r, in_w = os.pipe()
+    out_r, out_w = os.pipe()
+    err_fd = log.fileno() if log is not None else os.open(os.devnull, os.O_WRONLY)
+    pid = os.fork()
+    if pid == 0:                                   # the child: never returns into our frames
+        code = 1
+        try:
+            os.setsid()
+            if sys.platform.startswith("linux"):
+                _die_with_parent()
+                if os.getppid() != parent:         # the parent died before PDEATHSIG was set
+                    os._exit(1)
+            os.dup2(in_r, 0)
+            os.dup2(out_w, 1)
+            os.dup2(err_fd, 2)
+            os.closerange(3, 65536)                # no pipe of a sibling or socket of ours held open
+            sys.stdin = open(0, "r", closefd=False)
+            sys.stdout = open(1, "w", buffering=1, closefd=False)
+            sys.stderr = open(2, "w", buffering=1, closefd=False)
+            os.environ.update(env or {})
+            line = sys.stdin.readline()
+            if not line.strip():
+                code = 0
+            else:
+                args = json.loads(line)
+                sys.argv = [module, *args]
+                try:
+                    code = mod.main(args)
+                except SystemExit as stop:
+                    code = stop.code
+                code = code if isinstance(code, int) else (0 if code is None else 1)
+        except BaseException:
+            try:
+                traceback.print_exc()
+            except BaseException:
+                pass
+        finally:
+            for f in (sys.stdout, sys.stderr):
+                try:
+                    f.flush()
+                except BaseException:
+                    pass
+            os._exit(code)
+    os.close(in_r)
+    os.close(out_w)
+    if log is None:
+        os.close(err_fd)
+    return _ForkedProcess(pid, os.fdopen(in_w, "w"), os.fdopen(out_r, "r"))
 
 
 class Child:
     """A child process whose stdout lines are read by a thread into a queue.
 
     ``warm=True``: ``argv`` is ``[python, "-c", stub, module]``, started before its arguments
-    are known; ``go(args)`` hands them over (see ``Children.prestart``)."""
+    are known; ``go(args)`` hands them over (see ``Children.prestart``). ``forked=True`` (with
+    ``warm``): a fork of this process instead of that stub (``_fork_warm``).
+
+    Wall-clock stamps (``time.monotonic()``) for a timeline: ``started_at``, ``imported_at``
+    (a warm child's module imported), ``go_at``, ``line_times`` (each line of ``output``
+    as it arrived), ``stop_at`` (SIGTERM sent) and ``exited_at`` (seen exited)."""
 
     def __init__(self, name: str, argv: Sequence[str], log: IO[str] | None = None,
-                 env: dict[str, str] | None = None, warm: bool = False) -> None:
+                 env: dict[str, str] | None = None, warm: bool = False, forked: bool = False) -> None:
         self.name = name
         self.argv = list(argv)
         self.module = self.argv[3] if warm else None
+        self.started_at = time.monotonic()
+        self.imported_at: float | None = None
+        self.go_at: float | None = None
+        self.stop_at: float | None = None
+        self.exited_at: float | None = None
+        self.line_times: list[float] = []
+        self.output: list[str] = []
+        self.lines: "queue.Queue[str | None]" = queue.Queue()
+        if forked:
+            self.proc = _fork_warm(self.module, log, env)
+            self.imported_at = self.started_at = time.monotonic()
+        else:
+            self._popen(log, env, warm)
+        self._reader = threading.Thread(target=self._read, daemon=True, name=f"{name}-stdout")
+        self._reader.start()
+
+    def _popen(self, log: IO[str] | None, env: dict[str, str] | None, warm: bool) -> None:
         self.proc = subprocess.Popen(
             self.argv, stdout=subprocess.PIPE, stderr=log if log is not None else subprocess.DEVNULL,
             stdin=subprocess.PIPE if warm else subprocess.DEVNULL, text=True, bufsize=1, start_new_session=True,
             preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
             env={**os.environ, **(env or {})})
-        self.lines: "queue.Queue[str | None]" = queue.Queue()
-        self.output: list[str] = []
-        self._reader = threading.Thread(target=self._read, daemon=True, name=f"{name}-stdout")
-        self._reader.start()
 
     def _read(self) -> None:
         assert self.proc.stdout is not None
         for line in self.proc.stdout:
             line = line.rstrip("\n")
+            if line == _IMPORTED and self.module is not None and self.imported_at is None:
+                self.imported_at = time.monotonic()
+                continue
+            self.line_times.append(time.monotonic())
             self.output.append(line)
             self.lines.put(line)
         self.lines.put(None)
@@ -72,6 +203,7 @@ class Child:
         if self.module is None or self.proc.stdin is None:
             raise RuntimeError(f"{self.name}: not a warm child")
         self.argv = [sys.executable, "-m", self.module, *args]
+        self.go_at = time.monotonic()
         try:
             self.proc.stdin.write(json.dumps(list(args)) + "\n")
             self.proc.stdin.close()
@@ -95,10 +227,17 @@ class Child:
                 return line
 
     def alive(self) -> bool:
-        return self.proc.poll() is None
+        if self.proc.poll() is None:
+            return True
+        if self.exited_at is None:
+            self.exited_at = time.monotonic()
+        return False
 
     def terminate(self) -> None:
-        if self.alive():
+        """SIGTERM to its process group, once: a second one could come after the child's handler
+        is gone (its interpreter exiting) and kill it before its last words."""
+        if self.stop_at is None and self.alive():
+            self.stop_at = time.monotonic()
             try:
                 os.killpg(self.proc.pid, signal.SIGTERM)
             except ProcessLookupError:
@@ -108,8 +247,11 @@ class Child:
 class Children:
     """A set of ``Child`` processes, all stopped when the ``with`` block ends (however it ends)."""
 
-    def __init__(self, grace_s: float = 5.0) -> None:
+    def __init__(self, grace_s: float = 5.0, fork: bool = True) -> None:
+        """``fork``: warm children are forks of this process (``prestart``); False: fresh
+        interpreters."""
         self.grace_s = grace_s
+        self.fork = fork
         self.children: list[Child] = []
 
     def start(self, name: str, argv: Sequence[str], log: IO[str] | None = None,
@@ -120,10 +262,13 @@ class Children:
 
     def prestart(self, name: str, module: str, log: IO[str] | None = None,
                  env: dict[str, str] | None = None) -> Child:
-        """Start a warm child: it imports ``module`` now, in parallel with whatever the caller
-        does before it knows the arguments, and runs ``module.main(args)`` on ``go(args)``.
-        Stopped like any other child (a warm child never given its arguments exits then)."""
-        child = Child(name, [sys.executable, "-c", _WARM_STUB, module], log, env, warm=True)
+        """Start a warm child that runs ``module.main(args)`` on ``go(args)``: forked from this
+        process once ``module`` is imported here (where the OS can fork; every child of that
+        module shares the one import), else a fresh interpreter that imports it in parallel with
+        whatever the caller does before it knows the arguments. Stopped like any other child
+        (a warm child never given its arguments exits then)."""
+        child = Child(name, [sys.executable, "-c", _WARM_STUB, module], log, env, warm=True,
+                      forked=self.fork and hasattr(os, "fork"))
         self.children.append(child)
         return child
 
@@ -135,13 +280,15 @@ class Children:
     def _reap(self, child: Child, timeout_s: float | None = None) -> int | None:
         """Wait for a child told to stop; SIGKILL if it lingers past ``timeout_s``."""
         try:
-            return child.proc.wait(timeout=self.grace_s if timeout_s is None else timeout_s)
+            child.proc.wait(timeout=self.grace_s if timeout_s is None else timeout_s)
         except subprocess.TimeoutExpired:
             try:
                 os.killpg(child.proc.pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
-            return child.proc.wait()
+            child.proc.wait()
+        child.alive()                 # stamps exited_at
+        return child.proc.returncode
 
     def stop_many(self, children: Sequence[Child], timeout_s: float | None = None,
                   idle: Callable[[], None] | None = None) -> list[int | None]:
@@ -156,7 +303,7 @@ class Children:
         grace = self.grace_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + grace
         if idle is not None:
-            while time.monotonic() < deadline and any(c.proc.poll() is None for c in children):
+            while time.monotonic() < deadline and any([c.alive() for c in children]):
                 idle()
         # one SIGTERM each: a second one could come after the child's handler is gone (its
         # interpreter exiting) and kill it before its last words

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from ..apf import THREAT_LAWS, ApfParams
@@ -11,7 +12,7 @@ __all__ = ["register"]
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..demo import DemoConfig, run_demo, summary_table
+    from ..demo import DemoConfig, Timeline, format_timeline, run_demo, summary_table
 
     from ..errors import InputError
 
@@ -27,10 +28,14 @@ def _run(args: argparse.Namespace) -> int:
                      signing_key=Path(args.signing_key) if args.signing_key else None,
                      draw=not args.no_plots, form_up=args.form_up,
                      form_up_timeout_s=args.form_up_timeout, threat_law=args.threat_law)
-    report = run_demo(cfg)
+    tl = Timeline()
+    report = run_demo(cfg, timeline=tl)
     print(summary_table(report))
     pngs = "tracks.png, forces.png, " if cfg.draw else ""   # --no-plots draws none
     print(f"wrote {cfg.out}/report.json, {pngs}tracks.kml, mission.plan")
+    if args.timeline:
+        tl.mark("demo: report.json written, summary printed")
+        print(format_timeline(tl.rows()), file=sys.stderr, flush=True)
     ok = report["mission_completed"] and report["threat_entries"] == 0
     return 0 if ok else 1
 
@@ -65,6 +70,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="plan with the bare buffer (the paper's setting)")
     p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key for every link")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("--timeline", action="store_true",
+                   help="print the run's wall-clock timeline at the end (stderr): every process's start, "
+                        "imports, the plan, the launch, the flight, the stop (report.json has it as "
+                        "timing.timeline)")
     fu = p.add_mutually_exclusive_group()
     fu.add_argument("--form-up", dest="form_up", action="store_true", default=True,
                     help="(the default) orbit outside every threat's influence shell before the defended "
