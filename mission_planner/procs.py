@@ -91,8 +91,11 @@ class _ForkedProcess:
 
 def _fork_warm(module: str, log: IO[str] | None, env: dict[str, str] | None) -> _ForkedProcess:
     """Fork a child that waits for one JSON list of arguments on its stdin and runs
-    ``module.main(args)`` with them (``module`` is imported here first, once for every child)."""
+    ``module.main(args)`` with them (``module`` is imported here first, once for every child,
+    with the modules its ``WARM_MODULES`` names: those its main imports only when it runs)."""
     mod = importlib.import_module(module)
+    for name in getattr(mod, "WARM_MODULES", ()):    # what its main imports late, imported once here
+        importlib.import_module(name)
     for f in (sys.stdout, sys.stderr):
         if f is not None:
             f.flush()          # nothing of ours buffered is written twice

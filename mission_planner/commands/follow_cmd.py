@@ -18,6 +18,12 @@ __all__ = ["register", "parse_vector", "parse_peer"]
 LOCKSTEP_WAIT_SPEEDUP = 20.0
 
 
+#: what ``_run`` imports when it runs: a warm child forked by the demo has them imported once
+#: for every follower (``procs.Children.prestart``)
+WARM_MODULES = ("mission_planner.follower", "mission_planner.mavlink.link", "mission_planner.mavlink.signing",
+                "mission_planner.scenario", "mission_planner.mission_files")
+
+
 def parse_vector(text: str, field: str, n: int = 3) -> np.ndarray:
     """'150,-150,-150' -> array; InputError naming the option otherwise."""
     try:
