@@ -22,7 +22,9 @@ _TRACK_COLORS = ["ff0000ff", "ffff7f00", "ff00c000", "ff00a5ff", "ffff00ff", "ff
 
 
 def _coords(lla: np.ndarray) -> str:
-    return " ".join(f"{lon:.7f},{lat:.7f},{alt:.1f}" for lat, lon, alt in np.asarray(lla).reshape(-1, 3))
+    # plain floats (numpy's float64 formats as float does, but a row at a time costs twice as much)
+    lat, lon, alt = np.asarray(lla, dtype=float).reshape(-1, 3).T.tolist()
+    return " ".join(map("{:.7f},{:.7f},{:.1f}".format, lon, lat, alt))
 
 
 def _style(doc: ET.Element, sid: str, line: str, poly: str | None = None, width: float = 2.0) -> None:
