@@ -191,6 +191,7 @@ class Timeline:
         start = process_start_monotonic()
         self.t0 = start if start is not None else time.monotonic()
         self.events: list[tuple[float, str, float | None]] = []
+        self.planner_cpu_s: float | None = None   # the forked planner's (``_plan_aside``)
         if start is not None:
             self.events.append((start, "demo: process started", None))
 
@@ -409,7 +410,7 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str], tl: Timelin
     from .planning import plan_path
 
     if tl is not None:
-        tl.mark("demo: planner imported")
+        tl.mark("plan: planner imported")
 
     psc = sc
     if cfg.formation_aware and cfg.followers:
@@ -428,7 +429,7 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str], tl: Timelin
                          formation_aware=cfg.formation_aware)
     m = plan.metrics
     if tl is not None:
-        tl.mark("demo: path planned")
+        tl.mark("plan: path planned")
     _say(f"plan: {m['length_smooth_m']:.0f} m smoothed, {m['n_waypoints']} waypoints, "
          f"min clearance {m['min_clearance_m']:.0f} m, {m['time_s'] * 1000:.0f} ms", stream)
     speed = sc.formation_speed(cfg.followers)
@@ -462,7 +463,7 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str], tl: Timelin
         _say(f"plan: {fu.note}" if fu is not None else
              f"plan: no form-up: {why}; the followers join on the way", stream)
     if tl is not None and cfg.form_up and cfg.followers:
-        tl.mark("demo: form-up decided")
+        tl.mark("plan: form-up decided")
     mission = mission_for_scenario(plan.waypoints, sc, end="loiter", launch_below_start=True,
                                    n_followers=cfg.followers, form_up=fu,
                                    climb_step_m=CLIMB_STEP_M if cfg.followers else 0.0)
@@ -473,6 +474,57 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str], tl: Timelin
         expected_flight_s += (cfg.form_up_timeout_s + 4.0 * math.pi * fu.radius_m + max(fu.detour_m, 0.0)) \
             / speed.speed_mps
     return plan, mission, cfg.max_sim_s or 3.0 * expected_flight_s, fu
+
+
+def _plan_aside(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str], tl: Timeline):
+    """``_plan`` in a forked process, started now: the planner's import (scipy) and the plan run
+    on the other core while this process imports and starts its children. Returns a function
+    that waits for the result, prints the plan's lines and adds its stamps to ``tl``; the CPU
+    seconds it used go to ``tl.planner_cpu_s``. Where forking is not safe (``procs.can_fork``),
+    or the process fails, the plan runs here (a failure the same way again, with its own error)."""
+    import pickle
+    import traceback
+
+    from .procs import can_fork
+
+    if not can_fork():
+        return lambda: _plan(cfg, sc, out, stream, tl)
+    for f in (sys.stdout, sys.stderr, stream):
+        f.flush()
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:                       # the planner: never returns into the caller's frames
+        try:
+            os.close(r)
+            import io
+            said = io.StringIO()
+            mine = Timeline()
+            mine.events.clear()
+            try:
+                payload = ("ok", _plan(cfg, sc, out, said, mine))
+            except Exception:
+                payload = ("failed", traceback.format_exc())
+            with os.fdopen(w, "wb") as f:
+                pickle.dump((payload, said.getvalue(), mine.events), f)
+        finally:
+            os._exit(0)
+    os.close(w)
+
+    def result():
+        with os.fdopen(r, "rb") as f:
+            data = f.read()
+        _, _, ru = os.wait4(pid, 0)
+        tl.planner_cpu_s = ru.ru_utime + ru.ru_stime
+        if not data:
+            return _plan(cfg, sc, out, stream, tl)
+        (kind, value), said, events = pickle.loads(data)
+        stream.write(said)
+        stream.flush()
+        tl.events.extend(events)
+        if kind != "ok":
+            return _plan(cfg, sc, out, stream, tl)
+        return value
+    return result
 
 
 def _station_m(radius_m: float, speed_mps: float, offsets: np.ndarray) -> np.ndarray:
@@ -1043,9 +1095,14 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr, timeline: Timeline |
     key = read_signing_key(cfg.signing_key) if cfg.signing_key else None
     # a wait the paused simulator answers comes at once; see follow_cmd.LOCKSTEP_WAIT_SPEEDUP
     wait_speedup = cfg.speedup if cfg.realtime else 20.0
+    # the plan first, in a process of its own (before any thread of ours: a fork copies only
+    # the calling one); this one meanwhile starts the children
+    wall_plan = time.monotonic()
+    tl.mark("demo: plan started", at=wall_plan)
+    planned = _plan_aside(cfg, sc, out, stream, tl)
     with Children() as kids, open(out / "processes.log", "w") as plog:
-        # every child is started now, warm: it imports (most of a short run's set-up) while we
-        # plan, and runs once it has its arguments, some of which come from the plan
+        # every child is started now, warm (forked once its module is imported here, see
+        # procs): it runs once it has its arguments, some of which come from the plan
         warm = {"sitl-sim": kids.prestart("sitl-sim", "sitl_sim.cli", log=plog)}
         for i in range(cfg.followers):
             warm[f"follower{i + 1}"] = kids.prestart(f"follower{i + 1}", FOLLOW_MODULE, log=plog)
@@ -1067,11 +1124,11 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr, timeline: Timeline |
         # they start after the plan (its wall time is then not hidden behind their imports)
         may_form_up = cfg.form_up and cfg.followers > 0     # as _plan decides
         followers = [] if may_form_up else start_followers(None)
-        wall_plan = time.monotonic()
-        tl.mark("demo: plan started", at=wall_plan)
-        plan, mission, max_sim_s, fu = _plan(cfg, sc, out, stream, tl)
+        if sc.popups:        # the leader's replans need the planner here: imported meanwhile
+            from . import planning  # noqa: F401
+        plan, mission, max_sim_s, fu = planned()
         wall_plan = time.monotonic() - wall_plan
-        tl.mark("demo: plan done, mission.plan written")
+        tl.mark("demo: plan in hand, mission.plan written")
         if may_form_up:
             followers = start_followers(fu)
         sim = launch("sitl-sim", _sim_argv(cfg, sc, plan, mission, aircraft, fu))
@@ -1108,6 +1165,8 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr, timeline: Timeline |
         tr.truncate(t1)
     wall = time.monotonic() - wall0
     cpu["demo"] = time.process_time() - cpu0
+    if tl.planner_cpu_s is not None:        # the plan's own process (``_plan_aside``)
+        cpu["planner"] = tl.planner_cpu_s
     # the whole demo process, its interpreter start and imports before run_demo included
     me = resource.getrusage(resource.RUSAGE_SELF)
     cpu["demo_process"] = me.ru_utime + me.ru_stime

@@ -28,7 +28,7 @@ import threading
 import time
 from typing import IO, Callable, Sequence
 
-__all__ = ["Children", "Child"]
+__all__ = ["Children", "Child", "can_fork"]
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
@@ -47,6 +47,18 @@ _WARM_STUB = ("import importlib, json, sys\n"
               f"print({_IMPORTED!r}, flush=True)\n"
               "line = sys.stdin.readline()\n"
               "raise SystemExit(m.main(json.loads(line)) if line.strip() else 0)\n")
+
+
+def can_fork() -> bool:
+    """Whether forking this process is safe: the OS forks and no thread but the main one and our
+    own stdout readers (blocked on pipes the child closes) runs -- a fork copies only the calling
+    thread, and a lock another thread held (a host's logging, a worker pool's queue) would stay
+    locked in the child forever."""
+    if not hasattr(os, "fork"):
+        return False
+    main = threading.main_thread()
+    return threading.current_thread() is main and all(
+        t is main or getattr(t, "_mp_stdout_reader", False) for t in threading.enumerate())
 
 
 class _ForkedProcess:
@@ -180,6 +192,7 @@ class Child:
         else:
             self._popen(log, env, warm)
         self._reader = threading.Thread(target=self._read, daemon=True, name=f"{name}-stdout")
+        self._reader._mp_stdout_reader = True        # see can_fork
         self._reader.start()
 
     def _popen(self, log: IO[str] | None, env: dict[str, str] | None, warm: bool) -> None:
@@ -271,7 +284,7 @@ class Children:
         whatever the caller does before it knows the arguments. Stopped like any other child
         (a warm child never given its arguments exits then)."""
         child = Child(name, [sys.executable, "-c", _WARM_STUB, module], log, env, warm=True,
-                      forked=self.fork and hasattr(os, "fork"))
+                      forked=self.fork and can_fork())
         self.children.append(child)
         return child
 
