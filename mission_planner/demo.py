@@ -476,6 +476,15 @@ def _plan(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str], tl: Timelin
     return plan, mission, cfg.max_sim_s or 3.0 * expected_flight_s, fu
 
 
+@dataclass
+class PlannedPath:
+    """The part of a ``planning.Plan`` the demo reads after planning (``_plan_aside``)."""
+
+    waypoints: np.ndarray
+    smooth: np.ndarray
+    metrics: dict
+
+
 def _plan_aside(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str], tl: Timeline):
     """``_plan`` in a forked process, started now: the planner's import (scipy) and the plan run
     on the other core while this process imports and starts its children. Returns a function
@@ -501,7 +510,11 @@ def _plan_aside(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str], tl: T
             mine = Timeline()
             mine.events.clear()
             try:
-                payload = ("ok", _plan(cfg, sc, out, said, mine))
+                plan, mission, max_sim_s, fu = _plan(cfg, sc, out, said, mine)
+                # what run_demo reads of the plan, in a class of ours: unpickling a planning.Plan
+                # would import the planner (scipy) here, the very import this process is spared
+                lite = PlannedPath(plan.waypoints, plan.smooth, plan.metrics)
+                payload = ("ok", (lite, mission, max_sim_s, fu))
             except Exception:
                 payload = ("failed", traceback.format_exc())
             with os.fdopen(w, "wb") as f:

@@ -3,6 +3,7 @@ forked process of its own (``demo._plan_aside``) -- the same plan, lines and err
 from __future__ import annotations
 
 import io
+import pickle
 import time
 from pathlib import Path
 
@@ -48,6 +49,16 @@ def test_plan_made_aside_is_the_plan_made_here(tmp_path):
     strip = lambda text: [ln for ln in text.splitlines() if " ms" not in ln]   # noqa: E731 (wall ms)
     assert strip(said_aside.getvalue()) == strip(said_here.getvalue()) and said_here.getvalue()
     assert tl.planner_cpu_s is not None and tl.planner_cpu_s > 0
+    # what comes back names no class of the planner's: unpickling it does not import scipy
+    seen: set[str] = set()
+
+    class Recording(pickle.Unpickler):
+        def find_class(self, module, name):
+            seen.add(module)
+            return super().find_class(module, name)
+
+    Recording(io.BytesIO(pickle.dumps((plan2, mission2, max_s2, fu2)))).load()
+    assert not [m for m in seen if m.startswith(("mission_planner.planning", "scipy"))], seen
     assert "plan: path planned" in [r["event"] for r in tl.rows()]
     bad = DemoConfig(scenario=cfg.scenario, followers=1, iterations=100, planner="bogus")
     with pytest.raises(ValueError, match="unknown planner 'bogus'"):
