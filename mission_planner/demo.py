@@ -98,6 +98,7 @@ class DemoConfig:
     form_up: bool = True                 # orbit before the first threat until the followers hold their slots
     form_up_timeout_s: float = FORM_UP_TIMEOUT_S   # sim s in the orbit before going on without the missing
     threat_law: str = ApfParams().threat_law       # every follower's APF threat term (apf.THREAT_LAWS)
+    fork: bool = True                    # children and the plan forked from this process (False: fresh interpreters, plan here)
 
     def __post_init__(self) -> None:
         if not 0 <= self.followers <= MAX_FOLLOWERS:
@@ -1112,8 +1113,8 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr, timeline: Timeline |
     # the calling one); this one meanwhile starts the children
     wall_plan = time.monotonic()
     tl.mark("demo: plan started", at=wall_plan)
-    planned = _plan_aside(cfg, sc, out, stream, tl)
-    with Children() as kids, open(out / "processes.log", "w") as plog:
+    planned = _plan_aside(cfg, sc, out, stream, tl) if cfg.fork else (lambda: _plan(cfg, sc, out, stream, tl))
+    with Children(fork=cfg.fork) as kids, open(out / "processes.log", "w") as plog:
         # every child is started now, warm (forked once its module is imported here, see
         # procs): it runs once it has its arguments, some of which come from the plan
         warm = {"sitl-sim": kids.prestart("sitl-sim", "sitl_sim.cli", log=plog)}

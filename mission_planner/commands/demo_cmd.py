@@ -27,7 +27,8 @@ def _run(args: argparse.Namespace) -> int:
                      formation_aware=not args.no_formation_aware, rate_hz=args.rate,
                      signing_key=Path(args.signing_key) if args.signing_key else None,
                      draw=not args.no_plots, form_up=args.form_up,
-                     form_up_timeout_s=args.form_up_timeout, threat_law=args.threat_law)
+                     form_up_timeout_s=args.form_up_timeout, threat_law=args.threat_law,
+                     fork=not args.no_fork)
     tl = Timeline()
     report = run_demo(cfg, timeline=tl)
     print(summary_table(report))
@@ -70,6 +71,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="plan with the bare buffer (the paper's setting)")
     p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key for every link")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("--no-fork", action="store_true",
+                   help="start every child as a fresh interpreter (each imports its own modules) and plan in "
+                        "this process, instead of forking them from it (the default where it is safe)")
     p.add_argument("--timeline", action="store_true",
                    help="print the run's wall-clock timeline at the end (stderr): every process's start, "
                         "imports, the plan, the launch, the flight, the stop (report.json has it as "
