@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from .errors import MissionPlannerError
@@ -74,7 +75,15 @@ def attach_negative_values(argv: list[str], options: tuple[str, ...] = VECTOR_OP
     return out
 
 
+#: commands whose process leaves without tearing its interpreter down once they are done (as a
+#: program, ``main()`` without arguments): the demo's teardown (numpy, pymavlink's dialects, the
+#: simulator's and follower's modules it forked its children from, the tracks) cost ~0.1 CPU-s
+#: after everything was written, files closed and children reaped
+QUICK_EXIT_COMMANDS = ("demo",)
+
+
 def main(argv: list[str] | None = None) -> int:
+    program = argv is None
     argv = sys.argv[1:] if argv is None else list(argv)
     # a known command: its own module's parser only (the full one for the top-level help and
     # for anything else, so that argparse's own errors and listings stay as they are)
@@ -82,13 +91,18 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser(None if name is None else [COMMAND_MODULES[name]])
     args = parser.parse_args(attach_negative_values(argv))
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
     except MissionPlannerError as err:
         print(f"mission-planner {args.command}: error: {err}", file=sys.stderr)
-        return err.exit_code
+        code = err.exit_code
     except KeyboardInterrupt:
         print(f"mission-planner {args.command}: interrupted", file=sys.stderr)
-        return 130
+        code = 130
+    if program and name in QUICK_EXIT_COMMANDS:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 if __name__ == "__main__":
