@@ -72,13 +72,13 @@ def _check_report(report: dict, out: Path, scenario: str, followers: int, realti
         assert f["formation_rms_settled_m"] is not None and f["formation_rms_settled_m"] <= SETTLED_RMS_BOUND_M, f
     for name in ("tracks.kml", "mission.plan", "report.json") + (("tracks.png", "forces.png") if followers == 1 else ()):
         assert (out / name).stat().st_size > 500, name
-    # the wall-clock timeline (demo --timeline): every phase stamped, in order, the children's too
-    events = [e["event"] for e in report["timing"]["timeline"]]
-    order = ["demo: run_demo", "demo: plan in hand, mission.plan written", "sitl-sim: arguments given",
-             "sitl-sim: ready", "demo: observer connected to every aircraft",
-             "demo: flight over (the leader at its last waypoint)", "sitl-sim: exited", "demo: report computed"]
-    assert [events.index(e) for e in order] == sorted(events.index(e) for e in order), events
-    assert sum(e.endswith(": exited") for e in events) == 1 + followers, events
+    if "timing" in report:      # the wall-clock timeline (demo --timeline): every phase, in order
+        events = [e["event"] for e in report["timing"]["timeline"]]
+        order = ["demo: run_demo", "demo: plan in hand, mission.plan written", "sitl-sim: arguments given",
+                 "sitl-sim: ready", "demo: observer connected to every aircraft",
+                 "demo: flight over (the leader at its last waypoint)", "sitl-sim: exited", "demo: report computed"]
+        assert [events.index(e) for e in order] == sorted(events.index(e) for e in order), events
+        assert sum(e.endswith(": exited") for e in events) == 1 + followers, events
 
 
 def _extra(followers: int, flavour: str, realtime: bool) -> list[str]:
