@@ -70,8 +70,10 @@ def test_forked_warm_child_dies_with_its_parent():
     deadline = time.monotonic() + 10.0
     while time.monotonic() < deadline:
         try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
+            state = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
+        except FileNotFoundError:
+            return
+        if state in ("Z", "X"):        # dead, not yet reaped by whoever inherited it
             return
         time.sleep(0.02)
     raise AssertionError(f"the forked child {pid} outlived its parent")
