@@ -495,7 +495,7 @@ def _plan_aside(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str], tl: T
     import pickle
     import traceback
 
-    from .procs import can_fork
+    from .procs import _die_with_parent, can_fork
 
     if not can_fork():
         return lambda: _plan(cfg, sc, out, stream, tl)
@@ -506,6 +506,8 @@ def _plan_aside(cfg: DemoConfig, sc: Scenario, out: Path, stream: IO[str], tl: T
     if pid == 0:                       # the planner: never returns into the caller's frames
         try:
             os.close(r)
+            if sys.platform.startswith("linux"):
+                _die_with_parent()         # a demo killed outright takes its planner along
             import io
             said = io.StringIO()
             mine = Timeline()
