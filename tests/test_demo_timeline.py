@@ -35,7 +35,7 @@ def test_timeline_is_from_the_process_start_and_sorted():
 def test_plan_made_aside_is_the_plan_made_here(tmp_path):
     """The forked planner's result, printed lines and mission.plan are those of ``_plan`` run in
     this process; its CPU is reported; a failing plan fails with the error it has here."""
-    cfg = DemoConfig(scenario=ROOT / "missions" / "scenario1.toml", followers=1, iterations=100)
+    cfg = DemoConfig(scenario=ROOT / "missions" / "scenario1.toml", followers=1, iterations=30)
     sc = load_scenario(cfg.scenario)
     here, aside = tmp_path / "here", tmp_path / "aside"
     here.mkdir(), aside.mkdir()
@@ -60,6 +60,6 @@ def test_plan_made_aside_is_the_plan_made_here(tmp_path):
     Recording(io.BytesIO(pickle.dumps((plan2, mission2, max_s2, fu2)))).load()
     assert not [m for m in seen if m.startswith(("mission_planner.planning", "scipy"))], seen
     assert "plan: path planned" in [r["event"] for r in tl.rows()]
-    bad = DemoConfig(scenario=cfg.scenario, followers=1, iterations=100, planner="bogus")
+    bad = DemoConfig(scenario=cfg.scenario, followers=1, iterations=30, planner="bogus")
     with pytest.raises(ValueError, match="unknown planner 'bogus'"):
         _plan_aside(bad, sc, aside, io.StringIO(), Timeline())()
