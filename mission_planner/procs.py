@@ -53,8 +53,9 @@ def can_fork() -> bool:
     """Whether forking this process is safe: the OS forks and no thread but the main one and our
     own stdout readers (blocked on pipes the child closes) runs -- a fork copies only the calling
     thread, and a lock another thread held (a host's logging, a worker pool's queue) would stay
-    locked in the child forever."""
-    if not hasattr(os, "fork"):
+    locked in the child forever. Linux only (elsewhere a fork after some system libraries are
+    loaded is unsafe, and there is no PR_SET_PDEATHSIG)."""
+    if not (hasattr(os, "fork") and sys.platform.startswith("linux")):
         return False
     main = threading.main_thread()
     return threading.current_thread() is main and all(
