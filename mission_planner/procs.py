@@ -6,26 +6,26 @@ then kills whatever did not stop within a grace period. No orphans, ever.
 
 A warm child (``Children.prestart``) is, where the OS can fork, a fork of this process made once
 its module is imported here: every child of a run shares that one import (numpy, pymavlink,
-the module's own code -- each fresh interpreter spent ~0.5 CPU-s on it) instead of repeating
-it. It is still a separate process with its own session, stdin, stdout and stderr, running the
+the module's own code: 0.2-0.3 CPU-s in each fresh interpreter) instead of repeating it. It is still a separate process with its own session, stdin, stdout and stderr, running the
 module's ``main(args)`` exactly as ``python -m MODULE ARGS`` would.
 """
 from __future__ import annotations
 
 import ctypes
+import gc
 import importlib
 import json
 import os
-import select
-import traceback
 import queue
 import random
+import select
 import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
+import traceback
 from typing import IO, Callable, Sequence
 
 __all__ = ["Children", "Child", "can_fork"]
@@ -120,6 +120,9 @@ def _fork_warm(module: str, log: IO[str] | None, env: dict[str, str] | None) -> 
     if pid == 0:                                   # the child: never returns into our frames
         code = 1
         try:
+            # garbage of ours not yet collected (a file or socket object in a cycle) must never
+            # be: its finaliser would close a descriptor number the child has reused by then
+            gc.freeze()
             os.setsid()
             if sys.platform.startswith("linux"):
                 _die_with_parent()
