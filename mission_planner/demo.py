@@ -1130,26 +1130,23 @@ def run_demo(cfg: DemoConfig, stream: IO[str] = sys.stderr, timeline: Timeline |
             child.go(argv[3:])
             return child
 
-        # the followers first: they need no plan, and until the simulator is up they call it
-        # every 0.5 s. In lock-step the clock then waits for every registered participant from t = 0.
         def start_followers(fu) -> list:
             return [launch(f"follower{i + 1}", _follower_argv(cfg, sc, i, urls, offsets, logs[i], fu))
                     for i in range(cfg.followers)]
 
-        # with a form-up the followers' join height depends on whether an orbit was found, so
-        # they start after the plan (its wall time is then not hidden behind their imports)
-        may_form_up = cfg.form_up and cfg.followers > 0     # as _plan decides
-        followers = [] if may_form_up else start_followers(None)
         if sc.popups:        # the leader's replans need the planner here: imported meanwhile
             from . import planning  # noqa: F401
         plan, mission, max_sim_s, fu = planned()
         wall_plan = time.monotonic() - wall_plan
         tl.mark("demo: plan in hand, mission.plan written")
-        if may_form_up:
-            followers = start_followers(fu)
         sim = launch("sitl-sim", _sim_argv(cfg, sc, plan, mission, aircraft, fu))
         sim.wait_for_line("ready", timeout_s=120.0)     # a loaded machine imports slowly
         tl.mark("sitl-sim: ready")
+        # the followers once the simulator's ports are bound: a link's first heartbeat sent
+        # before is lost, and the next comes 0.5 wall s later (link.wait_heartbeat), while the
+        # clock (lock-step) stands at t = 0 until every registered participant is up: the order
+        # decides nothing
+        followers = start_followers(fu)
         _say(f"sitl-sim: {n} aircraft on UDP {cfg.base_port}..{cfg.base_port + 10 * (n - 1)}", stream)
         obs = _Observer(urls, key, wait_speedup, sc.world.frame, lockstep=not cfg.realtime)
         tl.mark("demo: observer connected to every aircraft", obs.lead.clock())
