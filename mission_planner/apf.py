@@ -94,6 +94,7 @@ from typing import Protocol
 
 import numpy as np
 
+from .floats import rotate3
 from .frames import wrap_pi
 from .world import World
 
@@ -102,7 +103,8 @@ __all__ = [
     "formation_force", "leader_force", "threat_force", "threat_weight", "compute_forces",
     "command_velocity", "follower_command", "heading_and_pitch", "slot_velocities", "G",
     "smooth_turn_rate", "steady_turn_rate", "previewed_slot_velocities", "previewed_feedforward",
-    "LeaderPlan",
+    "LeaderPlan", "OneCommand", "follower_command_one", "ideal_position_one", "slot_velocity_one",
+    "previewed_slot_velocity_one", "previewed_feedforward_one",
     "THREAT_LAWS",
 ]
 
@@ -278,6 +280,27 @@ def ideal_positions(lead_pos: np.ndarray, lead_azimuth: float, lead_pitch: float
     """Ideal follower positions ``(F, 3)`` for body-frame offsets ``(F, 3)`` of one leader."""
     r = _rotation(lead_azimuth, lead_pitch, rotation)
     return np.asarray(lead_pos, dtype=float)[None, :] + np.asarray(offsets, dtype=float).reshape(-1, 3) @ r.T
+
+
+def _rotation_rows(azimuth: float, pitch: float, rotation: str) -> tuple:
+    """``_rotation``'s nine numbers as three row tuples (no array)."""
+    t = float(azimuth) - math.pi / 2.0
+    cy, sy, cp, sp = math.cos(t), math.sin(t), math.cos(float(pitch)), math.sin(float(pitch))
+    if rotation == "geometric":
+        return (cy, -sy * cp, sy * sp), (sy, cy * cp, -cy * sp), (0.0, sp, cp)
+    if rotation == "paper":
+        return (cy, -sy, 0.0), (cp * sy, cp * cy, -sp), (sp * sy, sp * cy, cp)
+    raise ValueError(f"rotation must be 'geometric' or 'paper', got {rotation!r}")
+
+
+def ideal_position_one(lead_pos, lead_azimuth: float, lead_pitch: float, offset,
+                       rotation: str = "geometric") -> tuple[float, float, float]:
+    """``ideal_positions`` of one slot in plain floats (``lead_pos``, ``offset``: 3 floats each):
+    the same bits (the product's summation order is BLAS's, ``floats.rotate3``)."""
+    lx, ly, lz = lead_pos
+    ox, oy, oz = offset
+    r0, r1, r2 = _rotation_rows(lead_azimuth, lead_pitch, rotation)
+    return (lx + rotate3(ox, oy, oz, *r0), ly + rotate3(ox, oy, oz, *r1), lz + rotate3(ox, oy, oz, *r2))
 
 
 def heading_and_pitch(velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -719,6 +742,12 @@ def slot_velocities(lead_v: np.ndarray, ideal: np.ndarray, lead_p: np.ndarray,
     return out
 
 
+def slot_velocity_one(lead_v, ideal, lead_p, lead_turn_rate: float) -> tuple[float, float, float]:
+    """``slot_velocities`` of one slot in plain floats (3 floats each in)."""
+    vx, vy, vz = lead_v
+    return (vx - lead_turn_rate * (ideal[1] - lead_p[1]), vy + lead_turn_rate * (ideal[0] - lead_p[0]), vz)
+
+
 def smooth_turn_rate(previous: float, rate: float, dt_s: float, tau_s: float) -> float:
     """One step of the first-order low-pass (time constant ``tau_s``, step ``dt_s``) that the
     slot feed-forward reads the leader's turn rate through. A slot beside or behind a turning
@@ -784,6 +813,32 @@ def previewed_feedforward(previewed: np.ndarray, steady: np.ndarray, lead_azimut
         x, y = out[:, 0].copy(), out[:, 1].copy()
         out[:, 0], out[:, 1] = c * x - s_ * y, s_ * x + c * y
     return out
+
+
+def previewed_slot_velocity_one(past_x: float, past_y: float, past_azimuth: float, ahead_x: float,
+                                ahead_y: float, ahead_azimuth: float, span_s: float, offset,
+                                lead_vz: float, rotation: str = "geometric") -> tuple[float, float, float]:
+    """``previewed_slot_velocities`` of one slot in plain floats (the past and the ahead points
+    at height 0, as the follower passes them; ``lead_vz``: the leader's vertical speed)."""
+    ax, ay, _ = ideal_position_one((ahead_x, ahead_y, 0.0), ahead_azimuth, 0.0, offset, rotation)
+    bx, by, _ = ideal_position_one((past_x, past_y, 0.0), past_azimuth, 0.0, offset, rotation)
+    span = float(span_s)
+    return (ax - bx) / span, (ay - by) / span, float(lead_vz)
+
+
+def previewed_feedforward_one(previewed, steady, lead_azimuth: float, heading_rate: float,
+                              lead_s: float) -> tuple[float, float, float]:
+    """``previewed_feedforward`` of one slot in plain floats (3 floats each in)."""
+    ox, oy, oz = steady
+    fx, fy = math.cos(lead_azimuth), math.sin(lead_azimuth)
+    d = (previewed[0] - ox) * fx + (previewed[1] - oy) * fy
+    ox += d * fx
+    oy += d * fy
+    a = heading_rate * lead_s
+    if a != 0.0:
+        c, s_ = math.cos(a), math.sin(a)
+        ox, oy = c * ox - s_ * oy, s_ * ox + c * oy
+    return ox, oy, float(oz)
 
 
 class LeaderPlan:
@@ -965,33 +1020,95 @@ def _leader_term(px: float, py: float, pz: float, q, d_des: float, params: ApfPa
     return k * ux, k * uy, k * uz
 
 
-def _follower_command_one(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: np.ndarray,
-                          lead_azimuth: float, lead_pitch: float, offsets: np.ndarray, world: World,
-                          limits: Limits, params: ApfParams, others_p: np.ndarray | None,
-                          others_v: np.ndarray | None, lead_turn_rate: float,
-                          slot_velocity: np.ndarray | None = None) -> ApfCommand:
-    """``follower_command`` for one follower (``p``, ``v`` ``(1, 3)``), in scalar code."""
-    offsets = np.asarray(offsets, float).reshape(1, 3)
-    px, py, pz = p[0].tolist()
-    lp = lead_p.tolist()
+class OneCommand:
+    """``ApfCommand`` of one follower in plain floats (``follower_command_one``): the vectors as
+    3-tuples, the per-follower numbers as floats and bools, the threat query as lists."""
+
+    __slots__ = ("velocity", "desired", "ideal", "slot_error", "formation", "leader", "neighbours",
+                 "threat", "threat_weight", "shell_active", "nearest_threat_m", "threat_distances",
+                 "threat_normals", "separation_override", "escape_override", "min_barrier_slack", "_array")
+
+    def __init__(self, velocity, desired, ideal, slot_error: float, formation, leader, neighbours,
+                 threat, threat_weight: float, shell_active: bool, nearest_threat_m: float,
+                 threat_distances: list, threat_normals: list, separation_override: bool,
+                 escape_override: bool, min_barrier_slack: float, array: ApfCommand | None = None) -> None:
+        self.velocity, self.desired, self.ideal, self.slot_error = velocity, desired, ideal, slot_error
+        self.formation, self.leader, self.neighbours, self.threat = formation, leader, neighbours, threat
+        self.threat_weight, self.shell_active, self.nearest_threat_m = threat_weight, shell_active, nearest_threat_m
+        self.threat_distances, self.threat_normals = threat_distances, threat_normals
+        self.separation_override, self.escape_override = separation_override, escape_override
+        self.min_barrier_slack = min_barrier_slack
+        self._array = array
+
+    @classmethod
+    def of(cls, cmd: ApfCommand) -> "OneCommand":
+        """Row 0 of an array result (the rare ticks the array code decides)."""
+        f = cmd.forces
+        return cls(tuple(cmd.velocity[0].tolist()), tuple(cmd.desired[0].tolist()), tuple(f.ideal[0].tolist()),
+                   float(f.slot_error[0]), tuple(f.formation[0].tolist()), tuple(f.leader[0].tolist()),
+                   tuple(f.neighbours[0].tolist()), tuple(f.threat[0].tolist()), float(f.threat_weight[0]),
+                   bool(f.shell_active[0]), float(f.nearest_threat_m[0]), f.threat_distances[0].tolist(),
+                   [tuple(n) for n in f.threat_normals[0].tolist()], bool(cmd.separation_override[0]),
+                   bool(cmd.escape_override[0]), float(cmd.min_barrier_slack[0]), cmd)
+
+    def forces_array(self) -> ApfForces:
+        """The forces as ``ApfForces`` of one follower."""
+        if self._array is not None:
+            return self._array.forces
+        if self.threat_distances:
+            d, normals = np.array([self.threat_distances]), np.array([self.threat_normals])
+        else:
+            d, normals = np.full((1, 0), np.inf), np.zeros((1, 0, 3))
+        return ApfForces(np.array([self.ideal]), np.array([self.slot_error]), np.array([self.formation]),
+                         np.array([self.leader]), np.array([self.neighbours]), np.array([self.threat]),
+                         np.array([self.threat_weight]), np.array([self.shell_active]),
+                         np.array([self.nearest_threat_m]), d, normals)
+
+    def to_array(self) -> ApfCommand:
+        """The same result as ``ApfCommand`` (F = 1)."""
+        if self._array is not None:
+            return self._array
+        return ApfCommand(np.array([self.velocity]), np.array([self.desired]), self.forces_array(),
+                          np.array([self.separation_override]), np.array([self.escape_override]),
+                          np.array([self.min_barrier_slack]))
+
+
+def _one_arrays(p, v, lead_p, lead_v, offset, others_p, others_v):
+    """One follower's float inputs as the array code takes them."""
+    op = np.array(others_p, float).reshape(-1, 3) if len(others_p) else None
+    ov = np.array(others_v, float).reshape(-1, 3) if len(others_p) else None
+    return (np.array([p], float), np.array([v], float), np.array(lead_p, float), np.array(lead_v, float),
+            np.array([offset], float), op, ov)
+
+
+def follower_command_one(p, v, lead_p, lead_v, lead_azimuth: float, lead_pitch: float, offset,
+                         world: World, limits: Limits, params: ApfParams = ApfParams(),
+                         others_p=(), others_v=(), lead_turn_rate: float = 0.0,
+                         slot_velocity=None) -> OneCommand:
+    """``follower_command`` for one follower in plain floats: ``p``, ``v``, ``lead_p``,
+    ``lead_v``, ``offset`` (body frame) and ``slot_velocity`` 3 floats each, ``others_p`` /
+    ``others_v`` sequences of 3 floats. The same numbers as the array path (operation for
+    operation; the rare ticks the priority rule overrides, and ticks inside a shell of the
+    paper's or the smooth law, are the array code's)."""
+    px, py, pz = p
+    lp = lead_p
     # --- forces (compute_forces at F = 1)
-    p_ideal = ideal_positions(lead_p, lead_azimuth, lead_pitch, offsets, params.rotation)
-    ix, iy, iz = p_ideal[0].tolist()
+    p_ideal = ideal_position_one(lead_p, lead_azimuth, lead_pitch, offset, params.rotation)
+    ix, iy, iz = p_ideal
     ux, uy, uz, slot_err = _unit3(ix - px, iy - py, iz - pz)
     if slot_err > params.formation_threshold_m:
         f_form = (params.k0 * ux, params.k0 * uy, params.k0 * uz)
     else:
         f_form = (0.0, 0.0, 0.0)
     if params.d_des_m is None:
-        ox, oy, oz = offsets[0].tolist()
+        ox, oy, oz = offset
         d_des = math.sqrt(ox * ox + oy * oy + oz * oz)
     else:
         d_des = float(params.d_des_m)
     f_lead = _leader_term(px, py, pz, lp, d_des, params)
-    op = [] if others_p is None or not len(others_p) else np.asarray(others_p, float).reshape(-1, 3).tolist()
     nx = ny = nz = 0.0
-    if op:
-        terms = [_leader_term(px, py, pz, q, params.separation_target_m, params) for q in op]
+    if others_p:
+        terms = [_leader_term(px, py, pz, q, params.separation_target_m, params) for q in others_p]
         sx, sy, sz = terms[0]
         for tx, ty, tz in terms[1:]:
             sx, sy, sz = sx + tx, sy + ty, sz + tz
@@ -1003,44 +1120,46 @@ def _follower_command_one(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead
         dr = params.delta_r_m
         for dt in dl:
             if (dt <= dr) if params.threat_law == "paper" else (dt < dr):     # a weight > 0
-                return _follower_command_arrays(p, v, lead_p, lead_v, lead_azimuth, lead_pitch, offsets,
-                                                world, limits, params, others_p, others_v, lead_turn_rate,
-                                                slot_velocity)
-    if dl:
-        d, normals, nearest = np.array([dl]), np.array([nl]), min(dl)
+                a = _one_arrays(p, v, lead_p, lead_v, offset, others_p, others_v)
+                sv = None if slot_velocity is None else np.array([slot_velocity], float)
+                return OneCommand.of(_follower_command_arrays(a[0], a[1], a[2], a[3], lead_azimuth, lead_pitch,
+                                                              a[4], world, limits, params, a[5], a[6],
+                                                              lead_turn_rate, sv))
+    nearest = min(dl) if dl else math.inf
+    if not params.slot_feedforward:
+        v_ff = lead_v
+    elif slot_velocity is not None:
+        v_ff = slot_velocity
+    elif lead_turn_rate != 0.0:
+        v_ff = slot_velocity_one(lead_v, p_ideal, lead_p, lead_turn_rate)
     else:
-        d, normals, nearest = np.full((1, 0), np.inf), np.zeros((1, 0, 3)), math.inf
-    forces = ApfForces(p_ideal, np.array([slot_err]), np.array([f_form]), np.array([f_lead]),
-                       np.array([(nx, ny, nz)]), np.zeros((1, 3)), np.zeros(1),
-                       np.array([nearest <= params.delta_r_m]), np.array([nearest]), d, normals)
-    v_ff = _feedforward(lead_v, p_ideal, lead_p, lead_turn_rate, slot_velocity, params)
+        v_ff = lead_v
     # --- the wish (_desired_velocity, no shell: F_total - F_threat is the rest, F_threat is 0)
     ax = f_form[0] + f_lead[0] + nx + 0.0 - 0.0
     ay = f_form[1] + f_lead[1] + ny + 0.0 - 0.0
     az = f_form[2] + f_lead[2] + nz + 0.0 - 0.0
     ux, uy, uz, _ = _unit3(ax, ay, az)
     gain = min(params.k_p * slot_err, params.v_corr_max_mps)
-    ffx, ffy, ffz = np.asarray(v_ff, float).reshape(3).tolist()
+    ffx, ffy, ffz = v_ff
     dx, dy, dz = ffx + ux * gain, ffy + uy * gain, ffz + uz * gain
     # --- the clamp (_clamp_to_limits)
-    vnx, vny, vnz = v[0].tolist()
+    vnx, vny, vnz = v
     cz = min(max(dz, -limits.max_sink_mps), limits.max_climb_mps)
     speed = min(max(math.sqrt(dx * dx + dy * dy + cz * cz), limits.min_speed_mps), limits.max_speed_mps)
     vh = math.sqrt(max(speed * speed - cz * cz, 0.0))
-    course = float(np.arctan2(vny, vnx))
+    course = float(_arctan2(vny, vnx))
     v_cur = max(math.sqrt(vnx * vnx + vny * vny + vnz * vnz), limits.min_speed_mps)
     dpsi = G * math.tan(math.radians(limits.max_bank_deg)) / v_cur * params.turn_horizon_s
-    want = float(np.arctan2(dy, dx))
+    want = float(_arctan2(dy, dx))
     turn = (want - course + math.pi) % (2.0 * math.pi) - math.pi
     psi = course + min(max(turn, -dpsi), dpsi)
     cx, cy = vh * math.cos(psi), vh * math.sin(psi)
+    out = OneCommand((cx, cy, cz), (dx, dy, dz), p_ideal, slot_err, f_form, f_lead, (nx, ny, nz),
+                     (0.0, 0.0, 0.0), 0.0, nearest <= params.delta_r_m, nearest, dl, nl, False, False, math.inf)
     # --- separation slack against the leader and the others (the follower itself is masked)
     slack = math.inf
-    nbs = [(lp, lead_v.tolist())]
-    if op:
-        nbs += list(zip(op, np.asarray(others_v, float).reshape(-1, 3).tolist()))
     gamma, target = params.separation_gamma, params.separation_target_m
-    for q, qv in nbs:
+    for q, qv in ((lp, lead_v), *zip(others_p, others_v)):
         ex, ey, ez, dist = _unit3(px - q[0], py - q[1], pz - q[2])
         n_vk = (ex * qv[0] + ez * qv[2]) + ey * qv[1]
         rhs = -gamma * (dist - target)
@@ -1048,19 +1167,45 @@ def _follower_command_one(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead
         if each < slack:
             slack = each
     if slack < 0.0:
-        return _reference_command(forces, p, v, lead_p, lead_v, v_ff, limits, params, others_p, others_v)
+        return _one_reference(out, p, v, lead_p, lead_v, v_ff, offset, limits, params, others_p, others_v)
     # --- the threat barrier on the clamped command (_ThreatTerms.overridden, no shell)
     keep, tgamma, reach = params.barrier
-    if dl:
-        for dt, (qx, qy, qz) in zip(dl, nl):
-            if dt <= reach and math.sqrt(qx * qx + qy * qy + qz * qz) > 0.0:
-                rate = (cx * qx + cz * qz) + cy * qy
-                if -tgamma * (dt - keep) - rate > 0.0:
-                    return _reference_command(forces, p, v, lead_p, lead_v, v_ff, limits, params,
-                                              others_p, others_v)
-    false = np.zeros(1, bool)
-    return ApfCommand(np.array([(cx, cy, cz)]), np.array([(dx, dy, dz)]), forces, false, false.copy(),
-                      np.array([slack]))
+    for dt, (qx, qy, qz) in zip(dl, nl):
+        if dt <= reach and math.sqrt(qx * qx + qy * qy + qz * qz) > 0.0:
+            rate = (cx * qx + cz * qz) + cy * qy
+            if -tgamma * (dt - keep) - rate > 0.0:
+                return _one_reference(out, p, v, lead_p, lead_v, v_ff, offset, limits, params,
+                                      others_p, others_v)
+    out.min_barrier_slack = slack
+    return out
+
+
+_arctan2 = np.arctan2       # numpy's ufunc on floats: the array path's bits (math.atan2 differs now and then)
+
+
+def _one_reference(out: OneCommand, p, v, lead_p, lead_v, v_ff, offset, limits: Limits,
+                   params: ApfParams, others_p, others_v) -> OneCommand:
+    """The array path's velocity mapping for one follower whose forces (``out``) are known."""
+    a = _one_arrays(p, v, lead_p, lead_v, offset, others_p, others_v)
+    return OneCommand.of(_reference_command(out.forces_array(), a[0], a[1], a[2], a[3],
+                                            np.array([v_ff], float), limits, params, a[5], a[6]))
+
+
+def _follower_command_one(p: np.ndarray, v: np.ndarray, lead_p: np.ndarray, lead_v: np.ndarray,
+                          lead_azimuth: float, lead_pitch: float, offsets: np.ndarray, world: World,
+                          limits: Limits, params: ApfParams, others_p: np.ndarray | None,
+                          others_v: np.ndarray | None, lead_turn_rate: float,
+                          slot_velocity: np.ndarray | None = None) -> ApfCommand:
+    """``follower_command`` for one follower (``p``, ``v`` ``(1, 3)``): ``follower_command_one``
+    on the arrays' numbers, as an ``ApfCommand``."""
+    have = others_p is not None and len(others_p)
+    op = np.asarray(others_p, float).reshape(-1, 3).tolist() if have else []
+    ov = np.asarray(others_v, float).reshape(-1, 3).tolist() if have else []
+    sv = None if slot_velocity is None else np.asarray(slot_velocity, float).reshape(3).tolist()
+    return follower_command_one(p[0].tolist(), v[0].tolist(), lead_p.tolist(), lead_v.tolist(),
+                                float(lead_azimuth), float(lead_pitch),
+                                np.asarray(offsets, float).reshape(3).tolist(), world, limits, params,
+                                op, ov, lead_turn_rate, sv).to_array()
 
 
 def _reference_command(forces: ApfForces, p: np.ndarray, v: np.ndarray, lead_p: np.ndarray,

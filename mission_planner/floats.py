@@ -12,6 +12,11 @@ replace an array one without changing what a run decides:
 * ``fma``: the fused multiply-add, exact: the product's rounding error by Dekker's splitting
   (exact for finite operands whose product neither overflows nor underflows), then
   ``math.fsum`` (correctly rounded) of the three parts.
+* ``rotate3``: one row of ``offsets @ r.T`` for a ``(1, 3)`` offset and a ``(3, 3)`` rotation
+  (the slot's ``ideal_positions``). That product goes through BLAS's matrix kernel, whose sum
+  on this machine starts from the *middle* term: ``fma(o2, r2, fma(o0, r0, o1 r1))``; the form
+  is probed once at import among the orders seen (``ROTATE_FORM``), and where none matches
+  numpy the helper calls numpy itself.
 * ``hypot``: numpy's own ufunc (its result differs from ``math.hypot``'s in the last bit now
   and then), called on floats.
 """
@@ -21,7 +26,7 @@ import math
 
 import numpy as np
 
-__all__ = ["fma", "dot2", "dot3", "norm3", "hypot", "FUSED"]
+__all__ = ["fma", "dot2", "dot3", "norm3", "rotate3", "hypot", "FUSED", "ROTATE_FORM"]
 
 _SPLIT = 134217729.0            # 2**27 + 1 (Veltkamp's splitter for float64)
 _fsum = math.fsum
@@ -85,3 +90,45 @@ else:
 def norm3(x0: float, x1: float, x2: float) -> float:
     """``float(np.linalg.norm(np.array([x0, x1, x2])))``."""
     return math.sqrt(dot3(x0, x1, x2, x0, x1, x2))
+
+
+# ``offsets @ r.T`` for one offset row, in the orders a BLAS kernel may sum a 3-term product
+_ROTATE_FORMS = {
+    "middle-first": lambda o0, o1, o2, r0, r1, r2: fma(o2, r2, fma(o0, r0, o1 * r1)),
+    "fused": lambda o0, o1, o2, r0, r1, r2: fma(o2, r2, fma(o1, r1, o0 * r0)),
+    "plain": lambda o0, o1, o2, r0, r1, r2: (o0 * r0 + o1 * r1) + o2 * r2,
+}
+
+
+def _rotate_numpy(o0: float, o1: float, o2: float, r0: float, r1: float, r2: float) -> float:
+    return float((np.array([[o0, o1, o2]]) @ np.array([[r0, r1, r2]]).T)[0, 0])
+
+
+def _probe_rotate() -> str:
+    """The name of the form in ``_ROTATE_FORMS`` that gives numpy's ``(1, 3) @ (3, 3).T`` on
+    random rotations and offsets, or "numpy" where none does."""
+    seed = 987654321
+    ok = dict.fromkeys(_ROTATE_FORMS, 0)
+    n = 48
+    for _ in range(n):
+        vals = []
+        for _ in range(5):
+            seed = (seed * 6364136223846793005 + 1442695040888963407) % 2**64
+            vals.append(seed / 2**64 - 0.5)
+        az, pitch = vals[0] * 12.0, vals[1]
+        o = np.array([[vals[2] * 500.0, vals[3] * 500.0, vals[4] * 300.0]])
+        cy, sy, cp, sp = math.cos(az), math.sin(az), math.cos(pitch), math.sin(pitch)
+        r = np.array([[cy, -sy * cp, sy * sp], [sy, cy * cp, -cy * sp], [0.0, sp, cp]])
+        got = (o @ r.T)[0].tolist()
+        ol = o[0].tolist()
+        for name, f in _ROTATE_FORMS.items():
+            ok[name] += got == [f(*ol, *row) for row in r.tolist()]
+    best = max(ok, key=ok.get)
+    return best if ok[best] == n else "numpy"
+
+
+#: which summation order numpy's small matrix product uses here ("numpy": none of ours)
+ROTATE_FORM = _probe_rotate()
+#: ``rotate3(o0, o1, o2, r0, r1, r2)``: ``(np.array([[o0, o1, o2]]) @ R.T)[0, k]`` for the row
+#: ``(r0, r1, r2) = R[k]``
+rotate3 = _ROTATE_FORMS.get(ROTATE_FORM, _rotate_numpy)

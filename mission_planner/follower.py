@@ -45,8 +45,9 @@ from typing import IO
 
 import numpy as np
 
-from .apf import (ApfParams, LeaderPlan, follower_command, ideal_positions, previewed_feedforward,
-                  previewed_slot_velocities, slot_velocities, smooth_turn_rate, steady_turn_rate)
+from .apf import (ApfParams, LeaderPlan, follower_command_one, ideal_position_one,
+                  previewed_feedforward_one, previewed_slot_velocity_one, slot_velocity_one,
+                  smooth_turn_rate, steady_turn_rate)
 from .autopilots import NAMES as AUTOPILOT_NAMES
 from .autopilots import Guidance, by_name
 from .errors import InputError, LinkError, VehicleError
@@ -365,73 +366,72 @@ class Follower:
             self._hold_at = None
             self.say("leader telemetry back: rejoining")
         frame = self.frame
-        # the ENU states as floats (Vehicle.enu_state: position_enu's and velocity_enu's numbers);
-        # arrays only where the APF takes them
+        # the ENU states as floats (Vehicle.enu_state: position_enu's and velocity_enu's numbers),
+        # and the APF and the slot preview in floats (apf.follower_command_one: the array path's
+        # numbers without an array per tick)
         pt, vt = own.enu_state(frame)
         lpt, lvt = lead.enu_state(frame)
-        p, v, lp, lv = np.array(pt), np.array(vt), np.array(lpt), np.array(lvt)
         # the leader's pitch from its flight path (ATTITUDE.pitch includes angle of attack)
         lead_pitch = math.atan2(lvt[2], max(math.hypot(lvt[0], lvt[1]), 1.0))
         timeout = cfg.leader_timeout_s
         peer_states = [q.enu_state(frame) for q in self.peers if now - q.tm.last_position_clock_s <= timeout]
-        others_p = np.array([q for q, _ in peer_states]).reshape(-1, 3)
-        others_v = np.array([w for _, w in peer_states]).reshape(-1, 3)
+        others_p = [q for q, _ in peer_states]
+        others_v = [w for _, w in peer_states]
         world = self.world if self.world is not None else _EMPTY_WORLD
         turn_rate = lead.turn_rate_enu()
         self._ff_rate = smooth_turn_rate(self._ff_rate, turn_rate, 1.0 / cfg.rate_hz,
                                          cfg.apf.slot_feedforward_tau_s)
         steady = steady_turn_rate(turn_rate, self._ff_rate)
         lead_az = lead.azimuth_enu()
+        offset = [float(x) for x in cfg.offset]
         # with the leader's plan: the previewed speed (also the speed loop's slot speed), the
         # course turned ahead by the follower's lag; without it the steady turn's slot velocity
-        speed_v, slot_v = self._previewed(now, lp, lv, lead_az, lead_pitch, steady)
-        cmd = follower_command(p, v, lp, lv, lead_az, lead_pitch, cfg.offset[None, :],
-                               world, cfg.limits, cfg.apf, others_p, others_v,
-                               lead_turn_rate=steady, slot_velocity=slot_v)
-        vel = cmd.velocity[0]
-        self.guidance.set_slot(cmd.forces.ideal[0], speed_v[0] if speed_v is not None else
-                               slot_velocities(lv, cmd.forces.ideal, lp, turn_rate)[0])
-        self._send(now, p, vel)
+        speed_v, slot_v = self._previewed(now, lpt, lvt, lead_az, lead_pitch, steady, offset)
+        cmd = follower_command_one(pt, vt, lpt, lvt, lead_az, lead_pitch, offset, world, cfg.limits,
+                                   cfg.apf, others_p, others_v, lead_turn_rate=steady, slot_velocity=slot_v)
+        self.guidance.set_slot(cmd.ideal, speed_v if speed_v is not None else
+                               slot_velocity_one(lvt, cmd.ideal, lpt, turn_rate))
+        self._send(now, pt, cmd.velocity)
         self.ticks += 1
-        if self.state == "joining" and cmd.forces.slot_error[0] < 100.0 and self._in_control():
+        if self.state == "joining" and cmd.slot_error < 100.0 and self._in_control():
             self.state = "following"
-            self.say(f"joined: slot error {cmd.forces.slot_error[0]:.0f} m")
+            self.say(f"joined: slot error {cmd.slot_error:.0f} m")
         if self._log is not None:
-            self._write_log(now, pt, lpt, cmd, [q for q, _ in peer_states], vt, lvt, lead_az)
+            self._write_log(now, pt, lpt, cmd, others_p, vt, lvt, lead_az)
 
-    def _previewed(self, now: float, lp: np.ndarray, lv: np.ndarray, azimuth: float,
-                   pitch: float, steady: float) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """(the slot's previewed velocity, the wish's feed-forward) ``(1, 3)`` each
-        (``apf.previewed_slot_velocities``, ``apf.previewed_feedforward``): the past from the
-        leader's own track, the future from its plan at its ground speed; (None, None) -- the
-        steady-turn feed-forward then -- without a plan, or where the leader is not on a leg of
-        it (in a loiter, off its legs, on a mission that replaced the plan)."""
+    def _previewed(self, now: float, lp, lv, azimuth: float, pitch: float, steady: float,
+                   offset) -> tuple[tuple | None, tuple | None]:
+        """(the slot's previewed velocity, the wish's feed-forward), 3 floats each
+        (``apf.previewed_slot_velocity_one``, ``apf.previewed_feedforward_one``; ``lp``, ``lv``,
+        ``offset``: 3 floats each): the past from the leader's own track, the future from its
+        plan at its ground speed; (None, None) -- the steady-turn feed-forward then -- without a
+        plan, or where the leader is not on a leg of it (in a loiter, off its legs, on a mission
+        that replaced the plan)."""
         prm = self.cfg.apf
         tau = prm.slot_preview_s
         if self.plan is None or tau <= 0.0 or not prm.slot_feedforward:
             return None, None
         track = self._lead_track
-        track.append((now, float(lp[0]), float(lp[1]), azimuth))
+        track.append((now, lp[0], lp[1], azimuth))
         while len(track) > 1 and track[1][0] <= now - tau:
             track.popleft()
-        speed = math.hypot(float(lv[0]), float(lv[1]))
+        speed = math.hypot(lv[0], lv[1])
         if speed < 1.0:
             return None, None
-        ahead = self.plan.ahead(float(lp[0]), float(lp[1]), self.leader.tm.mission_current, speed * tau)
+        ahead = self.plan.ahead(lp[0], lp[1], self.leader.tm.mission_current, speed * tau)
         if ahead is None:
             return None, None
         t0, x0, y0, az0 = track[0]
         span = now - t0 + tau
-        off = self.cfg.offset[None, :]
-        prev = previewed_slot_velocities(np.array([x0, y0, 0.0]), az0, np.array([ahead[0], ahead[1], 0.0]),
-                                         ahead[2], span, off, lv, prm.rotation)
+        prev = previewed_slot_velocity_one(x0, y0, az0, ahead[0], ahead[1], ahead[2], span, offset, lv[2],
+                                           prm.rotation)
         if steady != 0.0:
-            base = slot_velocities(lv, ideal_positions(lp, azimuth, pitch, off, prm.rotation), lp, steady)
+            base = slot_velocity_one(lv, ideal_position_one(lp, azimuth, pitch, offset, prm.rotation), lp, steady)
         else:
-            base = np.asarray(lv, float)[None, :]
+            base = lv
         rate = ((ahead[2] - az0 + math.pi) % (2.0 * math.pi) - math.pi) / span
-        speed_v = previewed_feedforward(prev, base, azimuth, rate, 0.0)
-        return speed_v, previewed_feedforward(prev, base, azimuth, rate, prm.slot_course_lead_s)
+        speed_v = previewed_feedforward_one(prev, base, azimuth, rate, 0.0)
+        return speed_v, previewed_feedforward_one(prev, base, azimuth, rate, prm.slot_course_lead_s)
 
     def _try_mode(self, name: str) -> bool:
         """Ask for a mode; a refusal or a lost confirmation is reported and retried by the caller
@@ -450,21 +450,20 @@ class Follower:
         self.guidance.send(now, p, vel)
 
     def _write_log(self, now: float, p, lp, cmd, others_p, v, lv, lead_az) -> None:
-        """One CSV row; ``p``, ``lp``, ``v``, ``lv``: 3 floats each, ``others_p``: the peers'
-        positions (3 floats each)."""
-        f = cmd.forces
+        """One CSV row; ``p``, ``lp``, ``v``, ``lv``: 3 floats each, ``cmd``: the tick's
+        ``apf.OneCommand``, ``others_p``: the peers' positions (3 floats each)."""
         px, py, pz = p
         # the same text as numpy's np.round / np.linalg.norm would give, in plain floats (a
         # numpy call per field cost more than the rest of the tick's log)
         peer_d = min((math.sqrt((q[0] - px) * (q[0] - px) + (q[1] - py) * (q[1] - py) + (q[2] - pz) * (q[2] - pz))
                       for q in others_p), default=math.nan)
-        vx, vy, vz = cmd.velocity[0].tolist()
-        pos = _rounded((px, py, pz, *lp, *f.ideal[0].tolist()), 100.0)
+        vx, vy, vz = cmd.velocity
+        pos = _rounded((px, py, pz, *lp, *cmd.ideal), 100.0)
         vels = _rounded((vx, vy, vz, *v, *lv), 1000.0)
         dx, dy, dz = lp[0] - px, lp[1] - py, lp[2] - pz
-        row = [f"{now:.2f}", self.state, *pos, round(float(f.slot_error[0]), 2),
-               *f.formation[0].tolist(), *f.leader[0].tolist(), *f.neighbours[0].tolist(), *f.threat[0].tolist(),
-               round(float(f.threat_weight[0]), 3), round(float(f.nearest_threat_m[0]), 2),
+        row = [f"{now:.2f}", self.state, *pos, round(cmd.slot_error, 2),
+               *cmd.formation, *cmd.leader, *cmd.neighbours, *cmd.threat,
+               round(cmd.threat_weight, 3), round(cmd.nearest_threat_m, 2),
                round(math.sqrt(dot3(dx, dy, dz, dx, dy, dz)), 2), peer_d, *vels[:3],
                round(math.sqrt(dot3(vx, vy, vz, vx, vy, vz)), 3), *vels[3:], round(math.degrees(lead_az), 2)]
         self._log.writerow(row)

@@ -203,6 +203,8 @@ class _OldGuidance(px4mod.PX4Guidance):
         super().__init__(*a, **kw)
         self._speed = _OldSpeed()
 
+    set_slot = px4mod.Guidance.set_slot          # the slot as arrays, as the reference read it
+
     def speed_command(self, now, p, vel):
         fallback = self.clamp_speed(float(np.linalg.norm(vel)))
         lo, hi = self.speed_limits

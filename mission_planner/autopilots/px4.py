@@ -481,6 +481,11 @@ class PX4Guidance(Guidance):
         super().start(fallback)
         self._trim_before = self.vehicle.get_param(TRIM_PARAM)
 
+    def set_slot(self, position, velocity) -> None:
+        """The slot as plain floats (the speed loop and the weave read its numbers every tick)."""
+        self.slot = (position.tolist() if type(position) is np.ndarray else position,
+                     velocity.tolist() if type(velocity) is np.ndarray else velocity)
+
     def speed_command(self, now: float, p: np.ndarray, vel: np.ndarray) -> float:
         """The trim airspeed to fly this tick (m/s, within the speed limits)."""
         vx, vy, vz = vel.tolist() if type(vel) is np.ndarray else (float(x) for x in vel)
