@@ -6,7 +6,8 @@ helpers give the same bits as the numpy expressions they stand for, so a plain-f
 replace an array one without changing what a run decides:
 
 * ``dot2`` / ``dot3``: ``x @ y`` / ``x.dot(y)`` of float64 vectors. numpy hands these to BLAS,
-  whose kernel on a CPU with fused multiply-add sums ``x0 y0``, then ``fma(x1, y1, acc)``,
+  whose kernel on a CPU with fused multiply-add starts from +0 and sums ``fma(x0, y0, acc)``
+  (= ``x0 y0 + 0.0``: a product's -0 becomes +0), then ``fma(x1, y1, acc)``,
   ``fma(x2, y2, acc)``; without it, ``x0 y0 + x1 y1 (+ x2 y2)``. Which one numpy does is probed
   once at import (``FUSED``); ``norm3`` is ``np.linalg.norm`` of a 3-vector (``sqrt(x . x)``).
 * ``fma``: the fused multiply-add, exact: the product's rounding error by Dekker's splitting
@@ -14,7 +15,7 @@ replace an array one without changing what a run decides:
   ``math.fsum`` (correctly rounded) of the three parts.
 * ``rotate3``: one row of ``offsets @ r.T`` for a ``(1, 3)`` offset and a ``(3, 3)`` rotation
   (the slot's ``ideal_positions``). That product goes through BLAS's matrix kernel, whose sum
-  on this machine starts from the *middle* term: ``fma(o2, r2, fma(o0, r0, o1 r1))``; the form
+  on this machine starts from the *middle* term: ``fma(o2, r2, fma(o0, r0, o1 r1 + 0))``; the form
   is probed once at import among the orders seen (``ROTATE_FORM``), and where none matches
   numpy the helper calls numpy itself.
 * ``hypot``: numpy's own ufunc (its result differs from ``math.hypot``'s in the last bit now
@@ -50,6 +51,31 @@ def fma(a: float, b: float, c: float) -> float:
     return _fsum((c, p, ((ah * bh - p) + ah * bl + al * bh) + al * bl))
 
 
+def _chain(a: float, b: float, c: float, d: float, acc: float) -> float:
+    """``fma(c, d, fma(a, b, acc))`` in one call (the helpers below run a few per tick)."""
+    p = a * b
+    if p != 0.0 and p - p == 0.0:          # finite and not zero (else fma is p + acc)
+        t = _SPLIT * a
+        ah = t - (t - a)
+        al = a - ah
+        t = _SPLIT * b
+        bh = t - (t - b)
+        bl = b - bh
+        acc = _fsum((acc, p, ((ah * bh - p) + ah * bl + al * bh) + al * bl))
+    else:
+        acc = p + acc
+    p = c * d
+    if p != 0.0 and p - p == 0.0:
+        t = _SPLIT * c
+        ah = t - (t - c)
+        al = c - ah
+        t = _SPLIT * d
+        bh = t - (t - d)
+        bl = d - bh
+        return _fsum((acc, p, ((ah * bh - p) + ah * bl + al * bh) + al * bl))
+    return p + acc
+
+
 def _probe_fused() -> bool:
     """True when numpy's float64 dot product of small vectors is the fused chain (see above)."""
     seed = 12345
@@ -61,7 +87,7 @@ def _probe_fused() -> bool:
             vals.append((seed / 2**64 - 0.5) * 1e3)
         x0, x1, y0, y1 = vals
         got = float(np.array([x0, x1]) @ np.array([y0, y1]))
-        fused += got == fma(x1, y1, x0 * y0)
+        fused += got == fma(x1, y1, x0 * y0 + 0.0)
         plain += got == x0 * y0 + x1 * y1
     return fused > plain
 
@@ -72,11 +98,11 @@ FUSED = _probe_fused()
 if FUSED:
     def dot2(x0: float, x1: float, y0: float, y1: float) -> float:
         """``np.array([x0, x1]) @ np.array([y0, y1])``."""
-        return fma(x1, y1, x0 * y0)
+        return fma(x1, y1, x0 * y0 + 0.0)
 
     def dot3(x0: float, x1: float, x2: float, y0: float, y1: float, y2: float) -> float:
         """``np.array([x0, x1, x2]).dot(np.array([y0, y1, y2]))``."""
-        return fma(x2, y2, fma(x1, y1, x0 * y0))
+        return _chain(x1, y1, x2, y2, x0 * y0 + 0.0)
 else:
     def dot2(x0: float, x1: float, y0: float, y1: float) -> float:
         """``np.array([x0, x1]) @ np.array([y0, y1])``."""
@@ -87,15 +113,20 @@ else:
         return x0 * y0 + x1 * y1 + x2 * y2
 
 
-def norm3(x0: float, x1: float, x2: float) -> float:
-    """``float(np.linalg.norm(np.array([x0, x1, x2])))``."""
-    return math.sqrt(dot3(x0, x1, x2, x0, x1, x2))
+if FUSED:
+    def norm3(x0: float, x1: float, x2: float) -> float:
+        """``float(np.linalg.norm(np.array([x0, x1, x2])))``."""
+        return math.sqrt(_chain(x1, x1, x2, x2, x0 * x0 + 0.0))
+else:
+    def norm3(x0: float, x1: float, x2: float) -> float:
+        """``float(np.linalg.norm(np.array([x0, x1, x2])))``."""
+        return math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
 
 
 # ``offsets @ r.T`` for one offset row, in the orders a BLAS kernel may sum a 3-term product
 _ROTATE_FORMS = {
-    "middle-first": lambda o0, o1, o2, r0, r1, r2: fma(o2, r2, fma(o0, r0, o1 * r1)),
-    "fused": lambda o0, o1, o2, r0, r1, r2: fma(o2, r2, fma(o1, r1, o0 * r0)),
+    "middle-first": lambda o0, o1, o2, r0, r1, r2: _chain(o0, r0, o2, r2, o1 * r1 + 0.0),
+    "fused": lambda o0, o1, o2, r0, r1, r2: _chain(o1, r1, o2, r2, o0 * r0 + 0.0),
     "plain": lambda o0, o1, o2, r0, r1, r2: (o0 * r0 + o1 * r1) + o2 * r2,
 }
 

@@ -494,6 +494,8 @@ class Follower:
                 step.advance()          # the simulator may be waiting for our first answer now
             fd_list = sorted(fds)
             own_fd = self.own.conn.fd
+            own_only, others = vehicles[:1], vehicles[1:]
+            other_fds = sorted({v.conn.fd for v in others if v.conn.fd is not None})
             readable_fds: set[int] | None = None      # lock-step: this wake-up's readable links
             sliced: set[Vehicle] = set()
             last_yield = time.monotonic()
@@ -525,7 +527,7 @@ class Follower:
                     except asyncio.TimeoutError:
                         pass
                 readable.clear()
-                for v in vehicles:
+                for v in (own_only if step is not None else vehicles):
                     if readable_fds is None or v.conn.fd in readable_fds or v.conn.fd is None or v in sliced:
                         n = v.pump()
                         # a pump cut short under a flood may leave parsed bytes behind: read it again
@@ -533,6 +535,21 @@ class Follower:
                             sliced.add(v)
                         else:
                             sliced.discard(v)
+                if step is not None:
+                    # lock-step: the own link is drained first (its clock stamps the others'
+                    # arrivals), then the other links a datagram per readable socket until
+                    # select finds none readable: no read that finds a socket empty (the
+                    # simulator stands until we answer, so nothing more arrives meanwhile)
+                    batch = [v for v in others if v.conn.fd is None or v.conn.fd in readable_fds]
+                    for _ in range(200):
+                        for v in batch:
+                            v.pump_datagram()
+                        if not other_fds:
+                            break
+                        ready = select.select(other_fds, [], [], 0)[0]
+                        if not ready:
+                            break
+                        batch = [v for v in others if v.conn.fd in ready]
                 now = self.own.clock()
                 if step is not None:
                     step.advance()      # ticks on the sim clock and answers the gate

@@ -171,6 +171,30 @@ def test_float_helpers_give_numpys_bits():
         assert floats.norm3(*x) == float(np.linalg.norm(a))
         assert floats.fma(x[0], y[0], x[1]) == float(Fraction(x[0]) * Fraction(y[0]) + Fraction(x[1]))
     assert floats.fma(0.0, 5.0, -0.0) == 0.0 and floats.fma(math.inf, 1.0, 1.0) == math.inf
+    # zeros and signed zeros in the chain (a rotation's structural zeros: BLAS starts from +0),
+    # and an infinite operand
+    for x, y in (([0.0, -0.0, 3.0], [5.0, 0.0, -0.0]), ([-0.0, -0.0, -0.0], [1.0, 1.0, 1.0]),
+                 ([-0.0, 0.0, -0.0], [1.0, -1.0, 1.0]), ([math.inf, 1.0, 1.0], [1.0, 1.0, 1.0])):
+        with np.errstate(all="ignore"):
+            want = float(np.array(x).dot(np.array(y)))
+        got = floats.dot3(*x, *y)
+        assert got == want or (math.isnan(got) and math.isnan(want)), (x, y, got, want)
+        assert math.copysign(1.0, got) == math.copysign(1.0, want) or math.isnan(want)
+
+
+def test_slot_product_in_floats_gives_blas_bits():
+    """``floats.rotate3`` and ``apf.ideal_position_one`` against numpy's ``(1, 3) @ (3, 3).T``
+    (``apf.ideal_positions``): random leaders, slots and rotations of both kinds, pitch 0 too."""
+    from mission_planner import apf
+    rng = np.random.default_rng(8)
+    assert floats.ROTATE_FORM != "numpy"          # this machine's order is one of ours
+    for k in range(3000):
+        lp = rng.normal(size=3) * 10.0 ** rng.uniform(0, 4)
+        off = rng.normal(size=(1, 3)) * 10.0 ** rng.uniform(0, 3)
+        az, pitch = float(rng.uniform(-7, 7)), (float(rng.uniform(-0.5, 0.5)) if k % 3 else 0.0)
+        rot = ("geometric", "paper")[k % 2]
+        want = apf.ideal_positions(lp, az, pitch, off, rot)[0].tolist()
+        assert list(apf.ideal_position_one(lp.tolist(), az, pitch, off[0].tolist(), rot)) == want
 
 
 class _OldSpeed(px4mod.AlongTrackSpeed):

@@ -495,8 +495,7 @@ class PX4Guidance(Guidance):
 
     def _own_velocity(self) -> tuple[float, float, float]:
         """The vehicle's ENU velocity (``Vehicle.velocity_enu``'s numbers) as floats."""
-        v = self.vehicle.tm.vel_ned
-        n, e, d = v.tolist() if type(v) is np.ndarray else (float(x) for x in v)
+        n, e, d = self.vehicle.tm.vel_f
         return e, n, -d
 
     def stretched(self, now: float, p: np.ndarray, vel: np.ndarray, speed: float) -> np.ndarray:

@@ -53,9 +53,11 @@ def flavour_of(heartbeat) -> str:
 class Telemetry:
     """Latest state of one vehicle, as its own messages report it."""
 
-    lla: np.ndarray | None = None          # lat deg, lon deg, alt m (AMSL)
+    #: lat deg, lon deg, alt m (AMSL) as floats (``lla``: the same as an array)
+    lla_f: tuple[float, float, float] | None = None
     relative_alt: float = 0.0
-    vel_ned: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    #: north, east, down m/s as floats (``vel_ned``: the same as an array)
+    vel_f: tuple[float, float, float] = (0.0, 0.0, 0.0)
     roll: float = 0.0
     pitch: float = 0.0
     yaw: float = 0.0                       # NED, clockwise from north
@@ -72,6 +74,39 @@ class Telemetry:
     statustext: list[str] = field(default_factory=list)
     last_position_wall: float = 0.0
     last_position_clock_s: float = 0.0     # the observer's clock when the last position arrived
+    # the arrays, made when first asked for (most readers take the floats: two arrays per
+    # GLOBAL_POSITION_INT cost more than the rest of its cache update); read-only, so that
+    # nobody changes them behind the floats' back
+    _lla: np.ndarray | None = field(default=None, repr=False, compare=False)
+    _vel: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def lla(self) -> np.ndarray | None:
+        """lat deg, lon deg, alt m (AMSL); None before the first position."""
+        a = self._lla
+        if a is None and self.lla_f is not None:
+            a = self._lla = np.array(self.lla_f)
+            a.flags.writeable = False
+        return a
+
+    @lla.setter
+    def lla(self, value) -> None:
+        self._lla = None
+        self.lla_f = None if value is None else tuple(float(x) for x in value)
+
+    @property
+    def vel_ned(self) -> np.ndarray:
+        """Ground velocity, NED m/s."""
+        a = self._vel
+        if a is None:
+            a = self._vel = np.array(self.vel_f)
+            a.flags.writeable = False
+        return a
+
+    @vel_ned.setter
+    def vel_ned(self, value) -> None:
+        self._vel = None
+        self.vel_f = tuple(float(x) for x in value)
 
 
 class Vehicle:
@@ -153,9 +188,10 @@ class Vehicle:
                   vx: int, vy: int, vz: int) -> None:
         """The cache's update from GLOBAL_POSITION_INT's fields (as sent: 1e-7 deg, mm, cm/s)."""
         tm = self.tm
-        tm.lla = np.array([lat * 1e-7, lon * 1e-7, alt * 1e-3])
+        tm.lla_f = (lat * 1e-7, lon * 1e-7, alt * 1e-3)
         tm.relative_alt = relative_alt * 1e-3
-        tm.vel_ned = np.array([vx * 0.01, vy * 0.01, vz * 0.01])     # == np.array([vx, vy, vz], float) * 0.01
+        tm.vel_f = (vx * 0.01, vy * 0.01, vz * 0.01)     # == np.array([vx, vy, vz], float) * 0.01
+        tm._lla = tm._vel = None
         tm.time_boot_ms = max(tm.time_boot_ms, time_boot_ms)
         tm.last_position_wall = time.monotonic()
         tm.last_position_clock_s = self.clock()
@@ -204,17 +240,9 @@ class Vehicle:
             self.conn.select(left)
 
     def _pump_udp(self, timeout_s: float) -> int:
-        """``pump`` for a UDP link: a datagram at a time, each cut into its frames by their
-        headers (MAVLink 2: length byte 1, signed flag in byte 2, message id in bytes 7-9;
-        MAVLink 1: length byte 1, id byte 5); only frames not in ``skip_ids`` go through
-        pymavlink's ``decode`` (CRC, signature, unpack). Whatever does not cut cleanly -- a
-        frame split over datagrams, garbage -- goes through pymavlink's stream parser, which
-        keeps the partial frame for the next datagram."""
+        """``pump`` for a UDP link: a datagram at a time (``_datagram``)."""
         conn = self.conn
-        mav = conn.mav
-        skip = self.skip_ids
-        handle = self.handle
-        fast = self.fast_ids if _mcrf4xx is not None and mav.signing.secret_key is None else ()
+        datagram = self._datagram
         n = 0
         deadline = time.monotonic() + timeout_s
         while True:
@@ -225,43 +253,69 @@ class Vehicle:
                     return n
                 conn.select(left)
                 continue
-            if conn.first_byte:
-                conn.auto_mavlink_version(data)
-            i, size = 0, len(data)
-            if mav.buf_len() == 0:
-                while i < size:
-                    stx = data[i]
-                    if stx == 0xFD and i + 10 <= size and not data[i + 2] & 0xFE:
-                        end = i + 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
-                        mid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
-                    elif stx == 0xFE and i + 6 <= size:
-                        end = i + 8 + data[i + 1]
-                        mid = data[i + 5]
-                    else:
-                        break
-                    if end > size:
-                        break
-                    if mid in skip:
-                        pass
-                    elif mid in fast and self.on_message is None and not (stx == 0xFD and data[i + 2]):
-                        n += 1
-                        self._unpack_fast(data, i, end, mid, stx == 0xFD)
-                    else:
-                        try:
-                            msg = mav.decode(bytearray(data[i:end]))
-                        except Exception:       # bad CRC or signature: as pymavlink's BAD_DATA
-                            msg = None
-                        n += 1
-                        if msg is not None:
-                            handle(msg)
-                    i = end
-            if i < size:
-                for msg in mav.parse_buffer(data[i:]) or ():
-                    n += 1
-                    if msg.get_type() != "BAD_DATA" and msg.get_msgId() not in skip:
-                        handle(msg)
+            n += datagram(data)
             if n >= 200 and time.monotonic() >= deadline + FLOOD_SLICE_S:
                 return n
+
+    def pump_datagram(self) -> int:
+        """Read and handle at most one datagram (a UDP link; any other link: ``pump()``): the
+        number of messages handled, -1 when nothing was waiting. For a reader that knows from
+        ``select`` which sockets are readable: it needs no read that finds a socket empty."""
+        if not self._udp:
+            return self.pump()
+        data = self.conn.recv()
+        if not data:
+            return -1
+        return self._datagram(data)
+
+    def _datagram(self, data: bytes) -> int:
+        """One datagram, cut into its frames by their headers (MAVLink 2: length byte 1, signed
+        flag in byte 2, message id in bytes 7-9; MAVLink 1: length byte 1, id byte 5); only
+        frames not in ``skip_ids`` go through pymavlink's ``decode`` (CRC, signature, unpack),
+        ``fast_ids`` past it (``_unpack_fast``). Whatever does not cut cleanly -- a frame split
+        over datagrams, garbage -- goes through pymavlink's stream parser, which keeps the
+        partial frame for the next datagram. Returns the number of messages handled."""
+        conn = self.conn
+        mav = conn.mav
+        skip = self.skip_ids
+        fast = self.fast_ids if _mcrf4xx is not None and mav.signing.secret_key is None else ()
+        n = 0
+        if conn.first_byte:
+            conn.auto_mavlink_version(data)
+        i, size = 0, len(data)
+        if mav.buf_len() == 0:
+            while i < size:
+                stx = data[i]
+                if stx == 0xFD and i + 10 <= size and not data[i + 2] & 0xFE:
+                    end = i + 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+                    mid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+                elif stx == 0xFE and i + 6 <= size:
+                    end = i + 8 + data[i + 1]
+                    mid = data[i + 5]
+                else:
+                    break
+                if end > size:
+                    break
+                if mid in skip:
+                    pass
+                elif mid in fast and self.on_message is None and not (stx == 0xFD and data[i + 2]):
+                    n += 1
+                    self._unpack_fast(data, i, end, mid, stx == 0xFD)
+                else:
+                    try:
+                        msg = mav.decode(bytearray(data[i:end]))
+                    except Exception:       # bad CRC or signature: as pymavlink's BAD_DATA
+                        msg = None
+                    n += 1
+                    if msg is not None:
+                        self.handle(msg)
+                i = end
+        if i < size:
+            for msg in mav.parse_buffer(data[i:]) or ():
+                n += 1
+                if msg.get_type() != "BAD_DATA" and msg.get_msgId() not in skip:
+                    self.handle(msg)
+        return n
 
     def _unpack_fast(self, data: bytes, i: int, end: int, mid: int, v2: bool) -> None:
         """One unsigned frame ``data[i:end]`` of a ``FAST_IDS`` message into the cache, checked
@@ -334,8 +388,8 @@ class Vehicle:
         """A 3D GPS fix, a home position and a position report: before that a real autopilot's
         GLOBAL_POSITION_INT is not to be built on (real ArduPlane reads 0,0 until then)."""
         tm = self.tm
-        return tm.lla is not None and tm.fix_type >= 3 and tm.home is not None \
-            and self.autopilot is not None and (tm.lla[0], tm.lla[1]) != (0.0, 0.0)
+        return tm.lla_f is not None and tm.fix_type >= 3 and tm.home is not None \
+            and self.autopilot is not None and (tm.lla_f[0], tm.lla_f[1]) != (0.0, 0.0)
 
     def wait_valid_position(self, timeout_sim_s: float = 120.0) -> None:
         """Wait for ``position_valid`` (asks for GPS_RAW_INT and HOME_POSITION meanwhile)."""
@@ -357,9 +411,8 @@ class Vehicle:
         """(``position_enu``, ``velocity_enu``) as plain floats: the same numbers, no arrays (the
         follower reads four vehicles' every tick)."""
         tm = self.tm
-        lat, lon, alt = tm.lla.tolist()
-        n, e, d = tm.vel_ned.tolist()
-        return frame.point_to_enu(lat, lon, alt), (e, n, -d)
+        n, e, d = tm.vel_f
+        return frame.point_to_enu(*tm.lla_f), (e, n, -d)
 
     def azimuth_enu(self) -> float:
         return ned_yaw_to_enu_azimuth_float(float(self.tm.yaw))
@@ -489,7 +542,8 @@ class Vehicle:
 
     def home_alt(self) -> float:
         """Home altitude AMSL (m), from GLOBAL_POSITION_INT's alt - relative_alt."""
-        return float(self.tm.lla[2] - self.tm.relative_alt) if self.tm.lla is not None else 0.0
+        lla = self.tm.lla_f
+        return float(lla[2] - self.tm.relative_alt) if lla is not None else 0.0
 
     def takeoff(self, alt_rel_m: float) -> None:
         """Arm and climb out to ``alt_rel_m`` above home, the way the vehicle's family does it."""
