@@ -820,8 +820,12 @@ def previewed_slot_velocity_one(past_x: float, past_y: float, past_azimuth: floa
                                 lead_vz: float, rotation: str = "geometric") -> tuple[float, float, float]:
     """``previewed_slot_velocities`` of one slot in plain floats (the past and the ahead points
     at height 0, as the follower passes them; ``lead_vz``: the leader's vertical speed)."""
-    ax, ay, _ = ideal_position_one((ahead_x, ahead_y, 0.0), ahead_azimuth, 0.0, offset, rotation)
-    bx, by, _ = ideal_position_one((past_x, past_y, 0.0), past_azimuth, 0.0, offset, rotation)
+    ox, oy, oz = offset
+    # ideal_position_one's x and y (its z is not used here)
+    r0, r1, _ = _rotation_rows(ahead_azimuth, 0.0, rotation)
+    ax, ay = ahead_x + rotate3(ox, oy, oz, *r0), ahead_y + rotate3(ox, oy, oz, *r1)
+    r0, r1, _ = _rotation_rows(past_azimuth, 0.0, rotation)
+    bx, by = past_x + rotate3(ox, oy, oz, *r0), past_y + rotate3(ox, oy, oz, *r1)
     span = float(span_s)
     return (ax - bx) / span, (ay - by) / span, float(lead_vz)
 
@@ -1084,16 +1088,19 @@ def _one_arrays(p, v, lead_p, lead_v, offset, others_p, others_v):
 def follower_command_one(p, v, lead_p, lead_v, lead_azimuth: float, lead_pitch: float, offset,
                          world: World, limits: Limits, params: ApfParams = ApfParams(),
                          others_p=(), others_v=(), lead_turn_rate: float = 0.0,
-                         slot_velocity=None) -> OneCommand:
+                         slot_velocity=None, ideal=None) -> OneCommand:
     """``follower_command`` for one follower in plain floats: ``p``, ``v``, ``lead_p``,
     ``lead_v``, ``offset`` (body frame) and ``slot_velocity`` 3 floats each, ``others_p`` /
     ``others_v`` sequences of 3 floats. The same numbers as the array path (operation for
     operation; the rare ticks the priority rule overrides, and ticks inside a shell of the
-    paper's or the smooth law, are the array code's)."""
+    paper's or the smooth law, are the array code's). ``ideal``: the slot
+    ``ideal_position_one(lead_p, lead_azimuth, lead_pitch, offset, params.rotation)`` where the
+    caller has it already (the follower's slot preview needs it too)."""
     px, py, pz = p
     lp = lead_p
     # --- forces (compute_forces at F = 1)
-    p_ideal = ideal_position_one(lead_p, lead_azimuth, lead_pitch, offset, params.rotation)
+    p_ideal = ideal if ideal is not None else ideal_position_one(lead_p, lead_azimuth, lead_pitch, offset,
+                                                                  params.rotation)
     ix, iy, iz = p_ideal
     ux, uy, uz, slot_err = _unit3(ix - px, iy - py, iz - pz)
     if slot_err > params.formation_threshold_m:

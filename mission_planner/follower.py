@@ -140,6 +140,7 @@ class Follower:
         self._ff_rate = 0.0                                # the leader's turn rate, low-passed (slot feed-forward)
         self.plan: LeaderPlan | None = None                # the leader's legs, for the slot preview
         self._lead_track: deque = deque()                  # (t, x, y, azimuth) of the leader, the preview's past
+        self._offset: tuple[float, float, float] | None = None  # cfg.offset as floats
 
     # ------------------------------------------------------------------ reporting
     def say(self, text: str) -> None:
@@ -383,12 +384,16 @@ class Follower:
                                          cfg.apf.slot_feedforward_tau_s)
         steady = steady_turn_rate(turn_rate, self._ff_rate)
         lead_az = lead.azimuth_enu()
-        offset = [float(x) for x in cfg.offset]
+        offset = self._offset
+        if offset is None:
+            offset = self._offset = tuple(float(x) for x in cfg.offset)
+        ideal = ideal_position_one(lpt, lead_az, lead_pitch, offset, cfg.apf.rotation)
         # with the leader's plan: the previewed speed (also the speed loop's slot speed), the
         # course turned ahead by the follower's lag; without it the steady turn's slot velocity
-        speed_v, slot_v = self._previewed(now, lpt, lvt, lead_az, lead_pitch, steady, offset)
+        speed_v, slot_v = self._previewed(now, lpt, lvt, lead_az, steady, offset, ideal)
         cmd = follower_command_one(pt, vt, lpt, lvt, lead_az, lead_pitch, offset, world, cfg.limits,
-                                   cfg.apf, others_p, others_v, lead_turn_rate=steady, slot_velocity=slot_v)
+                                   cfg.apf, others_p, others_v, lead_turn_rate=steady, slot_velocity=slot_v,
+                                   ideal=ideal)
         self.guidance.set_slot(cmd.ideal, speed_v if speed_v is not None else
                                slot_velocity_one(lvt, cmd.ideal, lpt, turn_rate))
         self._send(now, pt, cmd.velocity)
@@ -399,11 +404,11 @@ class Follower:
         if self._log is not None:
             self._write_log(now, pt, lpt, cmd, others_p, vt, lvt, lead_az)
 
-    def _previewed(self, now: float, lp, lv, azimuth: float, pitch: float, steady: float,
-                   offset) -> tuple[tuple | None, tuple | None]:
+    def _previewed(self, now: float, lp, lv, azimuth: float, steady: float, offset,
+                   ideal) -> tuple[tuple | None, tuple | None]:
         """(the slot's previewed velocity, the wish's feed-forward), 3 floats each
         (``apf.previewed_slot_velocity_one``, ``apf.previewed_feedforward_one``; ``lp``, ``lv``,
-        ``offset``: 3 floats each): the past from the leader's own track, the future from its
+        ``offset``, ``ideal`` -- the slot now --: 3 floats each): the past from the leader's own track, the future from its
         plan at its ground speed; (None, None) -- the steady-turn feed-forward then -- without a
         plan, or where the leader is not on a leg of it (in a loiter, off its legs, on a mission
         that replaced the plan)."""
@@ -426,7 +431,7 @@ class Follower:
         prev = previewed_slot_velocity_one(x0, y0, az0, ahead[0], ahead[1], ahead[2], span, offset, lv[2],
                                            prm.rotation)
         if steady != 0.0:
-            base = slot_velocity_one(lv, ideal_position_one(lp, azimuth, pitch, offset, prm.rotation), lp, steady)
+            base = slot_velocity_one(lv, ideal, lp, steady)
         else:
             base = lv
         rate = ((ahead[2] - az0 + math.pi) % (2.0 * math.pi) - math.pi) / span
@@ -494,6 +499,7 @@ class Follower:
                 step.advance()          # the simulator may be waiting for our first answer now
             fd_list = sorted(fds)
             own_fd = self.own.conn.fd
+            all_fds = set(fd_list)
             own_only, others = vehicles[:1], vehicles[1:]
             other_fds = sorted({v.conn.fd for v in others if v.conn.fd is not None})
             readable_fds: set[int] | None = None      # lock-step: this wake-up's readable links
@@ -509,13 +515,12 @@ class Follower:
                     # until our own vehicle's next instant is here, wake on its link alone: the
                     # simulator sends a boundary's telemetry to each participant's own link
                     # after every other vehicle's (loopback: already in our buffers by then),
-                    # so one wake-up finds the whole instant; a timeout reads every link
+                    # so one wake-up finds the whole instant; then (or after a timeout) every
+                    # link is read, the others a datagram at a time (no select to find them)
                     if own_fd is not None and self.own.tm.time_boot_ms <= step.answered_ms \
                             and not sliced:
-                        if select.select((own_fd,), [], [], 0.05)[0]:
-                            readable_fds = set(select.select(fd_list, [], [], 0)[0])
-                        else:
-                            readable_fds = set(fd_list)
+                        select.select((own_fd,), [], [], 0.05)
+                        readable_fds = all_fds
                     else:
                         readable_fds = set(select.select(fd_list, [], [], 0.05)[0])
                     if time.monotonic() - last_yield > 0.05:
@@ -764,7 +769,7 @@ class _LockstepSchedule:
     def advance(self) -> None:
         f = self.f
         ms = f.own.tm.time_boot_ms
-        if ms <= self.answered_ms or f.own.tm.lla is None or not self._others_arrived(ms):
+        if ms <= self.answered_ms or f.own.tm.lla_f is None or not self._others_arrived(ms):
             return
         if self.next_ms is None:
             self.next_ms = float(ms)
@@ -824,7 +829,7 @@ class _LockstepSchedule:
             now = time.monotonic()
             if ms != last_ms:
                 last_ms, last_move = ms, now
-            if ms > self.answered_ms and f.own.tm.lla is not None and self._others_arrived(ms):
+            if ms > self.answered_ms and f.own.tm.lla_f is not None and self._others_arrived(ms):
                 if self.next_ms is None:
                     self.next_ms = float(ms)
                 if ms + 1 >= self.next_ms:

@@ -71,6 +71,7 @@ def test_scalar_path_gives_the_array_paths_numbers(law, monkeypatch):
     # the scalar branch itself must have carried ticks of its own (not all went to the arrays)
     assert N_TICKS - fallbacks[0] >= 20, fallbacks[0]
     assert flags >= 10                  # ... and overrides were among them
+    assert exact == N_TICKS             # bit for bit (the same operations in the same order)
     print(f"{law}: {exact}/{N_TICKS} bit-identical, {fallbacks[0]} through the array mapping")
 
 
@@ -137,3 +138,32 @@ def test_one_slot_velocity_and_azimuth_are_the_array_ones():
     for y in yaws.tolist():
         a, b = float(ned_yaw_to_enu_azimuth(y)), ned_yaw_to_enu_azimuth_float(y)
         assert a == b and math.copysign(1.0, a) == math.copysign(1.0, b), y
+
+
+def test_one_slot_preview_is_the_array_preview():
+    """``previewed_slot_velocity_one`` / ``previewed_feedforward_one`` / ``slot_velocity_one``
+    (the follower's per-tick slot preview in floats) give the array functions' bits: random
+    leaders' past and ahead points, slots, spans, rates and course leads, both rotations."""
+    import math
+    rng = np.random.default_rng(21)
+    for k in range(3000):
+        x0, y0, ax, ay = (rng.normal(size=4) * 10.0 ** rng.uniform(1, 4)).tolist()
+        az0, aza, az = rng.uniform(-7.0, 7.0, 3).tolist()
+        span = float(rng.uniform(0.5, 40.0))
+        off = (rng.normal(size=3) * 200.0).tolist()
+        lv = (rng.normal(size=3) * 50.0).tolist()
+        rot = ("geometric", "paper")[k % 2]
+        ref = apf.previewed_slot_velocities(np.array([x0, y0, 0.0]), az0, np.array([ax, ay, 0.0]), aza, span,
+                                            np.array([off]), np.array(lv), rot)
+        got = apf.previewed_slot_velocity_one(x0, y0, az0, ax, ay, aza, span, off, lv[2], rot)
+        assert list(got) == ref[0].tolist()
+        ideal = apf.ideal_positions(np.array(lv) * 30.0, az, 0.1, np.array([off]), rot)
+        rate = float(rng.choice([0.0, rng.normal() * 0.05]))
+        base = apf.slot_velocities(np.array(lv), ideal, np.array(lv) * 30.0, rate)
+        assert list(apf.slot_velocity_one(lv, ideal[0].tolist(), (np.array(lv) * 30.0).tolist(), rate)) \
+            == base[0].tolist()
+        for lead_s in (0.0, 1.0, float(rng.uniform(0.0, 3.0))):
+            want = apf.previewed_feedforward(ref, base, az, rate, lead_s)[0].tolist()
+            have = apf.previewed_feedforward_one(got, base[0].tolist(), az, rate, lead_s)
+            assert list(have) == want and all(math.copysign(1, a) == math.copysign(1, b)
+                                              for a, b in zip(have, want))

@@ -408,6 +408,15 @@ class AlongTrackSpeed:
         return float(min(max(v_slot + self.kp * along + damping + self.integral, lo), hi))
 
 
+def _floats3(a) -> tuple[float, float, float]:
+    """A 3-vector (array, or a tuple of floats as the follower passes) as three floats."""
+    if type(a) is tuple:
+        return a  # type: ignore[return-value]
+    if type(a) is np.ndarray:
+        return tuple(a.tolist())  # type: ignore[return-value]
+    return float(a[0]), float(a[1]), float(a[2])
+
+
 def _xy(a) -> tuple[float, float]:
     """The first two items of a vector (array or sequence) as floats."""
     if type(a) is np.ndarray:
@@ -476,6 +485,7 @@ class PX4Guidance(Guidance):
         self._mode_tries = 0
         self._speed = AlongTrackSpeed()
         self._stretch = PathStretch()
+        self._pace: ParamChanges | None = None       # param_changes(vehicle), looked up once
 
     def start(self, fallback: tuple[float, float, float]) -> None:
         super().start(fallback)
@@ -488,7 +498,7 @@ class PX4Guidance(Guidance):
 
     def speed_command(self, now: float, p: np.ndarray, vel: np.ndarray) -> float:
         """The trim airspeed to fly this tick (m/s, within the speed limits)."""
-        vx, vy, vz = vel.tolist() if type(vel) is np.ndarray else (float(x) for x in vel)
+        vx, vy, vz = _floats3(vel)
         fallback = self.clamp_speed(norm3(vx, vy, vz))
         lo, hi = self.speed_limits if self.speed_limits is not None else (0.0, math.inf)
         return self._speed.update(now, p, self._own_velocity(), self.slot, fallback, lo, hi)
@@ -523,14 +533,16 @@ class PX4Guidance(Guidance):
         own = self.vehicle
         speed = self.speed_command(now, p, vel)
         vel = self.stretched(now, p, vel, speed)
-        px, py, pz = p.tolist() if type(p) is np.ndarray else (float(x) for x in p)
-        vx, vy, vz = vel.tolist() if type(vel) is np.ndarray else (float(x) for x in vel)
+        px, py, pz = _floats3(p)
+        vx, vy, vz = _floats3(vel)
         # one tick ahead along the velocity, the altitude ALT_LEAD_S ahead (as p + vel / rate)
         target = self.frame.point_to_geodetic(px + vx / self.rate_hz, py + vy / self.rate_hz,
                                               pz + vz * ALT_LEAD_S)
         own.send_position_target(target, (vy, vx, -vz))        # enu_to_ned
         changed = self._trim_sent is None or abs(speed - self._trim_sent) > TRIM_DEADBAND_MPS
-        pace = param_changes(own)
+        pace = self._pace
+        if pace is None:
+            pace = self._pace = param_changes(own)
         pace.observe(now, own.tm.params)
         if now >= self._next_trim and changed and pace.may_change(now):
             self._next_trim = now + TRIM_PERIOD_S

@@ -272,7 +272,7 @@ class Vehicle:
         """One datagram, cut into its frames by their headers (MAVLink 2: length byte 1, signed
         flag in byte 2, message id in bytes 7-9; MAVLink 1: length byte 1, id byte 5); only
         frames not in ``skip_ids`` go through pymavlink's ``decode`` (CRC, signature, unpack),
-        ``fast_ids`` past it (``_unpack_fast``). Whatever does not cut cleanly -- a frame split
+        ``fast_ids`` past it, unpacked straight into the cache. Whatever does not cut cleanly -- a frame split
         over datagrams, garbage -- goes through pymavlink's stream parser, which keeps the
         partial frame for the next datagram. Returns the number of messages handled."""
         conn = self.conn
@@ -299,8 +299,20 @@ class Vehicle:
                 if mid in skip:
                     pass
                 elif mid in fast and self.on_message is None and not (stx == 0xFD and data[i + 2]):
+                    # straight into the cache, checked as pymavlink's decode checks a frame (CRC
+                    # with the message's extra byte; MAVLink 2's trailing zero bytes restored),
+                    # else dropped as that would be; inline: every position and attitude passes here
                     n += 1
-                    self._unpack_fast(data, i, end, mid, stx == 0xFD)
+                    v2 = stx == 0xFD
+                    if data[i + 5 if v2 else i + 3] == self.sysid:       # handle() keeps its own system's
+                        unpacker, fsize, extra, fields, apply = _FAST[mid]
+                        if _mcrf4xx(extra, _mcrf4xx(data[i + 1:end - 2], 0xFFFF)) == data[end - 2] | data[end - 1] << 8:
+                            start = i + 10 if v2 else i + 6
+                            if end - 2 - start >= fsize:
+                                t = unpacker.unpack_from(data, start)
+                            else:
+                                t = unpacker.unpack(data[start:end - 2] + bytes(fsize - (end - 2 - start)))
+                            apply(self, *(t[:fields] if type(fields) is int else [t[k] for k in fields]))
                 else:
                     try:
                         msg = mav.decode(bytearray(data[i:end]))
@@ -316,22 +328,6 @@ class Vehicle:
                 if msg.get_type() != "BAD_DATA" and msg.get_msgId() not in skip:
                     self.handle(msg)
         return n
-
-    def _unpack_fast(self, data: bytes, i: int, end: int, mid: int, v2: bool) -> None:
-        """One unsigned frame ``data[i:end]`` of a ``FAST_IDS`` message into the cache, checked
-        as pymavlink's ``decode`` checks it (CRC with the message's extra byte; MAVLink 2's
-        trailing zero bytes restored), else dropped as that would be."""
-        if data[i + 5 if v2 else i + 3] != self.sysid:       # handle() keeps its own system's
-            return
-        unpacker, size, extra, fields, apply = _FAST[mid]
-        if _mcrf4xx(extra, _mcrf4xx(data[i + 1:end - 2], 0xFFFF)) != data[end - 2] | data[end - 1] << 8:
-            return
-        start = i + 10 if v2 else i + 6
-        if end - 2 - start >= size:
-            t = unpacker.unpack_from(data, start)
-        else:
-            t = unpacker.unpack(data[start:end - 2] + bytes(size - (end - 2 - start)))
-        apply(self, *(t[:fields] if type(fields) is int else [t[k] for k in fields]))
 
     def wait(self, predicate: Callable[[], bool], timeout_sim_s: float, what: str,
              error: type[Exception] = LinkError, poke: Callable[[], None] | None = None,
