@@ -13,6 +13,7 @@ vehicle's ``autopilots.Autopilot``, chosen from its HEARTBEAT (or given).
 from __future__ import annotations
 
 import math
+import operator
 import struct
 import sys
 import time
@@ -637,7 +638,7 @@ _FAST = {
 FAST_IDS = frozenset(_FAST)
 
 
-_ENCODERS: dict[type, tuple] = {}
+_ENCODERS: dict[tuple[type, type], tuple] = {}
 _HEADER = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
 
@@ -646,24 +647,14 @@ def send_fast(mav, msg_class, *fields) -> None:
     """``mav.send(msg_class(*fields))`` -- the same bytes, sequence number and counters -- without
     the message object: pymavlink's own path costs ~14 us a message, most of a small tick's
     output. Signed links, MAVLink 1 and a send callback take pymavlink's path."""
-    # the class of mav's own dialect module: ``mavutil.mavlink`` as imported here may be another
-    # one (MAVLink 1's, before the link set MAVLINK20), whose pack writes MAVLink 1 frames
-    module = sys.modules.get(type(mav).__module__)
-    msg_class = getattr(module, msg_class.__name__, msg_class)
-    if (mav.signing.sign_outgoing or mav.send_callback is not None or _mcrf4xx is None
-            or getattr(module, "WIRE_PROTOCOL_VERSION", "1.0") != "2.0"):
-        mav.send(msg_class(*fields))
-        return
-    enc = _ENCODERS.get(msg_class)
+    enc = _ENCODERS.get((type(mav), msg_class))
     if enc is None:
-        # the payload packs the fields in wire order: fieldnames[k] is item orders[k]
-        perm = [0] * len(msg_class.orders)
-        for k, j in enumerate(msg_class.orders):
-            perm[j] = k
-        enc = _ENCODERS[msg_class] = (msg_class.unpacker, tuple(perm), bytes((msg_class.crc_extra,)),
-                                      msg_class.id & 0xFFFF, msg_class.id >> 16)
-    packer, perm, extra, id_lo, id_hi = enc
-    payload = packer.pack(*[fields[k] for k in perm])
+        enc = _ENCODERS[(type(mav), msg_class)] = _encoder(mav, msg_class)
+    cls, packer, order, extra, id_lo, id_hi = enc
+    if packer is None or mav.signing.sign_outgoing or mav.send_callback is not None:
+        mav.send(cls(*fields))
+        return
+    payload = packer.pack(*order(fields))
     payload = payload.rstrip(b"\0") or payload[:1]      # MAVLink 2 drops trailing zero bytes (not the first)
     frame = _HEADER.pack(253, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, id_lo, id_hi) + payload
     frame += _CRC.pack(_mcrf4xx(extra, _mcrf4xx(frame[1:], 0xFFFF)))
@@ -671,3 +662,21 @@ def send_fast(mav, msg_class, *fields) -> None:
     mav.seq = (mav.seq + 1) % 256
     mav.total_packets_sent += 1
     mav.total_bytes_sent += len(frame)
+
+
+def _encoder(mav, msg_class) -> tuple:
+    """``send_fast``'s fixed part for a link class and a message class: (the class of the
+    link's own dialect, payload packer or None for pymavlink's path, the fields in wire
+    order, CRC extra byte, id low 16 bits, id high 8 bits)."""
+    # the class of mav's own dialect module: ``mavutil.mavlink`` as imported here may be another
+    # one (MAVLink 1's, before the link set MAVLINK20), whose pack writes MAVLink 1 frames
+    module = sys.modules.get(type(mav).__module__)
+    cls = getattr(module, msg_class.__name__, msg_class)
+    if _mcrf4xx is None or getattr(module, "WIRE_PROTOCOL_VERSION", "1.0") != "2.0":
+        return cls, None, None, None, 0, 0
+    # the payload packs the fields in wire order: fieldnames[k] is item orders[k]
+    perm = [0] * len(cls.orders)
+    for k, j in enumerate(cls.orders):
+        perm[j] = k
+    order = operator.itemgetter(*perm) if len(perm) > 1 else (lambda f, k=perm[0]: (f[k],))
+    return cls, cls.unpacker, order, bytes((cls.crc_extra,)), cls.id & 0xFFFF, cls.id >> 16
