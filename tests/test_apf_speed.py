@@ -149,19 +149,24 @@ def test_reference_covers_the_interesting_cases():
 def test_follower_command_reproduces_the_reference():
     worlds, limits = _load()
     inp, out = _reference()
+    n = len(inp["p"])
+    rows = [_outputs(_run(apf, inp, worlds, limits, i), len(worlds[int(inp["scenario"][i])].threats))
+            for i in range(n)]
     bad = []
-    for i in range(len(inp["p"])):
-        got = _outputs(_run(apf, inp, worlds, limits, i), len(worlds[int(inp["scenario"][i])].threats))
-        for k, ref in out.items():
-            r = ref[i]
-            if r.dtype == bool:
-                ok = bool(np.array_equal(got[k], r))
-            else:
-                ok = bool(np.allclose(got[k], r, rtol=RTOL, atol=RTOL * max(1.0, float(np.nanmax(np.abs(np.where(np.isfinite(r), r, 0.0))))),
-                                      equal_nan=True))
-                ok = ok and bool(np.array_equal(np.isfinite(got[k]), np.isfinite(r)))
-            if not ok:
-                bad.append((i, k, got[k], r))
+    for k, ref in out.items():
+        # all ticks of one output at once: np.allclose per tick and output was most of the time
+        got = np.array([r[k] for r in rows])
+        if ref.dtype == bool:
+            ok = (got == ref).reshape(n, -1).all(axis=1)
+        else:
+            fin_g, fin_r = np.isfinite(got), np.isfinite(ref)
+            scale = np.maximum(1.0, np.abs(np.where(fin_r, ref, 0.0)).reshape(n, -1).max(axis=1))
+            atol = (RTOL * scale).reshape((n,) + (1,) * (ref.ndim - 1))
+            with np.errstate(invalid="ignore"):
+                close = np.where(fin_g & fin_r, np.abs(got - ref) <= atol + RTOL * np.abs(ref),
+                                 (got == ref) | (np.isnan(got) & np.isnan(ref)))
+            ok = (close & (fin_g == fin_r)).reshape(n, -1).all(axis=1)
+        bad += [(int(i), k, got[i], ref[i]) for i in np.flatnonzero(~ok)]
     assert not bad, f"{len(bad)} mismatches, first: {bad[:3]}"
 
 
