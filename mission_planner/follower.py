@@ -466,12 +466,14 @@ class Follower:
         pos = _rounded((px, py, pz, *lp, *cmd.ideal), 100.0)
         vels = _rounded((vx, vy, vz, *v, *lv), 1000.0)
         dx, dy, dz = lp[0] - px, lp[1] - py, lp[2] - pz
-        row = [f"{now:.2f}", self.state, *pos, round(cmd.slot_error, 2),
-               *cmd.formation, *cmd.leader, *cmd.neighbours, *cmd.threat,
-               round(cmd.threat_weight, 3), round(cmd.nearest_threat_m, 2),
-               round(math.sqrt(dot3(dx, dy, dz, dx, dy, dz)), 2), peer_d, *vels[:3],
-               round(math.sqrt(dot3(vx, vy, vz, vx, vy, vz)), 3), *vels[3:], round(math.degrees(lead_az), 2)]
-        self._log.writerow(row)
+        nums = [*pos, round(cmd.slot_error, 2),
+                *cmd.formation, *cmd.leader, *cmd.neighbours, *cmd.threat,
+                round(cmd.threat_weight, 3), round(cmd.nearest_threat_m, 2),
+                round(math.sqrt(dot3(dx, dy, dz, dx, dy, dz)), 2), peer_d, *vels[:3],
+                round(math.sqrt(dot3(vx, vy, vz, vx, vy, vz)), 3), *vels[3:], round(math.degrees(lead_az), 2)]
+        # csv.writer's text (a float is written as its repr, nothing here needs quoting, rows end
+        # in CRLF) without its per-field work: half of the row's cost
+        self._log_file.write(",".join([f"{now:.2f}", self.state, *map(repr, nums)]) + "\r\n")
 
     # ------------------------------------------------------------------ the loop
     async def run(self) -> int:

@@ -380,3 +380,55 @@ def test_on_position_sees_every_position_on_either_path():
         v.pump(0.05)
     tx.close()
     assert len(seen[True]) > 30 and seen[True] == seen[False]
+
+
+def test_log_row_is_csv_writers_text(tmp_path):
+    """``Follower._write_log`` writes the text ``csv.writer`` wrote for the same row (the old
+    path, kept here as the reference): random rows with signed zeros, NaN and infinities."""
+    import csv
+
+    from mission_planner.apf import OneCommand
+    from mission_planner.floats import dot3
+    from mission_planner.follower import Follower, _rounded
+
+    rng = random.Random(5)
+
+    def num():
+        return rng.choice([0.0, -0.0, math.inf, -math.inf, math.nan, rng.uniform(-1e5, 1e5),
+                           rng.uniform(-1e-3, 1e-3), rng.gauss(0.0, 50.0)])
+
+    def v3():
+        return (num(), num(), num())
+
+    class _F:
+        state = "following"
+
+    f = _F()
+    path, ref_path = tmp_path / "new.csv", tmp_path / "old.csv"
+    f._log_file = open(path, "w", newline="")
+    f._log = csv.writer(f._log_file)
+    ref_file = open(ref_path, "w", newline="")
+    ref = csv.writer(ref_file)
+    for k in range(400):
+        cmd = OneCommand(v3(), v3(), v3(), num(), v3(), v3(), v3(), v3(), num(), False, num(), [], [],
+                         False, False, num())
+        p, lp, v, lv = v3(), v3(), v3(), v3()
+        others = [v3() for _ in range(k % 3)]
+        now, az = rng.uniform(0.0, 900.0), rng.uniform(-4.0, 4.0)
+        f.state = rng.choice(["joining", "following", "holding"])
+        Follower._write_log(f, now, p, lp, cmd, others, v, lv, az)
+        # the row as the csv writer path built it
+        px, py, pz = p
+        peer_d = min((math.sqrt((q[0] - px) * (q[0] - px) + (q[1] - py) * (q[1] - py) + (q[2] - pz) * (q[2] - pz))
+                      for q in others), default=math.nan)
+        vx, vy, vz = cmd.velocity
+        pos = _rounded((px, py, pz, *lp, *cmd.ideal), 100.0)
+        vels = _rounded((vx, vy, vz, *v, *lv), 1000.0)
+        dx, dy, dz = lp[0] - px, lp[1] - py, lp[2] - pz
+        ref.writerow([f"{now:.2f}", f.state, *pos, round(cmd.slot_error, 2), *cmd.formation, *cmd.leader,
+                      *cmd.neighbours, *cmd.threat, round(cmd.threat_weight, 3), round(cmd.nearest_threat_m, 2),
+                      round(math.sqrt(dot3(dx, dy, dz, dx, dy, dz)), 2), peer_d, *vels[:3],
+                      round(math.sqrt(dot3(vx, vy, vz, vx, vy, vz)), 3), *vels[3:], round(math.degrees(az), 2)])
+    f._log_file.close()
+    ref_file.close()
+    assert path.read_bytes() == ref_path.read_bytes()
