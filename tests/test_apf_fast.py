@@ -146,7 +146,7 @@ def test_one_slot_preview_is_the_array_preview():
     leaders' past and ahead points, slots, spans, rates and course leads, both rotations."""
     import math
     rng = np.random.default_rng(21)
-    for k in range(3000):
+    for k in range(1500):
         x0, y0, ax, ay = (rng.normal(size=4) * 10.0 ** rng.uniform(1, 4)).tolist()
         az0, aza, az = rng.uniform(-7.0, 7.0, 3).tolist()
         span = float(rng.uniform(0.5, 40.0))

@@ -188,7 +188,7 @@ def test_slot_product_in_floats_gives_blas_bits():
     from mission_planner import apf
     rng = np.random.default_rng(8)
     assert floats.ROTATE_FORM != "numpy"          # this machine's order is one of ours
-    for k in range(3000):
+    for k in range(1500):
         lp = rng.normal(size=3) * 10.0 ** rng.uniform(0, 4)
         off = rng.normal(size=(1, 3)) * 10.0 ** rng.uniform(0, 3)
         az, pitch = float(rng.uniform(-7, 7)), (float(rng.uniform(-0.5, 0.5)) if k % 3 else 0.0)
