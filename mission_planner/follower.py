@@ -202,7 +202,7 @@ class Follower:
         for v in self.peers:
             v.skip_ids = _UNREAD_FROM_PEERS
         for v in [self.own, self.leader, *self.peers]:
-            v.fast_ids = FAST_IDS     # the positions and attitudes, unpacked straight into the cache
+            v.fast_ids = FAST_IDS     # the positions, attitudes, homes ..., unpacked straight into the cache
         for v in [self.own, self.leader, *self.peers]:
             self._request_streams(v)
         # a real autopilot's position is garbage until its GPS/EKF is ready (~30 sim-s after boot)

@@ -1,4 +1,4 @@
-"""``Vehicle.fast_ids``: GLOBAL_POSITION_INT, ATTITUDE, GPS_RAW_INT and VFR_HUD unpacked straight into the telemetry
+"""``Vehicle.fast_ids``: GLOBAL_POSITION_INT, ATTITUDE, GPS_RAW_INT, VFR_HUD, HOME_POSITION and MISSION_CURRENT unpacked straight into the telemetry
 cache leave it exactly as pymavlink's decode + ``handle`` do, datagram by datagram, over a real
 UDP socket: whole and split frames, garbage, bad CRCs, other systems, MAVLink 1 frames and
 MAVLink 2 payloads cut short by their trailing zeros."""
@@ -33,11 +33,17 @@ def _more_frames(seed: int) -> list[bytes]:
                                                         rng.choice([0, 1500]), 0, 0, 0, 0)
         elif r < 0.6:
             m = mod.MAVLink_attitude_message(t, rng.random(), 0.0, rng.choice([0.0, -1.5]), 0.0, 0.0, 0.0)
-        elif r < 0.8:
+        elif r < 0.7:
             m = mod.MAVLink_gps_raw_int_message(t * 1000, rng.choice([0, 2, 3]), 470000000, 80000000, 0,
                                                 100, 100, 0, 0, rng.choice([0, 9]))
-        else:
+        elif r < 0.8:
             m = mod.MAVLink_vfr_hud_message(rng.choice([0.0, 21.5]), 20.0, 90, 50, 300.0, 0.0)
+        elif r < 0.9:
+            m = mod.MAVLink_home_position_message(rng.randrange(-10**9, 10**9), rng.choice([0, 80000000]),
+                                                  rng.choice([0, 584000]), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
+                                                  0.0, 0.0, 0.0)
+        else:
+            m = mod.MAVLink_mission_current_message(rng.choice([0, 3, 300]))
         out.append(bytes(m.pack(mav)))
     return out
 
@@ -45,7 +51,8 @@ def _more_frames(seed: int) -> list[bytes]:
 def _cache(v: Vehicle) -> tuple:
     tm = v.tm
     return (None if tm.lla is None else tm.lla.tolist(), tm.relative_alt, tm.vel_ned.tolist(), tm.roll,
-            tm.pitch, tm.yaw, tm.body_rates, tm.time_boot_ms, tm.last_position_clock_s, tm.custom_mode, tm.fix_type, tm.airspeed)
+            tm.pitch, tm.yaw, tm.body_rates, tm.time_boot_ms, tm.last_position_clock_s, tm.custom_mode, tm.fix_type, tm.airspeed,
+            None if tm.home is None else tm.home.tolist(), tm.mission_current)
 
 
 def test_fast_ids_leave_the_cache_as_decode_does():

@@ -169,13 +169,13 @@ class Vehicle:
         elif t == "GPS_RAW_INT":
             self._gps_raw(msg.fix_type)
         elif t == "HOME_POSITION":
-            tm.home = np.array([msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3])
+            self._home(msg.latitude, msg.longitude, msg.altitude)
         elif t == "VFR_HUD":
             self._vfr_hud(msg.airspeed)
         elif t == "PARAM_VALUE":
             tm.params[msg.param_id] = float(msg.param_value)
         elif t == "MISSION_CURRENT":
-            tm.mission_current = msg.seq
+            self._mission_current(msg.seq)
         elif t == "MISSION_ITEM_REACHED":
             if not tm.reached or tm.reached[-1] != msg.seq:
                 tm.reached.append(msg.seq)
@@ -212,6 +212,13 @@ class Vehicle:
 
     def _vfr_hud(self, airspeed: float) -> None:
         self.tm.airspeed = float(airspeed)
+
+    def _home(self, latitude: int, longitude: int, altitude: int) -> None:
+        """HOME_POSITION's fields as sent (1e-7 deg, mm)."""
+        self.tm.home = np.array([latitude * 1e-7, longitude * 1e-7, altitude * 1e-3])
+
+    def _mission_current(self, seq: int) -> None:
+        self.tm.mission_current = seq
 
     def pump(self, timeout_s: float = 0.0) -> int:
         """Handle the messages waiting (or arriving within ``timeout_s`` wall seconds); under a
@@ -634,6 +641,10 @@ _FAST = {
     mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: _fast_entry(mavlink.MAVLink_gps_raw_int_message, ("fix_type",),
                                                     Vehicle._gps_raw),
     mavlink.MAVLINK_MSG_ID_VFR_HUD: _fast_entry(mavlink.MAVLink_vfr_hud_message, ("airspeed",), Vehicle._vfr_hud),
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: _fast_entry(mavlink.MAVLink_home_position_message,
+                                                      ("latitude", "longitude", "altitude"), Vehicle._home),
+    mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: _fast_entry(mavlink.MAVLink_mission_current_message, ("seq",),
+                                                        Vehicle._mission_current),
 }
 FAST_IDS = frozenset(_FAST)
 
