@@ -408,10 +408,10 @@ class Follower:
                    ideal) -> tuple[tuple | None, tuple | None]:
         """(the slot's previewed velocity, the wish's feed-forward), 3 floats each
         (``apf.previewed_slot_velocity_one``, ``apf.previewed_feedforward_one``; ``lp``, ``lv``,
-        ``offset``, ``ideal`` -- the slot now --: 3 floats each): the past from the leader's own track, the future from its
-        plan at its ground speed; (None, None) -- the steady-turn feed-forward then -- without a
-        plan, or where the leader is not on a leg of it (in a loiter, off its legs, on a mission
-        that replaced the plan)."""
+        ``offset``, ``ideal`` -- the slot now --: 3 floats each): the past from the leader's own
+        track, the future from its plan at its ground speed; (None, None) -- the steady-turn
+        feed-forward then -- without a plan, or where the leader is not on a leg of it (in a
+        loiter, off its legs, on a mission that replaced the plan)."""
         prm = self.cfg.apf
         tau = prm.slot_preview_s
         if self.plan is None or tau <= 0.0 or not prm.slot_feedforward:
@@ -451,7 +451,8 @@ class Follower:
     def _in_control(self) -> bool:
         return self.guidance.in_control()
 
-    def _send(self, now: float, p: np.ndarray, vel: np.ndarray) -> None:
+    def _send(self, now: float, p, vel) -> None:
+        """The tick's setpoint (``p``, ``vel``: ENU, 3 floats each) the family's way."""
         self.guidance.send(now, p, vel)
 
     def _write_log(self, now: float, p, lp, cmd, others_p, v, lv, lead_az) -> None:
