@@ -171,6 +171,30 @@ def test_float_helpers_give_numpys_bits():
         assert floats.norm3(*x) == float(np.linalg.norm(a))
         assert floats.fma(x[0], y[0], x[1]) == float(Fraction(x[0]) * Fraction(y[0]) + Fraction(x[1]))
     assert floats.fma(0.0, 5.0, -0.0) == 0.0 and floats.fma(math.inf, 1.0, 1.0) == math.inf
+    # zeros and signed zeros in the chain (a rotation's structural zeros: BLAS starts from +0),
+    # and an infinite operand
+    for x, y in (([0.0, -0.0, 3.0], [5.0, 0.0, -0.0]), ([-0.0, -0.0, -0.0], [1.0, 1.0, 1.0]),
+                 ([-0.0, 0.0, -0.0], [1.0, -1.0, 1.0]), ([math.inf, 1.0, 1.0], [1.0, 1.0, 1.0])):
+        with np.errstate(all="ignore"):
+            want = float(np.array(x).dot(np.array(y)))
+        got = floats.dot3(*x, *y)
+        assert got == want or (math.isnan(got) and math.isnan(want)), (x, y, got, want)
+        assert math.copysign(1.0, got) == math.copysign(1.0, want) or math.isnan(want)
+
+
+def test_slot_product_in_floats_gives_blas_bits():
+    """``floats.rotate3`` and ``apf.ideal_position_one`` against numpy's ``(1, 3) @ (3, 3).T``
+    (``apf.ideal_positions``): random leaders, slots and rotations of both kinds, pitch 0 too."""
+    from mission_planner import apf
+    rng = np.random.default_rng(8)
+    assert floats.ROTATE_FORM != "numpy"          # this machine's order is one of ours
+    for k in range(1500):
+        lp = rng.normal(size=3) * 10.0 ** rng.uniform(0, 4)
+        off = rng.normal(size=(1, 3)) * 10.0 ** rng.uniform(0, 3)
+        az, pitch = float(rng.uniform(-7, 7)), (float(rng.uniform(-0.5, 0.5)) if k % 3 else 0.0)
+        rot = ("geometric", "paper")[k % 2]
+        want = apf.ideal_positions(lp, az, pitch, off, rot)[0].tolist()
+        assert list(apf.ideal_position_one(lp.tolist(), az, pitch, off[0].tolist(), rot)) == want
 
 
 class _OldSpeed(px4mod.AlongTrackSpeed):
@@ -202,6 +226,8 @@ class _OldGuidance(px4mod.PX4Guidance):
     def __init__(self, *a, **kw) -> None:
         super().__init__(*a, **kw)
         self._speed = _OldSpeed()
+
+    set_slot = px4mod.Guidance.set_slot          # the slot as arrays, as the reference read it
 
     def speed_command(self, now, p, vel):
         fallback = self.clamp_speed(float(np.linalg.norm(vel)))
@@ -354,3 +380,55 @@ def test_on_position_sees_every_position_on_either_path():
         v.pump(0.05)
     tx.close()
     assert len(seen[True]) > 30 and seen[True] == seen[False]
+
+
+def test_log_row_is_csv_writers_text(tmp_path):
+    """``Follower._write_log`` writes the text ``csv.writer`` wrote for the same row (the old
+    path, kept here as the reference): random rows with signed zeros, NaN and infinities."""
+    import csv
+
+    from mission_planner.apf import OneCommand
+    from mission_planner.floats import dot3
+    from mission_planner.follower import Follower, _rounded
+
+    rng = random.Random(5)
+
+    def num():
+        return rng.choice([0.0, -0.0, math.inf, -math.inf, math.nan, rng.uniform(-1e5, 1e5),
+                           rng.uniform(-1e-3, 1e-3), rng.gauss(0.0, 50.0)])
+
+    def v3():
+        return (num(), num(), num())
+
+    class _F:
+        state = "following"
+
+    f = _F()
+    path, ref_path = tmp_path / "new.csv", tmp_path / "old.csv"
+    f._log_file = open(path, "w", newline="")
+    f._log = csv.writer(f._log_file)
+    ref_file = open(ref_path, "w", newline="")
+    ref = csv.writer(ref_file)
+    for k in range(400):
+        cmd = OneCommand(v3(), v3(), v3(), num(), v3(), v3(), v3(), v3(), num(), False, num(), [], [],
+                         False, False, num())
+        p, lp, v, lv = v3(), v3(), v3(), v3()
+        others = [v3() for _ in range(k % 3)]
+        now, az = rng.uniform(0.0, 900.0), rng.uniform(-4.0, 4.0)
+        f.state = rng.choice(["joining", "following", "holding"])
+        Follower._write_log(f, now, p, lp, cmd, others, v, lv, az)
+        # the row as the csv writer path built it
+        px, py, pz = p
+        peer_d = min((math.sqrt((q[0] - px) * (q[0] - px) + (q[1] - py) * (q[1] - py) + (q[2] - pz) * (q[2] - pz))
+                      for q in others), default=math.nan)
+        vx, vy, vz = cmd.velocity
+        pos = _rounded((px, py, pz, *lp, *cmd.ideal), 100.0)
+        vels = _rounded((vx, vy, vz, *v, *lv), 1000.0)
+        dx, dy, dz = lp[0] - px, lp[1] - py, lp[2] - pz
+        ref.writerow([f"{now:.2f}", f.state, *pos, round(cmd.slot_error, 2), *cmd.formation, *cmd.leader,
+                      *cmd.neighbours, *cmd.threat, round(cmd.threat_weight, 3), round(cmd.nearest_threat_m, 2),
+                      round(math.sqrt(dot3(dx, dy, dz, dx, dy, dz)), 2), peer_d, *vels[:3],
+                      round(math.sqrt(dot3(vx, vy, vz, vx, vy, vz)), 3), *vels[3:], round(math.degrees(az), 2)])
+    f._log_file.close()
+    ref_file.close()
+    assert path.read_bytes() == ref_path.read_bytes()

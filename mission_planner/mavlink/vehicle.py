@@ -13,6 +13,7 @@ vehicle's ``autopilots.Autopilot``, chosen from its HEARTBEAT (or given).
 from __future__ import annotations
 
 import math
+import operator
 import struct
 import sys
 import time
@@ -53,9 +54,11 @@ def flavour_of(heartbeat) -> str:
 class Telemetry:
     """Latest state of one vehicle, as its own messages report it."""
 
-    lla: np.ndarray | None = None          # lat deg, lon deg, alt m (AMSL)
+    #: lat deg, lon deg, alt m (AMSL) as floats (``lla``: the same as an array)
+    lla_f: tuple[float, float, float] | None = None
     relative_alt: float = 0.0
-    vel_ned: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    #: north, east, down m/s as floats (``vel_ned``: the same as an array)
+    vel_f: tuple[float, float, float] = (0.0, 0.0, 0.0)
     roll: float = 0.0
     pitch: float = 0.0
     yaw: float = 0.0                       # NED, clockwise from north
@@ -73,6 +76,39 @@ class Telemetry:
     statustext: list[str] = field(default_factory=list)
     last_position_wall: float = 0.0
     last_position_clock_s: float = 0.0     # the observer's clock when the last position arrived
+    # the arrays, made when first asked for (most readers take the floats: two arrays per
+    # GLOBAL_POSITION_INT cost more than the rest of its cache update); read-only, so that
+    # nobody changes them behind the floats' back
+    _lla: np.ndarray | None = field(default=None, repr=False, compare=False)
+    _vel: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def lla(self) -> np.ndarray | None:
+        """lat deg, lon deg, alt m (AMSL); None before the first position."""
+        a = self._lla
+        if a is None and self.lla_f is not None:
+            a = self._lla = np.array(self.lla_f)
+            a.flags.writeable = False
+        return a
+
+    @lla.setter
+    def lla(self, value) -> None:
+        self._lla = None
+        self.lla_f = None if value is None else tuple(float(x) for x in value)
+
+    @property
+    def vel_ned(self) -> np.ndarray:
+        """Ground velocity, NED m/s."""
+        a = self._vel
+        if a is None:
+            a = self._vel = np.array(self.vel_f)
+            a.flags.writeable = False
+        return a
+
+    @vel_ned.setter
+    def vel_ned(self, value) -> None:
+        self._vel = None
+        self.vel_f = tuple(float(x) for x in value)
 
 
 class Vehicle:
@@ -134,14 +170,13 @@ class Vehicle:
         elif t == "GPS_RAW_INT":
             self._gps_raw(msg.fix_type)
         elif t == "HOME_POSITION":
-            tm.home = np.array([msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3])
+            self._home(msg.latitude, msg.longitude, msg.altitude)
         elif t == "VFR_HUD":
             self._vfr_hud(msg.airspeed)
         elif t == "PARAM_VALUE":
             tm.params[msg.param_id] = float(msg.param_value)
         elif t == "MISSION_CURRENT":
-            tm.mission_current = msg.seq
-            tm.mission_total = msg.total
+            self._mission_current(msg.seq, msg.total)
         elif t == "MISSION_ITEM_REACHED":
             if not tm.reached or tm.reached[-1] != msg.seq:
                 tm.reached.append(msg.seq)
@@ -155,9 +190,10 @@ class Vehicle:
                   vx: int, vy: int, vz: int) -> None:
         """The cache's update from GLOBAL_POSITION_INT's fields (as sent: 1e-7 deg, mm, cm/s)."""
         tm = self.tm
-        tm.lla = np.array([lat * 1e-7, lon * 1e-7, alt * 1e-3])
+        tm.lla_f = (lat * 1e-7, lon * 1e-7, alt * 1e-3)
         tm.relative_alt = relative_alt * 1e-3
-        tm.vel_ned = np.array([vx * 0.01, vy * 0.01, vz * 0.01])     # == np.array([vx, vy, vz], float) * 0.01
+        tm.vel_f = (vx * 0.01, vy * 0.01, vz * 0.01)     # == np.array([vx, vy, vz], float) * 0.01
+        tm._lla = tm._vel = None
         tm.time_boot_ms = max(tm.time_boot_ms, time_boot_ms)
         tm.last_position_wall = time.monotonic()
         tm.last_position_clock_s = self.clock()
@@ -177,6 +213,15 @@ class Vehicle:
 
     def _vfr_hud(self, airspeed: float) -> None:
         self.tm.airspeed = float(airspeed)
+
+    def _home(self, latitude: int, longitude: int, altitude: int) -> None:
+        """HOME_POSITION's fields as sent (1e-7 deg, mm)."""
+        self.tm.home = np.array([latitude * 1e-7, longitude * 1e-7, altitude * 1e-3])
+
+    def _mission_current(self, seq: int, total: int) -> None:
+        tm = self.tm
+        tm.mission_current = seq
+        tm.mission_total = total
 
     def pump(self, timeout_s: float = 0.0) -> int:
         """Handle the messages waiting (or arriving within ``timeout_s`` wall seconds); under a
@@ -206,17 +251,9 @@ class Vehicle:
             self.conn.select(left)
 
     def _pump_udp(self, timeout_s: float) -> int:
-        """``pump`` for a UDP link: a datagram at a time, each cut into its frames by their
-        headers (MAVLink 2: length byte 1, signed flag in byte 2, message id in bytes 7-9;
-        MAVLink 1: length byte 1, id byte 5); only frames not in ``skip_ids`` go through
-        pymavlink's ``decode`` (CRC, signature, unpack). Whatever does not cut cleanly -- a
-        frame split over datagrams, garbage -- goes through pymavlink's stream parser, which
-        keeps the partial frame for the next datagram."""
+        """``pump`` for a UDP link: a datagram at a time (``_datagram``)."""
         conn = self.conn
-        mav = conn.mav
-        skip = self.skip_ids
-        handle = self.handle
-        fast = self.fast_ids if _mcrf4xx is not None and mav.signing.secret_key is None else ()
+        datagram = self._datagram
         n = 0
         deadline = time.monotonic() + timeout_s
         while True:
@@ -227,59 +264,81 @@ class Vehicle:
                     return n
                 conn.select(left)
                 continue
-            if conn.first_byte:
-                conn.auto_mavlink_version(data)
-            i, size = 0, len(data)
-            if mav.buf_len() == 0:
-                while i < size:
-                    stx = data[i]
-                    if stx == 0xFD and i + 10 <= size and not data[i + 2] & 0xFE:
-                        end = i + 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
-                        mid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
-                    elif stx == 0xFE and i + 6 <= size:
-                        end = i + 8 + data[i + 1]
-                        mid = data[i + 5]
-                    else:
-                        break
-                    if end > size:
-                        break
-                    if mid in skip:
-                        pass
-                    elif mid in fast and self.on_message is None and not (stx == 0xFD and data[i + 2]):
-                        n += 1
-                        self._unpack_fast(data, i, end, mid, stx == 0xFD)
-                    else:
-                        try:
-                            msg = mav.decode(bytearray(data[i:end]))
-                        except Exception:       # bad CRC or signature: as pymavlink's BAD_DATA
-                            msg = None
-                        n += 1
-                        if msg is not None:
-                            handle(msg)
-                    i = end
-            if i < size:
-                for msg in mav.parse_buffer(data[i:]) or ():
-                    n += 1
-                    if msg.get_type() != "BAD_DATA" and msg.get_msgId() not in skip:
-                        handle(msg)
+            n += datagram(data)
             if n >= 200 and time.monotonic() >= deadline + FLOOD_SLICE_S:
                 return n
 
-    def _unpack_fast(self, data: bytes, i: int, end: int, mid: int, v2: bool) -> None:
-        """One unsigned frame ``data[i:end]`` of a ``FAST_IDS`` message into the cache, checked
-        as pymavlink's ``decode`` checks it (CRC with the message's extra byte; MAVLink 2's
-        trailing zero bytes restored), else dropped as that would be."""
-        if data[i + 5 if v2 else i + 3] != self.sysid:       # handle() keeps its own system's
-            return
-        unpacker, size, extra, fields, apply = _FAST[mid]
-        if _mcrf4xx(extra, _mcrf4xx(data[i + 1:end - 2], 0xFFFF)) != data[end - 2] | data[end - 1] << 8:
-            return
-        start = i + 10 if v2 else i + 6
-        if end - 2 - start >= size:
-            t = unpacker.unpack_from(data, start)
-        else:
-            t = unpacker.unpack(data[start:end - 2] + bytes(size - (end - 2 - start)))
-        apply(self, *(t[:fields] if type(fields) is int else [t[k] for k in fields]))
+    def pump_datagram(self) -> int:
+        """Read and handle at most one datagram (a UDP link; any other link: ``pump()``): the
+        number of messages handled, -1 when nothing was waiting. For a reader that knows from
+        ``select`` which sockets are readable: it needs no read that finds a socket empty."""
+        if not self._udp:
+            return self.pump()
+        data = self.conn.recv()
+        if not data:
+            return -1
+        return self._datagram(data)
+
+    def _datagram(self, data: bytes) -> int:
+        """One datagram, cut into its frames by their headers (MAVLink 2: length byte 1, signed
+        flag in byte 2, message id in bytes 7-9; MAVLink 1: length byte 1, id byte 5); only
+        frames not in ``skip_ids`` go through pymavlink's ``decode`` (CRC, signature, unpack),
+        ``fast_ids`` past it, unpacked straight into the cache. Whatever does not cut cleanly -- a frame split
+        over datagrams, garbage -- goes through pymavlink's stream parser, which keeps the
+        partial frame for the next datagram. Returns the number of messages handled."""
+        conn = self.conn
+        mav = conn.mav
+        skip = self.skip_ids
+        fast = self.fast_ids if _mcrf4xx is not None and mav.signing.secret_key is None else ()
+        n = 0
+        if conn.first_byte:
+            conn.auto_mavlink_version(data)
+        i, size = 0, len(data)
+        if mav.buf_len() == 0:
+            while i < size:
+                stx = data[i]
+                if stx == 0xFD and i + 10 <= size and not data[i + 2] & 0xFE:
+                    end = i + 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+                    mid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+                elif stx == 0xFE and i + 6 <= size:
+                    end = i + 8 + data[i + 1]
+                    mid = data[i + 5]
+                else:
+                    break
+                if end > size:
+                    break
+                if mid in skip:
+                    pass
+                elif mid in fast and self.on_message is None and not (stx == 0xFD and data[i + 2]):
+                    # straight into the cache, checked as pymavlink's decode checks a frame (CRC
+                    # with the message's extra byte; MAVLink 2's trailing zero bytes restored),
+                    # else dropped as that would be; inline: every position and attitude passes here
+                    n += 1
+                    v2 = stx == 0xFD
+                    if data[i + 5 if v2 else i + 3] == self.sysid:       # handle() keeps its own system's
+                        unpacker, fsize, extra, fields, apply = _FAST[mid]
+                        if _mcrf4xx(extra, _mcrf4xx(data[i + 1:end - 2], 0xFFFF)) == data[end - 2] | data[end - 1] << 8:
+                            start = i + 10 if v2 else i + 6
+                            if end - 2 - start >= fsize:
+                                t = unpacker.unpack_from(data, start)
+                            else:
+                                t = unpacker.unpack(data[start:end - 2] + bytes(fsize - (end - 2 - start)))
+                            apply(self, *(t[:fields] if type(fields) is int else [t[k] for k in fields]))
+                else:
+                    try:
+                        msg = mav.decode(bytearray(data[i:end]))
+                    except Exception:       # bad CRC or signature: as pymavlink's BAD_DATA
+                        msg = None
+                    n += 1
+                    if msg is not None:
+                        self.handle(msg)
+                i = end
+        if i < size:
+            for msg in mav.parse_buffer(data[i:]) or ():
+                n += 1
+                if msg.get_type() != "BAD_DATA" and msg.get_msgId() not in skip:
+                    self.handle(msg)
+        return n
 
     def wait(self, predicate: Callable[[], bool], timeout_sim_s: float, what: str,
              error: type[Exception] = LinkError, poke: Callable[[], None] | None = None,
@@ -336,8 +395,8 @@ class Vehicle:
         """A 3D GPS fix, a home position and a position report: before that a real autopilot's
         GLOBAL_POSITION_INT is not to be built on (real ArduPlane reads 0,0 until then)."""
         tm = self.tm
-        return tm.lla is not None and tm.fix_type >= 3 and tm.home is not None \
-            and self.autopilot is not None and (tm.lla[0], tm.lla[1]) != (0.0, 0.0)
+        return tm.lla_f is not None and tm.fix_type >= 3 and tm.home is not None \
+            and self.autopilot is not None and (tm.lla_f[0], tm.lla_f[1]) != (0.0, 0.0)
 
     def wait_valid_position(self, timeout_sim_s: float = 120.0) -> None:
         """Wait for ``position_valid`` (asks for GPS_RAW_INT and HOME_POSITION meanwhile)."""
@@ -359,9 +418,8 @@ class Vehicle:
         """(``position_enu``, ``velocity_enu``) as plain floats: the same numbers, no arrays (the
         follower reads four vehicles' every tick)."""
         tm = self.tm
-        lat, lon, alt = tm.lla.tolist()
-        n, e, d = tm.vel_ned.tolist()
-        return frame.point_to_enu(lat, lon, alt), (e, n, -d)
+        n, e, d = tm.vel_f
+        return frame.point_to_enu(*tm.lla_f), (e, n, -d)
 
     def azimuth_enu(self) -> float:
         return ned_yaw_to_enu_azimuth_float(float(self.tm.yaw))
@@ -491,7 +549,8 @@ class Vehicle:
 
     def home_alt(self) -> float:
         """Home altitude AMSL (m), from GLOBAL_POSITION_INT's alt - relative_alt."""
-        return float(self.tm.lla[2] - self.tm.relative_alt) if self.tm.lla is not None else 0.0
+        lla = self.tm.lla_f
+        return float(lla[2] - self.tm.relative_alt) if lla is not None else 0.0
 
     def takeoff(self, alt_rel_m: float) -> None:
         """Arm and climb out to ``alt_rel_m`` above home, the way the vehicle's family does it."""
@@ -585,11 +644,15 @@ _FAST = {
     mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: _fast_entry(mavlink.MAVLink_gps_raw_int_message, ("fix_type",),
                                                     Vehicle._gps_raw),
     mavlink.MAVLINK_MSG_ID_VFR_HUD: _fast_entry(mavlink.MAVLink_vfr_hud_message, ("airspeed",), Vehicle._vfr_hud),
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: _fast_entry(mavlink.MAVLink_home_position_message,
+                                                      ("latitude", "longitude", "altitude"), Vehicle._home),
+    mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: _fast_entry(mavlink.MAVLink_mission_current_message, ("seq", "total"),
+                                                        Vehicle._mission_current),
 }
 FAST_IDS = frozenset(_FAST)
 
 
-_ENCODERS: dict[type, tuple] = {}
+_ENCODERS: dict[tuple[type, type], tuple] = {}
 _HEADER = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
 
@@ -598,24 +661,14 @@ def send_fast(mav, msg_class, *fields) -> None:
     """``mav.send(msg_class(*fields))`` -- the same bytes, sequence number and counters -- without
     the message object: pymavlink's own path costs ~14 us a message, most of a small tick's
     output. Signed links, MAVLink 1 and a send callback take pymavlink's path."""
-    # the class of mav's own dialect module: ``mavutil.mavlink`` as imported here may be another
-    # one (MAVLink 1's, before the link set MAVLINK20), whose pack writes MAVLink 1 frames
-    module = sys.modules.get(type(mav).__module__)
-    msg_class = getattr(module, msg_class.__name__, msg_class)
-    if (mav.signing.sign_outgoing or mav.send_callback is not None or _mcrf4xx is None
-            or getattr(module, "WIRE_PROTOCOL_VERSION", "1.0") != "2.0"):
-        mav.send(msg_class(*fields))
-        return
-    enc = _ENCODERS.get(msg_class)
+    enc = _ENCODERS.get((type(mav), msg_class))
     if enc is None:
-        # the payload packs the fields in wire order: fieldnames[k] is item orders[k]
-        perm = [0] * len(msg_class.orders)
-        for k, j in enumerate(msg_class.orders):
-            perm[j] = k
-        enc = _ENCODERS[msg_class] = (msg_class.unpacker, tuple(perm), bytes((msg_class.crc_extra,)),
-                                      msg_class.id & 0xFFFF, msg_class.id >> 16)
-    packer, perm, extra, id_lo, id_hi = enc
-    payload = packer.pack(*[fields[k] for k in perm])
+        enc = _ENCODERS[(type(mav), msg_class)] = _encoder(mav, msg_class)
+    cls, packer, order, extra, id_lo, id_hi = enc
+    if packer is None or mav.signing.sign_outgoing or mav.send_callback is not None:
+        mav.send(cls(*fields))
+        return
+    payload = packer.pack(*order(fields))
     payload = payload.rstrip(b"\0") or payload[:1]      # MAVLink 2 drops trailing zero bytes (not the first)
     frame = _HEADER.pack(253, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, id_lo, id_hi) + payload
     frame += _CRC.pack(_mcrf4xx(extra, _mcrf4xx(frame[1:], 0xFFFF)))
@@ -623,3 +676,21 @@ def send_fast(mav, msg_class, *fields) -> None:
     mav.seq = (mav.seq + 1) % 256
     mav.total_packets_sent += 1
     mav.total_bytes_sent += len(frame)
+
+
+def _encoder(mav, msg_class) -> tuple:
+    """``send_fast``'s fixed part for a link class and a message class: (the class of the
+    link's own dialect, payload packer or None for pymavlink's path, the fields in wire
+    order, CRC extra byte, id low 16 bits, id high 8 bits)."""
+    # the class of mav's own dialect module: ``mavutil.mavlink`` as imported here may be another
+    # one (MAVLink 1's, before the link set MAVLINK20), whose pack writes MAVLink 1 frames
+    module = sys.modules.get(type(mav).__module__)
+    cls = getattr(module, msg_class.__name__, msg_class)
+    if _mcrf4xx is None or getattr(module, "WIRE_PROTOCOL_VERSION", "1.0") != "2.0":
+        return cls, None, None, None, 0, 0
+    # the payload packs the fields in wire order: fieldnames[k] is item orders[k]
+    perm = [0] * len(cls.orders)
+    for k, j in enumerate(cls.orders):
+        perm[j] = k
+    order = operator.itemgetter(*perm) if len(perm) > 1 else (lambda f, k=perm[0]: (f[k],))
+    return cls, cls.unpacker, order, bytes((cls.crc_extra,)), cls.id & 0xFFFF, cls.id >> 16
