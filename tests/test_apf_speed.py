@@ -31,7 +31,9 @@ MAX_PEERS = 2
 MAX_THREATS = 16
 LAWS = ("paper", "smooth")
 RTOL = 1e-9
-_PARAMS = [ApfParams(threat_law=law) for law in LAWS]   # built once: the follower does too
+#: the reference was recorded with the slot gain of its day (the default since is 0.12)
+REFERENCE_K_P = 0.08
+_PARAMS = [ApfParams(threat_law=law, k_p=REFERENCE_K_P) for law in LAWS]   # built once: the follower does too
 TIMED_LAWS = LAWS + ("cbf",)       # the timing also runs the default law (not in the reference)
 _PARAMS.append(ApfParams(threat_law="cbf"))
 

@@ -633,20 +633,24 @@ def _fast_entry(msg_class, names: tuple[str, ...], apply) -> tuple:
 
 
 _mcrf4xx = getattr(mavlink, "mcrf4xx", None)        # pymavlink's C CRC (fastcrc), if installed
+# the fast unpack reads MAVLink 2 payloads, whose extension fields (MISSION_CURRENT's total) the
+# MAVLink 1 classes lack: ``mavlink`` above is MAVLink 1's when this module came before a link;
+# every link loads this dialect module anyway (``link.connect_pymavlink``)
+from pymavlink.dialects.v20 import ardupilotmega as _v2  # noqa: E402
 #: the telemetry ``Vehicle.fast_ids`` can take past pymavlink: the fields each cache update reads
 _FAST = {
     mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _fast_entry(
-        mavlink.MAVLink_global_position_int_message,
+        _v2.MAVLink_global_position_int_message,
         ("time_boot_ms", "lat", "lon", "alt", "relative_alt", "vx", "vy", "vz"), Vehicle._position),
     mavlink.MAVLINK_MSG_ID_ATTITUDE: _fast_entry(
-        mavlink.MAVLink_attitude_message,
+        _v2.MAVLink_attitude_message,
         ("time_boot_ms", "roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"), Vehicle._attitude),
-    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: _fast_entry(mavlink.MAVLink_gps_raw_int_message, ("fix_type",),
+    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: _fast_entry(_v2.MAVLink_gps_raw_int_message, ("fix_type",),
                                                     Vehicle._gps_raw),
-    mavlink.MAVLINK_MSG_ID_VFR_HUD: _fast_entry(mavlink.MAVLink_vfr_hud_message, ("airspeed",), Vehicle._vfr_hud),
-    mavlink.MAVLINK_MSG_ID_HOME_POSITION: _fast_entry(mavlink.MAVLink_home_position_message,
+    mavlink.MAVLINK_MSG_ID_VFR_HUD: _fast_entry(_v2.MAVLink_vfr_hud_message, ("airspeed",), Vehicle._vfr_hud),
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: _fast_entry(_v2.MAVLink_home_position_message,
                                                       ("latitude", "longitude", "altitude"), Vehicle._home),
-    mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: _fast_entry(mavlink.MAVLink_mission_current_message, ("seq", "total"),
+    mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: _fast_entry(_v2.MAVLink_mission_current_message, ("seq", "total"),
                                                         Vehicle._mission_current),
 }
 FAST_IDS = frozenset(_FAST)
