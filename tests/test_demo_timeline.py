@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import pickle
+import sys
 import time
 from pathlib import Path
 
@@ -11,6 +12,9 @@ import pytest
 
 from mission_planner.demo import DemoConfig, Timeline, _plan, _plan_aside, format_timeline, process_start_monotonic
 from mission_planner.scenario import load_scenario
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from fresh_process import fork_or_rerun  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,6 +39,8 @@ def test_timeline_is_from_the_process_start_and_sorted():
 def test_plan_made_aside_is_the_plan_made_here(tmp_path):
     """The forked planner's result, printed lines and mission.plan are those of ``_plan`` run in
     this process; its CPU is reported; a failing plan fails with the error it has here."""
+    if not fork_or_rerun(f"{__file__}::test_plan_made_aside_is_the_plan_made_here"):
+        return
     cfg = DemoConfig(scenario=ROOT / "missions" / "scenario1.toml", followers=1, iterations=30)
     sc = load_scenario(cfg.scenario)
     here, aside = tmp_path / "here", tmp_path / "aside"

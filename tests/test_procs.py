@@ -7,6 +7,9 @@ import time
 
 from mission_planner.procs import Children, free_udp_port_block
 
+sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent))
+from fresh_process import fork_or_rerun  # noqa: E402
+
 
 def test_warm_child_runs_main_with_the_arguments_given_later(tmp_path):
     with Children(grace_s=5.0) as kids:
@@ -34,6 +37,8 @@ def test_forked_warm_child_is_its_own_process(tmp_path):
     open (stdin, stdout, stderr only), stderr to the log given, main's exit code returned."""
     import os
 
+    if not fork_or_rerun(f"{__file__}::test_forked_warm_child_is_its_own_process"):
+        return
     log = open(tmp_path / "err.log", "w")
     with Children() as kids:
         child = kids.prestart("sitl-sim", "sitl_sim.cli", log=log)
