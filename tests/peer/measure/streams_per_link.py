@@ -6,7 +6,7 @@ Two links to one autopilot; messages per wall second by type on both, then link 
 ATTITUDE off and GLOBAL_POSITION_INT at 2 Hz, and both are counted again. ArduPlane: SERIAL0
 and SERIAL1 (TCP 5760+10N, 5762+10N); PX4: the API instance (UDP 14540+N) and the GCS instance.
 
-    PEERS_DIR=/work/shared/peers python tests/peer/measure/streams_per_link.py [arduplane|px4]
+    PEERS_DIR=DIR python tests/peer/measure/streams_per_link.py [arduplane|px4]
 """
 import sys
 import time
