@@ -218,10 +218,12 @@ def parse_layouts(spec: str) -> list[tuple[str, int]]:
 
 
 def write_layouts(spec: list[tuple[str, int]], directory: str | Path, first_seed: int = 0) -> list[Path]:
-    """Write layouts ``first_seed..first_seed+n-1`` of each family as TOML files; their paths."""
+    """Write layouts ``first_seed..first_seed+n-1`` of each family as TOML files (the directory
+    made if need be); their paths."""
     from .atomic import write_text_atomic
 
     d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
     paths = []
     for fam, n in spec:
         for seed in range(first_seed, first_seed + n):

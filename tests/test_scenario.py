@@ -258,3 +258,13 @@ def test_formation_envelope_keeps_every_slot_flyable():
     # the slow follower outside a turn may fly at most 65 m/s: R >= 150 * 57.5 / 7.5 = 1150 m
     assert 1.0 / e4.kappa_max == pytest.approx(1150.0, rel=1e-6)
     assert (e4.cruise_mps, e4.max_climb_mps, e4.max_sink_mps) == (57.5, 6, 7)
+
+
+def test_generated_layouts_are_written_into_a_folder_made_for_them(tmp_path):
+    """``write_layouts`` makes its folder (nested too) and writes scenarios that load."""
+    from mission_planner.layouts import write_layouts
+
+    paths = write_layouts([("dense", 1), ("corridor", 1)], tmp_path / "new" / "deeper", first_seed=3)
+    assert [p.name for p in paths] == ["dense-3.toml", "corridor-3.toml"]
+    for p in paths:
+        assert load_scenario(p).world.threats
