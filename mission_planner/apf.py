@@ -100,7 +100,7 @@ from .frames import wrap_pi
 from .world import World
 
 __all__ = [
-    "ApfParams", "Limits", "ApfForces", "ApfCommand", "rotation_matrices", "ideal_positions",
+    "ApfParams", "Limits", "ApfForces", "ApfCommand", "rotation_matrices", "ideal_positions", "ideal_track",
     "formation_force", "leader_force", "threat_force", "threat_weight", "compute_forces",
     "command_velocity", "follower_command", "heading_and_pitch", "slot_velocities", "G",
     "smooth_turn_rate", "steady_turn_rate", "previewed_slot_velocities", "previewed_feedforward",
@@ -268,15 +268,25 @@ def rotation_matrices(azimuth: np.ndarray | float, pitch: np.ndarray | float = 0
     raise ValueError(f"rotation must be 'geometric' or 'paper', got {rotation!r}")
 
 
+def _rotation_rows_from(cy, sy, cp, sp, rotation: str) -> tuple:
+    """The rotation's three rows from cos/sin of (azimuth - pi/2) and of pitch: floats, or
+    arrays of the same shape (one rotation per sample)."""
+    if rotation == "geometric":                     # R_Yaw . R_Pitch
+        return (cy, -sy * cp, sy * sp), (sy, cy * cp, -cy * sp), (0.0, sp, cp)
+    if rotation == "paper":                         # R_Pitch . R_Yaw
+        return (cy, -sy, 0.0), (cp * sy, cp * cy, -sp), (sp * sy, sp * cy, cp)
+    raise ValueError(f"rotation must be 'geometric' or 'paper', got {rotation!r}")
+
+
+def _rotation_rows(azimuth: float, pitch: float, rotation: str) -> tuple:
+    """``_rotation``'s nine numbers as three row tuples (no array)."""
+    t = float(azimuth) - math.pi / 2.0
+    return _rotation_rows_from(math.cos(t), math.sin(t), math.cos(float(pitch)), math.sin(float(pitch)), rotation)
+
+
 def _rotation(azimuth: float, pitch: float, rotation: str) -> np.ndarray:
     """One rotation of ``rotation_matrices``, in scalar code (the per-tick path)."""
-    t = float(azimuth) - math.pi / 2.0
-    cy, sy, cp, sp = math.cos(t), math.sin(t), math.cos(float(pitch)), math.sin(float(pitch))
-    if rotation == "geometric":                     # R_Yaw . R_Pitch
-        return np.array([[cy, -sy * cp, sy * sp], [sy, cy * cp, -cy * sp], [0.0, sp, cp]])
-    if rotation == "paper":                         # R_Pitch . R_Yaw
-        return np.array([[cy, -sy, 0.0], [cp * sy, cp * cy, -sp], [sp * sy, sp * cy, cp]])
-    raise ValueError(f"rotation must be 'geometric' or 'paper', got {rotation!r}")
+    return np.array(_rotation_rows(azimuth, pitch, rotation))
 
 
 def ideal_positions(lead_pos: np.ndarray, lead_azimuth: float, lead_pitch: float,
@@ -286,15 +296,15 @@ def ideal_positions(lead_pos: np.ndarray, lead_azimuth: float, lead_pitch: float
     return np.asarray(lead_pos, dtype=float)[None, :] + np.asarray(offsets, dtype=float).reshape(-1, 3) @ r.T
 
 
-def _rotation_rows(azimuth: float, pitch: float, rotation: str) -> tuple:
-    """``_rotation``'s nine numbers as three row tuples (no array)."""
-    t = float(azimuth) - math.pi / 2.0
-    cy, sy, cp, sp = math.cos(t), math.sin(t), math.cos(float(pitch)), math.sin(float(pitch))
-    if rotation == "geometric":
-        return (cy, -sy * cp, sy * sp), (sy, cy * cp, -cy * sp), (0.0, sp, cp)
-    if rotation == "paper":
-        return (cy, -sy, 0.0), (cp * sy, cp * cy, -sp), (sp * sy, sp * cy, cp)
-    raise ValueError(f"rotation must be 'geometric' or 'paper', got {rotation!r}")
+def ideal_track(lead_pos: np.ndarray, lead_azimuth: np.ndarray, lead_pitch: np.ndarray, offset,
+                rotation: str = "geometric") -> np.ndarray:
+    """``ideal_positions`` of one body-frame ``offset`` (3,) for every sample ``(N, 3)`` of a
+    leader's track at once (to ~1e-12 m: the products summed in row order, not BLAS's)."""
+    t = np.asarray(lead_azimuth, float) - math.pi / 2.0
+    th = np.asarray(lead_pitch, float)
+    ox, oy, oz = (float(x) for x in np.asarray(offset, float).reshape(3))
+    rows = _rotation_rows_from(np.cos(t), np.sin(t), np.cos(th), np.sin(th), rotation)
+    return np.asarray(lead_pos, float) + np.column_stack([r0 * ox + r1 * oy + r2 * oz for r0, r1, r2 in rows])
 
 
 def ideal_position_one(lead_pos, lead_azimuth: float, lead_pitch: float, offset,

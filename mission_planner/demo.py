@@ -33,7 +33,7 @@ from typing import IO
 
 import numpy as np
 
-from .apf import THREAT_LAWS, ApfParams, heading_and_pitch, ideal_positions
+from .apf import THREAT_LAWS, ApfParams, heading_and_pitch, ideal_positions, ideal_track
 from .atomic import write_text_atomic
 from .autopilots import NAMES as AUTOPILOT_NAMES
 from .errors import InputError, MissionPlannerError
@@ -317,7 +317,7 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
     lvel = np.column_stack([np.interp(grid, lt, lv[:, k]) for k in range(3)])
     az, pitch = heading_and_pitch(lvel)
     fpos = [interp(f) for f in followers]
-    ideals = [_ideal_track(lpos, az, pitch, offsets[i]) for i in range(len(followers))]
+    ideals = [ideal_track(lpos, az, pitch, offsets[i]) for i in range(len(followers))]
     # the formation's own first threat: a slot within the shell (a formation-aware plan keeps the
     # leader itself out of it), after the form-up's release
     slot_shell = np.any([bare.clearance(q) <= DELTA_R_M for q in ideals], axis=0) & (lpos[:, 2] > 50.0)
@@ -385,19 +385,6 @@ def summarise_tracks(sc: Scenario, leader: Track, followers: list[Track], offset
         out["followers"].append(rec)
     out["threat_entries"] = entries
     return out
-
-
-def _ideal_track(lpos: np.ndarray, az: np.ndarray, pitch: np.ndarray, offset: np.ndarray) -> np.ndarray:
-    """``apf.ideal_positions`` of one body-frame ``offset`` for every sample ``(N, 3)`` of the
-    leader's track at once (its geometric rotation, the same closed form; one call per sample
-    cost most of the report's time)."""
-    t = np.asarray(az, float) - math.pi / 2.0
-    cy, sy = np.cos(t), np.sin(t)
-    cp, sp = np.cos(np.asarray(pitch, float)), np.sin(np.asarray(pitch, float))
-    ox, oy, oz = (float(x) for x in np.asarray(offset, float).reshape(3))
-    return np.asarray(lpos, float) + np.column_stack([cy * ox + -sy * cp * oy + sy * sp * oz,
-                                                      sy * ox + cy * cp * oy + -cy * sp * oz,
-                                                      0.0 * ox + sp * oy + cp * oz])
 
 
 def _settled_note(window: np.ndarray, after: np.ndarray, settled: np.ndarray, dt: float) -> str | None:

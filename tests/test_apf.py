@@ -376,3 +376,13 @@ def test_follower_reads_the_leaders_mission_as_its_autopilot_numbers_it(tmp_path
     bad.write_text('{"fileType": 3}')
     with pytest.raises(InputError, match="bad.plan"):
         leader_plan(bad, by_name("px4"), frame)
+
+
+@pytest.mark.parametrize("rotation", ["geometric", "paper"])
+def test_ideal_track_is_ideal_positions_sample_by_sample(rotation):
+    """The report's vectorised slot track (``apf.ideal_track``) against the per-sample form."""
+    rng = np.random.default_rng(7)
+    lp, az, pitch = rng.normal(size=(300, 3)) * 5e3, rng.uniform(-4, 4, 300), rng.uniform(-0.4, 0.4, 300)
+    off = np.array([150.0, -150.0, -150.0])
+    ref = np.array([apf.ideal_positions(lp[k], az[k], pitch[k], off[None, :], rotation)[0] for k in range(300)])
+    assert np.allclose(apf.ideal_track(lp, az, pitch, off, rotation), ref, rtol=0, atol=1e-9)
